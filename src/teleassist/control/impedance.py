@@ -1,0 +1,147 @@
+"""Stiffness and damping of the hands from the multi-frame LQT (minimal intervention).
+
+The mapping (one, documented): the impedance *is* the LQT's feedback gain. The recursive solver's
+law around the plan is ``u_t = û_t + K_t (ζ̂_t − ζ_t)`` with ``K_t = [K^P_t, K^V_t]`` (D × 2D), so
+``K^P_t`` is a stiffness and ``K^V_t`` a damping, both *per unit mass*: they map a position error
+[m] and a velocity error [m/s] to a commanded hand acceleration [m/s²]. Units are therefore
+1/s² for stiffness and 1/s for damping. (Multiply by the hand's operational-space inertia to read
+N/m; the QP layer consumes accelerations, so we keep the mass-normalised form.)
+
+For ``Q_t = Σ_t⁻¹`` and ``R = r I`` on a double integrator the infinite-horizon Riccati gain is
+``K^P = (Σ⁻¹ / r)^½`` and ``K^V = (2 K^P)^½``: stiff along directions of low variance in the
+demonstrations, compliant along directions of high variance (``tests/test_impedance.py`` checks
+this limit). We
+
+1. take the symmetric part of ``K^P`` (the LQT gain of a symmetric problem is symmetric up to
+   round-off; across time-varying targets a small skew part can appear, which is not a spring),
+2. clamp its eigenvalues to the robot's safe range ``[k_min, k_max]`` keeping its eigenvectors
+   (coordination directions are preserved: full matrices, coupled across hands when D = 6),
+3. recompute the damping from the *clamped* stiffness, ``D = 2 ξ K^½`` (matrix square root,
+   ξ = 1/√2 by default, which is exactly the ``K^V = (2 K^P)^½`` of the Riccati limit), so damping
+   stays consistent with what the clamp left of the stiffness.
+
+Everything here is pure numpy: arrays in, arrays out.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import InputError
+
+__all__ = [
+    "Impedance",
+    "clamp_stiffness",
+    "damping_from_stiffness",
+    "impedance_from_gains",
+    "infinite_horizon_stiffness",
+    "split_hands",
+]
+
+
+@dataclass(frozen=True)
+class Impedance:
+    """Stiffness and damping of H hands stacked into one D = 3H space.
+
+    Attributes:
+        stiffness: (D, D) symmetric positive definite, per unit mass [1/s²].
+        damping: (D, D) symmetric positive definite, per unit mass [1/s].
+        raw_eigenvalues: (D,) eigenvalues of the symmetric part of ``K^P`` before the clamp [1/s²].
+    """
+
+    stiffness: np.ndarray
+    damping: np.ndarray
+    raw_eigenvalues: np.ndarray
+
+    @property
+    def eigenvalues(self) -> np.ndarray:
+        """Eigenvalues of the clamped stiffness, ascending [1/s²]."""
+        return np.linalg.eigvalsh(self.stiffness)
+
+
+def _check_square(M: np.ndarray, name: str) -> np.ndarray:
+    M = np.asarray(M, dtype=float)
+    if M.ndim != 2 or M.shape[0] != M.shape[1]:
+        raise InputError(f"{name}: expected a square matrix, got shape {M.shape}")
+    if not np.all(np.isfinite(M)):
+        raise InputError(f"{name}: contains NaN or inf")
+    return M
+
+
+def _check_range(k_min: float, k_max: float) -> None:
+    if not (np.isfinite(k_min) and np.isfinite(k_max)) or not (0.0 < k_min <= k_max):
+        raise InputError(f"stiffness range: expected 0 < k_min <= k_max, got ({k_min}, {k_max})")
+
+
+def clamp_stiffness(K_P: np.ndarray, k_min: float, k_max: float) -> tuple[np.ndarray, np.ndarray]:
+    """Symmetrize ``K_P`` and clamp its eigenvalues to ``[k_min, k_max]`` [1/s²].
+
+    Returns ``(K, raw_eigenvalues)`` with ``K`` symmetric positive definite and the same
+    eigenvectors as ``(K_P + K_Pᵀ)/2``.
+    """
+    K_P = _check_square(K_P, "K_P")
+    _check_range(k_min, k_max)
+    sym = 0.5 * (K_P + K_P.T)
+    w, V = np.linalg.eigh(sym)
+    wc = np.clip(w, k_min, k_max)
+    K = (V * wc) @ V.T
+    return 0.5 * (K + K.T), w
+
+
+def damping_from_stiffness(K: np.ndarray, ratio: float = 1.0 / np.sqrt(2.0)) -> np.ndarray:
+    """``D = 2 ξ K^½`` for a symmetric positive (semi)definite ``K`` [1/s² → 1/s].
+
+    With ``ξ = 1/√2`` this is the Riccati limit ``K^V = (2 K^P)^½``; ``ξ = 1`` is critical damping.
+    """
+    K = _check_square(K, "stiffness")
+    if not ratio > 0:
+        raise InputError(f"damping ratio: expected > 0, got {ratio}")
+    w, V = np.linalg.eigh(0.5 * (K + K.T))
+    if w[0] < -1e-9 * max(1.0, abs(w[-1])):
+        raise InputError(f"stiffness: not positive semidefinite (smallest eigenvalue {w[0]:.3g})")
+    D = (V * (2.0 * ratio * np.sqrt(np.clip(w, 0.0, None)))) @ V.T
+    return 0.5 * (D + D.T)
+
+
+def impedance_from_gains(
+    gain: np.ndarray,
+    k_min: float,
+    k_max: float,
+    damping_ratio: float = 1.0 / np.sqrt(2.0),
+) -> Impedance:
+    """Impedance from one LQT feedback gain ``K_t = [K^P_t, K^V_t]`` (D × 2D).
+
+    Args:
+        gain: (D, 2D) feedback gain of the state ``[x; ẋ]`` (``plan.gains[t]``).
+        k_min, k_max: safe stiffness range of the robot configuration [1/s²].
+        damping_ratio: ξ in ``D = 2 ξ K^½``.
+    """
+    gain = np.asarray(gain, dtype=float)
+    if gain.ndim != 2 or gain.shape[1] != 2 * gain.shape[0]:
+        raise InputError(f"gain: expected shape (D, 2D), got {gain.shape}")
+    D = gain.shape[0]
+    K, raw = clamp_stiffness(gain[:, :D], k_min, k_max)
+    return Impedance(K, damping_from_stiffness(K, damping_ratio), raw)
+
+
+def infinite_horizon_stiffness(Sigma: np.ndarray, r: float) -> np.ndarray:
+    """Closed-form ``K^P = (Σ⁻¹ / r)^½`` of the infinite-horizon double-integrator LQT [1/s²].
+
+    Args:
+        Sigma: (D, D) positional covariance of the demonstrations [m²].
+        r: control weight, ``R = r I`` [s⁴/m²].
+    """
+    Sigma = _check_square(Sigma, "Sigma")
+    w, V = np.linalg.eigh(Sigma)
+    if w[0] <= 0:
+        raise InputError("Sigma: not positive definite")
+    return (V * np.sqrt(1.0 / (w * r))) @ V.T
+
+
+def split_hands(M: np.ndarray, n_hands: int) -> np.ndarray:
+    """The (H, 3, 3) per-hand diagonal blocks of a (3H, 3H) stacked stiffness or damping."""
+    M = np.asarray(M)
+    d = M.shape[0] // n_hands
+    return np.stack([M[h * d : (h + 1) * d, h * d : (h + 1) * d] for h in range(n_hands)])

@@ -1,0 +1,91 @@
+"""Fusion of operator and model commands as a product of Gaussians; modes; dropout and recovery."""
+
+import numpy as np
+import pytest
+
+from teleassist.control.sharing import AuthorityArbiter, fuse, operator_acceleration
+from teleassist.errors import InputError, NotPositiveDefiniteError
+from teleassist.gauss import Gaussian, product
+
+
+u_model = np.array([1.0, -2.0, 0.5])
+u_op = np.array([-3.0, 1.0, 2.0])
+
+
+def test_very_confident_model_gives_the_model_command():
+    f = fuse(u_model, 1e-9, u_op, 1e3)
+    np.testing.assert_allclose(f.u, u_model, atol=1e-9)
+    assert f.authority_level < 1e-9
+
+
+def test_very_confident_operator_gives_the_operator_command():
+    f = fuse(u_model, 1e3, u_op, 1e-9)
+    np.testing.assert_allclose(f.u, u_op, atol=1e-9)
+    assert f.authority_level > 1 - 1e-9
+
+
+def test_in_between_it_is_the_product_of_gaussians():
+    rng = np.random.default_rng(3)
+    L1, L2 = rng.standard_normal((2, 3, 3))
+    S_m = L1 @ L1.T + 0.1 * np.eye(3)
+    S_o = L2 @ L2.T + 0.1 * np.eye(3)
+    f = fuse(u_model, S_m, u_op, S_o)
+    expected = product(Gaussian(u_model, S_m), Gaussian(u_op, S_o))
+    np.testing.assert_allclose(f.u, expected.mean, rtol=1e-10, atol=1e-12)
+
+
+def test_authority_is_per_direction():
+    # model sure along x, unsure along y: the operator wins along y only
+    f = fuse(u_model, np.diag([1e-6, 1e2, 1.0]), u_op, np.eye(3))
+    assert abs(f.u[0] - u_model[0]) < 1e-5
+    assert abs(f.u[1] - u_op[1]) < 0.02
+    assert abs(f.u[2] - 0.5 * (u_model[2] + u_op[2])) < 1e-12
+
+
+def test_modes():
+    for mode, expected in (("teleop", u_op), ("autonomous", u_model)):
+        arb = AuthorityArbiter(mode=mode, ramp_time=0.0)
+        np.testing.assert_allclose(arb.command(u_model, 1.0, u_op, 1.0).u, expected)
+    arb = AuthorityArbiter(mode="shared", ramp_time=0.0)
+    np.testing.assert_allclose(arb.command(u_model, 1.0, u_op, 1.0).u, 0.5 * (u_model + u_op))
+
+
+def test_dropout_goes_autonomous_and_recovery_is_smooth():
+    dt, ramp = 1e-3, 0.3
+    arb = AuthorityArbiter(mode="shared", control_dt=dt, ramp_time=ramp)
+    S_m, S_o = 1.0, 0.25  # the operator is trusted 4x more than the model
+    cmds, link = [], []
+    for k in range(1500):
+        up = not (400 <= k < 800)
+        f = arb.command(u_model, S_m, u_op if up else None, S_o if up else None)
+        cmds.append(f.u)
+        link.append(up)
+    cmds = np.array(cmds)
+    # link down: exactly the model
+    np.testing.assert_allclose(cmds[400:800], np.tile(u_model, (400, 1)))
+    # the step change at the link's return is within the stated bound
+    lam = 0.8 * np.eye(3)  # Σ_m (Σ_m + Σ_o)⁻¹
+    bound = arb.max_jump(lam, u_op - u_model)
+    jumps = np.linalg.norm(np.diff(cmds[790:1200], axis=0), axis=1)
+    assert jumps.max() <= bound * (1 + 1e-9)
+    assert bound < 0.02  # m/s² per tick for this gap of 4.6 m/s²
+    # after the ramp the product is back exactly
+    np.testing.assert_allclose(cmds[-1], u_model + 0.8 * (u_op - u_model), rtol=1e-12)
+
+
+def test_operator_acceleration_is_a_pd_law():
+    a = operator_acceleration([0.1, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0.2, 0], 100.0, 20.0)
+    np.testing.assert_allclose(a, [10.0, -4.0, 0.0])
+
+
+def test_bad_inputs():
+    with pytest.raises(InputError):
+        fuse([np.nan, 0, 0], 1.0, u_op, 1.0)
+    with pytest.raises(InputError):
+        fuse(u_model, 1.0, [0, 0], 1.0)
+    with pytest.raises(NotPositiveDefiniteError):
+        fuse(u_model, -np.eye(3), u_op, -np.eye(3))
+    with pytest.raises(NotPositiveDefiniteError):
+        fuse(u_model, np.array([[1, 2, 0], [0, 1, 0], [0, 0, 1.0]]), u_op, 1.0)
+    with pytest.raises(InputError):
+        AuthorityArbiter(mode="boss")
