@@ -1,0 +1,211 @@
+"""Task-parameterized GMM (TP-GMM): one GMM seen from P frames, sharing its responsibilities.
+
+Each demonstration point is observed in every frame, ``X^(j)_t = A_j^-1 (zeta_t - b_j)``; EM fits K
+components with ``N(mu_k^(j), Sigma_k^(j))`` per frame, the E-step multiplying the frames' likelihoods
+(:mod:`teleassist.learn.gmm`). For new frames (A_j, b_j), component k in the world is the product of its
+frames' Gaussians transformed to the world (Appendix I),
+
+    Q_k = sum_j (A_j Sigma_k^(j) A_j^T)^-1,   mu_k = Q_k^-1 sum_j (A_j Sigma_k^(j) A_j^T)^-1 (A_j mu_k^(j) + b_j),
+
+and along a state sequence s the multi-frame LQT needs, per frame, the world targets
+``mu_{s_t}^(j) = A_j mu_{s_t}^(j) + b_j`` and precisions ``Q_{s_t}^(j) = A_j^-T Sigma_{s_t}^(j)^-1 A_j^-1``
+(Section III, ``Q_s^(j) = blockdiag(...)``): :meth:`TPGMM.targets`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from ..errors import InputError
+from ..frames import Frame, check_frames
+from ..gauss import inv_spd
+from .demos import Demonstration
+from .gmm import EMResult, _check_em_settings, em_tensor, init_kbins, init_kmeans, log_gaussian
+
+__all__ = ["TPGMM"]
+
+
+def _check_demos(demos: Sequence[Demonstration]) -> list[Demonstration]:
+    if isinstance(demos, Demonstration):
+        demos = [demos]
+    demos = list(demos)
+    if not demos:
+        raise InputError("demos: empty list")
+    for n, dm in enumerate(demos):
+        if not isinstance(dm, Demonstration):
+            raise InputError(f"demos[{n}]: expected a Demonstration, got {type(dm).__name__}")
+    P, d = demos[0].n_frames, demos[0].dim
+    for n, dm in enumerate(demos):
+        if dm.n_frames != P:
+            raise InputError(f"demos[{n}] ({dm.name}): has {dm.n_frames} frames, demos[0] has {P}")
+        if dm.dim != d:
+            raise InputError(f"demos[{n}] ({dm.name}): state size {dm.dim}, demos[0] has {d}")
+    return demos
+
+
+class TPGMM:
+    """Task-parameterized Gaussian mixture model.
+
+    ``TPGMM(n_components, init="kbins"|"kmeans", reg=1e-8, tol=1e-5, min_iter=5, max_iter=100, rng=None)``
+    (pbdlib's defaults for ``DataWithDeriv01``); ``fit(demos)``. After fitting:
+
+    - ``priors`` (K,), ``means`` (P, K, d), ``covariances`` (P, K, d, d) -- in each frame's coordinates;
+    - ``log_likelihood``: mean log-likelihood per sample at each EM iteration (last: final parameters);
+    - ``responsibilities`` (K, N) of the training samples, with ``phase`` (N,) their normalized time and
+      ``lengths`` the demos' sample counts (what :mod:`teleassist.learn.sequence` learns from).
+    """
+
+    def __init__(
+        self,
+        n_components: int,
+        init: str = "kbins",
+        reg: float = 1e-8,
+        tol: float = 1e-5,
+        min_iter: int = 5,
+        max_iter: int = 100,
+        rng: np.random.Generator | None = None,
+    ) -> None:
+        _check_em_settings(n_components, init, reg, tol, min_iter, max_iter)
+        self.n_components = int(n_components)
+        self.init = init
+        self.reg = float(reg)
+        self.tol = float(tol)
+        self.min_iter = int(min_iter)
+        self.max_iter = int(max_iter)
+        self.rng = rng
+        self._result: EMResult | None = None
+        self.lengths: list[int] = []
+        self.phase = np.empty(0)
+        self.dt = float("nan")
+
+    # -- fitting ------------------------------------------------------------------------------------
+    @staticmethod
+    def frame_data(demos: Sequence[Demonstration]) -> np.ndarray:
+        """The demos seen from each frame, concatenated in time: ``X (P, N, d)``."""
+        demos = _check_demos(demos)
+        return np.stack([np.concatenate([dm.frame_states(j) for dm in demos]) for j in range(demos[0].n_frames)])
+
+    def fit(self, demos: Sequence[Demonstration]) -> TPGMM:
+        demos = _check_demos(demos)
+        X = self.frame_data(demos)
+        self.lengths = [dm.n_steps for dm in demos]
+        if self.init == "kbins":
+            init = init_kbins(X, self.lengths, self.n_components, self.reg)
+        else:
+            rng = self.rng if self.rng is not None else np.random.default_rng(0)
+            init = init_kmeans(X, self.n_components, rng, self.reg)
+        self._result = em_tensor(X, *init, reg=self.reg, tol=self.tol, min_iter=self.min_iter, max_iter=self.max_iter)
+        self.phase = np.concatenate([dm.phase for dm in demos])
+        self.dt = float(np.median(np.concatenate([np.diff(dm.t) for dm in demos])))
+        return self
+
+    def _fitted(self) -> EMResult:
+        if self._result is None:
+            raise InputError("TPGMM: not fitted yet; call fit(demos) first")
+        return self._result
+
+    @property
+    def priors(self) -> np.ndarray:
+        return self._fitted().priors
+
+    @property
+    def means(self) -> np.ndarray:
+        return self._fitted().means
+
+    @property
+    def covariances(self) -> np.ndarray:
+        return self._fitted().covariances
+
+    @property
+    def log_likelihood(self) -> np.ndarray:
+        return self._fitted().log_likelihood
+
+    @property
+    def responsibilities(self) -> np.ndarray:
+        return self._fitted().responsibilities
+
+    @property
+    def converged(self) -> bool:
+        return self._fitted().converged
+
+    @property
+    def n_iter(self) -> int:
+        return self._fitted().n_iter
+
+    @property
+    def n_frames(self) -> int:
+        return self.means.shape[0]
+
+    @property
+    def dim(self) -> int:
+        return self.means.shape[2]
+
+    def demo_responsibilities(self, n: int) -> np.ndarray:
+        """Responsibilities (K, T_n) of training demo n."""
+        start = int(np.sum(self.lengths[:n]))
+        return self.responsibilities[:, start : start + self.lengths[n]]
+
+    def responsibilities_of(self, demo: Demonstration) -> np.ndarray:
+        """Responsibilities (K, T) of the samples of a demonstration (seen from its own frames)."""
+        X = self.frame_data([demo])
+        if X.shape[0] != self.n_frames or X.shape[2] != self.dim:
+            raise InputError(f"demo: {demo.n_frames} frames of size {demo.dim}; the model has {self.n_frames} of size {self.dim}")
+        with np.errstate(divide="ignore"):
+            lj = np.log(self.priors)[:, None] + log_gaussian(X, self.means, self.covariances).sum(axis=0)
+        lj -= lj.max(axis=0)
+        h = np.exp(lj)
+        return h / h.sum(axis=0)
+
+    # -- retrieval ----------------------------------------------------------------------------------
+    def _world_precisions(self, frames: list[Frame]) -> tuple[np.ndarray, np.ndarray]:
+        """Per-frame component precisions in frame coordinates ``Sigma^-1 (P, K, d, d)`` and frame inverses."""
+        return inv_spd(self.covariances, "covariances"), np.stack([f.A_inv for f in frames])
+
+    def in_world(self, frames: Sequence[Frame]) -> tuple[np.ndarray, np.ndarray]:
+        """Each component in the world for new static frames: the product over frames of
+        ``N(A_j mu_k^(j) + b_j, A_j Sigma_k^(j) A_j^T)``. Returns ``means (K, d)``, ``covs (K, d, d)``."""
+        frames = check_frames(frames, self.dim, name="frames")
+        if len(frames) != self.n_frames:
+            raise InputError(f"frames: the model has {self.n_frames} frames, got {len(frames)}")
+        for j, f in enumerate(frames):
+            if not f.is_static:
+                raise InputError(f"frames[{j}] ({f.name!r}): time-varying; use targets(frames, s) or frame.at(t)")
+        Lam, A_inv = self._world_precisions(frames)
+        A = np.stack([f.A for f in frames])
+        b = np.stack([f.b for f in frames])
+        mu_w = np.einsum("pij,pkj->pki", A, self.means) + b[:, None, :]  # (P, K, d)
+        Q_w = np.einsum("pai,pkab,pbj->pkij", A_inv, Lam, A_inv)  # A^-T Sigma^-1 A^-1
+        Q = Q_w.sum(axis=0)  # (K, d, d)
+        eta = np.einsum("pkij,pkj->ki", Q_w, mu_w)
+        L = np.linalg.cholesky(0.5 * (Q + np.swapaxes(Q, -1, -2)))
+        means = np.linalg.solve(np.swapaxes(L, -1, -2), np.linalg.solve(L, eta[..., None]))[..., 0]
+        covs = inv_spd(Q, "sum of world precisions")
+        return means, covs
+
+    def targets(self, frames: Sequence[Frame], s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per-frame world targets and precisions along a state sequence ``s (T,)`` (component indices).
+
+        Frames are static or time-varying over exactly T steps. Returns ``mu (P, T, d)`` with
+        ``mu[j, t] = A_j(t) mu_{s_t}^(j) + b_j(t)`` and ``Q (P, T, d, d)`` with
+        ``Q[j, t] = (A_j(t) Sigma_{s_t}^(j) A_j(t)^T)^-1 = A_j(t)^-T Sigma_{s_t}^(j)^-1 A_j(t)^-1``:
+        the multi-frame LQT's ``mu_s^(j)`` and the diagonal blocks of ``Q_s^(j)`` (Section III).
+        """
+        s = np.asarray(s)
+        if s.ndim != 1 or s.size == 0 or not np.issubdtype(s.dtype, np.integer):
+            raise InputError(f"s: expected a 1-D integer array of component indices, got {s.dtype} {s.shape}")
+        if s.min() < 0 or s.max() >= self.n_components:
+            raise InputError(f"s: component indices must be in 0..{self.n_components - 1}, got {s.min()}..{s.max()}")
+        T = s.size
+        frames = check_frames(frames, self.dim, T, name="frames")
+        if len(frames) != self.n_frames:
+            raise InputError(f"frames: the model has {self.n_frames} frames, got {len(frames)}")
+        Lam = inv_spd(self.covariances, "covariances")  # (P, K, d, d)
+        d = self.dim
+        A = np.stack([np.broadcast_to(f.A, (T, d, d)) for f in frames])  # (P, T, d, d)
+        A_inv = np.stack([np.broadcast_to(f.A_inv, (T, d, d)) for f in frames])
+        b = np.stack([np.broadcast_to(f.b, (T, d)) for f in frames])
+        mu = np.einsum("ptij,ptj->pti", A, self.means[:, s]) + b
+        Q = np.einsum("ptai,ptab,ptbj->ptij", A_inv, Lam[:, s], A_inv, optimize=True)
+        return mu, 0.5 * (Q + np.swapaxes(Q, -1, -2))

@@ -1,0 +1,46 @@
+"""Shared fixtures.
+
+``pbdlib_data`` is the directory of pbdlib's demonstration files (``../shared/data/pbdlib`` next to the
+repository, or the directory in the environment variable ``TELEASSIST_PBDLIB_DATA``). Tests that use it
+skip, with the reason, when it is absent: the rest of the suite must not need it.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+PBDLIB_ENV = "TELEASSIST_PBDLIB_DATA"
+
+
+def pbdlib_data_dir() -> Path:
+    """Where pbdlib's data is expected (it may not exist)."""
+    env = os.environ.get(PBDLIB_ENV)
+    return Path(env) if env else REPO_ROOT.parent / "shared" / "data" / "pbdlib"
+
+
+def pbdlib_file(name: str) -> Path:
+    """Path of one pbdlib data file, or skip the calling test with the reason."""
+    path = pbdlib_data_dir() / name
+    if not path.is_file():
+        pytest.skip(f"pbdlib data file {path} is absent (set {PBDLIB_ENV} to its directory)")
+    return path
+
+
+@pytest.fixture(scope="session")
+def pbdlib_data() -> Path:
+    """The pbdlib data directory; skips the test when it is absent."""
+    path = pbdlib_data_dir()
+    if not path.is_dir():
+        pytest.skip(f"pbdlib data directory {path} is absent (set {PBDLIB_ENV} to it)")
+    return path
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    """A fixed-seed generator, so every test is deterministic."""
+    return np.random.default_rng(20261213)
