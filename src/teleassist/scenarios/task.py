@@ -1,0 +1,427 @@
+"""Tasks from TOML: scene sampling, scripted demonstrations, objects, operators, success.
+
+A task file (``tasks/<name>.toml``) is the one place a user changes a scenario: which robot and
+hands, the frames, how a scene is sampled (in the demonstrated range and outside it), the object's
+physical parameters, how many demonstrations and how they vary, the model's settings (K, horizon,
+R), the sharing settings (Σ_op), the operator's behaviour per evaluation condition and the
+success criteria. What differs between kinds of task (where the handles are, what the scripted
+demonstrator does, what success means) lives in one module per kind (``valve.py``,
+``bimanual.py``), selected by the file's ``kind``; those modules read every number from the file.
+
+Units: metres, seconds, radians (keys ending in ``_deg`` are degrees). Frames: the world is the
+robot's base frame, z up.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import pinocchio as pin
+
+from ..errors import ConfigError, InputError
+from ..frames import Frame, StateLayout
+from ..learn.demos import Demonstration
+from ..minjerk import MinJerkPath
+
+__all__ = [
+    "Scene",
+    "Task",
+    "TaskDemonstration",
+    "Keyframes",
+    "list_tasks",
+    "load_task",
+    "tasks_dir",
+]
+
+
+def tasks_dir() -> Path:
+    """Directory of the shipped tasks: ``$TELEASSIST_TASKS`` or ``<repo>/tasks``."""
+    env = os.environ.get("TELEASSIST_TASKS")
+    return Path(env) if env else Path(__file__).resolve().parents[3] / "tasks"
+
+
+def list_tasks() -> list[str]:
+    """Names of the shipped tasks."""
+    d = tasks_dir()
+    return sorted(p.stem for p in d.glob("*.toml")) if d.is_dir() else []
+
+
+@dataclass(frozen=True)
+class Scene:
+    """One situation: the frames' poses (world = robot base) and the task's parameters for it.
+
+    Attributes:
+        frames: frame name → ``pin.SE3`` pose in the world.
+        params: e.g. the valve's target turning angle ``turn`` [rad].
+        range: ``"in"`` or ``"out"`` (of the demonstrated range).
+    """
+
+    frames: Mapping[str, pin.SE3]
+    params: Mapping[str, float] = field(default_factory=dict)
+    range: str = "in"
+
+    def pose(self, name: str) -> pin.SE3:
+        return self.frames[name]
+
+    def to_dict(self) -> dict:
+        return {
+            "frames": {k: {"rotation": v.rotation.tolist(), "translation": v.translation.tolist()} for k, v in self.frames.items()},
+            "params": dict(self.params),
+            "range": self.range,
+        }
+
+    @classmethod
+    def from_dict(cls, d: Mapping) -> "Scene":
+        frames = {k: pin.SE3(np.array(v["rotation"]), np.array(v["translation"])) for k, v in d["frames"].items()}
+        return cls(frames, dict(d.get("params", {})), d.get("range", "in"))
+
+
+@dataclass(frozen=True)
+class Keyframes:
+    """A scripted motion: via points per hand, segment durations, holds and a grip schedule.
+
+    Attributes:
+        points: (n, H, 3) via points [m] (world).
+        durations: (n - 1,) segment durations [s].
+        arcs: optional per segment index → callable(s in [0,1]) → (H, 3) positions, for segments
+            that follow a curve (the valve's rim) instead of a straight line; s is the
+            minimum-jerk phase of the segment.
+        grip: (n - 1,) gripper state during each segment (1 closed, 0 open).
+    """
+
+    points: np.ndarray
+    durations: np.ndarray
+    grip: np.ndarray
+    arcs: Mapping[int, Any] = field(default_factory=dict)
+
+    def sample(self, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Times (T,), positions (T, H*3), velocities (T, H*3) and grip (T,) every ``dt``."""
+        n, H, _ = self.points.shape
+        T_total = float(np.sum(self.durations))
+        t = np.arange(0.0, T_total + 0.5 * dt, dt)
+        flat = self.points.reshape(n, H * 3)
+        path = MinJerkPath(flat, self.durations)
+        x, xd = path(t)
+        grip = np.zeros(t.shape[0])
+        for i in range(n - 1):
+            t0 = path.starts[i]
+            m = (t >= t0) & (t <= t0 + self.durations[i] + 1e-12)
+            grip[m] = self.grip[i]
+            if i in self.arcs:
+                s = np.clip((t[m] - t0) / self.durations[i], 0, 1)
+                shape = 10 * s**3 - 15 * s**4 + 6 * s**5
+                pts = np.stack([self.arcs[i](si).reshape(-1) for si in shape])
+                x[m] = pts
+        # velocities of curved segments by central differences of the sampled positions
+        if self.arcs:
+            xd = np.gradient(x, t, axis=0)
+            xd[0] = 0.0
+            xd[-1] = 0.0
+        return t, x, xd, grip
+
+
+class TaskDemonstration(Demonstration):
+    """A demonstration with the gripper's state (T,) (1 closed, 0 open) and the scene it was made in."""
+
+    def __init__(self, *args: Any, grip: np.ndarray, scene: Scene, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.grip = np.asarray(grip, dtype=float).reshape(-1)
+        if self.grip.shape[0] != self.n_steps:
+            raise InputError(f"{self.name}: grip: expected {self.n_steps} samples, got {self.grip.shape[0]}")
+        self.scene = scene
+
+
+def _rotation(yaw: float, pitch: float) -> np.ndarray:
+    return pin.rpy.rpyToMatrix(0.0, pitch, yaw)
+
+
+class _Reader:
+    """Typed access to the TOML tables with ConfigError(path, field, problem)."""
+
+    def __init__(self, path: Path, raw: Mapping):
+        self.path = path
+        self.raw = raw
+
+    def table(self, name: str, required: bool = True) -> Mapping:
+        node: Any = self.raw
+        for part in name.split("."):
+            if not isinstance(node, Mapping) or part not in node:
+                if required:
+                    raise ConfigError(self.path, name, "missing table")
+                return {}
+            node = node[part]
+        if not isinstance(node, Mapping):
+            raise ConfigError(self.path, name, f"expected a table, got {node!r}")
+        return node
+
+    def number(self, table: str, key: str, default: Any = ..., positive: bool = False, nonneg: bool = False) -> float:
+        tab = self.table(table) if table else self.raw
+        if key not in tab:
+            if default is ...:
+                raise ConfigError(self.path, f"{table}.{key}" if table else key, "missing field")
+            return default
+        v = tab[key]
+        name = f"{table}.{key}" if table else key
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ConfigError(self.path, name, f"expected a finite number, got {v!r}")
+        if positive and not v > 0:
+            raise ConfigError(self.path, name, f"expected a positive number, got {v!r}")
+        if nonneg and v < 0:
+            raise ConfigError(self.path, name, f"expected a non-negative number, got {v!r}")
+        return float(v)
+
+    def vector(self, table: str, key: str, n: int | None = None, default: Any = ...) -> np.ndarray:
+        tab = self.table(table)
+        name = f"{table}.{key}"
+        if key not in tab:
+            if default is ...:
+                raise ConfigError(self.path, name, "missing field")
+            return np.asarray(default, dtype=float)
+        v = tab[key]
+        if not isinstance(v, list) or (n is not None and len(v) != n) or not all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v
+        ):
+            raise ConfigError(self.path, name, f"expected a list of {n if n else 'some'} finite numbers, got {v!r}")
+        return np.asarray(v, dtype=float)
+
+    def interval(self, table: str, key: str, default: Any = ...) -> tuple[float, float]:
+        v = self.vector(table, key, 2, default)
+        if v[0] > v[1]:
+            raise ConfigError(self.path, f"{table}.{key}", f"expected [low, high] with low <= high, got {v.tolist()}")
+        return float(v[0]), float(v[1])
+
+    def string(self, table: str, key: str, default: Any = ...) -> str:
+        tab = self.table(table) if table else self.raw
+        name = f"{table}.{key}" if table else key
+        if key not in tab:
+            if default is ...:
+                raise ConfigError(self.path, name, "missing field")
+            return default
+        v = tab[key]
+        if not isinstance(v, str):
+            raise ConfigError(self.path, name, f"expected a string, got {v!r}")
+        return v
+
+    def strings(self, table: str, key: str) -> list[str]:
+        tab = self.table(table) if table else self.raw
+        name = f"{table}.{key}" if table else key
+        v = tab.get(key)
+        if not isinstance(v, list) or not v or not all(isinstance(x, str) for x in v):
+            raise ConfigError(self.path, name, f"expected a non-empty list of strings, got {v!r}")
+        return v
+
+
+@dataclass(frozen=True)
+class ModelSettings:
+    """The ``[model]`` table: TP-GMM and MPC settings."""
+
+    n_components: int
+    init: str
+    reg: float
+    horizon: int
+    replan_every: int
+    control_weight: float
+    progress_tolerance: tuple[float, float]
+    dt: float
+
+
+@dataclass(frozen=True)
+class SharingSettings:
+    """The ``[sharing]`` table."""
+
+    operator_variance: float
+    ramp_time: float
+
+
+class Task:
+    """A task loaded from TOML (see the module docstring). Use :func:`load_task`."""
+
+    def __init__(self, path: Path, raw: Mapping) -> None:
+        from . import bimanual, valve  # kind modules
+
+        r = _Reader(path, raw)
+        self.source = path
+        self.raw = MappingProxyType(dict(raw))
+        self.name = r.string("", "name")
+        self.kind = r.string("", "kind")
+        kinds = {"valve": valve, "bimanual": bimanual}
+        if self.kind not in kinds:
+            raise ConfigError(path, "kind", f"unknown kind {self.kind!r}; expected one of {sorted(kinds)}")
+        self.impl = kinds[self.kind]
+        self.description = r.string("", "description", "")
+        self.robot = r.string("", "robot")
+        self.hands = r.strings("", "hands")
+        for h in self.hands:
+            if h not in ("left", "right"):
+                raise ConfigError(path, "hands", f"unknown hand {h!r}; expected 'left' or 'right'")
+        self.frame_names = r.strings("", "frames")
+        if self.frame_names[0] != "robot":
+            raise ConfigError(path, "frames", "the first frame must be 'robot' (the robot's base)")
+        self.duration = r.number("", "duration", positive=True)
+        self.layout = StateLayout(len(self.hands), 3, 2)
+
+        self.scene_ranges = {}
+        for rng_name in ("in", "out"):
+            t = f"scene.{rng_name}"
+            r.table(t)
+            lo = r.vector(t, "position_min", 3)
+            hi = r.vector(t, "position_max", 3)
+            if np.any(lo > hi):
+                raise ConfigError(path, f"{t}.position_min", "must be <= position_max componentwise")
+            self.scene_ranges[rng_name] = dict(
+                position_min=lo,
+                position_max=hi,
+                yaw=np.radians(r.interval(t, "yaw_deg", [0.0, 0.0])),
+                pitch=np.radians(r.interval(t, "pitch_deg", [0.0, 0.0])),
+            )
+
+        m = "model"
+        r.table(m)
+        K = r.number(m, "n_components", positive=True)
+        if K != int(K):
+            raise ConfigError(path, "model.n_components", f"expected an integer, got {K}")
+        init = r.string(m, "init", "kbins")
+        if init not in ("kbins", "kmeans"):
+            raise ConfigError(path, "model.init", f"expected 'kbins' or 'kmeans', got {init!r}")
+        horizon = r.number(m, "horizon", positive=True)
+        every = r.number(m, "replan_every", positive=True)
+        tol = r.interval(m, "progress_tolerance", [0.03, 0.09])
+        if not 0 < tol[0] < tol[1]:
+            raise ConfigError(path, "model.progress_tolerance", "expected 0 < low < high")
+        self.model = ModelSettings(
+            n_components=int(K),
+            init=init,
+            reg=r.number(m, "reg", 1e-5, positive=True),
+            horizon=max(2, int(horizon)),
+            replan_every=max(1, int(every)),
+            control_weight=r.number(m, "control_weight", positive=True),
+            progress_tolerance=tol,
+            dt=r.number("demonstrations", "dt", positive=True),
+        )
+        s = "sharing"
+        r.table(s)
+        self.sharing = SharingSettings(
+            operator_variance=r.number(s, "operator_variance", positive=True),
+            ramp_time=r.number(s, "ramp_time", 0.5, nonneg=True),
+        )
+        self.demo = dict(r.table("demonstrations"))
+        self.demo_count = int(r.number("demonstrations", "count", positive=True))
+        self.speed = r.interval("demonstrations", "speed", [1.0, 1.0])
+        self.object = dict(r.table("object"))
+        self.operator_settings = dict(r.table("operator", required=False))
+        self.conditions = {"nominal": {}}
+        for name, cond in r.table("conditions", required=False).items():
+            if not isinstance(cond, Mapping):
+                raise ConfigError(path, f"conditions.{name}", f"expected a table, got {cond!r}")
+            self.conditions[name] = dict(cond)
+        self.success_settings = dict(r.table("success"))
+        self.reader = r
+        self.impl.validate(self)
+
+    def __repr__(self) -> str:
+        return f"Task({self.name!r}, kind={self.kind!r}, robot={self.robot!r}, hands={self.hands})"
+
+    # -- scenes -----------------------------------------------------------------------------------
+
+    def sample_scene(self, rng: np.random.Generator, range: str = "in", **params: float) -> Scene:
+        """A scene with the object's frame sampled uniformly over the task's ``range`` ("in"/"out")."""
+        if range not in self.scene_ranges:
+            raise InputError(f"range: expected 'in' or 'out', got {range!r}")
+        sr = self.scene_ranges[range]
+        p = rng.uniform(sr["position_min"], sr["position_max"])
+        yaw = rng.uniform(*sr["yaw"])
+        pitch = rng.uniform(*sr["pitch"])
+        R = _rotation(yaw, pitch) @ self.impl.base_rotation()
+        frames = {"robot": pin.SE3.Identity(), self.frame_names[1]: pin.SE3(R, p)}
+        defaults = self.impl.scene_params(self, rng)
+        defaults.update(params)
+        return Scene(frames, defaults, range)
+
+    def frames_for(self, scene: Scene) -> list[Frame]:
+        """The task's frames (in the order of ``frames``) on its state layout for a scene."""
+        return [Frame.from_pose(scene.frames[n], layout=self.layout, name=n) for n in self.frame_names]
+
+    # -- demonstrations ---------------------------------------------------------------------------
+
+    def keyframes(self, scene: Scene, rest: np.ndarray, rng: np.random.Generator, speed: float = 1.0) -> Keyframes:
+        """The scripted motion for ``scene`` from the hands' rest positions ``rest`` (H, 3) [m]."""
+        return self.impl.keyframes(self, scene, np.asarray(rest, dtype=float), rng, speed)
+
+    def demonstrations(
+        self, n: int | None = None, rng: np.random.Generator | None = None, rest: np.ndarray | None = None
+    ) -> list[TaskDemonstration]:
+        """``n`` scripted demonstrations in task space, each in a scene sampled in range.
+
+        Human-like: minimum-jerk segments, start/via points that vary, per-demo speed, noise.
+        ``rest`` (H, 3) are the hands' rest positions [m] (default: the robot's default posture).
+        """
+        n = self.demo_count if n is None else int(n)
+        if n < 2:
+            raise InputError(f"n: need at least 2 demonstrations, got {n}")
+        rng = np.random.default_rng(0) if rng is None else rng
+        rest = self.rest_positions() if rest is None else np.asarray(rest, dtype=float)
+        dt = self.model.dt
+        noise = float(self.demo.get("noise", 0.0))
+        demos = []
+        for i in range(n):
+            scene = self.sample_scene(rng, "in", **self.impl.demo_params(self, rng))
+            kf = self.keyframes(scene, rest, rng, speed=rng.uniform(*self.speed))
+            t, x, xd, grip = kf.sample(dt)
+            if noise > 0:
+                x = x + rng.normal(0.0, noise, x.shape)
+            states = np.hstack([x, xd])
+            demos.append(
+                TaskDemonstration(
+                    t, states, self.frames_for(scene), layout=self.layout, name=f"{self.name}[{i}]", grip=grip, scene=scene
+                )
+            )
+        return demos
+
+    def rest_positions(self, robot: Any = None) -> np.ndarray:
+        """The hands' positions (H, 3) [m] at the robot's default posture."""
+        from ..robot import load_robot
+
+        robot = load_robot(self.robot) if robot is None else robot
+        data = robot.model.createData()
+        pin.forwardKinematics(robot.model, data, robot.q_default)
+        return np.stack([robot.hand_placement(data, h).translation for h in self.hands])
+
+    # -- simulation pieces ------------------------------------------------------------------------
+
+    def objects(self, scene: Scene) -> list:
+        """The simulated objects of a scene (teleassist.sim.objects)."""
+        return self.impl.objects(self, scene)
+
+    def operator(self, scene: Scene, rng: np.random.Generator, condition: str = "nominal", rest: np.ndarray | None = None):
+        """A scripted operator for ``scene`` under an evaluation ``condition`` of the task file."""
+        if condition not in self.conditions:
+            raise InputError(f"condition: unknown {condition!r}; the task has {sorted(self.conditions)}")
+        return self.impl.operator(self, scene, rng, self.conditions[condition], rest)
+
+    def success(self, log: Any, scene: Scene | None = None) -> dict:
+        """Success and metrics of a run's log: ``{"success": bool, "reason": str, ...}``."""
+        return self.impl.success(self, log, scene)
+
+
+def load_task(name_or_path: str | os.PathLike) -> Task:
+    """Load a task: a shipped name (:func:`list_tasks`) or a path to a TOML file."""
+    p = Path(name_or_path)
+    if p.suffix != ".toml" and not p.exists():
+        p = tasks_dir() / f"{name_or_path}.toml"
+        if not p.is_file():
+            raise ConfigError(p, "<file>", f"no task called {str(name_or_path)!r}; shipped: {list_tasks()}")
+    if not p.is_file():
+        raise ConfigError(p, "<file>", "no such file")
+    try:
+        with open(p, "rb") as f:
+            raw = tomllib.load(f)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(p, "<toml>", f"not valid TOML: {e}") from None
+    return Task(p, raw)

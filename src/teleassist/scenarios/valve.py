@@ -1,0 +1,170 @@
+"""Valve turning: approach, grasp the handle, turn the valve, release, retract.
+
+The valve frame (the scene's second frame) has its origin at the wheel's centre, z along the
+axis towards the robot and x towards the handle at angle 0 (the robot's right when the scene is
+not rotated), so turning by +θ lifts the handle. Every number comes from the task file.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import pinocchio as pin
+
+from ..errors import ConfigError
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .task import Keyframes, Scene, Task
+
+FRAME = "valve"
+
+
+def base_rotation() -> np.ndarray:
+    """Valve frame in the world for zero yaw/pitch: x = −y_w, y = z_w, z = −x_w (faces the robot)."""
+    return np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+
+
+def validate(task: "Task") -> None:
+    r = task.reader
+    if task.frame_names != ["robot", FRAME]:
+        raise ConfigError(task.source, "frames", f"a valve task has frames ['robot', '{FRAME}'], got {task.frame_names}")
+    if len(task.hands) != 1:
+        raise ConfigError(task.source, "hands", f"a valve task uses one hand, got {task.hands}")
+    for key in ("radius", "mass", "damping", "coulomb", "stiction"):
+        r.number("object", key, positive=key in ("radius", "mass"), nonneg=True)
+    if r.number("object", "stiction") < r.number("object", "coulomb"):
+        raise ConfigError(task.source, "object.stiction", "must be >= object.coulomb")
+    lo, hi = r.interval("demonstrations", "turn_deg")
+    if not 0 < lo <= hi < 360:
+        raise ConfigError(task.source, "demonstrations.turn_deg", "expected 0 < low <= high < 360")
+    seg = r.vector("demonstrations", "segments", 7)
+    if np.any(seg <= 0):
+        raise ConfigError(task.source, "demonstrations.segments", "durations must be positive")
+    for key in ("standoff", "start_noise", "via_noise"):
+        r.number("demonstrations", key, nonneg=True)
+    r.number("success", "turn_tolerance_deg", positive=True)
+    r.number("success", "max_force", positive=True)
+
+
+def scene_params(task: "Task", rng: np.random.Generator) -> dict:
+    """Nominal parameters of an evaluation scene: the target turn is the demonstrated mean [rad]."""
+    lo, hi = task.reader.interval("demonstrations", "turn_deg")
+    return {"turn": math.radians(0.5 * (lo + hi))}
+
+
+def demo_params(task: "Task", rng: np.random.Generator) -> dict:
+    """Parameters of one demonstration: its turning angle is drawn from the task's interval [rad]."""
+    lo, hi = task.reader.interval("demonstrations", "turn_deg")
+    return {"turn": math.radians(rng.uniform(lo, hi))}
+
+
+def make_valve(task: "Task", scene: "Scene"):
+    from ..sim.objects import Valve
+
+    o = task.object
+    radius = float(o["radius"])
+    mass = float(o["mass"])
+    return Valve(
+        pose=scene.pose(FRAME),
+        radius=radius,
+        mass=mass,
+        inertia=float(o.get("inertia", mass * radius**2)),
+        damping=float(o["damping"]),
+        friction_dynamic=float(o["coulomb"]),
+        friction_static=float(o["stiction"]),
+        handle_length=float(o.get("handle_length", 0.1)),
+    )
+
+
+def objects(task: "Task", scene: "Scene") -> list:
+    return [make_valve(task, scene)]
+
+
+def handle_position(task: "Task", scene: "Scene", angle: float) -> np.ndarray:
+    """World position of the handle's grasp point when the valve is at ``angle`` [rad] → [m]."""
+    valve = make_valve(task, scene)
+    h = valve.handles[0].placement
+    return (valve.pose * pin.SE3(pin.utils.rotate("z", angle), np.zeros(3)) * h).translation
+
+
+def keyframes(task: "Task", scene: "Scene", rest: np.ndarray, rng: np.random.Generator, speed: float) -> "Keyframes":
+    from .task import Keyframes
+
+    d = task.demo
+    pose = scene.pose(FRAME)
+    axis = pose.rotation[:, 2]
+    theta = float(scene.params["turn"])
+    standoff = float(d["standoff"])
+    start_noise = float(d["start_noise"])
+    via_noise = float(d["via_noise"])
+    # the rim as a function of the angle (pure kinematics of the valve, no object built per point)
+    valve = make_valve(task, scene)
+    h = valve.handles[0].placement.translation
+    r_h, z_h = float(np.hypot(h[0], h[1])), float(h[2])
+
+    def handle(a: float) -> np.ndarray:
+        return pose.act(np.array([r_h * math.cos(a), r_h * math.sin(a), z_h]))
+
+    across = pose.rotation[:, :2] @ rng.normal(0.0, via_noise, 2)  # vary the approach across the axis
+    start = rest[0] + rng.normal(0.0, start_noise, 3)
+    home = rest[0] + rng.normal(0.0, start_noise, 3)
+    pts = [
+        start,
+        handle(0.0) + standoff * axis + across,
+        handle(0.0),
+        handle(0.0),
+        handle(theta),
+        handle(theta),
+        handle(theta) + standoff * axis,
+        home,
+    ]
+    seg = np.asarray(d["segments"], dtype=float) * speed * rng.uniform(0.9, 1.1, 7)
+    grip = np.array([0, 0, 1, 1, 0, 0, 0], dtype=float)
+    arcs = {3: lambda s: handle(theta * s)}
+    return Keyframes(np.array(pts)[:, None, :], seg, grip, arcs)
+
+
+def operator(task: "Task", scene: "Scene", rng: np.random.Generator, condition: dict, rest: Any):
+    from .operator_factory import scripted_operator
+
+    params = dict(scene.params)
+    if "turn_deg" in condition:
+        params["turn"] = math.radians(float(condition["turn_deg"]))
+    intent = type(scene)(scene.frames, params, scene.range)
+    return scripted_operator(task, intent, rng, condition, rest)
+
+
+def target_turn(task: "Task", scene: "Scene", condition: dict | None = None) -> float:
+    """The angle the trial must reach [rad]: the operator's if the condition changes it."""
+    if condition and "turn_deg" in condition:
+        return math.radians(float(condition["turn_deg"]))
+    return float(scene.params["turn"])
+
+
+def success(task: "Task", log: Any, scene: "Scene | None") -> dict:
+    """The valve's own joint angle decides: |angle_end − target| ≤ tolerance and force below the bound."""
+    from .metrics import common_metrics
+
+    header = log.header
+    target = float(header.get("target_turn", scene.params["turn"] if scene is not None else math.nan))
+    angle = np.asarray(log["valve_angle"]).reshape(-1)
+    tol = math.radians(task.reader.number("success", "turn_tolerance_deg"))
+    max_force = task.reader.number("success", "max_force")
+    m = common_metrics(log)
+    final = float(angle[-1])
+    reached = np.nonzero(np.abs(angle - target) <= tol)[0]
+    ok_angle = abs(final - target) <= tol
+    ok_force = m["peak_force"] <= max_force
+    reason = "ok" if ok_angle and ok_force else ("angle" if not ok_angle else "force")
+    t = np.asarray(log["t"])
+    m.update(
+        success=bool(ok_angle and ok_force),
+        reason=reason,
+        final_error=abs(math.degrees(final - target)),
+        final_angle_deg=math.degrees(final),
+        target_deg=math.degrees(target),
+        completion_time=float(t[reached[0]]) if reached.size and ok_angle else math.nan,
+    )
+    return m
