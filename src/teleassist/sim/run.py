@@ -1,0 +1,289 @@
+"""The closed loop: observe, ask the operator and the controller, step the world, record.
+
+``run(world, controller, operator, duration, seed=...) -> Log``. A controller is any object with
+``step(t, observation, command) -> ControlOutput``; ``command`` is the operator's
+:class:`~teleassist.sim.operators.OperatorCommand` or ``None`` (no operator or link down).
+
+Arrays of the log (N ticks, H hands in ``header["hands"]`` order; row k is the state at ``t[k]`` and
+what was decided there; the world then steps with ``tau[k]``):
+
+=====================  =============  ========================================================
+``t``                  (N,)           [s]
+``q``, ``v``           (N, nq/nv)     robot configuration [rad], velocity [rad/s]
+``tau``                (N, nv)        robot joint torques commanded [N·m]
+``hand_pos``           (N, H, 3)      gripper points, world [m]
+``hand_rot``           (N, H, 3, 3)   gripper orientations, world
+``hand_vel``           (N, H, 3)      gripper linear velocities, world [m/s]
+``constraint_force``   (N, H, 3)      force of the held object on each hand, world [N]
+``constraint_torque``  (N, H, 3)      torque of it about the gripper point, world [N·m]
+``grasped``            (N, H) bool    hand holds a handle
+``grasp_error``        (N, H)         gripper-to-anchor distance [m] (NaN when free)
+``<valve>_angle``      (N,)           valve angle [rad] (and ``<valve>_velocity`` [rad/s])
+``<box>_position``     (N, 3)         box pose: position [m], ``<box>_quaternion`` (N, 4) (x,y,z,w),
+                                      ``<box>_supported`` (N,) bool
+``cmd_t``              (N,)           time stamp of the operator command [s] (NaN: link down)
+``cmd_pos``/``cmd_vel`` (N, H, 3)     operator's desired hand position [m] / velocity [m/s]
+``cmd_cov``            (N, H, 3, 3)   operator trust Sigma_op [m²]
+``cmd_grasp``          (N, H)         1 close, 0 open, NaN no request
+``link_up``            (N,) bool      an operator command arrived
+``<internal>``         (N, ...)       every key of the controller's ``internals`` (NaN where absent)
+=====================  =============  ========================================================
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Mapping
+
+import numpy as np
+import pinocchio as pin
+
+from ..errors import InputError
+from .log import Log
+from .objects import Valve
+from .operators import OperatorCommand
+from .world import Observation, World
+
+__all__ = ["ControlOutput", "run", "versions"]
+
+
+@dataclass
+class ControlOutput:
+    """What a controller decides at one tick: ``tau`` (nv,) robot joint torques [N·m]; ``grasp``
+    hand -> True (close on the nearest handle) / False (open); ``internals`` name -> array to log
+    (same shape at every tick; e.g. ``stiffness`` (H, 3, 3) [N/m], ``authority``)."""
+
+    tau: np.ndarray
+    grasp: dict[str, bool] = field(default_factory=dict)
+    internals: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+def versions() -> dict:
+    import teleassist
+
+    return {
+        "teleassist": teleassist.__version__,
+        "pinocchio": pin.__version__,
+        "numpy": np.__version__,
+        "python": platform.python_version(),
+    }
+
+
+class _Progress:
+    """A one-line progress bar on stderr."""
+
+    def __init__(self, total: float, enabled: bool) -> None:
+        self.total, self.enabled = total, enabled
+        self.t0 = time.perf_counter()
+        self.last = -1.0
+
+    def update(self, t: float, final: bool = False) -> None:
+        if not self.enabled:
+            return
+        now = time.perf_counter()
+        if not final and now - self.last < 0.2:
+            return
+        self.last = now
+        frac = min(1.0, t / self.total) if self.total > 0 else 1.0
+        bar = "#" * int(30 * frac)
+        elapsed = now - self.t0
+        rate = t / elapsed if elapsed > 0 else 0.0
+        sys.stderr.write(f"\r[{bar:<30}] {t:6.2f}/{self.total:.2f} s sim  {rate:5.2f}x real time")
+        if final:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+class _Recorder:
+    def __init__(self, world: World, n: int) -> None:
+        H = len(world.hand_names)
+        nan = np.nan
+        self.n, self.k = n, 0
+        self.a: dict[str, np.ndarray] = {
+            "t": np.zeros(n),
+            "q": np.zeros((n, world.nq_robot)),
+            "v": np.zeros((n, world.nv_robot)),
+            "tau": np.zeros((n, world.nv_robot)),
+            "hand_pos": np.zeros((n, H, 3)),
+            "hand_rot": np.zeros((n, H, 3, 3)),
+            "hand_vel": np.zeros((n, H, 3)),
+            "constraint_force": np.zeros((n, H, 3)),
+            "constraint_torque": np.zeros((n, H, 3)),
+            "grasped": np.zeros((n, H), dtype=bool),
+            "grasp_error": np.full((n, H), nan),
+            "cmd_t": np.full(n, nan),
+            "cmd_pos": np.full((n, H, 3), nan),
+            "cmd_vel": np.full((n, H, 3), nan),
+            "cmd_cov": np.full((n, H, 3, 3), nan),
+            "cmd_grasp": np.full((n, H), nan),
+            "link_up": np.zeros(n, dtype=bool),
+        }
+        for o in world.objects:
+            if isinstance(o, Valve):
+                self.a[f"{o.name}_angle"] = np.zeros(n)
+                self.a[f"{o.name}_velocity"] = np.zeros(n)
+            else:
+                self.a[f"{o.name}_position"] = np.zeros((n, 3))
+                self.a[f"{o.name}_quaternion"] = np.zeros((n, 4))
+                self.a[f"{o.name}_supported"] = np.zeros(n, dtype=bool)
+        self.hands = world.hand_names
+        self.internals: dict[str, np.ndarray] = {}
+
+    def record(self, obs: Observation, cmd: OperatorCommand | None, out: ControlOutput, tau: np.ndarray) -> None:
+        a, k = self.a, self.k
+        a["t"][k] = obs.t
+        a["q"][k], a["v"][k], a["tau"][k] = obs.q, obs.v, tau
+        a["hand_pos"][k], a["hand_rot"][k], a["hand_vel"][k] = obs.hand_pos, obs.hand_rot, obs.hand_vel
+        a["constraint_force"][k], a["constraint_torque"][k] = obs.constraint_force, obs.constraint_torque
+        a["grasped"][k] = [obs.grasped[h] is not None for h in self.hands]
+        a["grasp_error"][k] = obs.grasp_error
+        for name, st in obs.objects.items():
+            if st.kind == "valve":
+                a[f"{name}_angle"][k], a[f"{name}_velocity"][k] = st.angle, st.velocity
+            else:
+                a[f"{name}_position"][k], a[f"{name}_quaternion"][k] = st.position, st.quaternion
+                a[f"{name}_supported"][k] = st.supported
+        if cmd is not None:
+            a["link_up"][k] = True
+            a["cmd_t"][k] = cmd.t
+            for i, h in enumerate(self.hands):
+                hc = cmd.hands.get(h)
+                if hc is None:
+                    continue
+                a["cmd_pos"][k, i], a["cmd_vel"][k, i] = hc.position, hc.velocity
+                a["cmd_cov"][k, i] = cmd.covariance[h]
+                if hc.grasp is not None:
+                    a["cmd_grasp"][k, i] = float(hc.grasp)
+        for key, val in out.internals.items():
+            arr = np.asarray(val, dtype=float)
+            store = self.internals.get(key)
+            if store is None:
+                if key in self.a:
+                    raise InputError(f"ControlOutput.internals[{key!r}]: the name is taken by a logged array")
+                store = self.internals[key] = np.full((self.n,) + arr.shape, np.nan)
+            if store.shape[1:] != arr.shape:
+                raise InputError(
+                    f"ControlOutput.internals[{key!r}]: shape {arr.shape} at t = {obs.t:.3f} s differs from "
+                    f"the first one {store.shape[1:]}"
+                )
+            store[k] = arr
+        self.k += 1
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        out = {k: v[: self.k] for k, v in self.a.items()}
+        out.update({k: v[: self.k] for k, v in self.internals.items()})
+        return out
+
+
+def run(
+    world: World,
+    controller,
+    operator=None,
+    duration: float = 1.0,
+    *,
+    seed: int | None = None,
+    stop: Callable[[Observation], str | None] | None = None,
+    progress: bool | None = None,
+    header: Mapping | None = None,
+    realtime: bool = False,
+) -> Log:
+    """Run the closed loop for ``duration`` [s] of simulated time from the world's current state.
+
+    ``seed`` is recorded in the header (the caller seeds the operator's and scenario's generators
+    with it; the world itself is deterministic). ``stop(observation)`` returning a non-empty string
+    ends the run after recording that tick; the reason is ``header["stop_reason"]`` (``None`` when the
+    run went to ``duration``). ``progress``: a bar on stderr (default: when stderr is a terminal and
+    the run lasts more than 2 s of simulated time). ``header``: extra JSON-able entries (task, mode...).
+    ``realtime``: pace the loop to the wall clock (for a live operator, e.g. a ``UDPOperator``).
+    """
+    try:
+        duration = float(duration)
+    except (TypeError, ValueError):
+        raise InputError(f"duration: expected a time [s], got {duration!r}") from None
+    if not (np.isfinite(duration) and duration > 0):
+        raise InputError(f"duration: expected a finite time > 0 s, got {duration!r}")
+    if not hasattr(controller, "step"):
+        raise InputError(f"controller: expected an object with step(t, observation, command), got {type(controller).__name__}")
+    if operator is not None and not hasattr(operator, "command"):
+        raise InputError(f"operator: expected an object with command(t, observation), got {type(operator).__name__}")
+    extras = dict(header or {})
+    try:
+        json.dumps(extras)
+    except (TypeError, ValueError) as err:
+        raise InputError(f"header: extra entries must be JSON-able ({err})") from None
+
+    dt = world.control_dt
+    n = int(round(duration / dt))
+    rec = _Recorder(world, n)
+    if progress is None:
+        progress = sys.stderr.isatty() and duration > 2.0
+    bar = _Progress(n * dt, bool(progress))
+    stop_reason, stop_time = None, None
+    refusals: dict[str, int] = {}  # grasp requests the world refused, per hand
+    last_refusal: dict[str, str | None] = {}
+    wall0 = time.perf_counter()
+    t_start = world.t
+    for k in range(n):
+        obs = world.observe()
+        t = obs.t
+        cmd = operator.command(t, obs) if operator is not None else None
+        out = controller.step(t, obs, cmd)
+        if not isinstance(out, ControlOutput):
+            raise InputError(f"controller.step: expected a ControlOutput, got {type(out).__name__}")
+        tau = np.asarray(out.tau, dtype=float)
+        if tau.shape != (world.nv_robot,) or not np.all(np.isfinite(tau)):
+            raise InputError(
+                f"controller.step: tau at t = {t:.4f} s must be {world.nv_robot} finite torques [N·m], got "
+                f"shape {tau.shape}{'' if tau.shape != (world.nv_robot,) else ' with NaN/inf'}"
+            )
+        rec.record(obs, cmd, out, tau)
+        if stop is not None:
+            reason = stop(obs)
+            if reason:
+                stop_reason, stop_time = str(reason), t
+                break
+        for hand, want in out.grasp.items():
+            if hand not in obs.grasped:
+                raise InputError(f"ControlOutput.grasp: unknown hand {hand!r}; hands: {list(world.hand_names)}")
+            held = world.grasps.get(hand)
+            if want and held is None:
+                if not world.grasp(hand):
+                    refusals[hand] = refusals.get(hand, 0) + 1
+                    last_refusal[hand] = world.last_grasp_refusal
+            elif not want and held is not None:
+                world.release(hand)
+        if realtime:
+            lag = (world.t - t_start) - (time.perf_counter() - wall0)
+            if lag > 0:
+                time.sleep(lag)
+        world.step(tau)
+        bar.update(world.t - t_start)
+    bar.update(world.t - t_start, final=True)
+    wall = time.perf_counter() - wall0
+
+    robot = world.robot
+    hdr = {
+        "robot": {"name": getattr(robot, "name", "?"), "source": str(getattr(robot, "source", ""))},
+        "objects": [o.spec() for o in world.objects],
+        "world": world.spec(),
+        "hands": list(world.hand_names),
+        "control_dt": dt,
+        "duration": duration,
+        "seed": seed,
+        "versions": versions(),
+        "operator": operator.spec() if hasattr(operator, "spec") else (type(operator).__name__ if operator else None),
+        "controller": type(controller).__name__,
+        "stop_reason": stop_reason,
+        "stop_time": stop_time,
+        "n_ticks": rec.k,
+        "grasp_refusals": refusals,
+        "grasp_last_refusal": last_refusal,
+        "wall_time": wall,
+    }
+    for key, val in extras.items():
+        hdr[key] = val
+    return Log(rec.arrays(), hdr)
