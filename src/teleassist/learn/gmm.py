@@ -203,8 +203,8 @@ def _check_em_settings(n_components: int, init: str, reg: float, tol: float, min
         raise InputError(f"init: expected one of {INITS}, got {init!r}")
     if not np.isfinite(reg) or reg < 0:
         raise InputError(f"reg: expected a finite non-negative number, got {reg!r}")
-    if not np.isfinite(tol) or tol < 0:
-        raise InputError(f"tol: expected a finite non-negative number, got {tol!r}")
+    if np.isnan(tol):
+        raise InputError(f"tol: expected a number (the mean log-likelihood gain that stops EM), got {tol!r}")
     if min_iter < 0 or max_iter < 1 or min_iter > max_iter:
         raise InputError(f"min_iter, max_iter: expected 0 <= min_iter <= max_iter, max_iter >= 1, got {min_iter}, {max_iter}")
 
