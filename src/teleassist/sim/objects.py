@@ -194,6 +194,35 @@ class Valve(SimObject):
         if not isinstance(self.name, str) or not self.name or "/" in self.name:
             raise InputError(f"name: expected a non-empty string without '/', got {self.name!r}")
 
+    @classmethod
+    def with_handle_at(
+        cls, point, axis=(-1.0, 0.0, 0.0), up=(0.0, 0.0, 1.0), handle_angle: float = math.pi, **kwargs
+    ) -> "Valve":
+        """A valve whose handle's grasp point is at ``point`` (3,) [m, world] at angle 0, with its axis
+        (frame z, pointing out of the wheel towards the robot) along ``axis`` and its frame x along the
+        part of ``up`` orthogonal to the axis; ``handle_angle`` [rad] from that x (π: handle at the
+        bottom of the wheel). Other keyword arguments as for :class:`Valve`."""
+        z = np.asarray(axis, dtype=float)
+        u = np.asarray(up, dtype=float)
+        if z.shape != (3,) or u.shape != (3,) or not (np.all(np.isfinite(z)) and np.all(np.isfinite(u))):
+            raise InputError("axis, up: expected 3 finite numbers each")
+        if np.linalg.norm(z) < 1e-9:
+            raise InputError("axis: must not be zero")
+        z = z / np.linalg.norm(z)
+        x = u - (u @ z) * z
+        if np.linalg.norm(x) < 1e-6:
+            raise InputError("up: must not be parallel to axis")
+        x = x / np.linalg.norm(x)
+        R = np.column_stack([x, np.cross(z, x), z])
+        probe = cls(pin.SE3(R, np.zeros(3)), handle_angle=handle_angle, **kwargs)
+        offset = R @ probe.handles[0].placement.translation
+        return cls(pin.SE3(R, np.asarray(point, dtype=float) - offset), handle_angle=handle_angle, **kwargs)
+
+    def handle_point(self, angle: float) -> np.ndarray:
+        """World position [m] of the handle's grasp point when the valve is at ``angle`` [rad]."""
+        p = self.handles[0].placement.translation
+        return self.pose.act(pin.utils.rotate("z", angle) @ p)
+
     @property
     def handles(self) -> tuple[Handle, ...]:
         c, s = math.cos(self.handle_angle), math.sin(self.handle_angle)
@@ -280,6 +309,7 @@ class BimanualBox(SimObject):
     mass: float = 2.0
     handle_offset: float = 0.04
     support_tolerance: float = 0.01
+    support_angle_tolerance: float = 0.05
     name: str = "box"
     kind: str = field(default="box", init=False)
 
@@ -297,6 +327,9 @@ class BimanualBox(SimObject):
         object.__setattr__(self, "mass", _positive(self.mass, f"{self.name}.mass"))
         object.__setattr__(self, "handle_offset", _positive(self.handle_offset, f"{self.name}.handle_offset", allow_zero=True))
         object.__setattr__(self, "support_tolerance", _positive(self.support_tolerance, f"{self.name}.support_tolerance"))
+        object.__setattr__(
+            self, "support_angle_tolerance", _positive(self.support_angle_tolerance, f"{self.name}.support_angle_tolerance")
+        )
         if not isinstance(self.name, str) or not self.name or "/" in self.name:
             raise InputError(f"name: expected a non-empty string without '/', got {self.name!r}")
 
@@ -347,6 +380,7 @@ class BimanualBox(SimObject):
             "mass": self.mass,
             "handle_offset": self.handle_offset,
             "support_tolerance": self.support_tolerance,
+            "support_angle_tolerance": self.support_angle_tolerance,
         }
 
 

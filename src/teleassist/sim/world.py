@@ -213,7 +213,7 @@ class World:
         self.objects = objects
 
         # one model: the robot first, then every object hung from the world frame
-        model = rmodel.copy() if hasattr(rmodel, "copy") else pin.Model(rmodel)
+        model = pin.Model(rmodel)
         geom = pin.GeometryModel()
         for o in objects:
             om, og = o.build()
@@ -449,8 +449,9 @@ class World:
                 slot.supported, changed = False, True
             elif not slot.supported and held.get(name, 0) < 2:
                 pose = self.data.oMi[slot.joint_id]
-                err = np.linalg.norm(pin.log6(box.pose.actInv(pose)).vector)
-                if err <= box.support_tolerance:
+                offset = box.pose.actInv(pose)
+                near = np.linalg.norm(offset.translation) <= box.support_tolerance
+                if near and np.linalg.norm(pin.log3(offset.rotation)) <= box.support_angle_tolerance:
                     slot.supported, changed = True, True
                     self.v[slot.idx_v : slot.idx_v + slot.nv] = 0.0
         return changed
