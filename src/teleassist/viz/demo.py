@@ -30,7 +30,7 @@ def demo_log(robot, duration: float = 4.0, dt: float = 0.01, valve=None, dropout
     ``robot``: a ``teleassist.robot.Robot`` with two hands. ``dropout``: the operator link is down
     between these fractions of the duration. Arrays: ``t``, ``q``, ``hand_pos (N, 2, 3)`` [m],
     ``stiffness (N, 2, 3, 3)`` [N/m], ``authority (N,)`` (operator's share, 0..1), ``link_up (N,)``,
-    ``command_pos (N, 2, 3)`` [m] (NaN while the link is down), ``valve_angle (N,)`` [rad],
+    ``cmd_pos (N, 2, 3)`` [m] (NaN while the link is down), ``valve_angle (N,)`` [rad],
     and the plan's hand position mean and standard deviation ``plan_mean``/``plan_std`` (N, 2, 3) [m].
     """
     from teleassist.sim.log import Log
@@ -68,8 +68,8 @@ def demo_log(robot, duration: float = 4.0, dt: float = 0.01, valve=None, dropout
             stiffness[i, h] = R @ np.diag(k) @ R.T
     link_up = ~((s > dropout[0]) & (s < dropout[1]))
     authority = np.where(link_up, 0.8 * (1 - phase) + 0.1, 0.0)
-    command_pos = hand_pos + np.array([0.03, 0.0, 0.02]) * np.cos(2 * np.pi * s)[:, None, None]
-    command_pos[~link_up] = np.nan
+    cmd_pos = hand_pos + np.array([0.03, 0.0, 0.02]) * np.cos(2 * np.pi * s)[:, None, None]
+    cmd_pos[~link_up] = np.nan
     plan_std = 0.005 + 0.04 * (1 - phase)[:, None, None] * np.ones((n, 2, 3))
     plan_mean = hand_pos + 0.01 * np.sin(3 * np.pi * s)[:, None, None]
     header = {
@@ -87,7 +87,7 @@ def demo_log(robot, duration: float = 4.0, dt: float = 0.01, valve=None, dropout
         stiffness=stiffness,
         authority=authority,
         link_up=link_up,
-        command_pos=command_pos,
+        cmd_pos=cmd_pos,
         valve_angle=1.2 * phase,
         plan_mean=plan_mean,
         plan_std=plan_std,

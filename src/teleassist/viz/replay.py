@@ -171,7 +171,7 @@ def _robot_body(robot: Any, q: np.ndarray) -> Body:
 
 # Log arrays the replay reads, first name found wins (the simulator's names first).
 _ALIASES = {
-    "command_pos": ("command_pos", "operator_pos", "op_pos"),
+    "command_pos": ("cmd_pos", "command_pos"),
     "plan_mean": ("plan_mean", "planned_hand_pos", "plan_hand_pos"),
 }
 
@@ -187,7 +187,7 @@ def _get_any(log: Any, key: str) -> np.ndarray | None:
 def _object_configuration(obj: Any, model: pin.Model, log: Any, n: int) -> np.ndarray:
     """Configuration ``(n, model.nq)`` of a scene object over the log, from the first array present:
     ``<name>_q`` (n, nq); ``<name>_angle`` (n,) (a valve; ``valve_angle`` for the object named
-    ``valve``); ``<name>_pos`` (n, 3) with ``<name>_quat`` (n, 4) (x, y, z, w) (a free body); else its
+    ``valve``); ``<name>_position`` (n, 3) with ``<name>_quaternion`` (n, 4) (x, y, z, w) (a free body); else its
     initial configuration ``obj.q0()`` held still."""
     name = obj.name
     q = None if log is None else _get(log, f"{name}_q")
@@ -196,7 +196,7 @@ def _object_configuration(obj: Any, model: pin.Model, log: Any, n: int) -> np.nd
         if q is not None:
             q = np.asarray(q, float).reshape(-1, 1)
     if q is None and log is not None and model.nq == 7:
-        pos, quat = _get(log, f"{name}_pos"), _get(log, f"{name}_quat")
+        pos, quat = _get(log, f"{name}_position"), _get(log, f"{name}_quaternion")
         if pos is not None and quat is not None:
             q = np.concatenate([np.asarray(pos, float).reshape(n, 3), np.asarray(quat, float).reshape(n, 4)], axis=1)
     if q is None:
@@ -223,7 +223,7 @@ def scene_from_log(log: Any, robot: Any = None, objects: Sequence[Any] | None = 
     """Build the :class:`ReplayScene` of a run.
 
     ``log``: a ``teleassist.sim.Log`` or a mapping of arrays with at least ``t (N,)`` [s] and
-    ``q (N, nq)``; optional ``hand_pos``, ``stiffness``, ``command_pos``, ``link_up``, ``plan_mean
+    ``q (N, nq)``; optional ``hand_pos``, ``stiffness``, ``cmd_pos`` (the operator's command), ``link_up``, ``plan_mean
     (N, H, 3)`` (the plan's mean hand position at each tick, NaN where there is no plan; see
     :class:`ReplayScene`). ``robot``: a
     ``teleassist.robot.Robot`` or ``(model, visual_model)``; by default ``load_robot`` of the
@@ -351,6 +351,13 @@ def _load_body(vis: Any, body: Body) -> list[str]:
     return [viz.getViewerNodeName(g, pin.GeometryType.VISUAL) for g in body.geometry_model.geometryObjects]
 
 
+def _thin(points: np.ndarray, max_points: int = 2000) -> np.ndarray:
+    """At most ``max_points`` evenly spaced rows of a path (a 1 kHz log has far more than a line needs)."""
+    if len(points) <= max_points:
+        return points
+    return points[np.unique(np.linspace(0, len(points) - 1, max_points).round().astype(int))]
+
+
 def _draw_scene(vis: Any, scene: ReplayScene) -> dict[str, list[str]]:
     """Set every object of the scene once (meshes, lines, ellipsoids). Returns body -> node paths."""
     import meshcat.geometry as mg
@@ -362,12 +369,12 @@ def _draw_scene(vis: Any, scene: ReplayScene) -> dict[str, list[str]]:
         color = _mesh_color(h)
         planned = None if scene.planned_path is None else scene.planned_path[:, h, :]
         if planned is not None and np.isfinite(planned).all(axis=1).sum() >= 2:
-            points = planned[np.isfinite(planned).all(axis=1)].T.astype(np.float32)
+            points = _thin(planned[np.isfinite(planned).all(axis=1)]).T.astype(np.float32)
             vis[f"paths/planned/{hand}"].set_object(
                 mg.Line(mg.PointsGeometry(points), mg.LineBasicMaterial(color=color, linewidth=3))
             )
         if scene.hand_pos is not None:
-            points = scene.hand_pos[:, h, :].T.astype(np.float32)
+            points = _thin(scene.hand_pos[:, h, :]).T.astype(np.float32)
             vis[f"paths/executed/{hand}"].set_object(
                 mg.Line(mg.PointsGeometry(points), mg.LineBasicMaterial(color=_EXECUTED_COLOR))
             )
