@@ -395,7 +395,7 @@ class UDPOperator(Operator):
     positive scalar, default ``variance``). Rejected, counted by reason in ``.rejected`` and never
     passed on: ``malformed`` (not JSON, missing/ill-typed fields, unknown hand), ``nonfinite`` (NaN/inf),
     ``out_of_range`` (a position outside the ``workspace`` box (lo (3,), hi (3,)) [m], a speed above
-    ``max_speed`` [m/s]), ``stale`` (older than ``max_age`` [s] on arrival, with the sender's clock offset
+    ``max_speed`` [m/s], a non-positive variance, a time stamp more than ``max_age`` ahead), ``stale`` (older than ``max_age`` [s] on arrival, with the sender's clock offset
     estimated as the smallest arrival-minus-send time seen), ``out_of_order`` (``seq`` not above the last
     accepted). With no accepted message for ``timeout`` [s] the link is down (``None``).
 
@@ -501,6 +501,8 @@ class UDPOperator(Operator):
                 return "malformed"
             hands[h] = HandCommand(p, v, None, grasp)
         offset = arrival - t_msg
+        if self._offset is not None and offset < self._offset - self.max_age:
+            return "out_of_range"  # a time stamp from the future would make every later message stale
         if self._offset is None or offset < self._offset:
             self._offset = offset
         age = offset - self._offset

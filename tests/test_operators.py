@@ -1,0 +1,234 @@
+"""teleassist.sim.operators: scripted, recorded and network operators."""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from teleassist.errors import InputError, NotPositiveDefiniteError
+from teleassist.robot import load_robot
+from teleassist.sim import HandCommand, OperatorCommand, RecordedOperator, ScriptedOperator, UDPOperator, Waypoint, World, run
+from teleassist.sim.controllers import HandImpedanceController
+
+REPO = Path(__file__).resolve().parents[1]
+CLIENT = REPO / "examples" / "udp_operator_client.py"
+START = np.array([0.4, -0.3, -0.1])
+GOAL_A = START + np.array([0.05, 0.0, 0.05])
+GOAL_B = START + np.array([0.0, 0.08, 0.0])
+
+
+@pytest.fixture(scope="module")
+def talos():
+    return load_robot("talos_upper")
+
+
+def script(**kw) -> ScriptedOperator:
+    intent = {"right": [Waypoint(GOAL_A, 0.5, hold=0.2, grasp=True), Waypoint(GOAL_B, 0.5, grasp=False)]}
+    return ScriptedOperator(intent, start={"right": START}, **kw)
+
+
+def commands(op, times) -> list:
+    return [op.command(float(t), None) for t in times]
+
+
+# ---------------------------------------------------------------------------------------------------------
+# scripted
+
+
+def test_scripted_operator_reaches_each_goal_of_its_intent_open_loop_at_rest():
+    op = script()
+    times = np.arange(0, 1.5, 1e-3)
+    cmds = commands(op, times)
+    pos = np.array([c.hands["right"].position for c in cmds])
+    vel = np.array([c.hands["right"].velocity for c in cmds])
+    k_a, k_b = 500, 1200  # reached at 0.5 s, held 0.2 s, reached B at 1.2 s
+    assert np.allclose(pos[k_a], GOAL_A, atol=1e-12) and np.allclose(vel[k_a], 0.0, atol=1e-12)
+    assert np.allclose(pos[k_a:700], GOAL_A, atol=1e-12)
+    assert np.allclose(pos[k_b:], GOAL_B, atol=1e-12) and np.allclose(vel[k_b:], 0.0, atol=1e-12)
+    # minimum jerk: half way at mid-segment, peak speed 1.875 × mean speed
+    assert np.allclose(pos[250], 0.5 * (START + GOAL_A), atol=1e-12)
+    assert abs(np.linalg.norm(vel[250]) - 1.875 * np.linalg.norm(GOAL_A - START) / 0.5) < 1e-9
+    # grasp requests as the waypoints are reached
+    grasp = [c.hands["right"].grasp for c in cmds]
+    assert grasp[499] is None and grasp[500] is True and grasp[1199] is True and grasp[1200] is False
+
+
+def test_a_robot_following_the_scripted_operator_ends_at_its_goal(talos):
+    world = World(talos)
+    start = world.observe().hand_pos[1]
+    goal = start + np.array([0.05, 0.03, 0.05])
+    op = ScriptedOperator({"right": [Waypoint(goal, 0.6)]})
+    log = run(world, HandImpedanceController(talos, stiffness=1500.0, damping=80.0, posture_stiffness=5.0), op, 1.0)
+    assert np.allclose(log["cmd_pos"][-1, 1], goal, atol=1e-12)
+    assert np.linalg.norm(log["hand_pos"][-1, 1] - goal) < 0.01  # m
+    assert np.all(np.isnan(log["cmd_pos"][:, 0]))  # the left hand was not commanded
+
+
+def test_scripted_noise_has_the_set_standard_deviation_and_is_reproducible_for_a_seed():
+    times = np.arange(0, 2.0, 1e-3)
+    ref = np.array([c.hands["right"].position for c in commands(script(), times)])
+    noisy = np.array([c.hands["right"].position for c in commands(script(noise=0.002, rng=np.random.default_rng(1)), times)])
+    again = np.array([c.hands["right"].position for c in commands(script(noise=0.002, rng=np.random.default_rng(1)), times)])
+    std = (noisy - ref).std(axis=0)
+    assert np.all(np.abs(std - 0.002) < 0.1 * 0.002)
+    assert np.array_equal(noisy, again)
+
+
+def test_tremor_is_a_sinusoid_at_the_set_frequency_and_amplitude():
+    times = np.arange(0, 2.0, 1e-3)
+    ref = np.array([c.hands["right"].position for c in commands(script(), times)])
+    op = script(tremor=0.001, tremor_frequency=9.0, rng=np.random.default_rng(2))
+    shake = np.array([c.hands["right"].position for c in commands(op, times)]) - ref
+    amplitude = np.linalg.norm(shake, axis=1)
+    assert abs(amplitude.max() - 0.001) < 1e-6
+    spectrum = np.abs(np.fft.rfft(shake[:, 0] + shake[:, 1] + shake[:, 2]))
+    freqs = np.fft.rfftfreq(len(times), 1e-3)
+    assert abs(freqs[np.argmax(spectrum)] - 9.0) < 0.5 + 1e-9  # Hz (resolution 0.5 Hz)
+
+
+def test_latency_delays_the_command_and_nothing_arrives_before_it():
+    times = np.arange(0, 1.0, 1e-3)
+    fresh = commands(script(), times)
+    late = commands(script(latency=0.05), times)
+    assert all(c is None for c in late[:50])
+    for k in range(50, len(times)):
+        assert np.allclose(late[k].hands["right"].position, fresh[k - 50].hands["right"].position, atol=1e-12)
+        assert abs(late[k].t - times[k - 50]) < 1e-12  # the time stamp says how old it is
+
+
+def test_bias_offsets_every_command_by_a_constant():
+    times = np.arange(0, 1.0, 0.01)
+    bias = np.array([0.01, -0.02, 0.0])
+    for c0, c1 in zip(commands(script(), times), commands(script(bias=bias), times)):
+        assert np.allclose(c1.hands["right"].position - c0.hands["right"].position, bias, atol=1e-12)
+
+
+def test_dropouts_appear_in_the_log_at_the_set_times(talos):
+    world = World(talos)
+    op = ScriptedOperator({"right": [Waypoint(world.observe().hand_pos[1], 1.0)]}, dropouts=[(0.2, 0.35), (0.7, 0.75)])
+    log = run(world, HandImpedanceController(talos), op, 1.0)
+    t = log["t"]
+    down = ((t >= 0.2 - 1e-9) & (t < 0.35 - 1e-9)) | ((t >= 0.7 - 1e-9) & (t < 0.75 - 1e-9))
+    assert np.array_equal(~log["link_up"], down)
+    assert np.all(np.isnan(log["cmd_pos"][down])) and np.all(np.isfinite(log["cmd_pos"][~down][:, 1]))
+    assert np.all(np.isnan(log["cmd_t"][down]))
+
+
+def test_operator_inputs_are_checked_where_they_enter():
+    with pytest.raises(InputError, match="duration"):
+        Waypoint(GOAL_A, -1.0)
+    with pytest.raises(InputError, match="position"):
+        Waypoint([0.0, np.nan, 0.0], 1.0)
+    with pytest.raises(InputError, match="rng"):
+        script(noise=0.01)
+    with pytest.raises(InputError, match="dropouts"):
+        script(dropouts=[(0.5, 0.2)])
+    with pytest.raises(NotPositiveDefiniteError, match="variance"):
+        script(variance=-1.0)
+    with pytest.raises(NotPositiveDefiniteError, match="covariance"):
+        OperatorCommand(0.0, {"left": HandCommand(START)}, {"left": np.diag([1.0, -1.0, 1.0])})
+    with pytest.raises(InputError, match="velocity"):
+        HandCommand(START, [0.0, np.inf, 0.0])
+
+
+# ---------------------------------------------------------------------------------------------------------
+# recorded
+
+
+def test_recorded_operator_replays_the_logged_commands(talos):
+    world = World(talos)
+    hand = world.observe().hand_pos[1]
+    op = ScriptedOperator(
+        {"right": [Waypoint(hand + [0.03, 0.0, 0.02], 0.3, grasp=True)]},
+        rng=np.random.default_rng(4),
+        noise=0.001,
+        dropouts=[(0.1, 0.15)],
+        variance=2e-4,
+    )
+    ctrl = HandImpedanceController(talos)
+    first = run(world, ctrl, op, 0.4)
+    world.reset()
+    replay = run(world, ctrl, RecordedOperator(first), 0.4)
+    for key in ("cmd_pos", "cmd_vel", "cmd_cov", "cmd_grasp", "cmd_t", "link_up"):
+        assert np.array_equal(replay[key], first[key], equal_nan=key != "link_up"), key
+    assert np.array_equal(replay["q"], first["q"])  # same commands, same deterministic world
+
+
+# ---------------------------------------------------------------------------------------------------------
+# network
+
+
+def test_udp_operator_receives_a_circle_from_another_process_and_rejects_bad_messages():
+    centre, radius = [0.4, -0.3, -0.1], 0.03
+    with UDPOperator(port=0, max_age=0.2, timeout=0.3) as op:
+        client = subprocess.Popen(
+            [sys.executable, str(CLIENT), "--port", str(op.port), "--duration", "1.0", "--rate", "200",
+             "--centre", *map(str, centre), "--radius", str(radius), "--inject-bad"],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+        )
+        received = []
+        deadline = time.monotonic() + 10.0
+        try:
+            while client.poll() is None and time.monotonic() < deadline:
+                cmd = op.command(time.monotonic(), None)
+                if cmd is not None:
+                    received.append(cmd.hands["right"].position)
+                time.sleep(0.005)
+        finally:
+            if client.poll() is None:
+                client.kill()
+            client.wait(timeout=5)
+        assert client.returncode == 0, client.stderr.read().decode()
+        op.poll()
+        assert op.accepted > 100
+        assert dict(op.rejected) == {"malformed": 1, "nonfinite": 1, "out_of_range": 1, "stale": 1, "out_of_order": 1}
+        pos = np.array(received)
+        assert np.all(np.abs(pos[:, 0] - centre[0]) < 1e-12)
+        assert np.allclose(np.hypot(pos[:, 1] - centre[1], pos[:, 2] - centre[2]), radius, atol=1e-9)
+        assert np.ptp(pos[:, 1]) > radius  # it went round, not one point
+        time.sleep(0.35)
+        assert op.command(time.monotonic(), None) is None  # silent for longer than the timeout: link down
+
+
+def send(port: int, payload) -> None:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.sendto(payload if isinstance(payload, bytes) else json.dumps(payload).encode(), ("127.0.0.1", port))
+    s.close()
+
+
+def test_udp_operator_counts_each_kind_of_bad_message_and_never_passes_one_on():
+    now = [100.0]
+    with UDPOperator(port=0, hands=("left",), workspace=((-1, -1, -1), (1, 1, 1)), clock=lambda: now[0]) as op:
+        good = {"t": 5.0, "seq": 1, "hands": {"left": {"position": [0.1, 0.2, 0.3]}}}
+        send(op.port, good)
+        time.sleep(0.05)
+        assert np.allclose(op.command(0.0, None).hands["left"].position, [0.1, 0.2, 0.3])
+        bad = [
+            (b"\xff\xfe", "malformed"),
+            (b"[1, 2]", "malformed"),
+            ({"t": 5.0, "seq": 2, "hands": {"right": {"position": [0, 0, 0]}}}, "malformed"),
+            ({"t": 5.0, "seq": 2, "hands": {"left": {"position": [0, 0]}}}, "malformed"),
+            ({"t": 5.0, "seq": 2, "hands": {"left": {"position": [0, 0, 0]}}, "variance": "high"}, "malformed"),
+            (b'{"t": 5.0, "seq": 2, "hands": {"left": {"position": [0, Infinity, 0]}}}', "nonfinite"),
+            ({"t": 5.0, "seq": 2, "hands": {"left": {"position": [0, 0, 2.0]}}}, "out_of_range"),
+            ({"t": 5.0, "seq": 2, "hands": {"left": {"position": [0, 0, 0], "velocity": [100, 0, 0]}}}, "out_of_range"),
+            ({"t": 4.0, "seq": 2, "hands": {"left": {"position": [0, 0, 0]}}}, "stale"),
+            ({"t": 5.0, "seq": 1, "hands": {"left": {"position": [0, 0, 0]}}}, "out_of_order"),
+        ]
+        for payload, _ in bad:
+            send(op.port, payload)
+        time.sleep(0.05)
+        cmd = op.command(0.0, None)
+        assert np.allclose(cmd.hands["left"].position, [0.1, 0.2, 0.3])  # still the last good one
+        expected = {r: sum(1 for _, reason in bad if reason == r) for r in UDPOperator.REASONS}
+        assert dict(op.rejected) == expected and op.accepted == 1
+        now[0] += 1.0  # a second of silence
+        assert op.command(0.0, None) is None
