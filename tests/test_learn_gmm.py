@@ -11,7 +11,7 @@ from scipy import stats
 from teleassist.errors import InputError
 from teleassist.frames import Frame, StateLayout
 from teleassist.gauss import Gaussian, product
-from teleassist.learn import GMM, TPGMM, Demonstration
+from teleassist.learn import GMM, TPGMM, Demonstration, TimeModel
 from teleassist.learn.gmm import em_tensor, init_kbins
 
 LAYOUT = StateLayout(1, 2)
@@ -227,3 +227,35 @@ def test_bad_settings_are_rejected():
 def test_unfitted_model_says_so():
     with pytest.raises(InputError, match="not fitted"):
         TPGMM(2).means
+
+
+def test_responsibilities_of_world_states_match_training_responsibilities(rng):
+    demos = reaching_demos(rng)
+    m = TPGMM(3).fit(demos)
+    h = m.responsibilities_at(demos[2].states, demos[2].frames)
+    np.testing.assert_allclose(h, m.demo_responsibilities(2), atol=1e-10)
+    np.testing.assert_allclose(m.responsibilities_at(demos[2].states[-1], demos[2].frames), h[:, -1], atol=1e-12)
+
+
+def test_fit_sees_each_sample_in_the_pose_its_frame_had_then(rng):
+    # The goal frame moves during each demo and the hand ends on it: seen from the moving frame, the
+    # last component's position is tight around the origin (it would not be with the frame's first pose).
+    demos = []
+    for i in range(5):
+        T = 60
+        t = np.linspace(0, 1, T)
+        goal = rng.uniform(2, 3, 2) + np.outer(t, rng.uniform(-1, 1, 2))  # (T, 2) moving goal
+        A, b = LAYOUT.lift(np.broadcast_to(np.eye(2), (T, 2, 2)), goal)
+        s = 10 * t**3 - 15 * t**4 + 6 * t**5
+        x = np.outer(1 - s, rng.uniform(-1, 1, 2)) + s[:, None] * goal
+        demos.append(Demonstration.from_positions(t, x, [Frame.identity(4), Frame(A, b, name=f"goal{i}")], LAYOUT))
+    m = TPGMM(3).fit(demos)
+    static = [d.with_frames([d.frames[0], d.frames[1].at(0)]) for d in demos]
+    m0 = TPGMM(3).fit(static)
+    ends = [d.frame_states(1)[-1] for d in demos]
+    np.testing.assert_allclose(ends, 0.0, atol=1e-9)  # every demo ends on the moving frame's origin
+    # the last component (latest in time) is tight in the moving frame, loose in the frozen one
+    last = lambda model: int(np.argmax(TimeModel.fit(model).means))
+    logdet_moving = np.linalg.slogdet(m.covariances[1, last(m)][:2, :2])[1]
+    logdet_frozen = np.linalg.slogdet(m0.covariances[1, last(m0)][:2, :2])[1]
+    assert logdet_frozen > logdet_moving + 3.0  # measured -2.3 vs -8.8

@@ -39,13 +39,15 @@ INITS = ("kbins", "kmeans")
 def log_gaussian(X: np.ndarray, means: np.ndarray, covs: np.ndarray) -> np.ndarray:
     """``log N(X_n | mu_k, Sigma_k)`` for data ``X (..., N, d)``, ``means (..., K, d)``, ``covs (..., K, d, d)``.
 
-    Returns (..., K, N). Via batched Cholesky factors (no inverse)."""
+    Returns (..., K, N). Via batched Cholesky factors ``Sigma = L L^T``; the Mahalanobis term is
+    ``|L^-1 (x - mu)|^2``."""
     L = np.linalg.cholesky(covs)  # (..., K, d, d)
-    diff = X[..., None, :, :] - means[..., :, None, :]  # (..., K, N, d)
-    Z = np.linalg.solve(L, np.swapaxes(diff, -1, -2))  # (..., K, d, N), L^-1 (x - mu)
+    d = X.shape[-1]
+    L_inv = np.linalg.solve(L, np.broadcast_to(np.eye(d), L.shape))  # small triangular inverses
+    # L^-1 (x - mu) = L^-1 x - L^-1 mu, as batched matrix products (no (K, N, d) difference array)
+    Z = L_inv @ np.swapaxes(X, -1, -2)[..., None, :, :] - (L_inv @ means[..., None])  # (..., K, d, N)
     maha = np.sum(Z * Z, axis=-2)
     log_det = 2.0 * np.sum(np.log(np.diagonal(L, axis1=-2, axis2=-1)), axis=-1)
-    d = X.shape[-1]
     return -0.5 * (maha + log_det[..., None] + d * np.log(2.0 * np.pi))
 
 
@@ -184,7 +186,7 @@ def em_tensor(
         W = gamma[alive] / Nk[alive, None]  # (K', N)
         mu = np.einsum("kn,pnd->pkd", W, X)
         diff = X[:, None, :, :] - mu[:, :, None, :]  # (P, K', N, d)
-        S = np.einsum("kn,pkni,pknj->pkij", W, diff, diff)
+        S = np.swapaxes(diff * W[None, :, :, None], -1, -2) @ diff  # sum_n w_kn d_n d_n^T, batched BLAS
         means[:, alive] = mu
         covs[:, alive] = 0.5 * (S + np.swapaxes(S, -1, -2)) + reg * eye
         # E-step for the new parameters

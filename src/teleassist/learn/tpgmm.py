@@ -76,6 +76,7 @@ class TPGMM:
         self.max_iter = int(max_iter)
         self.rng = rng
         self._result: EMResult | None = None
+        self._precisions: np.ndarray | None = None
         self.lengths: list[int] = []
         self.phase = np.empty(0)
         self.dt = float("nan")
@@ -97,6 +98,7 @@ class TPGMM:
             rng = self.rng if self.rng is not None else np.random.default_rng(0)
             init = init_kmeans(X, self.n_components, rng, self.reg)
         self._result = em_tensor(X, *init, reg=self.reg, tol=self.tol, min_iter=self.min_iter, max_iter=self.max_iter)
+        self._precisions = None
         self.phase = np.concatenate([dm.phase for dm in demos])
         self.dt = float(np.median(np.concatenate([np.diff(dm.t) for dm in demos])))
         return self
@@ -117,6 +119,13 @@ class TPGMM:
     @property
     def covariances(self) -> np.ndarray:
         return self._fitted().covariances
+
+    @property
+    def precisions(self) -> np.ndarray:
+        """``Sigma_k^(j)^-1`` (P, K, d, d), in each frame's coordinates (computed once)."""
+        if self._precisions is None:
+            self._precisions = inv_spd(self.covariances, "covariances")
+        return self._precisions
 
     @property
     def log_likelihood(self) -> np.ndarray:
@@ -158,10 +167,26 @@ class TPGMM:
         h = np.exp(lj)
         return h / h.sum(axis=0)
 
+    def responsibilities_at(self, zeta: np.ndarray, frames: Sequence[Frame]) -> np.ndarray:
+        """Responsibilities (K, N) of world states ``zeta (N, d)`` (or (d,) -> (K,)) seen from the frames (static, or time-varying over N steps):
+        ``h_k ∝ pi_k prod_j N(A_j^-1 (zeta - b_j) | mu_k^(j), Sigma_k^(j))`` (which phase the state is in)."""
+        frames = check_frames(frames, self.dim, name="frames")
+        if len(frames) != self.n_frames:
+            raise InputError(f"frames: the model has {self.n_frames} frames, got {len(frames)}")
+        z = np.asarray(zeta, float)
+        single = z.ndim == 1
+        Z = np.atleast_2d(z)
+        if Z.shape[1] != self.dim or not np.all(np.isfinite(Z)):
+            raise InputError(f"zeta: expected finite states of size {self.dim}, got shape {z.shape}")
+        X = np.stack([f.points_from_world(Z) for f in frames])
+        with np.errstate(divide="ignore"):
+            lj = np.log(self.priors)[:, None] + log_gaussian(X, self.means, self.covariances).sum(axis=0)
+        lj -= lj.max(axis=0)
+        h = np.exp(lj)
+        h /= h.sum(axis=0)
+        return h[:, 0] if single else h
+
     # -- retrieval ----------------------------------------------------------------------------------
-    def _world_precisions(self, frames: list[Frame]) -> tuple[np.ndarray, np.ndarray]:
-        """Per-frame component precisions in frame coordinates ``Sigma^-1 (P, K, d, d)`` and frame inverses."""
-        return inv_spd(self.covariances, "covariances"), np.stack([f.A_inv for f in frames])
 
     def in_world(self, frames: Sequence[Frame]) -> tuple[np.ndarray, np.ndarray]:
         """Each component in the world for new static frames: the product over frames of
@@ -172,7 +197,7 @@ class TPGMM:
         for j, f in enumerate(frames):
             if not f.is_static:
                 raise InputError(f"frames[{j}] ({f.name!r}): time-varying; use targets(frames, s) or frame.at(t)")
-        Lam, A_inv = self._world_precisions(frames)
+        Lam, A_inv = self.precisions, np.stack([f.A_inv for f in frames])
         A = np.stack([f.A for f in frames])
         b = np.stack([f.b for f in frames])
         mu_w = np.einsum("pij,pkj->pki", A, self.means) + b[:, None, :]  # (P, K, d)
@@ -201,7 +226,7 @@ class TPGMM:
         frames = check_frames(frames, self.dim, T, name="frames")
         if len(frames) != self.n_frames:
             raise InputError(f"frames: the model has {self.n_frames} frames, got {len(frames)}")
-        Lam = inv_spd(self.covariances, "covariances")  # (P, K, d, d)
+        Lam = self.precisions  # (P, K, d, d)
         d = self.dim
         A = np.stack([np.broadcast_to(f.A, (T, d, d)) for f in frames])  # (P, T, d, d)
         A_inv = np.stack([np.broadcast_to(f.A_inv, (T, d, d)) for f in frames])
