@@ -1,0 +1,446 @@
+"""Figures of a run and of a learned model (matplotlib, headless Agg backend), saved as PNG.
+
+Each function takes plain arrays (or the package's objects), draws one figure with a title, axis
+labels with units and a legend, saves it to ``path`` and returns the path:
+
+- :func:`plot_demonstrations`: the demonstrations seen from each frame (``X^(j) = A_j^-1 (zeta - b_j)``)
+  with the TP-GMM's components in that frame, ``N(mu_k^(j), Sigma_k^(j))``, drawn as 2-sigma ellipses;
+- :func:`plot_plan`: the planned distribution of each hand's position, mean and +-2 sigma tube, against
+  the executed path, per axis over time;
+- :func:`plot_stiffness`: the eigenvalues of each hand's 3x3 stiffness over time [N/m];
+- :func:`plot_authority`: the operator's share of authority over time, link dropouts shaded;
+- :func:`plot_valve`: the valve angle over time, with the target if known.
+
+:func:`plot_log` makes every one of these a run's log has data for.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")  # headless; must precede pyplot
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.patches import Ellipse  # noqa: E402
+
+from teleassist.errors import InputError  # noqa: E402
+
+__all__ = [
+    "FIGSIZE",
+    "DPI",
+    "plot_demonstrations",
+    "plot_plan",
+    "plot_stiffness",
+    "plot_authority",
+    "plot_valve",
+    "plot_log",
+]
+
+FIGSIZE = (9.0, 5.0)  # [in]
+DPI = 100  # -> 900 x 500 px images
+_AXES = ("x", "y", "z")
+_HAND_COLORS = ("tab:blue", "tab:red", "tab:green", "tab:purple")
+
+
+def _array(value: Any, name: str, ndim: int | Sequence[int] | None = None, finite: bool = True) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError(f"{name}: expected a numeric array, got {type(value).__name__}") from None
+    ndims = (ndim,) if isinstance(ndim, int) else ndim
+    if ndims is not None and arr.ndim not in ndims:
+        raise InputError(f"{name}: expected {' or '.join(map(str, ndims))} dimensions, got shape {arr.shape}")
+    if finite and not np.all(np.isfinite(arr)):
+        raise InputError(f"{name}: contains NaN or inf")
+    return arr
+
+
+def _time(t: Any, n: int | None = None, name: str = "t") -> np.ndarray:
+    t = _array(t, name, 1)
+    if t.size < 2:
+        raise InputError(f"{name}: need at least 2 samples, got {t.size}")
+    if n is not None and t.size != n:
+        raise InputError(f"{name}: has {t.size} samples, the data has {n}")
+    return t
+
+
+def _save(fig, path: str | os.PathLike) -> Path:
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=DPI)
+    plt.close(fig)
+    return out
+
+
+def _hand_names(names: Sequence[str] | None, n: int) -> list[str]:
+    if names is None:
+        return [f"hand {i}" for i in range(n)]
+    names = [str(x) for x in names]
+    if len(names) != n:
+        raise InputError(f"hand_names: {len(names)} names for {n} hands")
+    return names
+
+
+def _covariance_ellipse(mean2: np.ndarray, cov2: np.ndarray, n_sigma: float = 2.0, **kwargs) -> Ellipse:
+    """The ``n_sigma`` contour of a 2-D Gaussian: semi-axes ``n_sigma sqrt(eig(Sigma))``."""
+    eigval, eigvec = np.linalg.eigh(0.5 * (cov2 + cov2.T))
+    eigval = np.maximum(eigval, 0.0)
+    angle = math.degrees(math.atan2(eigvec[1, 1], eigvec[0, 1]))  # direction of the largest axis
+    width, height = 2 * n_sigma * math.sqrt(eigval[1]), 2 * n_sigma * math.sqrt(eigval[0])
+    return Ellipse(mean2, width, height, angle=angle, **kwargs)
+
+
+# --------------------------------------------------------------------------------------------------
+
+
+def _demos_in_frames(demos: Any) -> tuple[list[list[np.ndarray]], np.ndarray | None]:
+    """(per frame, per demo, (T, d) array) and the position indices if the demos say."""
+    if isinstance(demos, np.ndarray) or (isinstance(demos, Sequence) and demos and isinstance(demos[0], np.ndarray)):
+        arr = [_array(d, f"demos[{j}]", 3) for j, d in enumerate(demos)]  # per frame (M, T, d)
+        return [[m for m in frame] for frame in arr], None
+    demos = list(demos)
+    if not demos:
+        raise InputError("demos: empty")
+    if not hasattr(demos[0], "frame_states"):
+        raise InputError(
+            "demos: expected teleassist.learn.Demonstration objects or an array (P, M, T, d) of states per frame"
+        )
+    n_frames = demos[0].n_frames
+    per_frame = [[dm.frame_states(j) for dm in demos] for j in range(n_frames)]
+    layout = getattr(demos[0], "layout", None)
+    pos = None if layout is None else np.asarray(layout.position_index())
+    return per_frame, pos
+
+
+def plot_demonstrations(
+    demos: Any,
+    path: str | os.PathLike,
+    model: Any = None,
+    means: Any = None,
+    covariances: Any = None,
+    dims: tuple[int, int] | None = None,
+    frame_names: Sequence[str] | None = None,
+    title: str = "Demonstrations seen from each frame",
+) -> Path:
+    """Demonstrations in each frame's coordinates with the TP-GMM's 2-sigma ellipses.
+
+    ``demos``: ``teleassist.learn.Demonstration`` objects (each seen from frame j as
+    ``X^(j) = A_j^-1 (zeta - b_j)``) or an array ``(P, M, T, d)``. Model: a fitted
+    ``teleassist.learn.TPGMM`` (``means (P, K, d)``, ``covariances (P, K, d, d)``) as ``model`` or the
+    two arrays. ``dims``: the two state coordinates drawn (default the first two positions, e.g. the
+    first hand's x and y [m]).
+    """
+    per_frame, pos = _demos_in_frames(demos)
+    P = len(per_frame)
+    if model is not None:
+        means, covariances = model.means, model.covariances
+    if (means is None) != (covariances is None):
+        raise InputError("plot_demonstrations: give both means and covariances (or a model)")
+    if means is not None:
+        means = _array(means, "means", 3)
+        covariances = _array(covariances, "covariances", 4)
+        if means.shape[0] != P or covariances.shape[:2] != means.shape[:2]:
+            raise InputError(
+                f"plot_demonstrations: means {means.shape} / covariances {covariances.shape} do not match {P} frames"
+            )
+    d = per_frame[0][0].shape[1]
+    if dims is None:
+        dims = tuple(pos[:2]) if pos is not None and len(pos) >= 2 else (0, 1)
+    i, k = dims
+    if not (0 <= i < d and 0 <= k < d and i != k):
+        raise InputError(f"dims: expected two different state indices in 0..{d - 1}, got {dims}")
+    names = list(frame_names) if frame_names is not None else [f"frame {j + 1}" for j in range(P)]
+    if len(names) != P:
+        raise InputError(f"frame_names: {len(names)} names for {P} frames")
+    fig, axes = plt.subplots(1, P, figsize=(FIGSIZE[0], FIGSIZE[1]), squeeze=False)
+    cmap = plt.get_cmap("viridis")
+    for j, ax in enumerate(axes[0]):
+        for m, X in enumerate(per_frame[j]):
+            ax.plot(X[:, i], X[:, k], color="0.45", lw=0.8, alpha=0.8, label="demonstrations" if m == 0 else None)
+            ax.plot(X[0, i], X[0, k], "o", color="0.2", ms=3, label="start" if m == 0 else None)
+        if means is not None:
+            K = means.shape[1]
+            for c in range(K):
+                color = cmap(c / max(K - 1, 1))
+                ell = _covariance_ellipse(
+                    means[j, c, [i, k]], covariances[j, c][np.ix_([i, k], [i, k])],
+                    facecolor=(*color[:3], 0.25), edgecolor=color, lw=1.5,
+                    label="TP-GMM components (2σ)" if c == 0 else None,
+                )
+                ax.add_patch(ell)
+                ax.plot(*means[j, c, [i, k]], "+", color=color, ms=8)
+        ax.plot(0, 0, marker=(3, 0, 0), color="k", ms=0)  # keep the frame origin in view
+        ax.axhline(0, color="k", lw=0.5)
+        ax.axvline(0, color="k", lw=0.5)
+        ax.set_title(f"seen from {names[j]}")
+        ax.set_xlabel(f"state[{i}] in {names[j]} [m]")
+        ax.set_ylabel(f"state[{k}] in {names[j]} [m]")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(True, alpha=0.3)
+    axes[0][0].legend(loc="best", fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def _shade_dropouts(ax, t: np.ndarray, link_up: np.ndarray | None, label: bool = True) -> None:
+    """Shade the intervals where the operator link is down."""
+    if link_up is None:
+        return
+    down = ~np.asarray(link_up, bool)
+    if not down.any():
+        return
+    edges = np.flatnonzero(np.diff(np.concatenate(([0], down.astype(int), [0]))))
+    for n, (a, b) in enumerate(zip(edges[::2], edges[1::2])):
+        t_end = t[b] if b < t.size else t[-1]
+        ax.axvspan(t[a], t_end, color="0.6", alpha=0.35, lw=0, label="link down" if (label and n == 0) else None)
+
+
+def plot_plan(
+    t: Any,
+    mean: Any,
+    std: Any,
+    path: str | os.PathLike,
+    executed: Any = None,
+    hand_names: Sequence[str] | None = None,
+    title: str = "Planned hand position (mean ± 2σ) and executed path",
+) -> Path:
+    """Per hand and axis: the plan's mean position and its ±2σ tube against the executed position.
+
+    ``t (N,)`` [s]; ``mean (N, H, 3)`` [m] world frame; ``std (N, H, 3)`` [m] (or ``(N, H, 3, 3)``
+    covariances [m²], whose diagonal is used); ``executed (N, H, 3)`` [m]. NaN rows (no plan) are gaps.
+    """
+    mean = _array(mean, "mean", 3, finite=False)
+    n, H, D = mean.shape
+    t = _time(t, n)
+    std = _array(std, "std", (3, 4), finite=False)
+    if std.ndim == 4:
+        std = np.sqrt(np.clip(np.diagonal(std, axis1=2, axis2=3), 0.0, None))
+    if std.shape != mean.shape:
+        raise InputError(f"std: shape {std.shape}, expected {mean.shape} like mean")
+    if executed is not None:
+        executed = _array(executed, "executed", 3)
+        if executed.shape != mean.shape:
+            raise InputError(f"executed: shape {executed.shape}, expected {mean.shape} like mean")
+    names = _hand_names(hand_names, H)
+    fig, axes = plt.subplots(D, H, figsize=FIGSIZE, sharex=True, squeeze=False)
+    for h in range(H):
+        for a in range(D):
+            ax = axes[a][h]
+            m, s = mean[:, h, a], std[:, h, a]
+            ax.fill_between(t, m - 2 * s, m + 2 * s, color=_HAND_COLORS[h % 4], alpha=0.25, lw=0, label="plan ±2σ")
+            ax.plot(t, m, color=_HAND_COLORS[h % 4], lw=1.2, label="plan mean")
+            if executed is not None:
+                ax.plot(t, executed[:, h, a], color="k", lw=1.0, ls="--", label="executed")
+            ax.set_ylabel(f"{_AXES[a] if a < 3 else a} [m]")
+            ax.grid(True, alpha=0.3)
+            if a == 0:
+                ax.set_title(f"{names[h]} hand (world frame)")
+            if a == D - 1:
+                ax.set_xlabel("time [s]")
+    axes[0][-1].legend(loc="upper right", fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_stiffness(
+    t: Any,
+    stiffness: Any,
+    path: str | os.PathLike,
+    hand_names: Sequence[str] | None = None,
+    k_range: tuple[float, float] | None = None,
+    title: str = "Hand stiffness: eigenvalues of K",
+) -> Path:
+    """Eigenvalues ``k_1 <= k_2 <= k_3`` [N/m] of each hand's stiffness ``K (N, H, 3, 3)`` over time.
+
+    Low values: compliant directions (the demonstrations vary there), high: stiff. ``k_range``
+    draws the robot's safe range [k_min, k_max] [N/m].
+    """
+    K = _array(stiffness, "stiffness", 4, finite=False)
+    n, H = K.shape[:2]
+    t = _time(t, n)
+    valid = np.all(np.isfinite(K), axis=(2, 3))
+    eig = np.full((n, H, K.shape[-1]), np.nan)
+    if valid.any():
+        sym = 0.5 * (K + np.swapaxes(K, -1, -2))
+        eig[valid] = np.linalg.eigvalsh(sym[valid])
+    names = _hand_names(hand_names, H)
+    fig, axes = plt.subplots(1, H, figsize=FIGSIZE, sharey=True, squeeze=False)
+    positive = eig[np.isfinite(eig)] > 0
+    log_scale = positive.size > 0 and positive.all()
+    for h, ax in enumerate(axes[0]):
+        for i in range(eig.shape[-1]):
+            ax.plot(t, eig[:, h, i], lw=1.3, label=f"k{i + 1}" + (" (most compliant)" if i == 0 else " (stiffest)" if i == eig.shape[-1] - 1 else ""))
+        if k_range is not None:
+            for value, text in zip(k_range, ("k_min", "k_max")):
+                ax.axhline(value, color="0.4", ls=":", lw=1)
+                ax.annotate(text, (t[0], value), textcoords="offset points", xytext=(2, 2), fontsize=8, color="0.3")
+        if log_scale:
+            ax.set_yscale("log")
+        ax.set_title(f"{names[h]} hand")
+        ax.set_xlabel("time [s]")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0][0].set_ylabel("stiffness eigenvalue [N/m]")
+    axes[0][0].legend(loc="best", fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def _authority_share(authority: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """(N, H) operator share, and its (N, H) min/max over directions when given as 3x3 matrices."""
+    if authority.ndim == 1:
+        return authority[:, None], None, None
+    if authority.ndim == 2:
+        return authority, None, None
+    if authority.ndim == 4 and authority.shape[-1] == authority.shape[-2]:
+        # An arbitration matrix alpha per hand: its mean diagonal, and the range of its eigenvalues.
+        share = np.trace(authority, axis1=2, axis2=3) / authority.shape[-1]
+        valid = np.all(np.isfinite(authority), axis=(2, 3))
+        lo = np.full(share.shape, np.nan)
+        hi = np.full(share.shape, np.nan)
+        if valid.any():
+            ev = np.linalg.eigvals(authority[valid]).real
+            lo[valid], hi[valid] = ev.min(axis=-1), ev.max(axis=-1)
+        return share, lo, hi
+    raise InputError(f"authority: expected shape (N,), (N, H) or (N, H, 3, 3), got {authority.shape}")
+
+
+def plot_authority(
+    t: Any,
+    authority: Any,
+    path: str | os.PathLike,
+    link_up: Any = None,
+    hand_names: Sequence[str] | None = None,
+    title: str = "Authority given to the operator",
+) -> Path:
+    """The operator's share of authority over time (0: the model alone, 1: the operator alone).
+
+    ``authority``: ``(N,)``, ``(N, H)``, or per-hand arbitration matrices ``alpha (N, H, 3, 3)``
+    (``alpha = Sigma_op (Sigma_u + Sigma_op)^-1`` weighs the model; the operator's share is ``I - alpha``
+    -- pass whichever the controller logs as the operator's share; its mean diagonal is drawn, with the
+    range of its eigenvalues). ``link_up (N,)``: the intervals where it is False are shaded.
+    """
+    authority = _array(authority, "authority", (1, 2, 4), finite=False)
+    n = authority.shape[0]
+    t = _time(t, n)
+    if link_up is not None:
+        link_up = np.asarray(link_up).astype(bool).reshape(-1)
+        if link_up.shape != (n,):
+            raise InputError(f"link_up: shape {link_up.shape}, expected ({n},)")
+    share, lo, hi = _authority_share(authority)
+    H = share.shape[1]
+    names = _hand_names(hand_names, H) if H > 1 or hand_names else ["operator"]
+    fig, ax = plt.subplots(figsize=FIGSIZE)
+    _shade_dropouts(ax, t, link_up)
+    for h in range(H):
+        color = _HAND_COLORS[h % 4]
+        label = f"{names[h]} hand" if H > 1 or hand_names else "operator's share"
+        ax.plot(t, share[:, h], color=color, lw=1.5, label=label)
+        if lo is not None:
+            ax.fill_between(t, lo[:, h], hi[:, h], color=color, alpha=0.2, lw=0, label="range over directions" if h == 0 else None)
+    ax.set_ylim(-0.05, 1.05)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("operator's share of authority [0..1]")
+    ax.set_title(title)
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize=9)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_valve(
+    t: Any,
+    angle: Any,
+    path: str | os.PathLike,
+    target: float | None = None,
+    name: str = "valve",
+    title: str | None = None,
+) -> Path:
+    """The valve's angle [rad] (degrees on the right axis) over time, with the target angle if given."""
+    angle = _array(angle, "angle", 1)
+    t = _time(t, angle.size)
+    fig, ax = plt.subplots(figsize=FIGSIZE)
+    ax.plot(t, angle, color="tab:red", lw=1.5, label=f"{name} angle")
+    if target is not None:
+        ax.axhline(float(target), color="k", ls="--", lw=1, label=f"target {float(target):.2f} rad")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("angle [rad]")
+    secondary = ax.secondary_yaxis("right", functions=(np.degrees, np.radians))
+    secondary.set_ylabel("angle [deg]")
+    ax.set_title(title or f"{name.capitalize()} angle")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+# --------------------------------------------------------------------------------------------------
+
+
+def _get(log: Any, name: str) -> np.ndarray | None:
+    try:
+        value = log[name]
+    except (KeyError, TypeError, IndexError):
+        return None
+    return None if value is None else np.asarray(value)
+
+
+def _keys(log: Any) -> list[str]:
+    try:
+        return list(log.keys())
+    except AttributeError:
+        return []
+
+
+def _header(log: Any) -> dict:
+    header = getattr(log, "header", None)
+    return dict(header) if isinstance(header, Mapping) else {}
+
+
+def plot_log(log: Any, out_dir: str | os.PathLike, k_range: tuple[float, float] | None = None) -> list[Path]:
+    """Every plot a run's log has data for, as PNGs in ``out_dir``; returns their paths.
+
+    Reads ``t`` and, when present: ``plan_mean`` with ``plan_std`` or ``plan_cov`` (N, H, 3[, 3]) [m]
+    against ``hand_pos`` -> ``plan.png``; ``stiffness (N, H, 3, 3)`` [N/m] -> ``stiffness.png``;
+    ``authority`` with ``link_up`` -> ``authority.png``; ``<name>_angle`` of each valve ->
+    ``<name>_angle.png`` (target from the header's ``target_angle`` / ``task.target_angle`` if any).
+    """
+    out = Path(out_dir)
+    t = _get(log, "t")
+    if t is None:
+        raise InputError("plot_log: the log has no time array 't'")
+    header = _header(log)
+    hands = header.get("hands")
+    written: list[Path] = []
+    hand_pos = _get(log, "hand_pos")
+    mean = _get(log, "plan_mean")
+    spread = _get(log, "plan_std")
+    if spread is None:
+        spread = _get(log, "plan_cov")
+    if mean is not None and spread is not None:
+        written.append(plot_plan(t, mean, spread, out / "plan.png", executed=hand_pos, hand_names=hands))
+    stiffness = _get(log, "stiffness")
+    if stiffness is not None:
+        if k_range is None and isinstance(header.get("stiffness_range"), Sequence):
+            k_range = tuple(header["stiffness_range"])
+        written.append(plot_stiffness(t, stiffness, out / "stiffness.png", hand_names=hands, k_range=k_range))
+    authority = _get(log, "authority")
+    if authority is not None:
+        names = hands if authority.ndim > 1 else None
+        written.append(plot_authority(t, authority, out / "authority.png", link_up=_get(log, "link_up"), hand_names=names))
+    task = header.get("task") if isinstance(header.get("task"), Mapping) else {}
+    target = header.get("target_angle", task.get("target_angle"))
+    for key in _keys(log):
+        if key.endswith("_angle") and np.asarray(log[key]).ndim == 1:
+            name = key[: -len("_angle")]
+            written.append(plot_valve(t, log[key], out / f"{key}.png", target=target, name=name))
+    return written
