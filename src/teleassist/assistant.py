@@ -241,8 +241,17 @@ class Assistant:
         solver: QP solver name for :class:`teleassist.robot.QPInverseDynamics` (default: its own).
     """
 
-    def __init__(self, model: TaskModel, robot: Any, mode: str = "shared", control_dt: float = 1e-3, solver: str | None = None) -> None:
-        from .control import double_integrator
+    def __init__(
+        self,
+        model: TaskModel,
+        robot: Any,
+        mode: str = "shared",
+        control_dt: float = 1e-3,
+        solver: str | None = None,
+        orientation_stiffness: float = 100.0,
+        orientation_damping: float = 20.0,
+    ) -> None:
+        from .control.lifted import double_integrator
         from .robot import QPInverseDynamics
 
         if mode not in MODES:
@@ -264,6 +273,7 @@ class Assistant:
         self.K_op = robot.teleop_stiffness / self.m_eff * np.eye(self.D)
         self.D_op = damping_from_stiffness(self.K_op, ratio=1.0)
         self.replan_ticks = max(1, int(round(model.replan_every)))
+        self.orientation_gains = (float(orientation_stiffness), float(orientation_damping))
         # orientation of each hand held at the default posture's
         pin.forwardKinematics(robot.model, self.data, robot.q_default)
         self.rotation_ref = [robot.hand_placement(self.data, h).rotation.copy() for h in self.hands]
@@ -340,7 +350,7 @@ class Assistant:
     # -- slow rate: planning --------------------------------------------------------------------
 
     def _solve(self, zeta: np.ndarray, phase: float, T: int):
-        from .control import solve_lqt
+        from .control.lqt import solve_lqt
 
         s = self.model.sequence(phase, T)
         mu, Q = self.model.tpgmm.targets(self.frames, s)
@@ -422,6 +432,8 @@ class Assistant:
         u_op = operator_acceleration(p, v, zeta[: self.D], zeta[self.D :], self.K_op, self.D_op)
         Sigma = self.model.operator_variance * np.eye(self.D)
         cov = getattr(command, "covariance", None)
+        if isinstance(cov, Mapping):
+            cov = np.stack([np.asarray(cov[h], float) if h in cov else np.zeros((3, 3)) for h in self.model.hands])
         if cov is not None:
             C = np.asarray(cov, dtype=float)
             if C.ndim == 0:
@@ -481,7 +493,12 @@ class Assistant:
 
         targets = {}
         for i, h in enumerate(self.hands):
-            targets[h.name] = HandTarget(acceleration=u[3 * i : 3 * i + 3], rotation=self.rotation_ref[i])
+            targets[h.name] = HandTarget(
+                acceleration=u[3 * i : 3 * i + 3],
+                rotation=self.rotation_ref[i],
+                angular_stiffness=self.orientation_gains[0],
+                angular_damping=self.orientation_gains[1],
+            )
         result = self.qp.step(q, v, targets)
         internals = {
             "phase": np.array(self.phase),

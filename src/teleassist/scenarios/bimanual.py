@@ -103,7 +103,7 @@ def success(task: "Task", log: Any, scene: "Scene | None") -> dict:
     from .metrics import common_metrics
 
     m = common_metrics(log)
-    pose = np.asarray(log["box_pose"])
+    pose = np.asarray(log["box_position"])
     rise = pose[:, 2] - pose[0, 2]
     grasped = np.asarray(log["grasped"]).astype(bool)
     both = grasped.all(axis=1)

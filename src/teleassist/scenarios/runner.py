@@ -1,0 +1,201 @@
+"""Closed-loop trials of a task in the headless simulator, and the evaluation table.
+
+``run_trial(task, mode, seed)`` samples a scene, builds the world and (for teleop/shared) a
+scripted operator for the evaluation ``condition``, runs the :class:`teleassist.Assistant` in the
+loop and returns the log with the task's success metrics. ``evaluate(task, modes, conditions,
+seeds)`` repeats that and aggregates the rows of the README's table.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+
+from ..assistant import Assistant, TaskModel
+from ..errors import InputError
+from .task import Scene, Task, load_task
+
+__all__ = ["AssistantController", "Trial", "evaluate", "fit_model", "format_table", "run_trial"]
+
+
+class AssistantController:
+    """Adapter: the simulator's controller interface around an :class:`Assistant`.
+
+    The scene's frames are taken from the scene (the robot base and the object's resting pose);
+    ``move_frames(t, frames)`` lets a test move them during a run (what a perception module would
+    report).
+    """
+
+    def __init__(self, assistant: Assistant, scene: Scene) -> None:
+        self.assistant = assistant
+        self.frames = dict(scene.frames)
+        self.assistant.set_frames(self.frames)
+
+    def move_frames(self, frames: dict) -> None:
+        self.frames.update(frames)
+        self.assistant.set_frames(self.frames)
+
+    def step(self, t: float, observation: Any, command: Any):
+        from ..sim import ControlOutput
+
+        out = self.assistant.step(t, observation.q, observation.v, command)
+        return ControlOutput(out.tau, out.grasp, out.internals)
+
+
+@lru_cache(maxsize=8)
+def _fit_cached(source: str, n_demos: int, seed: int) -> TaskModel:
+    task = load_task(source)
+    demos = task.demonstrations(n_demos, np.random.default_rng(seed))
+    return TaskModel.fit(task, demos)
+
+
+def fit_model(task: Task, n_demos: int | None = None, seed: int = 0) -> TaskModel:
+    """The task's model learned from its scripted demonstrations (cached per process)."""
+    return _fit_cached(str(task.source), task.demo_count if n_demos is None else int(n_demos), int(seed))
+
+
+@dataclass
+class Trial:
+    """One closed-loop trial: the log, the scene and the metrics (``metrics["success"]``)."""
+
+    log: Any
+    scene: Scene
+    metrics: dict
+
+
+def run_trial(
+    task: Task | str,
+    mode: str = "shared",
+    seed: int = 0,
+    condition: str = "nominal",
+    *,
+    robot: Any = None,
+    model: TaskModel | None = None,
+    duration: float | None = None,
+    progress: bool = False,
+    operator: Any = None,
+    early_stop: bool = True,
+) -> Trial:
+    """Run one trial of ``task`` in ``mode`` ("teleop" | "autonomous" | "shared").
+
+    ``seed`` seeds the scene and the operator (one ``numpy.random.Generator``); ``condition`` names
+    a table of the task file's ``[conditions]`` ("nominal", "noisy_delayed", "dropout",
+    "out_of_range", ...). ``operator`` replaces the scripted one (e.g. a UDP or recorded operator).
+    """
+    from ..robot import load_robot
+    from ..sim import World, run
+
+    task = load_task(task) if isinstance(task, (str, Path)) else task
+    if condition not in task.conditions:
+        raise InputError(f"condition: unknown {condition!r}; {task.name} has {sorted(task.conditions)}")
+    cond = task.conditions[condition]
+    robot = load_robot(task.robot) if robot is None else robot
+    model = fit_model(task) if model is None else model
+    rng = np.random.default_rng(seed)
+    scene = task.sample_scene(rng, cond.get("scene", "in"))
+    world = World(robot, task.objects(scene), control_dt=1e-3)
+    assistant = Assistant(model, robot, mode=mode, control_dt=world.control_dt)
+    controller = AssistantController(assistant, scene)
+    if operator is None and mode != "autonomous":
+        operator = task.operator(scene, rng, condition)
+    target = task.impl.target_turn(task, scene, cond) if hasattr(task.impl, "target_turn") else None
+    duration = task.duration if duration is None else float(duration)
+    op_end = _operator_end(operator)
+
+    def stop(obs) -> str | None:
+        done_model = assistant.phase >= 1.0 or mode == "teleop"
+        done_op = operator is None or mode == "autonomous" or (op_end is not None and obs.t >= op_end)
+        if early_stop and done_model and done_op and obs.t > 1.0:
+            return "task finished"
+        return None
+
+    header = {
+        "task": task.name,
+        "task_source": str(task.source),
+        "mode": mode,
+        "condition": condition,
+        "scene": scene.to_dict(),
+        "tau_max": robot.tau_max.tolist(),
+        "stiffness_unit_mass": assistant.m_eff,
+    }
+    if target is not None:
+        header["target_turn"] = float(target)
+    log = run(world, controller, operator, duration, seed=seed, stop=stop, progress=progress, header=header)
+    metrics = task.success(log, scene)
+    metrics.update(task=task.name, mode=mode, condition=condition, seed=seed)
+    return Trial(log, scene, metrics)
+
+
+def _operator_end(operator: Any) -> float | None:
+    """When a scripted operator's intent is over (+ latency + 0.5 s to settle) [s]."""
+    intent = getattr(operator, "intent", None)
+    if not intent:
+        return None
+    ends = [sum(w.duration + w.hold for w in wps) for wps in intent.values()]
+    return max(ends) + float(getattr(operator, "latency", 0.0)) + 0.5
+
+
+def evaluate(
+    task: Task | str,
+    modes: Sequence[str] = ("teleop", "autonomous", "shared"),
+    conditions: Sequence[str] | None = None,
+    seeds: Iterable[int] = range(5),
+    progress: bool = False,
+) -> list[dict]:
+    """Run every (mode × condition × seed) trial; return one aggregated row per (mode, condition)."""
+    task = load_task(task) if isinstance(task, (str, Path)) else task
+    conditions = list(task.conditions) if conditions is None else list(conditions)
+    seeds = list(seeds)
+    rows = []
+    for cond in conditions:
+        for mode in modes:
+            if mode == "autonomous" and cond in ("noisy_delayed", "dropout", "other_intent"):
+                continue  # no operator in the loop: identical to nominal
+            trials = []
+            for s in seeds:
+                trials.append(run_trial(task, mode, s, cond).metrics)
+                if progress:
+                    m = trials[-1]
+                    print(f"  {task.name} {cond} {mode} seed {s}: {'ok' if m['success'] else m['reason']}", flush=True)
+            rows.append(_aggregate(task.name, mode, cond, trials))
+    return rows
+
+
+def _aggregate(task: str, mode: str, cond: str, trials: list[dict]) -> dict:
+    def med(key: str) -> float:
+        vals = np.array([t.get(key, math.nan) for t in trials], dtype=float)
+        vals = vals[np.isfinite(vals)]
+        return float(np.median(vals)) if vals.size else math.nan
+
+    return dict(
+        task=task,
+        condition=cond,
+        mode=mode,
+        n=len(trials),
+        success_rate=float(np.mean([t["success"] for t in trials])),
+        completion_time=med("completion_time"),
+        final_error=med("final_error"),
+        peak_force=med("peak_force"),
+        operator_effort=med("operator_effort"),
+        max_torque_ratio=float(np.nanmax([t["max_torque_ratio"] for t in trials])),
+        qp_fallbacks=int(np.sum([t["qp_fallbacks"] for t in trials])),
+    )
+
+
+def format_table(rows: list[dict]) -> str:
+    """A markdown table of :func:`evaluate`'s rows."""
+    head = "| task | condition | mode | n | success | time [s] | final error | peak force [N] | operator effort [m·s] | max τ/τmax | QP fallbacks |"
+    sep = "|" + "---|" * 11
+    lines = [head, sep]
+    for r in rows:
+        lines.append(
+            f"| {r['task']} | {r['condition']} | {r['mode']} | {r['n']} | {100 * r['success_rate']:.0f} % | "
+            f"{r['completion_time']:.1f} | {r['final_error']:.3g} | {r['peak_force']:.1f} | {r['operator_effort']:.2f} | "
+            f"{r['max_torque_ratio']:.2f} | {r['qp_fallbacks']} |"
+        )
+    return "\n".join(lines)

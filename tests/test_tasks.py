@@ -1,0 +1,103 @@
+"""Task files: loading, validation errors, scene sampling and scripted demonstrations."""
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from teleassist.errors import ConfigError, InputError
+from teleassist.scenarios import list_tasks, load_task, tasks_dir
+
+
+def test_shipped_tasks_are_listed_and_load():
+    assert {"valve_turn", "bimanual_reach"} <= set(list_tasks())
+    for name in list_tasks():
+        task = load_task(name)
+        assert task.name == name
+
+
+def test_unknown_task_names_the_shipped_ones():
+    with pytest.raises(ConfigError, match="valve_turn"):
+        load_task("no_such_task")
+
+
+def _write_variant(tmp_path, name, old, new):
+    text = (tasks_dir() / f"{name}.toml").read_text()
+    assert old in text
+    p = tmp_path / "bad.toml"
+    p.write_text(text.replace(old, new, 1))
+    return p
+
+
+@pytest.mark.parametrize(
+    "old, new, field",
+    [
+        ('kind = "valve"', 'kind = "juggling"', "kind"),
+        ("n_components = 10", 'n_components = "ten"', "model.n_components"),
+        ("operator_variance = 4.0", "operator_variance = -4.0", "sharing.operator_variance"),
+        ("stiction = 0.6", "stiction = 0.1", "object.stiction"),
+        ('hands = ["right"]', 'hands = ["tail"]', "hands"),
+        ("position_min = [0.44, -0.22, -0.12]", "position_min = [0.44, -0.22]", "scene.in.position_min"),
+        ("turn_deg = [80.0, 100.0]", "turn_deg = [100.0, 80.0]", "demonstrations.turn_deg"),
+    ],
+)
+def test_malformed_task_file_names_file_and_field(tmp_path, old, new, field):
+    p = _write_variant(tmp_path, "valve_turn", old, new)
+    with pytest.raises(ConfigError) as err:
+        load_task(p)
+    assert err.value.field == field
+    assert str(p) in str(err.value)
+
+
+def test_invalid_toml_is_a_config_error(tmp_path):
+    p = tmp_path / "broken.toml"
+    p.write_text("name = \n")
+    with pytest.raises(ConfigError, match="TOML"):
+        load_task(p)
+
+
+def test_scenes_are_sampled_within_their_range_and_out_of_range_differs():
+    task = load_task("valve_turn")
+    rng = np.random.default_rng(0)
+    for rng_name in ("in", "out"):
+        r = task.scene_ranges[rng_name]
+        for _ in range(20):
+            scene = task.sample_scene(rng, rng_name)
+            p = scene.pose("valve").translation
+            assert np.all(p >= r["position_min"] - 1e-12) and np.all(p <= r["position_max"] + 1e-12)
+            R = scene.pose("valve").rotation
+            np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
+    with pytest.raises(InputError):
+        task.sample_scene(rng, "sideways")
+
+
+def test_valve_demonstrations_turn_on_the_rim_with_the_gripper_closed():
+    task = load_task("valve_turn")
+    rest = np.array([[0.38, -0.29, -0.13]])
+    demos = task.demonstrations(4, np.random.default_rng(1), rest=rest)
+    r = float(task.object["radius"])
+    for d in demos:
+        X = d.frame_states(1)[:, :3]  # in the valve frame
+        closed = d.grip > 0.5
+        assert closed.sum() * d.dt > 2.0  # grasp hold + turn last > 2 s
+        # while the gripper is closed the hand is on the rim (radius r at the handle's height)
+        radius = np.hypot(X[closed, 0], X[closed, 1])
+        assert np.max(np.abs(radius - r)) < 0.003  # 3 mm: the demonstration noise is 0.5 mm
+        angle = np.unwrap(np.arctan2(X[closed, 1], X[closed, 0]))
+        turned = math.degrees(angle[-1] - angle[0])
+        assert 80.0 - 2 <= turned <= 100.0 + 2
+        # starts and ends near the rest pose, at rest
+        assert np.linalg.norm(d.positions[0] - rest[0]) < 0.06
+        assert np.linalg.norm(d.velocities[0]) < 1e-9 and np.linalg.norm(d.velocities[-1]) < 1e-9
+
+
+def test_demonstrations_vary_in_speed_and_start():
+    task = load_task("bimanual_reach")
+    rest = np.array([[0.38, 0.29, -0.13], [0.38, -0.29, -0.13]])
+    demos = task.demonstrations(6, np.random.default_rng(2), rest=rest)
+    durations = np.array([d.t[-1] for d in demos])
+    assert durations.max() / durations.min() > 1.15
+    starts = np.stack([d.positions[0] for d in demos])
+    assert starts.std(axis=0).max() > 0.005
+    assert all(d.states.shape[1] == 12 for d in demos)  # two hands: D = 6, [x; ẋ]
