@@ -111,3 +111,15 @@ def test_time_based_sequence_follows_the_phase_of_the_responsibilities():
     # the switch from 2 to 0 happens at the phase where the two time Gaussians' weights cross
     first = segments(s)[0][2]
     assert 0.25 < first / 100 < 0.45  # component 2 covers phases 0..~0.33 in the demos
+
+
+def test_time_based_sequence_over_part_of_the_movement():
+    model = FakeModel(DEMOS, K=3)
+    s = time_based(model, 50, phase_start=0.5, phase_end=1.0)
+    assert s[0] == 0 and s[-1] == 1 and 2 not in s
+
+
+def test_stretch_of_wrong_length_is_rejected():
+    dm = DurationModel.fit(FakeModel(DEMOS, K=3))
+    with pytest.raises(InputError, match="stretch: expected a positive factor or 3"):
+        dm.sequence(10, stretch=[1.0, 2.0])

@@ -95,6 +95,7 @@ def cholesky(S: np.ndarray, name: str = "cov") -> np.ndarray:
 
 def inv_spd(S: np.ndarray, name: str = "cov") -> np.ndarray:
     """Inverse of a (stack of) SPD matrix through its Cholesky factor: ``S^-1 = L^-T L^-1``."""
+    S = np.asarray(S, dtype=float)
     L = cholesky(S, name)
     eye = np.broadcast_to(np.eye(S.shape[-1]), S.shape)
     L_inv = np.linalg.solve(L, eye)  # triangular system; batched

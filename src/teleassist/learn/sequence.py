@@ -83,9 +83,12 @@ class TimeModel:
         h = np.exp(lw)
         return h / h.sum(axis=0)
 
-    def sequence(self, T: int) -> np.ndarray:
-        """``s (T,)`` for a horizon of T steps over the whole movement (phase 0 to 1)."""
-        return np.argmax(self.log_weights(np.linspace(0.0, 1.0, _check_T(T))), axis=0)
+    def sequence(self, T: int, phase_start: float = 0.0, phase_end: float = 1.0) -> np.ndarray:
+        """``s (T,)`` for a horizon of T steps spanning phases ``phase_start .. phase_end`` (default: the
+        whole movement; a receding horizon starts at the current phase)."""
+        if not (np.isfinite(phase_start) and np.isfinite(phase_end)):
+            raise InputError(f"phase_start, phase_end: expected finite phases, got {phase_start!r}, {phase_end!r}")
+        return np.argmax(self.log_weights(np.linspace(phase_start, phase_end, _check_T(T))), axis=0)
 
 
 def _check_T(T: int) -> int:
@@ -94,9 +97,9 @@ def _check_T(T: int) -> int:
     return int(T)
 
 
-def time_based(model: object, T: int) -> np.ndarray:
+def time_based(model: object, T: int, phase_start: float = 0.0, phase_end: float = 1.0) -> np.ndarray:
     """pbdlib's time-based state sequence ``s (T,)`` for a fitted TPGMM (see :class:`TimeModel`)."""
-    return TimeModel.fit(model).sequence(T)
+    return TimeModel.fit(model).sequence(T, phase_start, phase_end)
 
 
 @dataclass(frozen=True)
@@ -167,7 +170,8 @@ class DurationModel:
         """
         T = _check_T(T)
         K = self.duration_mean.size
-        factors = np.broadcast_to(np.asarray(stretch, float), (K,)) if np.ndim(stretch) else np.full(K, float(stretch))
+        factors = np.asarray(stretch, dtype=float)
+        factors = np.full(K, float(factors)) if factors.ndim == 0 else factors
         if factors.shape != (K,) or np.any(factors <= 0) or not np.all(np.isfinite(factors)):
             raise InputError(f"stretch: expected a positive factor or {K} of them, got {stretch!r}")
         k0 = self.order[0] if start is None else int(start)
