@@ -259,3 +259,13 @@ def test_fit_sees_each_sample_in_the_pose_its_frame_had_then(rng):
     logdet_moving = np.linalg.slogdet(m.covariances[1, last(m)][:2, :2])[1]
     logdet_frozen = np.linalg.slogdet(m0.covariances[1, last(m0)][:2, :2])[1]
     assert logdet_frozen > logdet_moving + 3.0  # measured -2.3 vs -8.8
+
+
+def test_saved_model_reloads_identically(rng, tmp_path):
+    m = TPGMM(3).fit(reaching_demos(rng))
+    m.save(tmp_path / "model.npz")
+    m2 = TPGMM.load(tmp_path / "model.npz")
+    frames = reaching_demos(rng, n=1)[0].frames
+    s = np.array([0, 1, 2])
+    np.testing.assert_array_equal(m2.targets(frames, s)[0], m.targets(frames, s)[0])
+    assert (m2.lengths, m2.dt, m2.init) == (m.lengths, m.dt, m.init)

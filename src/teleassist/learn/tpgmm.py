@@ -15,6 +15,7 @@ and along a state sequence s the multi-frame LQT needs, per frame, the world tar
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 
@@ -103,6 +104,38 @@ class TPGMM:
         self.dt = float(np.median(np.concatenate([np.diff(dm.t) for dm in demos])))
         return self
 
+    def save(self, path: str | Path) -> None:
+        """Save the fitted model (parameters, training responsibilities, settings) to an ``.npz`` file."""
+        r = self._fitted()
+        np.savez(
+            path, priors=r.priors, means=r.means, covariances=r.covariances, log_likelihood=r.log_likelihood,
+            responsibilities=r.responsibilities, n_iter=r.n_iter, converged=r.converged,
+            lengths=np.asarray(self.lengths), phase=self.phase, dt=self.dt,
+            settings=np.array([self.n_components, self.reg, self.tol, self.min_iter, self.max_iter], float),
+            init=np.array(self.init),
+        )
+
+    @classmethod
+    def load(cls, path: str | Path) -> TPGMM:
+        """A model saved by :meth:`save`."""
+        path = Path(path)
+        if not path.is_file():
+            raise InputError(f"{path}: no such file")
+        with np.load(path, allow_pickle=False) as z:
+            missing = [k for k in ("priors", "means", "covariances", "settings", "init") if k not in z.files]
+            if missing:
+                raise InputError(f"{path}: not a saved TPGMM (missing {missing})")
+            K, reg, tol, min_iter, max_iter = z["settings"]
+            m = cls(int(K), init=str(z["init"]), reg=reg, tol=tol, min_iter=int(min_iter), max_iter=int(max_iter))
+            m._result = EMResult(
+                z["priors"], z["means"], z["covariances"], z["log_likelihood"], z["responsibilities"],
+                int(z["n_iter"]), bool(z["converged"]),
+            )
+            m.lengths = [int(n) for n in z["lengths"]]
+            m.phase = z["phase"]
+            m.dt = float(z["dt"])
+        return m
+
     def _fitted(self) -> EMResult:
         if self._result is None:
             raise InputError("TPGMM: not fitted yet; call fit(demos) first")
@@ -158,14 +191,7 @@ class TPGMM:
 
     def responsibilities_of(self, demo: Demonstration) -> np.ndarray:
         """Responsibilities (K, T) of the samples of a demonstration (seen from its own frames)."""
-        X = self.frame_data([demo])
-        if X.shape[0] != self.n_frames or X.shape[2] != self.dim:
-            raise InputError(f"demo: {demo.n_frames} frames of size {demo.dim}; the model has {self.n_frames} of size {self.dim}")
-        with np.errstate(divide="ignore"):
-            lj = np.log(self.priors)[:, None] + log_gaussian(X, self.means, self.covariances).sum(axis=0)
-        lj -= lj.max(axis=0)
-        h = np.exp(lj)
-        return h / h.sum(axis=0)
+        return self.responsibilities_at(demo.states, demo.frames)
 
     def responsibilities_at(self, zeta: np.ndarray, frames: Sequence[Frame]) -> np.ndarray:
         """Responsibilities (K, N) of world states ``zeta (N, d)`` (or (d,) -> (K,)) seen from the frames (static, or time-varying over N steps):
