@@ -55,7 +55,9 @@ DEFAULT_QP: Mapping[str, float] = MappingProxyType(
         "posture_damping": 10.0,  # [1/s]
         "limit_horizon": 0.1,  # look-ahead [s] turning position/velocity limits into q̈ bounds
         "fallback_damping": 2.0,  # joint damping of the safe command, per unit of tau_max [s/rad]
-        "nullspace_damping": 1e-3,  # λ of the damped projector onto the hand tasks' null space [m/s²]
+        "nullspace_damping": 1e-6,  # λ of the damped projector onto the hand tasks' null space
+        "singular_threshold": 0.05,  # σ₀: below this singular value of the weighted hand Jacobian...
+        "singular_damping": 0.1,  # ...λ grows towards this (damped least squares near singularities)
     }
 )
 

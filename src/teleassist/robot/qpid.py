@@ -1,0 +1,466 @@
+"""QP inverse dynamics for a fixed-base robot: hand accelerations (+ impedance) -> joint torques.
+
+One control step (:meth:`QPInverseDynamics.step`) from the measured state (q, q̇) and per-hand
+targets solves, with τ eliminated through the dynamics τ = M(q) q̈ + h(q, q̇)::
+
+    minimize_q̈   Σ_hands ‖W½ (J q̈ + J̇ q̇ − ẍ_des)‖²            hand tasks (linear, optional angular)
+               + w_p (q̈ − q̈_p)ᵀ N (q̈ − q̈_p)                 posture, in the hands' null space
+               + ε ‖q̈‖²                                      regularization
+    subject to  −τ_max ≤ M q̈ + h ≤ τ_max                     torque limits
+                q̈_lo(q, q̇) ≤ q̈ ≤ q̈_hi(q, q̇)                 position/velocity limits over a horizon
+
+* J: the hand's frame Jacobian at its controlled point (frame placement * tool offset), expressed
+  LOCAL_WORLD_ALIGNED (world axes, origin at the point); J̇ q̇ is the point's classical acceleration
+  at q̈ = 0. ẍ_des [m/s², rad/s²] in the world frame.
+* q̈_p = K_p (q_default − q) − K_d q̇ (posture PD, [rad/s²]); N = I − J̃ᵀ(J̃J̃ᵀ + λ²I)⁻¹J̃ the damped
+  projector onto the null space of the weighted hand Jacobian J̃, so the posture does not pull
+  the hands off their targets (error ~ λ²/σ⁴) while still regularizing singular directions.
+* Limits over a horizon T (``robot.qp["limit_horizon"]``): a critically damped approach to each
+  position limit, q̈ ≤ (q_max − q)/T² − 2 q̇/T (and symmetrically below), which never overshoots in
+  continuous time, and q̈ ≤ (v_max − q̇)/T for the velocity. A one-step bound (T = dt) was seen to
+  demand accelerations the torque limits cannot give (infeasible QP).
+
+Why q̈ only (τ eliminated): nv variables instead of 2 nv and no equality rows, so the dense solve is
+faster; τ = M q̈ + h is then exact by construction and the torque limits become the double-sided
+rows τ_lo − h ≤ M q̈ ≤ τ_hi − h.
+
+Safety: after the solve the torque bounds, the acceleration bounds and finiteness are checked; a
+violation beyond tolerance, a solver failure or infeasibility returns the safe command
+τ = g(q) − D q̇ clipped to ±τ_max (gravity compensation plus joint damping) with
+``status = "fallback"`` and the reason. Within tolerance, τ is clipped to the limits. Non-finite
+q, q̇ or targets are rejected with :class:`~teleassist.errors.InputError` (they never reach the QP);
+finite but huge targets go to the QP, whose torque limits saturate them.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import numpy as np
+import pinocchio as pin
+
+from ..errors import InputError
+from .model import Robot
+from .solvers import make_backend
+
+__all__ = ["HandTarget", "StepResult", "QPInverseDynamics", "DynamicsTerms", "DEFAULT_SOLVER"]
+
+#: Default solver, chosen from benchmarks/qpid.py (fastest with residuals at machine precision).
+DEFAULT_SOLVER = "daqp"
+
+_LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+
+
+def _vec3(value: Any, name: str) -> np.ndarray | None:
+    if value is None:
+        return None
+    a = np.asarray(value, dtype=float)
+    if a.shape != (3,):
+        raise InputError(f"HandTarget.{name}: expected shape (3,), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise InputError(f"HandTarget.{name}: non-finite values {a}")
+    return a
+
+
+def _mat3(value: Any, name: str, psd: bool) -> np.ndarray | None:
+    """A 3×3 matrix (a scalar means scalar·I, a (3,) vector means a diagonal)."""
+    if value is None:
+        return None
+    a = np.asarray(value, dtype=float)
+    if a.ndim == 0:
+        a = a * np.eye(3)
+    elif a.shape == (3,):
+        a = np.diag(a)
+    if a.shape != (3, 3):
+        raise InputError(f"HandTarget.{name}: expected a scalar, (3,) or (3, 3), got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise InputError(f"HandTarget.{name}: non-finite values")
+    if psd and np.linalg.eigvalsh(0.5 * (a + a.T))[0] < -1e-9 * max(1.0, np.abs(a).max()):
+        raise InputError(f"HandTarget.{name}: its symmetric part must be positive semi-definite (a negative stiffness or damping is unstable)")
+    return a
+
+
+@dataclass(frozen=True)
+class HandTarget:
+    """What one hand should do during this control step (world frame, SI units).
+
+    Either a plain acceleration, or a reference with impedance:
+
+    * ``acceleration`` ẍ_ff (3,) [m/s²], ``angular_acceleration`` (3,) [rad/s²]: feed-forward (the
+      whole command when no reference is given).
+    * ``position`` p_ref (3,) [m], ``velocity`` v_ref (3,) [m/s] (default 0), ``stiffness`` K and
+      ``damping`` D: full 3×3 (a scalar or a (3,) diagonal is accepted). The commanded linear
+      acceleration is ``ẍ_ff + K (p_ref − p) + D (v_ref − ṗ)``.
+      With ``impedance="acceleration"`` (default) K is in [1/s²] and D in [1/s] (gains per unit of
+      mass, e.g. the LQT's K^P, K^V). With ``impedance="force"`` K is in [N/m] and D in [N·s/m] and
+      the layer commands ``ẍ_ff + Λ⁻¹ (K (p_ref − p) + D (v_ref − ṗ))`` with Λ⁻¹ = J M⁻¹ Jᵀ the hand's
+      inverse operational-space inertia: the hand then behaves as a spring of stiffness K [N/m]
+      against an external force.
+    * ``rotation`` R_ref (3,3), ``angular_velocity`` ω_ref (3,) [rad/s], ``angular_stiffness`` [1/s²],
+      ``angular_damping`` [1/s]: α = α_ff + K_r log3(R_ref Rᵀ) + D_r (ω_ref − ω) (acceleration units).
+    * ``weight``: multiplies the robot's ``hand_linear`` weight (scalar or (3,) per world axis);
+      ``angular_weight`` multiplies ``hand_angular``.
+    """
+
+    acceleration: Any = None
+    angular_acceleration: Any = None
+    position: Any = None
+    velocity: Any = None
+    stiffness: Any = None
+    damping: Any = None
+    rotation: Any = None
+    angular_velocity: Any = None
+    angular_stiffness: Any = None
+    angular_damping: Any = None
+    impedance: str = "acceleration"
+    weight: Any = 1.0
+    angular_weight: Any = 1.0
+
+    def __post_init__(self):
+        put = object.__setattr__
+        for name in ("acceleration", "angular_acceleration", "position", "velocity", "angular_velocity"):
+            put(self, name, _vec3(getattr(self, name), name))
+        for name in ("stiffness", "damping", "angular_stiffness", "angular_damping"):
+            put(self, name, _mat3(getattr(self, name), name, psd=True))
+        if self.rotation is not None:
+            R = np.asarray(self.rotation, dtype=float)
+            if R.shape != (3, 3) or not np.all(np.isfinite(R)) or np.abs(R @ R.T - np.eye(3)).max() > 1e-6:
+                raise InputError("HandTarget.rotation: expected a finite 3×3 rotation matrix")
+            put(self, "rotation", R)
+        if self.impedance not in ("acceleration", "force"):
+            raise InputError(f"HandTarget.impedance: expected 'acceleration' or 'force', got {self.impedance!r}")
+        if self.position is None and (self.stiffness is not None or self.velocity is not None):
+            raise InputError("HandTarget: stiffness/velocity need a reference position")
+        if self.position is not None and self.stiffness is None:
+            raise InputError("HandTarget: a reference position needs a stiffness")
+        if self.rotation is None and self.angular_stiffness is not None:
+            raise InputError("HandTarget: angular_stiffness needs a reference rotation")
+        if self.rotation is not None and self.angular_stiffness is None:
+            raise InputError("HandTarget: a reference rotation needs an angular_stiffness")
+        if self.acceleration is None and self.position is None:
+            raise InputError("HandTarget: give an acceleration or a reference position")
+        w = np.asarray(self.weight, dtype=float)
+        if w.shape not in ((), (3,)) or not np.all(np.isfinite(w)) or np.any(w < 0):
+            raise InputError(f"HandTarget.weight: expected a non-negative scalar or (3,), got {self.weight!r}")
+        put(self, "weight", np.broadcast_to(w, (3,)).copy())
+        wa = float(self.angular_weight)
+        if not np.isfinite(wa) or wa < 0:
+            raise InputError(f"HandTarget.angular_weight: expected a non-negative number, got {self.angular_weight!r}")
+        put(self, "angular_weight", wa)
+
+    @property
+    def has_angular(self) -> bool:
+        return self.angular_acceleration is not None or self.rotation is not None
+
+
+@dataclass
+class StepResult:
+    """Outcome of one control step.
+
+    ``tau`` (nv,) [N·m] the command (always finite, within ±tau_max); ``qdd`` (nv,) [rad/s²] the joint
+    accelerations it produces on the model; ``status`` "ok" or "fallback"; ``reason`` why a fallback
+    was used ("" when ok); ``residual`` max |M q̈ + h − τ| [N·m] (non-zero only by the final clip);
+    ``bound_violation`` max excess of the QP solution over its torque limits [N·m] before clipping;
+    ``accel_bound_violation`` the same for the q̈ bounds [rad/s²]; ``commanded`` the commanded hand
+    accelerations per hand ((3,) or (6,), world); ``timings`` [s] of "terms", "assembly", "solve",
+    "checks", "total".
+    """
+
+    tau: np.ndarray
+    qdd: np.ndarray
+    status: str
+    reason: str
+    residual: float
+    bound_violation: float
+    accel_bound_violation: float = 0.0
+    commanded: dict[str, np.ndarray] = field(default_factory=dict)
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+class DynamicsTerms:
+    """The one place that computes the Pinocchio terms of a control step (cached per (q, q̇)).
+
+    After :meth:`update`: ``M`` (nv,nv) symmetric joint-space inertia (a copy: crba fills only the
+    upper triangle of ``data.M``), ``h`` (nv,) = C(q,q̇)q̇ + g(q) [N·m] (a copy of ``data.nle``),
+    per hand ``J[i]`` (6,nv) at the controlled point (LOCAL_WORLD_ALIGNED), ``Jdqd[i]`` (6,)
+    classical acceleration at q̈ = 0 [m/s², rad/s²], ``placement[i]`` (pin.SE3), ``velocity[i]`` (6,).
+    """
+
+    def __init__(self, robot: Robot):
+        self.robot = robot
+        self.model = robot.model
+        self.data = robot.model.createData()
+        nv = self.model.nv
+        self.M = np.zeros((nv, nv))
+        self.h = np.zeros(nv)
+        self._zero = np.zeros(nv)
+        self._lower = np.tril_indices(nv, -1)
+        self.frame_ids = [h.tool_frame_id for h in robot.hands]
+        self.index = {h.name: i for i, h in enumerate(robot.hands)}
+        self.J = np.zeros((len(robot.hands), 6, nv))
+        self.Jdqd = np.zeros((len(robot.hands), 6))
+        self.velocity = np.zeros((len(robot.hands), 6))
+        self.placement: list[pin.SE3] = [pin.SE3.Identity() for _ in robot.hands]
+        self._chol: np.ndarray | None = None
+
+    def update(self, q: np.ndarray, v: np.ndarray) -> None:
+        m, d = self.model, self.data
+        pin.crba(m, d, q)
+        pin.nonLinearEffects(m, d, q, v)
+        pin.forwardKinematics(m, d, q, v, self._zero)  # data.a = J̇ q̇ terms (no gravity)
+        pin.computeJointJacobians(m, d)  # uses data.oMi from forwardKinematics
+        np.copyto(self.M, d.M)
+        self.M[self._lower] = self.M.T[self._lower]
+        np.copyto(self.h, d.nle)
+        for i, fid in enumerate(self.frame_ids):  # hands (2), not joints
+            self.placement[i] = pin.updateFramePlacement(m, d, fid)
+            self.J[i] = pin.getFrameJacobian(m, d, fid, _LWA)
+            self.Jdqd[i] = pin.getFrameClassicalAcceleration(m, d, fid, _LWA).vector
+        np.matmul(self.J, v, out=self.velocity)
+        self._chol = None
+
+    def cholesky(self) -> np.ndarray:
+        """Lower Cholesky factor of M (computed on first request in this step)."""
+        if self._chol is None:
+            self._chol = np.linalg.cholesky(self.M)
+        return self._chol
+
+    def inverse_lambda(self, i: int) -> np.ndarray:
+        """Λ⁻¹ = J_p M⁻¹ J_pᵀ (3,3) [1/kg] of hand i's linear part."""
+        L = self.cholesky()
+        Y = np.linalg.solve(L, self.J[i, :3].T)
+        return Y.T @ Y
+
+
+class QPInverseDynamics:
+    """QP inverse dynamics for ``robot`` (fixed base), solved by ``solver`` (see solvers.py).
+
+    ``solver``: "daqp" (default), "proxqp", "quadprog", "osqp", or "qpsolvers:<name>" (generic
+    path through qpsolvers.solve_problem). ``solver_settings`` go to the solver. ``settings``
+    override ``robot.weights`` / ``robot.qp`` and the check tolerances ``torque_tolerance`` [N·m]
+    (default 1e-5) and ``accel_tolerance`` [rad/s²] (default 1e-5): a QP solution beyond its bounds by
+    more than these is rejected (fallback), within them τ is clipped.
+    """
+
+    def __init__(self, robot: Robot, solver: str = DEFAULT_SOLVER, solver_settings: Mapping[str, Any] | None = None, **settings: Any):
+        if robot.floating_base:
+            raise InputError(f"QPInverseDynamics: robot {robot.name!r} has a floating base; only fixed-base robots are supported")
+        model = robot.model
+        if model.nq != model.nv:
+            raise InputError(f"QPInverseDynamics: robot {robot.name!r} has joints with nq != nv (continuous joints are not supported)")
+        self.robot = robot
+        self.solver_name = solver
+        nv = self.nv = model.nv
+        self.terms = DynamicsTerms(robot)
+        self.backend = make_backend(solver, nv, solver_settings)
+        cfg = {**robot.weights, **robot.qp, "torque_tolerance": 1e-5, "accel_tolerance": 1e-5}
+        for k, val in settings.items():
+            if k not in cfg:
+                raise InputError(f"QPInverseDynamics: unknown setting {k!r}; known: {sorted(cfg)}")
+            val = float(val)
+            if not np.isfinite(val) or val < 0:
+                raise InputError(f"QPInverseDynamics: setting {k} must be a non-negative number, got {val}")
+            cfg[k] = val
+        if cfg["limit_horizon"] <= 0:
+            raise InputError("QPInverseDynamics: limit_horizon must be positive [s]")
+        self.settings = cfg
+        self.tau_max = np.array(robot.tau_max, dtype=float)
+        self.v_max = np.array(robot.v_max, dtype=float)
+        self.q_min = np.array(robot.q_min, dtype=float)
+        self.q_max = np.array(robot.q_max, dtype=float)
+        self.q_default = np.array(robot.q_default, dtype=float)
+        self.fallback_damping = cfg["fallback_damping"] * self.tau_max  # [N·m·s/rad]
+        from scipy.linalg import lapack
+
+        self._dposv = lapack.dposv
+        Th = cfg["limit_horizon"]
+        self._inv_T2, self._two_inv_T, self._inv_T = 1.0 / Th**2, 2.0 / Th, 1.0 / Th
+        self._q_lim_T2 = np.vstack([self.q_max, self.q_min]) / Th**2
+        self._v_lim_T = np.vstack([self.v_max, -self.v_max]) / Th
+        self._pos_bound = np.zeros((2, nv))
+        self._vel_bound = np.zeros((2, nv))
+        self._tmp = np.zeros(nv)
+        self._neg_tau_max = -self.tau_max
+        self._sqrt_w_lin = np.sqrt(cfg["hand_linear"])
+        self._sqrt_w_ang = np.sqrt(cfg["hand_angular"])
+        self._w_p = cfg["posture"]
+        self._kp, self._kd = cfg["posture_stiffness"], cfg["posture_damping"]
+        self._lambda2 = cfg["nullspace_damping"] ** 2
+        self._sigma0 = cfg["singular_threshold"]
+        self._lambda_max2 = cfg["singular_damping"] ** 2
+        self._p_diag = cfg["posture"] + cfg["regularization"]
+        self._qdd_p = np.zeros(nv)
+        n_rows = 6 * len(robot.hands)
+        self._sw = np.zeros(n_rows)
+        # preallocated work arrays
+        self._Jw = np.zeros((n_rows, nv))
+        self._bw = np.zeros(n_rows)
+        self._P = np.zeros((nv, nv))
+        self._c = np.zeros(nv)
+        self._lb = np.zeros(nv)
+        self._ub = np.zeros(nv)
+        self._lo = np.zeros(nv)
+        self._hi = np.zeros(nv)
+
+    # ------------------------------------------------------------------------------------------
+    def _check_state(self, q, v) -> tuple[np.ndarray, np.ndarray]:
+        if not (isinstance(q, np.ndarray) and q.dtype == np.float64):
+            q = np.asarray(q, dtype=float)
+        if not (isinstance(v, np.ndarray) and v.dtype == np.float64):
+            v = np.asarray(v, dtype=float)
+        if q.shape != (self.robot.model.nq,):
+            raise InputError(f"q: expected shape ({self.robot.model.nq},), got {q.shape}")
+        if v.shape != (self.nv,):
+            raise InputError(f"v: expected shape ({self.nv},), got {v.shape}")
+        if not np.isfinite(q @ q + v @ v):  # one reduction: NaN/inf anywhere makes it non-finite
+            raise InputError("q, v: non-finite values in the measured state")
+        return q, v
+
+    def commanded_acceleration(self, i: int, target: HandTarget) -> np.ndarray:
+        """Commanded acceleration of hand i for ``target`` ((3,) or (6,), world) from the cached terms."""
+        T = self.terms
+        a = np.zeros(6 if target.has_angular else 3)
+        if target.acceleration is not None:
+            a[:3] = target.acceleration
+        if target.position is not None:
+            p, pd = T.placement[i].translation, T.velocity[i, :3]
+            vref = target.velocity if target.velocity is not None else 0.0
+            f = target.stiffness @ (target.position - p)
+            if target.damping is not None:
+                f += target.damping @ (vref - pd)
+            a[:3] += T.inverse_lambda(i) @ f if target.impedance == "force" else f
+        if target.has_angular:
+            if target.angular_acceleration is not None:
+                a[3:] = target.angular_acceleration
+            if target.rotation is not None:
+                R, w = T.placement[i].rotation, T.velocity[i, 3:]
+                a[3:] += target.angular_stiffness @ pin.log3(target.rotation @ R.T)
+                if target.angular_damping is not None:
+                    wref = target.angular_velocity if target.angular_velocity is not None else 0.0
+                    a[3:] += target.angular_damping @ (wref - w)
+        return a
+
+    def step(self, q, v, hand_targets: Mapping[str, HandTarget] | None = None) -> StepResult:
+        """One control step: torques for state (q [rad], v [rad/s]) and the hands' targets."""
+        t0 = time.perf_counter()
+        q, v = self._check_state(q, v)
+        hand_targets = hand_targets or {}
+        T = self.terms
+        T.update(q, v)
+        t1 = time.perf_counter()
+
+        s = self.settings
+        M, h = T.M, T.h
+        # --- hand task rows: J̃ = W½ J, b̃ = W½ (ẍ_des − J̇q̇) -------------------------------------
+        Jw, bw, sw = self._Jw, self._bw, self._sw
+        m = 0
+        commanded: dict[str, np.ndarray] = {}
+        for name, target in hand_targets.items():  # hands (≤ 2), not joints
+            i = T.index.get(name)
+            if i is None:
+                raise InputError(f"hand_targets: robot {self.robot.name!r} has no hand {name!r}")
+            if not isinstance(target, HandTarget):
+                raise InputError(f"hand_targets[{name!r}]: expected a HandTarget, got {type(target).__name__}")
+            a = self.commanded_acceleration(i, target)
+            commanded[name] = a
+            k = a.shape[0]
+            np.multiply(self._sqrt_w_lin, np.sqrt(target.weight), out=sw[m : m + 3])
+            if k == 6:
+                sw[m + 3 : m + 6] = self._sqrt_w_ang * np.sqrt(target.angular_weight)
+            np.multiply(sw[m : m + k, None], T.J[i, :k], out=Jw[m : m + k])
+            np.subtract(a, T.Jdqd[i, :k], out=bw[m : m + k])
+            bw[m : m + k] *= sw[m : m + k]
+            m += k
+        J_, b_ = Jw[:m], bw[:m]
+        # --- cost: P = J̃ᵀJ̃ + w_p N + εI, c = −(J̃ᵀ b̃ + w_p N q̈_p), N = I − J̃ᵀ X, X = (J̃J̃ᵀ+λ²I)⁻¹J̃
+        P, c, w_p = self._P, self._c, self._w_p
+        qdd_p = self._qdd_p
+        np.subtract(self.q_default, q, out=qdd_p)
+        qdd_p *= self._kp
+        qdd_p -= self._kd * v
+        if m:
+            A = J_ @ J_.T
+            A0 = A.copy() if self._sigma0 > 0 else A
+            A.flat[:: m + 1] += self._lambda2
+            L, X, info = self._dposv(A, J_)
+            if info == 0 and self._sigma0 > 0:
+                # near a singularity (smallest Cholesky pivot of J̃J̃ᵀ below σ₀, an upper bound of
+                # σ_min) widen λ: the posture then takes over the singular directions and damps
+                # the self-motion a stretched arm would otherwise get from huge task accelerations.
+                sigma = float(np.abs(L.diagonal()).min())
+                if sigma < self._sigma0:
+                    A0.flat[:: m + 1] += self._lambda2 + self._lambda_max2 * (1.0 - (sigma / self._sigma0) ** 2)
+                    _, X, info = self._dposv(A0, J_)
+            if info != 0:
+                return self._fallback(q, v, f"hand Jacobian system not positive definite (info {info})", commanded, {"terms": t1 - t0}, t0, time.perf_counter())
+            np.matmul(J_.T, J_ - w_p * X, out=P)
+            np.matmul(J_.T, b_ - w_p * (X @ qdd_p), out=c)
+            c += w_p * qdd_p
+            np.negative(c, out=c)
+        else:
+            P[:] = 0.0
+            np.multiply(-w_p, qdd_p, out=c)
+        P.flat[:: self.nv + 1] += self._p_diag
+        # --- bounds: critically damped approach to position limits, velocity limits over T ------
+        lb, ub, lo, hi = self._lb, self._ub, self._lo, self._hi
+        pos = self._pos_bound  # rows (upper, lower): q_lim/T² − q/T² − 2 q̇/T
+        np.multiply(q, self._inv_T2, out=self._tmp)
+        np.subtract(self._q_lim_T2, self._tmp, out=pos)
+        np.multiply(v, self._two_inv_T, out=self._tmp)
+        pos -= self._tmp
+        vel = self._vel_bound  # rows (upper, lower): (±v_max − q̇)/T
+        np.multiply(v, self._inv_T, out=self._tmp)
+        np.subtract(self._v_lim_T, self._tmp, out=vel)
+        np.minimum(pos[0], vel[0], out=ub)
+        np.maximum(pos[1], vel[1], out=lb)
+        if (lb > ub).any():  # contradictory (state far outside its limits): freeze at the midpoint
+            crossed = lb > ub
+            mid = 0.5 * (lb + ub)
+            lb[crossed] = mid[crossed]
+            ub[crossed] = mid[crossed]
+        np.subtract(self._neg_tau_max, h, out=lo)
+        np.subtract(self.tau_max, h, out=hi)
+        t2 = time.perf_counter()
+
+        # --- solve -------------------------------------------------------------------------------
+        try:
+            x, ok, message = self.backend.solve(P, c, lb, ub, M, lo, hi)
+        except Exception as e:  # a solver must never take the robot down: fall back and say why
+            x, ok, message = None, False, f"{self.solver_name} raised {type(e).__name__}: {e}"
+        t3 = time.perf_counter()
+
+        # --- checks ------------------------------------------------------------------------------
+        timings = {"terms": t1 - t0, "assembly": t2 - t1, "solve": t3 - t2}
+        if not ok:
+            return self._fallback(q, v, f"solver failed: {message}", commanded, timings, t0, t3)
+        if not np.isfinite(x @ x):
+            return self._fallback(q, v, "solver returned non-finite accelerations", commanded, timings, t0, t3)
+        tau = M @ x
+        tau += h
+        violation = max(0.0, float((np.abs(tau) - self.tau_max).max()))
+        accel_violation = max(0.0, float((lb - x).max()), float((x - ub).max()))
+        if violation > s["torque_tolerance"]:
+            return self._fallback(q, v, f"torque bound violated by {violation:.3g} N·m", commanded, timings, t0, t3, violation, accel_violation)
+        if accel_violation > s["accel_tolerance"]:
+            return self._fallback(
+                q, v, f"acceleration bound violated by {accel_violation:.3g} rad/s²", commanded, timings, t0, t3, violation, accel_violation
+            )
+        np.minimum(tau, self.tau_max, out=tau)  # within tolerance: clip (changes τ by ≤ violation)
+        np.maximum(tau, self._neg_tau_max, out=tau)
+        t4 = time.perf_counter()
+        timings["checks"] = t4 - t3
+        timings["total"] = t4 - t0
+        return StepResult(tau, np.array(x), "ok", "", violation, violation, accel_violation, commanded, timings)
+
+    def _fallback(self, q, v, reason, commanded, timings, t0, t3, violation=float("nan"), accel_violation=float("nan")) -> StepResult:
+        """Safe command: gravity compensation plus joint damping, clipped to ±tau_max."""
+        T = self.terms
+        g = pin.computeGeneralizedGravity(self.robot.model, T.data, q)
+        tau = np.clip(g - self.fallback_damping * v, -self.tau_max, self.tau_max)
+        qdd = np.linalg.solve(T.M, tau - T.h)
+        t4 = time.perf_counter()
+        timings["checks"] = t4 - t3
+        timings["total"] = t4 - t0
+        return StepResult(tau, qdd, "fallback", reason, 0.0, violation, accel_violation, commanded, timings)
