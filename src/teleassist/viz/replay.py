@@ -768,6 +768,11 @@ class LiveViewer:
 
         self.vis = meshcat.Visualizer()
         try:
+            import zmq
+
+            # A dead server must not hang the simulation: give up on a reply after 10 s.
+            self.vis.window.zmq_socket.setsockopt(zmq.RCVTIMEO, 10000)
+            self.vis.window.zmq_socket.setsockopt(zmq.LINGER, 0)
             self.url = self.vis.url()
             q0 = getattr(self._robot, "q_default", None)
             body = _robot_body(self._robot, np.atleast_2d(q0) if q0 is not None else np.zeros((1, self._robot_model().nq)))
@@ -810,6 +815,8 @@ class LiveViewer:
     def close(self) -> None:
         """Stop the meshcat server process (idempotent)."""
         proc = self.server_process
+        if self.vis is not None:
+            self.vis.window.zmq_socket.close(linger=0)
         if proc is not None and proc.poll() is None:
             proc.terminate()
             try:
