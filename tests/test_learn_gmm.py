@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from teleassist.errors import InputError
+from teleassist.errors import InputError, NotPositiveDefiniteError
 from teleassist.frames import Frame, StateLayout
 from teleassist.gauss import Gaussian, product
 from teleassist.learn import GMM, TPGMM, Demonstration, TimeModel
@@ -269,3 +269,9 @@ def test_saved_model_reloads_identically(rng, tmp_path):
     s = np.array([0, 1, 2])
     np.testing.assert_array_equal(m2.targets(frames, s)[0], m.targets(frames, s)[0])
     assert (m2.lengths, m2.dt, m2.init) == (m.lengths, m.dt, m.init)
+
+
+def test_data_without_spread_and_no_reg_gives_a_clear_error():
+    X = np.c_[np.random.default_rng(0).standard_normal(60), np.zeros(60)]
+    with pytest.raises(NotPositiveDefiniteError, match="component .* singular.*increase reg"):
+        GMM(2, reg=0.0).fit(X)

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import logsumexp
 
-from ..errors import InputError
+from ..errors import InputError, NotPositiveDefiniteError
 from ..gauss import Gaussian, check_finite
 
 __all__ = ["EMResult", "GMM", "em_tensor", "init_kbins", "init_kmeans", "log_gaussian"]
@@ -150,7 +150,16 @@ def _e_step(X: np.ndarray, priors: np.ndarray, means: np.ndarray, covs: np.ndarr
     """Responsibilities (K, N) and the mean log-likelihood per sample."""
     with np.errstate(divide="ignore"):
         log_w = np.log(priors)
-    log_joint = log_w[:, None] + log_gaussian(X, means, covs).sum(axis=0)  # (K, N): frames multiply
+    try:
+        log_lik = log_gaussian(X, means, covs)
+    except np.linalg.LinAlgError:
+        eig = np.linalg.eigvalsh(0.5 * (covs + np.swapaxes(covs, -1, -2)))[..., 0]
+        j, k = np.unravel_index(int(np.argmin(eig)), eig.shape)
+        raise NotPositiveDefiniteError(
+            f"covariances: component {k} in frame {j} is singular (smallest eigenvalue {eig[j, k]:.3g}); "
+            "the data has no spread there -- increase reg"
+        ) from None
+    log_joint = log_w[:, None] + log_lik.sum(axis=0)  # (K, N): frames multiply
     log_norm = logsumexp(log_joint, axis=0)
     return np.exp(log_joint - log_norm), float(np.mean(log_norm))
 
