@@ -191,6 +191,8 @@ class World:
         if not (math.isfinite(friction_velocity) and friction_velocity > 0):
             raise InputError(f"friction_velocity: expected > 0 rad/s, got {friction_velocity!r}")
         self.friction_velocity = float(friction_velocity)
+        self._has_damping = bool(np.any(self.joint_damping > 0))
+        self._has_friction = bool(np.any(self.joint_friction > 0))
         try:
             kp, kd = (float(x) for x in baumgarte)
         except (TypeError, ValueError):
@@ -318,12 +320,12 @@ class World:
     @staticmethod
     def _check_vector(x, n: int, name: str) -> np.ndarray:
         try:
-            arr = np.array(x, dtype=float).reshape(-1)
+            arr = np.array(x, dtype=float).ravel()
         except (TypeError, ValueError):
             raise InputError(f"{name}: expected {n} numbers, got {type(x).__name__}") from None
         if arr.shape != (n,):
             raise InputError(f"{name}: expected shape ({n},), got {np.shape(x)}")
-        if not np.all(np.isfinite(arr)):
+        if not np.isfinite(arr).all():
             raise InputError(f"{name}: contains NaN or inf at index {int(np.flatnonzero(~np.isfinite(arr))[0])}")
         return arr
 
@@ -358,8 +360,14 @@ class World:
                 self._cms.append(slot.support)
                 self._constraint_hand.append(None)
         self._cds = pin.StdVec_RigidConstraintData()
-        for cm in self._cms:
+        self._force_rows: list[tuple[int, int, int]] = []  # (hand, first row of λ, size)
+        k = 0
+        for cm, hand in zip(self._cms, self._constraint_hand):
             self._cds.append(cm.createData())
+            n = 3 if cm.type == pin.ContactType.CONTACT_3D else 6
+            if hand is not None:
+                self._force_rows.append((hand, k, n))
+            k += n
         if len(self._cms):
             pin.initConstraintDynamics(self.model, self.data, self._cms, self._cds)
         # valves whose joint is part of a constraint (friction then needs the constrained response)
@@ -476,7 +484,11 @@ class World:
         tau_r = self._check_vector(tau, self.nv_robot, "tau")
         tau_full = np.zeros(self.model.nv)
         vr = self.v[: self.nv_robot]
-        tau_full[: self.nv_robot] = tau_r - self.joint_damping * vr - self.joint_friction * np.tanh(vr / self.friction_velocity)
+        tau_full[: self.nv_robot] = tau_r
+        if self._has_damping:
+            tau_full[: self.nv_robot] -= self.joint_damping * vr
+        if self._has_friction:
+            tau_full[: self.nv_robot] -= self.joint_friction * np.tanh(vr / self.friction_velocity)
         if object_tau:
             for name, f in object_tau.items():
                 slot = self._slot(name)
@@ -485,19 +497,28 @@ class World:
             if isinstance(slot.obj, Valve):
                 tau_full[slot.idx_v] -= slot.obj.damping * self.v[slot.idx_v]
 
-        a, lam = self._solve(tau_full)
         dt = self.control_dt
-        stopped: list[int] = []
-        for name, slot in self._slots.items():
+        # Coulomb friction of the valves: guess "keeps sliding" (-F_dyn sign(v)) for moving wheels,
+        # nothing for wheels at rest; one solve settles it unless a wheel stops or is at rest
+        friction = []
+        for slot in self._slots.values():
             valve = slot.obj
-            if not isinstance(valve, Valve):
-                continue
-            iv = slot.idx_v
-            at_rest = abs(self.v[iv]) < valve.stick_velocity
-            limit = valve.friction_static if at_rest else valve.friction_dynamic
+            if isinstance(valve, Valve):
+                iv = slot.idx_v
+                at_rest = abs(self.v[iv]) < valve.stick_velocity
+                limit = valve.friction_static if at_rest else valve.friction_dynamic
+                guess = 0.0 if at_rest else -limit * math.copysign(1.0, self.v[iv])
+                tau_full[iv] += guess
+                friction.append((slot, iv, at_rest, limit, guess))
+        a, lam = self._solve(tau_full)
+        stopped: list[int] = []
+        for slot, iv, at_rest, limit, guess in friction:
             if limit <= 0.0:
                 continue
-            if self._valve_coupled[name]:
+            v_free = self.v[iv] + dt * a[iv]
+            if not at_rest and v_free * self.v[iv] > 0.0:
+                continue  # still sliding the same way: the guess was right
+            if self._valve_coupled[slot.obj.name]:
                 probe = tau_full.copy()
                 probe[iv] += 1.0
                 a_probe, lam_probe = self._solve(probe)
@@ -506,19 +527,21 @@ class World:
                 da = np.zeros_like(a)
                 da[iv] = slot.inv_inertia
                 dlam = np.zeros_like(lam)
-            # the torque that stops the wheel within this step, limited by the friction cone
-            tau_stop = -(self.v[iv] + dt * a[iv]) / (dt * da[iv])
-            tau_f = min(max(tau_stop, -limit), limit)
-            a = a + tau_f * da
-            lam = lam + tau_f * dlam
-            tau_full[iv] += tau_f
-            if abs(tau_stop) <= limit:
+            if da[iv] <= 1e-12 * slot.inv_inertia:
+                continue  # the constraints lock the wheel: its own torque, friction included, moves nothing
+            # the friction torque that stops the wheel within this step, limited by the friction cone
+            f_stop = guess - v_free / (dt * da[iv])
+            f = min(max(f_stop, -limit), limit)
+            a = a + (f - guess) * da
+            lam = lam + (f - guess) * dlam
+            tau_full[iv] += f - guess
+            if abs(f_stop) <= limit:
                 stopped.append(iv)
 
         v_next = self.v + dt * a
         v_next[stopped] = 0.0  # held by stiction: exactly at rest, no creep from rounding
         q_next = pin.integrate(self.model, self.q, v_next * dt)
-        if not (np.all(np.isfinite(v_next)) and np.all(np.isfinite(q_next))):
+        if not (np.isfinite(v_next).all() and np.isfinite(q_next).all()):
             raise SimulationDiverged(f"state became non-finite at t = {self.t:.4f} s (step {self.step_count})")
         self._store_forces(lam)
         self.tau = tau_full
@@ -530,16 +553,13 @@ class World:
             self._rebuild_constraints()
 
     def _store_forces(self, lam: np.ndarray) -> None:
+        # called before the kinematics move on: data.oMf still holds the gripper frames of the solve
         self._forces[:] = 0.0
-        k = 0
-        for cm, cd, hand in zip(self._cms, self._cds, self._constraint_hand):
-            n = 3 if cm.type == pin.ContactType.CONTACT_3D else 6
-            if hand is not None:
-                R = cd.oMc1.rotation  # λ is expressed in the gripper's contact frame (LOCAL)
-                self._forces[hand, :3] = R @ lam[k : k + 3]
-                if n == 6:
-                    self._forces[hand, 3:] = R @ lam[k + 3 : k + 6]
-            k += n
+        for hand, k, n in self._force_rows:
+            R = self.data.oMf[self._grip_frames[hand]].rotation  # λ is in the gripper's frame (LOCAL)
+            self._forces[hand, :3] = R @ lam[k : k + 3]
+            if n == 6:
+                self._forces[hand, 3:] = R @ lam[k + 3 : k + 6]
 
     # ------------------------------------------------------------------------------------------------
     # reading

@@ -1,0 +1,157 @@
+"""Simulator speed: wall time per simulated second, talos_upper holding the valve and turning it.
+
+The closed loop of ``teleassist.sim.run`` at 1 kHz: the world (robot + valve, a 3-D grasp constraint,
+stiction solved in the step) and the QP inverse-dynamics layer (``QPInverseDynamics``, hand impedance
+along the rim) in the loop. The time is split into simulation (``World.step`` and ``World.observe``),
+control (the controller's ``step``) and the rest of the loop (logging, operator). Baselines measured in
+the same run: the same loop with a Cartesian-impedance controller (J^T, no QP), and a bare
+``pinocchio.aba`` + ``integrate`` step of the robot alone (the cheapest possible simulator step).
+Medians of repeated runs; the machine is shared, so compare ratios.
+
+    python3 benchmarks/sim.py            # 5 runs of 4 s
+    python3 benchmarks/sim.py --quick    # 3 runs of 1 s
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+import pinocchio as pin
+
+from teleassist.minjerk import minimum_jerk
+from teleassist.robot import load_robot
+from teleassist.sim import ControlOutput, Valve, World, run
+from teleassist.sim.controllers import HandImpedanceController
+
+try:
+    from teleassist.robot.qpid import HandTarget, QPInverseDynamics
+except ImportError:  # the QP layer is not there yet
+    QPInverseDynamics = None
+
+
+class Timer:
+    def __init__(self) -> None:
+        self.total = 0.0
+
+    def wrap(self, fn):
+        def timed(*args, **kwargs):
+            t0 = time.perf_counter()
+            out = fn(*args, **kwargs)
+            self.total += time.perf_counter() - t0
+            return out
+
+        return timed
+
+
+def turn_reference(valve: Valve, turn: float, period: float):
+    """Hand reference on the rim: back and forth by ``turn`` [rad], minimum jerk, ``period`` [s] per way."""
+
+    def ref(t: float):
+        k, tau = divmod(t, period)
+        a0, a1 = (0.0, turn) if int(k) % 2 == 0 else (turn, 0.0)
+        phi, dphi = (x[0, 0] for x in minimum_jerk(np.full(1, a0), np.full(1, a1), period, np.array([tau])))
+        p = valve.handle_point(phi)
+        return p, (valve.handle_point(phi + 1e-6) - p) / 1e-6 * dphi
+
+    return ref
+
+
+class QPTurner:
+    """The QP layer tracking the rim with a force-level impedance (K [N/m], D [N·s/m])."""
+
+    def __init__(self, robot, ref, stiffness: float = 1500.0, damping: float = 80.0) -> None:
+        self.qp = QPInverseDynamics(robot)
+        self.ref, self.K, self.D = ref, stiffness, damping
+        self.fallbacks = 0
+
+    def step(self, t, obs, cmd) -> ControlOutput:
+        p, v = self.ref(t)
+        res = self.qp.step(obs.q, obs.v, {"right": HandTarget(position=p, velocity=v, stiffness=self.K, damping=self.D, impedance="force")})
+        self.fallbacks += res.status != "ok"
+        return ControlOutput(res.tau)
+
+
+def one_run(robot, valve, controller_factory, duration: float) -> dict:
+    world = World(robot, [valve], joint_damping=0.1)
+    assert world.grasp("right", "valve"), world.last_grasp_refusal
+    ctrl = controller_factory()
+    sim, control = Timer(), Timer()
+    world.step = sim.wrap(world.step)
+    world.observe = sim.wrap(world.observe)
+    ctrl.step = control.wrap(ctrl.step)
+    t0 = time.perf_counter()
+    log = run(world, ctrl, None, duration, progress=False)
+    wall = time.perf_counter() - t0
+    return {
+        "wall": wall / duration,
+        "sim": sim.total / duration,
+        "control": control.total / duration,
+        "other": (wall - sim.total - control.total) / duration,
+        "angle": float(np.ptp(log["valve_angle"])),
+        "grasp_error": float(np.nanmax(log["grasp_error"][:, 1])),
+        "fallbacks": getattr(ctrl, "fallbacks", 0),
+    }
+
+
+def aba_baseline(robot, duration: float) -> float:
+    """Wall time per simulated second of a bare aba + integrate step of the robot alone."""
+    model, data = robot.model, robot.model.createData()
+    q, v, tau = robot.q_default.copy(), np.zeros(robot.nv), pin.computeGeneralizedGravity(model, data, robot.q_default)
+    n = int(round(duration / 1e-3))
+    t0 = time.perf_counter()
+    for _ in range(n):
+        a = pin.aba(model, data, q, v, tau)
+        v = v + 1e-3 * a
+        q = pin.integrate(model, q, 1e-3 * v)
+    return (time.perf_counter() - t0) / duration
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description="simulator speed (wall time per simulated second)")
+    parser.add_argument("--quick", action="store_true", help="3 runs of 1 s instead of 5 runs of 4 s")
+    args = parser.parse_args()
+    repeats, duration = (3, 1.0) if args.quick else (5, 4.0)
+
+    robot = load_robot("talos_upper")
+    hand = World(robot).observe().hand_pos[1]
+    valve = Valve.with_handle_at(hand)
+    ref = turn_reference(valve, 0.8, 1.0)
+
+    def jt():
+        return HandImpedanceController(robot, stiffness=1500.0, damping=80.0, targets=lambda t, obs: {"right": ref(t)})
+
+    rows = {}
+    if QPInverseDynamics is not None:
+        rows["QP layer (QPInverseDynamics, daqp)"] = lambda: QPTurner(robot, ref)
+    rows["J^T impedance (no QP)"] = jt
+    # interleaved, so that load from other processes spreads over every row alike
+    results = {name: [] for name in rows}
+    abas = []
+    for _ in range(repeats):
+        for name, factory in rows.items():
+            results[name].append(one_run(robot, valve, factory, duration))
+        abas.append(aba_baseline(robot, duration))
+    aba = statistics.median(abas)
+
+    def med(rs, key):
+        return statistics.median(r[key] for r in rs)
+
+    print(f"talos_upper holding the valve and turning it ±0.8 rad, 1 kHz, median of {repeats} runs of {duration:g} s\n")
+    print("| loop | wall / sim s | simulation | control | loop rest | real-time factor | valve swing | max grasp error | QP fallbacks |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for name, rs in results.items():
+        wall = med(rs, "wall")
+        print(
+            f"| {name} | {wall:.3f} s | {med(rs, 'sim'):.3f} s | {med(rs, 'control'):.3f} s | {med(rs, 'other'):.3f} s "
+            f"| {1.0 / wall:.2f}× | {med(rs, 'angle'):.2f} rad | {1e3 * med(rs, 'grasp_error'):.3f} mm | {max(r['fallbacks'] for r in rs)} |"
+        )
+    print(f"| baseline: bare aba + integrate, robot alone | {aba:.3f} s | {aba:.3f} s | – | – | {1.0 / aba:.2f}× | – | – | – |")
+    if QPInverseDynamics is None:
+        print("\n(QPInverseDynamics not importable: QP row skipped)")
+
+
+if __name__ == "__main__":
+    main()
