@@ -313,7 +313,9 @@ def test_log_saves_and_loads_every_array_and_the_header(tmp_path, talos, hands_a
 
 def test_log_rejects_ragged_arrays_and_missing_files(tmp_path):
     with pytest.raises(InputError, match="first axis"):
-        Log.from_arrays({}, t=np.zeros(3), q=np.zeros((2, 4)))
+        Log.from_arrays(t=np.zeros(3), q=np.zeros((2, 4)))
+    with pytest.raises(InputError, match="JSON"):
+        Log.from_arrays({"t": np.zeros(2)}, header={"bad": object()})
     with pytest.raises(InputError, match="no such log"):
         Log.load(tmp_path / "absent.npz")
 
@@ -340,3 +342,19 @@ def test_controller_internals_are_logged_with_nan_where_absent(talos):
     log = run(World(talos), Ctrl(), None, 0.1)
     assert log["authority"].shape == (100,) and log["stiffness"].shape == (100, 2, 3, 3)
     assert np.all(np.isnan(log["authority"][:50])) and np.all(log["authority"][50:] == 0.5)
+
+
+def test_progress_bar_goes_to_stderr_only_when_asked(talos, capsys):
+    run(World(talos), GravityCompensation(talos), None, 0.05, progress=True)
+    err = capsys.readouterr().err
+    assert "0.05/0.05 s sim" in err and "real time" in err
+    run(World(talos), GravityCompensation(talos), None, 0.05)  # not a terminal: off by default
+    assert capsys.readouterr().err == ""
+
+
+def test_a_baxter_world_steps_and_grasps_too():
+    baxter = load_robot("baxter")
+    world = World(baxter, [Valve.with_handle_at(World(baxter).observe().hand_pos[0], name="wheel")])
+    assert world.grasp("left", "wheel")
+    log = run(world, GravityCompensation(baxter), None, 0.2)
+    assert np.nanmax(log["grasp_error"][:, 0]) < 1e-3 and np.isfinite(log["q"]).all()

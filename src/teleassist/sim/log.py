@@ -50,9 +50,11 @@ class Log:
         self.header = header
 
     @classmethod
-    def from_arrays(cls, header: Mapping | None = None, **arrays: np.ndarray) -> "Log":
-        """``Log.from_arrays(header, t=..., q=..., ...)``."""
-        return cls(arrays, header)
+    def from_arrays(cls, arrays: Mapping[str, np.ndarray] | None = None, header: Mapping | None = None, **named: np.ndarray) -> "Log":
+        """``Log.from_arrays({"t": ..., "q": ...}, header)`` or ``Log.from_arrays(t=..., q=..., header=...)``."""
+        merged = dict(arrays or {})
+        merged.update(named)
+        return cls(merged, header)
 
     def __getitem__(self, key: str) -> np.ndarray:
         try:

@@ -246,7 +246,8 @@ class ScriptedOperator(Operator):
         else:
             c = _covariance(variance, "variance")
             self.covariance = {h: c for h in self.intent}
-        self._start = None if start is None else {h: _vec3(start[h], f"start[{h!r}]") for h in self.intent}
+        self._start_given = None if start is None else {h: _vec3(start[h], f"start[{h!r}]") for h in self.intent}
+        self._start = self._start_given
         self._start_rot: dict[str, np.ndarray] | None = None
         self._tremor_dir, self._tremor_phase = {}, {}
         if self.tremor > 0:
@@ -255,6 +256,15 @@ class ScriptedOperator(Operator):
                 self._tremor_dir[h] = d / np.linalg.norm(d)
                 self._tremor_phase[h] = float(self.rng.uniform(0, 2 * math.pi))
         self._buffer: collections.deque = collections.deque()
+        self._last: OperatorCommand | None = None
+
+    def reset(self) -> None:
+        """Forget the latency buffer and the start taken from an observation (before a new run; the
+        noise generator is not rewound)."""
+        self._buffer.clear()
+        self._last = None
+        self._start = self._start_given
+        self._start_rot = None
 
     def spec(self) -> dict:
         return {
@@ -332,7 +342,7 @@ class ScriptedOperator(Operator):
         if cmd is not None:
             self._last = cmd
         else:
-            cmd = getattr(self, "_last", None)
+            cmd = self._last
         if not self.link_up(t):
             return None
         return cmd

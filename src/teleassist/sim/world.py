@@ -30,8 +30,14 @@ regularized Coulomb friction ``-joint_friction * tanh(v / friction_velocity)`` [
 (viscous, Coulomb with stiction) is solved inside the step from the constrained dynamics: the friction
 torque is the one that would stop the wheel within the step, clipped to the static limit while at rest
 and to the dynamic limit while moving, so a torque below the static limit does not move it. The
-dynamics are affine in the torque, so this costs one extra dynamics solve per valve that is part of a
-constraint (none for a free valve).
+dynamics are affine in the torque, so this costs one extra dynamics solve per valve that is held and
+at rest or stopping (none while it slides, none for a free valve).
+
+Limits of the model: no joint stops and no collisions (the controller must keep the joints within
+their limits); an explicit step, so a run whose velocities blow up (e.g. an unactuated arm spinning
+at hundreds of rad/s) raises :class:`SimulationDiverged` instead of integrating NaN. Frame indices of
+``World.model`` differ from ``robot.model``'s (``appendModel`` re-orders frames): look frames up by
+name; each hand's gripper point is the frame ``"<hand>/gripper"``.
 """
 
 from __future__ import annotations
