@@ -318,6 +318,32 @@ class QPInverseDynamics:
             raise InputError("q, v: non-finite values in the measured state")
         return q, v
 
+    def acceleration_bounds(self, q, v) -> tuple[np.ndarray, np.ndarray]:
+        """The q̈ bounds (lb, ub) [rad/s²] that the position and velocity limits give at (q, v)."""
+        q, v = self._check_state(q, v)
+        lb, ub = np.zeros(self.nv), np.zeros(self.nv)
+        self._acceleration_bounds(q, v, lb, ub)
+        return lb, ub
+
+    def _acceleration_bounds(self, q, v, lb, ub) -> None:
+        """Critically damped approach to the position limits, q̈ ≤ (q_max − q)/T² − 2 q̇/T, and the
+        velocity limits reached over T, q̈ ≤ (v_max − q̇)/T (and symmetrically from below)."""
+        pos = self._pos_bound  # rows (upper, lower): q_lim/T² − q/T² − 2 q̇/T
+        np.multiply(q, self._inv_T2, out=self._tmp)
+        np.subtract(self._q_lim_T2, self._tmp, out=pos)
+        np.multiply(v, self._two_inv_T, out=self._tmp)
+        pos -= self._tmp
+        vel = self._vel_bound  # rows (upper, lower): (±v_max − q̇)/T
+        np.multiply(v, self._inv_T, out=self._tmp)
+        np.subtract(self._v_lim_T, self._tmp, out=vel)
+        np.minimum(pos[0], vel[0], out=ub)
+        np.maximum(pos[1], vel[1], out=lb)
+        if (lb > ub).any():  # contradictory (state far outside its limits): freeze at the midpoint
+            crossed = lb > ub
+            mid = 0.5 * (lb + ub)
+            lb[crossed] = mid[crossed]
+            ub[crossed] = mid[crossed]
+
     def commanded_acceleration(self, i: int, target: HandTarget) -> np.ndarray:
         """Commanded acceleration of hand i for ``target`` ((3,) or (6,), world) from the cached terms."""
         T = self.terms
@@ -403,23 +429,9 @@ class QPInverseDynamics:
             P[:] = 0.0
             np.multiply(-w_p, qdd_p, out=c)
         P.flat[:: self.nv + 1] += self._p_diag
-        # --- bounds: critically damped approach to position limits, velocity limits over T ------
+        # --- bounds ------------------------------------------------------------------------------
         lb, ub, lo, hi = self._lb, self._ub, self._lo, self._hi
-        pos = self._pos_bound  # rows (upper, lower): q_lim/T² − q/T² − 2 q̇/T
-        np.multiply(q, self._inv_T2, out=self._tmp)
-        np.subtract(self._q_lim_T2, self._tmp, out=pos)
-        np.multiply(v, self._two_inv_T, out=self._tmp)
-        pos -= self._tmp
-        vel = self._vel_bound  # rows (upper, lower): (±v_max − q̇)/T
-        np.multiply(v, self._inv_T, out=self._tmp)
-        np.subtract(self._v_lim_T, self._tmp, out=vel)
-        np.minimum(pos[0], vel[0], out=ub)
-        np.maximum(pos[1], vel[1], out=lb)
-        if (lb > ub).any():  # contradictory (state far outside its limits): freeze at the midpoint
-            crossed = lb > ub
-            mid = 0.5 * (lb + ub)
-            lb[crossed] = mid[crossed]
-            ub[crossed] = mid[crossed]
+        self._acceleration_bounds(q, v, lb, ub)
         np.subtract(self._neg_tau_max, h, out=lo)
         np.subtract(self.tau_max, h, out=hi)
         t2 = time.perf_counter()

@@ -13,6 +13,7 @@ through ``qpsolvers.solve_problem`` (the generic path, rebuilt at every call) an
 
 from __future__ import annotations
 
+import warnings
 from typing import Any, Mapping
 
 import numpy as np
@@ -193,7 +194,7 @@ class OSQPBackend(_Backend):
             self._solver.setup(Pcsc, c, Acsc, l, u, **self.settings)
         else:
             self._solver.update(q=c, l=l, u=u, Px=Px, Ax=Ax)
-        res = self._solver.solve()
+        res = self._solver.solve(raise_error=False)  # failures go through the status
         status = res.info.status
         if status not in ("solved",):
             self._solver = None
@@ -215,6 +216,8 @@ class QpsolversBackend(_Backend):
         self.name = f"qpsolvers:{solver}"
         if solver == "osqp":
             self.settings = {"eps_abs": 1e-8, "eps_rel": 1e-8, "polishing": True, "max_iter": 20000, "verbose": False, **self.settings}
+        if solver == "proxqp":
+            self.settings = {"eps_abs": 1e-9, "eps_rel": 0.0, **self.settings}
 
     def solve(self, P, c, lb, ub, M, lo, hi):
         qs = self._qpsolvers
@@ -222,7 +225,9 @@ class QpsolversBackend(_Backend):
         h = np.concatenate([hi, -lo])
         problem = qs.Problem(P, c, G, h, lb=lb, ub=ub)
         try:
-            sol = qs.solve_problem(problem, solver=self.solver, **self.settings)
+            with warnings.catch_warnings():  # dense → sparse conversion notices of the generic path
+                warnings.simplefilter("ignore")
+                sol = qs.solve_problem(problem, solver=self.solver, **self.settings)
         except Exception as e:  # solver-specific exceptions: report, the caller falls back
             return None, False, f"{self.name}: {type(e).__name__}: {e}"
         if sol.x is None or not sol.found:

@@ -1,0 +1,211 @@
+"""QP inverse dynamics, one step at a time: exactness, limits, safety, input checks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from teleassist.errors import InputError
+from teleassist.robot import HandTarget, QPInverseDynamics, available_solvers, load_robot
+
+LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+SOLVERS = available_solvers() + [f"qpsolvers:{s}" for s in available_solvers()]
+
+
+@pytest.fixture(scope="module")
+def robots():
+    return {name: load_robot(name) for name in ("talos_upper", "baxter")}
+
+
+def _state(robot, seed):
+    rng = np.random.default_rng(seed)
+    q = robot.q_default + 0.1 * rng.standard_normal(robot.nq)
+    v = 0.2 * rng.standard_normal(robot.nv)
+    return q, v
+
+
+def _achieved(robot, q, v, qdd, hand):
+    """Classical acceleration (6,) of the hand's controlled point for q̈ (world axes)."""
+    d = robot.model.createData()
+    pin.forwardKinematics(robot.model, d, q, v, qdd)
+    pin.updateFramePlacements(robot.model, d)
+    return pin.getFrameClassicalAcceleration(robot.model, d, robot.hand(hand).tool_frame_id, LWA).vector
+
+
+def _assert_no_bound_active(qp, q, v, res, margin=1e-3):
+    lb, ub = qp.acceleration_bounds(q, v)
+    assert np.all(res.qdd > lb + margin) and np.all(res.qdd < ub - margin)
+    assert np.all(np.abs(res.tau) < qp.robot.tau_max * (1 - margin))
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+@pytest.mark.parametrize("name", ["talos_upper", "baxter"])
+def test_unconstrained_step_achieves_the_desired_hand_accelerations_exactly(robots, name, solver):
+    robot = robots[name]
+    qp = QPInverseDynamics(robot, solver=solver)
+    for seed in range(3):
+        q, v = _state(robot, seed)
+        rng = np.random.default_rng(100 + seed)
+        desired = {h: rng.uniform(-1, 1, 3) for h in ("left", "right")}  # m/s²
+        res = qp.step(q, v, {h: HandTarget(acceleration=a) for h, a in desired.items()})
+        assert res.status == "ok", res.reason
+        _assert_no_bound_active(qp, q, v, res)
+        for h, a in desired.items():
+            np.testing.assert_allclose(_achieved(robot, q, v, res.qdd, h)[:3], a, atol=1e-6)
+        tau_rnea = pin.rnea(robot.model, robot.model.createData(), q, v, res.qdd)
+        assert np.max(np.abs(res.tau - tau_rnea)) <= 1e-6 * np.max(np.abs(tau_rnea))
+        assert res.residual <= 1e-9
+
+
+def test_angular_targets_are_achieved_too(robots):
+    robot = robots["talos_upper"]
+    qp = QPInverseDynamics(robot)
+    q, v = _state(robot, 7)
+    desired = {"left": np.array([0.3, -0.2, 0.5, 0.4, -0.3, 0.2]), "right": np.array([-0.4, 0.1, 0.2, 0.0, 0.5, -0.2])}
+    res = qp.step(q, v, {h: HandTarget(acceleration=a[:3], angular_acceleration=a[3:]) for h, a in desired.items()})
+    assert res.status == "ok"
+    _assert_no_bound_active(qp, q, v, res)
+    for h, a in desired.items():
+        np.testing.assert_allclose(_achieved(robot, q, v, res.qdd, h), a, atol=1e-6)
+
+
+def test_reference_with_full_stiffness_commands_the_impedance_law(robots):
+    robot = robots["talos_upper"]
+    qp = QPInverseDynamics(robot)
+    q, v = _state(robot, 3)
+    K = np.array([[300.0, 50.0, 0.0], [50.0, 200.0, 20.0], [0.0, 20.0, 100.0]])  # 1/s²
+    D = 2.0 * np.sqrt(200.0) * np.eye(3)
+    a_ff = np.array([0.1, 0.0, -0.2])
+    d = robot.model.createData()
+    pin.forwardKinematics(robot.model, d, q, v)
+    p = robot.hand_placement(d, "left").translation
+    p_ref = p + np.array([0.01, -0.005, 0.008])
+    v_ref = np.array([0.0, 0.05, 0.0])
+    res = qp.step(q, v, {"left": HandTarget(acceleration=a_ff, position=p_ref, velocity=v_ref, stiffness=K, damping=D)})
+    _assert_no_bound_active(qp, q, v, res)
+    pd = pin.getFrameVelocity(robot.model, d, robot.hand("left").tool_frame_id, LWA).linear
+    expected = a_ff + K @ (p_ref - p) + D @ (v_ref - pd)
+    np.testing.assert_allclose(res.commanded["left"], expected, atol=1e-9)
+    np.testing.assert_allclose(_achieved(robot, q, v, res.qdd, "left")[:3], expected, atol=1e-6)
+
+
+def test_without_targets_the_posture_task_pulls_towards_the_default_posture(robots):
+    robot = robots["baxter"]
+    qp = QPInverseDynamics(robot)
+    q = robot.q_default + 0.05
+    res = qp.step(q, np.zeros(robot.nv), {})
+    expected = robot.qp["posture_stiffness"] * (robot.q_default - q)
+    np.testing.assert_allclose(res.qdd, expected, rtol=1e-6)
+
+
+@pytest.mark.parametrize("solver", available_solvers())
+def test_huge_accelerations_saturate_the_torques_within_their_limits(robots, solver):
+    robot = robots["talos_upper"]
+    qp = QPInverseDynamics(robot, solver=solver)
+    q, v = _state(robot, 1)
+    res = qp.step(q, v, {"left": HandTarget(acceleration=[1e4, 0, 0]), "right": HandTarget(acceleration=[0, -1e4, 1e4])})
+    assert res.status == "ok", res.reason
+    assert np.all(np.abs(res.tau) <= robot.tau_max)
+    assert np.max(np.abs(res.tau) / robot.tau_max) > 0.999  # some joint is at its limit
+    assert res.bound_violation <= 1e-5  # solver tolerance before the final clip [N·m]
+
+
+def test_absurd_accelerations_never_give_nan_or_torques_beyond_limits(robots):
+    robot = robots["talos_upper"]
+    qp = QPInverseDynamics(robot)
+    q, v = _state(robot, 2)
+    res = qp.step(q, v, {"left": HandTarget(acceleration=[1e15, -1e15, 1e15])})
+    assert np.all(np.isfinite(res.tau)) and np.all(np.abs(res.tau) <= robot.tau_max)
+    assert res.status in ("ok", "fallback")
+    assert (res.status == "fallback") == bool(res.reason)
+
+
+def test_infeasible_limits_fall_back_to_gravity_compensation_and_damping(robots):
+    robot = robots["talos_upper"]
+    qp = QPInverseDynamics(robot)
+    q = robot.q_default.copy()
+    v = 10.0 * robot.v_max  # braking to v_max within the horizon needs more torque than there is
+    res = qp.step(q, v, {"left": HandTarget(acceleration=[0, 0, 0])})
+    assert res.status == "fallback"
+    assert "solver failed" in res.reason
+    g = pin.computeGeneralizedGravity(robot.model, robot.model.createData(), q)
+    D = robot.qp["fallback_damping"] * robot.tau_max
+    np.testing.assert_allclose(res.tau, np.clip(g - D * v, -robot.tau_max, robot.tau_max), atol=1e-12)
+    assert np.all(np.isfinite(res.qdd))
+
+
+def test_a_solver_exception_is_reported_as_fallback(robots, monkeypatch):
+    robot = robots["baxter"]
+    qp = QPInverseDynamics(robot)
+
+    def broken(*args):
+        raise RuntimeError("out of memory")
+
+    monkeypatch.setattr(qp.backend, "solve", broken)
+    res = qp.step(robot.q_default, np.zeros(robot.nv), {})
+    assert res.status == "fallback"
+    assert "RuntimeError: out of memory" in res.reason
+    assert np.all(np.abs(res.tau) <= robot.tau_max)
+
+
+def test_a_solution_beyond_the_torque_bounds_is_rejected(robots, monkeypatch):
+    robot = robots["baxter"]
+    qp = QPInverseDynamics(robot)
+    monkeypatch.setattr(qp.backend, "solve", lambda *a: (np.full(robot.nv, 1e3), True, ""))
+    res = qp.step(robot.q_default, np.zeros(robot.nv), {})
+    assert res.status == "fallback"
+    assert "torque bound violated" in res.reason
+    assert res.bound_violation > 1.0
+
+
+def test_a_nan_solution_is_rejected(robots, monkeypatch):
+    robot = robots["baxter"]
+    qp = QPInverseDynamics(robot)
+    monkeypatch.setattr(qp.backend, "solve", lambda *a: (np.full(robot.nv, np.nan), True, ""))
+    res = qp.step(robot.q_default, np.zeros(robot.nv), {})
+    assert res.status == "fallback" and "non-finite" in res.reason
+    assert np.all(np.isfinite(res.tau))
+
+
+@pytest.mark.parametrize(
+    "kwargs, words",
+    [
+        ({"acceleration": [np.nan, 0, 0]}, "non-finite"),
+        ({"acceleration": [np.inf, 0, 0]}, "non-finite"),
+        ({"acceleration": [0, 0]}, "shape (3,)"),
+        ({"position": [0.4, 0.2, 0.0], "stiffness": -100.0}, "positive semi-definite"),
+        ({"position": [0.4, 0.2, 0.0]}, "needs a stiffness"),
+        ({}, "give an acceleration or a reference"),
+        ({"acceleration": [0, 0, 0], "impedance": "spring"}, "impedance"),
+        ({"acceleration": [0, 0, 0], "weight": -1.0}, "weight"),
+        ({"position": [0.4, 0.2, 0.0], "stiffness": 1.0, "rotation": np.ones((3, 3)), "angular_stiffness": 1.0}, "rotation"),
+    ],
+)
+def test_bad_hand_targets_are_rejected(kwargs, words):
+    with pytest.raises(InputError, match=words.replace("(", r"\(").replace(")", r"\)")):
+        HandTarget(**kwargs)
+
+
+def test_bad_state_and_unknown_hands_are_rejected(robots):
+    robot = robots["talos_upper"]
+    qp = QPInverseDynamics(robot)
+    q, v = robot.q_default, np.zeros(robot.nv)
+    with pytest.raises(InputError, match="non-finite"):
+        qp.step(np.full(robot.nq, np.nan), v, {})
+    with pytest.raises(InputError, match=r"v: expected shape \(16,\)"):
+        qp.step(q, np.zeros(3), {})
+    with pytest.raises(InputError, match="no hand 'third'"):
+        qp.step(q, v, {"third": HandTarget(acceleration=[0, 0, 0])})
+    with pytest.raises(InputError, match="unknown solver"):
+        QPInverseDynamics(robot, solver="gurobi-not-here")
+    with pytest.raises(InputError, match="unknown setting"):
+        QPInverseDynamics(robot, posture_gain=3.0)
+
+
+def test_step_result_reports_timings_of_each_phase(robots):
+    robot = robots["baxter"]
+    res = QPInverseDynamics(robot).step(robot.q_default, np.zeros(robot.nv), {"left": HandTarget(acceleration=[0, 0, 0.1])})
+    assert set(res.timings) == {"terms", "assembly", "solve", "checks", "total"}
+    parts = sum(res.timings[k] for k in ("terms", "assembly", "solve", "checks"))
+    assert parts == pytest.approx(res.timings["total"], rel=1e-6)
