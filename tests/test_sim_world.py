@@ -175,6 +175,18 @@ def test_grasp_holds_the_hand_on_the_handle_within_half_a_millimetre_while_the_a
     assert np.nanmax(log["grasp_error"][:, 1]) < 5e-4  # m
 
 
+def test_baumgarte_correction_removes_the_drift_of_the_grasp(talos, hands_at_rest):
+    valve = Valve.with_handle_at(hands_at_rest[1])
+    final = {}
+    for gains in ((0.0, 0.0), (400.0, 40.0)):
+        world = World(talos, [valve], baumgarte=gains)
+        assert world.grasp("right", "valve")
+        ctrl = HandImpedanceController(talos, stiffness=1500.0, damping=80.0, targets=turn_targets(valve, 0.8, 1.0))
+        final[gains] = run(world, ctrl, None, 1.2)["grasp_error"][-1, 1]
+    assert final[(0.0, 0.0)] > 1e-5  # uncorrected: drifts (m)
+    assert final[(400.0, 40.0)] < 1e-2 * final[(0.0, 0.0)]  # corrected: a hundred times less
+
+
 def test_release_lets_hand_and_handle_separate(talos, hands_at_rest):
     valve = Valve.with_handle_at(hands_at_rest[1])
     world = World(talos, [valve])
