@@ -158,7 +158,7 @@ def _as_control_precision(R, D: int, T: int) -> np.ndarray:
     R = np.asarray(R, dtype=float)
     if R.ndim == 0:
         R = R * np.eye(D)
-    if R.ndim == 2:
+    if R.shape == (D, D):
         R = np.broadcast_to(R, (T - 1, D, D))
     if R.shape != (T - 1, D, D):
         raise InputError(f"R: expected a scalar, a ({D}, {D}) matrix or ({T - 1}, {D}, {D}) per-step matrices, got shape {R.shape}")
@@ -483,10 +483,10 @@ class MultiFrameLQT:
         H = H4.reshape(n, n)
         rhs = (B.T @ w[1:, :, None]).reshape(n)  # S_u^T Q_s (mu_s - S_zeta zeta_0)
         # Reversed Cholesky H = U U^T (U upper): the tails H[t:, t:] = U[t:, t:] U[t:, t:]^T.
-        Lf, info = lapack.dpotrf(H[::-1, ::-1], lower=1)
-        if info != 0:
-            raise NotPositiveDefiniteError(f"S_u^T Q S_u + R is not positive definite (dpotrf info {info})")
-        U = np.triu(Lf[::-1, ::-1])
+        try:
+            U = np.linalg.cholesky(np.ascontiguousarray(H[::-1, ::-1]))[::-1, ::-1]
+        except np.linalg.LinAlgError:
+            raise NotPositiveDefiniteError("S_u^T Q_s S_u + R_s is not positive definite") from None
         Z = solve_triangular(U, np.eye(n), lower=False)  # U^{-1}, upper
         u = (Z.T @ (Z @ rhs)).reshape(T - 1, D)
         Sigma_u_full = Z.T @ Z
