@@ -15,6 +15,7 @@ Medians of repeated runs; the machine is shared, so compare ratios.
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 
@@ -139,7 +140,11 @@ def main() -> None:
     def med(rs, key):
         return statistics.median(r[key] for r in rs)
 
-    print(f"talos_upper holding the valve and turning it ±0.8 rad, 1 kHz, median of {repeats} runs of {duration:g} s\n")
+    load = os.getloadavg()[0]
+    print(
+        f"talos_upper holding the valve and turning it ±0.8 rad, 1 kHz, median of {repeats} runs of {duration:g} s "
+        f"(load average {load:.1f} on {os.cpu_count()} cores)\n"
+    )
     print("| loop | wall / sim s | simulation | control | loop rest | real-time factor | valve swing | max grasp error | QP fallbacks |")
     print("|---|---|---|---|---|---|---|---|---|")
     for name, rs in results.items():

@@ -24,8 +24,8 @@ def hands_at_rest(talos):
     return World(talos).observe().hand_pos.copy()
 
 
-def passive_energies(robot, control_dt: float, duration: float = 2.0, joint_damping: float = 0.0):
-    world = World(robot, control_dt=control_dt, joint_damping=joint_damping)
+def passive_energies(robot, control_dt: float, duration: float = 2.0, joint_damping: float = 0.0, joint_friction: float = 0.0):
+    world = World(robot, control_dt=control_dt, joint_damping=joint_damping, joint_friction=joint_friction)
     E = [world.energy()]
     kinetic = [0.0]
     for _ in range(int(round(duration / control_dt))):
@@ -65,8 +65,9 @@ def test_energy_drift_of_semi_implicit_euler_shrinks_with_the_step(talos):
     assert np.abs(E2 - E2[0]).max() < 0.6 * np.abs(E1 - E1[0]).max()
 
 
-def test_passive_robot_with_joint_damping_loses_energy_monotonically(talos):
-    E, _ = passive_energies(talos, 1e-3, joint_damping=1.0)
+@pytest.mark.parametrize("damping, friction", [(1.0, 0.0), (0.0, 2.0)])
+def test_passive_robot_with_joint_damping_or_friction_loses_energy_monotonically(talos, damping, friction):
+    E, _ = passive_energies(talos, 1e-3, joint_damping=damping, joint_friction=friction)
     assert np.all(np.diff(E) <= 1e-9)
     assert E[-1] < E[0] - 10.0  # it really dissipates (J)
 
