@@ -167,7 +167,8 @@ def test_recorded_operator_replays_the_logged_commands(talos):
 
 def test_udp_operator_receives_a_circle_from_another_process_and_rejects_bad_messages():
     centre, radius = [0.4, -0.3, -0.1], 0.03
-    with UDPOperator(port=0, max_age=0.2, timeout=0.3) as op:
+    # generous max_age: on a loaded machine a poll may come late, and age counts the wait in the socket
+    with UDPOperator(port=0, max_age=1.0, timeout=0.5) as op:
         client = subprocess.Popen(
             [sys.executable, str(CLIENT), "--port", str(op.port), "--duration", "1.0", "--rate", "200",
              "--centre", *map(str, centre), "--radius", str(radius), "--inject-bad"],
@@ -194,7 +195,7 @@ def test_udp_operator_receives_a_circle_from_another_process_and_rejects_bad_mes
         assert np.all(np.abs(pos[:, 0] - centre[0]) < 1e-12)
         assert np.allclose(np.hypot(pos[:, 1] - centre[1], pos[:, 2] - centre[2]), radius, atol=1e-9)
         assert np.ptp(pos[:, 1]) > radius  # it went round, not one point
-        time.sleep(0.35)
+        time.sleep(0.6)
         assert op.command(time.monotonic(), None) is None  # silent for longer than the timeout: link down
 
 

@@ -410,7 +410,8 @@ class UDPOperator(Operator):
     accepted). With no accepted message for ``timeout`` [s] the link is down (``None``).
 
     Arrival times come from ``clock`` (default ``time.monotonic``, wall time: a live device runs in real
-    time, so run the simulation with ``run(..., realtime=True)``). The returned command's ``t`` is the
+    time, so run the simulation with ``run(..., realtime=True)``), read when the datagrams are drained:
+    a message's age includes its wait in the socket buffer, i.e. how old it is when it is used. The returned command's ``t`` is the
     simulation time of the tick minus the message's age.
     """
 
