@@ -314,7 +314,7 @@ def _bad(kind):
         ("R_shape", InputError, r"R: expected"),
         ("R_nan", InputError, r"R: contains NaN"),
         ("zeta1_shape", InputError, r"zeta1: expected"),
-        ("zeta1_nan", InputError, r"zeta1: initial state contains NaN"),
+        ("zeta1_nan", InputError, r"zeta1: state contains NaN"),
         ("T1", InputError, r"T = 1"),
     ],
 )

@@ -174,12 +174,12 @@ def _as_control_precision(R, D: int, T: int) -> np.ndarray:
     return R
 
 
-def _as_state(zeta1, d: int) -> np.ndarray:
+def _as_state(zeta1, d: int, name: str = "zeta1") -> np.ndarray:
     zeta1 = np.asarray(zeta1, dtype=float)
     if zeta1.shape != (d,):
-        raise InputError(f"zeta1: expected the initial state of shape ({d},), got shape {zeta1.shape}")
+        raise InputError(f"{name}: expected the state [x; xd] of shape ({d},), got shape {zeta1.shape}")
     if not np.isfinite(zeta1).all():
-        raise InputError("zeta1: initial state contains NaN or inf")
+        raise InputError(f"{name}: state contains NaN or inf")
     return zeta1
 
 

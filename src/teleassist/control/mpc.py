@@ -163,7 +163,7 @@ class MPC:
         """
         if isinstance(t_index, bool) or not isinstance(t_index, (int, np.integer)) or t_index < 0:
             raise InputError(f"t_index: expected a non-negative integer step index, got {t_index!r}")
-        zeta_now = _as_state(zeta_now, self.d)
+        zeta_now = _as_state(zeta_now, self.d, "zeta_now")
         (Qs, q, c), key = self._fused_window(int(t_index), mu, Q)
         T = Qs.shape[0]
         if T > self.horizon:
@@ -197,4 +197,4 @@ class MPC:
         if self.last_plan is None:
             raise InputError("control: no plan yet (call plan first)")
         k = int(np.clip(int(t_index) - self.last_t_index, 0, self.last_plan.u.shape[0] - 1))
-        return self.last_plan.control(k, _as_state(zeta, self.d))
+        return self.last_plan.control(k, _as_state(zeta, self.d, "zeta"))
