@@ -371,3 +371,20 @@ def test_a_baxter_world_steps_and_grasps_too():
     assert world.grasp("left", "wheel")
     log = run(world, GravityCompensation(baxter), None, 0.2)
     assert np.nanmax(log["grasp_error"][:, 0]) < 1e-3 and np.isfinite(log["q"]).all()
+
+
+def test_world_with_objects_has_the_robot_model_dynamics(talos, hands_at_rest):
+    """The world's free dynamics of the robot equal pinocchio.aba on the robot's own model
+    (appendModel must not lose the armature, friction or damping of the robot's joints)."""
+    valve = Valve(pin.SE3(np.eye(3), np.array([0.5, -0.2, 0.0])), radius=0.1)
+    world = World(talos, [valve])
+    np.testing.assert_array_equal(world.model.armature[: talos.model.nv], talos.model.armature)
+    rng = np.random.default_rng(0)
+    q = talos.q_default + 0.05 * rng.standard_normal(talos.model.nq)
+    v = 0.3 * rng.standard_normal(talos.model.nv)
+    tau = 2.0 * rng.standard_normal(talos.model.nv)
+    world.reset(q, v)
+    world.step(tau)
+    expected = pin.aba(talos.model, talos.model.createData(), q, v, tau)
+    achieved = (world.observe().v - v) / world.control_dt
+    np.testing.assert_allclose(achieved, expected, rtol=1e-9, atol=1e-9)

@@ -18,8 +18,10 @@ with the stiffness ``K^P`` clamped to the robot's safe range and the damping rec
 (:mod:`teleassist.control.sharing`), then handed to the QP layer as hand acceleration targets.
 
 Phase: φ advances with progress, not only with the clock: at full speed while the hands are within
-``progress_tolerance[0]`` of the nominal path at φ, not at all beyond ``progress_tolerance[1]``
-(linear in between), so a held-up operator (or a stiff valve) does not make the plan run away.
+``progress_tolerance[0]`` standard deviations (Mahalanobis distance) of the components the
+demonstrations were in at φ, not at all beyond ``progress_tolerance[1]`` (linear in between), so a
+held-up operator (or a stiff valve) does not make the plan run away, and a precise phase (grasp,
+turn) waits for the hand where a loose one (approach) does not.
 
 Stiffness units: the LQT's gains are per unit mass [1/s²]. The robot configuration's safe range
 [N/m] is divided by the hands' effective mass (trace of the operational-space inertia at the
@@ -57,9 +59,6 @@ class TaskModel:
         dt: step of the demonstrations and of the MPC [s]; duration: nominal task duration [s].
         horizon, replan_every, control_weight, progress_tolerance, operator_variance, ramp_time:
             from the task file's ``[model]`` and ``[sharing]`` tables.
-        nominal_path: (N, H, 3) mean hand path over φ (world coordinates of the training scenes are
-            not reused: recomputed for each new scene by the assistant; this is the frame-local
-            reference used only as a fallback).
     """
 
     tpgmm: Any
@@ -288,7 +287,9 @@ class Assistant:
         self.plan: _Plan | None = None
         self.frames: list[Frame] | None = None
         self._frame_key: np.ndarray | None = None
-        self.nominal: np.ndarray | None = None  # (N, D) nominal hand path over φ
+        self._world_components: tuple[np.ndarray, np.ndarray] | None = None
+        self.rate = 1.0
+        self.progress_sigma = 0.0
         self.arbiter = AuthorityArbiter(self.mode, self.control_dt, self.model.ramp_time)
         self.last_op_position: np.ndarray | None = None
         self.t_last_replan: float | None = None
@@ -311,7 +312,7 @@ class Assistant:
     def set_frames(self, frames: Mapping[str, Any] | Sequence[Any]) -> None:
         """The scene's frames: a mapping name → pose (``pin.SE3`` or (R, p)) or a sequence in order.
 
-        A change larger than 1 mm / 0.5° re-plans the nominal path from the current phase on.
+        A change larger than 1 mm (or 1e-3 in a rotation entry) is taken into account at the next replan.
         """
         if isinstance(frames, Mapping):
             missing = [n for n in self.model.frame_names if n not in frames]
@@ -331,7 +332,7 @@ class Assistant:
             return
         self.frames = new
         self._frame_key = key
-        self.nominal = None  # recomputed at the next replan from the measured state
+        self._world_components = None  # recomputed when needed for the new frames
 
     # -- kinematics -----------------------------------------------------------------------------
 
@@ -356,40 +357,47 @@ class Assistant:
         mu, Q = self.model.tpgmm.targets(self.frames, s)
         return solve_lqt(mu, Q, self.R, zeta, self.A, self.B, method="recursive")
 
-    def _nominal_path(self, zeta: np.ndarray) -> np.ndarray:
-        """Hand path (N, D) from the current phase to the end for the current frames."""
-        T = max(2, int(math.ceil((1.0 - self.phase) * self.model.duration / self.model.dt)) + 1)
-        plan = self._solve(zeta, self.phase, T)
-        path = plan.zeta[:, : self.D]
-        phis = np.clip(self.phase + np.arange(T) * self.model.dt / self.model.duration, 0, 1)
-        # store with its phases so it can be looked up by φ
-        self._nominal_phase = phis
-        return path
+    def _components_in_world(self) -> tuple[np.ndarray, np.ndarray]:
+        """Position marginals of the components in the world for the current frames (cached):
+        means (K, D) [m] and precisions (K, D, D) [1/m²]."""
+        if self._world_components is None:
+            means, covs = self.model.tpgmm.in_world(self.frames)
+            P = np.linalg.inv(covs[:, : self.D, : self.D])
+            self._world_components = (means[:, : self.D], 0.5 * (P + np.swapaxes(P, 1, 2)))
+        return self._world_components
 
-    def _nominal_at(self, phase: float) -> np.ndarray:
-        i = int(np.clip(np.searchsorted(self._nominal_phase, phase), 0, len(self._nominal_phase) - 1))
-        return self.nominal[i]
+    def progress_distance(self, x: np.ndarray, phase: float) -> float:
+        """Mahalanobis distance [σ] of the hands' positions to the components active at ``phase``.
+
+        The components active at φ are those whose time weight is at least a tenth of the largest;
+        the distance is the smallest over them (between two components the hand may be near
+        either). It is small when the hand is where the demonstrations were at that phase.
+        """
+        means, precisions = self._components_in_world()
+        lw = self.model._log_weights(np.array([phase]))[:, 0]
+        active = np.flatnonzero(lw >= lw.max() + math.log(0.1))
+        diff = x[None, :] - means[active]
+        m2 = np.einsum("ki,kij,kj->k", diff, precisions[active], diff)
+        return float(np.sqrt(max(0.0, m2.min())))
 
     def _advance_phase(self, t: float, zeta: np.ndarray) -> float:
-        """Move φ forward by the elapsed time, slowed by the distance to the nominal path."""
+        """Move φ forward by the elapsed time, slowed when the hands are far (in σ) from where the
+        demonstrations were at φ: full speed below ``progress_tolerance[0]``, stopped above
+        ``progress_tolerance[1]``."""
         if self.t_last_replan is None:
             self.t_last_replan = t
             return 1.0
         dt = max(0.0, t - self.t_last_replan)
         self.t_last_replan = t
-        e0, e1 = self.model.progress_tolerance
-        x = zeta[: self.D].reshape(self.H, 3)
-        x_nom = self._nominal_at(self.phase).reshape(self.H, 3)
-        err = float(np.max(np.linalg.norm(x - x_nom, axis=1)))
-        rate = float(np.clip((e1 - err) / (e1 - e0), 0.0, 1.0))
+        m0, m1 = self.model.progress_tolerance
+        self.progress_sigma = self.progress_distance(zeta[: self.D], self.phase)
+        rate = float(np.clip((m1 - self.progress_sigma) / (m1 - m0), 0.0, 1.0))
         self.phase = min(1.0, self.phase + rate * dt / self.model.duration)
         return rate
 
     def replan(self, t: float, zeta: np.ndarray) -> None:
         if self.frames is None:
             raise InputError("set_frames(...) must be called before the first step")
-        if self.nominal is None:
-            self.nominal = self._nominal_path(zeta)
         self.rate = self._advance_phase(t, zeta)
         T = self.model.horizon
         plan = self._solve(zeta, self.phase, T)
@@ -509,6 +517,8 @@ class Assistant:
             "u_command": u,
             "u_operator": np.full(self.D, np.nan) if u_op is None else u_op,
             "plan_target": zeta_ref[: self.D].reshape(self.H, 3),
+            "phase_rate": np.array(self.rate),
+            "progress_sigma": np.array(self.progress_sigma),
             "plan_path": plan.zeta[:: max(1, plan.zeta.shape[0] // 10), : self.D][:10].reshape(-1, self.H, 3)
             if plan.zeta.shape[0] >= 10
             else np.repeat(plan.zeta[-1:, : self.D], 10, 0).reshape(-1, self.H, 3),

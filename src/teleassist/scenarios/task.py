@@ -292,7 +292,7 @@ class Task:
             raise ConfigError(path, "model.init", f"expected 'kbins' or 'kmeans', got {init!r}")
         horizon = r.number(m, "horizon", positive=True)
         every = r.number(m, "replan_every", positive=True)
-        tol = r.interval(m, "progress_tolerance", [0.03, 0.09])
+        tol = r.interval(m, "progress_tolerance", [2.0, 4.0])
         if not 0 < tol[0] < tol[1]:
             raise ConfigError(path, "model.progress_tolerance", "expected 0 < low < high")
         self.model = ModelSettings(

@@ -228,6 +228,18 @@ class World:
             model, geom = pin.appendModel(model, om, geom, og, 0, pin.SE3.Identity())
         for j in range(1, rmodel.njoints):  # the robot's joints keep their indices
             assert model.names[j] == rmodel.names[j] and model.joints[j].idx_v == rmodel.joints[j].idx_v
+        if objects:
+            # appendModel (pin 4.1) drops the per-dof armature (rotor inertia × gear ratio²), friction
+            # and damping of the first model: put the robot's back, or the simulated arm would be
+            # lighter than the one the controller models (seen: hand accelerations off by ~10 m/s²).
+            nv = self.nv_robot
+            for attr in ("armature", "friction", "damping", "rotorInertia", "rotorGearRatio"):
+                if hasattr(rmodel, attr) and hasattr(model, attr):
+                    arr = np.array(getattr(model, attr), dtype=float).reshape(-1)
+                    src = np.asarray(getattr(rmodel, attr), dtype=float).reshape(-1)
+                    if arr.shape[0] >= nv and src.shape[0] == nv:
+                        arr[:nv] = src
+                        setattr(model, attr, arr)
 
         self.hand_names = tuple(h.name for h in robot.hands)
         self._grip_frames: list[int] = []
