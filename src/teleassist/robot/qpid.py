@@ -34,6 +34,7 @@ finite but huge targets go to the QP, whose torque limits saturate them.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any, Mapping
@@ -51,34 +52,46 @@ __all__ = ["HandTarget", "StepResult", "QPInverseDynamics", "DynamicsTerms", "DE
 DEFAULT_SOLVER = "daqp"
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+_EYE3 = np.eye(3)
+_EYE3.flags.writeable = False
 
 
 def _vec3(value: Any, name: str) -> np.ndarray | None:
     if value is None:
         return None
-    a = np.asarray(value, dtype=float)
+    a = np.array(value, dtype=float)
     if a.shape != (3,):
         raise InputError(f"HandTarget.{name}: expected shape (3,), got {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise InputError(f"HandTarget.{name}: non-finite values {a}")
+    if not math.isfinite(a @ a):  # one reduction catches NaN, inf (and |a| > 1e154)
+        raise InputError(f"HandTarget.{name}: non-finite (or absurdly large) values {a}")
     return a
 
 
-def _mat3(value: Any, name: str, psd: bool) -> np.ndarray | None:
-    """A 3×3 matrix (a scalar means scalar·I, a (3,) vector means a diagonal)."""
+def _mat3(value: Any, name: str) -> np.ndarray | None:
+    """A 3×3 positive semi-definite gain (a scalar means scalar·I, a (3,) vector a diagonal)."""
     if value is None:
         return None
-    a = np.asarray(value, dtype=float)
-    if a.ndim == 0:
-        a = a * np.eye(3)
-    elif a.shape == (3,):
-        a = np.diag(a)
+    if isinstance(value, (int, float)):
+        if not (math.isfinite(value) and value >= 0):
+            raise InputError(f"HandTarget.{name}: expected a finite non-negative gain, got {value} (positive semi-definite)")
+        return float(value) * _EYE3
+    a = np.array(value, dtype=float)
+    if a.ndim == 0 or a.shape == (3,):
+        if not (np.all(np.isfinite(a)) and np.all(a >= 0)):
+            raise InputError(f"HandTarget.{name}: expected finite non-negative gains, got {a} (positive semi-definite)")
+        return np.diag(np.broadcast_to(a, (3,))).astype(float)
     if a.shape != (3, 3):
         raise InputError(f"HandTarget.{name}: expected a scalar, (3,) or (3, 3), got shape {a.shape}")
-    if not np.all(np.isfinite(a)):
+    if not math.isfinite(float(np.sum(a * a))):
         raise InputError(f"HandTarget.{name}: non-finite values")
-    if psd and np.linalg.eigvalsh(0.5 * (a + a.T))[0] < -1e-9 * max(1.0, np.abs(a).max()):
-        raise InputError(f"HandTarget.{name}: its symmetric part must be positive semi-definite (a negative stiffness or damping is unstable)")
+    sym = 0.5 * (a + a.T)
+    scale = max(1.0, float(np.abs(sym).max()))
+    try:  # PSD test by Cholesky of the symmetric part, with a relative tolerance of 1e-9
+        np.linalg.cholesky(sym + 1e-9 * scale * _EYE3)
+    except np.linalg.LinAlgError:
+        raise InputError(
+            f"HandTarget.{name}: its symmetric part must be positive semi-definite (a negative stiffness or damping is unstable)"
+        ) from None
     return a
 
 
@@ -123,7 +136,7 @@ class HandTarget:
         for name in ("acceleration", "angular_acceleration", "position", "velocity", "angular_velocity"):
             put(self, name, _vec3(getattr(self, name), name))
         for name in ("stiffness", "damping", "angular_stiffness", "angular_damping"):
-            put(self, name, _mat3(getattr(self, name), name, psd=True))
+            put(self, name, _mat3(getattr(self, name), name))
         if self.rotation is not None:
             R = np.asarray(self.rotation, dtype=float)
             if R.shape != (3, 3) or not np.all(np.isfinite(R)) or np.abs(R @ R.T - np.eye(3)).max() > 1e-6:
@@ -141,18 +154,26 @@ class HandTarget:
             raise InputError("HandTarget: a reference rotation needs an angular_stiffness")
         if self.acceleration is None and self.position is None:
             raise InputError("HandTarget: give an acceleration or a reference position")
-        w = np.asarray(self.weight, dtype=float)
-        if w.shape not in ((), (3,)) or not np.all(np.isfinite(w)) or np.any(w < 0):
-            raise InputError(f"HandTarget.weight: expected a non-negative scalar or (3,), got {self.weight!r}")
-        put(self, "weight", np.broadcast_to(w, (3,)).copy())
+        if isinstance(self.weight, (int, float)) and math.isfinite(self.weight) and self.weight >= 0:
+            w = np.full(3, float(self.weight))
+        else:
+            w = np.array(self.weight, dtype=float)
+            if w.shape not in ((), (3,)) or not np.all(np.isfinite(w)) or np.any(w < 0):
+                raise InputError(f"HandTarget.weight: expected a non-negative scalar or (3,), got {self.weight!r}")
+            w = np.broadcast_to(w, (3,)).copy()
+        put(self, "weight", w)
         wa = float(self.angular_weight)
-        if not np.isfinite(wa) or wa < 0:
+        if not math.isfinite(wa) or wa < 0:
             raise InputError(f"HandTarget.angular_weight: expected a non-negative number, got {self.angular_weight!r}")
         put(self, "angular_weight", wa)
+        put(self, "_sqrt_weight", np.sqrt(w))
+        put(self, "_sqrt_angular_weight", math.sqrt(wa))
+        put(self, "_has_angular", self.angular_acceleration is not None or self.rotation is not None)
 
     @property
     def has_angular(self) -> bool:
-        return self.angular_acceleration is not None or self.rotation is not None
+        """Whether the target constrains the hand's rotation too (6 task rows instead of 3)."""
+        return self._has_angular
 
 
 @dataclass
@@ -182,8 +203,8 @@ class StepResult:
 class DynamicsTerms:
     """The one place that computes the Pinocchio terms of a control step (cached per (q, q̇)).
 
-    After :meth:`update`: ``M`` (nv,nv) symmetric joint-space inertia (a copy: crba fills only the
-    upper triangle of ``data.M``), ``h`` (nv,) = C(q,q̇)q̇ + g(q) [N·m] (a copy of ``data.nle``),
+    After :meth:`update`: ``M`` (nv,nv) symmetric joint-space inertia (a copy of ``data.M``,
+    symmetrized when crba filled only its upper triangle), ``h`` (nv,) = C(q,q̇)q̇ + g(q) [N·m] (a copy of ``data.nle``),
     per hand ``J[i]`` (6,nv) at the controlled point (LOCAL_WORLD_ALIGNED), ``Jdqd[i]`` (6,)
     classical acceleration at q̈ = 0 [m/s², rad/s²], ``placement[i]`` (pin.SE3), ``velocity[i]`` (6,).
     """
@@ -204,6 +225,10 @@ class DynamicsTerms:
         self.velocity = np.zeros((len(robot.hands), 6))
         self.placement: list[pin.SE3] = [pin.SE3.Identity() for _ in robot.hands]
         self._chol: np.ndarray | None = None
+        # C++ crba fills only the upper triangle of data.M; pin 4.1's Python binding returns it
+        # symmetrized. Check once which one we have, and symmetrize only if needed.
+        pin.crba(self.model, self.data, pin.randomConfiguration(self.model))
+        self._crba_symmetric = bool(np.array_equal(self.data.M, self.data.M.T))
 
     def update(self, q: np.ndarray, v: np.ndarray) -> None:
         m, d = self.model, self.data
@@ -211,8 +236,9 @@ class DynamicsTerms:
         pin.nonLinearEffects(m, d, q, v)
         pin.forwardKinematics(m, d, q, v, self._zero)  # data.a = J̇ q̇ terms (no gravity)
         pin.computeJointJacobians(m, d)  # uses data.oMi from forwardKinematics
-        np.copyto(self.M, d.M)
-        self.M[self._lower] = self.M.T[self._lower]
+        np.copyto(self.M, d.M)  # a copy: data.M is a view that the next algorithm overwrites
+        if not self._crba_symmetric:
+            self.M[self._lower] = self.M.T[self._lower]
         np.copyto(self.h, d.nle)
         for i, fid in enumerate(self.frame_ids):  # hands (2), not joints
             self.placement[i] = pin.updateFramePlacement(m, d, fid)
@@ -347,17 +373,18 @@ class QPInverseDynamics:
     def commanded_acceleration(self, i: int, target: HandTarget) -> np.ndarray:
         """Commanded acceleration of hand i for ``target`` ((3,) or (6,), world) from the cached terms."""
         T = self.terms
-        a = np.zeros(6 if target.has_angular else 3)
+        a = np.zeros(6) if target._has_angular else np.zeros(3)
         if target.acceleration is not None:
             a[:3] = target.acceleration
         if target.position is not None:
-            p, pd = T.placement[i].translation, T.velocity[i, :3]
-            vref = target.velocity if target.velocity is not None else 0.0
-            f = target.stiffness @ (target.position - p)
+            f = target.stiffness @ (target.position - T.placement[i].translation)
             if target.damping is not None:
-                f += target.damping @ (vref - pd)
-            a[:3] += T.inverse_lambda(i) @ f if target.impedance == "force" else f
-        if target.has_angular:
+                vel = -T.velocity[i, :3] if target.velocity is None else target.velocity - T.velocity[i, :3]
+                f += target.damping @ vel
+            if target.impedance == "force":
+                f = T.inverse_lambda(i) @ f
+            a[:3] += f
+        if target._has_angular:
             if target.angular_acceleration is not None:
                 a[3:] = target.angular_acceleration
             if target.rotation is not None:
@@ -392,12 +419,14 @@ class QPInverseDynamics:
             a = self.commanded_acceleration(i, target)
             commanded[name] = a
             k = a.shape[0]
-            np.multiply(self._sqrt_w_lin, np.sqrt(target.weight), out=sw[m : m + 3])
+            w = sw[m : m + k]
+            np.multiply(self._sqrt_w_lin, target._sqrt_weight, out=w[:3])
             if k == 6:
-                sw[m + 3 : m + 6] = self._sqrt_w_ang * np.sqrt(target.angular_weight)
-            np.multiply(sw[m : m + k, None], T.J[i, :k], out=Jw[m : m + k])
-            np.subtract(a, T.Jdqd[i, :k], out=bw[m : m + k])
-            bw[m : m + k] *= sw[m : m + k]
+                w[3:] = self._sqrt_w_ang * target._sqrt_angular_weight
+            np.multiply(w[:, None], T.J[i, :k], out=Jw[m : m + k])
+            b = bw[m : m + k]
+            np.subtract(a, T.Jdqd[i, :k], out=b)
+            b *= w
             m += k
         J_, b_ = Jw[:m], bw[:m]
         # --- cost: P = J̃ᵀJ̃ + w_p N + εI, c = −(J̃ᵀ b̃ + w_p N q̈_p), N = I − J̃ᵀ X, X = (J̃J̃ᵀ+λ²I)⁻¹J̃
@@ -408,17 +437,17 @@ class QPInverseDynamics:
         qdd_p -= self._kd * v
         if m:
             A = J_ @ J_.T
-            A0 = A.copy() if self._sigma0 > 0 else A
             A.flat[:: m + 1] += self._lambda2
             L, X, info = self._dposv(A, J_)
             if info == 0 and self._sigma0 > 0:
                 # near a singularity (smallest Cholesky pivot of J̃J̃ᵀ below σ₀, an upper bound of
                 # σ_min) widen λ: the posture then takes over the singular directions and damps
                 # the self-motion a stretched arm would otherwise get from huge task accelerations.
-                sigma = float(np.abs(L.diagonal()).min())
+                sigma = L.diagonal().min()
                 if sigma < self._sigma0:
-                    A0.flat[:: m + 1] += self._lambda2 + self._lambda_max2 * (1.0 - (sigma / self._sigma0) ** 2)
-                    _, X, info = self._dposv(A0, J_)
+                    A = J_ @ J_.T
+                    A.flat[:: m + 1] += self._lambda2 + self._lambda_max2 * (1.0 - (sigma / self._sigma0) ** 2)
+                    _, X, info = self._dposv(A, J_)
             if info != 0:
                 return self._fallback(q, v, f"hand Jacobian system not positive definite (info {info})", commanded, {"terms": t1 - t0}, t0, time.perf_counter())
             np.matmul(J_.T, J_ - w_p * X, out=P)
