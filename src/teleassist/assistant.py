@@ -19,7 +19,9 @@ with the stiffness ``K^P`` clamped to the robot's safe range and the damping rec
 
 Phase: φ advances with progress, not only with the clock: at full speed while the hands are within
 ``progress_tolerance[0]`` standard deviations (Mahalanobis distance) of the components the
-demonstrations were in at φ, not at all beyond ``progress_tolerance[1]`` (linear in between), so a
+demonstrations were in at φ, at ``min_rate`` of it beyond ``progress_tolerance[1]`` (linear in
+between; never quite stopped, so a hand that cannot be where the demonstrations were, e.g. a valve
+that turned less, does not deadlock the task), so a
 held-up operator (or a stiff valve) does not make the plan run away, and a precise phase (grasp,
 turn) waits for the hand where a loose one (approach) does not.
 
@@ -73,7 +75,8 @@ class TaskModel:
     horizon: int = 80
     replan_every: int = 20
     control_weight: float = 0.05
-    progress_tolerance: tuple[float, float] = (0.03, 0.09)
+    progress_tolerance: tuple[float, float] = (2.0, 4.0)
+    min_rate: float = 0.2
     operator_variance: float = 4.0
     ramp_time: float = 0.5
     task_name: str = ""
@@ -112,6 +115,7 @@ class TaskModel:
             replan_every=ms.replan_every,
             control_weight=ms.control_weight,
             progress_tolerance=tuple(ms.progress_tolerance),
+            min_rate=ms.min_rate,
             operator_variance=task.sharing.operator_variance,
             ramp_time=task.sharing.ramp_time,
             task_name=task.name,
@@ -157,6 +161,7 @@ class TaskModel:
             replan_every=self.replan_every,
             control_weight=self.control_weight,
             progress_tolerance=list(self.progress_tolerance),
+            min_rate=self.min_rate,
             operator_variance=self.operator_variance,
             ramp_time=self.ramp_time,
             task_name=self.task_name,
@@ -202,6 +207,7 @@ class TaskModel:
             replan_every=int(header["replan_every"]),
             control_weight=float(header["control_weight"]),
             progress_tolerance=tuple(header["progress_tolerance"]),
+            min_rate=float(header.get("min_rate", 0.2)),
             operator_variance=float(header["operator_variance"]),
             ramp_time=float(header["ramp_time"]),
             task_name=header.get("task_name", ""),
@@ -366,19 +372,35 @@ class Assistant:
             self._world_components = (means[:, : self.D], 0.5 * (P + np.swapaxes(P, 1, 2)))
         return self._world_components
 
-    def progress_distance(self, x: np.ndarray, phase: float) -> float:
-        """Mahalanobis distance [σ] of the hands' positions to the components active at ``phase``.
-
-        The components active at φ are those whose time weight is at least a tenth of the largest;
-        the distance is the smallest over them (between two components the hand may be near
-        either). It is small when the hand is where the demonstrations were at that phase.
-        """
+    def _active(self, x: np.ndarray, phase: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Components active at φ (time weight ≥ a tenth of the largest), their log time weights
+        and the squared Mahalanobis distances [σ²] of the hands' positions ``x`` to them."""
         means, precisions = self._components_in_world()
         lw = self.model._log_weights(np.array([phase]))[:, 0]
         active = np.flatnonzero(lw >= lw.max() + math.log(0.1))
         diff = x[None, :] - means[active]
         m2 = np.einsum("ki,kij,kj->k", diff, precisions[active], diff)
-        return float(np.sqrt(max(0.0, m2.min())))
+        return active, lw[active], np.maximum(m2, 0.0)
+
+    def progress_distance(self, x: np.ndarray, phase: float) -> float:
+        """Mahalanobis distance [σ] of the hands' positions to the components active at ``phase``.
+
+        The distance is the smallest over the active components (between two components the hand
+        may be near either). It is small when the hand is where the demonstrations were at φ.
+        """
+        return float(np.sqrt(self._active(x, phase)[2].min()))
+
+    def grip_state(self, x: np.ndarray, phase: float) -> float:
+        """Expected gripper state [0, 1] given the phase *and* where the hands are.
+
+        Among the components active at φ, each weighs by its time weight times the likelihood of
+        the hands' positions: the gripper closes (or opens) where the demonstrations did, not when
+        the clock says so, so a hand that lags at the end of a turn keeps holding until it is there.
+        """
+        active, lw, m2 = self._active(x, phase)
+        logit = lw - 0.5 * m2
+        w = np.exp(logit - logit.max())
+        return float(w @ self.model.grip[active] / w.sum())
 
     def _advance_phase(self, t: float, zeta: np.ndarray) -> float:
         """Move φ forward by the elapsed time, slowed when the hands are far (in σ) from where the
@@ -391,7 +413,7 @@ class Assistant:
         self.t_last_replan = t
         m0, m1 = self.model.progress_tolerance
         self.progress_sigma = self.progress_distance(zeta[: self.D], self.phase)
-        rate = float(np.clip((m1 - self.progress_sigma) / (m1 - m0), 0.0, 1.0))
+        rate = float(np.clip((m1 - self.progress_sigma) / (m1 - m0), self.model.min_rate, 1.0))
         self.phase = min(1.0, self.phase + rate * dt / self.model.duration)
         return rate
 
@@ -488,7 +510,7 @@ class Assistant:
             authority = fusion.authority_level
 
         # gripper: the model's phase in autonomous mode; the operator's flags where it gives them
-        model_grip = self.model.grip_at(self.phase) > 0.5
+        model_grip = self.grip_state(x, self.phase) > 0.5
         grasp = {}
         for h in self.model.hands:
             if self.mode == "autonomous":

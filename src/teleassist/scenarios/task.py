@@ -230,6 +230,7 @@ class ModelSettings:
     control_weight: float
     progress_tolerance: tuple[float, float]
     dt: float
+    min_rate: float = 0.2
 
 
 @dataclass(frozen=True)
@@ -304,6 +305,7 @@ class Task:
             control_weight=r.number(m, "control_weight", positive=True),
             progress_tolerance=tol,
             dt=r.number("demonstrations", "dt", positive=True),
+            min_rate=r.number(m, "min_rate", 0.2, nonneg=True),
         )
         s = "sharing"
         r.table(s)
