@@ -12,9 +12,12 @@ import scipy.linalg as sla
 from scipy.stats import ortho_group
 
 from teleassist.control import double_integrator, lifted, solve_lqt, tracking_cost
+from teleassist.control.lqt import HAVE_NUMBA
 from teleassist.errors import InputError, NotPositiveDefiniteError
 
 REL = 1e-8  # batch vs recursive, relative to the largest entry of the batch quantity
+# The recursive solver's loops run in numpy or, when installed, compiled by numba: test both.
+BACKENDS = ["numpy"] + (["numba"] if HAVE_NUMBA else [])
 
 
 def _rotation(basis, angle):
@@ -84,8 +87,8 @@ def dense_lifted_reference(mu, Q, R, zeta1, A, B):
 # ---------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("method", ["recursive", "batch"])
-def test_solution_is_the_least_squares_minimizer_of_the_multiframe_cost(method):
+@pytest.mark.parametrize("method, backend", [("batch", "numpy")] + [("recursive", b) for b in BACKENDS])
+def test_solution_is_the_least_squares_minimizer_of_the_multiframe_cost(method, backend):
     """u_hat equals the weighted least-squares solution of cost (4) over the stacked residuals."""
     mu, Q, R, zeta1, A, B = make_problem(D=2, P=2, T=40, seed=3)
     P, T, d = mu.shape
@@ -102,7 +105,7 @@ def test_solution_is_the_least_squares_minimizer_of_the_multiframe_cost(method):
     rhs.append(np.zeros((T - 1) * B.shape[1]))
     J, y = np.vstack(rows), np.concatenate(rhs)
     u_ls = sla.lstsq(J, y)[0]
-    plan = solve_lqt(mu, Q, R, zeta1, A, B, method=method, full_covariance=True)
+    plan = solve_lqt(mu, Q, R, zeta1, A, B, method=method, full_covariance=True, backend=backend)
     assert rel_err(plan.u.ravel(), u_ls) < 1e-9
     # Sigma_u is the inverse Gauss-Newton Hessian of c/2: (J^T J)^{-1}, from J's QR factor.
     Rq = sla.qr(J, mode="r")[0][: J.shape[1]]
@@ -153,10 +156,11 @@ def test_recursive_solution_matches_the_papers_dense_formula_and_batch_gain():
 @pytest.mark.parametrize("P", [1, 2, 3])
 def test_batch_and_recursive_agree_on_time_varying_frames(D, P):
     mu, Q, R, zeta1, A, B = make_problem(D=D, P=P, T=200, seed=10 * D + P)
-    rec = solve_lqt(mu, Q, R, zeta1, A, B, method="recursive")
     bat = solve_lqt(mu, Q, R, zeta1, A, B, method="batch")
-    for name in ("u", "zeta", "Sigma_u", "Sigma_zeta", "gains", "innovation_cov"):
-        assert rel_err(getattr(rec, name), getattr(bat, name)) <= REL, name
+    for backend in BACKENDS:
+        rec = solve_lqt(mu, Q, R, zeta1, A, B, method="recursive", backend=backend)
+        for name in ("u", "zeta", "Sigma_u", "Sigma_zeta", "gains", "innovation_cov"):
+            assert rel_err(getattr(rec, name), getattr(bat, name)) <= REL, (backend, name)
     # Shapes of the contract.
     assert rec.u.shape == (199, D) and rec.zeta.shape == (200, 2 * D)
     assert rec.Sigma_u.shape == (199, D, D) and rec.Sigma_zeta.shape == (200, 2 * D, 2 * D)
@@ -164,9 +168,10 @@ def test_batch_and_recursive_agree_on_time_varying_frames(D, P):
 
 
 @pytest.mark.parametrize("T", [2, 3, 7])
-def test_batch_and_recursive_agree_on_short_horizons(T):
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_batch_and_recursive_agree_on_short_horizons(T, backend):
     mu, Q, R, zeta1, A, B = make_problem(D=2, P=2, T=T, seed=T)
-    rec = solve_lqt(mu, Q, R, zeta1, A, B, method="recursive", full_covariance=True)
+    rec = solve_lqt(mu, Q, R, zeta1, A, B, method="recursive", full_covariance=True, backend=backend)
     bat = solve_lqt(mu, Q, R, zeta1, A, B, method="batch", full_covariance=True)
     for name in ("u", "zeta", "Sigma_u", "Sigma_zeta", "gains", "Sigma_u_full", "Sigma_zeta_full"):
         assert rel_err(getattr(rec, name), getattr(bat, name)) <= REL, name
@@ -318,10 +323,24 @@ def _bad(kind):
         ("T1", InputError, r"T = 1"),
     ],
 )
-@pytest.mark.parametrize("method", ["recursive", "batch"])
-def test_bad_input_raises_a_clear_error(kind, error, match, method):
+@pytest.mark.parametrize("method, backend", [("batch", "numpy")] + [("recursive", b) for b in BACKENDS])
+def test_bad_input_raises_a_clear_error(kind, error, match, method, backend):
     with pytest.raises(error, match=match):
-        solve_lqt(*_bad(kind), method=method)
+        solve_lqt(*_bad(kind), method=method, backend=backend)
+
+
+@pytest.mark.skipif(not HAVE_NUMBA, reason="numba is not installed: only the numpy backend exists")
+def test_compiled_and_numpy_backends_agree_to_rounding():
+    mu, Q, R, zeta1, A, B = make_problem(D=3, P=3, T=150, seed=20)
+    a = solve_lqt(mu, Q, R, zeta1, A, B, backend="numpy")
+    b = solve_lqt(mu, Q, R, zeta1, A, B, backend="numba")
+    for name in ("u", "zeta", "Sigma_u", "Sigma_zeta", "gains", "innovation_cov"):
+        assert rel_err(getattr(b, name), getattr(a, name)) < 1e-11, name
+
+
+def test_unknown_backend_is_rejected():
+    with pytest.raises(InputError, match="backend"):
+        solve_lqt(*make_problem(D=2, P=1, T=5), backend="cuda")
 
 
 def test_unknown_method_is_rejected():

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from teleassist.control import MPC, double_integrator, solve_lqt
+from teleassist.control.lqt import HAVE_NUMBA
 from teleassist.errors import InputError
 
 D, DT, R, HORIZON = 2, 0.05, 1e-2, 30
@@ -55,9 +56,10 @@ def test_shrinking_end_plans_only_the_remaining_steps():
     assert mpc.plan(np.zeros(4), t_index=39).T == 2  # at least one control, holding the last target
 
 
-def test_replanning_in_the_same_window_reuses_the_backward_pass_exactly():
+@pytest.mark.parametrize("backend", ["numpy"] + (["numba"] if HAVE_NUMBA else []))
+def test_replanning_in_the_same_window_reuses_the_backward_pass_exactly(backend):
     mu, Q = task(N=40)
-    mpc = MPC(D=D, dt=DT, R=R, horizon=HORIZON)
+    mpc = MPC(D=D, dt=DT, R=R, horizon=HORIZON, backend=backend)
     mpc.set_targets(mu, Q)
     mpc.plan(np.zeros(4), t_index=39)
     second = mpc.plan(np.array([0.5, 0.0, -1.0, 0.2]), t_index=45)  # same (held) window

@@ -48,6 +48,12 @@ of ``zeta_t``); the pass is an associative scan over the affine maps
 ``Sigma -> F Sigma F^T + W`` (log2(T) batched products). Sampling draws ``e_t`` and runs the same
 closed loop, exactly and without forming the ``(T D)^2`` covariance. Cost ``O(T d^3)``.
 
+Backends of the recursive solver: its two passes are loops over ``T`` steps of small matrix
+products. ``backend="numpy"`` runs them as a few BLAS/LAPACK calls per step (``scipy.linalg.blas``
+``dgemm``, ``lapack.dposv``, Fortran-ordered buffers; ~4 calls per step, i.e. ~1 ms for
+``T = 200``); ``backend="numba"`` (the default ``"auto"`` when numba is installed) runs the same
+recursions compiled (~0.1 ms for ``T = 200``, ``D = 2``). Both give the same numbers to rounding.
+
 The Riccati gains are those of the batch solution: ``K_t`` is the first block row of
 ``Sigma_u^{tail} S_u^{tail T} Q S_zeta^{tail}`` of the problem that starts at ``zeta_t``
 (``t = 0``: ``Sigma_u S_u^T Q_s S_zeta``).
@@ -55,6 +61,7 @@ The Riccati gains are those of the batch solution: ``K_t`` is the first block ro
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -63,7 +70,7 @@ from scipy.linalg import blas, lapack, solve_triangular
 from ..errors import InputError, NotPositiveDefiniteError
 from .lifted import _check_system, lifted, matrix_powers
 
-__all__ = ["LQTPlan", "MultiFrameLQT", "solve_lqt", "tracking_cost", "fuse_frames"]
+__all__ = ["BACKENDS", "HAVE_NUMBA", "LQTPlan", "MultiFrameLQT", "fuse_frames", "solve_lqt", "tracking_cost"]
 
 _METHODS = ("recursive", "batch")
 _SYM_RTOL = 1e-6  # accepted relative asymmetry of a precision matrix (then symmetrized)
@@ -71,11 +78,278 @@ _PSD_RTOL = 1e-10  # accepted negative eigenvalue, relative to the largest diago
 
 
 # --------------------------------------------------------------------------------------------
+# Compiled kernels (numba, optional)
+# --------------------------------------------------------------------------------------------
+# The recursive solver is a loop over T steps of small (d <= ~12) matrix operations. In numpy each
+# step costs a handful of library calls (~1 us each), which bounds a T = 200 solve near 1 ms; the
+# same loops compiled by numba run in tens of microseconds. numba is optional: without it (or with
+# TELEASSIST_NUMBA=0 in the environment) the numpy/BLAS implementation above is used, and the tests
+# check that both give the same numbers.
+
+try:
+    if os.environ.get("TELEASSIST_NUMBA", "1") == "0":
+        raise ImportError("disabled by TELEASSIST_NUMBA=0")
+    import numba as _numba
+except ImportError:  # pragma: no cover - depends on the environment
+    _numba = None
+
+HAVE_NUMBA = _numba is not None
+BACKENDS = ("auto", "numpy", "numba")
+
+
+def _resolve_backend(backend: str) -> str:
+    if backend not in BACKENDS:
+        raise InputError(f"backend: expected one of {BACKENDS}, got {backend!r}")
+    if backend == "numba" and not HAVE_NUMBA:
+        raise InputError("backend: 'numba' requested but numba is not installed")
+    if backend == "auto":
+        return "numba" if HAVE_NUMBA else "numpy"
+    return backend
+
+
+if HAVE_NUMBA:
+    _jit = _numba.njit(cache=True, nogil=True)
+    # Reassociation lets LLVM vectorize the small reductions; NaN/inf semantics are kept.
+    _jit_fast = _numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz", "arcp"})
+
+    @_jit
+    def _nb_fuse(mu, Q, check, sym_rtol, psd_rtol):  # pragma: no cover - compiled
+        """Fused Q_t, q_t, c_t; status: 0 ok, 1 NaN mu, 2 NaN Q, 3 asymmetric, 4 not PSD, at (j, t)."""
+        P, T, d = mu.shape
+        Qs = np.zeros((T, d, d))
+        q = np.zeros((T, d))
+        c = np.zeros(T)
+        for j in range(P):
+            for t in range(T):
+                for i in range(d):
+                    if not np.isfinite(mu[j, t, i]):
+                        return Qs, q, c, 1, j, t
+        for j in range(P):
+            for t in range(T):
+                for i in range(d):
+                    for k in range(d):
+                        if not np.isfinite(Q[j, t, i, k]):
+                            return Qs, q, c, 2, j, t
+        S = np.empty((d, d))
+        L = np.zeros((d, d))
+        for j in range(P):
+            for t in range(T):
+                tr = 0.0
+                for i in range(d):
+                    tr += Q[j, t, i, i]
+                scale = abs(tr) + 1e-300
+                for i in range(d):
+                    for k in range(d):
+                        S[i, k] = 0.5 * (Q[j, t, i, k] + Q[j, t, k, i])
+                if check:
+                    for i in range(d):
+                        for k in range(i + 1, d):
+                            if abs(Q[j, t, i, k] - Q[j, t, k, i]) > sym_rtol * scale:
+                                return Qs, q, c, 3, j, t
+                    # Cholesky of S + psd_rtol * scale * I: fails iff an eigenvalue < -psd_rtol * scale.
+                    for k in range(d):
+                        s = S[k, k] + psd_rtol * scale
+                        for m in range(k):
+                            s -= L[k, m] * L[k, m]
+                        if not s > 0.0:
+                            return Qs, q, c, 4, j, t
+                        L[k, k] = np.sqrt(s)
+                        for i in range(k + 1, d):
+                            s = S[i, k]
+                            for m in range(k):
+                                s -= L[i, m] * L[k, m]
+                            L[i, k] = s / L[k, k]
+                for i in range(d):
+                    s = 0.0
+                    for k in range(d):
+                        Qs[t, i, k] += S[i, k]
+                        s += S[i, k] * mu[j, t, k]
+                    q[t, i] += s
+                    c[t] += mu[j, t, i] * s
+        return Qs, q, c, 0, -1, -1
+
+    @_jit_fast
+    def _nb_backward(A, B, Qs, q, R):  # pragma: no cover - compiled
+        """Backward Riccati (module docstring); returns X = [K_t, -k_t], H_t^{-1}, failing step or -1."""
+        T, d = q.shape
+        D = B.shape[1]
+        X = np.zeros((T - 1, D, d + 1))
+        Hinv = np.zeros((T - 1, D, D))
+        P = Qs[T - 1].copy()
+        p = q[T - 1].copy()
+        PA = np.empty((d, d))
+        PB = np.empty((d, D))
+        H = np.empty((D, D))
+        G = np.empty((D, d))
+        g1 = np.empty(D)
+        L = np.zeros((D, D))
+        Y = np.empty((D, d + 1 + D))
+        z = np.empty(D)
+        Pn = np.empty((d, d))
+        pn = np.empty(d)
+        for t in range(T - 2, -1, -1):
+            # Loops ordered so that the innermost index runs along rows (contiguous, vectorizable).
+            PA[:, :] = 0.0
+            PB[:, :] = 0.0
+            for i in range(d):
+                for m in range(d):
+                    a = P[i, m]
+                    for j in range(d):
+                        PA[i, j] += a * A[m, j]
+                    for j in range(D):
+                        PB[i, j] += a * B[m, j]
+            for i in range(D):
+                for j in range(D):
+                    s = R[t, i, j]
+                    for m in range(d):
+                        s += B[m, i] * PB[m, j]
+                    H[i, j] = s
+                for j in range(d):
+                    s = 0.0
+                    for m in range(d):
+                        s += B[m, i] * PA[m, j]
+                    G[i, j] = s
+                s = 0.0
+                for m in range(d):
+                    s += B[m, i] * p[m]
+                g1[i] = s
+            # H = L L^T, then H Y = [G | g1 | I].
+            for k in range(D):
+                s = H[k, k]
+                for m in range(k):
+                    s -= L[k, m] * L[k, m]
+                if not s > 0.0:
+                    return X, Hinv, t
+                L[k, k] = np.sqrt(s)
+                for i in range(k + 1, D):
+                    s = 0.5 * (H[i, k] + H[k, i])
+                    for m in range(k):
+                        s -= L[i, m] * L[k, m]
+                    L[i, k] = s / L[k, k]
+            for col in range(d + 1 + D):
+                for i in range(D):
+                    if col < d:
+                        y = G[i, col]
+                    elif col == d:
+                        y = g1[i]
+                    else:
+                        y = 1.0 if i == col - d - 1 else 0.0
+                    for m in range(i):
+                        y -= L[i, m] * z[m]
+                    z[i] = y / L[i, i]
+                for i in range(D - 1, -1, -1):
+                    y = z[i]
+                    for m in range(i + 1, D):
+                        y -= L[m, i] * z[m]
+                    z[i] = y / L[i, i]
+                for i in range(D):
+                    Y[i, col] = z[i]
+            for i in range(D):
+                for j in range(d):
+                    X[t, i, j] = Y[i, j]
+                X[t, i, d] = -Y[i, d]
+                for j in range(D):
+                    Hinv[t, i, j] = Y[i, d + 1 + j]
+            if t > 0:
+                # P_t = Q_t + A^T P A - G^T K,  p_t = q_t + A^T p - G^T k  (G = B^T P A).
+                for i in range(d):
+                    for j in range(d):
+                        Pn[i, j] = Qs[t, i, j]
+                    for m in range(d):
+                        a = A[m, i]
+                        for j in range(d):
+                            Pn[i, j] += a * PA[m, j]
+                    for m in range(D):
+                        a = G[m, i]
+                        for j in range(d):
+                            Pn[i, j] -= a * Y[m, j]
+                for i in range(d):
+                    s = q[t, i]
+                    for m in range(d):
+                        s += A[m, i] * p[m]
+                    for m in range(D):
+                        s -= G[m, i] * Y[m, d]
+                    pn[i] = s
+                for i in range(d):
+                    p[i] = pn[i]
+                    for j in range(d):
+                        P[i, j] = 0.5 * (Pn[i, j] + Pn[j, i])
+        return X, Hinv, -1
+
+    @_jit_fast
+    def _nb_forward(A, B, X, Hinv, zeta1):  # pragma: no cover - compiled
+        """Closed-loop means and per-step marginals (module docstring)."""
+        n, D, n1 = X.shape
+        d = n1 - 1
+        u = np.empty((n, D))
+        zeta = np.empty((n + 1, d))
+        Su = np.empty((n, D, D))
+        Sz = np.zeros((n + 1, d, d))
+        for i in range(d):
+            zeta[0, i] = zeta1[i]
+        F = np.empty((d, d))
+        KS = np.empty((D, d))
+        FS = np.empty((d, d))
+        BH = np.empty((d, D))
+        for t in range(n):
+            for i in range(D):
+                s = -X[t, i, d]
+                for m in range(d):
+                    s -= X[t, i, m] * zeta[t, m]
+                u[t, i] = s
+            for i in range(d):
+                s = 0.0
+                for m in range(d):
+                    s += A[i, m] * zeta[t, m]
+                for m in range(D):
+                    s += B[i, m] * u[t, m]
+                zeta[t + 1, i] = s
+                for j in range(d):
+                    s = A[i, j]
+                    for m in range(D):
+                        s -= B[i, m] * X[t, m, j]
+                    F[i, j] = s
+                for j in range(D):
+                    s = 0.0
+                    for m in range(D):
+                        s += B[i, m] * Hinv[t, m, j]
+                    BH[i, j] = s
+            KS[:, :] = 0.0
+            for i in range(D):
+                for m in range(d):
+                    a = X[t, i, m]
+                    for j in range(d):
+                        KS[i, j] += a * Sz[t, m, j]
+            for i in range(D):
+                for j in range(D):
+                    s = Hinv[t, i, j]
+                    for m in range(d):
+                        s += KS[i, m] * X[t, j, m]
+                    Su[t, i, j] = s
+            FS[:, :] = 0.0
+            for i in range(d):
+                for m in range(d):
+                    a = F[i, m]
+                    for j in range(d):
+                        FS[i, j] += a * Sz[t, m, j]
+            for i in range(d):
+                for j in range(i, d):
+                    s = 0.0
+                    for m in range(d):
+                        s += FS[i, m] * F[j, m]
+                    for m in range(D):
+                        s += BH[i, m] * B[j, m]
+                    Sz[t + 1, i, j] = s
+                    Sz[t + 1, j, i] = s
+        return u, zeta, Su, Sz
+
+
+# --------------------------------------------------------------------------------------------
 # Input checks and frame fusion
 # --------------------------------------------------------------------------------------------
 
 
-def _as_targets(mu, Q, d: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+def _as_targets(mu, Q, d: int | None = None, finite: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Shapes ``mu (P, T, d)``, ``Q (P, T, d, d)`` (a missing frame axis is added)."""
     mu = np.asarray(mu, dtype=float)
     Q = np.asarray(Q, dtype=float)
@@ -93,10 +367,10 @@ def _as_targets(mu, Q, d: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         raise InputError(f"mu: state size {mu.shape[-1]} does not match the system's d = {d}")
     if mu.shape[1] < 2:
         raise InputError(f"mu: the horizon needs at least T = 2 steps, got T = {mu.shape[1]}")
-    if not np.isfinite(mu).all():
+    if finite and not np.isfinite(mu).all():
         bad = np.argwhere(~np.isfinite(mu))[0]
         raise InputError(f"mu: NaN or inf at frame {bad[0]}, step {bad[1]}")
-    if not np.isfinite(Q).all():
+    if finite and not np.isfinite(Q).all():
         bad = np.argwhere(~np.isfinite(Q))[0]
         raise InputError(f"Q: NaN or inf at frame {bad[0]}, step {bad[1]}")
     return mu, Q
@@ -129,7 +403,8 @@ def _check_psd(Q: np.ndarray, name: str) -> np.ndarray:
     return Q
 
 
-def fuse_frames(mu, Q, d: int | None = None, check: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def fuse_frames(mu, Q, d: int | None = None, check: bool = True,
+                backend: str = "auto") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Sum the frames' quadratic terms step by step.
 
     ``sum_j (mu_t^(j) - zeta)^T Q_t^(j) (mu_t^(j) - zeta) = zeta^T Q_t zeta - 2 q_t^T zeta + c_t`` with
@@ -141,11 +416,30 @@ def fuse_frames(mu, Q, d: int | None = None, check: bool = True) -> tuple[np.nda
         mu: world targets ``(P, T, d)`` or ``(T, d)`` (units of the state).
         Q: world precisions ``(P, T, d, d)`` or ``(T, d, d)``, each symmetric PSD.
         d: expected state size, if known.
-        check: validate symmetry and PSD (skip only for inputs already checked).
+        check: validate symmetry and PSD (skip only for inputs already checked); NaN and inf are
+            always rejected.
+        backend: ``"auto"``, ``"numpy"`` or ``"numba"`` (compiled loops, if installed).
 
     Returns:
         ``Q_t (T, d, d)``, ``q_t (T, d)``, ``c_t (T,)``.
     """
+    if _resolve_backend(backend) == "numba":
+        mu, Q = _as_targets(mu, Q, d, finite=False)
+        mu, Q = np.ascontiguousarray(mu), np.ascontiguousarray(Q)
+        Qs, q, c, status, j, t = _nb_fuse(mu, Q, check, _SYM_RTOL, _PSD_RTOL)
+        if status == 1:
+            raise InputError(f"mu: NaN or inf at frame {j}, step {t}")
+        if status == 2:
+            raise InputError(f"Q: NaN or inf at frame {j}, step {t}")
+        if status == 3:
+            asym = np.abs(Q[j, t] - Q[j, t].T).max()
+            raise NotPositiveDefiniteError(f"Q: matrix at index {(j, t)} is not symmetric (max asymmetry {asym:.3g})")
+        if status == 4:
+            low = np.linalg.eigvalsh(0.5 * (Q[j, t] + Q[j, t].T)).min()
+            raise NotPositiveDefiniteError(
+                f"Q: matrix at index {(j, t)} is not positive semi-definite (smallest eigenvalue {low:.3g})"
+            )
+        return Qs, q, c
     mu, Q = _as_targets(mu, Q, d)
     if check:
         Q = _check_psd(Q, "Q")
@@ -319,11 +613,12 @@ class MultiFrameLQT:
     can keep the backward pass when only the state changed.
     """
 
-    def __init__(self, A, B, T: int) -> None:
+    def __init__(self, A, B, T: int, backend: str = "auto") -> None:
         A, B = _check_system(A, B)
         if isinstance(T, bool) or not isinstance(T, (int, np.integer)) or T < 2:
             raise InputError(f"T: expected an integer horizon >= 2, got {T!r}")
-        self.A, self.B, self.T = A, B, int(T)
+        self.A, self.B, self.T = np.ascontiguousarray(A), np.ascontiguousarray(B), int(T)
+        self.backend = _resolve_backend(backend)
         d, D = B.shape
         self.d, self.D = d, D
         n1 = d + 1
@@ -362,6 +657,17 @@ class MultiFrameLQT:
         Returns:
             ``X (T-1, D, d+1) = [K_t, -k_t]`` and ``H_inv (T-1, D, D)``.
         """
+        if self.backend == "numba":
+            X, H_inv, failed = _nb_backward(self.A, self.B, np.ascontiguousarray(Qs), np.ascontiguousarray(q),
+                                            np.ascontiguousarray(R))
+            if failed >= 0:
+                raise NotPositiveDefiniteError(
+                    f"R + B^T P B is not positive definite at step {failed}; check R (must be PD) and the scale of Q"
+                )
+            return X, H_inv
+        return self._backward_numpy(Qs, q, c, R)
+
+    def _backward_numpy(self, Qs, q, c, R):
         T, d, D = self.T, self.d, self.D
         n1 = d + 1
         self._set_R(R)
@@ -399,6 +705,12 @@ class MultiFrameLQT:
 
         Returns ``u (T-1, D)``, ``zeta (T, d)``, ``Sigma_u (T-1, D, D)``, ``Sigma_zeta (T, d, d)``.
         """
+        if self.backend == "numba":
+            return _nb_forward(self.A, self.B, np.ascontiguousarray(X), np.ascontiguousarray(H_inv),
+                               np.ascontiguousarray(zeta1))
+        return self._forward_numpy(X, H_inv, zeta1)
+
+    def _forward_numpy(self, X, H_inv, zeta1):
         T, d, D = self.T, self.d, self.D
         n = T - 1
         n1 = d + 1
@@ -529,7 +841,7 @@ class MultiFrameLQT:
         """Solve the multi-frame LQT (see :func:`solve_lqt`)."""
         if method not in _METHODS:
             raise InputError(f"method: expected one of {_METHODS}, got {method!r}")
-        Qs, q, c = fuse_frames(mu, Q, self.d, check=check_inputs)
+        Qs, q, c = fuse_frames(mu, Q, self.d, check=check_inputs, backend=self.backend)
         if Qs.shape[0] != self.T:
             raise InputError(f"mu: horizon T = {Qs.shape[0]} does not match the solver's T = {self.T}")
         Rt = _as_control_precision(R, self.D, self.T)
@@ -553,7 +865,7 @@ class MultiFrameLQT:
 
 
 def solve_lqt(mu, Q, R, zeta1, A, B, method: str = "recursive", full_covariance: bool = False,
-              check_inputs: bool = True) -> LQTPlan:
+              check_inputs: bool = True, backend: str = "auto") -> LQTPlan:
     """Multi-frame LQT of Section III as distributions over controls and states.
 
     Args:
@@ -568,6 +880,8 @@ def solve_lqt(mu, Q, R, zeta1, A, B, method: str = "recursive", full_covariance:
             Cholesky, ``O((T D)^3)``).
         full_covariance: also return the lifted ``Sigma_u_full`` and ``Sigma_zeta_full``.
         check_inputs: validate symmetry/PSD of every ``Q_t^(j)`` (skip only for checked inputs).
+        backend: ``"auto"`` (numba's compiled loops when installed, else numpy), ``"numpy"`` or
+            ``"numba"``; same numbers either way (to rounding).
 
     Returns:
         An :class:`LQTPlan`.
@@ -579,5 +893,5 @@ def solve_lqt(mu, Q, R, zeta1, A, B, method: str = "recursive", full_covariance:
     T = mu_arr.shape[-2]
     if T < 2:
         raise InputError(f"mu: the horizon needs at least T = 2 steps, got T = {T}")
-    return MultiFrameLQT(A, B, T).solve(mu, Q, R, zeta1, method=method, full_covariance=full_covariance,
-                                         check_inputs=check_inputs)
+    return MultiFrameLQT(A, B, T, backend=backend).solve(mu, Q, R, zeta1, method=method,
+                                                         full_covariance=full_covariance, check_inputs=check_inputs)

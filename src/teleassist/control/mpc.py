@@ -26,7 +26,7 @@ import numpy as np
 
 from ..errors import InputError
 from .lifted import _check_system, double_integrator
-from .lqt import LQTPlan, MultiFrameLQT, _as_control_precision, _as_state, fuse_frames
+from .lqt import LQTPlan, MultiFrameLQT, _as_control_precision, _as_state, _resolve_backend, fuse_frames
 
 __all__ = ["MPC"]
 
@@ -46,11 +46,12 @@ class MPC:
         method: ``"recursive"`` (default) or ``"batch"``.
         end: ``"hold"`` (window past the task's end repeats the last target) or ``"shrink"``.
         check_inputs: validate every target precision (symmetric PSD) when it enters.
+        backend: ``"auto"``, ``"numpy"`` or ``"numba"`` (see :func:`~teleassist.control.lqt.solve_lqt`).
     """
 
     def __init__(self, A=None, B=None, R=None, horizon: int | None = None, *, D: int | None = None,
                  dt: float | None = None, targets: TargetProvider | None = None, method: str = "recursive",
-                 end: str = "hold", check_inputs: bool = True) -> None:
+                 end: str = "hold", check_inputs: bool = True, backend: str = "auto") -> None:
         if A is None and B is None:
             if D is None or dt is None:
                 raise InputError("MPC: give the system as A, B or as D and dt (double integrator)")
@@ -72,6 +73,7 @@ class MPC:
         if targets is not None and not callable(targets):
             raise InputError("targets: expected a callable (t_index, T) -> (mu, Q)")
         self.method, self.end, self.check_inputs = method, end, check_inputs
+        self.backend = _resolve_backend(backend)
         self._provider = targets
         self._solvers: dict[int, MultiFrameLQT] = {}
         self._task: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
@@ -92,7 +94,7 @@ class MPC:
 
         Validated and fused over frames once; each replan then takes its window from them.
         """
-        Qs, q, c = fuse_frames(mu, Q, self.d, check=self.check_inputs)
+        Qs, q, c = fuse_frames(mu, Q, self.d, check=self.check_inputs, backend=self.backend)
         self._task = (Qs, q, c)
         self._task_version += 1
         self._cache_key = None
@@ -118,7 +120,7 @@ class MPC:
     def _solver(self, T: int) -> MultiFrameLQT:
         solver = self._solvers.get(T)
         if solver is None:
-            solver = self._solvers[T] = MultiFrameLQT(self.A, self.B, T)
+            solver = self._solvers[T] = MultiFrameLQT(self.A, self.B, T, backend=self.backend)
         return solver
 
     def _fused_window(self, t_index: int, mu, Q):
@@ -126,7 +128,7 @@ class MPC:
         if mu is not None or Q is not None:
             if mu is None or Q is None:
                 raise InputError("plan: give both mu and Q (or neither)")
-            return fuse_frames(mu, Q, self.d, check=self.check_inputs), None
+            return fuse_frames(mu, Q, self.d, check=self.check_inputs, backend=self.backend), None
         if self._provider is not None:
             mu, Q = self._provider(t_index, self.horizon)
             mu, Q = np.asarray(mu, dtype=float), np.asarray(Q, dtype=float)
@@ -136,7 +138,7 @@ class MPC:
                 return self._cache_fused, self._cache_key
             self._last_window = (mu.copy(), Q.copy())
             self._provider_version += 1
-            return fuse_frames(mu, Q, self.d, check=self.check_inputs), ("provider", self._provider_version)
+            return fuse_frames(mu, Q, self.d, check=self.check_inputs, backend=self.backend), ("provider", self._provider_version)
         if self._task is None:
             raise InputError("plan: no targets (call set_targets, pass a targets provider, or give mu and Q)")
         Qs, q, c = self._task

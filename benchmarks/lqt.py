@@ -1,0 +1,171 @@
+"""Timing of the multi-frame LQT solvers: recursive vs batch vs a naive dense reference.
+
+Run: ``python3 benchmarks/lqt.py`` (full grid T in {50, 100, 200, 400}, D in {2, 6}, P in {1, 2, 3})
+or ``python3 benchmarks/lqt.py --quick`` (a few sizes, fewer repetitions). Prints markdown tables.
+
+- *recursive*: ``solve_lqt(..., method="recursive")`` from raw per-frame arrays, including input
+  checks (symmetry/PSD of every ``Q_t^(j)``), frame fusion, backward Riccati, and the forward pass
+  with per-step ``Sigma_u``, ``Sigma_zeta``.
+- *batch*: ``solve_lqt(..., method="batch")`` (lifted Cholesky, per-step marginals and all gains).
+- *dense*: the paper's formula written the naive way (as pbdlib's scripts): dense block-diagonal
+  ``Q_s^(j)`` of size ``(T d)^2`` per frame, ``Sigma_u = inv(sum_j S_u^T Q^(j) S_u + R_s)`` by an
+  explicit inverse, ``Sigma_zeta = S_u Sigma_u S_u^T`` in full, first gain
+  ``Sigma_u S_u^T Q S_zeta``.
+- *MPC replan*: :class:`teleassist.control.MPC` with whole-task targets set once (checked and fused
+  once), replanning at a new task index each time (new window: full backward + forward pass), and
+  from a new state in an unchanged window (backward pass reused).
+
+BLAS runs on one thread by default (``--blas-threads``). Each entry is the median wall time over repetitions in the same run (the machine is shared, so
+medians); ratios are against the recursive solver measured in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+
+def _blas_threads_from_argv(argv: list[str]) -> str:
+    """``--blas-threads N`` must act before numpy loads OpenBLAS; 0 keeps the library default."""
+    value = "1"
+    for i, arg in enumerate(argv):
+        if arg == "--blas-threads" and i + 1 < len(argv):
+            value = argv[i + 1]
+        elif arg.startswith("--blas-threads="):
+            value = arg.split("=", 1)[1]
+    if value != "0":
+        for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+            os.environ[var] = value
+    return value
+
+
+BLAS_THREADS = _blas_threads_from_argv(sys.argv[1:]) if __name__ == "__main__" else "0"
+
+import numpy as np  # noqa: E402
+
+from teleassist.control import MPC, double_integrator, lifted, solve_lqt  # noqa: E402
+
+
+def make_problem(D: int, P: int, T: int, seed: int = 0, dt: float = 0.01, r: float = 1e-3):
+    """Random well-conditioned targets: SPD precisions with eigenvalues in [1, 100]."""
+    rng = np.random.default_rng(seed)
+    d = 2 * D
+    mu = np.cumsum(rng.normal(scale=0.01, size=(P, T, d)), axis=1)
+    V = np.linalg.qr(rng.normal(size=(P, T, d, d)))[0]
+    Q = V @ (rng.uniform(1.0, 100.0, size=(P, T, d))[..., None] * np.swapaxes(V, -1, -2))
+    Q = 0.5 * (Q + np.swapaxes(Q, -1, -2))
+    A, B = double_integrator(D, dt)
+    return mu, Q, r * np.eye(D), rng.normal(size=d), A, B
+
+
+def dense_reference(mu, Q, R, zeta1, A, B):
+    """The naive lifted solution: dense Q_s^(j), explicit inverse, full Sigma_zeta."""
+    P, T, d = mu.shape
+    D = B.shape[1]
+    S_zeta, S_u = lifted(A, B, T)
+    Rs = np.kron(np.eye(T - 1), R)
+    Hm = Rs.copy()
+    g = np.zeros((T - 1) * D)
+    G = np.zeros(((T - 1) * D, d))
+    for j in range(P):
+        Qj = np.zeros((T * d, T * d))
+        for t in range(T):
+            Qj[t * d:(t + 1) * d, t * d:(t + 1) * d] = Q[j, t]
+        SuQ = S_u.T @ Qj
+        Hm += SuQ @ S_u
+        g += SuQ @ (mu[j].ravel() - S_zeta @ zeta1)
+        G += SuQ @ S_zeta
+    Sigma_u = np.linalg.inv(Hm)
+    u = Sigma_u @ g
+    Sigma_zeta = S_u @ Sigma_u @ S_u.T
+    K1 = (Sigma_u @ G)[:D]
+    return u, Sigma_u, Sigma_zeta, K1
+
+
+def median_time(fn, budget_s: float, min_reps: int, max_reps: int) -> float:
+    """Median wall time [s] of ``fn()``; the number of repetitions fits ``budget_s``."""
+    t0 = time.perf_counter()
+    fn()
+    first = time.perf_counter() - t0
+    reps = int(np.clip(budget_s / max(first, 1e-9), min_reps, max_reps))
+    times = [first] if reps == 1 else []
+    for _ in range(reps if reps > 1 else 0):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def fmt_ms(t: float) -> str:
+    return f"{t * 1e3:.3f}" if t < 0.01 else f"{t * 1e3:.1f}"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="a few sizes and fewer repetitions")
+    ap.add_argument("--blas-threads", default="1",
+                    help="BLAS threads (default 1: the machine is shared and threaded OpenBLAS on mid-size "
+                         "matrices then thrashes; 0 keeps the library default)")
+    args = ap.parse_args(argv)
+    if args.quick:
+        grid = [(50, 2, 1), (200, 2, 1), (200, 2, 3), (100, 6, 2)]
+        budget = dict(rec=0.3, bat=0.5, den=0.5)
+    else:
+        grid = [(T, D, P) for D in (2, 6) for T in (50, 100, 200, 400) for P in (1, 2, 3)]
+        budget = dict(rec=1.0, bat=1.5, den=2.0)
+
+    threads = "library default" if BLAS_THREADS == "0" else BLAS_THREADS
+    print(f"BLAS threads: {threads}; numpy {np.__version__}; {os.cpu_count()} CPUs; "
+          f"load average {os.getloadavg()[0]:.2f} at start\n")
+    print("## Multi-frame LQT: median time [ms] (recursive includes input checks and per-step covariances)\n")
+    print("| T | D | P | recursive | batch | dense (naive) | batch / recursive | dense / recursive |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
+    results = {}
+    for T, D, P in grid:
+        problem = make_problem(D, P, T, seed=T + 10 * D + P)
+        rec = median_time(lambda: solve_lqt(*problem, method="recursive"), budget["rec"], 20, 2000)
+        bat = median_time(lambda: solve_lqt(*problem, method="batch"), budget["bat"], 3, 200)
+        den = median_time(lambda: dense_reference(*problem), budget["den"], 1, 50)
+        # Same answer (sanity, not timed).
+        u_ref, _, _, K1 = dense_reference(*problem) if T * D <= 600 else (None, None, None, None)
+        if u_ref is not None:
+            plan = solve_lqt(*problem)
+            err = np.abs(plan.u.ravel() - u_ref).max() / np.abs(u_ref).max()
+            if err > 1e-6:
+                print(f"warning: recursive vs dense relative error {err:.2e} at T={T}, D={D}, P={P}", file=sys.stderr)
+        results[(T, D, P)] = (rec, bat, den)
+        print(f"| {T} | {D} | {P} | {fmt_ms(rec)} | {fmt_ms(bat)} | {fmt_ms(den)} | {bat / rec:.0f}x | {den / rec:.0f}x |",
+              flush=True)
+
+    # Bimanual replan: D = 6 (two 3-D hands), T = 100, P = 2, through the MPC object.
+    D, T, P, N = 6, 100, 2, 400
+    mu, Q, R, _, A, B = make_problem(D, P, N, seed=7)
+    mpc = MPC(A, B, R, T)
+    mpc.set_targets(mu, Q)
+    rng = np.random.default_rng(0)
+    zeta = rng.normal(size=2 * D)
+    indices = iter(np.tile(np.arange(N - T), 100))
+    new_window = median_time(lambda: mpc.plan(zeta, int(next(indices))), budget["rec"], 50, 2000)
+    mpc.plan(zeta, 0)
+    same_window = median_time(lambda: mpc.plan(zeta + 1e-3, 0), budget["rec"], 50, 2000)
+    print("\n## Bimanual MPC replan (D = 6, T = 100, P = 2): median time [ms]\n")
+    print("| replan | time |")
+    print("|---|---:|")
+    print(f"| new window (backward + forward pass, per-step covariances) | {fmt_ms(new_window)} |")
+    print(f"| same window, new state (backward pass reused) | {fmt_ms(same_window)} |")
+
+    print("\n## Targets\n")
+    for P in (1, 2, 3):
+        if (200, 2, P) in results:
+            rec, _, den = results[(200, 2, P)]
+            ok = rec < 2e-3 and den / rec >= 100
+            print(f"- recursive T=200, D=2, P={P}: {fmt_ms(rec)} ms (< 2 ms), {den / rec:.0f}x faster than dense (>= 100x): "
+                  f"{'met' if ok else 'NOT met'}")
+    print(f"- bimanual replan D=6, T=100, P=2: {fmt_ms(new_window)} ms (< 3 ms): {'met' if new_window < 3e-3 else 'NOT met'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
