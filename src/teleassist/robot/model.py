@@ -58,6 +58,8 @@ DEFAULT_QP: Mapping[str, float] = MappingProxyType(
         "nullspace_damping": 1e-6,  # λ of the damped projector onto the hand tasks' null space
         "singular_threshold": 0.05,  # σ₀: below this singular value of the weighted hand Jacobian...
         "singular_damping": 0.1,  # ...λ grows towards this (damped least squares near singularities)
+        "max_hand_acceleration": 20.0,  # the spring part K (p_ref − p) is saturated to this norm [m/s²]
+        "max_hand_angular_acceleration": 200.0,  # and the angular one to this [rad/s²]
     }
 )
 

@@ -301,6 +301,7 @@ class QPInverseDynamics:
         from scipy.linalg import lapack
 
         self._dposv = lapack.dposv
+        self._dsyevd = lapack.dsyevd
         Th = cfg["limit_horizon"]
         self._inv_T2, self._two_inv_T, self._inv_T = 1.0 / Th**2, 2.0 / Th, 1.0 / Th
         self._q_lim_T2 = np.vstack([self.q_max, self.q_min]) / Th**2
@@ -314,6 +315,8 @@ class QPInverseDynamics:
         self._w_p = cfg["posture"]
         self._kp, self._kd = cfg["posture_stiffness"], cfg["posture_damping"]
         self._lambda2 = cfg["nullspace_damping"] ** 2
+        self._a_max, self._alpha_max = cfg["max_hand_acceleration"], cfg["max_hand_angular_acceleration"]
+        self._a_max2, self._alpha_max2 = self._a_max**2, self._alpha_max**2
         self._sigma0 = cfg["singular_threshold"]
         self._lambda_max2 = cfg["singular_damping"] ** 2
         self._p_diag = cfg["posture"] + cfg["regularization"]
@@ -371,25 +374,45 @@ class QPInverseDynamics:
             ub[crossed] = mid[crossed]
 
     def commanded_acceleration(self, i: int, target: HandTarget) -> np.ndarray:
-        """Commanded acceleration of hand i for ``target`` ((3,) or (6,), world) from the cached terms."""
+        """Commanded acceleration of hand i for ``target`` ((3,) or (6,), world) from the cached terms.
+
+        ẍ = ẍ_ff + sat(K (p_ref − p)) + D (v_ref − ṗ): the spring part is saturated to the norm
+        ``max_hand_acceleration`` (a far-away reference pulls with a bounded acceleration) while the
+        damping part is not, so the motion stays damped when the spring saturates (without this, a
+        target 2 m away made the arm oscillate along its workspace boundary). Same for the angular
+        part with ``max_hand_angular_acceleration``.
+        """
         T = self.terms
         a = np.zeros(6) if target._has_angular else np.zeros(3)
         if target.acceleration is not None:
             a[:3] = target.acceleration
         if target.position is not None:
-            f = target.stiffness @ (target.position - T.placement[i].translation)
+            spring = target.stiffness @ (target.position - T.placement[i].translation)
+            damper = None
             if target.damping is not None:
                 vel = -T.velocity[i, :3] if target.velocity is None else target.velocity - T.velocity[i, :3]
-                f += target.damping @ vel
+                damper = target.damping @ vel
             if target.impedance == "force":
-                f = T.inverse_lambda(i) @ f
-            a[:3] += f
+                inv_lambda = T.inverse_lambda(i)
+                spring = inv_lambda @ spring
+                if damper is not None:
+                    damper = inv_lambda @ damper
+            n2 = spring @ spring
+            if n2 > self._a_max2:
+                spring *= self._a_max / math.sqrt(n2)
+            a[:3] += spring
+            if damper is not None:
+                a[:3] += damper
         if target._has_angular:
             if target.angular_acceleration is not None:
                 a[3:] = target.angular_acceleration
             if target.rotation is not None:
                 R, w = T.placement[i].rotation, T.velocity[i, 3:]
-                a[3:] += target.angular_stiffness @ pin.log3(target.rotation @ R.T)
+                spring = target.angular_stiffness @ pin.log3(target.rotation @ R.T)
+                n2 = spring @ spring
+                if n2 > self._alpha_max2:
+                    spring *= self._alpha_max / math.sqrt(n2)
+                a[3:] += spring
                 if target.angular_damping is not None:
                     wref = target.angular_velocity if target.angular_velocity is not None else 0.0
                     a[3:] += target.angular_damping @ (wref - w)
@@ -437,17 +460,16 @@ class QPInverseDynamics:
         qdd_p -= self._kd * v
         if m:
             A = J_ @ J_.T
-            A.flat[:: m + 1] += self._lambda2
-            L, X, info = self._dposv(A, J_)
-            if info == 0 and self._sigma0 > 0:
-                # near a singularity (smallest Cholesky pivot of J̃J̃ᵀ below σ₀, an upper bound of
-                # σ_min) widen λ: the posture then takes over the singular directions and damps
-                # the self-motion a stretched arm would otherwise get from huge task accelerations.
-                sigma = L.diagonal().min()
+            lambda2 = self._lambda2
+            if self._sigma0 > 0:
+                # near a singularity (σ_min of J̃ below σ₀) widen λ: the posture then takes over
+                # the singular directions and damps the self-motion a stretched arm would otherwise
+                # get from huge task accelerations (damped least squares).
+                sigma = math.sqrt(max(self._dsyevd(A, compute_v=0)[0][0], 0.0))
                 if sigma < self._sigma0:
-                    A = J_ @ J_.T
-                    A.flat[:: m + 1] += self._lambda2 + self._lambda_max2 * (1.0 - (sigma / self._sigma0) ** 2)
-                    _, X, info = self._dposv(A, J_)
+                    lambda2 += self._lambda_max2 * (1.0 - (sigma / self._sigma0) ** 2)
+            A.flat[:: m + 1] += lambda2
+            _, X, info = self._dposv(A, J_)
             if info != 0:
                 return self._fallback(q, v, f"hand Jacobian system not positive definite (info {info})", commanded, {"terms": t1 - t0}, t0, time.perf_counter())
             np.matmul(J_.T, J_ - w_p * X, out=P)
