@@ -209,3 +209,18 @@ def test_step_result_reports_timings_of_each_phase(robots):
     assert set(res.timings) == {"terms", "assembly", "solve", "checks", "total"}
     parts = sum(res.timings[k] for k in ("terms", "assembly", "solve", "checks"))
     assert parts == pytest.approx(res.timings["total"], rel=1e-6)
+
+
+def test_a_far_reference_pulls_with_a_saturated_spring_but_full_damping(robots):
+    """ẍ = sat(K (p_ref − p)) + D (v_ref − ṗ): the spring part is capped at max_hand_acceleration
+    [m/s²] (direction kept), the damping part is not."""
+    robot = robots["talos_upper"]
+    qp = QPInverseDynamics(robot, max_hand_acceleration=20.0)
+    q, v = _state(robot, 4)
+    qp.step(q, v, {})
+    T = qp.terms
+    p, pd = T.placement[0].translation.copy(), T.velocity[0, :3].copy()
+    offset = np.array([2.0, 0.0, 1.0])
+    res = qp.step(q, v, {"left": HandTarget(position=p + offset, stiffness=100.0, damping=20.0)})
+    spring = 20.0 * offset / np.linalg.norm(offset)
+    np.testing.assert_allclose(res.commanded["left"], spring - 20.0 * pd, atol=1e-9)

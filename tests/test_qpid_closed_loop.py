@@ -94,6 +94,25 @@ def test_target_outside_the_workspace_stops_the_arm_at_its_joint_limits(robots, 
     assert np.all(np.abs(log.tau) <= robot.tau_max)
 
 
+def test_reaching_straight_out_at_the_singularity_ends_at_rest_without_chatter(robots):
+    """Baxter's left arm pulled 2 m straight ahead ends stretched out (σ_min of its Jacobian ~ 0.007):
+    the damped least squares near the singularity let it come to rest, with torques that do not
+    chatter from one step to the next."""
+    robot = robots["baxter"]
+    qp = QPInverseDynamics(robot)
+    sim, p0 = _start_positions(robot)
+    goal = p0["left"] + np.array([2.0, 0.0, 0.0])
+    targets = {
+        "left": HandTarget(position=goal, stiffness=100.0, damping=20.0),
+        "right": HandTarget(position=p0["right"], stiffness=100.0, damping=20.0),
+    }
+    log = run_closed_loop(qp, lambda t, s: targets, 4.0, sim)
+    assert np.all(log.status == "ok"), log.reasons
+    assert np.abs(log.v[-1]).max() < 0.01  # [rad/s]
+    assert np.abs(np.diff(log.tau[-500:], axis=0)).max() < 0.5  # [N·m per step]
+    assert np.all(log.q >= robot.q_min - 1e-6) and np.all(log.q <= robot.q_max + 1e-6)
+
+
 # ---------------------------------------------------------------------------------------------
 # full-matrix stiffness
 
