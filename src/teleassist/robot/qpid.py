@@ -303,12 +303,13 @@ class QPInverseDynamics:
         self._dposv = lapack.dposv
         self._dsyevd = lapack.dsyevd
         Th = cfg["limit_horizon"]
-        self._inv_T2, self._two_inv_T, self._inv_T = 1.0 / Th**2, 2.0 / Th, 1.0 / Th
-        self._q_lim_T2 = np.vstack([self.q_max, self.q_min]) / Th**2
-        self._v_lim_T = np.vstack([self.v_max, -self.v_max]) / Th
-        self._pos_bound = np.zeros((2, nv))
-        self._vel_bound = np.zeros((2, nv))
-        self._tmp = np.zeros(nv)
+        # q̈ bounds as C − α q − β q̇, rows (position upper, position lower, velocity upper, lower):
+        # (q_max − q)/T² − 2q̇/T, (q_min − q)/T² − 2q̇/T, (v_max − q̇)/T, (−v_max − q̇)/T
+        self._bounds4_const = np.vstack([self.q_max / Th**2, self.q_min / Th**2, self.v_max / Th, -self.v_max / Th])
+        self._alpha4 = np.array([[1.0 / Th**2], [1.0 / Th**2], [0.0], [0.0]])
+        self._beta4 = np.array([[2.0 / Th], [2.0 / Th], [1.0 / Th], [1.0 / Th]])
+        self._bounds4 = np.zeros((4, nv))
+        self._bounds4_tmp = np.zeros((4, nv))
         self._neg_tau_max = -self.tau_max
         self._sqrt_w_lin = np.sqrt(cfg["hand_linear"])
         self._sqrt_w_ang = np.sqrt(cfg["hand_angular"])
@@ -357,16 +358,13 @@ class QPInverseDynamics:
     def _acceleration_bounds(self, q, v, lb, ub) -> None:
         """Critically damped approach to the position limits, q̈ ≤ (q_max − q)/T² − 2 q̇/T, and the
         velocity limits reached over T, q̈ ≤ (v_max − q̇)/T (and symmetrically from below)."""
-        pos = self._pos_bound  # rows (upper, lower): q_lim/T² − q/T² − 2 q̇/T
-        np.multiply(q, self._inv_T2, out=self._tmp)
-        np.subtract(self._q_lim_T2, self._tmp, out=pos)
-        np.multiply(v, self._two_inv_T, out=self._tmp)
-        pos -= self._tmp
-        vel = self._vel_bound  # rows (upper, lower): (±v_max − q̇)/T
-        np.multiply(v, self._inv_T, out=self._tmp)
-        np.subtract(self._v_lim_T, self._tmp, out=vel)
-        np.minimum(pos[0], vel[0], out=ub)
-        np.maximum(pos[1], vel[1], out=lb)
+        B, tmp = self._bounds4, self._bounds4_tmp  # rows: position upper/lower, velocity upper/lower
+        np.multiply(self._alpha4, q, out=B)
+        np.multiply(self._beta4, v, out=tmp)
+        B += tmp
+        np.subtract(self._bounds4_const, B, out=B)  # C − α q − β q̇
+        np.minimum(B[0], B[2], out=ub)
+        np.maximum(B[1], B[3], out=lb)
         if (lb > ub).any():  # contradictory (state far outside its limits): freeze at the midpoint
             crossed = lb > ub
             mid = 0.5 * (lb + ub)
