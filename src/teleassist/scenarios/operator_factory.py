@@ -34,8 +34,10 @@ def scripted_operator(task: "Task", intent: "Scene", rng: np.random.Generator, c
     n = kf.points.shape[0]
     intent_wps: dict[str, list] = {h: [] for h in task.hands}
     for i in range(n - 1):
-        # the gripper state requested on reaching point i+1 is the one of the segment that follows
-        grasp = bool(kf.grip[i + 1] > 0.5) if i + 1 < n - 1 else bool(kf.grip[i] > 0.5)
+        # on reaching point i+1 the operator asks for the gripper state of the segment it has just
+        # done: a grasp hold (gripper closed, hand still at the handle) ends with the gripper closed,
+        # a release hold with it open. So the hand has settled before the gripper changes.
+        grasp = bool(kf.grip[i] > 0.5)
         if i in kf.arcs:
             pieces = [kf.arcs[i]((k + 1) / _ARC_PIECES).reshape(len(task.hands), 3) for k in range(_ARC_PIECES)]
             for k, p in enumerate(pieces):
