@@ -12,6 +12,7 @@ from teleassist.errors import ConfigError
 from teleassist.robot import list_robots, load_robot, robots_dir
 
 TALOS_TOML = (robots_dir() / "talos_upper.toml").read_text()
+TELEOP_LINE = next(line for line in TALOS_TOML.splitlines() if line.startswith("teleop ="))
 
 
 def test_list_robots_names_the_shipped_configs():
@@ -130,7 +131,7 @@ def _error(tmp_path: Path, text: str) -> ConfigError:
         ("hand_linear = 1.0", 'hand_linear = "high"', "weights.hand_linear", "expected a number"),
         ("posture = 1.0", "posture = -1.0", "weights.posture", "positive"),
         ("k_max = 2000.0", "k_max = 10.0", "stiffness.k_max", "above k_min"),
-        ("teleop = 400.0", "teleop = 5000.0", "stiffness.teleop", "[k_min, k_max]"),
+        (TELEOP_LINE, "teleop = 5000.0", "stiffness.teleop", "[k_min, k_max]"),
         ("# effort = { arm_left_5_joint = 3.0 }   [N·m]", "effort = { arm_left_5_joint = -3.0 }", "limits.effort.arm_left_5_joint", "positive"),
         ("# position = { torso_1_joint = [-1.0, 1.0] }  [rad]", "position = { torso_1_joint = [1.0, -1.0] }", "limits.position.torso_1_joint", "lower < upper"),
         ("arm_left_4_joint = -1.3", "arm_left_4_joint = 0.5", "posture.arm_left_4_joint", "outside the limits"),

@@ -14,15 +14,25 @@ targets solves, with τ eliminated through the dynamics τ = M(q) q̈ + h(q, q̇
   at q̈ = 0. ẍ_des [m/s², rad/s²] in the world frame.
 * q̈_p = K_p (q_default − q) − K_d q̇ (posture PD, [rad/s²]); N = I − J̃ᵀ(J̃J̃ᵀ + λ²I)⁻¹J̃ the damped
   projector onto the null space of the weighted hand Jacobian J̃, so the posture does not pull
-  the hands off their targets (error ~ λ²/σ⁴) while still regularizing singular directions.
+  the hands off their targets (λ = 1e-6: hand errors ~1e-7 m/s²). Near a singularity (σ_min of J̃
+  below ``singular_threshold``) λ grows towards ``singular_damping`` (damped least squares): the
+  posture takes over the singular directions, so a stretched-out arm comes to rest instead of
+  spinning in its self-motion.
+* A reference's spring part K (p_ref − p) is saturated to ``max_hand_acceleration`` (its damping
+  part is not): a target far outside the workspace pulls with a bounded, still damped, command.
 * Limits over a horizon T (``robot.qp["limit_horizon"]``): a critically damped approach to each
   position limit, q̈ ≤ (q_max − q)/T² − 2 q̇/T (and symmetrically below), which never overshoots in
   continuous time, and q̈ ≤ (v_max − q̇)/T for the velocity. A one-step bound (T = dt) was seen to
   demand accelerations the torque limits cannot give (infeasible QP).
 
-Why q̈ only (τ eliminated): nv variables instead of 2 nv and no equality rows, so the dense solve is
-faster; τ = M q̈ + h is then exact by construction and the torque limits become the double-sided
-rows τ_lo − h ≤ M q̈ ≤ τ_hi − h.
+Why q̈ only (τ eliminated): nv variables instead of 2 nv and no equality rows; τ = M q̈ + h is then
+exact by construction and the torque limits become the double-sided rows τ_lo − h ≤ M q̈ ≤ τ_hi − h.
+Measured (benchmarks/qpid.py, talos_upper, DAQP, same QPs): 15 µs median solve for q̈ only against
+20 µs for [q̈, τ] with the equality M q̈ − τ = −h.
+
+Solver default: DAQP (dual active set, native ``daqp.Model`` with update): fastest of the four in
+the benchmark and exact (|q̈ − q̈*| ~ 1e-13 against quadprog); ProxQP and OSQP (eps 1e-8, polished)
+are slower and less exact (1e-4 / 1e-7 rad/s²); quadprog is exact but ~1.6× slower.
 
 Safety: after the solve the torque bounds, the acceleration bounds and finiteness are checked; a
 violation beyond tolerance, a solver failure or infeasibility returns the safe command
