@@ -5,7 +5,8 @@ or ``python3 benchmarks/lqt.py --quick`` (a few sizes, fewer repetitions). Print
 
 - *recursive*: ``solve_lqt(..., method="recursive")`` from raw per-frame arrays, including input
   checks (symmetry/PSD of every ``Q_t^(j)``), frame fusion, backward Riccati, and the forward pass
-  with per-step ``Sigma_u``, ``Sigma_zeta``.
+  with per-step ``Sigma_u``, ``Sigma_zeta``; with the numba backend when installed, and again with
+  the pure numpy backend (*recursive (numpy)*).
 - *batch*: ``solve_lqt(..., method="batch")`` (lifted Cholesky, per-step marginals and all gains).
 - *dense*: the paper's formula written the naive way (as pbdlib's scripts): dense block-diagonal
   ``Q_s^(j)`` of size ``(T d)^2`` per frame, ``Sigma_u = inv(sum_j S_u^T Q^(j) S_u + R_s)`` by an
@@ -46,6 +47,7 @@ BLAS_THREADS = _blas_threads_from_argv(sys.argv[1:]) if __name__ == "__main__" e
 import numpy as np  # noqa: E402
 
 from teleassist.control import MPC, double_integrator, lifted, solve_lqt  # noqa: E402
+from teleassist.control.lqt import HAVE_NUMBA  # noqa: E402
 
 
 def make_problem(D: int, P: int, T: int, seed: int = 0, dt: float = 0.01, r: float = 1e-3):
@@ -60,11 +62,13 @@ def make_problem(D: int, P: int, T: int, seed: int = 0, dt: float = 0.01, r: flo
     return mu, Q, r * np.eye(D), rng.normal(size=d), A, B
 
 
-def dense_reference(mu, Q, R, zeta1, A, B):
-    """The naive lifted solution: dense Q_s^(j), explicit inverse, full Sigma_zeta."""
+def dense_reference(mu, Q, R, zeta1, S_zeta, S_u):
+    """The naive lifted solution: dense Q_s^(j), explicit inverse, full Sigma_zeta.
+
+    ``S_zeta``, ``S_u`` are built once outside the timing (pbdlib keeps them per horizon).
+    """
     P, T, d = mu.shape
-    D = B.shape[1]
-    S_zeta, S_u = lifted(A, B, T)
+    D = R.shape[0]
     Rs = np.kron(np.eye(T - 1), R)
     Hm = Rs.copy()
     g = np.zeros((T - 1) * D)
@@ -120,30 +124,36 @@ def main(argv=None) -> int:
     print(f"BLAS threads: {threads}; numpy {np.__version__}; {os.cpu_count()} CPUs; "
           f"load average {os.getloadavg()[0]:.2f} at start\n")
     print("## Multi-frame LQT: median time [ms] (recursive includes input checks and per-step covariances)\n")
-    print("| T | D | P | recursive | batch | dense (naive) | batch / recursive | dense / recursive |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
+    fast = "numba" if HAVE_NUMBA else "numpy"
+    print(f"recursive: backend {fast!r}; recursive (numpy): the pure numpy/scipy-BLAS backend\n")
+    print("| T | D | P | recursive | recursive (numpy) | batch | dense (naive) | dense / recursive "
+          "| dense / recursive (numpy) | batch / recursive |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     results = {}
     for T, D, P in grid:
-        problem = make_problem(D, P, T, seed=T + 10 * D + P)
-        rec = median_time(lambda: solve_lqt(*problem, method="recursive"), budget["rec"], 20, 2000)
+        mu, Q, R, zeta1, A, B = problem = make_problem(D, P, T, seed=T + 10 * D + P)
+        S_zeta, S_u = lifted(A, B, T)
+        rec = median_time(lambda: solve_lqt(*problem, backend=fast), budget["rec"], 20, 2000)
+        rec_np = median_time(lambda: solve_lqt(*problem, backend="numpy"), budget["rec"], 20, 2000)
         bat = median_time(lambda: solve_lqt(*problem, method="batch"), budget["bat"], 3, 200)
-        den = median_time(lambda: dense_reference(*problem), budget["den"], 1, 50)
+        den = median_time(lambda: dense_reference(mu, Q, R, zeta1, S_zeta, S_u), budget["den"], 1, 50)
         # Same answer (sanity, not timed).
-        u_ref, _, _, K1 = dense_reference(*problem) if T * D <= 600 else (None, None, None, None)
-        if u_ref is not None:
-            plan = solve_lqt(*problem)
-            err = np.abs(plan.u.ravel() - u_ref).max() / np.abs(u_ref).max()
+        if T * D <= 600:
+            u_ref = dense_reference(mu, Q, R, zeta1, S_zeta, S_u)[0]
+            err = np.abs(solve_lqt(*problem).u.ravel() - u_ref).max() / np.abs(u_ref).max()
             if err > 1e-6:
                 print(f"warning: recursive vs dense relative error {err:.2e} at T={T}, D={D}, P={P}", file=sys.stderr)
+        del S_zeta, S_u
         results[(T, D, P)] = (rec, bat, den)
-        print(f"| {T} | {D} | {P} | {fmt_ms(rec)} | {fmt_ms(bat)} | {fmt_ms(den)} | {bat / rec:.0f}x | {den / rec:.0f}x |",
-              flush=True)
+        print(f"| {T} | {D} | {P} | {fmt_ms(rec)} | {fmt_ms(rec_np)} | {fmt_ms(bat)} | {fmt_ms(den)} | {den / rec:.0f}x "
+              f"| {den / rec_np:.0f}x | {bat / rec:.0f}x |", flush=True)
 
     # Bimanual replan: D = 6 (two 3-D hands), T = 100, P = 2, through the MPC object.
     D, T, P, N = 6, 100, 2, 400
     mu, Q, R, _, A, B = make_problem(D, P, N, seed=7)
     mpc = MPC(A, B, R, T)
     mpc.set_targets(mu, Q)
+    mpc.plan(np.zeros(2 * D), 0)  # compile / warm up
     rng = np.random.default_rng(0)
     zeta = rng.normal(size=2 * D)
     indices = iter(np.tile(np.arange(N - T), 100))

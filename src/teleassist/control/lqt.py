@@ -44,9 +44,8 @@ i.e. the distribution over control sequences *is* the closed loop
 The per-step marginals then follow from one forward pass,
 ``Sigma_zeta_{t+1} = F_t Sigma_zeta_t F_t^T + B H_t^{-1} B^T`` (``F_t = A - B K_t``,
 ``Sigma_zeta_0 = 0``) and ``Sigma_u_t = K_t Sigma_zeta_t K_t^T + H_t^{-1}`` (``e_t`` is independent
-of ``zeta_t``); the pass is an associative scan over the affine maps
-``Sigma -> F Sigma F^T + W`` (log2(T) batched products). Sampling draws ``e_t`` and runs the same
-closed loop, exactly and without forming the ``(T D)^2`` covariance. Cost ``O(T d^3)``.
+of ``zeta_t``). Sampling draws ``e_t`` and runs the same closed loop, exactly and without forming
+the ``(T D)^2`` covariance. Cost ``O(T d^3)`` time, ``O(T d^2)`` memory.
 
 Backends of the recursive solver: its two passes are loops over ``T`` steps of small matrix
 products. ``backend="numpy"`` runs them as a few BLAS/LAPACK calls per step (``scipy.linalg.blas``
@@ -56,7 +55,10 @@ recursions compiled (~0.1 ms for ``T = 200``, ``D = 2``). Both give the same num
 
 The Riccati gains are those of the batch solution: ``K_t`` is the first block row of
 ``Sigma_u^{tail} S_u^{tail T} Q S_zeta^{tail}`` of the problem that starts at ``zeta_t``
-(``t = 0``: ``Sigma_u S_u^T Q_s S_zeta``).
+(``t = 0``: ``Sigma_u S_u^T Q_s S_zeta``). The batch solver computes them that way: the tail
+Hessians are the trailing blocks ``H[t:, t:] = U[t:, t:] U[t:, t:]^T`` of the reversed Cholesky
+factor, so the first block row of their inverse is ``Z[t, t]^T Z[t, t:]``; likewise
+``H_t = U[t, t] U[t, t]^T`` is the Riccati ``R_t + B^T P_{t+1} B``.
 """
 
 from __future__ import annotations
@@ -73,8 +75,8 @@ from .lifted import _check_system, lifted, matrix_powers
 __all__ = ["BACKENDS", "HAVE_NUMBA", "LQTPlan", "MultiFrameLQT", "fuse_frames", "solve_lqt", "tracking_cost"]
 
 _METHODS = ("recursive", "batch")
-_SYM_RTOL = 1e-6  # accepted relative asymmetry of a precision matrix (then symmetrized)
-_PSD_RTOL = 1e-10  # accepted negative eigenvalue, relative to the largest diagonal entry
+_SYM_RTOL = 1e-6  # accepted asymmetry of a precision matrix, relative to its trace (then symmetrized)
+_PSD_RTOL = 1e-10  # accepted negative eigenvalue of a precision matrix, relative to its trace
 
 
 # --------------------------------------------------------------------------------------------
@@ -633,14 +635,17 @@ class MultiFrameLQT:
         # BLAS/LAPACK wrappers then take the arrays without copies.
         self._N0 = np.asfortranarray(np.hstack([self._Bt, self._At]))
         self._N = np.asfortranarray(np.hstack([self._N0, np.zeros((n1, D))]))
-        # C_t = [[R_t, 0, I], [0, Q~_t, 0]] for t = 0..T-2, each C[t] Fortran-contiguous.
-        self._C = np.zeros((self.T - 1, D + n1 + D, D + n1)).transpose(0, 2, 1)
-        self._C[:, :D, D + n1:] = np.eye(D)
+        self._C: np.ndarray | None = None  # numpy backward pass buffer, allocated on first use
         self._R_key: object = None
 
     # -- recursive ------------------------------------------------------------------------------
 
     def _set_R(self, R: np.ndarray) -> None:
+        if self._C is None:
+            # C_t = [[R_t, 0, I], [0, Q~_t, 0]] for t = 0..T-2, each C[t] Fortran-contiguous.
+            D, n1 = self.D, self.d + 1
+            self._C = np.zeros((self.T - 1, D + n1 + D, D + n1)).transpose(0, 2, 1)
+            self._C[:, :D, D + n1:] = np.eye(D)
         key = R if R.strides[0] == 0 else None
         if key is not None and self._R_key is not None and np.array_equal(key[0], self._R_key):
             return
