@@ -72,7 +72,7 @@ from scipy.linalg import blas, lapack, solve_triangular
 from ..errors import InputError, NotPositiveDefiniteError
 from .lifted import _check_system, lifted, matrix_powers
 
-__all__ = ["BACKENDS", "HAVE_NUMBA", "LQTPlan", "MultiFrameLQT", "fuse_frames", "solve_lqt", "tracking_cost"]
+__all__ = ["BACKENDS", "HAVE_NUMBA", "LQTPlan", "MultiFrameLQT", "fuse_frames", "solve_lqt", "tracking_cost", "warmup"]
 
 _METHODS = ("recursive", "batch")
 _SYM_RTOL = 1e-6  # accepted asymmetry of a precision matrix, relative to its trace (then symmetrized)
@@ -97,6 +97,21 @@ except ImportError:  # pragma: no cover - depends on the environment
 
 HAVE_NUMBA = _numba is not None
 BACKENDS = ("auto", "numpy", "numba")
+
+
+def warmup() -> None:
+    """Compile the numba kernels now (a no-op without numba), so a first replan does not pay for it.
+
+    numba caches the machine code on disk next to this module; a fresh install compiles once
+    (a few seconds), later processes load it.
+    """
+    if HAVE_NUMBA:
+        A = np.eye(2)
+        B = np.array([[0.0], [1.0]])
+        Q = np.repeat(np.eye(2)[None, None], 3, axis=1)
+        Qs, q, c, _, _, _ = _nb_fuse(np.zeros((1, 3, 2)), Q, True, _SYM_RTOL, _PSD_RTOL)
+        X, H_inv, _ = _nb_backward(A, B, Qs, q, np.ones((2, 1, 1)))
+        _nb_forward(A, B, X, H_inv, np.zeros(2))
 
 
 def _resolve_backend(backend: str) -> str:
@@ -428,7 +443,7 @@ def fuse_frames(mu, Q, d: int | None = None, check: bool = True,
     if _resolve_backend(backend) == "numba":
         mu, Q = _as_targets(mu, Q, d, finite=False)
         mu, Q = np.ascontiguousarray(mu), np.ascontiguousarray(Q)
-        Qs, q, c, status, j, t = _nb_fuse(mu, Q, check, _SYM_RTOL, _PSD_RTOL)
+        Qs, q, c, status, j, t = _nb_fuse(mu, Q, bool(check), _SYM_RTOL, _PSD_RTOL)
         if status == 1:
             raise InputError(f"mu: NaN or inf at frame {j}, step {t}")
         if status == 2:
@@ -636,6 +651,7 @@ class MultiFrameLQT:
         self._N0 = np.asfortranarray(np.hstack([self._Bt, self._At]))
         self._N = np.asfortranarray(np.hstack([self._N0, np.zeros((n1, D))]))
         self._C: np.ndarray | None = None  # numpy backward pass buffer, allocated on first use
+        self._Apow: np.ndarray | None = None  # powers of A for the batch solver
         self._R_key: object = None
 
     # -- recursive ------------------------------------------------------------------------------
@@ -776,7 +792,9 @@ class MultiFrameLQT:
         T, d, D = self.T, self.d, self.D
         A, B = self.A, self.B
         n = (T - 1) * D
-        Apow = matrix_powers(A, T)  # A^0 .. A^{T-1}
+        if self._Apow is None:
+            self._Apow = matrix_powers(A, T)  # A^0 .. A^{T-1}, kept for the next solve
+        Apow = self._Apow
         Pw = Apow[:-1] @ B  # A^k B, k = 0..T-2
         # W_t = sum_{s >= t} (A^T)^{s-t} Q_s A^{s-t};  w_t = sum_{s >= t} (A^T)^{s-t} (q_s - Q_s A^s zeta_0).
         free = Apow @ zeta1

@@ -26,7 +26,7 @@ import numpy as np
 
 from ..errors import InputError
 from .lifted import _check_system, double_integrator
-from .lqt import LQTPlan, MultiFrameLQT, _as_control_precision, _as_state, _resolve_backend, fuse_frames
+from .lqt import LQTPlan, MultiFrameLQT, _as_control_precision, _as_state, _resolve_backend, fuse_frames, warmup
 
 __all__ = ["MPC"]
 
@@ -74,6 +74,8 @@ class MPC:
             raise InputError("targets: expected a callable (t_index, T) -> (mu, Q)")
         self.method, self.end, self.check_inputs = method, end, check_inputs
         self.backend = _resolve_backend(backend)
+        if self.backend == "numba":
+            warmup()  # compile (or load) the kernels now rather than in the first replan
         self._provider = targets
         self._solvers: dict[int, MultiFrameLQT] = {}
         self._task: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
