@@ -6,6 +6,7 @@ import json
 import os
 import re
 import shutil
+import signal
 import subprocess
 
 import numpy as np
@@ -39,23 +40,44 @@ def run(tmp_path_factory):
     return robot, log, path, out
 
 
-def _screenshot(html_path, t: float, out_dir) -> np.ndarray:
-    """RGB image (H, W, 3) in [0, 1] of the replay paused at time ``t`` [s]."""
-    import matplotlib.image
-
-    chromium = _chromium()
-    png = out_dir / f"shot_{t:.2f}.png"
-    profile = out_dir / f"profile_{t:.2f}"
+def _render(chromium: str, url: str, png, profile, timeout: float) -> str:
+    """One headless render into ``png``; the whole process group is gone when this returns."""
     cmd = [
         chromium, "--headless", "--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader",
         "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run",
         f"--user-data-dir={profile}", f"--window-size={WIDTH},{HEIGHT}", f"--screenshot={png}",
-        "--virtual-time-budget=15000", f"{html_path.resolve().as_uri()}#t={t}",
+        "--virtual-time-budget=15000", url,
     ]
-    result = subprocess.run(cmd, capture_output=True, timeout=180)
-    assert png.is_file(), f"chromium wrote no screenshot (exit {result.returncode}): {result.stderr[-2000:]!r}"
-    image = matplotlib.image.imread(png)
-    return image[..., :3]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        _, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        err = b"timed out"
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)  # chromium's helpers (zygote, GPU) share its group
+        except ProcessLookupError:
+            pass
+        proc.wait()
+    return err.decode(errors="replace")[-2000:]
+
+
+def _screenshot(html_path, t: float, out_dir) -> np.ndarray:
+    """RGB image (H, W, 3) in [0, 1] of the replay paused at time ``t`` [s].
+
+    Headless chromium with software WebGL now and then stalls before its screenshot; one retry with
+    a fresh profile."""
+    import matplotlib.image
+
+    chromium = _chromium()
+    png = out_dir / f"shot_{t:.2f}.png"
+    url = f"{html_path.resolve().as_uri()}#t={t}"
+    errors = []
+    for attempt in range(2):
+        errors.append(_render(chromium, url, png, out_dir / f"profile_{t:.2f}_{attempt}", timeout=60.0))
+        if png.is_file():
+            return matplotlib.image.imread(png)[..., :3]
+    raise AssertionError(f"chromium wrote no screenshot of {url}: {errors!r}")
 
 
 @pytest.fixture(scope="module")

@@ -199,8 +199,26 @@ def test_log_without_q_is_refused_by_name(robot):
         replay.scene_from_log({"t": np.arange(3.0)}, robot=robot)
 
 
-def test_nan_stiffness_is_refused(robot, log):
+def test_infinite_stiffness_is_refused(robot, log):
     arrays = {k: np.array(log[k]) for k in log.keys()}
-    arrays["stiffness"][3, 0, 0, 0] = np.nan
+    arrays["stiffness"][3, 0, 0, 0] = np.inf
     with pytest.raises(InputError, match="stiffness"):
+        replay.scene_from_log(arrays, robot=robot, objects=[])
+
+
+def test_controller_arrays_for_one_hand_are_placed_at_the_controlled_hand(robot, log):
+    arrays = {k: np.array(log[k]) for k in log.keys()}
+    arrays["stiffness"] = arrays["stiffness"][:, 1:]  # the controller drives the right hand only
+    arrays["header"] = {"hands": ["left", "right"], "controlled_hands": ["right"]}
+    scene = replay.scene_from_log(arrays, robot=robot, objects=[])
+    assert np.isnan(scene.stiffness[:, 0]).all()
+    np.testing.assert_array_equal(scene.stiffness[:, 1], log["stiffness"][:, 1])
+    html = replay.render_html(scene, fps=5)
+    assert "/meshcat/stiffness/right" in _animation(html)
+    assert "/meshcat/stiffness/left" not in _animation(html)
+
+
+def test_controller_arrays_for_unnamed_hands_are_refused(robot, log):
+    arrays = {"t": log["t"], "q": log["q"], "hand_pos": log["hand_pos"], "stiffness": log["stiffness"][:, 1:]}
+    with pytest.raises(InputError, match="controlled_hands"):
         replay.scene_from_log(arrays, robot=robot, objects=[])

@@ -31,6 +31,7 @@ import numpy as np  # noqa: E402
 from matplotlib.patches import Ellipse  # noqa: E402
 
 from teleassist.errors import InputError  # noqa: E402
+from teleassist.viz import logdata  # noqa: E402
 
 __all__ = [
     "FIGSIZE",
@@ -206,7 +207,7 @@ def _shade_dropouts(ax, t: np.ndarray, link_up: np.ndarray | None, label: bool =
 def plot_plan(
     t: Any,
     mean: Any,
-    std: Any,
+    std: Any | None,
     path: str | os.PathLike,
     executed: Any = None,
     hand_names: Sequence[str] | None = None,
@@ -215,16 +216,20 @@ def plot_plan(
     """Per hand and axis: the plan's mean position and its ±2σ tube against the executed position.
 
     ``t (N,)`` [s]; ``mean (N, H, 3)`` [m] world frame; ``std (N, H, 3)`` [m] (or ``(N, H, 3, 3)``
-    covariances [m²], whose diagonal is used); ``executed (N, H, 3)`` [m]. NaN rows (no plan) are gaps.
+    covariances [m²], whose diagonal is used; ``None`` when the run logged no spread: the mean alone
+    is drawn); ``executed (N, H, 3)`` [m]. NaN rows (no plan) are gaps.
     """
     mean = _array(mean, "mean", 3, finite=False)
     n, H, D = mean.shape
     t = _time(t, n)
-    std = _array(std, "std", (3, 4), finite=False)
-    if std.ndim == 4:
-        std = np.sqrt(np.clip(np.diagonal(std, axis1=2, axis2=3), 0.0, None))
-    if std.shape != mean.shape:
-        raise InputError(f"std: shape {std.shape}, expected {mean.shape} like mean")
+    if std is not None:
+        std = _array(std, "std", (3, 4), finite=False)
+        if std.ndim == 4:
+            std = np.sqrt(np.clip(np.diagonal(std, axis1=2, axis2=3), 0.0, None))
+        if std.shape != mean.shape:
+            raise InputError(f"std: shape {std.shape}, expected {mean.shape} like mean")
+        if np.any(std < 0):
+            raise InputError("std: standard deviations must be >= 0")
     if executed is not None:
         executed = _array(executed, "executed", 3)
         if executed.shape != mean.shape:
@@ -234,8 +239,10 @@ def plot_plan(
     for h in range(H):
         for a in range(D):
             ax = axes[a][h]
-            m, s = mean[:, h, a], std[:, h, a]
-            ax.fill_between(t, m - 2 * s, m + 2 * s, color=_HAND_COLORS[h % 4], alpha=0.25, lw=0, label="plan ±2σ")
+            m = mean[:, h, a]
+            if std is not None:
+                s = std[:, h, a]
+                ax.fill_between(t, m - 2 * s, m + 2 * s, color=_HAND_COLORS[h % 4], alpha=0.25, lw=0, label="plan ±2σ")
             ax.plot(t, m, color=_HAND_COLORS[h % 4], lw=1.2, label="plan mean")
             if executed is not None:
                 ax.plot(t, executed[:, h, a], color="k", lw=1.0, ls="--", label="executed")
@@ -246,7 +253,7 @@ def plot_plan(
             if a == D - 1:
                 ax.set_xlabel("time [s]")
     axes[0][-1].legend(loc="upper right", fontsize=8)
-    fig.suptitle(title)
+    fig.suptitle(title if std is not None else title.replace(" (mean ± 2σ)", " (mean; no spread logged)"))
     fig.tight_layout()
     return _save(fig, path)
 
@@ -386,61 +393,74 @@ def plot_valve(
 # --------------------------------------------------------------------------------------------------
 
 
-def _get(log: Any, name: str) -> np.ndarray | None:
-    try:
-        value = log[name]
-    except (KeyError, TypeError, IndexError):
+def _stiffness_range(header: Mapping) -> tuple[float, float] | None:
+    """The robot's [k_min, k_max] [N/m]: the header's ``stiffness_range``, else the named robot's."""
+    value = header.get("stiffness_range")
+    if isinstance(value, Sequence) and len(value) == 2:
+        return float(value[0]), float(value[1])
+    robot = header.get("robot")
+    name = robot.get("name") if isinstance(robot, Mapping) else robot
+    if not isinstance(name, str):
         return None
-    return None if value is None else np.asarray(value)
-
-
-def _keys(log: Any) -> list[str]:
     try:
-        return list(log.keys())
-    except AttributeError:
-        return []
+        from teleassist.robot import load_robot
+
+        return tuple(float(k) for k in load_robot(name).stiffness_range)
+    except Exception:  # a log from elsewhere: the robot may not ship here
+        return None
 
 
-def _header(log: Any) -> dict:
-    header = getattr(log, "header", None)
-    return dict(header) if isinstance(header, Mapping) else {}
+def _controlled(log: Any, value: np.ndarray, hands: Sequence[str], name: str) -> tuple[list[int], list[str]]:
+    """Indices into ``hands`` and names of the hands a controller array covers (its axis 1)."""
+    if value.ndim < 2:
+        raise InputError(f"log array '{name}' has shape {value.shape}, expected (N, hands, ...)")
+    if not hands:  # the log names no hands: the array's own
+        return list(range(value.shape[1])), list(logdata.hand_names(log, value.shape[1]))
+    index = logdata.controlled_hands(log, hands, value.shape[1], name)
+    return index, [hands[i] for i in index]
 
 
 def plot_log(log: Any, out_dir: str | os.PathLike, k_range: tuple[float, float] | None = None) -> list[Path]:
     """Every plot a run's log has data for, as PNGs in ``out_dir``; returns their paths.
 
-    Reads ``t`` and, when present: ``plan_mean`` with ``plan_std`` or ``plan_cov`` (N, H, 3[, 3]) [m]
-    against ``hand_pos`` -> ``plan.png``; ``stiffness (N, H, 3, 3)`` [N/m] -> ``stiffness.png``;
-    ``authority`` with ``link_up`` -> ``authority.png``; ``<name>_angle`` of each valve ->
-    ``<name>_angle.png`` (target from the header's ``target_angle`` / ``task.target_angle`` if any).
+    Reads ``t`` and, when present: the plan's mean hand position ``plan_target`` (or ``plan_mean``)
+    with ``plan_std`` or ``plan_cov`` (N, h, 3[, 3]) [m] against ``hand_pos`` -> ``plan.png``;
+    ``stiffness (N, h, 3, 3)`` [N/m] -> ``stiffness.png``; ``authority`` with ``link_up`` ->
+    ``authority.png``; ``<name>_angle`` of each valve -> ``<name>_angle.png`` (target: the header's
+    ``target_turn`` [rad] added to the initial angle). ``h`` hands: see :mod:`teleassist.viz.logdata`.
     """
     out = Path(out_dir)
-    t = _get(log, "t")
+    t = logdata.get(log, "t")
     if t is None:
         raise InputError("plot_log: the log has no time array 't'")
-    header = _header(log)
-    hands = header.get("hands")
+    header = logdata.header_of(log)
     written: list[Path] = []
-    hand_pos = _get(log, "hand_pos")
-    mean = _get(log, "plan_mean")
-    spread = _get(log, "plan_std")
-    if spread is None:
-        spread = _get(log, "plan_cov")
-    if mean is not None and spread is not None:
-        written.append(plot_plan(t, mean, spread, out / "plan.png", executed=hand_pos, hand_names=hands))
-    stiffness = _get(log, "stiffness")
+    hand_pos = logdata.get(log, "hand_pos")
+    n_hands = hand_pos.shape[1] if hand_pos is not None and hand_pos.ndim == 3 else len(header.get("hands") or [])
+    hands = list(logdata.hand_names(log, n_hands))
+    mean = logdata.get_any(log, "plan_mean")
+    if mean is not None:
+        spread = logdata.get_any(log, "plan_std")
+        if spread is None:
+            spread = logdata.get_any(log, "plan_cov")
+        index, names = _controlled(log, mean, hands, "plan_target")
+        executed = None if hand_pos is None else hand_pos[:, index]
+        written.append(plot_plan(t, mean, spread, out / "plan.png", executed=executed, hand_names=names))
+    stiffness = logdata.get(log, "stiffness")
     if stiffness is not None:
-        if k_range is None and isinstance(header.get("stiffness_range"), Sequence):
-            k_range = tuple(header["stiffness_range"])
-        written.append(plot_stiffness(t, stiffness, out / "stiffness.png", hand_names=hands, k_range=k_range))
-    authority = _get(log, "authority")
+        if k_range is None:
+            k_range = _stiffness_range(header)
+        _, names = _controlled(log, stiffness, hands, "stiffness")
+        written.append(plot_stiffness(t, stiffness, out / "stiffness.png", hand_names=names, k_range=k_range))
+    authority = logdata.get(log, "authority")
     if authority is not None:
-        names = hands if authority.ndim > 1 else None
-        written.append(plot_authority(t, authority, out / "authority.png", link_up=_get(log, "link_up"), hand_names=names))
-    task = header.get("task") if isinstance(header.get("task"), Mapping) else {}
-    target = header.get("target_angle", task.get("target_angle"))
-    for key in _keys(log):
-        if key.endswith("_angle") and np.asarray(log[key]).ndim == 1:
+        names = _controlled(log, authority, hands, "authority")[1] if authority.ndim > 1 else None
+        written.append(plot_authority(t, authority, out / "authority.png", link_up=logdata.get(log, "link_up"), hand_names=names))
+    for key in logdata.keys_of(log):
+        value = logdata.get(log, key)
+        if key.endswith("_angle") and value is not None and value.ndim == 1:
             name = key[: -len("_angle")]
-            written.append(plot_valve(t, log[key], out / f"{key}.png", target=target, name=name))
+            turn = header.get("target_turn")
+            target = None if turn is None else float(value[0]) + float(turn)
+            written.append(plot_valve(t, value, out / f"{key}.png", target=target, name=name))
     return written

@@ -40,6 +40,7 @@ import numpy as np
 import pinocchio as pin
 
 from teleassist.errors import InputError
+from teleassist.viz import logdata
 
 __all__ = [
     "Body",
@@ -86,8 +87,9 @@ class ReplayScene:
     """Everything a replay shows, as arrays over the logged times ``t (N,)`` [s].
 
     Positions are in the world frame [m]. Optional overlays are ``None`` when the run has no data:
-    ``hand_pos (N, H, 3)``, ``stiffness (N, H, 3, 3)`` [N/m], ``command_pos (N, H, 3)`` (NaN where the
-    operator sent nothing), ``link_up (N,)`` bool, ``planned_path (M, H, 3)``, ``frames`` a mapping
+    ``hand_pos (N, H, 3)``, ``stiffness (N, H, 3, 3)`` [N/m] (NaN for a hand the controller does not
+    drive: that hand gets no ellipsoid), ``command_pos (N, H, 3)`` (NaN where the operator sent
+    nothing), ``link_up (N,)`` bool, ``planned_path (M, H, 3)`` (NaN rows skipped), ``frames`` a mapping
     name -> pose ``(4, 4)`` or ``(N, 4, 4)`` (homogeneous, world).
     """
 
@@ -121,38 +123,14 @@ class ReplayScene:
             value = getattr(self, name)
             if value is not None and value.shape != shape:
                 raise InputError(f"replay: '{name}' has shape {value.shape}, expected {shape}")
+            if value is not None and np.any(np.isinf(value)):
+                raise InputError(f"replay: '{name}' contains inf")
         if self.hand_pos is not None and not np.all(np.isfinite(self.hand_pos)):
-            raise InputError("replay: 'hand_pos' contains NaN or inf")
-        if self.stiffness is not None and not np.all(np.isfinite(self.stiffness)):
-            raise InputError("replay: 'stiffness' contains NaN or inf")
+            raise InputError("replay: 'hand_pos' contains NaN")
         if self.link_up is not None and self.link_up.shape != (n,):
             raise InputError(f"replay: 'link_up' has shape {self.link_up.shape}, expected ({n},)")
         if self.planned_path is not None and (self.planned_path.ndim != 3 or self.planned_path.shape[1:] != (h, 3)):
             raise InputError(f"replay: 'planned_path' has shape {self.planned_path.shape}, expected (M, {h}, 3)")
-
-
-def _get(log: Any, name: str) -> np.ndarray | None:
-    """Array ``name`` of a log (a ``teleassist.sim.Log`` or a mapping of arrays), or None."""
-    for getter in (
-        lambda: log[name],
-        lambda: log.arrays[name],
-        lambda: getattr(log, name),
-    ):
-        try:
-            value = getter()
-        except (KeyError, AttributeError, TypeError, IndexError):
-            continue
-        if value is None:
-            return None
-        return np.asarray(value)
-    return None
-
-
-def _header(log: Any) -> dict:
-    header = getattr(log, "header", None)
-    if header is None and isinstance(log, Mapping):
-        header = log.get("header")
-    return dict(header) if isinstance(header, Mapping) else {}
 
 
 def _robot_body(robot: Any, q: np.ndarray) -> Body:
@@ -169,34 +147,19 @@ def _robot_body(robot: Any, q: np.ndarray) -> Body:
     return Body("robot", model, visual_model, q)
 
 
-# Log arrays the replay reads, first name found wins (the simulator's names first).
-_ALIASES = {
-    "command_pos": ("cmd_pos", "command_pos"),
-    "plan_mean": ("plan_mean", "planned_hand_pos", "plan_hand_pos"),
-}
-
-
-def _get_any(log: Any, key: str) -> np.ndarray | None:
-    for name in _ALIASES.get(key, (key,)):
-        value = _get(log, name)
-        if value is not None:
-            return value
-    return None
-
-
 def _object_configuration(obj: Any, model: pin.Model, log: Any, n: int) -> np.ndarray:
     """Configuration ``(n, model.nq)`` of a scene object over the log, from the first array present:
-    ``<name>_q`` (n, nq); ``<name>_angle`` (n,) (a valve; ``valve_angle`` for the object named
-    ``valve``); ``<name>_position`` (n, 3) with ``<name>_quaternion`` (n, 4) (x, y, z, w) (a free body); else its
+    ``<name>_q`` (n, nq); ``<name>_angle`` (n,) (a valve, e.g. ``valve_angle``); ``<name>_position``
+    (n, 3) with ``<name>_quaternion`` (n, 4) (x, y, z, w) (a free body, e.g. the box); else its
     initial configuration ``obj.q0()`` held still."""
     name = obj.name
-    q = None if log is None else _get(log, f"{name}_q")
+    q = None if log is None else logdata.get(log, f"{name}_q")
     if q is None and log is not None and model.nq == 1:
-        q = _get(log, f"{name}_angle")
+        q = logdata.get(log, f"{name}_angle")
         if q is not None:
             q = np.asarray(q, float).reshape(-1, 1)
     if q is None and log is not None and model.nq == 7:
-        pos, quat = _get(log, f"{name}_position"), _get(log, f"{name}_quaternion")
+        pos, quat = logdata.get(log, f"{name}_position"), logdata.get(log, f"{name}_quaternion")
         if pos is not None and quat is not None:
             q = np.concatenate([np.asarray(pos, float).reshape(n, 3), np.asarray(quat, float).reshape(n, 4)], axis=1)
     if q is None:
@@ -219,21 +182,33 @@ def _object_bodies(objects: Sequence[Any], log: Any, n: int) -> list[Body]:
     return bodies
 
 
+def _per_hand(log: Any, value: np.ndarray | None, hands: Sequence[str], name: str) -> np.ndarray | None:
+    """A controller array over all hands (NaN for hands it does not cover)."""
+    if value is None:
+        return None
+    value = np.asarray(value, float)
+    if value.ndim < 2:
+        raise InputError(f"replay: log array '{name}' has shape {value.shape}, expected (N, hands, ...)")
+    index = logdata.controlled_hands(log, hands, value.shape[1], name)
+    return logdata.expand_to_hands(value, index, len(hands))
+
+
 def scene_from_log(log: Any, robot: Any = None, objects: Sequence[Any] | None = None) -> ReplayScene:
     """Build the :class:`ReplayScene` of a run.
 
     ``log``: a ``teleassist.sim.Log`` or a mapping of arrays with at least ``t (N,)`` [s] and
-    ``q (N, nq)``; optional ``hand_pos``, ``stiffness``, ``cmd_pos`` (the operator's command), ``link_up``, ``plan_mean
-    (N, H, 3)`` (the plan's mean hand position at each tick, NaN where there is no plan; see
-    :class:`ReplayScene`). ``robot``: a
-    ``teleassist.robot.Robot`` or ``(model, visual_model)``; by default ``load_robot`` of the
-    header's ``robot``. ``objects``: ``teleassist.sim`` objects (``Valve``, ``BimanualBox``) or
-    :class:`Body` instances; by default rebuilt from the header's ``objects`` specs with
-    ``teleassist.sim.objects.object_from_spec``. Object motion: see :func:`_object_configuration`.
+    ``q (N, nq)``; optional ``hand_pos (N, H, 3)``, ``cmd_pos (N, H, 3)`` (the operator's command),
+    ``link_up (N,)``, and the controller's ``stiffness (N, h, 3, 3)`` and ``plan_target`` (or
+    ``plan_mean``) ``(N, h, 3)`` (the plan's mean hand position at each tick) for the ``h`` hands it
+    drives (see :mod:`teleassist.viz.logdata`). ``robot``: a ``teleassist.robot.Robot`` or
+    ``(model, visual_model)``; by default ``load_robot`` of the header's ``robot``. ``objects``:
+    ``teleassist.sim`` objects (``Valve``, ``BimanualBox``) or :class:`Body` instances; by default
+    rebuilt from the header's ``objects`` specs with ``teleassist.sim.objects.object_from_spec``.
+    Object motion: see :func:`_object_configuration`.
     """
-    header = _header(log)
-    t = _get(log, "t")
-    q = _get(log, "q")
+    header = logdata.header_of(log)
+    t = logdata.get(log, "t")
+    q = logdata.get(log, "q")
     if t is None or q is None:
         raise InputError("replay: the log needs arrays 't' (N,) [s] and 'q' (N, nq)")
     t = np.asarray(t, dtype=float)
@@ -261,31 +236,31 @@ def scene_from_log(log: Any, robot: Any = None, objects: Sequence[Any] | None = 
             objects = []
     bodies += _object_bodies(objects, log, t.size)
 
-    hand_names = tuple(getattr(h, "name", str(h)) for h in getattr(robot, "hands", ()))
-    hand_pos = _get(log, "hand_pos")
-    if hand_pos is not None and not hand_names:
-        hand_names = tuple(f"hand_{i}" for i in range(hand_pos.shape[1]))
-    stiffness = _get(log, "stiffness")
-    command_pos = _get_any(log, "command_pos")
-    link_up = _get(log, "link_up")
-    planned = _get_any(log, "plan_mean")
+    hand_pos = logdata.get(log, "hand_pos")
+    n_hands = hand_pos.shape[1] if hand_pos is not None and hand_pos.ndim == 3 else len(getattr(robot, "hands", ()))
+    hands = logdata.hand_names(log, n_hands, robot)
+    stiffness = _per_hand(log, logdata.get(log, "stiffness"), hands, "stiffness")
+    planned = _per_hand(log, logdata.get_any(log, "plan_mean"), hands, "plan_target")
+    command_pos = logdata.get_any(log, "command_pos")
+    link_up = logdata.get(log, "link_up")
     # Scene frames: the world and each object's frame (its pose in the scene, as the TP-GMM sees it).
     frames = {"world": np.eye(4)}
     for obj in objects:
         pose = getattr(obj, "pose", None)
         if isinstance(pose, pin.SE3):
             frames[obj.name] = pose.homogeneous
+    title = " ".join(str(header[k]) for k in ("task", "mode") if header.get(k))
     return ReplayScene(
         t=t,
         bodies=tuple(bodies),
-        hand_names=hand_names,
+        hand_names=hands,
         hand_pos=None if hand_pos is None else np.asarray(hand_pos, float),
-        stiffness=None if stiffness is None else np.asarray(stiffness, float),
+        stiffness=stiffness,
         command_pos=None if command_pos is None else np.asarray(command_pos, float),
         link_up=None if link_up is None else np.asarray(link_up).astype(bool).reshape(-1),
-        planned_path=None if planned is None else np.asarray(planned, float),
+        planned_path=planned,
         frames=frames,
-        title=f"teleassist replay: {header.get('task', '')} {header.get('mode', '')}".strip(),
+        title=f"teleassist replay: {title}" if title else "teleassist replay",
     )
 
 
@@ -358,6 +333,23 @@ def _thin(points: np.ndarray, max_points: int = 2000) -> np.ndarray:
     return points[np.unique(np.linspace(0, len(points) - 1, max_points).round().astype(int))]
 
 
+def _has_stiffness(scene: ReplayScene, h: int) -> bool:
+    """Whether hand ``h`` gets an ellipsoid: its stiffness is logged (finite) at some time."""
+    if scene.stiffness is None or scene.hand_pos is None:
+        return False
+    return bool(np.isfinite(scene.stiffness[:, h]).all(axis=(1, 2)).any())
+
+
+def _fill_gaps(values: np.ndarray) -> np.ndarray:
+    """Rows with NaN take the previous finite row (the first finite one before any)."""
+    values = np.array(values, float)
+    ok = np.isfinite(values.reshape(len(values), -1)).all(axis=1)
+    index = np.where(ok, np.arange(len(values)), -1)
+    index = np.maximum.accumulate(index)
+    index[index < 0] = int(np.argmax(ok))
+    return values[index]
+
+
 def _draw_scene(vis: Any, scene: ReplayScene) -> dict[str, list[str]]:
     """Set every object of the scene once (meshes, lines, ellipsoids). Returns body -> node paths."""
     import meshcat.geometry as mg
@@ -378,7 +370,7 @@ def _draw_scene(vis: Any, scene: ReplayScene) -> dict[str, list[str]]:
             vis[f"paths/executed/{hand}"].set_object(
                 mg.Line(mg.PointsGeometry(points), mg.LineBasicMaterial(color=_EXECUTED_COLOR))
             )
-        if scene.stiffness is not None and scene.hand_pos is not None:
+        if _has_stiffness(scene, h):
             vis[f"stiffness/{hand}"].set_object(
                 mg.Sphere(1.0), mg.MeshLambertMaterial(color=color, transparent=True, opacity=0.45)
             )
@@ -412,8 +404,9 @@ def _scene_tracks(scene: ReplayScene, nodes: dict[str, list[str]], rows: np.ndar
         poses = pose[rows] if pose.ndim == 3 else np.broadcast_to(pose, (n_frames, 4, 4))
         _add_track(drawing.tracks, f"frames/{name}", poses[:, :3, 3], poses[:, :3, :3], np.ones((n_frames, 3)))
     for h, hand in enumerate(scene.hand_names):
-        if scene.stiffness is not None and scene.hand_pos is not None:
-            rotations, axes = zip(*(stiffness_ellipsoid(scene.stiffness[row, h]) for row in rows))
+        if _has_stiffness(scene, h):
+            K = _fill_gaps(scene.stiffness[:, h])
+            rotations, axes = zip(*(stiffness_ellipsoid(K[row]) for row in rows))
             _add_track(
                 drawing.tracks, f"stiffness/{hand}", scene.hand_pos[rows, h], np.array(rotations), np.array(axes)
             )
@@ -675,9 +668,23 @@ def _floor_height(scene: ReplayScene) -> float:
 
 
 def _camera_target(scene: ReplayScene) -> np.ndarray:
-    if scene.hand_pos is not None:
-        return scene.hand_pos.reshape(-1, 3).mean(axis=0)
-    return np.array([0.0, 0.0, 0.8])
+    """Where the camera looks [m] (world): the mean position of the hands the controller drives (all
+    hands when it drives none), pulled towards the objects the task is about."""
+    if scene.hand_pos is None:
+        return np.array([0.0, 0.0, 0.8])
+    driven = [h for h in range(len(scene.hand_names)) if _has_stiffness(scene, h)] or list(range(len(scene.hand_names)))
+    target = scene.hand_pos[:, driven].reshape(-1, 3).mean(axis=0)
+    objects = [pose[:3, 3] for name, pose in scene.frames.items() if name != "world" and np.ndim(pose) == 2]
+    if objects:
+        target = 0.5 * target + 0.5 * np.mean(objects, axis=0)
+    return target
+
+
+def _camera_offset(scene: ReplayScene, target: np.ndarray) -> np.ndarray:
+    """Camera position relative to the target [m]: in front of the robot (+x), above, on the side of
+    the action (a target right of the torso is seen from the right)."""
+    side = -1.0 if target[1] < -0.05 else 1.0
+    return np.array([0.9, 0.55 * side, 0.35])
 
 
 def _camera_json(target: np.ndarray, offset: Sequence[float]) -> str:
@@ -703,7 +710,8 @@ def render_html(scene: ReplayScene, fps: float = 30.0, camera_offset: Sequence[f
     rows = _sample_indices(scene.t, fps)
     drawing = _scene_tracks(scene, nodes, rows)
     vis.set_animation(build_animation(drawing, fps), play=True, repetitions=1)
-    camera = _camera_json(_camera_target(scene), camera_offset or (1.3, 0.8, 0.45))
+    target = _camera_target(scene)
+    camera = _camera_json(target, _camera_offset(scene, target) if camera_offset is None else camera_offset)
     return window.static_html(title=scene.title, legend=_legend_html(scene), t0=scene.t[0], camera=camera)
 
 
@@ -731,6 +739,25 @@ def static_html(
 # Live view: a real meshcat server, always stopped.
 
 
+def _objects_q(observation: Any, objects: Sequence[Any]) -> list[np.ndarray] | None:
+    """Object configurations from a ``teleassist.sim`` observation's ``objects`` states, in order."""
+    states = getattr(observation, "objects", None)
+    if not isinstance(states, Mapping):
+        return None
+    out = []
+    for obj in objects:
+        state = states.get(getattr(obj, "name", None))
+        if state is None:
+            return None
+        if getattr(state, "angle", None) is not None:
+            out.append(np.array([state.angle], float))
+        elif getattr(state, "position", None) is not None and getattr(state, "quaternion", None) is not None:
+            out.append(np.concatenate([state.position, state.quaternion]).astype(float))
+        else:
+            return None
+    return out
+
+
 class LiveViewer:
     """A live meshcat view of a running simulation (opt-in).
 
@@ -741,8 +768,9 @@ class LiveViewer:
             ...
             live.update(observation)   # at most ``rate`` [Hz] (wall clock); extra calls are dropped
 
-    ``observation``: a mapping or object with ``q`` (robot configuration) and, optionally,
-    ``objects_q`` (one configuration per object, in the order given) and ``t`` [s].
+    ``observation``: a ``teleassist.sim`` observation (``q``, ``objects`` states), or a mapping with
+    ``q`` (robot configuration) and, optionally, ``objects_q`` (one configuration per object, in the
+    order given).
     """
 
     def __init__(self, robot: Any, objects: Sequence[Any] = (), rate: float = 20.0, open_browser: bool = False):
@@ -801,11 +829,13 @@ class LiveViewer:
         if not force and now - self._last < self._min_interval:
             return False
         self._last = now
-        q = _get(observation, "q")
+        q = logdata.get(observation, "q")
         if q is None:
             raise InputError("LiveViewer.update: observation has no 'q'")
         self._visualizers[0].display(np.asarray(q, float))
-        objects_q = _get(observation, "objects_q")
+        objects_q = logdata.get(observation, "objects_q")
+        if objects_q is None:
+            objects_q = _objects_q(observation, self._objects)
         if objects_q is not None:
             for viz, qo in zip(self._visualizers[1:], objects_q):
                 viz.display(np.asarray(qo, float))
