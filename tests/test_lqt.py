@@ -177,10 +177,24 @@ def test_batch_and_recursive_agree_on_short_horizons(T, backend):
         assert rel_err(getattr(rec, name), getattr(bat, name)) <= REL, name
 
 
-def test_per_step_R_is_used_per_step():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_steps_without_tracking_cost_are_allowed(backend):
+    """Q_t = 0 in every frame except at a few via-points: still a PD problem thanks to R."""
+    mu, Q, R, zeta1, A, B = make_problem(D=3, P=2, T=90, seed=21)
+    free = np.ones(90, dtype=bool)
+    free[[30, 60, 89]] = False
+    Q[:, free] = 0.0
+    rec = solve_lqt(mu, Q, R, zeta1, A, B, backend=backend)
+    bat = solve_lqt(mu, Q, R, zeta1, A, B, method="batch")
+    for name in ("u", "zeta", "Sigma_u", "Sigma_zeta", "gains"):
+        assert rel_err(getattr(rec, name), getattr(bat, name)) <= REL, name
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_per_step_R_is_used_per_step(backend):
     mu, Q, _, zeta1, A, B = make_problem(D=2, P=2, T=30, seed=11)
     R = np.array([np.diag([1e-2 + 1e-3 * t, 5e-3]) for t in range(29)])
-    rec = solve_lqt(mu, Q, R, zeta1, A, B)
+    rec = solve_lqt(mu, Q, R, zeta1, A, B, backend=backend)
     bat = solve_lqt(mu, Q, R, zeta1, A, B, method="batch")
     u_ref, Sigma_ref, _, _ = dense_lifted_reference(mu, Q, R[0], zeta1, A, B)  # R_0 everywhere: differs
     assert rel_err(rec.u, bat.u) <= REL and rel_err(rec.Sigma_u, bat.Sigma_u) <= REL

@@ -70,6 +70,18 @@ def test_replanning_in_the_same_window_reuses_the_backward_pass_exactly(backend)
     np.testing.assert_allclose(second.Sigma_zeta, ref.Sigma_zeta, rtol=0, atol=1e-12)
 
 
+def test_full_covariance_replans_do_not_leave_stale_reused_work():
+    mu, Q = task(N=60)
+    mpc = MPC(D=D, dt=DT, R=R, horizon=HORIZON)
+    mpc.set_targets(mu, Q)
+    mpc.plan(np.zeros(4), t_index=0)
+    mpc.plan(np.zeros(4), t_index=20, full_covariance=True)
+    plan = mpc.plan(np.zeros(4), t_index=20)
+    A, B = double_integrator(D, DT)
+    ref = solve_lqt(mu[:, 20:50], Q[:, 20:50], R, np.zeros(4), A, B)
+    np.testing.assert_allclose(plan.u, ref.u, rtol=0, atol=1e-12)
+
+
 def test_new_targets_invalidate_the_reused_work():
     mu, Q = task(N=40)
     mpc = MPC(D=D, dt=DT, R=R, horizon=HORIZON)

@@ -176,6 +176,7 @@ class MPC:
         R = self._R[: T - 1]
         if self.method == "batch" or full_covariance:
             plan = solver.solve_fused(Qs, q, c, R, zeta_now, self.method, full_covariance)
+            self._cache_backward = None  # not computed for this window
         else:
             if key is not None and key == self._cache_key and self._cache_backward is not None:
                 X, H_inv = self._cache_backward
