@@ -177,6 +177,7 @@ class HandTarget:
             raise InputError(f"HandTarget.angular_weight: expected a non-negative number, got {self.angular_weight!r}")
         put(self, "angular_weight", wa)
         put(self, "_sqrt_weight", np.sqrt(w))
+        put(self, "_uniform_weight", bool(w[0] == w[1] == w[2]))
         put(self, "_sqrt_angular_weight", math.sqrt(wa))
         put(self, "_has_angular", self.angular_acceleration is not None or self.rotation is not None)
 
@@ -234,6 +235,8 @@ class DynamicsTerms:
         self.Jdqd = np.zeros((len(robot.hands), 6))
         self.velocity = np.zeros((len(robot.hands), 6))
         self.placement: list[pin.SE3] = [pin.SE3.Identity() for _ in robot.hands]
+        self.J_linear = [self.J[i, :3] for i in range(len(robot.hands))]  # views (3,nv)
+        self.Jdqd_linear = [self.Jdqd[i, :3] for i in range(len(robot.hands))]  # views (3,)
         self._chol: np.ndarray | None = None
         # C++ crba fills only the upper triangle of data.M; pin 4.1's Python binding returns it
         # symmetrized. Check once which one we have, and symmetrize only if needed.
@@ -337,6 +340,8 @@ class QPInverseDynamics:
         # preallocated work arrays
         self._Jw = np.zeros((n_rows, nv))
         self._bw = np.zeros(n_rows)
+        self._Jw_rows = {m: self._Jw[m : m + 3] for m in range(n_rows - 2)}  # preallocated views
+        self._bw_rows = {m: self._bw[m : m + 3] for m in range(n_rows - 2)}
         self._P = np.zeros((nv, nv))
         self._c = np.zeros(nv)
         self._lb = np.zeros(nv)
@@ -354,7 +359,7 @@ class QPInverseDynamics:
             raise InputError(f"q: expected shape ({self.robot.model.nq},), got {q.shape}")
         if v.shape != (self.nv,):
             raise InputError(f"v: expected shape ({self.nv},), got {v.shape}")
-        if not np.isfinite(q @ q + v @ v):  # one reduction: NaN/inf anywhere makes it non-finite
+        if not math.isfinite(q @ q + v @ v):  # one reduction: NaN/inf anywhere makes it non-finite
             raise InputError("q, v: non-finite values in the measured state")
         return q, v
 
@@ -391,6 +396,18 @@ class QPInverseDynamics:
         part with ``max_hand_angular_acceleration``.
         """
         T = self.terms
+        if not target._has_angular and target.position is not None and target.impedance == "acceleration":
+            # fast path of the common linear impedance target (same law as below)
+            a = target.stiffness @ (target.position - T.placement[i].translation)
+            n2 = a @ a
+            if n2 > self._a_max2:
+                a *= self._a_max / math.sqrt(n2)
+            if target.damping is not None:
+                vel = -T.velocity[i, :3] if target.velocity is None else target.velocity - T.velocity[i, :3]
+                a += target.damping @ vel
+            if target.acceleration is not None:
+                a += target.acceleration
+            return a
         a = np.zeros(6) if target._has_angular else np.zeros(3)
         if target.acceleration is not None:
             a[:3] = target.acceleration
@@ -450,6 +467,14 @@ class QPInverseDynamics:
             a = self.commanded_acceleration(i, target)
             commanded[name] = a
             k = a.shape[0]
+            if k == 3 and target._uniform_weight:  # common case: 3 rows, one scalar weight
+                scale = self._sqrt_w_lin * target._sqrt_weight[0]
+                np.multiply(T.J_linear[i], scale, out=self._Jw_rows[m])
+                b = self._bw_rows[m]
+                np.subtract(a, T.Jdqd_linear[i], out=b)
+                b *= scale
+                m += 3
+                continue
             w = sw[m : m + k]
             np.multiply(self._sqrt_w_lin, target._sqrt_weight, out=w[:3])
             if k == 6:
@@ -480,10 +505,16 @@ class QPInverseDynamics:
             _, X, info = self._dposv(A, J_)
             if info != 0:
                 return self._fallback(q, v, f"hand Jacobian system not positive definite (info {info})", commanded, {"terms": t1 - t0}, t0, time.perf_counter())
-            np.matmul(J_.T, J_ - w_p * X, out=P)
-            np.matmul(J_.T, b_ - w_p * (X @ qdd_p), out=c)
-            c += w_p * qdd_p
-            np.negative(c, out=c)
+            if w_p != 1.0:
+                X *= w_p  # X ← w_p (J̃J̃ᵀ+λ²I)⁻¹J̃
+            np.matmul(J_.T, J_ - X, out=P)
+            Xq = X @ qdd_p
+            Xq -= b_
+            np.matmul(J_.T, Xq, out=c)  # c = J̃ᵀ(w_p X q̈_p − b̃) − w_p q̈_p
+            if w_p == 1.0:
+                c -= qdd_p
+            else:
+                c -= w_p * qdd_p
         else:
             P[:] = 0.0
             np.multiply(-w_p, qdd_p, out=c)
@@ -506,7 +537,7 @@ class QPInverseDynamics:
         timings = {"terms": t1 - t0, "assembly": t2 - t1, "solve": t3 - t2}
         if not ok:
             return self._fallback(q, v, f"solver failed: {message}", commanded, timings, t0, t3)
-        if not np.isfinite(x @ x):
+        if not math.isfinite(x @ x):
             return self._fallback(q, v, "solver returned non-finite accelerations", commanded, timings, t0, t3)
         tau = M @ x
         tau += h
