@@ -134,13 +134,16 @@ def plot_demonstrations(
 
     ``demos``: ``teleassist.learn.Demonstration`` objects (each seen from frame j as
     ``X^(j) = A_j^-1 (zeta - b_j)``) or an array ``(P, M, T, d)``. Model: a fitted
-    ``teleassist.learn.TPGMM`` (``means (P, K, d)``, ``covariances (P, K, d, d)``) as ``model`` or the
-    two arrays. ``dims``: the two state coordinates drawn (default the first two positions, e.g. the
+    ``teleassist.learn.TPGMM`` (``means (P, K, d)``, ``covariances (P, K, d, d)``) or a
+    ``teleassist.assistant.TaskModel`` as ``model``, or the two arrays. ``dims``: the two state coordinates drawn (default the first two positions, e.g. the
     first hand's x and y [m]).
     """
     per_frame, pos = _demos_in_frames(demos)
     P = len(per_frame)
     if model is not None:
+        if hasattr(model, "tpgmm"):  # a teleassist.assistant.TaskModel: its TP-GMM and frame names
+            frame_names = frame_names or tuple(getattr(model, "frame_names", ()) or ()) or None
+            model = model.tpgmm
         means, covariances = model.means, model.covariances
     if (means is None) != (covariances is None):
         raise InputError("plot_demonstrations: give both means and covariances (or a model)")
@@ -157,7 +160,24 @@ def plot_demonstrations(
     i, k = dims
     if not (0 <= i < d and 0 <= k < d and i != k):
         raise InputError(f"dims: expected two different state indices in 0..{d - 1}, got {dims}")
-    names = list(frame_names) if frame_names is not None else [f"frame {j + 1}" for j in range(P)]
+    names = list(frame_names) if frame_names is not None else [f"{j + 1}." for j in range(P)]
+    layout = getattr(demos[0], "layout", None) if isinstance(demos, Sequence) and demos else None
+
+    def coordinate(index: int) -> str:
+        """'x' / 'right hand y' / 'ẋ' ... from the state layout, else 'state[i]'."""
+        if layout is None:
+            return f"state[{index}]"
+        D, H = layout.dim, layout.n_hands
+        block, rest = divmod(index, H * D)
+        hand, axis = divmod(rest, D)
+        name = ("x", "y", "z")[axis] if D <= 3 else f"q{axis}"
+        name = name + "\u0307" if block == 1 else name  # dot above: a velocity
+        return f"hand {hand + 1} {name}" if H > 1 else name
+
+    def unit(index: int) -> str:
+        if layout is None:
+            return "m"
+        return "m/s" if index >= layout.n_hands * layout.dim else "m"
     if len(names) != P:
         raise InputError(f"frame_names: {len(names)} names for {P} frames")
     fig, axes = plt.subplots(1, P, figsize=(FIGSIZE[0], FIGSIZE[1]), squeeze=False)
@@ -177,12 +197,9 @@ def plot_demonstrations(
                 )
                 ax.add_patch(ell)
                 ax.plot(*means[j, c, [i, k]], "+", color=color, ms=8)
-        ax.plot(0, 0, marker=(3, 0, 0), color="k", ms=0)  # keep the frame origin in view
-        ax.axhline(0, color="k", lw=0.5)
-        ax.axvline(0, color="k", lw=0.5)
-        ax.set_title(f"seen from {names[j]}")
-        ax.set_xlabel(f"state[{i}] in {names[j]} [m]")
-        ax.set_ylabel(f"state[{k}] in {names[j]} [m]")
+        ax.set_title(f"seen from the {names[j]} frame")
+        ax.set_xlabel(f"{coordinate(i)} in the {names[j]} frame [{unit(i)}]")
+        ax.set_ylabel(f"{coordinate(k)} in the {names[j]} frame [{unit(k)}]")
         ax.set_aspect("equal", adjustable="datalim")
         ax.grid(True, alpha=0.3)
     axes[0][0].legend(loc="best", fontsize=8)
