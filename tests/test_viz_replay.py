@@ -222,3 +222,29 @@ def test_controller_arrays_for_unnamed_hands_are_refused(robot, log):
     arrays = {"t": log["t"], "q": log["q"], "hand_pos": log["hand_pos"], "stiffness": log["stiffness"][:, 1:]}
     with pytest.raises(InputError, match="controlled_hands"):
         replay.scene_from_log(arrays, robot=robot, objects=[])
+
+
+def test_saved_log_replays_with_robot_and_objects_from_its_header(log, tmp_path):
+    from teleassist.sim.log import Log
+
+    header = dict(log.header, robot={"name": "talos_upper", "source": ""})  # the simulator's form
+    path = Log({k: log[k] for k in log.keys()}, header).save(tmp_path / "run.npz")
+    html = replay.render_html(replay.scene_from_log(Log.load(path)), fps=5)
+    paths = {c["path"] for c in _commands(html) if c["type"] == "set_object"}
+    assert "/meshcat/robot/visuals/arm_right_7_link_0" in paths
+    assert "/meshcat/valve/visuals/valve/handle" in paths
+
+
+def test_box_moves_with_its_logged_position_and_quaternion(robot):
+    from teleassist.sim.objects import BimanualBox
+
+    box = BimanualBox(pose=pin.SE3(np.eye(3), np.array([0.5, 0.0, 0.0])), name="box")
+    t = np.linspace(0.0, 1.0, 11)
+    position = np.array([0.5, 0.0, 0.0]) + np.outer(t, [0.0, 0.0, 0.2])  # lifted by 0.2 m
+    quaternion = np.tile([0.0, 0.0, 0.0, 1.0], (t.size, 1))
+    arrays = {"t": t, "q": np.tile(robot.q_default, (t.size, 1)), "box_position": position, "box_quaternion": quaternion}
+    scene = replay.scene_from_log(arrays, robot=robot, objects=[box])
+    clips = _animation(replay.render_html(scene, fps=10))
+    keys = {tr["name"]: tr for tr in clips["/meshcat/box/visuals/box/box"]["tracks"]}[".position"]["keys"]
+    np.testing.assert_allclose(keys[0]["value"], [0.5, 0.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(keys[-1]["value"], [0.5, 0.0, 0.2], atol=1e-6)
