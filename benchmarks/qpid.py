@@ -124,13 +124,15 @@ def run(robot_name, solver, n_steps, keep_problems=False):
     recorder = _Recorder(qp.backend) if keep_problems else None
     sim = PlainSimulation(robot)
     targets = _targets_factory(robot, n_steps)
-    step_t, solve_t, residual, violation, status, qdd = [], [], [], [], [], []
+    step_t, cpu_t, solve_t, residual, violation, status, qdd = [], [], [], [], [], [], []
     gc.disable()  # no collector pauses inside the timed loop
     for k in range(n_steps):
         tg = targets(k, sim.t)
+        c0 = time.thread_time()
         t0 = time.perf_counter()
         res = qp.step(sim.q, sim.v, tg)
         step_t.append(time.perf_counter() - t0)
+        cpu_t.append(time.thread_time() - c0)
         solve_t.append(res.timings["solve"])
         residual.append(res.residual)
         violation.append(res.bound_violation)
@@ -140,6 +142,7 @@ def run(robot_name, solver, n_steps, keep_problems=False):
     gc.enable()
     return {
         "step": np.array(step_t),
+        "cpu": np.array(cpu_t),
         "solve": np.array(solve_t),
         "residual": np.array(residual),
         "violation": np.nan_to_num(np.array(violation)),
@@ -198,23 +201,25 @@ def main(argv=None):
         full_t, full_res = _full_formulation_daqp(ref_problems)
 
         print(f"## {robot_name} (nv = {robot.nv})\n")
-        print("| solver | step median [µs] | step p99 [µs] | solve median [µs] | solve p99 [µs] | max residual [N·m] | max torque-bound violation [N·m] | max abs(q̈ − q̈*) [rad/s²] | fallbacks |")
-        print("|---|---|---|---|---|---|---|---|---|")
+        print("| solver | step median [µs] | step p99 [µs] | step CPU median [µs] | solve median [µs] | solve p99 [µs] | max residual [N·m] | max torque-bound violation [N·m] | max abs(q̈ − q̈*) [rad/s²] | fallbacks |")
+        print("|---|---|---|---|---|---|---|---|---|---|")
         for solver, r in rows:
             print(
-                f"| {solver} | {_us(r['step'], 50)} | {_us(r['step'], 99)} | {_us(r['solve'], 50)} | {_us(r['solve'], 99)} "
+                f"| {solver} | {_us(r['step'], 50)} | {_us(r['step'], 99)} | {_us(r['cpu'], 50)} | {_us(r['solve'], 50)} | {_us(r['solve'], 99)} "
                 f"| {r['residual'].max():.1e} | {r['violation'].max():.1e} | {deviation[solver].max():.1e} | {r['fallbacks']} |"
             )
         print(
-            f"| *baseline: pinocchio.computeAllTerms alone* | {_us(cat, 50)} | {_us(cat, 99)} | – | – | – | – | – | – |"
+            f"| *baseline: pinocchio.computeAllTerms alone* | {_us(cat, 50)} | {_us(cat, 99)} | – | – | – | – | – | – | – |"
         )
         print(
-            f"| *baseline: [q̈, τ] formulation, DAQP native (solve only)* | – | – | {_us(full_t, 50)} | {_us(full_t, 99)} "
+            f"| *baseline: [q̈, τ] formulation, DAQP native (solve only)* | – | – | – | {_us(full_t, 50)} | {_us(full_t, 99)} "
             f"| {full_res.max():.1e} | – | – | – |"
         )
         print()
     print("q̈* = exact active-set solution (quadprog) of the same QPs, recorded along the "
-          f"{native[0]} closed loop; residual = max|M q̈ + h − τ| after the final clip.")
+          f"{native[0]} closed loop; residual = max|M q̈ + h − τ| after the final clip. "
+          "step CPU = thread CPU time of the step (excludes time the OS gave to other processes; "
+          f"load average during the run: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores).")
 
 
 if __name__ == "__main__":

@@ -554,7 +554,7 @@ class QPInverseDynamics:
         t4 = time.perf_counter()
         timings["checks"] = t4 - t3
         timings["total"] = t4 - t0
-        return StepResult(tau, np.array(x), "ok", "", violation, violation, accel_violation, commanded, timings)
+        return StepResult(tau, x, "ok", "", violation, violation, accel_violation, commanded, timings)
 
     def _fallback(self, q, v, reason, commanded, timings, t0, t3, violation=float("nan"), accel_violation=float("nan")) -> StepResult:
         """Safe command: gravity compensation plus joint damping, clipped to ±tau_max."""

@@ -6,7 +6,7 @@ Every back-end solves the dense problem of :mod:`teleassist.robot.qpid` (n = nv 
     subject to  lb ≤ q̈ ≤ ub                   (joint position / velocity limits over a horizon)
                 τ_lo − h ≤ M q̈ ≤ τ_hi − h      (torque limits, τ = M q̈ + h eliminated)
 
-and returns ``(x, ok, message)``. The native back-ends ("daqp", "proxqp", "quadprog", "osqp") call
+and returns ``(x, ok, message)`` with ``x`` a fresh array (not a solver buffer). The native back-ends ("daqp", "proxqp", "quadprog", "osqp") call
 each solver's own API with preallocated workspaces and warm starts; ``"qpsolvers:<name>"`` goes
 through ``qpsolvers.solve_problem`` (the generic path, rebuilt at every call) and serves as baseline.
 """
@@ -105,7 +105,7 @@ class ProxQPBackend(_Backend):
         if status != proxqp.QPSolverOutput.PROXQP_SOLVED:
             self._qp = None
             return None, False, f"proxqp status {status}"
-        return self._qp.results.x, True, ""
+        return self._qp.results.x.copy(), True, ""  # results.x is proxsuite's buffer: copy
 
 
 class QuadprogBackend(_Backend):
