@@ -137,11 +137,13 @@ def test_multiframe_cost_equals_product_of_gaussians_cost_up_to_a_constant():
     assert rel_err(p_multi.Sigma_u, p_single.Sigma_u) < 1e-9
 
 
-def test_recursive_solution_matches_the_papers_dense_formula_and_batch_gain():
+@pytest.mark.parametrize("D, P", [(2, 3), (3, 2), (6, 1)])
+@pytest.mark.parametrize("method", ["recursive", "batch"])
+def test_solution_matches_the_papers_dense_formula_and_batch_gain(D, P, method):
     """Against eq. (5) with dense block-diagonal Q and explicit inverse; K_1 vs Sigma_u S_u^T Q S_zeta."""
-    mu, Q, R, zeta1, A, B = make_problem(D=2, P=3, T=60, seed=6)
+    mu, Q, R, zeta1, A, B = make_problem(D=D, P=P, T=50, seed=6 + D)
     u_ref, Sigma_ref, K1_ref, S_u = dense_lifted_reference(mu, Q, R, zeta1, A, B)
-    plan = solve_lqt(mu, Q, R, zeta1, A, B, full_covariance=True)
+    plan = solve_lqt(mu, Q, R, zeta1, A, B, method=method, full_covariance=True)
     assert rel_err(plan.u.ravel(), u_ref) < 1e-8
     assert rel_err(plan.Sigma_u_full, Sigma_ref) < 1e-8
     assert rel_err(plan.gains[0], K1_ref) < 1e-8
