@@ -92,7 +92,7 @@ try:
     if os.environ.get("TELEASSIST_NUMBA", "1") == "0":
         raise ImportError("disabled by TELEASSIST_NUMBA=0")
     import numba as _numba
-except ImportError:  # pragma: no cover - depends on the environment
+except Exception:  # pragma: no cover - absent, disabled, or incompatible with this numpy
     _numba = None
 
 HAVE_NUMBA = _numba is not None
