@@ -224,3 +224,31 @@ def test_a_far_reference_pulls_with_a_saturated_spring_but_full_damping(robots):
     res = qp.step(q, v, {"left": HandTarget(position=p + offset, stiffness=100.0, damping=20.0)})
     spring = 20.0 * offset / np.linalg.norm(offset)
     np.testing.assert_allclose(res.commanded["left"], spring - 20.0 * pd, atol=1e-9)
+
+
+@pytest.mark.parametrize("name", ["talos_upper", "baxter"])
+def test_random_states_and_targets_never_give_nan_or_torques_beyond_limits(robots, name):
+    """Fuzz: 300 steps from random states (q up to 0.1 rad outside its limits, |q̇| up to 2 v_max)
+    with random targets of magnitudes 1e-2 … 1e6 (accelerations, references, rotations)."""
+    robot = robots[name]
+    qp = QPInverseDynamics(robot)
+    rng = np.random.default_rng(42)
+    for _ in range(300):
+        q = rng.uniform(robot.q_min - 0.1, robot.q_max + 0.1)
+        v = rng.uniform(-2, 2, robot.nv) * robot.v_max
+        targets = {}
+        for hand in ("left", "right"):
+            scale = 10.0 ** rng.uniform(-2, 6)
+            kind = rng.integers(3)
+            if kind == 0:
+                targets[hand] = HandTarget(acceleration=scale * rng.standard_normal(3))
+            elif kind == 1:
+                targets[hand] = HandTarget(position=rng.standard_normal(3), stiffness=scale, damping=2 * np.sqrt(scale))
+            else:
+                R = pin.exp3(rng.standard_normal(3))
+                targets[hand] = HandTarget(acceleration=rng.standard_normal(3), rotation=R, angular_stiffness=scale, angular_damping=1.0)
+        res = qp.step(q, v, targets)
+        assert np.all(np.isfinite(res.tau)) and np.all(np.isfinite(res.qdd))
+        assert np.all(np.abs(res.tau) <= robot.tau_max)
+        assert res.status in ("ok", "fallback")
+        assert (res.status == "fallback") == bool(res.reason)
