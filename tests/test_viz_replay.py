@@ -248,3 +248,21 @@ def test_box_moves_with_its_logged_position_and_quaternion(robot):
     keys = {tr["name"]: tr for tr in clips["/meshcat/box/visuals/box/box"]["tracks"]}[".position"]["keys"]
     np.testing.assert_allclose(keys[0]["value"], [0.5, 0.0, 0.0], atol=1e-6)
     np.testing.assert_allclose(keys[-1]["value"], [0.5, 0.0, 0.2], atol=1e-6)
+
+
+def test_indexed_mirrored_mesh_times_its_scale_is_pinocchios_mesh(robot):
+    vm = robot.visual_model()
+    g = vm.geometryObjects[vm.getGeometryId("arm_right_2_link_0")]
+    assert np.any(g.meshScale < 0)
+    mesh = replay._indexed_mesh(g)
+    np.testing.assert_allclose(mesh.vertices * g.meshScale, np.asarray(g.geometry.vertices()), atol=1e-6)  # [m]
+    assert mesh.faces.shape == (g.geometry.num_tris, 3)
+
+
+def test_meshes_are_indexed_by_default_and_files_on_request(robot, log):
+    scene = replay.scene_from_log(log, robot=robot)
+    path = "/meshcat/robot/visuals/arm_right_2_link_0"
+    for meshes, geometry_type in (("indexed", "BufferGeometry"), ("file", "_meshfile")):
+        commands = _commands(replay.render_html(scene, fps=2, meshes=meshes))
+        (command,) = [c for c in commands if c["type"] == "set_object" and c["path"] == path]
+        assert command["object"]["geometries"][0]["type"] == geometry_type

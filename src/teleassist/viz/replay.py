@@ -316,14 +316,64 @@ def _mesh_color(index: int) -> int:
     return _HAND_COLORS[index % len(_HAND_COLORS)]
 
 
-def _load_body(vis: Any, body: Body) -> list[str]:
-    """Load a body's visual geometry under ``/<body.name>`` with Pinocchio's meshcat loader."""
+def _indexed_mesh(geometry_object: pin.GeometryObject):
+    """A mesh geometry as an indexed triangle mesh (float32 vertices, uint32 faces) in the mesh file's
+    own coordinates: Pinocchio's BVH has ``meshScale`` applied, undone here since the scale track
+    applies it (a mirrored mesh stays a mirror, with its faces the right way out)."""
+    import coal
+    import meshcat.geometry as mg
+
+    bvh = geometry_object.geometry
+    if not isinstance(bvh, coal.BVHModelBase) or bvh.num_tris == 0:
+        return None
+    faces = np.array([[tri[0], tri[1], tri[2]] for tri in (bvh.tri_indices(k) for k in range(bvh.num_tris))], dtype=np.uint32)
+    scale = np.asarray(geometry_object.meshScale, float)
+    if np.any(scale == 0):
+        return None
+    vertices = np.asarray(bvh.vertices(), float) / scale
+    return mg.TriangularMeshGeometry(vertices, faces)
+
+
+def _material(geometry_object: pin.GeometryObject):
+    import meshcat.geometry as mg
+
+    r, g, b, a = (float(c) for c in geometry_object.meshColor)
+    material = mg.MeshPhongMaterial(color=int(r * 255) * 65536 + int(g * 255) * 256 + int(b * 255))
+    if a < 1.0:
+        material.transparent, material.opacity = True, a
+    return material
+
+
+def _load_body(vis: Any, body: Body, meshes: str = "indexed") -> list[str]:
+    """Load a body's visual geometry under ``/<body.name>`` with Pinocchio's meshcat loader.
+
+    ``meshes="file"`` embeds the mesh files as they are (binary STL: 50 bytes a triangle);
+    ``"indexed"`` sends the meshes as indexed triangles (about 3x smaller, smooth-shaded).
+    """
     from pinocchio.visualize import MeshcatVisualizer
 
-    viz = MeshcatVisualizer(body.model, None, body.geometry_model)
+    if meshes not in ("file", "indexed"):
+        raise InputError(f"replay: meshes must be 'file' or 'indexed', got {meshes!r}")
+    geometry_model = body.geometry_model
+    indexed = {}
+    if meshes == "indexed":
+        geometry_model = pin.GeometryModel()
+        for g in body.geometry_model.geometryObjects:
+            mesh = _indexed_mesh(g) if g.meshPath and os.path.isfile(g.meshPath) else None
+            if mesh is not None:
+                indexed[g.name] = (mesh, _material(g))
+            else:
+                geometry_model.addGeometryObject(g)
+    viz = MeshcatVisualizer(body.model, None, geometry_model)
     viz.initViewer(viewer=vis)
     viz.loadViewerModel(rootNodeName=body.name)
-    return [viz.getViewerNodeName(g, pin.GeometryType.VISUAL) for g in body.geometry_model.geometryObjects]
+    paths = []
+    for g in body.geometry_model.geometryObjects:
+        path = f"{body.name}/visuals/{g.name}"
+        if g.name in indexed:
+            vis[path].set_object(*indexed[g.name])
+        paths.append(path)
+    return paths
 
 
 def _thin(points: np.ndarray, max_points: int = 2000) -> np.ndarray:
@@ -350,11 +400,11 @@ def _fill_gaps(values: np.ndarray) -> np.ndarray:
     return values[index]
 
 
-def _draw_scene(vis: Any, scene: ReplayScene) -> dict[str, list[str]]:
+def _draw_scene(vis: Any, scene: ReplayScene, meshes: str = "indexed") -> dict[str, list[str]]:
     """Set every object of the scene once (meshes, lines, ellipsoids). Returns body -> node paths."""
     import meshcat.geometry as mg
 
-    nodes = {body.name: _load_body(vis, body) for body in scene.bodies}
+    nodes = {body.name: _load_body(vis, body, meshes) for body in scene.bodies}
     for name, pose in scene.frames.items():
         vis[f"frames/{name}"].set_object(mg.triad(0.25 if name == "world" else 0.15))
     for h, hand in enumerate(scene.hand_names):
@@ -695,15 +745,18 @@ def _camera_json(target: np.ndarray, offset: Sequence[float]) -> str:
     return json.dumps({"target": [round(float(v), 4) for v in target], "position": [round(float(v), 4) for v in position]})
 
 
-def render_html(scene: ReplayScene, fps: float = 30.0, camera_offset: Sequence[float] | None = None) -> str:
-    """The static replay of ``scene`` as one HTML string (no server, no network)."""
+def render_html(
+    scene: ReplayScene, fps: float = 30.0, camera_offset: Sequence[float] | None = None, meshes: str = "indexed"
+) -> str:
+    """The static replay of ``scene`` as one HTML string (no server, no network); ``meshes`` as in
+    :func:`static_html`, ``camera_offset`` [m] the camera's position from the point it looks at."""
     import meshcat
 
     if not (isinstance(fps, (int, float)) and math.isfinite(fps) and 0 < fps <= 240):
         raise InputError(f"replay: fps must be a number in (0, 240], got {fps!r}")
     window = RecordingWindow()
     vis = meshcat.Visualizer(window=window)
-    nodes = _draw_scene(vis, scene)
+    nodes = _draw_scene(vis, scene, meshes)
     floor = np.eye(4)
     floor[2, 3] = _floor_height(scene)
     vis["/Grid"].set_transform(floor)
@@ -721,17 +774,20 @@ def static_html(
     fps: float = 30.0,
     robot: Any = None,
     objects: Sequence[Any] | None = None,
+    meshes: str = "indexed",
 ) -> Path:
     """Write the self-contained HTML replay of a run's ``log`` to ``path``; returns the path.
 
     ``fps`` [frames/s] sets how many poses per second are stored (file size grows linearly with
     it). ``robot`` and ``objects`` as in :func:`scene_from_log` (by default taken from the header).
+    ``meshes``: ``"indexed"`` (default) sends the robot's meshes as indexed triangles, ``"file"``
+    embeds the mesh files as they are (about 3x larger; flat-shaded STL facets).
     """
     scene = log if isinstance(log, ReplayScene) else scene_from_log(log, robot=robot, objects=objects)
     out = Path(path)
     if out.parent and not out.parent.exists():
         out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(render_html(scene, fps=fps), encoding="utf-8")
+    out.write_text(render_html(scene, fps=fps, meshes=meshes), encoding="utf-8")
     return out
 
 
