@@ -703,12 +703,13 @@ class MultiFrameLQT:
         P[d, :d] = -q[-1]
         P[d, d] = c[-1]
         N, N0 = self._N, self._N0
-        dgemm, dposv = blas.dgemm, lapack.dposv
+        dgemm, dsymm, dposv = blas.dgemm, blas.dsymm, lapack.dposv
         uu, us, su, ss = slice(0, D), slice(D, None), slice(None, D), slice(D, D + n1)
         xs = []
         for t in range(T - 2, -1, -1):
             # G = N~^T P_{t+1} [N~ | 0] + C_t: [[H_t, B~^T P A~, I], [A~^T P B~, A~^T P A~ + Q~_t, 0]].
-            G = dgemm(1.0, N0, dgemm(1.0, P, N), 1.0, C[t], trans_a=1)
+            # dsymm reads only P's upper triangle: rounding asymmetry cannot build up over the steps.
+            G = dgemm(1.0, N0, dsymm(1.0, P, N), 1.0, C[t], trans_a=1)
             _, x, info = dposv(G[uu, uu], G[uu, us])
             if info != 0:
                 raise NotPositiveDefiniteError(
