@@ -180,6 +180,26 @@ def test_batch_and_recursive_agree_on_short_horizons(T, backend):
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
+def test_batch_and_recursive_agree_on_ill_conditioned_pbdlib_like_problems(backend):
+    """dt = 0.01, R = 1e-3 I and precision eigenvalues spread over 1e-2..1e8 (pbdlib's 1e-8 I
+    regularization): agreement within 1e-7 relative (the lifted Hessian's condition number is
+    ~1e12 here, so the batch reference itself is only that accurate)."""
+    rng = np.random.default_rng(22)
+    D, P, T = 2, 2, 200
+    d = 2 * D
+    V = np.linalg.qr(rng.normal(size=(P, T, d, d)))[0]
+    Q = V @ ((10.0 ** rng.uniform(-2, 8, size=(P, T, d)))[..., None] * np.swapaxes(V, -1, -2))
+    Q = 0.5 * (Q + np.swapaxes(Q, -1, -2))
+    mu = rng.normal(size=(P, T, d))
+    A, B = double_integrator(D, 0.01)
+    zeta1 = rng.normal(size=d)
+    rec = solve_lqt(mu, Q, 1e-3, zeta1, A, B, backend=backend)
+    bat = solve_lqt(mu, Q, 1e-3, zeta1, A, B, method="batch")
+    for name in ("u", "zeta", "Sigma_u", "Sigma_zeta", "gains"):
+        assert rel_err(getattr(rec, name), getattr(bat, name)) <= 1e-7, name
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
 def test_steps_without_tracking_cost_are_allowed(backend):
     """Q_t = 0 in every frame except at a few via-points: still a PD problem thanks to R."""
     mu, Q, R, zeta1, A, B = make_problem(D=3, P=2, T=90, seed=21)
