@@ -1,4 +1,4 @@
-"""Figures of a run and of a learned model (matplotlib, headless Agg backend), saved as PNG.
+"""Figures of a run and of a learned model (matplotlib's Agg canvas: headless), saved as PNG.
 
 Each function takes plain arrays (or the package's objects), draws one figure with a title, axis
 labels with units and a legend, saves it to ``path`` and returns the path:
@@ -23,15 +23,13 @@ from pathlib import Path
 from typing import Any
 
 import matplotlib
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.patches import Ellipse
 
-matplotlib.use("Agg")  # headless; must precede pyplot
-
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.patches import Ellipse  # noqa: E402
-
-from teleassist.errors import InputError  # noqa: E402
-from teleassist.viz import logdata  # noqa: E402
+from teleassist.errors import InputError
+from teleassist.viz import logdata
 
 __all__ = [
     "FIGSIZE",
@@ -72,11 +70,18 @@ def _time(t: Any, n: int | None = None, name: str = "t") -> np.ndarray:
     return t
 
 
+def _figure(nrows: int = 1, ncols: int = 1, **kwargs):
+    """A figure on its own Agg canvas (no pyplot: the caller's backend and state are left alone)."""
+    fig = Figure(figsize=FIGSIZE)
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(nrows, ncols, squeeze=False, **kwargs)
+    return fig, axes
+
+
 def _save(fig, path: str | os.PathLike) -> Path:
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=DPI)
-    plt.close(fig)
     return out
 
 
@@ -180,8 +185,8 @@ def plot_demonstrations(
         return "m/s" if index >= layout.n_hands * layout.dim else "m"
     if len(names) != P:
         raise InputError(f"frame_names: {len(names)} names for {P} frames")
-    fig, axes = plt.subplots(1, P, figsize=(FIGSIZE[0], FIGSIZE[1]), squeeze=False)
-    cmap = plt.get_cmap("viridis")
+    fig, axes = _figure(1, P)
+    cmap = matplotlib.colormaps["viridis"]
     for j, ax in enumerate(axes[0]):
         for m, X in enumerate(per_frame[j]):
             ax.plot(X[:, i], X[:, k], color="0.45", lw=0.8, alpha=0.8, label="demonstrations" if m == 0 else None)
@@ -252,7 +257,7 @@ def plot_plan(
         if executed.shape != mean.shape:
             raise InputError(f"executed: shape {executed.shape}, expected {mean.shape} like mean")
     names = _hand_names(hand_names, H)
-    fig, axes = plt.subplots(D, H, figsize=FIGSIZE, sharex=True, squeeze=False)
+    fig, axes = _figure(D, H, sharex=True)
     for h in range(H):
         for a in range(D):
             ax = axes[a][h]
@@ -297,7 +302,7 @@ def plot_stiffness(
         sym = 0.5 * (K + np.swapaxes(K, -1, -2))
         eig[valid] = np.linalg.eigvalsh(sym[valid])
     names = _hand_names(hand_names, H)
-    fig, axes = plt.subplots(1, H, figsize=FIGSIZE, sharey=True, squeeze=False)
+    fig, axes = _figure(1, H, sharey=True)
     positive = eig[np.isfinite(eig)] > 0
     log_scale = positive.size > 0 and positive.all()
     for h, ax in enumerate(axes[0]):
@@ -363,7 +368,8 @@ def plot_authority(
     share, lo, hi = _authority_share(authority)
     H = share.shape[1]
     names = _hand_names(hand_names, H) if H > 1 or hand_names else ["operator"]
-    fig, ax = plt.subplots(figsize=FIGSIZE)
+    fig, axes = _figure()
+    ax = axes[0][0]
     _shade_dropouts(ax, t, link_up)
     for h in range(H):
         color = _HAND_COLORS[h % 4]
@@ -392,7 +398,8 @@ def plot_valve(
     """The valve's angle [rad] (degrees on the right axis) over time, with the target angle if given."""
     angle = _array(angle, "angle", 1)
     t = _time(t, angle.size)
-    fig, ax = plt.subplots(figsize=FIGSIZE)
+    fig, axes = _figure()
+    ax = axes[0][0]
     ax.plot(t, angle, color="tab:red", lw=1.5, label=f"{name} angle")
     if target is not None:
         ax.axhline(float(target), color="k", ls="--", lw=1, label=f"target {float(target):.2f} rad")
