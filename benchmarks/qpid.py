@@ -3,7 +3,8 @@
     python3 benchmarks/qpid.py            # 3000 closed-loop steps per robot and solver
     python3 benchmarks/qpid.py --quick    # 1000 steps
 
-For `talos_upper` and `baxter` and each solver, a closed loop with the plain 1 kHz simulation:
+For `talos_upper` and `baxter` and each solver, a closed loop with the plain 1 kHz simulation (all
+solvers advanced round robin in turns of 50 steps, so the machine's load hits every row alike):
 half of the steps track 5 cm circles with both hands (no bound active), the other half pull the left
 hand towards a target 2 m away (torque and joint-limit bounds active). Per step we record the whole
 `QPInverseDynamics.step` (Pinocchio terms + assembly + solve + checks) and the solve alone, the
@@ -118,39 +119,57 @@ def _full_formulation_daqp(problems, repeats=1):
     return np.array(times), np.array(residuals)
 
 
-def run(robot_name, solver, n_steps, keep_problems=False):
-    robot = load_robot(robot_name)
-    qp = QPInverseDynamics(robot, solver=solver)
-    recorder = _Recorder(qp.backend) if keep_problems else None
-    sim = PlainSimulation(robot)
-    targets = _targets_factory(robot, n_steps)
-    step_t, cpu_t, solve_t, residual, violation, status, qdd = [], [], [], [], [], [], []
-    gc.disable()  # no collector pauses inside the timed loop
-    for k in range(n_steps):
-        tg = targets(k, sim.t)
+class _Loop:
+    """One solver's closed loop (its own QP layer, simulation and targets) and its records."""
+
+    def __init__(self, robot, solver, n_steps, keep_problems):
+        self.qp = QPInverseDynamics(robot, solver=solver)
+        self.recorder = _Recorder(self.qp.backend) if keep_problems else None
+        self.sim = PlainSimulation(robot)
+        self.targets = _targets_factory(robot, n_steps)
+        self.step_t, self.cpu_t, self.solve_t = [], [], []
+        self.residual, self.violation, self.fallbacks = [], [], 0
+
+    def step(self, k):
+        sim = self.sim
+        tg = self.targets(k, sim.t)
         c0 = time.thread_time()
         t0 = time.perf_counter()
-        res = qp.step(sim.q, sim.v, tg)
-        step_t.append(time.perf_counter() - t0)
-        cpu_t.append(time.thread_time() - c0)
-        solve_t.append(res.timings["solve"])
-        residual.append(res.residual)
-        violation.append(res.bound_violation)
-        status.append(res.status)
-        qdd.append(res.qdd)
+        res = self.qp.step(sim.q, sim.v, tg)
+        self.step_t.append(time.perf_counter() - t0)
+        self.cpu_t.append(time.thread_time() - c0)
+        self.solve_t.append(res.timings["solve"])
+        self.residual.append(res.residual)
+        self.violation.append(0.0 if np.isnan(res.bound_violation) else res.bound_violation)
+        self.fallbacks += res.status != "ok"
         sim.step(res.tau)
-    gc.enable()
-    return {
-        "step": np.array(step_t),
-        "cpu": np.array(cpu_t),
-        "solve": np.array(solve_t),
-        "residual": np.array(residual),
-        "violation": np.nan_to_num(np.array(violation)),
-        "fallbacks": sum(s != "ok" for s in status),
-        "qdd": np.array(qdd),
-        "problems": recorder.problems if recorder else None,
-        "robot": robot,
-    }
+
+
+BLOCK = 50  # steps per solver and turn
+
+
+def run_interleaved(robot, solvers, n_steps, reference_solver):
+    """All solvers' closed loops advanced in turns of BLOCK steps each (round robin), so that the
+    load of this shared machine varies the same way for every row while caches stay warm within a
+    turn; the bare computeAllTerms baseline is timed in the same rotation."""
+    loops = {s: _Loop(robot, s, n_steps, keep_problems=(s == reference_solver)) for s in solvers}
+    data = robot.model.createData()
+    cat = []
+    gc.disable()  # no collector pauses inside the timed loop
+    try:
+        with _quiet_c_stdout():
+            for k0 in range(0, n_steps, BLOCK):
+                for loop in loops.values():
+                    for k in range(k0, min(k0 + BLOCK, n_steps)):
+                        loop.step(k)
+                q, v = loops[reference_solver].sim.q, loops[reference_solver].sim.v
+                for _ in range(BLOCK):
+                    t0 = time.perf_counter()
+                    pin.computeAllTerms(robot.model, data, q, v)
+                    cat.append(time.perf_counter() - t0)
+    finally:
+        gc.enable()
+    return loops, np.array(cat)
 
 
 def _us(x, p):
@@ -165,27 +184,14 @@ def main(argv=None):
     n_steps = 1000 if args.quick else 3000
     native = available_solvers()
     solvers = native + [f"qpsolvers:{s}" for s in native]
-    print(f"# QP inverse dynamics benchmark ({n_steps} closed-loop steps per row; {platform.processor() or platform.machine()}, "
+    print(f"# QP inverse dynamics benchmark ({n_steps} closed-loop steps per row, rows interleaved in turns of {BLOCK} steps; "
+          f"{platform.processor() or platform.machine()}, "
           f"python {sys.version.split()[0]}, pinocchio {pin.__version__})\n")
     for robot_name in args.robots:
         robot = load_robot(robot_name)
-        data = robot.model.createData()
-        q, v = robot.q_default, np.zeros(robot.nv)
-        cat = []
-        for _ in range(2000):
-            t0 = time.perf_counter()
-            pin.computeAllTerms(robot.model, data, q, v)
-            cat.append(time.perf_counter() - t0)
-        rows, ref_problems, ref_qdd = [], None, None
-        for solver in solvers:
-            with _quiet_c_stdout():
-                r = run(robot_name, solver, n_steps, keep_problems=(solver == native[0]))
-            if r["problems"] is not None:
-                ref_problems = r["problems"]
-                exact = np.array([_reference_solution(p) for p in ref_problems])
-                ref_qdd = exact
-                # the same QPs, offline: deviation of every native solver from the exact solution
-            rows.append((solver, r))
+        loops, cat = run_interleaved(robot, solvers, n_steps, native[0])
+        ref_problems = loops[native[0]].recorder.problems
+        ref_qdd = np.array([_reference_solution(p) for p in ref_problems])
         # accuracy vs the exact solution: re-solve the recorded QPs with each native back-end
         from teleassist.robot.solvers import make_backend
 
@@ -203,10 +209,10 @@ def main(argv=None):
         print(f"## {robot_name} (nv = {robot.nv})\n")
         print("| solver | step median [µs] | step p99 [µs] | step CPU median [µs] | solve median [µs] | solve p99 [µs] | max residual [N·m] | max torque-bound violation [N·m] | max abs(q̈ − q̈*) [rad/s²] | fallbacks |")
         print("|---|---|---|---|---|---|---|---|---|---|")
-        for solver, r in rows:
+        for solver, r in loops.items():
             print(
-                f"| {solver} | {_us(r['step'], 50)} | {_us(r['step'], 99)} | {_us(r['cpu'], 50)} | {_us(r['solve'], 50)} | {_us(r['solve'], 99)} "
-                f"| {r['residual'].max():.1e} | {r['violation'].max():.1e} | {deviation[solver].max():.1e} | {r['fallbacks']} |"
+                f"| {solver} | {_us(r.step_t, 50)} | {_us(r.step_t, 99)} | {_us(r.cpu_t, 50)} | {_us(r.solve_t, 50)} | {_us(r.solve_t, 99)} "
+                f"| {max(r.residual):.1e} | {max(r.violation):.1e} | {deviation[solver].max():.1e} | {r.fallbacks} |"
             )
         print(
             f"| *baseline: pinocchio.computeAllTerms alone* | {_us(cat, 50)} | {_us(cat, 99)} | – | – | – | – | – | – | – |"

@@ -63,6 +63,7 @@ DEFAULT_SOLVER = "daqp"
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 _EYE3 = np.eye(3)
+_max, _min = np.maximum.reduce, np.minimum.reduce  # the ufunc reductions, without ndarray.max()'s Python wrapper
 _EYE3.flags.writeable = False
 
 
@@ -380,7 +381,7 @@ class QPInverseDynamics:
         np.subtract(self._bounds4_const, B, out=B)  # C − α q − β q̇
         np.minimum(B[0], B[2], out=ub)
         np.maximum(B[1], B[3], out=lb)
-        if (lb > ub).any():  # contradictory (state far outside its limits): freeze at the midpoint
+        if _min(ub - lb) < 0.0:  # contradictory (state far outside its limits): freeze at the midpoint
             crossed = lb > ub
             mid = 0.5 * (lb + ub)
             lb[crossed] = mid[crossed]
@@ -541,8 +542,8 @@ class QPInverseDynamics:
             return self._fallback(q, v, "solver returned non-finite accelerations", commanded, timings, t0, t3)
         tau = M @ x
         tau += h
-        violation = max(0.0, float((np.abs(tau) - self.tau_max).max()))
-        accel_violation = max(0.0, float((lb - x).max()), float((x - ub).max()))
+        violation = max(0.0, float(_max(np.abs(tau) - self.tau_max)))
+        accel_violation = max(0.0, float(_max(lb - x)), float(_max(x - ub)))
         if violation > s["torque_tolerance"]:
             return self._fallback(q, v, f"torque bound violated by {violation:.3g} N·m", commanded, timings, t0, t3, violation, accel_violation)
         if accel_violation > s["accel_tolerance"]:
