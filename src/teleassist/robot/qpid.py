@@ -334,6 +334,7 @@ class QPInverseDynamics:
         self._a_max2, self._alpha_max2 = self._a_max**2, self._alpha_max**2
         self._sigma0 = cfg["singular_threshold"]
         self._lambda_max2 = cfg["singular_damping"] ** 2
+        self._sigma, self._sigma_age, self._sigma_rows = 0.0, 0, None  # cached σ_min of J̃ (and its rows)
         self._p_diag = cfg["posture"] + cfg["regularization"]
         self._qdd_p = np.zeros(nv)
         n_rows = 6 * len(robot.hands)
@@ -498,8 +499,14 @@ class QPInverseDynamics:
             if self._sigma0 > 0:
                 # near a singularity (σ_min of J̃ below σ₀) widen λ: the posture then takes over
                 # the singular directions and damps the self-motion a stretched arm would otherwise
-                # get from huge task accelerations (damped least squares).
-                sigma = math.sqrt(max(self._dsyevd(A, compute_v=0)[0][0], 0.0))
+                # get from huge task accelerations (damped least squares). Far from it (σ > 2σ₀)
+                # σ_min is refreshed every 10 steps only: it cannot halve within 10 ms.
+                self._sigma_age += 1
+                rows_key = (m, tuple(hand_targets))
+                if self._sigma < 2.0 * self._sigma0 or self._sigma_age >= 10 or rows_key != self._sigma_rows:
+                    self._sigma = math.sqrt(max(self._dsyevd(A, compute_v=0)[0][0], 0.0))
+                    self._sigma_age, self._sigma_rows = 0, rows_key
+                sigma = self._sigma
                 if sigma < self._sigma0:
                     lambda2 += self._lambda_max2 * (1.0 - (sigma / self._sigma0) ** 2)
             A.flat[:: m + 1] += lambda2
