@@ -132,9 +132,9 @@ class TaskModel:
                 - 0.5 * np.log(2 * np.pi * self.time_var)[:, None]
             )
 
-    def sequence(self, phase: float, T: int) -> np.ndarray:
-        """State sequence s (T,) from phase φ over T steps of dt at the nominal speed."""
-        phis = np.clip(phase + np.arange(T) * self.dt / self.duration, 0.0, 1.0)
+    def sequence(self, phase: float, T: int, rate: float = 1.0) -> np.ndarray:
+        """State sequence s (T,) from phase φ over T steps of dt at ``rate`` × the nominal speed."""
+        phis = np.clip(phase + rate * np.arange(T) * self.dt / self.duration, 0.0, 1.0)
         return np.argmax(self._log_weights(phis), axis=0)
 
     def grip_at(self, phase: float) -> float:
@@ -359,36 +359,51 @@ class Assistant:
     def _solve(self, zeta: np.ndarray, phase: float, T: int):
         from .control.lqt import solve_lqt
 
-        s = self.model.sequence(phase, T)
+        # a slower phase is the demonstration played slower: the sequence stretches and the
+        # demonstrated velocities shrink by the phase rate (a hand held up does not drift on)
+        s = self.model.sequence(phase, T, self.rate)
         mu, Q = self.model.tpgmm.targets(self.frames, s)
+        if self.rate < 1.0:
+            mu = mu.copy()
+            mu[:, :, self.D :] *= self.rate
         return solve_lqt(mu, Q, self.R, zeta, self.A, self.B, method="recursive")
 
     def _components_in_world(self) -> tuple[np.ndarray, np.ndarray]:
-        """Position marginals of the components in the world for the current frames (cached):
-        means (K, D) [m] and precisions (K, D, D) [1/m²]."""
+        """Each frame's view of the components' hand positions in the world for the current
+        frames (cached): means (P, K, D) [m] and precisions (P, K, D, D) [1/m²] of
+        ``N(A_j μ_k^(j) + b_j, A_j Σ_k^(j) A_jᵀ)`` restricted to the positions."""
         if self._world_components is None:
-            means, covs = self.model.tpgmm.in_world(self.frames)
-            P = np.linalg.inv(covs[:, : self.D, : self.D])
-            self._world_components = (means[:, : self.D], 0.5 * (P + np.swapaxes(P, 1, 2)))
+            tp = self.model.tpgmm
+            A = np.stack([f.A for f in self.frames])  # (P, d, d)
+            b = np.stack([f.b for f in self.frames])
+            mu = np.einsum("pij,pkj->pki", A, tp.means) + b[:, None, :]
+            S = np.einsum("pij,pkjl,pml->pkim", A, tp.covariances, A)
+            S = S[:, :, : self.D, : self.D]
+            Pm = np.linalg.inv(S)
+            self._world_components = (mu[:, :, : self.D], 0.5 * (Pm + np.swapaxes(Pm, -1, -2)))
         return self._world_components
 
     def _active(self, x: np.ndarray, phase: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Components active at φ (time weight ≥ a tenth of the largest), their log time weights
-        and the squared Mahalanobis distances [σ²] of the hands' positions ``x`` to them."""
+        and the squared Mahalanobis distances [σ²] of the hands' positions ``x`` to them: the
+        largest over the frames (the hands must be where the demonstrations were *as seen from
+        every frame*; the product over frames would be over-confident between frames)."""
         means, precisions = self._components_in_world()
         lw = self.model._log_weights(np.array([phase]))[:, 0]
         active = np.flatnonzero(lw >= lw.max() + math.log(0.1))
-        diff = x[None, :] - means[active]
-        m2 = np.einsum("ki,kij,kj->k", diff, precisions[active], diff)
+        diff = x[None, None, :] - means[:, active]
+        m2 = np.einsum("pki,pkij,pkj->pk", diff, precisions[:, active], diff).max(axis=0)
         return active, lw[active], np.maximum(m2, 0.0)
 
     def progress_distance(self, x: np.ndarray, phase: float) -> float:
-        """Mahalanobis distance [σ] of the hands' positions to the components active at ``phase``.
+        """RMS Mahalanobis distance per dimension [σ], ``sqrt(m² / D)``, of the hands' positions to
+        the components active at ``phase`` (about 1 for a point drawn from the demonstrations,
+        whatever D).
 
         The distance is the smallest over the active components (between two components the hand
         may be near either). It is small when the hand is where the demonstrations were at φ.
         """
-        return float(np.sqrt(self._active(x, phase)[2].min()))
+        return float(np.sqrt(self._active(x, phase)[2].min() / self.D))
 
     def grip_state(self, x: np.ndarray, phase: float) -> float:
         """Expected gripper state [0, 1] given the phase *and* where the hands are.
@@ -538,6 +553,8 @@ class Assistant:
             "u_model": u_model,
             "u_command": u,
             "u_operator": np.full(self.D, np.nan) if u_op is None else u_op,
+            # the operator's share of the executed acceleration, Λ u_op [m/s²] (0 when link down)
+            "operator_share": np.zeros(self.D) if u_op is None else fusion.authority @ u_op,
             "plan_target": zeta_ref[: self.D].reshape(self.H, 3),
             "phase_rate": np.array(self.rate),
             "progress_sigma": np.array(self.progress_sigma),

@@ -60,7 +60,11 @@ def make_box(task: "Task", scene: "Scene"):
     o = task.object
     size = tuple(float(s) for s in o["size"])
     return BimanualBox(
-        pose=scene.pose(FRAME), size=size, mass=float(o["mass"]), handle_offset=float(o["handle_offset"]) - 0.5 * size[1]
+        pose=scene.pose(FRAME),
+        size=size,
+        mass=float(o["mass"]),
+        handle_offset=float(o["handle_offset"]) - 0.5 * size[1],
+        grasp=str(o.get("grasp", "weld")),
     )
 
 

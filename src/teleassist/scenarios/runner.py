@@ -107,12 +107,17 @@ def run_trial(
     duration = task.duration if duration is None else float(duration)
     op_end = _operator_end(operator)
 
+    finished: list[float] = []
+
     def stop(obs) -> str | None:
+        """Stop 1 s after both the model's phase and the operator's script are over."""
         done_model = assistant.phase >= 1.0 or mode == "teleop"
         done_op = operator is None or mode == "autonomous" or (op_end is not None and obs.t >= op_end)
-        if early_stop and done_model and done_op and obs.t > 1.0:
-            return "task finished"
-        return None
+        if not (early_stop and done_model and done_op):
+            return None
+        if not finished:
+            finished.append(obs.t)
+        return "task finished" if obs.t >= finished[0] + 1.0 else None
 
     header = {
         "task": task.name,
@@ -189,7 +194,7 @@ def _aggregate(task: str, mode: str, cond: str, trials: list[dict]) -> dict:
 
 def format_table(rows: list[dict]) -> str:
     """A markdown table of :func:`evaluate`'s rows."""
-    head = "| task | condition | mode | n | success | time [s] | final error | peak force [N] | operator effort [m·s] | max τ/τmax | QP fallbacks |"
+    head = "| task | condition | mode | n | success | time [s] | final error | peak force [N] | operator effort [m/s] | max τ/τmax | QP fallbacks |"
     sep = "|" + "---|" * 11
     lines = [head, sep]
     for r in rows:

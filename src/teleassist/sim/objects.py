@@ -299,7 +299,9 @@ class BimanualBox(SimObject):
 
     ``pose`` is the box centre and orientation at rest (the scene's object frame). Handles:
     ``"left"`` at ``(0, +(size_y/2 + handle_offset), 0)``, ``"right"`` at the mirror point, both with
-    the box's orientation and a 6-D weld by default (two point grasps would leave the box free to
+    the box's orientation and a 6-D weld by default (``grasp="point"`` makes 3-D point grasps: the
+    box can then pivot about the line through the handles, which passes through its centre of mass;
+    the hands' orientations are then free) (two point grasps would leave the box free to
     pivot about the line through them). ``support_tolerance`` [m] is how close to the resting pose the
     box must be for the support to take it back.
     """
@@ -310,6 +312,7 @@ class BimanualBox(SimObject):
     handle_offset: float = 0.04
     support_tolerance: float = 0.01
     support_angle_tolerance: float = 0.05
+    grasp: str = "weld"
     name: str = "box"
     kind: str = field(default="box", init=False)
 
@@ -325,6 +328,8 @@ class BimanualBox(SimObject):
             _positive(s, f"{self.name}.size[{k}]")
         object.__setattr__(self, "size", size)
         object.__setattr__(self, "mass", _positive(self.mass, f"{self.name}.mass"))
+        if self.grasp not in ("point", "weld"):
+            raise InputError(f"{self.name}.grasp: expected 'point' or 'weld', got {self.grasp!r}")
         object.__setattr__(self, "handle_offset", _positive(self.handle_offset, f"{self.name}.handle_offset", allow_zero=True))
         object.__setattr__(self, "support_tolerance", _positive(self.support_tolerance, f"{self.name}.support_tolerance"))
         object.__setattr__(
@@ -337,8 +342,8 @@ class BimanualBox(SimObject):
     def handles(self) -> tuple[Handle, ...]:
         y = 0.5 * self.size[1] + self.handle_offset
         return (
-            Handle("left", pin.SE3(np.eye(3), np.array([0.0, y, 0.0])), "weld"),
-            Handle("right", pin.SE3(np.eye(3), np.array([0.0, -y, 0.0])), "weld"),
+            Handle("left", pin.SE3(np.eye(3), np.array([0.0, y, 0.0])), self.grasp),
+            Handle("right", pin.SE3(np.eye(3), np.array([0.0, -y, 0.0])), self.grasp),
         )
 
     def q0(self) -> np.ndarray:
@@ -381,6 +386,7 @@ class BimanualBox(SimObject):
             "handle_offset": self.handle_offset,
             "support_tolerance": self.support_tolerance,
             "support_angle_tolerance": self.support_angle_tolerance,
+            "grasp": self.grasp,
         }
 
 
