@@ -74,7 +74,7 @@ def _screenshot(html_path, t: float, out_dir) -> np.ndarray:
     url = f"{html_path.resolve().as_uri()}#t={t}"
     errors = []
     for attempt in range(2):
-        errors.append(_render(chromium, url, png, out_dir / f"profile_{t:.2f}_{attempt}", timeout=60.0))
+        errors.append(_render(chromium, url, png, out_dir / f"profile_{t:.2f}_{attempt}", timeout=45.0))
         if png.is_file():
             return matplotlib.image.imread(png)[..., :3]
     raise AssertionError(f"chromium wrote no screenshot of {url}: {errors!r}")

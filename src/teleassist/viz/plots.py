@@ -45,7 +45,7 @@ __all__ = [
 FIGSIZE = (9.0, 5.0)  # [in]
 DPI = 100  # -> 900 x 500 px images
 _AXES = ("x", "y", "z")
-_HAND_COLORS = ("tab:blue", "tab:red", "tab:green", "tab:purple")
+_HAND_COLORS = ("tab:blue", "tab:green", "tab:purple", "tab:brown")  # as in the replay
 
 
 def _array(value: Any, name: str, ndim: int | Sequence[int] | None = None, finite: bool = True) -> np.ndarray:

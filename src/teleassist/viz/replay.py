@@ -19,6 +19,9 @@ What the replay draws (world frame, z up, metres):
 - the operator's command target of each hand (sphere), hidden while the link is down or when the
   operator sends nothing.
 
+The ellipsoids, the command targets and the planned paths are overlays: drawn without depth test,
+so the robot and the valve never hide them.
+
 Every animated node gets one clip with a position, a quaternion and a scale track: Talos's right-side
 meshes are mirrored (``meshScale = (1, -1, 1)``), and a rotation alone cannot carry that.
 
@@ -60,7 +63,7 @@ K_REF = 100.0  # [N/m] stiffness drawn as a sphere of radius R_REF
 R_REF = 0.10  # [m]
 _AXIS_MIN, _AXIS_MAX = 0.004, 0.4  # [m] clamp of the drawn semi-axes (zero/huge stiffness)
 
-_HAND_COLORS = (0x1F77B4, 0xD62728, 0x2CA02C, 0x9467BD)  # one per hand: left blue, right red, ...
+_HAND_COLORS = (0x1F77B4, 0x2CA02C, 0x9467BD, 0x8C564B)  # one per hand: left blue, right green, ...
 _COMMAND_COLOR = 0xFF8C00
 _EXECUTED_COLOR = 0x555555
 
@@ -413,7 +416,7 @@ def _draw_scene(vis: Any, scene: ReplayScene, meshes: str = "indexed") -> dict[s
         if planned is not None and np.isfinite(planned).all(axis=1).sum() >= 2:
             points = _thin(planned[np.isfinite(planned).all(axis=1)]).T.astype(np.float32)
             vis[f"paths/planned/{hand}"].set_object(
-                mg.Line(mg.PointsGeometry(points), mg.LineBasicMaterial(color=color, linewidth=3))
+                mg.Line(mg.PointsGeometry(points), mg.LineBasicMaterial(color=color, linewidth=3, transparent=True, depthTest=False))
             )
         if scene.hand_pos is not None:
             points = _thin(scene.hand_pos[:, h, :]).T.astype(np.float32)
@@ -422,11 +425,11 @@ def _draw_scene(vis: Any, scene: ReplayScene, meshes: str = "indexed") -> dict[s
             )
         if _has_stiffness(scene, h):
             vis[f"stiffness/{hand}"].set_object(
-                mg.Sphere(1.0), mg.MeshLambertMaterial(color=color, transparent=True, opacity=0.45)
+                mg.Sphere(1.0), mg.MeshLambertMaterial(color=color, transparent=True, opacity=0.45, depthTest=False, depthWrite=False)
             )
         if scene.command_pos is not None:
             vis[f"command/{hand}"].set_object(
-                mg.Sphere(0.025), mg.MeshLambertMaterial(color=_COMMAND_COLOR, transparent=True, opacity=0.9)
+                mg.Sphere(0.025), mg.MeshLambertMaterial(color=_COMMAND_COLOR, transparent=True, opacity=0.9, depthTest=False, depthWrite=False)
             )
     return nodes
 
