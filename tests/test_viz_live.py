@@ -59,3 +59,13 @@ def test_update_outside_the_block_is_refused(robot):
 def test_rate_must_be_positive(robot):
     with pytest.raises(InputError, match="rate"):
         LiveViewer(robot, rate=0.0)
+
+
+def test_update_takes_a_simulator_observation(robot):
+    from teleassist.sim import World
+
+    valve = demo_valve()
+    world = World(robot, [valve])
+    with LiveViewer(robot, [valve], rate=1000.0) as live:
+        assert live.update(world.observe()) is True
+        assert live.n_updates == 1

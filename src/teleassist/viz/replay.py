@@ -594,7 +594,7 @@ class RecordingWindow:
 
     def static_html(self, title: str = "MeshCat", legend: str = "", t0: float = 0.0, camera: str = "null") -> str:
         """One self-contained HTML page: three.js/meshcat inlined, the scene, a time-seek hook."""
-        from meshcat.servers.zmqserver import VIEWER_HTML, VIEWER_ROOT  # noqa: F401  (VIEWER_ROOT: meshcat's dist)
+        from meshcat.servers.zmqserver import VIEWER_ROOT  # meshcat's bundled viewer (dist)
 
         with open(os.path.join(VIEWER_ROOT, "main.min.js"), encoding="utf-8") as f:
             main_js = f.read()
