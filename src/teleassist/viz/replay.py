@@ -616,8 +616,6 @@ class RecordingWindow:
 # Also places the camera (replayCamera) and shows the replay time in the legend.
 _SEEK_JS = """
 (function () {
-  var params = new URLSearchParams(location.search.slice(1) || location.hash.slice(1));
-  var t = params.get("t");
   var t0 = parseFloat(document.body.dataset.t0 || "0");
   var label = document.getElementById("replay-time");
   function show() {
@@ -632,19 +630,30 @@ _SEEK_JS = """
     viewer.controls.update();
     viewer.set_dirty();
   }
-  if (t === null) { return; }
-  var target = parseFloat(t) - t0;
-  var tries = 0;
-  function apply() {
+  function requested() {
+    var params = new URLSearchParams(location.hash.slice(1) || location.search.slice(1));
+    var t = parseFloat(params.get("t"));
+    return isFinite(t) ? t - t0 : null;
+  }
+  function seek(target, tries) {
     var a = viewer.animator;
-    if (a.actions.length === 0 && tries++ < 400) { setTimeout(apply, 25); return; }
+    // The drawing commands run asynchronously: wait (up to 10 s) for the animation to be loaded.
+    if (a.actions.length === 0) {
+      if (tries < 400) { setTimeout(function () { seek(target, tries + 1); }, 25); }
+      return;
+    }
     a.pause();
     a.seek(target);
     a.display_progress(target);
     show();
     document.body.dataset.seeked = "1";
   }
-  apply();
+  var target = requested();
+  if (target !== null) { seek(target, 0); }
+  window.addEventListener("hashchange", function () {
+    var t = requested();
+    if (t !== null) { seek(t, 0); }
+  });
 })();
 """
 
