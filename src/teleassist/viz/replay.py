@@ -8,14 +8,17 @@ Nothing in the file is loaded from the network.
 
 What the replay draws (world frame, z up, metres):
 
-- the robot's visual meshes (Pinocchio's ``MeshcatVisualizer`` loads them; visual model only),
+- the robot's visual meshes (visual model only; Pinocchio's ``MeshcatVisualizer`` loads them; by
+  default sent as indexed triangles, about 3x smaller than the STL files, ``meshes="file"`` embeds
+  the files as they are),
 - the objects of the scene (valve wheel and handle turning with the valve angle, the box),
 - the scene frames as triads (world, object frames),
 - the planned hand path of each hand (coloured line) and the executed path (grey line),
 - one stiffness ellipsoid per hand: for the logged stiffness ``K = V diag(k_i) V^T`` [N/m] the
   ellipsoid ``{dx : dx^T K dx = k_ref r_ref^2}``, i.e. semi-axes ``r_ref sqrt(k_ref / k_i)`` along the
   eigenvectors: the displacements at which the hand's spring stores the same energy. Large along
-  compliant directions, small along stiff ones (``k_ref = 100 N/m``, ``r_ref = 10 cm``),
+  compliant directions, small along stiff ones (``k_ref = 100 N/m``, ``r_ref = 10 cm``; semi-axes
+  clamped to [4 mm, 40 cm]),
 - the operator's command target of each hand (sphere), hidden while the link is down or when the
   operator sends nothing.
 
