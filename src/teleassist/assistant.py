@@ -294,6 +294,7 @@ class Assistant:
         self.frames: list[Frame] | None = None
         self._frame_key: np.ndarray | None = None
         self._world_components: tuple[np.ndarray, np.ndarray] | None = None
+        self._nominal: tuple[np.ndarray, np.ndarray] | None = None
         self.rate = 1.0
         self.progress_sigma = 0.0
         self.arbiter = AuthorityArbiter(self.mode, self.control_dt, self.model.ramp_time)
@@ -339,6 +340,7 @@ class Assistant:
         self.frames = new
         self._frame_key = key
         self._world_components = None  # recomputed when needed for the new frames
+        self._nominal = None
 
     # -- kinematics -----------------------------------------------------------------------------
 
@@ -432,9 +434,26 @@ class Assistant:
         self.phase = min(1.0, self.phase + rate * dt / self.model.duration)
         return rate
 
+    def _nominal_plan(self, zeta: np.ndarray) -> None:
+        """The whole task planned once from ``zeta`` for the current frames (for display: the
+        planned distribution's mean and ±σ over the phase, logged as ``plan_mean``/``plan_std``)."""
+        T = max(2, int(math.ceil(self.model.duration / self.model.dt)) + 1)
+        rate, self.rate = self.rate, 1.0
+        plan = self._solve(zeta, 0.0, T)
+        self.rate = rate
+        var = np.einsum("tii->ti", np.asarray(plan.Sigma_zeta)[:, : self.D, : self.D])
+        self._nominal = (np.asarray(plan.zeta)[:, : self.D].copy(), np.sqrt(np.maximum(var, 0.0)))
+
+    def _nominal_at(self, phase: float) -> tuple[np.ndarray, np.ndarray]:
+        mean, std = self._nominal
+        i = int(round(phase * (mean.shape[0] - 1)))
+        return mean[i].reshape(self.H, 3), std[i].reshape(self.H, 3)
+
     def replan(self, t: float, zeta: np.ndarray) -> None:
         if self.frames is None:
             raise InputError("set_frames(...) must be called before the first step")
+        if self._nominal is None:
+            self._nominal_plan(zeta)
         self.rate = self._advance_phase(t, zeta)
         T = self.model.horizon
         plan = self._solve(zeta, self.phase, T)
@@ -545,6 +564,7 @@ class Assistant:
                 angular_damping=self.orientation_gains[1],
             )
         result = self.qp.step(q, v, targets)
+        nominal_mean, nominal_std = self._nominal_at(self.phase)
         internals = {
             "phase": np.array(self.phase),
             "authority": np.array(authority),
@@ -556,6 +576,8 @@ class Assistant:
             # the operator's share of the executed acceleration, Λ u_op [m/s²] (0 when link down)
             "operator_share": np.zeros(self.D) if u_op is None else fusion.authority @ u_op,
             "plan_target": zeta_ref[: self.D].reshape(self.H, 3),
+            "plan_mean": nominal_mean,
+            "plan_std": nominal_std,
             "phase_rate": np.array(self.rate),
             "progress_sigma": np.array(self.progress_sigma),
             "plan_path": plan.zeta[:: max(1, plan.zeta.shape[0] // 10), : self.D][:10].reshape(-1, self.H, 3)

@@ -31,8 +31,9 @@ class AssistantController:
     report).
     """
 
-    def __init__(self, assistant: Assistant, scene: Scene) -> None:
+    def __init__(self, assistant: Assistant, scene: Scene, observer: Any = None) -> None:
         self.assistant = assistant
+        self.observer = observer
         self.frames = dict(scene.frames)
         self.assistant.set_frames(self.frames)
 
@@ -43,6 +44,8 @@ class AssistantController:
     def step(self, t: float, observation: Any, command: Any):
         from ..sim import ControlOutput
 
+        if self.observer is not None:
+            self.observer(observation)
         out = self.assistant.step(t, observation.q, observation.v, command)
         return ControlOutput(out.tau, out.grasp, out.internals)
 
@@ -80,6 +83,8 @@ def run_trial(
     progress: bool = False,
     operator: Any = None,
     early_stop: bool = True,
+    realtime: bool = False,
+    observer: Any = None,
 ) -> Trial:
     """Run one trial of ``task`` in ``mode`` ("teleop" | "autonomous" | "shared").
 
@@ -100,7 +105,7 @@ def run_trial(
     scene = task.sample_scene(rng, cond.get("scene", "in"))
     world = World(robot, task.objects(scene), control_dt=1e-3)
     assistant = Assistant(model, robot, mode=mode, control_dt=world.control_dt)
-    controller = AssistantController(assistant, scene)
+    controller = AssistantController(assistant, scene, observer)
     if operator is None and mode != "autonomous":
         operator = task.operator(scene, rng, condition)
     target = task.impl.target_turn(task, scene, cond) if hasattr(task.impl, "target_turn") else None
@@ -130,7 +135,7 @@ def run_trial(
     }
     if target is not None:
         header["target_turn"] = float(target)
-    log = run(world, controller, operator, duration, seed=seed, stop=stop, progress=progress, header=header)
+    log = run(world, controller, operator, duration, seed=seed, stop=stop, progress=progress, header=header, realtime=realtime)
     metrics = task.success(log, scene)
     metrics.update(task=task.name, mode=mode, condition=condition, seed=seed)
     return Trial(log, scene, metrics)

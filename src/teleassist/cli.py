@@ -1,0 +1,339 @@
+"""``teleassist`` command line.
+
+``teleassist run <task> [--robot R] [--mode teleop|autonomous|shared] [--operator scripted|
+recorded:<log>|udp:<port>] [--condition C] [--seed S] [--out DIR] [--replay] [--live] [--plots]``,
+``teleassist demos <task>``, ``teleassist fit <task>``, ``teleassist evaluate <task>``,
+``teleassist robots``, ``teleassist tasks``, ``teleassist replay <log>``, ``teleassist bench``.
+
+Errors are one readable line (``teleassist: error: <file>: <field>: <problem>``) and exit code 2;
+``--debug`` shows the traceback instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from .errors import ConfigError, InputError, TeleassistError
+
+__all__ = ["main"]
+
+
+class CLIError(TeleassistError):
+    """A problem with the command line itself (bad option value, missing file)."""
+
+
+def _out_dir(args: argparse.Namespace, task: str) -> Path:
+    out = Path(args.out) if args.out else Path("runs") / task
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def _operator(spec: str | None, task, scene, rng, condition: str):
+    """Build the operator named on the command line (``None`` → the task's scripted one)."""
+    if spec is None or spec == "scripted":
+        return None
+    if spec.startswith("recorded:"):
+        from .sim import Log, RecordedOperator
+
+        path = Path(spec.split(":", 1)[1])
+        if not path.is_file():
+            raise CLIError(f"--operator: no log file {path}")
+        return RecordedOperator(Log.load(path))
+    if spec.startswith("udp:"):
+        from .sim import UDPOperator
+
+        try:
+            port = int(spec.split(":", 1)[1])
+        except ValueError:
+            raise CLIError(f"--operator: expected udp:<port>, got {spec!r}") from None
+        return UDPOperator(port=port, hands=tuple(task.hands))
+    raise CLIError(f"--operator: expected scripted, recorded:<log> or udp:<port>, got {spec!r}")
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from .assistant import TaskModel
+    from .robot import load_robot
+    from .scenarios import load_task
+    from .scenarios.runner import fit_model, run_trial
+
+    task = load_task(args.task)
+    robot = load_robot(args.robot or task.robot)
+    out = _out_dir(args, task.name)
+    model = TaskModel.load(args.model) if args.model else fit_model(task)
+    rng = np.random.default_rng(args.seed)
+    scene_rng = np.random.default_rng(args.seed)
+    scene = task.sample_scene(scene_rng, task.conditions.get(args.condition, {}).get("scene", "in"))
+    operator = _operator(args.operator, task, scene, rng, args.condition)
+    live = None
+    try:
+        if args.live:
+            from .viz.replay import LiveViewer
+
+            live = LiveViewer(robot, task.objects(scene))
+            live.__enter__()
+        t0 = time.perf_counter()
+        trial = run_trial(
+            task,
+            args.mode,
+            args.seed,
+            args.condition,
+            robot=robot,
+            model=model,
+            duration=args.duration,
+            progress=True if sys.stderr.isatty() else False,
+            operator=operator,
+            realtime=operator is not None and args.operator.startswith("udp:"),
+            observer=(lambda obs: live.update(obs)) if live is not None else None,
+        )
+        wall = time.perf_counter() - t0
+    finally:
+        if live is not None:
+            live.__exit__(None, None, None)
+        if operator is not None and hasattr(operator, "close"):
+            operator.close()
+    stem = f"{task.name}_{args.mode}_{args.condition}_seed{args.seed}"
+    log_path = trial.log.save(out / f"{stem}.npz")
+    files = [log_path]
+    if args.replay:
+        from .viz.replay import static_html
+
+        files.append(static_html(trial.log, out / f"{stem}.html", fps=args.fps, robot=robot))
+    if args.plots:
+        from .viz.plots import plot_log
+
+        files += plot_log(trial.log, out / f"{stem}_plots")
+    m = trial.metrics
+    (out / f"{stem}_metrics.json").write_text(json.dumps(_jsonable(m), indent=2))
+    verdict = "success" if m["success"] else f"failure ({m['reason']})"
+    detail = (
+        f"valve {m['final_angle_deg']:.1f}° of {m['target_deg']:.1f}°"
+        if "final_angle_deg" in m
+        else f"box lifted {100 * m.get('lift', float('nan')):.1f} cm"
+    )
+    print(
+        f"{task.name} [{args.mode}, {args.condition}, seed {args.seed}]: {verdict}; {detail}; "
+        f"peak force {m['peak_force']:.1f} N; {m['duration']:.1f} s simulated in {wall:.1f} s; "
+        f"files in {out}/ ({', '.join(p.name for p in files[:3])}{', ...' if len(files) > 3 else ''})"
+    )
+    return 0
+
+
+def _jsonable(d: dict) -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, (np.floating, np.integer)):
+            v = v.item()
+        if isinstance(v, float) and not np.isfinite(v):
+            v = None
+        out[k] = v
+    return out
+
+
+def cmd_demos(args: argparse.Namespace) -> int:
+    from .scenarios import load_task
+    from .scenarios.demofile import save_demonstrations
+
+    task = load_task(args.task)
+    demos = task.demonstrations(args.n, np.random.default_rng(args.seed))
+    out = _out_dir(args, task.name)
+    path = save_demonstrations(demos, out / f"{task.name}_demos.npz")
+    print(f"{task.name}: {len(demos)} demonstrations ({sum(d.n_steps for d in demos)} samples) written to {path}")
+    if args.plots:
+        from .viz.plots import plot_demonstrations
+
+        png = plot_demonstrations(demos, out / f"{task.name}_demos.png")
+        print(f"plot: {png}")
+    return 0
+
+
+def cmd_fit(args: argparse.Namespace) -> int:
+    from .assistant import TaskModel
+    from .scenarios import load_task
+    from .scenarios.demofile import demonstrations_from_log, load_demonstrations
+
+    task = load_task(args.task)
+    if args.demos:
+        sources = [Path(p) for p in args.demos]
+        demos = []
+        for p in sources:
+            if not p.is_file():
+                raise CLIError(f"--demos: no file {p}")
+            z = np.load(p, allow_pickle=False)
+            demos += demonstrations_from_log(task, p) if "hand_pos" in z.files else load_demonstrations(p, task)
+    else:
+        demos = task.demonstrations(args.n, np.random.default_rng(args.seed))
+    model = TaskModel.fit(task, demos)
+    out = _out_dir(args, task.name)
+    path = model.save(Path(args.model_out) if args.model_out else out / f"{task.name}_model.npz")
+    tp = model.tpgmm
+    print(
+        f"{task.name}: TP-GMM K={tp.n_components}, P={tp.n_frames}, {len(demos)} demonstrations, "
+        f"{tp.n_iter} EM iterations, mean log-likelihood {tp.log_likelihood[-1]:.2f}; model written to {path}"
+    )
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from .scenarios import load_task
+    from .scenarios.runner import evaluate, format_table
+
+    task = load_task(args.task)
+    modes = args.modes.split(",")
+    conditions = args.conditions.split(",") if args.conditions else None
+    rows = evaluate(task, modes, conditions, range(args.seeds), progress=args.verbose)
+    table = format_table(rows)
+    print(table)
+    if args.out:
+        Path(args.out).write_text(table + "\n")
+    return 0
+
+
+def cmd_robots(args: argparse.Namespace) -> int:
+    from .robot import list_robots, load_robot
+
+    for name in list_robots():
+        try:
+            r = load_robot(name)
+            print(f"{name:14s} {r.nv:3d} joints, hands {', '.join(h.name for h in r.hands)}  {r.description}")
+        except ConfigError as err:  # list what ships even when one file is broken
+            print(f"{name:14s} (invalid: {err})")
+    return 0
+
+
+def cmd_tasks(args: argparse.Namespace) -> int:
+    from .scenarios import list_tasks, load_task
+
+    for name in list_tasks():
+        try:
+            t = load_task(name)
+            print(f"{name:16s} robot {t.robot}, hands {', '.join(t.hands)}, frames {', '.join(t.frame_names)}: {t.description}")
+        except ConfigError as err:
+            print(f"{name:16s} (invalid: {err})")
+    return 0
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from .sim import Log
+    from .viz.replay import static_html
+
+    path = Path(args.log)
+    if not path.is_file():
+        raise CLIError(f"no log file {path}")
+    log = Log.load(path)
+    out = Path(args.html) if args.html else path.with_suffix(".html")
+    static_html(log, out, fps=args.fps)
+    print(f"replay written to {out} ({out.stat().st_size / 1e6:.1f} MB)")
+    if args.plots:
+        from .viz.plots import plot_log
+
+        pngs = plot_log(log, out.with_suffix("").as_posix() + "_plots")
+        print(f"{len(pngs)} plots written next to it")
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    root = Path(__file__).resolve().parents[2] / "benchmarks"
+    scripts = sorted(root.glob("*.py")) if root.is_dir() else []
+    if not scripts:
+        raise CLIError(f"no benchmarks found in {root} (run from a source checkout)")
+    rc = 0
+    for s in scripts:
+        if args.only and s.stem not in args.only.split(","):
+            continue
+        print(f"## {s.stem}", flush=True)
+        cmd = [sys.executable, str(s)] + (["--quick"] if args.quick else [])
+        rc |= subprocess.call(cmd)
+    return rc
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="teleassist", description="Whole-body teleoperation assistant (TP-GMM + multi-frame MPC + QP).")
+    p.add_argument("--debug", action="store_true", help="show tracebacks instead of one-line errors")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    r = sub.add_parser("run", help="run one closed-loop trial of a task in the headless simulator")
+    r.add_argument("task", help="task name (see `teleassist tasks`) or path to a task TOML")
+    r.add_argument("--robot", help="robot name or TOML (default: the task's)")
+    r.add_argument("--mode", default="shared", choices=["teleop", "autonomous", "shared"])
+    r.add_argument("--operator", default="scripted", help="scripted | recorded:<log.npz> | udp:<port>")
+    r.add_argument("--condition", default="nominal", help="an evaluation condition of the task file")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--duration", type=float, default=None, help="time limit [s] (default: the task's)")
+    r.add_argument("--model", help="a model saved by `teleassist fit` (default: learn from scripted demos)")
+    r.add_argument("--out", help="output directory (default: runs/<task>)")
+    r.add_argument("--replay", action="store_true", help="write the self-contained HTML replay")
+    r.add_argument("--fps", type=float, default=25.0, help="frame rate of the replay [1/s]")
+    r.add_argument("--live", action="store_true", help="show a live meshcat view while it runs")
+    r.add_argument("--plots", action="store_true", help="write PNG plots of the run")
+    r.set_defaults(func=cmd_run)
+
+    d = sub.add_parser("demos", help="generate scripted demonstrations of a task")
+    d.add_argument("task")
+    d.add_argument("--n", type=int, default=None)
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--out")
+    d.add_argument("--plots", action="store_true")
+    d.set_defaults(func=cmd_demos)
+
+    f = sub.add_parser("fit", help="learn a task's model (from scripted demos, demo files or run logs)")
+    f.add_argument("task")
+    f.add_argument("--demos", nargs="*", help="demonstration files (.npz from `demos`) or run logs to learn from")
+    f.add_argument("--n", type=int, default=None)
+    f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--out")
+    f.add_argument("--model-out", help="where to write the model (default: <out>/<task>_model.npz)")
+    f.set_defaults(func=cmd_fit)
+
+    e = sub.add_parser("evaluate", help="seeded trials per mode and condition, as a markdown table")
+    e.add_argument("task")
+    e.add_argument("--modes", default="teleop,autonomous,shared")
+    e.add_argument("--conditions", default=None, help="comma-separated (default: all of the task file's)")
+    e.add_argument("--seeds", type=int, default=5, help="number of seeds per cell")
+    e.add_argument("--out", help="also write the table to this file")
+    e.add_argument("--verbose", action="store_true")
+    e.set_defaults(func=cmd_evaluate)
+
+    sub.add_parser("robots", help="list the shipped robot configurations").set_defaults(func=cmd_robots)
+    sub.add_parser("tasks", help="list the shipped tasks").set_defaults(func=cmd_tasks)
+
+    rp = sub.add_parser("replay", help="write the HTML replay (and plots) of a saved run log")
+    rp.add_argument("log")
+    rp.add_argument("--html", help="output file (default: next to the log)")
+    rp.add_argument("--fps", type=float, default=25.0)
+    rp.add_argument("--plots", action="store_true")
+    rp.set_defaults(func=cmd_replay)
+
+    b = sub.add_parser("bench", help="run the benchmarks in benchmarks/ (prints their tables)")
+    b.add_argument("--quick", action="store_true")
+    b.add_argument("--only", help="comma-separated benchmark names (lqt, qpid, sim)")
+    b.set_defaults(func=cmd_bench)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (TeleassistError, ValueError, OSError) as err:
+        if args.debug:
+            raise
+        msg = str(err).splitlines()[0] if str(err) else type(err).__name__
+        print(f"teleassist: error: {msg}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("teleassist: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
