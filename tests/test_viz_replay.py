@@ -55,8 +55,8 @@ def html(robot, log, tmp_path_factory):
 
 
 def _commands(html: str) -> list[dict]:
-    """The meshcat commands embedded in the page (base64 msgpack in data: URIs)."""
-    blobs = re.findall(r'fetch\("data:application/octet-binary;base64,([A-Za-z0-9+/=]+)"\)', html)
+    """The meshcat commands embedded in the page (base64 msgpack)."""
+    blobs = re.findall(r'replayCommand\("([A-Za-z0-9+/=]+)"\);', html)
     return [umsgpack.unpackb(base64.b64decode(b)) for b in blobs]
 
 
@@ -161,6 +161,7 @@ def test_page_names_no_external_url(html):
     assert urls <= {"http://www.w3.org/1999/xhtml"}
     assert not re.search(r"<(script|link|img|iframe)[^>]+(src|href)\s*=", html, flags=re.IGNORECASE)
     assert not re.search(r"\bimport\s*\(", html)
+    assert "fetch(" not in html.split("</script>", 1)[1]  # beyond meshcat's bundle: no request at all
 
 
 def test_page_is_self_contained_with_meshcat_inlined(html):

@@ -3,7 +3,7 @@
 The static replay never starts a meshcat server. Meshcat's own ``Visualizer`` is driven with an
 in-process window (:class:`RecordingWindow`) that keeps the scene tree the way meshcat's server does
 (``meshcat.servers.tree``) and turns it into one HTML file with three.js inlined (meshcat's
-``main.min.js``, the drawing commands as ``data:`` URIs via ``meshcat.servers.zmqserver.create_command``).
+``main.min.js``; the drawing commands as base64 msgpack, meshcat's own wire format).
 Nothing in the file is loaded from the network.
 
 What the replay draws (world frame, z up, metres):
@@ -536,8 +536,7 @@ class RecordingWindow:
 
     It keeps the commands in meshcat's own scene tree (``meshcat.servers.tree``) with the same rules
     as meshcat's server (a ``set_object`` clears the node's properties; ``delete`` drops a subtree),
-    and writes them out with meshcat's ``create_command`` into a single HTML page. No process, no
-    socket.
+    and writes them into a single HTML page. No process, no socket.
     """
 
     server_proc = None
@@ -580,19 +579,19 @@ class RecordingWindow:
             raise InputError(f"replay: meshcat command '{kind}' cannot be recorded")
 
     def get_scene_commands(self) -> str:
-        """The recorded scene as JavaScript statements (``data:`` URIs), in meshcat's tree order."""
+        """The recorded scene as JavaScript statements, in meshcat's tree order (as its server
+        replays a scene): ``replayCommand("<base64 msgpack>");`` each. Meshcat's own static page
+        wraps each command in ``fetch("data:...")``; decoding in place instead keeps the page free
+        of pending requests (headless chromium's virtual time now and then stalled on them) and
+        has the whole scene loaded when the script ends."""
+        import base64
         from meshcat.servers.tree import walk
-        from meshcat.servers.zmqserver import create_command
 
         parts = []
         for node in walk(self.tree):
-            if node.object is not None:
-                parts.append(create_command(node.object))
-            parts.extend(create_command(p) for p in node.properties)
-            if node.transform is not None:
-                parts.append(create_command(node.transform))
-            if node.animation is not None:
-                parts.append(create_command(node.animation))
+            blobs = ([node.object] if node.object is not None else []) + list(node.properties)
+            blobs += [b for b in (node.transform, node.animation) if b is not None]
+            parts.extend(f'replayCommand("{base64.b64encode(b).decode("ascii")}");\n' for b in blobs)
         return "".join(parts)
 
     def static_html(self, title: str = "MeshCat", legend: str = "", t0: float = 0.0, camera: str = "null") -> str:
@@ -679,6 +678,11 @@ body {{ margin: 0; }}
 </script>
 <script>
 var viewer = new MeshCat.Viewer(document.getElementById("meshcat-pane"));
+function replayCommand(b64) {{
+  var text = atob(b64), bytes = new Uint8Array(text.length);
+  for (var i = 0; i < text.length; i++) {{ bytes[i] = text.charCodeAt(i); }}
+  viewer.handle_command_bytearray(bytes);
+}}
 {commands}
 </script>
 <script>
