@@ -1,0 +1,600 @@
+"""Whole-body QP inverse dynamics on a floating base: a humanoid standing on its feet while its hands work.
+
+One control step (:meth:`WholeBodyQP.step`, same interface as
+:meth:`teleassist.robot.qpid.QPInverseDynamics.step`) solves, for the state (q, q̇) of a robot with a
+free-flyer root (nv = 6 + n_a) and the feet in contact with flat ground, over x = [q̈ (nv), f (6 n_c)]::
+
+    minimize   Σ_hands ‖W½ (J q̈ + J̇ q̇ − ẍ_des)‖²                hand tasks (as in qpid.py)
+             + ‖W_c½ (J_com q̈ + J̇_com q̇ − c̈_des)‖²             CoM over the support polygon
+             + w_b ‖J_b,ω q̈ + J̇_b,ω q̇ − ω̇_des‖²                 base (pelvis) kept upright
+             + w_p ‖q̈_a − q̈_p‖²                                  posture of the actuated joints
+             + ε ‖q̈‖² + ε_f ‖f‖²                                 regularization
+    subject to M_u q̈ + h_u = J_c,uᵀ f                            floating-base rows (unactuated, 6)
+               J_c q̈ + J̇_c q̇ = −K_p e_c − K_d J_c q̇              feet do not move (6 per foot, Baumgarte)
+               τ_lo ≤ M_a q̈ + h_a − J_c,aᵀ f ≤ τ_hi              torque limits, τ = S(M q̈ + h − J_cᵀ f)
+               |f_x|, |f_y| ≤ μ' f_z,  |τ_z| ≤ μ_z f_z             linearized friction (inner pyramid μ' = μ/√2)
+               −l_x⁻ f_z ≤ −τ_y ≤ l_x⁺ f_z,  |τ_x| ≤ l_y f_z       centre of pressure inside the sole
+               s f_min ≤ f_z ≤ s f_max                             unilateral, with a ramp s ∈ [0, 1]
+               q̈_lo(q, q̇) ≤ q̈_a ≤ q̈_hi(q, q̇)                      position/velocity limits over a horizon
+
+* f = (f_x, f_y, f_z, τ_x, τ_y, τ_z) [N, N·m] is the wrench the ground exerts on a foot, in the sole
+  frame (LOCAL: origin at the sole's centre, z along the sole's normal); J_c its LOCAL 6-D frame
+  Jacobian, J̇_c q̇ the spatial acceleration at q̈ = 0 (what ``pinocchio.constraintDynamics`` uses for a
+  ``CONTACT_6D``). e_c = log6(oMc_ref⁻¹ oMc), the sole's drift from where it touched down.
+* CoM: c̈_des = K_com (c_ref − c) − D_com ċ with c_ref above the centre of the support polygon (the
+  mid-point of the feet in contact, ramp-weighted) at the reference height; ``com_weight`` (3,) per
+  world axis [1/(m/s²)²] (the height is soft so the legs can bend when the hands reach down).
+* Hands: exactly the acceleration law of qpid.py (``commanded_acceleration``, saturated spring,
+  full 3×3 stiffness/damping, ``impedance="force"``), the Jacobians at the controlled point in
+  LOCAL_WORLD_ALIGNED.
+* Adding/removing a contact is ramped: :meth:`WholeBodyQP.remove_contact` lowers s (thus the largest
+  normal force, and the smallest) linearly to 0 over ``duration`` [s] and then drops the contact's
+  rows; :meth:`add_contact` enters it with s rising from 0, so the force never jumps.
+
+Safety (same rules as the fixed-base layer): non-finite q, q̇ → :class:`~teleassist.errors.InputError`;
+after the solve every equality, the torque bounds, friction/CoP rows and finiteness are checked; a
+solver failure or a violation beyond tolerance returns the safe command (quasi-static gravity
+compensation through the feet, f = argmin ‖J_c,uᵀ f − g_u‖, τ = S(g − J_cᵀ f) − D q̇_a, clipped to
+±τ_max) with ``status = "fallback"`` and the reason. τ is zero on the six free-flyer rows, always.
+
+Sizes for Talos (``robots/talos.toml``, two feet): 46 variables, 18 equalities, 50 inequality rows
+(28 torque + 2 × 11 contact), 28 bounds.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import tomllib
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import numpy as np
+import pinocchio as pin
+
+from ..errors import ConfigError, InputError
+from .model import Robot
+from .qpid import DynamicsTerms, HandTarget, QPInverseDynamics, StepResult
+
+__all__ = ["FootContact", "load_feet", "WholeBodyQP", "WholeBodyStepResult", "WholeBodyTerms", "contact_rows"]
+
+_LOCAL = pin.ReferenceFrame.LOCAL
+_LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+_BIG = 1e9  # stands in for an infinite bound (DAQP)
+_SQRT2 = math.sqrt(2.0)
+
+
+@dataclass(frozen=True)
+class FootContact:
+    """A flat foot: a sole frame and its rectangle, with the contact's friction and force limits.
+
+    ``frame``: the sole frame (z along the sole normal, origin inside the rectangle);
+    ``lx_front``, ``lx_back``, ``ly`` [m]: the rectangle is x ∈ [−lx_back, lx_front], y ∈ [−ly, ly]
+    in that frame; ``mu`` Coulomb friction coefficient; ``mu_torsion`` [m] the yaw torque limit per
+    unit normal force (|τ_z| ≤ mu_torsion f_z); ``f_min``, ``f_max`` [N] the normal force range.
+    """
+
+    name: str
+    frame: str
+    lx_front: float = 0.10
+    lx_back: float = 0.11
+    ly: float = 0.069
+    mu: float = 0.3
+    mu_torsion: float = 0.01
+    f_min: float = 5.0
+    f_max: float = 1500.0
+
+    @property
+    def centre(self) -> np.ndarray:
+        """Centre of the sole rectangle in the sole frame [m]."""
+        return np.array([0.5 * (self.lx_front - self.lx_back), 0.0, 0.0])
+
+
+_FOOT_FIELDS = ("frame", "lx_front", "lx_back", "ly", "mu", "mu_torsion", "f_min", "f_max")
+
+
+def load_feet(robot: Robot) -> tuple[FootContact, ...]:
+    """The feet of ``robot`` from the ``[feet.<name>]`` tables of its TOML file (``robot.source``).
+
+    Each table needs ``frame`` and may set the other :class:`FootContact` fields. Errors name the
+    file and the field. A robot without a floating base or without feet gets a ConfigError.
+    """
+    path = robot.source
+    if not robot.floating_base:
+        raise ConfigError(path, "model.floating_base", "a whole-body robot with feet needs floating_base = true")
+    with open(path, "rb") as fh:
+        raw = tomllib.load(fh)
+    table = raw.get("feet")
+    if not isinstance(table, dict) or not table:
+        raise ConfigError(path, "feet", "expected [feet.<name>] tables (frame, lx_front, lx_back, ly, mu, ...)")
+    feet = []
+    for name, sec in table.items():
+        if not isinstance(sec, dict):
+            raise ConfigError(path, f"feet.{name}", "expected a table")
+        for key in sec:
+            if key not in _FOOT_FIELDS:
+                raise ConfigError(path, f"feet.{name}.{key}", f"unknown field; known: {list(_FOOT_FIELDS)}")
+        frame = sec.get("frame")
+        if not isinstance(frame, str) or not robot.model.existFrame(frame):
+            raise ConfigError(path, f"feet.{name}.frame", f"expected a frame of the model, got {frame!r}")
+        kw = {}
+        for key in _FOOT_FIELDS[1:]:
+            if key in sec:
+                val = sec[key]
+                if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val) or val < 0:
+                    raise ConfigError(path, f"feet.{name}.{key}", f"expected a finite number >= 0, got {val!r}")
+                kw[key] = float(val)
+        foot = FootContact(name, frame, **kw)
+        if foot.f_max <= foot.f_min:
+            raise ConfigError(path, f"feet.{name}.f_max", f"must be above f_min = {foot.f_min} N")
+        if foot.mu <= 0:
+            raise ConfigError(path, f"feet.{name}.mu", "must be positive")
+        feet.append(foot)
+    return tuple(feet)
+
+
+def contact_rows(foot: FootContact, cop_margin: float = 0.0) -> np.ndarray:
+    """The (10, 6) rows C with C f ≤ 0 for the sole wrench f = (f_x, f_y, f_z, τ_x, τ_y, τ_z) [N, N·m]
+    (sole frame): inner friction pyramid (μ/√2), yaw torque, centre of pressure inside the rectangle
+    shrunk by ``cop_margin`` [m] on every side. The normal force bounds (f_min ≤ f_z ≤ f_max) come
+    separately."""
+    mu = foot.mu / _SQRT2
+    lx_front, lx_back, ly = foot.lx_front - cop_margin, foot.lx_back - cop_margin, foot.ly - cop_margin
+    if min(lx_front, lx_back, ly) <= 0:
+        raise InputError(f"cop_margin: {cop_margin} m leaves nothing of foot {foot.name!r}")
+    C = np.zeros((10, 6))
+    C[0, [0, 2]] = 1.0, -mu  # f_x ≤ μ' f_z
+    C[1, [0, 2]] = -1.0, -mu
+    C[2, [1, 2]] = 1.0, -mu
+    C[3, [1, 2]] = -1.0, -mu
+    C[4, [5, 2]] = 1.0, -foot.mu_torsion  # |τ_z| ≤ μ_z f_z
+    C[5, [5, 2]] = -1.0, -foot.mu_torsion
+    C[6, [4, 2]] = -1.0, -lx_front  # CoP x = −τ_y / f_z ≤ lx_front
+    C[7, [4, 2]] = 1.0, -lx_back  # CoP x ≥ −lx_back
+    C[8, [3, 2]] = 1.0, -ly  # CoP y = τ_x / f_z ≤ ly
+    C[9, [3, 2]] = -1.0, -ly
+    return C
+
+
+@dataclass
+class WholeBodyStepResult(StepResult):
+    """:class:`StepResult` plus the contact quantities of the step.
+
+    ``contact_wrenches`` foot name -> (6,) ground wrench on the foot in its sole frame [N, N·m];
+    ``cop`` foot name -> (2,) centre of pressure in the sole frame [m] (NaN if unloaded); ``com``
+    (3,) [m] and ``com_ref`` (3,) [m] in the world frame; ``contact_ramp`` foot name -> s ∈ [0, 1].
+    """
+
+    contact_wrenches: dict[str, np.ndarray] = field(default_factory=dict)
+    cop: dict[str, np.ndarray] = field(default_factory=dict)
+    com: np.ndarray | None = None
+    com_ref: np.ndarray | None = None
+    contact_ramp: dict[str, float] = field(default_factory=dict)
+
+
+class WholeBodyTerms(DynamicsTerms):
+    """:class:`DynamicsTerms` plus the feet and the centre of mass (computed once per step).
+
+    After :meth:`update`: per foot ``Jc[k]`` (6, nv) LOCAL sole Jacobian, ``Jc_drift[k]`` (6,) spatial
+    acceleration at q̈ = 0 (LOCAL), ``foot_placement[k]``; ``com`` (3,) [m], ``vcom`` (3,) [m/s],
+    ``acom_drift`` (3,) [m/s²], ``Jcom`` (3, nv); ``base_rotation`` (3,3), ``base_omega`` (3,) [rad/s]
+    world angular velocity of the pelvis; ``g`` is not computed here (only by the fallback).
+    """
+
+    def __init__(self, robot: Robot, feet: tuple[FootContact, ...]):
+        super().__init__(robot)
+        m = self.model
+        self.foot_ids = [m.getFrameId(f.frame) for f in feet]
+        nf, nv = len(feet), m.nv
+        self.Jc = np.zeros((nf, 6, nv))
+        self.Jc_drift = np.zeros((nf, 6))
+        self.foot_placement: list[pin.SE3] = [pin.SE3.Identity() for _ in feet]
+        self.com = np.zeros(3)
+        self.vcom = np.zeros(3)
+        self.acom_drift = np.zeros(3)
+        self.Jcom = np.zeros((3, nv))
+        self.base_rotation = np.eye(3)
+        self.base_omega = np.zeros(3)
+
+    def update(self, q: np.ndarray, v: np.ndarray) -> None:
+        super().update(q, v)  # crba, nle, kinematics with q̈ = 0, joint Jacobians, hands
+        m, d = self.model, self.data
+        for k, fid in enumerate(self.foot_ids):  # feet (2), not joints
+            self.foot_placement[k] = pin.updateFramePlacement(m, d, fid)
+            self.Jc[k] = pin.getFrameJacobian(m, d, fid, _LOCAL)
+            self.Jc_drift[k] = pin.getFrameAcceleration(m, d, fid, _LOCAL).vector
+        pin.centerOfMass(m, d, pin.KinematicLevel.ACCELERATION, True)
+        self.com[:] = d.com[0]
+        self.vcom[:] = d.vcom[0]
+        self.acom_drift[:] = d.acom[0]
+        self.Jcom[:] = pin.jacobianCenterOfMass(m, d, False)
+        oMb = d.oMi[1]
+        self.base_rotation = oMb.rotation
+        self.base_omega = oMb.rotation @ d.v[1].angular
+
+
+class WholeBodyQP:
+    """Whole-body QP inverse dynamics for a floating-base ``robot`` with feet in contact.
+
+    ``solver``: "daqp" (default: native workspace, equalities as DAQP's immutable rows) or
+    "qpsolvers:<name>" (generic path through ``qpsolvers.solve_problem``, e.g. "qpsolvers:proxqp").
+    ``feet``: the contacts (default :func:`load_feet` from the robot's TOML); every foot starts in
+    contact with its sole where it is at the first step (or at ``q_default``). ``control_dt`` [s] is
+    the step used by the contact ramps. ``settings`` override the defaults in
+    :attr:`DEFAULT_SETTINGS` and the robot's weights/QP settings (hand_linear, hand_angular,
+    posture_stiffness, posture_damping, limit_horizon, max_hand_acceleration, ...).
+    """
+
+    DEFAULT_SETTINGS: Mapping[str, float] = {
+        "posture": 0.02,  # w_p [1/(rad/s²)²] on the actuated joints (the hands, CoM and base weigh ~1..10)
+        "regularization": 1e-6,  # ε on q̈
+        "force_regularization": 1e-6,  # ε_f on f [1/N²]: spreads the load between the feet
+        "com_weight_xy": 10.0,
+        "com_weight_z": 0.1,
+        "com_stiffness": 100.0,  # K_com [1/s²]
+        "com_damping": 20.0,  # D_com [1/s]
+        "com_filter": 0.5,  # [s] time constant of c_ref moving to the support centre
+        "base_weight": 1.0,  # w_b, pelvis orientation
+        "base_stiffness": 100.0,  # [1/s²]
+        "base_damping": 20.0,  # [1/s]
+        "contact_stiffness": 0.0,  # Baumgarte K_p of the contact rows [1/s²]
+        "contact_damping": 20.0,  # Baumgarte K_d [1/s] (kills a residual sole velocity)
+        "cop_margin": 0.01,  # [m] the CoP is kept this far inside the sole's edges
+        "torque_tolerance": 1e-5,  # [N·m] QP solution beyond the torque bound → fallback
+        "equality_tolerance": 1e-6,  # floating-base/contact rows (scaled by 1 + |rhs|)
+        "friction_tolerance": 1e-5,  # [N] friction/CoP rows
+        "fallback_damping": 2.0,  # joint damping of the safe command, per unit of tau_max [s/rad]
+    }
+
+    def __init__(self, robot: Robot, solver: str = "daqp", *, feet: tuple[FootContact, ...] | None = None,
+                 control_dt: float = 1e-3, solver_settings: Mapping[str, Any] | None = None, **settings: float):
+        if not isinstance(robot, Robot):
+            raise InputError(f"robot: expected a teleassist.robot.Robot, got {type(robot).__name__}")
+        if not robot.floating_base:
+            raise InputError(f"robot {robot.name!r}: WholeBodyQP needs a floating base (use QPInverseDynamics for a fixed one)")
+        if not (isinstance(control_dt, (int, float)) and math.isfinite(control_dt) and control_dt > 0):
+            raise InputError(f"control_dt: expected a positive step [s], got {control_dt!r}")
+        self.robot = robot
+        self.control_dt = float(control_dt)
+        self.feet = tuple(load_feet(robot) if feet is None else feet)
+        self.foot_names = tuple(f.name for f in self.feet)
+        cfg = dict(robot.weights)
+        cfg.update(robot.qp)
+        cfg.update(self.DEFAULT_SETTINGS)
+        for k, val in settings.items():
+            if k not in cfg:
+                raise InputError(f"WholeBodyQP: unknown setting {k!r}; known: {sorted(cfg)}")
+            val = float(val)
+            if not math.isfinite(val) or val < 0:
+                raise InputError(f"WholeBodyQP: setting {k} must be a non-negative number, got {val}")
+            cfg[k] = val
+        self.settings = cfg
+        self.solver_name = solver
+        self.solver_settings = dict(solver_settings or {})
+        if solver != "daqp" and not solver.startswith("qpsolvers:"):
+            raise InputError(f"solver: expected 'daqp' or 'qpsolvers:<name>', got {solver!r}")
+        m = robot.model
+        self.nv, self.na = m.nv, m.nv - 6
+        self.terms = WholeBodyTerms(robot, self.feet)
+        self.tau_max = np.array(robot.tau_max, dtype=float)
+        self.tau_max_a = self.tau_max[6:].copy()
+        self.q_default = np.array(robot.q_default, dtype=float)
+        self.fallback_damping = cfg["fallback_damping"] * self.tau_max_a
+        # the acceleration law of the hands is qpid's: borrow its method and the attributes it reads
+        self._a_max, self._alpha_max = cfg["max_hand_acceleration"], cfg["max_hand_angular_acceleration"]
+        self._a_max2, self._alpha_max2 = self._a_max**2, self._alpha_max**2
+        self._sqrt_w_lin, self._sqrt_w_ang = math.sqrt(cfg["hand_linear"]), math.sqrt(cfg["hand_angular"])
+        # acceleration bounds of the actuated joints over the horizon T (as qpid.py)
+        Th = cfg["limit_horizon"]
+        self._Th = Th
+        self._q_min_a = np.array(robot.q_min[7:], dtype=float)
+        self._q_max_a = np.array(robot.q_max[7:], dtype=float)
+        self._v_max_a = np.array(robot.v_max[6:], dtype=float)
+        self._C = {f.name: contact_rows(f, cfg["cop_margin"]) for f in self.feet}
+        # contacts: name -> [ramp s, ramp rate per step (+/−), reference placement or None]
+        self._contacts: dict[str, list] = {f.name: [1.0, 0.0, None] for f in self.feet}
+        self._backend_key = None
+        self._daqp = None
+        self._last_tau = None
+        self.com_ref: np.ndarray | None = None
+        self.base_rotation_ref = np.eye(3)
+
+    # ------------------------------------------------------------------------------------------
+    # contacts
+
+    @property
+    def active_contacts(self) -> tuple[str, ...]:
+        """Feet currently in the QP (ramping ones included)."""
+        return tuple(n for n in self.foot_names if n in self._contacts)
+
+    def remove_contact(self, name: str, duration: float = 0.2) -> None:
+        """Ramp foot ``name``'s normal force down to 0 over ``duration`` [s], then drop its rows."""
+        if name not in self._contacts:
+            raise InputError(f"remove_contact: {name!r} is not in contact (active: {self.active_contacts})")
+        if len(self._contacts) == 1:
+            raise InputError("remove_contact: cannot remove the last contact (nothing would hold the robot)")
+        self._contacts[name][1] = -self.control_dt / max(float(duration), self.control_dt)
+
+    def add_contact(self, name: str, duration: float = 0.2) -> None:
+        """Make foot ``name`` a contact where its sole is now, its force ramping up over ``duration`` [s]."""
+        if name not in self.foot_names:
+            raise InputError(f"add_contact: expected one of {self.foot_names}, got {name!r}")
+        self._contacts[name] = [0.0, self.control_dt / max(float(duration), self.control_dt), None]
+
+    def reset_references(self) -> None:
+        """Forget the sole, CoM and base references (taken again at the next step)."""
+        for c in self._contacts.values():
+            c[2] = None
+        self.com_ref = None
+
+    # ------------------------------------------------------------------------------------------
+    def _check_state(self, q, v):
+        q = np.asarray(q, dtype=float)
+        v = np.asarray(v, dtype=float)
+        if q.shape != (self.robot.model.nq,):
+            raise InputError(f"q: expected shape ({self.robot.model.nq},), got {q.shape}")
+        if v.shape != (self.nv,):
+            raise InputError(f"v: expected shape ({self.nv},), got {v.shape}")
+        if not math.isfinite(q @ q + v @ v):
+            raise InputError("q, v: non-finite values in the measured state")
+        return q, v
+
+    commanded_acceleration = QPInverseDynamics.commanded_acceleration  # same law, reads self.terms
+
+    def _support_centre(self) -> np.ndarray:
+        T = self.terms
+        total, centre = 0.0, np.zeros(3)
+        for k, f in enumerate(self.feet):
+            c = self._contacts.get(f.name)
+            if c is None:
+                continue
+            w = max(c[0], 1e-3)
+            centre += w * T.foot_placement[k].act(f.centre)
+            total += w
+        return centre / total
+
+    def step(self, q, v, hand_targets: Mapping[str, HandTarget] | None = None) -> WholeBodyStepResult:
+        """One control step: torques (nv,) [N·m] (zeros on the free-flyer) for state (q, v)."""
+        t0 = time.perf_counter()
+        q, v = self._check_state(q, v)
+        hand_targets = hand_targets or {}
+        T = self.terms
+        T.update(q, v)
+        t1 = time.perf_counter()
+        s = self.settings
+        nv, na = self.nv, self.na
+
+        # --- contact bookkeeping (ramps, references) ------------------------------------------
+        active = []
+        for k, f in enumerate(self.feet):
+            c = self._contacts.get(f.name)
+            if c is None:
+                continue
+            if c[2] is None:
+                c[2] = pin.SE3(T.foot_placement[k])
+            if c[1] != 0.0:
+                c[0] = min(1.0, max(0.0, c[0] + c[1]))
+                if c[0] >= 1.0:
+                    c[1] = 0.0
+                elif c[0] <= 0.0 and c[1] < 0.0:
+                    del self._contacts[f.name]
+                    continue
+            active.append((k, f, c))
+        nc = len(active)
+        n = nv + 6 * nc
+        if self.com_ref is None:
+            self.com_ref = np.array(T.com)
+            self.base_rotation_ref = T.base_rotation.copy()
+        # c_ref follows the support centre through a first-order filter (time constant com_filter):
+        # no force jump at start-up or when a contact comes or goes
+        centre = self._support_centre()
+        alpha = min(1.0, self.control_dt / max(s["com_filter"], 1e-9))
+        self.com_ref[:2] += alpha * (centre[:2] - self.com_ref[:2])
+        com_ref = self.com_ref.copy()
+
+        # --- cost over q̈: stacked weighted task rows A_t q̈ ≈ b_t ----------------------------------
+        rows_A, rows_b = [], []
+        commanded: dict[str, np.ndarray] = {}
+        for name, target in hand_targets.items():
+            i = T.index.get(name)
+            if i is None:
+                raise InputError(f"hand_targets: robot {self.robot.name!r} has no hand {name!r}")
+            if not isinstance(target, HandTarget):
+                raise InputError(f"hand_targets[{name!r}]: expected a HandTarget, got {type(target).__name__}")
+            a = self.commanded_acceleration(i, target)
+            commanded[name] = a
+            k = a.shape[0]
+            w = np.empty(k)
+            w[:3] = self._sqrt_w_lin * target._sqrt_weight
+            if k == 6:
+                w[3:] = self._sqrt_w_ang * target._sqrt_angular_weight
+            rows_A.append(w[:, None] * T.J[i, :k])
+            rows_b.append(w * (a - T.Jdqd[i, :k]))
+        c_ddot = s["com_stiffness"] * (com_ref - T.com) - s["com_damping"] * T.vcom
+        wc = np.sqrt([s["com_weight_xy"], s["com_weight_xy"], s["com_weight_z"]])
+        rows_A.append(wc[:, None] * T.Jcom)
+        rows_b.append(wc * (c_ddot - T.acom_drift))
+        wb = math.sqrt(s["base_weight"])
+        Jb = np.zeros((3, nv))
+        Jb[:, 3:6] = T.base_rotation  # world angular velocity of the free-flyer = R ω_local
+        omega_dot = s["base_stiffness"] * pin.log3(self.base_rotation_ref @ T.base_rotation.T) - s["base_damping"] * T.base_omega
+        rows_A.append(wb * Jb)
+        rows_b.append(wb * omega_dot)  # the drift R̈-term of a free-flyer's ω is zero
+        A_t = np.vstack(rows_A)
+        b_t = np.concatenate(rows_b)
+        P = np.zeros((n, n))
+        c = np.zeros(n)
+        P[:nv, :nv] = A_t.T @ A_t
+        c[:nv] = -(A_t.T @ b_t)
+        qdd_p = s["posture_stiffness"] * pin.difference(self.robot.model, q, self.q_default)[6:] - s["posture_damping"] * v[6:]
+        w_p = s["posture"]
+        P.flat[(6 * (n + 1)) : (nv * (n + 1)) : n + 1] += w_p
+        c[6:nv] -= w_p * qdd_p
+        P.flat[: nv * (n + 1) : n + 1] += s["regularization"]
+        P.flat[nv * (n + 1) :: n + 1] += s["force_regularization"]
+
+        # --- constraints --------------------------------------------------------------------------
+        # equalities: 6 floating-base rows, 6 per contact
+        n_eq = 6 + 6 * nc
+        n_in = na + 11 * nc
+        A = np.zeros((n_eq + n_in, n))
+        lo = np.full(n_eq + n_in, -_BIG)
+        hi = np.zeros(n_eq + n_in)
+        M, h = T.M, T.h
+        A[:6, :nv] = M[:6]
+        lo[:6] = hi[:6] = -h[:6]
+        r_tau = n_eq
+        A[r_tau : r_tau + na, :nv] = M[6:]
+        lo[r_tau : r_tau + na] = -self.tau_max_a - h[6:]
+        hi[r_tau : r_tau + na] = self.tau_max_a - h[6:]
+        Kp_c, Kd_c = s["contact_stiffness"], s["contact_damping"]
+        r_f = r_tau + na
+        for j, (k, f, ramp) in enumerate(active):
+            col = nv + 6 * j
+            Jc = T.Jc[k]
+            A[:6, col : col + 6] = -Jc[:, :6].T
+            A[r_tau : r_tau + na, col : col + 6] = -Jc[:, 6:].T
+            r = 6 + 6 * j
+            A[r : r + 6, :nv] = Jc
+            rhs = -T.Jc_drift[k] - Kd_c * (Jc @ v)
+            if Kp_c > 0:
+                rhs -= Kp_c * pin.log6(ramp[2].actInv(T.foot_placement[k])).vector
+            lo[r : r + 6] = hi[r : r + 6] = rhs
+            rr = r_f + 11 * j
+            A[rr : rr + 10, col : col + 6] = self._C[f.name]
+            A[rr + 10, col + 2] = 1.0
+            lo[rr + 10] = ramp[0] * f.f_min
+            hi[rr + 10] = ramp[0] * f.f_max
+        # bounds: only the actuated q̈ (critically damped approach to the position limits, velocity limits)
+        lb = np.full(n, -_BIG)
+        ub = np.full(n, _BIG)
+        Th = self._Th
+        qa, va = q[7:], v[6:]
+        ub[6:nv] = np.minimum((self._q_max_a - qa) / Th**2 - 2 * va / Th, (self._v_max_a - va) / Th)
+        lb[6:nv] = np.maximum((self._q_min_a - qa) / Th**2 - 2 * va / Th, (-self._v_max_a - va) / Th)
+        crossed = lb > ub
+        if crossed.any():
+            mid = 0.5 * (lb + ub)
+            lb[crossed] = ub[crossed] = mid[crossed]
+        t2 = time.perf_counter()
+
+        # --- solve -----------------------------------------------------------------------------------
+        try:
+            x, ok, message = self._solve(P, c, A, lo, hi, lb, ub, n_eq)
+        except Exception as e:  # a solver must never take the robot down
+            x, ok, message = None, False, f"{self.solver_name} raised {type(e).__name__}: {e}"
+        t3 = time.perf_counter()
+        timings = {"terms": t1 - t0, "assembly": t2 - t1, "solve": t3 - t2}
+        extra = {"active": active, "com_ref": com_ref}
+        if not ok:
+            return self._fallback(q, v, f"solver failed: {message}", commanded, timings, t0, t3, extra)
+        if not math.isfinite(x @ x):
+            return self._fallback(q, v, "solver returned non-finite values", commanded, timings, t0, t3, extra)
+
+        # --- checks ----------------------------------------------------------------------------------
+        Ax = A @ x
+        eq_err = float(np.max(np.abs(Ax[:n_eq] - hi[:n_eq]) / (1.0 + np.abs(hi[:n_eq]))))
+        tau_a = Ax[r_tau : r_tau + na] + h[6:]
+        violation = max(0.0, float(np.max(np.abs(tau_a) - self.tau_max_a)))
+        fr = Ax[r_f:]
+        fr_violation = max(0.0, float(np.max(fr - hi[r_f:], initial=0.0)), float(np.max(lo[r_f:] - fr, initial=0.0)))
+        qdd = x[:nv]
+        accel_violation = max(0.0, float(np.max(lb[6:nv] - qdd[6:])), float(np.max(qdd[6:] - ub[6:nv])))
+        if eq_err > s["equality_tolerance"]:
+            return self._fallback(q, v, f"dynamics/contact equality residual {eq_err:.3g}", commanded, timings, t0, t3, extra, violation, accel_violation)
+        if violation > s["torque_tolerance"]:
+            return self._fallback(q, v, f"torque bound violated by {violation:.3g} N·m", commanded, timings, t0, t3, extra, violation, accel_violation)
+        if fr_violation > s["friction_tolerance"]:
+            return self._fallback(q, v, f"friction/CoP/normal-force row violated by {fr_violation:.3g}", commanded, timings, t0, t3, extra, violation, accel_violation)
+        if accel_violation > 1e-5:
+            return self._fallback(q, v, f"acceleration bound violated by {accel_violation:.3g} rad/s²", commanded, timings, t0, t3, extra, violation, accel_violation)
+        tau = np.zeros(nv)
+        tau[6:] = np.clip(tau_a, -self.tau_max_a, self.tau_max_a)
+        wrenches = {f.name: x[nv + 6 * j : nv + 6 * j + 6].copy() for j, (_, f, _) in enumerate(active)}
+        residual = float(np.max(np.abs(Ax[:6] - hi[:6]))) if nv else 0.0
+        self._last_tau = tau
+        t4 = time.perf_counter()
+        timings["checks"] = t4 - t3
+        timings["total"] = t4 - t0
+        return WholeBodyStepResult(
+            tau, qdd, "ok", "", residual, violation, accel_violation, commanded, timings,
+            contact_wrenches=wrenches, cop={k: _cop(w) for k, w in wrenches.items()}, com=T.com.copy(), com_ref=com_ref,
+            contact_ramp={f.name: ramp[0] for _, f, ramp in active},
+        )
+
+    # ------------------------------------------------------------------------------------------
+    def _solve(self, P, c, A, lo, hi, lb, ub, n_eq):
+        n, m = P.shape[0], A.shape[0]
+        if self.solver_name == "daqp":
+            import daqp
+
+            key = (n, m)
+            bu = np.concatenate([ub, hi])
+            bl = np.concatenate([lb, lo])
+            if self._daqp is None or self._backend_key != key:
+                sense = np.zeros(n + m, dtype=np.int32)
+                sense[n : n + n_eq] = 5  # active + immutable: equality rows
+                self._sense = sense
+                model = daqp.Model()
+                model.setup(P, c, A, bu, bl, sense)
+                st = model.settings
+                for k, val in self.solver_settings.items():
+                    st[k] = val
+                model.settings = st
+                self._daqp, self._backend_key = model, key
+            else:
+                self._daqp.update(H=P, f=c, A=A, bupper=bu, blower=bl)
+            x, _, exitflag, _ = self._daqp.solve()
+            if exitflag < 1:
+                self._daqp = None
+                return None, False, f"daqp exitflag {exitflag}"
+            return np.array(x), True, ""
+        import qpsolvers
+
+        name = self.solver_name.split(":", 1)[1]
+        G = np.vstack([A[n_eq:], -A[n_eq:]])
+        hG = np.concatenate([hi[n_eq:], -lo[n_eq:]])
+        keep = np.isfinite(hG) & (np.abs(hG) < _BIG)
+        prob = qpsolvers.Problem(P, c, G[keep], hG[keep], A[:n_eq], hi[:n_eq], lb, ub)
+        sol = qpsolvers.solve_problem(prob, solver=name, **self.solver_settings)
+        if not sol.found:
+            return None, False, f"{name} found no solution"
+        return np.array(sol.x), True, ""
+
+    def _fallback(self, q, v, reason, commanded, timings, t0, t3, extra, violation=float("nan"), accel_violation=float("nan")):
+        """Safe command: quasi-static gravity compensation through the feet plus joint damping, clipped.
+
+        f = argmin ‖J_c,uᵀ f − g_u‖ (least squares over the active feet), τ = S(g − J_cᵀ f) − D q̇_a."""
+        T = self.terms
+        m = self.robot.model
+        g = pin.computeGeneralizedGravity(m, T.data, q).copy()
+        active = extra["active"]
+        tau = np.zeros(self.nv)
+        wrenches = {}
+        if active:
+            Jc = np.vstack([T.Jc[k] for k, _, _ in active])
+            f = np.linalg.lstsq(Jc[:, :6].T, g[:6], rcond=None)[0]
+            tau[6:] = g[6:] - Jc[:, 6:].T @ f
+            wrenches = {fc.name: f[6 * j : 6 * j + 6] for j, (_, fc, _) in enumerate(active)}
+        else:
+            tau[6:] = g[6:]
+        tau[6:] -= self.fallback_damping * v[6:]
+        if not np.all(np.isfinite(tau)):
+            tau[:] = 0.0
+        tau[6:] = np.clip(tau[6:], -self.tau_max_a, self.tau_max_a)
+        qdd = np.zeros(self.nv)
+        t4 = time.perf_counter()
+        timings["checks"] = t4 - t3
+        timings["total"] = t4 - t0
+        return WholeBodyStepResult(
+            tau, qdd, "fallback", reason, 0.0, violation, accel_violation, commanded, timings,
+            contact_wrenches=wrenches, cop={k: _cop(w) for k, w in wrenches.items()}, com=T.com.copy(), com_ref=extra["com_ref"],
+            contact_ramp={fc.name: r[0] for _, fc, r in active},
+        )
+
+
+def _cop(w: np.ndarray) -> np.ndarray:
+    """Centre of pressure (2,) [m] in the sole frame of the wrench w (NaN when f_z ≤ 0)."""
+    if w[2] <= 1e-9:
+        return np.full(2, np.nan)
+    return np.array([-w[4] / w[2], w[3] / w[2]])

@@ -1,0 +1,216 @@
+"""A floating-base robot standing on flat ground: the feet as unilateral contacts with friction.
+
+:class:`StandingWorld` is a :class:`~teleassist.sim.world.World` whose robot has a free-flyer root and
+whose feet (``teleassist.robot.wholebody.FootContact``, from the robot's ``[feet.*]`` tables) rest on
+the ground plane z = ``ground_height`` (default: the soles' height at ``q0``). Each foot in contact is a
+``CONTACT_6D`` rigid constraint between its sole frame and the world (where it touched down), solved
+with the other constraints by ``pinocchio.constraintDynamics`` (Baumgarte drift correction).
+
+Unilateral contact and friction are enforced on the constraint's wrench λ = (f, τ) (sole frame, the
+ground on the foot): after each solve, a foot whose wrench would *pull* (f_z < 0), leave the friction
+cone (‖f_xy‖ > μ f_z), twist beyond |τ_z| ≤ μ_z f_z, or put its centre of pressure outside the sole
+rectangle is **released** — its constraint is removed and the step solved again — and the event is
+recorded in :attr:`StandingWorld.foot_events` with the reason. A released foot moves freely (it can
+slip, lift, or the robot tip over its edge); it is welded again when its sole comes back to the ground
+flat (every corner within ``touchdown_height`` [m] of the ground, tilt below ``touchdown_tilt`` [rad])
+and slowly (< ``touchdown_speed`` [m/s]). What this does not model: sliding with Coulomb friction (a
+slipping foot is free, not braked), a foot rolling on its edge (a tipping foot is free), and collisions
+of other bodies with the ground; a controller that trips these has failed, which is what the tests
+check for.
+
+External pushes: :meth:`StandingWorld.step` takes ``push={frame_name: force (3,) [N], world frame}``
+applied at the frame's origin (as the generalized force Jᵀ F).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Mapping, Sequence
+
+import numpy as np
+import pinocchio as pin
+
+from ..errors import InputError
+from .world import World
+
+__all__ = ["StandingWorld", "FootEvent"]
+
+
+@dataclass(frozen=True)
+class FootEvent:
+    """A foot contact change: ``t`` [s], ``foot``, ``event`` ("release" | "touchdown"), ``reason``."""
+
+    t: float
+    foot: str
+    event: str
+    reason: str
+
+
+class StandingWorld(World):
+    """A :class:`World` for a floating-base robot whose feet stand on flat ground.
+
+    Extra parameters: ``feet`` (default ``load_feet(robot)``); ``ground_height`` [m] (default: the
+    soles' height at ``q0``); ``touchdown_height`` [m], ``touchdown_tilt`` [rad], ``touchdown_speed``
+    [m/s] for a released foot to be welded again; ``friction_margin`` (≥ 1) divides μ, μ_z and the
+    sole rectangle of the *simulated* contact (1 = exactly the controller's numbers, a larger value =
+    a slipperier, smaller foot than the controller believes). Other parameters as :class:`World`.
+    """
+
+    def __init__(self, robot, objects: Sequence = (), *, feet=None, ground_height: float | None = None,
+                 touchdown_height: float = 2e-3, touchdown_tilt: float = 0.05, touchdown_speed: float = 0.05,
+                 friction_margin: float = 1.0, **kwargs) -> None:
+        from ..robot.wholebody import load_feet
+
+        if not getattr(robot, "floating_base", False):
+            raise InputError(f"robot {getattr(robot, 'name', robot)!r}: StandingWorld needs a floating-base robot")
+        self.feet = tuple(load_feet(robot) if feet is None else feet)
+        if not (math.isfinite(friction_margin) and friction_margin >= 1.0):
+            raise InputError(f"friction_margin: expected a number >= 1, got {friction_margin!r}")
+        self.friction_margin = float(friction_margin)
+        self.touchdown_height = float(touchdown_height)
+        self.touchdown_tilt = float(touchdown_tilt)
+        self.touchdown_speed = float(touchdown_speed)
+        self._ground_arg = ground_height
+        self._foot_cms: dict[str, pin.RigidConstraintModel] = {}
+        self.foot_events: list[FootEvent] = []
+        super().__init__(robot, objects, **kwargs)
+
+    # ------------------------------------------------------------------------------------------------
+    def reset(self, q=None, v=None) -> None:
+        self._foot_cms = {}
+        self.foot_events = []
+        self._foot_wrench = {f.name: np.zeros(6) for f in getattr(self, "feet", ())}
+        if not hasattr(self, "_foot_frames"):
+            self._foot_frames = [self.model_frame(f.frame) for f in self.feet] if hasattr(self, "model") else []
+        super().reset(q, v)  # ends with _rebuild_constraints and _kinematics
+        if not self._foot_frames:
+            self._foot_frames = [self.model_frame(f.frame) for f in self.feet]
+        z = [self.data.oMf[fid].translation[2] for fid in self._foot_frames]
+        self.ground_height = float(np.mean(z)) if self._ground_arg is None else float(self._ground_arg)
+        for f, fid in zip(self.feet, self._foot_frames):
+            self._weld(f.name, fid, flatten=True)
+        self._rebuild_constraints()
+
+    def model_frame(self, name: str) -> int:
+        if not self.model.existFrame(name):
+            raise InputError(f"feet: frame {name!r} is not in the world's model")
+        return self.model.getFrameId(name)
+
+    def _weld(self, foot: str, fid: int, flatten: bool) -> None:
+        """Weld the sole frame to the world where it is (projected onto the ground, yaw kept)."""
+        frame = self.model.frames[fid]
+        oMs = pin.SE3(self.data.oMf[fid])
+        if flatten:
+            yaw = math.atan2(oMs.rotation[1, 0], oMs.rotation[0, 0])
+            oMs = pin.SE3(pin.rpy.rpyToMatrix(0.0, 0.0, yaw), np.array([oMs.translation[0], oMs.translation[1], self.ground_height]))
+        self._foot_cms[foot] = self._make_constraint(pin.ContactType.CONTACT_6D, frame.parentJoint, frame.placement, 0, oMs)
+
+    def _rebuild_constraints(self) -> None:
+        super()._rebuild_constraints()
+        self._foot_rows: dict[str, int] = {}
+        k = sum(3 if cm.type == pin.ContactType.CONTACT_3D else 6 for cm in self._cms)
+        for f in self.feet:
+            cm = self._foot_cms.get(f.name)
+            if cm is None:
+                continue
+            self._cms.append(cm)
+            self._cds.append(cm.createData())
+            self._foot_rows[f.name] = k
+            k += 6
+        if len(self._cms):
+            pin.initConstraintDynamics(self.model, self.data, self._cms, self._cds)
+
+    # ------------------------------------------------------------------------------------------------
+    @property
+    def feet_in_contact(self) -> tuple[str, ...]:
+        return tuple(f.name for f in self.feet if f.name in self._foot_cms)
+
+    @property
+    def foot_wrenches(self) -> dict[str, np.ndarray]:
+        """Ground wrench on each foot in contact, sole frame (f [N], τ [N·m]) from the last step."""
+        return {k: w.copy() for k, w in self._foot_wrench.items() if k in self._foot_cms}
+
+    def _violation(self, foot, lam: np.ndarray) -> str:
+        fx, fy, fz, tx, ty, tz = lam
+        mu = foot.mu / self.friction_margin
+        if fz < 0.0:
+            return f"normal force {fz:.1f} N < 0 (the foot would pull on the ground)"
+        if math.hypot(fx, fy) > mu * fz * (1 + 1e-6) + 1e-9:
+            return f"tangential force {math.hypot(fx, fy):.1f} N outside the friction cone μ f_z = {mu * fz:.1f} N (slip)"
+        if abs(tz) > foot.mu_torsion / self.friction_margin * fz * (1 + 1e-6) + 1e-9:
+            return f"yaw torque {tz:.2f} N·m beyond μ_z f_z = {foot.mu_torsion / self.friction_margin * fz:.2f} N·m (twist)"
+        if fz > 0.0:
+            px, py = -ty / fz, tx / fz
+            m = self.friction_margin
+            if not (-foot.lx_back / m - 1e-9 <= px <= foot.lx_front / m + 1e-9) or abs(py) > foot.ly / m + 1e-9:
+                return f"centre of pressure ({px:.3f}, {py:.3f}) m outside the sole (tipping)"
+        return ""
+
+    def _solve(self, tau: np.ndarray):
+        for _ in range(len(self.feet) + 1):
+            a, lam = super()._solve(tau)
+            released = False
+            for f in self.feet:
+                row = self._foot_rows.get(f.name)
+                if row is None:
+                    continue
+                why = self._violation(f, lam[row : row + 6])
+                if why:
+                    del self._foot_cms[f.name]
+                    self.foot_events.append(FootEvent(self.t, f.name, "release", why))
+                    released = True
+            if not released:
+                for f in self.feet:
+                    row = self._foot_rows.get(f.name)
+                    self._foot_wrench[f.name] = lam[row : row + 6].copy() if row is not None else np.zeros(6)
+                return a, lam
+            self._rebuild_constraints()
+        return a, lam  # pragma: no cover - every foot released: the last solve had no foot rows
+
+    def step(self, tau: np.ndarray, object_tau=None, push: Mapping[str, np.ndarray] | None = None) -> None:
+        """Advance by ``control_dt`` with robot torques ``tau`` (nv_robot,) [N·m] (free-flyer rows must be 0)
+        and optional pushes ``{frame name: force (3,) [N] in the world frame}`` at the frames' origins."""
+        tau = self._check_vector(tau, self.nv_robot, "tau")
+        if np.any(tau[:6] != 0.0):
+            raise InputError(f"tau: the 6 free-flyer rows must be zero (unactuated), got {tau[:6]}")
+        if push:
+            tau = tau.copy()
+            pin.computeJointJacobians(self.model, self.data, self.q)
+            for name, force in push.items():
+                fid = self.model_frame(name)
+                F = self._check_vector(force, 3, f"push[{name!r}]")
+                J = pin.getFrameJacobian(self.model, self.data, fid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)[:3, : self.nv_robot]
+                tau += J.T @ F
+        n_before = len(self._foot_cms)
+        super().step(tau, object_tau)
+        if len(self._foot_cms) != n_before:
+            self._rebuild_constraints()  # a foot let go during this step: keep the rows consistent
+        self._touchdowns()
+
+    def _touchdowns(self) -> None:
+        for f, fid in zip(self.feet, self._foot_frames):
+            if f.name in self._foot_cms:
+                continue
+            oMs = self.data.oMf[fid]
+            corners = np.array([[f.lx_front, f.ly, 0], [f.lx_front, -f.ly, 0], [-f.lx_back, f.ly, 0], [-f.lx_back, -f.ly, 0]])
+            z = (oMs.rotation @ corners.T)[2] + oMs.translation[2] - self.ground_height
+            tilt = math.acos(max(-1.0, min(1.0, oMs.rotation[2, 2])))
+            speed = np.linalg.norm(pin.getFrameVelocity(self.model, self.data, fid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED).linear)
+            if z.min() <= self.touchdown_height and tilt <= self.touchdown_tilt and speed <= self.touchdown_speed:
+                self._weld(f.name, fid, flatten=True)
+                self.foot_events.append(FootEvent(self.t, f.name, "touchdown", f"corners {z.min() * 1e3:.1f} mm above the ground"))
+                self._rebuild_constraints()
+
+    # ------------------------------------------------------------------------------------------------
+    def base_position(self) -> np.ndarray:
+        """World position of the free-flyer (pelvis) [m]."""
+        return self.q[:3].copy()
+
+    def spec(self) -> dict:
+        out = super().spec()
+        out["feet"] = [dict(name=f.name, frame=f.frame, lx_front=f.lx_front, lx_back=f.lx_back, ly=f.ly, mu=f.mu,
+                            mu_torsion=f.mu_torsion, f_min=f.f_min, f_max=f.f_max) for f in self.feet]
+        out["ground_height"] = self.ground_height
+        out["friction_margin"] = self.friction_margin
+        return out
