@@ -252,3 +252,42 @@ def test_random_states_and_targets_never_give_nan_or_torques_beyond_limits(robot
         assert np.all(np.abs(res.tau) <= robot.tau_max)
         assert res.status in ("ok", "fallback")
         assert (res.status == "fallback") == bool(res.reason)
+
+
+@pytest.mark.parametrize("name", ["talos_upper", "baxter"])
+def test_compiled_and_numpy_assembly_build_the_same_qp(robots, name):
+    """The numba kernels and the numpy reference path give the same QP data and torques (≤ 1e-10)."""
+    robot = robots[name]
+    fast = QPInverseDynamics(robot, assembly="numba")
+    ref = QPInverseDynamics(robot, assembly="numpy")
+    rng = np.random.default_rng(5)
+    for k in range(40):
+        q, v = _state(robot, 1000 + k)
+        targets = {
+            "left": HandTarget(acceleration=rng.standard_normal(3), weight=rng.uniform(0.5, 2.0, 3)),
+            "right": HandTarget(
+                position=rng.standard_normal(3) * 0.1 + 0.3,
+                stiffness=np.diag(rng.uniform(10, 500, 3)),
+                damping=20.0,
+                rotation=pin.exp3(0.3 * rng.standard_normal(3)),
+                angular_stiffness=50.0,
+                angular_damping=10.0,
+                impedance="force" if k % 2 else "acceleration",
+            ),
+        }
+        a, b = fast.step(q, v, targets), ref.step(q, v, targets)
+        for attr in ("_P", "_c", "_lb", "_ub", "_lo", "_hi"):
+            np.testing.assert_allclose(getattr(fast, attr), getattr(ref, attr), rtol=1e-10, atol=1e-10, err_msg=attr)
+        assert a.status == b.status
+        np.testing.assert_allclose(a.tau, b.tau, rtol=1e-9, atol=1e-9)
+
+
+def test_numpy_assembly_also_achieves_the_desired_accelerations(robots):
+    robot = robots["talos_upper"]
+    qp = QPInverseDynamics(robot, assembly="numpy")
+    q, v = _state(robot, 11)
+    desired = {"left": np.array([0.4, -0.1, 0.2]), "right": np.array([0.0, 0.3, -0.5])}
+    res = qp.step(q, v, {h: HandTarget(acceleration=a) for h, a in desired.items()})
+    _assert_no_bound_active(qp, q, v, res)
+    for h, a in desired.items():
+        np.testing.assert_allclose(_achieved(robot, q, v, res.qdd, h)[:3], a, atol=1e-6)

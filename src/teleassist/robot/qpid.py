@@ -54,6 +54,7 @@ import pinocchio as pin
 
 from ..errors import InputError
 from .model import Robot
+from . import _kernels
 from .solvers import make_backend
 
 __all__ = ["HandTarget", "StepResult", "QPInverseDynamics", "DynamicsTerms", "DEFAULT_SOLVER"]
@@ -278,13 +279,22 @@ class QPInverseDynamics:
     """QP inverse dynamics for ``robot`` (fixed base), solved by ``solver`` (see solvers.py).
 
     ``solver``: "daqp" (default), "proxqp", "quadprog", "osqp", or "qpsolvers:<name>" (generic
-    path through qpsolvers.solve_problem). ``solver_settings`` go to the solver. ``settings``
+    path through qpsolvers.solve_problem). ``solver_settings`` go to the solver. ``assembly``:
+    "numba" (compiled kernels, the default when numba imports), "numpy" (the reference), "auto".
+    ``settings``
     override ``robot.weights`` / ``robot.qp`` and the check tolerances ``torque_tolerance`` [N·m]
     (default 1e-5) and ``accel_tolerance`` [rad/s²] (default 1e-5): a QP solution beyond its bounds by
     more than these is rejected (fallback), within them τ is clipped.
     """
 
-    def __init__(self, robot: Robot, solver: str = DEFAULT_SOLVER, solver_settings: Mapping[str, Any] | None = None, **settings: Any):
+    def __init__(
+        self,
+        robot: Robot,
+        solver: str = DEFAULT_SOLVER,
+        solver_settings: Mapping[str, Any] | None = None,
+        assembly: str = "auto",
+        **settings: Any,
+    ):
         if robot.floating_base:
             raise InputError(f"QPInverseDynamics: robot {robot.name!r} has a floating base; only fixed-base robots are supported")
         model = robot.model
@@ -335,6 +345,21 @@ class QPInverseDynamics:
         self._sigma0 = cfg["singular_threshold"]
         self._lambda_max2 = cfg["singular_damping"] ** 2
         self._sigma, self._sigma_age, self._sigma_rows = 0.0, 0, None  # cached σ_min of J̃ (and its rows)
+        if assembly not in ("auto", "numba", "numpy"):
+            raise InputError(f"assembly: expected 'auto', 'numba' or 'numpy', got {assembly!r}")
+        if assembly == "numba" and not _kernels.HAVE_NUMBA:
+            raise InputError("assembly='numba' but numba is not importable")
+        self._compiled = assembly != "numpy" and _kernels.HAVE_NUMBA
+        H = len(robot.hands)
+        self._k_cmd = np.zeros((H, 6))
+        self._k_wlin = np.zeros((H, 3))
+        self._k_wang = np.zeros(H)
+        self._k_index = np.zeros(H, dtype=np.int64)
+        self._k_rows = np.zeros(H, dtype=np.int64)
+        self._k_A = np.zeros((6 * H, 6 * H))
+        self._k_X = np.zeros((6 * H, nv))
+        self._alpha4_flat = self._alpha4.ravel().copy()
+        self._beta4_flat = self._beta4.ravel().copy()
         self._p_diag = cfg["posture"] + cfg["regularization"]
         self._qdd_p = np.zeros(nv)
         n_rows = 6 * len(robot.hands)
@@ -456,6 +481,92 @@ class QPInverseDynamics:
 
         s = self.settings
         M, h = T.M, T.h
+        commanded, problem = (self._assemble_compiled if self._compiled else self._assemble_numpy)(q, v, hand_targets)
+        t2 = time.perf_counter()
+        if problem:
+            return self._fallback(q, v, problem, commanded, {"terms": t1 - t0, "assembly": t2 - t1, "solve": 0.0}, t0, t2)
+        P, c, lb, ub, lo, hi = self._P, self._c, self._lb, self._ub, self._lo, self._hi
+
+        # --- solve -------------------------------------------------------------------------------
+        try:
+            x, ok, message = self.backend.solve(P, c, lb, ub, M, lo, hi)
+        except Exception as e:  # a solver must never take the robot down: fall back and say why
+            x, ok, message = None, False, f"{self.solver_name} raised {type(e).__name__}: {e}"
+        t3 = time.perf_counter()
+
+        # --- checks ------------------------------------------------------------------------------
+        timings = {"terms": t1 - t0, "assembly": t2 - t1, "solve": t3 - t2}
+        if not ok:
+            return self._fallback(q, v, f"solver failed: {message}", commanded, timings, t0, t3)
+        if self._compiled:
+            tau = np.empty(self.nv)
+            finite, violation, accel_violation = _kernels.check_and_clip(M, x, h, self.tau_max, lb, ub, tau)
+            violation, accel_violation = max(0.0, violation), max(0.0, accel_violation)
+        else:
+            finite = math.isfinite(x @ x)
+            if finite:
+                tau = M @ x
+                tau += h
+                violation = max(0.0, float(_max(np.abs(tau) - self.tau_max)))
+                accel_violation = max(0.0, float(_max(lb - x)), float(_max(x - ub)))
+        if not finite:
+            return self._fallback(q, v, "solver returned non-finite accelerations", commanded, timings, t0, t3)
+        if violation > s["torque_tolerance"]:
+            return self._fallback(q, v, f"torque bound violated by {violation:.3g} N·m", commanded, timings, t0, t3, violation, accel_violation)
+        if accel_violation > s["accel_tolerance"]:
+            return self._fallback(
+                q, v, f"acceleration bound violated by {accel_violation:.3g} rad/s²", commanded, timings, t0, t3, violation, accel_violation
+            )
+        if not self._compiled:  # within tolerance: clip (changes τ by ≤ violation); the kernel did it
+            np.minimum(tau, self.tau_max, out=tau)
+            np.maximum(tau, self._neg_tau_max, out=tau)
+        t4 = time.perf_counter()
+        timings["checks"] = t4 - t3
+        timings["total"] = t4 - t0
+        return StepResult(tau, x, "ok", "", violation, violation, accel_violation, commanded, timings)
+
+    def _assemble_compiled(self, q, v, hand_targets) -> tuple[dict[str, np.ndarray], str]:
+        """The QP data through the numba kernel (same math as :meth:`_assemble_numpy`)."""
+        T = self.terms
+        commanded: dict[str, np.ndarray] = {}
+        slot = 0
+        for name, target in hand_targets.items():  # hands (≤ 2), not joints
+            i = T.index.get(name)
+            if i is None:
+                raise InputError(f"hand_targets: robot {self.robot.name!r} has no hand {name!r}")
+            if not isinstance(target, HandTarget):
+                raise InputError(f"hand_targets[{name!r}]: expected a HandTarget, got {type(target).__name__}")
+            a = self.commanded_acceleration(i, target)
+            commanded[name] = a
+            k = a.shape[0]
+            self._k_cmd[slot, :k] = a
+            self._k_wlin[slot] = target._sqrt_weight
+            self._k_wang[slot] = target._sqrt_angular_weight
+            self._k_index[slot] = i
+            self._k_rows[slot] = k
+            slot += 1
+        if not q.flags.writeable:  # one compiled signature (numba specialises on read-only arrays)
+            q = q.copy()
+        if not v.flags.writeable:
+            v = v.copy()
+        rows_key = tuple(hand_targets)
+        refresh = self._sigma < 2.0 * self._sigma0 or self._sigma_age >= 10 or rows_key != self._sigma_rows
+        m, sigma, ok = _kernels.assemble(
+            T.J, T.Jdqd, slot, self._k_index, self._k_rows, self._k_wlin, self._k_wang, self._sqrt_w_lin, self._sqrt_w_ang,
+            self._k_cmd, q, v, self.q_default, self._kp, self._kd, self._w_p, self._lambda2, self._lambda_max2,
+            self._sigma0, self._sigma, refresh, self._p_diag, self._bounds4_const, self._alpha4_flat, self._beta4_flat,
+            self.tau_max, T.h, self._Jw, self._bw, self._k_A, self._k_X, self._qdd_p, self._P, self._c,
+            self._lb, self._ub, self._lo, self._hi,
+        )
+        self._sigma_age += 1
+        if refresh:
+            self._sigma, self._sigma_age, self._sigma_rows = sigma, 0, rows_key
+        return commanded, "" if ok else "hand Jacobian system not positive definite"
+
+    def _assemble_numpy(self, q, v, hand_targets) -> tuple[dict[str, np.ndarray], str]:
+        """The QP data (P, c, lb, ub, lo, hi into the preallocated arrays) with numpy."""
+        T = self.terms
+        h = T.h
         # --- hand task rows: J̃ = W½ J, b̃ = W½ (ẍ_des − J̇q̇) -------------------------------------
         Jw, bw, sw = self._Jw, self._bw, self._sw
         m = 0
@@ -512,7 +623,7 @@ class QPInverseDynamics:
             A.flat[:: m + 1] += lambda2
             _, X, info = self._dposv(A, J_)
             if info != 0:
-                return self._fallback(q, v, f"hand Jacobian system not positive definite (info {info})", commanded, {"terms": t1 - t0}, t0, time.perf_counter())
+                return commanded, f"hand Jacobian system not positive definite (info {info})"
             if w_p != 1.0:
                 X *= w_p  # X ← w_p (J̃J̃ᵀ+λ²I)⁻¹J̃
             np.matmul(J_.T, J_ - X, out=P)
@@ -532,37 +643,7 @@ class QPInverseDynamics:
         self._acceleration_bounds(q, v, lb, ub)
         np.subtract(self._neg_tau_max, h, out=lo)
         np.subtract(self.tau_max, h, out=hi)
-        t2 = time.perf_counter()
-
-        # --- solve -------------------------------------------------------------------------------
-        try:
-            x, ok, message = self.backend.solve(P, c, lb, ub, M, lo, hi)
-        except Exception as e:  # a solver must never take the robot down: fall back and say why
-            x, ok, message = None, False, f"{self.solver_name} raised {type(e).__name__}: {e}"
-        t3 = time.perf_counter()
-
-        # --- checks ------------------------------------------------------------------------------
-        timings = {"terms": t1 - t0, "assembly": t2 - t1, "solve": t3 - t2}
-        if not ok:
-            return self._fallback(q, v, f"solver failed: {message}", commanded, timings, t0, t3)
-        if not math.isfinite(x @ x):
-            return self._fallback(q, v, "solver returned non-finite accelerations", commanded, timings, t0, t3)
-        tau = M @ x
-        tau += h
-        violation = max(0.0, float(_max(np.abs(tau) - self.tau_max)))
-        accel_violation = max(0.0, float(_max(lb - x)), float(_max(x - ub)))
-        if violation > s["torque_tolerance"]:
-            return self._fallback(q, v, f"torque bound violated by {violation:.3g} N·m", commanded, timings, t0, t3, violation, accel_violation)
-        if accel_violation > s["accel_tolerance"]:
-            return self._fallback(
-                q, v, f"acceleration bound violated by {accel_violation:.3g} rad/s²", commanded, timings, t0, t3, violation, accel_violation
-            )
-        np.minimum(tau, self.tau_max, out=tau)  # within tolerance: clip (changes τ by ≤ violation)
-        np.maximum(tau, self._neg_tau_max, out=tau)
-        t4 = time.perf_counter()
-        timings["checks"] = t4 - t3
-        timings["total"] = t4 - t0
-        return StepResult(tau, x, "ok", "", violation, violation, accel_violation, commanded, timings)
+        return commanded, ""
 
     def _fallback(self, q, v, reason, commanded, timings, t0, t3, violation=float("nan"), accel_violation=float("nan")) -> StepResult:
         """Safe command: gravity compensation plus joint damping, clipped to ±tau_max."""
