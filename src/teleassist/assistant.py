@@ -299,6 +299,7 @@ class Assistant:
         self.progress_sigma = 0.0
         self.arbiter = AuthorityArbiter(self.mode, self.control_dt, self.model.ramp_time)
         self.last_op_position: np.ndarray | None = None
+        self._model_grip = False
         self.t_last_replan: float | None = None
 
     def _effective_mass(self) -> float:
@@ -544,7 +545,11 @@ class Assistant:
             authority = fusion.authority_level
 
         # gripper: the model's phase in autonomous mode; the operator's flags where it gives them
-        model_grip = self.grip_state(x, self.phase) > 0.5
+        # the gripper changes only where the demonstrations were (within progress_tolerance[1]);
+        # far from them it keeps its state: never closes in the air, never drops what it holds
+        if self.progress_distance(x, self.phase) <= self.model.progress_tolerance[1]:
+            self._model_grip = self.grip_state(x, self.phase) > 0.5
+        model_grip = self._model_grip
         grasp = {}
         for h in self.model.hands:
             if self.mode == "autonomous":

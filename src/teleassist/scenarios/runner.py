@@ -132,6 +132,7 @@ def run_trial(
         "scene": scene.to_dict(),
         "tau_max": robot.tau_max.tolist(),
         "stiffness_unit_mass": assistant.m_eff,
+        "controlled_hands": list(task.hands),
     }
     if target is not None:
         header["target_turn"] = float(target)

@@ -1,0 +1,225 @@
+"""The assistant end to end: learning, planning, impedance, sharing, in the headless simulator.
+
+Closed-loop trials are short (a few seeds, one trial per behaviour) to keep CI fast; the
+evaluation with 20 seeds per cell is ``teleassist evaluate`` / ``benchmarks/assist.py``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from teleassist.assistant import Assistant, TaskModel
+from teleassist.errors import InputError
+from teleassist.robot import load_robot
+from teleassist.scenarios import load_task
+from teleassist.scenarios.demofile import demonstrations_from_log, load_demonstrations, save_demonstrations
+from teleassist.scenarios.runner import fit_model, run_trial
+
+
+@pytest.fixture(scope="module")
+def talos():
+    return load_robot("talos_upper")
+
+
+@pytest.fixture(scope="module")
+def valve():
+    return load_task("valve_turn")
+
+
+@pytest.fixture(scope="module")
+def bimanual():
+    return load_task("bimanual_reach")
+
+
+@pytest.fixture(scope="module")
+def valve_model(valve):
+    return fit_model(valve)
+
+
+def _torques_within_limits(log, robot):
+    tau = np.asarray(log["tau"])
+    assert np.all(np.isfinite(tau))
+    assert np.all(np.abs(tau) <= robot.tau_max[None, :] * (1 + 1e-9))
+
+
+@pytest.fixture(scope="module")
+def valve_autonomous(valve, talos, valve_model):
+    return run_trial(valve, "autonomous", 0, robot=talos, model=valve_model)
+
+
+def test_autonomous_valve_turn_reaches_the_target_angle_of_the_valve_joint(valve_autonomous, valve, talos):
+    m = valve_autonomous.metrics
+    log = valve_autonomous.log
+    angle = np.degrees(np.asarray(log["valve_angle"]))
+    # the valve's own joint angle decides (not the hand's path): within the task's 15° tolerance
+    assert m["success"], m
+    assert abs(angle[-1] - m["target_deg"]) <= valve.reader.number("success", "turn_tolerance_deg")
+    assert angle[-1] > 60.0  # it really turned
+    _torques_within_limits(log, talos)
+    assert m["qp_fallbacks"] == 0
+
+
+def test_valve_is_grasped_then_released_and_the_wrist_force_stays_bounded(valve_autonomous, valve):
+    log = valve_autonomous.log
+    right = log.header["hands"].index("right")
+    held = np.asarray(log["grasped"])[:, right]
+    assert held.any() and not held[-1]  # grasped during the turn, released at the end
+    first, last = np.flatnonzero(held)[[0, -1]]
+    angle = np.asarray(log["valve_angle"])
+    assert abs(angle[first]) < 1e-3 and abs(angle[last] - angle[-1]) < 1e-3  # turns only while held
+    assert valve_autonomous.metrics["peak_force"] <= valve.reader.number("success", "max_force")
+
+
+def test_stiffness_from_the_lqt_is_compliant_along_the_demonstrations_variance():
+    """Riccati gains of the multi-frame LQT for an anisotropic covariance (minimal intervention):
+    the impedance's eigenvectors are the covariance's, in reversed order."""
+    from teleassist.control.impedance import impedance_from_gains
+    from teleassist.control.lifted import double_integrator
+    from teleassist.control.lqt import solve_lqt
+
+    rng = np.random.default_rng(4)
+    V, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    Sigma_x = (V * np.array([1e-4, 1e-3, 1e-2])) @ V.T  # std 1 cm, 3 cm, 10 cm
+    T, dt = 200, 0.01
+    Q = np.zeros((T, 6, 6))
+    Q[:, :3, :3] = np.linalg.inv(Sigma_x)
+    Q[:, 3:, 3:] = np.eye(3) * 1e-2
+    A, B = double_integrator(3, dt)
+    plan = solve_lqt(np.zeros((T, 6)), Q, 0.05, np.zeros(6), A, B)
+    imp = impedance_from_gains(plan.gains[0], 1.0, 1e5)
+    w, U = np.linalg.eigh(imp.stiffness)
+    for i in range(3):
+        assert abs(U[:, 2 - i] @ V[:, i]) > 0.99
+    assert w[2] > 2 * w[1] > 4 * w[0]
+
+
+def test_closed_loop_stiffness_stays_in_the_robot_safe_range(valve_autonomous, talos):
+    K = np.asarray(valve_autonomous.log["stiffness"])[:, 0]  # (N, 3, 3) [N/m]
+    k_min, k_max = talos.stiffness_range
+    eig = np.linalg.eigvalsh(K)
+    assert eig.min() >= k_min * (1 - 1e-6) and eig.max() <= k_max * (1 + 1e-6)
+    assert eig.max() - eig.min() > 0.3 * (k_max - k_min)  # it does vary along the task
+
+
+def test_shared_mode_succeeds_with_a_noisy_delayed_operator(valve, talos, valve_model):
+    trial = run_trial(valve, "shared", 1, "noisy_delayed", robot=talos, model=valve_model)
+    assert trial.metrics["success"], trial.metrics
+    log = trial.log
+    assert np.nanmax(np.asarray(log["authority"])) > 0.05  # the operator did share authority
+    _torques_within_limits(log, talos)
+
+
+def test_dropout_goes_autonomous_and_authority_returns_without_a_jump(valve, talos, valve_model):
+    trial = run_trial(valve, "shared", 2, "dropout", robot=talos, model=valve_model)
+    log = trial.log
+    t = np.asarray(log["t"])
+    up = np.asarray(log["link_up"], dtype=bool)
+    auth = np.asarray(log["authority"])
+    down = ~up
+    assert down.any() and up.any()
+    assert np.all(auth[down] == 0.0)  # link down → autonomous
+    # after the link returns, authority ramps in over ramp_time: the tick-to-tick change of the
+    # operator's share of the command is bounded by (dt / ramp) · ‖Λ‖ · ‖u_op − u_model‖ + model change
+    back = np.flatnonzero(up[1:] & down[:-1]) + 1
+    assert back.size == 1
+    k = back[0]
+    ramp = valve.sharing.ramp_time
+    dt = float(np.median(np.diff(t)))
+    share = np.asarray(log["operator_share"])
+    gap = np.asarray(log["u_operator"]) - np.asarray(log["u_model"])
+    window = slice(k, k + int(ramp / dt))
+    jumps = np.linalg.norm(np.diff(share[k - 1 : window.stop], axis=0), axis=1)
+    bound = dt / ramp * np.nanmax(np.linalg.norm(gap[window], axis=1)) + np.nanmax(
+        np.linalg.norm(np.diff(np.asarray(log["u_operator"])[window], axis=0), axis=1)
+    )
+    assert jumps.max() <= bound + 1e-9
+    assert auth[k] < 0.05 and auth[min(k + int(ramp / dt), len(t) - 1)] > auth[k]
+    assert trial.metrics["success"], trial.metrics
+
+
+def test_bimanual_autonomous_takes_both_handles_and_lifts_the_box(bimanual, talos):
+    trial = run_trial(bimanual, "autonomous", 1, robot=talos)
+    m = trial.metrics
+    assert m["success"], m
+    log = trial.log
+    assert np.asarray(log["grasped"])[-1].all()
+    # the torso takes part (whole body): its joints move by more than a degree
+    q = np.asarray(log["q"])
+    torso = [talos.joint_names.index(n) for n in ("torso_1_joint", "torso_2_joint")]
+    assert np.max(np.abs(q[:, torso] - q[0, torso])) > math.radians(1.0)
+    _torques_within_limits(log, talos)
+
+
+def test_phase_waits_for_a_held_up_hand(valve, talos, valve_model):
+    """A hand that cannot move (the robot is held at its start) does not make the plan run away:
+    the loose approach may go by at full speed, then the phase creeps on at min_rate, and the
+    gripper never closes away from the handle."""
+    scene = valve.sample_scene(np.random.default_rng(0))
+    a = Assistant(valve_model, talos, mode="autonomous")
+    a.set_frames(scene.frames)
+    q, v = talos.q_default.copy(), np.zeros(talos.nv)
+    seconds = 6.0
+    for k in range(int(seconds / 1e-3)):
+        out = a.step(k * 1e-3, q, v)
+        assert not out.grasp["right"]  # never closes the gripper away from the handle
+    clock_phase = seconds / valve_model.duration  # where the clock alone would be (0.76)
+    assert a.phase < 0.6 * clock_phase
+    assert a.rate <= valve_model.min_rate + 1e-12
+
+
+def test_bad_inputs_are_rejected_or_handled(valve, talos, valve_model):
+    a = Assistant(valve_model, talos, mode="shared")
+    with pytest.raises(InputError):
+        a.step(0.0, talos.q_default, np.zeros(talos.nv))  # no frames yet
+    with pytest.raises(InputError):
+        a.set_frames({"robot": np.eye(4)})  # the valve frame is missing
+    with pytest.raises(InputError):
+        Assistant(valve_model, talos, mode="boss")
+    scene = valve.sample_scene(np.random.default_rng(0))
+    a.set_frames(scene.frames)
+
+    class Cmd:  # a NaN operator command: never passed on (treated as link down)
+        hands = {"right": type("H", (), {"position": np.array([np.nan, 0, 0]), "velocity": np.zeros(3), "grasp": None})()}
+        covariance = None
+
+    out = a.step(0.0, talos.q_default, np.zeros(talos.nv), Cmd())
+    assert np.all(np.isfinite(out.tau))
+    assert out.internals["authority"] == 0.0
+
+
+def test_model_saves_and_loads_to_the_same_plan(tmp_path, valve, talos, valve_model):
+    path = valve_model.save(tmp_path / "valve_model.npz")
+    loaded = TaskModel.load(path)
+    scene = valve.sample_scene(np.random.default_rng(3))
+    outs = []
+    for m in (valve_model, loaded):
+        a = Assistant(m, talos, mode="autonomous")
+        a.set_frames(scene.frames)
+        outs.append(a.step(0.0, talos.q_default, np.zeros(talos.nv)).tau)
+    np.testing.assert_allclose(outs[0], outs[1], rtol=1e-10, atol=1e-10)
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a model")
+    with pytest.raises(InputError):
+        TaskModel.load(bad)
+
+
+def test_learning_from_a_teleoperated_run(tmp_path, valve, talos):
+    """A teleoperated run's log becomes a demonstration; a model learned from such runs plans."""
+    demos = []
+    for seed in (0, 1, 2):
+        trial = run_trial(valve, "teleop", seed, robot=talos, duration=3.0, early_stop=False)
+        assert trial.log.header["controlled_hands"] == ["right"]
+        path = trial.log.save(tmp_path / f"teleop_{seed}.npz")
+        demos += demonstrations_from_log(valve, path)
+    d = demos[0]
+    assert d.states.shape[1] == 6 and abs(d.dt - valve.model.dt) < 1e-9
+    right = trial.log.header["hands"].index("right")
+    np.testing.assert_allclose(demos[-1].positions[-1], np.asarray(trial.log["hand_pos"])[-10, right], atol=0.01)
+    model = TaskModel.fit(valve, demos)
+    assert model.tpgmm.n_components == valve.model.n_components
+    save_demonstrations(demos, tmp_path / "demos.npz")
+    back = load_demonstrations(tmp_path / "demos.npz", valve)
+    np.testing.assert_array_equal(back[1].states, demos[1].states)
