@@ -11,7 +11,8 @@ hand towards a target 2 m away (torque and joint-limit bounds active). Per step 
 dynamics residual max|M q̈ + h − τ| after the final clip, the solver's torque-bound violation before
 it, and |q̈ − q̈*| against the exact active-set solution q̈* of the same QP (quadprog, offline).
 
-Baselines measured in the same run: a bare `pinocchio.computeAllTerms`; the generic path
+Baselines measured in the same run: a bare `pinocchio.computeAllTerms`; the QP assembly in numpy
+instead of the numba kernels (row "daqp (numpy assembly)"); the generic path
 `qpsolvers.solve_problem` (rows "qpsolvers:<name>"); and the alternative formulation with
 variables [q̈, τ] and the equality M q̈ − τ = −h (DAQP native, solve time only, on the same QPs).
 """
@@ -123,7 +124,8 @@ class _Loop:
     """One solver's closed loop (its own QP layer, simulation and targets) and its records."""
 
     def __init__(self, robot, solver, n_steps, keep_problems):
-        self.qp = QPInverseDynamics(robot, solver=solver)
+        solver, _, assembly = solver.partition(" ")  # "daqp (numpy assembly)" → numpy path
+        self.qp = QPInverseDynamics(robot, solver=solver, assembly="numpy" if assembly else "auto")
         self.recorder = _Recorder(self.qp.backend) if keep_problems else None
         self.sim = PlainSimulation(robot)
         self.targets = _targets_factory(robot, n_steps)
@@ -183,7 +185,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     n_steps = 1000 if args.quick else 3000
     native = available_solvers()
-    solvers = native + [f"qpsolvers:{s}" for s in native]
+    solvers = native + [f"{native[0]} (numpy assembly)"] + [f"qpsolvers:{s}" for s in native]
     print(f"# QP inverse dynamics benchmark ({n_steps} closed-loop steps per row, rows interleaved in turns of {BLOCK} steps; "
           f"{platform.processor() or platform.machine()}, "
           f"python {sys.version.split()[0]}, pinocchio {pin.__version__})\n")
@@ -197,7 +199,7 @@ def main(argv=None):
 
         deviation = {}
         for solver in solvers:
-            backend = make_backend(solver, robot.nv)
+            backend = make_backend(solver.partition(" ")[0], robot.nv)
             dev = []
             with _quiet_c_stdout():
                 for prob, x_ref in zip(ref_problems, ref_qdd):

@@ -30,6 +30,11 @@ exact by construction and the torque limits become the double-sided rows τ_lo �
 Measured (benchmarks/qpid.py, talos_upper, DAQP, same QPs): 15 µs median solve for q̈ only against
 20 µs for [q̈, τ] with the equality M q̈ − τ = −h.
 
+Implementation: the Pinocchio terms are computed once per step (:class:`DynamicsTerms`); the QP data
+(rows, projector, P, c, bounds) and the checks run in two numba kernels (:mod:`._kernels`) when
+numba imports, else in vectorized numpy (``assembly="numpy"``, the reference the tests compare
+against); the solver is called through its native API with a persistent, warm-started workspace.
+
 Solver default: DAQP (dual active set, native ``daqp.Model`` with update): fastest of the four in
 the benchmark and exact (|q̈ − q̈*| ~ 1e-13 against quadprog); ProxQP and OSQP (eps 1e-8, polished)
 are slower and less exact (1e-4 / 1e-7 rad/s²); quadprog is exact but ~1.6× slower.
