@@ -133,10 +133,10 @@ def load_feet(robot: Robot) -> tuple[FootContact, ...]:
     return tuple(feet)
 
 
-def contact_rows(foot: FootContact, cop_margin: float = 0.0) -> np.ndarray:
+def contact_rows(foot: FootContact, cop_margin: float = 0.0, torsion_factor: float = 1.0) -> np.ndarray:
     """The (10, 6) rows C with C f ≤ 0 for the sole wrench f = (f_x, f_y, f_z, τ_x, τ_y, τ_z) [N, N·m]
     (sole frame): inner friction pyramid (μ/√2), yaw torque, centre of pressure inside the rectangle
-    shrunk by ``cop_margin`` [m] on every side. The normal force bounds (f_min ≤ f_z ≤ f_max) come
+    shrunk by ``cop_margin`` [m] on every side, yaw torque limit times ``torsion_factor``. The normal force bounds (f_min ≤ f_z ≤ f_max) come
     separately."""
     mu = foot.mu / _SQRT2
     lx_front, lx_back, ly = foot.lx_front - cop_margin, foot.lx_back - cop_margin, foot.ly - cop_margin
@@ -147,8 +147,9 @@ def contact_rows(foot: FootContact, cop_margin: float = 0.0) -> np.ndarray:
     C[1, [0, 2]] = -1.0, -mu
     C[2, [1, 2]] = 1.0, -mu
     C[3, [1, 2]] = -1.0, -mu
-    C[4, [5, 2]] = 1.0, -foot.mu_torsion  # |τ_z| ≤ μ_z f_z
-    C[5, [5, 2]] = -1.0, -foot.mu_torsion
+    mu_z = foot.mu_torsion * torsion_factor
+    C[4, [5, 2]] = 1.0, -mu_z  # |τ_z| ≤ μ_z f_z
+    C[5, [5, 2]] = -1.0, -mu_z
     C[6, [4, 2]] = -1.0, -lx_front  # CoP x = −τ_y / f_z ≤ lx_front
     C[7, [4, 2]] = 1.0, -lx_back  # CoP x ≥ −lx_back
     C[8, [3, 2]] = 1.0, -ly  # CoP y = τ_x / f_z ≤ ly
@@ -226,11 +227,14 @@ class WholeBodyQP:
     """
 
     DEFAULT_SETTINGS: Mapping[str, float] = {
-        "posture": 0.02,  # w_p [1/(rad/s²)²] on the actuated joints (the hands, CoM and base weigh ~1..10)
+        "posture": 1.0,  # w_p [1/(rad/s²)²], in the null space of the hand, CoM and base tasks
+        "nullspace_damping": 1e-3,  # λ of the damped projector N
         "regularization": 1e-6,  # ε on q̈
         "force_regularization": 1e-6,  # ε_f on f [1/N²]: spreads the load between the feet
-        "com_weight_xy": 10.0,
-        "com_weight_z": 0.1,
+        "com_weight_xy": 100.0,
+        "com_weight_z": 1.0,  # soft: the height gives way to the hands (they may need a squat)
+        "com_stiffness_z": 10.0,  # [1/s²]
+        "com_damping_z": 6.0,  # [1/s]
         "com_stiffness": 100.0,  # K_com [1/s²]
         "com_damping": 20.0,  # D_com [1/s]
         "com_filter": 0.5,  # [s] time constant of c_ref moving to the support centre
@@ -240,6 +244,7 @@ class WholeBodyQP:
         "contact_stiffness": 0.0,  # Baumgarte K_p of the contact rows [1/s²]
         "contact_damping": 20.0,  # Baumgarte K_d [1/s] (kills a residual sole velocity)
         "cop_margin": 0.01,  # [m] the CoP is kept this far inside the sole's edges
+        "torsion_factor": 0.5,  # the yaw torque is kept within this fraction of μ_z f_z
         "torque_tolerance": 1e-5,  # [N·m] QP solution beyond the torque bound → fallback
         "equality_tolerance": 1e-6,  # floating-base/contact rows (scaled by 1 + |rhs|)
         "friction_tolerance": 1e-5,  # [N] friction/CoP rows
@@ -269,6 +274,8 @@ class WholeBodyQP:
                 raise InputError(f"WholeBodyQP: setting {k} must be a non-negative number, got {val}")
             cfg[k] = val
         self.settings = cfg
+        self._K_com = np.array([cfg["com_stiffness"], cfg["com_stiffness"], cfg["com_stiffness_z"]])
+        self._D_com = np.array([cfg["com_damping"], cfg["com_damping"], cfg["com_damping_z"]])
         self.solver_name = solver
         self.solver_settings = dict(solver_settings or {})
         if solver != "daqp" and not solver.startswith("qpsolvers:"):
@@ -290,7 +297,7 @@ class WholeBodyQP:
         self._q_min_a = np.array(robot.q_min[7:], dtype=float)
         self._q_max_a = np.array(robot.q_max[7:], dtype=float)
         self._v_max_a = np.array(robot.v_max[6:], dtype=float)
-        self._C = {f.name: contact_rows(f, cfg["cop_margin"]) for f in self.feet}
+        self._C = {f.name: contact_rows(f, cfg["cop_margin"], cfg["torsion_factor"]) for f in self.feet}
         # contacts: name -> [ramp s, ramp rate per step (+/−), reference placement or None]
         self._contacts: dict[str, list] = {f.name: [1.0, 0.0, None] for f in self.feet}
         self._backend_key = None
@@ -410,7 +417,7 @@ class WholeBodyQP:
                 w[3:] = self._sqrt_w_ang * target._sqrt_angular_weight
             rows_A.append(w[:, None] * T.J[i, :k])
             rows_b.append(w * (a - T.Jdqd[i, :k]))
-        c_ddot = s["com_stiffness"] * (com_ref - T.com) - s["com_damping"] * T.vcom
+        c_ddot = self._K_com * (com_ref - T.com) - self._D_com * T.vcom
         wc = np.sqrt([s["com_weight_xy"], s["com_weight_xy"], s["com_weight_z"]])
         rows_A.append(wc[:, None] * T.Jcom)
         rows_b.append(wc * (c_ddot - T.acom_drift))
@@ -426,10 +433,20 @@ class WholeBodyQP:
         c = np.zeros(n)
         P[:nv, :nv] = A_t.T @ A_t
         c[:nv] = -(A_t.T @ b_t)
-        qdd_p = s["posture_stiffness"] * pin.difference(self.robot.model, q, self.q_default)[6:] - s["posture_damping"] * v[6:]
+        # posture in the null space of the tasks (as qpid.py): w_p (q̈ − q̈_p)ᵀ N (q̈ − q̈_p),
+        # N = I − A_tᵀ (A_t A_tᵀ + λ²I)⁻¹ A_t, q̈_p = K_p (q_default ⊖ q) − K_d q̇ (base rows too)
+        qdd_p = s["posture_stiffness"] * pin.difference(self.robot.model, q, self.q_default) - s["posture_damping"] * v
         w_p = s["posture"]
-        P.flat[(6 * (n + 1)) : (nv * (n + 1)) : n + 1] += w_p
-        c[6:nv] -= w_p * qdd_p
+        # the feet's rows join the tasks' in N: a posture direction that moves a foot is not free
+        # (the contact rows couple it to the base and the tasks), seen to cancel the hand tasks
+        A_n = np.vstack([A_t] + [T.Jc[k] for k, _, _ in active]) if active else A_t
+        G = A_n @ A_n.T
+        G.flat[:: G.shape[0] + 1] += s["nullspace_damping"] ** 2
+        X = np.linalg.solve(G, A_n)
+        N = -(A_n.T @ X)
+        N.flat[:: nv + 1] += 1.0
+        P[:nv, :nv] += w_p * N
+        c[:nv] -= w_p * (N @ qdd_p)
         P.flat[: nv * (n + 1) : n + 1] += s["regularization"]
         P.flat[nv * (n + 1) :: n + 1] += s["force_regularization"]
 

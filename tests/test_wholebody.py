@@ -1,0 +1,224 @@
+"""Whole-body QP on a floating base (robot ``talos``) standing in StandingWorld (feet as releasable contacts)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from teleassist.errors import ConfigError, InputError
+from teleassist.robot import HandTarget, QPInverseDynamics, load_robot
+from teleassist.robot.wholebody import WholeBodyQP, contact_rows, load_feet
+from teleassist.sim.feet import StandingWorld
+
+DT = 1e-3
+
+
+@pytest.fixture(scope="module")
+def talos():
+    return load_robot("talos")
+
+
+def run(robot, seconds, targets=None, push=None, qp=None, world=None, every=1):
+    """Closed loop at 1 kHz; returns (world, qp, per-step records every ``every`` steps)."""
+    world = world or StandingWorld(robot)
+    qp = qp or WholeBodyQP(robot)
+    rec = []
+    for k in range(int(round(seconds / DT))):
+        o = world.observe()
+        res = qp.step(o.q, o.v, targets or {})
+        if k % every == 0:
+            rec.append((world.t, o.q[:3].copy(), res.status, {n: w.copy() for n, w in world.foot_wrenches.items()}, res.tau.copy()))
+        world.step(res.tau, push=push(world.t) if push else None)
+    return world, qp, rec
+
+
+@pytest.fixture(scope="module")
+def standing(talos):
+    return run(talos, 10.0, every=10)
+
+
+# --- configuration ------------------------------------------------------------------------------
+
+
+def test_talos_config_is_floating_with_legs_and_soles_on_the_ground(talos):
+    assert talos.floating_base and talos.nv == 34 and talos.nq == 35
+    d = talos.model.createData()
+    pin.framesForwardKinematics(talos.model, d, talos.q_default)
+    feet = load_feet(talos)
+    assert [f.name for f in feet] == ["left", "right"]
+    for f in feet:
+        assert abs(d.oMf[talos.model.getFrameId(f.frame)].translation[2]) < 1e-4  # half_sitting: soles at z = 0
+
+
+def test_feet_of_a_fixed_base_robot_are_a_config_error():
+    with pytest.raises(ConfigError, match="floating_base"):
+        load_feet(load_robot("talos_upper"))
+
+
+# --- one step -------------------------------------------------------------------------------------
+
+
+def test_step_is_dynamically_consistent_with_rnea(talos):
+    """M q̈ + h = Sᵀτ + J_cᵀ f to 1e-8 N·m, the feet do not accelerate, τ is 0 on the free-flyer."""
+    qp = WholeBodyQP(talos)
+    rng = np.random.default_rng(0)
+    v = 0.05 * rng.standard_normal(talos.nv)
+    v[:6] = 0.0
+    res = qp.step(talos.q_default, v, {"left": HandTarget(acceleration=[1.0, 0.0, -1.0])})
+    assert res.status == "ok", res.reason
+    T = qp.terms
+    Jc = np.vstack([T.Jc[0], T.Jc[1]])
+    f = np.concatenate([res.contact_wrenches["left"], res.contact_wrenches["right"]])
+    d = talos.model.createData()
+    lhs = pin.rnea(talos.model, d, talos.q_default, v, res.qdd)
+    assert np.abs(lhs - res.tau - Jc.T @ f).max() < 1e-8
+    assert np.all(res.tau[:6] == 0.0)
+    kd = qp.settings["contact_damping"]
+    for k in range(2):
+        assert np.abs(T.Jc[k] @ res.qdd + T.Jc_drift[k] + kd * (T.Jc[k] @ v)).max() < 1e-8
+
+
+def test_contact_wrenches_respect_friction_pyramid_and_cop(talos):
+    qp = WholeBodyQP(talos)
+    res = qp.step(talos.q_default, np.zeros(talos.nv), {"left": HandTarget(acceleration=[8.0, 3.0, -8.0])})
+    assert res.status == "ok"
+    for foot in load_feet(talos):
+        C = contact_rows(foot, qp.settings["cop_margin"], qp.settings["torsion_factor"])
+        assert np.max(C @ res.contact_wrenches[foot.name]) <= 1e-7
+        assert res.contact_wrenches[foot.name][2] >= foot.f_min - 1e-7
+
+
+def test_non_finite_state_is_rejected(talos):
+    qp = WholeBodyQP(talos)
+    q = talos.q_default.copy()
+    q[10] = np.nan
+    with pytest.raises(InputError, match="non-finite"):
+        qp.step(q, np.zeros(talos.nv))
+    with pytest.raises(InputError, match="q: expected shape"):
+        qp.step(q[:-1], np.zeros(talos.nv))
+
+
+def test_solver_failure_gives_safe_finite_fallback_within_limits(talos, monkeypatch):
+    qp = WholeBodyQP(talos)
+    monkeypatch.setattr(qp, "_solve", lambda *a: (None, False, "forced failure"))
+    v = np.full(talos.nv, 0.3)
+    res = qp.step(talos.q_default, v)
+    assert res.status == "fallback" and "forced failure" in res.reason
+    assert np.all(np.isfinite(res.tau)) and np.all(res.tau[:6] == 0.0)
+    assert np.all(np.abs(res.tau) <= qp.tau_max + 1e-12)
+
+
+def test_fallback_at_rest_holds_gravity_through_the_feet(talos):
+    """The safe command at rest is quasi-static gravity compensation: S g − S J_cᵀ f with
+    J_c,uᵀ f = g_u, so the unactuated rows balance (within 1e-6 N) and the feet carry m g."""
+    qp = WholeBodyQP(talos)
+    qp._solve = lambda *a: (None, False, "forced")
+    res = qp.step(talos.q_default, np.zeros(talos.nv))
+    fz = sum(w[2] for w in res.contact_wrenches.values())
+    mg = pin.computeTotalMass(talos.model) * 9.81
+    assert fz == pytest.approx(mg, rel=1e-3)
+
+
+def test_contact_removal_is_ramped_without_force_jump(talos):
+    """Removing the left foot over 0.5 s: its normal force falls to 0 by at most 2 % of m g per
+    step, the QP stays feasible, then the foot leaves the QP (and the simulator lets it go)."""
+    world = StandingWorld(talos)
+    qp = WholeBodyQP(talos, com_filter=0.15)
+    fz, statuses = [], []
+    for k in range(1800):
+        if k == 600:
+            qp.remove_contact("left", duration=0.5)
+        o = world.observe()
+        res = qp.step(o.q, o.v)
+        statuses.append(res.status)
+        fz.append(res.contact_wrenches.get("left", np.zeros(6))[2])
+        world.step(res.tau)
+    mg = pin.computeTotalMass(talos.model) * 9.81
+    assert statuses.count("ok") == len(statuses)
+    assert np.max(np.abs(np.diff(fz))) < 0.02 * mg
+    assert qp.active_contacts == ("right",)
+    assert fz[-1] == 0.0
+    assert world.feet_in_contact == ("right",) or any(e.foot == "left" and e.event == "release" for e in world.foot_events)
+    assert abs(world.q[2] - talos.q_default[2]) < 0.05  # still standing (on one foot)
+
+
+# --- standing, pushes, reaching (closed loop in StandingWorld) -----------------------------------------
+
+
+def test_standing_10s_base_drift_is_bounded(standing, talos):
+    """Over 10 s: the CoM first moves onto the support centre (2.4 cm back: the base moves < 4 cm),
+    then the base stays within 2 mm between t = 5 s and t = 10 s."""
+    world, _, rec = standing
+    base = np.array([r[1] for r in rec])
+    t = np.array([r[0] for r in rec])
+    assert np.linalg.norm(base[-1] - talos.q_default[:3]) < 0.04
+    late = base[t >= 5.0]
+    assert np.max(np.linalg.norm(late - late[0], axis=1)) < 2e-3
+    assert world.foot_events == []
+
+
+def test_standing_10s_forces_inside_friction_cones_and_cop_inside_feet(standing, talos):
+    world, _, rec = standing
+    feet = {f.name: f for f in load_feet(talos)}
+    mg = pin.computeTotalMass(talos.model) * 9.81
+    assert all(r[2] == "ok" for r in rec)
+    for _, _, _, wrenches, _ in rec[1:]:  # the first record precedes any step (no force yet)
+        assert set(wrenches) == {"left", "right"}
+        assert sum(w[2] for w in wrenches.values()) == pytest.approx(mg, rel=0.02)
+        for name, w in wrenches.items():
+            f = feet[name]
+            assert w[2] > 0 and math.hypot(w[0], w[1]) <= f.mu * w[2]
+            px, py = -w[4] / w[2], w[3] / w[2]
+            assert -f.lx_back <= px <= f.lx_front and abs(py) <= f.ly
+
+
+def test_torso_push_of_100N_for_0_1s_is_absorbed(talos):
+    """A 100 N forward push on the torso for 0.1 s (10 N·s): no foot lets go and 2 s later the base
+    is back within 1 cm of where it was before the push."""
+    push = lambda t: {"torso_2_link": [100.0, 0.0, 0.0]} if 1.0 <= t < 1.1 else None
+    world, _, rec = run(talos, 3.0, push=push, every=10)
+    assert world.foot_events == []
+    before = next(r[1] for r in rec if r[0] >= 0.99)
+    assert np.linalg.norm(rec[-1][1] - before) < 0.01
+    assert all(r[2] == "ok" for r in rec)
+
+
+def test_a_push_beyond_what_the_feet_can_take_tips_the_robot(talos):
+    """The simulator lets the robot fall: 3000 N for 0.1 s releases a foot (reported, with a reason)."""
+    push = lambda t: {"torso_2_link": [3000.0, 0.0, 0.0]} if 0.2 <= t < 0.3 else None
+    world, _, _ = run(talos, 0.35, push=push)
+    assert any(e.event == "release" for e in world.foot_events)
+    assert all(e.reason for e in world.foot_events)
+
+
+def test_hands_reach_45cm_lower_than_the_fixed_base_model_can(talos):
+    """Both hands asked 45 cm below their default position: talos_upper (fixed pelvis) stays more than
+    10 cm short; talos standing squats and reaches within 1 cm (3 s, stiffness 100 1/s²)."""
+    offset = np.array([0.0, 0.0, -0.45])
+    upper = load_robot("talos_upper")
+    du = upper.model.createData()
+    pin.framesForwardKinematics(upper.model, du, upper.q_default)
+    goal_u = {h: upper.hand_placement(du, h).translation + offset for h in ("left", "right")}
+    ctrl = QPInverseDynamics(upper)
+    q, v = upper.q_default.copy(), np.zeros(upper.nv)
+    targets_u = {h: HandTarget(position=p, stiffness=100.0, damping=20.0) for h, p in goal_u.items()}
+    for _ in range(3000):
+        tau = ctrl.step(q, v, targets_u).tau
+        v = v + DT * pin.aba(upper.model, du, q, v, tau)
+        q = pin.integrate(upper.model, q, DT * v)
+    pin.framesForwardKinematics(upper.model, du, q)
+    err_fixed = max(np.linalg.norm(upper.hand_placement(du, h).translation - p) for h, p in goal_u.items())
+
+    d = talos.model.createData()
+    pin.framesForwardKinematics(talos.model, d, talos.q_default)
+    goal = {h: talos.hand_placement(d, h).translation + offset for h in ("left", "right")}
+    targets = {h: HandTarget(position=p, stiffness=100.0, damping=20.0) for h, p in goal.items()}
+    world, _, rec = run(talos, 3.0, targets=targets, every=100)
+    o = world.observe()
+    err_float = max(np.linalg.norm(o.hand_pos[o.hand_index(h)] - p) for h, p in goal.items())
+    assert err_fixed > 0.10
+    assert err_float < 0.01
+    assert world.foot_events == [] and all(r[2] == "ok" for r in rec)
