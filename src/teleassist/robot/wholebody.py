@@ -62,6 +62,7 @@ _LOCAL = pin.ReferenceFrame.LOCAL
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 _BIG = 1e9  # stands in for an infinite bound (DAQP)
 _SQRT2 = math.sqrt(2.0)
+_max = np.maximum.reduce
 
 
 @dataclass(frozen=True)
@@ -187,7 +188,8 @@ class WholeBodyTerms(DynamicsTerms):
         m = self.model
         self.foot_ids = [m.getFrameId(f.frame) for f in feet]
         nf, nv = len(feet), m.nv
-        self.Jc = np.zeros((nf, 6, nv))
+        self.Jc_all = np.zeros((6 * nf, nv))  # the feet's Jacobians stacked (rows 6k..6k+5: foot k)
+        self.Jc = self.Jc_all.reshape(nf, 6, nv)  # a view
         self.Jc_drift = np.zeros((nf, 6))
         self.foot_placement: list[pin.SE3] = [pin.SE3.Identity() for _ in feet]
         self.com = np.zeros(3)
@@ -300,9 +302,17 @@ class WholeBodyQP:
         self._C = {f.name: contact_rows(f, cfg["cop_margin"], cfg["torsion_factor"]) for f in self.feet}
         # contacts: name -> [ramp s, ramp rate per step (+/−), reference placement or None]
         self._contacts: dict[str, list] = {f.name: [1.0, 0.0, None] for f in self.feet}
-        self._backend_key = None
-        self._daqp = None
-        self._last_tau = None
+        self._workspaces: dict[tuple, dict] = {}
+        n_rows = 6 * len(robot.hands) + 6
+        self._bt = np.zeros(n_rows)
+        self._sw = np.zeros(6)
+        self._sqrt_wc = np.sqrt([cfg["com_weight_xy"], cfg["com_weight_xy"], cfg["com_weight_z"]])
+        self._sqrt_wb = math.sqrt(cfg["base_weight"])
+        self._lambda2 = cfg["nullspace_damping"] ** 2
+        self._neg_tau_max_a = -self.tau_max_a
+        from scipy.linalg import lapack
+
+        self._dposv = lapack.dposv
         self.com_ref: np.ndarray | None = None
         self.base_rotation_ref = np.eye(3)
 
@@ -399,10 +409,24 @@ class WholeBodyQP:
         self.com_ref[:2] += alpha * (centre[:2] - self.com_ref[:2])
         com_ref = self.com_ref.copy()
 
-        # --- cost over q̈: stacked weighted task rows A_t q̈ ≈ b_t ----------------------------------
-        rows_A, rows_b = [], []
+        # --- workspace of this contact set (rows: [M | −J_cᵀ] for the 6 floating-base equalities and
+        # the n_a torque rows, then 6 contact equalities per foot, then 11 contact rows per foot)
+        key = tuple(k for k, _, _ in active)
+        ws = self._workspaces.get(key)
+        if ws is None:
+            ws = self._workspaces[key] = self._workspace(active)
+        P, cvec, A, lo, hi, lb, ub = ws["P"], ws["c"], ws["A"], ws["lo"], ws["hi"], ws["lb"], ws["ub"]
+        M, h = T.M, T.h
+        Jc = T.Jc_all[6 * np.array(key, dtype=int)[:, None] + np.arange(6)].reshape(6 * nc, nv) if nc != len(self.feet) else T.Jc_all
+        Jc_drift = T.Jc_drift.reshape(-1) if nc == len(self.feet) else np.concatenate([T.Jc_drift[k] for k in key] + [np.zeros(0)])
+
+        # --- task rows A_t q̈ ≈ b_t (weighted): hands, CoM, base orientation; A_n = [J_c; A_t] ------------
+        An, bt = ws["An"], self._bt
+        r0 = 6 * nc
+        An[:r0] = Jc
+        m = 0
         commanded: dict[str, np.ndarray] = {}
-        for name, target in hand_targets.items():
+        for name, target in hand_targets.items():  # hands (≤ 2), not joints
             i = T.index.get(name)
             if i is None:
                 raise InputError(f"hand_targets: robot {self.robot.name!r} has no hand {name!r}")
@@ -411,93 +435,88 @@ class WholeBodyQP:
             a = self.commanded_acceleration(i, target)
             commanded[name] = a
             k = a.shape[0]
-            w = np.empty(k)
-            w[:3] = self._sqrt_w_lin * target._sqrt_weight
+            w = self._sw[:k]
+            np.multiply(self._sqrt_w_lin, target._sqrt_weight, out=w[:3])
             if k == 6:
                 w[3:] = self._sqrt_w_ang * target._sqrt_angular_weight
-            rows_A.append(w[:, None] * T.J[i, :k])
-            rows_b.append(w * (a - T.Jdqd[i, :k]))
+            np.multiply(w[:, None], T.J[i, :k], out=An[r0 + m : r0 + m + k])
+            np.multiply(w, a - T.Jdqd[i, :k], out=bt[m : m + k])
+            m += k
         c_ddot = self._K_com * (com_ref - T.com) - self._D_com * T.vcom
-        wc = np.sqrt([s["com_weight_xy"], s["com_weight_xy"], s["com_weight_z"]])
-        rows_A.append(wc[:, None] * T.Jcom)
-        rows_b.append(wc * (c_ddot - T.acom_drift))
-        wb = math.sqrt(s["base_weight"])
-        Jb = np.zeros((3, nv))
-        Jb[:, 3:6] = T.base_rotation  # world angular velocity of the free-flyer = R ω_local
+        np.multiply(self._sqrt_wc[:, None], T.Jcom, out=An[r0 + m : r0 + m + 3])
+        np.multiply(self._sqrt_wc, c_ddot - T.acom_drift, out=bt[m : m + 3])
+        m += 3
         omega_dot = s["base_stiffness"] * pin.log3(self.base_rotation_ref @ T.base_rotation.T) - s["base_damping"] * T.base_omega
-        rows_A.append(wb * Jb)
-        rows_b.append(wb * omega_dot)  # the drift R̈-term of a free-flyer's ω is zero
-        A_t = np.vstack(rows_A)
-        b_t = np.concatenate(rows_b)
-        P = np.zeros((n, n))
-        c = np.zeros(n)
-        P[:nv, :nv] = A_t.T @ A_t
-        c[:nv] = -(A_t.T @ b_t)
-        # posture in the null space of the tasks (as qpid.py): w_p (q̈ − q̈_p)ᵀ N (q̈ − q̈_p),
-        # N = I − A_tᵀ (A_t A_tᵀ + λ²I)⁻¹ A_t, q̈_p = K_p (q_default ⊖ q) − K_d q̇ (base rows too)
-        qdd_p = s["posture_stiffness"] * pin.difference(self.robot.model, q, self.q_default) - s["posture_damping"] * v
-        w_p = s["posture"]
-        # the feet's rows join the tasks' in N: a posture direction that moves a foot is not free
-        # (the contact rows couple it to the base and the tasks), seen to cancel the hand tasks
-        A_n = np.vstack([A_t] + [T.Jc[k] for k, _, _ in active]) if active else A_t
-        G = A_n @ A_n.T
-        G.flat[:: G.shape[0] + 1] += s["nullspace_damping"] ** 2
-        X = np.linalg.solve(G, A_n)
-        N = -(A_n.T @ X)
-        N.flat[:: nv + 1] += 1.0
-        P[:nv, :nv] += w_p * N
-        c[:nv] -= w_p * (N @ qdd_p)
-        P.flat[: nv * (n + 1) : n + 1] += s["regularization"]
-        P.flat[nv * (n + 1) :: n + 1] += s["force_regularization"]
+        Ab = An[r0 + m : r0 + m + 3]
+        Ab[:] = 0.0
+        np.multiply(self._sqrt_wb, T.base_rotation, out=Ab[:, 3:6])  # world ω of the free-flyer = R ω_local (no drift term)
+        np.multiply(self._sqrt_wb, omega_dot, out=bt[m : m + 3])
+        m += 3
+        A_n = An[: r0 + m]
+        A_t = An[r0 : r0 + m]
+        b_t = bt[:m]
 
-        # --- constraints --------------------------------------------------------------------------
-        # equalities: 6 floating-base rows, 6 per contact
-        n_eq = 6 + 6 * nc
-        n_in = na + 11 * nc
-        A = np.zeros((n_eq + n_in, n))
-        lo = np.full(n_eq + n_in, -_BIG)
-        hi = np.zeros(n_eq + n_in)
-        M, h = T.M, T.h
-        A[:6, :nv] = M[:6]
-        lo[:6] = hi[:6] = -h[:6]
-        r_tau = n_eq
-        A[r_tau : r_tau + na, :nv] = M[6:]
-        lo[r_tau : r_tau + na] = -self.tau_max_a - h[6:]
-        hi[r_tau : r_tau + na] = self.tau_max_a - h[6:]
-        Kp_c, Kd_c = s["contact_stiffness"], s["contact_damping"]
-        r_f = r_tau + na
-        for j, (k, f, ramp) in enumerate(active):
-            col = nv + 6 * j
-            Jc = T.Jc[k]
-            A[:6, col : col + 6] = -Jc[:, :6].T
-            A[r_tau : r_tau + na, col : col + 6] = -Jc[:, 6:].T
-            r = 6 + 6 * j
-            A[r : r + 6, :nv] = Jc
-            rhs = -T.Jc_drift[k] - Kd_c * (Jc @ v)
-            if Kp_c > 0:
-                rhs -= Kp_c * pin.log6(ramp[2].actInv(T.foot_placement[k])).vector
-            lo[r : r + 6] = hi[r : r + 6] = rhs
-            rr = r_f + 11 * j
-            A[rr : rr + 10, col : col + 6] = self._C[f.name]
-            A[rr + 10, col + 2] = 1.0
-            lo[rr + 10] = ramp[0] * f.f_min
-            hi[rr + 10] = ramp[0] * f.f_max
-        # bounds: only the actuated q̈ (critically damped approach to the position limits, velocity limits)
-        lb = np.full(n, -_BIG)
-        ub = np.full(n, _BIG)
+        # --- cost: P = A_tᵀA_t + w_p N + εI, c = −A_tᵀb_t − w_p N q̈_p, N = I − A_nᵀ(A_nA_nᵀ + λ²I)⁻¹A_n
+        # (posture in the null space of the tasks and of the feet: a posture direction that moves a foot
+        # is not free, the contact rows couple it to the base and the tasks; seen to cancel the hands)
+        qdd_p = s["posture_stiffness"] * pin.difference(self.robot.model, q, self.q_default)
+        qdd_p -= s["posture_damping"] * v
+        w_p = s["posture"]
+        G = A_n @ A_n.T
+        G.flat[:: G.shape[0] + 1] += self._lambda2
+        _, X, info = self._dposv(G, A_n)
+        if info != 0:
+            return self._fallback(q, v, f"task Jacobian system not positive definite (info {info})", commanded,
+                                  {"terms": t1 - t0}, t0, time.perf_counter(), {"active": active, "com_ref": com_ref})
+        Pqq = P[:nv, :nv]
+        np.matmul(A_t.T, A_t, out=Pqq)
+        Pqq -= w_p * (A_n.T @ X)
+        Pqq.flat[:: nv + 1] += w_p + s["regularization"]  # Pqq is a (nv, nv) view: its own flat order
+        cq = cvec[:nv]
+        np.matmul(A_n.T, X @ qdd_p, out=cq)
+        cq -= qdd_p
+        cq *= w_p
+        cq -= A_t.T @ b_t
+
+        # --- constraints ----------------------------------------------------------------------------------
+        A[:nv, :nv] = M
+        if nc:
+            np.negative(Jc.T, out=A[:nv, nv:])
+            A[nv : nv + r0, :nv] = Jc
+        hu = h[:6]
+        np.negative(hu, out=lo[:6])
+        np.negative(hu, out=hi[:6])
+        np.subtract(self._neg_tau_max_a, h[6:], out=lo[6:nv])
+        np.subtract(self.tau_max_a, h[6:], out=hi[6:nv])
+        if nc:
+            rhs = hi[nv : nv + r0]
+            np.matmul(Jc, v, out=rhs)
+            rhs *= -s["contact_damping"]
+            rhs -= Jc_drift
+            if s["contact_stiffness"] > 0:
+                for j, (k, f, ramp) in enumerate(active):
+                    rhs[6 * j : 6 * j + 6] -= s["contact_stiffness"] * pin.log6(ramp[2].actInv(T.foot_placement[k])).vector
+            lo[nv : nv + r0] = rhs
+            for j, (k, f, ramp) in enumerate(active):
+                row = nv + r0 + 11 * j + 10
+                lo[row] = ramp[0] * f.f_min
+                hi[row] = ramp[0] * f.f_max
+        # q̈ bounds of the actuated joints (as qpid.py): critically damped approach to the position
+        # limits over the horizon T, velocity limits reached over T
         Th = self._Th
         qa, va = q[7:], v[6:]
-        ub[6:nv] = np.minimum((self._q_max_a - qa) / Th**2 - 2 * va / Th, (self._v_max_a - va) / Th)
-        lb[6:nv] = np.maximum((self._q_min_a - qa) / Th**2 - 2 * va / Th, (-self._v_max_a - va) / Th)
-        crossed = lb > ub
+        np.minimum((self._q_max_a - qa) / Th**2 - 2 * va / Th, (self._v_max_a - va) / Th, out=ub[6:nv])
+        np.maximum((self._q_min_a - qa) / Th**2 - 2 * va / Th, (-self._v_max_a - va) / Th, out=lb[6:nv])
+        crossed = lb[6:nv] > ub[6:nv]
         if crossed.any():
-            mid = 0.5 * (lb + ub)
-            lb[crossed] = ub[crossed] = mid[crossed]
+            mid = 0.5 * (lb[6:nv] + ub[6:nv])
+            lb[6:nv][crossed] = mid[crossed]
+            ub[6:nv][crossed] = mid[crossed]
         t2 = time.perf_counter()
 
         # --- solve -----------------------------------------------------------------------------------
         try:
-            x, ok, message = self._solve(P, c, A, lo, hi, lb, ub, n_eq)
+            x, ok, message = self._solve(ws)
         except Exception as e:  # a solver must never take the robot down
             x, ok, message = None, False, f"{self.solver_name} raised {type(e).__name__}: {e}"
         t3 = time.perf_counter()
@@ -510,26 +529,29 @@ class WholeBodyQP:
 
         # --- checks ----------------------------------------------------------------------------------
         Ax = A @ x
-        eq_err = float(np.max(np.abs(Ax[:n_eq] - hi[:n_eq]) / (1.0 + np.abs(hi[:n_eq]))))
-        tau_a = Ax[r_tau : r_tau + na] + h[6:]
-        violation = max(0.0, float(np.max(np.abs(tau_a) - self.tau_max_a)))
-        fr = Ax[r_f:]
-        fr_violation = max(0.0, float(np.max(fr - hi[r_f:], initial=0.0)), float(np.max(lo[r_f:] - fr, initial=0.0)))
+        eq = ws["eq"]
+        eq_err = float(_max(np.abs(Ax[eq] - hi[eq]) / (1.0 + np.abs(hi[eq]))))
+        tau_a = Ax[6:nv] + h[6:]
+        violation = max(0.0, float(_max(np.abs(tau_a) - self.tau_max_a)))
+        fr, lo_f, hi_f = Ax[nv + r0 :], lo[nv + r0 :], hi[nv + r0 :]
+        fr_violation = max(0.0, float(_max(fr - hi_f, initial=0.0)), float(_max(lo_f - fr, initial=0.0)))
         qdd = x[:nv]
-        accel_violation = max(0.0, float(np.max(lb[6:nv] - qdd[6:])), float(np.max(qdd[6:] - ub[6:nv])))
+        accel_violation = max(0.0, float(_max(lb[6:nv] - qdd[6:])), float(_max(qdd[6:] - ub[6:nv])))
+        reason = ""
         if eq_err > s["equality_tolerance"]:
-            return self._fallback(q, v, f"dynamics/contact equality residual {eq_err:.3g}", commanded, timings, t0, t3, extra, violation, accel_violation)
-        if violation > s["torque_tolerance"]:
-            return self._fallback(q, v, f"torque bound violated by {violation:.3g} N·m", commanded, timings, t0, t3, extra, violation, accel_violation)
-        if fr_violation > s["friction_tolerance"]:
-            return self._fallback(q, v, f"friction/CoP/normal-force row violated by {fr_violation:.3g}", commanded, timings, t0, t3, extra, violation, accel_violation)
-        if accel_violation > 1e-5:
-            return self._fallback(q, v, f"acceleration bound violated by {accel_violation:.3g} rad/s²", commanded, timings, t0, t3, extra, violation, accel_violation)
+            reason = f"dynamics/contact equality residual {eq_err:.3g}"
+        elif violation > s["torque_tolerance"]:
+            reason = f"torque bound violated by {violation:.3g} N·m"
+        elif fr_violation > s["friction_tolerance"]:
+            reason = f"friction/CoP/normal-force row violated by {fr_violation:.3g}"
+        elif accel_violation > 1e-5:
+            reason = f"acceleration bound violated by {accel_violation:.3g} rad/s²"
+        if reason:
+            return self._fallback(q, v, reason, commanded, timings, t0, t3, extra, violation, accel_violation)
         tau = np.zeros(nv)
-        tau[6:] = np.clip(tau_a, -self.tau_max_a, self.tau_max_a)
+        np.clip(tau_a, self._neg_tau_max_a, self.tau_max_a, out=tau[6:])
         wrenches = {f.name: x[nv + 6 * j : nv + 6 * j + 6].copy() for j, (_, f, _) in enumerate(active)}
-        residual = float(np.max(np.abs(Ax[:6] - hi[:6]))) if nv else 0.0
-        self._last_tau = tau
+        residual = float(_max(np.abs(Ax[:6] - hi[:6])))
         t4 = time.perf_counter()
         timings["checks"] = t4 - t3
         timings["total"] = t4 - t0
@@ -540,39 +562,64 @@ class WholeBodyQP:
         )
 
     # ------------------------------------------------------------------------------------------
-    def _solve(self, P, c, A, lo, hi, lb, ub, n_eq):
-        n, m = P.shape[0], A.shape[0]
-        if self.solver_name == "daqp":
-            import daqp
+    def _workspace(self, active) -> dict:
+        """Preallocated QP arrays of one contact set (constant blocks filled once)."""
+        nv, nc = self.nv, len(active)
+        n = nv + 6 * nc
+        m = nv + 6 * nc + 11 * nc
+        A = np.zeros((m, n))
+        bu = np.full(n + m, _BIG)
+        bl = np.full(n + m, -_BIG)
+        bu[n + nv + 6 * nc :] = 0.0  # contact rows C f ≤ 0 (the normal-force rows are set every step)
+        for j, (_, f, _) in enumerate(active):
+            col, row = nv + 6 * j, nv + 6 * nc + 11 * j
+            A[row : row + 10, col : col + 6] = self._C[f.name]
+            A[row + 10, col + 2] = 1.0
+        P = np.zeros((n, n))
+        P.flat[nv * (n + 1) :: n + 1] = self.settings["force_regularization"]
+        eq = np.zeros(m, dtype=bool)
+        eq[:6] = True
+        eq[nv : nv + 6 * nc] = True
+        sense = np.zeros(n + m, dtype=np.int32)
+        sense[n:][eq] = 5  # DAQP: active + immutable = an equality row
+        n_rows_max = 6 * nc + 6 * len(self.robot.hands) + 6
+        return {
+            "n": n, "m": m, "A": A, "P": P, "c": np.zeros(n), "bu": bu, "bl": bl,
+            "lb": bl[:n], "ub": bu[:n], "lo": bl[n:], "hi": bu[n:], "eq": eq, "sense": sense,
+            "An": np.zeros((n_rows_max, nv)), "daqp": None,
+        }
 
-            key = (n, m)
-            bu = np.concatenate([ub, hi])
-            bl = np.concatenate([lb, lo])
-            if self._daqp is None or self._backend_key != key:
-                sense = np.zeros(n + m, dtype=np.int32)
-                sense[n : n + n_eq] = 5  # active + immutable: equality rows
-                self._sense = sense
+    def _solve(self, ws):
+        """Solve the workspace's QP; returns (x, ok, message)."""
+        P, c, A = ws["P"], ws["c"], ws["A"]
+        if self.solver_name == "daqp":
+            model = ws["daqp"]
+            if model is None:
+                import daqp
+
                 model = daqp.Model()
-                model.setup(P, c, A, bu, bl, sense)
+                model.setup(P, c, A, ws["bu"], ws["bl"], ws["sense"])
                 st = model.settings
                 for k, val in self.solver_settings.items():
                     st[k] = val
                 model.settings = st
-                self._daqp, self._backend_key = model, key
+                ws["daqp"] = model
             else:
-                self._daqp.update(H=P, f=c, A=A, bupper=bu, blower=bl)
-            x, _, exitflag, _ = self._daqp.solve()
+                model.update(H=P, f=c, A=A, bupper=ws["bu"], blower=ws["bl"])
+            x, _, exitflag, _ = model.solve()
             if exitflag < 1:
-                self._daqp = None
+                ws["daqp"] = None  # rebuild next time: a failed workspace is not reused
                 return None, False, f"daqp exitflag {exitflag}"
             return np.array(x), True, ""
         import qpsolvers
 
         name = self.solver_name.split(":", 1)[1]
-        G = np.vstack([A[n_eq:], -A[n_eq:]])
-        hG = np.concatenate([hi[n_eq:], -lo[n_eq:]])
-        keep = np.isfinite(hG) & (np.abs(hG) < _BIG)
-        prob = qpsolvers.Problem(P, c, G[keep], hG[keep], A[:n_eq], hi[:n_eq], lb, ub)
+        eq, lo, hi = ws["eq"], ws["lo"], ws["hi"]
+        Ai, loi, hii = A[~eq], lo[~eq], hi[~eq]
+        G = np.vstack([Ai, -Ai])
+        hG = np.concatenate([hii, -loi])
+        keep = hG < _BIG
+        prob = qpsolvers.Problem(P, c, G[keep], hG[keep], A[eq], hi[eq], ws["lb"], ws["ub"])
         sol = qpsolvers.solve_problem(prob, solver=name, **self.solver_settings)
         if not sol.found:
             return None, False, f"{name} found no solution"
