@@ -77,6 +77,7 @@ class TaskModel:
     control_weight: float = 0.05
     progress_tolerance: tuple[float, float] = (2.0, 4.0)
     min_rate: float = 0.2
+    load_compensation: float = 0.0
     operator_variance: float = 4.0
     ramp_time: float = 0.5
     task_name: str = ""
@@ -116,6 +117,7 @@ class TaskModel:
             control_weight=ms.control_weight,
             progress_tolerance=tuple(ms.progress_tolerance),
             min_rate=ms.min_rate,
+            load_compensation=ms.load_compensation,
             operator_variance=task.sharing.operator_variance,
             ramp_time=task.sharing.ramp_time,
             task_name=task.name,
@@ -162,6 +164,7 @@ class TaskModel:
             control_weight=self.control_weight,
             progress_tolerance=list(self.progress_tolerance),
             min_rate=self.min_rate,
+            load_compensation=self.load_compensation,
             operator_variance=self.operator_variance,
             ramp_time=self.ramp_time,
             task_name=self.task_name,
@@ -208,6 +211,7 @@ class TaskModel:
             control_weight=float(header["control_weight"]),
             progress_tolerance=tuple(header["progress_tolerance"]),
             min_rate=float(header.get("min_rate", 0.2)),
+            load_compensation=float(header.get("load_compensation", 0.0)),
             operator_variance=float(header["operator_variance"]),
             ramp_time=float(header["ramp_time"]),
             task_name=header.get("task_name", ""),
@@ -300,6 +304,7 @@ class Assistant:
         self.arbiter = AuthorityArbiter(self.mode, self.control_dt, self.model.ramp_time)
         self.last_op_position: np.ndarray | None = None
         self._model_grip = False
+        self._load = np.zeros(self.H)  # low-pass filtered vertical wrist force per hand [N]
         self.t_last_replan: float | None = None
 
     def _effective_mass(self) -> float:
@@ -372,30 +377,24 @@ class Assistant:
         return solve_lqt(mu, Q, self.R, zeta, self.A, self.B, method="recursive")
 
     def _components_in_world(self) -> tuple[np.ndarray, np.ndarray]:
-        """Each frame's view of the components' hand positions in the world for the current
-        frames (cached): means (P, K, D) [m] and precisions (P, K, D, D) [1/m²] of
-        ``N(A_j μ_k^(j) + b_j, A_j Σ_k^(j) A_jᵀ)`` restricted to the positions."""
+        """The components' hand positions in the world for the current frames (cached): the
+        product over the frames ``∏_j N(A_j μ_k^(j) + b_j, A_j Σ_k^(j) A_jᵀ)`` (what the LQT tracks),
+        position marginal: means (K, D) [m] and precisions (K, D, D) [1/m²]."""
         if self._world_components is None:
-            tp = self.model.tpgmm
-            A = np.stack([f.A for f in self.frames])  # (P, d, d)
-            b = np.stack([f.b for f in self.frames])
-            mu = np.einsum("pij,pkj->pki", A, tp.means) + b[:, None, :]
-            S = np.einsum("pij,pkjl,pml->pkim", A, tp.covariances, A)
-            S = S[:, :, : self.D, : self.D]
-            Pm = np.linalg.inv(S)
-            self._world_components = (mu[:, :, : self.D], 0.5 * (Pm + np.swapaxes(Pm, -1, -2)))
+            means, covs = self.model.tpgmm.in_world(self.frames)
+            Pm = np.linalg.inv(covs[:, : self.D, : self.D])
+            self._world_components = (means[:, : self.D], 0.5 * (Pm + np.swapaxes(Pm, -1, -2)))
         return self._world_components
 
     def _active(self, x: np.ndarray, phase: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Components active at φ (time weight ≥ a tenth of the largest), their log time weights
-        and the squared Mahalanobis distances [σ²] of the hands' positions ``x`` to them: the
-        largest over the frames (the hands must be where the demonstrations were *as seen from
-        every frame*; the product over frames would be over-confident between frames)."""
+        and the squared Mahalanobis distances [σ²] of the hands' positions ``x`` to them, under
+        the model's prediction for the current frames (the product over frames)."""
         means, precisions = self._components_in_world()
         lw = self.model._log_weights(np.array([phase]))[:, 0]
         active = np.flatnonzero(lw >= lw.max() + math.log(0.1))
-        diff = x[None, None, :] - means[:, active]
-        m2 = np.einsum("pki,pkij,pkj->pk", diff, precisions[:, active], diff).max(axis=0)
+        diff = x[None, :] - means[active]
+        m2 = np.einsum("ki,kij,kj->k", diff, precisions[active], diff)
         return active, lw[active], np.maximum(m2, 0.0)
 
     def progress_distance(self, x: np.ndarray, phase: float) -> float:
@@ -509,8 +508,18 @@ class Assistant:
                 Sigma = Sigma + self.K_op @ C @ self.K_op.T
         return u_op, Sigma, grasp
 
-    def step(self, t: float, q: np.ndarray, v: np.ndarray, command: Any = None) -> AssistantOutput:
-        """One control tick at time ``t`` [s] from the measured (q, q̇) and the operator's command."""
+    def step(
+        self, t: float, q: np.ndarray, v: np.ndarray, command: Any = None, wrist_forces: Mapping[str, np.ndarray] | None = None
+    ) -> AssistantOutput:
+        """One control tick at time ``t`` [s] from the measured (q, q̇) and the operator's command.
+
+        ``wrist_forces``: hand name → (3,) force [N, world] that the held object exerts on the
+        hand (the wrist force/torque sensor). With the model's ``load_compensation`` gain g > 0 its
+        vertical part (the load's weight), low-pass filtered over 0.2 s, is fed forward:
+        ``τ += −g J_handᵀ [0, 0, f_z]`` (then clipped to the torque limits), so a held box does not
+        sag on the stiffness. Horizontal forces are not fed forward: between two hands holding one
+        rigid object they are internal forces, and feeding them back would only squeeze harder.
+        """
         from .robot import HandTarget
 
         q = np.asarray(q, dtype=float)
@@ -569,6 +578,9 @@ class Assistant:
                 angular_damping=self.orientation_gains[1],
             )
         result = self.qp.step(q, v, targets)
+        tau = np.asarray(result.tau, dtype=float)
+        if self.model.load_compensation > 0.0:
+            tau = self._compensate_load(q, tau, wrist_forces)
         nominal_mean, nominal_std = self._nominal_at(self.phase)
         internals = {
             "phase": np.array(self.phase),
@@ -592,7 +604,26 @@ class Assistant:
             "grip_model": np.array(float(model_grip)),
             "qp_ok": np.array(float(result.status == "ok")),
         }
-        return AssistantOutput(np.asarray(result.tau), grasp, internals, result)
+        internals["load"] = self._load.copy()
+        return AssistantOutput(tau, grasp, internals, result)
+
+    def _compensate_load(self, q: np.ndarray, tau: np.ndarray, wrist_forces: Mapping[str, np.ndarray] | None) -> np.ndarray:
+        alpha = min(1.0, self.control_dt / 0.2)
+        for i, h in enumerate(self.model.hands):
+            f = None if wrist_forces is None else wrist_forces.get(h)
+            fz = float(np.asarray(f, dtype=float).reshape(-1)[2]) if f is not None else 0.0
+            if not math.isfinite(fz):
+                fz = 0.0  # a bad sensor reading is ignored, never passed on
+            self._load[i] += alpha * (fz - self._load[i])
+        if not np.any(self._load):
+            return tau
+        m, d = self.robot.model, self.data
+        pin.computeJointJacobians(m, d, q)
+        extra = np.zeros(m.nv)
+        for i, h in enumerate(self.hands):
+            J = pin.getFrameJacobian(m, d, h.tool_frame_id, pin.LOCAL_WORLD_ALIGNED)[:3]
+            extra -= self.model.load_compensation * J[2] * self._load[i]
+        return np.clip(tau + extra, -self.robot.tau_max, self.robot.tau_max)
 
 
 def _tpgmm_from_parameters(priors, means, covariances, reg: float, init: str, dt: float):

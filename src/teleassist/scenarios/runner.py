@@ -46,7 +46,8 @@ class AssistantController:
 
         if self.observer is not None:
             self.observer(observation)
-        out = self.assistant.step(t, observation.q, observation.v, command)
+        forces = {h: observation.constraint_force[i] for i, h in enumerate(observation.hand_names)}
+        out = self.assistant.step(t, observation.q, observation.v, command, wrist_forces=forces)
         return ControlOutput(out.tau, out.grasp, out.internals)
 
 

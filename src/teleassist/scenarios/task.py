@@ -231,6 +231,7 @@ class ModelSettings:
     progress_tolerance: tuple[float, float]
     dt: float
     min_rate: float = 0.2
+    load_compensation: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -306,6 +307,7 @@ class Task:
             progress_tolerance=tol,
             dt=r.number("demonstrations", "dt", positive=True),
             min_rate=r.number(m, "min_rate", 0.2, nonneg=True),
+            load_compensation=r.number(m, "load_compensation", 0.0, nonneg=True),
         )
         s = "sharing"
         r.table(s)
