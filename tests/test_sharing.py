@@ -38,7 +38,8 @@ def test_authority_is_per_direction():
     # model sure along x, unsure along y: the operator wins along y only
     f = fuse(u_model, np.diag([1e-6, 1e2, 1.0]), u_op, np.eye(3))
     assert abs(f.u[0] - u_model[0]) < 1e-5
-    assert abs(f.u[1] - u_op[1]) < 0.02
+    assert abs(f.u[1] - (u_model[1] + 100 / 101 * (u_op[1] - u_model[1]))) < 1e-9  # operator leads
+    assert abs(f.u[1] - u_op[1]) < 0.031
     assert abs(f.u[2] - 0.5 * (u_model[2] + u_op[2])) < 1e-12
 
 

@@ -34,7 +34,7 @@ def _write_variant(tmp_path, name, old, new):
     "old, new, field",
     [
         ('kind = "valve"', 'kind = "juggling"', "kind"),
-        ("n_components = 10", 'n_components = "ten"', "model.n_components"),
+        ("n_components = 12", 'n_components = "ten"', "model.n_components"),
         ("operator_variance = 4.0", "operator_variance = -4.0", "sharing.operator_variance"),
         ("stiction = 0.6", "stiction = 0.1", "object.stiction"),
         ('hands = ["right"]', 'hands = ["tail"]', "hands"),
