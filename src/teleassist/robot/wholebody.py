@@ -62,7 +62,7 @@ _LOCAL = pin.ReferenceFrame.LOCAL
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 _BIG = 1e9  # stands in for an infinite bound (DAQP)
 _SQRT2 = math.sqrt(2.0)
-_max = np.maximum.reduce
+_max, _min = np.maximum.reduce, np.minimum.reduce
 
 
 @dataclass(frozen=True)
@@ -200,17 +200,30 @@ class WholeBodyTerms(DynamicsTerms):
         self.base_omega = np.zeros(3)
 
     def update(self, q: np.ndarray, v: np.ndarray) -> None:
-        super().update(q, v)  # crba, nle, kinematics with q̈ = 0, joint Jacobians, hands
+        """Same quantities as :meth:`DynamicsTerms.update` (one ``computeAllTerms`` instead of crba +
+        nonLinearEffects + computeJointJacobians: measured 41 -> 25 µs for Talos), plus feet and CoM."""
         m, d = self.model, self.data
+        pin.computeAllTerms(m, d, q, v)  # M (symmetric in pin 4.1's binding), nle, joint Jacobians, com, vcom, Jcom
+        np.copyto(self.M, d.M)
+        if not self._crba_symmetric:
+            self.M[self._lower] = self.M.T[self._lower]
+        np.copyto(self.h, d.nle)
+        np.copyto(self.Jcom, d.Jcom)
+        self.com[:] = d.com[0]
+        self.vcom[:] = d.vcom[0]
+        pin.forwardKinematics(m, d, q, v, self._zero)  # data.a = the J̇ q̇ terms (q̈ = 0, no gravity)
+        for i, fid in enumerate(self.frame_ids):  # hands (2), not joints
+            self.placement[i] = pin.updateFramePlacement(m, d, fid)
+            self.J[i] = pin.getFrameJacobian(m, d, fid, _LWA)
+            self.Jdqd[i] = pin.getFrameClassicalAcceleration(m, d, fid, _LWA).vector
+        np.matmul(self.J, v, out=self.velocity)
+        self._chol = None
         for k, fid in enumerate(self.foot_ids):  # feet (2), not joints
             self.foot_placement[k] = pin.updateFramePlacement(m, d, fid)
             self.Jc[k] = pin.getFrameJacobian(m, d, fid, _LOCAL)
             self.Jc_drift[k] = pin.getFrameAcceleration(m, d, fid, _LOCAL).vector
-        pin.centerOfMass(m, d, pin.KinematicLevel.ACCELERATION, True)
-        self.com[:] = d.com[0]
-        self.vcom[:] = d.vcom[0]
+        pin.centerOfMass(m, d, pin.KinematicLevel.ACCELERATION, False)  # subtree CoMs: from computeAllTerms
         self.acom_drift[:] = d.acom[0]
-        self.Jcom[:] = pin.jacobianCenterOfMass(m, d, False)
         oMb = d.oMi[1]
         self.base_rotation = oMb.rotation
         self.base_omega = oMb.rotation @ d.v[1].angular
@@ -299,10 +312,15 @@ class WholeBodyQP:
         self._q_min_a = np.array(robot.q_min[7:], dtype=float)
         self._q_max_a = np.array(robot.q_max[7:], dtype=float)
         self._v_max_a = np.array(robot.v_max[6:], dtype=float)
+        self._bounds4_const = np.vstack([self._q_max_a / Th**2, self._q_min_a / Th**2, self._v_max_a / Th, -self._v_max_a / Th])
+        self._alpha4 = np.array([[1.0 / Th**2], [1.0 / Th**2], [0.0], [0.0]])
+        self._beta4 = np.array([[2.0 / Th], [2.0 / Th], [1.0 / Th], [1.0 / Th]])
+        self._bounds4 = np.zeros((4, self.na))
         self._C = {f.name: contact_rows(f, cfg["cop_margin"], cfg["torsion_factor"]) for f in self.feet}
         # contacts: name -> [ramp s, ramp rate per step (+/−), reference placement or None]
         self._contacts: dict[str, list] = {f.name: [1.0, 0.0, None] for f in self.feet}
         self._workspaces: dict[tuple, dict] = {}
+        self._centre, self._centre_key = np.zeros(3), None
         n_rows = 6 * len(robot.hands) + 6
         self._bt = np.zeros(n_rows)
         self._sw = np.zeros(6)
@@ -343,6 +361,7 @@ class WholeBodyQP:
         for c in self._contacts.values():
             c[2] = None
         self.com_ref = None
+        self._centre_key = None
 
     # ------------------------------------------------------------------------------------------
     def _check_state(self, q, v):
@@ -358,17 +377,18 @@ class WholeBodyQP:
 
     commanded_acceleration = QPInverseDynamics.commanded_acceleration  # same law, reads self.terms
 
-    def _support_centre(self) -> np.ndarray:
-        T = self.terms
-        total, centre = 0.0, np.zeros(3)
-        for k, f in enumerate(self.feet):
-            c = self._contacts.get(f.name)
-            if c is None:
-                continue
-            w = max(c[0], 1e-3)
-            centre += w * T.foot_placement[k].act(f.centre)
-            total += w
-        return centre / total
+    def _support_centre(self, active) -> np.ndarray:
+        """Ramp-weighted mean of the sole centres of the contacts [m] (world), from their references
+        (fixed while in contact: cached until a ramp or the contact set changes)."""
+        key = tuple((k, c[0]) for k, _, c in active)
+        if key != self._centre_key:
+            total, centre = 0.0, np.zeros(3)
+            for k, f, c in active:
+                w = max(c[0], 1e-3)
+                centre += w * c[2].act(f.centre)
+                total += w
+            self._centre, self._centre_key = centre / total, key
+        return self._centre
 
     def step(self, q, v, hand_targets: Mapping[str, HandTarget] | None = None) -> WholeBodyStepResult:
         """One control step: torques (nv,) [N·m] (zeros on the free-flyer) for state (q, v)."""
@@ -404,7 +424,7 @@ class WholeBodyQP:
             self.base_rotation_ref = T.base_rotation.copy()
         # c_ref follows the support centre through a first-order filter (time constant com_filter):
         # no force jump at start-up or when a contact comes or goes
-        centre = self._support_centre()
+        centre = self._support_centre(active)
         alpha = min(1.0, self.control_dt / max(s["com_filter"], 1e-9))
         self.com_ref[:2] += alpha * (centre[:2] - self.com_ref[:2])
         com_ref = self.com_ref.copy()
@@ -435,6 +455,14 @@ class WholeBodyQP:
             a = self.commanded_acceleration(i, target)
             commanded[name] = a
             k = a.shape[0]
+            if k == 3 and target._uniform_weight:  # common case: 3 rows, one scalar weight
+                scale = self._sqrt_w_lin * target._sqrt_weight[0]
+                np.multiply(T.J_linear[i], scale, out=An[r0 + m : r0 + m + 3])
+                b = bt[m : m + 3]
+                np.subtract(a, T.Jdqd_linear[i], out=b)
+                b *= scale
+                m += 3
+                continue
             w = self._sw[:k]
             np.multiply(self._sqrt_w_lin, target._sqrt_weight, out=w[:3])
             if k == 6:
@@ -503,15 +531,18 @@ class WholeBodyQP:
                 hi[row] = ramp[0] * f.f_max
         # q̈ bounds of the actuated joints (as qpid.py): critically damped approach to the position
         # limits over the horizon T, velocity limits reached over T
-        Th = self._Th
-        qa, va = q[7:], v[6:]
-        np.minimum((self._q_max_a - qa) / Th**2 - 2 * va / Th, (self._v_max_a - va) / Th, out=ub[6:nv])
-        np.maximum((self._q_min_a - qa) / Th**2 - 2 * va / Th, (-self._v_max_a - va) / Th, out=lb[6:nv])
-        crossed = lb[6:nv] > ub[6:nv]
-        if crossed.any():
-            mid = 0.5 * (lb[6:nv] + ub[6:nv])
-            lb[6:nv][crossed] = mid[crossed]
-            ub[6:nv][crossed] = mid[crossed]
+        B = self._bounds4
+        np.multiply(self._alpha4, q[7:], out=B)
+        B += self._beta4 * v[6:]
+        np.subtract(self._bounds4_const, B, out=B)  # rows: (q_max − q)/T² − 2q̇/T, (q_min − q)/T² − 2q̇/T, (±v_max − q̇)/T
+        lba, uba = lb[6:nv], ub[6:nv]
+        np.minimum(B[0], B[2], out=uba)
+        np.maximum(B[1], B[3], out=lba)
+        if _min(uba - lba) < 0.0:  # contradictory (state far outside its limits): freeze at the midpoint
+            crossed = lba > uba
+            mid = 0.5 * (lba + uba)
+            lba[crossed] = mid[crossed]
+            uba[crossed] = mid[crossed]
         t2 = time.perf_counter()
 
         # --- solve -----------------------------------------------------------------------------------
@@ -529,8 +560,8 @@ class WholeBodyQP:
 
         # --- checks ----------------------------------------------------------------------------------
         Ax = A @ x
-        eq = ws["eq"]
-        eq_err = float(_max(np.abs(Ax[eq] - hi[eq]) / (1.0 + np.abs(hi[eq]))))
+        e1, e2 = Ax[:6] - hi[:6], Ax[nv : nv + r0] - hi[nv : nv + r0]  # the equality rows
+        eq_err = max(float(_max(np.abs(e1) / (1.0 + np.abs(hi[:6])))), float(_max(np.abs(e2) / (1.0 + np.abs(hi[nv : nv + r0])), initial=0.0)))
         tau_a = Ax[6:nv] + h[6:]
         violation = max(0.0, float(_max(np.abs(tau_a) - self.tau_max_a)))
         fr, lo_f, hi_f = Ax[nv + r0 :], lo[nv + r0 :], hi[nv + r0 :]
@@ -551,7 +582,7 @@ class WholeBodyQP:
         tau = np.zeros(nv)
         np.clip(tau_a, self._neg_tau_max_a, self.tau_max_a, out=tau[6:])
         wrenches = {f.name: x[nv + 6 * j : nv + 6 * j + 6].copy() for j, (_, f, _) in enumerate(active)}
-        residual = float(_max(np.abs(Ax[:6] - hi[:6])))
+        residual = float(_max(np.abs(e1)))
         t4 = time.perf_counter()
         timings["checks"] = t4 - t3
         timings["total"] = t4 - t0
