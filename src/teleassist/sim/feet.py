@@ -214,3 +214,44 @@ class StandingWorld(World):
         out["ground_height"] = self.ground_height
         out["friction_margin"] = self.friction_margin
         return out
+
+
+# ----------------------------------------------------------------------------------------------------
+# the scenarios with a standing robot
+
+
+def standing_robot(robot):
+    """``robot`` with its default base position moved to the origin (orientation and joints kept).
+
+    The scenarios place their objects in the frame of the robot's base (``talos_upper``'s pelvis is
+    the world origin); for a standing robot to see the same scene its pelvis must start there too,
+    so the ground is then at z = −(half_sitting's base height) (−1.019 m for Talos).
+    """
+    import dataclasses
+
+    q = np.array(robot.q_default, dtype=float)
+    q[:3] = 0.0
+    q.flags.writeable = False
+    return dataclasses.replace(robot, q_default=q)
+
+
+def run_standing_trial(task, mode: str = "autonomous", seed: int = 0, *, robot=None, **kwargs):
+    """:func:`teleassist.scenarios.runner.run_trial` with a standing floating-base robot (default
+    ``talos``): the world is a :class:`StandingWorld` and the assistant's QP a
+    :class:`~teleassist.robot.wholebody.WholeBodyQP`. An adapter until ``run_trial`` chooses them
+    itself from ``robot.floating_base`` (it patches the two names for the duration of the call)."""
+    from unittest import mock
+
+    from .. import robot as robot_pkg
+    from .. import sim as sim_pkg
+    from ..robot import load_robot
+    from ..robot.wholebody import WholeBodyQP
+    from ..scenarios import runner
+
+    robot = standing_robot(load_robot("talos") if robot is None else robot)
+
+    def controller(r, solver=None):  # what the Assistant builds as its QP layer
+        return WholeBodyQP(r) if solver is None else WholeBodyQP(r, solver=solver)
+
+    with mock.patch.object(robot_pkg, "QPInverseDynamics", controller), mock.patch.object(sim_pkg, "World", StandingWorld):
+        return runner.run_trial(task, mode, seed, robot=robot, **kwargs)
