@@ -13,9 +13,20 @@ from .errors import ConfigError, InputError, NotPositiveDefiniteError, SingularF
 
 __all__ = [
     "__version__",
+    "Assistant",
+    "TaskModel",
     "ConfigError",
     "InputError",
     "NotPositiveDefiniteError",
     "SingularFrameError",
     "TeleassistError",
 ]
+
+
+def __getattr__(name: str):
+    # the assistant pulls in Pinocchio and the QP solvers: import it only when asked for
+    if name in ("Assistant", "TaskModel"):
+        from . import assistant
+
+        return getattr(assistant, name)
+    raise AttributeError(f"module 'teleassist' has no attribute {name!r}")
