@@ -145,6 +145,30 @@ def test_contact_removal_is_ramped_without_force_jump(talos):
     assert abs(world.q[2] - talos.q_default[2]) < 0.05  # still standing (on one foot)
 
 
+def test_contact_added_back_ramps_up_and_shares_the_load(talos):
+    """Stand on the right foot (left removed over 0.5 s, held in place by its swing task), then add
+    the left back over 0.3 s: its force rises by at most 2 % of m g per step and ends carrying more
+    than a quarter of the weight, with every step solved."""
+    world = StandingWorld(talos)
+    qp = WholeBodyQP(talos, com_filter=0.15)
+    fz, statuses = [], []
+    for k in range(2800):
+        if k == 600:
+            qp.remove_contact("left", duration=0.5)
+        if k == 1800:
+            qp.add_contact("left", duration=0.3)
+        o = world.observe()
+        res = qp.step(o.q, o.v)
+        statuses.append(res.status)
+        fz.append(res.contact_wrenches.get("left", np.zeros(6))[2])
+        world.step(res.tau)
+    mg = pin.computeTotalMass(talos.model) * 9.81
+    assert statuses.count("ok") == len(statuses)
+    assert np.max(np.abs(np.diff(fz))) < 0.02 * mg
+    assert fz[-1] > 0.25 * mg
+    assert "left" in world.feet_in_contact
+
+
 # --- standing, pushes, reaching (closed loop in StandingWorld) -----------------------------------------
 
 

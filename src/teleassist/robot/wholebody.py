@@ -27,6 +27,8 @@ free-flyer root (nv = 6 + n_a) and the feet in contact with flat ground, over x 
 * Hands: exactly the acceleration law of qpid.py (``commanded_acceleration``, saturated spring,
   full 3×3 stiffness/damping, ``impedance="force"``), the Jacobians at the controlled point in
   LOCAL_WORLD_ALIGNED.
+* A foot out of contact follows a 6-D pose task (``set_foot_target``; by default it is held where it
+  stood when its contact was removed), in the same weighted sum.
 * Adding/removing a contact is ramped: :meth:`WholeBodyQP.remove_contact` lowers s (thus the largest
   normal force, and the smallest) linearly to 0 over ``duration`` [s] and then drops the contact's
   rows; :meth:`add_contact` enters it with s rising from 0, so the force never jumps.
@@ -258,6 +260,9 @@ class WholeBodyQP:
         "base_damping": 20.0,  # [1/s]
         "contact_stiffness": 0.0,  # Baumgarte K_p of the contact rows [1/s²]
         "contact_damping": 20.0,  # Baumgarte K_d [1/s] (kills a residual sole velocity)
+        "swing_weight": 10.0,  # a free foot's pose task (LOCAL twist rows)
+        "swing_stiffness": 100.0,  # [1/s²]
+        "swing_damping": 20.0,  # [1/s]
         "cop_margin": 0.01,  # [m] the CoP is kept this far inside the sole's edges
         "torsion_factor": 0.5,  # the yaw torque is kept within this fraction of μ_z f_z
         "torque_tolerance": 1e-5,  # [N·m] QP solution beyond the torque bound → fallback
@@ -321,8 +326,10 @@ class WholeBodyQP:
         self._contacts: dict[str, list] = {f.name: [1.0, 0.0, None] for f in self.feet}
         self._workspaces: dict[tuple, dict] = {}
         self._centre, self._centre_key = np.zeros(3), None
-        n_rows = 6 * len(robot.hands) + 6
+        n_rows = 6 * len(robot.hands) + 6 + 6 * len(self.feet)
         self._bt = np.zeros(n_rows)
+        self._swing: dict[str, pin.SE3] = {}  # foot name -> target placement of a free foot (world)
+        self._sqrt_wf = math.sqrt(cfg["swing_weight"])
         self._sw = np.zeros(6)
         self._sqrt_wc = np.sqrt([cfg["com_weight_xy"], cfg["com_weight_xy"], cfg["com_weight_z"]])
         self._sqrt_wb = math.sqrt(cfg["base_weight"])
@@ -354,7 +361,18 @@ class WholeBodyQP:
         """Make foot ``name`` a contact where its sole is now, its force ramping up over ``duration`` [s]."""
         if name not in self.foot_names:
             raise InputError(f"add_contact: expected one of {self.foot_names}, got {name!r}")
+        if name in self._contacts and self._contacts[name][1] >= 0.0:
+            raise InputError(f"add_contact: {name!r} is already in contact")
         self._contacts[name] = [0.0, self.control_dt / max(float(duration), self.control_dt), None]
+        self._swing.pop(name, None)
+
+    def set_foot_target(self, name: str, placement: pin.SE3) -> None:
+        """Where the free foot ``name`` should be (world placement of its sole frame, e.g. lifted 5 cm)."""
+        if name not in self.foot_names:
+            raise InputError(f"set_foot_target: expected one of {self.foot_names}, got {name!r}")
+        if not isinstance(placement, pin.SE3) or not np.all(np.isfinite(placement.homogeneous)):
+            raise InputError("set_foot_target: placement must be a finite pinocchio.SE3")
+        self._swing[name] = pin.SE3(placement)
 
     def reset_references(self) -> None:
         """Forget the sole, CoM and base references (taken again at the next step)."""
@@ -415,6 +433,7 @@ class WholeBodyQP:
                     c[1] = 0.0
                 elif c[0] <= 0.0 and c[1] < 0.0:
                     del self._contacts[f.name]
+                    self._swing.setdefault(f.name, c[2])  # the free foot is held where it stood
                     continue
             active.append((k, f, c))
         nc = len(active)
@@ -480,6 +499,15 @@ class WholeBodyQP:
         np.multiply(self._sqrt_wb, T.base_rotation, out=Ab[:, 3:6])  # world ω of the free-flyer = R ω_local (no drift term)
         np.multiply(self._sqrt_wb, omega_dot, out=bt[m : m + 3])
         m += 3
+        for k, f in enumerate(self.feet):  # free feet (≤ 2): a 6-D pose task (swing foot)
+            ref = self._swing.get(f.name) if f.name not in self._contacts else None
+            if ref is None:
+                continue
+            Jf = T.Jc[k]
+            a_f = s["swing_stiffness"] * pin.log6(T.foot_placement[k].actInv(ref)).vector - s["swing_damping"] * (Jf @ v)
+            np.multiply(self._sqrt_wf, Jf, out=An[r0 + m : r0 + m + 6])
+            np.multiply(self._sqrt_wf, a_f - T.Jc_drift[k], out=bt[m : m + 6])
+            m += 6
         A_n = An[: r0 + m]
         A_t = An[r0 : r0 + m]
         b_t = bt[:m]
@@ -613,7 +641,7 @@ class WholeBodyQP:
         eq[nv : nv + 6 * nc] = True
         sense = np.zeros(n + m, dtype=np.int32)
         sense[n:][eq] = 5  # DAQP: active + immutable = an equality row
-        n_rows_max = 6 * nc + 6 * len(self.robot.hands) + 6
+        n_rows_max = 6 * nc + 6 * len(self.robot.hands) + 6 + 6 * len(self.feet)
         return {
             "n": n, "m": m, "A": A, "P": P, "c": np.zeros(n), "bu": bu, "bl": bl,
             "lb": bl[:n], "ub": bu[:n], "lo": bl[n:], "hi": bu[n:], "eq": eq, "sense": sense,
@@ -677,7 +705,24 @@ class WholeBodyQP:
         if not np.all(np.isfinite(tau)):
             tau[:] = 0.0
         tau[6:] = np.clip(tau[6:], -self.tau_max_a, self.tau_max_a)
+        # the accelerations this command gives with the feet held: [M −J_cᵀ; J_c 0][q̈; f] = [τ − h; −J̇_c q̇]
         qdd = np.zeros(self.nv)
+        try:
+            nv, r = self.nv, 6 * len(active)
+            K = np.zeros((nv + r, nv + r))
+            K[:nv, :nv] = T.M
+            rhs = np.zeros(nv + r)
+            rhs[:nv] = tau - T.h
+            if r:
+                Jc = np.vstack([T.Jc[k] for k, _, _ in active])
+                K[:nv, nv:] = -Jc.T
+                K[nv:, :nv] = Jc
+                rhs[nv:] = -np.concatenate([T.Jc_drift[k] for k, _, _ in active])
+            sol = np.linalg.solve(K, rhs)
+            if np.all(np.isfinite(sol)):
+                qdd = sol[:nv]
+        except np.linalg.LinAlgError:
+            pass  # qdd stays 0: reported, the torque is what matters
         t4 = time.perf_counter()
         timings["checks"] = t4 - t3
         timings["total"] = t4 - t0
