@@ -199,10 +199,11 @@ def test_standing_10s_forces_inside_friction_cones_and_cop_inside_feet(standing,
             assert -f.lx_back <= px <= f.lx_front and abs(py) <= f.ly
 
 
-def test_torso_push_of_100N_for_0_1s_is_absorbed(talos):
-    """A 100 N forward push on the torso for 0.1 s (10 N·s): no foot lets go and 2 s later the base
-    is back within 1 cm of where it was before the push."""
-    push = lambda t: {"torso_2_link": [100.0, 0.0, 0.0]} if 1.0 <= t < 1.1 else None
+@pytest.mark.parametrize("force", [[100.0, 0.0, 0.0], [0.0, 100.0, 0.0]], ids=["forward", "sideways"])
+def test_torso_push_of_100N_for_0_1s_is_absorbed(talos, force):
+    """A 100 N push on the torso for 0.1 s (10 N·s), forward or sideways: no foot lets go and 2 s later
+    the base is back within 1 cm of where it was before the push."""
+    push = lambda t: {"torso_2_link": force} if 1.0 <= t < 1.1 else None
     world, _, rec = run(talos, 3.0, push=push, every=10)
     assert world.foot_events == []
     before = next(r[1] for r in rec if r[0] >= 0.99)
