@@ -38,7 +38,7 @@ def bench(robot, solver, steps):
     d = robot.model.createData()
     pin.framesForwardKinematics(robot.model, d, robot.q_default)
     centre = {h.name: robot.hand_placement(d, h).translation.copy() for h in robot.hands}
-    rec = {k: [] for k in ("total", "terms", "assembly", "solve", "checks", "wall", "baseline")}
+    rec = {k: [] for k in ("total", "terms", "assembly", "solve", "checks", "wall", "baseline", "sim")}
     status = {}
     residual, viol = 0.0, 0.0
     for k in range(steps):
@@ -57,7 +57,10 @@ def bench(robot, solver, steps):
                 rec[key].append(res.timings.get(key, np.nan))
             residual = max(residual, res.residual)
             viol = max(viol, res.bound_violation if np.isfinite(res.bound_violation) else 0.0)
+        t3 = time.perf_counter()
         world.step(res.tau)
+        if k >= 50:
+            rec["sim"].append(time.perf_counter() - t3)
     n_var = robot.nv + 6 * len(qp.active_contacts)
     return rec, status, residual, viol, n_var, world
 
@@ -73,12 +76,20 @@ def main():
     print("QP: 46 variables, 18 equalities, 50 inequality rows (28 torque + 2 × 11 contact), 28 bounds\n")
     print("| solver | step median [µs] | step p99 [µs] | terms | assembly | solve | checks | computeAllTerms | step / computeAllTerms | max floating-base residual [N·m] | max torque excess [N·m] | statuses |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    sim_rows = []
     for s in solvers:
         rec, status, residual, viol, n_var, world = bench(robot, s, args.steps)
+        sim_rows.append((s, float(np.sum(rec["wall"])), float(np.sum(rec["sim"])), len(rec["sim"]) * world.control_dt))
         med = {k: 1e6 * float(np.median(v)) for k, v in rec.items()}
         p99 = 1e6 * float(np.percentile(rec["total"], 99))
         print(f"| {s} | {med['total']:.0f} | {p99:.0f} | {med['terms']:.0f} | {med['assembly']:.0f} | {med['solve']:.0f} | {med['checks']:.0f} | "
               f"{med['baseline']:.0f} | {med['total'] / med['baseline']:.1f} | {residual:.1e} | {viol:.1e} | {status} |")
+    print("\nWall time per simulated second (StandingWorld.step with two 6-D foot contacts + the QP step; the loop's")
+    print("observation and target building excluded):\n")
+    print("| solver | control [s/s] | simulation [s/s] | total [s/s] | faster than real time |")
+    print("|---|---|---|---|---|")
+    for s, ctrl, sim, simulated in sim_rows:
+        print(f"| {s} | {ctrl / simulated:.2f} | {sim / simulated:.2f} | {(ctrl + sim) / simulated:.2f} | {simulated / (ctrl + sim):.1f}× |")
 
 
 if __name__ == "__main__":

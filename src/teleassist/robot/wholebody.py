@@ -266,7 +266,7 @@ class WholeBodyQP:
         "cop_margin": 0.01,  # [m] the CoP is kept this far inside the sole's edges
         "torsion_factor": 0.5,  # the yaw torque is kept within this fraction of μ_z f_z
         "torque_tolerance": 1e-5,  # [N·m] QP solution beyond the torque bound → fallback
-        "equality_tolerance": 1e-6,  # floating-base/contact rows (scaled by 1 + |rhs|)
+        "equality_tolerance": 1e-6,  # floating-base/contact rows, relative to 1 + max|rhs| of each block
         "friction_tolerance": 1e-5,  # [N] friction/CoP rows
         "fallback_damping": 2.0,  # joint damping of the safe command, per unit of tau_max [s/rad]
     }
@@ -588,8 +588,10 @@ class WholeBodyQP:
 
         # --- checks ----------------------------------------------------------------------------------
         Ax = A @ x
-        e1, e2 = Ax[:6] - hi[:6], Ax[nv : nv + r0] - hi[nv : nv + r0]  # the equality rows
-        eq_err = max(float(_max(np.abs(e1) / (1.0 + np.abs(hi[:6])))), float(_max(np.abs(e2) / (1.0 + np.abs(hi[nv : nv + r0])), initial=0.0)))
+        e1, e2 = np.abs(Ax[:6] - hi[:6]), np.abs(Ax[nv : nv + r0] - hi[nv : nv + r0])  # the equality rows
+        # residual relative to the rows' scale: max|A x − b| / (1 + max|b|), per block
+        eq_err = max(float(_max(e1)) / (1.0 + float(_max(np.abs(hi[:6])))),
+                     float(_max(e2, initial=0.0)) / (1.0 + float(_max(np.abs(hi[nv : nv + r0]), initial=0.0))))
         tau_a = Ax[6:nv] + h[6:]
         violation = max(0.0, float(_max(np.abs(tau_a) - self.tau_max_a)))
         fr, lo_f, hi_f = Ax[nv + r0 :], lo[nv + r0 :], hi[nv + r0 :]
@@ -608,9 +610,10 @@ class WholeBodyQP:
         if reason:
             return self._fallback(q, v, reason, commanded, timings, t0, t3, extra, violation, accel_violation)
         tau = np.zeros(nv)
-        np.clip(tau_a, self._neg_tau_max_a, self.tau_max_a, out=tau[6:])
+        np.minimum(tau_a, self.tau_max_a, out=tau_a)  # within tolerance: clip (changes τ by ≤ violation)
+        np.maximum(tau_a, self._neg_tau_max_a, out=tau[6:])
         wrenches = {f.name: x[nv + 6 * j : nv + 6 * j + 6].copy() for j, (_, f, _) in enumerate(active)}
-        residual = float(_max(np.abs(e1)))
+        residual = float(_max(e1))
         t4 = time.perf_counter()
         timings["checks"] = t4 - t3
         timings["total"] = t4 - t0
