@@ -80,12 +80,10 @@ class StandingWorld(World):
     def reset(self, q=None, v=None) -> None:
         self._foot_cms = {}
         self.foot_events = []
-        self._foot_wrench = {f.name: np.zeros(6) for f in getattr(self, "feet", ())}
-        if not hasattr(self, "_foot_frames"):
-            self._foot_frames = [self.model_frame(f.frame) for f in self.feet] if hasattr(self, "model") else []
-        super().reset(q, v)  # ends with _rebuild_constraints and _kinematics
-        if not self._foot_frames:
+        self._foot_wrench = {f.name: np.zeros(6) for f in self.feet}
+        if not getattr(self, "_foot_frames", None):  # first reset, from World.__init__ (the model exists)
             self._foot_frames = [self.model_frame(f.frame) for f in self.feet]
+        super().reset(q, v)  # ends with _rebuild_constraints and _kinematics
         z = [self.data.oMf[fid].translation[2] for fid in self._foot_frames]
         self.ground_height = float(np.mean(z)) if self._ground_arg is None else float(self._ground_arg)
         for f, fid in zip(self.feet, self._foot_frames):
