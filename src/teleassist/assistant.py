@@ -272,7 +272,14 @@ class Assistant:
         self.hands = [robot.hand(h) for h in model.hands]
         self.H = len(self.hands)
         self.D = 3 * self.H
-        self.qp = QPInverseDynamics(robot) if solver is None else QPInverseDynamics(robot, solver=solver)
+        if getattr(robot, "floating_base", False):
+            # whole body on its feet: the floating-base QP with contact wrenches (same interface)
+            from .robot.wholebody import WholeBodyQP
+
+            kwargs = {} if solver is None else {"solver": solver}
+            self.qp = WholeBodyQP(robot, control_dt=control_dt, **kwargs)
+        else:
+            self.qp = QPInverseDynamics(robot) if solver is None else QPInverseDynamics(robot, solver=solver)
         self.A, self.B = double_integrator(self.D, model.dt)
         self.R = model.control_weight * np.eye(self.D)
         self.data = robot.model.createData()

@@ -104,7 +104,13 @@ def run_trial(
     model = fit_model(task) if model is None else model
     rng = np.random.default_rng(seed)
     scene = task.sample_scene(rng, cond.get("scene", "in"))
-    world = World(robot, task.objects(scene), control_dt=1e-3)
+    if getattr(robot, "floating_base", False):
+        from ..sim.feet import StandingWorld, standing_robot
+
+        robot = standing_robot(robot)  # pelvis at the scenes' origin, feet on the ground
+        world = StandingWorld(robot, task.objects(scene), control_dt=1e-3)
+    else:
+        world = World(robot, task.objects(scene), control_dt=1e-3)
     assistant = Assistant(model, robot, mode=mode, control_dt=world.control_dt)
     controller = AssistantController(assistant, scene, observer)
     if operator is None and mode != "autonomous":

@@ -235,21 +235,10 @@ def standing_robot(robot):
 
 def run_standing_trial(task, mode: str = "autonomous", seed: int = 0, *, robot=None, **kwargs):
     """:func:`teleassist.scenarios.runner.run_trial` with a standing floating-base robot (default
-    ``talos``): the world is a :class:`StandingWorld` and the assistant's QP a
-    :class:`~teleassist.robot.wholebody.WholeBodyQP`. An adapter until ``run_trial`` chooses them
-    itself from ``robot.floating_base`` (it patches the two names for the duration of the call)."""
-    from unittest import mock
-
-    from .. import robot as robot_pkg
-    from .. import sim as sim_pkg
+    ``talos``); ``run_trial`` builds the :class:`StandingWorld` and the assistant the
+    :class:`~teleassist.robot.wholebody.WholeBodyQP` from ``robot.floating_base``."""
     from ..robot import load_robot
-    from ..robot.wholebody import WholeBodyQP
     from ..scenarios import runner
 
-    robot = standing_robot(load_robot("talos") if robot is None else robot)
+    return runner.run_trial(task, mode, seed, robot=load_robot("talos") if robot is None else robot, **kwargs)
 
-    def controller(r, solver=None):  # what the Assistant builds as its QP layer
-        return WholeBodyQP(r) if solver is None else WholeBodyQP(r, solver=solver)
-
-    with mock.patch.object(robot_pkg, "QPInverseDynamics", controller), mock.patch.object(sim_pkg, "World", StandingWorld):
-        return runner.run_trial(task, mode, seed, robot=robot, **kwargs)
