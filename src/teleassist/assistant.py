@@ -33,7 +33,7 @@ default posture / 3) to clamp them; logged stiffness is reported in N/m (× that
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 

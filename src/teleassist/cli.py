@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 import time
@@ -22,7 +21,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .errors import ConfigError, InputError, TeleassistError
+from .errors import ConfigError, TeleassistError
 
 __all__ = ["main"]
 
