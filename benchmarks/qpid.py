@@ -181,7 +181,7 @@ def _us(x, p):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="1000 steps per robot and solver instead of 3000")
-    ap.add_argument("--robots", nargs="*", default=["talos_upper", "baxter"])
+    ap.add_argument("--robots", nargs="*", default=["talos_upper", "baxter", "talos"])
     args = ap.parse_args(argv)
     n_steps = 1000 if args.quick else 3000
     native = available_solvers()
@@ -191,6 +191,16 @@ def main(argv=None):
           f"python {sys.version.split()[0]}, pinocchio {pin.__version__})\n")
     for robot_name in args.robots:
         robot = load_robot(robot_name)
+        if robot.floating_base:  # the whole-body QP with contacts has its own benchmark
+            import importlib.util
+
+            spec = importlib.util.spec_from_file_location("wholebody_bench", os.path.join(os.path.dirname(__file__), "wholebody.py"))
+            wb = importlib.util.module_from_spec(spec)
+            spec.loader.exec_module(wb)
+            print(f"## {robot_name} (floating base, standing; nv = {robot.nv})\n")
+            wb.main(["--steps", str(n_steps)])
+            print()
+            continue
         loops, cat = run_interleaved(robot, solvers, n_steps, native[0])
         ref_problems = loops[native[0]].recorder.problems
         ref_qdd = np.array([_reference_solution(p) for p in ref_problems])

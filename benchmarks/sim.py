@@ -156,6 +156,8 @@ def main() -> None:
     print(f"| baseline: bare aba + integrate, robot alone | {aba:.3f} s | {aba:.3f} s | – | – | {1.0 / aba:.2f}× | – | – | – |")
     if QPInverseDynamics is None:
         print("\n(QPInverseDynamics not importable: QP row skipped)")
+    print("\nFloating-base talos standing (feet as contacts, WholeBodyQP): `python3 benchmarks/wholebody.py` "
+          "prints its wall time per simulated second, split into control and simulation.")
 
 
 if __name__ == "__main__":

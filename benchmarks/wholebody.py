@@ -65,11 +65,14 @@ def bench(robot, solver, steps):
     return rec, status, residual, viol, n_var, world
 
 
-def main():
-    ap = argparse.ArgumentParser()
+def main(argv=None):
+    ap = argparse.ArgumentParser(description="Whole-body (floating-base Talos standing) QP step and simulation speed")
     ap.add_argument("--steps", type=int, default=2000)
+    ap.add_argument("--quick", action="store_true", help="500 steps per solver")
     ap.add_argument("--solver", action="append")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.steps = 500
     robot = load_robot("talos")
     solvers = args.solver or ["daqp", "qpsolvers:proxqp"]
     print(f"load average {os.getloadavg()[0]:.2f}; {args.steps} closed-loop steps per solver, talos standing, hands on circles")
