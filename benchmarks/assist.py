@@ -22,10 +22,12 @@ OPERATOR_CONDITIONS = ("noisy_delayed", "dropout", "other_intent")
 
 
 def _one(job):
-    task_name, mode, cond, seed = job
+    task_name, mode, cond, seed, robot_name = job
+    from teleassist.robot import load_robot
     from teleassist.scenarios.runner import run_trial
 
-    m = run_trial(task_name, mode, seed, cond).metrics
+    robot = load_robot(robot_name) if robot_name else None
+    m = run_trial(task_name, mode, seed, cond, robot=robot).metrics
     return task_name, mode, cond, seed, m
 
 
@@ -37,6 +39,8 @@ def main(argv=None) -> int:
     p.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1))
     p.add_argument("--out", help="also write the table to this file")
     p.add_argument("--quick", action="store_true", help="2 seeds, nominal only (a smoke run)")
+    p.add_argument("--robot", default=None, help="robot for every task (default: each task's own), e.g. talos")
+    p.add_argument("--conditions", default=None, help="comma-separated subset of the tasks' conditions")
     args = p.parse_args(argv)
 
     from teleassist.scenarios import load_task
@@ -47,11 +51,13 @@ def main(argv=None) -> int:
     for name in args.tasks.split(","):
         task = load_task(name)
         conds = ["nominal"] if args.quick else list(task.conditions)
+        if args.conditions:
+            conds = [c for c in conds if c in args.conditions.split(",")]
         for cond in conds:
             for mode in args.modes.split(","):
                 if mode == "autonomous" and cond in OPERATOR_CONDITIONS:
                     continue
-                jobs += [(name, mode, cond, s) for s in seeds]
+                jobs += [(name, mode, cond, s, args.robot) for s in seeds]
     t0 = time.perf_counter()
     results: dict[tuple, list] = {}
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
@@ -59,7 +65,8 @@ def main(argv=None) -> int:
             results.setdefault((task_name, cond, mode), []).append(m)
             print(f"[{k + 1}/{len(jobs)}] {task_name} {cond} {mode} seed {seed}: "
                   f"{'ok' if m['success'] else m['reason']}", file=sys.stderr, flush=True)
-    rows = [_aggregate(t, mode, c, ms) for (t, c, mode), ms in results.items()]
+    label = f" ({args.robot})" if args.robot else ""
+    rows = [_aggregate(t + label, mode, c, ms) for (t, c, mode), ms in results.items()]
     table = format_table(rows)
     print(table)
     print(f"\n{len(jobs)} trials in {time.perf_counter() - t0:.0f} s with {args.jobs} processes")
