@@ -573,7 +573,10 @@ class Assistant:
             elif self.mode == "teleop":
                 grasp[h] = op_grasp.get(h, False) if u_op is not None else self._last_grasp.get(h, False) if hasattr(self, "_last_grasp") else False
             else:
-                grasp[h] = op_grasp.get(h, model_grip) if u_op is not None else model_grip
+                # shared: close when either asks (the world checks the hand is at the handle),
+                # open only when both agree: nothing is dropped on a late or mistaken request
+                op = op_grasp.get(h) if u_op is not None else None
+                grasp[h] = model_grip if op is None else (op or model_grip)
         self._last_grasp = grasp
 
         targets = {}
