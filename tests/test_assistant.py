@@ -223,3 +223,26 @@ def test_learning_from_a_teleoperated_run(tmp_path, valve, talos):
     save_demonstrations(demos, tmp_path / "demos.npz")
     back = load_demonstrations(tmp_path / "demos.npz", valve)
     np.testing.assert_array_equal(back[1].states, demos[1].states)
+
+
+def test_a_moved_valve_moves_the_plan(valve, talos, valve_model):
+    """The scene's frames may move during a run: the next replan uses them (the grasp target follows)."""
+    import pinocchio as pin
+
+    scene = valve.sample_scene(np.random.default_rng(5))
+    a = Assistant(valve_model, talos, mode="autonomous")
+    a.set_frames(scene.frames)
+    q, v = talos.q_default.copy(), np.zeros(talos.nv)
+    a.step(0.0, q, v)
+    grasp_k = int(np.argmax(valve_model.grip))  # a component where the demonstrations hold the handle
+    before = a._components_in_world()[0][grasp_k].copy()
+    shift = np.array([0.0, 0.05, 0.03])
+    pose = scene.frames["valve"]
+    a.set_frames({"robot": scene.frames["robot"], "valve": pin.SE3(pose.rotation, pose.translation + shift)})
+    for k in range(1, a.replan_ticks + 1):
+        a.step(k * 1e-3, q, v)
+    after = a._components_in_world()[0][grasp_k]
+    moved = after - before
+    # the handle target follows the valve (the valve frame dominates while grasping): ≥ 80 % of the shift
+    assert moved @ shift / (shift @ shift) > 0.8
+    assert np.linalg.norm(moved - shift) < 0.3 * np.linalg.norm(shift)

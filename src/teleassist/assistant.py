@@ -305,7 +305,8 @@ class Assistant:
         self.frames: list[Frame] | None = None
         self._frame_key: np.ndarray | None = None
         self._world_components: tuple[np.ndarray, np.ndarray] | None = None
-        self._nominal: tuple[np.ndarray, np.ndarray] | None = None
+        self._nominal: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._nominal_stale = True
         self.rate = 1.0
         self.progress_sigma = 0.0
         self.arbiter = AuthorityArbiter(self.mode, self.control_dt, self.model.ramp_time)
@@ -353,7 +354,7 @@ class Assistant:
         self.frames = new
         self._frame_key = key
         self._world_components = None  # recomputed when needed for the new frames
-        self._nominal = None
+        self._nominal_stale = True  # the displayed whole-task plan is redone at the next replan
 
     # -- kinematics -----------------------------------------------------------------------------
 
@@ -442,24 +443,27 @@ class Assistant:
         return rate
 
     def _nominal_plan(self, zeta: np.ndarray) -> None:
-        """The whole task planned once from ``zeta`` for the current frames (for display: the
-        planned distribution's mean and ±σ over the phase, logged as ``plan_mean``/``plan_std``)."""
-        T = max(2, int(math.ceil(self.model.duration / self.model.dt)) + 1)
+        """The rest of the task planned from ``zeta`` at the current phase for the current frames
+        (for display: the planned distribution's mean and σ over the phase, logged as
+        ``plan_mean``/``plan_std``); redone when the frames move."""
+        T = max(2, int(math.ceil((1.0 - self.phase) * self.model.duration / self.model.dt)) + 1)
         rate, self.rate = self.rate, 1.0
-        plan = self._solve(zeta, 0.0, T)
+        plan = self._solve(zeta, self.phase, T)
         self.rate = rate
         var = np.einsum("tii->ti", np.asarray(plan.Sigma_zeta)[:, : self.D, : self.D])
-        self._nominal = (np.asarray(plan.zeta)[:, : self.D].copy(), np.sqrt(np.maximum(var, 0.0)))
+        phases = self.phase + np.arange(T) * self.model.dt / self.model.duration
+        self._nominal = (phases, np.asarray(plan.zeta)[:, : self.D].copy(), np.sqrt(np.maximum(var, 0.0)))
+        self._nominal_stale = False
 
     def _nominal_at(self, phase: float) -> tuple[np.ndarray, np.ndarray]:
-        mean, std = self._nominal
-        i = int(round(phase * (mean.shape[0] - 1)))
+        phases, mean, std = self._nominal
+        i = int(np.clip(np.searchsorted(phases, phase), 0, len(phases) - 1))
         return mean[i].reshape(self.H, 3), std[i].reshape(self.H, 3)
 
     def replan(self, t: float, zeta: np.ndarray) -> None:
         if self.frames is None:
             raise InputError("set_frames(...) must be called before the first step")
-        if self._nominal is None:
+        if self._nominal is None or self._nominal_stale:
             self._nominal_plan(zeta)
         self.rate = self._advance_phase(t, zeta)
         T = self.model.horizon
