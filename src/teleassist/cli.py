@@ -166,8 +166,11 @@ def cmd_fit(args: argparse.Namespace) -> int:
         for p in sources:
             if not p.is_file():
                 raise CLIError(f"--demos: no file {p}")
-            z = np.load(p, allow_pickle=False)
-            demos += demonstrations_from_log(task, p) if "hand_pos" in z.files else load_demonstrations(p, task)
+            try:
+                files = np.load(p, allow_pickle=False).files
+            except (OSError, ValueError):
+                raise CLIError(f"--demos: {p} is not a demonstrations file or a run log (.npz)") from None
+            demos += demonstrations_from_log(task, p) if "hand_pos" in files else load_demonstrations(p, task)
     else:
         demos = task.demonstrations(args.n, np.random.default_rng(args.seed))
     model = TaskModel.fit(task, demos)
