@@ -418,6 +418,18 @@ class QPInverseDynamics:
             lb[crossed] = mid[crossed]
             ub[crossed] = mid[crossed]
 
+    def hand_commands(self, hand_targets: Mapping[str, HandTarget]):
+        """Yield ``(name, index, target, commanded acceleration)`` for each hand target, checked where
+        it enters: an unknown hand or a target that is not a :class:`HandTarget` is an InputError."""
+        T = self.terms
+        for name, target in hand_targets.items():
+            i = T.index.get(name)
+            if i is None:
+                raise InputError(f"hand_targets: robot {self.robot.name!r} has no hand {name!r}")
+            if not isinstance(target, HandTarget):
+                raise InputError(f"hand_targets[{name!r}]: expected a HandTarget, got {type(target).__name__}")
+            yield name, i, target, self.commanded_acceleration(i, target)
+
     def commanded_acceleration(self, i: int, target: HandTarget) -> np.ndarray:
         """Commanded acceleration of hand i for ``target`` ((3,) or (6,), world) from the cached terms.
 
@@ -535,13 +547,7 @@ class QPInverseDynamics:
         T = self.terms
         commanded: dict[str, np.ndarray] = {}
         slot = 0
-        for name, target in hand_targets.items():  # hands (≤ 2), not joints
-            i = T.index.get(name)
-            if i is None:
-                raise InputError(f"hand_targets: robot {self.robot.name!r} has no hand {name!r}")
-            if not isinstance(target, HandTarget):
-                raise InputError(f"hand_targets[{name!r}]: expected a HandTarget, got {type(target).__name__}")
-            a = self.commanded_acceleration(i, target)
+        for name, i, target, a in self.hand_commands(hand_targets):  # hands (≤ 2), not joints
             commanded[name] = a
             k = a.shape[0]
             self._k_cmd[slot, :k] = a
@@ -576,13 +582,7 @@ class QPInverseDynamics:
         Jw, bw, sw = self._Jw, self._bw, self._sw
         m = 0
         commanded: dict[str, np.ndarray] = {}
-        for name, target in hand_targets.items():  # hands (≤ 2), not joints
-            i = T.index.get(name)
-            if i is None:
-                raise InputError(f"hand_targets: robot {self.robot.name!r} has no hand {name!r}")
-            if not isinstance(target, HandTarget):
-                raise InputError(f"hand_targets[{name!r}]: expected a HandTarget, got {type(target).__name__}")
-            a = self.commanded_acceleration(i, target)
+        for name, i, target, a in self.hand_commands(hand_targets):  # hands (≤ 2), not joints
             commanded[name] = a
             k = a.shape[0]
             if k == 3 and target._uniform_weight:  # common case: 3 rows, one scalar weight

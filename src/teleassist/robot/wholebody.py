@@ -398,6 +398,7 @@ class WholeBodyQP:
         return q, v
 
     commanded_acceleration = QPInverseDynamics.commanded_acceleration  # same law, reads self.terms
+    hand_commands = QPInverseDynamics.hand_commands  # same checks, same law
 
     def _support_centre(self, active) -> np.ndarray:
         """Ramp-weighted mean of the sole centres of the contacts [m] (world), from their references
@@ -421,7 +422,7 @@ class WholeBodyQP:
         T.update(q, v)
         t1 = time.perf_counter()
         s = self.settings
-        nv, na = self.nv, self.na
+        nv = self.nv
 
         # --- contact bookkeeping (ramps, references) ------------------------------------------
         active = []
@@ -441,7 +442,6 @@ class WholeBodyQP:
                     continue
             active.append((k, f, c))
         nc = len(active)
-        n = nv + 6 * nc
         if self.com_ref is None:
             self.com_ref = np.array(T.com)
             self.base_rotation_ref = T.base_rotation.copy()
@@ -469,13 +469,7 @@ class WholeBodyQP:
         An[:r0] = Jc
         m = 0
         commanded: dict[str, np.ndarray] = {}
-        for name, target in hand_targets.items():  # hands (≤ 2), not joints
-            i = T.index.get(name)
-            if i is None:
-                raise InputError(f"hand_targets: robot {self.robot.name!r} has no hand {name!r}")
-            if not isinstance(target, HandTarget):
-                raise InputError(f"hand_targets[{name!r}]: expected a HandTarget, got {type(target).__name__}")
-            a = self.commanded_acceleration(i, target)
+        for name, i, target, a in self.hand_commands(hand_targets):  # hands (≤ 2), not joints
             commanded[name] = a
             k = a.shape[0]
             if k == 3 and target._uniform_weight:  # common case: 3 rows, one scalar weight
