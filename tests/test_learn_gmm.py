@@ -275,3 +275,27 @@ def test_data_without_spread_and_no_reg_gives_a_clear_error():
     X = np.c_[np.random.default_rng(0).standard_normal(60), np.zeros(60)]
     with pytest.raises(NotPositiveDefiniteError, match="component .* singular.*increase reg"):
         GMM(2, reg=0.0).fit(X)
+
+
+def test_tpgmm_from_parameters_checks_them_and_retrieves_like_the_fitted_model():
+    import numpy as np
+    import pytest
+
+    from teleassist.errors import InputError, NotPositiveDefiniteError
+    from teleassist.frames import Frame
+    from teleassist.learn import TPGMM
+
+    priors = np.array([0.5, 0.5])
+    means = np.zeros((2, 2, 2))
+    covs = np.broadcast_to(np.eye(2), (2, 2, 2, 2)).copy()
+    m = TPGMM.from_parameters(priors, means, covs)
+    frames = [Frame(np.eye(2), np.zeros(2)), Frame(np.eye(2), np.ones(2))]
+    mu, S = m.in_world(frames)
+    np.testing.assert_allclose(mu, 0.5 * np.ones((2, 2)), atol=1e-12)  # product of N(0, I) and N(1, I)
+    np.testing.assert_allclose(S, np.broadcast_to(0.5 * np.eye(2), (2, 2, 2)), atol=1e-12)
+    bad = covs.copy()
+    bad[1, 0] = -np.eye(2)
+    with pytest.raises(NotPositiveDefiniteError):
+        TPGMM.from_parameters(priors, means, bad)
+    with pytest.raises(InputError):
+        TPGMM.from_parameters(priors[:1], means, covs)

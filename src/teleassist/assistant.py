@@ -195,7 +195,11 @@ class TaskModel:
             arrays = {k: np.asarray(z[k]) for k in ("priors", "means", "covariances", "time_prior", "time_mean", "time_var", "grip")}
         except (OSError, KeyError, ValueError) as err:
             raise InputError(f"{path}: not a teleassist model file ({err})") from None
-        tp = _tpgmm_from_parameters(arrays["priors"], arrays["means"], arrays["covariances"], header["reg"], header["init"], float(header["dt"]))
+        from .learn import TPGMM
+
+        tp = TPGMM.from_parameters(
+            arrays["priors"], arrays["means"], arrays["covariances"], dt=float(header["dt"]), reg=header["reg"], init=header["init"]
+        )
         return cls(
             tpgmm=tp,
             time_prior=arrays["time_prior"],
@@ -638,24 +642,6 @@ class Assistant:
             J = pin.getFrameJacobian(m, d, h.tool_frame_id, pin.LOCAL_WORLD_ALIGNED)[:3]
             extra -= self.model.load_compensation * J[2] * self._load[i]
         return np.clip(tau + extra, -self.robot.tau_max, self.robot.tau_max)
-
-
-def _tpgmm_from_parameters(priors, means, covariances, reg: float, init: str, dt: float):
-    """A fitted-looking TPGMM from saved parameters (for retrieval: ``in_world``, ``targets``)."""
-    from .gauss import check_covariance
-    from .learn import TPGMM
-    from .learn.gmm import EMResult
-
-    P, K, d = means.shape
-    if priors.shape != (K,) or covariances.shape != (P, K, d, d) or not np.all(np.isfinite(means)):
-        raise InputError(f"model: inconsistent shapes priors {priors.shape}, means {means.shape}, covariances {covariances.shape}")
-    for j in range(P):
-        for k in range(K):
-            check_covariance(covariances[j, k], f"model covariances[{j}, {k}]")
-    tp = TPGMM(K, init=init, reg=reg)
-    tp._result = EMResult(priors, means, covariances, np.zeros(1), np.zeros((K, 0)), 0, True)
-    tp.dt = dt
-    return tp
 
 
 def _block_diag(C: np.ndarray) -> np.ndarray:

@@ -220,15 +220,8 @@ def _check_em_settings(n_components: int, init: str, reg: float, tol: float, min
         raise InputError(f"min_iter, max_iter: expected 0 <= min_iter <= max_iter, max_iter >= 1, got {min_iter}, {max_iter}")
 
 
-class GMM:
-    """A Gaussian mixture model over R^d, fitted by EM.
-
-    ``GMM(n_components, init="kbins"|"kmeans", reg=1e-8, tol=1e-5, min_iter=5, max_iter=100, rng=None)``;
-    ``fit(X, lengths=None)`` with data ``X (N, d)`` made of consecutive sequences of the given lengths
-    (needed by "kbins"; default: one sequence). After fitting: ``priors (K,)``, ``means (K, d)``,
-    ``covariances (K, d, d)``, ``log_likelihood`` (history of the mean log-likelihood per sample),
-    ``responsibilities (K, N)``.
-    """
+class EMSettings:
+    """The EM settings shared by :class:`GMM` and :class:`~teleassist.learn.tpgmm.TPGMM`, checked on entry."""
 
     def __init__(
         self,
@@ -249,6 +242,18 @@ class GMM:
         self.max_iter = int(max_iter)
         self.rng = rng
         self._result: EMResult | None = None
+
+
+class GMM(EMSettings):
+    """A Gaussian mixture model over R^d, fitted by EM.
+
+    ``GMM(n_components, init="kbins"|"kmeans", reg=1e-8, tol=1e-5, min_iter=5, max_iter=100, rng=None)``;
+    ``fit(X, lengths=None)`` with data ``X (N, d)`` made of consecutive sequences of the given lengths
+    (needed by "kbins"; default: one sequence). After fitting: ``priors (K,)``, ``means (K, d)``,
+    ``covariances (K, d, d)``, ``log_likelihood`` (history of the mean log-likelihood per sample),
+    ``responsibilities (K, N)``.
+    """
+
 
     def fit(self, X: np.ndarray, lengths: Sequence[int] | None = None) -> GMM:
         X = check_finite(X, "X")

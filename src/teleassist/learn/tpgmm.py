@@ -23,7 +23,7 @@ from ..errors import InputError
 from ..frames import Frame, check_frames
 from ..gauss import inv_spd
 from .demos import Demonstration
-from .gmm import EMResult, _check_em_settings, em_tensor, init_kbins, init_kmeans, log_gaussian
+from .gmm import EMResult, EMSettings, em_tensor, init_kbins, init_kmeans, log_gaussian
 
 __all__ = ["TPGMM"]
 
@@ -46,7 +46,7 @@ def _check_demos(demos: Sequence[Demonstration]) -> list[Demonstration]:
     return demos
 
 
-class TPGMM:
+class TPGMM(EMSettings):
     """Task-parameterized Gaussian mixture model.
 
     ``TPGMM(n_components, init="kbins"|"kmeans", reg=1e-8, tol=1e-5, min_iter=5, max_iter=100, rng=None)``
@@ -68,15 +68,7 @@ class TPGMM:
         max_iter: int = 100,
         rng: np.random.Generator | None = None,
     ) -> None:
-        _check_em_settings(n_components, init, reg, tol, min_iter, max_iter)
-        self.n_components = int(n_components)
-        self.init = init
-        self.reg = float(reg)
-        self.tol = float(tol)
-        self.min_iter = int(min_iter)
-        self.max_iter = int(max_iter)
-        self.rng = rng
-        self._result: EMResult | None = None
+        super().__init__(n_components, init, reg, tol, min_iter, max_iter, rng)
         self._precisions: np.ndarray | None = None
         self.lengths: list[int] = []
         self.phase = np.empty(0)
@@ -126,14 +118,42 @@ class TPGMM:
             if missing:
                 raise InputError(f"{path}: not a saved TPGMM (missing {missing})")
             K, reg, tol, min_iter, max_iter = z["settings"]
-            m = cls(int(K), init=str(z["init"]), reg=reg, tol=tol, min_iter=int(min_iter), max_iter=int(max_iter))
+            m = cls.from_parameters(
+                z["priors"], z["means"], z["covariances"], init=str(z["init"]), reg=reg, tol=tol,
+                min_iter=int(min_iter), max_iter=int(max_iter), dt=float(z["dt"]),
+            )
             m._result = EMResult(
-                z["priors"], z["means"], z["covariances"], z["log_likelihood"], z["responsibilities"],
+                m.priors, m.means, m.covariances, z["log_likelihood"], z["responsibilities"],
                 int(z["n_iter"]), bool(z["converged"]),
             )
             m.lengths = [int(n) for n in z["lengths"]]
             m.phase = z["phase"]
-            m.dt = float(z["dt"])
+        return m
+
+    @classmethod
+    def from_parameters(
+        cls,
+        priors: np.ndarray,
+        means: np.ndarray,
+        covariances: np.ndarray,
+        dt: float = float("nan"),
+        **settings,
+    ) -> TPGMM:
+        """A model from its parameters (``priors (K,)``, ``means (P, K, d)``, ``covariances (P, K, d, d)``,
+        each checked) for retrieval (``in_world``, ``targets``); it has no training data or history."""
+        priors = np.asarray(priors, dtype=float)
+        means = np.asarray(means, dtype=float)
+        covariances = np.asarray(covariances, dtype=float)
+        if means.ndim != 3 or priors.shape != (means.shape[1],) or covariances.shape != means.shape + (means.shape[2],):
+            raise InputError(
+                f"parameters: inconsistent shapes priors {priors.shape}, means {means.shape}, covariances {covariances.shape}"
+            )
+        if not (np.all(np.isfinite(priors)) and np.all(np.isfinite(means))) or np.any(priors < 0):
+            raise InputError("parameters: priors and means must be finite (priors >= 0)")
+        inv_spd(covariances, "covariances")  # raises NotPositiveDefiniteError naming them
+        m = cls(means.shape[1], **settings)
+        m._result = EMResult(priors, means, covariances, np.zeros(1), np.zeros((means.shape[1], 0)), 0, True)
+        m.dt = float(dt)
         return m
 
     def _fitted(self) -> EMResult:
