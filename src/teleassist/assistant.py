@@ -316,6 +316,7 @@ class Assistant:
         self.arbiter = AuthorityArbiter(self.mode, self.control_dt, self.model.ramp_time)
         self.last_op_position: np.ndarray | None = None
         self._model_grip = False
+        self._last_grasp: dict[str, bool] = {}
         self._load = np.zeros(self.H)  # low-pass filtered vertical wrist force per hand [N]
         self.t_last_replan: float | None = None
 
@@ -579,7 +580,8 @@ class Assistant:
             if self.mode == "autonomous":
                 grasp[h] = model_grip
             elif self.mode == "teleop":
-                grasp[h] = op_grasp.get(h, False) if u_op is not None else self._last_grasp.get(h, False) if hasattr(self, "_last_grasp") else False
+                # link down: keep the gripper as the operator last left it
+                grasp[h] = op_grasp.get(h, False) if u_op is not None else self._last_grasp.get(h, False)
             else:
                 # shared: close when either asks (the world checks the hand is at the handle),
                 # open only when both agree: nothing is dropped on a late or mistaken request
