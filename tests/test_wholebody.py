@@ -247,3 +247,75 @@ def test_hands_reach_45cm_lower_than_the_fixed_base_model_can(talos):
     assert err_fixed > 0.10
     assert err_float < 0.01
     assert world.foot_events == [] and all(r[2] == "ok" for r in rec)
+
+
+# --- the compiled assembly and the lazily added torque rows ---------------------------------------
+
+
+def _random_state(robot, rng):
+    q = robot.q_default.copy()
+    q[7:] += 0.05 * rng.standard_normal(robot.nv - 6)
+    v = 0.1 * rng.standard_normal(robot.nv)
+    v[:6] *= 0.1
+    return q, v
+
+
+def test_compiled_assembly_matches_the_numpy_source(talos):
+    """The numba kernels and their numpy run (same source) give the same QP and the same step."""
+    rng = np.random.default_rng(3)
+    fast, ref = WholeBodyQP(talos, assembly="numba"), WholeBodyQP(talos, assembly="numpy")
+    targets = {"left": HandTarget(position=[0.3, 0.3, 0.9], stiffness=100.0, damping=20.0),
+               "right": HandTarget(acceleration=[0.5, -1.0, 2.0])}
+    for _ in range(5):
+        q, v = _random_state(talos, rng)
+        a, b = fast.step(q, v, targets), ref.step(q, v, targets)
+        assert a.status == b.status == "ok", (a.reason, b.reason)
+        wa, wb = fast._workspaces[(0, 1)], ref._workspaces[(0, 1)]
+        for key in ("P", "c", "A", "bl", "bu"):
+            assert np.allclose(wa[key], wb[key], rtol=1e-12, atol=1e-9), key
+        assert np.abs(a.tau - b.tau).max() < 1e-6 * (1.0 + np.abs(b.tau).max())
+
+
+def _full_qp_solution(qp):
+    """The optimum of the whole QP (all rows, torque rows included) by quadprog, from the workspace."""
+    import qpsolvers
+
+    ws = qp._workspaces[(0, 1)]
+    n, A, bl, bu = ws["n"], ws["A"], ws["bl"], ws["bu"]
+    lo, hi, eq = bl[n:], bu[n:], ws["eq"]
+    Ai = A[~eq]
+    G = np.vstack([Ai, -Ai])
+    h = np.concatenate([hi[~eq], -lo[~eq]])
+    keep = np.abs(h) < 1e8
+    lb, ub = bl[:n].copy(), bu[:n].copy()
+    lb[lb < -1e8], ub[ub > 1e8] = -np.inf, np.inf
+    return qpsolvers.solve_qp(ws["P"], ws["c"], G[keep], h[keep], A[eq], hi[eq], lb, ub, solver="quadprog")
+
+
+def test_torque_rows_enter_when_a_limit_is_reached_and_give_the_full_qp_optimum(talos):
+    """With a knee's limit below what standing needs at rest, the relaxed QP exceeds it: the step adds the
+    torque rows, the torque sits at its limit, and q̈, f equal the full QP's optimum (quadprog) to 1e-6."""
+    import dataclasses
+
+    free = WholeBodyQP(talos)
+    res = free.step(talos.q_default, np.zeros(talos.nv), {})
+    ratio = np.abs(res.tau[6:]) / talos.tau_max[6:]
+    j = 6 + int(np.argmax(ratio))
+    tau_max = talos.tau_max.copy()
+    tau_max[j] = 0.8 * abs(res.tau[j])
+    weak = dataclasses.replace(talos, tau_max=tau_max)
+    qp = WholeBodyQP(weak)
+    out = qp.step(talos.q_default, np.zeros(talos.nv), {})
+    assert out.status == "ok", out.reason
+    assert abs(abs(out.tau[j]) - tau_max[j]) < 1e-6
+    assert np.all(np.abs(out.tau[6:]) <= tau_max[6:] + 1e-9)
+    assert qp._torque_rows_hold == qp.settings["torque_rows_hold"]
+    x = _full_qp_solution(qp)
+    assert x is not None
+    assert np.abs(out.qdd - x[: talos.nv]).max() < 1e-6 * (1.0 + np.abs(x).max())
+    # without a limit in reach the rows leave again after torque_rows_hold steps
+    qp2 = WholeBodyQP(talos, torque_rows_hold=3)
+    qp2._torque_rows_hold = 3
+    for _ in range(4):
+        qp2.step(talos.q_default, np.zeros(talos.nv), {})
+    assert qp2._torque_rows_hold <= 0

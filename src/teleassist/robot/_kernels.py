@@ -149,3 +149,93 @@ def check_and_clip(M, x, h, tau_max, lb, ub, tau):  # pragma: no cover - compile
         accel_violation = max(accel_violation, lb[a] - x[a], x[a] - ub[a])
         tau[a] = min(max(acc, -tau_max[a]), tau_max[a])
     return finite, violation, accel_violation
+
+
+# --------------------------------------------------------------------------------------------------
+# whole-body (floating base, feet in contact): :class:`teleassist.robot.wholebody.WholeBodyQP`
+#
+# Written with array operations that numba compiles and numpy runs: the compiled kernel and its
+# ``py_func`` (the numpy reference, and the path when numba is missing) are one source.
+# Row layout of A (m, n), n = nv + 6 n_c, x = [q̈, f]: floating-base rows (6), contact equalities
+# (6 n_c), contact rows (11 n_c: 10 friction/CoP, then the normal force), torque rows (n_a, last).
+# The bounds b_l, b_u (n + m) are DAQP's: the n variable bounds, then the m rows.
+
+
+@njit(cache=True)
+def wb_assemble(At, bt, proj, qdd_p, w_p, eps, M, h, Jc, Jc_drift, v, kd, fz_lo, fz_hi, tau_max_a,
+                bounds_const, alpha4, beta4, q_a, v_a, P, c, A, bl, bu):  # pragma: no cover - compiled
+    """Fill the whole-body QP: cost P[:nv,:nv] = A_tᵀA_t + w_p(I − proj) + εI, c[:nv] = w_p(proj −
+    I) q̈_p − A_tᵀb_t; constraint matrix A (the M, J_c blocks; the contact rows' constant blocks are
+    set once by the caller); row bounds (floating base = −h_u, contacts = −K_d J_c q̇ − J̇_c q̇, normal
+    force ∈ [fz_lo, fz_hi], torque ∈ ±τ_max − h_a); q̈_a bounds. Return True if the q̈_a bounds had
+    to be frozen at a midpoint (the state is outside its limits)."""
+    nv = M.shape[0]
+    r0 = Jc.shape[0]
+    nc = r0 // 6
+    n = nv + r0
+    t0 = 6 + 17 * nc  # first torque row
+    P[:nv, :nv] = At.T @ At - w_p * proj
+    for i in range(nv):
+        P[i, i] += w_p + eps
+    c[:nv] = w_p * (proj @ qdd_p - qdd_p) - At.T @ bt
+    A[:6, :nv] = M[:6]
+    A[t0:, :nv] = M[6:]
+    if nc > 0:
+        JcT = Jc.T
+        A[:6, nv:] = -JcT[:6]
+        A[t0:, nv:] = -JcT[6:]
+        A[6 : 6 + r0, :nv] = Jc
+        rhs = -kd * (Jc @ v) - Jc_drift
+        bl[n + 6 : n + 6 + r0] = rhs
+        bu[n + 6 : n + 6 + r0] = rhs
+        for j in range(nc):
+            row = n + 6 + r0 + 11 * j + 10
+            bl[row] = fz_lo[j]
+            bu[row] = fz_hi[j]
+    bl[n : n + 6] = -h[:6]
+    bu[n : n + 6] = -h[:6]
+    bl[n + t0 :] = -tau_max_a - h[6:]
+    bu[n + t0 :] = tau_max_a - h[6:]
+    # q̈_a: critically damped approach to the position limits and velocity limits over the horizon
+    lba = np.maximum(bounds_const[1] - alpha4[1] * q_a - beta4[1] * v_a, bounds_const[3] - beta4[3] * v_a)
+    uba = np.minimum(bounds_const[0] - alpha4[0] * q_a - beta4[0] * v_a, bounds_const[2] - beta4[2] * v_a)
+    frozen = False
+    for j in range(nv - 6):
+        if lba[j] > uba[j]:  # contradictory (state far outside its limits): freeze at the midpoint
+            mid = 0.5 * (lba[j] + uba[j])
+            lba[j] = mid
+            uba[j] = mid
+            frozen = True
+    bl[6:nv] = lba
+    bu[6:nv] = uba
+    return frozen
+
+
+@njit(cache=True)
+def wb_check(A, x, bl, bu, h, tau_max_a, nv, nc, tau):  # pragma: no cover - compiled
+    """Residuals of a whole-body QP solution x (layout of :func:`wb_assemble`). Writes the actuated
+    torque τ_a = A_τ x + h_a, clipped to ±τ_max, into ``tau[6:]`` (zeros on the free-flyer). Returns
+    (finite, equality residual relative to 1 + max|b| per block, max floating-base residual [N·m],
+    torque excess before the clip [N·m], friction/CoP/normal-force row excess, q̈_a bound excess)."""
+    n = x.shape[0]
+    r0 = 6 * nc
+    t0 = 6 + 17 * nc
+    finite = np.isfinite(x).all()
+    Ax = A @ x
+    e_fb = np.abs(Ax[:6] - bu[n : n + 6]).max()
+    eq_err = e_fb / (1.0 + np.abs(bu[n : n + 6]).max())
+    if nc > 0:
+        b2 = bu[n + 6 : n + 6 + r0]
+        eq_err = max(eq_err, np.abs(Ax[6 : 6 + r0] - b2).max() / (1.0 + np.abs(b2).max()))
+        fr = Ax[6 + r0 : t0]
+        fr_violation = max(0.0, (fr - bu[n + 6 + r0 : n + t0]).max(), (bl[n + 6 + r0 : n + t0] - fr).max())
+    else:
+        fr_violation = 0.0
+    tau_a = Ax[t0:] + h[6:]
+    violation = max(0.0, (np.abs(tau_a) - tau_max_a).max())
+    qa = x[6:nv]
+    accel_violation = max(0.0, (bl[6:nv] - qa).max(), (qa - bu[6:nv]).max())
+    tau[:6] = 0.0
+    tau[6:] = np.minimum(np.maximum(tau_a, -tau_max_a), tau_max_a)
+    finite = finite and np.isfinite(tau).all()
+    return finite, eq_err, e_fb, violation, fr_violation, accel_violation

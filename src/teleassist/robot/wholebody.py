@@ -55,6 +55,7 @@ import numpy as np
 import pinocchio as pin
 
 from ..errors import ConfigError, InputError
+from . import _kernels
 from .model import Robot
 from .qpid import DynamicsTerms, HandTarget, QPInverseDynamics, StepResult
 
@@ -270,10 +271,12 @@ class WholeBodyQP:
         "equality_tolerance": 1e-6,  # floating-base/contact rows, relative to 1 + max|rhs| of each block
         "friction_tolerance": 1e-5,  # [N] friction/CoP rows
         "fallback_damping": 2.0,  # joint damping of the safe command, per unit of tau_max [s/rad]
+        "torque_rows_hold": 50,  # steps the torque rows stay in the QP after a torque came within 1 % of its limit
     }
 
     def __init__(self, robot: Robot, solver: str = "daqp", *, feet: tuple[FootContact, ...] | None = None,
-                 control_dt: float = 1e-3, solver_settings: Mapping[str, Any] | None = None, **settings: float):
+                 control_dt: float = 1e-3, solver_settings: Mapping[str, Any] | None = None,
+                 assembly: str = "auto", **settings: float):
         if not isinstance(robot, Robot):
             raise InputError(f"robot: expected a teleassist.robot.Robot, got {type(robot).__name__}")
         if not robot.floating_base:
@@ -299,6 +302,14 @@ class WholeBodyQP:
         self._D_com = np.array([cfg["com_damping"], cfg["com_damping"], cfg["com_damping_z"]])
         self.solver_name = solver
         self.solver_settings = dict(solver_settings or {})
+        if assembly not in ("auto", "numba", "numpy"):
+            raise InputError(f"assembly: expected 'auto', 'numba' or 'numpy', got {assembly!r}")
+        if assembly == "numba" and not _kernels.HAVE_NUMBA:
+            raise InputError("assembly='numba' but numba is not importable")
+        compiled = assembly != "numpy" and _kernels.HAVE_NUMBA
+        self.assembly = "numba" if compiled else "numpy"
+        self._assemble = _kernels.wb_assemble if compiled else getattr(_kernels.wb_assemble, "py_func", _kernels.wb_assemble)
+        self._check = _kernels.wb_check if compiled else getattr(_kernels.wb_check, "py_func", _kernels.wb_check)
         if solver != "daqp" and not solver.startswith("qpsolvers:"):
             raise InputError(f"solver: expected 'daqp' or 'qpsolvers:<name>', got {solver!r}")
         m = robot.model
@@ -319,9 +330,8 @@ class WholeBodyQP:
         self._q_max_a = np.array(robot.q_max[7:], dtype=float)
         self._v_max_a = np.array(robot.v_max[6:], dtype=float)
         self._bounds4_const = np.vstack([self._q_max_a / Th**2, self._q_min_a / Th**2, self._v_max_a / Th, -self._v_max_a / Th])
-        self._alpha4 = np.array([[1.0 / Th**2], [1.0 / Th**2], [0.0], [0.0]])
-        self._beta4 = np.array([[2.0 / Th], [2.0 / Th], [1.0 / Th], [1.0 / Th]])
-        self._bounds4 = np.zeros((4, self.na))
+        self._alpha4 = np.array([1.0 / Th**2, 1.0 / Th**2, 0.0, 0.0])
+        self._beta4 = np.array([2.0 / Th, 2.0 / Th, 1.0 / Th, 1.0 / Th])
         self._C = {f.name: contact_rows(f, cfg["cop_margin"], cfg["torsion_factor"]) for f in self.feet}
         # contacts: name -> [ramp s, ramp rate per step (+/−), reference placement or None]
         self._contacts: dict[str, list] = {f.name: [1.0, 0.0, None] for f in self.feet}
@@ -338,6 +348,10 @@ class WholeBodyQP:
         self._proj = np.zeros((self.nv, self.nv))  # A_nᵀ(A_nA_nᵀ + λ²I)⁻¹A_n = I − N, cached
         self._proj_key, self._proj_age = None, 0
         self._neg_tau_max_a = -self.tau_max_a
+        self._tau = np.zeros(self.nv)
+        self._fz = np.zeros((2, len(self.feet)))  # normal-force bounds of the active feet (ramped)
+        self._inv_tau_max_a = 1.0 / self.tau_max_a
+        self._torque_rows_hold = 0  # steps left during which the torque rows stay in the QP
         from scipy.linalg import lapack
 
         self._dposv = lapack.dposv
@@ -452,16 +466,18 @@ class WholeBodyQP:
         self.com_ref[:2] += alpha * (centre[:2] - self.com_ref[:2])
         com_ref = self.com_ref.copy()
 
-        # --- workspace of this contact set (rows: [M | −J_cᵀ] for the 6 floating-base equalities and
-        # the n_a torque rows, then 6 contact equalities per foot, then 11 contact rows per foot)
+        # --- workspace of this contact set (rows: 6 floating-base equalities, 6 contact equalities and
+        # 11 contact rows per foot, then the n_a torque rows; see _workspace)
         key = tuple(k for k, _, _ in active)
         ws = self._workspaces.get(key)
         if ws is None:
             ws = self._workspaces[key] = self._workspace(active)
-        P, cvec, A, lo, hi, lb, ub = ws["P"], ws["c"], ws["A"], ws["lo"], ws["hi"], ws["lb"], ws["ub"]
-        M, h = T.M, T.h
-        Jc = T.Jc_all[6 * np.array(key, dtype=int)[:, None] + np.arange(6)].reshape(6 * nc, nv) if nc != len(self.feet) else T.Jc_all
-        Jc_drift = T.Jc_drift.reshape(-1) if nc == len(self.feet) else np.concatenate([T.Jc_drift[k] for k in key] + [np.zeros(0)])
+        P, A = ws["P"], ws["A"]
+        if nc == len(self.feet):
+            Jc, Jc_drift = T.Jc_all, T.Jc_drift.reshape(-1)
+        else:  # a contiguous copy of the active feet's rows
+            Jc = np.ascontiguousarray(T.Jc[list(key)].reshape(6 * nc, nv))
+            Jc_drift = np.ascontiguousarray(T.Jc_drift[list(key)].reshape(-1))
 
         # --- task rows A_t q̈ ≈ b_t (weighted): hands, CoM, base orientation; A_n = [J_c; A_t] ------------
         An, bt = ws["An"], self._bt
@@ -515,7 +531,6 @@ class WholeBodyQP:
         # is not free, the contact rows couple it to the base and the tasks; seen to cancel the hands)
         qdd_p = s["posture_stiffness"] * pin.difference(self.robot.model, q, self.q_default)
         qdd_p -= s["posture_damping"] * v
-        w_p = s["posture"]
         # A_nᵀ(A_nA_nᵀ + λ²I)⁻¹A_n is refreshed every ``nullspace_refresh`` steps (and whenever the rows
         # change): A_n moves with q, by < 1e-3 of its norm in a few ms; measured 30 µs of the step.
         rows_key = (key, m, tuple(hand_targets))
@@ -530,81 +545,58 @@ class WholeBodyQP:
                                       {"terms": t1 - t0}, t0, time.perf_counter(), {"active": active, "com_ref": com_ref})
             np.matmul(A_n.T, X, out=self._proj)  # I − N
             self._proj_key, self._proj_age = rows_key, 0
-        proj = self._proj
-        Pqq = P[:nv, :nv]
-        np.matmul(A_t.T, A_t, out=Pqq)
-        Pqq -= w_p * proj
-        Pqq.flat[:: nv + 1] += w_p + s["regularization"]  # Pqq is a (nv, nv) view: its own flat order
-        cq = cvec[:nv]
-        np.matmul(proj, qdd_p, out=cq)
-        cq -= qdd_p
-        cq *= w_p
-        cq -= A_t.T @ b_t
 
-        # --- constraints ----------------------------------------------------------------------------------
-        A[:nv, :nv] = M
-        if nc:
-            np.negative(Jc.T, out=A[:nv, nv:])
-            A[nv : nv + r0, :nv] = Jc
-        hu = h[:6]
-        np.negative(hu, out=lo[:6])
-        np.negative(hu, out=hi[:6])
-        np.subtract(self._neg_tau_max_a, h[6:], out=lo[6:nv])
-        np.subtract(self.tau_max_a, h[6:], out=hi[6:nv])
-        if nc:
-            rhs = hi[nv : nv + r0]
-            np.matmul(Jc, v, out=rhs)
-            rhs *= -s["contact_damping"]
-            rhs -= Jc_drift
-            if s["contact_stiffness"] > 0:
-                for j, (k, f, ramp) in enumerate(active):
-                    rhs[6 * j : 6 * j + 6] -= s["contact_stiffness"] * pin.log6(ramp[2].actInv(T.foot_placement[k])).vector
-            lo[nv : nv + r0] = rhs
+        # --- constraints, cost and bounds in one call (numba, or the same source run by numpy) ----------
+        fz = self._fz[:, :nc]
+        for j, (k, f, ramp) in enumerate(active):
+            fz[0, j] = ramp[0] * f.f_min
+            fz[1, j] = ramp[0] * f.f_max
+        if not q.flags.writeable:  # one compiled signature (numba specialises on read-only arrays)
+            q = q.copy()
+        if not v.flags.writeable:
+            v = v.copy()
+        frozen = self._assemble(A_t, b_t, self._proj, qdd_p, s["posture"], s["regularization"], T.M, T.h, Jc, Jc_drift, v,
+                                s["contact_damping"], fz[0], fz[1], self.tau_max_a, self._bounds4_const, self._alpha4,
+                                self._beta4, q[7:], v[6:], P, ws["c"], A, ws["bl"], ws["bu"])
+        if nc and s["contact_stiffness"] > 0:  # Baumgarte position term (off by default)
+            n = ws["n"]
             for j, (k, f, ramp) in enumerate(active):
-                row = nv + r0 + 11 * j + 10
-                lo[row] = ramp[0] * f.f_min
-                hi[row] = ramp[0] * f.f_max
-        # q̈ bounds of the actuated joints (as qpid.py): critically damped approach to the position
-        # limits over the horizon T, velocity limits reached over T
-        B = self._bounds4
-        np.multiply(self._alpha4, q[7:], out=B)
-        B += self._beta4 * v[6:]
-        np.subtract(self._bounds4_const, B, out=B)  # rows: (q_max − q)/T² − 2q̇/T, (q_min − q)/T² − 2q̇/T, (±v_max − q̇)/T
-        lba, uba = lb[6:nv], ub[6:nv]
-        np.minimum(B[0], B[2], out=uba)
-        np.maximum(B[1], B[3], out=lba)
-        if _min(uba - lba) < 0.0:  # contradictory (state far outside its limits): freeze at the midpoint
-            crossed = lba > uba
-            mid = 0.5 * (lba + uba)
-            lba[crossed] = mid[crossed]
-            uba[crossed] = mid[crossed]
+                e = s["contact_stiffness"] * pin.log6(ramp[2].actInv(T.foot_placement[k])).vector
+                ws["bl"][n + 6 + 6 * j : n + 12 + 6 * j] -= e
+                ws["bu"][n + 6 + 6 * j : n + 12 + 6 * j] -= e
         t2 = time.perf_counter()
 
-        # --- solve -----------------------------------------------------------------------------------
+        # --- solve: first without the torque rows (rarely active; same optimum when the solution keeps
+        # within the limits), then, if a limit is exceeded, with them (kept for ``torque_rows_hold`` steps)
+        full = self._torque_rows_hold > 0
         try:
-            x, ok, message = self._solve(ws)
+            x, ok, message = self._solve(ws, full)
         except Exception as e:  # a solver must never take the robot down
             x, ok, message = None, False, f"{self.solver_name} raised {type(e).__name__}: {e}"
+        tau = self._tau
+        if ok:
+            checked = self._check(A, x, ws["bl"], ws["bu"], T.h, self.tau_max_a, nv, nc, tau)
+            if not full and checked[3] > s["torque_tolerance"]:
+                full = True
+                try:
+                    x, ok, message = self._solve(ws, True)
+                except Exception as e:
+                    x, ok, message = None, False, f"{self.solver_name} raised {type(e).__name__}: {e}"
+                if ok:
+                    checked = self._check(A, x, ws["bl"], ws["bu"], T.h, self.tau_max_a, nv, nc, tau)
+        if full:  # hold the torque rows while a torque is within 1 % of its limit, then release them
+            near = ok and float(_max(np.abs(tau[6:]) * self._inv_tau_max_a)) > 0.99
+            self._torque_rows_hold = int(s["torque_rows_hold"]) if near else self._torque_rows_hold - 1
         t3 = time.perf_counter()
         timings = {"terms": t1 - t0, "assembly": t2 - t1, "solve": t3 - t2}
         extra = {"active": active, "com_ref": com_ref}
         if not ok:
             return self._fallback(q, v, f"solver failed: {message}", commanded, timings, t0, t3, extra)
-        if not math.isfinite(x @ x):
+        finite, eq_err, residual, violation, fr_violation, accel_violation = checked
+        if not finite:
             return self._fallback(q, v, "solver returned non-finite values", commanded, timings, t0, t3, extra)
 
         # --- checks ----------------------------------------------------------------------------------
-        Ax = A @ x
-        e1, e2 = np.abs(Ax[:6] - hi[:6]), np.abs(Ax[nv : nv + r0] - hi[nv : nv + r0])  # the equality rows
-        # residual relative to the rows' scale: max|A x − b| / (1 + max|b|), per block
-        eq_err = max(float(_max(e1)) / (1.0 + float(_max(np.abs(hi[:6])))),
-                     float(_max(e2, initial=0.0)) / (1.0 + float(_max(np.abs(hi[nv : nv + r0]), initial=0.0))))
-        tau_a = Ax[6:nv] + h[6:]
-        violation = max(0.0, float(_max(np.abs(tau_a) - self.tau_max_a)))
-        fr, lo_f, hi_f = Ax[nv + r0 :], lo[nv + r0 :], hi[nv + r0 :]
-        fr_violation = max(0.0, float(_max(fr - hi_f, initial=0.0)), float(_max(lo_f - fr, initial=0.0)))
-        qdd = x[:nv]
-        accel_violation = max(0.0, float(_max(lb[6:nv] - qdd[6:])), float(_max(qdd[6:] - ub[6:nv])))
         reason = ""
         if eq_err > s["equality_tolerance"]:
             reason = f"dynamics/contact equality residual {eq_err:.3g}"
@@ -616,11 +608,9 @@ class WholeBodyQP:
             reason = f"acceleration bound violated by {accel_violation:.3g} rad/s²"
         if reason:
             return self._fallback(q, v, reason, commanded, timings, t0, t3, extra, violation, accel_violation)
-        tau = np.zeros(nv)
-        np.minimum(tau_a, self.tau_max_a, out=tau_a)  # within tolerance: clip (changes τ by ≤ violation)
-        np.maximum(tau_a, self._neg_tau_max_a, out=tau[6:])
+        qdd = x[:nv]
+        tau = tau.copy()
         wrenches = {f.name: x[nv + 6 * j : nv + 6 * j + 6].copy() for j, (_, f, _) in enumerate(active)}
-        residual = float(_max(e1))
         t4 = time.perf_counter()
         timings["checks"] = t4 - t3
         timings["total"] = t4 - t0
@@ -632,58 +622,66 @@ class WholeBodyQP:
 
     # ------------------------------------------------------------------------------------------
     def _workspace(self, active) -> dict:
-        """Preallocated QP arrays of one contact set (constant blocks filled once)."""
+        """Preallocated QP arrays of one contact set (constant blocks filled once). Rows of A: floating
+        base (6), contact equalities (6 n_c), contact rows (11 n_c), torque rows (n_a, last: the relaxed
+        problem without them is the leading block ``A[:m_rel]``, a view)."""
         nv, nc = self.nv, len(active)
         n = nv + 6 * nc
-        m = nv + 6 * nc + 11 * nc
+        m_rel = 6 + 17 * nc
+        m = m_rel + self.na
         A = np.zeros((m, n))
         bu = np.full(n + m, _BIG)
         bl = np.full(n + m, -_BIG)
-        bu[n + nv + 6 * nc :] = 0.0  # contact rows C f ≤ 0 (the normal-force rows are set every step)
+        bu[n + 6 + 6 * nc : n + m_rel] = 0.0  # contact rows C f ≤ 0 (the normal-force rows are set every step)
         for j, (_, f, _) in enumerate(active):
-            col, row = nv + 6 * j, nv + 6 * nc + 11 * j
+            col, row = nv + 6 * j, 6 + 6 * nc + 11 * j
             A[row : row + 10, col : col + 6] = self._C[f.name]
             A[row + 10, col + 2] = 1.0
         P = np.zeros((n, n))
         P.flat[nv * (n + 1) :: n + 1] = self.settings["force_regularization"]
         eq = np.zeros(m, dtype=bool)
-        eq[:6] = True
-        eq[nv : nv + 6 * nc] = True
+        eq[: 6 + 6 * nc] = True
         sense = np.zeros(n + m, dtype=np.int32)
         sense[n:][eq] = 5  # DAQP: active + immutable = an equality row
         n_rows_max = 6 * nc + 6 * len(self.robot.hands) + 6 + 6 * len(self.feet)
         return {
-            "n": n, "m": m, "A": A, "P": P, "c": np.zeros(n), "bu": bu, "bl": bl,
+            "n": n, "m": m, "m_rel": m_rel, "A": A, "P": P, "c": np.zeros(n), "bu": bu, "bl": bl,
             "lb": bl[:n], "ub": bu[:n], "lo": bl[n:], "hi": bu[n:], "eq": eq, "sense": sense,
-            "An": np.zeros((n_rows_max, nv)), "daqp": None,
+            "An": np.zeros((n_rows_max, nv)), "daqp": {},
         }
 
-    def _solve(self, ws):
-        """Solve the workspace's QP; returns (x, ok, message)."""
-        P, c, A = ws["P"], ws["c"], ws["A"]
+    def _solve(self, ws, full: bool):
+        """Solve the workspace's QP (``full``: with the torque rows, else the relaxed leading block);
+        returns (x, ok, message)."""
+        P, c = ws["P"], ws["c"]
+        rows = ws["m"] if full else ws["m_rel"]
+        nb = ws["n"] + rows
+        A, bu, bl = ws["A"][:rows], ws["bu"][:nb], ws["bl"][:nb]
         if self.solver_name == "daqp":
-            model = ws["daqp"]
+            model = ws["daqp"].get(full)
             if model is None:
                 import daqp
 
                 model = daqp.Model()
-                model.setup(P, c, A, ws["bu"], ws["bl"], ws["sense"])
+                model.setup(P, c, A, bu, bl, ws["sense"][:nb])
                 st = model.settings
+                st["eq_reduction"] = 1  # the 6 + 6 n_c equalities eliminated once per solve: measured 1.4x faster
                 for k, val in self.solver_settings.items():
                     st[k] = val
                 model.settings = st
-                ws["daqp"] = model
+                ws["daqp"][full] = model
             else:
-                model.update(H=P, f=c, A=A, bupper=ws["bu"], blower=ws["bl"])
+                model.update(H=P, f=c, A=A, bupper=bu, blower=bl)
             x, _, exitflag, _ = model.solve()
             if exitflag < 1:
-                ws["daqp"] = None  # rebuild next time: a failed workspace is not reused
+                ws["daqp"].pop(full, None)  # rebuild next time: a failed workspace is not reused
                 return None, False, f"daqp exitflag {exitflag}"
             return np.array(x), True, ""
         import qpsolvers
 
         name = self.solver_name.split(":", 1)[1]
-        eq, lo, hi = ws["eq"], ws["lo"], ws["hi"]
+        n = ws["n"]
+        eq, lo, hi = ws["eq"][:rows], bl[n:], bu[n:]
         Ai, loi, hii = A[~eq], lo[~eq], hi[~eq]
         G = np.vstack([Ai, -Ai])
         hG = np.concatenate([hii, -loi])
