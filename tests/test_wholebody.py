@@ -319,3 +319,27 @@ def test_torque_rows_enter_when_a_limit_is_reached_and_give_the_full_qp_optimum(
     for _ in range(4):
         qp2.step(talos.q_default, np.zeros(talos.nv), {})
     assert qp2._torque_rows_hold <= 0
+
+
+def test_terms_drift_and_base_velocity_match_pinocchio_second_order_kinematics(talos):
+    """J̇q̇ of the feet, hands and CoM (taken from computeAllTerms' q̈ = 0 pass) equal those of
+    forwardKinematics(q, q̇, 0) to 1e-12; the pelvis' world angular velocity is R ω_local."""
+    from teleassist.robot.wholebody import WholeBodyTerms
+
+    rng = np.random.default_rng(5)
+    q, v = _random_state(talos, rng)
+    T = WholeBodyTerms(talos, load_feet(talos))
+    T.update(q, v)
+    m, d = talos.model, talos.model.createData()
+    pin.forwardKinematics(m, d, q, v, np.zeros(talos.nv))
+    pin.updateFramePlacements(m, d)
+    for k, fid in enumerate(T.foot_ids):
+        assert np.abs(T.Jc_drift[k] - pin.getFrameAcceleration(m, d, fid, pin.LOCAL).vector).max() < 1e-12
+    for i, fid in enumerate(T.frame_ids):
+        a = pin.getFrameClassicalAcceleration(m, d, fid, pin.LOCAL_WORLD_ALIGNED).vector
+        assert np.abs(T.Jdqd[i] - a).max() < 1e-12
+        assert np.abs(T.velocity[i] - pin.getFrameVelocity(m, d, fid, pin.LOCAL_WORLD_ALIGNED).vector).max() < 1e-12
+    pin.centerOfMass(m, d, q, v, np.zeros(talos.nv))
+    assert np.abs(T.acom_drift - d.acom[0]).max() < 1e-12
+    w = d.oMi[1].rotation @ d.v[1].angular
+    assert np.abs(T.base_omega - w).max() < 1e-12

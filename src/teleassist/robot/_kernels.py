@@ -162,22 +162,60 @@ def check_and_clip(M, x, h, tau_max, lb, ub, tau):  # pragma: no cover - compile
 
 
 @njit(cache=True)
-def wb_assemble(At, bt, proj, qdd_p, w_p, eps, M, h, Jc, Jc_drift, v, kd, fz_lo, fz_hi, tau_max_a,
+def wb_assemble(J, Jdqd, n_slots, hand_index, hand_rows, w_rows, a_cmd, Jcom, com_acc, sqrt_wc, R, omega_dot, sqrt_wb,
+                J_extra, b_extra, refresh, lambda2, An, bt, proj,
+                qdd_p, w_p, eps, M, h, Jc, Jc_drift, v, kd, fz_lo, fz_hi, tau_max_a,
                 bounds_const, alpha4, beta4, q_a, v_a, P, c, A, bl, bu):  # pragma: no cover - compiled
-    """Fill the whole-body QP: cost P[:nv,:nv] = A_tᵀA_t + w_p(I − proj) + εI, c[:nv] = w_p(proj −
-    I) q̈_p − A_tᵀb_t; constraint matrix A (the M, J_c blocks; the contact rows' constant blocks are
-    set once by the caller); row bounds (floating base = −h_u, contacts = −K_d J_c q̇ − J̇_c q̇, normal
-    force ∈ [fz_lo, fz_hi], torque ∈ ±τ_max − h_a); q̈_a bounds. Return True if the q̈_a bounds had
-    to be frozen at a midpoint (the state is outside its limits)."""
-    nv = M.shape[0]
+    """Fill the whole-body QP; return the number of task rows.
+
+    Task rows A_t q̈ ≈ b_t (weighted) into ``An[r0:]``, ``bt`` (A_n = [J_c; A_t] is ``An[:r0 + m]``):
+    per hand slot the rows of J[i] times ``w_rows`` (W½), b = W½ (ẍ_cmd − J̇q̇); the CoM rows
+    W_c½ J_com, W_c½ ``com_acc`` (c̈_des − J̇_com q̇); the pelvis orientation rows w_b½ [0 R 0],
+    w_b½ ω̇_des; then ``J_extra``, ``b_extra`` (weighted free-foot rows, usually none). If ``refresh``:
+    ``proj`` = A_nᵀ(A_nA_nᵀ + λ²I)⁻¹A_n (= I − N). Cost P[:nv,:nv] = A_tᵀA_t + w_p(I − proj) + εI,
+    c[:nv] = w_p(proj − I) q̈_p − A_tᵀb_t; constraint matrix A (the M, J_c blocks; the contact rows'
+    constant blocks are set once by the caller); row bounds (floating base = −h_u, contacts =
+    −K_d J_c q̇ − J̇_c q̇, normal force ∈ [fz_lo, fz_hi], torque ∈ ±τ_max − h_a); q̈_a bounds (frozen
+    at their midpoint where they contradict: the state is outside its limits)."""
     r0 = Jc.shape[0]
+    An[:r0] = Jc
+    m = 0
+    for s in range(n_slots):
+        i = hand_index[s]
+        for k in range(hand_rows[s]):
+            w = w_rows[s, k]
+            An[r0 + m] = w * J[i, k]
+            bt[m] = w * (a_cmd[s, k] - Jdqd[i, k])
+            m += 1
+    for k in range(3):
+        An[r0 + m] = sqrt_wc[k] * Jcom[k]
+        bt[m] = sqrt_wc[k] * com_acc[k]
+        m += 1
+    for k in range(3):
+        An[r0 + m] = 0.0
+        An[r0 + m, 3:6] = sqrt_wb * R[k]  # world ω of the free-flyer = R ω_local (no drift term)
+        bt[m] = sqrt_wb * omega_dot[k]
+        m += 1
+    for k in range(J_extra.shape[0]):
+        An[r0 + m] = J_extra[k]
+        bt[m] = b_extra[k]
+        m += 1
+    At = An[r0 : r0 + m]
+    b_t = bt[:m]
+    if refresh:
+        A_n = An[: r0 + m]
+        G = A_n @ A_n.T
+        for k in range(r0 + m):
+            G[k, k] += lambda2
+        proj[:, :] = A_n.T @ np.linalg.solve(G, A_n)
+    nv = M.shape[0]
     nc = r0 // 6
     n = nv + r0
     t0 = 6 + 17 * nc  # first torque row
     P[:nv, :nv] = At.T @ At - w_p * proj
     for i in range(nv):
         P[i, i] += w_p + eps
-    c[:nv] = w_p * (proj @ qdd_p - qdd_p) - At.T @ bt
+    c[:nv] = w_p * (proj @ qdd_p - qdd_p) - At.T @ b_t
     A[:6, :nv] = M[:6]
     A[t0:, :nv] = M[6:]
     if nc > 0:
@@ -199,16 +237,14 @@ def wb_assemble(At, bt, proj, qdd_p, w_p, eps, M, h, Jc, Jc_drift, v, kd, fz_lo,
     # q̈_a: critically damped approach to the position limits and velocity limits over the horizon
     lba = np.maximum(bounds_const[1] - alpha4[1] * q_a - beta4[1] * v_a, bounds_const[3] - beta4[3] * v_a)
     uba = np.minimum(bounds_const[0] - alpha4[0] * q_a - beta4[0] * v_a, bounds_const[2] - beta4[2] * v_a)
-    frozen = False
     for j in range(nv - 6):
         if lba[j] > uba[j]:  # contradictory (state far outside its limits): freeze at the midpoint
             mid = 0.5 * (lba[j] + uba[j])
             lba[j] = mid
             uba[j] = mid
-            frozen = True
     bl[6:nv] = lba
     bu[6:nv] = uba
-    return frozen
+    return m
 
 
 @njit(cache=True)

@@ -201,12 +201,16 @@ class WholeBodyTerms(DynamicsTerms):
         self.Jcom = np.zeros((3, nv))
         self.base_rotation = np.eye(3)
         self.base_omega = np.zeros(3)
+        self._J_flat = self.J.reshape(-1, nv)  # views for one 2-D matmul
+        self._velocity_flat = self.velocity.reshape(-1)
 
     def update(self, q: np.ndarray, v: np.ndarray) -> None:
         """Same quantities as :meth:`DynamicsTerms.update` (one ``computeAllTerms`` instead of crba +
         nonLinearEffects + computeJointJacobians: measured 41 -> 25 µs for Talos), plus feet and CoM."""
         m, d = self.model, self.data
-        pin.computeAllTerms(m, d, q, v)  # M (symmetric in pin 4.1's binding), nle, joint Jacobians, com, vcom, Jcom
+        # M (symmetric in pin 4.1's binding), nle, joint Jacobians, com, vcom, Jcom, and the joints'
+        # spatial accelerations at q̈ = 0 (data.a: the J̇ q̇ terms, checked against forwardKinematics)
+        pin.computeAllTerms(m, d, q, v)
         np.copyto(self.M, d.M)
         if not self._crba_symmetric:
             self.M[self._lower] = self.M.T[self._lower]
@@ -214,12 +218,11 @@ class WholeBodyTerms(DynamicsTerms):
         np.copyto(self.Jcom, d.Jcom)
         self.com[:] = d.com[0]
         self.vcom[:] = d.vcom[0]
-        pin.forwardKinematics(m, d, q, v, self._zero)  # data.a = the J̇ q̇ terms (q̈ = 0, no gravity)
         for i, fid in enumerate(self.frame_ids):  # hands (2), not joints
             self.placement[i] = pin.updateFramePlacement(m, d, fid)
             self.J[i] = pin.getFrameJacobian(m, d, fid, _LWA)
             self.Jdqd[i] = pin.getFrameClassicalAcceleration(m, d, fid, _LWA).vector
-        np.matmul(self.J, v, out=self.velocity)
+        np.matmul(self._J_flat, v, out=self._velocity_flat)
         self._chol = None
         for k, fid in enumerate(self.foot_ids):  # feet (2), not joints
             self.foot_placement[k] = pin.updateFramePlacement(m, d, fid)
@@ -227,9 +230,9 @@ class WholeBodyTerms(DynamicsTerms):
             self.Jc_drift[k] = pin.getFrameAcceleration(m, d, fid, _LOCAL).vector
         pin.centerOfMass(m, d, pin.KinematicLevel.ACCELERATION, False)  # subtree CoMs: from computeAllTerms
         self.acom_drift[:] = d.acom[0]
-        oMb = d.oMi[1]
-        self.base_rotation = oMb.rotation
-        self.base_omega = oMb.rotation @ d.v[1].angular
+        R = d.oMi[1].rotation
+        self.base_rotation = R
+        np.matmul(R, v[3:6], out=self.base_omega)  # the free-flyer's v[3:6] is ω in the pelvis frame
 
 
 class WholeBodyQP:
@@ -341,7 +344,6 @@ class WholeBodyQP:
         self._bt = np.zeros(n_rows)
         self._swing: dict[str, pin.SE3] = {}  # foot name -> target placement of a free foot (world)
         self._sqrt_wf = math.sqrt(cfg["swing_weight"])
-        self._sw = np.zeros(6)
         self._sqrt_wc = np.sqrt([cfg["com_weight_xy"], cfg["com_weight_xy"], cfg["com_weight_z"]])
         self._sqrt_wb = math.sqrt(cfg["base_weight"])
         self._lambda2 = cfg["nullspace_damping"] ** 2
@@ -351,10 +353,13 @@ class WholeBodyQP:
         self._tau = np.zeros(self.nv)
         self._fz = np.zeros((2, len(self.feet)))  # normal-force bounds of the active feet (ramped)
         self._inv_tau_max_a = 1.0 / self.tau_max_a
+        nh = len(robot.hands)
+        self._k_cmd = np.zeros((nh, 6))  # per hand slot: commanded acceleration, row weights, hand index, rows
+        self._k_w = np.zeros((nh, 6))
+        self._k_index = np.zeros(nh, dtype=np.int64)
+        self._k_rows = np.zeros(nh, dtype=np.int64)
+        self._no_rows, self._no_rhs = np.zeros((0, self.nv)), np.zeros(0)
         self._torque_rows_hold = 0  # steps left during which the torque rows stay in the QP
-        from scipy.linalg import lapack
-
-        self._dposv = lapack.dposv
         self.com_ref: np.ndarray | None = None
         self.base_rotation_ref = np.eye(3)
 
@@ -401,8 +406,10 @@ class WholeBodyQP:
 
     # ------------------------------------------------------------------------------------------
     def _check_state(self, q, v):
-        q = np.asarray(q, dtype=float)
-        v = np.asarray(v, dtype=float)
+        if type(q) is not np.ndarray or q.dtype != np.float64:
+            q = np.asarray(q, dtype=float)
+        if type(v) is not np.ndarray or v.dtype != np.float64:
+            v = np.asarray(v, dtype=float)
         if q.shape != (self.robot.model.nq,):
             raise InputError(f"q: expected shape ({self.robot.model.nq},), got {q.shape}")
         if v.shape != (self.nv,):
@@ -479,74 +486,51 @@ class WholeBodyQP:
             Jc = np.ascontiguousarray(T.Jc[list(key)].reshape(6 * nc, nv))
             Jc_drift = np.ascontiguousarray(T.Jc_drift[list(key)].reshape(-1))
 
-        # --- task rows A_t q̈ ≈ b_t (weighted): hands, CoM, base orientation; A_n = [J_c; A_t] ------------
-        An, bt = ws["An"], self._bt
-        r0 = 6 * nc
-        An[:r0] = Jc
-        m = 0
+        # --- task rows A_t q̈ ≈ b_t (weighted): hands, CoM, base orientation, free feet; A_n = [J_c; A_t] --
         commanded: dict[str, np.ndarray] = {}
+        slot = 0
+        rows = self._k_rows
         for name, i, target, a in self.hand_commands(hand_targets):  # hands (≤ 2), not joints
             commanded[name] = a
             k = a.shape[0]
-            if k == 3 and target._uniform_weight:  # common case: 3 rows, one scalar weight
-                scale = self._sqrt_w_lin * target._sqrt_weight[0]
-                np.multiply(T.J_linear[i], scale, out=An[r0 + m : r0 + m + 3])
-                b = bt[m : m + 3]
-                np.subtract(a, T.Jdqd_linear[i], out=b)
-                b *= scale
-                m += 3
-                continue
-            w = self._sw[:k]
+            self._k_cmd[slot, :k] = a
+            w = self._k_w[slot]
             np.multiply(self._sqrt_w_lin, target._sqrt_weight, out=w[:3])
             if k == 6:
                 w[3:] = self._sqrt_w_ang * target._sqrt_angular_weight
-            np.multiply(w[:, None], T.J[i, :k], out=An[r0 + m : r0 + m + k])
-            np.multiply(w, a - T.Jdqd[i, :k], out=bt[m : m + k])
-            m += k
-        c_ddot = self._K_com * (com_ref - T.com) - self._D_com * T.vcom
-        np.multiply(self._sqrt_wc[:, None], T.Jcom, out=An[r0 + m : r0 + m + 3])
-        np.multiply(self._sqrt_wc, c_ddot - T.acom_drift, out=bt[m : m + 3])
-        m += 3
-        omega_dot = s["base_stiffness"] * pin.log3(self.base_rotation_ref @ T.base_rotation.T) - s["base_damping"] * T.base_omega
-        Ab = An[r0 + m : r0 + m + 3]
-        Ab[:] = 0.0
-        np.multiply(self._sqrt_wb, T.base_rotation, out=Ab[:, 3:6])  # world ω of the free-flyer = R ω_local (no drift term)
-        np.multiply(self._sqrt_wb, omega_dot, out=bt[m : m + 3])
-        m += 3
-        for k, f in enumerate(self.feet):  # free feet (≤ 2): a 6-D pose task (swing foot)
-            ref = self._swing.get(f.name) if f.name not in self._contacts else None
-            if ref is None:
-                continue
-            Jf = T.Jc[k]
-            a_f = s["swing_stiffness"] * pin.log6(T.foot_placement[k].actInv(ref)).vector - s["swing_damping"] * (Jf @ v)
-            np.multiply(self._sqrt_wf, Jf, out=An[r0 + m : r0 + m + 6])
-            np.multiply(self._sqrt_wf, a_f - T.Jc_drift[k], out=bt[m : m + 6])
-            m += 6
-        A_n = An[: r0 + m]
-        A_t = An[r0 : r0 + m]
-        b_t = bt[:m]
+            self._k_index[slot] = i
+            rows[slot] = k
+            slot += 1
+        com_acc = self._K_com * (com_ref - T.com)
+        com_acc -= self._D_com * T.vcom
+        com_acc -= T.acom_drift
+        omega_dot = s["base_stiffness"] * pin.log3(self.base_rotation_ref @ T.base_rotation.T)
+        omega_dot -= s["base_damping"] * T.base_omega
+        J_extra, b_extra = self._no_rows, self._no_rhs
+        if len(self._contacts) < len(self.feet):  # free feet (≤ 2): a 6-D pose task (swing foot)
+            extra = []
+            for k, f in enumerate(self.feet):
+                ref = self._swing.get(f.name) if f.name not in self._contacts else None
+                if ref is not None:
+                    Jf = T.Jc[k]
+                    a_f = s["swing_stiffness"] * pin.log6(T.foot_placement[k].actInv(ref)).vector - s["swing_damping"] * (Jf @ v)
+                    extra.append((self._sqrt_wf * Jf, self._sqrt_wf * (a_f - T.Jc_drift[k])))
+            if extra:
+                J_extra = np.ascontiguousarray(np.vstack([e[0] for e in extra]))
+                b_extra = np.concatenate([e[1] for e in extra])
 
         # --- cost: P = A_tᵀA_t + w_p N + εI, c = −A_tᵀb_t − w_p N q̈_p, N = I − A_nᵀ(A_nA_nᵀ + λ²I)⁻¹A_n
         # (posture in the null space of the tasks and of the feet: a posture direction that moves a foot
-        # is not free, the contact rows couple it to the base and the tasks; seen to cancel the hands)
-        qdd_p = s["posture_stiffness"] * pin.difference(self.robot.model, q, self.q_default)
-        qdd_p -= s["posture_damping"] * v
+        # is not free, the contact rows couple it to the base and the tasks; seen to cancel the hands).
         # A_nᵀ(A_nA_nᵀ + λ²I)⁻¹A_n is refreshed every ``nullspace_refresh`` steps (and whenever the rows
         # change): A_n moves with q, by < 1e-3 of its norm in a few ms; measured 30 µs of the step.
-        rows_key = (key, m, tuple(hand_targets))
+        qdd_p = s["posture_stiffness"] * pin.difference(self.robot.model, q, self.q_default)
+        qdd_p -= s["posture_damping"] * v
+        rows_key = (key, tuple(rows[:slot]), J_extra.shape[0], tuple(hand_targets))
         self._proj_age += 1
-        if rows_key != self._proj_key or self._proj_age >= s["nullspace_refresh"]:
-            G = A_n @ A_n.T
-            G.flat[:: G.shape[0] + 1] += self._lambda2
-            _, X, info = self._dposv(G, A_n)
-            if info != 0:
-                self._proj_key = None
-                return self._fallback(q, v, f"task Jacobian system not positive definite (info {info})", commanded,
-                                      {"terms": t1 - t0}, t0, time.perf_counter(), {"active": active, "com_ref": com_ref})
-            np.matmul(A_n.T, X, out=self._proj)  # I − N
-            self._proj_key, self._proj_age = rows_key, 0
+        refresh = rows_key != self._proj_key or self._proj_age >= s["nullspace_refresh"]
 
-        # --- constraints, cost and bounds in one call (numba, or the same source run by numpy) ----------
+        # --- rows, projector, constraints, cost and bounds in one call (numba, or the same source in numpy)
         fz = self._fz[:, :nc]
         for j, (k, f, ramp) in enumerate(active):
             fz[0, j] = ramp[0] * f.f_min
@@ -555,9 +539,18 @@ class WholeBodyQP:
             q = q.copy()
         if not v.flags.writeable:
             v = v.copy()
-        frozen = self._assemble(A_t, b_t, self._proj, qdd_p, s["posture"], s["regularization"], T.M, T.h, Jc, Jc_drift, v,
-                                s["contact_damping"], fz[0], fz[1], self.tau_max_a, self._bounds4_const, self._alpha4,
-                                self._beta4, q[7:], v[6:], P, ws["c"], A, ws["bl"], ws["bu"])
+        try:
+            self._assemble(T.J, T.Jdqd, slot, self._k_index, rows, self._k_w, self._k_cmd, T.Jcom, com_acc, self._sqrt_wc,
+                           T.base_rotation, omega_dot, self._sqrt_wb, J_extra, b_extra, refresh, self._lambda2,
+                           ws["An"], self._bt, self._proj, qdd_p, s["posture"], s["regularization"], T.M, T.h, Jc, Jc_drift,
+                           v, s["contact_damping"], fz[0], fz[1], self.tau_max_a, self._bounds4_const, self._alpha4,
+                           self._beta4, q[7:], v[6:], P, ws["c"], A, ws["bl"], ws["bu"])
+        except np.linalg.LinAlgError as e:
+            self._proj_key = None
+            return self._fallback(q, v, f"task Jacobian system singular ({e})", commanded,
+                                  {"terms": t1 - t0}, t0, time.perf_counter(), {"active": active, "com_ref": com_ref})
+        if refresh:
+            self._proj_key, self._proj_age = rows_key, 0
         if nc and s["contact_stiffness"] > 0:  # Baumgarte position term (off by default)
             n = ws["n"]
             for j, (k, f, ramp) in enumerate(active):
