@@ -264,11 +264,22 @@ def test_compiled_assembly_matches_the_numpy_source(talos):
     """The numba kernels and their numpy run (same source) give the same QP and the same step."""
     rng = np.random.default_rng(3)
     fast, ref = WholeBodyQP(talos, assembly="numba"), WholeBodyQP(talos, assembly="numpy")
-    targets = {"left": HandTarget(position=[0.3, 0.3, 0.9], stiffness=100.0, damping=20.0),
-               "right": HandTarget(acceleration=[0.5, -1.0, 2.0])}
-    for _ in range(5):
+    cases = [
+        {"left": HandTarget(position=[0.3, 0.3, 0.9], stiffness=100.0, damping=20.0),
+         "right": HandTarget(acceleration=[0.5, -1.0, 2.0])},
+        {"left": HandTarget(position=[2.0, 0.3, 0.9], stiffness=[50.0, 80.0, 100.0], velocity=[0.1, 0.0, 0.2],
+                            acceleration=[0.0, 0.0, 1.0], weight=[1.0, 2.0, 3.0]),  # saturated spring, no damping
+         "right": HandTarget(position=[0.3, -0.3, 0.9], stiffness=100.0, damping=20.0, rotation=np.eye(3),
+                             angular_stiffness=50.0, angular_damping=10.0)},
+    ]
+    for trial in range(6):
+        targets = cases[trial % 2]
         q, v = _random_state(talos, rng)
         a, b = fast.step(q, v, targets), ref.step(q, v, targets)
+        for name, t in targets.items():  # the kernel's law is commanded_acceleration's
+            law = fast.commanded_acceleration(fast.terms.index[name], t)
+            assert np.allclose(a.commanded[name], law, rtol=1e-12, atol=1e-12), name
+            assert np.allclose(b.commanded[name], law, rtol=1e-12, atol=1e-12), name
         assert a.status == b.status == "ok", (a.reason, b.reason)
         wa, wb = fast._workspaces[(0, 1)], ref._workspaces[(0, 1)]
         for key in ("P", "c", "A", "bl", "bu"):

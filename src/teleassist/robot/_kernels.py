@@ -151,6 +151,28 @@ def check_and_clip(M, x, h, tau_max, lb, ub, tau):  # pragma: no cover - compile
     return finite, violation, accel_violation
 
 
+if HAVE_NUMBA:
+
+    @njit(cache=True)
+    def _forward(L, B):  # pragma: no cover - compiled
+        """L⁻¹ B for a lower-triangular L (forward substitution, column by column)."""
+        Y = np.empty_like(B)
+        rows, cols = B.shape
+        for j in range(cols):
+            for a in range(rows):
+                acc = B[a, j]
+                for k in range(a):
+                    acc -= L[a, k] * Y[k, j]
+                Y[a, j] = acc / L[a, a]
+        return Y
+
+else:  # pragma: no cover - numba is a declared dependency
+
+    def _forward(L, B):
+        """L⁻¹ B (LAPACK through numpy)."""
+        return np.linalg.solve(L, B)
+
+
 # --------------------------------------------------------------------------------------------------
 # whole-body (floating base, feet in contact): :class:`teleassist.robot.wholebody.WholeBodyQP`
 #
@@ -162,15 +184,21 @@ def check_and_clip(M, x, h, tau_max, lb, ub, tau):  # pragma: no cover - compile
 
 
 @njit(cache=True)
-def wb_assemble(J, Jdqd, n_slots, hand_index, hand_rows, w_rows, a_cmd, Jcom, com_acc, sqrt_wc, R, omega_dot, sqrt_wb,
+def wb_assemble(J, Jdqd, hand_pos, hand_vel, n_slots, hand_index, hand_rows, hand_law, law, a_max, w_rows, a_cmd,
+                Jcom, com_gains, com_ref, com, vcom, acom_drift, sqrt_wc, R, omega_dot, sqrt_wb,
                 J_extra, b_extra, refresh, lambda2, An, bt, proj,
-                qdd_p, w_p, eps, M, h, Jc, Jc_drift, v, kd, fz_lo, fz_hi, tau_max_a,
+                dq_p, kp, kd_p, w_p, eps, M, h, Jc, Jc_drift, v, kd, fz_lo, fz_hi, tau_max_a,
                 bounds_const, alpha4, beta4, q_a, v_a, P, c, A, bl, bu):  # pragma: no cover - compiled
     """Fill the whole-body QP; return the number of task rows.
 
+    Hands: a slot with ``hand_law[s]`` true has its linear command computed here from ``law[s]``
+    (3, 9) = [K | D | p_ref | v_ref | ẍ_ff]: ẍ = ẍ_ff + sat_{a_max}(K (p_ref − p)) + D (v_ref − ṗ)
+    (:meth:`QPInverseDynamics.commanded_acceleration`'s law for a linear target in acceleration
+    units), written into ``a_cmd[s, :3]``; the other slots bring their command in ``a_cmd``.
     Task rows A_t q̈ ≈ b_t (weighted) into ``An[r0:]``, ``bt`` (A_n = [J_c; A_t] is ``An[:r0 + m]``):
     per hand slot the rows of J[i] times ``w_rows`` (W½), b = W½ (ẍ_cmd − J̇q̇); the CoM rows
-    W_c½ J_com, W_c½ ``com_acc`` (c̈_des − J̇_com q̇); the pelvis orientation rows w_b½ [0 R 0],
+    W_c½ J_com, W_c½ (c̈_des − J̇_com q̇) with c̈_des = K_c (c_ref − c) − D_c ċ (``com_gains`` (2, 3):
+    K_c, D_c per axis); the pelvis orientation rows w_b½ [0 R 0],
     w_b½ ω̇_des; then ``J_extra``, ``b_extra`` (weighted free-foot rows, usually none). If ``refresh``:
     ``proj`` = A_nᵀ(A_nA_nᵀ + λ²I)⁻¹A_n (= I − N). Cost P[:nv,:nv] = A_tᵀA_t + w_p(I − proj) + εI,
     c[:nv] = w_p(proj − I) q̈_p − A_tᵀb_t; constraint matrix A (the M, J_c blocks; the contact rows'
@@ -182,11 +210,27 @@ def wb_assemble(J, Jdqd, n_slots, hand_index, hand_rows, w_rows, a_cmd, Jcom, co
     m = 0
     for s in range(n_slots):
         i = hand_index[s]
+        if hand_law[s]:
+            L = law[s]
+            n2 = 0.0
+            for r in range(3):  # spring K (p_ref − p)
+                acc = 0.0
+                for k in range(3):
+                    acc += L[r, k] * (L[k, 6] - hand_pos[i, k])
+                a_cmd[s, r] = acc
+                n2 += acc * acc
+            scale = a_max / math.sqrt(n2) if n2 > a_max * a_max else 1.0
+            for r in range(3):  # saturated spring + damper D (v_ref − ṗ) + feed-forward
+                acc = 0.0
+                for k in range(3):
+                    acc += L[r, 3 + k] * (L[k, 7] - hand_vel[i, k])
+                a_cmd[s, r] = scale * a_cmd[s, r] + acc + L[r, 8]
         for k in range(hand_rows[s]):
             w = w_rows[s, k]
             An[r0 + m] = w * J[i, k]
             bt[m] = w * (a_cmd[s, k] - Jdqd[i, k])
             m += 1
+    com_acc = com_gains[0] * (com_ref - com) - com_gains[1] * vcom - acom_drift
     for k in range(3):
         An[r0 + m] = sqrt_wc[k] * Jcom[k]
         bt[m] = sqrt_wc[k] * com_acc[k]
@@ -207,11 +251,14 @@ def wb_assemble(J, Jdqd, n_slots, hand_index, hand_rows, w_rows, a_cmd, Jcom, co
         G = A_n @ A_n.T
         for k in range(r0 + m):
             G[k, k] += lambda2
-        proj[:, :] = A_n.T @ np.linalg.solve(G, A_n)
+        L = np.linalg.cholesky(G)  # G = L Lᵀ, so proj = (L⁻¹A_n)ᵀ(L⁻¹A_n): one forward substitution
+        Y = _forward(L, A_n)
+        proj[:, :] = Y.T @ Y
     nv = M.shape[0]
     nc = r0 // 6
     n = nv + r0
     t0 = 6 + 17 * nc  # first torque row
+    qdd_p = kp * dq_p - kd_p * v  # posture: q̈_p = K_p (q_default ⊖ q) − D_p q̇
     P[:nv, :nv] = At.T @ At - w_p * proj
     for i in range(nv):
         P[i, i] += w_p + eps

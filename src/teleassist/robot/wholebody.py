@@ -201,6 +201,7 @@ class WholeBodyTerms(DynamicsTerms):
         self.Jcom = np.zeros((3, nv))
         self.base_rotation = np.eye(3)
         self.base_omega = np.zeros(3)
+        self.hand_pos = np.zeros((len(robot.hands), 3))  # world position of each hand's controlled point [m]
         self._J_flat = self.J.reshape(-1, nv)  # views for one 2-D matmul
         self._velocity_flat = self.velocity.reshape(-1)
 
@@ -219,7 +220,8 @@ class WholeBodyTerms(DynamicsTerms):
         self.com[:] = d.com[0]
         self.vcom[:] = d.vcom[0]
         for i, fid in enumerate(self.frame_ids):  # hands (2), not joints
-            self.placement[i] = pin.updateFramePlacement(m, d, fid)
+            self.placement[i] = oMf = pin.updateFramePlacement(m, d, fid)
+            self.hand_pos[i] = oMf.translation
             self.J[i] = pin.getFrameJacobian(m, d, fid, _LWA)
             self.Jdqd[i] = pin.getFrameClassicalAcceleration(m, d, fid, _LWA).vector
         np.matmul(self._J_flat, v, out=self._velocity_flat)
@@ -355,6 +357,9 @@ class WholeBodyQP:
         self._inv_tau_max_a = 1.0 / self.tau_max_a
         nh = len(robot.hands)
         self._k_cmd = np.zeros((nh, 6))  # per hand slot: commanded acceleration, row weights, hand index, rows
+        self._k_law = np.zeros((nh, 3, 9))  # [K | D | p_ref | v_ref | ẍ_ff] of a linear target
+        self._k_law_on = np.zeros(nh, dtype=np.bool_)
+        self._com_gains = np.vstack([self._K_com, self._D_com])
         self._k_w = np.zeros((nh, 6))
         self._k_index = np.zeros(nh, dtype=np.int64)
         self._k_rows = np.zeros(nh, dtype=np.int64)
@@ -487,23 +492,38 @@ class WholeBodyQP:
             Jc_drift = np.ascontiguousarray(T.Jc_drift[list(key)].reshape(-1))
 
         # --- task rows A_t q̈ ≈ b_t (weighted): hands, CoM, base orientation, free feet; A_n = [J_c; A_t] --
-        commanded: dict[str, np.ndarray] = {}
+        # a linear hand target in acceleration units (the assistant's) has its law evaluated in the kernel;
+        # any other one here (QPInverseDynamics.commanded_acceleration, the same law)
         slot = 0
-        rows = self._k_rows
-        for name, i, target, a in self.hand_commands(hand_targets):  # hands (≤ 2), not joints
-            commanded[name] = a
-            k = a.shape[0]
-            self._k_cmd[slot, :k] = a
+        rows, names = self._k_rows, []
+        for name, target in hand_targets.items():  # hands (≤ 2), not joints
+            i = T.index.get(name)
+            if i is None:
+                raise InputError(f"hand_targets: robot {self.robot.name!r} has no hand {name!r}")
+            if not isinstance(target, HandTarget):
+                raise InputError(f"hand_targets[{name!r}]: expected a HandTarget, got {type(target).__name__}")
             w = self._k_w[slot]
             np.multiply(self._sqrt_w_lin, target._sqrt_weight, out=w[:3])
-            if k == 6:
-                w[3:] = self._sqrt_w_ang * target._sqrt_angular_weight
+            if not target._has_angular and target.position is not None and target.impedance == "acceleration":
+                L = self._k_law[slot]
+                L[:, :3] = target.stiffness
+                L[:, 3:6] = 0.0 if target.damping is None else target.damping
+                L[:, 6] = target.position
+                L[:, 7] = 0.0 if target.velocity is None else target.velocity
+                L[:, 8] = 0.0 if target.acceleration is None else target.acceleration
+                self._k_law_on[slot] = True
+                k = 3
+            else:
+                a = self.commanded_acceleration(i, target)
+                k = a.shape[0]
+                self._k_cmd[slot, :k] = a
+                self._k_law_on[slot] = False
+                if k == 6:
+                    w[3:] = self._sqrt_w_ang * target._sqrt_angular_weight
             self._k_index[slot] = i
             rows[slot] = k
+            names.append(name)
             slot += 1
-        com_acc = self._K_com * (com_ref - T.com)
-        com_acc -= self._D_com * T.vcom
-        com_acc -= T.acom_drift
         omega_dot = s["base_stiffness"] * pin.log3(self.base_rotation_ref @ T.base_rotation.T)
         omega_dot -= s["base_damping"] * T.base_omega
         J_extra, b_extra = self._no_rows, self._no_rhs
@@ -524,8 +544,7 @@ class WholeBodyQP:
         # is not free, the contact rows couple it to the base and the tasks; seen to cancel the hands).
         # A_nᵀ(A_nA_nᵀ + λ²I)⁻¹A_n is refreshed every ``nullspace_refresh`` steps (and whenever the rows
         # change): A_n moves with q, by < 1e-3 of its norm in a few ms; measured 30 µs of the step.
-        qdd_p = s["posture_stiffness"] * pin.difference(self.robot.model, q, self.q_default)
-        qdd_p -= s["posture_damping"] * v
+        dq_p = pin.difference(self.robot.model, q, self.q_default)
         rows_key = (key, tuple(rows[:slot]), J_extra.shape[0], tuple(hand_targets))
         self._proj_age += 1
         refresh = rows_key != self._proj_key or self._proj_age >= s["nullspace_refresh"]
@@ -539,15 +558,20 @@ class WholeBodyQP:
             q = q.copy()
         if not v.flags.writeable:
             v = v.copy()
+        singular = None
         try:
-            self._assemble(T.J, T.Jdqd, slot, self._k_index, rows, self._k_w, self._k_cmd, T.Jcom, com_acc, self._sqrt_wc,
-                           T.base_rotation, omega_dot, self._sqrt_wb, J_extra, b_extra, refresh, self._lambda2,
-                           ws["An"], self._bt, self._proj, qdd_p, s["posture"], s["regularization"], T.M, T.h, Jc, Jc_drift,
-                           v, s["contact_damping"], fz[0], fz[1], self.tau_max_a, self._bounds4_const, self._alpha4,
-                           self._beta4, q[7:], v[6:], P, ws["c"], A, ws["bl"], ws["bu"])
+            self._assemble(T.J, T.Jdqd, T.hand_pos, T.velocity, slot, self._k_index, rows, self._k_law_on, self._k_law,
+                           self._a_max, self._k_w, self._k_cmd, T.Jcom, self._com_gains, com_ref, T.com, T.vcom, T.acom_drift,
+                           self._sqrt_wc, T.base_rotation, omega_dot, self._sqrt_wb, J_extra, b_extra, refresh, self._lambda2,
+                           ws["An"], self._bt, self._proj, dq_p, s["posture_stiffness"], s["posture_damping"], s["posture"],
+                           s["regularization"], T.M, T.h, Jc, Jc_drift, v, s["contact_damping"], fz[0], fz[1], self.tau_max_a,
+                           self._bounds4_const, self._alpha4, self._beta4, q[7:], v[6:], P, ws["c"], A, ws["bl"], ws["bu"])
         except np.linalg.LinAlgError as e:
+            singular = e
+        commanded = {name: self._k_cmd[j, : rows[j]].copy() for j, name in enumerate(names)}
+        if singular is not None:
             self._proj_key = None
-            return self._fallback(q, v, f"task Jacobian system singular ({e})", commanded,
+            return self._fallback(q, v, f"task Jacobian system singular ({singular})", commanded,
                                   {"terms": t1 - t0}, t0, time.perf_counter(), {"active": active, "com_ref": com_ref})
         if refresh:
             self._proj_key, self._proj_age = rows_key, 0
