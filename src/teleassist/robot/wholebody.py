@@ -364,6 +364,7 @@ class WholeBodyQP:
         self._k_index = np.zeros(nh, dtype=np.int64)
         self._k_rows = np.zeros(nh, dtype=np.int64)
         self._no_rows, self._no_rhs = np.zeros((0, self.nv)), np.zeros(0)
+        self._steady: list | None = None  # the active contacts while none ramps (see step)
         self._torque_rows_hold = 0  # steps left during which the torque rows stay in the QP
         self.com_ref: np.ndarray | None = None
         self.base_rotation_ref = np.eye(3)
@@ -383,6 +384,7 @@ class WholeBodyQP:
         if len(self._contacts) == 1:
             raise InputError("remove_contact: cannot remove the last contact (nothing would hold the robot)")
         self._contacts[name][1] = -self.control_dt / max(float(duration), self.control_dt)
+        self._steady = None
 
     def add_contact(self, name: str, duration: float = 0.2) -> None:
         """Make foot ``name`` a contact where its sole is now, its force ramping up over ``duration`` [s]."""
@@ -392,6 +394,7 @@ class WholeBodyQP:
             raise InputError(f"add_contact: {name!r} is already in contact")
         self._contacts[name] = [0.0, self.control_dt / max(float(duration), self.control_dt), None]
         self._swing.pop(name, None)
+        self._steady = None
 
     def set_foot_target(self, name: str, placement: pin.SE3) -> None:
         """Where the free foot ``name`` should be (world placement of its sole frame, e.g. lifted 5 cm)."""
@@ -405,6 +408,7 @@ class WholeBodyQP:
         """Forget the sole, CoM and base references (taken again at the next step)."""
         for c in self._contacts.values():
             c[2] = None
+        self._steady = None
         self.com_ref = None
         self._centre_key = None
         self._proj_key = None
@@ -450,23 +454,31 @@ class WholeBodyQP:
         s = self.settings
         nv = self.nv
 
-        # --- contact bookkeeping (ramps, references) ------------------------------------------
-        active = []
-        for k, f in enumerate(self.feet):
-            c = self._contacts.get(f.name)
-            if c is None:
-                continue
-            if c[2] is None:
-                c[2] = pin.SE3(T.foot_placement[k])
-            if c[1] != 0.0:
-                c[0] = min(1.0, max(0.0, c[0] + c[1]))
-                if c[0] >= 1.0:
-                    c[1] = 0.0
-                elif c[0] <= 0.0 and c[1] < 0.0:
-                    del self._contacts[f.name]
-                    self._swing.setdefault(f.name, c[2])  # the free foot is held where it stood
+        # --- contact bookkeeping (ramps, references); cached while no contact ramps or changes ------------
+        active = self._steady
+        if active is None:
+            active = []
+            for k, f in enumerate(self.feet):
+                c = self._contacts.get(f.name)
+                if c is None:
                     continue
-            active.append((k, f, c))
+                if c[2] is None:
+                    c[2] = pin.SE3(T.foot_placement[k])
+                if c[1] != 0.0:
+                    c[0] = min(1.0, max(0.0, c[0] + c[1]))
+                    if c[0] >= 1.0:
+                        c[1] = 0.0
+                    elif c[0] <= 0.0 and c[1] < 0.0:
+                        del self._contacts[f.name]
+                        self._swing.setdefault(f.name, c[2])  # the free foot is held where it stood
+                        continue
+                active.append((k, f, c))
+            fz = self._fz[:, : len(active)]
+            for j, (k, f, ramp) in enumerate(active):
+                fz[0, j] = ramp[0] * f.f_min
+                fz[1, j] = ramp[0] * f.f_max
+            if all(c[1] == 0.0 for _, _, c in active):
+                self._steady = active
         nc = len(active)
         if self.com_ref is None:
             self.com_ref = np.array(T.com)
@@ -551,9 +563,6 @@ class WholeBodyQP:
 
         # --- rows, projector, constraints, cost and bounds in one call (numba, or the same source in numpy)
         fz = self._fz[:, :nc]
-        for j, (k, f, ramp) in enumerate(active):
-            fz[0, j] = ramp[0] * f.f_min
-            fz[1, j] = ramp[0] * f.f_max
         if not q.flags.writeable:  # one compiled signature (numba specialises on read-only arrays)
             q = q.copy()
         if not v.flags.writeable:
@@ -625,15 +634,20 @@ class WholeBodyQP:
             reason = f"acceleration bound violated by {accel_violation:.3g} rad/s²"
         if reason:
             return self._fallback(q, v, reason, commanded, timings, t0, t3, extra, violation, accel_violation)
-        qdd = x[:nv]
+        qdd = x[:nv]  # x is this step's own array: views are safe
         tau = tau.copy()
-        wrenches = {f.name: x[nv + 6 * j : nv + 6 * j + 6].copy() for j, (_, f, _) in enumerate(active)}
+        W = x[nv:].reshape(nc, 6)
+        wrenches, cop = {}, {}
+        for j, w in enumerate(W.tolist()):  # feet (≤ 2)
+            name = active[j][1].name
+            wrenches[name] = W[j]
+            cop[name] = np.array([-w[4] / w[2], w[3] / w[2]]) if w[2] > 1e-9 else np.full(2, np.nan)
         t4 = time.perf_counter()
         timings["checks"] = t4 - t3
         timings["total"] = t4 - t0
         return WholeBodyStepResult(
             tau, qdd, "ok", "", residual, violation, accel_violation, commanded, timings,
-            contact_wrenches=wrenches, cop={k: _cop(w) for k, w in wrenches.items()}, com=T.com.copy(), com_ref=com_ref,
+            contact_wrenches=wrenches, cop=cop, com=T.com.copy(), com_ref=com_ref,
             contact_ramp={f.name: ramp[0] for _, f, ramp in active},
         )
 
