@@ -5,7 +5,7 @@ Closed loop at 1 kHz in :class:`teleassist.sim.feet.StandingWorld`, both hands t
 :meth:`WholeBodyQP.step` and its parts (Pinocchio terms, assembly, solve, checks). Baseline in the
 same run and rotation: ``pinocchio.computeAllTerms`` at the same states. Prints a markdown table.
 
-    python3 benchmarks/wholebody.py [--steps 2000] [--solver daqp] [--solver qpsolvers:proxqp ...]
+    python3 benchmarks/wholebody.py [--steps 2000] [--repeats 3] [--solver daqp] [--solver qpsolvers:proxqp ...]
 """
 
 from __future__ import annotations
@@ -32,9 +32,9 @@ def targets_at(t, centre):
     return out
 
 
-def bench(robot, solver, steps):
+def bench(robot, solver, steps, lazy=True):
     world = StandingWorld(robot)
-    qp = WholeBodyQP(robot, solver=solver)
+    qp = WholeBodyQP(robot, solver=solver, lazy_torque_rows=float(lazy))
     d = robot.model.createData()
     pin.framesForwardKinematics(robot.model, d, robot.q_default)
     centre = {h.name: robot.hand_placement(d, h).translation.copy() for h in robot.hands}
@@ -68,31 +68,49 @@ def bench(robot, solver, steps):
 def main(argv=None):
     ap = argparse.ArgumentParser(description="Whole-body (floating-base Talos standing) QP step and simulation speed")
     ap.add_argument("--steps", type=int, default=2000)
-    ap.add_argument("--quick", action="store_true", help="500 steps per solver")
+    ap.add_argument("--repeats", type=int, default=3, help="runs per configuration (medians pooled over all)")
+    ap.add_argument("--quick", action="store_true", help="500 steps, 1 run per configuration")
     ap.add_argument("--solver", action="append")
     args = ap.parse_args(argv)
     if args.quick:
-        args.steps = 500
+        args.steps, args.repeats = 500, 1
     robot = load_robot("talos")
     solvers = args.solver or ["daqp", "qpsolvers:proxqp"]
-    print(f"load average {os.getloadavg()[0]:.2f}; {args.steps} closed-loop steps per solver, talos standing, hands on circles")
-    print("QP: 46 variables, 18 equalities, 50 inequality rows (28 torque + 2 × 11 contact), 28 bounds\n")
-    print("| solver | step median [µs] | step p99 [µs] | terms | assembly | solve | checks | computeAllTerms | step / computeAllTerms | max floating-base residual [N·m] | max torque excess [N·m] | statuses |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    configs = [(s, True) for s in solvers] + [(s, False) for s in solvers if s == "daqp"]
+    print(f"load average {os.getloadavg()[0]:.2f}; {args.repeats} × {args.steps} closed-loop steps per configuration, "
+          "talos standing, hands on circles")
+    print("QP: 46 variables (34 q̈ + 2 × 6 wrench), 18 equalities, 22 contact rows (2 × 11), 28 q̈ bounds; the 28 torque "
+          "rows enter when a torque nears its limit (lazy) or always\n")
+    print("step = wall time of the whole WholeBodyQP.step call; terms/assembly/solve/checks its parts; computeAllTerms "
+          "the baseline at the same states\n")
+    print("| solver | torque rows | step median [µs] | step p99 [µs] | terms | assembly | solve | checks | computeAllTerms | "
+          "step / computeAllTerms | max floating-base residual [N·m] | max torque excess [N·m] | statuses |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     sim_rows = []
-    for s in solvers:
-        rec, status, residual, viol, n_var, world = bench(robot, s, args.steps)
-        sim_rows.append((s, float(np.sum(rec["wall"])), float(np.sum(rec["sim"])), len(rec["sim"]) * world.control_dt))
+    for s, lazy in configs:
+        pooled = {}
+        statuses, residual, viol = {}, 0.0, 0.0
+        for _ in range(args.repeats):
+            rec, status, res_k, viol_k, n_var, world = bench(robot, s, args.steps, lazy)
+            for k, v in rec.items():
+                pooled.setdefault(k, []).extend(v)
+            for k, v in status.items():
+                statuses[k] = statuses.get(k, 0) + v
+            residual, viol = max(residual, res_k), max(viol, viol_k)
+        rec = pooled
+        sim_rows.append((s, lazy, float(np.sum(rec["wall"])), float(np.sum(rec["sim"])), len(rec["sim"]) * world.control_dt))
         med = {k: 1e6 * float(np.median(v)) for k, v in rec.items()}
-        p99 = 1e6 * float(np.percentile(rec["total"], 99))
-        print(f"| {s} | {med['total']:.0f} | {p99:.0f} | {med['terms']:.0f} | {med['assembly']:.0f} | {med['solve']:.0f} | {med['checks']:.0f} | "
-              f"{med['baseline']:.0f} | {med['total'] / med['baseline']:.1f} | {residual:.1e} | {viol:.1e} | {status} |")
+        p99 = 1e6 * float(np.percentile(rec["wall"], 99))
+        print(f"| {s} | {'lazy' if lazy else 'always'} | {med['wall']:.0f} | {p99:.0f} | {med['terms']:.0f} | {med['assembly']:.0f} | "
+              f"{med['solve']:.0f} | {med['checks']:.0f} | {med['baseline']:.0f} | {med['wall'] / med['baseline']:.1f} | "
+              f"{residual:.1e} | {viol:.1e} | {statuses} |")
     print("\nWall time per simulated second (StandingWorld.step with two 6-D foot contacts + the QP step; the loop's")
     print("observation and target building excluded):\n")
-    print("| solver | control [s/s] | simulation [s/s] | total [s/s] | faster than real time |")
-    print("|---|---|---|---|---|")
-    for s, ctrl, sim, simulated in sim_rows:
-        print(f"| {s} | {ctrl / simulated:.2f} | {sim / simulated:.2f} | {(ctrl + sim) / simulated:.2f} | {simulated / (ctrl + sim):.1f}× |")
+    print("| solver | torque rows | control [s/s] | simulation [s/s] | total [s/s] | faster than real time |")
+    print("|---|---|---|---|---|---|")
+    for s, lazy, ctrl, sim, simulated in sim_rows:
+        print(f"| {s} | {'lazy' if lazy else 'always'} | {ctrl / simulated:.2f} | {sim / simulated:.2f} | "
+              f"{(ctrl + sim) / simulated:.2f} | {simulated / (ctrl + sim):.1f}× |")
 
 
 if __name__ == "__main__":

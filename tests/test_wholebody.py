@@ -324,6 +324,8 @@ def test_torque_rows_enter_when_a_limit_is_reached_and_give_the_full_qp_optimum(
     x = _full_qp_solution(qp)
     assert x is not None
     assert np.abs(out.qdd - x[: talos.nv]).max() < 1e-6 * (1.0 + np.abs(x).max())
+    always = WholeBodyQP(weak, lazy_torque_rows=0).step(talos.q_default, np.zeros(talos.nv), {})
+    assert always.status == "ok" and np.abs(always.tau - out.tau).max() < 1e-6
     # without a limit in reach the rows leave again after torque_rows_hold steps
     qp2 = WholeBodyQP(talos, torque_rows_hold=3)
     qp2._torque_rows_hold = 3

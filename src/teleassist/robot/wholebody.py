@@ -40,7 +40,16 @@ compensation through the feet, f = argmin ‖J_c,uᵀ f − g_u‖, τ = S(g −
 ±τ_max) with ``status = "fallback"`` and the reason. τ is zero on the six free-flyer rows, always.
 
 Sizes for Talos (``robots/talos.toml``, two feet): 46 variables, 18 equalities, 50 inequality rows
-(28 torque + 2 × 11 contact), 28 bounds.
+(2 × 11 contact + 28 torque), 28 bounds.
+
+Speed (``benchmarks/wholebody.py``): the torque rows come last and are left out of the first solve
+(``lazy_torque_rows``): when its solution keeps every torque within its limit it is the optimum of
+the whole QP too (adding constraints that the optimum satisfies does not move it); otherwise the
+QP is solved again with them, and they stay in while a torque is within 1 % of its limit
+(``torque_rows_hold`` steps). DAQP eliminates the equalities itself (``eq_reduction``). The task
+rows, the projector, the cost, the constraint matrix and the bounds are filled by one numba kernel
+(:func:`teleassist.robot._kernels.wb_assemble`; ``assembly="numpy"`` runs the same source in numpy,
+the reference the tests compare it with), the residual checks by another (``wb_check``).
 """
 
 from __future__ import annotations
@@ -244,7 +253,8 @@ class WholeBodyQP:
     "qpsolvers:<name>" (generic path through ``qpsolvers.solve_problem``, e.g. "qpsolvers:proxqp").
     ``feet``: the contacts (default :func:`load_feet` from the robot's TOML); every foot starts in
     contact with its sole where it is at the first step (or at ``q_default``). ``control_dt`` [s] is
-    the step used by the contact ramps. ``settings`` override the defaults in
+    the step used by the contact ramps. ``assembly``: "auto" (the numba kernels when numba imports),
+    "numba" or "numpy" (the kernels' source run by numpy). ``settings`` override the defaults in
     :attr:`DEFAULT_SETTINGS` and the robot's weights/QP settings (hand_linear, hand_angular,
     posture_stiffness, posture_damping, limit_horizon, max_hand_acceleration, ...).
     """
@@ -277,6 +287,7 @@ class WholeBodyQP:
         "friction_tolerance": 1e-5,  # [N] friction/CoP rows
         "fallback_damping": 2.0,  # joint damping of the safe command, per unit of tau_max [s/rad]
         "torque_rows_hold": 50,  # steps the torque rows stay in the QP after a torque came within 1 % of its limit
+        "lazy_torque_rows": 1.0,  # 1: solve without the torque rows first (see step); 0: always with them
     }
 
     def __init__(self, robot: Robot, solver: str = "daqp", *, feet: tuple[FootContact, ...] | None = None,
@@ -594,7 +605,7 @@ class WholeBodyQP:
 
         # --- solve: first without the torque rows (rarely active; same optimum when the solution keeps
         # within the limits), then, if a limit is exceeded, with them (kept for ``torque_rows_hold`` steps)
-        full = self._torque_rows_hold > 0
+        full = self._torque_rows_hold > 0 or not s["lazy_torque_rows"]
         try:
             x, ok, message = self._solve(ws, full)
         except Exception as e:  # a solver must never take the robot down
