@@ -1,4 +1,4 @@
-"""Simulator speed: wall time per simulated second, talos_upper holding the valve and turning it.
+"""Simulator speed: wall time per simulated second, a Talos holding the valve and turning it.
 
 The closed loop of ``teleassist.sim.run`` at 1 kHz: the world (robot + valve, a 3-D grasp constraint,
 stiction solved in the step) and the QP inverse-dynamics layer (``QPInverseDynamics``, hand impedance
@@ -6,9 +6,11 @@ along the rim) in the loop. The time is split into simulation (``World.step`` an
 control (the controller's ``step``) and the rest of the loop (logging, operator). Baselines measured in
 the same run: the same loop with a Cartesian-impedance controller (J^T, no QP), and a bare
 ``pinocchio.aba`` + ``integrate`` step of the robot alone (the cheapest possible simulator step).
-Medians of repeated runs; the machine is shared, so compare ratios.
+Two robots: ``talos_upper`` (fixed base, ``World``) and ``talos`` standing on its feet
+(``StandingWorld``: the soles as unilateral contacts with friction, the whole-body QP
+``WholeBodyQP`` in the loop). Medians of repeated runs; the machine is shared, so compare ratios.
 
-    python3 benchmarks/sim.py            # 5 runs of 4 s
+    python3 benchmarks/sim.py            # 5 runs of 4 s per row
     python3 benchmarks/sim.py --quick    # 3 runs of 1 s
 """
 
@@ -27,10 +29,9 @@ from teleassist.robot import load_robot
 from teleassist.sim import ControlOutput, Valve, World, run
 from teleassist.sim.controllers import HandImpedanceController
 
-try:
-    from teleassist.robot.qpid import HandTarget, QPInverseDynamics
-except ImportError:  # the QP layer is not there yet
-    QPInverseDynamics = None
+from teleassist.robot.qpid import HandTarget, QPInverseDynamics
+from teleassist.robot.wholebody import WholeBodyQP
+from teleassist.sim.feet import StandingWorld
 
 
 class Timer:
@@ -61,10 +62,11 @@ def turn_reference(valve: Valve, turn: float, period: float):
 
 
 class QPTurner:
-    """The QP layer tracking the rim with a force-level impedance (K [N/m], D [N·s/m])."""
+    """The QP layer tracking the rim with a force-level impedance (K [N/m], D [N·s/m]); ``layer`` is
+    QPInverseDynamics (fixed base) or WholeBodyQP (floating base, feet in contact)."""
 
-    def __init__(self, robot, ref, stiffness: float = 1500.0, damping: float = 80.0) -> None:
-        self.qp = QPInverseDynamics(robot)
+    def __init__(self, robot, ref, stiffness: float = 1500.0, damping: float = 80.0, layer=QPInverseDynamics) -> None:
+        self.qp = layer(robot)
         self.ref, self.K, self.D = ref, stiffness, damping
         self.fallbacks = 0
 
@@ -76,7 +78,7 @@ class QPTurner:
 
 
 def one_run(robot, valve, controller_factory, duration: float) -> dict:
-    world = World(robot, [valve], joint_damping=0.1)
+    world = (StandingWorld if robot.floating_base else World)(robot, [valve], joint_damping=0.1)
     assert world.grasp("right", "valve"), world.last_grasp_refusal
     ctrl = controller_factory()
     sim, control = Timer(), Timer()
@@ -116,33 +118,38 @@ def main() -> None:
     args = parser.parse_args()
     repeats, duration = (3, 1.0) if args.quick else (5, 4.0)
 
-    robot = load_robot("talos_upper")
-    hand = World(robot).observe().hand_pos[1]
-    valve = Valve.with_handle_at(hand)
-    ref = turn_reference(valve, 0.8, 1.0)
+    rows = {}  # name -> (robot, valve, controller factory)
+    for robot_name in ("talos_upper", "talos"):
+        robot = load_robot(robot_name)
+        hand = (StandingWorld if robot.floating_base else World)(robot).observe().hand_pos[1]
+        valve = Valve.with_handle_at(hand)
+        ref = turn_reference(valve, 0.8, 1.0)
+        if robot.floating_base:
+            rows[f"{robot_name} standing: whole-body QP (WholeBodyQP, daqp)"] = (
+                robot, valve, lambda robot=robot, ref=ref: QPTurner(robot, ref, layer=WholeBodyQP))
+        else:
+            rows[f"{robot_name}: QP layer (QPInverseDynamics, daqp)"] = (robot, valve, lambda robot=robot, ref=ref: QPTurner(robot, ref))
 
-    def jt():
-        return HandImpedanceController(robot, stiffness=1500.0, damping=80.0, targets=lambda t, obs: {"right": ref(t)})
+            def jt(robot=robot, ref=ref):
+                return HandImpedanceController(robot, stiffness=1500.0, damping=80.0, targets=lambda t, obs: {"right": ref(t)})
 
-    rows = {}
-    if QPInverseDynamics is not None:
-        rows["QP layer (QPInverseDynamics, daqp)"] = lambda: QPTurner(robot, ref)
-    rows["J^T impedance (no QP)"] = jt
+            rows[f"{robot_name}: J^T impedance (no QP)"] = (robot, valve, jt)
     # interleaved, so that load from other processes spreads over every row alike
     results = {name: [] for name in rows}
-    abas = []
+    robots = {id(r): r for r, _, _ in rows.values()}
+    abas = {name: [] for name in ("talos_upper", "talos")}
     for _ in range(repeats):
-        for name, factory in rows.items():
+        for name, (robot, valve, factory) in rows.items():
             results[name].append(one_run(robot, valve, factory, duration))
-        abas.append(aba_baseline(robot, duration))
-    aba = statistics.median(abas)
+        for robot in robots.values():
+            abas[robot.name].append(aba_baseline(robot, duration))
 
     def med(rs, key):
         return statistics.median(r[key] for r in rs)
 
     load = os.getloadavg()[0]
     print(
-        f"talos_upper holding the valve and turning it ±0.8 rad, 1 kHz, median of {repeats} runs of {duration:g} s "
+        f"A Talos holding the valve and turning it ±0.8 rad, 1 kHz, median of {repeats} runs of {duration:g} s "
         f"(load average {load:.1f} on {os.cpu_count()} cores)\n"
     )
     print("| loop | wall / sim s | simulation | control | loop rest | real-time factor | valve swing | max grasp error | QP fallbacks |")
@@ -153,11 +160,9 @@ def main() -> None:
             f"| {name} | {wall:.3f} s | {med(rs, 'sim'):.3f} s | {med(rs, 'control'):.3f} s | {med(rs, 'other'):.3f} s "
             f"| {1.0 / wall:.2f}× | {med(rs, 'angle'):.2f} rad | {1e3 * med(rs, 'grasp_error'):.3f} mm | {max(r['fallbacks'] for r in rs)} |"
         )
-    print(f"| baseline: bare aba + integrate, robot alone | {aba:.3f} s | {aba:.3f} s | – | – | {1.0 / aba:.2f}× | – | – | – |")
-    if QPInverseDynamics is None:
-        print("\n(QPInverseDynamics not importable: QP row skipped)")
-    print("\nFloating-base talos standing (feet as contacts, WholeBodyQP): `python3 benchmarks/wholebody.py` "
-          "prints its wall time per simulated second, split into control and simulation.")
+    for name, values in abas.items():
+        aba = statistics.median(values)
+        print(f"| baseline: bare aba + integrate, {name} alone | {aba:.3f} s | {aba:.3f} s | – | – | {1.0 / aba:.2f}× | – | – | – |")
 
 
 if __name__ == "__main__":

@@ -291,3 +291,21 @@ def test_numpy_assembly_also_achieves_the_desired_accelerations(robots):
     _assert_no_bound_active(qp, q, v, res)
     for h, a in desired.items():
         np.testing.assert_allclose(_achieved(robot, q, v, res.qdd, h)[:3], a, atol=1e-6)
+
+
+@pytest.mark.parametrize("name", ["talos_upper", "talos"])
+def test_inverse_operational_space_inertia_is_j_minv_jt(name):
+    """Λ⁻¹ = J M⁻¹ Jᵀ from the LAPACK Cholesky path equals the one through an explicit inverse to 1e-12
+    (relative); the factor is lower triangular with L Lᵀ = M."""
+    from teleassist.robot.qpid import DynamicsTerms
+
+    robot = load_robot(name)
+    T = DynamicsTerms(robot)
+    q = pin.integrate(robot.model, robot.q_default, 0.3 * np.random.default_rng(2).standard_normal(robot.nv))
+    T.update(q, np.zeros(robot.nv))
+    L = T.cholesky()
+    assert np.allclose(np.triu(L, 1), 0.0) and np.abs(L @ L.T - T.M).max() < 1e-10 * np.abs(T.M).max()
+    for i in range(len(robot.hands)):
+        J = T.J[i, :3]
+        ref = J @ np.linalg.inv(T.M) @ J.T
+        assert np.abs(T.inverse_lambda(i) - ref).max() < 1e-12 * (1.0 + np.abs(ref).max())
