@@ -356,3 +356,16 @@ def test_terms_drift_and_base_velocity_match_pinocchio_second_order_kinematics(t
     assert np.abs(T.acom_drift - d.acom[0]).max() < 1e-12
     w = d.oMi[1].rotation @ d.v[1].angular
     assert np.abs(T.base_omega - w).max() < 1e-12
+
+
+@pytest.mark.parametrize("assembly", ["numba", "numpy"])
+def test_an_indefinite_task_system_falls_back_safely(talos, assembly):
+    """If A_nA_nᵀ + λ²I cannot be factored, the step says so and returns the finite safe command."""
+    qp = WholeBodyQP(talos, assembly=assembly)
+    qp._lambda2 = -1e6  # makes the projector's system indefinite
+    res = qp.step(talos.q_default, np.zeros(talos.nv), {"left": HandTarget(acceleration=[0.0, 0.0, 1.0])})
+    assert res.status == "fallback" and "singular" in res.reason, res.reason
+    assert np.all(np.isfinite(res.tau)) and np.all(np.abs(res.tau) <= talos.tau_max + 1e-9)
+    assert np.all(res.tau[:6] == 0.0)
+    qp._lambda2 = 1e-6  # and the next step, with a sound system, solves again
+    assert qp.step(talos.q_default, np.zeros(talos.nv), {}).status == "ok"
