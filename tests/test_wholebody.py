@@ -271,9 +271,16 @@ def test_compiled_assembly_matches_the_numpy_source(talos):
                             acceleration=[0.0, 0.0, 1.0], weight=[1.0, 2.0, 3.0]),  # saturated spring, no damping
          "right": HandTarget(position=[0.3, -0.3, 0.9], stiffness=100.0, damping=20.0, rotation=np.eye(3),
                              angular_stiffness=50.0, angular_damping=10.0)},
+        {"left": HandTarget(acceleration=[0.3, 0.0, -0.5], rotation=pin.rpy.rpyToMatrix(0.3, -0.2, 2.0),  # the assistant's
+                            angular_stiffness=[100.0, 200.0, 300.0], angular_damping=20.0, angular_weight=2.0),
+         "right": HandTarget(acceleration=[0.0, 0.1, 0.0], angular_acceleration=[1.0, -2.0, 0.5]),
+         },
+        {"right": HandTarget(acceleration=[0.0, 0.0, 0.0], rotation=pin.rpy.rpyToMatrix(3.1, 0.0, 0.0),  # far: saturated
+                             angular_stiffness=500.0, angular_velocity=[0.1, 0.0, 0.0], angular_damping=5.0,
+                             angular_acceleration=[0.0, 1.0, 0.0])},
     ]
-    for trial in range(6):
-        targets = cases[trial % 2]
+    for trial in range(8):
+        targets = cases[trial % 4]
         q, v = _random_state(talos, rng)
         a, b = fast.step(q, v, targets), ref.step(q, v, targets)
         for name, t in targets.items():  # the kernel's law is commanded_acceleration's
@@ -282,6 +289,7 @@ def test_compiled_assembly_matches_the_numpy_source(talos):
             assert np.allclose(b.commanded[name], law, rtol=1e-12, atol=1e-12), name
         assert a.status == b.status == "ok", (a.reason, b.reason)
         wa, wb = fast._workspaces[(0, 1)], ref._workspaces[(0, 1)]
+        assert np.array_equal(fast._bt, ref._bt) or np.allclose(fast._bt, ref._bt, rtol=1e-12, atol=1e-12)
         for key in ("P", "c", "A", "bl", "bu"):
             assert np.allclose(wa[key], wb[key], rtol=1e-12, atol=1e-9), key
         assert np.abs(a.tau - b.tau).max() < 1e-6 * (1.0 + np.abs(b.tau).max())
@@ -369,3 +377,22 @@ def test_an_indefinite_task_system_falls_back_safely(talos, assembly):
     assert np.all(res.tau[:6] == 0.0)
     qp._lambda2 = 1e-6  # and the next step, with a sound system, solves again
     assert qp.step(talos.q_default, np.zeros(talos.nv), {}).status == "ok"
+
+
+def test_kernel_log3_matches_pinocchio_including_near_zero_and_pi():
+    """_kernels.log3 against pinocchio.log3 to 1e-9 rad on random rotations, tiny angles and angles
+    within 1e-3 rad of π (the branch through the symmetric part); at π exactly, exp3 of it is R."""
+    from teleassist.robot._kernels import log3
+
+    rng = np.random.default_rng(11)
+    axes = rng.standard_normal((300, 3))
+    axes /= np.linalg.norm(axes, axis=1)[:, None]
+    angles = np.concatenate([rng.uniform(0, np.pi, 100), 10.0 ** rng.uniform(-9, -2, 100), np.pi - 10.0 ** rng.uniform(-8, -3, 100)])
+    for n, a in zip(axes, angles):
+        R = pin.exp3(a * n)
+        assert np.abs(log3(R) - pin.log3(R)).max() < 1e-9, (a, n)
+    for n in axes[:20]:
+        R = pin.exp3(np.pi * n)
+        w = log3(R)
+        assert abs(np.linalg.norm(w) - np.pi) < 1e-9 and np.abs(pin.exp3(w) - R).max() < 1e-9
+    assert np.array_equal(log3(np.eye(3)), np.zeros(3))

@@ -173,6 +173,37 @@ else:  # pragma: no cover - numba is a declared dependency
         return np.linalg.solve(L, B)
 
 
+@njit(cache=True)
+def log3(R):  # pragma: no cover - compiled
+    """ω = log(R) (3,) [rad] of a rotation matrix, θ = |ω| ∈ [0, π] (pinocchio.log3's result; at θ = π
+    either of the two opposite axes). θ = atan2(|v|/2, (tr R − 1)/2) with v = vee(R − Rᵀ) = 2 sin θ n;
+    near π the axis comes from the symmetric part, R + Rᵀ = 2 cos θ I + 2 (1 − cos θ) n nᵀ."""
+    vx, vy, vz = R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]
+    s2 = math.sqrt(vx * vx + vy * vy + vz * vz)  # 2 sin θ
+    c = 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)
+    theta = math.atan2(0.5 * s2, c)
+    out = np.empty(3)
+    if theta > math.pi - 1e-3:
+        oc = 1.0 - min(max(c, -1.0), 1.0)  # 1 − cos θ ≈ 2
+        k = 0
+        for j in range(1, 3):
+            if R[j, j] > R[k, k]:
+                k = j
+        nk = math.sqrt(max((R[k, k] - c) / oc, 0.0))
+        for j in range(3):
+            out[j] = nk if j == k else (R[j, k] + R[k, j]) / (2.0 * oc * nk)
+        if out[0] * vx + out[1] * vy + out[2] * vz < 0.0:  # the axis along 2 sin θ n
+            for j in range(3):
+                out[j] = -out[j]
+        norm = math.sqrt(out[0] * out[0] + out[1] * out[1] + out[2] * out[2])
+        for j in range(3):
+            out[j] *= theta / norm
+    else:
+        f = 0.5 if s2 < 1e-12 else theta / s2  # θ / (2 sin θ) → 1/2 as θ → 0
+        out[0], out[1], out[2] = f * vx, f * vy, f * vz
+    return out
+
+
 # --------------------------------------------------------------------------------------------------
 # whole-body (floating base, feet in contact): :class:`teleassist.robot.wholebody.WholeBodyQP`
 #
@@ -184,17 +215,21 @@ else:  # pragma: no cover - numba is a declared dependency
 
 
 @njit(cache=True)
-def wb_assemble(J, Jdqd, hand_pos, hand_vel, n_slots, hand_index, hand_rows, hand_law, law, a_max, w_rows, a_cmd,
+def wb_assemble(J, Jdqd, hand_pos, hand_rot, hand_vel, n_slots, hand_index, hand_rows, hand_law, law, R_ref, a_max,
+                alpha_max, w_rows, a_cmd,
                 Jcom, com_gains, com_ref, com, vcom, acom_drift, sqrt_wc, R, omega_dot, sqrt_wb,
                 J_extra, b_extra, refresh, lambda2, An, bt, proj,
                 dq_p, kp, kd_p, w_p, eps, M, h, Jc, Jc_drift, v, kd, fz_lo, fz_hi, tau_max_a,
                 bounds_const, alpha4, beta4, q_a, v_a, P, c, A, bl, bu):  # pragma: no cover - compiled
     """Fill the whole-body QP; return the number of task rows.
 
-    Hands: a slot with ``hand_law[s]`` true has its linear command computed here from ``law[s]``
-    (3, 9) = [K | D | p_ref | v_ref | ẍ_ff]: ẍ = ẍ_ff + sat_{a_max}(K (p_ref − p)) + D (v_ref − ṗ)
-    (:meth:`QPInverseDynamics.commanded_acceleration`'s law for a linear target in acceleration
-    units), written into ``a_cmd[s, :3]``; the other slots bring their command in ``a_cmd``.
+    Hands: a slot with ``hand_law[s]`` > 0 has its command computed here
+    (:meth:`QPInverseDynamics.commanded_acceleration`'s law for a target in acceleration units) from
+    ``law[s]`` (6, 9): rows 0–2 [K | D | p_ref | v_ref | ẍ_ff], ẍ = ẍ_ff + sat_{a_max}(K (p_ref − p))
+    + D (v_ref − ṗ) (K = D = 0 without a reference position); for a 6-row slot rows 3–5
+    [K_r | D_r | ω_ref | α_ff | ·], α = α_ff + sat_{α_max}(K_r log3(R_ref Rᵀ)) + D_r (ω_ref − ω)
+    when ``hand_law[s]`` is 2 (a reference rotation ``R_ref[s]``), α = α_ff when it is 1; into
+    ``a_cmd[s]``. Slots with ``hand_law[s]`` = 0 bring their command in ``a_cmd``.
     Task rows A_t q̈ ≈ b_t (weighted) into ``An[r0:]``, ``bt`` (A_n = [J_c; A_t] is ``An[:r0 + m]``):
     per hand slot the rows of J[i] times ``w_rows`` (W½), b = W½ (ẍ_cmd − J̇q̇); the CoM rows
     W_c½ J_com, W_c½ (c̈_des − J̇_com q̇) with c̈_des = K_c (c_ref − c) − D_c ċ (``com_gains`` (2, 3):
@@ -225,6 +260,22 @@ def wb_assemble(J, Jdqd, hand_pos, hand_vel, n_slots, hand_index, hand_rows, han
                 for k in range(3):
                     acc += L[r, 3 + k] * (L[k, 7] - hand_vel[i, k])
                 a_cmd[s, r] = scale * a_cmd[s, r] + acc + L[r, 8]
+            if hand_rows[s] == 6:
+                for r in range(3):
+                    a_cmd[s, 3 + r] = L[3 + r, 7]  # α_ff
+                if hand_law[s] == 2:
+                    w = log3(R_ref[s] @ hand_rot[i].T)
+                    sp = np.zeros(3)
+                    for r in range(3):
+                        for k in range(3):
+                            sp[r] += L[3 + r, k] * w[k]
+                    n2 = sp[0] * sp[0] + sp[1] * sp[1] + sp[2] * sp[2]
+                    scale = alpha_max / math.sqrt(n2) if n2 > alpha_max * alpha_max else 1.0
+                    for r in range(3):
+                        acc = 0.0
+                        for k in range(3):
+                            acc += L[3 + r, 3 + k] * (L[3 + k, 6] - hand_vel[i, 3 + k])
+                        a_cmd[s, 3 + r] += scale * sp[r] + acc
         for k in range(hand_rows[s]):
             w = w_rows[s, k]
             An[r0 + m] = w * J[i, k]

@@ -211,6 +211,7 @@ class WholeBodyTerms(DynamicsTerms):
         self.base_rotation = np.eye(3)
         self.base_omega = np.zeros(3)
         self.hand_pos = np.zeros((len(robot.hands), 3))  # world position of each hand's controlled point [m]
+        self.hand_rot = np.zeros((len(robot.hands), 3, 3))  # and its rotation
         self._J_flat = self.J.reshape(-1, nv)  # views for one 2-D matmul
         self._velocity_flat = self.velocity.reshape(-1)
 
@@ -231,6 +232,7 @@ class WholeBodyTerms(DynamicsTerms):
         for i, fid in enumerate(self.frame_ids):  # hands (2), not joints
             self.placement[i] = oMf = pin.updateFramePlacement(m, d, fid)
             self.hand_pos[i] = oMf.translation
+            self.hand_rot[i] = oMf.rotation
             self.J[i] = pin.getFrameJacobian(m, d, fid, _LWA)
             self.Jdqd[i] = pin.getFrameClassicalAcceleration(m, d, fid, _LWA).vector
         np.matmul(self._J_flat, v, out=self._velocity_flat)
@@ -368,8 +370,9 @@ class WholeBodyQP:
         self._inv_tau_max_a = 1.0 / self.tau_max_a
         nh = len(robot.hands)
         self._k_cmd = np.zeros((nh, 6))  # per hand slot: commanded acceleration, row weights, hand index, rows
-        self._k_law = np.zeros((nh, 3, 9))  # [K | D | p_ref | v_ref | ẍ_ff] of a linear target
-        self._k_law_on = np.zeros(nh, dtype=np.bool_)
+        self._k_law = np.zeros((nh, 6, 9))  # the law's gains and references (see _kernels.wb_assemble)
+        self._k_law_on = np.zeros(nh, dtype=np.int64)  # 0: command given, 1: law, 2: law with a reference rotation
+        self._k_Rref = np.zeros((nh, 3, 3))
         self._com_gains = np.vstack([self._K_com, self._D_com])
         self._k_w = np.zeros((nh, 6))
         self._k_index = np.zeros(nh, dtype=np.int64)
@@ -518,8 +521,8 @@ class WholeBodyQP:
             Jc_drift = np.ascontiguousarray(T.Jc_drift[list(key)].reshape(-1))
 
         # --- task rows A_t q̈ ≈ b_t (weighted): hands, CoM, base orientation, free feet; A_n = [J_c; A_t] --
-        # a linear hand target in acceleration units (the assistant's) has its law evaluated in the kernel;
-        # any other one here (QPInverseDynamics.commanded_acceleration, the same law)
+        # a hand target in acceleration units (the assistant's) has its law evaluated in the kernel; a
+        # force-level one here (QPInverseDynamics.commanded_acceleration, the same law)
         slot = 0
         rows, names = self._k_rows, []
         for name, target in hand_targets.items():  # hands (≤ 2), not joints
@@ -530,22 +533,32 @@ class WholeBodyQP:
                 raise InputError(f"hand_targets[{name!r}]: expected a HandTarget, got {type(target).__name__}")
             w = self._k_w[slot]
             np.multiply(self._sqrt_w_lin, target._sqrt_weight, out=w[:3])
-            if not target._has_angular and target.position is not None and target.impedance == "acceleration":
+            k = 6 if target._has_angular else 3
+            if k == 6:
+                w[3:] = self._sqrt_w_ang * target._sqrt_angular_weight
+            if target.impedance == "acceleration":
                 L = self._k_law[slot]
-                L[:, :3] = target.stiffness
-                L[:, 3:6] = 0.0 if target.damping is None else target.damping
-                L[:, 6] = target.position
-                L[:, 7] = 0.0 if target.velocity is None else target.velocity
-                L[:, 8] = 0.0 if target.acceleration is None else target.acceleration
-                self._k_law_on[slot] = True
-                k = 3
-            else:
-                a = self.commanded_acceleration(i, target)
-                k = a.shape[0]
-                self._k_cmd[slot, :k] = a
-                self._k_law_on[slot] = False
+                if target.position is None:
+                    L[:3, :8] = 0.0
+                else:
+                    L[:3, :3] = target.stiffness
+                    L[:3, 3:6] = 0.0 if target.damping is None else target.damping
+                    L[:3, 6] = target.position
+                    L[:3, 7] = 0.0 if target.velocity is None else target.velocity
+                L[:3, 8] = 0.0 if target.acceleration is None else target.acceleration
+                law = 1
                 if k == 6:
-                    w[3:] = self._sqrt_w_ang * target._sqrt_angular_weight
+                    L[3:, 7] = 0.0 if target.angular_acceleration is None else target.angular_acceleration
+                    if target.rotation is not None:
+                        law = 2
+                        L[3:, :3] = target.angular_stiffness
+                        L[3:, 3:6] = 0.0 if target.angular_damping is None else target.angular_damping
+                        L[3:, 6] = 0.0 if target.angular_velocity is None else target.angular_velocity
+                        self._k_Rref[slot] = target.rotation
+                self._k_law_on[slot] = law
+            else:
+                self._k_cmd[slot, :k] = self.commanded_acceleration(i, target)
+                self._k_law_on[slot] = 0
             self._k_index[slot] = i
             rows[slot] = k
             names.append(name)
@@ -583,8 +596,8 @@ class WholeBodyQP:
             v = v.copy()
         singular = None
         try:
-            self._assemble(T.J, T.Jdqd, T.hand_pos, T.velocity, slot, self._k_index, rows, self._k_law_on, self._k_law,
-                           self._a_max, self._k_w, self._k_cmd, T.Jcom, self._com_gains, com_ref, T.com, T.vcom, T.acom_drift,
+            self._assemble(T.J, T.Jdqd, T.hand_pos, T.hand_rot, T.velocity, slot, self._k_index, rows, self._k_law_on,
+                           self._k_law, self._k_Rref, self._a_max, self._alpha_max, self._k_w, self._k_cmd, T.Jcom, self._com_gains, com_ref, T.com, T.vcom, T.acom_drift,
                            self._sqrt_wc, T.base_rotation, omega_dot, self._sqrt_wb, J_extra, b_extra, refresh, self._lambda2,
                            ws["An"], self._bt, self._proj, dq_p, s["posture_stiffness"], s["posture_damping"], s["posture"],
                            s["regularization"], T.M, T.h, Jc, Jc_drift, v, s["contact_damping"], fz[0], fz[1], self.tau_max_a,
