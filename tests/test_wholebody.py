@@ -396,3 +396,12 @@ def test_kernel_log3_matches_pinocchio_including_near_zero_and_pi():
         w = log3(R)
         assert abs(np.linalg.norm(w) - np.pi) < 1e-9 and np.abs(pin.exp3(w) - R).max() < 1e-9
     assert np.array_equal(log3(np.eye(3)), np.zeros(3))
+
+
+def test_bad_hand_targets_are_input_errors(talos):
+    qp = WholeBodyQP(talos)
+    with pytest.raises(InputError, match="no hand 'nose'"):
+        qp.step(talos.q_default, np.zeros(talos.nv), {"nose": HandTarget(acceleration=[0.0, 0.0, 0.0])})
+    with pytest.raises(InputError, match="expected a HandTarget"):
+        qp.step(talos.q_default, np.zeros(talos.nv), {"left": [0.0, 0.0, 1.0]})
+    assert qp.step(talos.q_default, np.zeros(talos.nv), {}).status == "ok"  # and the layer goes on

@@ -428,21 +428,8 @@ class WholeBodyQP:
         self._proj_key = None
 
     # ------------------------------------------------------------------------------------------
-    def _check_state(self, q, v):
-        if type(q) is not np.ndarray or q.dtype != np.float64:
-            q = np.asarray(q, dtype=float)
-        if type(v) is not np.ndarray or v.dtype != np.float64:
-            v = np.asarray(v, dtype=float)
-        if q.shape != (self.robot.model.nq,):
-            raise InputError(f"q: expected shape ({self.robot.model.nq},), got {q.shape}")
-        if v.shape != (self.nv,):
-            raise InputError(f"v: expected shape ({self.nv},), got {v.shape}")
-        if not math.isfinite(q @ q + v @ v):
-            raise InputError("q, v: non-finite values in the measured state")
-        return q, v
-
+    _check_state = QPInverseDynamics._check_state  # same checks: shapes, finiteness
     commanded_acceleration = QPInverseDynamics.commanded_acceleration  # same law, reads self.terms
-    hand_commands = QPInverseDynamics.hand_commands  # same checks, same law
 
     def _support_centre(self, active) -> np.ndarray:
         """Ramp-weighted mean of the sole centres of the contacts [m] (world), from their references
