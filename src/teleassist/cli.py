@@ -316,7 +316,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("bench", help="run the benchmarks in benchmarks/ (prints their tables)")
     b.add_argument("--quick", action="store_true")
-    b.add_argument("--only", help="comma-separated benchmark names (lqt, qpid, sim)")
+    b.add_argument("--only", help="comma-separated benchmark names (assist, lqt, qpid, sim, wholebody)")
     b.set_defaults(func=cmd_bench)
     return p
 
