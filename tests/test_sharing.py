@@ -90,3 +90,16 @@ def test_bad_inputs():
         fuse(u_model, np.array([[1, 2, 0], [0, 1, 0], [0, 0, 1.0]]), u_op, 1.0)
     with pytest.raises(InputError):
         AuthorityArbiter(mode="boss")
+
+
+def test_covariance_symmetry_tolerance_is_allclose_rtol_1e8():
+    """A covariance off symmetric by 1e-10 (relative) is accepted (and symmetrized); by 1e-6, refused."""
+    S = np.array([[2.0, 1.0, 0.0], [1.0, 2.0, 0.0], [0.0, 0.0, 1.0]])
+    near = S.copy()
+    near[0, 1] += 1e-10
+    f = fuse(u_model, near, u_op, 1.0)
+    assert np.allclose(f.authority, fuse(u_model, S, u_op, 1.0).authority, atol=1e-9)
+    far = S.copy()
+    far[0, 1] += 1e-6
+    with pytest.raises(NotPositiveDefiniteError, match="not symmetric"):
+        fuse(u_model, far, u_op, 1.0)

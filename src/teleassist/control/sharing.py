@@ -26,7 +26,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.linalg as sla
+from scipy.linalg.lapack import dpotrf as _dpotrf, dpotrs as _dpotrs
 
 from ..errors import InputError, NotPositiveDefiniteError
 
@@ -65,7 +65,7 @@ def _vec(x: np.ndarray, name: str, D: int | None = None) -> np.ndarray:
     x = np.asarray(x, dtype=float).reshape(-1)
     if D is not None and x.shape[0] != D:
         raise InputError(f"{name}: expected {D} values, got {x.shape[0]}")
-    if not np.all(np.isfinite(x)):
+    if not np.isfinite(x).all():
         raise InputError(f"{name}: contains NaN or inf")
     return x
 
@@ -78,9 +78,11 @@ def _cov(S: np.ndarray | float, name: str, D: int) -> np.ndarray:
         S = np.diag(S)
     if S.shape != (D, D):
         raise InputError(f"{name}: expected a scalar, ({D},) or ({D}, {D}), got shape {S.shape}")
-    if not np.all(np.isfinite(S)):
+    if not np.isfinite(S).all():
         raise InputError(f"{name}: contains NaN or inf")
-    if not np.allclose(S, S.T, rtol=1e-8, atol=1e-12 * max(1.0, np.abs(S).max())):
+    # np.allclose(S, Sᵀ, rtol=1e-8, atol=1e-12 max(1, max|S|)), written out (it runs every tick)
+    absS = np.abs(S)
+    if (np.abs(S - S.T) > 1e-12 * max(1.0, absS.max()) + 1e-8 * absS.T).any():
         raise NotPositiveDefiniteError(f"{name}: not symmetric")
     return 0.5 * (S + S.T)
 
@@ -88,12 +90,14 @@ def _cov(S: np.ndarray | float, name: str, D: int) -> np.ndarray:
 def nominal_authority(Sigma_model: np.ndarray, Sigma_op: np.ndarray) -> np.ndarray:
     """Operator authority ``Λ = Σ̂_u (Σ̂_u + Σ_op)⁻¹`` (D × D), through a Cholesky solve."""
     S = Sigma_model + Sigma_op
-    try:
-        c = sla.cho_factor(S)
-    except np.linalg.LinAlgError as err:
-        raise NotPositiveDefiniteError("Sigma_model + Sigma_op: not positive definite") from err
+    if not np.isfinite(S).all():
+        raise InputError("Sigma_model + Sigma_op: contains NaN or inf")
+    L, info = _dpotrf(S, lower=1)
+    if info != 0:
+        raise NotPositiveDefiniteError(f"Sigma_model + Sigma_op: not positive definite (dpotrf info {info})")
     # Λ = Σ̂_u S⁻¹  ⇔  Λᵀ = S⁻¹ Σ̂_u (both symmetric)
-    return sla.cho_solve(c, Sigma_model).T
+    X, info = _dpotrs(L, Sigma_model, lower=1)
+    return X.T
 
 
 def fuse(
