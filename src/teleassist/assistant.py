@@ -418,7 +418,16 @@ class Assistant:
         The distance is the smallest over the active components (between two components the hand
         may be near either). It is small when the hand is where the demonstrations were at φ.
         """
-        return float(np.sqrt(self._active(x, phase)[2].min() / self.D))
+        return self._distance(self._active(x, phase))
+
+    def _distance(self, act) -> float:
+        return float(np.sqrt(act[2].min() / self.D))
+
+    def _grip(self, act) -> float:
+        active, lw, m2 = act
+        logit = lw - 0.5 * m2
+        w = np.exp(logit - logit.max())
+        return float(w @ self.model.grip[active] / w.sum())
 
     def grip_state(self, x: np.ndarray, phase: float) -> float:
         """Expected gripper state [0, 1] given the phase *and* where the hands are.
@@ -427,10 +436,7 @@ class Assistant:
         the hands' positions: the gripper closes (or opens) where the demonstrations did, not when
         the clock says so, so a hand that lags at the end of a turn keeps holding until it is there.
         """
-        active, lw, m2 = self._active(x, phase)
-        logit = lw - 0.5 * m2
-        w = np.exp(logit - logit.max())
-        return float(w @ self.model.grip[active] / w.sum())
+        return self._grip(self._active(x, phase))
 
     def _advance_phase(self, t: float, zeta: np.ndarray) -> float:
         """Move φ forward by the elapsed time, slowed when the hands are far (in σ) from where the
@@ -572,8 +578,9 @@ class Assistant:
         # gripper: the model's phase in autonomous mode; the operator's flags where it gives them
         # the gripper changes only where the demonstrations were (within progress_tolerance[1]);
         # far from them it keeps its state: never closes in the air, never drops what it holds
-        if self.progress_distance(x, self.phase) <= self.model.progress_tolerance[1]:
-            self._model_grip = self.grip_state(x, self.phase) > 0.5
+        act = self._active(x, self.phase)  # once for both (progress_distance, grip_state)
+        if self._distance(act) <= self.model.progress_tolerance[1]:
+            self._model_grip = self._grip(act) > 0.5
         model_grip = self._model_grip
         grasp = {}
         for h in self.model.hands:
