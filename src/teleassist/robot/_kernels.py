@@ -32,7 +32,7 @@ def assemble(
     J, Jdqd, n_hands, hand_index, hand_rows, sqrt_w_lin_hand, sqrt_w_ang_hand, sw_lin, sw_ang, a_cmd,
     q, v, q_default, kp, kd, w_p, lambda2, lambda_max2, sigma0, sigma, refresh_sigma, p_diag,
     bounds_const, alpha4, beta4, tau_max, h,
-    Jw, bw, A, X, qdd_p, P, c, lb, ub, lo, hi,
+    Jw, bw, A, qdd_p, P, c, lb, ub, lo, hi,
 ):  # pragma: no cover - compiled; exercised through QPInverseDynamics
     """Fill J̃ (m,nv), b̃, P, c, lb, ub, lo, hi; return (m, σ_min used, ok)."""
     nv = q.shape[0]
@@ -85,31 +85,20 @@ def assemble(
                     acc -= A[a, k] * A[b, k]
                 A[a, b] = acc / d
         if ok:
-            # X = (J̃J̃ᵀ + λ²I)⁻¹ J̃, column by column
-            for j in range(nv):
-                for a in range(m):
-                    acc = Jw[a, j]
-                    for k in range(a):
-                        acc -= A[a, k] * X[k, j]
-                    X[a, j] = acc / A[a, a]
-                for a in range(m - 1, -1, -1):
-                    acc = X[a, j]
-                    for k in range(a + 1, m):
-                        acc -= A[k, a] * X[k, j]
-                    X[a, j] = acc / A[a, a]
-            # c = J̃ᵀ (w_p X q̈_p − b̃) − w_p q̈_p ;  P = J̃ᵀ (J̃ − w_p X) + (w_p + ε) I
+            # with G = J̃J̃ᵀ + λ²I = L Lᵀ and Y = L⁻¹J̃: J̃ᵀG⁻¹J̃ = YᵀY, so (one forward substitution)
+            # c = w_p Yᵀ(Y q̈_p) − J̃ᵀb̃ − w_p q̈_p ;  P = J̃ᵀJ̃ − w_p YᵀY + (w_p + ε) I
+            Y = _forward(A[:m, :m], Jw[:m])
             for a in range(m):
                 acc = 0.0
                 for j in range(nv):
-                    acc += X[a, j] * qdd_p[j]
-                r = w_p * acc - bw[a]
+                    acc += Y[a, j] * qdd_p[j]
                 for j in range(nv):
-                    c[j] += Jw[a, j] * r
+                    c[j] += w_p * Y[a, j] * acc - Jw[a, j] * bw[a]
             for a in range(nv):
                 for b in range(nv):
                     acc = 0.0
                     for k in range(m):
-                        acc += Jw[k, a] * (Jw[k, b] - w_p * X[k, b])
+                        acc += Jw[k, a] * Jw[k, b] - w_p * Y[k, a] * Y[k, b]
                     P[a, b] += acc
     # bounds: C − α q − β q̇ (position upper/lower, velocity upper/lower); torque rows
     for j in range(nv):

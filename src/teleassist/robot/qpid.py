@@ -366,7 +366,6 @@ class QPInverseDynamics:
         self._k_index = np.zeros(H, dtype=np.int64)
         self._k_rows = np.zeros(H, dtype=np.int64)
         self._k_A = np.zeros((6 * H, 6 * H))
-        self._k_X = np.zeros((6 * H, nv))
         self._alpha4_flat = self._alpha4.ravel().copy()
         self._beta4_flat = self._beta4.ravel().copy()
         self._p_diag = cfg["posture"] + cfg["regularization"]
@@ -570,7 +569,7 @@ class QPInverseDynamics:
             T.J, T.Jdqd, slot, self._k_index, self._k_rows, self._k_wlin, self._k_wang, self._sqrt_w_lin, self._sqrt_w_ang,
             self._k_cmd, q, v, self.q_default, self._kp, self._kd, self._w_p, self._lambda2, self._lambda_max2,
             self._sigma0, self._sigma, refresh, self._p_diag, self._bounds4_const, self._alpha4_flat, self._beta4_flat,
-            self.tau_max, T.h, self._Jw, self._bw, self._k_A, self._k_X, self._qdd_p, self._P, self._c,
+            self.tau_max, T.h, self._Jw, self._bw, self._k_A, self._qdd_p, self._P, self._c,
             self._lb, self._ub, self._lo, self._hi,
         )
         self._sigma_age += 1
