@@ -421,16 +421,21 @@ class QPInverseDynamics:
             lb[crossed] = mid[crossed]
             ub[crossed] = mid[crossed]
 
-    def hand_commands(self, hand_targets: Mapping[str, HandTarget]):
-        """Yield ``(name, index, target, commanded acceleration)`` for each hand target, checked where
-        it enters: an unknown hand or a target that is not a :class:`HandTarget` is an InputError."""
-        T = self.terms
+    def checked_hand_targets(self, hand_targets: Mapping[str, HandTarget]):
+        """Yield ``(name, index, target)`` for each hand target, checked where it enters: an unknown
+        hand or a target that is not a :class:`HandTarget` is an InputError."""
+        index = self.terms.index
         for name, target in hand_targets.items():
-            i = T.index.get(name)
+            i = index.get(name)
             if i is None:
                 raise InputError(f"hand_targets: robot {self.robot.name!r} has no hand {name!r}")
             if not isinstance(target, HandTarget):
                 raise InputError(f"hand_targets[{name!r}]: expected a HandTarget, got {type(target).__name__}")
+            yield name, i, target
+
+    def hand_commands(self, hand_targets: Mapping[str, HandTarget]):
+        """Yield ``(name, index, target, commanded acceleration)`` for each checked hand target."""
+        for name, i, target in self.checked_hand_targets(hand_targets):
             yield name, i, target, self.commanded_acceleration(i, target)
 
     def commanded_acceleration(self, i: int, target: HandTarget) -> np.ndarray:

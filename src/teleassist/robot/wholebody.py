@@ -364,7 +364,6 @@ class WholeBodyQP:
         self._lambda2 = cfg["nullspace_damping"] ** 2
         self._proj = np.zeros((self.nv, self.nv))  # A_nᵀ(A_nA_nᵀ + λ²I)⁻¹A_n = I − N, cached
         self._proj_key, self._proj_age = None, 0
-        self._neg_tau_max_a = -self.tau_max_a
         self._tau = np.zeros(self.nv)
         self._fz = np.zeros((2, len(self.feet)))  # normal-force bounds of the active feet (ramped)
         self._inv_tau_max_a = 1.0 / self.tau_max_a
@@ -429,6 +428,7 @@ class WholeBodyQP:
 
     # ------------------------------------------------------------------------------------------
     _check_state = QPInverseDynamics._check_state  # same checks: shapes, finiteness
+    checked_hand_targets = QPInverseDynamics.checked_hand_targets  # same checks: known hand, a HandTarget
     commanded_acceleration = QPInverseDynamics.commanded_acceleration  # same law, reads self.terms
 
     def _support_centre(self, active) -> np.ndarray:
@@ -512,12 +512,7 @@ class WholeBodyQP:
         # force-level one here (QPInverseDynamics.commanded_acceleration, the same law)
         slot = 0
         rows, names = self._k_rows, []
-        for name, target in hand_targets.items():  # hands (≤ 2), not joints
-            i = T.index.get(name)
-            if i is None:
-                raise InputError(f"hand_targets: robot {self.robot.name!r} has no hand {name!r}")
-            if not isinstance(target, HandTarget):
-                raise InputError(f"hand_targets[{name!r}]: expected a HandTarget, got {type(target).__name__}")
+        for name, i, target in self.checked_hand_targets(hand_targets):  # hands (≤ 2), not joints
             w = self._k_w[slot]
             np.multiply(self._sqrt_w_lin, target._sqrt_weight, out=w[:3])
             k = 6 if target._has_angular else 3
@@ -609,21 +604,17 @@ class WholeBodyQP:
         # --- solve: first without the torque rows (rarely active; same optimum when the solution keeps
         # within the limits), then, if a limit is exceeded, with them (kept for ``torque_rows_hold`` steps)
         full = self._torque_rows_hold > 0 or not s["lazy_torque_rows"]
-        try:
-            x, ok, message = self._solve(ws, full)
-        except Exception as e:  # a solver must never take the robot down
-            x, ok, message = None, False, f"{self.solver_name} raised {type(e).__name__}: {e}"
         tau = self._tau
-        if ok:
+        for full in (True,) if full else (False, True):
+            try:
+                x, ok, message = self._solve(ws, full)
+            except Exception as e:  # a solver must never take the robot down
+                x, ok, message = None, False, f"{self.solver_name} raised {type(e).__name__}: {e}"
+            if not ok:
+                break
             checked = self._check(A, x, ws["bl"], ws["bu"], T.h, self.tau_max_a, nv, nc, tau)
-            if not full and checked[3] > s["torque_tolerance"]:
-                full = True
-                try:
-                    x, ok, message = self._solve(ws, True)
-                except Exception as e:
-                    x, ok, message = None, False, f"{self.solver_name} raised {type(e).__name__}: {e}"
-                if ok:
-                    checked = self._check(A, x, ws["bl"], ws["bu"], T.h, self.tau_max_a, nv, nc, tau)
+            if checked[3] <= s["torque_tolerance"]:  # torques within their limits: this is the optimum
+                break
         if full:  # hold the torque rows while a torque is within 1 % of its limit, then release them
             near = ok and float(_max(np.abs(tau[6:]) * self._inv_tau_max_a)) > 0.99
             self._torque_rows_hold = int(s["torque_rows_hold"]) if near else self._torque_rows_hold - 1
