@@ -122,21 +122,29 @@ def test_fallback_at_rest_holds_gravity_through_the_feet(talos):
     assert fz == pytest.approx(mg, rel=1e-3)
 
 
-def test_contact_removal_is_ramped_without_force_jump(talos):
-    """Removing the left foot over 0.5 s: its normal force falls to 0 by at most 2 % of m g per
-    step, the QP stays feasible, then the foot leaves the QP (and the simulator lets it go)."""
-    world = StandingWorld(talos)
-    qp = WholeBodyQP(talos, com_filter=0.15)
+def _left_foot_schedule(robot, steps, events):
+    """Stand for ``steps`` control steps, removing/adding the left contact at the steps of ``events``
+    ({step: ("remove" | "add", ramp duration [s])}); returns (world, qp, left f_z per step,
+    statuses, m g [N])."""
+    world = StandingWorld(robot)
+    qp = WholeBodyQP(robot, com_filter=0.15)
     fz, statuses = [], []
-    for k in range(1800):
-        if k == 600:
-            qp.remove_contact("left", duration=0.5)
+    for k in range(steps):
+        if k in events:
+            action, duration = events[k]
+            (qp.remove_contact if action == "remove" else qp.add_contact)("left", duration=duration)
         o = world.observe()
         res = qp.step(o.q, o.v)
         statuses.append(res.status)
         fz.append(res.contact_wrenches.get("left", np.zeros(6))[2])
         world.step(res.tau)
-    mg = pin.computeTotalMass(talos.model) * 9.81
+    return world, qp, fz, statuses, pin.computeTotalMass(robot.model) * 9.81
+
+
+def test_contact_removal_is_ramped_without_force_jump(talos):
+    """Removing the left foot over 0.5 s: its normal force falls to 0 by at most 2 % of m g per
+    step, the QP stays feasible, then the foot leaves the QP (and the simulator lets it go)."""
+    world, qp, fz, statuses, mg = _left_foot_schedule(talos, 1800, {600: ("remove", 0.5)})
     assert statuses.count("ok") == len(statuses)
     assert np.max(np.abs(np.diff(fz))) < 0.02 * mg
     assert qp.active_contacts == ("right",)
@@ -149,20 +157,7 @@ def test_contact_added_back_ramps_up_and_shares_the_load(talos):
     """Stand on the right foot (left removed over 0.5 s, held in place by its swing task), then add
     the left back over 0.3 s: its force rises by at most 2 % of m g per step and ends carrying more
     than a quarter of the weight, with every step solved."""
-    world = StandingWorld(talos)
-    qp = WholeBodyQP(talos, com_filter=0.15)
-    fz, statuses = [], []
-    for k in range(2800):
-        if k == 600:
-            qp.remove_contact("left", duration=0.5)
-        if k == 1800:
-            qp.add_contact("left", duration=0.3)
-        o = world.observe()
-        res = qp.step(o.q, o.v)
-        statuses.append(res.status)
-        fz.append(res.contact_wrenches.get("left", np.zeros(6))[2])
-        world.step(res.tau)
-    mg = pin.computeTotalMass(talos.model) * 9.81
+    world, qp, fz, statuses, mg = _left_foot_schedule(talos, 2800, {600: ("remove", 0.5), 1800: ("add", 0.3)})
     assert statuses.count("ok") == len(statuses)
     assert np.max(np.abs(np.diff(fz))) < 0.02 * mg
     assert fz[-1] > 0.25 * mg
