@@ -400,3 +400,17 @@ def test_bad_hand_targets_are_input_errors(talos):
     with pytest.raises(InputError, match="expected a HandTarget"):
         qp.step(talos.q_default, np.zeros(talos.nv), {"left": [0.0, 0.0, 1.0]})
     assert qp.step(talos.q_default, np.zeros(talos.nv), {}).status == "ok"  # and the layer goes on
+
+
+def test_impossible_hand_targets_give_finite_torques_within_limits(talos):
+    """Targets no robot can follow (10⁶ m/s², a reference 50 m away at 10⁶ 1/s²): the step still solves,
+    the torque rows enter, every torque is finite and within its limit, τ is zero on the free-flyer."""
+    qp = WholeBodyQP(talos)
+    res = qp.step(talos.q_default, np.zeros(talos.nv), {
+        "left": HandTarget(acceleration=[1e6, -1e6, 1e6]),
+        "right": HandTarget(position=[50.0, 0.0, 0.0], stiffness=1e6),
+    })
+    assert res.status == "ok", res.reason
+    assert np.all(np.isfinite(res.tau)) and np.all(np.abs(res.tau) <= talos.tau_max + 1e-9)
+    assert np.all(res.tau[:6] == 0.0)
+    assert qp._torque_rows_hold == qp.settings["torque_rows_hold"]
