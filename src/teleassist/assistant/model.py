@@ -1,0 +1,189 @@
+"""The learned task: the TP-GMM, its time model over the phase, the gripper per component, the
+settings from the task file, and its file format (``.npz`` arrays + a JSON header, no pickle)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from ..errors import InputError
+from ..frames import StateLayout
+
+__all__ = ["TaskModel"]
+
+
+@dataclass
+class TaskModel:
+    """A learned task: the TP-GMM, its time model, the gripper per component and the settings.
+
+    Attributes:
+        tpgmm: fitted :class:`teleassist.learn.TPGMM` over the state ``[x_1..x_H, ẋ_1..ẋ_H]``.
+        time_prior, time_mean, time_var: (K,) the components' Gaussians over the phase φ ∈ [0, 1].
+        grip: (K,) mean gripper state of each component (1 closed, 0 open).
+        hands: the robot hands the state is about, in order.
+        frame_names: the frames, in the TP-GMM's order.
+        dt: step of the demonstrations and of the MPC [s]; duration: nominal task duration [s].
+        horizon, replan_every, control_weight, progress_tolerance, operator_variance, ramp_time:
+            from the task file's ``[model]`` and ``[sharing]`` tables.
+    """
+
+    tpgmm: Any
+    time_prior: np.ndarray
+    time_mean: np.ndarray
+    time_var: np.ndarray
+    grip: np.ndarray
+    hands: tuple[str, ...]
+    frame_names: tuple[str, ...]
+    dt: float
+    duration: float
+    horizon: int = 80
+    replan_every: int = 20
+    control_weight: float = 0.05
+    progress_tolerance: tuple[float, float] = (2.0, 4.0)
+    min_rate: float = 0.2
+    load_compensation: float = 0.0
+    operator_variance: float = 4.0
+    ramp_time: float = 0.5
+    task_name: str = ""
+
+    @property
+    def layout(self) -> StateLayout:
+        return StateLayout(len(self.hands), 3, 2)
+
+    @property
+    def n_components(self) -> int:
+        return int(self.time_mean.shape[0])
+
+    @classmethod
+    def fit(cls, task: Any, demos: Sequence[Any]) -> "TaskModel":
+        """Learn a task's model from its demonstrations (``task.demonstrations(...)`` or recorded)."""
+        from ..learn import TPGMM, TimeModel
+
+        ms = task.model
+        tpgmm = TPGMM(ms.n_components, init=ms.init, reg=ms.reg).fit(demos)
+        tm = TimeModel.fit(tpgmm)
+        h = tpgmm.responsibilities
+        grip_samples = np.concatenate([np.asarray(getattr(d, "grip", np.zeros(d.n_steps))) for d in demos])
+        grip = (h @ grip_samples) / np.maximum(h.sum(axis=1), 1e-300)
+        duration = float(np.mean([d.t[-1] - d.t[0] for d in demos]))
+        return cls(
+            tpgmm=tpgmm,
+            time_prior=np.asarray(tm.priors, float),
+            time_mean=np.asarray(tm.means, float),
+            time_var=np.asarray(tm.variances, float),
+            grip=grip,
+            hands=tuple(task.hands),
+            frame_names=tuple(task.frame_names),
+            dt=ms.dt,
+            duration=duration,
+            horizon=ms.horizon,
+            replan_every=ms.replan_every,
+            control_weight=ms.control_weight,
+            progress_tolerance=tuple(ms.progress_tolerance),
+            min_rate=ms.min_rate,
+            load_compensation=ms.load_compensation,
+            operator_variance=task.sharing.operator_variance,
+            ramp_time=task.sharing.ramp_time,
+            task_name=task.name,
+        )
+
+    # -- phase → components ---------------------------------------------------------------------
+
+    def _log_weights(self, phase: np.ndarray) -> np.ndarray:
+        phi = np.asarray(phase, float).reshape(-1)
+        with np.errstate(divide="ignore"):
+            return (
+                np.log(self.time_prior)[:, None]
+                - 0.5 * (phi[None, :] - self.time_mean[:, None]) ** 2 / self.time_var[:, None]
+                - 0.5 * np.log(2 * np.pi * self.time_var)[:, None]
+            )
+
+    def sequence(self, phase: float, T: int, rate: float = 1.0) -> np.ndarray:
+        """State sequence s (T,) from phase φ over T steps of dt at ``rate`` × the nominal speed."""
+        phis = np.clip(phase + rate * np.arange(T) * self.dt / self.duration, 0.0, 1.0)
+        return np.argmax(self._log_weights(phis), axis=0)
+
+    def grip_at(self, phase: float) -> float:
+        """Expected gripper state at phase φ (time-based responsibilities × components' grip)."""
+        lw = self._log_weights(np.array([phase]))[:, 0]
+        w = np.exp(lw - lw.max())
+        return float(w @ self.grip / w.sum())
+
+    # -- persistence ----------------------------------------------------------------------------
+
+    def save(self, path: str | Path) -> Path:
+        """Save as ``.npz`` (arrays + a JSON header; no pickle)."""
+        import json
+
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        t = self.tpgmm
+        header = dict(
+            hands=list(self.hands),
+            frame_names=list(self.frame_names),
+            dt=self.dt,
+            duration=self.duration,
+            horizon=self.horizon,
+            replan_every=self.replan_every,
+            control_weight=self.control_weight,
+            progress_tolerance=list(self.progress_tolerance),
+            min_rate=self.min_rate,
+            load_compensation=self.load_compensation,
+            operator_variance=self.operator_variance,
+            ramp_time=self.ramp_time,
+            task_name=self.task_name,
+            reg=float(t.reg),
+            init=t.init,
+        )
+        np.savez(
+            path,
+            header=np.array(json.dumps(header)),
+            priors=t.priors,
+            means=t.means,
+            covariances=t.covariances,
+            time_prior=self.time_prior,
+            time_mean=self.time_mean,
+            time_var=self.time_var,
+            grip=self.grip,
+        )
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> "TaskModel":
+        import json
+
+        path = Path(path)
+        try:
+            z = np.load(path, allow_pickle=False)
+            header = json.loads(str(z["header"]))
+            arrays = {k: np.asarray(z[k]) for k in ("priors", "means", "covariances", "time_prior", "time_mean", "time_var", "grip")}
+        except (OSError, KeyError, ValueError) as err:
+            raise InputError(f"{path}: not a teleassist model file ({err})") from None
+        from ..learn import TPGMM
+
+        tp = TPGMM.from_parameters(
+            arrays["priors"], arrays["means"], arrays["covariances"], dt=float(header["dt"]), reg=header["reg"], init=header["init"]
+        )
+        return cls(
+            tpgmm=tp,
+            time_prior=arrays["time_prior"],
+            time_mean=arrays["time_mean"],
+            time_var=arrays["time_var"],
+            grip=arrays["grip"],
+            hands=tuple(header["hands"]),
+            frame_names=tuple(header["frame_names"]),
+            dt=float(header["dt"]),
+            duration=float(header["duration"]),
+            horizon=int(header["horizon"]),
+            replan_every=int(header["replan_every"]),
+            control_weight=float(header["control_weight"]),
+            progress_tolerance=tuple(header["progress_tolerance"]),
+            min_rate=float(header.get("min_rate", 0.2)),
+            load_compensation=float(header.get("load_compensation", 0.0)),
+            operator_variance=float(header["operator_variance"]),
+            ramp_time=float(header["ramp_time"]),
+            task_name=header.get("task_name", ""),
+        )

@@ -1,0 +1,100 @@
+"""The task's phase φ ∈ [0, 1] and where the hands are with respect to the demonstrations.
+
+φ advances with progress, not only with the clock: at full speed while the hands are within
+``progress_tolerance[0]`` standard deviations (Mahalanobis distance) of the components the
+demonstrations were in at φ, at ``min_rate`` of it beyond ``progress_tolerance[1]`` (linear in
+between; never quite stopped, so a hand that cannot be where the demonstrations were, e.g. a valve
+that turned less, does not deadlock the task), so a held-up operator (or a stiff valve) does not
+make the plan run away, and a precise phase (grasp, turn) waits for the hand where a loose one
+(approach) does not.
+
+The gripper follows the same components: among those active at φ, each weighs by its time weight
+times the likelihood of the hands' positions, so the gripper closes (or opens) where the
+demonstrations did, not when the clock says so.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import numpy as np
+
+from ..frames import Frame
+from .model import TaskModel
+
+__all__ = ["Phase"]
+
+
+class Phase:
+    """The phase of one task run and the components' positions for the current frames.
+
+    Args:
+        model: the learned :class:`TaskModel`; ``D`` = 3 × hands (position dimensions).
+    """
+
+    def __init__(self, model: TaskModel, phase: float = 0.0) -> None:
+        self.model = model
+        self.D = 3 * len(model.hands)
+        self.phase = float(phase)
+        self.rate = 1.0  # phase speed relative to the nominal one, in [min_rate, 1]
+        self.progress_sigma = 0.0  # the last distance used to advance [σ per dimension]
+        self.t_last: float | None = None
+        self.frames: Sequence[Frame] | None = None
+        self._world_components: tuple[np.ndarray, np.ndarray] | None = None
+
+    def set_frames(self, frames: Sequence[Frame]) -> None:
+        self.frames = frames
+        self._world_components = None  # recomputed when needed for the new frames
+
+    def components_in_world(self) -> tuple[np.ndarray, np.ndarray]:
+        """The components' hand positions in the world for the current frames (cached): the
+        product over the frames ``∏_j N(A_j μ_k^(j) + b_j, A_j Σ_k^(j) A_jᵀ)`` (what the LQT tracks),
+        position marginal: means (K, D) [m] and precisions (K, D, D) [1/m²]."""
+        if self._world_components is None:
+            means, covs = self.model.tpgmm.in_world(self.frames)
+            Pm = np.linalg.inv(covs[:, : self.D, : self.D])
+            self._world_components = (means[:, : self.D], 0.5 * (Pm + np.swapaxes(Pm, -1, -2)))
+        return self._world_components
+
+    def active(self, x: np.ndarray, phase: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Components active at φ (time weight ≥ a tenth of the largest), their log time weights
+        and the squared Mahalanobis distances [σ²] of the hands' positions ``x`` to them, under
+        the model's prediction for the current frames (the product over frames)."""
+        phase = self.phase if phase is None else phase
+        means, precisions = self.components_in_world()
+        lw = self.model._log_weights(np.array([phase]))[:, 0]
+        active = np.flatnonzero(lw >= lw.max() + math.log(0.1))
+        diff = x[None, :] - means[active]
+        m2 = np.einsum("ki,kij,kj->k", diff, precisions[active], diff)
+        return active, lw[active], np.maximum(m2, 0.0)
+
+    def distance(self, act) -> float:
+        """RMS Mahalanobis distance per dimension [σ], ``sqrt(m² / D)``, the smallest over the
+        active components ``act`` (from :meth:`active`): about 1 for a point drawn from the
+        demonstrations, whatever D."""
+        return float(np.sqrt(act[2].min() / self.D))
+
+    def grip(self, act) -> float:
+        """Expected gripper state [0, 1] over the active components ``act``, each weighed by its
+        time weight times the likelihood of the hands' positions."""
+        active, lw, m2 = act
+        logit = lw - 0.5 * m2
+        w = np.exp(logit - logit.max())
+        return float(w @ self.model.grip[active] / w.sum())
+
+    def advance(self, t: float, x: np.ndarray) -> float:
+        """Move φ forward by the time elapsed since the last call, slowed when the hands' positions
+        ``x`` [m] are far (in σ) from where the demonstrations were at φ: full speed below
+        ``progress_tolerance[0]``, ``min_rate`` above ``progress_tolerance[1]``. Returns the rate."""
+        if self.t_last is None:
+            self.t_last = t
+            self.rate = 1.0
+            return self.rate
+        dt = max(0.0, t - self.t_last)
+        self.t_last = t
+        m0, m1 = self.model.progress_tolerance
+        self.progress_sigma = self.distance(self.active(x))
+        self.rate = float(np.clip((m1 - self.progress_sigma) / (m1 - m0), self.model.min_rate, 1.0))
+        self.phase = min(1.0, self.phase + self.rate * dt / self.model.duration)
+        return self.rate

@@ -1,0 +1,333 @@
+"""The fast rate: the assistant's control tick, the loop a real robot runs (it knows no simulator).
+
+Inputs at every control tick (1 kHz): the measured joint state (q, q̇), the scene's frames (poses
+of the robot base and of the object; they may move at any time) and the operator's command (or
+``None`` when the link is down). Output: joint torques from the QP inverse-dynamics layer, the
+gripper requests, and what happened inside (logged by whoever runs it).
+
+Every ``replan_every`` ticks the :class:`~teleassist.assistant.planner.Planner` replans from the
+measured hand state at the current :class:`~teleassist.assistant.phase.Phase`. Every tick, the
+model's acceleration ``u_model = û_k + K^P (x̂_k − x) + K^V (ẋ̂_k − ẋ)`` with the stiffness
+``K^P`` clamped to the robot's safe range and the damping recomputed from it
+(:mod:`teleassist.control.impedance`) is fused with the operator's acceleration
+(:mod:`teleassist.assistant.operator_input`) as a product of Gaussians
+(:mod:`teleassist.control.sharing`), then handed to the QP layer as hand acceleration targets.
+
+Stiffness units: the LQT's gains are per unit mass [1/s²]. The robot configuration's safe range
+[N/m] is divided by the hands' effective mass (trace of the operational-space inertia at the
+default posture / 3) to clamp them; logged stiffness is reported in N/m (× that mass).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import pinocchio as pin
+
+from ..control.impedance import damping_from_stiffness
+from ..control.sharing import MODES, AuthorityArbiter, operator_acceleration
+from ..errors import InputError
+from ..frames import Frame
+from .loads import LoadCompensation
+from .model import TaskModel
+from .operator_input import operator_input
+from .phase import Phase
+from .planner import Plan, Planner
+
+__all__ = ["Assistant", "AssistantOutput"]
+
+
+@dataclass
+class AssistantOutput:
+    """One tick's result: torques [N·m], gripper requests and the internals worth logging."""
+
+    tau: np.ndarray
+    grasp: dict[str, bool]
+    internals: dict[str, np.ndarray]
+    qp: Any = None
+
+
+class Assistant:
+    """Shared-autonomy controller for one task on one robot.
+
+    Args:
+        model: the learned :class:`TaskModel`.
+        robot: a :class:`teleassist.robot.Robot` (its hands must include the model's hands).
+        mode: ``"teleop"``, ``"autonomous"`` or ``"shared"``.
+        control_dt: inner-loop period [s].
+        solver: QP solver name for :class:`teleassist.robot.QPInverseDynamics` (default: its own).
+        orientation_stiffness [N·m/rad per unit inertia], orientation_damping: the hands'
+            orientation law (each hand held at the default posture's orientation).
+    """
+
+    def __init__(
+        self,
+        model: TaskModel,
+        robot: Any,
+        mode: str = "shared",
+        control_dt: float = 1e-3,
+        solver: str | None = None,
+        orientation_stiffness: float = 100.0,
+        orientation_damping: float = 20.0,
+    ) -> None:
+        from ..robot import QPInverseDynamics
+
+        if mode not in MODES:
+            raise InputError(f"mode: expected one of {MODES}, got {mode!r}")
+        self.model = model
+        self.robot = robot
+        self.mode = mode
+        self.control_dt = float(control_dt)
+        self.hands = [robot.hand(h) for h in model.hands]
+        self.H = len(self.hands)
+        self.D = 3 * self.H
+        if getattr(robot, "floating_base", False):
+            # whole body on its feet: the floating-base QP with contact wrenches (same interface)
+            from ..robot.wholebody import WholeBodyQP
+
+            kwargs = {} if solver is None else {"solver": solver}
+            self.qp = WholeBodyQP(robot, control_dt=control_dt, **kwargs)
+        else:
+            self.qp = QPInverseDynamics(robot) if solver is None else QPInverseDynamics(robot, solver=solver)
+        self.data = robot.model.createData()
+        self.m_eff = self._effective_mass()
+        k_min, k_max = robot.stiffness_range
+        self.k_range = (k_min / self.m_eff, k_max / self.m_eff)  # [1/s²]
+        self.K_op = robot.teleop_stiffness / self.m_eff * np.eye(self.D)
+        self.D_op = damping_from_stiffness(self.K_op, ratio=1.0)
+        self.replan_ticks = max(1, int(round(model.replan_every)))
+        gain_steps = int(math.ceil(self.replan_ticks * self.control_dt / model.dt)) + 2
+        self.planner = Planner(model, self.k_range, gain_steps)
+        self.orientation_gains = (float(orientation_stiffness), float(orientation_damping))
+        self.loads = LoadCompensation(robot, self.hands, model.load_compensation, self.control_dt)
+        # orientation of each hand held at the default posture's
+        pin.forwardKinematics(robot.model, self.data, robot.q_default)
+        self.rotation_ref = [robot.hand_placement(self.data, h).rotation.copy() for h in self.hands]
+        self.reset()
+
+    # -- state ----------------------------------------------------------------------------------
+
+    def reset(self, phase: float = 0.0) -> None:
+        """Forget the plan and the scene; start the task at ``phase``."""
+        self._phase = Phase(self.model, phase)
+        self.tick = 0
+        self.plan: Plan | None = None
+        self.frames: list[Frame] | None = None
+        self._frame_key: np.ndarray | None = None
+        self._nominal: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._nominal_stale = True
+        self.arbiter = AuthorityArbiter(self.mode, self.control_dt, self.model.ramp_time)
+        self.last_op_position: np.ndarray | None = None
+        self._model_grip = False
+        self._last_grasp: dict[str, bool] = {}
+        self.loads.reset()
+
+    @property
+    def phase(self) -> float:
+        """The task's phase φ ∈ [0, 1]."""
+        return self._phase.phase
+
+    @property
+    def rate(self) -> float:
+        """The phase's speed relative to the nominal one (``min_rate`` … 1)."""
+        return self._phase.rate
+
+    @property
+    def progress_sigma(self) -> float:
+        """The hands' distance to the demonstrations at the last replan [σ per dimension]."""
+        return self._phase.progress_sigma
+
+    def _effective_mass(self) -> float:
+        """Mean translational operational-space inertia of the hands at the default posture [kg]."""
+        m, d = self.robot.model, self.data
+        q = self.robot.q_default
+        pin.computeJointJacobians(m, d, q)
+        pin.framesForwardKinematics(m, d, q)
+        M = pin.crba(m, d, q)
+        M = np.triu(M) + np.triu(M, 1).T
+        masses = []
+        for h in self.hands:
+            J = pin.getFrameJacobian(m, d, h.tool_frame_id, pin.LOCAL_WORLD_ALIGNED)[:3]
+            Lam = np.linalg.inv(J @ np.linalg.solve(M, J.T))
+            masses.append(np.trace(Lam) / 3.0)
+        return float(np.mean(masses))
+
+    def set_frames(self, frames: Mapping[str, Any] | Sequence[Any]) -> None:
+        """The scene's frames: a mapping name → pose (``pin.SE3`` or (R, p)) or a sequence in order.
+
+        A change larger than 1 mm (or 1e-3 in a rotation entry) is taken into account at the next replan.
+        """
+        if isinstance(frames, Mapping):
+            missing = [n for n in self.model.frame_names if n not in frames]
+            if missing:
+                raise InputError(f"frames: missing {missing}; the model needs {list(self.model.frame_names)}")
+            poses = [frames[n] for n in self.model.frame_names]
+        else:
+            poses = list(frames)
+            if len(poses) != len(self.model.frame_names):
+                raise InputError(f"frames: expected {len(self.model.frame_names)} poses, got {len(poses)}")
+        layout = self.model.layout
+        new = [Frame.from_pose(p, layout=layout, name=n) for p, n in zip(poses, self.model.frame_names)]
+        key = np.concatenate([np.concatenate([f.A.ravel(), f.b]) for f in new])
+        if not np.all(np.isfinite(key)):
+            raise InputError("frames: NaN or inf in a frame pose")
+        if self._frame_key is not None and np.max(np.abs(key - self._frame_key)) < 1e-3:
+            return
+        self.frames = new
+        self._frame_key = key
+        self._phase.set_frames(new)
+        self._nominal_stale = True  # the displayed whole-task plan is redone at the next replan
+
+    # -- kinematics -----------------------------------------------------------------------------
+
+    def hand_state(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """ζ = [x_1..x_H, ẋ_1..ẋ_H] of the model's hands [m, m/s] (world)."""
+        m, d = self.robot.model, self.data
+        pin.forwardKinematics(m, d, q, v)
+        x = np.empty(self.D)
+        xd = np.empty(self.D)
+        for i, h in enumerate(self.hands):
+            pin.updateFramePlacement(m, d, h.tool_frame_id)
+            x[3 * i : 3 * i + 3] = d.oMf[h.tool_frame_id].translation
+            xd[3 * i : 3 * i + 3] = pin.getFrameVelocity(m, d, h.tool_frame_id, pin.LOCAL_WORLD_ALIGNED).linear
+        return np.concatenate([x, xd])
+
+    # -- where the hands are with respect to the demonstrations ---------------------------------
+
+    def _components_in_world(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._phase.components_in_world()
+
+    def progress_distance(self, x: np.ndarray, phase: float) -> float:
+        """RMS Mahalanobis distance per dimension [σ] of the hands' positions ``x`` [m] to the
+        components active at ``phase`` (:meth:`Phase.distance`)."""
+        return self._phase.distance(self._phase.active(x, phase))
+
+    def grip_state(self, x: np.ndarray, phase: float) -> float:
+        """Expected gripper state [0, 1] given the phase *and* where the hands are
+        (:meth:`Phase.grip`): a hand that lags at the end of a turn keeps holding until it is there."""
+        return self._phase.grip(self._phase.active(x, phase))
+
+    # -- slow rate: planning --------------------------------------------------------------------
+
+    def replan(self, t: float, zeta: np.ndarray) -> None:
+        """Advance the phase to ``t`` [s] and replan from the measured ζ."""
+        if self.frames is None:
+            raise InputError("set_frames(...) must be called before the first step")
+        if self._nominal is None or self._nominal_stale:
+            self._nominal = self.planner.nominal(self.frames, zeta, self.phase)
+            self._nominal_stale = False
+        rate = self._phase.advance(t, zeta[: self.D])
+        self.plan = self.planner.plan(t, self.frames, zeta, self.phase, rate)
+
+    def _nominal_at(self, phase: float) -> tuple[np.ndarray, np.ndarray]:
+        phases, mean, std = self._nominal
+        i = int(np.clip(np.searchsorted(phases, phase), 0, len(phases) - 1))
+        return mean[i].reshape(self.H, 3), std[i].reshape(self.H, 3)
+
+    # -- fast rate --------------------------------------------------------------------------------
+
+    def step(
+        self, t: float, q: np.ndarray, v: np.ndarray, command: Any = None, wrist_forces: Mapping[str, np.ndarray] | None = None
+    ) -> AssistantOutput:
+        """One control tick at time ``t`` [s] from the measured (q, q̇) and the operator's command.
+
+        ``wrist_forces``: hand name → (3,) force [N, world] that the held object exerts on the
+        hand (the wrist force/torque sensor), for the load feed-forward
+        (:class:`~teleassist.assistant.loads.LoadCompensation`).
+        """
+        from ..robot import HandTarget
+
+        q = np.asarray(q, dtype=float)
+        v = np.asarray(v, dtype=float)
+        zeta = self.hand_state(q, v)
+        if self.plan is None or self.tick % self.replan_ticks == 0:
+            self.replan(t, zeta)
+        self.tick += 1
+        plan = self.plan
+        tau_k = (t - plan.t0) / self.model.dt
+        k = int(min(max(tau_k, 0.0), plan.u.shape[0] - 1))
+        a = min(max(tau_k - k, 0.0), 1.0)
+        kk = min(k, plan.K.shape[0] - 1)
+        zeta_ref = (1 - a) * plan.zeta[k] + a * plan.zeta[min(k + 1, plan.zeta.shape[0] - 1)]
+        K, Dm = plan.K[kk], plan.Dm[kk]
+        x, xd = zeta[: self.D], zeta[self.D :]
+        u_model = plan.u[k] + K @ (zeta_ref[: self.D] - x) + Dm @ (zeta_ref[self.D :] - xd)
+        op = operator_input(command, zeta, self.model.hands, self.K_op, self.D_op, self.model.operator_variance)
+        u_op, Sigma_op, op_grasp = op.u, op.Sigma, op.grasp
+        if op.position is not None:
+            self.last_op_position = op.position
+
+        if self.mode == "teleop" and u_op is None:
+            # link down in pure teleoperation: hold the last commanded pose
+            hold = x if self.last_op_position is None else self.last_op_position
+            u_op_hold = operator_acceleration(hold, np.zeros(self.D), x, xd, self.K_op, self.D_op)
+            fusion = self.arbiter.command(u_op_hold, plan.Sigma_u[k], None, None)
+            u = u_op_hold
+            K_exec = self.K_op
+            authority = 0.0
+        else:
+            fusion = self.arbiter.command(u_model, plan.Sigma_u[k], u_op, Sigma_op)
+            u = fusion.u
+            K_exec = self.K_op if self.mode == "teleop" else K
+            authority = fusion.authority_level
+
+        # gripper: the model's phase in autonomous mode; the operator's flags where it gives them
+        # the gripper changes only where the demonstrations were (within progress_tolerance[1]);
+        # far from them it keeps its state: never closes in the air, never drops what it holds
+        act = self._phase.active(x)  # once for both (distance, grip)
+        if self._phase.distance(act) <= self.model.progress_tolerance[1]:
+            self._model_grip = self._phase.grip(act) > 0.5
+        model_grip = self._model_grip
+        grasp = {}
+        for h in self.model.hands:
+            if self.mode == "autonomous":
+                grasp[h] = model_grip
+            elif self.mode == "teleop":
+                # link down: keep the gripper as the operator last left it
+                grasp[h] = op_grasp.get(h, False) if u_op is not None else self._last_grasp.get(h, False)
+            else:
+                # shared: close when either asks (the world checks the hand is at the handle),
+                # open only when both agree: nothing is dropped on a late or mistaken request
+                req = op_grasp.get(h) if u_op is not None else None
+                grasp[h] = model_grip if req is None else (req or model_grip)
+        self._last_grasp = grasp
+
+        targets = {}
+        for i, h in enumerate(self.hands):
+            targets[h.name] = HandTarget(
+                acceleration=u[3 * i : 3 * i + 3],
+                rotation=self.rotation_ref[i],
+                angular_stiffness=self.orientation_gains[0],
+                angular_damping=self.orientation_gains[1],
+            )
+        result = self.qp.step(q, v, targets)
+        tau = np.asarray(result.tau, dtype=float)
+        tau = self.loads(q, tau, wrist_forces)
+        nominal_mean, nominal_std = self._nominal_at(self.phase)
+        internals = {
+            "phase": np.array(self.phase),
+            "authority": np.array(authority),
+            "stiffness": (self.m_eff * np.stack([K_exec[3 * i : 3 * i + 3, 3 * i : 3 * i + 3] for i in range(self.H)])),
+            "stiffness_full": self.m_eff * K_exec,
+            "u_model": u_model,
+            "u_command": u,
+            "u_operator": np.full(self.D, np.nan) if u_op is None else u_op,
+            # the operator's share of the executed acceleration, Λ u_op [m/s²] (0 when link down)
+            "operator_share": np.zeros(self.D) if u_op is None else fusion.authority @ u_op,
+            "plan_target": zeta_ref[: self.D].reshape(self.H, 3),
+            "plan_mean": nominal_mean,
+            "plan_std": nominal_std,
+            "phase_rate": np.array(self.rate),
+            "progress_sigma": np.array(self.progress_sigma),
+            "plan_path": plan.zeta[:: max(1, plan.zeta.shape[0] // 10), : self.D][:10].reshape(-1, self.H, 3)
+            if plan.zeta.shape[0] >= 10
+            else np.repeat(plan.zeta[-1:, : self.D], 10, 0).reshape(-1, self.H, 3),
+            "plan_sigma": np.sqrt(np.maximum(np.einsum("kii->ki", plan.Sigma_u[:1]), 0))[0],
+            "grip_model": np.array(float(model_grip)),
+            "qp_ok": np.array(float(result.status == "ok")),
+            "load": self.loads.load.copy(),
+        }
+        return AssistantOutput(tau, grasp, internals, result)
