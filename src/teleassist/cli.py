@@ -3,7 +3,9 @@
 ``teleassist run <task> [--robot R] [--mode teleop|autonomous|shared] [--operator scripted|
 recorded:<log>|udp:<port>] [--condition C] [--seed S] [--out DIR] [--replay] [--live] [--plots]``,
 ``teleassist demos <task>``, ``teleassist fit <task>``, ``teleassist evaluate <task>``,
-``teleassist robots``, ``teleassist tasks``, ``teleassist replay <log>``, ``teleassist bench``.
+``teleassist sweep <task> --modes teleop,shared --seeds 50 --set operator.latency=0,0.1``,
+``teleassist report <results>``, ``teleassist robots``, ``teleassist tasks``,
+``teleassist replay <log>``, ``teleassist bench``.
 
 Errors are one readable line (``teleassist: error: <file>: <field>: <problem>``) and exit code 2;
 ``--debug`` shows the traceback instead.
@@ -65,6 +67,14 @@ def cmd_run(args: argparse.Namespace) -> int:
     from .scenarios.runner import fit_model, run_trial
 
     task = load_task(args.task)
+    if args.set:
+        from .scenarios.evaluation import parse_sets
+
+        sets = parse_sets(args.set)
+        for k, v in sets.items():
+            if len(v) != 1:
+                raise CLIError(f"--set {k}: run takes one value, got {len(v)} (sweep takes lists)")
+        task = task.with_overrides({k: v[0] for k, v in sets.items()})
     robot = load_robot(args.robot or task.robot)
     out = _out_dir(args, task.name)
     model = TaskModel.load(args.model) if args.model else fit_model(task)
@@ -184,18 +194,102 @@ def cmd_fit(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_evaluate(args: argparse.Namespace) -> int:
-    from .scenarios import load_task
-    from .scenarios.runner import evaluate, format_table
+def _executor_args(args: argparse.Namespace) -> dict:
+    if args.jobs and (args.cluster or args.scheduler):
+        raise CLIError("--jobs (a local process pool) and --cluster/--scheduler (Dask) exclude each other")
+    if args.cluster and args.scheduler:
+        raise CLIError("--cluster starts a cluster, --scheduler joins one: give one of them")
+    if args.cluster and not (args.cluster.startswith("local:") and args.cluster[6:].isdigit() and int(args.cluster[6:]) > 0):
+        raise CLIError(f"--cluster: expected local:N (N workers), got {args.cluster!r}")
+    executor = f"process:{args.jobs}" if args.jobs else "inprocess"
+    return dict(executor=executor, cluster=args.cluster, scheduler=args.scheduler)
 
-    task = load_task(args.task)
-    modes = args.modes.split(",")
-    conditions = args.conditions.split(",") if args.conditions else None
-    rows = evaluate(task, modes, conditions, range(args.seeds), progress=args.verbose)
-    table = format_table(rows)
+
+def _sweep_info(args: argparse.Namespace, sweep) -> dict:
+    from dataclasses import asdict
+
+    info = asdict(sweep)
+    info["command"] = " ".join(["teleassist", *sys.argv[1:]]) if sys.argv else ""
+    return info
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from .scenarios.evaluation import Sweep, evaluation_rows, run_trials
+    from .scenarios.runner import format_table
+
+    sweep = Sweep(
+        args.task,
+        modes=args.modes.split(","),
+        conditions=args.conditions.split(",") if args.conditions else None,
+        seeds=args.seeds,
+        robot=args.robot,
+        root_seed=args.root_seed,
+        plain_seeds=args.plain_seeds,
+        log_every=0 if args.results is None else 10,
+    )
+    specs = sweep.trials()
+    result = run_trials(
+        specs, out=args.results, progress=args.verbose or sys.stderr.isatty(), sweep_info=_sweep_info(args, sweep), **_executor_args(args)
+    )
+    table = format_table(evaluation_rows(result.records, f" ({args.robot})" if args.robot else ""))
     print(table)
     if args.out:
         Path(args.out).write_text(table + "\n")
+    return 1 if result.errors else 0
+
+
+def _sigterm_as_interrupt() -> None:
+    """SIGTERM unwinds like Ctrl-C: the finished records are written and the cluster is closed."""
+    import signal
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, handler)
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from .scenarios.evaluation import Sweep, parse_sets, run_trials
+    from .scenarios.task import load_task
+
+    task = load_task(args.task)
+    out = Path(args.out) if args.out else Path("runs") / task.name / "sweep"
+    sweep = Sweep(
+        args.task,
+        modes=args.modes.split(","),
+        conditions=args.conditions.split(","),
+        seeds=args.seeds,
+        sets=parse_sets(args.set or []),
+        robot=args.robot,
+        root_seed=args.root_seed,
+        duration=args.duration,
+        plain_seeds=args.plain_seeds,
+        log_every=args.log_every,
+        trial_fn=args.trial_fn,
+    )
+    specs = sweep.trials()
+    t0 = time.perf_counter()
+    _sigterm_as_interrupt()
+    result = run_trials(specs, out=out, progress=not args.quiet, sweep_info=_sweep_info(args, sweep), **_executor_args(args))
+    print(
+        f"{task.name}: {len(specs)} trials ({result.ran} run now, {result.skipped} already done, "
+        f"{len(result.errors)} failed) in {time.perf_counter() - t0:.0f} s; results in {out}/trials/"
+    )
+    if args.report:
+        from .scenarios.report import write_report
+
+        print(f"report: {write_report(out)}")
+    if result.errors:
+        print(f"{len(result.errors)} trials raised (tracebacks in {out}/errors/); run the same command again to retry them", file=sys.stderr)
+        return 1
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from .scenarios.report import write_report
+
+    path = write_report(args.results, out=args.out, replays=args.replays)
+    print(f"report written to {path}")
     return 0
 
 
@@ -270,6 +364,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--condition", default="nominal", help="an evaluation condition of the task file")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--duration", type=float, default=None, help="time limit [s] (default: the task's)")
+    r.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a dotted task-file key (repeatable)")
     r.add_argument("--model", help="a model saved by `teleassist fit` (default: learn from scripted demos)")
     r.add_argument("--out", help="output directory (default: runs/<task>)")
     r.add_argument("--replay", action="store_true", help="write the self-contained HTML replay")
@@ -295,14 +390,48 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--model-out", help="where to write the model (default: <out>/<task>_model.npz)")
     f.set_defaults(func=cmd_fit)
 
+    def executor_options(sp: argparse.ArgumentParser) -> None:
+        g = sp.add_argument_group("executor (default: in this process)")
+        g.add_argument("--jobs", type=int, default=None, help="a local process pool of N workers")
+        g.add_argument("--cluster", help="local:N: a Dask LocalCluster of N single-threaded workers")
+        g.add_argument("--scheduler", help="tcp://HOST:PORT: join an existing Dask cluster")
+        sp.add_argument("--root-seed", type=int, default=0, help="the sweep's seed (every trial's is spawned from it)")
+        sp.add_argument("--plain-seeds", action="store_true", help="seed = replicate index (the tables measured before the engine)")
+        sp.add_argument("--robot", help="robot for every trial (default: the task's)")
+
     e = sub.add_parser("evaluate", help="seeded trials per mode and condition, as a markdown table")
     e.add_argument("task")
     e.add_argument("--modes", default="teleop,autonomous,shared")
     e.add_argument("--conditions", default=None, help="comma-separated (default: all of the task file's)")
     e.add_argument("--seeds", type=int, default=5, help="number of seeds per cell")
     e.add_argument("--out", help="also write the table to this file")
-    e.add_argument("--verbose", action="store_true")
+    e.add_argument("--results", help="also keep the trials as a dataset in this directory (resumable)")
+    e.add_argument("--verbose", action="store_true", help="progress bar even when stderr is not a terminal")
+    executor_options(e)
     e.set_defaults(func=cmd_evaluate)
+
+    sw = sub.add_parser("sweep", help="a grid of seeded trials over task-file keys, written to a dataset (resumable)")
+    sw.add_argument("task")
+    sw.add_argument("--modes", default="teleop,shared")
+    sw.add_argument("--conditions", default="nominal", help="comma-separated conditions of the task file")
+    sw.add_argument("--seeds", type=int, default=20, help="replicates per cell")
+    sw.add_argument(
+        "--set", action="append", metavar="KEY=V1,V2,...", help="a dotted task-file key and its values (repeat: grids multiply; +KEY adds a key)"
+    )
+    sw.add_argument("--duration", type=float, default=None, help="time limit of every trial [s] (default: the task's)")
+    sw.add_argument("--out", help="results directory (default: runs/<task>/sweep)")
+    sw.add_argument("--log-every", type=int, default=10, help="keep the log of one replicate in N (unsuccessful trials: always; 0: never)")
+    sw.add_argument("--report", action="store_true", help="write the report when the sweep is done")
+    sw.add_argument("--quiet", action="store_true", help="no progress bar")
+    sw.add_argument("--trial-fn", default="teleassist.scenarios.evaluation:teleassist_trial", help=argparse.SUPPRESS)
+    executor_options(sw)
+    sw.set_defaults(func=cmd_sweep)
+
+    rep = sub.add_parser("report", help="an HTML report of a sweep's results (table, plots, worst trials)")
+    rep.add_argument("results", help="a results directory written by sweep or evaluate --results")
+    rep.add_argument("--out", help="output file (default: <results>/report.html)")
+    rep.add_argument("--replays", type=int, default=3, help="HTML replays written for the worst trials that have a log")
+    rep.set_defaults(func=cmd_report)
 
     sub.add_parser("robots", help="list the shipped robot configurations").set_defaults(func=cmd_robots)
     sub.add_parser("tasks", help="list the shipped tasks").set_defaults(func=cmd_tasks)

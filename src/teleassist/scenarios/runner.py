@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import lru_cache
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
@@ -51,16 +50,25 @@ class AssistantController:
         return ControlOutput(out.tau, out.grasp, out.internals)
 
 
-@lru_cache(maxsize=8)
-def _fit_cached(source: str, n_demos: int, seed: int) -> TaskModel:
-    task = load_task(source)
-    demos = task.demonstrations(n_demos, np.random.default_rng(seed))
-    return TaskModel.fit(task, demos)
+_MODELS: dict[tuple, TaskModel] = {}
+# top-level tables of a task file that neither the demonstrations nor the model read
+_NOT_IN_MODEL = ("description", "duration", "operator", "conditions", "success")
 
 
 def fit_model(task: Task, n_demos: int | None = None, seed: int = 0) -> TaskModel:
-    """The task's model learned from its scripted demonstrations (cached per process)."""
-    return _fit_cached(str(task.source), task.demo_count if n_demos is None else int(n_demos), int(seed))
+    """The task's model learned from its scripted demonstrations (cached per process).
+
+    The cache is keyed by the task's table (file and overrides, :meth:`Task.fingerprint`) without
+    the tables that do not reach the model (operator, conditions, success, duration), so a sweep
+    over an operator setting fits the model once per process.
+    """
+    n = task.demo_count if n_demos is None else int(n_demos)
+    key = (task.fingerprint(exclude=_NOT_IN_MODEL), n, int(seed))
+    if key not in _MODELS:
+        if len(_MODELS) >= 8:
+            _MODELS.pop(next(iter(_MODELS)))
+        _MODELS[key] = TaskModel.fit(task, task.demonstrations(n, np.random.default_rng(seed)))
+    return _MODELS[key]
 
 
 @dataclass
@@ -165,23 +173,21 @@ def evaluate(
     seeds: Iterable[int] = range(5),
     progress: bool = False,
 ) -> list[dict]:
-    """Run every (mode × condition × seed) trial; return one aggregated row per (mode, condition)."""
+    """Run every (mode × condition × seed) trial in this process; one aggregated row per (mode, condition).
+
+    The seeds are used as given (``run_trial(..., seed=s)``); the evaluation engine
+    (:mod:`teleassist.scenarios.evaluation`) runs the trials. Autonomous mode is not crossed with
+    the operator-only conditions.
+    """
+    from .evaluation import Sweep, evaluation_rows, run_trials
+
     task = load_task(task) if isinstance(task, (str, Path)) else task
-    conditions = list(task.conditions) if conditions is None else list(conditions)
-    seeds = list(seeds)
-    rows = []
-    for cond in conditions:
-        for mode in modes:
-            if mode == "autonomous" and cond in ("noisy_delayed", "dropout", "other_intent"):
-                continue  # no operator in the loop: identical to nominal
-            trials = []
-            for s in seeds:
-                trials.append(run_trial(task, mode, s, cond).metrics)
-                if progress:
-                    m = trials[-1]
-                    print(f"  {task.name} {cond} {mode} seed {s}: {'ok' if m['success'] else m['reason']}", flush=True)
-            rows.append(_aggregate(task.name, mode, cond, trials))
-    return rows
+    sweep = Sweep(
+        str(task.source), modes, conditions, seeds=list(seeds), plain_seeds=True, log_every=0,
+        sets={k: [v] for k, v in task.overrides.items()},
+    )  # fmt: skip
+    result = run_trials(sweep.trials(), progress=progress)
+    return evaluation_rows(result.records)
 
 
 def _aggregate(task: str, mode: str, cond: str, trials: list[dict]) -> dict:

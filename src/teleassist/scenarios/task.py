@@ -14,6 +14,9 @@ robot's base frame, z up.
 
 from __future__ import annotations
 
+import copy
+import hashlib
+import json
 import math
 import os
 import tomllib
@@ -330,7 +333,61 @@ class Task:
         self.impl.validate(self)
 
     def __repr__(self) -> str:
-        return f"Task({self.name!r}, kind={self.kind!r}, robot={self.robot!r}, hands={self.hands})"
+        extra = f", overrides={dict(self.overrides)}" if self.overrides else ""
+        return f"Task({self.name!r}, kind={self.kind!r}, robot={self.robot!r}, hands={self.hands}{extra})"
+
+    # -- variants of the file ---------------------------------------------------------------------
+
+    overrides: Mapping[str, Any] = MappingProxyType({})
+
+    def with_overrides(self, overrides: Mapping[str, Any]) -> "Task":
+        """This task with some of its file's keys replaced, validated like a file.
+
+        ``overrides`` maps dotted keys of the TOML table (``"operator.latency"``,
+        ``"conditions.noisy_delayed.noise"``, ``"model.n_components"``) to new values. A key must
+        exist in the file and keep its kind (number, string, boolean, list, table); a leading ``+``
+        (``"+model.min_rate"``) adds a key the file does not have (Hydra's convention), its parent
+        table must exist. The new table goes through the same checks as a file; errors read
+        ``<file>: <field>: <problem>``. The result's ``overrides`` records what was changed.
+        """
+        raw = _plain(self.raw)
+        done = dict(self.overrides)
+        for key, value in overrides.items():
+            add = key.startswith("+")
+            dotted = key[1:] if add else key
+            parts = dotted.split(".")
+            if not dotted or any(not p for p in parts):
+                raise ConfigError(self.source, key, "expected a dotted key such as operator.latency")
+            node: Any = raw
+            for i, part in enumerate(parts[:-1]):
+                if not isinstance(node, dict) or part not in node or not isinstance(node[part], dict):
+                    raise ConfigError(self.source, dotted, f"no table [{'.'.join(parts[: i + 1])}] in the task file")
+                node = node[part]
+            leaf = parts[-1]
+            if leaf not in node and not add:
+                have = ", ".join(sorted(k for k in node)) if node is not raw else "top-level keys"
+                raise ConfigError(self.source, dotted, f"no such key in the task file (there: {have}); write +{dotted} to add it")
+            if leaf in node:
+                old = node[leaf]
+                if _toml_kind(old) != _toml_kind(value):
+                    raise ConfigError(self.source, dotted, f"expected a {_toml_kind(old)} like the file's {old!r}, got {value!r}")
+            node[leaf] = copy.deepcopy(value)
+            done[dotted] = value
+        task = Task(self.source, raw)
+        task.overrides = MappingProxyType(done)
+        return task
+
+    def file_hash(self) -> str:
+        """sha256 (hex) of the task file's bytes as it is now on disk ("" if it is gone)."""
+        try:
+            return hashlib.sha256(Path(self.source).read_bytes()).hexdigest()
+        except OSError:
+            return ""
+
+    def fingerprint(self, exclude: tuple[str, ...] = ()) -> str:
+        """sha256 (hex) of the task's table (file + overrides), without the top-level ``exclude`` keys."""
+        raw = {k: v for k, v in _plain(self.raw).items() if k not in exclude}
+        return hashlib.sha256(json.dumps([str(self.source), raw], sort_keys=True, default=str).encode()).hexdigest()
 
     # -- scenes -----------------------------------------------------------------------------------
 
@@ -412,6 +469,29 @@ class Task:
     def success(self, log: Any, scene: Scene | None = None) -> dict:
         """Success and metrics of a run's log: ``{"success": bool, "reason": str, ...}``."""
         return self.impl.success(self, log, scene)
+
+
+def _plain(node: Any) -> Any:
+    """A deep copy of a TOML table as plain dicts and lists."""
+    if isinstance(node, Mapping):
+        return {k: _plain(v) for k, v in node.items()}
+    if isinstance(node, list):
+        return [_plain(v) for v in node]
+    return node
+
+
+def _toml_kind(v: Any) -> str:
+    if isinstance(v, bool):
+        return "boolean"
+    if isinstance(v, (int, float)):
+        return "number"
+    if isinstance(v, str):
+        return "string"
+    if isinstance(v, list):
+        return "list"
+    if isinstance(v, Mapping):
+        return "table"
+    return type(v).__name__
 
 
 def load_task(name_or_path: str | os.PathLike) -> Task:

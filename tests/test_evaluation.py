@@ -1,0 +1,184 @@
+"""The evaluation engine: seeds from the trial's identity, the same metrics on every executor,
+resumable results (killed worker, killed client), sweeps over task-file keys, the report.
+
+Cluster tests use 2 workers; the closed-loop trials are 1.5 s long, the engine's own mechanics
+(kills, resume) use the synthetic trial (a sleep and metrics drawn from the seed).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from teleassist.errors import ConfigError, InputError
+from teleassist.scenarios import load_task
+from teleassist.scenarios.evaluation import Sweep, load_results, parse_sets, run_trials, trial_seed, wilson_interval
+
+SYNTH = "teleassist.scenarios.evaluation:synthetic_trial"
+# what differs between two runs of the same trial: where and when it ran, how long it took
+VOLATILE = {"worker", "finished_at", "wall_time", "setup_time", "log"}
+
+
+def _same(a: dict, b: dict) -> bool:
+    """Every non-volatile field exactly equal (NaN equal to NaN)."""
+    ka, kb = set(a) - VOLATILE, set(b) - VOLATILE
+    if ka != kb:
+        return False
+    for k in ka:
+        x, y = a[k], b[k]
+        if isinstance(x, float) and isinstance(y, float) and math.isnan(x) and math.isnan(y):
+            continue
+        if x != y or type(x) is not type(y) and not (isinstance(x, (int, float)) and isinstance(y, (int, float))):
+            return False
+    return True
+
+
+def _by_id(records):
+    return {r["trial_id"]: r for r in records}
+
+
+def test_seed_comes_from_the_trial_identity_not_from_the_order():
+    ident = dict(task="valve_turn", robot="talos_upper", mode="shared", condition="nominal", params={"operator.latency": 0.1})
+    s = trial_seed(0, ident, 3)
+    assert isinstance(s, int) and 0 <= s < 2**63
+    assert s == trial_seed(0, dict(reversed(list(ident.items()))), 3)  # key order is not identity
+    assert s == trial_seed(0, {**ident, "params": {"operator.latency": 0.1}}, 3)
+    assert s != trial_seed(0, ident, 4) and s != trial_seed(1, ident, 3)
+    assert s != trial_seed(0, {**ident, "mode": "teleop"}, 3)
+    assert s != trial_seed(0, {**ident, "params": {"operator.latency": 0.2}}, 3)
+    assert trial_seed(0, {**ident, "params": {"x": 0}}, 0) == trial_seed(0, {**ident, "params": {"x": 0.0}}, 0)
+    a = Sweep("valve_turn", modes=["teleop", "shared"], seeds=3, sets={"operator.latency": [0.0, 0.2]}).trials()
+    b = Sweep("valve_turn", modes=["shared", "teleop"], seeds=3, sets={"operator.latency": [0.2, 0.0]}).trials()
+    assert len(a) == 12 and {(t.trial_id, t.seed) for t in a} == {(t.trial_id, t.seed) for t in b}
+    assert len({t.seed for t in a}) == 12
+    plain = Sweep("valve_turn", modes=["teleop"], seeds=3, plain_seeds=True).trials()
+    assert [t.seed for t in plain] == [0, 1, 2]
+
+
+def test_overrides_are_validated_like_a_file():
+    task = load_task("valve_turn")
+    t = task.with_overrides({"operator.latency": 0.3, "conditions.noisy_delayed.noise": 0.02})
+    assert t.operator_settings["latency"] == 0.3 and t.conditions["noisy_delayed"]["noise"] == 0.02
+    assert task.operator_settings["latency"] == 0.0  # the original is untouched
+    assert dict(t.overrides) == {"operator.latency": 0.3, "conditions.noisy_delayed.noise": 0.02}
+    with pytest.raises(ConfigError, match=r"valve_turn\.toml: operator\.latncy: no such key"):
+        task.with_overrides({"operator.latncy": 0.1})
+    with pytest.raises(ConfigError, match=r"valve_turn\.toml: model\.n_components: expected a positive number"):
+        task.with_overrides({"model.n_components": 0})
+    with pytest.raises(ConfigError, match=r"operator\.latency: expected a number"):
+        task.with_overrides({"operator.latency": "slow"})
+    assert task.with_overrides({"+operator.bias": [0.0, 0.0, 0.01]}).operator_settings["bias"] == [0.0, 0.0, 0.01]
+    with pytest.raises(ConfigError, match="latency"):  # the operator's own checks, before any trial runs
+        Sweep("valve_turn", modes=["teleop"], seeds=1, sets={"operator.latency": [-0.1]}).trials()
+
+
+def test_set_values_parse_as_toml_and_grids_multiply():
+    sets = parse_sets(["operator.latency=0,0.1,0.5", "conditions.dropout.dropouts=[[3.0, 5.0]],[[2.0, 6.0]]", "robot=talos"])
+    assert sets == {
+        "operator.latency": [0.0, 0.1, 0.5],
+        "conditions.dropout.dropouts": [[[3.0, 5.0]], [[2.0, 6.0]]],
+        "robot": ["talos"],
+    }
+    assert all(isinstance(v, float) for v in sets["operator.latency"])
+    with pytest.raises(InputError):
+        parse_sets(["operator.latency"])
+    specs = Sweep("valve_turn", modes=["teleop", "shared"], seeds=2, sets={"operator.latency": [0.0, 0.1], "operator.noise": [0.0, 0.01, 0.02]}).trials()
+    assert len(specs) == 2 * 2 * 3 * 2
+
+
+def test_wilson_interval():
+    lo, hi = wilson_interval(19, 20)
+    assert lo == pytest.approx(0.7639, abs=1e-4) and hi == pytest.approx(0.9911, abs=1e-4)
+    assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(10, 10)[1] == 1.0
+
+
+def test_closed_loop_metrics_identical_in_process_and_on_a_2_worker_local_cluster(tmp_path):
+    sweep = Sweep("valve_turn", modes=["teleop", "shared"], seeds=1, sets={"operator.latency": [0.0, 0.2]}, duration=1.5)
+    specs = sweep.trials()
+    local = run_trials(specs, out=tmp_path / "inprocess")
+    dask = run_trials(specs, out=tmp_path / "dask", cluster="local:2")
+    assert not local.errors and not dask.errors and len(local.records) == len(dask.records) == 4
+    a, b = _by_id(local.records), _by_id(dask.records)
+    assert a.keys() == b.keys()
+    for tid in a:
+        assert _same(a[tid], b[tid]), (a[tid], b[tid])
+    assert len({r["worker"] for r in dask.records}) == 2  # both workers ran trials
+    # the metrics are the trial's own, as generic columns
+    r = next(iter(a.values()))
+    assert {"success", "peak_force", "max_torque_ratio", "qp_fallbacks", "set.operator.latency", "seed"} <= set(r)
+    assert isinstance(r["seed"], int) and r["code_version"] and len(r["task_file_hash"]) == 64
+    # a rerun skips everything
+    again = run_trials(specs, out=tmp_path / "inprocess")
+    assert again.ran == 0 and again.skipped == 4
+
+
+def test_a_killed_worker_s_trial_is_retried_by_dask(tmp_path):
+    specs = Sweep("valve_turn", modes=["teleop", "shared"], seeds=4, duration=1.0, trial_fn=SYNTH).trials()
+    reference = _by_id(run_trials(specs).records)
+    killed = []
+
+    def kill_the_other_worker(spec, res):
+        if killed:
+            return
+        from distributed import default_client
+
+        me = int(res["record"]["worker"].rsplit(":", 1)[1])
+        pids = [p for p in default_client().run(os.getpid).values() if p != me]
+        os.kill(pids[0], signal.SIGKILL)  # it is in the middle of its trial (1 s)
+        killed.append(pids[0])
+
+    out = run_trials(specs, out=tmp_path / "r", cluster="local:2", on_result=kill_the_other_worker)
+    assert killed and not out.errors
+    got = _by_id(out.records)
+    assert got.keys() == reference.keys()
+    assert all(_same(got[k], reference[k]) for k in got)
+    assert len(load_results(tmp_path / "r")) == len(specs)
+
+
+def test_a_killed_client_restarts_losing_and_duplicating_nothing(tmp_path):
+    out = tmp_path / "sweep"
+    cmd = [
+        sys.executable, "-m", "teleassist", "sweep", "valve_turn", "--modes", "teleop,shared", "--seeds", "6",
+        "--set", "operator.latency=0,0.1", "--duration", "0.25", "--trial-fn", SYNTH, "--out", str(out), "--quiet",
+    ]  # fmt: skip
+    env = dict(os.environ, TELEASSIST_FLUSH_EVERY="0.5")
+    p = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and len(list((out / "trials").glob("part-*.parquet"))) < 2:
+        time.sleep(0.1)
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    first = load_results(out)
+    assert 0 < len(first) < 24, "the client was killed before finishing"
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert f"{len(first)} already done" in r.stdout
+    import pyarrow.parquet as pq
+
+    rows = sum(pq.read_metadata(f).num_rows for f in (out / "trials").glob("part-*.parquet"))
+    done = load_results(out)
+    assert rows == len(done) == 24 and done["trial_id"].is_unique  # nothing lost, nothing twice on disk
+    reference = _by_id(run_trials(Sweep("valve_turn", modes=["teleop", "shared"], seeds=6, sets={"operator.latency": [0.0, 0.1]}, duration=0.25, trial_fn=SYNTH).trials()).records)
+    got = _by_id(done.to_dict("records"))
+    assert got.keys() == reference.keys() and all(_same(got[k], reference[k]) for k in got)
+    # the report: one HTML page with the table, the plots inside, the worst trials
+    from teleassist.scenarios.report import write_report
+
+    page = write_report(out).read_text()
+    assert "success [95 % CI]" in page and "data:image/png;base64," in page and "Worst trials" in page
+    assert (out / "report.md").is_file() and (out / "plots" / "success_vs_operator.latency.png").is_file()
+
+
+def test_sweep_errors_are_one_line(capsys):
+    from teleassist.cli import main
+
+    assert main(["sweep", "valve_turn", "--set", "operator.latncy=0,1", "--out", "/nonexistent/never"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "valve_turn.toml: operator.latncy: no such key" in err[0]
