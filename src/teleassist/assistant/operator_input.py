@@ -4,6 +4,25 @@
 teleoperation impedance (:func:`teleassist.control.sharing.operator_acceleration`);
 ``Σ_op = σ² I + K_op C K_opᵀ``: the task's trust in the operator plus the command's own position
 covariance ``C`` [m²] mapped to accelerations.
+
+:class:`OperatorReader` is the assistant's side of the master device, one tick at a time: the clutch
+(``command.engaged``; released = no input, told apart from a link that is down), indexing (an
+``"indexed"`` hand's target is its pose at clutch press plus the device's displacement since), rate
+mode (a ``"rate"`` hand's velocity integrated into a target from its pose at clutch press) and the
+reading of a device held still while engaged.
+
+**A resting device is weak evidence, not a command to stop the task.** A person who holds the device
+still has, most of the time, nothing to correct: they watch. Reading that stillness as "hold the hand
+here" (a confident u_op towards a static target) makes a watching operator drag the robot back. So
+once every hand's device has stayed within ``rest_radius`` [m] for ``rest_time`` [s], the rest level
+ρ rises from 0 to 1 over ``rest_ramp`` [s] and the operator's covariance grows to
+``Σ_op (1 + (rest_gain − 1) ρ)``: in the product of Gaussians the authority Λ = Σ̂_u (Σ̂_u + Σ_op)⁻¹
+falls towards 0 and the model carries on. In shared mode the index of indexed/rate hands also
+follows the hand while at rest (time constant ``reindex_time`` [s]): when the person moves again,
+the motion is read from where the robot is now, so nothing jumps. The moment the device leaves the
+rest ball ρ falls back to 0 within ``rest_release`` [s] and the operator's vote is whole again. In
+teleoperation there is nobody else: a still device means "hold here" and is read as such
+(the rest level is computed but has no effect there since u = u_op).
 """
 
 from __future__ import annotations
@@ -15,19 +34,23 @@ import numpy as np
 
 from ..control.sharing import operator_acceleration
 
-__all__ = ["OperatorInput", "operator_input"]
+__all__ = ["OperatorInput", "OperatorReader", "operator_input"]
 
 
 @dataclass(frozen=True)
 class OperatorInput:
     """One tick's operator input: ``u`` (D,) [m/s²] and ``Sigma`` (D, D) [(m/s²)²], or both
     ``None`` when there is none (link down, no hands, a bad command); ``position`` (D,) [m] the
-    commanded positions; ``grasp`` hand → request."""
+    commanded positions; ``grasp`` hand → request; ``link_up`` a command arrived; ``engaged`` its
+    clutch was held; ``rest`` the rest level ρ ∈ [0, 1] of the device (see the module docstring)."""
 
     u: np.ndarray | None = None
     Sigma: np.ndarray | None = None
     position: np.ndarray | None = None
     grasp: dict[str, bool] = field(default_factory=dict)
+    link_up: bool = False
+    engaged: bool = False
+    rest: float = 0.0
 
 
 NONE = OperatorInput()
@@ -83,7 +106,136 @@ def operator_input(
             C = _block_diag(C)
         if C.shape == (D, D) and np.all(np.isfinite(C)):
             Sigma = Sigma + K_op @ C @ K_op.T
-    return OperatorInput(u_op, Sigma, p.copy(), grasp)
+    return OperatorInput(u_op, Sigma, p.copy(), grasp, True, bool(getattr(command, "engaged", True)))
+
+
+class OperatorReader:
+    """The master device as the assistant reads it, one control tick at a time (mutable state).
+
+    Args:
+        hands: the model's hand names (the order of the D = 3H rows).
+        control_dt: tick period [s].
+        rest_radius: [m] a device whose every hand stays within this ball is still.
+        rest_time: [s] still for this long → at rest (0.3 s: longer than the pauses inside a
+            submovement sequence, shorter than a person's watching).
+        rest_ramp: [s] the rest level rises from 0 to 1 over this time.
+        rest_release: [s] it falls back to 0 within this time once the device moves.
+        rest_gain: Σ_op multiplier at full rest (1: a still device is read like a moving one).
+        reindex: let the index of indexed/rate hands follow the hand at rest (shared mode).
+        reindex_time: [s] time constant of that.
+    """
+
+    def __init__(
+        self,
+        hands: Sequence[str],
+        control_dt: float,
+        *,
+        rest_radius: float = 0.01,
+        rest_time: float = 0.3,
+        rest_ramp: float = 0.2,
+        rest_release: float = 0.05,
+        rest_gain: float = 1e4,
+        reindex: bool = False,
+        reindex_time: float = 0.2,
+    ) -> None:
+        self.hands = tuple(hands)
+        self.dt = float(control_dt)
+        self.rest_radius, self.rest_time, self.rest_ramp = float(rest_radius), float(rest_time), float(rest_ramp)
+        self.rest_release, self.rest_gain = float(rest_release), float(rest_gain)
+        self.reindex, self.reindex_time = bool(reindex), float(reindex_time)
+        self.reset()
+
+    def reset(self) -> None:
+        H = len(self.hands)
+        self.engaged = False
+        self.device = np.zeros((H, 3))  # device coordinates [m] (rate hands: integrated velocity)
+        self.device_anchor = np.zeros((H, 3))  # device at clutch press
+        self.hand_anchor = np.zeros((H, 3))  # hand at clutch press (the index)
+        self._rest_centre: np.ndarray | None = None
+        self._still = 0.0
+        self.rest = 0.0
+        self.target: np.ndarray | None = None  # last commanded positions (D,) [m]
+
+    def read(
+        self, command: Any, zeta: np.ndarray, K_op: np.ndarray, D_op: np.ndarray, operator_variance: float
+    ) -> OperatorInput:
+        """(u_op, Σ_op, grasp flags, link/clutch state) from this tick's command (``None``: link down).
+
+        ``zeta`` = [x; ẋ] (2D,) the measured hand state [m, m/s]. A hand the command does not drive
+        is held where it is. A link that comes back counts as a new clutch press (the index is set
+        again, so nothing jumps).
+        """
+        if command is None or not getattr(command, "hands", None):
+            self.engaged = False
+            self.rest, self._still, self._rest_centre = 0.0, 0.0, None
+            return OperatorInput(link_up=command is not None)
+        if not getattr(command, "engaged", True):
+            self.engaged = False
+            self.rest, self._still, self._rest_centre = 0.0, 0.0, None
+            return OperatorInput(link_up=True, engaged=False)
+        H = len(self.hands)
+        D = 3 * H
+        x = zeta[:D].reshape(H, 3)
+        press = not self.engaged
+        p = np.empty((H, 3))
+        v = np.empty((H, 3))
+        relative = np.zeros(H, dtype=bool)
+        grasp = {}
+        for i, h in enumerate(self.hands):
+            hc = command.hands.get(h)
+            if hc is None:
+                p[i], v[i] = x[i], 0.0
+                continue
+            mode = getattr(hc, "mode", "absolute")
+            vel = getattr(hc, "velocity", None)
+            v[i] = 0.0 if vel is None else vel
+            if mode == "rate":
+                self.device[i] = self.device[i] + self.dt * v[i] if not press else self.device[i]
+            else:
+                self.device[i] = hc.position
+            if mode == "absolute":
+                p[i] = self.device[i]
+            else:
+                relative[i] = True
+                if press:
+                    self.device_anchor[i], self.hand_anchor[i] = self.device[i], x[i]
+                p[i] = self.hand_anchor[i] + self.device[i] - self.device_anchor[i]
+            g = getattr(hc, "grasp", None)
+            if g is not None:
+                grasp[h] = bool(g)
+        self.engaged = True
+        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v))):
+            return OperatorInput(link_up=True, engaged=True)  # never pass a bad command on
+        self._update_rest(press)
+        if self.reindex and self.rest > 0 and relative.any():
+            gain = min(1.0, self.rest * self.dt / self.reindex_time)
+            self.hand_anchor[relative] += gain * (x[relative] - p[relative])
+            p[relative] = self.hand_anchor[relative] + self.device[relative] - self.device_anchor[relative]
+        p, v = p.reshape(D), v.reshape(D)
+        u_op = operator_acceleration(p, v, zeta[:D], zeta[D:], K_op, D_op)
+        Sigma = operator_variance * np.eye(D)
+        cov = getattr(command, "covariance", None)
+        if isinstance(cov, Mapping):
+            C = _block_diag(np.stack([np.asarray(cov[h], float) if h in cov else np.zeros((3, 3)) for h in self.hands]))
+            if np.all(np.isfinite(C)):
+                Sigma = Sigma + K_op @ C @ K_op.T
+        Sigma = Sigma * (1.0 + (self.rest_gain - 1.0) * self.rest)
+        self.target = p.copy()
+        return OperatorInput(u_op, Sigma, p.copy(), grasp, True, True, self.rest)
+
+    def _update_rest(self, press: bool) -> None:
+        """Rest level ρ from the device's stillness (its own coordinates, not the target)."""
+        dev = self.device
+        if press or self._rest_centre is None or np.max(np.linalg.norm(dev - self._rest_centre, axis=1)) > self.rest_radius:
+            self._rest_centre = dev.copy()
+            self._still = 0.0
+        else:
+            self._still += self.dt
+        goal = 0.0 if self.rest_ramp <= 0 else min(1.0, max(0.0, (self._still - self.rest_time) / self.rest_ramp))
+        if self.rest_ramp <= 0 and self._still >= self.rest_time:
+            goal = 1.0
+        drop = 1.0 if self.rest_release <= 0 else self.dt / self.rest_release
+        self.rest = goal if goal >= self.rest else max(goal, self.rest - drop)
 
 
 def _block_diag(C: np.ndarray) -> np.ndarray:

@@ -33,7 +33,7 @@ from ..errors import InputError
 from ..frames import Frame
 from .loads import LoadCompensation
 from .model import TaskModel
-from .operator_input import operator_input
+from .operator_input import OperatorReader
 from .phase import Phase
 from .planner import Plan, Planner
 
@@ -61,6 +61,13 @@ class Assistant:
         solver: QP solver name for :class:`teleassist.robot.QPInverseDynamics` (default: its own).
         orientation_stiffness [N·m/rad per unit inertia], orientation_damping: the hands'
             orientation law (each hand held at the default posture's orientation).
+        device: keyword arguments of the :class:`~teleassist.assistant.operator_input.OperatorReader`
+            (rest reading of a still device: ``rest_radius`` [m], ``rest_time`` [s], ``rest_gain``...).
+
+    Operator command semantics: ``None`` = link down; ``engaged=False`` = clutch released, no input
+    (shared: the model alone, authority 0; teleop: the hand holds the pose where the clutch was
+    released); a device at rest is a weak vote in shared mode (see
+    :mod:`teleassist.assistant.operator_input`).
     """
 
     def __init__(
@@ -72,6 +79,7 @@ class Assistant:
         solver: str | None = None,
         orientation_stiffness: float = 100.0,
         orientation_damping: float = 20.0,
+        device: Mapping[str, Any] | None = None,
     ) -> None:
         from ..robot import QPInverseDynamics
 
@@ -101,6 +109,7 @@ class Assistant:
         self.replan_ticks = max(1, int(round(model.replan_every)))
         gain_steps = int(math.ceil(self.replan_ticks * self.control_dt / model.dt)) + 2
         self.planner = Planner(model, self.k_range, gain_steps)
+        self.reader = OperatorReader(model.hands, self.control_dt, reindex=mode == "shared", **dict(device or {}))
         self.orientation_gains = (float(orientation_stiffness), float(orientation_damping))
         self.loads = LoadCompensation(robot, self.hands, model.load_compensation, self.control_dt)
         # orientation of each hand held at the default posture's
@@ -121,6 +130,7 @@ class Assistant:
         self._nominal_stale = True
         self.arbiter = AuthorityArbiter(self.mode, self.control_dt, self.model.ramp_time)
         self.last_op_position: np.ndarray | None = None
+        self.reader.reset()
         self._model_grip = False
         self._last_grasp: dict[str, bool] = {}
         self.loads.reset()
@@ -255,13 +265,13 @@ class Assistant:
         K, Dm = plan.K[kk], plan.Dm[kk]
         x, xd = zeta[: self.D], zeta[self.D :]
         u_model = plan.u[k] + K @ (zeta_ref[: self.D] - x) + Dm @ (zeta_ref[self.D :] - xd)
-        op = operator_input(command, zeta, self.model.hands, self.K_op, self.D_op, self.model.operator_variance)
+        op = self.reader.read(command, zeta, self.K_op, self.D_op, self.model.operator_variance)
         u_op, Sigma_op, op_grasp = op.u, op.Sigma, op.grasp
         if op.position is not None:
             self.last_op_position = op.position
 
         if self.mode == "teleop" and u_op is None:
-            # link down in pure teleoperation: hold the last commanded pose
+            # link down or clutch released in pure teleoperation: hold the last commanded pose
             hold = x if self.last_op_position is None else self.last_op_position
             u_op_hold = operator_acceleration(hold, np.zeros(self.D), x, xd, self.K_op, self.D_op)
             fusion = self.arbiter.command(u_op_hold, plan.Sigma_u[k], None, None)
@@ -269,7 +279,7 @@ class Assistant:
             K_exec = self.K_op
             authority = 0.0
         else:
-            fusion = self.arbiter.command(u_model, plan.Sigma_u[k], u_op, Sigma_op)
+            fusion = self.arbiter.command(u_model, plan.Sigma_u[k], u_op, Sigma_op, released=op.link_up and not op.engaged)
             u = fusion.u
             K_exec = self.K_op if self.mode == "teleop" else K
             authority = fusion.authority_level
@@ -317,6 +327,9 @@ class Assistant:
             "u_operator": np.full(self.D, np.nan) if u_op is None else u_op,
             # the operator's share of the executed acceleration, Λ u_op [m/s²] (0 when link down)
             "operator_share": np.zeros(self.D) if u_op is None else fusion.authority @ u_op,
+            # where the operator's command sends the hands (after indexing / rate integration) [m]
+            "operator_target": np.full(self.D, np.nan) if op.position is None else op.position,
+            "operator_rest": np.array(op.rest),
             "plan_target": zeta_ref[: self.D].reshape(self.H, 3),
             "plan_mean": nominal_mean,
             "plan_std": nominal_std,

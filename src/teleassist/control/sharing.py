@@ -18,7 +18,10 @@ Modes: ``teleop`` (u = u_op, fixed stiffness), ``autonomous`` (u = û), ``shared
 When the link drops, shared continues autonomously (Λ → 0). When it comes back, the authority is
 ramped in: ``u = û + w Λ (u_op − û)`` with ``w`` rising linearly from 0 to 1 over ``ramp_time``, so
 the step-to-step change of the command due to the link's return is bounded by
-``control_dt / ramp_time · ‖Λ‖ ‖u_op − û‖`` (``AuthorityArbiter.max_jump``).
+``control_dt / ramp_time · ‖Λ‖ ‖u_op − û‖`` (``AuthorityArbiter.max_jump``). A released clutch
+(``released=True``: no input, the link is up) also gives Λ = 0; when it is pressed again the authority
+returns over ``clutch_ramp_time`` (shorter: an indexed device starts from the hand's own pose, so
+there is no gap to bound).
 """
 
 from __future__ import annotations
@@ -165,8 +168,10 @@ class AuthorityArbiter:
     mode: str = "shared"
     control_dt: float = 1e-3
     ramp_time: float = 0.5
+    clutch_ramp_time: float = 0.1
     weight: float = field(default=0.0, init=False)
     link_was_up: bool = field(default=False, init=False)
+    released: bool = field(default=False, init=False)
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -183,12 +188,21 @@ class AuthorityArbiter:
         """Bound on the tick-to-tick command change caused by the ramp [m/s²]."""
         return self.step * float(np.linalg.norm(authority, 2) * np.linalg.norm(gap))
 
-    def update(self, link_up: bool) -> float:
-        """Advance one tick; returns the weight w on the operator's authority."""
+    def update(self, link_up: bool, released: bool = False) -> float:
+        """Advance one tick; returns the weight w on the operator's authority.
+
+        ``link_up=False, released=True``: no input because the clutch is released (the next ramp
+        takes ``clutch_ramp_time``), ``released=False``: the link is down (``ramp_time``)."""
         if not link_up:
             self.weight = 0.0
+            self.released = bool(released)
         else:
-            self.weight = min(1.0, self.weight + self.step)
+            step = self.step
+            if self.released:
+                step = 1.0 if self.clutch_ramp_time <= 0 else min(1.0, self.control_dt / self.clutch_ramp_time)
+            self.weight = min(1.0, self.weight + step)
+            if self.weight >= 1.0:
+                self.released = False
         self.link_was_up = link_up
         return self.weight
 
@@ -198,14 +212,16 @@ class AuthorityArbiter:
         Sigma_model: np.ndarray | float,
         u_op: np.ndarray | None,
         Sigma_op: np.ndarray | float | None,
+        released: bool = False,
     ) -> Fusion:
-        """Executed acceleration for the current tick, given the link status (u_op None = down).
+        """Executed acceleration for the current tick, given the link status (u_op None = down, or
+        no input from a released clutch when ``released``).
 
         In ``teleop`` mode with the link down the caller decides what to hold (the assistant holds
         the last commanded pose); here the model's command is returned with zero authority.
         """
         link_up = u_op is not None
-        w = self.update(link_up)
+        w = self.update(link_up, released)
         u_model = _vec(u_model, "u_model")
         D = u_model.shape[0]
         if self.mode == "autonomous" or not link_up:

@@ -7,11 +7,21 @@ scene, a :class:`teleassist.sim.world.Observation`). It returns a command per ha
 request) with how much it should be trusted: the covariance ``Sigma_op`` (3, 3) [m²] of the operator's
 position command per hand (the paper's operator Gaussian N(u_op, Σ_op)). ``None`` means the link is down.
 
+Device semantics (as real masters have them): ``OperatorCommand.engaged`` is the clutch / dead-man
+switch: ``False`` means *no input* (the assistant's model alone), which is not "hold here" and not
+"link down" (``None``); the log keeps ``link_up`` and ``engaged`` apart. ``HandCommand.mode`` says how
+the assistant reads a hand's command: ``"absolute"`` (a world position), ``"indexed"`` (a device
+position: its displacement since the clutch was pressed is added to the hand's pose at that moment)
+or ``"rate"`` (``velocity`` is a rate command, integrated into a target from the hand's pose at clutch
+press; for 6-DoF mice). See :class:`teleassist.assistant.operator_input.OperatorReader`.
+
 * :class:`ScriptedOperator`: an intent (waypoints per hand, possibly not the model's goal), human-like
   minimum-jerk motion between them, white noise, tremor, latency, bias, link dropouts.
 * :class:`RecordedOperator`: replays the operator arrays of a :class:`teleassist.sim.log.Log`.
 * :class:`UDPOperator`: JSON lines over UDP on loopback from another process (a 3-D mouse, a haptic
   master, a VR controller; see ``examples/udp_operator_client.py``).
+* :class:`teleassist.sim.person.ReactingOperator` (``sim/person.py``): a simulated person in closed
+  loop with what it sees (visual delay, submovements, clutch); also passive and absent operators.
 """
 
 from __future__ import annotations
@@ -31,6 +41,7 @@ from ..errors import InputError, NotPositiveDefiniteError
 from ..minjerk import minimum_jerk
 
 __all__ = [
+    "HAND_MODES",
     "HandCommand",
     "OperatorCommand",
     "Operator",
@@ -39,6 +50,9 @@ __all__ = [
     "RecordedOperator",
     "UDPOperator",
 ]
+
+
+HAND_MODES = ("absolute", "indexed", "rate")
 
 
 def _vec3(x, name: str) -> np.ndarray:
@@ -75,14 +89,21 @@ class HandCommand:
 
     ``position`` (3,) [m], ``velocity`` (3,) [m/s], ``rotation`` (3, 3) or ``None`` (orientation left
     to the controller), ``grasp``: ``True`` close, ``False`` open, ``None`` no request.
+    ``mode``: ``"absolute"`` (``position`` is the desired world position), ``"indexed"`` (``position``
+    is the device's position [m, axes of the world]: the hand is sent to its pose at clutch press plus
+    the device's displacement since then) or ``"rate"`` (``velocity`` [m/s] is integrated into a target
+    from the hand's pose at clutch press; ``position`` is ignored).
     """
 
-    position: np.ndarray
+    position: np.ndarray = field(default_factory=lambda: np.zeros(3))
     velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))
     rotation: np.ndarray | None = None
     grasp: bool | None = None
+    mode: str = "absolute"
 
     def __post_init__(self) -> None:
+        if self.mode not in HAND_MODES:
+            raise InputError(f"HandCommand.mode: expected one of {HAND_MODES}, got {self.mode!r}")
         object.__setattr__(self, "position", _vec3(self.position, "HandCommand.position"))
         object.__setattr__(self, "velocity", _vec3(self.velocity, "HandCommand.velocity"))
         if self.rotation is not None:
@@ -101,13 +122,19 @@ class OperatorCommand:
 
     ``hands`` maps hand names to :class:`HandCommand`; ``covariance`` maps the same names to the trust
     ``Sigma_op`` (3, 3) [m²]; build it from a scalar variance with :meth:`with_variance`.
+    ``engaged``: the clutch / dead-man switch is held (default). ``False``: no input, the positions
+    are still reported (the device is still read) but the assistant ignores them.
     """
 
     t: float
     hands: Mapping[str, HandCommand]
     covariance: Mapping[str, np.ndarray]
+    engaged: bool = True
 
     def __post_init__(self) -> None:
+        if not isinstance(self.engaged, (bool, np.bool_)):
+            raise InputError(f"OperatorCommand.engaged: expected True or False, got {self.engaged!r}")
+        object.__setattr__(self, "engaged", bool(self.engaged))
         if not math.isfinite(float(self.t)):
             raise InputError(f"OperatorCommand.t: expected a finite time [s], got {self.t!r}")
         if set(self.hands) != set(self.covariance):
@@ -119,11 +146,11 @@ class OperatorCommand:
         )
 
     @classmethod
-    def with_variance(cls, t: float, hands: Mapping[str, HandCommand], variance) -> "OperatorCommand":
+    def with_variance(cls, t: float, hands: Mapping[str, HandCommand], variance, engaged: bool = True) -> "OperatorCommand":
         """``variance`` [m²]: a scalar for every hand, or a mapping hand -> scalar or (3, 3)."""
         if isinstance(variance, Mapping):
-            return cls(t, hands, dict(variance))
-        return cls(t, hands, {h: variance for h in hands})
+            return cls(t, hands, dict(variance), engaged)
+        return cls(t, hands, {h: variance for h in hands}, engaged)
 
 
 class Operator:
@@ -356,7 +383,8 @@ class RecordedOperator(Operator):
     """Replays the operator arrays of a log: at time ``t`` the last command recorded at or before
     ``t`` (``None`` where the link was down). Needs ``t``, ``cmd_pos`` (N, H, 3), ``cmd_vel``,
     ``cmd_cov`` (N, H, 3, 3), ``link_up`` (N,) and the header's ``hands``; ``cmd_grasp`` (N, H) and
-    ``cmd_t`` (N,) are used when present."""
+    ``cmd_t`` (N,), ``engaged`` (N,) and ``cmd_mode`` (N, H) (0 absolute, 1 indexed, 2 rate) are used
+    when present."""
 
     def __init__(self, log) -> None:
         for key in ("t", "cmd_pos", "cmd_vel", "cmd_cov", "link_up"):
@@ -367,6 +395,8 @@ class RecordedOperator(Operator):
         self.link = np.asarray(log["link_up"], dtype=bool)
         self.grasp = log["cmd_grasp"] if "cmd_grasp" in log else np.full(self.pos.shape[:2], np.nan)
         self.cmd_t = log["cmd_t"] if "cmd_t" in log else self.t
+        self.engaged = np.asarray(log["engaged"], dtype=bool) if "engaged" in log else self.link
+        self.mode = np.asarray(log["cmd_mode"], dtype=float) if "cmd_mode" in log else np.zeros(self.pos.shape[:2])
         self.hands = tuple(log.header.get("hands", ())) or tuple(f"hand{k}" for k in range(self.pos.shape[1]))
         if len(self.hands) != self.pos.shape[1]:
             raise InputError(f"log: header hands {self.hands} do not match cmd_pos of shape {self.pos.shape}")
@@ -380,11 +410,12 @@ class RecordedOperator(Operator):
             if not np.all(np.isfinite(self.pos[k, i])):
                 continue
             g = self.grasp[k, i]
-            hands[h] = HandCommand(self.pos[k, i], self.vel[k, i], None, None if np.isnan(g) else bool(g))
+            mode = HAND_MODES[int(self.mode[k, i])] if np.isfinite(self.mode[k, i]) else "absolute"
+            hands[h] = HandCommand(self.pos[k, i], self.vel[k, i], None, None if np.isnan(g) else bool(g), mode)
             cov[h] = self.cov[k, i]
         if not hands:
             return None
-        return OperatorCommand(float(self.cmd_t[k]), hands, cov)
+        return OperatorCommand(float(self.cmd_t[k]), hands, cov, bool(self.engaged[k]))
 
 
 # -------------------------------------------------------------------------------------------------------
@@ -397,12 +428,15 @@ class UDPOperator(Operator):
     Binds ``host:port`` (``port=0``: an ephemeral port, read it from ``.port``); non-blocking: each
     ``command`` call drains the datagrams waiting (a datagram may hold several lines). A line reads::
 
-        {"t": 12.5, "seq": 42, "hands": {"left": {"position": [x, y, z], "velocity": [vx, vy, vz],
-         "grasp": true}}, "variance": 1e-4}
+        {"t": 12.5, "seq": 42, "engaged": true, "hands": {"left": {"position": [x, y, z],
+         "velocity": [vx, vy, vz], "grasp": true, "mode": "absolute"}}, "variance": 1e-4}
 
     ``t`` [s] is the sender's clock, ``seq`` an increasing integer, positions [m] and velocities [m/s]
-    in the robot's world frame, ``velocity``/``grasp``/``variance`` optional (``variance`` [m²] a
-    positive scalar, default ``variance``). Rejected, counted by reason in ``.rejected`` and never
+    in the robot's world frame, ``velocity``/``grasp``/``variance``/``engaged``/``mode`` optional
+    (``variance`` [m²] a positive scalar, default ``variance``; ``engaged`` the clutch, default
+    ``true``: ``false`` means no input, not link down; ``mode`` ``"absolute"`` | ``"indexed"`` |
+    ``"rate"`` (:class:`HandCommand`), default ``"absolute"``; in rate mode ``position`` may be left
+    out). Rejected, counted by reason in ``.rejected`` and never
     passed on: ``malformed`` (not JSON, missing/ill-typed fields, unknown hand), ``nonfinite`` (NaN/inf),
     ``out_of_range`` (a position outside the ``workspace`` box (lo (3,), hi (3,)) [m], a speed above
     ``max_speed`` [m/s], a non-positive variance, a time stamp more than ``max_age`` ahead), ``stale`` (older than ``max_age`` [s] on arrival, with the sender's clock offset
@@ -449,7 +483,7 @@ class UDPOperator(Operator):
         self.accepted = 0
         self._last_seq: int | None = None
         self._offset: float | None = None
-        self._latest: tuple[float, float, dict[str, HandCommand], float] | None = None  # (arrival, age, hands, var)
+        self._latest: tuple | None = None  # (arrival, age, hands, variance, engaged)
 
     def spec(self) -> dict:
         return {
@@ -492,12 +526,18 @@ class UDPOperator(Operator):
             return "nonfinite"
         if variance <= 0:
             return "out_of_range"
+        engaged = msg.get("engaged", True)
+        if not isinstance(engaged, bool):
+            return "malformed"
         hands = {}
         for h, hm in msg["hands"].items():
-            if h not in self.hands or not isinstance(hm, dict) or "position" not in hm:
+            if h not in self.hands or not isinstance(hm, dict):
+                return "malformed"
+            mode = hm.get("mode", "absolute")
+            if mode not in HAND_MODES or ("position" not in hm and mode != "rate"):
                 return "malformed"
             try:
-                p = np.array(hm["position"], dtype=float)
+                p = np.array(hm.get("position", [0.0, 0.0, 0.0]), dtype=float)
                 v = np.array(hm.get("velocity", [0.0, 0.0, 0.0]), dtype=float)
             except (TypeError, ValueError):
                 return "malformed"
@@ -510,7 +550,7 @@ class UDPOperator(Operator):
             grasp = hm.get("grasp")
             if grasp is not None and not isinstance(grasp, bool):
                 return "malformed"
-            hands[h] = HandCommand(p, v, None, grasp)
+            hands[h] = HandCommand(p, v, None, grasp, mode)
         offset = arrival - t_msg
         if self._offset is not None and offset < self._offset - self.max_age:
             return "out_of_range"  # a time stamp from the future would make every later message stale
@@ -522,7 +562,7 @@ class UDPOperator(Operator):
         if self._last_seq is not None and seq <= self._last_seq:
             return "out_of_order"
         self._last_seq = seq
-        self._latest = (arrival, age, hands, float(variance))
+        self._latest = (arrival, age, hands, float(variance), engaged)
         self.accepted += 1
         return None
 
@@ -550,8 +590,8 @@ class UDPOperator(Operator):
         self.poll()
         if self._latest is None:
             return None
-        arrival, age, hands, variance = self._latest
+        arrival, age, hands, variance, engaged = self._latest
         now = self.clock()
         if now - arrival > self.timeout:
             return None
-        return OperatorCommand.with_variance(t - age - (now - arrival), hands, variance)
+        return OperatorCommand.with_variance(t - age - (now - arrival), hands, variance, engaged)

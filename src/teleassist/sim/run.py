@@ -25,7 +25,9 @@ what was decided there; the world then steps with ``tau[k]``):
 ``cmd_pos``/``cmd_vel`` (N, H, 3)     operator's desired hand position [m] / velocity [m/s]
 ``cmd_cov``            (N, H, 3, 3)   operator trust Sigma_op [m²]
 ``cmd_grasp``          (N, H)         1 close, 0 open, NaN no request
+``cmd_mode``           (N, H)         0 absolute, 1 indexed, 2 rate (NaN: no command for the hand)
 ``link_up``            (N,) bool      an operator command arrived
+``engaged``            (N,) bool      ... and its clutch was held (False: released or link down)
 ``<internal>``         (N, ...)       every key of the controller's ``internals`` (NaN where absent)
 =====================  =============  ========================================================
 """
@@ -45,7 +47,7 @@ import pinocchio as pin
 from ..errors import InputError
 from .log import Log
 from .objects import Valve
-from .operators import OperatorCommand
+from .operators import HAND_MODES, OperatorCommand
 from .world import Observation, World
 
 __all__ = ["ControlOutput", "run", "versions"]
@@ -120,7 +122,9 @@ class _Recorder:
             "cmd_vel": np.full((n, H, 3), nan),
             "cmd_cov": np.full((n, H, 3, 3), nan),
             "cmd_grasp": np.full((n, H), nan),
+            "cmd_mode": np.full((n, H), nan),
             "link_up": np.zeros(n, dtype=bool),
+            "engaged": np.zeros(n, dtype=bool),
         }
         for o in world.objects:
             if isinstance(o, Valve):
@@ -149,6 +153,7 @@ class _Recorder:
                 a[f"{name}_supported"][k] = st.supported
         if cmd is not None:
             a["link_up"][k] = True
+            a["engaged"][k] = bool(getattr(cmd, "engaged", True))
             a["cmd_t"][k] = cmd.t
             for i, h in enumerate(self.hands):
                 hc = cmd.hands.get(h)
@@ -156,6 +161,7 @@ class _Recorder:
                     continue
                 a["cmd_pos"][k, i], a["cmd_vel"][k, i] = hc.position, hc.velocity
                 a["cmd_cov"][k, i] = cmd.covariance[h]
+                a["cmd_mode"][k, i] = HAND_MODES.index(getattr(hc, "mode", "absolute"))
                 if hc.grasp is not None:
                     a["cmd_grasp"][k, i] = float(hc.grasp)
         for key, val in out.internals.items():
