@@ -4,8 +4,13 @@ Start a simulation whose operator is ``teleassist.sim.UDPOperator(port=...)`` an
 
     python3 examples/udp_operator_client.py --port 5005 --duration 5 --rate 200
 
-Each datagram is one JSON line ``{"t", "seq", "hands": {hand: {"position", "velocity"}}, "variance"}``
-with positions [m] and velocities [m/s] in the robot's world frame and ``t`` [s] this process's clock.
+Each datagram is one JSON line ``{"t", "seq", "engaged", "hands": {hand: {"position", "velocity",
+"mode"}}, "variance"}`` with positions [m] and velocities [m/s] in the robot's world frame and ``t`` [s]
+this process's clock. ``engaged`` is the clutch / dead-man switch (``false``: no input, the robot's
+model carries on; not the same as a silent link); ``mode`` is ``"absolute"`` (a world position),
+``"indexed"`` (a device position whose displacement since the clutch press moves the hand) or
+``"rate"`` (``velocity`` is a rate command, e.g. a 6-DoF mouse). ``--clutch-period P`` releases the
+clutch during the second half of every ``P`` seconds.
 A real device (3-D mouse, haptic master, VR controller) would send its own readings the same way.
 ``--inject-bad`` also sends one message of each kind the receiver must reject (for tests and demos).
 """
@@ -51,6 +56,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--radius", type=float, default=0.03, help="[m]")
     parser.add_argument("--period", type=float, default=2.0, help="time per turn [s]")
     parser.add_argument("--variance", type=float, default=1e-4, help="trust sent along [m²]")
+    parser.add_argument("--mode", default="absolute", choices=("absolute", "indexed", "rate"))
+    parser.add_argument("--clutch-period", type=float, default=0.0, help="release the clutch half of every period [s] (0: always held)")
     parser.add_argument("--inject-bad", action="store_true", help="also send one bad message of each kind")
     args = parser.parse_args(argv)
     if not (args.rate > 0 and args.duration > 0 and 0 < args.port < 65536):
@@ -66,7 +73,9 @@ def main(argv: list[str] | None = None) -> int:
             break
         pos, vel = circle(t, args.centre, args.radius, args.period)
         seq += 1
-        msg = {"t": t, "seq": seq, "hands": {args.hand: {"position": pos, "velocity": vel}}, "variance": args.variance}
+        engaged = args.clutch_period <= 0 or (t % args.clutch_period) < 0.5 * args.clutch_period
+        hand = {"position": pos, "velocity": vel, "mode": args.mode}
+        msg = {"t": t, "seq": seq, "engaged": engaged, "hands": {args.hand: hand}, "variance": args.variance}
         sock.sendto((json.dumps(msg) + "\n").encode(), (args.host, args.port))
         if args.inject_bad and not sent_bad and t > 0.25 * args.duration:
             for raw in bad_messages(t, seq, args.hand):
