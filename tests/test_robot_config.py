@@ -184,3 +184,55 @@ def test_absurd_urdf_effort_limit_must_be_overridden(tmp_path):
 def test_unknown_robot_name_is_an_error():
     with pytest.raises(ConfigError, match="no robot called 'r2d2'"):
         load_robot("r2d2")
+
+
+# ---------------------------------------------------------------------------------------------
+# issue 17, class 1 (a robot that cannot move its hands) and class 7 (misspelt keys)
+
+_NO_POSTURE = TALOS_TOML[: TALOS_TOML.index("[posture]")] + TALOS_TOML[TALOS_TOML.index("[limits]") :]
+_LOCK = 'joints = ["leg_*", "head_*", "gripper_*"]'
+
+
+def test_locking_every_joint_is_an_error_at_load_not_a_crash_at_the_first_step(tmp_path):
+    err = _error(tmp_path, _NO_POSTURE.replace(_LOCK, 'joints = ["*"]'))
+    assert err.field == "lock.joints"
+    assert "every joint" in err.problem
+
+
+@pytest.mark.parametrize(
+    "lock, words",
+    [
+        ('joints = ["leg_*", "head_*", "gripper_*", "arm_right_*", "torso_*"]', "no free joint"),
+        ('joints = ["leg_*", "head_*", "gripper_*", "arm_right_*"]', "only 2 of 3 directions"),
+    ],
+)
+def test_a_hand_its_free_joints_cannot_place_is_an_error(tmp_path, lock, words):
+    err = _error(tmp_path, _NO_POSTURE.replace(_LOCK, lock))
+    assert err.field == "hands.right.frame"
+    assert words in err.problem
+
+
+@pytest.mark.parametrize(
+    "old, new, field, closest",
+    [
+        ("floating_base = false", "floating-base = false", "model.floating-base", "floating_base"),
+        ("[limits]", "[limit]", "limit", "limits"),
+        ("tool_xyz = [0.0, 0.0, -0.10]   #", "tool_xzy = [0.0, 0.0, -0.10]   #", "hands.left.tool_xzy", "tool_xyz"),
+        ("k_min = 50.0", "kmin = 50.0", "stiffness.kmin", "k_min"),
+        ("posture_damping = 10.0", "posture_dampign = 10.0", "qp.posture_dampign", "posture_damping"),
+    ],
+)
+def test_a_misspelt_key_is_rejected_with_the_closest_valid_name(tmp_path, old, new, field, closest):
+    assert old in TALOS_TOML
+    err = _error(tmp_path, TALOS_TOML.replace(old, new, 1))
+    assert err.field == field
+    assert f"did you mean {closest!r}" in err.problem
+
+
+def test_a_robot_file_that_is_not_utf8_is_an_error_naming_the_file(tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_bytes(b'name = "\xff\xfe"\n')
+    with pytest.raises(ConfigError) as info:
+        load_robot(p)
+    assert (info.value.path, info.value.field) == (str(p), "<file>")
+    assert "UTF-8" in info.value.problem

@@ -101,3 +101,57 @@ def test_demonstrations_vary_in_speed_and_start():
     starts = np.stack([d.positions[0] for d in demos])
     assert starts.std(axis=0).max() > 0.005
     assert all(d.states.shape[1] == 12 for d in demos)  # two hands: D = 6, [x; ẋ]
+
+
+# issue 17, classes 6 and 7: values of the wrong type or range, misspelt keys, non-UTF-8 files
+
+
+@pytest.mark.parametrize(
+    "old, new, field, words",
+    [
+        ("horizon = 200", "horizon = 0.4", "model.horizon", "integer"),
+        ("count = 8", "count = 2.9", "demonstrations.count", "integer"),
+        ("noise = 0.002                # [m] white", "noise = -0.002  #", "operator.noise", ">= 0"),
+        ("noise = 0.002                # [m] white", 'noise = "loud"  #', "operator.noise", ">= 0"),
+        ("speed = [0.9, 1.1]", "speed = [0.0, 0.0]", "operator.speed", "0 < low"),
+        ("speed = [0.9, 1.1]", "speed = [1.1, 0.9]", "operator.speed", "0 < low"),
+        ("min_rate = 0.2", "min_rate = 50", "model.min_rate", "(0, 1]"),
+        ("dropouts = [[3.0, 5.0]]", "dropouts = [[5.0, 3.0]]", "conditions.dropout.dropouts", "start < end"),
+        ('out_of_range = { scene = "out" }', 'out_of_range = { scene = "far" }', "conditions.out_of_range.scene", "'in' or 'out'"),
+        ("other_intent = { turn_deg = 120.0 }", 'other_intent = { turn_deg = "a lot" }', "conditions.other_intent.turn_deg", "angle"),
+    ],
+)
+def test_a_value_of_the_wrong_type_or_range_is_an_error_where_it_enters(tmp_path, old, new, field, words):
+    p = _write_variant(tmp_path, "valve_turn", old, new)
+    with pytest.raises(ConfigError) as err:
+        load_task(p)
+    assert (err.value.path, err.value.field) == (str(p), field)
+    assert words in err.value.problem
+
+
+@pytest.mark.parametrize(
+    "name, old, new, field, closest",
+    [
+        ("valve_turn", "stiction = 0.6", "sticton = 0.6", "object.sticton", "stiction"),
+        ("valve_turn", "ramp_time = 0.5", "ramptime = 0.5", "sharing.ramptime", "ramp_time"),
+        ("valve_turn", "[success]", "[sucess]", "sucess", "success"),
+        ("valve_turn", "tremor = 0.002 ", "tremmor = 0.002 ", "operator.tremmor", "tremor"),
+        ("valve_turn", "dropout = { dropouts", "dropout = { dropout", "conditions.dropout.dropout", "dropouts"),
+        ("valve_turn", "yaw_deg = [-15.0, 15.0]", "yaw = [-15.0, 15.0]", "scene.in.yaw", "yaw_deg"),
+        ("bimanual_reach", "handle_offset = 0.21", "handle_ofset = 0.21", "object.handle_ofset", "handle_offset"),
+    ],
+)
+def test_a_misspelt_task_key_is_rejected_with_the_closest_valid_name(tmp_path, name, old, new, field, closest):
+    p = _write_variant(tmp_path, name, old, new)
+    with pytest.raises(ConfigError) as err:
+        load_task(p)
+    assert err.value.field == field
+    assert f"did you mean {closest!r}" in err.value.problem
+
+
+def test_a_task_file_that_is_not_utf8_is_an_error_naming_the_file(tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_bytes(b'name = "\xff"\n')
+    with pytest.raises(ConfigError) as err:
+        load_task(p)
+    assert (err.value.path, err.value.field) == (str(p), "<file>")

@@ -13,6 +13,7 @@ Cartesian stiffness [N/m], lengths [m], angles of the tool offset [rad] (roll-pi
 
 from __future__ import annotations
 
+import difflib
 import fnmatch
 import math
 import os
@@ -212,6 +213,14 @@ class _Section:
     def has(self, key: str) -> bool:
         return key in self.table
 
+    def only(self, *allowed: str) -> "_Section":
+        """Reject a key not in ``allowed``, naming the closest valid one (a misspelt key must not be
+        silently ignored)."""
+        for key in self.table:
+            if key not in allowed:
+                raise self.err(key, _unknown(key, allowed))
+        return self
+
     def get(self, key: str, default: Any = ..., kind: str = "any") -> Any:
         if key not in self.table:
             if default is ...:
@@ -232,6 +241,13 @@ class _Section:
             if not isinstance(val, list) or not all(isinstance(v, str) for v in val):
                 raise self.err(key, f"expected a list of strings, got {val!r}")
         return val
+
+
+def _unknown(key: str, allowed) -> str:
+    """"unknown field; did you mean 'x'?" (the closest valid name) or the list of valid names."""
+    close = difflib.get_close_matches(key, list(allowed), n=1, cutoff=0.5)
+    hint = f"did you mean {close[0]!r}?" if close else f"valid: {sorted(allowed)}"
+    return f"unknown field; {hint}"
 
 
 def _number(sec: _Section, key: str, val: Any) -> float:
@@ -272,7 +288,9 @@ def _erd_paths(cfg: Path, model_name: str) -> tuple[Path, Path | None, list[str]
 def _joint_q(model: pin.Model, path: Path, fieldname: str, joint: str) -> tuple[int, int]:
     """(idx_q, idx_v) of a one-dof joint of ``model``, ConfigError if unknown or multi-dof."""
     if not model.existJointName(joint):
-        raise ConfigError(path, fieldname, f"unknown joint {joint!r}")
+        close = difflib.get_close_matches(joint, list(model.names)[1:], n=1, cutoff=0.6)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        raise ConfigError(path, fieldname, f"unknown joint {joint!r} (or one locked by lock.joints){hint}")
     j = model.joints[model.getJointId(joint)]
     if j.nq != 1 or j.nv != 1:
         raise ConfigError(path, fieldname, f"joint {joint!r} has nq={j.nq}: only one-dof joints can be set by value")
@@ -292,12 +310,18 @@ def load_robot(name_or_path: str | os.PathLike) -> Robot:
             raw = tomllib.load(f)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(path, "<toml>", f"not valid TOML: {e}") from None
-    root = _Section(path, "", raw)
+    except UnicodeDecodeError as e:
+        raise ConfigError(path, "<file>", f"not UTF-8 text ({e.reason} at byte {e.start})") from None
+    except OSError as e:
+        raise ConfigError(path, "<file>", f"cannot be read ({e.strerror or e})") from None
+    root = _Section(path, "", raw).only(
+        "name", "description", "model", "lock", "hands", "posture", "limits", "weights", "qp", "stiffness", "feet"
+    )
     name = root.get("name", kind="str")
     description = root.get("description", "", kind="str")
 
     # --- model ---------------------------------------------------------------------------------
-    msec = root.get("model", kind="table")
+    msec = root.get("model", kind="table").only("example_robot_data", "floating_base", "reference_posture", "rotor_parameters")
     erd_name = msec.get("example_robot_data", kind="str")
     floating = msec.get("floating_base", False, kind="bool")
     urdf, srdf, package_dirs, has_rotor, ref_default = _erd_paths(path, erd_name)
@@ -319,7 +343,7 @@ def load_robot(name_or_path: str | os.PathLike) -> Robot:
         q_ref[:7] = [0, 0, 0, 0, 0, 0, 1] if not ref_name else q_ref[:7]
 
     # --- locked joints -------------------------------------------------------------------------
-    lsec = root.get("lock", {}, kind="table")
+    lsec = root.get("lock", {}, kind="table").only("joints", "posture")
     patterns = lsec.get("joints", [], kind="str_list")
     joint_names = list(full.names)[1:]
     locked: list[str] = []
@@ -336,7 +360,7 @@ def load_robot(name_or_path: str | os.PathLike) -> Robot:
         q_ref[iq] = _number(lpost, jn, lpost.table[jn])
 
     # --- limit overrides (on the full model, before reduction) --------------------------------
-    lim = root.get("limits", {}, kind="table")
+    lim = root.get("limits", {}, kind="table").only("effort", "velocity", "position")
     for key, attr in (("effort", "effortLimit"), ("velocity", "velocityLimit")):
         sec = lim.get(key, {}, kind="table")
         arr = getattr(full, attr).copy()
@@ -361,16 +385,22 @@ def load_robot(name_or_path: str | os.PathLike) -> Robot:
     lock_ids = [full.getJointId(n) for n in locked]
     model = pin.buildReducedModel(full, lock_ids, q_ref) if lock_ids else full.copy()
     model.name = name
+    n_actuated = model.nv - (6 if floating else 0)
+    if n_actuated <= 0:
+        raise ConfigError(path, "lock.joints", f"locks every joint of {erd_name!r}: nothing is left to control")
 
     # --- hands ---------------------------------------------------------------------------------
     hsec = root.get("hands", kind="table")
     hands = []
     for hname in hsec.table:
-        h = hsec.get(hname, kind="table")
+        h = hsec.get(hname, kind="table").only("frame", "tool_xyz", "tool_rpy")
         frame = h.get("frame", kind="str")
         if not model.existFrame(frame):
             raise h.err("frame", f"unknown frame {frame!r} (or it was removed with a locked joint)")
         fid = model.getFrameId(frame)
+        chain = [j for j in model.supports[model.frames[fid].parentJoint] if j > (1 if floating else 0)]
+        if not chain:
+            raise h.err("frame", f"no free joint moves {frame!r}: every joint of its chain is locked (see lock.joints)")
         xyz = h.get("tool_xyz", [0.0, 0.0, 0.0], kind="vec3")
         rpy = h.get("tool_rpy", [0.0, 0.0, 0.0], kind="vec3")
         tool = pin.SE3(pin.rpy.rpyToMatrix(rpy), xyz)
@@ -433,12 +463,25 @@ def load_robot(name_or_path: str | os.PathLike) -> Robot:
                 "change the posture or override limits.effort",
             )
 
+    # --- every hand can be placed: its point moves in 3-D at the default posture -------------------
+    data = model.createData()
+    pin.computeJointJacobians(model, data, q_default)
+    for h in hands:
+        J = pin.getFrameJacobian(model, data, h.tool_frame_id, pin.LOCAL_WORLD_ALIGNED)[:3, (6 if floating else 0):]
+        rank = int(np.sum(np.linalg.svd(J, compute_uv=False) > 1e-6))
+        if rank < 3:
+            raise ConfigError(
+                path, f"hands.{h.name}.frame",
+                f"the free joints that move {h.frame!r} give its point only {rank} of 3 directions at the default "
+                "posture (too many joints of its chain locked, or a singular posture)",
+            )
+
     # --- weights, QP settings, stiffness -------------------------------------------------------
     weights = dict(DEFAULT_WEIGHTS)
     wsec = root.get("weights", {}, kind="table")
     for key, val in wsec.table.items():
         if key not in DEFAULT_WEIGHTS:
-            raise wsec.err(key, f"unknown weight; known: {sorted(DEFAULT_WEIGHTS)}")
+            raise wsec.err(key, _unknown(key, DEFAULT_WEIGHTS))
         x = _number(wsec, key, val)
         if x < 0 or (key != "posture" and key != "hand_angular" and x == 0):
             raise wsec.err(key, f"a weight must be positive, got {x}")
@@ -447,12 +490,12 @@ def load_robot(name_or_path: str | os.PathLike) -> Robot:
     qsec = root.get("qp", {}, kind="table")
     for key, val in qsec.table.items():
         if key not in DEFAULT_QP:
-            raise qsec.err(key, f"unknown setting; known: {sorted(DEFAULT_QP)}")
+            raise qsec.err(key, _unknown(key, DEFAULT_QP))
         x = _number(qsec, key, val)
         if x < 0 or (key == "limit_horizon" and x == 0):
             raise qsec.err(key, f"must be positive, got {x}")
         qp[key] = x
-    ssec = root.get("stiffness", kind="table")
+    ssec = root.get("stiffness", kind="table").only("k_min", "k_max", "teleop")
     k_min = ssec.get("k_min", kind="number")
     k_max = ssec.get("k_max", kind="number")
     k_teleop = ssec.get("teleop", kind="number")

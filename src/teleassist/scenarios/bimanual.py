@@ -23,6 +23,13 @@ FRAME = "box"
 def base_rotation() -> np.ndarray:
     return np.eye(3)
 
+#: this kind's keys of the task file (beside teleassist.scenarios.task.KEYS)
+KEYS = {
+    "object": ("size", "handle_offset", "mass", "grasp"),
+    "demonstrations": ("lift",),
+    "success": ("lift", "max_force"),
+}
+
 
 def validate(task: "Task") -> None:
     r = task.reader
@@ -44,6 +51,8 @@ def validate(task: "Task") -> None:
         r.number("demonstrations", key, nonneg=True)
     r.number("success", "lift", positive=True)
     r.number("success", "max_force", positive=True)
+    if task.object.get("grasp", "weld") not in ("point", "weld"):
+        raise ConfigError(task.source, "object.grasp", f"expected 'point' or 'weld', got {task.object['grasp']!r}")
 
 
 def scene_params(task: "Task", rng: np.random.Generator) -> dict:

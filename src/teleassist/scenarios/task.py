@@ -142,6 +142,55 @@ def _rotation(yaw: float, pitch: float) -> np.ndarray:
     return pin.rpy.rpyToMatrix(0.0, pitch, yaw)
 
 
+#: The keys a task file may have, per table ("conditions.*" is every condition's table); a kind
+#: module adds its own with ``KEYS`` (same form). A key not listed is rejected with the closest valid
+#: name: a misspelt key must not be silently ignored. Add a key here when the code starts reading it.
+_OPERATOR_KEYS = ("speed", "noise", "tremor", "latency", "dropouts", "bias", "variance")
+KEYS: dict[str, tuple[str, ...]] = {
+    "": ("name", "kind", "description", "robot", "hands", "frames", "duration", "scene", "object", "demonstrations",
+         "model", "sharing", "operator", "conditions", "success"),
+    "scene": ("in", "out"),
+    "scene.in": ("position_min", "position_max", "yaw_deg", "pitch_deg"),
+    "scene.out": ("position_min", "position_max", "yaw_deg", "pitch_deg"),
+    "demonstrations": ("count", "dt", "speed", "noise", "segments", "standoff", "start_noise", "via_noise"),
+    "model": ("n_components", "init", "reg", "horizon", "replan_every", "control_weight", "progress_tolerance",
+              "min_rate", "load_compensation"),
+    "sharing": ("operator_variance", "ramp_time"),
+    "operator": _OPERATOR_KEYS,
+    "conditions.*": _OPERATOR_KEYS + ("scene",),
+    "object": (),
+    "success": (),
+}
+
+
+def _check_keys(path: Path, raw: Mapping, extra: Mapping[str, tuple[str, ...]]) -> None:
+    """ConfigError for a key that no table of the task (or of its kind) has, naming the closest one."""
+    import difflib
+
+    def check(prefix: str, schema_key: str, table: Any) -> None:
+        allowed = KEYS.get(schema_key, ()) + tuple(extra.get(schema_key, ()))
+        if not isinstance(table, Mapping):
+            return  # the typed readers report a table of the wrong type
+        for key in table:
+            if key not in allowed:
+                close = difflib.get_close_matches(key, allowed, n=1, cutoff=0.5)
+                hint = f"did you mean {close[0]!r}?" if close else f"valid: {sorted(allowed)}"
+                raise ConfigError(path, f"{prefix}{key}", f"unknown field; {hint}")
+
+    check("", "", raw)
+    for name in KEYS[""]:
+        sub = raw.get(name)
+        if name == "conditions" and isinstance(sub, Mapping):
+            for cname, cond in sub.items():
+                check(f"conditions.{cname}.", "conditions.*", cond)
+        elif name == "scene" and isinstance(sub, Mapping):
+            check("scene.", "scene", sub)
+            for r in ("in", "out"):
+                check(f"scene.{r}.", f"scene.{r}", sub.get(r, {}))
+        elif isinstance(sub, Mapping) and name in KEYS:
+            check(f"{name}.", name, sub)
+
+
 class _Reader:
     """Typed access to the TOML tables with ConfigError(path, field, problem)."""
 
@@ -176,6 +225,13 @@ class _Reader:
         if nonneg and v < 0:
             raise ConfigError(self.path, name, f"expected a non-negative number, got {v!r}")
         return float(v)
+
+    def integer(self, table: str, key: str, minimum: int = 1) -> int:
+        """An integer >= ``minimum`` (2.9 is an error, not 2)."""
+        v = self.number(table, key)
+        if v != int(v) or v < minimum:
+            raise ConfigError(self.path, f"{table}.{key}", f"expected an integer >= {minimum}, got {self.table(table)[key]!r}")
+        return int(v)
 
     def vector(self, table: str, key: str, n: int | None = None, default: Any = ...) -> np.ndarray:
         tab = self.table(table)
@@ -257,6 +313,7 @@ class Task:
         if self.kind not in kinds:
             raise ConfigError(path, "kind", f"unknown kind {self.kind!r}; expected one of {sorted(kinds)}")
         self.impl = kinds[self.kind]
+        _check_keys(path, raw, getattr(self.impl, "KEYS", {}))
         self.description = r.string("", "description", "")
         self.robot = r.string("", "robot")
         self.hands = r.strings("", "hands")
@@ -286,14 +343,12 @@ class Task:
 
         m = "model"
         r.table(m)
-        K = r.number(m, "n_components", positive=True)
-        if K != int(K):
-            raise ConfigError(path, "model.n_components", f"expected an integer, got {K}")
+        K = r.integer(m, "n_components")
         init = r.string(m, "init", "kbins")
         if init not in ("kbins", "kmeans"):
             raise ConfigError(path, "model.init", f"expected 'kbins' or 'kmeans', got {init!r}")
-        horizon = r.number(m, "horizon", positive=True)
-        every = r.number(m, "replan_every", positive=True)
+        horizon = r.integer(m, "horizon", 2)
+        every = r.integer(m, "replan_every")
         tol = r.interval(m, "progress_tolerance", [2.0, 4.0])
         if not 0 < tol[0] < tol[1]:
             raise ConfigError(path, "model.progress_tolerance", "expected 0 < low < high")
@@ -306,7 +361,7 @@ class Task:
             control_weight=r.number(m, "control_weight", positive=True),
             progress_tolerance=tol,
             dt=r.number("demonstrations", "dt", positive=True),
-            min_rate=r.number(m, "min_rate", 0.2, nonneg=True),
+            min_rate=_fraction(r, m, "min_rate", 0.2),
             load_compensation=r.number(m, "load_compensation", 0.0, nonneg=True),
         )
         s = "sharing"
@@ -316,8 +371,11 @@ class Task:
             ramp_time=r.number(s, "ramp_time", 0.5, nonneg=True),
         )
         self.demo = dict(r.table("demonstrations"))
-        self.demo_count = int(r.number("demonstrations", "count", positive=True))
+        self.demo_count = r.integer("demonstrations", "count", 2)
         self.speed = r.interval("demonstrations", "speed", [1.0, 1.0])
+        if self.speed[0] <= 0:
+            raise ConfigError(path, "demonstrations.speed", f"expected 0 < low <= high, got {list(self.speed)}")
+        r.number("demonstrations", "noise", 0.0, nonneg=True)
         self.object = dict(r.table("object"))
         self.operator_settings = dict(r.table("operator", required=False))
         self.conditions = {"nominal": {}}
@@ -327,6 +385,11 @@ class Task:
             self.conditions[name] = dict(cond)
         self.success_settings = dict(r.table("success"))
         self.reader = r
+        _check_operator(r, "operator", self.operator_settings)
+        for name, cond in self.conditions.items():
+            _check_operator(r, f"conditions.{name}", cond)
+            if "scene" in cond and cond["scene"] not in self.scene_ranges:
+                raise ConfigError(path, f"conditions.{name}.scene", f"expected 'in' or 'out', got {cond['scene']!r}")
         self.impl.validate(self)
 
     def __repr__(self) -> str:
@@ -414,6 +477,48 @@ class Task:
         return self.impl.success(self, log, scene)
 
 
+def _fraction(r: _Reader, table: str, key: str, default: float) -> float:
+    v = r.number(table, key, default)
+    if not 0 < v <= 1:
+        raise ConfigError(r.path, f"{table}.{key}", f"expected a fraction in (0, 1], got {v!r}")
+    return v
+
+
+def _check_operator(r: _Reader, name: str, settings: Mapping) -> None:
+    """The scripted operator's settings (``[operator]`` or a condition overriding them), checked
+    where they enter rather than deep in the scenario code."""
+    path = r.path
+    for key in ("noise", "tremor", "latency"):
+        if key in settings:
+            v = settings[key]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
+                raise ConfigError(path, f"{name}.{key}", f"expected a finite number >= 0, got {v!r}")
+    if "variance" in settings:
+        v = settings["variance"]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and 0 < v <= 1e6):
+            raise ConfigError(path, f"{name}.variance", f"expected a variance in (0, 1e6] m², got {v!r}")
+    if "speed" in settings:
+        v = settings["speed"]
+        ok = isinstance(v, list) and len(v) == 2 and all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v
+        ) and 0 < v[0] <= v[1]
+        if not ok:
+            raise ConfigError(path, f"{name}.speed", f"expected [low, high] with 0 < low <= high, got {v!r}")
+    if "dropouts" in settings:
+        v = settings["dropouts"]
+        ok = isinstance(v, list) and all(
+            isinstance(d, list) and len(d) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in d)
+            and math.isfinite(d[0]) and math.isfinite(d[1]) and 0 <= d[0] < d[1]
+            for d in v
+        )
+        if not ok:
+            raise ConfigError(path, f"{name}.dropouts", f"expected a list of [start, end] [s] with 0 <= start < end, got {v!r}")
+    if "bias" in settings:
+        v = settings["bias"]
+        if not (isinstance(v, list) and len(v) == 3 and all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v)):
+            raise ConfigError(path, f"{name}.bias", f"expected 3 finite numbers [m], got {v!r}")
+
+
 def load_task(name_or_path: str | os.PathLike) -> Task:
     """Load a task: a shipped name (:func:`list_tasks`) or a path to a TOML file."""
     p = Path(name_or_path)
@@ -428,4 +533,8 @@ def load_task(name_or_path: str | os.PathLike) -> Task:
             raw = tomllib.load(f)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(p, "<toml>", f"not valid TOML: {e}") from None
+    except UnicodeDecodeError as e:
+        raise ConfigError(p, "<file>", f"not UTF-8 text ({e.reason} at byte {e.start})") from None
+    except OSError as e:
+        raise ConfigError(p, "<file>", f"cannot be read ({e.strerror or e})") from None
     return Task(p, raw)

@@ -19,6 +19,13 @@ if TYPE_CHECKING:  # pragma: no cover
     from .task import Keyframes, Scene, Task
 
 FRAME = "valve"
+#: this kind's keys of the task file (beside teleassist.scenarios.task.KEYS)
+KEYS = {
+    "object": ("radius", "mass", "damping", "coulomb", "stiction", "inertia", "handle_length"),
+    "demonstrations": ("turn_deg",),
+    "conditions.*": ("turn_deg",),
+    "success": ("turn_tolerance_deg", "max_force"),
+}
 
 
 def base_rotation() -> np.ndarray:
@@ -46,6 +53,14 @@ def validate(task: "Task") -> None:
         r.number("demonstrations", key, nonneg=True)
     r.number("success", "turn_tolerance_deg", positive=True)
     r.number("success", "max_force", positive=True)
+    for name, cond in task.conditions.items():
+        if "turn_deg" in cond:
+            v = cond["turn_deg"]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v < 360:
+                raise ConfigError(task.source, f"conditions.{name}.turn_deg", f"expected an angle in (0, 360) degrees, got {v!r}")
+    for key in ("inertia", "handle_length"):
+        if key in task.object:
+            r.number("object", key, positive=True)
 
 
 def scene_params(task: "Task", rng: np.random.Generator) -> dict:
