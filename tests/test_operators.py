@@ -233,3 +233,90 @@ def test_udp_operator_counts_each_kind_of_bad_message_and_never_passes_one_on():
         assert dict(op.rejected) == expected and op.accepted == 1
         now[0] += 1.0  # a second of silence
         assert op.command(0.0, None) is None
+
+
+# issue 17, classes 2 and 3: a hostile or broken sender, a poisoned clock
+
+
+def _line(t: float, seq: int, pos=(0.1, 0.2, 0.3), **extra) -> bytes:
+    return json.dumps({"t": t, "seq": seq, "hands": {"left": {"position": list(pos)}}, **extra}).encode()
+
+
+def test_udp_parser_fuzz_random_bytes_huge_numbers_deep_nesting_poisoned_stamps_all_counted():
+    rng = np.random.default_rng(17)
+    hostile = [
+        b'{"t": 1' + b"0" * 400 + b', "seq": 1, "hands": {"left": {"position": [0, 0, 0]}}}',  # huge int t
+        b'{"t": 1.0, "seq": 1' + b"0" * 400 + b', "hands": {"left": {"position": [0, 0, 0]}}}',  # huge seq
+        b'{"t": 1.0, "seq": 3, "hands": {"left": {"position": [1' + b"0" * 400 + b', 0, 0]}}}',  # huge position
+        b'{"t": 1.0, "seq": 3, "hands": {"left": {"position": [0, 0, 0]}}, "variance": 1' + b"0" * 400 + b"}",
+        b'{"t": 1.0, "seq": 3, "hands": {"left": {"position": [0, 0, 0]}}, "variance": 1e308}',
+        b'{"t": 1.0, "seq": 3, "hands": {"left": {"position": [0, 0, 0]}}, "variance": 1e-320}',
+        b"[" * 100000 + b"]" * 100000,  # nesting far past the recursion limit
+        b'{"t": 1.0, "seq": 3, "hands": {"left": {"position": ' + b"[" * 5000 + b"]" * 5000 + b"}}}",
+        b'{"t": 1e300, "seq": 3, "hands": {"left": {"position": [0, 0, 0]}}}',
+        b"",
+    ]
+    now = [1000.0]
+    sent = 0
+    with UDPOperator(port=0, hands=("left",), workspace=((-1, -1, -1), (1, 1, 1)), clock=lambda: now[0]) as op:
+        seq = 0
+        for k in range(600):
+            now[0] += 0.01
+            seq += 1
+            r = k % 6
+            if r == 3:
+                data = hostile[(k // 6) % len(hostile)]
+            elif r == 4:
+                data = rng.bytes(int(rng.integers(1, 300)))
+            elif r == 5:  # a poisoned stamp: far in the future or far in the past
+                data = _line(now[0] - 900.0 + float(rng.choice([-1e4, 1e4])), seq)
+            else:
+                data = _line(now[0] - 900.0, seq)  # the honest sender (clock 900 s behind ours)
+            op.receive(data, now[0])
+            sent += sum(1 for line in data.decode("utf-8", "replace").splitlines() if line.strip()) if _utf8(data) else 1
+            cmd = op.command(now[0], None)
+            if r < 3:  # the honest message just sent is the one in use: nothing locked the sender out
+                assert cmd is not None and np.allclose(cmd.hands["left"].position, [0.1, 0.2, 0.3])
+        assert op.accepted + sum(op.rejected.values()) == sent
+        assert op.accepted == 300  # every honest message, none of the others
+        assert op.rejected["malformed"] > 0 and op.rejected["nonfinite"] > 0 and op.rejected["out_of_range"] > 0
+
+
+def _utf8(data: bytes) -> bool:
+    try:
+        data.decode("utf-8")
+        return True
+    except UnicodeDecodeError:
+        return False
+
+
+@pytest.mark.parametrize("first_offset", [+50.0, -50.0])
+def test_one_stale_or_future_first_stamp_does_not_lock_the_operator_out(first_offset):
+    now = [100.0]
+    with UDPOperator(port=0, hands=("left",), clock=lambda: now[0]) as op:
+        op.receive(_line(now[0] - first_offset, 1), now[0])  # the very first message is the bad one
+        accepted = []
+        for seq in range(2, 12):
+            now[0] += 0.01
+            op.receive(_line(now[0], seq), now[0])
+            accepted.append(op.accepted)
+        # at most one honest message is lost while the estimate sees the outlier, then every one counts
+        assert accepted[-1] >= 9 and np.all(np.diff(accepted[1:]) == 1)
+        assert op.command(now[0], None) is not None
+
+
+def test_a_sender_clock_that_jumps_back_is_followed_within_the_offset_window():
+    now = [100.0]
+    with UDPOperator(port=0, hands=("left",), clock=lambda: now[0], offset_window=1.0) as op:
+        for seq in range(1, 301):  # 3 s at 100 Hz; the sender's clock jumps back by 5 s at 1 s
+            now[0] += 0.01
+            op.receive(_line(now[0] - (5.0 if seq > 100 else 0.0), seq), now[0])
+        assert op.command(now[0], None) is not None
+        assert op.rejected["stale"] <= 110  # about one window of messages, then followed again
+
+
+def test_an_operator_variance_beyond_the_bounds_is_an_input_error():
+    hand = {"right": HandCommand([0.4, -0.3, -0.1])}
+    for bad in (1e308, 1e-300):
+        with pytest.raises(NotPositiveDefiniteError):
+            OperatorCommand.with_variance(0.0, hand, bad)

@@ -41,6 +41,10 @@ __all__ = [
 ]
 
 
+#: bounds of an operator's trust variance [m²]: beyond them K_op Σ_op K_opᵀ and its inverse overflow
+_VARIANCE_RANGE = (1e-12, 1e6)
+
+
 def _vec3(x, name: str) -> np.ndarray:
     try:
         arr = np.array(x, dtype=float)
@@ -55,17 +59,23 @@ def _vec3(x, name: str) -> np.ndarray:
 
 def _covariance(x, name: str) -> np.ndarray:
     """A (3, 3) symmetric positive definite covariance [m²] from a scalar variance or a matrix."""
-    arr = np.array(x, dtype=float)
+    try:
+        arr = np.array(x, dtype=float)
+    except (TypeError, ValueError, OverflowError):
+        raise InputError(f"{name}: expected a scalar variance or a (3, 3) covariance [m²], got {x!r}") from None
     if arr.ndim == 0:
-        if not (math.isfinite(float(arr)) and float(arr) > 0):
-            raise NotPositiveDefiniteError(f"{name}: a variance must be finite and > 0, got {x!r}")
+        if not (math.isfinite(float(arr)) and _VARIANCE_RANGE[0] <= float(arr) <= _VARIANCE_RANGE[1]):
+            raise NotPositiveDefiniteError(f"{name}: a variance must lie in {list(_VARIANCE_RANGE)} m², got {x!r}")
         return float(arr) * np.eye(3)
     if arr.shape != (3, 3) or not np.all(np.isfinite(arr)):
         raise InputError(f"{name}: expected a scalar variance or a finite (3, 3) covariance, got shape {arr.shape}")
     if np.abs(arr - arr.T).max() > 1e-9 * max(1.0, np.abs(arr).max()):
         raise NotPositiveDefiniteError(f"{name}: covariance is not symmetric")
-    if np.linalg.eigvalsh(arr).min() <= 0:
+    eig = np.linalg.eigvalsh(arr)
+    if eig.min() <= 0:
         raise NotPositiveDefiniteError(f"{name}: covariance is not positive definite")
+    if eig.min() < _VARIANCE_RANGE[0] or eig.max() > _VARIANCE_RANGE[1]:
+        raise NotPositiveDefiniteError(f"{name}: covariance eigenvalues must lie in {list(_VARIANCE_RANGE)} m²")
     return arr
 
 
@@ -391,6 +401,19 @@ class RecordedOperator(Operator):
 # network operator
 
 
+def _bounded_int(text: str) -> int | float:
+    """JSON integers: exact up to 18 digits, beyond that a float (inf when huge), never a bignum."""
+    return int(text) if len(text.lstrip("-")) <= 18 else float(text)
+
+
+def _is_number(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _is_vec3(x) -> bool:
+    return isinstance(x, list) and len(x) == 3 and all(_is_number(v) for v in x)
+
+
 class UDPOperator(Operator):
     """Commands as JSON lines over UDP from another process.
 
@@ -401,13 +424,18 @@ class UDPOperator(Operator):
          "grasp": true}}, "variance": 1e-4}
 
     ``t`` [s] is the sender's clock, ``seq`` an increasing integer, positions [m] and velocities [m/s]
-    in the robot's world frame, ``velocity``/``grasp``/``variance`` optional (``variance`` [m²] a
-    positive scalar, default ``variance``). Rejected, counted by reason in ``.rejected`` and never
-    passed on: ``malformed`` (not JSON, missing/ill-typed fields, unknown hand), ``nonfinite`` (NaN/inf),
-    ``out_of_range`` (a position outside the ``workspace`` box (lo (3,), hi (3,)) [m], a speed above
-    ``max_speed`` [m/s], a non-positive variance, a time stamp more than ``max_age`` ahead), ``stale`` (older than ``max_age`` [s] on arrival, with the sender's clock offset
-    estimated as the smallest arrival-minus-send time seen), ``out_of_order`` (``seq`` not above the last
-    accepted). With no accepted message for ``timeout`` [s] the link is down (``None``).
+    in the robot's world frame, ``velocity``/``grasp``/``variance`` optional (``variance`` [m²] within
+    [``min_variance``, ``max_variance``], default ``variance``). Rejected, counted by reason in
+    ``.rejected`` and never passed on: ``malformed`` (not JSON, nested or longer than a message is,
+    missing/ill-typed fields, unknown hand), ``nonfinite`` (NaN/inf, or an integer too large for a
+    double), ``out_of_range`` (a position outside the ``workspace`` box (lo (3,), hi (3,)) [m], a speed
+    above ``max_speed`` [m/s], a variance out of its bounds, ``|t|`` above 1e12 s, ``seq`` outside
+    [0, 2^53], a time stamp more than ``max_age`` ahead), ``stale`` (older than ``max_age`` [s] on
+    arrival), ``out_of_order`` (``seq`` not above the last accepted, unless nothing was accepted for
+    ``timeout``: the sender restarted). The sender's clock offset is the windowed minimum of
+    arrival-minus-send times over the last ``offset_window`` [s] without the future outliers (see
+    :meth:`_clock_offset`): one bad stamp neither poisons it nor locks the operator out. With no
+    accepted message for ``timeout`` [s] the link is down (``None``).
 
     Arrival times come from ``clock`` (default ``time.monotonic``, wall time: a live device runs in real
     time, so run the simulation with ``run(..., realtime=True)``), read when the datagrams are drained:
@@ -416,6 +444,10 @@ class UDPOperator(Operator):
     """
 
     REASONS = ("malformed", "nonfinite", "out_of_range", "stale", "out_of_order")
+    MAX_LINE = 16384  # [characters] of one JSON line
+    MAX_TIME = 1e12  # [s] bound of a time stamp's magnitude
+    MAX_SEQ = 2**53  # largest sequence number (exact in a double)
+    OFFSET_SAMPLES = 256  # at most this many offsets in the clock-offset window
 
     def __init__(
         self,
@@ -428,6 +460,9 @@ class UDPOperator(Operator):
         max_age: float = 0.1,
         timeout: float = 0.25,
         variance: float = 1e-4,
+        min_variance: float = 1e-10,
+        max_variance: float = 1e2,
+        offset_window: float = 2.0,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.hands = tuple(hands)
@@ -435,11 +470,15 @@ class UDPOperator(Operator):
         if np.any(lo >= hi):
             raise InputError(f"workspace: expected lo < hi in every axis, got {lo} and {hi}")
         self.workspace = (lo, hi)
-        for name, val in (("max_speed", max_speed), ("max_age", max_age), ("timeout", timeout), ("variance", variance)):
+        for name, val in (("max_speed", max_speed), ("max_age", max_age), ("timeout", timeout), ("variance", variance),
+                          ("min_variance", min_variance), ("max_variance", max_variance), ("offset_window", offset_window)):
             if not (math.isfinite(float(val)) and float(val) > 0):
                 raise InputError(f"{name}: expected a finite number > 0, got {val!r}")
         self.max_speed, self.max_age, self.timeout = float(max_speed), float(max_age), float(timeout)
-        self.variance = float(variance)
+        self.variance, self.min_variance, self.max_variance = float(variance), float(min_variance), float(max_variance)
+        if not self.min_variance <= self.variance <= self.max_variance:
+            raise InputError(f"variance: expected within [min_variance, max_variance] = [{min_variance}, {max_variance}] m², got {variance!r}")
+        self.offset_window = float(offset_window)
         self.clock = clock
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind((host, int(port)))
@@ -448,7 +487,7 @@ class UDPOperator(Operator):
         self.rejected: collections.Counter = collections.Counter({r: 0 for r in self.REASONS})
         self.accepted = 0
         self._last_seq: int | None = None
-        self._offset: float | None = None
+        self._offsets: collections.deque = collections.deque()  # (arrival, arrival − t_msg) [s]
         self._latest: tuple[float, float, dict[str, HandCommand], float] | None = None  # (arrival, age, hands, var)
 
     def spec(self) -> dict:
@@ -473,36 +512,42 @@ class UDPOperator(Operator):
         self.close()
 
     def _parse(self, line: str, arrival: float) -> str | None:
-        """Accept one JSON line; return the reason of a rejection (None when accepted)."""
+        """Accept one JSON line; return the reason of a rejection (None when accepted).
+
+        Every number is bounded where it enters: integers of more than 18 digits are read as floats
+        (so 10^400 is inf, not an OverflowError), nesting deeper than the message's own is malformed
+        (not a RecursionError), the variance must lie in [``min_variance``, ``max_variance``].
+        """
+        if len(line) > self.MAX_LINE:
+            return "malformed"
         try:
-            msg = json.loads(line)
-        except ValueError:
+            msg = json.loads(line, parse_int=_bounded_int, parse_constant=float)
+        except (ValueError, RecursionError):
             return "malformed"
         if not isinstance(msg, dict) or not isinstance(msg.get("hands"), dict) or not msg["hands"]:
             return "malformed"
         t_msg, seq = msg.get("t"), msg.get("seq")
-        if not isinstance(t_msg, (int, float)) or isinstance(t_msg, bool) or not isinstance(seq, int) or isinstance(seq, bool):
+        if not _is_number(t_msg) or not isinstance(seq, int) or isinstance(seq, bool):
             return "malformed"
         if not math.isfinite(t_msg):
             return "nonfinite"
+        if abs(t_msg) > self.MAX_TIME or not 0 <= seq <= self.MAX_SEQ:
+            return "out_of_range"
         variance = msg.get("variance", self.variance)
-        if not isinstance(variance, (int, float)) or isinstance(variance, bool):
+        if not _is_number(variance):
             return "malformed"
         if not math.isfinite(variance):
             return "nonfinite"
-        if variance <= 0:
+        if not self.min_variance <= variance <= self.max_variance:
             return "out_of_range"
         hands = {}
         for h, hm in msg["hands"].items():
             if h not in self.hands or not isinstance(hm, dict) or "position" not in hm:
                 return "malformed"
-            try:
-                p = np.array(hm["position"], dtype=float)
-                v = np.array(hm.get("velocity", [0.0, 0.0, 0.0]), dtype=float)
-            except (TypeError, ValueError):
+            p, v = hm["position"], hm.get("velocity", [0.0, 0.0, 0.0])
+            if not (_is_vec3(p) and _is_vec3(v)):
                 return "malformed"
-            if p.shape != (3,) or v.shape != (3,):
-                return "malformed"
+            p, v = np.array(p, dtype=float), np.array(v, dtype=float)
             if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v))):
                 return "nonfinite"
             if np.any(p < self.workspace[0]) or np.any(p > self.workspace[1]) or np.linalg.norm(v) > self.max_speed:
@@ -512,19 +557,48 @@ class UDPOperator(Operator):
                 return "malformed"
             hands[h] = HandCommand(p, v, None, grasp)
         offset = arrival - t_msg
-        if self._offset is not None and offset < self._offset - self.max_age:
-            return "out_of_range"  # a time stamp from the future would make every later message stale
-        if self._offset is None or offset < self._offset:
-            self._offset = offset
-        age = offset - self._offset
+        estimate = self._clock_offset(arrival, offset)
+        if offset < estimate - self.max_age:
+            return "out_of_range"  # stamped in the future by more than max_age
+        age = offset - estimate
         if age > self.max_age:
             return "stale"
-        if self._last_seq is not None and seq <= self._last_seq:
-            return "out_of_order"
+        restarted = self._latest is not None and arrival - self._latest[0] > self.timeout
+        if self._last_seq is not None and seq <= self._last_seq and not restarted:
+            return "out_of_order"  # (after a silence longer than the timeout a sender may restart at 0)
         self._last_seq = seq
         self._latest = (arrival, age, hands, float(variance))
         self.accepted += 1
         return None
+
+    def _clock_offset(self, arrival: float, offset: float) -> float:
+        """The sender's clock offset [s] (arrival − send time of an undelayed message): the minimum
+        over the last ``offset_window`` [s] of the offsets seen, without the outliers more than
+        ``max_age`` below their median (a time stamp from the future). One stale or future stamp
+        therefore neither poisons the estimate nor locks the operator out, and a clock that jumps or
+        drifts is followed within one window."""
+        w = self._offsets
+        w.append((arrival, offset))
+        while len(w) > self.OFFSET_SAMPLES or (len(w) > 1 and w[0][0] < arrival - self.offset_window):
+            w.popleft()
+        values = sorted(o for _, o in w)
+        median = values[(len(values) - 1) // 2]
+        return next(o for o in values if o >= median - self.max_age)
+
+    def receive(self, data: bytes, arrival: float) -> None:
+        """Take one datagram (bytes; one or more JSON lines) arrived at ``arrival`` [s, ``clock``]:
+        every line is accepted or counted in ``rejected`` by reason."""
+        try:
+            text = data.decode("utf-8")
+        except UnicodeDecodeError:
+            self.rejected["malformed"] += 1
+            return
+        for line in text.splitlines():
+            if not line.strip():
+                continue
+            reason = self._parse(line, arrival)
+            if reason is not None:
+                self.rejected[reason] += 1
 
     def poll(self) -> None:
         """Read every datagram waiting on the socket."""
@@ -533,18 +607,7 @@ class UDPOperator(Operator):
                 data, _ = self.sock.recvfrom(65536)
             except (BlockingIOError, InterruptedError):
                 return
-            arrival = self.clock()
-            try:
-                text = data.decode("utf-8")
-            except UnicodeDecodeError:
-                self.rejected["malformed"] += 1
-                continue
-            for line in text.splitlines():
-                if not line.strip():
-                    continue
-                reason = self._parse(line, arrival)
-                if reason is not None:
-                    self.rejected[reason] += 1
+            self.receive(data, self.clock())
 
     def command(self, t: float, observation) -> OperatorCommand | None:
         self.poll()
