@@ -70,7 +70,7 @@ def test_overrides_are_validated_like_a_file():
     assert dict(t.overrides) == {"operator.latency": 0.3, "conditions.noisy_delayed.noise": 0.02}
     with pytest.raises(ConfigError, match=r"valve_turn\.toml: operator\.latncy: no such key"):
         task.with_overrides({"operator.latncy": 0.1})
-    with pytest.raises(ConfigError, match=r"valve_turn\.toml: model\.n_components: expected a positive number"):
+    with pytest.raises(ConfigError, match=r"valve_turn\.toml: model\.n_components: expected an integer"):
         task.with_overrides({"model.n_components": 0})
     with pytest.raises(ConfigError, match=r"operator\.latency: expected a number"):
         task.with_overrides({"operator.latency": "slow"})
