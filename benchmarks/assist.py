@@ -1,6 +1,13 @@
 """Evaluation of the assistant: N seeded trials per (scenario × mode × condition), markdown table.
 
-    python3 benchmarks/assist.py [--seeds 20] [--tasks valve_turn,bimanual_reach] [--jobs 2]
+    python3 benchmarks/assist.py [--seeds 20] [--tasks valve_turn,bimanual_reach] [--jobs 2 | --cluster local:2]
+                                 [--results DIR] [--plain-seeds]
+
+The trials run on the evaluation engine (teleassist.scenarios.evaluation): in this process, a local
+process pool (``--jobs N``) or Dask (``--cluster local:N``, ``--scheduler tcp://HOST:PORT``); with
+``--results DIR`` they are kept as a dataset there (resumable: a rerun skips what is done).
+Seeds are spawned from ``--root-seed`` by each trial's identity; ``--plain-seeds`` uses the
+replicate index (0..N-1) as the seed, as the tables measured before the engine did.
 
 Rows: success rate, median completion time [s], median final error (valve: degrees from the
 target angle of the valve's own joint; box: metres short of the required lift), median peak
@@ -16,19 +23,6 @@ import argparse
 import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
-
-OPERATOR_CONDITIONS = ("noisy_delayed", "dropout", "other_intent")
-
-
-def _one(job):
-    task_name, mode, cond, seed, robot_name = job
-    from teleassist.robot import load_robot
-    from teleassist.scenarios.runner import run_trial
-
-    robot = load_robot(robot_name) if robot_name else None
-    m = run_trial(task_name, mode, seed, cond, robot=robot).metrics
-    return task_name, mode, cond, seed, m
 
 
 def main(argv=None) -> int:
@@ -36,7 +30,12 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", type=int, default=20)
     p.add_argument("--tasks", default="valve_turn,bimanual_reach")
     p.add_argument("--modes", default="teleop,autonomous,shared")
-    p.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1))
+    p.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="local process pool (1: in this process)")
+    p.add_argument("--cluster", help="local:N: a Dask LocalCluster")
+    p.add_argument("--scheduler", help="tcp://HOST:PORT: an existing Dask cluster")
+    p.add_argument("--results", help="keep the trials as a dataset in this directory (resumable)")
+    p.add_argument("--root-seed", type=int, default=0)
+    p.add_argument("--plain-seeds", action="store_true", help="seed = replicate index")
     p.add_argument("--out", help="also write the table to this file")
     p.add_argument("--quick", action="store_true", help="2 seeds, nominal only (a smoke run)")
     p.add_argument("--robot", default=None, help="robot for every task (default: each task's own), e.g. talos")
@@ -44,36 +43,33 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
 
     from teleassist.scenarios import load_task
-    from teleassist.scenarios.runner import _aggregate, format_table
+    from teleassist.scenarios.evaluation import Sweep, evaluation_rows, run_trials
+    from teleassist.scenarios.runner import format_table
 
-    seeds = range(2 if args.quick else args.seeds)
-    jobs = []
+    specs = []
     for name in args.tasks.split(","):
-        task = load_task(name)
-        conds = ["nominal"] if args.quick else list(task.conditions)
+        conds = ["nominal"] if args.quick else list(load_task(name).conditions)
         if args.conditions:
             conds = [c for c in conds if c in args.conditions.split(",")]
-        for cond in conds:
-            for mode in args.modes.split(","):
-                if mode == "autonomous" and cond in OPERATOR_CONDITIONS:
-                    continue
-                jobs += [(name, mode, cond, s, args.robot) for s in seeds]
+        sweep = Sweep(
+            name, modes=args.modes.split(","), conditions=conds, seeds=2 if args.quick else args.seeds, robot=args.robot,
+            root_seed=args.root_seed, plain_seeds=args.plain_seeds, log_every=10 if args.results else 0,
+        )  # fmt: skip
+        specs += sweep.trials()
+    if args.cluster or args.scheduler:
+        executor, workers = "dask", args.cluster or args.scheduler
+    else:
+        executor, workers = ("inprocess" if args.jobs <= 1 else f"process:{args.jobs}"), f"{args.jobs} processes"
     t0 = time.perf_counter()
-    results: dict[tuple, list] = {}
-    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-        for k, (task_name, mode, cond, seed, m) in enumerate(pool.map(_one, jobs, chunksize=1)):
-            results.setdefault((task_name, cond, mode), []).append(m)
-            print(f"[{k + 1}/{len(jobs)}] {task_name} {cond} {mode} seed {seed}: "
-                  f"{'ok' if m['success'] else m['reason']}", file=sys.stderr, flush=True)
+    result = run_trials(specs, out=args.results, executor=executor, cluster=args.cluster, scheduler=args.scheduler, progress=True)
     label = f" ({args.robot})" if args.robot else ""
-    rows = [_aggregate(t + label, mode, c, ms) for (t, c, mode), ms in results.items()]
-    table = format_table(rows)
+    table = format_table(evaluation_rows(result.records, label))
     print(table)
-    print(f"\n{len(jobs)} trials in {time.perf_counter() - t0:.0f} s with {args.jobs} processes")
+    print(f"\n{len(specs)} trials ({result.ran} run, {result.skipped} from {args.results}) in {time.perf_counter() - t0:.0f} s on {workers}")
     if args.out:
         with open(args.out, "w") as f:
             f.write(table + "\n")
-    return 0
+    return 1 if result.errors else 0
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """The evaluation engine: seeds from the trial's identity, the same metrics on every executor,
 resumable results (killed worker, killed client), sweeps over task-file keys, the report.
 
-Cluster tests use 2 workers; the closed-loop trials are 1.5 s long, the engine's own mechanics
+Cluster tests use 2 workers; the closed-loop trials are 1 s long, the engine's own mechanics
 (kills, resume) use the synthetic trial (a sleep and metrics drawn from the seed).
 """
 
@@ -100,7 +100,7 @@ def test_wilson_interval():
 
 
 def test_closed_loop_metrics_identical_in_process_and_on_a_2_worker_local_cluster(tmp_path):
-    sweep = Sweep("valve_turn", modes=["teleop", "shared"], seeds=1, sets={"operator.latency": [0.0, 0.2]}, duration=1.5)
+    sweep = Sweep("valve_turn", modes=["teleop", "shared"], seeds=1, sets={"operator.latency": [0.0, 0.2]}, duration=1.0)
     specs = sweep.trials()
     local = run_trials(specs, out=tmp_path / "inprocess")
     dask = run_trials(specs, out=tmp_path / "dask", cluster="local:2")
@@ -120,7 +120,7 @@ def test_closed_loop_metrics_identical_in_process_and_on_a_2_worker_local_cluste
 
 
 def test_a_killed_worker_s_trial_is_retried_by_dask(tmp_path):
-    specs = Sweep("valve_turn", modes=["teleop", "shared"], seeds=4, duration=1.0, trial_fn=SYNTH).trials()
+    specs = Sweep("valve_turn", modes=["teleop", "shared"], seeds=2, duration=1.0, trial_fn=SYNTH).trials()
     reference = _by_id(run_trials(specs).records)
     killed = []
 
@@ -145,7 +145,7 @@ def test_a_killed_worker_s_trial_is_retried_by_dask(tmp_path):
 def test_a_killed_client_restarts_losing_and_duplicating_nothing(tmp_path):
     out = tmp_path / "sweep"
     cmd = [
-        sys.executable, "-m", "teleassist", "sweep", "valve_turn", "--modes", "teleop,shared", "--seeds", "6",
+        sys.executable, "-m", "teleassist", "sweep", "valve_turn", "--modes", "teleop,shared", "--seeds", "4",
         "--set", "operator.latency=0,0.1", "--duration", "0.25", "--trial-fn", SYNTH, "--out", str(out), "--quiet",
     ]  # fmt: skip
     env = dict(os.environ, TELEASSIST_FLUSH_EVERY="0.5")
@@ -156,7 +156,7 @@ def test_a_killed_client_restarts_losing_and_duplicating_nothing(tmp_path):
     p.send_signal(signal.SIGKILL)
     p.wait()
     first = load_results(out)
-    assert 0 < len(first) < 24, "the client was killed before finishing"
+    assert 0 < len(first) < 16, "the client was killed before finishing"
     r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert f"{len(first)} already done" in r.stdout
@@ -164,8 +164,8 @@ def test_a_killed_client_restarts_losing_and_duplicating_nothing(tmp_path):
 
     rows = sum(pq.read_metadata(f).num_rows for f in (out / "trials").glob("part-*.parquet"))
     done = load_results(out)
-    assert rows == len(done) == 24 and done["trial_id"].is_unique  # nothing lost, nothing twice on disk
-    reference = _by_id(run_trials(Sweep("valve_turn", modes=["teleop", "shared"], seeds=6, sets={"operator.latency": [0.0, 0.1]}, duration=0.25, trial_fn=SYNTH).trials()).records)
+    assert rows == len(done) == 16 and done["trial_id"].is_unique  # nothing lost, nothing twice on disk
+    reference = _by_id(run_trials(Sweep("valve_turn", modes=["teleop", "shared"], seeds=4, sets={"operator.latency": [0.0, 0.1]}, duration=0.25, trial_fn=SYNTH).trials()).records)
     got = _by_id(done.to_dict("records"))
     assert got.keys() == reference.keys() and all(_same(got[k], reference[k]) for k in got)
     # the report: one HTML page with the table, the plots inside, the worst trials

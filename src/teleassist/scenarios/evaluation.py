@@ -627,7 +627,7 @@ class _Dask(_Executor):
                 n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None, silence_logs=40
             )
             self.client = Client(self.cluster)
-        self.futures: dict = {}
+        self.client.run(_warm_up)  # imports in every worker now, not inside the first trial
 
     @property
     def workers(self) -> int:
@@ -656,6 +656,12 @@ class _Dask(_Executor):
         self.client.close()
         if self.cluster is not None:
             self.cluster.close()
+
+
+def _warm_up() -> int:
+    from . import runner  # noqa: F401  (the simulator, the assistant, numba's cached kernels)
+
+    return os.getpid()
 
 
 def make_executor(executor: str = "inprocess", cluster: str | None = None, scheduler: str | None = None) -> _Executor:
@@ -737,7 +743,7 @@ class SweepResult:
 def run_trials(
     specs: Sequence[TrialSpec],
     out: str | os.PathLike | None = None,
-    executor: str = "inprocess",
+    executor: str | _Executor = "inprocess",
     cluster: str | None = None,
     scheduler: str | None = None,
     progress: bool | Any = False,
@@ -747,6 +753,7 @@ def run_trials(
 ) -> SweepResult:
     """Run the trials not yet in ``out`` on the executor; write each record as it arrives.
 
+    ``executor`` may also be one made by :func:`make_executor` (then it is left open).
     Returns every record of the sweep (those already in ``out`` included, in ``specs`` order).
     Records are written every ``flush_every`` seconds (default ``$TELEASSIST_FLUSH_EVERY`` or 5 s):
     a killed client loses at most that much finished work (rerun on restart), never a record.
@@ -767,7 +774,8 @@ def run_trials(
         bar = None
         if progress:
             bar = Progress(len(specs), skipped, stream=None if progress is True else progress)
-        ex = make_executor(executor, cluster, scheduler) if todo else _InProcess()
+        own = isinstance(executor, str)
+        ex = (make_executor(executor, cluster, scheduler) if todo else _InProcess()) if own else executor
         try:
             if bar:
                 bar.update(ex.running(len(todo)), force=True)
@@ -788,7 +796,8 @@ def run_trials(
                 if bar:
                     bar.update(ex.running(len(todo) - bar.done - bar.failed))
         finally:
-            ex.close()
+            if own:
+                ex.close()
         if bar:
             bar.finish()
         store.flush()
