@@ -769,7 +769,9 @@ def run_trials(
     try:
         if store.out is not None and sweep_info is not None:
             _atomic_write(store.out / "sweep.json", json.dumps(_canonical(dict(sweep_info)), indent=2).encode())
-        todo = [s for s in specs if s.trial_id not in store.done_ids]
+        # replicate-major: a sweep stopped half-way has every cell, with fewer replicates
+        order = sorted(range(len(specs)), key=lambda i: (specs[i].replicate, i))
+        todo = [specs[i] for i in order if specs[i].trial_id not in store.done_ids]
         skipped = len(specs) - len(todo)
         bar = None
         if progress:

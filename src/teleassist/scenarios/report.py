@@ -214,13 +214,12 @@ def write_report(results: str | os.PathLike, out: str | os.PathLike | None = Non
     if readme_table:
         md += ["", "## In the README's form", "", readme_table]
     md += ["", "## Plots", ""] + [f"![{t}]({os.path.relpath(p, out.parent)})" for t, p in pngs]
-    md += ["", "## Worst trials", "", "| trial | mode | condition | " + " | ".join(p[len(PARAM_PREFIX):] for p in params) + " | success | final error | replay / log | reproduce |"]
-    md.append("|" + "---|" * (7 + len(params)))
+    wh = ["trial", "mode", "condition", *[p[len(PARAM_PREFIX):] for p in params], "seed", "success", "final error", "replay / log", "reproduce"]
+    md += ["", "## Worst trials", "", "| " + " | ".join(wh) + " |", "|" + "---|" * len(wh)]
     for r, link in worst_rows:
-        md.append(
-            f"| {r['trial_id']} | {r['mode']} | {r['condition']} | " + " | ".join(_num(r[p]) for p in params)
-            + f" | {_num(r.get('success'))} | {_num(r.get('final_error'))} | {f'[{Path(link).name}]({link})' if link else '–'} | `{_command(r, params)}` |"
-        )
+        cells = [r["trial_id"], r["mode"], r["condition"], *[_num(r[p]) for p in params], str(r["seed"]), _num(r.get("success")), _num(r.get("final_error"))]
+        cells += [f"[{Path(link).name}]({link})" if link else "–", f"`{_command(r, params)}`"]
+        md.append("| " + " | ".join(cells) + " |")
     versions = sorted(df["code_version"].dropna().unique()) if "code_version" in df else []
     md += ["", f"Code version(s): {', '.join(versions)}; task file hash(es): {', '.join(h[:12] or '–' for h in sorted(df['task_file_hash'].dropna().unique())) if 'task_file_hash' in df else '–'}."]
     out.with_suffix(".md").write_text("\n".join(md) + "\n")
@@ -243,7 +242,6 @@ def write_report(results: str | os.PathLike, out: str | os.PathLike | None = Non
         data = base64.b64encode(p.read_bytes()).decode()
         parts.append(f"<img alt='{html.escape(title)}' title='{html.escape(title)}' src='data:image/png;base64,{data}'>")
     parts.append("</div><h2>Worst trials</h2>")
-    wh = ["trial", "mode", "condition", *[p[len(PARAM_PREFIX):] for p in params], "seed", "success", "final error", "replay / log", "reproduce"]
     rows_html = []
     for r, link in worst_rows:
         cells = [r["trial_id"], r["mode"], r["condition"], *[_num(r[p]) for p in params], str(r["seed"]), _num(r.get("success")), _num(r.get("final_error"))]
