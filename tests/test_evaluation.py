@@ -119,6 +119,13 @@ def test_closed_loop_metrics_identical_in_process_and_on_a_2_worker_local_cluste
     assert again.ran == 0 and again.skipped == 4
 
 
+def test_a_local_process_pool_gives_the_same_records():
+    specs = Sweep("valve_turn", modes=["teleop", "shared"], seeds=2, duration=0.05, trial_fn=SYNTH).trials()
+    a = _by_id(run_trials(specs).records)
+    b = _by_id(run_trials(specs, executor="process:2").records)
+    assert a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+
+
 def test_a_killed_worker_s_trial_is_retried_by_dask(tmp_path):
     specs = Sweep("valve_turn", modes=["teleop", "shared"], seeds=2, duration=1.0, trial_fn=SYNTH).trials()
     reference = _by_id(run_trials(specs).records)
