@@ -514,9 +514,7 @@ class ResultStore:
         name = f"part-{time.strftime('%Y%m%dT%H%M%S')}-{uuid.uuid4().hex[:8]}.parquet"
         tmp = self.out / "trials" / f".{name}.tmp"
         pq.write_table(table, tmp)
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, self.out / "trials" / name)
+        os.replace(tmp, self.out / "trials" / name)  # atomic: a killed process leaves the part whole or absent
         self._buffer = []
 
     def compact(self) -> None:
