@@ -7,7 +7,7 @@ simulated seconds) runs in this process, on a 1-worker and on a 2-worker Dask ``
 in the same run. Per row: the makespan (first submission to last result, the cluster's start and
 its workers' imports excluded and shown apart), the trials' own time (``wall_time`` measured inside
 the trial, plus the per-process set-up: task, robot, model fit), throughput, the overhead per trial
-= (makespan × workers − the trials' own worker time) / trials, i.e. the worker-seconds a trial
+= (makespan × workers − the trials' own worker time) / trials (makespan: to the last result), i.e. the worker-seconds a trial
 costs beyond itself (scheduling, serialization, the result's trip, the dataset's writes, the
 tail where a worker waits for the last trial), and the speed-up of throughput against 1 worker.
 Also: whether every metric is identical across the three (it must be). The machine's load
@@ -54,25 +54,28 @@ def main(argv=None) -> int:
         if kind == "inprocess":  # the same warm-up the Dask workers get
             from teleassist.scenarios import runner  # noqa: F401
         startup = time.perf_counter() - t0
+        last = []
         with tempfile.TemporaryDirectory() as out:
             t1 = time.perf_counter()
-            res = run_trials(specs, out=out, executor=ex)
-            makespan = time.perf_counter() - t1
+            res = run_trials(specs, out=out, executor=ex, on_result=lambda spec, r: last.append(time.perf_counter()))
+            makespan = last[-1] - t1  # to the last result; the dataset's final merge is shown apart
+            tail = time.perf_counter() - last[-1]
         ex.close()
         assert not res.errors, res.errors
         recs = res.records
         rows.append(_row(f"{name}" + (f" ({cluster})" if cluster else ""), workers, len(recs), startup, makespan,
                          sum(r["wall_time"] for r in recs), sum(r["setup_time"] for r in recs)))  # fmt: skip
         results[rows[-1]["name"]] = {r["trial_id"]: r for r in recs}
-        print(f"  {rows[-1]['name']}: {makespan:.1f} s, load {os.getloadavg()[0]:.2f}", file=sys.stderr, flush=True)
+        print(f"  {rows[-1]['name']}: {makespan:.1f} s (+ {tail:.1f} s merging the dataset), load {os.getloadavg()[0]:.2f}", file=sys.stderr, flush=True)
 
-    volatile = {"worker", "finished_at", "wall_time", "setup_time", "log"}
+    volatile = {"worker", "finished_at", "wall_time", "setup_time", "log", "code_version", "code_dirty"}
 
-    def same(a, b):
-        return all((a[k] == b[k]) or (isinstance(a[k], float) and math.isnan(a[k]) and math.isnan(b[k])) for k in a if k not in volatile)
+    def differ(a, b):
+        return [k for k in a if k not in volatile and not (a[k] == b[k] or (isinstance(a[k], float) and math.isnan(a[k]) and math.isnan(b[k])))]
 
     ref = next(iter(results.values()))
-    identical = all(same(ref[k], other[k]) for other in results.values() for k in ref)
+    diffs = sorted({k for other in results.values() for t in ref for k in differ(ref[t], other[t])})
+    identical = not diffs
     one = next(r for r in rows if r["name"].endswith("(local:1)"))
     inproc = rows[0]
     print(f"\nvalve_turn, teleop + shared, {len(specs)} trials of {args.duration:g} s simulated; load average after: "
@@ -86,7 +89,7 @@ def main(argv=None) -> int:
         )
     print(
         f"\nDask (1 worker) against in-process, end to end: {100 * (one['makespan'] - inproc['makespan']) / inproc['makespan']:+.1f} % "
-        f"makespan; metrics identical on all three: {'yes' if identical else 'NO'}"
+        f"makespan; metrics identical on all three: {'yes' if identical else 'NO: ' + ', '.join(diffs)}"
     )
     return 0 if identical else 1
 
