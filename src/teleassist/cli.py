@@ -3,7 +3,8 @@
 ``teleassist run <task> [--robot R] [--mode teleop|autonomous|shared] [--operator scripted|
 recorded:<log>|udp:<port>] [--condition C] [--seed S] [--out DIR] [--replay] [--live] [--plots]``,
 ``teleassist demos <task>``, ``teleassist fit <task>``, ``teleassist evaluate <task>``,
-``teleassist robots``, ``teleassist tasks``, ``teleassist replay <log>``, ``teleassist bench``.
+``teleassist robots``, ``teleassist tasks``, ``teleassist replay <log>``, ``teleassist bench``,
+``teleassist console <task>`` (a browser page to drive the robot yourself).
 
 Errors are one readable line (``teleassist: error: <file>: <field>: <problem>``) and exit code 2;
 ``--debug`` shows the traceback instead.
@@ -242,6 +243,57 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_console(args: argparse.Namespace) -> int:
+    from .assistant import TaskModel
+    from .console.devices import SpaceMouse, udp_bridge
+    from .console.server import ConsoleServer, is_loopback
+    from .console.session import ConsoleSession
+    from .scenarios import load_task
+
+    task = load_task(args.task)
+    if not is_loopback(args.host):
+        if not args.allow_remote:
+            raise CLIError(f"--host: {args.host} is not a loopback address; pass --allow-remote to let other machines drive the robot")
+        print(f"teleassist: warning: the console listens on {args.host}: anyone who reaches this port can drive the robot", file=sys.stderr)
+    bridge = udp_bridge(args.udp, task.hands) if args.udp is not None else None
+    session = ConsoleSession(
+        task,
+        robot=args.robot,
+        mode=args.mode,
+        seed=args.seed,
+        out=_out_dir(args, task.name),
+        duration=args.duration,
+        model=TaskModel.load(args.model) if args.model else None,
+        speed=args.speed,
+        bridge=bridge,
+    )
+    server = ConsoleServer(session, host=args.host, port=args.port, allow_remote=args.allow_remote)
+    mouse = SpaceMouse(session.operator) if args.device == "spacemouse" else None
+
+    def ready(url: str) -> None:
+        print(f"teleassist console: {task.name} [{args.mode}] at {url} (hold Space and use W/A/S/D/E/Q; Ctrl-C ends and saves the log)", flush=True)
+        if mouse is not None:
+            mouse.start()
+        if bridge is not None:
+            print(f"teleassist console: UDP JSON bridge on 127.0.0.1:{bridge.port}", flush=True)
+
+    try:
+        server.serve(on_ready=ready)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.stop()
+        if mouse is not None:
+            mouse.close()
+        if bridge is not None:
+            bridge.close()
+    for tr in session.trials:
+        print(f"trial seed {tr['seed']}: {'success' if tr['success'] else 'not done'} ({tr['end']}, {tr['duration']:.1f} s); log {tr.get('log')}")
+    if session.error is not None:
+        raise session.error
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     root = Path(__file__).resolve().parents[2] / "benchmarks"
     scripts = sorted(root.glob("*.py")) if root.is_dir() else []
@@ -313,6 +365,22 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--fps", type=float, default=25.0)
     rp.add_argument("--plots", action="store_true")
     rp.set_defaults(func=cmd_replay)
+
+    c = sub.add_parser("console", help="drive the robot yourself from a local browser page (live view, keys, gamepad)")
+    c.add_argument("task")
+    c.add_argument("--robot", help="robot name or TOML (default: the task's)")
+    c.add_argument("--mode", default="shared", choices=["teleop", "autonomous", "shared"], help="starting mode (switch on the page)")
+    c.add_argument("--port", type=int, default=8765, help="port of the page and its WebSocket (0: any free port)")
+    c.add_argument("--host", default="127.0.0.1", help="address to listen on (default loopback only)")
+    c.add_argument("--allow-remote", action="store_true", help="allow a non-loopback --host (prints a warning)")
+    c.add_argument("--seed", type=int, default=0, help="seed of the first scene (each new scene: the next)")
+    c.add_argument("--duration", type=float, default=90.0, help="time limit of one trial [s] (then a new scene)")
+    c.add_argument("--speed", type=float, default=0.2, help="hand target speed at full key/stick deflection [m/s]")
+    c.add_argument("--device", default="keyboard", choices=["keyboard", "spacemouse"], help="spacemouse: also read a 6-DoF mouse (pyspacemouse)")
+    c.add_argument("--udp", type=int, default=None, metavar="PORT", help="also accept the UDP JSON bridge on this port")
+    c.add_argument("--model", help="a model saved by `teleassist fit`")
+    c.add_argument("--out", help="where the logs go (default: runs/<task>)")
+    c.set_defaults(func=cmd_console)
 
     b = sub.add_parser("bench", help="run the benchmarks in benchmarks/ (prints their tables)")
     b.add_argument("--quick", action="store_true")

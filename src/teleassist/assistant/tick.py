@@ -125,6 +125,15 @@ class Assistant:
         self._last_grasp: dict[str, bool] = {}
         self.loads.reset()
 
+    def set_mode(self, mode: str) -> None:
+        """Switch between ``teleop``, ``shared`` and ``autonomous`` between two ticks (the console's
+        mode switch). The phase, the plan and the link ramp go on: returning to shared mode after a
+        pause does not restart the task."""
+        if mode not in MODES:
+            raise InputError(f"mode: expected one of {MODES}, got {mode!r}")
+        self.mode = mode
+        self.arbiter.mode = mode
+
     @property
     def phase(self) -> float:
         """The task's phase φ ∈ [0, 1]."""

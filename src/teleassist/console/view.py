@@ -1,0 +1,158 @@
+"""The live 3-D view: meshcat drawing commands for the page, and each frame's node transforms.
+
+The page runs meshcat's own viewer (three.js, from the ``meshcat`` package's bundle). The scene is
+sent once per client (robot) and once per trial (objects and overlays) as meshcat's wire format
+(msgpack commands, recorded without a meshcat server by
+:class:`teleassist.viz.replay.RecordingWindow`, as the static replay does). Then each frame is one
+JSON message with a 4×4 matrix per moving node (column-major, three.js's ``Matrix4.fromArray``),
+in the order of :attr:`SceneView.nodes`:
+
+- every visual geometry of the robot and of the objects (``oMg`` with the mesh scale: Talos's
+  right-side meshes are mirrored),
+- the commanded target of each driven hand (orange sphere; hidden while the clutch is released),
+- the stiffness ellipsoid of each driven hand: semi-axes 10 cm · sqrt(100 N/m / k) along K's
+  eigenvectors, as in the replay (:func:`teleassist.viz.replay.stiffness_ellipsoid`).
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any, Sequence
+
+import numpy as np
+import pinocchio as pin
+
+from ..viz.replay import Body, RecordingWindow, _floor_height, _load_body, _robot_body, stiffness_ellipsoid
+
+__all__ = ["SceneView", "robot_commands"]
+
+_TARGET_COLOR = 0xFF8C00
+_HAND_COLORS = (0x1F77B4, 0x2CA02C)
+
+
+def _blobs(window: RecordingWindow) -> list[bytes]:
+    """The recorded scene as meshcat msgpack commands, in meshcat's tree order."""
+    from meshcat.servers.tree import walk
+
+    out = []
+    for node in walk(window.tree):
+        out += [node.object] if node.object is not None else []
+        out += list(node.properties)
+        out += [b for b in (node.transform, node.animation) if b is not None]
+    return out
+
+
+def robot_commands(robot: Any) -> tuple[list[bytes], Body]:
+    """The robot's meshes under ``/meshcat/robot`` and the grid at its feet (sent once per client)."""
+    import meshcat
+
+    body = _robot_body(robot, np.atleast_2d(np.asarray(robot.q_default, float)))
+    window = RecordingWindow()
+    vis = meshcat.Visualizer(window=window)
+    _load_body(vis, body)
+    from ..viz.replay import ReplayScene
+
+    floor = np.eye(4)
+    floor[2, 3] = _floor_height(ReplayScene(t=np.zeros(1), bodies=(body,)))
+    vis["/Grid"].set_transform(floor)
+    return _blobs(window), body
+
+
+def _matrix(R: np.ndarray, p: np.ndarray, scale=(1.0, 1.0, 1.0)) -> list[float]:
+    T = np.eye(4)
+    T[:3, :3] = R * np.asarray(scale, float)[None, :]
+    T[:3, 3] = p
+    return T.T.ravel().round(5).tolist()  # column-major
+
+
+_SCALES: dict[int, np.ndarray] = {}
+
+
+def body_scales(body: Body) -> np.ndarray:
+    """(G, 3) mesh scales of a body's geometries (cached per geometry model)."""
+    key = id(body.geometry_model)
+    if key not in _SCALES:
+        _SCALES[key] = np.array([np.asarray(g.meshScale, float) for g in body.geometry_model.geometryObjects]).reshape(-1, 3)
+    return _SCALES[key]
+
+
+class SceneView:
+    """The page's view of one trial: objects, frames, targets and ellipsoids under ``/meshcat/scene``.
+
+    Args:
+        robot_body: the robot's :class:`~teleassist.viz.replay.Body` (from :func:`robot_commands`).
+        objects: the trial's ``teleassist.sim`` objects (``build()``, ``name``, ``pose``).
+        frames: name -> (4, 4) pose [m] drawn as triads.
+        hands: the driven hands (one target and one ellipsoid each).
+    """
+
+    def __init__(self, robot_body: Body, objects: Sequence[Any], frames: dict, hands: Sequence[str]) -> None:
+        import meshcat
+        import meshcat.geometry as mg
+
+        self.robot_body = robot_body
+        self.robot_data = robot_body.model.createData()
+        self.robot_geometry_data = pin.GeometryData(robot_body.geometry_model)
+        self.hands = tuple(hands)
+        self.frames = dict(frames)
+        window = RecordingWindow()
+        vis = meshcat.Visualizer(window=window)
+        self.objects = []
+        for obj in objects:
+            model, geometry_model = obj.build()
+            body = Body(f"scene/{obj.name}", model, geometry_model, np.atleast_2d(np.asarray(obj.q0(), float)))
+            _load_body(vis, body)
+            self.objects.append((body, model.createData(), pin.GeometryData(geometry_model)))
+        for name, pose in frames.items():
+            vis[f"scene/frames/{name}"].set_object(mg.triad(0.25 if name == "world" else 0.15))
+            vis[f"scene/frames/{name}"].set_transform(np.asarray(pose, float))
+        for i, hand in enumerate(self.hands):
+            vis[f"scene/target/{hand}"].set_object(
+                mg.Sphere(0.03), mg.MeshLambertMaterial(color=_TARGET_COLOR, transparent=True, opacity=0.9, depthTest=False, depthWrite=False)
+            )
+            vis[f"scene/stiffness/{hand}"].set_object(
+                mg.Sphere(1.0),
+                mg.MeshLambertMaterial(color=_HAND_COLORS[i % 2], transparent=True, opacity=0.35, depthTest=False, depthWrite=False),
+            )
+        self.commands = _blobs(window)
+        self.nodes = [f"/meshcat/robot/visuals/{g.name}" for g in robot_body.geometry_model.geometryObjects]
+        for body, _, _ in self.objects:
+            self.nodes += [f"/meshcat/{body.name}/visuals/{g.name}" for g in body.geometry_model.geometryObjects]
+        self.target_nodes = [f"/meshcat/scene/target/{h}" for h in self.hands]
+        self.nodes += self.target_nodes + [f"/meshcat/scene/stiffness/{h}" for h in self.hands]
+
+    @staticmethod
+    def _placements(body: Body, data, geometry_data, q: np.ndarray) -> list[float]:
+        pin.updateGeometryPlacements(body.model, data, body.geometry_model, geometry_data, np.asarray(q, float))
+        T = np.array([placement.homogeneous for placement in geometry_data.oMg])  # (G, 4, 4)
+        T[:, :3, :3] *= body_scales(body)[:, None, :]
+        return T.transpose(0, 2, 1).reshape(-1).round(5).tolist()  # column-major per node
+
+    def frame(self, snapshot) -> list[float]:
+        """The flat list of 16 numbers per node of :attr:`nodes` for ``snapshot``
+        (a :class:`~teleassist.console.session.Snapshot`)."""
+        tf = self._placements(self.robot_body, self.robot_data, self.robot_geometry_data, snapshot.q)
+        for (body, data, geometry_data), q in zip(self.objects, snapshot.objects_q):
+            tf += self._placements(body, data, geometry_data, q)
+        for i in range(len(self.hands)):
+            p = snapshot.target[i] if snapshot.target is not None else snapshot.hand_pos[i]
+            tf += _matrix(np.eye(3), p)
+        for i in range(len(self.hands)):
+            K = snapshot.stiffness[i]
+            if np.all(np.isfinite(K)):
+                R, axes = stiffness_ellipsoid(K)
+            else:
+                R, axes = np.eye(3), np.full(3, 1e-3)
+            tf += _matrix(R, snapshot.hand_pos[i], axes)
+        return tf
+
+    def camera(self, hand_pos: np.ndarray) -> str:
+        """The camera (position and orbit target [m], world, z up) as JSON: in front of the robot
+        (+x), above, on the side of the driven hands; looking between them and the objects."""
+        target = np.asarray(hand_pos, float).reshape(-1, 3).mean(axis=0)
+        objects = [np.asarray(pose, float)[:3, 3] for name, pose in self.frames.items() if name != "world"]
+        if objects:
+            target = 0.5 * target + 0.5 * np.mean(objects, axis=0)
+        side = -1.0 if target[1] < -0.05 else 1.0
+        position = target + np.array([0.9, 0.55 * side, 0.35])
+        return json.dumps({"target": target.round(4).tolist(), "position": position.round(4).tolist()})

@@ -1,0 +1,173 @@
+"""The console in a real browser: Debian's chromium, headless, driven over DevTools by playwright.
+
+One page session, in order: the page loads with nothing from the network; a second page only
+watches; garbage is counted and ignored; in teleop, keys move the target and the hand follows; in
+shared mode with the clutch released the assistant turns the valve by itself; the mode switch; a new
+seeded scene, whose predecessor's log is a ``teleassist run`` log. Measured and printed (not
+asserted): key press -> first torque using it, and the page's frame rate while the loop runs.
+``TELEASSIST_CONSOLE_SCREENSHOT=<png>`` also saves a screenshot of the page there.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+
+import numpy as np
+import pytest
+
+pytestmark = [pytest.mark.browser, pytest.mark.slow]
+
+CHROMIUM = "/usr/bin/chromium"
+ARGS = [
+    "--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader", "--disable-background-networking",
+    "--disable-component-update", "--disable-sync", "--no-first-run",
+]
+
+
+def _chromium() -> str:
+    path = CHROMIUM if os.access(CHROMIUM, os.X_OK) else shutil.which("chromium")
+    if not path:
+        pytest.skip("Debian's chromium is not installed (/usr/bin/chromium; `apt-get install chromium`)")
+    return path
+
+
+@pytest.fixture(scope="module")
+def console(tmp_path_factory):
+    chromium = _chromium()
+    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed (pip install playwright; no browser download needed)")
+    from teleassist.console.server import ConsoleServer
+    from teleassist.console.session import ConsoleSession
+
+    out = tmp_path_factory.mktemp("console")
+    session = ConsoleSession("valve_turn", mode="shared", seed=0, out=out, duration=60.0)
+    server = ConsoleServer(session, port=0)
+    url = server.start()
+    try:
+        yield chromium, sync_api, session, server, url
+    finally:
+        server.stop()
+
+
+def _readout(page) -> dict:
+    return page.evaluate("window.consoleStats.readout")
+
+
+def _wait_sim(page, predicate, sim_timeout: float, wall_timeout: float = 240.0) -> dict:
+    """Poll the readout until ``predicate(readout)`` or ``sim_timeout`` [s] of simulated time pass."""
+    t0 = _readout(page)["t"]
+    deadline = time.monotonic() + wall_timeout
+    while time.monotonic() < deadline:
+        r = _readout(page)
+        if predicate(r):
+            return r
+        if r["t"] - t0 > sim_timeout:
+            break
+        page.wait_for_timeout(50)
+    raise AssertionError(f"not reached within {sim_timeout} s simulated: {r}")
+
+
+def test_the_console_page_drives_the_robot(console):
+    chromium, sync_api, session, server, url = console
+    with sync_api.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=chromium, headless=True, args=ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 720})
+            requests = []
+            page.on("request", lambda r: requests.append(r.url))
+            page.goto(url)
+            page.wait_for_function("window.consoleStats && consoleStats.sceneReady && consoleStats.frames > 5", timeout=120000)
+            assert requests and all(u.startswith(url) for u in requests), f"requests outside the console: {requests}"
+            assert page.evaluate("consoleStats.role") == "control"
+
+            # a second page watches: same frames, its control messages are refused
+            watcher = browser.new_page(viewport={"width": 640, "height": 360})
+            watcher.goto(url)
+            watcher.wait_for_function("window.consoleStats && consoleStats.role === 'watch' && consoleStats.frames > 2", timeout=60000)
+            refused = session.rejected["not_controller"]
+            watcher.keyboard.press("KeyN")
+            watcher.keyboard.press("Digit3")
+            page.wait_for_timeout(300)
+            assert session.rejected["not_controller"] == refused + 2
+            watcher.close()
+
+            # garbage over the controlling socket: counted, ignored, the loop goes on
+            garbage = ["garbage{", "[]", "x" * 5000, '{"type": "mode", "mode": "evil"}', '{"type": "input", "clutch": true, "axes": [NaN, 0, 0]}',
+                       '{"type": "input", "clutch": true, "axes": [1e308, 0, 0]}', '{"type": "reset", "seed": -4}', "[" * 1500]
+            before = sum(session.rejected.values())
+            t_before = _readout(page)["t"]
+            for g in garbage:
+                page.evaluate("text => consoleSend(text)", g)
+            page.wait_for_function(f"consoleStats.rejectedTotal >= {before + len(garbage)}", timeout=30000)
+            r = _wait_sim(page, lambda r: r["t"] > t_before + 0.05, 5.0)
+            assert r["mode"] == "shared" and r["seed"] == 0 and r["trial"] == 1
+
+            # teleop: hold the clutch and E (up): the target rises at 0.2 m/s and the hand follows
+            page.keyboard.press("Digit1")
+            _wait_sim(page, lambda r: r["mode"] == "teleop", 2.0)
+            z0 = _readout(page)["hand"][0][2]
+            page.keyboard.down("Space")
+            page.keyboard.down("KeyE")
+            r = _wait_sim(page, lambda r: r["target"] is not None and r["target"][0][2] > z0 + 0.08, 3.0)
+            page.keyboard.up("KeyE")
+            r = _wait_sim(page, lambda r: r["hand"][0][2] > z0 + 0.06, 3.0)
+            assert r["engaged"] and r["link"]
+            # taps of D (sideways) for the latency: each press and release is one change
+            for _ in range(8):
+                page.keyboard.down("KeyD")
+                page.wait_for_timeout(60)
+                page.keyboard.up("KeyD")
+                page.wait_for_timeout(60)
+            page.wait_for_timeout(300)
+            acks = [a for a in page.evaluate("consoleStats.acks") if a[1] is not None]
+            lat, server_lat = [a[1] for a in acks], [a[2] for a in acks]
+            assert len(lat) >= 4
+
+            # shared mode, clutch released: no input; the assistant turns the valve by itself
+            page.keyboard.press("Digit2")
+            page.keyboard.up("Space")
+            r = _wait_sim(page, lambda r: r["mode"] == "shared" and not r["clutch"], 2.0)
+            t_fps, frames0, renders0 = time.monotonic(), page.evaluate("consoleStats.frames"), page.evaluate("consoleStats.renders")
+            r = _wait_sim(page, lambda r: r["valve_deg"] >= r["target_deg"] - 15.0, 20.0)
+            wall = time.monotonic() - t_fps
+            rendered = (page.evaluate("consoleStats.renders") - renders0) / wall
+            states = (page.evaluate("consoleStats.frames") - frames0) / wall
+            if os.environ.get("TELEASSIST_CONSOLE_SCREENSHOT"):
+                page.screenshot(path=os.environ["TELEASSIST_CONSOLE_SCREENSHOT"])
+
+            # the mode switch
+            page.keyboard.press("Digit3")
+            _wait_sim(page, lambda r: r["mode"] == "autonomous", 2.0)
+
+            # a new seeded scene; the finished trial is a run log
+            scene = page.evaluate("consoleStats.scene")
+            page.keyboard.press("KeyN")
+            page.wait_for_function(f"consoleStats.scene > {scene} && consoleStats.readout.seed === 1", timeout=60000)
+            assert _readout(page)["trial"] == 2 and _readout(page)["mode"] == "autonomous"
+        finally:
+            browser.close()
+
+    print(
+        f"\nconsole: key press -> first torque using it: median {np.median(lat):.1f} ms (n = {len(lat)}, max {np.max(lat):.1f}; "
+        f"of which message arrival -> torque {np.median(server_lat):.1f} ms); "
+        f"page: {rendered:.1f} frames rendered/s, {states:.1f} states/s while the loop ran "
+        f"({r['rt_factor']:.2f}x real time)"
+    )
+    summary = session.trials[0]
+    assert summary["end"] == "reset" and summary["seed"] == 0 and summary["success"]
+    from teleassist.scenarios import load_task
+    from teleassist.scenarios.demofile import demonstrations_from_log
+    from teleassist.sim import Log
+    from teleassist.viz.replay import scene_from_log
+
+    log = Log.load(summary["log"])
+    for key in ("t", "q", "tau", "hand_pos", "cmd_pos", "link_up", "stiffness", "authority", "console_mode"):
+        assert key in log
+    modes = set(np.unique(log["console_mode"]).tolist())
+    assert modes == {0.0, 1.0, 2.0}  # teleop, autonomous, shared (MODES order)
+    assert log.header["condition"] == "console" and log.header["console"]["rejected_messages"]["not_controller"] >= 2
+    json.dumps(log.header)
+    assert scene_from_log(log).t.shape == log["t"].shape  # replayable
+    assert len(demonstrations_from_log(load_task("valve_turn"), log)) == 1  # learnable
