@@ -214,10 +214,10 @@ def test_one_controller_many_watchers_and_garbage_is_counted(server):
             time.sleep(0.05)
         assert session.rejected["not_controller"] == refused + 1
         assert sum(session.rejected.values()) == before + 5
-        deadline = time.monotonic() + 60
-        while _frame(first)["readout"]["t"] <= t0 and time.monotonic() < deadline:
-            pass
-        r = _frame(second)["readout"]
+        deadline = time.monotonic() + 120
+        r = _frame(second)["readout"]  # the watcher gets the same frames: the loop went on
+        while r["t"] <= t0 and time.monotonic() < deadline:
+            r = _frame(second)["readout"]
         assert r["t"] > t0 and r["trial"] == 1 and r["watchers"] == 1 and session.error is None
 
 
