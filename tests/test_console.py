@@ -25,6 +25,9 @@ def test_valid_messages_become_events():
     assert parse('{"type": "reset"}')[0] == {"type": "reset", "seed": None}
     assert parse('{"type": "reset", "seed": 7}')[0] == {"type": "reset", "seed": 7}
     assert parse('{"type": "grasp", "close": false}')[0] == {"type": "grasp", "close": False}
+    # a unit direction rounded to 1e-4 on the page may be a hair longer than 1: accepted, rescaled
+    axes = parse('{"type": "input", "clutch": true, "axes": [0.7072, 0.7072, 0]}')[0]["axes"]
+    assert np.linalg.norm(axes) == pytest.approx(1.0, abs=1e-12)
 
 
 @pytest.mark.parametrize(

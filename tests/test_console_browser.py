@@ -113,7 +113,7 @@ def test_the_console_page_drives_the_robot(console):
             r = _wait_sim(page, lambda r: r["target"] is not None and r["target"][0][2] > z0 + 0.08, 3.0)
             page.keyboard.up("KeyE")
             r = _wait_sim(page, lambda r: r["hand"][0][2] > z0 + 0.06, 3.0)
-            assert r["engaged"] and r["link"]
+            assert r["engaged"] and r["link"], r
             # taps of D (sideways) for the latency: each press and release is one change
             for _ in range(8):
                 page.keyboard.down("KeyD")

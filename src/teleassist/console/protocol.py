@@ -10,7 +10,7 @@ Every message from a page is one JSON text frame of at most :data:`MAX_MESSAGE` 
 
 ``seq`` an integer, ``stamp`` the page's wall-clock time of the key press [ms since the epoch]
 (optional; only for the latency measurement), ``axes`` the rate direction in the world frame
-(norm ≤ 1 + 1e-6). Anything else is *rejected*: :func:`parse` raises :class:`Rejected` with one of
+(norm ≤ 1 + 1e-3, rescaled to 1). Anything else is *rejected*: :func:`parse` raises :class:`Rejected` with one of
 :data:`REASONS`, the server counts it and goes on. Nothing here raises anything else, whatever the
 bytes (``tests/test_console.py`` throws garbage at it).
 """
@@ -95,8 +95,11 @@ def parse(message) -> tuple[dict, int | None, float | None]:
         if not isinstance(axes, list) or len(axes) != 3:
             raise Rejected("malformed")
         axes = [_number(a) for a in axes]
-        if math.sqrt(sum(a * a for a in axes)) > 1.0 + 1e-6:
+        norm = math.sqrt(sum(a * a for a in axes))
+        if norm > 1.0 + 1e-3:  # the page rounds to 1e-4: a unit direction may come out a hair long
             raise Rejected("out_of_range")
+        if norm > 1.0:
+            axes = [a / norm for a in axes]
         return {"type": "input", "clutch": _bool(msg.get("clutch")), "axes": axes}, seq, stamp
     if kind == "grasp":
         return {"type": "grasp", "close": _bool(msg.get("close"))}, seq, stamp

@@ -53,6 +53,7 @@ class _Client:
         self.robot_sent = False
         self.tokens, self.refill = 100.0, time.monotonic()
         self.last_message = time.monotonic()
+        self.acks: list = []  # latency records not yet sent (the controlling page only)
 
 
 class ConsoleServer:
@@ -73,7 +74,7 @@ class ConsoleServer:
         host: str = "127.0.0.1",
         port: int = 8765,
         allow_remote: bool = False,
-        link_timeout: float = 0.5,
+        link_timeout: float = 1.0,
         max_rate: float = 200.0,
     ) -> None:
         if not is_loopback(host) and not allow_remote:
@@ -255,6 +256,8 @@ class ConsoleServer:
             acks = []
             while s.acks:
                 acks.append(s.acks.popleft())
+            if self.controller is not None:
+                self.controller.acks += acks  # kept until a frame carries them to the page
             readout = dict(snap.readout)
             readout["rejected"] = dict(s.rejected)
             readout["trials"] = s.trials[-3:]
@@ -264,8 +267,9 @@ class ConsoleServer:
                 try:
                     if c.scene_sent != view.scene_id:
                         await self._send_scene(c)
-                    msg = dict(base, role=c.role, acks=acks if c is self.controller else [])
-                    await _safe_send(c, json.dumps(msg))
+                    msg = dict(base, role=c.role, acks=c.acks)
+                    if await _safe_send(c, json.dumps(msg)):
+                        c.acks = []
                 except Exception:
                     pass  # a broken client is dropped by its handler
 
@@ -338,9 +342,11 @@ class ConsoleServer:
             self.sim_thread.join(10)
 
 
-async def _safe_send(client: _Client, message) -> None:
-    """Send unless the client is not keeping up (then this frame is skipped for it)."""
+async def _safe_send(client: _Client, message) -> bool:
+    """Send unless the client is not keeping up (then this frame is skipped for it: a page that
+    renders slowly gets fewer, fresh frames rather than a growing queue of old ones)."""
     transport = getattr(client.ws, "transport", None)
-    if transport is not None and transport.get_write_buffer_size() > 1 << 20:
-        return
+    if transport is not None and transport.get_write_buffer_size() > 64 * 1024:
+        return False
     await client.ws.send(message)
+    return True

@@ -239,7 +239,7 @@ class ConsoleSession:
         else:
             world = World(self.robot, objects, control_dt=1e-3)
         mode = self.assistant.mode if self.assistant is not None else self.start_mode
-        self.assistant = Assistant(self.model, self.robot, mode=mode, control_dt=world.control_dt)
+        self.assistant = Assistant(self.model, self.robot, mode=mode, control_dt=world.control_dt, **self._planner_kwargs())
         inner = AssistantController(self.assistant, scene, None)
         self._scene_counter += 1
         frames = {"world": np.eye(4)}
@@ -249,6 +249,19 @@ class ConsoleSession:
                 frames[obj.name] = np.asarray(pose.homogeneous)
         trial = TrialScene(self._scene_counter, seed, tuple(objects), frames, tuple(self.task.hands))
         return scene, world, _Controller(self, inner, trial), trial
+
+    def _planner_kwargs(self) -> dict:
+        """Live, the planner replans in its own worker as ``teleassist run --realtime`` does (where
+        the assistant has one); otherwise in the tick (reproducible)."""
+        import inspect
+
+        from ..assistant import Assistant
+
+        if "planner_worker" not in inspect.signature(Assistant).parameters:
+            return {}
+        from ..scenarios import runner
+
+        return {"planner_worker": getattr(runner, "LIVE_PLANNER_WORKER", "thread") if self.realtime else "sync"}
 
     def run_trial(self, seed: int):
         """One trial from a new scene of ``seed``; returns ``(log, end_event)``."""
@@ -283,7 +296,12 @@ class ConsoleSession:
             end = op.end_request
             return None if end is None else end["type"]
 
-        log = run(world, controller, op, self.duration, seed=seed, stop=stop, progress=False, header=header, realtime=self.realtime)
+        try:
+            log = run(world, controller, op, self.duration, seed=seed, stop=stop, progress=False, header=header, realtime=self.realtime)
+        finally:
+            close = getattr(self.assistant, "close", None)  # the planner's worker, where there is one
+            if close is not None:
+                close()
         lat = [k for _, k, _ in list(self.latencies) if k is not None]
         log.header["console"] = {
             "events": [[tick, ev] for tick, ev in op.events],

@@ -17,6 +17,7 @@ in the order of :attr:`SceneView.nodes`:
 from __future__ import annotations
 
 import json
+import os
 from typing import Any, Sequence
 
 import numpy as np
@@ -42,14 +43,41 @@ def _blobs(window: RecordingWindow) -> list[bytes]:
     return out
 
 
-def robot_commands(robot: Any) -> tuple[list[bytes], Body]:
-    """The robot's meshes under ``/meshcat/robot`` and the grid at its feet (sent once per client)."""
+def decimate(vertices: np.ndarray, faces: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
+    """Vertex clustering: vertices in one cube of side ``cell`` (the mesh's units, here [m]) merge
+    into their mean; triangles that collapse are dropped. A live view at software-rendering speed
+    does not need Talos's 160 000 triangles."""
+    keys = np.floor(np.asarray(vertices, float) / cell).astype(np.int64)
+    _, cluster, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    cluster = cluster.reshape(-1)
+    merged = np.zeros((counts.size, 3))
+    np.add.at(merged, cluster, vertices)
+    merged /= counts[:, None]
+    f = cluster[np.asarray(faces, np.int64)]
+    keep = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])
+    f = f[keep]
+    _, first = np.unique(np.sort(f, axis=1), axis=0, return_index=True)
+    return merged.astype(np.float32), f[np.sort(first)].astype(np.uint32)
+
+
+def robot_commands(robot: Any, cell: float = 0.01) -> tuple[list[bytes], Body]:
+    """The robot's meshes under ``/meshcat/robot`` (vertex-clustered into ``cell`` [m] cubes; 0 keeps
+    them whole) and the grid at its feet (sent once per client)."""
     import meshcat
+    import meshcat.geometry as mg
 
     body = _robot_body(robot, np.atleast_2d(np.asarray(robot.q_default, float)))
     window = RecordingWindow()
     vis = meshcat.Visualizer(window=window)
-    _load_body(vis, body)
+    _load_body(vis, body, meshes="file" if cell > 0 else "indexed")  # "file": replaced just below
+    if cell > 0:
+        from ..viz.replay import _indexed_mesh, _material
+
+        for g in body.geometry_model.geometryObjects:
+            mesh = _indexed_mesh(g) if g.meshPath and os.path.isfile(g.meshPath) else None
+            if mesh is not None and len(mesh.faces) > 200:
+                vertices, faces = decimate(mesh.vertices, mesh.faces, cell)
+                vis[f"robot/visuals/{g.name}"].set_object(mg.TriangularMeshGeometry(vertices, faces), _material(g))
     from ..viz.replay import ReplayScene
 
     floor = np.eye(4)
