@@ -38,17 +38,22 @@ class StateLayout:
     """The layout of a state of ``n_hands`` hands of ``dim`` position dims, up to derivative order-1.
 
     ``zeta = [x_1..x_H, xd_1..xd_H]`` (order 2) or ``[x_1..x_H]`` (order 1); size ``order * H * D``.
+    With ``time=True`` the time [s] comes first, ``zeta = [t; x; xd]`` (pbdlib's layout where the frames
+    act on ``[t; x; dx]``): size ``1 + order * H * D``; a frame leaves the time unchanged.
     """
 
     n_hands: int = 1
     dim: int = 3
     order: int = 2
+    time: bool = False
 
     def __post_init__(self) -> None:
         for field in ("n_hands", "dim", "order"):
             v = getattr(self, field)
             if not isinstance(v, (int, np.integer)) or v < 1:
                 raise InputError(f"StateLayout.{field}: expected a positive integer, got {v!r}")
+        if not isinstance(self.time, (bool, np.bool_)):
+            raise InputError(f"StateLayout.time: expected a bool, got {self.time!r}")
         if self.order > 2:
             raise InputError(f"StateLayout.order: only 1 ([x]) or 2 ([x; xd]) are supported, got {self.order}")
 
@@ -59,15 +64,25 @@ class StateLayout:
 
     @property
     def size(self) -> int:
-        """State size ``d = C * H * D``."""
-        return self.order * self.n_pos
+        """State size ``d = C * H * D`` (plus 1 with time)."""
+        return self.order * self.n_pos + self.offset
+
+    @property
+    def offset(self) -> int:
+        """Index of the first position: 1 when time is the first state variable, else 0."""
+        return int(bool(self.time))
+
+    @property
+    def time_index(self) -> int | None:
+        """Index of the time in the state (0), or None without time."""
+        return 0 if self.time else None
 
     def position_index(self, hand: int | None = None) -> np.ndarray:
         """Indices of the positions of one hand (or all hands) in the state."""
         if hand is None:
-            return np.arange(self.n_pos)
+            return self.offset + np.arange(self.n_pos)
         self._check_hand(hand)
-        return np.arange(hand * self.dim, (hand + 1) * self.dim)
+        return self.offset + np.arange(hand * self.dim, (hand + 1) * self.dim)
 
     def velocity_index(self, hand: int | None = None) -> np.ndarray:
         """Indices of the velocities of one hand (or all hands) in the state (order 2 only)."""
@@ -93,11 +108,14 @@ class StateLayout:
             raise InputError(f"p: expected shape ({D},) or (T, {D}), got {p.shape}")
         lead = np.broadcast_shapes(R.shape[:-2], p.shape[:-1])
         n_blocks = self.n_hands * self.order
+        o = self.offset
         A = np.zeros(lead + (self.size, self.size))
+        if o:
+            A[..., 0, 0] = 1.0
         for k in range(n_blocks):
-            A[..., k * D : (k + 1) * D, k * D : (k + 1) * D] = R
+            A[..., o + k * D : o + (k + 1) * D, o + k * D : o + (k + 1) * D] = R
         b = np.zeros(lead + (self.size,))
-        b[..., : self.n_pos] = np.tile(p, (1,) * (p.ndim - 1) + (self.n_hands,))
+        b[..., o : o + self.n_pos] = np.tile(p, (1,) * (p.ndim - 1) + (self.n_hands,))
         return A, b
 
     def lift_position_map(self, A_x: np.ndarray, b_x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -109,18 +127,22 @@ class StateLayout:
         if A_x.shape[-2:] != (n, n) or b_x.shape[-1:] != (n,):
             raise InputError(f"A, b: expected ({n}, {n}) and ({n},) over the positions, got {A_x.shape}, {b_x.shape}")
         lead = np.broadcast_shapes(A_x.shape[:-2], b_x.shape[:-1])
+        o = self.offset
         A = np.zeros(lead + (self.size, self.size))
         b = np.zeros(lead + (self.size,))
+        if o:
+            A[..., 0, 0] = 1.0
         for k in range(self.order):
-            A[..., k * n : (k + 1) * n, k * n : (k + 1) * n] = A_x
-        b[..., :n] = b_x
+            A[..., o + k * n : o + (k + 1) * n, o + k * n : o + (k + 1) * n] = A_x
+        b[..., o : o + n] = b_x
         return A, b
 
     def split(self, zeta: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        """``(x, xd)`` parts of states ``zeta (..., d)`` (``xd`` is None for order 1)."""
+        """``(x, xd)`` parts of states ``zeta (..., d)`` (``xd`` is None for order 1; time left out)."""
         z = np.asarray(zeta)
         if z.shape[-1] != self.size:
             raise InputError(f"zeta: expected last dimension {self.size}, got {z.shape}")
+        z = z[..., self.offset :]
         if self.order == 1:
             return z, None
         return z[..., : self.n_pos], z[..., self.n_pos :]

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 from . import sequence
 from .demos import Demonstration, align, derivatives, load_pbdlib, load_task_params
-from .gmm import GMM
-from .sequence import DurationModel, TimeModel, time_based
+from .gmm import GMM, gmr
+from .sequence import DurationModel, TimeModel, normalized_sequence, time_based
 from .tpgmm import TPGMM
 
 __all__ = [
@@ -21,8 +21,10 @@ __all__ = [
     "TimeModel",
     "align",
     "derivatives",
+    "gmr",
     "load_pbdlib",
     "load_task_params",
+    "normalized_sequence",
     "sequence",
     "time_based",
 ]

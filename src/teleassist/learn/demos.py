@@ -57,8 +57,11 @@ def derivatives(t: np.ndarray, x: np.ndarray, method: str = "forward") -> np.nda
 
 
 def _default_layout(d: int) -> StateLayout:
+    """``[x; xd]`` for an even state size, ``[t; x; xd]`` (time first, as pbdlib) for an odd one."""
     if d % 2:
-        raise InputError(f"states: odd state size {d}; give the StateLayout explicitly")
+        if d < 3:
+            raise InputError(f"states: state size {d} is too small for [t; x; xd]; give the StateLayout explicitly")
+        return StateLayout(1, (d - 1) // 2, 2, time=True)
     return StateLayout(1, d // 2, 2)
 
 
@@ -68,7 +71,8 @@ class Demonstration:
     Parameters
     ----------
     t : strictly increasing time stamps [s].
-    states : world states, rows ``zeta_t`` laid out by ``layout`` (default: one hand, ``[x; xd]``).
+    states : world states, rows ``zeta_t`` laid out by ``layout`` (default: one hand, ``[x; xd]``, or
+        ``[t; x; xd]`` for an odd state size; with time in the state its column must equal ``t``).
     frames : P :class:`Frame` objects acting on the state; a time-varying frame must have T steps.
     layout : the :class:`StateLayout`; its size must equal d.
     name : used in error messages.
@@ -95,6 +99,8 @@ class Demonstration:
         self.layout = _default_layout(states.shape[1]) if layout is None else layout
         if self.layout.size != states.shape[1]:
             raise InputError(f"{self.name}: states: layout {self.layout} has size {self.layout.size}, states have {states.shape[1]}")
+        if self.layout.time and not np.allclose(states[:, 0], t, rtol=1e-9, atol=1e-9):
+            raise InputError(f"{self.name}: states: the time column (state 0) differs from t")
         self.t = t
         self.states = states
         self.frames = check_frames(frames, states.shape[1], t.size, name=f"{self.name}: frames")
@@ -110,8 +116,10 @@ class Demonstration:
         layout: StateLayout | None = None,
         method: str = "forward",
         name: str = "demo",
+        xd: np.ndarray | None = None,
     ) -> Demonstration:
-        """A demonstration ``[x; xd]`` from positions ``x`` (T, H*D), velocities by :func:`derivatives`.
+        """A demonstration ``[x; xd]`` (or ``[t; x; xd]`` for a layout with time) from positions ``x``
+        (T, H*D); velocities ``xd`` as given, else by :func:`derivatives`.
 
         Frames may act on the full state or on the positions only (size H*D); the latter are lifted
         with :meth:`StateLayout.lift_position_map`.
@@ -122,14 +130,17 @@ class Demonstration:
         layout = StateLayout(1, x.shape[1], 2) if layout is None else layout
         if layout.order != 2 or layout.n_pos != x.shape[1]:
             raise InputError(f"{name}: x: layout {layout} expects {layout.n_pos} positions and order 2, got {x.shape[1]}")
-        xd = derivatives(t, x, method)
+        xd = derivatives(t, x, method) if xd is None else check_finite(xd, f"{name}: xd")
+        if xd.shape != x.shape:
+            raise InputError(f"{name}: xd: expected shape {x.shape} to match x, got {xd.shape}")
         lifted = []
         for j, f in enumerate([frames] if isinstance(frames, Frame) else frames):
             if isinstance(f, Frame) and f.dim == layout.n_pos:
                 A, b = layout.lift_position_map(f.A, f.b)
                 f = Frame(A, b, name=f.name)
             lifted.append(f)
-        return cls(t, np.hstack([x, xd]), lifted, layout=layout, name=name)
+        cols = [np.asarray(t, float).reshape(-1, 1)] if layout.time else []
+        return cls(t, np.hstack(cols + [x, xd]), lifted, layout=layout, name=name)
 
     # -- properties ---------------------------------------------------------------------------------
     @property
@@ -236,7 +247,33 @@ def _field(obj: object, name: str, where: str) -> object:
     return getattr(obj, name)
 
 
-def _load_mat_demos(path: Path, dt: float | None, method: str) -> list[Demonstration]:
+def _with_time_row(f: Frame) -> Frame:
+    """A frame on ``[x; dx]`` extended to ``[t; x; dx]`` (time unchanged): ``blockdiag(1, A)``, ``[0; b]``."""
+    d = f.dim
+    A = np.zeros((d + 1, d + 1))
+    A[0, 0] = 1.0
+    A[1:, 1:] = f.A
+    return Frame(A, np.concatenate([[0.0], f.b]), name=f.name)
+
+
+def _quaternion_permutation(D: int, quaternions: Sequence[int], order: str, where: str) -> np.ndarray:
+    """Permutation of the D position coordinates putting each quaternion in Pinocchio's (x, y, z, w) order."""
+    if order not in ("wxyz", "xyzw"):
+        raise InputError(f"quaternion_order: expected 'wxyz' (pbdlib-matlab) or 'xyzw' (Pinocchio), got {order!r}")
+    perm = np.arange(D)
+    used: set[int] = set()
+    for i in quaternions:
+        i = int(i)
+        if i < 0 or i + 4 > D or used & set(range(i, i + 4)):
+            raise InputError(f"{where}: quaternions: block {i}..{i + 3} does not fit {D} position coordinates or overlaps")
+        used |= set(range(i, i + 4))
+        if order == "wxyz":
+            perm[i : i + 4] = [i + 1, i + 2, i + 3, i]
+    return perm
+
+
+def _load_mat_demos(path: Path, dt: float | None, method: str, time_in_state: bool | None = None,
+                    quaternions: Sequence[int] = (), quaternion_order: str = "wxyz") -> list[Demonstration]:
     from scipy.io import loadmat
 
     try:
@@ -255,7 +292,10 @@ def _load_mat_demos(path: Path, dt: float | None, method: str) -> list[Demonstra
         rows = data0.shape[0]
         n_a = As[0].shape[0]
         time_row = False
-        if n_a == 2 * rows:  # Data0 = x, frames over [x; dx]
+        full_time = False  # frames over [t; x; dx] (pbdlib's TP-HSMM layout: Data0 = [t; x], dData0 = dx)
+        if n_a == 2 * rows - 1 and rows >= 2 and all(_is_time_row_frame(A, b) for A, b in zip(As, bs)):
+            D, time_row, full_time = rows - 1, True, True
+        elif n_a == 2 * rows:  # Data0 = x, frames over [x; dx]
             D = rows
         elif n_a == rows - 1:  # Data0 = [t; x], frames over x
             D, time_row = rows - 1, True
@@ -265,6 +305,9 @@ def _load_mat_demos(path: Path, dt: float | None, method: str) -> list[Demonstra
             D = rows
         else:
             raise InputError(f"{where}: Data0 has {rows} rows but p[0].A is {As[0].shape}: unknown layout")
+        keep_time = full_time if time_in_state is None else bool(time_in_state)
+        if keep_time and not time_row:
+            raise InputError(f"{where}: time_in_state: Data0 has no time row (layout x with frames over {n_a} rows)")
         if time_row:
             t = data0[0]
             x = data0[1:].T
@@ -273,8 +316,42 @@ def _load_mat_demos(path: Path, dt: float | None, method: str) -> list[Demonstra
             x = data0.T
         if time_row and dt is not None:
             t = np.arange(data0.shape[1]) * float(dt)
-        frames = [_frame_from_file(A, b, D, f"{where}.p[{j}]") for j, (A, b) in enumerate(zip(As, bs))]
-        demos.append(Demonstration.from_positions(t, x, frames, StateLayout(1, D, 2), method=method, name=where))
+        xd = None
+        if full_time:
+            T = data0.shape[1]
+            if hasattr(s, "dData0"):
+                xd = check_finite(np.atleast_2d(s.dData0), f"{where}.dData0")
+                if xd.shape != (D, T):
+                    raise InputError(f"{where}.dData0: expected ({D}, {T}) (the derivatives of Data0's x), got {xd.shape}")
+                xd = xd.T
+            elif hasattr(s, "Data1"):
+                d1 = check_finite(np.atleast_2d(s.Data1), f"{where}.Data1")
+                if d1.shape != (2 * D + 1, T):
+                    raise InputError(f"{where}.Data1: expected ({2 * D + 1}, {T}) ([t; x; dx]), got {d1.shape}")
+                xd = d1[1 + D :].T
+            frames = []
+            for j, (A, b) in enumerate(zip(As, bs)):
+                f = Frame(A, b, name=f"{where}.p[{j}]")
+                frames.append(f if keep_time else Frame(A[1:, 1:], b[1:], name=f.name))
+        else:
+            frames = [_frame_from_file(A, b, D, f"{where}.p[{j}]") for j, (A, b) in enumerate(zip(As, bs))]
+            if keep_time:
+                frames = [_with_time_row(f) for f in frames]
+        layout = StateLayout(1, D, 2, time=keep_time)
+        if quaternions:
+            perm_x = _quaternion_permutation(D, quaternions, quaternion_order, where)
+            x = x[:, perm_x]
+            xd = None if xd is None else xd[:, perm_x]
+            o = layout.offset
+            perm = np.concatenate([np.arange(o), o + perm_x, o + D + perm_x])
+            frames = [Frame(f.A[np.ix_(perm, perm)], f.b[perm], name=f.name) for f in frames]
+            for i in quaternions:
+                norm = np.linalg.norm(x[:, int(i) : int(i) + 4], axis=1)
+                if np.any(np.abs(norm - 1.0) > 1e-2):
+                    k = int(np.argmax(np.abs(norm - 1.0)))
+                    raise InputError(f"{where}: quaternion at rows {int(i)}..{int(i) + 3}: not unit (norm {norm[k]:.4g} at sample {k})")
+                x[:, int(i) : int(i) + 4] /= norm[:, None]
+        demos.append(Demonstration.from_positions(t, x, frames, layout, method=method, name=where, xd=xd))
     return demos
 
 
@@ -321,7 +398,9 @@ def _load_npz_demos(path: Path, dt: float | None) -> list[Demonstration]:
     return demos
 
 
-def load_pbdlib(path: str | Path, dt: float | None = None, method: str = "forward") -> list[Demonstration]:
+def load_pbdlib(path: str | Path, dt: float | None = None, method: str = "forward", *,
+                time_in_state: bool | None = None, quaternions: Sequence[int] = (),
+                quaternion_order: str = "wxyz") -> list[Demonstration]:
     """Load pbdlib demonstrations (``.mat`` or ``.npz``) as :class:`Demonstration` objects ``[x; xd]``.
 
     The layout is found from the content:
@@ -330,6 +409,15 @@ def load_pbdlib(path: str | Path, dt: float | None = None, method: str = "forwar
       (frames over ``[x; dx]`` or over ``x``) or ``[t; x]`` (frames over ``x``, or over ``[t; x]`` with a
       unit time row, which is dropped). Velocities by :func:`derivatives` (``method``; pbdlib's is
       "forward"). Time from the file's time row, else ``dt`` (default 0.01 s, pbdlib's).
+    - ``.mat`` where the frames act on ``[t; x; dx]`` (time as the first state variable, pbdlib's
+      TP-HSMM layout): ``Data0 = [t; x]``, velocities from ``dData0`` (``dx``), else from ``Data1``
+      (``[t; x; dx]``), else differentiated; ``p[m].A`` (1 + 2D)² with a unit time row. The demos then
+      keep the time in the state (``StateLayout(time=True)``, so GMR can condition on it) unless
+      ``time_in_state=False``; ``time_in_state=True`` keeps it for the ``[t; x]`` layouts too.
+    - ``quaternions``: 0-based indices, within ``x``, where a unit quaternion starts (e.g. ``[3]`` for
+      ``x = [p; q; ...]``); given in ``quaternion_order`` ("wxyz", pbdlib-matlab's ``qw qx qy qz``, or
+      "xyzw"), they are returned in Pinocchio's (x, y, z, w) order -- states and frames permuted alike
+      -- and renormalised (a norm off by more than 1 % is an error).
     - ``.npz`` with ``x_n`` (T, D), ``dx_n`` (T, D), ``A_n`` (T, P, D, D), ``b_n`` (T, P, D): states
       ``[x; dx]``, frame m mapping ``x = A x_m + b`` (a point seen from m is ``A^-1 (x - b)``); frames
       constant over time become static. There is no time in this layout: ``dt`` defaults to the step
@@ -343,9 +431,11 @@ def load_pbdlib(path: str | Path, dt: float | None = None, method: str = "forwar
     with open(path, "rb") as fh:
         head = fh.read(128)
     if head.startswith(b"PK"):
+        if quaternions or time_in_state:
+            raise InputError(f"{path}: quaternions, time_in_state: the .npz layout has no time and no orientation")
         return _load_npz_demos(path, dt)
     if head.startswith(b"MATLAB") or path.suffix == ".mat":
-        return _load_mat_demos(path, dt, method)
+        return _load_mat_demos(path, dt, method, time_in_state, quaternions, quaternion_order)
     raise InputError(f"{path}: neither a .mat nor a .npz file")
 
 

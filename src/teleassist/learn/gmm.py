@@ -31,7 +31,7 @@ from scipy.special import logsumexp
 from ..errors import InputError, NotPositiveDefiniteError
 from ..gauss import Gaussian, check_finite
 
-__all__ = ["EMResult", "GMM", "em_tensor", "init_kbins", "init_kmeans", "log_gaussian"]
+__all__ = ["EMResult", "GMM", "em_tensor", "gmr", "init_kbins", "init_kmeans", "log_gaussian"]
 
 INITS = ("kbins", "kmeans")
 
@@ -309,22 +309,37 @@ class GMM(EMSettings):
             return logsumexp(np.log(self.priors)[:, None] + lg, axis=0)
 
     def regress(self, idx_in: Sequence[int], x_in: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Gaussian mixture regression of the other coordinates given ``x_in (N, len(idx_in))``.
+        """Gaussian mixture regression of the other coordinates given ``x_in (N, len(idx_in))``
+        (see :func:`gmr`)."""
+        return gmr(self.priors, self.means, self.covariances, idx_in, x_in)
 
-        Returns the means (N, d_out) and covariances (N, d_out, d_out) of the moment-matched
-        conditional mixture (output coordinates in ascending order)."""
-        x = check_finite(x_in, "x_in")
-        x = x.reshape(-1, len(idx_in)) if x.ndim < 2 else x
-        idx_in = list(idx_in)
-        parts = [self.component(k).conditional(idx_in) for k in range(self.n_components)]
-        comp_in = np.array([m[idx_in] for m in self.means])
-        cov_in = np.array([c[np.ix_(idx_in, idx_in)] for c in self.covariances])
-        with np.errstate(divide="ignore"):
-            log_h = np.log(self.priors)[:, None] + log_gaussian(x, comp_in, cov_in)
-        h = np.exp(log_h - logsumexp(log_h, axis=0))  # (K, N)
-        mu_k = np.stack([off + x @ Kg.T for (_, Kg, off, _) in parts])  # (K, N, d_out)
-        cov_k = np.stack([c for (*_, c) in parts])  # (K, d_out, d_out)
-        mean = np.einsum("kn,kni->ni", h, mu_k)
-        dev = mu_k - mean[None]
-        cov = np.einsum("kn,kij->nij", h, cov_k) + np.einsum("kn,kni,knj->nij", h, dev, dev)
-        return mean, cov
+
+def gmr(priors: np.ndarray, means: np.ndarray, covs: np.ndarray, idx_in: Sequence[int],
+        x_in: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Gaussian mixture regression: ``p(x_out | x_in)`` of the mixture ``priors (K,)``, ``means (K, d)``,
+    ``covs (K, d, d)``, moment-matched to one Gaussian per query.
+
+    With ``h_k(x_in) ∝ pi_k N(x_in | mu_k^I, Sigma_k^II)`` and each component's conditional
+    ``N(mu_k^O + Sigma_k^OI Sigma_k^II^-1 (x_in - mu_k^I), Sigma_k^OO - Sigma_k^OI Sigma_k^II^-1 Sigma_k^IO)``,
+    returns the means (N, d_out) and covariances (N, d_out, d_out) of the conditional mixture (output
+    coordinates in ascending order). Conditioning on time (``idx_in = [0]`` of a ``[t; x; dx]`` state)
+    retrieves a trajectory from a model learned with time in the state.
+    """
+    x = check_finite(x_in, "x_in")
+    idx_in = [int(i) for i in np.atleast_1d(idx_in)]
+    x = x.reshape(-1, len(idx_in)) if x.ndim < 2 else x
+    means = np.asarray(means, float)
+    covs = np.asarray(covs, float)
+    K = means.shape[0]
+    parts = [Gaussian(means[k], covs[k]).conditional(idx_in) for k in range(K)]
+    comp_in = means[:, idx_in]
+    cov_in = covs[:, idx_in][:, :, idx_in]
+    with np.errstate(divide="ignore"):
+        log_h = np.log(np.asarray(priors, float))[:, None] + log_gaussian(x, comp_in, cov_in)
+    h = np.exp(log_h - logsumexp(log_h, axis=0))  # (K, N)
+    mu_k = np.stack([off + x @ Kg.T for (_, Kg, off, _) in parts])  # (K, N, d_out)
+    cov_k = np.stack([c for (*_, c) in parts])  # (K, d_out, d_out)
+    mean = np.einsum("kn,kni->ni", h, mu_k)
+    dev = mu_k - mean[None]
+    cov = np.einsum("kn,kij->nij", h, cov_k) + np.einsum("kn,kni,knj->nij", h, dev, dev)
+    return mean, cov

@@ -6,6 +6,11 @@ Two ways, both learned from the EM responsibilities of the training demonstratio
   (phase in [0, 1]), ``N(phi | m_k, v_k)`` with the responsibility-weighted mean and variance of the
   phases of the training samples; ``s_t = argmax_k pi_k N(phi_t | m_k, v_k)`` with ``phi_t`` spread
   evenly over the horizon. The movement's timing is that of the demonstrations, stretched to T steps.
+- :func:`normalized_sequence` (pbdlib's other convention): each component's responsibilities are first
+  normalised over the data (the horizon's steps, or a demonstration's samples),
+  ``h~_{k,t} = h_{k,t} / sum_t' h_{k,t'}``, then ``s_t = argmax_k h~_{k,t}``. A component that is never
+  the most responsible one but peaks somewhere (a short phase, a small prior) still gets the steps
+  where it peaks; ``time_based(..., normalized=True)`` applies it to the time-based responsibilities.
 - :class:`DurationModel` (HSMM-style, explicit durations): each demonstration is segmented by the
   argmax of its responsibilities; the components' left-to-right order is the order in which the
   segments appear (mean phase of each component's samples), and each component's duration [s] is a
@@ -24,7 +29,7 @@ from scipy.stats import norm
 
 from ..errors import InputError
 
-__all__ = ["DurationModel", "TimeModel", "argmax_sequence", "segments", "time_based"]
+__all__ = ["DurationModel", "TimeModel", "argmax_sequence", "normalized_sequence", "segments", "time_based"]
 
 
 def _fitted_resp(model: object) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[int], float]:
@@ -40,6 +45,17 @@ def argmax_sequence(responsibilities: np.ndarray) -> np.ndarray:
     if h.ndim != 2:
         raise InputError(f"responsibilities: expected shape (K, T), got {h.shape}")
     return np.argmax(h, axis=0)
+
+
+def normalized_sequence(responsibilities: np.ndarray) -> np.ndarray:
+    """``s_t = argmax_k h_{k,t} / sum_t' h_{k,t'}`` for responsibilities (K, T): each component's row is
+    normalised over the data before the argmax (pbdlib). Components with no responsibility are never chosen."""
+    h = np.asarray(responsibilities, float)
+    if h.ndim != 2 or not np.all(np.isfinite(h)) or np.any(h < 0):
+        raise InputError(f"responsibilities: expected finite non-negative (K, T), got shape {h.shape}")
+    tot = h.sum(axis=1, keepdims=True)
+    hn = np.where(tot > 0, h / np.where(tot > 0, tot, 1.0), -1.0)
+    return np.argmax(hn, axis=0)
 
 
 def segments(s: np.ndarray) -> list[tuple[int, int, int]]:
@@ -83,12 +99,16 @@ class TimeModel:
         h = np.exp(lw)
         return h / h.sum(axis=0)
 
-    def sequence(self, T: int, phase_start: float = 0.0, phase_end: float = 1.0) -> np.ndarray:
+    def sequence(self, T: int, phase_start: float = 0.0, phase_end: float = 1.0, normalized: bool = False) -> np.ndarray:
         """``s (T,)`` for a horizon of T steps spanning phases ``phase_start .. phase_end`` (default: the
-        whole movement; a receding horizon starts at the current phase)."""
+        whole movement; a receding horizon starts at the current phase). ``normalized``: the argmax of
+        the responsibilities normalised over the horizon (:func:`normalized_sequence`)."""
         if not (np.isfinite(phase_start) and np.isfinite(phase_end)):
             raise InputError(f"phase_start, phase_end: expected finite phases, got {phase_start!r}, {phase_end!r}")
-        return np.argmax(self.log_weights(np.linspace(phase_start, phase_end, _check_T(T))), axis=0)
+        phase = np.linspace(phase_start, phase_end, _check_T(T))
+        if normalized:
+            return normalized_sequence(self.responsibilities(phase))
+        return np.argmax(self.log_weights(phase), axis=0)
 
 
 def _check_T(T: int) -> int:
@@ -97,9 +117,11 @@ def _check_T(T: int) -> int:
     return int(T)
 
 
-def time_based(model: object, T: int, phase_start: float = 0.0, phase_end: float = 1.0) -> np.ndarray:
-    """pbdlib's time-based state sequence ``s (T,)`` for a fitted TPGMM (see :class:`TimeModel`)."""
-    return TimeModel.fit(model).sequence(T, phase_start, phase_end)
+def time_based(model: object, T: int, phase_start: float = 0.0, phase_end: float = 1.0,
+               normalized: bool = False) -> np.ndarray:
+    """pbdlib's time-based state sequence ``s (T,)`` for a fitted TPGMM (see :class:`TimeModel`);
+    ``normalized=True``: responsibilities normalised over the horizon before the argmax."""
+    return TimeModel.fit(model).sequence(T, phase_start, phase_end, normalized)
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,7 @@ from ..errors import InputError
 from ..frames import Frame, check_frames
 from ..gauss import inv_spd
 from .demos import Demonstration
-from .gmm import EMResult, EMSettings, em_tensor, init_kbins, init_kmeans, log_gaussian
+from .gmm import EMResult, EMSettings, em_tensor, gmr, init_kbins, init_kmeans, log_gaussian
 
 __all__ = ["TPGMM"]
 
@@ -280,3 +280,18 @@ class TPGMM(EMSettings):
         mu = np.einsum("ptij,ptj->pti", A, self.means[:, s]) + b
         Q = np.einsum("ptai,ptab,ptbj->ptij", A_inv, Lam[:, s], A_inv, optimize=True)
         return mu, 0.5 * (Q + np.swapaxes(Q, -1, -2))
+
+    def regress_time(self, frames: Sequence[Frame], t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """GMR by conditioning on time, for a model learned with time as the first state variable.
+
+        The components are first mapped to the world for the static ``frames`` (:meth:`in_world`);
+        then ``p(x, xd | t)`` at the times ``t (N,)`` [s]. Returns means (N, d - 1) and covariances
+        (N, d - 1, d - 1) over ``[x; xd]``. The frames must leave the time unchanged (unit time row).
+        """
+        frames = check_frames(frames, self.dim, name="frames")
+        for j, f in enumerate(frames):
+            if f.is_static and not (np.isclose(f.A[0, 0], 1.0) and np.allclose(f.A[0, 1:], 0.0)
+                                    and np.allclose(f.A[1:, 0], 0.0) and np.isclose(f.b[0], 0.0)):
+                raise InputError(f"frames[{j}] ({f.name!r}): does not leave the time (state 0) unchanged")
+        means, covs = self.in_world(frames)
+        return gmr(self.priors, means, covs, [0], np.asarray(t, float).reshape(-1, 1))
