@@ -387,3 +387,27 @@ def test_unknown_method_is_rejected():
 def test_errors_are_value_errors():
     with pytest.raises(ValueError):
         solve_lqt(*_bad("indefinite_Q"))
+
+
+@pytest.mark.skipif(not HAVE_NUMBA, reason="numba is not installed")
+@pytest.mark.parametrize("D", [1, 3, 12])
+def test_double_integrator_kernels_equal_the_general_ones(D):
+    # The structured kernels (used when (A, B) is exactly double_integrator(D, dt)) and the general
+    # numba kernels (given the same system written as a general one) agree to rounding.
+    from teleassist.control.lqt import _nb_backward, _nb_backward_di, _nb_forward, _nb_forward_di
+
+    rng = np.random.default_rng(D)
+    d, T, dt = 2 * D, 40, 0.01
+    A, B = double_integrator(D, dt)
+    V = np.linalg.qr(rng.normal(size=(T, d, d)))[0]
+    Qs = V @ (rng.uniform(1.0, 100.0, size=(T, d))[..., None] * np.swapaxes(V, -1, -2))
+    Qs = 0.5 * (Qs + np.swapaxes(Qs, -1, -2))
+    q = rng.normal(size=(T, d))
+    R = np.broadcast_to(1e-3 * np.eye(D), (T - 1, D, D)).copy()
+    X1, H1, f1 = _nb_backward(A, B, Qs, q, R)
+    X2, H2, f2 = _nb_backward_di(B[0, 0], dt, Qs, q, R)
+    assert f1 == f2 == -1
+    assert rel_err(X2, X1) < 1e-10 and rel_err(H2, H1) < 1e-10
+    zeta1 = rng.normal(size=d)
+    for a, b in zip(_nb_forward_di(B[0, 0], dt, X1, H1, zeta1), _nb_forward(A, B, X1, H1, zeta1)):
+        assert rel_err(a, b) < 1e-10

@@ -33,10 +33,12 @@ from ..errors import InputError
 
 __all__ = [
     "Impedance",
+    "PoseImpedance",
     "clamp_stiffness",
     "damping_from_stiffness",
     "impedance_from_gains",
     "infinite_horizon_stiffness",
+    "pose_impedance_from_gains",
     "split_hands",
 ]
 
@@ -145,3 +147,51 @@ def split_hands(M: np.ndarray, n_hands: int) -> np.ndarray:
     M = np.asarray(M)
     d = M.shape[0] // n_hands
     return np.stack([M[h * d : (h + 1) * d, h * d : (h + 1) * d] for h in range(n_hands)])
+
+
+@dataclass(frozen=True)
+class PoseImpedance:
+    """Translational and rotational impedance of H hands from a 6-D-per-hand LQT gain.
+
+    Attributes:
+        linear: :class:`Impedance` over the stacked positions (3H, 3H), per unit mass [1/s², 1/s].
+        angular: :class:`Impedance` over the stacked rotation vectors (3H, 3H), per unit rotational
+            inertia [1/s², 1/s] (multiply by the hand's rotational inertia [kg·m²] for N·m/rad, N·m·s/rad).
+    """
+
+    linear: Impedance
+    angular: Impedance
+
+
+def pose_impedance_from_gains(
+    gain: np.ndarray,
+    n_hands: int,
+    linear_range: tuple[float, float],
+    angular_range: tuple[float, float],
+    damping_ratio: float = 1.0 / np.sqrt(2.0),
+) -> PoseImpedance:
+    """Impedance from a pose-LQT gain ``K_t = [K^P_t, K^V_t]`` (6H × 12H, state ``[p_1, θ_1, ...; v_1, ω_1, ...]``,
+    :mod:`teleassist.control.pose_lqt`).
+
+    The stiffness ``K^P`` is split into its translational block (all hands' positions, 3H × 3H) and its
+    rotational block (all hands' rotation coordinates, 3H × 3H); each is symmetrised and clamped to its
+    own safe range (``linear_range`` [1/s²] per unit mass, ``angular_range`` [1/s²] per unit rotational
+    inertia: the robot file's N/m and N·m/rad divided by the effective mass and inertia), and its damping
+    recomputed from the clamped stiffness. The translation-rotation coupling blocks are left out: they map
+    radians to m/s² (and metres to rad/s²), for which a stiffness range in either unit has no meaning.
+    Coordination within translation and within rotation (across hands) is kept.
+    """
+    gain = np.asarray(gain, dtype=float)
+    H = int(n_hands)
+    D = 6 * H
+    if gain.shape != (D, 2 * D):
+        raise InputError(f"gain: expected shape ({D}, {2 * D}) for {H} hand(s) with position and orientation, got {gain.shape}")
+    pos = np.concatenate([np.arange(6 * h, 6 * h + 3) for h in range(H)])
+    rot = pos + 3
+    K_P = gain[:, :D]
+    lin_K, lin_raw = clamp_stiffness(K_P[np.ix_(pos, pos)], *linear_range)
+    ang_K, ang_raw = clamp_stiffness(K_P[np.ix_(rot, rot)], *angular_range)
+    return PoseImpedance(
+        Impedance(lin_K, damping_from_stiffness(lin_K, damping_ratio), lin_raw),
+        Impedance(ang_K, damping_from_stiffness(ang_K, damping_ratio), ang_raw),
+    )

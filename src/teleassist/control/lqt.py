@@ -70,7 +70,7 @@ import numpy as np
 from scipy.linalg import blas, lapack, solve_triangular
 
 from ..errors import InputError, NotPositiveDefiniteError
-from .lifted import _check_system, lifted, matrix_powers
+from .lifted import _check_system, double_integrator, lifted, matrix_powers
 
 __all__ = ["BACKENDS", "HAVE_NUMBA", "LQTPlan", "MultiFrameLQT", "fuse_frames", "solve_lqt", "tracking_cost", "warmup"]
 
@@ -112,6 +112,8 @@ def warmup() -> None:
         Qs, q, c, _, _, _ = _nb_fuse(np.zeros((1, 3, 2)), Q, True, _SYM_RTOL, _PSD_RTOL)
         X, H_inv, _ = _nb_backward(A, B, Qs, q, np.ones((2, 1, 1)))
         _nb_forward(A, B, X, H_inv, np.zeros(2))
+        X, H_inv, _ = _nb_backward_di(0.5, 1.0, Qs, q, np.ones((2, 1, 1)))
+        _nb_forward_di(0.5, 1.0, X, H_inv, np.zeros(2))
 
 
 def _resolve_backend(backend: str) -> str:
@@ -358,6 +360,168 @@ if HAVE_NUMBA:
                         s += BH[i, m] * B[j, m]
                     Sz[t + 1, i, j] = s
                     Sz[t + 1, j, i] = s
+        return u, zeta, Su, Sz
+
+
+    # Double-integrator kernels. For A = [[I, dt I], [0, I]], B = [[h I], [dt I]] (h = dt^2/2, the
+    # system of :func:`~teleassist.control.lifted.double_integrator`) every product with A or B is a
+    # combination of D x D blocks, so the Riccati step costs O(d^2) plus the D x D solve and the
+    # symmetric rank-D update (instead of several d^3 products), and the forward covariance step
+    # F S F^T + B H^-1 B^T = A S A^T - B M - (B M)^T + B Sigma_u B^T (M = K S A^T) needs one D x d x d
+    # product. Same recursions as _nb_backward/_nb_forward (the tests check they agree); about 3x
+    # faster for D = 12 (two hands, position and orientation).
+
+    @_jit_fast
+    def _nb_backward_di(h, dt, Qs, q, R):  # pragma: no cover - compiled
+        """_nb_backward for the double integrator (see above)."""
+        T, d = q.shape
+        D = d // 2
+        X = np.zeros((T - 1, D, d + 1))
+        Hinv = np.zeros((T - 1, D, D))
+        P = Qs[T - 1].copy()
+        p = q[T - 1].copy()
+        PA = np.empty((d, d))
+        PB = np.empty((d, D))
+        H = np.empty((D, D))
+        G = np.empty((D, d))
+        g1 = np.empty(D)
+        L = np.zeros((D, D))
+        Y = np.empty((D, d + 1 + D))
+        z = np.empty(D)
+        for t in range(T - 2, -1, -1):
+            for i in range(d):
+                for j in range(D):
+                    PA[i, j] = P[i, j]
+                    PA[i, D + j] = dt * P[i, j] + P[i, D + j]
+                    PB[i, j] = h * P[i, j] + dt * P[i, D + j]
+            for i in range(D):
+                for j in range(D):
+                    H[i, j] = R[t, i, j] + h * PB[i, j] + dt * PB[D + i, j]
+                for j in range(d):
+                    G[i, j] = h * PA[i, j] + dt * PA[D + i, j]
+                g1[i] = h * p[i] + dt * p[D + i]
+            for k in range(D):
+                sk = H[k, k]
+                for m in range(k):
+                    sk -= L[k, m] * L[k, m]
+                if not sk > 0.0:
+                    return X, Hinv, t
+                L[k, k] = np.sqrt(sk)
+                for i in range(k + 1, D):
+                    sk = 0.5 * (H[i, k] + H[k, i])
+                    for m in range(k):
+                        sk -= L[i, m] * L[k, m]
+                    L[i, k] = sk / L[k, k]
+            for col in range(d + 1 + D):
+                for i in range(D):
+                    if col < d:
+                        y = G[i, col]
+                    elif col == d:
+                        y = g1[i]
+                    else:
+                        y = 1.0 if i == col - d - 1 else 0.0
+                    for m in range(i):
+                        y -= L[i, m] * z[m]
+                    z[i] = y / L[i, i]
+                for i in range(D - 1, -1, -1):
+                    y = z[i]
+                    for m in range(i + 1, D):
+                        y -= L[m, i] * z[m]
+                    z[i] = y / L[i, i]
+                for i in range(D):
+                    Y[i, col] = z[i]
+            for i in range(D):
+                for j in range(d):
+                    X[t, i, j] = Y[i, j]
+                X[t, i, d] = -Y[i, d]
+                for j in range(D):
+                    Hinv[t, i, j] = Y[i, d + 1 + j]
+            if t > 0:
+                # P_t = Q_t + A^T (P A) - G^T K (symmetric: upper triangle, mirrored), p_t = q_t + A^T p - G^T k
+                for i in range(d):
+                    for j in range(i, d):
+                        if i < D:
+                            a = PA[i, j]
+                        else:
+                            a = dt * PA[i - D, j] + PA[i, j]
+                        sk = Qs[t, i, j] + a
+                        for m in range(D):
+                            sk -= G[m, i] * Y[m, j]
+                        P[i, j] = sk
+                for i in range(d):
+                    for j in range(i):
+                        P[i, j] = P[j, i]
+                pn0 = np.empty(d)
+                for i in range(d):
+                    a = p[i] if i < D else dt * p[i - D] + p[i]
+                    sk = q[t, i] + a
+                    for m in range(D):
+                        sk -= G[m, i] * Y[m, d]
+                    pn0[i] = sk
+                for i in range(d):
+                    p[i] = pn0[i]
+        return X, Hinv, -1
+
+    @_jit_fast
+    def _nb_forward_di(h, dt, X, Hinv, zeta1):  # pragma: no cover - compiled
+        """_nb_forward for the double integrator (see above)."""
+        n, D, n1 = X.shape
+        d = n1 - 1
+        u = np.empty((n, D))
+        zeta = np.empty((n + 1, d))
+        Su = np.empty((n, D, D))
+        Sz = np.zeros((n + 1, d, d))
+        for i in range(d):
+            zeta[0, i] = zeta1[i]
+        KS = np.empty((D, d))
+        AS = np.empty((d, d))
+        M1 = np.empty((D, d))
+        for t in range(n):
+            for i in range(D):
+                sk = -X[t, i, d]
+                for m in range(d):
+                    sk -= X[t, i, m] * zeta[t, m]
+                u[t, i] = sk
+            for i in range(D):
+                zeta[t + 1, i] = zeta[t, i] + dt * zeta[t, D + i] + h * u[t, i]
+                zeta[t + 1, D + i] = zeta[t, D + i] + dt * u[t, i]
+            S = Sz[t]
+            KS[:, :] = 0.0
+            for i in range(D):
+                for m in range(d):
+                    a = X[t, i, m]
+                    for j in range(d):
+                        KS[i, j] += a * S[m, j]
+            for i in range(D):
+                for j in range(i, D):
+                    sk = Hinv[t, i, j]
+                    for m in range(d):
+                        sk += KS[i, m] * X[t, j, m]
+                    Su[t, i, j] = sk
+                    Su[t, j, i] = sk
+            # A S, then (A S) A^T; M1 = (K S) A^T
+            for i in range(D):
+                for j in range(d):
+                    AS[i, j] = S[i, j] + dt * S[D + i, j]
+                    AS[D + i, j] = S[D + i, j]
+            for i in range(D):
+                for j in range(D):
+                    M1[i, j] = KS[i, j] + dt * KS[i, D + j]
+                    M1[i, D + j] = KS[i, D + j]
+            Sn = Sz[t + 1]
+            for i in range(d):
+                bi = h if i < D else dt
+                ii = i if i < D else i - D
+                for j in range(i, d):
+                    bj = h if j < D else dt
+                    jj = j if j < D else j - D
+                    if j < D:
+                        a = AS[i, j] + dt * AS[i, D + j]
+                    else:
+                        a = AS[i, j]
+                    sk = a - bi * M1[ii, j] - bj * M1[jj, i] + bi * bj * Su[t, ii, jj]
+                    Sn[i, j] = sk
+                    Sn[j, i] = sk
         return u, zeta, Su, Sz
 
 
@@ -621,6 +785,20 @@ class LQTPlan:
 # --------------------------------------------------------------------------------------------
 
 
+def _double_integrator_step(A: np.ndarray, B: np.ndarray) -> tuple[float, float] | None:
+    """``(dt^2 / 2, dt)`` if ``(A, B)`` is exactly :func:`double_integrator` ``(D, dt)``'s system, else None."""
+    d, D = B.shape
+    if d != 2 * D:
+        return None
+    dt = float(A[0, D])
+    if not dt > 0:
+        return None
+    A_ref, B_ref = double_integrator(D, dt)
+    if np.array_equal(A, A_ref) and np.array_equal(B, B_ref):
+        return float(B_ref[0, 0]), dt
+    return None
+
+
 class MultiFrameLQT:
     """Multi-frame LQT for a fixed system ``(A, B)`` and horizon ``T``, reusing its buffers.
 
@@ -650,6 +828,7 @@ class MultiFrameLQT:
         # BLAS/LAPACK wrappers then take the arrays without copies.
         self._N0 = np.asfortranarray(np.hstack([self._Bt, self._At]))
         self._N = np.asfortranarray(np.hstack([self._N0, np.zeros((n1, D))]))
+        self._di = _double_integrator_step(A, B)  # (h, dt) when (A, B) is a double integrator, else None
         self._C: np.ndarray | None = None  # numpy backward pass buffer, allocated on first use
         self._Apow: np.ndarray | None = None  # powers of A for the batch solver
         self._R_key: object = None
@@ -679,8 +858,12 @@ class MultiFrameLQT:
             ``X (T-1, D, d+1) = [K_t, -k_t]`` and ``H_inv (T-1, D, D)``.
         """
         if self.backend == "numba":
-            X, H_inv, failed = _nb_backward(self.A, self.B, np.ascontiguousarray(Qs), np.ascontiguousarray(q),
-                                            np.ascontiguousarray(R))
+            if self._di is not None:
+                X, H_inv, failed = _nb_backward_di(self._di[0], self._di[1], np.ascontiguousarray(Qs),
+                                                   np.ascontiguousarray(q), np.ascontiguousarray(R))
+            else:
+                X, H_inv, failed = _nb_backward(self.A, self.B, np.ascontiguousarray(Qs), np.ascontiguousarray(q),
+                                                np.ascontiguousarray(R))
             if failed >= 0:
                 raise NotPositiveDefiniteError(
                     f"R + B^T P B is not positive definite at step {failed}; check R (must be PD) and the scale of Q"
@@ -727,6 +910,9 @@ class MultiFrameLQT:
 
         Returns ``u (T-1, D)``, ``zeta (T, d)``, ``Sigma_u (T-1, D, D)``, ``Sigma_zeta (T, d, d)``.
         """
+        if self.backend == "numba" and self._di is not None:
+            return _nb_forward_di(self._di[0], self._di[1], np.ascontiguousarray(X), np.ascontiguousarray(H_inv),
+                                  np.ascontiguousarray(zeta1))
         if self.backend == "numba":
             return _nb_forward(self.A, self.B, np.ascontiguousarray(X), np.ascontiguousarray(H_inv),
                                np.ascontiguousarray(zeta1))

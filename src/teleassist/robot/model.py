@@ -40,6 +40,9 @@ __all__ = [
 ]
 
 #: QP weights (dimensionless relative weights of the least-squares terms) used when a config omits them.
+#: Safe rotational stiffness range of a hand [N·m/rad] when the robot file has no [rotational_stiffness].
+DEFAULT_ROTATIONAL_STIFFNESS = (1.0, 30.0)
+
 DEFAULT_WEIGHTS: Mapping[str, float] = MappingProxyType(
     {
         "hand_linear": 1.0,  # weight of ||J_p q̈ + J̇_p q̇ − ẍ_des||² [1/(m/s²)²]
@@ -93,6 +96,8 @@ class Robot:
     ``weights`` are the QP weights, ``qp`` the QP-layer settings (see :data:`DEFAULT_QP`).
     ``stiffness_range`` is the safe Cartesian stiffness range ``(k_min, k_max)`` [N/m],
     ``teleop_stiffness`` [N/m] the fixed stiffness of the pure teleoperation mode.
+    ``rotational_stiffness_range`` is the safe rotational stiffness range of a hand ``(k_min, k_max)``
+    [N·m/rad] (``[rotational_stiffness]``; default :data:`DEFAULT_ROTATIONAL_STIFFNESS`).
     """
 
     name: str
@@ -116,6 +121,7 @@ class Robot:
     q_locked: np.ndarray | None = field(default=None, repr=False)  # full-model q used to lock
     full_model: pin.Model | None = field(default=None, repr=False)
     description: str = ""
+    rotational_stiffness_range: tuple[float, float] = (1.0, 30.0)
 
     @property
     def nq(self) -> int:
@@ -315,7 +321,8 @@ def load_robot(name_or_path: str | os.PathLike) -> Robot:
     except OSError as e:
         raise ConfigError(path, "<file>", f"cannot be read ({e.strerror or e})") from None
     root = _Section(path, "", raw).only(
-        "name", "description", "model", "lock", "hands", "posture", "limits", "weights", "qp", "stiffness", "feet"
+        "name", "description", "model", "lock", "hands", "posture", "limits", "weights", "qp", "stiffness", "feet",
+        "rotational_stiffness",
     )
     name = root.get("name", kind="str")
     description = root.get("description", "", kind="str")
@@ -505,6 +512,16 @@ def load_robot(name_or_path: str | os.PathLike) -> Robot:
         raise ssec.err("k_max", f"must be above k_min = {k_min} [N/m], got {k_max}")
     if not k_min <= k_teleop <= k_max:
         raise ssec.err("teleop", f"must lie in [k_min, k_max] = [{k_min}, {k_max}] N/m, got {k_teleop}")
+    rot_range = DEFAULT_ROTATIONAL_STIFFNESS
+    if "rotational_stiffness" in root.table:
+        rsec = root.get("rotational_stiffness", kind="table").only("k_min", "k_max")
+        r_min = rsec.get("k_min", kind="number")
+        r_max = rsec.get("k_max", kind="number")
+        if r_min <= 0:
+            raise rsec.err("k_min", f"must be positive [N·m/rad], got {r_min}")
+        if r_max <= r_min:
+            raise rsec.err("k_max", f"must be above k_min = {r_min} [N·m/rad], got {r_max}")
+        rot_range = (r_min, r_max)
 
     for a in (q_default, tau_max, v_max, q_min, q_max):
         a.flags.writeable = False
@@ -521,6 +538,7 @@ def load_robot(name_or_path: str | os.PathLike) -> Robot:
         weights=MappingProxyType(weights),
         stiffness_range=(k_min, k_max),
         teleop_stiffness=k_teleop,
+        rotational_stiffness_range=rot_range,
         urdf_path=urdf,
         package_dirs=tuple(package_dirs),
         srdf_path=srdf,
