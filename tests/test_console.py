@@ -257,3 +257,17 @@ def test_listening_beyond_loopback_needs_a_flag(capsys):
 
     assert main(["console", "valve_turn", "--host", "0.0.0.0"]) == 2
     assert "--allow-remote" in capsys.readouterr().err
+
+
+def test_vertex_clustering_keeps_the_shape_with_fewer_triangles():
+    from teleassist.console.view import decimate
+
+    # a unit sphere of 20 000 triangles
+    n = 100
+    th, ph = np.meshgrid(np.linspace(0, np.pi, n), np.linspace(0, 2 * np.pi, n), indexing="ij")
+    v = np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)], -1).reshape(-1, 3)
+    i = np.arange(n * n).reshape(n, n)[:-1, :-1].ravel()
+    faces = np.concatenate([np.stack([i, i + n, i + 1], 1), np.stack([i + 1, i + n, i + n + 1], 1)])
+    vertices, kept = decimate(v, faces, 0.1)
+    assert len(kept) < 0.2 * len(faces) and kept.max() < len(vertices)
+    assert np.abs(np.linalg.norm(vertices, axis=1) - 1.0).max() < 0.1  # merged points stay on it (within a cell)

@@ -43,7 +43,7 @@ def console(tmp_path_factory):
 
     out = tmp_path_factory.mktemp("console")
     session = ConsoleSession("valve_turn", mode="shared", seed=0, out=out, duration=60.0)
-    server = ConsoleServer(session, port=0)
+    server = ConsoleServer(session, port=0, mesh_cell=0.01)  # software rendering: half the triangles
     url = server.start()
     try:
         yield chromium, sync_api, session, server, url

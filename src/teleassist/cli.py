@@ -361,7 +361,7 @@ def cmd_console(args: argparse.Namespace) -> int:
         speed=args.speed,
         bridge=bridge,
     )
-    server = ConsoleServer(session, host=args.host, port=args.port, allow_remote=args.allow_remote)
+    server = ConsoleServer(session, host=args.host, port=args.port, allow_remote=args.allow_remote, mesh_cell=args.mesh_cell)
     mouse = SpaceMouse(session.operator) if args.device == "spacemouse" else None
 
     def ready(url: str) -> None:
@@ -507,6 +507,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--speed", type=float, default=0.2, help="hand target speed at full key/stick deflection [m/s]")
     c.add_argument("--device", default="keyboard", choices=["keyboard", "spacemouse"], help="spacemouse: also read a 6-DoF mouse (pyspacemouse)")
     c.add_argument("--udp", type=int, default=None, metavar="PORT", help="also accept the UDP JSON bridge on this port")
+    c.add_argument("--mesh-cell", type=float, default=0.0, help="simplify the robot's meshes into cubes of this side [m] (0.01 for software rendering)")
     c.add_argument("--model", help="a model saved by `teleassist fit`")
     c.add_argument("--out", help="where the logs go (default: runs/<task>)")
     c.set_defaults(func=cmd_console)

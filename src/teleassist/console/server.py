@@ -66,6 +66,9 @@ class ConsoleServer:
             robot from the network: a warning is printed).
         link_timeout: [s] silence after which the controlling page's link is down.
         max_rate: [messages/s] per client; beyond it messages are dropped as ``flood``.
+        mesh_cell: [m] > 0 sends the robot's meshes vertex-clustered into cubes of that side
+            (:func:`teleassist.console.view.decimate`; 1 cm halves Talos's triangles, for a page
+            that renders in software); 0 sends them whole.
     """
 
     def __init__(
@@ -76,6 +79,7 @@ class ConsoleServer:
         allow_remote: bool = False,
         link_timeout: float = 1.0,
         max_rate: float = 200.0,
+        mesh_cell: float = 0.0,
     ) -> None:
         if not is_loopback(host) and not allow_remote:
             raise InputError(f"--host: {host} is not a loopback address; the console drives a robot: pass --allow-remote to listen on it")
@@ -88,7 +92,7 @@ class ConsoleServer:
         self.controller: _Client | None = None
         self._link = False
         self._view: SceneView | None = None
-        self._robot_blobs, self._robot_body = robot_commands(session.robot)
+        self._robot_blobs, self._robot_body = robot_commands(session.robot, mesh_cell)
         self._page = resources.files("teleassist.console").joinpath("page.html").read_bytes()
         from meshcat.servers.zmqserver import VIEWER_ROOT
 

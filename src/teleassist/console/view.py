@@ -60,7 +60,7 @@ def decimate(vertices: np.ndarray, faces: np.ndarray, cell: float) -> tuple[np.n
     return merged.astype(np.float32), f[np.sort(first)].astype(np.uint32)
 
 
-def robot_commands(robot: Any, cell: float = 0.01) -> tuple[list[bytes], Body]:
+def robot_commands(robot: Any, cell: float = 0.0) -> tuple[list[bytes], Body]:
     """The robot's meshes under ``/meshcat/robot`` (vertex-clustered into ``cell`` [m] cubes; 0 keeps
     them whole) and the grid at its feet (sent once per client)."""
     import meshcat
@@ -182,5 +182,5 @@ class SceneView:
         if objects:
             target = 0.5 * target + 0.5 * np.mean(objects, axis=0)
         side = -1.0 if target[1] < -0.05 else 1.0
-        position = target + np.array([0.9, 0.55 * side, 0.35])
+        position = target + np.array([0.65, 0.4 * side, 0.25])
         return json.dumps({"target": target.round(4).tolist(), "position": position.round(4).tolist()})
