@@ -15,6 +15,11 @@ or ``python3 benchmarks/lqt.py --quick`` (a few sizes, fewer repetitions). Print
 - *MPC replan*: :class:`teleassist.control.MPC` with whole-task targets set once (checked and fused
   once), replanning at a new task index each time (new window: full backward + forward pass), and
   from a new state in an unchanged window (backward pass reused).
+- *bimanual 6-D replan* (issue 14): :class:`teleassist.control.PoseLQT` for two hands with position and
+  orientation (D = 12, coupled), T = 100, P = 2, re-linearised around the previous plan at every replan
+  (log maps and transports of the targets, checks, fusion, backward and forward passes with per-step
+  covariances, planned orientations); beside it, in the same run, the 3-D baseline (D = 6) solved the
+  same way from per-frame targets (``solve_lqt``: checks, fusion, both passes).
 
 BLAS runs on one thread by default (``--blas-threads``). Each entry is the median wall time over repetitions in the same run (the machine is shared, so
 medians); ratios are against the recursive solver measured in the same run.
@@ -86,6 +91,38 @@ def dense_reference(mu, Q, R, zeta1, S_zeta, S_u):
     Sigma_zeta = S_u @ Sigma_u @ S_u.T
     K1 = (Sigma_u @ G)[:D]
     return u, Sigma_u, Sigma_zeta, K1
+
+
+def make_pose_problem(n_hands: int, P: int, T: int, seed: int = 0):
+    """Random pose targets on (R^3 x S^3)^H x R^{6H}: positions and orientations drifting over the horizon,
+    SPD tangent-space precisions with eigenvalues in [1, 100]."""
+    from teleassist.manifold import quat_exp, quat_multiply
+
+    rng = np.random.default_rng(seed)
+    H = n_hands
+    n = 12 * H
+    mu = np.zeros((P, T, 13 * H))
+    for h in range(H):
+        mu[..., 7 * h : 7 * h + 3] = np.cumsum(rng.normal(scale=0.01, size=(P, T, 3)), axis=1)
+        w = np.cumsum(rng.normal(scale=0.02, size=(P, T, 3)), axis=1) + rng.normal(size=(P, 1, 3))
+        mu[..., 7 * h + 3 : 7 * h + 7] = quat_exp(w)
+    mu[..., 7 * H :] = rng.normal(scale=0.05, size=(P, T, 6 * H))
+    V = np.linalg.qr(rng.normal(size=(P, T, n, n)))[0]
+    Q = V @ (rng.uniform(1.0, 100.0, size=(P, T, n))[..., None] * np.swapaxes(V, -1, -2))
+    Q = 0.5 * (Q + np.swapaxes(Q, -1, -2))
+    pose0 = np.concatenate([np.r_[rng.normal(scale=0.05, size=3), quat_exp(rng.normal(size=3))] for _ in range(H)])
+    return mu, Q, pose0, rng.normal(scale=0.1, size=6 * H)
+
+
+def pose_replan_time(budget_s: float, T: int = 100, P: int = 2) -> float:
+    """Median time [s] of a bimanual 6-D replan: PoseLQT around the previous plan (one pass)."""
+    from teleassist.control import PoseLQT
+
+    mu, Q, pose0, twist0 = make_pose_problem(2, P, T, seed=5)
+    lqt = PoseLQT(2, 0.01, T)
+    plan = lqt.solve(mu, Q, 1e-3, pose0, twist0, n_iter=2)  # compile / warm up, first linearisation
+    ref = plan.orientations
+    return median_time(lambda: lqt.solve(mu, Q, 1e-3, pose0, twist0, reference=ref), budget_s, 50, 2000)
 
 
 def median_time(fn, budget_s: float, min_reps: int, max_reps: int) -> float:
@@ -166,6 +203,17 @@ def main(argv=None) -> int:
     print(f"| new window (backward + forward pass, per-step covariances) | {fmt_ms(new_window)} |")
     print(f"| same window, new state (backward pass reused) | {fmt_ms(same_window)} |")
 
+    # Bimanual 6-D replan: two hands, position + orientation, T = 100, P = 2 (issue 14).
+    six_d = pose_replan_time(budget["rec"])
+    mu3, Q3, R3, z3, A3, B3 = make_problem(6, 2, 100, seed=11)
+    solve_lqt(mu3, Q3, R3, z3, A3, B3)
+    three_d = median_time(lambda: solve_lqt(mu3, Q3, R3, z3, A3, B3), budget["rec"], 50, 2000)
+    print("\n## Bimanual replan from per-frame targets, T = 100, P = 2: median time [ms]\n")
+    print("| problem | time |")
+    print("|---|---:|")
+    print(f"| 3-D baseline: positions of two hands (D = 6), solve_lqt | {fmt_ms(three_d)} |")
+    print(f"| 6-D: position + orientation of two hands (D = 12, coupled), PoseLQT re-linearised | {fmt_ms(six_d)} |")
+
     print("\n## Targets\n")
     for P in (1, 2, 3):
         if (200, 2, P) in results:
@@ -174,6 +222,8 @@ def main(argv=None) -> int:
             print(f"- recursive T=200, D=2, P={P}: {fmt_ms(rec)} ms (< 2 ms), {den / rec:.0f}x faster than dense (>= 100x): "
                   f"{'met' if ok else 'NOT met'}")
     print(f"- bimanual replan D=6, T=100, P=2: {fmt_ms(new_window)} ms (< 3 ms): {'met' if new_window < 3e-3 else 'NOT met'}")
+    print(f"- bimanual 6-D replan (pos + orientation, D=12), T=100, P=2: {fmt_ms(six_d)} ms (<= 3 ms): "
+          f"{'met' if six_d <= 3e-3 else 'NOT met'} (3-D baseline in the same run: {fmt_ms(three_d)} ms)")
     return 0
 
 

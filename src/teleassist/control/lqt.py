@@ -386,8 +386,8 @@ if HAVE_NUMBA:
         G = np.empty((D, d))
         g1 = np.empty(D)
         L = np.zeros((D, D))
-        Y = np.empty((D, d + 1 + D))
-        z = np.empty(D)
+        Y = np.empty((D, d + 1))
+        Li = np.zeros((D, D))
         for t in range(T - 2, -1, -1):
             for i in range(d):
                 for j in range(D):
@@ -412,30 +412,38 @@ if HAVE_NUMBA:
                     for m in range(k):
                         sk -= L[i, m] * L[k, m]
                     L[i, k] = sk / L[k, k]
-            for col in range(d + 1 + D):
+            # H^-1 = L^-T L^-1 from the triangular inverse, then [K | -k] = H^-1 [G | g1]
+            # (fewer operations than substituting d + 1 + D right-hand sides).
+            for j in range(D):
                 for i in range(D):
-                    if col < d:
-                        y = G[i, col]
-                    elif col == d:
-                        y = g1[i]
-                    else:
-                        y = 1.0 if i == col - d - 1 else 0.0
-                    for m in range(i):
-                        y -= L[i, m] * z[m]
-                    z[i] = y / L[i, i]
-                for i in range(D - 1, -1, -1):
-                    y = z[i]
-                    for m in range(i + 1, D):
-                        y -= L[m, i] * z[m]
-                    z[i] = y / L[i, i]
-                for i in range(D):
-                    Y[i, col] = z[i]
+                    Li[i, j] = 0.0
+                Li[j, j] = 1.0 / L[j, j]
+                for i in range(j + 1, D):
+                    y = 0.0
+                    for m in range(j, i):
+                        y -= L[i, m] * Li[m, j]
+                    Li[i, j] = y / L[i, i]
+            for i in range(D):
+                for j in range(i, D):
+                    y = 0.0
+                    for m in range(j, D):
+                        y += Li[m, i] * Li[m, j]
+                    Hinv[t, i, j] = y
+                    Hinv[t, j, i] = y
+            for i in range(D):
+                for j in range(d):
+                    Y[i, j] = 0.0
+                y = 0.0
+                for m in range(D):
+                    a = Hinv[t, i, m]
+                    for j in range(d):
+                        Y[i, j] += a * G[m, j]
+                    y += a * g1[m]
+                Y[i, d] = y
             for i in range(D):
                 for j in range(d):
                     X[t, i, j] = Y[i, j]
                 X[t, i, d] = -Y[i, d]
-                for j in range(D):
-                    Hinv[t, i, j] = Y[i, d + 1 + j]
             if t > 0:
                 # P_t = Q_t + A^T (P A) - G^T K (symmetric: upper triangle, mirrored), p_t = q_t + A^T p - G^T k
                 for i in range(d):

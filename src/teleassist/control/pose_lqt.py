@@ -41,8 +41,9 @@ import numpy as np
 
 from ..errors import InputError
 from ..manifold.geometry import S3, pose_manifold, quat_exp, quat_normalize, quat_to_matrix
+from ..errors import NotPositiveDefiniteError
 from .lifted import double_integrator
-from .lqt import LQTPlan, MultiFrameLQT
+from .lqt import _PSD_RTOL, _SYM_RTOL, HAVE_NUMBA, LQTPlan, MultiFrameLQT, _as_control_precision, _numba, fuse_frames
 
 __all__ = ["PoseLQT", "PosePlan", "pose_state_index"]
 
@@ -82,6 +83,142 @@ class PosePlan:
     @property
     def Sigma_u(self) -> np.ndarray:
         return self.lqt.Sigma_u
+
+
+if HAVE_NUMBA:
+
+    @_numba.njit(cache=True, nogil=True)
+    def _nb_qlog_rel(p, q, out):  # pragma: no cover - compiled
+        """out = Log_q(p) = log(p (x) q^-1) (rotation vector, world), quaternions (x, y, z, w)."""
+        # a = p (x) conj(q)
+        qx, qy, qz, qw = -q[0], -q[1], -q[2], q[3]
+        px, py, pz, pw = p[0], p[1], p[2], p[3]
+        ax = pw * qx + qw * px + (py * qz - pz * qy)
+        ay = pw * qy + qw * py + (pz * qx - px * qz)
+        az = pw * qz + qw * pz + (px * qy - py * qx)
+        aw = pw * qw - (px * qx + py * qy + pz * qz)
+        if aw < 0.0:
+            ax, ay, az, aw = -ax, -ay, -az, -aw
+        sn = np.sqrt(ax * ax + ay * ay + az * az)
+        if sn < 1e-6:
+            k = 2.0 / aw * (1.0 - sn * sn / (3.0 * aw * aw))
+        else:
+            k = 2.0 * np.arctan2(sn, aw) / sn
+        out[0] = k * ax
+        out[1] = k * ay
+        out[2] = k * az
+
+    @_numba.njit(cache=True, nogil=True)
+    def _nb_rot_half(w, G):  # pragma: no cover - compiled
+        """G = R(exp(w / 2)): the rotation by half the rotation vector w (Rodrigues)."""
+        th = 0.5 * np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+        if th < 1e-8:
+            a = 1.0 - th * th / 6.0
+            b = 0.5 - th * th / 24.0
+        else:
+            a = np.sin(th) / th
+            b = (1.0 - np.cos(th)) / (th * th)
+        x, y, z = 0.5 * w[0], 0.5 * w[1], 0.5 * w[2]
+        G[0, 0] = 1.0 - b * (y * y + z * z)
+        G[0, 1] = -a * z + b * x * y
+        G[0, 2] = a * y + b * x * z
+        G[1, 0] = a * z + b * x * y
+        G[1, 1] = 1.0 - b * (x * x + z * z)
+        G[1, 2] = -a * x + b * y * z
+        G[2, 0] = -a * y + b * x * z
+        G[2, 1] = a * x + b * y * z
+        G[2, 2] = 1.0 - b * (x * x + y * y)
+
+    @_numba.njit(cache=True, nogil=True)
+    def _nb_linearise(mu, ref, H):  # pragma: no cover - compiled
+        """m (P, T, 12H), G (P, T, H, 3, 3) = transports T_mu -> T_r, c (T, H, 3) (module docstring)."""
+        P, T, n_p = mu.shape
+        D = 6 * H
+        m = np.empty((P, T, 2 * D))
+        G = np.empty((P, T, H, 3, 3))
+        c = np.zeros((T, H, 3))
+        w = np.empty(3)
+        for h in range(H):
+            for t in range(1, T):
+                _nb_qlog_rel(ref[t, h], ref[t - 1, h], w)
+                for a in range(3):
+                    c[t, h, a] = c[t - 1, h, a] + w[a]
+        for j in range(P):
+            for t in range(T):
+                for h in range(H):
+                    for a in range(3):
+                        m[j, t, 6 * h + a] = mu[j, t, 7 * h + a]
+                    _nb_qlog_rel(mu[j, t, 7 * h + 3 : 7 * h + 7], ref[t, h], w)
+                    for a in range(3):
+                        m[j, t, 6 * h + 3 + a] = c[t, h, a] + w[a]
+                    # transport T_mu -> T_r: R(exp(Log_mu(r) / 2)) with Log_mu(r) = -Log_r(mu)
+                    for a in range(3):
+                        w[a] = -w[a]
+                    _nb_rot_half(w, G[j, t, h])
+                for a in range(D):
+                    m[j, t, D + a] = mu[j, t, 7 * H + a]
+        return m, G, c
+
+    @_numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz", "arcp"})
+    def _nb_transport_fuse(m, Q, G, check, sym_rtol, psd_rtol):  # pragma: no cover - compiled
+        """Fused ``Q_t = sum_j Gamma Q_t^(j) Gamma^T``, ``q_t``, ``c_t`` with Gamma = blockdiag(I, G_h, ...)
+        rotating each hand's rotation rows/columns (6h+3..6h+5); status 0 ok, 3 asymmetric, 4 not PSD at (j, t)."""
+        P, T, d = m.shape
+        H = G.shape[2]
+        Qs = np.zeros((T, d, d))
+        q = np.zeros((T, d))
+        c = np.zeros(T)
+        S = np.empty((d, d))
+        tmp = np.empty((3, d))
+        L = np.zeros((d, d))
+        for j in range(P):
+            for t in range(T):
+                tr = 0.0
+                for i in range(d):
+                    tr += Q[j, t, i, i]
+                scale = abs(tr) + 1e-300
+                for i in range(d):
+                    for k in range(d):
+                        S[i, k] = 0.5 * (Q[j, t, i, k] + Q[j, t, k, i])
+                if check:
+                    for i in range(d):
+                        for k in range(i + 1, d):
+                            if abs(Q[j, t, i, k] - Q[j, t, k, i]) > sym_rtol * scale:
+                                return Qs, q, c, 3, j, t
+                    for k in range(d):
+                        sk = S[k, k] + psd_rtol * scale
+                        for a in range(k):
+                            sk -= L[k, a] * L[k, a]
+                        if not sk > 0.0:
+                            return Qs, q, c, 4, j, t
+                        L[k, k] = np.sqrt(sk)
+                        for i in range(k + 1, d):
+                            sk = S[i, k]
+                            for a in range(k):
+                                sk -= L[i, a] * L[k, a]
+                            L[i, k] = sk / L[k, k]
+                for h in range(H):
+                    r = 6 * h + 3
+                    for a in range(3):  # rows: S[r:r+3, :] = G S[r:r+3, :]
+                        for k in range(d):
+                            tmp[a, k] = G[j, t, h, a, 0] * S[r, k] + G[j, t, h, a, 1] * S[r + 1, k] + G[j, t, h, a, 2] * S[r + 2, k]
+                    for a in range(3):
+                        for k in range(d):
+                            S[r + a, k] = tmp[a, k]
+                    for a in range(3):  # columns: S[:, r:r+3] = S[:, r:r+3] G^T
+                        for k in range(d):
+                            tmp[a, k] = G[j, t, h, a, 0] * S[k, r] + G[j, t, h, a, 1] * S[k, r + 1] + G[j, t, h, a, 2] * S[k, r + 2]
+                    for a in range(3):
+                        for k in range(d):
+                            S[k, r + a] = tmp[a, k]
+                for i in range(d):
+                    sk = 0.0
+                    for k in range(d):
+                        Qs[t, i, k] += S[i, k]
+                        sk += S[i, k] * m[j, t, k]
+                    q[t, i] += sk
+                    c[t] += m[j, t, i] * sk
+        return Qs, q, c, 0, -1, -1
 
 
 class PoseLQT:
@@ -140,9 +277,10 @@ class PoseLQT:
         best = np.argmax(tr, axis=0)  # (T, H)
         return np.take_along_axis(qs, best[None, ..., None], axis=0)[0]
 
-    def linearise(self, mu: np.ndarray, Q: np.ndarray, reference: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def linearise(self, mu: np.ndarray, Q: np.ndarray, reference: np.ndarray, full: bool = True):
         """Targets ``m (P, T, 12H)`` and precisions ``Q' (P, T, 12H, 12H)`` in the LQT coordinates around
-        ``reference (T, H, 4)``, and the offsets ``c (T, H, 3)`` [rad] (module docstring)."""
+        ``reference (T, H, 4)``, and the offsets ``c (T, H, 3)`` [rad] (module docstring). With
+        ``full=False`` the transports ``G (P, T, H, 3, 3)`` instead of ``Q'`` (the compiled path fuses them)."""
         mu, Q = self._check(mu, Q)
         r = quat_normalize(np.asarray(reference, float), "reference")
         if r.shape != (self.T, self.H, 4):
@@ -160,6 +298,8 @@ class PoseLQT:
         # Gamma Q Gamma^T with Gamma = blockdiag(I, G_h, ...): rotate the rows and columns of each hand's
         # rotation block by the transport T_mu -> T_r (a rotation).
         G = quat_to_matrix(quat_exp(0.5 * _S3.log(qs, r[None])))  # (P, T, H, 3, 3)
+        if not full:
+            return m, G, c
         Qt = Q.copy()
         for h in range(H):
             s = slice(6 * h + 3, 6 * h + 6)
@@ -182,16 +322,30 @@ class PoseLQT:
         return z
 
     # -- solve ------------------------------------------------------------------------------------
-    def solve(self, mu, Q, R, pose0, twist0, reference=None, n_iter: int = 1) -> PosePlan:
+    def solve(self, mu, Q, R, pose0, twist0, reference=None, n_iter: int = 1, check_inputs: bool = True) -> PosePlan:
         mu, Q = self._check(mu, Q)
         if int(n_iter) < 1:
             raise InputError(f"n_iter: expected at least 1 pass, got {n_iter!r}")
         ref = self.default_reference(mu, Q) if reference is None else np.asarray(reference, float)
+        Rt = _as_control_precision(R, self.D, self.T)
         plan = None
         for _ in range(int(n_iter)):
-            m, Qt, c = self.linearise(mu, Q, ref)
             zeta0 = self.state(pose0, twist0, quat_normalize(ref[0], "reference"))
-            lqt = self.solver.solve(m, Qt, R, zeta0)
+            if self.solver.backend == "numba":
+                r = np.ascontiguousarray(ref, dtype=float)
+                if r.shape != (self.T, self.H, 4):
+                    raise InputError(f"reference: expected ({self.T}, {self.H}, 4), got {r.shape}")
+                r = r / np.linalg.norm(r, axis=-1, keepdims=True)
+                m, G, c = _nb_linearise(mu, r, self.H)
+                Qs, q, cc, status, j, t = _nb_transport_fuse(np.ascontiguousarray(m), np.ascontiguousarray(Q),
+                                                              np.ascontiguousarray(G), check_inputs, _SYM_RTOL, _PSD_RTOL)
+                if status:
+                    what = "not symmetric" if status == 3 else "not positive semidefinite"
+                    raise NotPositiveDefiniteError(f"Q: precision of frame {j} at step {t} is {what}")
+            else:
+                m, Qt, c = self.linearise(mu, Q, ref)
+                Qs, q, cc = fuse_frames(m, Qt, 2 * self.D, check=check_inputs, backend="numpy")
+            lqt = self.solver.solve_fused(Qs, q, cc, Rt, zeta0)
             plan = self._poses(lqt, ref, c)
             ref = plan.orientations
         return plan

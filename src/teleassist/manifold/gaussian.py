@@ -181,12 +181,14 @@ class ManifoldFrame:
         self._J_inv = np.linalg.inv(J)
 
     @classmethod
-    def from_pose(cls, manifold: Manifold, R: np.ndarray, p: np.ndarray, roles: Sequence[str] | None = None,
+    def from_pose(cls, manifold: Manifold, R: np.ndarray, p: np.ndarray | None = None, roles: Sequence[str] | None = None,
                   name: str = "frame") -> ManifoldFrame:
         """Frame of a rigid pose (rotation ``R`` (3, 3), translation ``p`` [m]) or an object with
-        ``.rotation``/``.translation`` (``pinocchio.SE3``; then ``p`` is ignored if None)."""
+        ``.rotation``/``.translation`` (``pinocchio.SE3``; then ``p`` is omitted)."""
         if hasattr(R, "rotation"):
             R, p = np.asarray(R.rotation, float), np.asarray(R.translation, float)
+        if p is None:
+            raise InputError("p: the translation is missing")
         return cls(manifold, R, p, None, roles, name)
 
     @classmethod

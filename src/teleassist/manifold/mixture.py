@@ -9,7 +9,8 @@ as in the Euclidean tensor GMM, the E-step multiplies the frames' likelihoods:
 M-step, per frame and component, with the normalised responsibilities ``w_n = h_{k,n} / sum_n h_{k,n}``:
 the weighted Fréchet mean by the Gauss-Newton iteration
 ``mu <- Exp_mu(sum_n w_n Log_mu(X_n))`` (until the step is below ``mean_tol``), then
-``Sigma = sum_n w_n u_n u_n^T + reg I`` with ``u_n = Log_mu(X_n)`` at the new mean.
+``Sigma = sum_n w_n u_n u_n^T + diag(reg)`` with ``u_n = Log_mu(X_n)`` at the new mean (``reg`` a number,
+or one per tangent coordinate since they carry different units: m², rad², (m/s)², (rad/s)²).
 
 On a curved manifold the Fréchet mean is not exactly the maximiser of the expected complete-data
 log-likelihood ``Q`` (the log-map's Jacobian is not the identity away from the mean), so the update is
@@ -88,8 +89,17 @@ def _expected_loglik(U: np.ndarray, W: np.ndarray, covs: np.ndarray) -> np.ndarr
     return np.einsum("kn,pkn->pk", W, log_density(U, covs))
 
 
+def _reg_matrix(reg, n: int) -> np.ndarray:
+    r = np.asarray(reg, float)
+    if r.ndim == 0:
+        r = np.full(n, float(r))
+    if r.shape != (n,) or not np.all(np.isfinite(r)) or np.any(r < 0):
+        raise InputError(f"reg: expected a non-negative number or {n} of them (one per tangent coordinate), got {reg!r}")
+    return np.diag(r)
+
+
 def init_kbins_manifold(M: Manifold, X: np.ndarray, lengths: Sequence[int], n_components: int,
-                        reg: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                        reg: float | np.ndarray = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """pbdlib's k-bins initialisation on the manifold (module docstring): ``(priors (K,), means
     (P, K, n_p), covs (P, K, n, n))``."""
     K = int(n_components)
@@ -112,7 +122,7 @@ def init_kbins_manifold(M: Manifold, X: np.ndarray, lengths: Sequence[int], n_co
     means = weighted_means(M, X, Wn, X[:, first, :])
     _, S = _scatter(M, X, Wn, means)
     n = M.tangent_dim
-    covs = S * (counts / (counts - 1))[None, :, None, None] + reg * np.eye(n)
+    covs = S * (counts / (counts - 1))[None, :, None, None] + _reg_matrix(reg, n)
     return counts / counts.sum(), means, covs
 
 
@@ -125,7 +135,7 @@ def _e_step(M: Manifold, X: np.ndarray, priors: np.ndarray, means: np.ndarray, c
 
 
 def em_manifold(M: Manifold, X: np.ndarray, priors: np.ndarray, means: np.ndarray, covs: np.ndarray,
-                reg: float = 1e-8, tol: float = 1e-6, min_iter: int = 5, max_iter: int = 100,
+                reg: float | np.ndarray = 1e-8, tol: float = 1e-6, min_iter: int = 5, max_iter: int = 100,
                 mean_tol: float = 1e-12) -> ManifoldEMResult:
     """EM for a (tensor) GMM on the manifold from initial parameters (module docstring)."""
     X = M.project(check_finite(X, "data"), "data")
@@ -135,7 +145,7 @@ def em_manifold(M: Manifold, X: np.ndarray, priors: np.ndarray, means: np.ndarra
     priors = np.array(priors, float)
     means = np.array(means, float)
     covs = np.array(covs, float)
-    reg_I = reg * np.eye(M.tangent_dim)
+    reg_I = _reg_matrix(reg, M.tangent_dim)
     gamma, ll = _e_step(M, X, priors, means, covs)
     history = [ll]
     converged = False
@@ -170,13 +180,12 @@ class _Settings:
             raise InputError(f"manifold: expected a Manifold, got {type(manifold).__name__}")
         if isinstance(n_components, bool) or int(n_components) != n_components or n_components < 1:
             raise InputError(f"n_components: expected a positive integer, got {n_components!r}")
-        if not np.isfinite(reg) or reg < 0:
-            raise InputError(f"reg: expected a finite non-negative number, got {reg!r}")
+        _reg_matrix(reg, manifold.tangent_dim if isinstance(manifold, Manifold) else 1)
         if min_iter < 0 or max_iter < 1 or min_iter > max_iter:
             raise InputError(f"min_iter, max_iter: expected 0 <= min_iter <= max_iter, got {min_iter}, {max_iter}")
         self.manifold = manifold
         self.n_components = int(n_components)
-        self.reg = float(reg)
+        self.reg = float(reg) if np.ndim(reg) == 0 else np.asarray(reg, float).copy()
         self.tol = float(tol)
         self.min_iter = int(min_iter)
         self.max_iter = int(max_iter)

@@ -1,0 +1,124 @@
+"""Orientation reproduction on the valve task: Riemannian TP-GMM + pose LQT vs the quaternion as a
+Euclidean 4-vector (issue 14's target: the manifold's orientation error >= 30 % below, same run).
+
+Run: ``python3 benchmarks/orientation.py [--seeds 0 1] [--signs continuous|canonical]``.
+
+Data: :func:`teleassist.scenarios.oriented.oriented_valve_demonstrations` (8 demos per seed: 4 to train,
+4 to test), subsampled to ``--step`` x 0.01 s. Both models have the task file's K, reg and R = r I, the
+same frames (robot, valve), the same time-based state sequence over each test demo's duration and start
+from the test demo's first state:
+
+- *manifold*: :class:`~teleassist.manifold.ManifoldTPGMM` on ``R^3 x S^3 x R^6`` ([p, q, v, omega]) and
+  :class:`~teleassist.control.PoseLQT` (3 linearisation passes);
+- *euclidean*: :class:`~teleassist.learn.TPGMM` on ``[p, q, v, dq/dt]`` (14-D) with frames
+  ``A = blockdiag(R, L(o), R, L(o))`` (``L(o)`` the quaternion's left-multiplication matrix) and the
+  14-D double-integrator LQT; its quaternions renormalised.
+
+``--signs continuous``: quaternions sign-continuous along each demo (the best case for the Euclidean
+model); ``canonical``: ``w >= 0`` at every sample, as a rotation-matrix-to-quaternion conversion gives.
+Errors: mean geodesic angle [deg] between the reproduced and the test demo's orientation, over the whole
+demo and over the grasp (gripper closed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+
+import numpy as np
+
+
+def euclidean_demo(d):
+    from teleassist.frames import Frame, StateLayout
+    from teleassist.learn import Demonstration
+    from teleassist.manifold import quat_from_matrix, quat_multiply
+
+    dq = np.gradient(d.quaternions, d.t, axis=0)
+    states = np.hstack([d.positions, d.quaternions, d.velocities, dq])
+    frames = []
+    for name, pose in zip(("robot", "valve"), d.poses):
+        R = pose.rotation
+        o = quat_from_matrix(R)
+        L = np.column_stack([quat_multiply(o, e) for e in np.eye(4)])
+        A = np.zeros((14, 14))
+        A[:3, :3], A[3:7, 3:7], A[7:10, 7:10], A[10:, 10:] = R, L, R, L
+        b = np.zeros(14)
+        b[:3] = pose.translation
+        frames.append(Frame(A, b, name=name))
+    return Demonstration(d.t, states, frames, layout=StateLayout(1, 7, 2))
+
+
+def run(seed: int, signs: str = "continuous", step: int = 4, n_iter: int = 3) -> dict:
+    from teleassist.control import PoseLQT, double_integrator, solve_lqt
+    from teleassist.learn import TPGMM, time_based
+    from teleassist.manifold import ManifoldTPGMM, pose_manifold
+    from teleassist.manifold.geometry import S3
+    from teleassist.scenarios import load_task
+    from teleassist.scenarios.oriented import oriented_valve_demonstrations
+
+    task = load_task("valve_turn")
+    demos = oriented_valve_demonstrations(task, 8, np.random.default_rng(seed))
+
+    def sub(d):
+        kw = {f.name: getattr(d, f.name) for f in dataclasses.fields(d)}
+        for k in ("t", "positions", "velocities", "quaternions", "angular_velocities", "grip"):
+            kw[k] = kw[k][::step]
+        if signs == "canonical":
+            kw["quaternions"] = kw["quaternions"] * np.where(kw["quaternions"][:, 3:] < 0, -1.0, 1.0)
+        return type(d)(**kw)
+
+    demos = [sub(d) for d in demos]
+    train, test = demos[:4], demos[4:]
+    K, reg, r, dt = task.model.n_components, task.model.reg, task.model.control_weight, task.model.dt * step
+    S = S3()
+    t0 = time.process_time()
+    tpm = ManifoldTPGMM(pose_manifold(1, velocities=True), K, reg=reg).fit([d.manifold_demonstration() for d in train])
+    t_fit_m = time.process_time() - t0
+    t0 = time.process_time()
+    tpe = TPGMM(K, reg=reg).fit([euclidean_demo(d) for d in train])
+    t_fit_e = time.process_time() - t0
+    rows = []
+    for d in test:
+        T = d.t.size
+        md, ed = d.manifold_demonstration(), euclidean_demo(d)
+        mu, cov = tpm.targets(md.frames, time_based(tpm, T))
+        Q = np.linalg.inv(cov)
+        plan = PoseLQT(1, dt, T).solve(mu, 0.5 * (Q + np.swapaxes(Q, -1, -2)), r, np.r_[d.positions[0], d.quaternions[0]],
+                                       np.r_[d.velocities[0], d.angular_velocities[0]], n_iter=n_iter)
+        e_m = np.degrees(S.distance(plan.orientations[:, 0], d.quaternions))
+        mu2, Q2 = tpe.targets(ed.frames, time_based(tpe, T))
+        p2 = solve_lqt(mu2, Q2, r, ed.states[0], *double_integrator(7, dt))
+        qe = p2.zeta[:, 3:7] / np.linalg.norm(p2.zeta[:, 3:7], axis=1, keepdims=True)
+        e_e = np.degrees(S.distance(qe, d.quaternions))
+        g = d.grip > 0.5
+        rows.append((e_m.mean(), e_e.mean(), e_m[g].mean(), e_e[g].mean()))
+    m = np.mean(rows, axis=0)
+    return dict(seed=seed, manifold=m[0], euclidean=m[1], manifold_grasp=m[2], euclidean_grasp=m[3],
+                fit_manifold_s=t_fit_m, fit_euclidean_s=t_fit_e, em_iter=tpm.n_iter)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0])
+    ap.add_argument("--signs", choices=("continuous", "canonical"), default="continuous")
+    ap.add_argument("--step", type=int, default=4, help="subsampling of the 0.01 s demonstrations")
+    args = ap.parse_args(argv)
+    print(f"signs: {args.signs}; step {args.step} x 0.01 s; 4 train / 4 test demos per seed\n")
+    print("| seed | manifold [deg] | euclidean [deg] | reduction | manifold, grasp | euclidean, grasp | reduction, grasp |")
+    print("|---:|---:|---:|---:|---:|---:|---:|")
+    out = []
+    for seed in args.seeds:
+        r = run(seed, args.signs, args.step)
+        out.append(r)
+        print(f"| {seed} | {r['manifold']:.2f} | {r['euclidean']:.2f} | {1 - r['manifold'] / r['euclidean']:+.0%} "
+              f"| {r['manifold_grasp']:.2f} | {r['euclidean_grasp']:.2f} | {1 - r['manifold_grasp'] / r['euclidean_grasp']:+.0%} |",
+              flush=True)
+    red = 1 - np.mean([r["manifold"] for r in out]) / np.mean([r["euclidean"] for r in out])
+    print(f"\ntarget: manifold orientation error >= 30 % below the Euclidean one: {red:+.0%} "
+          f"({'met' if red >= 0.30 else 'NOT met'})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,49 @@
+"""Oriented valve demonstrations (issue 14): the wrist follows the rim while the valve turns, and the
+manifold pipeline on them does not depend on the quaternions' signs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from teleassist.manifold import ManifoldTPGMM, pose_manifold, quat_conjugate, quat_log, quat_multiply
+from teleassist.manifold.geometry import S3
+from teleassist.scenarios import load_task
+from teleassist.scenarios.oriented import oriented_valve_demonstrations
+
+
+@pytest.fixture(scope="module")
+def demos():
+    task = load_task("valve_turn")
+    return task, oriented_valve_demonstrations(task, 3, np.random.default_rng(4))
+
+
+def test_grasped_hand_turns_with_the_valve_about_its_axis(demos):
+    _, ds = demos
+    for d in ds:
+        closed = np.flatnonzero(d.grip > 0.5)
+        q0, q1 = d.quaternions[closed[0]], d.quaternions[closed[-1]]
+        # the relative rotation over the grasp, seen in the valve frame, is about the valve's z axis
+        o = np.asarray(d.poses[1].rotation)
+        w = o.T @ quat_log(quat_multiply(q1, quat_conjugate(q0)))
+        assert abs(np.degrees(np.linalg.norm(w)) - np.degrees(d.turn)) < 2.0  # sample noise 0.2 deg, grip fixed
+        assert np.degrees(np.linalg.norm(w[:2])) < 2.0 and w[2] > 0
+        np.testing.assert_allclose(np.linalg.norm(d.quaternions, axis=1), 1.0, atol=1e-12)
+        assert np.all(np.sum(d.quaternions[1:] * d.quaternions[:-1], axis=1) > 0)  # sign-continuous
+
+
+def test_manifold_tpgmm_does_not_depend_on_quaternion_signs(demos):
+    _, ds = demos
+    M = pose_manifold(1, velocities=True)
+    md = [d.manifold_demonstration() for d in ds]
+    flipped = []
+    for m in md:
+        pts = m.points[::8].copy()
+        pts[::2, 3:7] *= -1  # every other sample with the other sign, as sensors may give it
+        flipped.append(type(m)(m.t[::8], pts, m.frames))
+    plain = [type(m)(m.t[::8], m.points[::8], m.frames) for m in md]
+    a = ManifoldTPGMM(M, 4, reg=1e-5).fit(plain)
+    b = ManifoldTPGMM(M, 4, reg=1e-5).fit(flipped)
+    np.testing.assert_allclose(b.log_likelihood, a.log_likelihood, rtol=1e-9)
+    np.testing.assert_allclose(b.covariances, a.covariances, rtol=1e-7, atol=1e-12)
+    assert np.max(S3().distance(b.means[..., 3:7], a.means[..., 3:7])) < 1e-8
