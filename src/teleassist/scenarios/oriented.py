@@ -10,7 +10,7 @@ turns by ``theta`` (``a = theta s(t)`` with the segment's minimum-jerk phase), h
 a rest orientation while retracting. Per-demonstration variation: the start and home orientations
 (``ORIENTATION_NOISE_DEG``), the grip on the handle (``GRIP_NOISE_DEG``), and sensor noise on every
 sample (``SAMPLE_NOISE_DEG``). Angular velocities [rad/s] (world) are the finite differences of the
-quaternions on the manifold.
+quaternions on the manifold (central inside, as :func:`numpy.gradient` gives the linear velocities).
 
 This does not change the valve scenario's closed loop (a 3-D point grasp today): it is the data the
 orientation learning is measured on (``tests/test_orientation_reproduction.py``).
@@ -135,8 +135,12 @@ def oriented_valve_demonstrations(task, n: int, rng: np.random.Generator, robot=
         for k in range(1, q.shape[0]):  # sign-continuous along time
             if q[k] @ q[k - 1] < 0:
                 q[k] = -q[k]
-        w = np.zeros((t.size, 3))
-        w[:-1] = _S3.log(q[:-1], q[1:]) / np.diff(t)[:, None]
+        # angular velocities [rad/s] by differences on the manifold, central inside (as numpy.gradient
+        # does for the positions' velocities), one-sided at the ends
+        step = _S3.log(q[:-1], q[1:]) / np.diff(t)[:, None]  # world rotation rate over each interval
+        w = np.empty((t.size, 3))
+        w[0], w[-1] = step[0], step[-1]
+        w[1:-1] = 0.5 * (step[:-1] + step[1:])
         poses = tuple(scene.frames[nm] for nm in task.frame_names)
         out.append(OrientedDemonstration(t, x, xd, q, w, grip, poses, theta))
     return out
