@@ -114,7 +114,7 @@ def make_pose_problem(n_hands: int, P: int, T: int, seed: int = 0):
     return mu, Q, pose0, rng.normal(scale=0.1, size=6 * H)
 
 
-def pose_replan_time(budget_s: float, T: int = 100, P: int = 2) -> float:
+def pose_replan_time(budget_s: float, T: int = 100, P: int = 2, check_inputs: bool = True) -> float:
     """Median time [s] of a bimanual 6-D replan: PoseLQT around the previous plan (one pass)."""
     from teleassist.control import PoseLQT
 
@@ -122,7 +122,21 @@ def pose_replan_time(budget_s: float, T: int = 100, P: int = 2) -> float:
     lqt = PoseLQT(2, 0.01, T)
     plan = lqt.solve(mu, Q, 1e-3, pose0, twist0, n_iter=2)  # compile / warm up, first linearisation
     ref = plan.orientations
-    return median_time(lambda: lqt.solve(mu, Q, 1e-3, pose0, twist0, reference=ref), budget_s, 50, 2000)
+
+    def replan():
+        lqt.solve(mu, Q, 1e-3, pose0, twist0, reference=ref, check_inputs=check_inputs)
+
+    return median_time(replan, budget_s, 50, 2000), cpu_time(replan)
+
+
+def cpu_time(fn, reps: int = 100) -> float:
+    """Mean process CPU time [s] of ``fn()`` (on a shared, loaded machine the wall time also counts the
+    time other processes hold the cores; this does not)."""
+    fn()
+    t0 = time.process_time()
+    for _ in range(reps):
+        fn()
+    return (time.process_time() - t0) / reps
 
 
 def median_time(fn, budget_s: float, min_reps: int, max_reps: int) -> float:
@@ -204,15 +218,18 @@ def main(argv=None) -> int:
     print(f"| same window, new state (backward pass reused) | {fmt_ms(same_window)} |")
 
     # Bimanual 6-D replan: two hands, position + orientation, T = 100, P = 2 (issue 14).
-    six_d = pose_replan_time(budget["rec"])
+    six_d, six_d_cpu = pose_replan_time(budget["rec"])
+    six_d_checked_once, six_d_once_cpu = pose_replan_time(budget["rec"], check_inputs=False)
     mu3, Q3, R3, z3, A3, B3 = make_problem(6, 2, 100, seed=11)
     solve_lqt(mu3, Q3, R3, z3, A3, B3)
     three_d = median_time(lambda: solve_lqt(mu3, Q3, R3, z3, A3, B3), budget["rec"], 50, 2000)
-    print("\n## Bimanual replan from per-frame targets, T = 100, P = 2: median time [ms]\n")
-    print("| problem | time |")
-    print("|---|---:|")
-    print(f"| 3-D baseline: positions of two hands (D = 6), solve_lqt | {fmt_ms(three_d)} |")
-    print(f"| 6-D: position + orientation of two hands (D = 12, coupled), PoseLQT re-linearised | {fmt_ms(six_d)} |")
+    three_d_cpu = cpu_time(lambda: solve_lqt(mu3, Q3, R3, z3, A3, B3))
+    print("\n## Bimanual replan from per-frame targets, T = 100, P = 2: median wall time and mean CPU time [ms]\n")
+    print("| problem | wall | CPU |")
+    print("|---|---:|---:|")
+    print(f"| 3-D baseline: positions of two hands (D = 6), solve_lqt | {fmt_ms(three_d)} | {fmt_ms(three_d_cpu)} |")
+    print(f"| 6-D: position + orientation of two hands (D = 12, coupled), PoseLQT re-linearised | {fmt_ms(six_d)} | {fmt_ms(six_d_cpu)} |")
+    print(f"| 6-D, targets checked once (as MPC.set_targets does for the 3-D replan above) | {fmt_ms(six_d_checked_once)} | {fmt_ms(six_d_once_cpu)} |")
 
     print("\n## Targets\n")
     for P in (1, 2, 3):
@@ -222,8 +239,10 @@ def main(argv=None) -> int:
             print(f"- recursive T=200, D=2, P={P}: {fmt_ms(rec)} ms (< 2 ms), {den / rec:.0f}x faster than dense (>= 100x): "
                   f"{'met' if ok else 'NOT met'}")
     print(f"- bimanual replan D=6, T=100, P=2: {fmt_ms(new_window)} ms (< 3 ms): {'met' if new_window < 3e-3 else 'NOT met'}")
-    print(f"- bimanual 6-D replan (pos + orientation, D=12), T=100, P=2: {fmt_ms(six_d)} ms (<= 3 ms): "
-          f"{'met' if six_d <= 3e-3 else 'NOT met'} (3-D baseline in the same run: {fmt_ms(three_d)} ms)")
+    print(f"- bimanual 6-D replan (pos + orientation, D=12), T=100, P=2: {fmt_ms(six_d)} ms wall, {fmt_ms(six_d_cpu)} ms CPU "
+          f"(<= 3 ms): {'met' if six_d <= 3e-3 else 'NOT met'} in wall time, {'met' if six_d_cpu <= 3e-3 else 'NOT met'} in CPU "
+          f"time (3-D baseline in the same run: {fmt_ms(three_d)} ms wall, {fmt_ms(three_d_cpu)} ms CPU; load average "
+          f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs)")
     return 0
 
 

@@ -232,7 +232,9 @@ class PoseLQT:
     - ``pose0`` (7H,) ``[p_1, q_1, ...]`` and ``twist0`` (6H,) ``[v_1, omega_1, ...]``: the current state;
     - ``reference`` (T, H, 4): orientations to linearise around (the previous plan); default: at each
       step, the target orientation of the frame with the largest rotational precision;
-    - ``n_iter``: linearise-and-solve passes (each later pass around the previous pass's plan).
+    - ``n_iter``: linearise-and-solve passes (each later pass around the previous pass's plan);
+    - ``check_inputs``: check that the targets are finite and every ``Q_t^(j)`` symmetric PSD (as
+      :func:`~.lqt.solve_lqt`); a replanning caller whose targets were checked once may skip it.
     """
 
     def __init__(self, n_hands: int, dt: float, T: int, backend: str = "auto") -> None:
@@ -249,9 +251,20 @@ class PoseLQT:
         # point layout: per hand p (3) then q (4); then the velocities (6H)
         self._p_at = np.array([7 * h for h in range(self.H)])
         self._q_at = self._p_at + 3
+        self._R_key: np.ndarray | None = None
+        self._R_cache: np.ndarray | None = None
 
     # -- helpers ----------------------------------------------------------------------------------
-    def _check(self, mu: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _control_precision(self, R) -> np.ndarray:
+        """``R (T-1, D, D)`` checked once per distinct ``R`` (replans usually keep it)."""
+        key = np.asarray(R, float)
+        if self._R_key is not None and key.shape == self._R_key.shape and np.array_equal(key, self._R_key):
+            return self._R_cache
+        self._R_cache = _as_control_precision(R, self.D, self.T)
+        self._R_key = key.copy()
+        return self._R_cache
+
+    def _check(self, mu: np.ndarray, Q: np.ndarray, finite: bool = True) -> tuple[np.ndarray, np.ndarray]:
         mu = np.asarray(mu, float)
         Q = np.asarray(Q, float)
         n_p, n = self.manifold.point_dim, self.manifold.tangent_dim
@@ -261,7 +274,7 @@ class PoseLQT:
             Q = Q[None]
         if mu.shape[1:] != (self.T, n_p) or Q.shape != mu.shape[:2] + (n, n):
             raise InputError(f"mu, Q: expected (P, {self.T}, {n_p}) and (P, {self.T}, {n}, {n}), got {mu.shape}, {Q.shape}")
-        if not (np.all(np.isfinite(mu)) and np.all(np.isfinite(Q))):
+        if finite and not (np.all(np.isfinite(mu)) and np.all(np.isfinite(Q))):
             raise InputError("mu, Q: contain NaN or inf")
         return mu, Q
 
@@ -323,11 +336,11 @@ class PoseLQT:
 
     # -- solve ------------------------------------------------------------------------------------
     def solve(self, mu, Q, R, pose0, twist0, reference=None, n_iter: int = 1, check_inputs: bool = True) -> PosePlan:
-        mu, Q = self._check(mu, Q)
+        mu, Q = self._check(mu, Q, finite=check_inputs)
         if int(n_iter) < 1:
             raise InputError(f"n_iter: expected at least 1 pass, got {n_iter!r}")
         ref = self.default_reference(mu, Q) if reference is None else np.asarray(reference, float)
-        Rt = _as_control_precision(R, self.D, self.T)
+        Rt = self._control_precision(R)
         plan = None
         for _ in range(int(n_iter)):
             zeta0 = self.state(pose0, twist0, quat_normalize(ref[0], "reference"))
