@@ -23,6 +23,7 @@ import asyncio
 import ipaddress
 import json
 import os
+import sys
 import threading
 import time
 from importlib import resources
@@ -309,6 +310,10 @@ class ConsoleServer:
     def start(self) -> str:
         """Start the server thread, then the simulation thread; returns the page's URL."""
         self.bind_error = None
+        # The simulation thread holds the GIL between its C calls; hand it over every 1 ms instead of
+        # 5 so that a message waits less for the server thread (measured: benchmarks/console.py).
+        self._switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(min(self._switch_interval, 1e-3))
         self._thread = threading.Thread(target=self._run_loop, name="teleassist-console-server", daemon=True)
         self._thread.start()
         self._bound.wait(30)
@@ -344,6 +349,8 @@ class ConsoleServer:
             self._thread.join(10)
         if self.sim_thread is not None:
             self.sim_thread.join(10)
+        if getattr(self, "_switch_interval", None) is not None:
+            sys.setswitchinterval(self._switch_interval)
 
 
 async def _safe_send(client: _Client, message) -> bool:
