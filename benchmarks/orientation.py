@@ -49,7 +49,7 @@ def euclidean_demo(d):
     return Demonstration(d.t, states, frames, layout=StateLayout(1, 7, 2))
 
 
-def run(seed: int, signs: str = "continuous", step: int = 4, n_iter: int = 3) -> dict:
+def run(seed: int, signs: str = "continuous", step: int = 4, n_iter: int = 3, n_train: int = 4) -> dict:
     from teleassist.control import PoseLQT, double_integrator, solve_lqt
     from teleassist.learn import TPGMM, time_based
     from teleassist.manifold import ManifoldTPGMM, pose_manifold
@@ -58,7 +58,7 @@ def run(seed: int, signs: str = "continuous", step: int = 4, n_iter: int = 3) ->
     from teleassist.scenarios.oriented import oriented_valve_demonstrations
 
     task = load_task("valve_turn")
-    demos = oriented_valve_demonstrations(task, 8, np.random.default_rng(seed))
+    demos = oriented_valve_demonstrations(task, n_train + 4, np.random.default_rng(seed))
 
     def sub(d):
         kw = {f.name: getattr(d, f.name) for f in dataclasses.fields(d)}
@@ -69,11 +69,12 @@ def run(seed: int, signs: str = "continuous", step: int = 4, n_iter: int = 3) ->
         return type(d)(**kw)
 
     demos = [sub(d) for d in demos]
-    train, test = demos[:4], demos[4:]
+    train, test = demos[:n_train], demos[n_train:]
     K, reg, r, dt = task.model.n_components, task.model.reg, task.model.control_weight, task.model.dt * step
     S = S3()
+    tpe_tol = TPGMM(K).tol  # the same EM settings for both models (pbdlib's 1e-5 on the mean log-likelihood)
     t0 = time.process_time()
-    tpm = ManifoldTPGMM(pose_manifold(1, velocities=True), K, reg=reg).fit([d.manifold_demonstration() for d in train])
+    tpm = ManifoldTPGMM(pose_manifold(1, velocities=True), K, reg=reg, tol=tpe_tol).fit([d.manifold_demonstration() for d in train])
     t_fit_m = time.process_time() - t0
     t0 = time.process_time()
     tpe = TPGMM(K, reg=reg).fit([euclidean_demo(d) for d in train])
@@ -103,13 +104,14 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--signs", choices=("continuous", "canonical"), default="continuous")
     ap.add_argument("--step", type=int, default=4, help="subsampling of the 0.01 s demonstrations")
+    ap.add_argument("--train", type=int, default=4, help="training demonstrations (4 test demonstrations)")
     args = ap.parse_args(argv)
-    print(f"signs: {args.signs}; step {args.step} x 0.01 s; 4 train / 4 test demos per seed\n")
+    print(f"signs: {args.signs}; step {args.step} x 0.01 s; {args.train} train / 4 test demos per seed\n")
     print("| seed | manifold [deg] | euclidean [deg] | reduction | manifold, grasp | euclidean, grasp | reduction, grasp |")
     print("|---:|---:|---:|---:|---:|---:|---:|")
     out = []
     for seed in args.seeds:
-        r = run(seed, args.signs, args.step)
+        r = run(seed, args.signs, args.step, n_train=args.train)
         out.append(r)
         print(f"| {seed} | {r['manifold']:.2f} | {r['euclidean']:.2f} | {1 - r['manifold'] / r['euclidean']:+.0%} "
               f"| {r['manifold_grasp']:.2f} | {r['euclidean_grasp']:.2f} | {1 - r['manifold_grasp'] / r['euclidean_grasp']:+.0%} |",
