@@ -18,6 +18,14 @@ from the test demo's first state:
 model); ``canonical``: ``w >= 0`` at every sample, as a rotation-matrix-to-quaternion conversion gives.
 Errors: mean geodesic angle [deg] between the reproduced and the test demo's orientation, over the whole
 demo and over the grasp (gripper closed).
+
+Measured here (2026-12-16): the target is NOT met -- the manifold model's error is 14-21 % *higher*
+(seed 0: 9.44 vs 8.27 deg; seed 1: 12.25 vs 10.15 deg; canonical signs: 9.57 vs 8.36, 12.25 vs 10.26;
+12 training demos, seed 0: 6.89 vs 6.23). The pose LQT is not the cause (run on the Euclidean model's
+targets pulled back to the tangent space it gives the Euclidean errors or lower: 9.54 vs 9.66, 7.54 vs
+8.09); the gap is already there from the k-bins initialisation (same sample groups; 9.62 after one EM
+iteration), so it lies in how the two representations' per-frame Gaussians combine for a new scene.
+Open question, recorded in issue 14's closing note.
 """
 
 from __future__ import annotations
