@@ -15,7 +15,8 @@ from the test demo's first state:
   14-D double-integrator LQT; its quaternions renormalised.
 
 ``--signs continuous``: quaternions sign-continuous along each demo (the best case for the Euclidean
-model); ``canonical``: ``w >= 0`` at every sample, as a rotation-matrix-to-quaternion conversion gives.
+model); ``canonical``: ``w >= 0`` at every sample, as a rotation-matrix-to-quaternion conversion gives;
+``random``: each sample's sign drawn at random (a robustness check, not the target's comparison).
 Errors: mean geodesic angle [deg] between the reproduced and the test demo's orientation, over the whole
 demo and over the grasp (gripper closed).
 
@@ -25,7 +26,9 @@ Measured here (2026-12-16): the target is NOT met -- the manifold model's error 
 targets pulled back to the tangent space it gives the Euclidean errors or lower: 9.54 vs 9.66, 7.54 vs
 8.09); the gap is already there from the k-bins initialisation (same sample groups; 9.62 after one EM
 iteration), so it lies in how the two representations' per-frame Gaussians combine for a new scene.
-Open question, recorded in issue 14's closing note.
+Open question, recorded in issue 14's closing note. With each sample's sign drawn at random
+(``--signs random``, a robustness check) the manifold model is unchanged (9.44 deg) and the Euclidean one
+breaks (25.81 deg).
 """
 
 from __future__ import annotations
@@ -74,6 +77,9 @@ def run(seed: int, signs: str = "continuous", step: int = 4, n_iter: int = 3, n_
             kw[k] = kw[k][::step]
         if signs == "canonical":
             kw["quaternions"] = kw["quaternions"] * np.where(kw["quaternions"][:, 3:] < 0, -1.0, 1.0)
+        elif signs == "random":
+            flip = np.random.default_rng(seed + 1000).random(kw["quaternions"].shape[0]) < 0.5
+            kw["quaternions"] = kw["quaternions"] * np.where(flip[:, None], -1.0, 1.0)
         return type(d)(**kw)
 
     demos = [sub(d) for d in demos]
@@ -110,7 +116,7 @@ def run(seed: int, signs: str = "continuous", step: int = 4, n_iter: int = 3, n_
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
-    ap.add_argument("--signs", choices=("continuous", "canonical"), default="continuous")
+    ap.add_argument("--signs", choices=("continuous", "canonical", "random"), default="continuous")
     ap.add_argument("--step", type=int, default=4, help="subsampling of the 0.01 s demonstrations")
     ap.add_argument("--train", type=int, default=4, help="training demonstrations (4 test demonstrations)")
     args = ap.parse_args(argv)
@@ -125,8 +131,11 @@ def main(argv=None) -> int:
               f"| {r['manifold_grasp']:.2f} | {r['euclidean_grasp']:.2f} | {1 - r['manifold_grasp'] / r['euclidean_grasp']:+.0%} |",
               flush=True)
     red = 1 - np.mean([r["manifold"] for r in out]) / np.mean([r["euclidean"] for r in out])
-    print(f"\ntarget: manifold orientation error >= 30 % below the Euclidean one: {red:+.0%} "
-          f"({'met' if red >= 0.30 else 'NOT met'})")
+    if args.signs == "random":
+        print(f"\nrobustness check (random signs; not the target's comparison): manifold {red:+.0%} vs Euclidean")
+    else:
+        print(f"\ntarget: manifold orientation error >= 30 % below the Euclidean one: {red:+.0%} "
+              f"({'met' if red >= 0.30 else 'NOT met'})")
     return 0
 
 
