@@ -20,15 +20,16 @@ model); ``canonical``: ``w >= 0`` at every sample, as a rotation-matrix-to-quate
 Errors: mean geodesic angle [deg] between the reproduced and the test demo's orientation, over the whole
 demo and over the grasp (gripper closed).
 
-Measured here (2026-12-16): the target is NOT met -- the manifold model's error is 14-21 % *higher*
-(seed 0: 9.44 vs 8.27 deg; seed 1: 12.25 vs 10.15 deg; canonical signs: 9.57 vs 8.36, 12.25 vs 10.26;
-12 training demos, seed 0: 6.89 vs 6.23). The pose LQT is not the cause (run on the Euclidean model's
-targets pulled back to the tangent space it gives the Euclidean errors or lower: 9.54 vs 9.66, 7.54 vs
-8.09); the gap is already there from the k-bins initialisation (same sample groups; 9.62 after one EM
-iteration), so it lies in how the two representations' per-frame Gaussians combine for a new scene.
-Open question, recorded in issue 14's closing note. With each sample's sign drawn at random
-(``--signs random``, a robustness check) the manifold model is unchanged (9.44 deg) and the Euclidean one
-breaks (25.81 deg).
+Measured here (2026-12-16, after the follow-up fix): the target is NOT met -- the two models are
+within a few per cent (seed 0: manifold 8.70 vs Euclidean 8.27 deg, -5 %; seed 1: 10.48 vs 10.15, -3 %).
+The earlier -14..-21 % (9.44 vs 8.27, 12.25 vs 10.15) was a defect of this benchmark, not of the model:
+it subsampled the 0.01 s angular velocities (differenced over 0.02 s from 0.2 deg-noisy quaternions,
+about 0.25 rad/s rms noise) while the Euclidean model's dq/dt was differentiated on the subsampled grid;
+:meth:`~teleassist.scenarios.oriented.OrientedDemonstration.subsampled` now recomputes the rates, so both
+models see the same data (with the Euclidean dq taken from the noisy rates instead, both are equal: seed
+0 9.44 vs 9.45). The rest of the gap is mostly the Euclidean product's radial constraints (see
+notes/orient.md, "Follow-up: the gap"). With each sample's sign drawn at random (``--signs random``, a
+robustness check) the Euclidean model breaks.
 """
 
 from __future__ import annotations
@@ -72,9 +73,10 @@ def run(seed: int, signs: str = "continuous", step: int = 4, n_iter: int = 3, n_
     demos = oriented_valve_demonstrations(task, n_train + 4, np.random.default_rng(seed))
 
     def sub(d):
+        # angular velocities recomputed on the subsampled grid, as the Euclidean model's dq/dt is: both
+        # models see the same data (subsampling the 0.01 s rates gave the manifold model 4x noisier ones)
+        d = d.subsampled(step)
         kw = {f.name: getattr(d, f.name) for f in dataclasses.fields(d)}
-        for k in ("t", "positions", "velocities", "quaternions", "angular_velocities", "grip"):
-            kw[k] = kw[k][::step]
         if signs == "canonical":
             kw["quaternions"] = kw["quaternions"] * np.where(kw["quaternions"][:, 3:] < 0, -1.0, 1.0)
         elif signs == "random":

@@ -47,3 +47,22 @@ def test_manifold_tpgmm_does_not_depend_on_quaternion_signs(demos):
     np.testing.assert_allclose(b.log_likelihood, a.log_likelihood, rtol=1e-9)
     np.testing.assert_allclose(b.covariances, a.covariances, rtol=1e-7, atol=1e-12)
     assert np.max(S3().distance(b.means[..., 3:7], a.means[..., 3:7])) < 1e-8
+
+
+def test_subsampled_demo_recomputes_angular_velocities_on_its_grid(demos):
+    """Issue 14 follow-up: the orientation benchmark subsampled the 0.01 s angular velocities, so the
+    manifold model saw rates differenced over 0.02 s from 0.2 deg-noisy quaternions (about 0.25 rad/s
+    rms noise) while the Euclidean model differentiated the kept quaternions (dq/dt over 0.08 s). A
+    subsampled demo's rates must be those of its own quaternions, the same data in both charts."""
+    _, ds = demos
+    for d in ds:
+        s = d.subsampled(4)
+        np.testing.assert_array_equal(s.quaternions, d.quaternions[::4])
+        np.testing.assert_array_equal(s.t, d.t[::4])
+        np.testing.assert_array_equal(s.positions, d.positions[::4])
+        # the Euclidean chart's rate: omega = 2 vec(dq/dt (x) q^-1), dq/dt by numpy.gradient of the kept samples
+        w_chart = 2.0 * quat_multiply(np.gradient(s.quaternions, s.t, axis=0), quat_conjugate(s.quaternions))[:, :3]
+        rms = lambda a: float(np.sqrt(np.mean(a * a)))  # noqa: E731
+        assert rms(s.angular_velocities - w_chart) < 2e-3  # same differences, O(dt^2) apart [rad/s]
+        assert rms(d.angular_velocities[::4] - w_chart) > 0.1  # what the benchmark fed the manifold model before
+        np.testing.assert_array_equal(d.subsampled(1).angular_velocities, d.angular_velocities)

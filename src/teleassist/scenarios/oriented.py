@@ -13,7 +13,8 @@ sample (``SAMPLE_NOISE_DEG``). Angular velocities [rad/s] (world) are the finite
 quaternions on the manifold (central inside, as :func:`numpy.gradient` gives the linear velocities).
 
 This does not change the valve scenario's closed loop (a 3-D point grasp today): it is the data the
-orientation learning is measured on (``tests/test_orientation_reproduction.py``).
+orientation learning is measured on (``benchmarks/orientation.py``); subsample with
+:meth:`OrientedDemonstration.subsampled`, which recomputes the angular velocities on the coarser grid.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from ..errors import InputError
 from ..manifold import ManifoldDemonstration, ManifoldFrame, pose_manifold, quat_conjugate, quat_exp, quat_from_matrix
 from ..manifold.geometry import S3, quat_multiply
 
-__all__ = ["OrientedDemonstration", "oriented_valve_demonstrations"]
+__all__ = ["OrientedDemonstration", "angular_velocities", "oriented_valve_demonstrations"]
 
 GRASP_TILT_DEG = 35.0
 ORIENTATION_NOISE_DEG = 6.0
@@ -36,6 +37,22 @@ GRIP_NOISE_DEG = 2.0
 SAMPLE_NOISE_DEG = 0.2
 
 _S3 = S3()
+
+
+def angular_velocities(q: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """World angular velocities (T, 3) [rad/s] of quaternions ``q (T, 4)`` at times ``t (T,)`` [s]: the
+    rotation rate ``Log_{q_k}(q_{k+1}) / (t_{k+1} - t_k)`` of each interval, averaged over the two
+    intervals around a sample inside (central, as :func:`numpy.gradient` for positions), one-sided at the
+    ends. Sign-invariant (``Log`` picks the representative on ``q_k``'s hemisphere)."""
+    q = np.asarray(q, float)
+    t = np.asarray(t, float).reshape(-1)
+    if q.shape != (t.size, 4) or t.size < 2:
+        raise InputError(f"q, t: expected (T, 4) and (T,) with T >= 2, got {q.shape}, {t.shape}")
+    step = _S3.log(q[:-1], q[1:]) / np.diff(t)[:, None]
+    w = np.empty((t.size, 3))
+    w[0], w[-1] = step[0], step[-1]
+    w[1:-1] = 0.5 * (step[:-1] + step[1:])
+    return w
 
 
 @dataclass(frozen=True)
@@ -60,6 +77,20 @@ class OrientedDemonstration:
         pts = np.hstack([self.positions, self.quaternions, self.velocities, self.angular_velocities])
         frames = tuple(ManifoldFrame.from_pose(M, pose, name=n) for n, pose in zip(("robot", "valve"), self.poses))
         return ManifoldDemonstration(self.t, pts, frames, name=name)
+
+    def subsampled(self, step: int) -> OrientedDemonstration:
+        """Every ``step``-th sample, with the angular velocities *recomputed* on the coarser grid
+        (:func:`angular_velocities` of the kept quaternions). Keeping the fine-grid rates instead would
+        hand a learner rates differenced over ``2 dt`` from noisy quaternions (``SAMPLE_NOISE_DEG``: about
+        0.25 rad/s rms at dt = 0.01 s) while a model that differentiates its own states (``dq/dt`` of the
+        kept quaternions) sees ``step`` times less noise -- not the same data. Linear velocities are the
+        demonstrator's (noise-free positions) and are subsampled."""
+        if isinstance(step, bool) or int(step) != step or step < 1:
+            raise InputError(f"step: expected a positive integer, got {step!r}")
+        k = int(step)
+        t, q = self.t[::k], self.quaternions[::k]
+        return OrientedDemonstration(t, self.positions[::k], self.velocities[::k], q, angular_velocities(q, t),
+                                     self.grip[::k], self.poses, self.turn)
 
 
 def _minjerk(s: np.ndarray) -> np.ndarray:
@@ -137,10 +168,7 @@ def oriented_valve_demonstrations(task, n: int, rng: np.random.Generator, robot=
                 q[k] = -q[k]
         # angular velocities [rad/s] by differences on the manifold, central inside (as numpy.gradient
         # does for the positions' velocities), one-sided at the ends
-        step = _S3.log(q[:-1], q[1:]) / np.diff(t)[:, None]  # world rotation rate over each interval
-        w = np.empty((t.size, 3))
-        w[0], w[-1] = step[0], step[-1]
-        w[1:-1] = 0.5 * (step[:-1] + step[1:])
+        w = angular_velocities(q, t)
         poses = tuple(scene.frames[nm] for nm in task.frame_names)
         out.append(OrientedDemonstration(t, x, xd, q, w, grip, poses, theta))
     return out
