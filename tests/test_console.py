@@ -271,3 +271,18 @@ def test_vertex_clustering_keeps_the_shape_with_fewer_triangles():
     vertices, kept = decimate(v, faces, 0.1)
     assert len(kept) < 0.2 * len(faces) and kept.max() < len(vertices)
     assert np.abs(np.linalg.norm(vertices, axis=1) - 1.0).max() < 0.1  # merged points stay on it (within a cell)
+
+
+def test_the_udp_bridge_drives_while_the_page_clutch_is_released():
+    from teleassist.sim.operators import HandCommand, OperatorCommand
+
+    bridged = OperatorCommand.with_variance(0.0, {"right": HandCommand([0.5, -0.3, 0.2])}, 1e-4)
+    bridge = types.SimpleNamespace(command=lambda t, obs: bridged, spec=lambda: {"kind": "stand-in"})
+    op = ConsoleOperator(["right"], bridge=bridge)
+    obs = _Obs()
+    assert op.command(0.0, obs) is bridged  # no page at all
+    op.submit({"type": "link", "up": True})
+    assert op.command(0.001, obs) is bridged  # page connected, clutch released
+    op.submit({"type": "input", "clutch": True, "axes": [0.0, 0.0, 0.0]})
+    assert np.allclose(op.command(0.002, obs).hands["right"].position, [0.4, -0.3, 0.1])  # the page's clutch wins
+    assert op.spec()["bridge"] == {"kind": "stand-in"}
