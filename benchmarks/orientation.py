@@ -1,7 +1,8 @@
 """Orientation reproduction on the valve task: Riemannian TP-GMM + pose LQT vs the quaternion as a
 Euclidean 4-vector (issue 14's target: the manifold's orientation error >= 30 % below, same run).
 
-Run: ``python3 benchmarks/orientation.py [--seeds 0 1] [--signs continuous|canonical]``.
+Run: ``python3 benchmarks/orientation.py [--seeds 0 1] [--signs continuous|canonical|random]
+[--rates recomputed|fine|fine-both]``.
 
 Data: :func:`teleassist.scenarios.oriented.oriented_valve_demonstrations` (8 demos per seed: 4 to train,
 4 to test), subsampled to ``--step`` x 0.01 s. Both models have the task file's K, reg and R = r I, the
@@ -26,8 +27,9 @@ The earlier -14..-21 % (9.44 vs 8.27, 12.25 vs 10.15) was a defect of this bench
 it subsampled the 0.01 s angular velocities (differenced over 0.02 s from 0.2 deg-noisy quaternions,
 about 0.25 rad/s rms noise) while the Euclidean model's dq/dt was differentiated on the subsampled grid;
 :meth:`~teleassist.scenarios.oriented.OrientedDemonstration.subsampled` now recomputes the rates, so both
-models see the same data (with the Euclidean dq taken from the noisy rates instead, both are equal: seed
-0 9.44 vs 9.45). The rest of the gap is mostly the Euclidean product's radial constraints (see
+models see the same data. ``--rates fine`` reproduces the defect (9.44 vs 8.27, 11.96 vs 10.15);
+``--rates fine-both`` gives both models those noisy rates (Euclidean dq/dt = 1/2 [omega; 0] (x) q): 9.44 vs
+9.45, 11.96 vs 11.40 -- equal within a few per cent again. The rest of the gap is mostly the Euclidean product's radial constraints (see
 notes/orient.md, "Follow-up: the gap"). With each sample's sign drawn at random (``--signs random``, a
 robustness check) the Euclidean model breaks.
 """
@@ -41,12 +43,15 @@ import time
 import numpy as np
 
 
-def euclidean_demo(d):
+def euclidean_demo(d, rates: str = "recomputed"):
     from teleassist.frames import Frame, StateLayout
     from teleassist.learn import Demonstration
     from teleassist.manifold import quat_from_matrix, quat_multiply
 
-    dq = np.gradient(d.quaternions, d.t, axis=0)
+    if rates == "fine-both":  # dq/dt = 1/2 [omega; 0] (x) q from the manifold model's rates: the same numbers in both charts
+        dq = 0.5 * quat_multiply(np.hstack([d.angular_velocities, np.zeros((d.t.size, 1))]), d.quaternions)
+    else:
+        dq = np.gradient(d.quaternions, d.t, axis=0)
     states = np.hstack([d.positions, d.quaternions, d.velocities, dq])
     frames = []
     for name, pose in zip(("robot", "valve"), d.poses):
@@ -61,7 +66,8 @@ def euclidean_demo(d):
     return Demonstration(d.t, states, frames, layout=StateLayout(1, 7, 2))
 
 
-def run(seed: int, signs: str = "continuous", step: int = 4, n_iter: int = 3, n_train: int = 4) -> dict:
+def run(seed: int, signs: str = "continuous", step: int = 4, n_iter: int = 3, n_train: int = 4,
+        rates: str = "recomputed") -> dict:
     from teleassist.control import PoseLQT, double_integrator, solve_lqt
     from teleassist.learn import TPGMM, time_based
     from teleassist.manifold import ManifoldTPGMM, pose_manifold
@@ -75,7 +81,12 @@ def run(seed: int, signs: str = "continuous", step: int = 4, n_iter: int = 3, n_
     def sub(d):
         # angular velocities recomputed on the subsampled grid, as the Euclidean model's dq/dt is: both
         # models see the same data (subsampling the 0.01 s rates gave the manifold model 4x noisier ones)
-        d = d.subsampled(step)
+        if rates in ("fine", "fine-both"):  # the defect, for the record: the 0.01 s rates kept, only subsampled
+            kw = {f.name: getattr(d, f.name)[::step] if f.name in ("t", "positions", "velocities", "quaternions",
+                  "angular_velocities", "grip") else getattr(d, f.name) for f in dataclasses.fields(d)}
+            d = type(d)(**kw)
+        else:
+            d = d.subsampled(step)
         kw = {f.name: getattr(d, f.name) for f in dataclasses.fields(d)}
         if signs == "canonical":
             kw["quaternions"] = kw["quaternions"] * np.where(kw["quaternions"][:, 3:] < 0, -1.0, 1.0)
@@ -93,12 +104,12 @@ def run(seed: int, signs: str = "continuous", step: int = 4, n_iter: int = 3, n_
     tpm = ManifoldTPGMM(pose_manifold(1, velocities=True), K, reg=reg, tol=tpe_tol).fit([d.manifold_demonstration() for d in train])
     t_fit_m = time.process_time() - t0
     t0 = time.process_time()
-    tpe = TPGMM(K, reg=reg).fit([euclidean_demo(d) for d in train])
+    tpe = TPGMM(K, reg=reg).fit([euclidean_demo(d, rates) for d in train])
     t_fit_e = time.process_time() - t0
     rows = []
     for d in test:
         T = d.t.size
-        md, ed = d.manifold_demonstration(), euclidean_demo(d)
+        md, ed = d.manifold_demonstration(), euclidean_demo(d, rates)
         mu, cov = tpm.targets(md.frames, time_based(tpm, T))
         Q = np.linalg.inv(cov)
         plan = PoseLQT(1, dt, T).solve(mu, 0.5 * (Q + np.swapaxes(Q, -1, -2)), r, np.r_[d.positions[0], d.quaternions[0]],
@@ -121,13 +132,17 @@ def main(argv=None) -> int:
     ap.add_argument("--signs", choices=("continuous", "canonical", "random"), default="continuous")
     ap.add_argument("--step", type=int, default=4, help="subsampling of the 0.01 s demonstrations")
     ap.add_argument("--train", type=int, default=4, help="training demonstrations (4 test demonstrations)")
+    ap.add_argument("--rates", choices=("recomputed", "fine", "fine-both"), default="recomputed",
+                    help="angular velocities: recomputed on the subsampled grid (both models, default); fine: the "
+                         "0.01 s rates subsampled for the manifold model (the old defect); fine-both: those rates for "
+                         "both models (Euclidean dq/dt = 1/2 [omega; 0] q)")
     args = ap.parse_args(argv)
-    print(f"signs: {args.signs}; step {args.step} x 0.01 s; {args.train} train / 4 test demos per seed\n")
+    print(f"signs: {args.signs}; rates: {args.rates}; step {args.step} x 0.01 s; {args.train} train / 4 test demos per seed\n")
     print("| seed | manifold [deg] | euclidean [deg] | reduction | manifold, grasp | euclidean, grasp | reduction, grasp |")
     print("|---:|---:|---:|---:|---:|---:|---:|")
     out = []
     for seed in args.seeds:
-        r = run(seed, args.signs, args.step, n_train=args.train)
+        r = run(seed, args.signs, args.step, n_train=args.train, rates=args.rates)
         out.append(r)
         print(f"| {seed} | {r['manifold']:.2f} | {r['euclidean']:.2f} | {1 - r['manifold'] / r['euclidean']:+.0%} "
               f"| {r['manifold_grasp']:.2f} | {r['euclidean_grasp']:.2f} | {1 - r['manifold_grasp'] / r['euclidean_grasp']:+.0%} |",
