@@ -2,12 +2,15 @@
 
     python3 benchmarks/assist.py [--seeds 20] [--tasks valve_turn,bimanual_reach] [--jobs 2]
 
-Rows: success rate, median completion time [s], median final error (valve: degrees from the
-target angle of the valve's own joint; box: metres short of the required lift), median peak
-interaction force at the wrists [N], median operator effort ∫‖Λ u_op‖ dt [m/s] (the operator's
-share of the executed hand acceleration), the largest |τ|/τ_max over all trials, and QP fallbacks.
-Autonomous mode has no operator, so the operator conditions are not repeated for it.
-Conditions come from each task file's [conditions] table.
+Two tables: the reacting operator (a simulated person in closed loop; also passive and absent) and
+the scripted one (open loop: what a recorded script does); each condition of a task file's
+[conditions] names its operator kind. Rows: success rate with its Wilson 95 % interval, median
+completion time [s], median final error (valve: degrees from the target angle of the valve's own
+joint; box: metres short of the required lift), the operator's workload (median device path [m],
+engaged time [s], submovements counted from the device signal), median authority share ∫‖Λ u_op‖ dt
+[m/s] (the operator's share of the executed hand acceleration), median peak interaction force at the
+wrists [N], the largest |τ|/τ_max over all trials, and QP fallbacks. Autonomous mode has no
+operator, so it runs only in the conditions that change the scene (and nominal).
 """
 
 from __future__ import annotations
@@ -17,8 +20,6 @@ import os
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
-
-OPERATOR_CONDITIONS = ("noisy_delayed", "dropout", "other_intent")
 
 
 def _one(job):
@@ -44,7 +45,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
 
     from teleassist.scenarios import load_task
-    from teleassist.scenarios.runner import _aggregate, format_table
+    from teleassist.scenarios.runner import _aggregate, format_table, runs_autonomous, split_rows
 
     seeds = range(2 if args.quick else args.seeds)
     jobs = []
@@ -55,7 +56,7 @@ def main(argv=None) -> int:
             conds = [c for c in conds if c in args.conditions.split(",")]
         for cond in conds:
             for mode in args.modes.split(","):
-                if mode == "autonomous" and cond in OPERATOR_CONDITIONS:
+                if mode == "autonomous" and not runs_autonomous(task, cond):
                     continue
                 jobs += [(name, mode, cond, s, args.robot) for s in seeds]
     t0 = time.perf_counter()
@@ -67,7 +68,12 @@ def main(argv=None) -> int:
                   f"{'ok' if m['success'] else m['reason']}", file=sys.stderr, flush=True)
     label = f" ({args.robot})" if args.robot else ""
     rows = [_aggregate(t + label, mode, c, ms) for (t, c, mode), ms in results.items()]
-    table = format_table(rows)
+    order = {(j[0], j[2], j[1]): k for k, j in enumerate(jobs)}
+    rows.sort(key=lambda r: order.get((r["task"].removesuffix(label), r["condition"], r["mode"]), 0))
+    reacting, scripted = split_rows(rows)
+    table = "Reacting operator (simulated person in closed loop), passive and absent:\n\n" + format_table(reacting)
+    if scripted:
+        table += "\n\nScripted operator (open loop):\n\n" + format_table(scripted)
     print(table)
     print(f"\n{len(jobs)} trials in {time.perf_counter() - t0:.0f} s with {args.jobs} processes")
     if args.out:

@@ -27,7 +27,7 @@ plot_demonstrations(demos, out / "demonstrations.png", model=model)
 trial = run_trial(task, "shared", seed=3, condition="noisy_delayed", model=model)
 m = trial.metrics
 print(f"success: {m['success']}, valve turned {m['final_angle_deg']:.1f}° (target {m['target_deg']:.0f}°), "
-      f"peak wrist force {m['peak_force']:.1f} N, operator effort {m['operator_effort']:.2f} m/s")
+      f"peak wrist force {m['peak_force']:.1f} N, operator authority share {m['authority_share']:.2f} m/s")
 trial.log.save(out / "run.npz")
 static_html(trial.log, out / "replay.html", fps=20)
 plot_log(trial.log, out / "plots")

@@ -105,7 +105,7 @@ def test_closed_loop_stiffness_stays_in_the_robot_safe_range(valve_autonomous, t
 
 
 def test_shared_mode_succeeds_with_a_noisy_delayed_operator(valve, talos, valve_model):
-    trial = run_trial(valve, "shared", 1, "noisy_delayed", robot=talos, model=valve_model)
+    trial = run_trial(valve, "shared", 1, "scripted_noisy_delayed", robot=talos, model=valve_model)
     assert trial.metrics["success"], trial.metrics
     log = trial.log
     assert np.nanmax(np.asarray(log["authority"])) > 0.05  # the operator did share authority
@@ -113,7 +113,7 @@ def test_shared_mode_succeeds_with_a_noisy_delayed_operator(valve, talos, valve_
 
 
 def test_dropout_goes_autonomous_and_authority_returns_without_a_jump(valve, talos, valve_model):
-    trial = run_trial(valve, "shared", 2, "dropout", robot=talos, model=valve_model)
+    trial = run_trial(valve, "shared", 2, "scripted_dropout", robot=talos, model=valve_model)
     log = trial.log
     t = np.asarray(log["t"])
     up = np.asarray(log["link_up"], dtype=bool)

@@ -118,7 +118,7 @@ def test_demonstrations_vary_in_speed_and_start():
         ("min_rate = 0.2", "min_rate = 50", "model.min_rate", "(0, 1]"),
         ("dropouts = [[3.0, 5.0]]", "dropouts = [[5.0, 3.0]]", "conditions.dropout.dropouts", "start < end"),
         ('out_of_range = { scene = "out" }', 'out_of_range = { scene = "far" }', "conditions.out_of_range.scene", "'in' or 'out'"),
-        ("other_intent = { turn_deg = 120.0 }", 'other_intent = { turn_deg = "a lot" }', "conditions.other_intent.turn_deg", "angle"),
+        ("other_intent = { turn_deg = 120.0,", 'other_intent = { turn_deg = "a lot",', "conditions.other_intent.turn_deg", "angle"),
     ],
 )
 def test_a_value_of_the_wrong_type_or_range_is_an_error_where_it_enters(tmp_path, old, new, field, words):

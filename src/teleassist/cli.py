@@ -186,13 +186,19 @@ def cmd_fit(args: argparse.Namespace) -> int:
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from .scenarios import load_task
-    from .scenarios.runner import evaluate, format_table
+    from .scenarios.runner import evaluate, format_table, split_rows
 
     task = load_task(args.task)
     modes = args.modes.split(",")
     conditions = args.conditions.split(",") if args.conditions else None
     rows = evaluate(task, modes, conditions, range(args.seeds), progress=args.verbose)
-    table = format_table(rows)
+    reacting, scripted = split_rows(rows)
+    parts = []
+    if reacting:
+        parts.append("Reacting operator (simulated person in closed loop), passive and absent:\n\n" + format_table(reacting))
+    if scripted:
+        parts.append("Scripted operator (open loop):\n\n" + format_table(scripted))
+    table = "\n\n".join(parts)
     print(table)
     if args.out:
         Path(args.out).write_text(table + "\n")

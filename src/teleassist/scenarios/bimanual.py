@@ -106,9 +106,9 @@ def keyframes(task: "Task", scene: "Scene", rest: np.ndarray, rng: np.random.Gen
 
 
 def operator(task: "Task", scene: "Scene", rng: np.random.Generator, condition: dict, rest: Any):
-    from .operator_factory import scripted_operator
+    from .operator_factory import make_operator
 
-    return scripted_operator(task, scene, rng, condition, rest)
+    return make_operator(task, scene, rng, condition, rest)
 
 
 def success(task: "Task", log: Any, scene: "Scene | None") -> dict:

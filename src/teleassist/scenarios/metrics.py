@@ -1,4 +1,19 @@
-"""Metrics of a run's log shared by every task (force, torque, operator effort, QP health)."""
+"""Metrics of a run's log shared by every task: force, torque, QP health and the operator's workload.
+
+Workload, as a person would feel it (all from the log, so they work for a simulated, a recorded or a
+live UDP device alike):
+
+* ``device_path`` [m]: length of the path of the master device (``cmd_pos``, its own coordinates; a
+  rate-mode hand counts the displacement it commands, ∫‖v‖ dt), low-passed by a 0.1 s moving average
+  first (sensor noise and tremor above ~10 Hz are not work), summed over hands, while the link is up.
+* ``engaged_time`` [s]: how long the clutch / dead-man switch was held (``engaged``).
+* ``submovements``: corrective submovements counted *from the device signal*: onsets where the device
+  speed (0.1 s centred differences of the smoothed path) rises above 0.03 m/s after having fallen
+  below 0.01 m/s. (A simulated person's own count is ``submovements_launched``, from the log header.)
+* ``authority_share`` [m/s]: ``∫ ‖Λ u_op‖ dt``, the operator's share of the executed hand
+  acceleration (all of it in teleoperation). It is *not* the operator's work: it is the authority
+  weight times whatever the operator commanded (formerly called "operator effort").
+"""
 
 from __future__ import annotations
 
@@ -6,13 +21,86 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["common_metrics"]
+__all__ = ["common_metrics", "workload_metrics", "wilson_interval"]
+
+_SMOOTH = 0.1  # [s] moving average of the device signal
+_V_ON, _V_OFF = 0.03, 0.01  # [m/s] submovement onset / rest speeds
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """Wilson score interval (95 % by default) of a success rate ``successes / n``, as fractions."""
+    if n <= 0:
+        return (float("nan"), float("nan"))
+    p = successes / n
+    den = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return (float(max(0.0, centre - half)), float(min(1.0, centre + half)))
+
+
+def _moving_average(x: np.ndarray, w: int) -> np.ndarray:
+    """Centred moving average of (N, ...) over ``w`` samples (edges: the shorter window)."""
+    if w <= 1 or x.shape[0] < 2:
+        return x
+    c = np.cumsum(np.concatenate([np.zeros((1,) + x.shape[1:]), x]), axis=0)
+    n = x.shape[0]
+    lo = np.clip(np.arange(n) - w // 2, 0, n)
+    hi = np.clip(np.arange(n) + (w - w // 2), 0, n)
+    return (c[hi] - c[lo]) / (hi - lo).reshape((-1,) + (1,) * (x.ndim - 1))
+
+
+def workload_metrics(log: Any) -> dict:
+    """``device_path`` [m], ``engaged_time`` [s], ``submovements`` (see the module docstring) and
+    ``submovements_launched`` (the simulated person's own count, NaN for another operator)."""
+    t = np.asarray(log["t"], dtype=float)
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 1e-3
+    out = dict(device_path=0.0, engaged_time=0.0, submovements=0, submovements_launched=float("nan"))
+    if "engaged" in log:
+        out["engaged_time"] = float(np.sum(np.asarray(log["engaged"], dtype=bool)) * dt)
+    elif "link_up" in log:
+        out["engaged_time"] = float(np.sum(np.asarray(log["link_up"], dtype=bool)) * dt)
+    spec = log.header.get("operator") if hasattr(log, "header") else None
+    if isinstance(spec, dict) and "submovements" in spec:
+        out["submovements_launched"] = float(spec["submovements"])
+    if "cmd_pos" not in log or "link_up" not in log:
+        return out
+    pos = np.asarray(log["cmd_pos"], dtype=float)  # (N, H, 3)
+    up = np.asarray(log["link_up"], dtype=bool)
+    mode = np.asarray(log["cmd_mode"], dtype=float) if "cmd_mode" in log else np.zeros(pos.shape[:2])
+    if "cmd_vel" in log:  # rate hands: the device "position" is the integrated rate command
+        vel = np.nan_to_num(np.asarray(log["cmd_vel"], dtype=float))
+        rate = (mode == 2)[..., None]
+        pos = np.where(rate, np.cumsum(vel * dt, axis=0), pos)
+    w = max(1, int(round(_SMOOTH / dt)))
+    half = max(1, w // 2)
+    path = 0.0
+    speed = np.zeros(pos.shape[0])  # the fastest hand's device speed [m/s] (0 where unknown)
+    for i in range(pos.shape[1]):
+        # contiguous runs of ticks with the link up and a finite reading of this hand's device
+        ok = up & np.all(np.isfinite(pos[:, i]), axis=1)
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], ok.astype(int), [0]])))
+        for a, b in zip(edges[::2], edges[1::2]):
+            seg = _moving_average(pos[a:b, i], w)  # (n, 3)
+            path += float(np.sum(np.linalg.norm(np.diff(seg, axis=0), axis=-1)))
+            if seg.shape[0] > 2 * half:
+                sp = np.linalg.norm(seg[2 * half :] - seg[: -2 * half], axis=-1) / (2 * half * dt)
+                speed[a + half : b - half] = np.maximum(speed[a + half : b - half], sp)
+    count, armed = 0, True
+    for sp in speed:
+        if armed and sp > _V_ON:
+            count += 1
+            armed = False
+        elif sp < _V_OFF:
+            armed = True
+    out["device_path"], out["submovements"] = path, count
+    return out
 
 
 def common_metrics(log: Any, tau_max: np.ndarray | None = None) -> dict:
-    """Peak interaction force [N], max |τ|/τ_max, operator effort [m/s], command gap [m·s], QP fallbacks.
+    """Peak interaction force [N], max |τ|/τ_max, authority share [m/s], command gap [m·s], QP
+    fallbacks, and the workload (:func:`workload_metrics`).
 
-    Operator effort is the integral of the norm of the operator's share of the executed hand
+    The authority share is the integral of the norm of the operator's share of the executed hand
     acceleration, ``∫ ‖Λ u_op‖ dt`` [m/s]: all of the motion in teleoperation, none in autonomous
     mode, the part the model leaves to the operator in shared mode. The command gap is the integral,
     over the ticks where the link is up, of the distance between where the operator commanded the
@@ -39,4 +127,6 @@ def common_metrics(log: Any, tau_max: np.ndarray | None = None) -> dict:
         g = np.where(np.isfinite(g), g, 0.0)
         gap = float(np.sum(g[up]) * dt)
     fallbacks = int(np.sum(np.asarray(log["qp_ok"]) < 0.5)) if "qp_ok" in log else 0
-    return dict(peak_force=peak_force, max_torque_ratio=max_ratio, operator_effort=effort, command_gap=gap, qp_fallbacks=fallbacks, duration=float(t[-1] - t[0] + dt) if t.size else 0.0)
+    out = dict(peak_force=peak_force, max_torque_ratio=max_ratio, authority_share=effort, command_gap=gap, qp_fallbacks=fallbacks, duration=float(t[-1] - t[0] + dt) if t.size else 0.0)
+    out.update(workload_metrics(log))
+    return out

@@ -1,4 +1,10 @@
-"""Scripted operators for a task's scene and an evaluation condition (from the task file)."""
+"""Operators for a task's scene and an evaluation condition (from the task file).
+
+:func:`make_operator` picks the kind the condition names (``operator = "reacting" | "scripted" |
+"passive" | "absent"``, default ``"reacting"``): :func:`reacting_operator` (a simulated person in
+closed loop, :mod:`teleassist.sim.person`), :func:`scripted_operator` (open-loop waypoints), or a
+passive / absent one.
+"""
 
 from __future__ import annotations
 
@@ -11,7 +17,12 @@ from ..errors import ConfigError
 if TYPE_CHECKING:  # pragma: no cover
     from .task import Scene, Task
 
-__all__ = ["scripted_operator"]
+__all__ = ["make_operator", "person_intent", "reacting_operator", "scripted_operator"]
+
+#: goal tolerances of the reacting operator's intent [m]: where the gripper must close (the world
+#: engages a grasp within 3 cm), along a turn and where it opens (about the task's 15° at a 0.1 m
+#: rim), and at via / final points (a person does not aim a pre-grasp or a rest pose precisely)
+_TOL_GRASP, _TOL_ARC, _TOL_VIA, _TOL_END = 0.012, 0.025, 0.03, 0.04
 
 _ARC_PIECES = 4  # a curved segment of the intent is given to the operator as this many via points
 
@@ -57,3 +68,75 @@ def scripted_operator(task: "Task", intent: "Scene", rng: np.random.Generator, c
         variance=float(settings.get("variance", 1e-4)),
         start={h: kf.points[0, i] for i, h in enumerate(task.hands)},
     )
+
+
+def make_operator(task: "Task", intent: "Scene", rng: np.random.Generator, condition: dict, rest: Any):
+    """The operator of kind ``condition["operator"]`` (default ``"reacting"``) for ``intent`` (the
+    scene as the operator wants it done)."""
+    kind = condition.get("operator", "reacting")
+    if kind == "scripted":
+        return scripted_operator(task, intent, rng, condition, rest)
+    if kind in ("passive", "absent"):
+        from ..sim.person import AbsentOperator, PassiveOperator
+
+        settings = dict(task.person_settings)
+        settings.update({k: v for k, v in condition.items() if k in ("variance", "dropouts")})
+        cls = PassiveOperator if kind == "passive" else AbsentOperator
+        return cls(task.hands, variance=float(settings.get("variance", 1e-4)), dropouts=[tuple(d) for d in settings.get("dropouts", [])])
+    if kind == "reacting":
+        return reacting_operator(task, intent, rng, condition, rest)
+    raise ConfigError(task.source, "conditions.operator", f"unknown operator kind {kind!r}")
+
+
+def person_intent(task: "Task", intent: "Scene", rng: np.random.Generator, rest: Any = None) -> list:
+    """The reacting operator's goals for ``intent``: the task's scripted key points in order (holds
+    merged), curved segments (the valve's rim) as ``_ARC_PIECES`` goals, each goal asking for the
+    gripper state of the segment that ends there."""
+    from ..sim.person import Goal
+
+    rest = task.rest_positions() if rest is None else np.asarray(rest, dtype=float)
+    kf = task.keyframes(intent, rest, rng, speed=1.0)
+    n = kf.points.shape[0]
+    raw: list[tuple[np.ndarray, bool, bool]] = []  # (positions (H, 3), grasp, on an arc)
+    for i in range(n - 1):
+        grasp = bool(kf.grip[i] > 0.5)
+        if i in kf.arcs:
+            for k in range(_ARC_PIECES):
+                raw.append((np.asarray(kf.arcs[i]((k + 1) / _ARC_PIECES), float).reshape(len(task.hands), 3), grasp, True))
+        else:
+            raw.append((kf.points[i + 1].copy(), grasp, False))
+    if len(raw) > 2 and not raw[-1][1] and not raw[-2][1]:
+        raw = raw[:-1]  # the way home after the task is done is not part of what the person wants
+    merged: list[list] = []
+    for pos, grasp, arc in raw:  # a hold (same point) only changes the gripper: one goal
+        if merged and np.max(np.abs(merged[-1][0] - pos)) < 1e-4:
+            merged[-1][1] = grasp
+            continue
+        merged.append([pos, grasp, arc])
+    goals = []
+    prev = False
+    for k, (pos, grasp, arc) in enumerate(merged):
+        last = k == len(merged) - 1
+        if grasp != prev:
+            tol, via = (_TOL_GRASP if grasp else _TOL_ARC), False
+        elif arc:
+            tol, via = _TOL_ARC, False
+        else:
+            tol, via = (_TOL_END, False) if last else (_TOL_VIA, True)
+        goals.append(Goal({h: pos[i] for i, h in enumerate(task.hands)}, grasp, tol, via))
+        prev = grasp
+    return goals
+
+
+def reacting_operator(task: "Task", intent: "Scene", rng: np.random.Generator, condition: dict, rest: Any):
+    """A :class:`~teleassist.sim.person.ReactingOperator` whose intent is :func:`person_intent` of
+    ``intent``, with the task's ``[person]`` settings overridden by the ``condition``'s."""
+    from ..sim.person import ReactingOperator
+    from .task import _PERSON_KEYS
+
+    settings = dict(task.person_settings)
+    settings.update({k: v for k, v in condition.items() if k in _PERSON_KEYS})
+    goals = person_intent(task, intent, rng, rest)
+    kwargs = {k: (float(v) if k not in ("engagement", "dropouts") else v) for k, v in settings.items()}
+    kwargs["dropouts"] = [tuple(d) for d in settings.get("dropouts", [])]
+    return ReactingOperator(goals, task.hands, rng=rng, **kwargs)

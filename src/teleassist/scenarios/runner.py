@@ -18,9 +18,10 @@ import numpy as np
 
 from ..assistant import Assistant, TaskModel
 from ..errors import InputError
+from .metrics import wilson_interval
 from .task import Scene, Task, load_task
 
-__all__ = ["AssistantController", "Trial", "evaluate", "fit_model", "format_table", "run_trial"]
+__all__ = ["AssistantController", "Trial", "evaluate", "fit_model", "format_table", "run_trial", "runs_autonomous", "split_rows"]
 
 
 class AssistantController:
@@ -113,8 +114,14 @@ def run_trial(
         world = World(robot, task.objects(scene), control_dt=1e-3)
     assistant = Assistant(model, robot, mode=mode, control_dt=world.control_dt)
     controller = AssistantController(assistant, scene, observer)
+    operator_label = "none"
     if operator is None and mode != "autonomous":
         operator = task.operator(scene, rng, condition)
+        operator_label = task.operator_kind(condition)
+    elif operator is not None:
+        operator_label = type(operator).__name__
+    if hasattr(operator, "expect_assistance"):
+        operator.expect_assistance(mode != "teleop")  # a person knows whether the robot assists
     target = task.impl.target_turn(task, scene, cond) if hasattr(task.impl, "target_turn") else None
     duration = task.duration if duration is None else float(duration)
     op_end = _operator_end(operator)
@@ -124,7 +131,10 @@ def run_trial(
     def stop(obs) -> str | None:
         """Stop 1 s after both the model's phase and the operator's script are over."""
         done_model = assistant.phase >= 1.0 or mode == "teleop"
-        done_op = operator is None or mode == "autonomous" or (op_end is not None and obs.t >= op_end)
+        if hasattr(operator, "finished"):  # a reacting person: done when it has seen its intent reached
+            done_op = mode == "autonomous" or operator.finished(obs.t)
+        else:
+            done_op = operator is None or mode == "autonomous" or (op_end is not None and obs.t >= op_end)
         if not (early_stop and done_model and done_op):
             return None
         if not finished:
@@ -145,14 +155,14 @@ def run_trial(
         header["target_turn"] = float(target)
     log = run(world, controller, operator, duration, seed=seed, stop=stop, progress=progress, header=header, realtime=realtime)
     metrics = task.success(log, scene)
-    metrics.update(task=task.name, mode=mode, condition=condition, seed=seed)
+    metrics.update(task=task.name, mode=mode, condition=condition, seed=seed, operator=operator_label)
     return Trial(log, scene, metrics)
 
 
 def _operator_end(operator: Any) -> float | None:
     """When a scripted operator's intent is over (+ latency + 0.5 s to settle) [s]."""
     intent = getattr(operator, "intent", None)
-    if not intent:
+    if not intent or not isinstance(intent, dict):
         return None
     ends = [sum(w.duration + w.hold for w in wps) for wps in intent.values()]
     return max(ends) + float(getattr(operator, "latency", 0.0)) + 0.5
@@ -172,8 +182,8 @@ def evaluate(
     rows = []
     for cond in conditions:
         for mode in modes:
-            if mode == "autonomous" and cond in ("noisy_delayed", "dropout", "other_intent"):
-                continue  # no operator in the loop: identical to nominal
+            if mode == "autonomous" and not runs_autonomous(task, cond):
+                continue  # no operator in the loop: identical to nominal (or to another condition)
             trials = []
             for s in seeds:
                 trials.append(run_trial(task, mode, s, cond).metrics)
@@ -184,36 +194,68 @@ def evaluate(
     return rows
 
 
+def runs_autonomous(task: Task, condition: str) -> bool:
+    """Whether autonomous mode is worth running in ``condition``: only when the condition changes
+    something beside the operator (the scene), and once (in the reacting operator's table)."""
+    if condition == "nominal":
+        return True
+    cond = task.conditions[condition]
+    return task.operator_kind(condition) == "reacting" and "scene" in cond
+
+
+def split_rows(rows: list[dict]) -> tuple[list[dict], list[dict]]:
+    """The rows of the reacting / passive / absent operator (first table) and of the scripted one
+    (second table); autonomous rows go with the first."""
+    scripted = [r for r in rows if r.get("operator") == "scripted"]
+    return [r for r in rows if r.get("operator") != "scripted"], scripted
+
+
 def _aggregate(task: str, mode: str, cond: str, trials: list[dict]) -> dict:
     def med(key: str) -> float:
         vals = np.array([t.get(key, math.nan) for t in trials], dtype=float)
         vals = vals[np.isfinite(vals)]
         return float(np.median(vals)) if vals.size else math.nan
 
+    k = int(np.sum([bool(t["success"]) for t in trials]))
+    lo, hi = wilson_interval(k, len(trials))
+    ops = sorted({str(t.get("operator", "?")) for t in trials})
     return dict(
         task=task,
         condition=cond,
         mode=mode,
+        operator=ops[0] if len(ops) == 1 else "/".join(ops),
         n=len(trials),
-        success_rate=float(np.mean([t["success"] for t in trials])),
+        success_rate=k / len(trials) if trials else math.nan,
+        success_low=lo,
+        success_high=hi,
         completion_time=med("completion_time"),
         final_error=med("final_error"),
+        device_path=med("device_path"),
+        engaged_time=med("engaged_time"),
+        submovements=med("submovements"),
+        authority_share=med("authority_share"),
         peak_force=med("peak_force"),
-        operator_effort=med("operator_effort"),
         max_torque_ratio=float(np.nanmax([t["max_torque_ratio"] for t in trials])),
         qp_fallbacks=int(np.sum([t["qp_fallbacks"] for t in trials])),
     )
 
 
 def format_table(rows: list[dict]) -> str:
-    """A markdown table of :func:`evaluate`'s rows."""
-    head = "| task | condition | mode | n | success | time [s] | final error | peak force [N] | operator effort [m/s] | max τ/τmax | QP fallbacks |"
-    sep = "|" + "---|" * 11
+    """A markdown table of :func:`evaluate`'s rows. Success with its Wilson 95 % interval; time,
+    error and workload columns are medians over the trials (time over the successful ones)."""
+    head = (
+        "| task | condition | operator | mode | n | success [95 % CI] | time [s] | final error | device path [m] | "
+        "engaged [s] | submovements | authority share [m/s] | peak force [N] | max τ/τmax | QP fallbacks |"
+    )
+    sep = "|" + "---|" * 15
     lines = [head, sep]
     for r in rows:
+        lo, hi = r.get("success_low", math.nan), r.get("success_high", math.nan)
         lines.append(
-            f"| {r['task']} | {r['condition']} | {r['mode']} | {r['n']} | {100 * r['success_rate']:.0f} % | "
-            f"{r['completion_time']:.1f} | {r['final_error']:.3g} | {r['peak_force']:.1f} | {r['operator_effort']:.2f} | "
+            f"| {r['task']} | {r['condition']} | {r.get('operator', '?')} | {r['mode']} | {r['n']} | "
+            f"{100 * r['success_rate']:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}] | "
+            f"{r['completion_time']:.1f} | {r['final_error']:.3g} | {r['device_path']:.2f} | {r['engaged_time']:.1f} | "
+            f"{r['submovements']:.0f} | {r['authority_share']:.2f} | {r['peak_force']:.1f} | "
             f"{r['max_torque_ratio']:.2f} | {r['qp_fallbacks']} |"
         )
     return "\n".join(lines)

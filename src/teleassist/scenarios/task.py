@@ -146,9 +146,14 @@ def _rotation(yaw: float, pitch: float) -> np.ndarray:
 #: module adds its own with ``KEYS`` (same form). A key not listed is rejected with the closest valid
 #: name: a misspelt key must not be silently ignored. Add a key here when the code starts reading it.
 _OPERATOR_KEYS = ("speed", "noise", "tremor", "latency", "dropouts", "bias", "variance")
+#: the reacting operator's settings ([person] and per condition; teleassist.sim.person.ReactingOperator)
+_PERSON_KEYS = ("delay", "perception_noise", "depth_noise", "fixation", "threshold", "motor_cv", "fitts_a", "fitts_b", "min_duration",
+                "max_duration", "max_speed", "refractory", "engagement", "patience", "progress_speed", "variance", "dropouts")
+#: which operator a condition runs with ("operator" key of a condition; default "reacting")
+OPERATOR_KINDS = ("reacting", "scripted", "passive", "absent")
 KEYS: dict[str, tuple[str, ...]] = {
     "": ("name", "kind", "description", "robot", "hands", "frames", "duration", "scene", "object", "demonstrations",
-         "model", "sharing", "operator", "conditions", "success"),
+         "model", "sharing", "operator", "person", "conditions", "success"),
     "scene": ("in", "out"),
     "scene.in": ("position_min", "position_max", "yaw_deg", "pitch_deg"),
     "scene.out": ("position_min", "position_max", "yaw_deg", "pitch_deg"),
@@ -157,7 +162,8 @@ KEYS: dict[str, tuple[str, ...]] = {
               "min_rate", "load_compensation"),
     "sharing": ("operator_variance", "ramp_time"),
     "operator": _OPERATOR_KEYS,
-    "conditions.*": _OPERATOR_KEYS + ("scene",),
+    "person": _PERSON_KEYS,
+    "conditions.*": tuple(dict.fromkeys(_OPERATOR_KEYS + _PERSON_KEYS + ("scene", "operator"))),
     "object": (),
     "success": (),
 }
@@ -378,6 +384,7 @@ class Task:
         r.number("demonstrations", "noise", 0.0, nonneg=True)
         self.object = dict(r.table("object"))
         self.operator_settings = dict(r.table("operator", required=False))
+        self.person_settings = dict(r.table("person", required=False))
         self.conditions = {"nominal": {}}
         for name, cond in r.table("conditions", required=False).items():
             if not isinstance(cond, Mapping):
@@ -386,8 +393,13 @@ class Task:
         self.success_settings = dict(r.table("success"))
         self.reader = r
         _check_operator(r, "operator", self.operator_settings)
+        _check_person(r, "person", self.person_settings)
         for name, cond in self.conditions.items():
             _check_operator(r, f"conditions.{name}", cond)
+            _check_person(r, f"conditions.{name}", cond)
+            kind = cond.get("operator", "reacting")
+            if kind not in OPERATOR_KINDS:
+                raise ConfigError(path, f"conditions.{name}.operator", f"expected one of {list(OPERATOR_KINDS)}, got {kind!r}")
             if "scene" in cond and cond["scene"] not in self.scene_ranges:
                 raise ConfigError(path, f"conditions.{name}.scene", f"expected 'in' or 'out', got {cond['scene']!r}")
         self.impl.validate(self)
@@ -466,11 +478,25 @@ class Task:
         """The simulated objects of a scene (teleassist.sim.objects)."""
         return self.impl.objects(self, scene)
 
-    def operator(self, scene: Scene, rng: np.random.Generator, condition: str = "nominal", rest: np.ndarray | None = None):
-        """A scripted operator for ``scene`` under an evaluation ``condition`` of the task file."""
+    def operator_kind(self, condition: str = "nominal") -> str:
+        """Which operator the ``condition`` runs with: ``"reacting"`` (default; a simulated person in
+        closed loop, :mod:`teleassist.sim.person`), ``"scripted"`` (open loop), ``"passive"`` or
+        ``"absent"``."""
         if condition not in self.conditions:
             raise InputError(f"condition: unknown {condition!r}; the task has {sorted(self.conditions)}")
-        return self.impl.operator(self, scene, rng, self.conditions[condition], rest)
+        return str(self.conditions[condition].get("operator", "reacting"))
+
+    def operator(
+        self, scene: Scene, rng: np.random.Generator, condition: str = "nominal", rest: np.ndarray | None = None, kind: str | None = None
+    ):
+        """The operator for ``scene`` under an evaluation ``condition`` of the task file (its kind from
+        the condition, or ``kind``: one of ``OPERATOR_KINDS``)."""
+        kind = self.operator_kind(condition) if kind is None else kind
+        if kind not in OPERATOR_KINDS:
+            raise InputError(f"kind: expected one of {list(OPERATOR_KINDS)}, got {kind!r}")
+        cond = dict(self.conditions[condition])
+        cond["operator"] = kind
+        return self.impl.operator(self, scene, rng, cond, rest)
 
     def success(self, log: Any, scene: Scene | None = None) -> dict:
         """Success and metrics of a run's log: ``{"success": bool, "reason": str, ...}``."""
@@ -517,6 +543,20 @@ def _check_operator(r: _Reader, name: str, settings: Mapping) -> None:
         v = settings["bias"]
         if not (isinstance(v, list) and len(v) == 3 and all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v)):
             raise ConfigError(path, f"{name}.bias", f"expected 3 finite numbers [m], got {v!r}")
+
+
+def _check_person(r: _Reader, name: str, settings: Mapping) -> None:
+    """The reacting operator's settings ([person] or a condition's), checked where they enter."""
+    from ..sim.person import ENGAGEMENT_POLICIES
+
+    for key in _PERSON_KEYS:
+        if key in ("engagement", "dropouts", "variance") or key not in settings:
+            continue
+        v = settings[key]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
+            raise ConfigError(r.path, f"{name}.{key}", f"expected a finite number >= 0, got {v!r}")
+    if "engagement" in settings and settings["engagement"] not in ENGAGEMENT_POLICIES:
+        raise ConfigError(r.path, f"{name}.engagement", f"expected one of {list(ENGAGEMENT_POLICIES)}, got {settings['engagement']!r}")
 
 
 def load_task(name_or_path: str | os.PathLike) -> Task:

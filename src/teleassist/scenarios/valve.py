@@ -142,13 +142,13 @@ def keyframes(task: "Task", scene: "Scene", rest: np.ndarray, rng: np.random.Gen
 
 
 def operator(task: "Task", scene: "Scene", rng: np.random.Generator, condition: dict, rest: Any):
-    from .operator_factory import scripted_operator
+    from .operator_factory import make_operator
 
     params = dict(scene.params)
     if "turn_deg" in condition:
         params["turn"] = math.radians(float(condition["turn_deg"]))
     intent = type(scene)(scene.frames, params, scene.range)
-    return scripted_operator(task, intent, rng, condition, rest)
+    return make_operator(task, intent, rng, condition, rest)
 
 
 def target_turn(task: "Task", scene: "Scene", condition: dict | None = None) -> float:

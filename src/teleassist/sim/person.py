@@ -1,0 +1,441 @@
+"""A simulated person at the master device, in closed loop with what it sees.
+
+:class:`ReactingOperator` watches the robot through a visual delay, compares what it sees with what it
+wants (its *intent*: a sequence of :class:`Goal` per hand, with grasp requests) and, when the error it
+perceives exceeds a threshold, makes a corrective minimum-jerk submovement of the device; otherwise it
+rests. With the ``"clutch"`` engagement policy it lets go of the clutch while the robot does what it
+wants and takes it again when it does not. :class:`PassiveOperator` holds the device still (engaged);
+:class:`AbsentOperator` never presses the clutch. All are deterministic for a seeded
+``numpy.random.Generator`` (every draw comes from it, in tick order).
+
+The device is an *indexed* position master (``HandCommand.mode = "indexed"``): its own coordinates
+(axes of the world) start at the hand's position; what moves the hand is the device's displacement
+since the clutch was pressed. So a person who lets go while the robot moves on and takes over later
+corrects from where the hand is, as with a real master.
+
+Where each number comes from (defaults; the task file may override them per condition):
+
+* ``delay`` = 0.2 s, visual feedback delay: corrections of a seen error start 0.15–0.25 s after it
+  (Keele & Posner 1968, J. Exp. Psychol. 77: 155–158, ~190–260 ms; Carlton 1981, J. Exp. Psychol.
+  HPP 7: 1019–1030, ~135 ms for a seen hand; Miall, Weir, Wolpert & Stein 1993, J. Motor Behav. 25:
+  203–216, the ~0.2 s delay that a Smith predictor must bridge).
+* Intermittent correction (Craik 1947, Br. J. Psychol. 38: 56–61 and 142–148, corrections at about
+  2 Hz with a refractory time between them; Miall et al. 1993; Gawthrop, Loram, Lakie & Gollee 2011,
+  Biol. Cybern. 104: 31–51, event-driven intermittent control with a threshold): a submovement is
+  launched only when the perceived error exceeds ``threshold`` and the outcome of the previous one
+  has been seen (``delay`` + ``refractory`` = 0.15 s after it ended: the psychological refractory
+  period, Welford 1952).
+* Submovements are minimum-jerk (Flash & Hogan 1985, J. Neurosci. 5: 1688–1703) with a duration
+  from Fitts' law in Shannon's form (Fitts 1954; MacKenzie 1992) ``T = a + b log2(A/W + 1)``,
+  ``a`` = 0.1 s, ``b`` = 0.1 s/bit, clipped to [0.2, 0.6] s, the range of the submovements of aimed
+  movements (Meyer, Abrams, Kornblum, Wright & Smith 1988, Psychol. Rev. 95: 340–370; Novak, Miller &
+  Houk 2002: primary submovements 0.2–0.6 s) and at least ``1.875 A / max_speed`` so that the peak
+  speed stays below ``max_speed`` = 0.8 m/s (reaching peak hand speeds 0.5–1.5 m/s; Morasso 1981).
+  A longer distance is covered by several submovements.
+* Signal-dependent motor noise (Harris & Wolpert 1998, Nature 394: 780–784; van Beers, Haggard &
+  Wolpert 2004, J. Neurophysiol. 91: 1050–1063): the endpoint of a submovement of amplitude A is off
+  by a Gaussian of standard deviation ``motor_cv · A`` per axis, ``motor_cv`` = 0.07 (coefficient of
+  variation 0.05–0.1 in those studies).
+* Perception noise ``perception_noise`` = 2 mm per axis on the seen hand positions (visual
+  localization of the hand at arm's length, a few mm: van Beers, Sittig & Denier van der Gon 1999,
+  J. Neurophysiol. 81: 1355–1364), plus ``depth_noise`` = 1 cm along ``view_axis`` (the camera's
+  optical axis, default the robot's forward x): the person sees the robot through its head camera,
+  where depth comes from weak monocular cues and is judged several times worse than direction (van
+  Beers et al. 1999 already find depth 2–3× worse with direct binocular vision; a camera image loses
+  the binocular cues: a modelling choice, not a measured constant). Drawn per fixation (every
+  ``fixation`` = 0.1 s) and held in between.
+* ``patience`` = 1.0 s: how long the robot may seem not to progress before a person who let go
+  takes over: longer than the pauses the task's demonstrations contain (grasp and release holds of
+  0.4–0.5 s, up to 0.63 s at the slowest demonstrated speed), so that a demonstrated pause is not
+  taken for a stuck robot. A modelling choice, not a measured constant.
+* The person knows whether the robot assists (:meth:`ReactingOperator.expect_assistance`): in
+  teleoperation it holds the clutch from the start (the robot would not move by itself); with
+  assistance a ``"clutch"`` person starts by watching.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+from dataclasses import dataclass, field
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from ..errors import InputError
+from .operators import HandCommand, Operator, OperatorCommand, _covariance, _intervals, _vec3
+
+__all__ = ["Goal", "ReactingOperator", "PassiveOperator", "AbsentOperator", "ENGAGEMENT_POLICIES"]
+
+ENGAGEMENT_POLICIES = ("always", "clutch")
+
+
+@dataclass(frozen=True)
+class Goal:
+    """One goal of a person's intent: where each hand should be and what its gripper should do.
+
+    ``positions``: hand name → (3,) [m, world]. ``grasp``: ``True`` (the hands must hold), ``False``
+    (must be free) or ``None`` (no request). ``tolerance`` [m]: reached when every seen hand is this
+    close (and the seen grasp state is the requested one). ``via``: a via point (passed also when the
+    hand is already closer to the next goal than this goal is: a person does not insist on a via).
+    """
+
+    positions: Mapping[str, np.ndarray]
+    grasp: bool | None = None
+    tolerance: float = 0.015
+    via: bool = False
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.positions, Mapping) or not self.positions:
+            raise InputError("Goal.positions: expected a non-empty mapping hand -> (3,) [m]")
+        object.__setattr__(self, "positions", {h: _vec3(p, f"Goal.positions[{h!r}]") for h, p in self.positions.items()})
+        if not (math.isfinite(float(self.tolerance)) and float(self.tolerance) > 0):
+            raise InputError(f"Goal.tolerance: expected a finite number > 0 [m], got {self.tolerance!r}")
+        if self.grasp is not None and not isinstance(self.grasp, (bool, np.bool_)):
+            raise InputError(f"Goal.grasp: expected True, False or None, got {self.grasp!r}")
+
+
+@dataclass
+class _Submovement:
+    start: np.ndarray  # (H, 3) device [m]
+    end: np.ndarray
+    t0: float
+    duration: float
+
+    def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        s = min(max((t - self.t0) / self.duration, 0.0), 1.0)
+        shape = 10 * s**3 - 15 * s**4 + 6 * s**5
+        dshape = (30 * s**2 - 60 * s**3 + 30 * s**4) / self.duration
+        d = self.end - self.start
+        return self.start + shape * d, dshape * d
+
+
+class _Device:
+    """Common part: the device's state, the link's dropouts, the command."""
+
+    def __init__(self, hands: Sequence[str], variance, dropouts) -> None:
+        self.hands = tuple(hands)
+        if not self.hands:
+            raise InputError("hands: expected at least one hand name")
+        self.dropouts = _intervals(dropouts, "dropouts")
+        if isinstance(variance, Mapping):
+            self.covariance = {h: _covariance(variance[h], f"variance[{h!r}]") for h in self.hands}
+        else:
+            c = _covariance(variance, "variance")
+            self.covariance = {h: c for h in self.hands}
+
+    def link_up(self, t: float) -> bool:
+        return not any(a <= t < b for a, b in self.dropouts)
+
+    def _command(self, t: float, device: np.ndarray, velocity: np.ndarray, grasp, engaged: bool) -> OperatorCommand | None:
+        if not self.link_up(t):
+            return None
+        hands = {
+            h: HandCommand(device[i], velocity[i], None, grasp.get(h) if grasp else None, "indexed")
+            for i, h in enumerate(self.hands)
+        }
+        return OperatorCommand(t, hands, self.covariance, engaged)
+
+
+class PassiveOperator(Operator, _Device):
+    """Engaged the whole time, device held still (a person who lets the robot do the task without
+    letting go of the clutch). ``dropouts`` [s] intervals of link loss."""
+
+    engaged = True
+
+    def __init__(self, hands: Sequence[str], *, variance=1e-4, dropouts: Sequence[tuple[float, float]] = ()) -> None:
+        _Device.__init__(self, hands, variance, dropouts)
+        self._device: np.ndarray | None = None
+
+    def reset(self) -> None:
+        self._device = None
+
+    def finished(self, t: float) -> bool:
+        return True
+
+    def spec(self) -> dict:
+        return {"kind": type(self).__name__, "hands": list(self.hands), "dropouts": [list(d) for d in self.dropouts]}
+
+    def command(self, t: float, observation) -> OperatorCommand | None:
+        if self._device is None:
+            self._device = np.stack([observation.hand_pos[observation.hand_index(h)] for h in self.hands])
+        return self._command(t, self._device, np.zeros_like(self._device), None, self.engaged)
+
+
+class AbsentOperator(PassiveOperator):
+    """The link is up but the clutch is never pressed: no input the whole time."""
+
+    engaged = False
+
+
+class ReactingOperator(Operator, _Device):
+    """A simulated person in closed loop with the observation (see the module docstring for the
+    meaning and the source of every parameter).
+
+    Parameters
+    ----------
+    intent : sequence of :class:`Goal` (the task as the person wants it done, in order).
+    rng : numpy.random.Generator (every random draw; never global state).
+    delay : [s] visual feedback delay. perception_noise : [m] std per axis of the seen hand positions.
+    fixation : [s] the perception noise is redrawn this often.
+    threshold : [m] a perceived error above this launches a correction (default: the goal's tolerance).
+    motor_cv : coefficient of variation of a submovement's endpoint (signal-dependent noise).
+    fitts_a : [s], fitts_b : [s/bit] of Fitts' law; min_duration, max_duration : [s] of a submovement.
+    max_speed : [m/s] peak device speed. refractory : [s] after a submovement's outcome is seen.
+    engagement : ``"always"`` (steers the whole time) or ``"clutch"`` (lets go while the robot
+        progresses towards the goal on its own, takes over after ``patience`` [s] when it does not).
+    progress_speed : [m/s] seen hand speed towards the goal that counts as progress.
+    dropouts : ``(start, end)`` intervals [s] of link loss (the person goes on moving the device).
+    variance : the trust ``Sigma_op`` sent along [m²].
+    """
+
+    def __init__(
+        self,
+        intent: Sequence[Goal],
+        hands: Sequence[str] | None = None,
+        *,
+        rng: np.random.Generator,
+        delay: float = 0.2,
+        perception_noise: float = 0.002,
+        depth_noise: float = 0.01,
+        view_axis=(1.0, 0.0, 0.0),
+        fixation: float = 0.1,
+        threshold: float | None = None,
+        motor_cv: float = 0.07,
+        fitts_a: float = 0.1,
+        fitts_b: float = 0.1,
+        min_duration: float = 0.2,
+        max_duration: float = 0.6,
+        max_speed: float = 0.25,
+        refractory: float = 0.15,
+        engagement: str = "clutch",
+        patience: float = 1.0,
+        progress_speed: float = 0.02,
+        dropouts: Sequence[tuple[float, float]] = (),
+        variance=1e-4,
+    ) -> None:
+        intent = tuple(intent)
+        if not intent or not all(isinstance(g, Goal) for g in intent):
+            raise InputError("intent: expected a non-empty sequence of Goal")
+        hands = tuple(intent[0].positions) if hands is None else tuple(hands)
+        for k, g in enumerate(intent):
+            if set(g.positions) != set(hands):
+                raise InputError(f"intent[{k}].positions: expected the hands {list(hands)}, got {sorted(g.positions)}")
+        _Device.__init__(self, hands, variance, dropouts)
+        self.intent = intent
+        if not isinstance(rng, np.random.Generator):
+            raise InputError("rng: a numpy.random.Generator is required")
+        self.rng = rng
+        nums = dict(
+            delay=delay, perception_noise=perception_noise, depth_noise=depth_noise, motor_cv=motor_cv, fitts_a=fitts_a, fitts_b=fitts_b,
+            refractory=refractory, patience=patience, progress_speed=progress_speed,
+        )
+        for name, val in nums.items():
+            if not (math.isfinite(float(val)) and float(val) >= 0):
+                raise InputError(f"{name}: expected a finite number >= 0, got {val!r}")
+            setattr(self, name, float(val))
+        for name, val in (("fixation", fixation), ("min_duration", min_duration), ("max_duration", max_duration), ("max_speed", max_speed)):
+            if not (math.isfinite(float(val)) and float(val) > 0):
+                raise InputError(f"{name}: expected a finite number > 0, got {val!r}")
+            setattr(self, name, float(val))
+        if self.max_duration < self.min_duration:
+            raise InputError("max_duration: must be >= min_duration")
+        axis = _vec3(view_axis, "view_axis")
+        if not np.linalg.norm(axis) > 0:
+            raise InputError("view_axis: expected a non-zero direction")
+        self.view_axis = axis / np.linalg.norm(axis)
+        if threshold is not None and not (math.isfinite(float(threshold)) and float(threshold) > 0):
+            raise InputError(f"threshold: expected a finite number > 0 [m], got {threshold!r}")
+        self.threshold = None if threshold is None else float(threshold)
+        if engagement not in ENGAGEMENT_POLICIES:
+            raise InputError(f"engagement: expected one of {ENGAGEMENT_POLICIES}, got {engagement!r}")
+        self.engagement = engagement
+        self.reset()
+
+    # -- state ------------------------------------------------------------------------------------
+
+    def reset(self) -> None:
+        """Forget what was seen and done (before a new run; the generator is not rewound)."""
+        self._seen: collections.deque = collections.deque()
+        self._device: np.ndarray | None = None
+        self._velocity: np.ndarray | None = None
+        self._move: _Submovement | None = None
+        self._ready_at = 0.0  # no decision before this time [s]
+        self._goal = 0
+        self._assisted = getattr(self, "_assisted", True)
+        self.engaged = self.engagement == "always" or not self._assisted
+        self._unhappy_since: float | None = None
+        self._grip: dict[str, bool] = {}
+        self._noise = None
+        self._next_fixation = -math.inf
+        self.submovements = 0
+        self.takeovers = 0
+        self.done_at: float | None = None
+        self.events: list[tuple] = []  # (t [s], what, goal index, seen error [m]) for inspection
+
+    def spec(self) -> dict:
+        return {
+            "kind": "ReactingOperator",
+            "hands": list(self.hands),
+            "delay": self.delay,
+            "perception_noise": self.perception_noise,
+            "depth_noise": self.depth_noise,
+            "motor_cv": self.motor_cv,
+            "engagement": self.engagement,
+            "patience": self.patience,
+            "max_speed": self.max_speed,
+            "dropouts": [list(d) for d in self.dropouts],
+            "goals": len(self.intent),
+            "goals_reached": self._goal,
+            "submovements": self.submovements,
+            "takeovers": self.takeovers,
+            "done_at": self.done_at,
+        }
+
+    def expect_assistance(self, assisted: bool) -> None:
+        """Tell the person whether the robot assists (shared / autonomous) or not (teleoperation):
+        without assistance a ``"clutch"`` person holds the clutch from the start."""
+        self._assisted = bool(assisted)
+        if self._goal == 0 and self._move is None:
+            self.engaged = self.engagement == "always" or not self._assisted
+
+    def finished(self, t: float) -> bool:
+        """Every goal of the intent seen reached (and the last submovement over)."""
+        return self.done_at is not None and self._move is None
+
+    @property
+    def goal_index(self) -> int:
+        return self._goal
+
+    # -- perception -------------------------------------------------------------------------------
+
+    def _perceive(self, t: float, observation):
+        """The newest snapshot at least ``delay`` old (hand positions, velocities, grasp flags), with
+        the held perception noise; ``None`` before anything is seen."""
+        idx = [observation.hand_index(h) for h in self.hands]
+        grasped = tuple(observation.grasped.get(h) is not None for h in self.hands)
+        self._seen.append((t, observation.hand_pos[idx].copy(), observation.hand_vel[idx].copy(), grasped))
+        snap = None
+        while self._seen and self._seen[0][0] <= t - self.delay + 1e-9:
+            snap = self._seen.popleft()
+        if snap is None:
+            return None
+        self._seen.appendleft(snap)  # it stays the newest old-enough one until a newer one is
+        if t >= self._next_fixation:
+            H = len(self.hands)
+            self._noise = self.rng.normal(0.0, 1.0, (H, 3)) * self.perception_noise
+            self._noise += self.rng.normal(0.0, 1.0, (H, 1)) * self.depth_noise * self.view_axis
+            self._next_fixation = t + self.fixation
+        return snap[1] + self._noise, snap[2], snap[3]
+
+    # -- the intent -------------------------------------------------------------------------------
+
+    def _positions(self, goal: Goal) -> np.ndarray:
+        return np.stack([goal.positions[h] for h in self.hands])
+
+    def _reached(self, k: int, pos: np.ndarray, grasped: tuple) -> bool:
+        g = self.intent[k]
+        if g.grasp is not None and any(bool(s) != bool(g.grasp) for s in grasped):
+            return False
+        return bool(np.linalg.norm(self._positions(g) - pos, axis=1).max() <= g.tolerance)
+
+    def _window(self, k: int) -> range:
+        """Goals ``k`` .. the first goal that is not a via (a via may be skipped: a person does not
+        insist on a via point once the robot is where the via was leading)."""
+        m = k
+        while m < len(self.intent) - 1 and self.intent[m].via:
+            m += 1
+        return range(k, m + 1)
+
+    # -- the loop ---------------------------------------------------------------------------------
+
+    def command(self, t: float, observation) -> OperatorCommand | None:
+        H = len(self.hands)
+        if self._device is None:
+            self._device = np.stack([observation.hand_pos[observation.hand_index(h)] for h in self.hands])
+            self._velocity = np.zeros((H, 3))
+        seen = self._perceive(t, observation)
+        if self._move is not None:
+            self._device, self._velocity = self._move.at(t)
+            if t >= self._move.t0 + self._move.duration:
+                self._move = None
+                self._velocity = np.zeros((H, 3))
+                self._ready_at = t + self.delay + self.refractory
+        if seen is not None:
+            self._decide(t, *seen)
+        return self._command(t, self._device, self._velocity, self._grip if self.engaged else None, self.engaged)
+
+    def _decide(self, t: float, pos: np.ndarray, vel: np.ndarray, grasped: tuple) -> None:
+        while self._goal < len(self.intent):
+            hit = [j for j in self._window(self._goal) if self._reached(j, pos, grasped)]
+            if not hit:
+                break
+            self._goal = hit[-1] + 1
+            self.events.append((t, "goal reached", hit[-1], 0.0))
+        if self._goal >= len(self.intent):
+            if self.done_at is None:
+                self.done_at = t
+            if self.engagement == "clutch" and self._move is None:
+                self.engaged = False
+            return
+        goal = self.intent[self._goal]
+        err = self._positions(goal) - pos  # (H, 3)
+        dist = np.linalg.norm(err, axis=1)
+        threshold = goal.tolerance if self.threshold is None else self.threshold
+        far = dist > threshold
+        # progress: every hand that is not there moves towards the goal (or towards the goal its via
+        # leads to) on its own
+        progress = not far.any()
+        for j in (self._goal, self._window(self._goal)[-1]):
+            e = self._positions(self.intent[j]) - pos
+            d = np.linalg.norm(e, axis=1)
+            towards = np.einsum("hi,hi->h", vel, e) / np.maximum(d, 1e-9)
+            progress = progress or bool(np.all(towards[far] > self.progress_speed))
+        # the gripper: ask for the goal's grasp once the hands are there
+        want_grip = goal.grasp is not None and not far.any()
+        grip_wrong = want_grip and any(bool(s) != bool(goal.grasp) for s in grasped)
+        if want_grip:
+            self._grip = {h: bool(goal.grasp) for h in self.hands}
+        if self._move is not None or t < self._ready_at:
+            return
+        content = (not far.any() and not grip_wrong) or (far.any() and progress)
+        if self.engagement == "clutch":
+            if self.engaged and content and far.any():
+                self.engaged = False  # the robot moves towards the goal by itself: let go
+                self.events.append((t, "release", self._goal, float(dist.max())))
+                self._unhappy_since = None
+                return
+            if not self.engaged:
+                if content:
+                    self._unhappy_since = None
+                    return
+                if self._unhappy_since is None:
+                    self._unhappy_since = t
+                if t - self._unhappy_since < self.patience:
+                    return
+                self.engaged = True  # take over
+                self.events.append((t, "take over", self._goal, float(dist.max())))
+                self.takeovers += 1
+                self._unhappy_since = None
+                if not far.any():
+                    return  # only the gripper is wrong: the grasp request goes out engaged
+        if far.any() and not (self.engagement == "clutch" and progress):
+            self._launch(t, err, 2.0 * goal.tolerance)
+
+    def _launch(self, t: float, err: np.ndarray, width: float) -> None:
+        """A minimum-jerk submovement of the device by the perceived error (with signal-dependent
+        endpoint noise), duration from Fitts' law within [min_duration, max_duration] and the speed
+        bound."""
+        amp = float(np.linalg.norm(err, axis=1).max())
+        a_max = self.max_speed * self.max_duration / 1.875
+        if amp > a_max:
+            err = err * (a_max / amp)
+            amp = a_max
+        T = self.fitts_a + self.fitts_b * math.log2(amp / width + 1.0)
+        T = min(max(T, self.min_duration), self.max_duration)
+        T = max(T, 1.875 * amp / self.max_speed)
+        sd = self.motor_cv * np.linalg.norm(err, axis=1, keepdims=True)
+        end = self._device + err + sd * self.rng.normal(size=err.shape)
+        self._move = _Submovement(self._device.copy(), end, t, T)
+        self.events.append((t, f"submovement {amp:.3f} m in {T:.2f} s", self._goal, amp))
+        self.submovements += 1

@@ -1,0 +1,166 @@
+"""The reacting operator (teleassist.sim.person): closed loop on what it sees, rests when the robot
+does what it wants; passive and absent operators; shared mode finishes with a released clutch or a
+resting device, and the log tells a dropped link from a released clutch."""
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+
+from teleassist.sim.person import AbsentOperator, Goal, PassiveOperator, ReactingOperator
+
+DT = 1e-3
+
+
+@pytest.fixture(scope="module")
+def talos():
+    from teleassist.robot import load_robot
+
+    return load_robot("talos_upper")
+
+
+@pytest.fixture(scope="module")
+def valve():
+    from teleassist.scenarios import load_task
+
+    return load_task("valve_turn")
+
+
+@pytest.fixture(scope="module")
+def valve_model(valve):
+    from teleassist.scenarios.runner import fit_model
+
+    return fit_model(valve)
+
+
+@dataclass
+class _Obs:
+    t: float
+    hand_pos: np.ndarray
+    hand_vel: np.ndarray
+    grasped: dict = field(default_factory=lambda: {"right": None})
+    hand_names: tuple = ("right",)
+
+    def hand_index(self, h):
+        return self.hand_names.index(h)
+
+
+def _teleop(op, goal, T=6.0, start=(0.4, -0.2, 0.0)):
+    """A kinematic robot hand that follows the indexed device exactly (ideal teleoperation): returns
+    the time the hand gets within 1.5 cm of ``goal`` for good (NaN if never) and the hand path."""
+    x = np.array(start, float)
+    anchor = None
+    reached = np.nan
+    for k in range(int(T / DT)):
+        t = k * DT
+        cmd = op.command(t, _Obs(t, x[None].copy(), np.zeros((1, 3))))
+        if cmd is not None and cmd.engaged:
+            d = cmd.hands["right"].position
+            if anchor is None:
+                anchor = (d.copy(), x.copy())
+            x_new = anchor[1] + d - anchor[0]
+            x = x_new
+        else:
+            anchor = None
+        if np.linalg.norm(x - goal) < 0.015:
+            reached = t if np.isnan(reached) else reached
+        else:
+            reached = np.nan
+    return reached, x
+
+
+GOAL = np.array([0.55, -0.1, 0.1])
+
+
+def _person(delay, seed=0, **kw):
+    return ReactingOperator([Goal({"right": GOAL}, None, 0.01)], rng=np.random.default_rng(seed), delay=delay, **kw)
+
+
+def test_the_reacting_operator_reaches_its_intent_in_teleop_and_takes_longer_with_more_delay():
+    times = {}
+    for delay in (0.1, 0.2, 0.4):
+        ts = []
+        for seed in range(3):
+            op = _person(delay, seed)
+            op.expect_assistance(False)
+            t, x = _teleop(op, GOAL)
+            assert np.isfinite(t) and np.linalg.norm(x - GOAL) < 0.015, (delay, seed)
+            assert 2 <= op.submovements <= 25
+            ts.append(t)
+        times[delay] = np.mean(ts)
+    assert times[0.1] < times[0.2] < times[0.4]  # each correction waits for its outcome to be seen
+
+
+def test_the_reacting_operator_is_deterministic_for_a_seed():
+    runs = []
+    for _ in range(2):
+        op = _person(0.2, seed=7)
+        op.expect_assistance(False)
+        runs.append(_teleop(op, GOAL, T=2.0)[1])
+    np.testing.assert_array_equal(runs[0], runs[1])
+
+
+def test_the_reacting_operator_rests_and_lets_go_when_the_robot_does_what_it_wants():
+    op = _person(0.2, engagement="clutch")
+    op.expect_assistance(True)
+    start = np.array([0.4, -0.2, 0.0])
+    engaged = []
+    for k in range(int(3.0 / DT)):  # the robot moves the hand to the goal on its own in 2 s
+        t = k * DT
+        s = min(t / 2.0, 1.0)
+        shape, dshape = 10 * s**3 - 15 * s**4 + 6 * s**5, (30 * s**2 - 60 * s**3 + 30 * s**4) / 2.0
+        x = start + shape * (GOAL - start)
+        v = dshape * (GOAL - start) if t < 2.0 else np.zeros(3)
+        cmd = op.command(t, _Obs(t, x[None], v[None]))
+        engaged.append(cmd.engaged)
+    assert not any(engaged) and op.submovements == 0 and op.finished(3.0)
+
+
+def test_a_clutch_person_takes_over_when_the_robot_does_not_move():
+    op = _person(0.2, engagement="clutch", patience=1.0)
+    op.expect_assistance(True)
+    x = np.array([0.4, -0.2, 0.0])
+    first = None
+    for k in range(int(2.0 / DT)):
+        t = k * DT
+        cmd = op.command(t, _Obs(t, x[None], np.zeros((1, 3))))
+        if cmd.engaged and first is None:
+            first = t
+    assert first == pytest.approx(0.2 + 1.0, abs=0.01)  # seen after the delay, then patience
+    assert op.takeovers == 1 and op.submovements >= 1
+
+
+def test_passive_and_absent_operators_hold_the_device_still():
+    x = np.array([[0.4, -0.2, 0.0]])
+    for cls, engaged in ((PassiveOperator, True), (AbsentOperator, False)):
+        op = cls(["right"], dropouts=[(0.5, 0.6)])
+        cmds = [op.command(k * 0.01, _Obs(k * 0.01, x + 0.01 * k, np.zeros((1, 3)))) for k in range(100)]
+        assert cmds[55] is None  # link down
+        live = [c for c in cmds if c is not None]
+        assert all(c.engaged is engaged for c in live)
+        assert all(np.array_equal(c.hands["right"].position, x[0]) for c in live)  # never moves
+
+
+def test_shared_mode_finishes_with_a_released_clutch_and_the_log_tells_a_dropped_link_apart(valve, talos, valve_model):
+    from teleassist.scenarios.runner import run_trial
+
+    op = AbsentOperator(["right"], dropouts=[(1.0, 2.0)])
+    trial = run_trial(valve, "shared", seed=2, model=valve_model, robot=talos, operator=op)
+    log = trial.log
+    assert trial.metrics["success"], trial.metrics
+    t, up, engaged = log["t"], log["link_up"], log["engaged"]
+    down = (t >= 1.0) & (t < 2.0)
+    assert not up[down].any() and up[~down].all()  # the dropout is a link down
+    assert not engaged.any()  # the clutch is released the whole time: no input, link up or not
+    assert np.nanmax(log["authority"]) == 0.0
+    assert trial.metrics["engaged_time"] == 0.0 and trial.metrics["device_path"] == 0.0
+
+
+def test_shared_mode_finishes_with_a_resting_engaged_device(valve, talos, valve_model):
+    from teleassist.scenarios.runner import run_trial
+
+    trial = run_trial(valve, "shared", seed=2, model=valve_model, robot=talos, operator=PassiveOperator(["right"]))
+    assert trial.metrics["success"], trial.metrics
+    assert trial.log["engaged"].all()
+    rest = trial.log["operator_rest"]
+    assert np.mean(rest > 0.99) > 0.8  # read as a weak vote most of the run
