@@ -153,7 +153,7 @@ def test_shared_mode_finishes_with_a_released_clutch_and_the_log_tells_a_dropped
     assert not up[down].any() and up[~down].all()  # the dropout is a link down
     assert not engaged.any()  # the clutch is released the whole time: no input, link up or not
     assert np.nanmax(log["authority"]) == 0.0
-    assert trial.metrics["engaged_time"] == 0.0 and trial.metrics["device_path"] == 0.0
+    assert trial.metrics["engaged_time"] == 0.0 and trial.metrics["device_path"] < 1e-9  # [m] (round-off)
 
 
 def test_shared_mode_finishes_with_a_resting_engaged_device(valve, talos, valve_model):

@@ -36,10 +36,19 @@ def _out_dir(args: argparse.Namespace, task: str) -> Path:
     return out
 
 
-def _operator(spec: str | None, task, scene, rng, condition: str):
-    """Build the operator named on the command line (``None`` → the task's scripted one)."""
-    if spec is None or spec == "scripted":
+def _operator(spec: str | None, task, scene, rng, condition: str, seed: int = 0):
+    """Build the operator named on the command line (``None`` → the condition's own operator).
+
+    ``reacting | scripted | passive | absent`` replace the condition's kind of operator (same scene,
+    same seeded generator as the trial would use)."""
+    from .scenarios.task import OPERATOR_KINDS
+
+    if spec is None or spec == "task":
         return None
+    if spec in OPERATOR_KINDS:
+        r = np.random.default_rng(seed)
+        sc = task.sample_scene(r, task.conditions.get(condition, {}).get("scene", "in"))
+        return task.operator(sc, r, condition, kind=spec)
     if spec.startswith("recorded:"):
         from .sim import Log, RecordedOperator
 
@@ -55,7 +64,7 @@ def _operator(spec: str | None, task, scene, rng, condition: str):
         except ValueError:
             raise CLIError(f"--operator: expected udp:<port>, got {spec!r}") from None
         return UDPOperator(port=port, hands=tuple(task.hands))
-    raise CLIError(f"--operator: expected scripted, recorded:<log> or udp:<port>, got {spec!r}")
+    raise CLIError(f"--operator: expected task, reacting, scripted, passive, absent, recorded:<log> or udp:<port>, got {spec!r}")
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -63,6 +72,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from .robot import load_robot
     from .scenarios import load_task
     from .scenarios.runner import fit_model, run_trial
+    from .scenarios.task import OPERATOR_KINDS
 
     task = load_task(args.task)
     robot = load_robot(args.robot or task.robot)
@@ -71,7 +81,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     rng = np.random.default_rng(args.seed)
     scene_rng = np.random.default_rng(args.seed)
     scene = task.sample_scene(scene_rng, task.conditions.get(args.condition, {}).get("scene", "in"))
-    operator = _operator(args.operator, task, scene, rng, args.condition)
+    operator = _operator(args.operator, task, scene, rng, args.condition, args.seed)
+    if args.mode == "autonomous" and args.operator in OPERATOR_KINDS:
+        operator = None  # no simulated operator in the loop
     live = None
     try:
         if args.live:
@@ -272,7 +284,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("task", help="task name (see `teleassist tasks`) or path to a task TOML")
     r.add_argument("--robot", help="robot name or TOML (default: the task's)")
     r.add_argument("--mode", default="shared", choices=["teleop", "autonomous", "shared"])
-    r.add_argument("--operator", default="scripted", help="scripted | recorded:<log.npz> | udp:<port>")
+    r.add_argument(
+        "--operator",
+        default="task",
+        help="task (the condition's own) | reacting | scripted | passive | absent | recorded:<log.npz> | udp:<port>",
+    )
     r.add_argument("--condition", default="nominal", help="an evaluation condition of the task file")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--duration", type=float, default=None, help="time limit [s] (default: the task's)")

@@ -8,6 +8,7 @@ passive / absent one.
 
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -128,6 +129,30 @@ def person_intent(task: "Task", intent: "Scene", rng: np.random.Generator, rest:
     return goals
 
 
+#: [m/s] upper bound of the simulated person's device speed: ISO 10218-1 (2011) §5.6 limits an
+#: operator-guided robot's tool speed to 250 mm/s in reduced-speed (manual) mode
+_ISO_REDUCED_SPEED = 0.25
+
+
+@lru_cache(maxsize=16)
+def _demonstrated_speed(source: str) -> float:
+    from .task import load_task
+
+    task = load_task(source)
+    D = 3 * len(task.hands)
+    demos = task.demonstrations(task.demo_count, np.random.default_rng(0))
+    peaks = [np.linalg.norm(d.states[:, D:].reshape(d.states.shape[0], -1, 3), axis=-1).max() for d in demos]
+    return float(min(np.median(peaks), _ISO_REDUCED_SPEED))
+
+
+def demonstrated_speed(task: "Task") -> float:
+    """The reacting operator's peak device speed for ``task`` [m/s]: the median over the task's
+    demonstrations of their peak hand speed (how fast the people who demonstrated the task moved
+    this robot; a simulated teleoperator faster than its demonstrators would contradict them),
+    at most ISO 10218-1's reduced speed, 0.25 m/s."""
+    return _demonstrated_speed(str(task.source))
+
+
 def reacting_operator(task: "Task", intent: "Scene", rng: np.random.Generator, condition: dict, rest: Any):
     """A :class:`~teleassist.sim.person.ReactingOperator` whose intent is :func:`person_intent` of
     ``intent``, with the task's ``[person]`` settings overridden by the ``condition``'s."""
@@ -138,5 +163,7 @@ def reacting_operator(task: "Task", intent: "Scene", rng: np.random.Generator, c
     settings.update({k: v for k, v in condition.items() if k in _PERSON_KEYS})
     goals = person_intent(task, intent, rng, rest)
     kwargs = {k: (float(v) if k not in ("engagement", "dropouts") else v) for k, v in settings.items()}
+    if "max_speed" not in kwargs:
+        kwargs["max_speed"] = demonstrated_speed(task)
     kwargs["dropouts"] = [tuple(d) for d in settings.get("dropouts", [])]
     return ReactingOperator(goals, task.hands, rng=rng, **kwargs)

@@ -30,8 +30,11 @@ Where each number comes from (defaults; the task file may override them per cond
   ``a`` = 0.1 s, ``b`` = 0.1 s/bit, clipped to [0.2, 0.6] s, the range of the submovements of aimed
   movements (Meyer, Abrams, Kornblum, Wright & Smith 1988, Psychol. Rev. 95: 340–370; Novak, Miller &
   Houk 2002: primary submovements 0.2–0.6 s) and at least ``1.875 A / max_speed`` so that the peak
-  speed stays below ``max_speed`` = 0.8 m/s (reaching peak hand speeds 0.5–1.5 m/s; Morasso 1981).
-  A longer distance is covered by several submovements.
+  speed stays below ``max_speed``: 0.25 m/s by default, the reduced speed of an operator-guided robot
+  (ISO 10218-1:2011 §5.6, 250 mm/s; a person's own reaching peaks at 0.5–1.5 m/s, Morasso 1981, but a
+  person moves a robot no faster than it follows safely). The scenarios set it to the peak hand speed
+  of the task's demonstrations (median; at most 0.25 m/s): the simulated person is no faster than the
+  people who demonstrated the task. A longer distance is covered by several submovements.
 * Signal-dependent motor noise (Harris & Wolpert 1998, Nature 394: 780–784; van Beers, Haggard &
   Wolpert 2004, J. Neurophysiol. 91: 1050–1063): the endpoint of a submovement of amplitude A is off
   by a Gaussian of standard deviation ``motor_cv · A`` per axis, ``motor_cv`` = 0.07 (coefficient of
