@@ -248,6 +248,13 @@ def scene_from_log(log: Any, robot: Any = None, objects: Sequence[Any] | None = 
     stiffness = _per_hand(log, logdata.get(log, "stiffness"), hands, "stiffness")
     planned = _per_hand(log, logdata.get_any(log, "plan_mean"), hands, "plan_target")
     command_pos = logdata.get_any(log, "command_pos")
+    target = logdata.get(log, "operator_target")  # (N, 3h): where the command sends the hands (indexed/rate devices)
+    if target is not None and target.ndim == 2 and target.shape[1] % 3 == 0 and hand_pos is not None:
+        h = target.shape[1] // 3
+        shown = np.full(hand_pos.shape, np.nan)
+        for j, i in enumerate(logdata.controlled_hands(log, hands, h, "operator_target")):
+            shown[:, i] = target[:, 3 * j : 3 * j + 3]
+        command_pos = shown  # NaN where there is no input (link down or clutch released)
     link_up = logdata.get(log, "link_up")
     # Scene frames: the world and each object's frame (its pose in the scene, as the TP-GMM sees it).
     frames = {"world": np.eye(4)}
