@@ -8,7 +8,6 @@ passive / absent one.
 
 from __future__ import annotations
 
-from functools import lru_cache
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -134,15 +133,7 @@ def person_intent(task: "Task", intent: "Scene", rng: np.random.Generator, rest:
 _ISO_REDUCED_SPEED = 0.25
 
 
-@lru_cache(maxsize=16)
-def _demonstrated_speed(source: str) -> float:
-    from .task import load_task
-
-    task = load_task(source)
-    D = 3 * len(task.hands)
-    demos = task.demonstrations(task.demo_count, np.random.default_rng(0))
-    peaks = [np.linalg.norm(d.states[:, D:].reshape(d.states.shape[0], -1, 3), axis=-1).max() for d in demos]
-    return float(min(np.median(peaks), _ISO_REDUCED_SPEED))
+_SPEEDS: dict = {}  # task file content (or path) -> demonstrated speed [m/s]
 
 
 def demonstrated_speed(task: "Task") -> float:
@@ -150,7 +141,13 @@ def demonstrated_speed(task: "Task") -> float:
     demonstrations of their peak hand speed (how fast the people who demonstrated the task moved
     this robot; a simulated teleoperator faster than its demonstrators would contradict them),
     at most ISO 10218-1's reduced speed, 0.25 m/s."""
-    return _demonstrated_speed(str(task.source))
+    key = task.fingerprint() if hasattr(task, "fingerprint") else str(task.source)
+    if key not in _SPEEDS:
+        D = 3 * len(task.hands)
+        demos = task.demonstrations(task.demo_count, np.random.default_rng(0))
+        peaks = [np.linalg.norm(d.states[:, D:].reshape(d.states.shape[0], -1, 3), axis=-1).max() for d in demos]
+        _SPEEDS[key] = float(min(np.median(peaks), _ISO_REDUCED_SPEED))
+    return _SPEEDS[key]
 
 
 def reacting_operator(task: "Task", intent: "Scene", rng: np.random.Generator, condition: dict, rest: Any):
