@@ -64,10 +64,10 @@ def test_seed_comes_from_the_trial_identity_not_from_the_order():
 
 def test_overrides_are_validated_like_a_file():
     task = load_task("valve_turn")
-    t = task.with_overrides({"operator.latency": 0.3, "conditions.noisy_delayed.noise": 0.02})
-    assert t.operator_settings["latency"] == 0.3 and t.conditions["noisy_delayed"]["noise"] == 0.02
+    t = task.with_overrides({"operator.latency": 0.3, "conditions.scripted_noisy_delayed.noise": 0.02})
+    assert t.operator_settings["latency"] == 0.3 and t.conditions["scripted_noisy_delayed"]["noise"] == 0.02
     assert task.operator_settings["latency"] == 0.0  # the original is untouched
-    assert dict(t.overrides) == {"operator.latency": 0.3, "conditions.noisy_delayed.noise": 0.02}
+    assert dict(t.overrides) == {"operator.latency": 0.3, "conditions.scripted_noisy_delayed.noise": 0.02}
     with pytest.raises(ConfigError, match=r"valve_turn\.toml: operator\.latncy: no such key"):
         task.with_overrides({"operator.latncy": 0.1})
     with pytest.raises(ConfigError, match=r"valve_turn\.toml: model\.n_components: expected an integer"):
