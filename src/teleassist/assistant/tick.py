@@ -143,6 +143,7 @@ class Assistant:
             raise InputError(f"mode: expected one of {MODES}, got {mode!r}")
         self.mode = mode
         self.arbiter.mode = mode
+        self.reader.reindex = mode == "shared"  # a resting device follows the hand only when sharing
 
     @property
     def phase(self) -> float:
