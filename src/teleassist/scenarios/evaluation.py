@@ -175,6 +175,7 @@ class Sweep:
 
     def trials(self) -> list[TrialSpec]:
         """Every trial of the sweep, in a fixed order; validates the task variants first."""
+        from .runner import runs_autonomous
         from .task import load_task
 
         task = load_task(self.task)
@@ -198,7 +199,7 @@ class Sweep:
             params = tuple(sorted(combo.items()))
             for cond in conditions:
                 for mode in self.modes:
-                    if mode == "autonomous" and cond in OPERATOR_CONDITIONS and not self.operatorless:
+                    if mode == "autonomous" and not runs_autonomous(task, cond) and not self.operatorless:
                         continue
                     ident = dict(task=task.name, robot=robot, mode=mode, condition=cond, params=dict(params))
                     for rep in reps:
