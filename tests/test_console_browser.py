@@ -104,6 +104,23 @@ def test_the_console_page_drives_the_robot(console):
             r = _wait_sim(page, lambda r: r["t"] > t_before + 0.05, 5.0)
             assert r["mode"] == "shared" and r["seed"] == 0 and r["trial"] == 1
 
+            # shared mode: a moment of steering, then the clutch released: no input; the assistant
+            # grasps and turns the valve by itself
+            page.keyboard.down("Space")
+            page.keyboard.down("KeyE")
+            _wait_sim(page, lambda r: r["engaged"] and r["target"] is not None, 3.0)
+            page.keyboard.up("KeyE")
+            page.keyboard.up("Space")
+            r = _wait_sim(page, lambda r: r["mode"] == "shared" and not r["clutch"], 2.0)
+            t_fps, frames0, renders0 = time.monotonic(), page.evaluate("consoleStats.frames"), page.evaluate("consoleStats.renders")
+            r = _wait_sim(page, lambda r: r["valve_deg"] >= r["target_deg"] - 15.0, 20.0)
+            wall = time.monotonic() - t_fps
+            rendered = (page.evaluate("consoleStats.renders") - renders0) / wall
+            states = (page.evaluate("consoleStats.frames") - frames0) / wall
+            if os.environ.get("TELEASSIST_CONSOLE_SCREENSHOT"):
+                page.screenshot(path=os.environ["TELEASSIST_CONSOLE_SCREENSHOT"])
+            _wait_sim(page, lambda r: not r["grasped"][0], 10.0)  # it lets go at the end
+
             # teleop: hold the clutch and E (up): the target rises at 0.2 m/s and the hand follows
             page.keyboard.press("Digit1")
             _wait_sim(page, lambda r: r["mode"] == "teleop", 2.0)
@@ -124,18 +141,7 @@ def test_the_console_page_drives_the_robot(console):
             acks = [a for a in page.evaluate("consoleStats.acks") if a[1] is not None]
             lat, server_lat = [a[1] for a in acks], [a[2] for a in acks]
             assert len(lat) >= 4
-
-            # shared mode, clutch released: no input; the assistant turns the valve by itself
-            page.keyboard.press("Digit2")
             page.keyboard.up("Space")
-            r = _wait_sim(page, lambda r: r["mode"] == "shared" and not r["clutch"], 2.0)
-            t_fps, frames0, renders0 = time.monotonic(), page.evaluate("consoleStats.frames"), page.evaluate("consoleStats.renders")
-            r = _wait_sim(page, lambda r: r["valve_deg"] >= r["target_deg"] - 15.0, 20.0)
-            wall = time.monotonic() - t_fps
-            rendered = (page.evaluate("consoleStats.renders") - renders0) / wall
-            states = (page.evaluate("consoleStats.frames") - frames0) / wall
-            if os.environ.get("TELEASSIST_CONSOLE_SCREENSHOT"):
-                page.screenshot(path=os.environ["TELEASSIST_CONSOLE_SCREENSHOT"])
 
             # the mode switch
             page.keyboard.press("Digit3")
@@ -156,7 +162,7 @@ def test_the_console_page_drives_the_robot(console):
         f"({r['rt_factor']:.2f}x real time)"
     )
     summary = session.trials[0]
-    assert summary["end"] == "reset" and summary["seed"] == 0 and summary["success"]
+    assert summary["end"] == "reset" and summary["seed"] == 0
     from teleassist.scenarios import load_task
     from teleassist.scenarios.demofile import demonstrations_from_log
     from teleassist.sim import Log
@@ -167,6 +173,7 @@ def test_the_console_page_drives_the_robot(console):
         assert key in log
     modes = set(np.unique(log["console_mode"]).tolist())
     assert modes == {0.0, 1.0, 2.0}  # teleop, autonomous, shared (MODES order)
+    assert np.degrees(log["valve_angle"].max() - log.header["target_turn"]) >= -15.0  # turned by the assistant
     assert log.header["condition"] == "console" and log.header["console"]["rejected_messages"]["not_controller"] >= 2
     json.dumps(log.header)
     assert scene_from_log(log).t.shape == log["t"].shape  # replayable
