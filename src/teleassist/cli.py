@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
 import subprocess
 import sys
 import time
@@ -21,7 +23,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .errors import ConfigError, TeleassistError
+from .errors import ConfigError, InputError, TeleassistError
 
 __all__ = ["main"]
 
@@ -31,9 +33,48 @@ class CLIError(TeleassistError):
 
 
 def _out_dir(args: argparse.Namespace, task: str) -> Path:
+    """The output directory, created and proved writable now (not after a long run)."""
+    from .files import check_writable
+
     out = Path(args.out) if args.out else Path("runs") / task
-    out.mkdir(parents=True, exist_ok=True)
-    return out
+    try:
+        return check_writable(out)
+    except InputError as err:
+        raise CLIError(f"--out: {err}") from None
+
+
+def _keep_previous(out: Path, stem: str) -> str | None:
+    """Move the files of an earlier run with the same name to ``<stem>.<n>*`` (the smallest free n),
+    so the new run takes the canonical names without destroying the old one; returns the new stem."""
+    old = [p for p in out.glob(f"{stem}*") if p.name[len(stem):] in (".npz", ".html", "_metrics.json", "_plots")]
+    if not old:
+        return None
+    n = 1
+    while any((out / f"{stem}.{n}{p.name[len(stem):]}").exists() for p in old):
+        n += 1
+    for p in old:
+        p.rename(out / f"{stem}.{n}{p.name[len(stem):]}")
+    return f"{stem}.{n}"
+
+
+def _positive_duration(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a time [s], got {text!r}") from None
+    if not (math.isfinite(x) and x >= 1e-3):
+        raise argparse.ArgumentTypeError(f"expected a finite time of at least one control tick (0.001 s), got {text!r}")
+    return x
+
+
+def _count(text: str) -> int:
+    try:
+        x = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if x < 1:
+        raise argparse.ArgumentTypeError(f"expected at least 1, got {x}")
+    return x
 
 
 def _operator(spec: str | None, task, scene, rng, condition: str):
@@ -46,7 +87,10 @@ def _operator(spec: str | None, task, scene, rng, condition: str):
         path = Path(spec.split(":", 1)[1])
         if not path.is_file():
             raise CLIError(f"--operator: no log file {path}")
-        return RecordedOperator(Log.load(path))
+        try:
+            return RecordedOperator(Log.load(path))
+        except InputError as err:
+            raise CLIError(f"--operator: {err}") from None
     if spec.startswith("udp:"):
         from .sim import UDPOperator
 
@@ -54,7 +98,14 @@ def _operator(spec: str | None, task, scene, rng, condition: str):
             port = int(spec.split(":", 1)[1])
         except ValueError:
             raise CLIError(f"--operator: expected udp:<port>, got {spec!r}") from None
-        return UDPOperator(port=port, hands=tuple(task.hands))
+        if not 0 <= port <= 65535:
+            raise CLIError(f"--operator: a UDP port is 0 (any free one) to 65535, got {port}")
+        try:
+            op = UDPOperator(port=port, hands=tuple(task.hands))
+        except OSError as err:
+            raise CLIError(f"--operator: cannot listen on UDP port {port} ({err.strerror or err})") from None
+        print(f"teleassist: listening for the operator on UDP port {op.port}", file=sys.stderr, flush=True)
+        return op
     raise CLIError(f"--operator: expected scripted, recorded:<log> or udp:<port>, got {spec!r}")
 
 
@@ -63,8 +114,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     from .robot import load_robot
     from .scenarios import load_task
     from .scenarios.runner import fit_model, run_trial
+    from .sim import stop_on_signals
 
     task = load_task(args.task)
+    if args.condition not in task.conditions:
+        raise CLIError(f"--condition: unknown {args.condition!r}; {task.name} has {sorted(task.conditions)}")
     robot = load_robot(args.robot or task.robot)
     out = _out_dir(args, task.name)
     model = TaskModel.load(args.model) if args.model else fit_model(task)
@@ -80,50 +134,91 @@ def cmd_run(args: argparse.Namespace) -> int:
             live = LiveViewer(robot, task.objects(scene))
             live.__enter__()
         t0 = time.perf_counter()
-        trial = run_trial(
-            task,
-            args.mode,
-            args.seed,
-            args.condition,
-            robot=robot,
-            model=model,
-            duration=args.duration,
-            progress=True if sys.stderr.isatty() else False,
-            operator=operator,
-            realtime=operator is not None and args.operator.startswith("udp:"),
-            observer=(lambda obs: live.update(obs)) if live is not None else None,
-        )
+        with stop_on_signals():  # Ctrl-C / SIGTERM: end the run, save what was done, mark it interrupted
+            trial = run_trial(
+                task,
+                args.mode,
+                args.seed,
+                args.condition,
+                robot=robot,
+                model=model,
+                duration=args.duration,
+                progress=True if sys.stderr.isatty() else False,
+                operator=operator,
+                realtime=operator is not None and args.operator.startswith("udp:"),
+                observer=(lambda obs: live.update(obs)) if live is not None else None,
+            )
         wall = time.perf_counter() - t0
     finally:
         if live is not None:
             live.__exit__(None, None, None)
         if operator is not None and hasattr(operator, "close"):
             operator.close()
+    log = trial.log
+    interrupted = log.header.get("interrupted")
     stem = f"{task.name}_{args.mode}_{args.condition}_seed{args.seed}"
-    log_path = trial.log.save(out / f"{stem}.npz")
+    kept = None if args.force else _keep_previous(out, stem)
+    log_path = log.save(out / f"{stem}.npz")
     files = [log_path]
-    if args.replay:
+    if args.replay and not interrupted:
         from .viz.replay import static_html
 
-        files.append(static_html(trial.log, out / f"{stem}.html", fps=args.fps, robot=robot))
-    if args.plots:
+        files.append(static_html(log, out / f"{stem}.html", fps=args.fps, robot=robot))
+    if args.plots and not interrupted:
         from .viz.plots import plot_log
 
-        files += plot_log(trial.log, out / f"{stem}_plots")
+        files += plot_log(log, out / f"{stem}_plots")
     m = trial.metrics
-    (out / f"{stem}_metrics.json").write_text(json.dumps(_jsonable(m), indent=2))
-    verdict = "success" if m["success"] else f"failure ({m['reason']})"
+    _write_text(out / f"{stem}_metrics.json", json.dumps(_jsonable(m), indent=2))
+    n_ticks = max(1, len(log))
+    fallbacks = int(m.get("qp_fallbacks", 0))
+    if interrupted:
+        verdict = f"INTERRUPTED by {interrupted} at {float(log['t'][-1]):.2f} s (partial log)"
+    else:
+        verdict = "success" if m["success"] else f"failure ({m['reason']})"
     detail = (
         f"valve {m['final_angle_deg']:.1f}° of {m['target_deg']:.1f}°"
         if "final_angle_deg" in m
         else f"box lifted {100 * m.get('lift', float('nan')):.1f} cm"
     )
+    health = [f"QP fallbacks {fallbacks} of {n_ticks} ticks"]
+    op_spec = log.header.get("operator") if isinstance(log.header.get("operator"), dict) else {}
+    if op_spec.get("kind") == "UDPOperator":
+        rejected = ", ".join(f"{k} {v}" for k, v in op_spec.get("rejected", {}).items() if v) or "none"
+        health.append(f"UDP port {op_spec.get('port')}: {op_spec.get('accepted', 0)} accepted, rejected: {rejected}")
+    rt = log.header.get("realtime")
+    if rt:
+        health.append(
+            f"real time: fell behind at {rt['late_ticks']} ticks (worst {1e3 * rt['max_late']:.0f} ms)"
+            if rt["late_ticks"] else "real time: kept up"
+        )
+    if kept:
+        health.append(f"previous run kept as {kept}.*")
     print(
         f"{task.name} [{args.mode}, {args.condition}, seed {args.seed}]: {verdict}; {detail}; "
-        f"peak force {m['peak_force']:.1f} N; {m['duration']:.1f} s simulated in {wall:.1f} s; "
+        f"peak force {m['peak_force']:.1f} N; {'; '.join(health)}; {m['duration']:.1f} s simulated in {wall:.1f} s; "
         f"files in {out}/ ({', '.join(p.name for p in files[:3])}{', ...' if len(files) > 3 else ''})"
     )
+    if interrupted:
+        return 130 if interrupted == "SIGINT" else 143
+    if fallbacks > 0.5 * n_ticks:
+        print(
+            f"teleassist: error: the QP controller fell back to its safe command at {fallbacks} of {n_ticks} ticks "
+            "(the run did not do what was asked; see qp_ok in the log)",
+            file=sys.stderr,
+        )
+        return 3
     return 0
+
+
+def _write_text(path: Path, text: str) -> None:
+    """Write a small text file atomically (temporary file + rename)."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def _jsonable(d: dict) -> dict:
@@ -160,16 +255,19 @@ def cmd_fit(args: argparse.Namespace) -> int:
     from .scenarios.demofile import demonstrations_from_log, load_demonstrations
 
     task = load_task(args.task)
-    if args.demos:
+    if args.demos is not None:
+        if not args.demos:
+            raise CLIError("--demos: expected at least one demonstrations file or run log (.npz); without --demos the scripted demonstrations are used")
         sources = [Path(p) for p in args.demos]
         demos = []
         for p in sources:
             if not p.is_file():
                 raise CLIError(f"--demos: no file {p}")
             try:
-                files = np.load(p, allow_pickle=False).files
-            except (OSError, ValueError):
-                raise CLIError(f"--demos: {p} is not a demonstrations file or a run log (.npz)") from None
+                with np.load(p, allow_pickle=False) as z:
+                    files = z.files
+            except Exception:  # any damage: empty, truncated, not a zip
+                raise CLIError(f"--demos: {p} is not a readable demonstrations file or run log (.npz)") from None
             demos += demonstrations_from_log(task, p) if "hand_pos" in files else load_demonstrations(p, task)
     else:
         demos = task.demonstrations(args.n, np.random.default_rng(args.seed))
@@ -191,6 +289,14 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     task = load_task(args.task)
     modes = args.modes.split(",")
     conditions = args.conditions.split(",") if args.conditions else None
+    for c in conditions or ():
+        if c not in task.conditions:
+            raise CLIError(f"--conditions: unknown {c!r}; {task.name} has {sorted(task.conditions)}")
+    for mode in modes:
+        if mode not in ("teleop", "autonomous", "shared"):
+            raise CLIError(f"--modes: unknown {mode!r}; expected teleop, autonomous or shared")
+    if args.out:
+        _out_dir(argparse.Namespace(out=str(Path(args.out).parent)), task.name)
     rows = evaluate(task, modes, conditions, range(args.seeds), progress=args.verbose)
     table = format_table(rows)
     print(table)
@@ -247,6 +353,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
     scripts = sorted(root.glob("*.py")) if root.is_dir() else []
     if not scripts:
         raise CLIError(f"no benchmarks found in {root} (run from a source checkout)")
+    if args.only:
+        wanted = [w for w in args.only.split(",") if w]
+        unknown = [w for w in wanted if w not in {s.stem for s in scripts}]
+        if unknown or not wanted:
+            raise CLIError(f"--only: unknown benchmark {unknown[0] if unknown else args.only!r}; there are {[s.stem for s in scripts]}")
     rc = 0
     for s in scripts:
         if args.only and s.stem not in args.only.split(","):
@@ -269,9 +380,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--operator", default="scripted", help="scripted | recorded:<log.npz> | udp:<port>")
     r.add_argument("--condition", default="nominal", help="an evaluation condition of the task file")
     r.add_argument("--seed", type=int, default=0)
-    r.add_argument("--duration", type=float, default=None, help="time limit [s] (default: the task's)")
+    r.add_argument("--duration", type=_positive_duration, default=None, help="time limit [s] (default: the task's)")
     r.add_argument("--model", help="a model saved by `teleassist fit` (default: learn from scripted demos)")
-    r.add_argument("--out", help="output directory (default: runs/<task>)")
+    r.add_argument("--out", help="output directory (default: runs/<task>); an earlier run of the same name is kept as <name>.<n>.*")
+    r.add_argument("--force", action="store_true", help="overwrite an earlier run of the same name instead of keeping it")
     r.add_argument("--replay", action="store_true", help="write the self-contained HTML replay")
     r.add_argument("--fps", type=float, default=25.0, help="frame rate of the replay [1/s]")
     r.add_argument("--live", action="store_true", help="show a live meshcat view while it runs")
@@ -280,7 +392,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("demos", help="generate scripted demonstrations of a task")
     d.add_argument("task")
-    d.add_argument("--n", type=int, default=None)
+    d.add_argument("--n", type=_count, default=None)
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--out")
     d.add_argument("--plots", action="store_true")
@@ -289,7 +401,7 @@ def build_parser() -> argparse.ArgumentParser:
     f = sub.add_parser("fit", help="learn a task's model (from scripted demos, demo files or run logs)")
     f.add_argument("task")
     f.add_argument("--demos", nargs="*", help="demonstration files (.npz from `demos`) or run logs to learn from")
-    f.add_argument("--n", type=int, default=None)
+    f.add_argument("--n", type=_count, default=None)
     f.add_argument("--seed", type=int, default=0)
     f.add_argument("--out")
     f.add_argument("--model-out", help="where to write the model (default: <out>/<task>_model.npz)")
@@ -299,7 +411,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("task")
     e.add_argument("--modes", default="teleop,autonomous,shared")
     e.add_argument("--conditions", default=None, help="comma-separated (default: all of the task file's)")
-    e.add_argument("--seeds", type=int, default=5, help="number of seeds per cell")
+    e.add_argument("--seeds", type=_count, default=5, help="number of seeds per cell (>= 1)")
     e.add_argument("--out", help="also write the table to this file")
     e.add_argument("--verbose", action="store_true")
     e.set_defaults(func=cmd_evaluate)
@@ -335,6 +447,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("teleassist: interrupted", file=sys.stderr)
         return 130
+    except Exception as err:  # a bug, not bad input: still one line, the traceback with --debug
+        if args.debug:
+            raise
+        print(f"teleassist: internal error: {type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''} "
+              "(rerun with --debug for the traceback and report it)", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -10,6 +10,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from ..errors import InputError
+from ..files import load_npz, save_npz
 from ..frames import StateLayout
 
 __all__ = ["TaskModel"]
@@ -119,6 +120,8 @@ class TaskModel:
         import json
 
         path = Path(path)
+        if path.suffix != ".npz":
+            path = path.with_name(path.name + ".npz")
         path.parent.mkdir(parents=True, exist_ok=True)
         t = self.tpgmm
         header = dict(
@@ -138,16 +141,17 @@ class TaskModel:
             reg=float(t.reg),
             init=t.init,
         )
-        np.savez(
+        save_npz(
             path,
-            header=np.array(json.dumps(header)),
+            dict(header=np.array(json.dumps(header)),
             priors=t.priors,
             means=t.means,
             covariances=t.covariances,
             time_prior=self.time_prior,
             time_mean=self.time_mean,
             time_var=self.time_var,
-            grip=self.grip,
+            grip=self.grip),
+            compressed=False,
         )
         return path
 
@@ -156,12 +160,16 @@ class TaskModel:
         import json
 
         path = Path(path)
+        z = load_npz(path, "model file (.npz from `teleassist fit`)")
         try:
-            z = np.load(path, allow_pickle=False)
             header = json.loads(str(z["header"]))
             arrays = {k: np.asarray(z[k]) for k in ("priors", "means", "covariances", "time_prior", "time_mean", "time_var", "grip")}
-        except (OSError, KeyError, ValueError) as err:
-            raise InputError(f"{path}: not a teleassist model file ({err})") from None
+            return cls._from_saved(header, arrays)
+        except (KeyError, TypeError, ValueError) as err:
+            raise InputError(f"{path}: not a teleassist model file ({type(err).__name__}: {err})") from None
+
+    @classmethod
+    def _from_saved(cls, header: dict, arrays: dict) -> "TaskModel":
         from ..learn import TPGMM
 
         tp = TPGMM.from_parameters(

@@ -64,6 +64,7 @@ DEFAULT_QP: Mapping[str, float] = MappingProxyType(
     }
 )
 
+_MAX_WEIGHT = 1e6  # relative QP weights beyond this ruin the QP's conditioning (1e300: every solve fails)
 _ABSURD_EFFORT = 1e4  # N·m: an URDF effort limit above this (e.g. 1e308) must be overridden
 
 
@@ -485,6 +486,8 @@ def load_robot(name_or_path: str | os.PathLike) -> Robot:
         x = _number(wsec, key, val)
         if x < 0 or (key != "posture" and key != "hand_angular" and x == 0):
             raise wsec.err(key, f"a weight must be positive, got {x}")
+        if x > _MAX_WEIGHT:
+            raise wsec.err(key, f"a relative weight above {_MAX_WEIGHT:g} makes the QP ill-conditioned (every tick falls back), got {x:g}")
         weights[key] = x
     qp = dict(DEFAULT_QP)
     qsec = root.get("qp", {}, kind="table")

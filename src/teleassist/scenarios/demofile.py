@@ -17,6 +17,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from ..errors import InputError
+from ..files import load_npz, save_npz
 from ..frames import Frame
 from .task import Scene, Task, TaskDemonstration
 
@@ -45,20 +46,24 @@ def save_demonstrations(demos: Sequence[TaskDemonstration], path: str | Path) ->
         "layout": [demos[0].layout.n_hands, demos[0].layout.dim, demos[0].layout.order] if demos else None,
         "scenes": scenes,
     }
-    np.savez_compressed(path, header=np.array(json.dumps(header)), **arrays)
-    return path
+    if path.suffix != ".npz":
+        path = path.with_name(path.name + ".npz")
+    return save_npz(path, dict(header=np.array(json.dumps(header)), **arrays))
 
 
 def load_demonstrations(path: str | Path, task: Task) -> list[TaskDemonstration]:
     """Read demonstrations written by :func:`save_demonstrations` for ``task``."""
     path = Path(path)
+    z = load_npz(path, "demonstrations file (.npz)")
     try:
-        z = np.load(path, allow_pickle=False)
         header = json.loads(str(z["header"]))
-    except (OSError, KeyError, ValueError) as err:
-        raise InputError(f"{path}: not a demonstrations file ({err})") from None
+        n = int(header["n"])
+    except (KeyError, TypeError, ValueError) as err:
+        raise InputError(f"{path}: not a demonstrations file ({type(err).__name__}: {err})") from None
+    if n < 1:
+        raise InputError(f"{path}: holds no demonstration")
     demos = []
-    for i in range(int(header["n"])):
+    for i in range(n):
         try:
             A, b = z[f"A_{i}"], z[f"b_{i}"]
             t, states, grip = z[f"t_{i}"], z[f"states_{i}"], z[f"grip_{i}"]

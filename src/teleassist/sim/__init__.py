@@ -18,7 +18,7 @@ from .operators import (
     UDPOperator,
     Waypoint,
 )
-from .run import ControlOutput, run
+from .run import ControlOutput, run, stop_on_signals
 from .world import Observation, ObjectState, SimulationDiverged, World
 
 __all__ = [
@@ -41,4 +41,5 @@ __all__ = [
     "World",
     "object_from_spec",
     "run",
+    "stop_on_signals",
 ]

@@ -15,6 +15,7 @@ from typing import Iterator, Mapping
 import numpy as np
 
 from ..errors import InputError
+from ..files import load_npz, save_npz
 
 __all__ = ["Log", "HEADER_KEY"]
 
@@ -72,33 +73,36 @@ class Log:
         return int(self.arrays["t"].shape[0])
 
     def save(self, path: str | os.PathLike) -> Path:
-        """Write ``path`` (``.npz`` appended if missing); returns the path written."""
+        """Write ``path`` (``.npz`` appended if missing) atomically (temporary file + rename: a kill
+        or a full disk leaves the previous file or none, never a truncated one); returns the path."""
         path = Path(path)
         if path.suffix != ".npz":
             path = path.with_name(path.name + ".npz")
         payload = dict(self.arrays)
         payload[HEADER_KEY] = np.array(json.dumps(self.header, sort_keys=True))
-        np.savez_compressed(path, **payload)
-        return path
+        return save_npz(path, payload)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "Log":
         """Read a log written by :meth:`save`."""
         path = Path(path)
-        if not path.is_file():
-            raise InputError(f"{path}: no such log file")
-        try:
-            with np.load(path, allow_pickle=False) as npz:
-                arrays = {k: npz[k] for k in npz.files}
-        except (OSError, ValueError) as err:
-            raise InputError(f"{path}: not a readable .npz log ({err})") from None
+        arrays = load_npz(path, "log file (.npz)")
         if HEADER_KEY not in arrays:
             raise InputError(f"{path}: {HEADER_KEY}: missing (not a teleassist log)")
         try:
             header = json.loads(str(arrays.pop(HEADER_KEY)))
         except ValueError as err:
             raise InputError(f"{path}: {HEADER_KEY}: not valid JSON ({err})") from None
-        return cls(arrays, header)
+        if not isinstance(header, dict):
+            raise InputError(f"{path}: {HEADER_KEY}: expected a JSON object")
+        try:
+            log = cls(arrays, header)
+        except InputError as err:
+            raise InputError(f"{path}: {err}") from None
+        t = log.arrays["t"]
+        if t.dtype.kind not in "fiu" or not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
+            raise InputError(f"{path}: t: time must be finite and strictly increasing (a damaged or edited log)")
+        return log
 
     def equal(self, other: "Log", ignore_header: tuple[str, ...] = ("wall_time",)) -> bool:
         """Bit-for-bit equality of the arrays (NaNs equal) and of the header outside ``ignore_header``."""

@@ -32,8 +32,13 @@ what was decided there; the world then steps with ``tau[k]``):
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
+import signal
 import platform
+import tempfile
+import threading
 import sys
 import time
 from dataclasses import dataclass, field
@@ -48,7 +53,34 @@ from .objects import Valve
 from .operators import OperatorCommand
 from .world import Observation, World
 
-__all__ = ["ControlOutput", "run", "versions"]
+__all__ = ["ControlOutput", "run", "stop_on_signals", "versions"]
+
+_SIGNALLED: list[str] = []  # the names of the signals received inside stop_on_signals
+
+
+@contextlib.contextmanager
+def stop_on_signals(signals: tuple[int, ...] = (signal.SIGINT, signal.SIGTERM)):
+    """Within this block, the first SIGINT/SIGTERM ends a :func:`run` in progress after its current
+    tick instead of killing the process, so the caller can save the partial log (marked
+    interrupted); a second signal raises KeyboardInterrupt. Yields the list of the signals' names
+    received. Outside the main thread it does nothing (Python delivers signals to the main thread)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield _SIGNALLED
+        return
+
+    def handler(signum, frame):
+        if _SIGNALLED:
+            raise KeyboardInterrupt
+        _SIGNALLED.append(signal.Signals(signum).name)
+
+    previous = {s: signal.signal(s, handler) for s in signals}
+    _SIGNALLED.clear()
+    try:
+        yield _SIGNALLED
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+        _SIGNALLED.clear()
 
 
 @dataclass
@@ -99,10 +131,22 @@ class _Progress:
 
 
 class _Recorder:
-    def __init__(self, world: World, n: int) -> None:
+    """The log's arrays, filled tick by tick, at most ``chunk`` ticks in memory: when the buffer is
+    full it is appended to one raw file per array in ``spill_dir`` (a fresh temporary directory)
+    and reused, and :meth:`arrays` then returns read-only memory maps of those files (unlinked at
+    once: the mapping keeps them until the log is dropped). A run of ``chunk`` ticks or fewer never
+    touches the disk; the arrays are the same either way."""
+
+    CHUNK = 10_000  # ticks in memory (10 s at 1 kHz, about 20 MB for talos_upper)
+
+    def __init__(self, world: World, n: int, chunk: int | None = None, spill_dir: str | None = None) -> None:
         H = len(world.hand_names)
         nan = np.nan
+        n_total = n
+        n = max(1, min(n, int(chunk or self.CHUNK)))
         self.n, self.k = n, 0
+        self.n_total, self.spilled = n_total, 0
+        self._spill_parent, self._spill_dir = spill_dir, None
         self.a: dict[str, np.ndarray] = {
             "t": np.zeros(n),
             "q": np.zeros((n, world.nq_robot)),
@@ -134,6 +178,8 @@ class _Recorder:
         self.internals: dict[str, np.ndarray] = {}
 
     def record(self, obs: Observation, cmd: OperatorCommand | None, out: ControlOutput, tau: np.ndarray) -> None:
+        if self.k == self.n:
+            self._spill()
         a, k = self.a, self.k
         a["t"][k] = obs.t
         a["q"][k], a["v"][k], a["tau"][k] = obs.q, obs.v, tau
@@ -165,6 +211,9 @@ class _Recorder:
                 if key in self.a:
                     raise InputError(f"ControlOutput.internals[{key!r}]: the name is taken by a logged array")
                 store = self.internals[key] = np.full((self.n,) + arr.shape, np.nan)
+                if self.spilled:  # appeared after a spill: NaN for the ticks already on disk
+                    with open(self._file(key), "wb") as f:
+                        f.write(np.full((self.spilled,) + arr.shape, np.nan).tobytes())
             if store.shape[1:] != arr.shape:
                 raise InputError(
                     f"ControlOutput.internals[{key!r}]: shape {arr.shape} at t = {obs.t:.3f} s differs from "
@@ -173,9 +222,40 @@ class _Recorder:
             store[k] = arr
         self.k += 1
 
+    def _buffers(self) -> dict[str, np.ndarray]:
+        return {**self.a, **self.internals}
+
+    def _file(self, key: str) -> str:
+        if self._spill_dir is None:
+            self._spill_dir = tempfile.mkdtemp(prefix="teleassist-log-", dir=self._spill_parent)
+        return os.path.join(self._spill_dir, f"{len(key)}_{key}.raw")
+
+    def _spill(self) -> None:
+        """Append the first ``k`` buffered ticks to the spill files and empty the buffer."""
+        for key, buf in self._buffers().items():
+            with open(self._file(key), "ab") as f:
+                f.write(np.ascontiguousarray(buf[: self.k]).tobytes())
+        self.spilled += self.k
+        self.k = 0
+        for key in self.internals:
+            self.internals[key].fill(np.nan)
+        for key in ("grasp_error", "cmd_t", "cmd_pos", "cmd_vel", "cmd_cov", "cmd_grasp"):
+            self.a[key].fill(np.nan)
+        self.a["link_up"].fill(False)
+
     def arrays(self) -> dict[str, np.ndarray]:
-        out = {k: v[: self.k] for k, v in self.a.items()}
-        out.update({k: v[: self.k] for k, v in self.internals.items()})
+        if not self.spilled:
+            out = {k: v[: self.k] for k, v in self.a.items()}
+            out.update({k: v[: self.k] for k, v in self.internals.items()})
+            return out
+        if self.k:
+            self._spill()
+        out = {}
+        for key, buf in self._buffers().items():
+            path = self._file(key)
+            out[key] = np.memmap(path, dtype=buf.dtype, mode="r", shape=(self.spilled,) + buf.shape[1:])
+            os.unlink(path)
+        os.rmdir(self._spill_dir)
         return out
 
 
@@ -190,6 +270,7 @@ def run(
     progress: bool | None = None,
     header: Mapping | None = None,
     realtime: bool = False,
+    spill_dir: str | None = None,
 ) -> Log:
     """Run the closed loop for ``duration`` [s] of simulated time from the world's current state.
 
@@ -199,6 +280,10 @@ def run(
     run went to ``duration``). ``progress``: a bar on stderr (default: when stderr is a terminal and
     the run lasts more than 2 s of simulated time). ``header``: extra JSON-able entries (task, mode...).
     ``realtime``: pace the loop to the wall clock (for a live operator, e.g. a ``UDPOperator``).
+    Memory is bounded: beyond ``_Recorder.CHUNK`` ticks the arrays go to files in ``spill_dir``
+    (default: the system's temporary directory) and the log's arrays are memory maps of them.
+    Inside :func:`stop_on_signals` a SIGINT or SIGTERM ends the run after the tick in progress: the
+    log so far is returned with ``header["interrupted"]`` the signal's name (``None`` otherwise).
     """
     try:
         duration = float(duration)
@@ -218,11 +303,15 @@ def run(
 
     dt = world.control_dt
     n = int(round(duration / dt))
-    rec = _Recorder(world, n)
+    if n < 1:
+        raise InputError(f"duration: {duration!r} s is shorter than one control tick ({dt} s)")
+    rec = _Recorder(world, n, spill_dir=spill_dir)
     if progress is None:
         progress = sys.stderr.isatty() and duration > 2.0
     bar = _Progress(n * dt, bool(progress))
     stop_reason, stop_time = None, None
+    late_ticks, max_late = 0, 0.0  # realtime: ticks that started more than one tick late, worst lateness [s]
+    interrupted = None  # the signal's name when a SIGINT/SIGTERM ended the run (see stop_on_signals)
     refusals: dict[str, int] = {}  # grasp requests the world refused, per hand
     last_refusal: dict[str, str | None] = {}
     wall0 = time.perf_counter()
@@ -246,6 +335,10 @@ def run(
             if reason:
                 stop_reason, stop_time = str(reason), t
                 break
+        if _SIGNALLED:
+            interrupted = _SIGNALLED[0]
+            stop_reason, stop_time = f"interrupted ({interrupted})", t
+            break
         for hand, want in out.grasp.items():
             if hand not in obs.grasped:
                 raise InputError(f"ControlOutput.grasp: unknown hand {hand!r}; hands: {list(world.hand_names)}")
@@ -260,6 +353,9 @@ def run(
             lag = (world.t - t_start) - (time.perf_counter() - wall0)
             if lag > 0:
                 time.sleep(lag)
+            elif -lag > dt:  # this tick started more than one tick late: the loop fell behind
+                late_ticks += 1
+                max_late = max(max_late, -lag)
         world.step(tau)
         bar.update(world.t - t_start)
     bar.update(world.t - t_start, final=True)
@@ -279,7 +375,9 @@ def run(
         "controller": type(controller).__name__,
         "stop_reason": stop_reason,
         "stop_time": stop_time,
-        "n_ticks": rec.k,
+        "n_ticks": rec.spilled + rec.k,
+        "interrupted": interrupted,
+        "realtime": {"late_ticks": late_ticks, "max_late": max_late} if realtime else None,
         "grasp_refusals": refusals,
         "grasp_last_refusal": last_refusal,
         "wall_time": wall,
