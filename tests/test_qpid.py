@@ -309,3 +309,36 @@ def test_inverse_operational_space_inertia_is_j_minv_jt(name):
         J = T.J[i, :3]
         ref = J @ np.linalg.inv(T.M) @ J.T
         assert np.abs(T.inverse_lambda(i) - ref).max() < 1e-12 * (1.0 + np.abs(ref).max())
+
+
+# issue 17, class 4: the fallback pushes a joint back inside its limits and says when it cannot hold
+
+
+def test_the_fallback_pushes_a_joint_past_its_limit_back_inside(robots, monkeypatch):
+    robot = robots["talos_upper"]
+    qp = QPInverseDynamics(robot)
+    monkeypatch.setattr(qp.backend, "solve", lambda *a: (None, False, "forced"))
+    iq = robot.joint_names.index("arm_right_4_joint")
+    q = robot.q_default.copy()
+    q[iq] = robot.q_max[iq] + 0.05  # 0.05 rad past the elbow's upper limit, at rest
+    res = qp.step(q, np.zeros(robot.nv), {})
+    g = pin.computeGeneralizedGravity(robot.model, robot.model.createData(), q)
+    assert res.status == "fallback"
+    assert res.tau[iq] == pytest.approx(max(g[iq] - 0.5 * robot.tau_max[iq], -robot.tau_max[iq]), abs=1e-9)
+    assert res.qdd[iq] < 0.0  # accelerates back towards the limit
+    others = np.arange(robot.nv) != iq
+    np.testing.assert_allclose(res.tau[others], np.clip(g, -robot.tau_max, robot.tau_max)[others], atol=1e-12)
+
+
+def test_the_fallback_says_when_gravity_needs_more_than_a_joint_can_give(robots, monkeypatch):
+    robot = robots["talos_upper"]
+    qp = QPInverseDynamics(robot)
+    monkeypatch.setattr(qp.backend, "solve", lambda *a: (None, False, "forced"))
+    # bent forward to the torso's limit, both arms stretched out sideways (found by a search over
+    # postures within the limits: the torso then needs 1.5 times its limit against gravity)
+    q = np.array([-0.57, 0.73, -1.09, 2.3, 0.2, -0.48, -1.39, 1.16, -0.24, 1.15, -2.02, -2.02, -0.23, -1.76, -1.02, 0.49])
+    g = pin.computeGeneralizedGravity(robot.model, robot.model.createData(), q)
+    assert np.any(np.abs(g) > robot.tau_max)  # the premise: this posture cannot be held
+    res = qp.step(q, np.zeros(robot.nv), {})
+    assert "cannot hold torso_2_joint against gravity" in res.reason
+    assert np.all(np.abs(res.tau) <= robot.tau_max)

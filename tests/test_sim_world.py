@@ -388,3 +388,28 @@ def test_world_with_objects_has_the_robot_model_dynamics(talos, hands_at_rest):
     expected = pin.aba(talos.model, talos.model.createData(), q, v, tau)
     achieved = (world.observe().v - v) / world.control_dt
     np.testing.assert_allclose(achieved, expected, rtol=1e-9, atol=1e-9)
+
+
+# issue 17, class 4: joint stops, as a real robot's mechanical end stops
+
+
+@pytest.mark.parametrize("stops", [True, False])
+def test_a_joint_pushed_into_its_limit_rests_on_the_end_stop(talos, stops):
+    iq = talos.joint_names.index("arm_right_4_joint")
+    q0 = talos.q_default.copy()
+    q0[iq] = talos.q_max[iq] - 0.02
+    world = World(talos, q0=q0, joint_stops=stops)
+    qs = []
+    for _ in range(300):  # 0.3 s of gravity compensation plus 5 N·m into the upper limit
+        tau = pin.computeGeneralizedGravity(talos.model, talos.model.createData(), world.q[: talos.nq])
+        tau[iq] += 5.0
+        world.step(np.clip(tau, -talos.tau_max, talos.tau_max))
+        qs.append(world.q[iq])
+    qs = np.array(qs)
+    if stops:
+        assert qs.max() <= talos.q_max[iq] + 1e-12  # never past the stop
+        assert qs[-1] == pytest.approx(talos.q_max[iq], abs=1e-9) and world.v[iq] == pytest.approx(0.0, abs=1e-9)
+        assert world.stop_ticks["arm_right_4_joint"] > 200  # resting on it
+        assert set(world.stop_ticks) == {"arm_right_4_joint"}
+    else:  # without stops the joint goes through its limit: what the issue saw
+        assert qs[-1] > talos.q_max[iq] + 0.1 and world.stop_ticks == {}

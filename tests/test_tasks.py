@@ -155,3 +155,47 @@ def test_a_task_file_that_is_not_utf8_is_an_error_naming_the_file(tmp_path):
     with pytest.raises(ConfigError) as err:
         load_task(p)
     assert (err.value.path, err.value.field) == (str(p), "<file>")
+
+
+# issue 17, class 4: a scene the robot cannot reach is refused before the run, with the reason
+
+
+def _far_valve(tmp_path, x: float):
+    text = (tasks_dir() / "valve_turn.toml").read_text()
+    text = text.replace("position_min = [0.44, -0.22, -0.12]", f"position_min = [{x}, -0.22, -0.12]", 1)
+    text = text.replace("position_max = [0.52, -0.12, -0.04]", f"position_max = [{x}, -0.12, -0.04]", 1)
+    p = tmp_path / "far_valve.toml"
+    p.write_text(text)
+    return load_task(p)
+
+
+@pytest.mark.parametrize("name", ["valve_turn", "bimanual_reach"])
+def test_the_shipped_scenes_in_and_out_of_range_are_reachable(name):
+    task = load_task(name)
+    rng = np.random.default_rng(1)
+    for r in ("in", "out"):
+        for _ in range(5):
+            assert task.unreachable(task.sample_scene(rng, r)) is None
+
+
+@pytest.mark.parametrize("x, words", [(1.3, "cannot reach"), (1.0, "against gravity alone")])
+def test_a_scene_out_of_reach_is_refused_when_sampled_with_the_reason(tmp_path, x, words):
+    from teleassist.scenarios.runner import fit_model, run_trial
+
+    task = _far_valve(tmp_path, x)
+    with pytest.raises(ConfigError) as err:
+        run_trial(task, "shared", 0, model=fit_model(load_task("valve_turn")))
+    assert (err.value.path, err.value.field) == (str(task.source), "scene.in")
+    assert "out of the robot's reach" in err.value.problem and words in err.value.problem
+
+
+def test_an_unreachable_scene_run_anyway_ends_with_every_joint_inside_its_limits(tmp_path):
+    from teleassist.robot import load_robot
+    from teleassist.scenarios.runner import fit_model, run_trial
+
+    robot = load_robot("talos_upper")
+    task = _far_valve(tmp_path, 1.3)
+    trial = run_trial(task, "autonomous", 0, model=fit_model(load_task("valve_turn")), duration=1.0, check_reach=False)
+    q = trial.log["q"]
+    assert np.all(q <= robot.q_max + 1e-9) and np.all(q >= robot.q_min - 1e-9)
+    assert not trial.metrics["success"]

@@ -331,6 +331,8 @@ class QPInverseDynamics:
         self.q_max = np.array(robot.q_max, dtype=float)
         self.q_default = np.array(robot.q_default, dtype=float)
         self.fallback_damping = cfg["fallback_damping"] * self.tau_max  # [N·m·s/rad]
+        # one-dof joints with finite position limits (their q index; fixed base: the v index too)
+        self._limited = np.flatnonzero(np.isfinite(self.q_min) & np.isfinite(self.q_max)) if robot.model.nq == robot.model.nv else np.zeros(0, int)
         from scipy.linalg import lapack
 
         self._dposv = lapack.dposv
@@ -659,12 +661,35 @@ class QPInverseDynamics:
         return commanded, ""
 
     def _fallback(self, q, v, reason, commanded, timings, t0, t3, violation=float("nan"), accel_violation=float("nan")) -> StepResult:
-        """Safe command: gravity compensation plus joint damping, clipped to ±tau_max."""
+        """Safe command: gravity compensation plus joint damping, plus a spring back inside for a
+        joint past a position limit (full torque at 0.1 rad past it), clipped to ±tau_max. Where
+        gravity alone needs more than a joint's limit this cannot hold the robot: the reason says so
+        (the robot's brakes or end stops must hold it)."""
         T = self.terms
         g = pin.computeGeneralizedGravity(self.robot.model, T.data, q)
-        tau = np.clip(g - self.fallback_damping * v, -self.tau_max, self.tau_max)
+        tau = g - self.fallback_damping * v
+        if self._limited.size:
+            qj = q[self._limited]
+            past = qj - np.clip(qj, self.q_min[self._limited], self.q_max[self._limited])  # [rad] beyond a limit
+            tau[self._limited] -= self.tau_max[self._limited] * past / 0.1
+        short = np.flatnonzero(np.abs(g) > self.tau_max)
+        if short.size:
+            j = int(short[np.argmax(np.abs(g[short]) - self.tau_max[short])])
+            reason += (
+                f"; the safe command cannot hold {self.robot.model.names[_joint_of_v(self.robot.model, j)]} "
+                f"against gravity (needs {abs(g[j]):.0f} N·m, limit {self.tau_max[j]:g} N·m)"
+            )
+        tau = np.clip(tau, -self.tau_max, self.tau_max)
         qdd = np.linalg.solve(T.M, tau - T.h)
         t4 = time.perf_counter()
         timings["checks"] = t4 - t3
         timings["total"] = t4 - t0
         return StepResult(tau, qdd, "fallback", reason, 0.0, violation, accel_violation, commanded, timings)
+
+
+def _joint_of_v(model: pin.Model, iv: int) -> int:
+    """The joint id whose velocity block holds index ``iv``."""
+    for j in range(1, model.njoints):
+        if model.joints[j].idx_v <= iv < model.joints[j].idx_v + model.joints[j].nv:
+            return j
+    return 0

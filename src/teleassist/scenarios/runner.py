@@ -17,7 +17,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from ..assistant import Assistant, TaskModel
-from ..errors import InputError
+from ..errors import ConfigError, InputError
 from .task import Scene, Task, load_task
 
 __all__ = ["AssistantController", "Trial", "evaluate", "fit_model", "format_table", "run_trial"]
@@ -86,12 +86,15 @@ def run_trial(
     early_stop: bool = True,
     realtime: bool = False,
     observer: Any = None,
+    check_reach: bool = True,
 ) -> Trial:
     """Run one trial of ``task`` in ``mode`` ("teleop" | "autonomous" | "shared").
 
     ``seed`` seeds the scene and the operator (one ``numpy.random.Generator``); ``condition`` names
     a table of the task file's ``[conditions]`` ("nominal", "noisy_delayed", "dropout",
     "out_of_range", ...). ``operator`` replaces the scripted one (e.g. a UDP or recorded operator).
+    A scene the robot cannot reach (:meth:`Task.unreachable`) is a ConfigError before the run
+    (``check_reach=False`` runs it anyway, e.g. to test the safety layers).
     """
     from ..robot import load_robot
     from ..sim import World, run
@@ -104,6 +107,10 @@ def run_trial(
     model = fit_model(task) if model is None else model
     rng = np.random.default_rng(seed)
     scene = task.sample_scene(rng, cond.get("scene", "in"))
+    if check_reach and not getattr(robot, "floating_base", False):
+        why = task.unreachable(scene, robot)
+        if why:  # refused before the run: the QP could only fall back and the joints hit their stops
+            raise ConfigError(task.source, f"scene.{scene.range}", f"the scene of seed {seed} is out of the robot's reach: {why}")
     if getattr(robot, "floating_base", False):
         from ..sim.feet import StandingWorld, standing_robot
 

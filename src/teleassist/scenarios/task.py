@@ -451,6 +451,55 @@ class Task:
             )
         return demos
 
+    def unreachable(self, scene: Scene, robot: Any = None, tolerance: float = 0.02, torque_margin: float = 0.8) -> str | None:
+        """Why ``robot`` (default the task's) cannot do the task in ``scene``, or ``None`` when it can.
+
+        Every point the hands must pass through (the scripted motion's via points and its arcs,
+        sampled) is solved by damped least-squares inverse kinematics of the hands' positions within
+        the joint limits, warm-started from the default posture and then from the previous point; a
+        point that stays further than ``tolerance`` [m] away is the reason (which hand, where [m],
+        how far, which joints sit on a limit), and so is a posture where gravity alone needs more
+        than ``torque_margin`` of a joint's torque limit (nothing would be left to move or to hold).
+        """
+        from ..robot import load_robot
+
+        robot = load_robot(self.robot) if robot is None else robot
+        m, d = robot.model, robot.model.createData()
+        hands = [robot.hand(h) for h in self.hands]
+        kf = self.keyframes(scene, self.rest_positions(robot), np.random.default_rng(0))
+        points = [kf.points[i] for i in range(1, kf.points.shape[0] - 1)]
+        for i, arc in kf.arcs.items():
+            points += [np.asarray(arc(s), dtype=float).reshape(len(hands), 3) for s in np.linspace(0.0, 1.0, 9)]
+        free = slice(6, m.nv) if robot.floating_base else slice(0, m.nv)
+        limited = np.isfinite(robot.q_min) & np.isfinite(robot.q_max)
+        if robot.floating_base:
+            limited[:7] = False
+        q = robot.q_default.copy()
+        for target in points:
+            q, err = _hand_ik(m, d, hands, q, target, free, robot.q_min, robot.q_max, limited, q_rest=robot.q_default)
+            k = int(np.argmax(err))
+            if err[k] > tolerance:
+                at_limit = [
+                    _joint_name(m, iq) for iq in np.flatnonzero(limited & ((q <= robot.q_min + 1e-6) | (q >= robot.q_max - 1e-6)))
+                ]
+                return (
+                    f"the {self.hands[k]} hand cannot reach {np.round(target[k], 3).tolist()} m (world): it stays "
+                    f"{100 * err[k]:.1f} cm away within the joint limits"
+                    + (f" ({', '.join(at_limit)} at a limit)" if at_limit else "")
+                )
+            if not robot.floating_base:  # (standing: the feet's contact forces share the load)
+                g = pin.computeGeneralizedGravity(m, d, q)
+                ratio = np.abs(g) / robot.tau_max
+                j = int(np.argmax(ratio))
+                if ratio[j] > torque_margin:
+                    return (
+                        f"with the {' and '.join(self.hands)} hand at {np.round(target.reshape(-1), 3).tolist()} m (world) "
+                        "the robot would need "
+                        f"{abs(g[j]):.0f} N·m at {_joint_name(m, m.joints[_joint_of_v(m, j)].idx_q)} against gravity alone, "
+                        f"more than {100 * torque_margin:.0f} % of its {robot.tau_max[j]:g} N·m limit"
+                    )
+        return None
+
     def rest_positions(self, robot: Any = None) -> np.ndarray:
         """The hands' positions (H, 3) [m] at the robot's default posture."""
         from ..robot import load_robot
@@ -475,6 +524,50 @@ class Task:
     def success(self, log: Any, scene: Scene | None = None) -> dict:
         """Success and metrics of a run's log: ``{"success": bool, "reason": str, ...}``."""
         return self.impl.success(self, log, scene)
+
+
+def _hand_ik(model, data, hands, q, target, free, q_min, q_max, limited, iterations: int = 200, q_rest=None):
+    """Damped least-squares IK of the hands' tool points to ``target`` (H, 3) [m], joints clipped
+    to their limits after every step; returns (q, per-hand distance left [m])."""
+    H = len(hands)
+    J = np.zeros((3 * H, model.nv))
+    err = np.full(H, np.inf)
+    for _ in range(iterations):
+        pin.computeJointJacobians(model, data, q)
+        pin.updateFramePlacements(model, data)
+        e = np.concatenate([target[i] - data.oMf[h.tool_frame_id].translation for i, h in enumerate(hands)])
+        err = np.linalg.norm(e.reshape(H, 3), axis=1)
+        if err.max() < 1e-4:
+            break
+        for i, h in enumerate(hands):
+            J[3 * i : 3 * i + 3] = pin.getFrameJacobian(model, data, h.tool_frame_id, pin.LOCAL_WORLD_ALIGNED)[:3]
+        Jf = J[:, free]
+        dq = np.zeros(model.nv)
+        A = Jf.T @ np.linalg.inv(Jf @ Jf.T + 1e-4 * np.eye(3 * H))
+        dq[free] = A @ e
+        if q_rest is not None:  # in the null space of the hands: back towards the rest posture
+            back = 0.1 * pin.difference(model, q, q_rest)[free]
+            dq[free] += back - A @ (Jf @ back)
+        norm = np.linalg.norm(dq)
+        if norm > 0.3:
+            dq *= 0.3 / norm
+        q = pin.integrate(model, q, dq)
+        q[limited] = np.clip(q[limited], q_min[limited], q_max[limited])
+    return q, err
+
+
+def _joint_of_v(model, iv: int) -> int:
+    for j in range(1, model.njoints):
+        if model.joints[j].idx_v <= iv < model.joints[j].idx_v + model.joints[j].nv:
+            return j
+    return 0
+
+
+def _joint_name(model, iq: int) -> str:
+    for j in range(1, model.njoints):
+        if model.joints[j].idx_q <= iq < model.joints[j].idx_q + model.joints[j].nq:
+            return model.names[j]
+    return f"q[{iq}]"
 
 
 def _fraction(r: _Reader, table: str, key: str, default: float) -> float:

@@ -379,6 +379,7 @@ def run(
         "interrupted": interrupted,
         "realtime": {"late_ticks": late_ticks, "max_late": max_late} if realtime else None,
         "grasp_refusals": refusals,
+        "joint_stop_ticks": dict(getattr(world, "stop_ticks", {})),  # steps at which an end stop acted, per joint
         "grasp_last_refusal": last_refusal,
         "wall_time": wall,
     }

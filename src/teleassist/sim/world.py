@@ -33,8 +33,10 @@ and to the dynamic limit while moving, so a torque below the static limit does n
 dynamics are affine in the torque, so this costs one extra dynamics solve per valve that is held and
 at rest or stopping (none while it slides, none for a free valve).
 
-Limits of the model: no joint stops and no collisions (the controller must keep the joints within
-their limits); an explicit step, so a run whose velocities blow up (e.g. an unactuated arm spinning
+Joint stops (``joint_stops=True``, the default), as a real robot's mechanical end stops: a one-dof
+robot joint that would pass its position limit within a step is stopped on it (its velocity into
+the stop is removed: an inelastic impact), and ``stop_ticks[joint]`` counts the steps at which a
+stop acted. Limits of the model: no collisions; an explicit step, so a run whose velocities blow up (e.g. an unactuated arm spinning
 at hundreds of rad/s) raises :class:`SimulationDiverged` instead of integrating NaN. Frame indices of
 ``World.model`` differ from ``robot.model``'s (``appendModel`` re-orders frames): look frames up by
 name; each hand's gripper point is the frame ``"<hand>/gripper"``.
@@ -181,6 +183,7 @@ class World:
         grasp_speed: float = 0.1,
         proximal_mu: float = 0.0,
         q0: np.ndarray | None = None,
+        joint_stops: bool = True,
     ) -> None:
         self.robot = robot
         try:
@@ -277,6 +280,21 @@ class World:
             for hname, fid in slot.handle_frames.items():
                 self._handles[hname] = (o.name, fid)
 
+        # mechanical end stops at the position limits of the robot's one-dof joints
+        stops = [
+            (rmodel.names[j], rmodel.joints[j].idx_q, rmodel.joints[j].idx_v)
+            for j in range(1, rmodel.njoints)
+            if rmodel.joints[j].nq == 1 and rmodel.joints[j].nv == 1
+            and math.isfinite(rmodel.lowerPositionLimit[rmodel.joints[j].idx_q])
+            and math.isfinite(rmodel.upperPositionLimit[rmodel.joints[j].idx_q])
+        ] if joint_stops else []
+        self._stop_names = tuple(n for n, _, _ in stops)
+        self._stop_iq = np.array([iq for _, iq, _ in stops], dtype=int)
+        self._stop_iv = np.array([iv for _, _, iv in stops], dtype=int)
+        self._stop_lo = rmodel.lowerPositionLimit[self._stop_iq].copy()
+        self._stop_hi = rmodel.upperPositionLimit[self._stop_iq].copy()
+        self.stop_ticks: dict[str, int] = {}
+
         self.prox = pin.ProximalSettings(1e-12, float(proximal_mu), 1 if proximal_mu == 0 else 20)
         if q0 is None:
             q0 = robot.q_default
@@ -300,6 +318,7 @@ class World:
             slot.supported = slot.support is not None
         self.t = 0.0
         self.step_count = 0
+        self.stop_ticks = {}
         self.tau = np.zeros(self.model.nv)  # generalized forces of the last step, passive ones included
         self._grasps: dict[str, GraspRecord] = {}
         self.last_grasp_refusal: str | None = None
@@ -558,6 +577,8 @@ class World:
 
         v_next = self.v + dt * a
         v_next[stopped] = 0.0  # held by stiction: exactly at rest, no creep from rounding
+        if self._stop_iq.size:
+            self._joint_stops(v_next)
         q_next = pin.integrate(self.model, self.q, v_next * dt)
         if not (np.isfinite(v_next).all() and np.isfinite(q_next).all()):
             raise SimulationDiverged(f"state became non-finite at t = {self.t:.4f} s (step {self.step_count})")
@@ -569,6 +590,23 @@ class World:
         self._kinematics()
         if any(s.support is not None for s in self._slots.values()) and self._update_supports():
             self._rebuild_constraints()
+
+    def _joint_stops(self, v_next: np.ndarray) -> None:
+        """End stops: a joint that would pass a position limit in this step gets the velocity that
+        lands it on the limit (never one that moves it further out); counted in ``stop_ticks``."""
+        q = self.q[self._stop_iq]
+        v = v_next[self._stop_iv]
+        q_free = q + self.control_dt * v
+        over, under = q_free > self._stop_hi, q_free < self._stop_lo
+        if not (over.any() or under.any()):
+            return
+        v_hi = np.maximum(self._stop_hi - q, 0.0) / self.control_dt
+        v_lo = np.minimum(self._stop_lo - q, 0.0) / self.control_dt
+        v = np.where(over, np.minimum(v, v_hi), np.where(under, np.maximum(v, v_lo), v))
+        v_next[self._stop_iv] = v
+        for k in np.flatnonzero(over | under):
+            name = self._stop_names[k]
+            self.stop_ticks[name] = self.stop_ticks.get(name, 0) + 1
 
     def _store_forces(self, lam: np.ndarray) -> None:
         # called before the kinematics move on: data.oMf still holds the gripper frames of the solve
@@ -669,4 +707,5 @@ class World:
             "objects": [o.spec() for o in self.objects],
             "hands": list(self.hand_names),
             "q0": self._q0_robot.tolist(),
+            "joint_stops": bool(self._stop_iq.size),
         }
