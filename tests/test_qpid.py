@@ -342,3 +342,32 @@ def test_the_fallback_says_when_gravity_needs_more_than_a_joint_can_give(robots,
     res = qp.step(q, np.zeros(robot.nv), {})
     assert "cannot hold torso_2_joint against gravity" in res.reason
     assert np.all(np.abs(res.tau) <= robot.tau_max)
+
+
+def test_a_held_objects_force_cannot_push_a_joint_through_its_limit_behind_the_qp(robots):
+    # the wrist at 0.01 rad from its upper limit, at rest; the valve pushes the hand (30 N) the way
+    # that turns the wrist into the stop. The joints' real acceleration is M⁻¹(τ − h + Jᵀf).
+    robot = robots["talos_upper"]
+    j = robot.joint_names.index("arm_right_7_joint")
+    q = robot.q_default.copy()
+    q[j] = robot.q_max[j] - 0.01
+    v = np.zeros(robot.nv)
+    d = robot.model.createData()
+    pin.computeJointJacobians(robot.model, d, q)
+    J = pin.getFrameJacobian(robot.model, d, robot.hand("right").tool_frame_id, LWA)[:3]
+    f = 30.0 * J[:, j] / np.linalg.norm(J[:, j])
+    M = pin.crba(robot.model, d, q)
+    M = np.triu(M) + np.triu(M, 1).T
+    h = pin.rnea(robot.model, d, q, v, np.zeros(robot.nv))
+    target = {"right": HandTarget(acceleration=[0.0, 0.0, 0.0])}
+    qp = QPInverseDynamics(robot)
+    _, ub = qp.acceleration_bounds(q, v)
+
+    def real_acceleration(res):
+        return np.linalg.solve(M, res.tau - h + J.T @ f)
+
+    blind = qp.step(q, v, target)
+    assert real_acceleration(blind)[j] > ub[j] + 1.0  # the force alone drives the wrist into the stop
+    aware = qp.step(q, v, target, hand_forces={"right": f})
+    assert aware.status == "ok"
+    assert real_acceleration(aware)[j] <= ub[j] + 1e-6

@@ -236,3 +236,9 @@ def test_a_robot_file_that_is_not_utf8_is_an_error_naming_the_file(tmp_path):
         load_robot(p)
     assert (info.value.path, info.value.field) == (str(p), "<file>")
     assert "UTF-8" in info.value.problem
+
+
+def test_a_hand_without_a_tool_offset_gets_the_identity(tmp_path):
+    text = "\n".join(line for line in TALOS_TOML.splitlines() if not line.startswith(("tool_xyz", "tool_rpy")))
+    r = load_robot(_write(tmp_path, text))
+    assert all(h.tool.isIdentity() for h in r.hands)

@@ -25,7 +25,8 @@ def hands_at_rest(talos):
 
 
 def passive_energies(robot, control_dt: float, duration: float = 2.0, joint_damping: float = 0.0, joint_friction: float = 0.0):
-    world = World(robot, control_dt=control_dt, joint_damping=joint_damping, joint_friction=joint_friction)
+    # no end stops: these tests are about the integrator's energy, and a stop is an inelastic impact
+    world = World(robot, control_dt=control_dt, joint_damping=joint_damping, joint_friction=joint_friction, joint_stops=False)
     E = [world.energy()]
     kinetic = [0.0]
     for _ in range(int(round(duration / control_dt))):

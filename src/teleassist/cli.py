@@ -312,7 +312,7 @@ def cmd_robots(args: argparse.Namespace) -> int:
         try:
             r = load_robot(name)
             print(f"{name:14s} {r.nv:3d} joints, hands {', '.join(h.name for h in r.hands)}  {r.description}")
-        except ConfigError as err:  # list what ships even when one file is broken
+        except (ConfigError, InputError, OSError) as err:  # list what ships even when one file is broken
             print(f"{name:14s} (invalid: {err})")
     return 0
 

@@ -84,6 +84,8 @@ class Assistant:
         self.hands = [robot.hand(h) for h in model.hands]
         self.H = len(self.hands)
         self.D = 3 * self.H
+        self._floating = bool(getattr(robot, "floating_base", False))
+        self.limit_forces = True  # put the wrist forces into the QP's joint-limit bounds
         if getattr(robot, "floating_base", False):
             # whole body on its feet: the floating-base QP with contact wrenches (same interface)
             from ..robot.wholebody import WholeBodyQP
@@ -303,7 +305,10 @@ class Assistant:
                 angular_stiffness=self.orientation_gains[0],
                 angular_damping=self.orientation_gains[1],
             )
-        result = self.qp.step(q, v, targets)
+        if self._floating:
+            result = self.qp.step(q, v, targets)
+        else:  # the held object's force enters the joint-limit bounds (issue 17)
+            result = self.qp.step(q, v, targets, hand_forces=wrist_forces if self.limit_forces else None)
         tau = np.asarray(result.tau, dtype=float)
         tau = self.loads(q, tau, wrist_forces)
         nominal_mean, nominal_std = self._nominal_at(self.phase)

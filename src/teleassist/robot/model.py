@@ -226,6 +226,8 @@ class _Section:
         if key not in self.table:
             if default is ...:
                 raise self.err(key, "missing field")
+            if kind == "vec3":
+                return np.array(default, dtype=float)
             return _Section(self.path, self.name(key), default) if kind == "table" else default
         val = self.table[key]
         if kind == "str" and not isinstance(val, str):

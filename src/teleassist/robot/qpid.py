@@ -497,8 +497,14 @@ class QPInverseDynamics:
                     a[3:] += target.angular_damping @ (wref - w)
         return a
 
-    def step(self, q, v, hand_targets: Mapping[str, HandTarget] | None = None) -> StepResult:
-        """One control step: torques for state (q [rad], v [rad/s]) and the hands' targets."""
+    def step(self, q, v, hand_targets: Mapping[str, HandTarget] | None = None, hand_forces: Mapping[str, np.ndarray] | None = None) -> StepResult:
+        """One control step: torques for state (q [rad], v [rad/s]) and the hands' targets.
+
+        ``hand_forces``: hand name → (3,) force [N, world] that a held object exerts on the hand's
+        controlled point (the wrist sensor's reading). Its joint torques Jᵀf move the joints too:
+        the position/velocity bounds are then put on the acceleration the joints will have with
+        it, q̈ + M⁻¹Jᵀf (the force assumed to persist over the step), so a grasp cannot push a joint
+        through its limit behind the QP's back."""
         t0 = time.perf_counter()
         q, v = self._check_state(q, v)
         hand_targets = hand_targets or {}
@@ -513,6 +519,8 @@ class QPInverseDynamics:
         if problem:
             return self._fallback(q, v, problem, commanded, {"terms": t1 - t0, "assembly": t2 - t1, "solve": 0.0}, t0, t2)
         P, c, lb, ub, lo, hi = self._P, self._c, self._lb, self._ub, self._lo, self._hi
+        if hand_forces:
+            self._shift_bounds_by_forces(hand_forces, lb, ub)
 
         # --- solve -------------------------------------------------------------------------------
         try:
@@ -551,6 +559,22 @@ class QPInverseDynamics:
         timings["checks"] = t4 - t3
         timings["total"] = t4 - t0
         return StepResult(tau, x, "ok", "", violation, violation, accel_violation, commanded, timings)
+
+    def _shift_bounds_by_forces(self, hand_forces: Mapping[str, np.ndarray], lb: np.ndarray, ub: np.ndarray) -> None:
+        """lb, ub −= M⁻¹ Σ J_pᵀ f (see :meth:`step`); a non-finite or unknown entry is ignored."""
+        T = self.terms
+        tau_ext = np.zeros(self.nv)
+        for name, f in hand_forces.items():
+            i = T.index.get(name)
+            f = np.asarray(f, dtype=float).reshape(-1)[:3]
+            if i is None or f.shape != (3,) or not math.isfinite(f @ f) or not f.any():
+                continue
+            tau_ext += T.J[i][:3].T @ f
+        if not tau_ext.any():
+            return
+        a_ext = np.linalg.solve(T.M, tau_ext)
+        lb -= a_ext
+        ub -= a_ext
 
     def _assemble_compiled(self, q, v, hand_targets) -> tuple[dict[str, np.ndarray], str]:
         """The QP data through the numba kernel (same math as :meth:`_assemble_numpy`)."""
