@@ -179,6 +179,8 @@ class _Recorder:
                 self.a[f"{o.name}_quaternion"] = np.zeros((n, 4))
                 self.a[f"{o.name}_supported"] = np.zeros(n, dtype=bool)
         self.hands = world.hand_names
+        # what an unwritten row holds (NaN, 0, False): restored in the buffer after a spill
+        self._blank = {key: arr[0].copy() for key, arr in self.a.items()}
         self.internals: dict[str, np.ndarray] = {}
 
     def record(self, obs: Observation, cmd: OperatorCommand | None, out: ControlOutput, tau: np.ndarray) -> None:
@@ -245,9 +247,8 @@ class _Recorder:
         self.k = 0
         for key in self.internals:
             self.internals[key].fill(np.nan)
-        for key in ("grasp_error", "cmd_t", "cmd_pos", "cmd_vel", "cmd_cov", "cmd_grasp"):
-            self.a[key].fill(np.nan)
-        self.a["link_up"].fill(False)
+        for key, blank in self._blank.items():
+            self.a[key][:] = blank
 
     def arrays(self) -> dict[str, np.ndarray]:
         if not self.spilled:
