@@ -492,7 +492,12 @@ def cmd_console(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         pass
     finally:
-        server.stop()
+        for _ in range(3):  # a second Ctrl-C while the trial ends must not lose its log
+            try:
+                server.stop()
+                break
+            except KeyboardInterrupt:
+                continue
         if mouse is not None:
             mouse.close()
         if bridge is not None:

@@ -362,7 +362,7 @@ class ConsoleSession:
             raise self.error
         return thread
 
-    def stop(self, timeout: float = 10.0) -> None:
+    def stop(self, timeout: float = 60.0) -> None:
         """End the current trial (its log is saved) and the session."""
         self.operator.submit({"type": "quit"})
         self._done.wait(timeout)
