@@ -30,7 +30,8 @@ import time
 import numpy as np
 import pinocchio as pin
 
-from teleassist.robot import HandTarget, PlainSimulation, QPInverseDynamics, available_solvers, load_robot
+from teleassist.robot import HandTarget, QPInverseDynamics, available_solvers, load_robot
+from teleassist.sim import World
 
 
 @contextlib.contextmanager
@@ -48,8 +49,8 @@ def _quiet_c_stdout():
 
 
 def _targets_factory(robot, n_steps):
-    sim = PlainSimulation(robot)
-    p0 = {h.name: sim.hand_position(h.name) for h in robot.hands}
+    sim = World(robot)
+    p0 = {h.name: sim.gripper_placement(h.name).translation.copy() for h in robot.hands}
     radius, w = 0.05, 2 * np.pi * 0.5
     goal = p0["left"] + 2.0 * np.array([0.0, -1.0, 0.0]) if robot.name == "baxter" else p0["left"] + 2.0 * np.array([1.0, 1.0, 0.5]) / 1.5
     half = n_steps // 2
@@ -127,7 +128,7 @@ class _Loop:
         solver, _, assembly = solver.partition(" ")  # "daqp (numpy assembly)" → numpy path
         self.qp = QPInverseDynamics(robot, solver=solver, assembly="numpy" if assembly else "auto")
         self.recorder = _Recorder(self.qp.backend) if keep_problems else None
-        self.sim = PlainSimulation(robot)
+        self.sim = World(robot)  # the robot alone: aba + semi-implicit Euler
         self.targets = _targets_factory(robot, n_steps)
         self.step_t, self.cpu_t, self.solve_t = [], [], []
         self.residual, self.violation, self.fallbacks = [], [], 0

@@ -1,4 +1,5 @@
-"""QP inverse dynamics in closed loop with the plain 1 kHz simulation (pinocchio.aba, semi-implicit Euler)."""
+"""QP inverse dynamics in closed loop with the simulator's :class:`teleassist.sim.World` holding the robot
+alone (no objects: ``pinocchio.aba``, semi-implicit Euler at 1 kHz)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,12 @@ import pytest
 from scipy.linalg import expm
 from scipy.spatial.transform import Rotation
 
-from teleassist.robot import HandTarget, PlainSimulation, QPInverseDynamics, load_robot, run_closed_loop
+from dataclasses import dataclass
+
+import pinocchio as pin
+
+from teleassist.robot import HandTarget, QPInverseDynamics, load_robot
+from teleassist.sim import World
 
 ROBOTS = ["talos_upper", "baxter"]
 
@@ -18,8 +24,51 @@ def robots():
 
 
 def _start_positions(robot):
-    sim = PlainSimulation(robot)
-    return sim, {h.name: sim.hand_position(h.name) for h in robot.hands}
+    sim = World(robot)
+    return sim, {h.name: sim.gripper_placement(h.name).translation.copy() for h in robot.hands}
+
+
+@dataclass
+class ClosedLoopLog:
+    """Over the N steps: ``t (N,)`` [s], ``q``, ``v``, ``tau (N, nv)`` [N·m], ``hand_pos (N, H, 3)`` [m]
+    (the QP layer's own kinematics, before each step), ``status (N,)``, the distinct fallback ``reasons``."""
+
+    t: np.ndarray
+    q: np.ndarray
+    v: np.ndarray
+    tau: np.ndarray
+    hand_pos: np.ndarray
+    status: np.ndarray
+    reasons: list
+
+
+def run_closed_loop(qp, targets, duration, sim, hand_forces=None):
+    """``qp`` against the world for ``duration`` [s]: ``targets(t, sim)`` the hand targets of each step,
+    ``hand_forces(t, sim)`` optional world-frame forces [N] on the hands' controlled points (added to the
+    torques as J_pᵀ f: the world has no external-force input of its own)."""
+    robot = qp.robot
+    n = int(round(duration / sim.control_dt))
+    H = len(robot.hands)
+    log = ClosedLoopLog(np.zeros(n), np.zeros((n, robot.model.nq)), np.zeros((n, robot.model.nv)),
+                        np.zeros((n, robot.model.nv)), np.zeros((n, H, 3)), np.empty(n, dtype=object), [])
+    data = robot.model.createData()
+    for k in range(n):
+        q, v = sim.q[: robot.model.nq].copy(), sim.v[: robot.model.nv].copy()
+        res = qp.step(q, v, targets(sim.t, sim))
+        log.t[k], log.q[k], log.v[k], log.tau[k] = sim.t, q, v, res.tau
+        for i in range(H):
+            log.hand_pos[k, i] = qp.terms.placement[i].translation
+        log.status[k] = res.status
+        if res.status != "ok" and res.reason not in log.reasons:
+            log.reasons.append(res.reason)
+        tau = np.array(res.tau, dtype=float)
+        if hand_forces:
+            pin.computeJointJacobians(robot.model, data, q)
+            for name, f in hand_forces(sim.t, sim).items():
+                J = pin.getFrameJacobian(robot.model, data, robot.hand(name).tool_frame_id, pin.LOCAL_WORLD_ALIGNED)
+                tau += J[:3].T @ np.asarray(f, dtype=float)
+        sim.step(tau)
+    return log
 
 
 # ---------------------------------------------------------------------------------------------

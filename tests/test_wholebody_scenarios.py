@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from teleassist.sim.feet import run_standing_trial
+from teleassist.scenarios.runner import run_standing_trial
 
 
 @pytest.mark.parametrize("task", ["valve_turn", "bimanual_reach"])

@@ -20,7 +20,7 @@ from ..assistant import Assistant, TaskModel
 from ..errors import InputError
 from .task import Scene, Task, load_task
 
-__all__ = ["AssistantController", "Trial", "evaluate", "fit_model", "format_table", "run_trial"]
+__all__ = ["AssistantController", "Trial", "evaluate", "fit_model", "format_table", "run_standing_trial", "run_trial"]
 
 
 class AssistantController:
@@ -217,3 +217,12 @@ def format_table(rows: list[dict]) -> str:
             f"{r['max_torque_ratio']:.2f} | {r['qp_fallbacks']} |"
         )
     return "\n".join(lines)
+
+
+def run_standing_trial(task, mode: str = "autonomous", seed: int = 0, *, robot=None, **kwargs):
+    """:func:`run_trial` with a standing floating-base robot (default ``talos``); ``run_trial`` builds
+    the :class:`~teleassist.sim.feet.StandingWorld` and the assistant the
+    :class:`~teleassist.robot.wholebody.WholeBodyQP` from ``robot.floating_base``."""
+    from ..robot import load_robot
+
+    return run_trial(task, mode, seed, robot=load_robot("talos") if robot is None else robot, **kwargs)

@@ -215,7 +215,7 @@ class StandingWorld(World):
 
 
 # ----------------------------------------------------------------------------------------------------
-# the scenarios with a standing robot
+# a standing robot placed in the scenes' frame (the trial itself is scenarios.runner.run_standing_trial)
 
 
 def standing_robot(robot):
@@ -231,14 +231,3 @@ def standing_robot(robot):
     q[:3] = 0.0
     q.flags.writeable = False
     return dataclasses.replace(robot, q_default=q)
-
-
-def run_standing_trial(task, mode: str = "autonomous", seed: int = 0, *, robot=None, **kwargs):
-    """:func:`teleassist.scenarios.runner.run_trial` with a standing floating-base robot (default
-    ``talos``); ``run_trial`` builds the :class:`StandingWorld` and the assistant the
-    :class:`~teleassist.robot.wholebody.WholeBodyQP` from ``robot.floating_base``."""
-    from ..robot import load_robot
-    from ..scenarios import runner
-
-    return runner.run_trial(task, mode, seed, robot=load_robot("talos") if robot is None else robot, **kwargs)
-
