@@ -5,8 +5,14 @@ of the robot base and of the object; they may move at any time) and the operator
 ``None`` when the link is down). Output: joint torques from the QP inverse-dynamics layer, the
 gripper requests, and what happened inside (logged by whoever runs it).
 
-Every ``replan_every`` ticks the :class:`~teleassist.assistant.planner.Planner` replans from the
-measured hand state at the current :class:`~teleassist.assistant.phase.Phase`. Every tick, the
+Every ``replan_every`` ticks the tick advances the :class:`~teleassist.assistant.phase.Phase` and
+asks the :class:`~teleassist.assistant.planner.Planner` for a plan from the measured hand state,
+through a hand-over (:mod:`teleassist.assistant.worker`: in the tick's thread at a set latency, a
+thread or a process); it never waits for one and uses the newest finished plan. The plan's age
+``t − t0`` [s] is logged every tick (``plan_age``) with its state (``plan_state``): 0 fresh (age ≤
+``max_plan_age``), 1 tail (older: the tick tracks the rest of the last plan), 2 hold (past that plan's
+end: the hands are held at its last point with its last stiffness, no feed-forward); it recovers
+as soon as a plan arrives. Every tick, the
 model's acceleration ``u_model = û_k + K^P (x̂_k − x) + K^V (ẋ̂_k − ẋ)`` with the stiffness
 ``K^P`` clamped to the robot's safe range and the damping recomputed from it
 (:mod:`teleassist.control.impedance`) is fused with the operator's acceleration
@@ -20,6 +26,7 @@ default posture / 3) to clamp them; logged stiffness is reported in N/m (× that
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
@@ -36,6 +43,13 @@ from .model import TaskModel
 from .operator_input import operator_input
 from .phase import Phase
 from .planner import Plan, Planner
+from ..threads import pin_blas_threads
+from .worker import PlanJob, PlanResult, make_handover
+
+_log = logging.getLogger("teleassist.assistant")
+
+#: ``plan_state`` values logged every tick
+PLAN_FRESH, PLAN_TAIL, PLAN_HOLD = 0, 1, 2
 
 __all__ = ["Assistant", "AssistantOutput"]
 
@@ -61,6 +75,15 @@ class Assistant:
         solver: QP solver name for :class:`teleassist.robot.QPInverseDynamics` (default: its own).
         orientation_stiffness [N·m/rad per unit inertia], orientation_damping: the hands'
             orientation law (each hand held at the default posture's orientation).
+        planner_worker: where plans are made: ``"sync"`` (in the tick, handed over
+            ``planner_latency`` [s] after the request: reproducible, the simulator's default with
+            latency 0, i.e. the plan used in the tick that asks for it), ``"thread"`` or
+            ``"process"`` (asynchronous: what runs live).
+        max_plan_age: [s] a plan older than this is "behind": the tick tracks its tail, then holds.
+        blas_threads: BLAS / LAPACK threads of the whole process, pinned at construction
+            (:func:`teleassist.threads.pin_blas_threads`); ``None`` leaves them alone.
+        warm_up: run the QP and the planner once on throw-away copies at construction so the numba
+            kernels are loaded before the first tick (they are compiled once per machine, cached).
     """
 
     def __init__(
@@ -72,11 +95,18 @@ class Assistant:
         solver: str | None = None,
         orientation_stiffness: float = 100.0,
         orientation_damping: float = 20.0,
+        planner_worker: str = "sync",
+        planner_latency: float = 0.0,
+        max_plan_age: float = 0.1,
+        blas_threads: int | None = 1,
+        warm_up: bool = True,
     ) -> None:
         from ..robot import QPInverseDynamics
 
         if mode not in MODES:
             raise InputError(f"mode: expected one of {MODES}, got {mode!r}")
+        if blas_threads is not None:
+            pin_blas_threads(blas_threads)
         self.model = model
         self.robot = robot
         self.mode = mode
@@ -101,12 +131,42 @@ class Assistant:
         self.replan_ticks = max(1, int(round(model.replan_every)))
         gain_steps = int(math.ceil(self.replan_ticks * self.control_dt / model.dt)) + 2
         self.planner = Planner(model, self.k_range, gain_steps)
+        self.planner_worker, self.planner_latency = planner_worker, float(planner_latency)
+        self.max_plan_age = float(max_plan_age)
+        if not (self.max_plan_age > 0):
+            raise InputError(f"max_plan_age: expected > 0 s, got {max_plan_age!r}")
+        self._blas_threads = 1 if blas_threads is None else int(blas_threads)
+        self._handover = None
         self.orientation_gains = (float(orientation_stiffness), float(orientation_damping))
         self.loads = LoadCompensation(robot, self.hands, model.load_compensation, self.control_dt)
         # orientation of each hand held at the default posture's
         pin.forwardKinematics(robot.model, self.data, robot.q_default)
         self.rotation_ref = [robot.hand_placement(self.data, h).rotation.copy() for h in self.hands]
+        if warm_up:
+            self._warm_up(solver)
         self.reset()
+
+    def _warm_up(self, solver: str | None) -> None:
+        """One QP step and one plan on throw-away objects (this assistant's state untouched)."""
+        from ..robot import HandTarget
+
+        qp = type(self.qp)(self.robot, **({} if solver is None else {"solver": solver}))
+        q, v = self.robot.q_default, np.zeros(self.robot.model.nv)
+        qp.step(q, v, {h.name: HandTarget(acceleration=np.zeros(3)) for h in self.hands})
+        eye = [Frame.from_pose(np.eye(3), np.zeros(3), layout=self.model.layout, name=n) for n in self.model.frame_names]
+        Planner(self.model, self.k_range, self.planner.gain_steps).plan(0.0, eye, self.hand_state(q, v), 0.0, 1.0)
+
+    def close(self) -> None:
+        """Stop the planner's worker (thread or process); the assistant can be reset and used again."""
+        if self._handover is not None:
+            self._handover.close()
+            self._handover = None
+
+    def __enter__(self) -> "Assistant":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     # -- state ----------------------------------------------------------------------------------
 
@@ -114,6 +174,10 @@ class Assistant:
         """Forget the plan and the scene; start the task at ``phase``."""
         self._phase = Phase(self.model, phase)
         self.tick = 0
+        self.close()  # a result in flight belongs to the old run
+        self._handover = make_handover(self.planner_worker, self.planner, self.planner_latency, self._blas_threads)
+        self.plan_state = PLAN_FRESH
+        self.last_plan_compute_time = float("nan")  # [s] wall time of the last plan's computation
         self.plan: Plan | None = None
         self.frames: list[Frame] | None = None
         self._frame_key: np.ndarray | None = None
@@ -222,6 +286,29 @@ class Assistant:
         rate = self._phase.advance(t, zeta[: self.D])
         self.plan = self.planner.plan(t, self.frames, zeta, self.phase, rate)
 
+    def _request_plan(self, t: float, zeta: np.ndarray) -> None:
+        """Advance the phase to ``t`` [s] and hand the planner the job of replanning from ζ."""
+        nominal_phase = self.phase if (self._nominal is None or self._nominal_stale) else None
+        self._nominal_stale = False
+        rate = self._phase.advance(t, zeta[: self.D])
+        self._handover.submit(PlanJob(t, self.frames, zeta.copy(), self.phase, rate, nominal_phase))
+
+    def _install(self, result: PlanResult) -> None:
+        self.plan = result.plan
+        if result.nominal is not None:
+            self._nominal = result.nominal
+        self.last_plan_compute_time = result.compute_time
+
+    def _plan_state(self, age: float, past_end: bool) -> int:
+        state = PLAN_FRESH if age <= self.max_plan_age else (PLAN_HOLD if past_end else PLAN_TAIL)
+        if state != self.plan_state:
+            why = "" if self._handover.alive else f" (planner down: {self._handover.error})"
+            names = ("fresh", "tail of the last plan", "holding the hands")
+            log = _log.info if state == PLAN_FRESH else _log.warning
+            log("plan %.0f ms old: %s%s", 1e3 * age, names[state], why)
+            self.plan_state = state
+        return state
+
     def _nominal_at(self, phase: float) -> tuple[np.ndarray, np.ndarray]:
         phases, mean, std = self._nominal
         i = int(np.clip(np.searchsorted(phases, phase), 0, len(phases) - 1))
@@ -243,18 +330,29 @@ class Assistant:
         q = np.asarray(q, dtype=float)
         v = np.asarray(v, dtype=float)
         zeta = self.hand_state(q, v)
-        if self.plan is None or self.tick % self.replan_ticks == 0:
-            self.replan(t, zeta)
+        handover = self._handover
+        if self.plan is None:
+            self.replan(t, zeta)  # the first plan: nothing to track before it
+        elif self.tick % self.replan_ticks == 0 and not handover.busy and handover.alive:
+            self._request_plan(t, zeta)
+        result = handover.poll(t)
+        if result is not None:
+            self._install(result)
         self.tick += 1
         plan = self.plan
         tau_k = (t - plan.t0) / self.model.dt
+        state = self._plan_state(t - plan.t0, tau_k >= plan.u.shape[0] - 1)
         k = int(min(max(tau_k, 0.0), plan.u.shape[0] - 1))
         a = min(max(tau_k - k, 0.0), 1.0)
         kk = min(k, plan.K.shape[0] - 1)
         zeta_ref = (1 - a) * plan.zeta[k] + a * plan.zeta[min(k + 1, plan.zeta.shape[0] - 1)]
         K, Dm = plan.K[kk], plan.Dm[kk]
         x, xd = zeta[: self.D], zeta[self.D :]
-        u_model = plan.u[k] + K @ (zeta_ref[: self.D] - x) + Dm @ (zeta_ref[self.D :] - xd)
+        if state == PLAN_HOLD:
+            # the planner is gone past the plan's end: hold its last point, last stiffness, no feed-forward
+            u_model = K @ (plan.zeta[-1, : self.D] - x) - Dm @ xd
+        else:
+            u_model = plan.u[k] + K @ (zeta_ref[: self.D] - x) + Dm @ (zeta_ref[self.D :] - xd)
         op = operator_input(command, zeta, self.model.hands, self.K_op, self.D_op, self.model.operator_variance)
         u_op, Sigma_op, op_grasp = op.u, op.Sigma, op.grasp
         if op.position is not None:
@@ -329,5 +427,7 @@ class Assistant:
             "grip_model": np.array(float(model_grip)),
             "qp_ok": np.array(float(result.status == "ok")),
             "load": self.loads.load.copy(),
+            "plan_age": np.array(t - plan.t0),
+            "plan_state": np.array(float(state)),
         }
         return AssistantOutput(tau, grasp, internals, result)

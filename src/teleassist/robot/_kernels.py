@@ -27,7 +27,7 @@ except ImportError:  # pragma: no cover - numba is a declared dependency
         return wrap
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def assemble(
     J, Jdqd, n_hands, hand_index, hand_rows, sqrt_w_lin_hand, sqrt_w_ang_hand, sw_lin, sw_ang, a_cmd,
     q, v, q_default, kp, kd, w_p, lambda2, lambda_max2, sigma0, sigma, refresh_sigma, p_diag,
@@ -119,7 +119,7 @@ def assemble(
     return m, sigma, ok
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def check_and_clip(M, x, h, tau_max, lb, ub, tau):  # pragma: no cover - compiled
     """τ = M x + h into ``tau`` (then clipped to ±tau_max); return (finite, torque violation before
     the clip [N·m], acceleration-bound violation [rad/s²])."""
@@ -142,7 +142,7 @@ def check_and_clip(M, x, h, tau_max, lb, ub, tau):  # pragma: no cover - compile
 
 if HAVE_NUMBA:
 
-    @njit(cache=True)
+    @njit(cache=True, nogil=True)
     def _forward(L, B):  # pragma: no cover - compiled
         """L⁻¹ B for a lower-triangular L (forward substitution, column by column)."""
         Y = np.empty_like(B)
@@ -162,7 +162,7 @@ else:  # pragma: no cover - numba is a declared dependency
         return np.linalg.solve(L, B)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def log3(R):  # pragma: no cover - compiled
     """ω = log(R) (3,) [rad] of a rotation matrix, θ = |ω| ∈ [0, π] (pinocchio.log3's result; at θ = π
     either of the two opposite axes). θ = atan2(|v|/2, (tr R − 1)/2) with v = vee(R − Rᵀ) = 2 sin θ n;
@@ -203,7 +203,7 @@ def log3(R):  # pragma: no cover - compiled
 # The bounds b_l, b_u (n + m) are DAQP's: the n variable bounds, then the m rows.
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def wb_assemble(J, Jdqd, hand_pos, hand_rot, hand_vel, n_slots, hand_index, hand_rows, hand_law, law, R_ref, a_max,
                 alpha_max, w_rows, a_cmd,
                 Jcom, com_gains, com_ref, com, vcom, acom_drift, sqrt_wc, R, omega_dot, sqrt_wb,
@@ -334,7 +334,7 @@ def wb_assemble(J, Jdqd, hand_pos, hand_rot, hand_vel, n_slots, hand_index, hand
     return m
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def wb_check(A, x, bl, bu, h, tau_max_a, nv, nc, tau):  # pragma: no cover - compiled
     """Residuals of a whole-body QP solution x (layout of :func:`wb_assemble`). Writes the actuated
     torque τ_a = A_τ x + h_a, clipped to ±τ_max, into ``tau[6:]`` (zeros on the free-flyer). Returns

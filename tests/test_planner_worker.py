@@ -1,0 +1,143 @@
+"""The planner off the tick: the hand-over's timing, and a planner that hangs or dies.
+
+The robot is held at its start posture (q, q̇ fixed) so every tick is cheap and the plan's state is
+what changes; the clock ``t`` is the tick's own (1 ms a tick), whatever the wall time.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from teleassist.assistant import Assistant, Planner
+from teleassist.assistant.tick import PLAN_FRESH, PLAN_HOLD, PLAN_TAIL
+from teleassist.robot import load_robot
+from teleassist.scenarios import load_task
+from teleassist.scenarios.runner import fit_model
+
+
+@pytest.fixture(scope="module")
+def talos():
+    return load_robot("talos_upper")
+
+
+@pytest.fixture(scope="module")
+def valve():
+    return load_task("valve_turn")
+
+
+@pytest.fixture(scope="module")
+def valve_model(valve):
+    return fit_model(valve)
+
+
+def _assistant(valve, talos, valve_model, **kwargs):
+    a = Assistant(valve_model, talos, mode="autonomous", **kwargs)
+    a.set_frames(valve.sample_scene(np.random.default_rng(0)).frames)
+    return a
+
+
+def _bounded(out, robot):
+    return bool(np.all(np.isfinite(out.tau)) and np.all(np.abs(out.tau) <= robot.tau_max * (1 + 1e-9)))
+
+
+def test_sync_handover_gives_the_plan_at_the_tick_the_latency_ends(valve, talos, valve_model):
+    """latency 3 ms, replans every 10 ticks: the plan asked for at t = 10 ms (from the state then)
+    is used from t = 13 ms on; before that the tick runs on the plan of t = 0 (ages to 1e-12 s)."""
+    a = _assistant(valve, talos, valve_model, planner_latency=0.003)
+    q, v = talos.q_default.copy(), np.zeros(talos.nv)
+    t0s, ages = [], []
+    for k in range(25):
+        out = a.step(k * 1e-3, q, v)
+        t0s.append(a.plan.t0)
+        ages.append(float(out.internals["plan_age"]))
+    assert np.allclose(t0s[:13], 0.0) and np.allclose(t0s[13:23], 0.010) and np.allclose(t0s[23:], 0.020)
+    assert abs(ages[13] - 0.003) < 1e-12 and abs(ages[12] - 0.012) < 1e-12
+
+
+class _HungPlanner(Planner):
+    """Plans normally until ``hang`` is set, then blocks until ``release`` is set."""
+
+    def __init__(self, base: Planner) -> None:
+        super().__init__(base.model, base.k_range, base.gain_steps)
+        self.hang, self.release = threading.Event(), threading.Event()
+
+    def plan(self, *args, **kwargs):
+        if self.hang.is_set():
+            self.release.wait(30.0)
+        return super().plan(*args, **kwargs)
+
+
+class _DyingPlanner(Planner):
+    def plan(self, *args, **kwargs):
+        raise RuntimeError("planner crashed")
+
+
+def _run(a, robot, k0, n, q, v):
+    """n ticks from tick k0; returns the plan states and whether every torque was bounded."""
+    states, ok = [], True
+    for k in range(k0, k0 + n):
+        out = a.step(k * 1e-3, q, v)
+        states.append(int(out.internals["plan_state"]))
+        ok &= _bounded(out, robot)
+    return np.array(states), ok
+
+
+def test_a_hung_planner_thread_degrades_to_the_tail_then_holds_then_recovers(valve, talos, valve_model):
+    """The worker thread blocks: the plan ages past max_plan_age (50 ms) → tail; past the plan's end
+    (horizon 2 s) → hold; every torque stays finite and within the limits. Released, fresh plans
+    arrive again and the state goes back to fresh."""
+    a = _assistant(valve, talos, valve_model, planner_worker="thread", max_plan_age=0.05)
+    hung = _HungPlanner(a.planner)
+    a.planner = hung
+    a.reset()  # the hand-over is made with the assistant's planner
+    a.set_frames(valve.sample_scene(np.random.default_rng(0)).frames)
+    q, v = talos.q_default.copy(), np.zeros(talos.nv)
+    try:
+        _, ok = _run(a, talos, 0, 30, q, v)
+        hung.hang.set()
+        states, ok2 = _run(a, talos, 30, 2300, q, v)
+        assert ok and ok2
+        assert PLAN_TAIL in states and states[-1] == PLAN_HOLD
+        assert np.all(np.diff(states[states > PLAN_FRESH]) >= 0)  # tail, then hold, never back while hung
+        hung.hang.clear()
+        hung.release.set()
+        deadline, k = time.monotonic() + 20.0, 2330
+        while time.monotonic() < deadline:
+            states, _ = _run(a, talos, k, 10, q, v)
+            k += 10
+            if states[-1] == PLAN_FRESH:
+                break
+        assert states[-1] == PLAN_FRESH
+    finally:
+        hung.release.set()
+        a.close()
+
+
+def test_a_dead_planner_thread_is_reported_and_the_hands_are_held(valve, talos, valve_model):
+    a = _assistant(valve, talos, valve_model, planner_worker="thread", max_plan_age=0.05)
+    q, v = talos.q_default.copy(), np.zeros(talos.nv)
+    a.step(0.0, q, v)  # the first plan is made in the tick
+    a.planner = _DyingPlanner(a.model, a.k_range, a.planner.gain_steps)
+    a._handover.planner = a.planner
+    states, ok = _run(a, talos, 1, 2300, q, v)
+    assert ok and states[-1] == PLAN_HOLD
+    assert not a._handover.alive and "planner crashed" in a._handover.error
+    a.close()
+
+
+def test_a_killed_planner_process_is_reported_and_the_torques_stay_bounded(valve, talos, valve_model):
+    a = _assistant(valve, talos, valve_model, planner_worker="process", max_plan_age=0.05)
+    q, v = talos.q_default.copy(), np.zeros(talos.nv)
+    try:
+        a.step(0.0, q, v)
+        a._handover.process.kill()
+        a._handover.process.join(5.0)
+        states, ok = _run(a, talos, 1, 2300, q, v)
+        assert ok and states[-1] == PLAN_HOLD
+        assert not a._handover.alive and a._handover.error
+    finally:
+        a.close()
