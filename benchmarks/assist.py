@@ -1,6 +1,7 @@
 """Evaluation of the assistant: N seeded trials per (scenario × mode × condition), markdown table.
 
     python3 benchmarks/assist.py [--seeds 20] [--tasks valve_turn,bimanual_reach] [--jobs 2]
+                                 [--planner sync|thread|process] [--planner-latency 0.003]
 
 Rows: success rate, median completion time [s], median final error (valve: degrees from the
 target angle of the valve's own joint; box: metres short of the required lift), median peak
@@ -22,12 +23,12 @@ OPERATOR_CONDITIONS = ("noisy_delayed", "dropout", "other_intent")
 
 
 def _one(job):
-    task_name, mode, cond, seed, robot_name = job
+    task_name, mode, cond, seed, robot_name, worker, latency = job
     from teleassist.robot import load_robot
     from teleassist.scenarios.runner import run_trial
 
     robot = load_robot(robot_name) if robot_name else None
-    m = run_trial(task_name, mode, seed, cond, robot=robot).metrics
+    m = run_trial(task_name, mode, seed, cond, robot=robot, planner_worker=worker, planner_latency=latency).metrics
     return task_name, mode, cond, seed, m
 
 
@@ -41,6 +42,9 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true", help="2 seeds, nominal only (a smoke run)")
     p.add_argument("--robot", default=None, help="robot for every task (default: each task's own), e.g. talos")
     p.add_argument("--conditions", default=None, help="comma-separated subset of the tasks' conditions")
+    p.add_argument("--planner", default="sync", choices=["sync", "thread", "process"],
+                   help="the assistant's planner worker (default sync: the plan used in the tick that asks for it)")
+    p.add_argument("--planner-latency", type=float, default=0.0, help="with --planner sync: hand-over latency [s]")
     args = p.parse_args(argv)
 
     from teleassist.scenarios import load_task
@@ -57,7 +61,7 @@ def main(argv=None) -> int:
             for mode in args.modes.split(","):
                 if mode == "autonomous" and cond in OPERATOR_CONDITIONS:
                     continue
-                jobs += [(name, mode, cond, s, args.robot) for s in seeds]
+                jobs += [(name, mode, cond, s, args.robot, args.planner, args.planner_latency) for s in seeds]
     t0 = time.perf_counter()
     results: dict[tuple, list] = {}
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
@@ -69,7 +73,8 @@ def main(argv=None) -> int:
     rows = [_aggregate(t + label, mode, c, ms) for (t, c, mode), ms in results.items()]
     table = format_table(rows)
     print(table)
-    print(f"\n{len(jobs)} trials in {time.perf_counter() - t0:.0f} s with {args.jobs} processes")
+    print(f"\n{len(jobs)} trials in {time.perf_counter() - t0:.0f} s with {args.jobs} processes; planner {args.planner}"
+          + (f" at {1e3 * args.planner_latency:g} ms" if args.planner == "sync" else ""))
     if args.out:
         with open(args.out, "w") as f:
             f.write(table + "\n")

@@ -10,6 +10,9 @@ Two robots: ``talos_upper`` (fixed base, ``World``) and ``talos`` standing on it
 (``StandingWorld``: the soles as unilateral contacts with friction, the whole-body QP
 ``WholeBodyQP`` in the loop). Medians of repeated runs; the machine is shared, so compare ratios.
 
+Each table twice: quiet, then with the second core kept busy by a spinning process the benchmark
+starts (``--no-busy`` skips it). ``sim.run`` pins BLAS / LAPACK to one thread (``teleassist.threads``).
+
     python3 benchmarks/sim.py            # 5 runs of 4 s per row
     python3 benchmarks/sim.py --quick    # 3 runs of 1 s
 """
@@ -21,8 +24,13 @@ import os
 import statistics
 import time
 
+import sys
+
 import numpy as np
 import pinocchio as pin
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _load import busy_core, load_line  # noqa: E402
 
 from teleassist.minjerk import minimum_jerk
 from teleassist.robot import load_robot
@@ -115,6 +123,7 @@ def aba_baseline(robot, duration: float) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description="simulator speed (wall time per simulated second)")
     parser.add_argument("--quick", action="store_true", help="3 runs of 1 s instead of 5 runs of 4 s")
+    parser.add_argument("--no-busy", action="store_true", help="skip the table with the second core busy")
     args = parser.parse_args()
     repeats, duration = (3, 1.0) if args.quick else (5, 4.0)
 
@@ -134,6 +143,16 @@ def main() -> None:
                 return HandImpedanceController(robot, stiffness=1500.0, damping=80.0, targets=lambda t, obs: {"right": ref(t)})
 
             rows[f"{robot_name}: J^T impedance (no QP)"] = (robot, valve, jt)
+    walls = {}
+    for busy in (False,) if args.no_busy else (False, True):
+        with busy_core(busy):
+            walls[busy] = table(rows, repeats, duration, "second core busy (a spinning process)" if busy else "quiet")
+    if len(walls) == 2:
+        print("\nbusy / quiet wall time: " + ", ".join(f"{name.split(':')[0]}: {walls[True][name] / walls[False][name]:.2f}×"
+                                                   for name in walls[False]))
+
+
+def table(rows, repeats, duration, label) -> dict:
     # interleaved, so that load from other processes spreads over every row alike
     results = {name: [] for name in rows}
     robots = {id(r): r for r, _, _ in rows.values()}
@@ -147,15 +166,13 @@ def main() -> None:
     def med(rs, key):
         return statistics.median(r[key] for r in rs)
 
-    load = os.getloadavg()[0]
-    print(
-        f"A Talos holding the valve and turning it ±0.8 rad, 1 kHz, median of {repeats} runs of {duration:g} s "
-        f"(load average {load:.1f} on {os.cpu_count()} cores)\n"
-    )
+    print(f"\nA Talos holding the valve and turning it ±0.8 rad, 1 kHz, median of {repeats} runs of {duration:g} s; "
+          + load_line(label) + "\n")
     print("| loop | wall / sim s | simulation | control | loop rest | real-time factor | valve swing | max grasp error | QP fallbacks |")
     print("|---|---|---|---|---|---|---|---|---|")
+    walls = {}
     for name, rs in results.items():
-        wall = med(rs, "wall")
+        wall = walls[name] = med(rs, "wall")
         print(
             f"| {name} | {wall:.3f} s | {med(rs, 'sim'):.3f} s | {med(rs, 'control'):.3f} s | {med(rs, 'other'):.3f} s "
             f"| {1.0 / wall:.2f}× | {med(rs, 'angle'):.2f} rad | {1e3 * med(rs, 'grasp_error'):.3f} mm | {max(r['fallbacks'] for r in rs)} |"
@@ -163,6 +180,8 @@ def main() -> None:
     for name, values in abas.items():
         aba = statistics.median(values)
         print(f"| baseline: bare aba + integrate, {name} alone | {aba:.3f} s | {aba:.3f} s | – | – | {1.0 / aba:.2f}× | – | – | – |")
+        walls[f"baseline {name}"] = aba
+    return walls
 
 
 if __name__ == "__main__":

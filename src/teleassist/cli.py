@@ -90,7 +90,10 @@ def cmd_run(args: argparse.Namespace) -> int:
             duration=args.duration,
             progress=True if sys.stderr.isatty() else False,
             operator=operator,
-            realtime=operator is not None and args.operator.startswith("udp:"),
+            realtime=args.realtime or (operator is not None and args.operator.startswith("udp:")),
+            planner_worker=args.planner,
+            planner_latency=args.planner_latency,
+            rt_priority=args.rt_priority,
             observer=(lambda obs: live.update(obs)) if live is not None else None,
         )
         wall = time.perf_counter() - t0
@@ -123,6 +126,14 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"peak force {m['peak_force']:.1f} N; {m['duration']:.1f} s simulated in {wall:.1f} s; "
         f"files in {out}/ ({', '.join(p.name for p in files[:3])}{', ...' if len(files) > 3 else ''})"
     )
+    rt = trial.log.header.get("realtime")
+    if rt and rt.get("ticks"):
+        lat = rt["device_latency_ms"]
+        print(
+            f"realtime: {rt['ticks']} ticks, {rt['deadline_misses']} deadline misses, jitter p99 "
+            f"{rt['jitter_ms']['p99']:.3f} ms, tick work p99 {rt['work_ms']['p99']:.3f} ms"
+            + (f", device-to-torque p99 {lat['p99']:.3f} ms ({lat['messages']} messages)" if lat.get("messages") else "")
+        )
     return 0
 
 
@@ -276,6 +287,14 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--fps", type=float, default=25.0, help="frame rate of the replay [1/s]")
     r.add_argument("--live", action="store_true", help="show a live meshcat view while it runs")
     r.add_argument("--plots", action="store_true", help="write PNG plots of the run")
+    r.add_argument("--realtime", action="store_true",
+                   help="pace the loop to the wall clock (absolute 1 ms deadlines; on with udp:); misses, jitter, device latency logged")
+    r.add_argument("--planner", choices=["sync", "thread", "process"], default=None,
+                   help="the planner's worker (default: sync in simulation, process with --realtime)")
+    r.add_argument("--planner-latency", type=float, default=0.0,
+                   help="with --planner sync: hand the plan over this long after it is asked for [s] (default 0)")
+    r.add_argument("--rt-priority", type=int, default=None, metavar="N",
+                   help="with --realtime: run the loop under SCHED_FIFO priority N (Linux, root or a realtime group)")
     r.set_defaults(func=cmd_run)
 
     d = sub.add_parser("demos", help="generate scripted demonstrations of a task")

@@ -20,6 +20,9 @@ from ..assistant import Assistant, TaskModel
 from ..errors import InputError
 from .task import Scene, Task, load_task
 
+#: the planner's worker when a trial runs live (the choice is argued in the README's benchmarks)
+LIVE_PLANNER_WORKER = "process"
+
 __all__ = ["AssistantController", "Trial", "evaluate", "fit_model", "format_table", "run_standing_trial", "run_trial"]
 
 
@@ -86,12 +89,21 @@ def run_trial(
     early_stop: bool = True,
     realtime: bool = False,
     observer: Any = None,
+    planner_worker: str | None = None,
+    planner_latency: float = 0.0,
+    on_tick: Any = None,
+    rt_priority: int | None = None,
 ) -> Trial:
     """Run one trial of ``task`` in ``mode`` ("teleop" | "autonomous" | "shared").
 
     ``seed`` seeds the scene and the operator (one ``numpy.random.Generator``); ``condition`` names
     a table of the task file's ``[conditions]`` ("nominal", "noisy_delayed", "dropout",
     "out_of_range", ...). ``operator`` replaces the scripted one (e.g. a UDP or recorded operator).
+    ``planner_worker`` / ``planner_latency`` [s]: the assistant's plan hand-over
+    (:mod:`teleassist.assistant.worker`); default ``"sync"`` at 0 s (reproducible; today's logs),
+    ``"process"`` when ``realtime`` (the asynchronous worker is what runs live). ``realtime`` paces
+    the loop to the wall clock (:class:`teleassist.sim.realtime.Pacer`); ``on_tick`` is passed to
+    :func:`teleassist.sim.run`.
     """
     from ..robot import load_robot
     from ..sim import World, run
@@ -111,7 +123,9 @@ def run_trial(
         world = StandingWorld(robot, task.objects(scene), control_dt=1e-3)
     else:
         world = World(robot, task.objects(scene), control_dt=1e-3)
-    assistant = Assistant(model, robot, mode=mode, control_dt=world.control_dt)
+    if planner_worker is None:
+        planner_worker = LIVE_PLANNER_WORKER if realtime else "sync"
+    assistant = Assistant(model, robot, mode=mode, control_dt=world.control_dt, planner_worker=planner_worker, planner_latency=planner_latency)
     controller = AssistantController(assistant, scene, observer)
     if operator is None and mode != "autonomous":
         operator = task.operator(scene, rng, condition)
@@ -143,7 +157,13 @@ def run_trial(
     }
     if target is not None:
         header["target_turn"] = float(target)
-    log = run(world, controller, operator, duration, seed=seed, stop=stop, progress=progress, header=header, realtime=realtime)
+    header["planner_worker"] = planner_worker
+    header["planner_latency"] = float(planner_latency)
+    try:
+        log = run(world, controller, operator, duration, seed=seed, stop=stop, progress=progress, header=header,
+                  realtime=realtime, on_tick=on_tick, rt_priority=rt_priority)
+    finally:
+        assistant.close()
     metrics = task.success(log, scene)
     metrics.update(task=task.name, mode=mode, condition=condition, seed=seed)
     return Trial(log, scene, metrics)

@@ -463,6 +463,11 @@ class UDPOperator(Operator):
             "rejected": dict(self.rejected),
         }
 
+    @property
+    def latest_arrival(self) -> float | None:
+        """Arrival time (on ``clock``) [s] of the newest accepted message; ``None`` before the first."""
+        return None if self._latest is None else self._latest[0]
+
     def close(self) -> None:
         self.sock.close()
 

@@ -26,6 +26,10 @@ what was decided there; the world then steps with ``tau[k]``):
 ``cmd_cov``            (N, H, 3, 3)   operator trust Sigma_op [m²]
 ``cmd_grasp``          (N, H)         1 close, 0 open, NaN no request
 ``link_up``            (N,) bool      an operator command arrived
+``tick_jitter``        (N,)           only ``realtime``: tick start − its absolute release [s]
+``tick_work``          (N,)           only ``realtime``: the tick's work (control + world step) [s]
+``device_latency``     (N,)           only ``realtime``: device message received → the torque computed
+                                      with it [s] (at the first tick that used it; NaN otherwise)
 ``<internal>``         (N, ...)       every key of the controller's ``internals`` (NaN where absent)
 =====================  =============  ========================================================
 """
@@ -45,7 +49,9 @@ import pinocchio as pin
 from ..errors import InputError
 from .log import Log
 from .objects import Valve
+from ..threads import pin_blas_threads
 from .operators import OperatorCommand
+from .realtime import Pacer
 from .world import Observation, World
 
 __all__ = ["ControlOutput", "run", "versions"]
@@ -190,6 +196,8 @@ def run(
     progress: bool | None = None,
     header: Mapping | None = None,
     realtime: bool = False,
+    on_tick: Callable[[int, Observation, "ControlOutput"], None] | None = None,
+    rt_priority: int | None = None,
 ) -> Log:
     """Run the closed loop for ``duration`` [s] of simulated time from the world's current state.
 
@@ -198,7 +206,12 @@ def run(
     ends the run after recording that tick; the reason is ``header["stop_reason"]`` (``None`` when the
     run went to ``duration``). ``progress``: a bar on stderr (default: when stderr is a terminal and
     the run lasts more than 2 s of simulated time). ``header``: extra JSON-able entries (task, mode...).
-    ``realtime``: pace the loop to the wall clock (for a live operator, e.g. a ``UDPOperator``).
+    ``realtime``: pace the loop to the wall clock with absolute deadlines (:class:`~teleassist.sim.realtime.Pacer`;
+    for a live operator, e.g. a ``UDPOperator``): the log gets ``tick_jitter``, ``tick_work`` and
+    ``device_latency`` and the header ``realtime`` (ticks, deadline misses, percentiles [ms]).
+    ``rt_priority``: with ``realtime``, the loop's ``SCHED_FIFO`` priority (``Pacer(priority=...)``).
+    ``on_tick(k, observation, output)`` is called after each tick is recorded (a live view, a console).
+    BLAS / LAPACK pools are pinned to one thread (:func:`teleassist.threads.pin_blas_threads`).
     """
     try:
         duration = float(duration)
@@ -216,6 +229,7 @@ def run(
     except (TypeError, ValueError) as err:
         raise InputError(f"header: extra entries must be JSON-able ({err})") from None
 
+    pin_blas_threads(1)
     dt = world.control_dt
     n = int(round(duration / dt))
     rec = _Recorder(world, n)
@@ -225,13 +239,24 @@ def run(
     stop_reason, stop_time = None, None
     refusals: dict[str, int] = {}  # grasp requests the world refused, per hand
     last_refusal: dict[str, str | None] = {}
+    pacer = Pacer(dt, priority=rt_priority) if realtime else None
+    device_latency = np.full(n, np.nan) if realtime else None
+    last_arrival = None
     wall0 = time.perf_counter()
     t_start = world.t
+    if pacer is not None:
+        pacer.start()
     for k in range(n):
+        if pacer is not None:
+            pacer.wait()
         obs = world.observe()
         t = obs.t
         cmd = operator.command(t, obs) if operator is not None else None
         out = controller.step(t, obs, cmd)
+        if device_latency is not None and getattr(operator, "latest_arrival", None) is not None:
+            arrival = operator.latest_arrival
+            if arrival != last_arrival:  # the first torque computed with this message
+                device_latency[k], last_arrival = operator.clock() - arrival, arrival
         if not isinstance(out, ControlOutput):
             raise InputError(f"controller.step: expected a ControlOutput, got {type(out).__name__}")
         tau = np.asarray(out.tau, dtype=float)
@@ -241,6 +266,8 @@ def run(
                 f"shape {tau.shape}{'' if tau.shape != (world.nv_robot,) else ' with NaN/inf'}"
             )
         rec.record(obs, cmd, out, tau)
+        if on_tick is not None:
+            on_tick(k, obs, out)
         if stop is not None:
             reason = stop(obs)
             if reason:
@@ -256,12 +283,12 @@ def run(
                     last_refusal[hand] = world.last_grasp_refusal
             elif not want and held is not None:
                 world.release(hand)
-        if realtime:
-            lag = (world.t - t_start) - (time.perf_counter() - wall0)
-            if lag > 0:
-                time.sleep(lag)
         world.step(tau)
+        if pacer is not None:
+            pacer.done()
         bar.update(world.t - t_start)
+    if pacer is not None:
+        pacer.stop()
     bar.update(world.t - t_start, final=True)
     wall = time.perf_counter() - wall0
 
@@ -286,4 +313,17 @@ def run(
     }
     for key, val in extras.items():
         hdr[key] = val
-    return Log(rec.arrays(), hdr)
+    arrays = rec.arrays()
+    if pacer is not None:
+        m = rec.k
+        arrays["tick_jitter"] = np.asarray(pacer.jitter[:m], dtype=float)
+        arrays["tick_work"] = np.asarray(pacer.work[:m], dtype=float)
+        arrays["device_latency"] = device_latency[:m]
+        summary = pacer.summary()
+        lat = 1e3 * device_latency[:m][np.isfinite(device_latency[:m])]
+        summary["device_latency_ms"] = (
+            {"messages": int(lat.size), "median": float(np.median(lat)), "p99": float(np.percentile(lat, 99)), "max": float(lat.max())}
+            if lat.size else {"messages": 0}
+        )
+        hdr["realtime"] = summary
+    return Log(arrays, hdr)

@@ -1,0 +1,86 @@
+"""The live loop: absolute deadlines (on a simulated clock), and a paced run driven over UDP."""
+
+from __future__ import annotations
+
+import json
+import socket
+import threading
+import time
+
+import numpy as np
+
+from teleassist.robot import load_robot
+from teleassist.sim import UDPOperator, World, run
+from teleassist.sim.controllers import GravityCompensation
+from teleassist.sim.realtime import Pacer
+
+
+class _Clock:
+    """A clock that moves 1 µs per reading and by the slept time (a simulated wall clock)."""
+
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        self.now += 1e-6
+        return self.now
+
+    def sleep(self, d: float) -> None:
+        self.now += max(d, 0.0)
+
+
+def test_a_late_tick_misses_and_the_next_ones_keep_the_absolute_grid():
+    """Tick 10 works 2.5 ms at 1 ms: it misses, tick 11 starts 1.5 ms late and misses too, tick 12
+    (released at 12 ms, started at ~12.5 ms) makes it, and from tick 13 on the ticks are on the grid
+    again (jitter ≤ 10 µs of clock readings): deadlines are absolute, not relative to the last tick."""
+    clock = _Clock()
+    pacer = Pacer(1e-3, spin=2e-4, clock=clock, sleep=clock.sleep)
+    pacer.start()
+    for k in range(20):
+        pacer.wait()
+        if k == 10:
+            clock.now += 2.5e-3
+        pacer.done()
+    j = np.array(pacer.jitter)
+    assert pacer.misses == 2
+    assert abs(j[11] - 1.5e-3) < 2e-5 and abs(j[12] - 0.5e-3) < 2e-5
+    assert np.all(np.abs(j[13:]) < 1e-5) and np.all(np.abs(j[:11]) < 1e-5)
+    s = pacer.summary()
+    assert s["ticks"] == 20 and s["deadline_misses"] == 2
+
+
+def test_a_paced_run_logs_jitter_work_and_device_to_torque_latency():
+    """0.3 s paced at 1 kHz with a sender thread at 100 Hz: every tick's jitter and work are logged,
+    and each accepted message gets one device-to-torque latency (≥ 0) at the first tick that used it."""
+    robot = load_robot("talos_upper")
+    world = World(robot)
+    hand = world.gripper_placement("right").translation.copy()
+    stop = threading.Event()
+    with UDPOperator(port=0, hands=("right",), max_age=1.0) as op:
+
+        def send():
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            seq = 0
+            while not stop.is_set():
+                msg = {"t": time.monotonic(), "seq": seq, "hands": {"right": {"position": hand.tolist()}}}
+                sock.sendto(json.dumps(msg).encode(), ("127.0.0.1", op.port))
+                seq += 1
+                time.sleep(0.01)
+            sock.close()
+
+        sender = threading.Thread(target=send, daemon=True)
+        sender.start()
+        try:
+            log = run(world, GravityCompensation(robot), op, 0.3, realtime=True)
+        finally:
+            stop.set()
+            sender.join(1.0)
+    n = len(log["t"])
+    assert n == 300
+    for key in ("tick_jitter", "tick_work", "device_latency"):
+        assert log[key].shape == (n,)
+    assert np.all(log["tick_work"] > 0)
+    lat = log["device_latency"][np.isfinite(log["device_latency"])]
+    assert lat.size >= 5 and np.all(lat >= 0)
+    rt = log.header["realtime"]
+    assert rt["ticks"] == n and rt["device_latency_ms"]["messages"] == lat.size
