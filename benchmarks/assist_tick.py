@@ -130,6 +130,8 @@ def main(argv=None) -> None:
     ap.add_argument("--quick", action="store_true", help="3 s per row, quiet only")
     ap.add_argument("--no-busy", action="store_true", help="skip the table with the second core busy")
     ap.add_argument("--first-ticks", action="store_true")
+    ap.add_argument("--rt-priority", type=int, default=None, metavar="N",
+                    help="run the ticks under SCHED_FIFO priority N (a planner process started meanwhile keeps the normal policy)")
     ap.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
@@ -144,7 +146,10 @@ def main(argv=None) -> None:
     model = fit_model(load_task(args.task))
     seconds = 3.0 if args.quick else args.seconds
     workers = args.workers.split(",")
-    print(f"{args.task}, shared mode, seeds 0, 1, … until {seconds:g} s of ticks per row; µs per Assistant.step\n")
+    if args.rt_priority:
+        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(args.rt_priority))
+    sched = f"SCHED_FIFO {args.rt_priority}" if args.rt_priority else "the normal scheduler"
+    print(f"{args.task}, shared mode, seeds 0, 1, … until {seconds:g} s of ticks per row, {sched}; µs per Assistant.step\n")
     for busy in (False,) if (args.quick or args.no_busy) else (False, True):
         with busy_core(busy):
             print(load_line("second core busy (a spinning process)" if busy else "quiet") + "\n")
