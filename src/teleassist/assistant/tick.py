@@ -163,7 +163,10 @@ class Assistant:
         q, v = self.robot.q_default, np.zeros(self.robot.model.nv)
         qp.step(q, v, {h.name: HandTarget(acceleration=np.zeros(3)) for h in self.hands})
         eye = [Frame.from_pose(np.eye(3), np.zeros(3), layout=self.model.layout, name=n) for n in self.model.frame_names]
-        Planner(self.model, self.k_range, self.planner.gain_steps).plan(0.0, eye, self.hand_state(q, v), 0.0, 1.0)
+        planner = Planner(self.model, self.k_range, self.planner.gain_steps)
+        zeta = self.hand_state(q, v)
+        planner.plan(0.0, eye, zeta, 0.0, 1.0)
+        planner.nominal(eye, zeta, 0.95)  # the whole-task plan's kernels (a short one)
 
     def close(self) -> None:
         """Stop the planner's worker (thread or process); the assistant can be reset and used again."""
