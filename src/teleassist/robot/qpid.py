@@ -331,6 +331,8 @@ class QPInverseDynamics:
         self.q_max = np.array(robot.q_max, dtype=float)
         self.q_default = np.array(robot.q_default, dtype=float)
         self.fallback_damping = cfg["fallback_damping"] * self.tau_max  # [N·m·s/rad]
+        # one-dof joints with finite position limits (their q index; fixed base: the v index too)
+        self._limited = np.flatnonzero(np.isfinite(self.q_min) & np.isfinite(self.q_max)) if robot.model.nq == robot.model.nv else np.zeros(0, int)
         from scipy.linalg import lapack
 
         self._dposv = lapack.dposv
@@ -495,8 +497,14 @@ class QPInverseDynamics:
                     a[3:] += target.angular_damping @ (wref - w)
         return a
 
-    def step(self, q, v, hand_targets: Mapping[str, HandTarget] | None = None) -> StepResult:
-        """One control step: torques for state (q [rad], v [rad/s]) and the hands' targets."""
+    def step(self, q, v, hand_targets: Mapping[str, HandTarget] | None = None, hand_forces: Mapping[str, np.ndarray] | None = None) -> StepResult:
+        """One control step: torques for state (q [rad], v [rad/s]) and the hands' targets.
+
+        ``hand_forces``: hand name → (3,) force [N, world] that a held object exerts on the hand's
+        controlled point (the wrist sensor's reading). Its joint torques Jᵀf move the joints too:
+        the position/velocity bounds are then put on the acceleration the joints will have with
+        it, q̈ + M⁻¹Jᵀf (the force assumed to persist over the step), so a grasp cannot push a joint
+        through its limit behind the QP's back."""
         t0 = time.perf_counter()
         q, v = self._check_state(q, v)
         hand_targets = hand_targets or {}
@@ -511,6 +519,8 @@ class QPInverseDynamics:
         if problem:
             return self._fallback(q, v, problem, commanded, {"terms": t1 - t0, "assembly": t2 - t1, "solve": 0.0}, t0, t2)
         P, c, lb, ub, lo, hi = self._P, self._c, self._lb, self._ub, self._lo, self._hi
+        if hand_forces:
+            self._shift_bounds_by_forces(hand_forces, lb, ub)
 
         # --- solve -------------------------------------------------------------------------------
         try:
@@ -549,6 +559,22 @@ class QPInverseDynamics:
         timings["checks"] = t4 - t3
         timings["total"] = t4 - t0
         return StepResult(tau, x, "ok", "", violation, violation, accel_violation, commanded, timings)
+
+    def _shift_bounds_by_forces(self, hand_forces: Mapping[str, np.ndarray], lb: np.ndarray, ub: np.ndarray) -> None:
+        """lb, ub −= M⁻¹ Σ J_pᵀ f (see :meth:`step`); a non-finite or unknown entry is ignored."""
+        T = self.terms
+        tau_ext = np.zeros(self.nv)
+        for name, f in hand_forces.items():
+            i = T.index.get(name)
+            f = np.asarray(f, dtype=float).reshape(-1)[:3]
+            if i is None or f.shape != (3,) or not math.isfinite(f @ f) or not f.any():
+                continue
+            tau_ext += T.J[i][:3].T @ f
+        if not tau_ext.any():
+            return
+        a_ext = np.linalg.solve(T.M, tau_ext)
+        lb -= a_ext
+        ub -= a_ext
 
     def _assemble_compiled(self, q, v, hand_targets) -> tuple[dict[str, np.ndarray], str]:
         """The QP data through the numba kernel (same math as :meth:`_assemble_numpy`)."""
@@ -659,12 +685,35 @@ class QPInverseDynamics:
         return commanded, ""
 
     def _fallback(self, q, v, reason, commanded, timings, t0, t3, violation=float("nan"), accel_violation=float("nan")) -> StepResult:
-        """Safe command: gravity compensation plus joint damping, clipped to ±tau_max."""
+        """Safe command: gravity compensation plus joint damping, plus a spring back inside for a
+        joint past a position limit (full torque at 0.1 rad past it), clipped to ±tau_max. Where
+        gravity alone needs more than a joint's limit this cannot hold the robot: the reason says so
+        (the robot's brakes or end stops must hold it)."""
         T = self.terms
         g = pin.computeGeneralizedGravity(self.robot.model, T.data, q)
-        tau = np.clip(g - self.fallback_damping * v, -self.tau_max, self.tau_max)
+        tau = g - self.fallback_damping * v
+        if self._limited.size:
+            qj = q[self._limited]
+            past = qj - np.clip(qj, self.q_min[self._limited], self.q_max[self._limited])  # [rad] beyond a limit
+            tau[self._limited] -= self.tau_max[self._limited] * past / 0.1
+        short = np.flatnonzero(np.abs(g) > self.tau_max)
+        if short.size:
+            j = int(short[np.argmax(np.abs(g[short]) - self.tau_max[short])])
+            reason += (
+                f"; the safe command cannot hold {self.robot.model.names[_joint_of_v(self.robot.model, j)]} "
+                f"against gravity (needs {abs(g[j]):.0f} N·m, limit {self.tau_max[j]:g} N·m)"
+            )
+        tau = np.clip(tau, -self.tau_max, self.tau_max)
         qdd = np.linalg.solve(T.M, tau - T.h)
         t4 = time.perf_counter()
         timings["checks"] = t4 - t3
         timings["total"] = t4 - t0
         return StepResult(tau, qdd, "fallback", reason, 0.0, violation, accel_violation, commanded, timings)
+
+
+def _joint_of_v(model: pin.Model, iv: int) -> int:
+    """The joint id whose velocity block holds index ``iv``."""
+    for j in range(1, model.njoints):
+        if model.joints[j].idx_v <= iv < model.joints[j].idx_v + model.joints[j].nv:
+            return j
+    return 0
