@@ -9,12 +9,15 @@ process pool (``--jobs N``) or Dask (``--cluster local:N``, ``--scheduler tcp://
 Seeds are spawned from ``--root-seed`` by each trial's identity; ``--plain-seeds`` uses the
 replicate index (0..N-1) as the seed, as the tables measured before the engine did.
 
-Rows: success rate, median completion time [s], median final error (valve: degrees from the
-target angle of the valve's own joint; box: metres short of the required lift), median peak
-interaction force at the wrists [N], median operator effort ∫‖Λ u_op‖ dt [m/s] (the operator's
-share of the executed hand acceleration), the largest |τ|/τ_max over all trials, and QP fallbacks.
-Autonomous mode has no operator, so the operator conditions are not repeated for it.
-Conditions come from each task file's [conditions] table.
+Two tables: the reacting operator (a simulated person in closed loop; also passive and absent) and
+the scripted one (open loop: what a recorded script does); each condition of a task file's
+[conditions] names its operator kind. Rows: success rate with its Wilson 95 % interval, median
+completion time [s], median final error (valve: degrees from the target angle of the valve's own
+joint; box: metres short of the required lift), the operator's workload (median device path [m],
+engaged time [s], submovements counted from the device signal), median authority share ∫‖Λ u_op‖ dt
+[m/s] (the operator's share of the executed hand acceleration), median peak interaction force at the
+wrists [N], the largest |τ|/τ_max over all trials, and QP fallbacks. Autonomous mode has no
+operator, so it runs only in the conditions that change the scene (and nominal).
 """
 
 from __future__ import annotations
@@ -44,7 +47,7 @@ def main(argv=None) -> int:
 
     from teleassist.scenarios import load_task
     from teleassist.scenarios.evaluation import Sweep, evaluation_rows, run_trials
-    from teleassist.scenarios.runner import format_table
+    from teleassist.scenarios.runner import format_table, split_rows
 
     specs = []
     for name in args.tasks.split(","):
@@ -63,7 +66,13 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     result = run_trials(specs, out=args.results, executor=executor, cluster=args.cluster, scheduler=args.scheduler, progress=True)
     label = f" ({args.robot})" if args.robot else ""
-    table = format_table(evaluation_rows(result.records, label))
+    reacting, scripted = split_rows(evaluation_rows(result.records, label))
+    parts = []
+    if reacting:
+        parts.append("Reacting operator (simulated person in closed loop), passive and absent:\n\n" + format_table(reacting))
+    if scripted:
+        parts.append("Scripted operator (open loop):\n\n" + format_table(scripted))
+    table = "\n\n".join(parts)
     print(table)
     print(f"\n{len(specs)} trials ({result.ran} run, {result.skipped} from {args.results}) in {time.perf_counter() - t0:.0f} s on {workers}")
     if args.out:

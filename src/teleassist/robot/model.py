@@ -40,6 +40,9 @@ __all__ = [
 ]
 
 #: QP weights (dimensionless relative weights of the least-squares terms) used when a config omits them.
+#: Safe rotational stiffness range of a hand [N·m/rad] when the robot file has no [rotational_stiffness].
+DEFAULT_ROTATIONAL_STIFFNESS = (1.0, 30.0)
+
 DEFAULT_WEIGHTS: Mapping[str, float] = MappingProxyType(
     {
         "hand_linear": 1.0,  # weight of ||J_p q̈ + J̇_p q̇ − ẍ_des||² [1/(m/s²)²]
@@ -64,6 +67,7 @@ DEFAULT_QP: Mapping[str, float] = MappingProxyType(
     }
 )
 
+_MAX_WEIGHT = 1e6  # relative QP weights beyond this ruin the QP's conditioning (1e300: every solve fails)
 _ABSURD_EFFORT = 1e4  # N·m: an URDF effort limit above this (e.g. 1e308) must be overridden
 
 
@@ -93,6 +97,8 @@ class Robot:
     ``weights`` are the QP weights, ``qp`` the QP-layer settings (see :data:`DEFAULT_QP`).
     ``stiffness_range`` is the safe Cartesian stiffness range ``(k_min, k_max)`` [N/m],
     ``teleop_stiffness`` [N/m] the fixed stiffness of the pure teleoperation mode.
+    ``rotational_stiffness_range`` is the safe rotational stiffness range of a hand ``(k_min, k_max)``
+    [N·m/rad] (``[rotational_stiffness]``; default :data:`DEFAULT_ROTATIONAL_STIFFNESS`).
     """
 
     name: str
@@ -116,6 +122,7 @@ class Robot:
     q_locked: np.ndarray | None = field(default=None, repr=False)  # full-model q used to lock
     full_model: pin.Model | None = field(default=None, repr=False)
     description: str = ""
+    rotational_stiffness_range: tuple[float, float] = (1.0, 30.0)
 
     @property
     def nq(self) -> int:
@@ -225,6 +232,8 @@ class _Section:
         if key not in self.table:
             if default is ...:
                 raise self.err(key, "missing field")
+            if kind == "vec3":
+                return np.array(default, dtype=float)
             return _Section(self.path, self.name(key), default) if kind == "table" else default
         val = self.table[key]
         if kind == "str" and not isinstance(val, str):
@@ -315,7 +324,8 @@ def load_robot(name_or_path: str | os.PathLike) -> Robot:
     except OSError as e:
         raise ConfigError(path, "<file>", f"cannot be read ({e.strerror or e})") from None
     root = _Section(path, "", raw).only(
-        "name", "description", "model", "lock", "hands", "posture", "limits", "weights", "qp", "stiffness", "feet"
+        "name", "description", "model", "lock", "hands", "posture", "limits", "weights", "qp", "stiffness", "feet",
+        "rotational_stiffness",
     )
     name = root.get("name", kind="str")
     description = root.get("description", "", kind="str")
@@ -485,6 +495,8 @@ def load_robot(name_or_path: str | os.PathLike) -> Robot:
         x = _number(wsec, key, val)
         if x < 0 or (key != "posture" and key != "hand_angular" and x == 0):
             raise wsec.err(key, f"a weight must be positive, got {x}")
+        if x > _MAX_WEIGHT:
+            raise wsec.err(key, f"a relative weight above {_MAX_WEIGHT:g} makes the QP ill-conditioned (every tick falls back), got {x:g}")
         weights[key] = x
     qp = dict(DEFAULT_QP)
     qsec = root.get("qp", {}, kind="table")
@@ -505,6 +517,16 @@ def load_robot(name_or_path: str | os.PathLike) -> Robot:
         raise ssec.err("k_max", f"must be above k_min = {k_min} [N/m], got {k_max}")
     if not k_min <= k_teleop <= k_max:
         raise ssec.err("teleop", f"must lie in [k_min, k_max] = [{k_min}, {k_max}] N/m, got {k_teleop}")
+    rot_range = DEFAULT_ROTATIONAL_STIFFNESS
+    if "rotational_stiffness" in root.table:
+        rsec = root.get("rotational_stiffness", kind="table").only("k_min", "k_max")
+        r_min = rsec.get("k_min", kind="number")
+        r_max = rsec.get("k_max", kind="number")
+        if r_min <= 0:
+            raise rsec.err("k_min", f"must be positive [N·m/rad], got {r_min}")
+        if r_max <= r_min:
+            raise rsec.err("k_max", f"must be above k_min = {r_min} [N·m/rad], got {r_max}")
+        rot_range = (r_min, r_max)
 
     for a in (q_default, tau_max, v_max, q_min, q_max):
         a.flags.writeable = False
@@ -521,6 +543,7 @@ def load_robot(name_or_path: str | os.PathLike) -> Robot:
         weights=MappingProxyType(weights),
         stiffness_range=(k_min, k_max),
         teleop_stiffness=k_teleop,
+        rotational_stiffness_range=rot_range,
         urdf_path=urdf,
         package_dirs=tuple(package_dirs),
         srdf_path=srdf,

@@ -149,9 +149,14 @@ def _rotation(yaw: float, pitch: float) -> np.ndarray:
 #: module adds its own with ``KEYS`` (same form). A key not listed is rejected with the closest valid
 #: name: a misspelt key must not be silently ignored. Add a key here when the code starts reading it.
 _OPERATOR_KEYS = ("speed", "noise", "tremor", "latency", "dropouts", "bias", "variance")
+#: the reacting operator's settings ([person] and per condition; teleassist.sim.person.ReactingOperator)
+_PERSON_KEYS = ("delay", "perception_noise", "depth_noise", "fixation", "threshold", "motor_cv", "fitts_a", "fitts_b", "min_duration",
+                "max_duration", "max_speed", "refractory", "engagement", "patience", "progress_speed", "variance", "dropouts")
+#: which operator a condition runs with ("operator" key of a condition; default "reacting")
+OPERATOR_KINDS = ("reacting", "scripted", "passive", "absent")
 KEYS: dict[str, tuple[str, ...]] = {
     "": ("name", "kind", "description", "robot", "hands", "frames", "duration", "scene", "object", "demonstrations",
-         "model", "sharing", "operator", "conditions", "success"),
+         "model", "sharing", "operator", "person", "conditions", "success"),
     "scene": ("in", "out"),
     "scene.in": ("position_min", "position_max", "yaw_deg", "pitch_deg"),
     "scene.out": ("position_min", "position_max", "yaw_deg", "pitch_deg"),
@@ -160,7 +165,8 @@ KEYS: dict[str, tuple[str, ...]] = {
               "min_rate", "load_compensation"),
     "sharing": ("operator_variance", "ramp_time"),
     "operator": _OPERATOR_KEYS,
-    "conditions.*": _OPERATOR_KEYS + ("scene",),
+    "person": _PERSON_KEYS,
+    "conditions.*": tuple(dict.fromkeys(_OPERATOR_KEYS + _PERSON_KEYS + ("scene", "operator"))),
     "object": (),
     "success": (),
 }
@@ -381,6 +387,7 @@ class Task:
         r.number("demonstrations", "noise", 0.0, nonneg=True)
         self.object = dict(r.table("object"))
         self.operator_settings = dict(r.table("operator", required=False))
+        self.person_settings = dict(r.table("person", required=False))
         self.conditions = {"nominal": {}}
         for name, cond in r.table("conditions", required=False).items():
             if not isinstance(cond, Mapping):
@@ -389,8 +396,13 @@ class Task:
         self.success_settings = dict(r.table("success"))
         self.reader = r
         _check_operator(r, "operator", self.operator_settings)
+        _check_person(r, "person", self.person_settings)
         for name, cond in self.conditions.items():
             _check_operator(r, f"conditions.{name}", cond)
+            _check_person(r, f"conditions.{name}", cond)
+            kind = cond.get("operator", "reacting")
+            if kind not in OPERATOR_KINDS:
+                raise ConfigError(path, f"conditions.{name}.operator", f"expected one of {list(OPERATOR_KINDS)}, got {kind!r}")
             if "scene" in cond and cond["scene"] not in self.scene_ranges:
                 raise ConfigError(path, f"conditions.{name}.scene", f"expected 'in' or 'out', got {cond['scene']!r}")
         self.impl.validate(self)
@@ -508,6 +520,55 @@ class Task:
             )
         return demos
 
+    def unreachable(self, scene: Scene, robot: Any = None, tolerance: float = 0.02, torque_margin: float = 0.8) -> str | None:
+        """Why ``robot`` (default the task's) cannot do the task in ``scene``, or ``None`` when it can.
+
+        Every point the hands must pass through (the scripted motion's via points and its arcs,
+        sampled) is solved by damped least-squares inverse kinematics of the hands' positions within
+        the joint limits, warm-started from the default posture and then from the previous point; a
+        point that stays further than ``tolerance`` [m] away is the reason (which hand, where [m],
+        how far, which joints sit on a limit), and so is a posture where gravity alone needs more
+        than ``torque_margin`` of a joint's torque limit (nothing would be left to move or to hold).
+        """
+        from ..robot import load_robot
+
+        robot = load_robot(self.robot) if robot is None else robot
+        m, d = robot.model, robot.model.createData()
+        hands = [robot.hand(h) for h in self.hands]
+        kf = self.keyframes(scene, self.rest_positions(robot), np.random.default_rng(0))
+        points = [kf.points[i] for i in range(1, kf.points.shape[0] - 1)]
+        for i, arc in kf.arcs.items():
+            points += [np.asarray(arc(s), dtype=float).reshape(len(hands), 3) for s in np.linspace(0.0, 1.0, 9)]
+        free = slice(6, m.nv) if robot.floating_base else slice(0, m.nv)
+        limited = np.isfinite(robot.q_min) & np.isfinite(robot.q_max)
+        if robot.floating_base:
+            limited[:7] = False
+        q = robot.q_default.copy()
+        for target in points:
+            q, err = _hand_ik(m, d, hands, q, target, free, robot.q_min, robot.q_max, limited, q_rest=robot.q_default)
+            k = int(np.argmax(err))
+            if err[k] > tolerance:
+                at_limit = [
+                    _joint_name(m, iq) for iq in np.flatnonzero(limited & ((q <= robot.q_min + 1e-6) | (q >= robot.q_max - 1e-6)))
+                ]
+                return (
+                    f"the {self.hands[k]} hand cannot reach {np.round(target[k], 3).tolist()} m (world): it stays "
+                    f"{100 * err[k]:.1f} cm away within the joint limits"
+                    + (f" ({', '.join(at_limit)} at a limit)" if at_limit else "")
+                )
+            if not robot.floating_base:  # (standing: the feet's contact forces share the load)
+                g = pin.computeGeneralizedGravity(m, d, q)
+                ratio = np.abs(g) / robot.tau_max
+                j = int(np.argmax(ratio))
+                if ratio[j] > torque_margin:
+                    return (
+                        f"with the {' and '.join(self.hands)} hand at {np.round(target.reshape(-1), 3).tolist()} m (world) "
+                        "the robot would need "
+                        f"{abs(g[j]):.0f} N·m at {_joint_name(m, m.joints[_joint_of_v(m, j)].idx_q)} against gravity alone, "
+                        f"more than {100 * torque_margin:.0f} % of its {robot.tau_max[j]:g} N·m limit"
+                    )
+        return None
+
     def rest_positions(self, robot: Any = None) -> np.ndarray:
         """The hands' positions (H, 3) [m] at the robot's default posture."""
         from ..robot import load_robot
@@ -523,15 +584,73 @@ class Task:
         """The simulated objects of a scene (teleassist.sim.objects)."""
         return self.impl.objects(self, scene)
 
-    def operator(self, scene: Scene, rng: np.random.Generator, condition: str = "nominal", rest: np.ndarray | None = None):
-        """A scripted operator for ``scene`` under an evaluation ``condition`` of the task file."""
+    def operator_kind(self, condition: str = "nominal") -> str:
+        """Which operator the ``condition`` runs with: ``"reacting"`` (default; a simulated person in
+        closed loop, :mod:`teleassist.sim.person`), ``"scripted"`` (open loop), ``"passive"`` or
+        ``"absent"``."""
         if condition not in self.conditions:
             raise InputError(f"condition: unknown {condition!r}; the task has {sorted(self.conditions)}")
-        return self.impl.operator(self, scene, rng, self.conditions[condition], rest)
+        return str(self.conditions[condition].get("operator", "reacting"))
+
+    def operator(
+        self, scene: Scene, rng: np.random.Generator, condition: str = "nominal", rest: np.ndarray | None = None, kind: str | None = None
+    ):
+        """The operator for ``scene`` under an evaluation ``condition`` of the task file (its kind from
+        the condition, or ``kind``: one of ``OPERATOR_KINDS``)."""
+        kind = self.operator_kind(condition) if kind is None else kind
+        if kind not in OPERATOR_KINDS:
+            raise InputError(f"kind: expected one of {list(OPERATOR_KINDS)}, got {kind!r}")
+        cond = dict(self.conditions[condition])
+        cond["operator"] = kind
+        return self.impl.operator(self, scene, rng, cond, rest)
 
     def success(self, log: Any, scene: Scene | None = None) -> dict:
         """Success and metrics of a run's log: ``{"success": bool, "reason": str, ...}``."""
         return self.impl.success(self, log, scene)
+
+
+def _hand_ik(model, data, hands, q, target, free, q_min, q_max, limited, iterations: int = 200, q_rest=None):
+    """Damped least-squares IK of the hands' tool points to ``target`` (H, 3) [m], joints clipped
+    to their limits after every step; returns (q, per-hand distance left [m])."""
+    H = len(hands)
+    J = np.zeros((3 * H, model.nv))
+    err = np.full(H, np.inf)
+    for _ in range(iterations):
+        pin.computeJointJacobians(model, data, q)
+        pin.updateFramePlacements(model, data)
+        e = np.concatenate([target[i] - data.oMf[h.tool_frame_id].translation for i, h in enumerate(hands)])
+        err = np.linalg.norm(e.reshape(H, 3), axis=1)
+        if err.max() < 1e-4:
+            break
+        for i, h in enumerate(hands):
+            J[3 * i : 3 * i + 3] = pin.getFrameJacobian(model, data, h.tool_frame_id, pin.LOCAL_WORLD_ALIGNED)[:3]
+        Jf = J[:, free]
+        dq = np.zeros(model.nv)
+        A = Jf.T @ np.linalg.inv(Jf @ Jf.T + 1e-4 * np.eye(3 * H))
+        dq[free] = A @ e
+        if q_rest is not None:  # in the null space of the hands: back towards the rest posture
+            back = 0.1 * pin.difference(model, q, q_rest)[free]
+            dq[free] += back - A @ (Jf @ back)
+        norm = np.linalg.norm(dq)
+        if norm > 0.3:
+            dq *= 0.3 / norm
+        q = pin.integrate(model, q, dq)
+        q[limited] = np.clip(q[limited], q_min[limited], q_max[limited])
+    return q, err
+
+
+def _joint_of_v(model, iv: int) -> int:
+    for j in range(1, model.njoints):
+        if model.joints[j].idx_v <= iv < model.joints[j].idx_v + model.joints[j].nv:
+            return j
+    return 0
+
+
+def _joint_name(model, iq: int) -> str:
+    for j in range(1, model.njoints):
+        if model.joints[j].idx_q <= iq < model.joints[j].idx_q + model.joints[j].nq:
+            return model.names[j]
+    return f"q[{iq}]"
 
 
 def _plain(node: Any) -> Any:
@@ -597,6 +716,20 @@ def _check_operator(r: _Reader, name: str, settings: Mapping) -> None:
         v = settings["bias"]
         if not (isinstance(v, list) and len(v) == 3 and all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v)):
             raise ConfigError(path, f"{name}.bias", f"expected 3 finite numbers [m], got {v!r}")
+
+
+def _check_person(r: _Reader, name: str, settings: Mapping) -> None:
+    """The reacting operator's settings ([person] or a condition's), checked where they enter."""
+    from ..sim.person import ENGAGEMENT_POLICIES
+
+    for key in _PERSON_KEYS:
+        if key in ("engagement", "dropouts", "variance") or key not in settings:
+            continue
+        v = settings[key]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
+            raise ConfigError(r.path, f"{name}.{key}", f"expected a finite number >= 0, got {v!r}")
+    if "engagement" in settings and settings["engagement"] not in ENGAGEMENT_POLICIES:
+        raise ConfigError(r.path, f"{name}.engagement", f"expected one of {list(ENGAGEMENT_POLICIES)}, got {settings['engagement']!r}")
 
 
 def load_task(name_or_path: str | os.PathLike) -> Task:
