@@ -73,6 +73,20 @@ def test_valve_is_grasped_then_released_and_the_wrist_force_stays_bounded(valve_
     assert valve_autonomous.metrics["peak_force"] <= valve.reader.number("success", "max_force")
 
 
+def test_commands_are_smooth_and_the_grasp_gentle_in_closed_loop(valve_autonomous, valve):
+    """Issue 12, items 3-4, on the autonomous trial: stiffness changes ≤ 5 % per tick, torque steps
+    ≤ 5 N·m per tick outside 50 ms of a grasp or release, the grasp closes on a hand slower than
+    0.02 m/s without being refused, and the force at the grasp stays within 3× what the turn needs
+    (stiction / radius = 6 N)."""
+    m = valve_autonomous.metrics
+    assert m["max_stiffness_change"] <= 0.05, m
+    assert m["max_torque_step"] <= 5.0, m
+    assert m["grasp_speed"] <= 0.02, m
+    assert m["grasp_refusals"] == 0, m
+    turn_force = valve.object["stiction"] / valve.object["radius"]
+    assert m["grasp_force"] <= 3.0 * turn_force, m
+
+
 def test_stiffness_from_the_lqt_is_compliant_along_the_demonstrations_variance():
     """Riccati gains of the multi-frame LQT for an anisotropic covariance (minimal intervention):
     the impedance's eigenvectors are the covariance's, in reversed order."""

@@ -99,3 +99,24 @@ def test_coupled_bimanual_stiffness_keeps_cross_terms():
 def test_bad_input_is_rejected(gain, lo, hi):
     with pytest.raises(InputError):
         impedance_from_gains(gain, lo, hi)
+
+
+def test_rate_limited_stiffness_bounds_the_change_per_call_in_every_direction():
+    from teleassist.control.impedance import rate_limited_stiffness
+
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        A = rng.normal(size=(3, 3))
+        K0 = A @ A.T + 50.0 * np.eye(3)
+        B = rng.normal(size=(3, 3))
+        K1 = 20.0 * (B @ B.T) + 10.0 * np.eye(3)
+        K = rate_limited_stiffness(K0, K1, 0.05)
+        # relative change ≤ 5 % in the spectral norm (and in every direction of K0's metric)
+        assert np.linalg.norm(K - K0, 2) <= 0.05 * np.linalg.norm(K0, 2) * (1 + 1e-9)
+        L = np.linalg.cholesky(K0)
+        w = np.linalg.eigvalsh(np.linalg.solve(L, np.linalg.solve(L, K).T))
+        assert w.min() >= 1 / 1.05 - 1e-9 and w.max() <= 1.05 + 1e-9
+    # a target within the bound is reached exactly
+    K0 = np.diag([100.0, 200.0, 300.0])
+    assert rate_limited_stiffness(K0, 1.01 * K0, 0.05) is not K0
+    np.testing.assert_allclose(rate_limited_stiffness(K0, 1.01 * K0, 0.05), 1.01 * K0, rtol=1e-12)

@@ -299,3 +299,21 @@ def test_tpgmm_from_parameters_checks_them_and_retrieves_like_the_fitted_model()
         TPGMM.from_parameters(priors, means, bad)
     with pytest.raises(InputError):
         TPGMM.from_parameters(priors[:1], means, covs)
+
+
+def test_soft_targets_are_the_hard_ones_for_one_hot_weights_and_move_continuously(rng):
+    """``targets_weighted``: one-hot weights give ``targets``; halfway between two components the
+    precision is the average of theirs (log-linear pooling) — between the two, never a jump."""
+    m = TPGMM(3).fit(reaching_demos(rng, scale=0.316))
+    demos = reaching_demos(rng, n=1)
+    frames = demos[0].frames
+    s = np.array([0, 1, 2, 2])
+    h = np.eye(3)[:, s]
+    mu, Q = m.targets(frames, s)
+    mu_w, Q_w = m.targets_weighted(frames, h)
+    np.testing.assert_allclose(mu_w, mu, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(Q_w, Q, rtol=1e-9, atol=1e-6 * np.abs(Q).max())
+    half = np.zeros((3, 1))
+    half[[0, 1], 0] = 0.5
+    _, Qh = m.targets_weighted(frames, half)
+    np.testing.assert_allclose(Qh[:, 0], 0.5 * (Q[:, 0] + Q[:, 1]), rtol=1e-9, atol=1e-6 * np.abs(Q).max())

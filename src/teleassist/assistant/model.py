@@ -28,6 +28,11 @@ class TaskModel:
         dt: step of the demonstrations and of the MPC [s]; duration: nominal task duration [s].
         horizon, replan_every, control_weight, progress_tolerance, operator_variance, ramp_time:
             from the task file's ``[model]`` and ``[sharing]`` tables.
+        grasp_speed: the hands' speed below which the gripper may change [m/s] (a grasp closes on
+            a hand at rest relative to the handle; a release waits for the turn to be over).
+        grip_wait: how far past a gripper change the phase may run while the gripper has not
+            changed yet [s of the nominal task].
+        stiffness_rate: largest relative change of the executed stiffness per control tick.
     """
 
     tpgmm: Any
@@ -48,6 +53,9 @@ class TaskModel:
     operator_variance: float = 4.0
     ramp_time: float = 0.5
     task_name: str = ""
+    grasp_speed: float = 0.02
+    grip_wait: float = 0.15
+    stiffness_rate: float = 0.04
 
     @property
     def layout(self) -> StateLayout:
@@ -88,6 +96,9 @@ class TaskModel:
             operator_variance=task.sharing.operator_variance,
             ramp_time=task.sharing.ramp_time,
             task_name=task.name,
+            grasp_speed=ms.grasp_speed,
+            grip_wait=ms.grip_wait,
+            stiffness_rate=ms.stiffness_rate,
         )
 
     # -- phase → components ---------------------------------------------------------------------
@@ -105,6 +116,25 @@ class TaskModel:
         """State sequence s (T,) from phase φ over T steps of dt at ``rate`` × the nominal speed."""
         phis = np.clip(phase + rate * np.arange(T) * self.dt / self.duration, 0.0, 1.0)
         return np.argmax(self._log_weights(phis), axis=0)
+
+    def sequence_weights(self, phase: float, T: int, rate: float = 1.0, limit: float = 1.0) -> np.ndarray:
+        """Soft state sequence (K, T): the time-based responsibilities ``h_k(φ_t)`` of the components
+        over T steps of dt from φ at ``rate`` × the nominal speed, the phases held at ``limit``
+        (where the gripper must change before the task goes on). Columns sum to 1."""
+        phis = np.clip(phase + rate * np.arange(T) * self.dt / self.duration, 0.0, min(1.0, max(phase, limit)))
+        lw = self._log_weights(phis)
+        w = np.exp(lw - lw.max(axis=0))
+        return w / w.sum(axis=0)
+
+    def grip_changes(self, n: int = 2001) -> tuple[np.ndarray, np.ndarray]:
+        """Phases where the expected gripper state crosses 0.5, and the state after each (1 closed,
+        0 open), from :meth:`grip_at` on a grid of ``n`` phases."""
+        phis = np.linspace(0.0, 1.0, n)
+        lw = self._log_weights(phis)
+        w = np.exp(lw - lw.max(axis=0))
+        g = (self.grip @ w) / w.sum(axis=0) > 0.5
+        idx = np.flatnonzero(np.diff(g.astype(int)) != 0) + 1
+        return phis[idx], g[idx].astype(float)
 
     def grip_at(self, phase: float) -> float:
         """Expected gripper state at phase φ (time-based responsibilities × components' grip)."""
@@ -135,6 +165,9 @@ class TaskModel:
             operator_variance=self.operator_variance,
             ramp_time=self.ramp_time,
             task_name=self.task_name,
+            grasp_speed=self.grasp_speed,
+            grip_wait=self.grip_wait,
+            stiffness_rate=self.stiffness_rate,
             reg=float(t.reg),
             init=t.init,
         )
@@ -186,4 +219,7 @@ class TaskModel:
             operator_variance=float(header["operator_variance"]),
             ramp_time=float(header["ramp_time"]),
             task_name=header.get("task_name", ""),
+            grasp_speed=float(header.get("grasp_speed", 0.02)),
+            grip_wait=float(header.get("grip_wait", 0.15)),
+            stiffness_rate=float(header.get("stiffness_rate", 0.04)),
         )

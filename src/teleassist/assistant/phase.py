@@ -42,10 +42,12 @@ class Phase:
         self.t_last: float | None = None
         self.frames: Sequence[Frame] | None = None
         self._world_components: tuple[np.ndarray, np.ndarray] | None = None
+        self._world_covariances: np.ndarray | None = None
 
     def set_frames(self, frames: Sequence[Frame]) -> None:
         self.frames = frames
         self._world_components = None  # recomputed when needed for the new frames
+        self._world_covariances: np.ndarray | None = None
 
     def components_in_world(self) -> tuple[np.ndarray, np.ndarray]:
         """The components' hand positions in the world for the current frames (cached): the
@@ -56,6 +58,12 @@ class Phase:
             Pm = np.linalg.inv(covs[:, : self.D, : self.D])
             self._world_components = (means[:, : self.D], 0.5 * (Pm + np.swapaxes(Pm, -1, -2)))
         return self._world_components
+
+    def component_covariances(self) -> np.ndarray:
+        """The components' position covariances (K, D, D) [m²] in the world (cached per frames)."""
+        if self._world_covariances is None:
+            self._world_covariances = np.linalg.inv(self.components_in_world()[1])
+        return self._world_covariances
 
     def active(self, x: np.ndarray, phase: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Components active at φ (time weight ≥ a tenth of the largest), their log time weights
@@ -83,10 +91,11 @@ class Phase:
         w = np.exp(logit - logit.max())
         return float(w @ self.model.grip[active] / w.sum())
 
-    def advance(self, t: float, x: np.ndarray) -> float:
+    def advance(self, t: float, x: np.ndarray, limit: float = 1.0) -> float:
         """Move φ forward by the time elapsed since the last call, slowed when the hands' positions
         ``x`` [m] are far (in σ) from where the demonstrations were at φ: full speed below
-        ``progress_tolerance[0]``, ``min_rate`` above ``progress_tolerance[1]``. Returns the rate."""
+        ``progress_tolerance[0]``, ``min_rate`` above ``progress_tolerance[1]``; never beyond
+        ``limit`` (a gripper change the task waits for), never backwards. Returns the rate."""
         if self.t_last is None:
             self.t_last = t
             self.rate = 1.0
@@ -96,5 +105,5 @@ class Phase:
         m0, m1 = self.model.progress_tolerance
         self.progress_sigma = self.distance(self.active(x))
         self.rate = float(np.clip((m1 - self.progress_sigma) / (m1 - m0), self.model.min_rate, 1.0))
-        self.phase = min(1.0, self.phase + self.rate * dt / self.model.duration)
+        self.phase = max(self.phase, min(1.0, limit, self.phase + self.rate * dt / self.model.duration))
         return self.rate

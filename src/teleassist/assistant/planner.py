@@ -66,23 +66,28 @@ class Planner:
         self.k_range = k_range
         self.gain_steps = int(gain_steps)
 
-    def solve(self, frames: Sequence[Frame], zeta: np.ndarray, phase: float, T: int, rate: float = 1.0):
-        """The LQT over T steps from ζ at phase φ, the phase advancing at ``rate`` × nominal."""
+    def solve(self, frames: Sequence[Frame], zeta: np.ndarray, phase: float, T: int, rate: float = 1.0, limit: float = 1.0):
+        """The LQT over T steps from ζ at phase φ, the phase advancing at ``rate`` × nominal and
+        held at ``limit`` (a gripper change the task waits for).
+
+        The state sequence is soft (:meth:`TaskModel.sequence_weights`, blended by
+        :meth:`TPGMM.targets_weighted`): the targets' precisions move continuously from one
+        component to the next, so the gains (stiffness, damping) have no jump at a switch."""
         from ..control.lqt import solve_lqt
 
         # a slower phase is the demonstration played slower: the sequence stretches and the
         # demonstrated velocities shrink by the phase rate (a hand held up does not drift on)
-        s = self.model.sequence(phase, T, rate)
-        mu, Q = self.model.tpgmm.targets(frames, s)
+        h = self.model.sequence_weights(phase, T, rate, limit)
+        mu, Q = self.model.tpgmm.targets_weighted(frames, h)
         if rate < 1.0:
             mu = mu.copy()
             mu[:, :, self.D :] *= rate
         return solve_lqt(mu, Q, self.R, zeta, self.A, self.B, method="recursive")
 
-    def plan(self, t: float, frames: Sequence[Frame], zeta: np.ndarray, phase: float, rate: float) -> Plan:
-        """The receding-horizon plan from the measured ζ at time ``t`` [s]."""
+    def plan(self, t: float, frames: Sequence[Frame], zeta: np.ndarray, phase: float, rate: float, limit: float = 1.0) -> Plan:
+        """The receding-horizon plan from the measured ζ at time ``t`` [s] (phases held at ``limit``)."""
         T = self.model.horizon
-        sol = self.solve(frames, zeta, phase, T, rate)
+        sol = self.solve(frames, zeta, phase, T, rate, limit)
         n = min(T - 1, self.gain_steps)
         K = np.empty((n, self.D, self.D))
         Dm = np.empty_like(K)

@@ -27,10 +27,12 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import pinocchio as pin
 
-from ..control.impedance import damping_from_stiffness
+from ..control.impedance import clamp_stiffness, damping_from_stiffness, rate_limited_stiffness
 from ..control.sharing import MODES, AuthorityArbiter, operator_acceleration
 from ..errors import InputError
 from ..frames import Frame
+from .gripper import ModelGripper
+from .intent import Disagreement, operator_position_covariance
 from .loads import LoadCompensation
 from .model import TaskModel
 from .operator_input import operator_input
@@ -121,7 +123,13 @@ class Assistant:
         self._nominal_stale = True
         self.arbiter = AuthorityArbiter(self.mode, self.control_dt, self.model.ramp_time)
         self.last_op_position: np.ndarray | None = None
-        self._model_grip = False
+        self.gripper = ModelGripper(self.model)
+        self.disagreement = Disagreement(self.D, self.control_dt)
+        self._K_exec: np.ndarray | None = None  # the executed (rate-limited) stiffness [1/s²]
+        self._D_exec: np.ndarray | None = None
+        self._previous_plan: Plan | None = None
+        self._plan_tick = 0
+        self._replan_time = 0.0
         self._last_grasp: dict[str, bool] = {}
         self.loads.reset()
 
@@ -219,8 +227,69 @@ class Assistant:
         if self._nominal is None or self._nominal_stale:
             self._nominal = self.planner.nominal(self.frames, zeta, self.phase)
             self._nominal_stale = False
-        rate = self._phase.advance(t, zeta[: self.D])
-        self.plan = self.planner.plan(t, self.frames, zeta, self.phase, rate)
+        limit = self.gripper.phase_limit
+        if self.disagreement.yielding and self.gripper.closed:
+            # the operator leads what the model holds (the valve turns on past the demonstrated
+            # range): the phase stays at the hold until the operator lets go
+            limit = self.phase
+        rate = self._phase.advance(t, zeta[: self.D], limit)
+        self._previous_plan = self.plan
+        self._plan_tick = self.tick
+        self._replan_time = t
+        self.plan = self.planner.plan(t, self.frames, zeta, self.phase, rate, limit)
+
+    def _plan_at(self, plan: Plan, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+        """A plan read at time ``t`` [s]: the reference ζ̂ (2D,) [m, m/s] (interpolated between its
+        steps), the feedforward û (D,) [m/s²], its covariance Σ̂_u (D, D) and the gains' index."""
+        tau_k = (t - plan.t0) / self.model.dt
+        k = int(min(max(tau_k, 0.0), plan.u.shape[0] - 1))
+        a = min(max(tau_k - k, 0.0), 1.0)
+        zeta_ref = (1 - a) * plan.zeta[k] + a * plan.zeta[min(k + 1, plan.zeta.shape[0] - 1)]
+        if k == 0:
+            return zeta_ref, plan.u[0], plan.Sigma_u[0], 0
+        # within a plan, step k's feedforward ramps in from step k−1's over the step (the same
+        # ramp as after a replan, see plan_command): no step every dt, the same push on average
+        u_ff = (1 - a) * plan.u[k - 1] + a * plan.u[k]
+        Sigma_u = (1 - a) * plan.Sigma_u[k - 1] + a * plan.Sigma_u[k]
+        return zeta_ref, u_ff, Sigma_u, min(k, plan.K.shape[0] - 1)
+
+    def plan_command(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The model's reference ζ̂, feedforward û, Σ̂_u and the plan's stiffness and damping at
+        ``t`` [s].
+
+        A replan from a new measured state steps the first feedforward and Σ̂_u (the plan's own
+        correction); over the ``replan_every`` ticks after it, the command the previous plan was
+        giving when it was replaced (its û and Σ̂_u then, its reference now) is cross-faded into
+        the new plan's, weight ``j / replan_every`` at the j-th tick: the command moves by a tenth
+        of the step per tick, the average push over a replan period is kept."""
+        plan = self.plan
+        zeta_ref, u_ff, Sigma_u, kk = self._plan_at(plan, t)
+        prev = self._previous_plan
+        if prev is not None:
+            beta = (self.tick - self._plan_tick) / self.replan_ticks
+            if beta < 1.0:
+                zr0, _, _, _ = self._plan_at(prev, t)
+                _, uf0, S0, _ = self._plan_at(prev, self._replan_time - self.control_dt)
+                zeta_ref = beta * zeta_ref + (1 - beta) * zr0
+                u_ff = beta * u_ff + (1 - beta) * uf0
+                Sigma_u = beta * Sigma_u + (1 - beta) * S0
+        return zeta_ref, u_ff, Sigma_u, plan.K[kk], plan.Dm[kk]
+
+    def executed_impedance(self, K_plan: np.ndarray, D_plan: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The stiffness [1/s²] and damping [1/s] this tick executes: the plan's, rate-limited
+        (:func:`~teleassist.control.impedance.rate_limited_stiffness`, at most
+        ``model.stiffness_rate`` relative change per tick in any direction) with the damping
+        recomputed from the limited stiffness while the limit acts."""
+        if self._K_exec is None or not np.array_equal(K_plan, self._K_exec):
+            K = K_plan if self._K_exec is None else rate_limited_stiffness(self._K_exec, K_plan, self.model.stiffness_rate)
+            if K is K_plan:
+                self._K_exec, self._D_exec = K_plan.copy(), D_plan.copy()
+            else:
+                # between two clamped stiffnesses the limited one may leave the safe range by
+                # round-off-sized amounts: clamp again (never beyond the robot's range)
+                K = clamp_stiffness(K, *self.k_range)[0]
+                self._K_exec, self._D_exec = K, damping_from_stiffness(K)
+        return self._K_exec, self._D_exec
 
     def _nominal_at(self, phase: float) -> tuple[np.ndarray, np.ndarray]:
         phases, mean, std = self._nominal
@@ -247,14 +316,13 @@ class Assistant:
             self.replan(t, zeta)
         self.tick += 1
         plan = self.plan
-        tau_k = (t - plan.t0) / self.model.dt
-        k = int(min(max(tau_k, 0.0), plan.u.shape[0] - 1))
-        a = min(max(tau_k - k, 0.0), 1.0)
-        kk = min(k, plan.K.shape[0] - 1)
-        zeta_ref = (1 - a) * plan.zeta[k] + a * plan.zeta[min(k + 1, plan.zeta.shape[0] - 1)]
-        K, Dm = plan.K[kk], plan.Dm[kk]
+        zeta_ref, u_ff, Sigma_u, K_plan, D_plan = self.plan_command(t)
+        K, Dm = self.executed_impedance(K_plan, D_plan)
         x, xd = zeta[: self.D], zeta[self.D :]
-        u_model = plan.u[k] + K @ (zeta_ref[: self.D] - x) + Dm @ (zeta_ref[self.D :] - xd)
+        means, precisions = self._phase.components_in_world()
+        hand_speed = float(np.max(np.linalg.norm(zeta[self.D :].reshape(self.H, 3), axis=1)))
+        e_I, m2_hold = self.gripper.pull(x, self.phase, means, precisions, self.control_dt, hand_speed, not self.disagreement.yielding)
+        u_model = u_ff + K @ (zeta_ref[: self.D] - x + e_I) + Dm @ (zeta_ref[self.D :] - xd)
         op = operator_input(command, zeta, self.model.hands, self.K_op, self.D_op, self.model.operator_variance)
         u_op, Sigma_op, op_grasp = op.u, op.Sigma, op.grasp
         if op.position is not None:
@@ -264,12 +332,22 @@ class Assistant:
             # link down in pure teleoperation: hold the last commanded pose
             hold = x if self.last_op_position is None else self.last_op_position
             u_op_hold = operator_acceleration(hold, np.zeros(self.D), x, xd, self.K_op, self.D_op)
-            fusion = self.arbiter.command(u_op_hold, plan.Sigma_u[k], None, None)
+            fusion = self.arbiter.command(u_op_hold, Sigma_u, None, None)
             u = u_op_hold
             K_exec = self.K_op
             authority = 0.0
         else:
-            fusion = self.arbiter.command(u_model, plan.Sigma_u[k], u_op, Sigma_op)
+            if self.mode == "shared":
+                # evidence of a persistent disagreement widens the model's covariance along it
+                z2 = None
+                if op.position is not None and getattr(command, "engaged", True):
+                    lo, hi = self.phase - 0.1, self.phase + 0.35
+                    cand = np.flatnonzero((self.model.time_mean >= lo) & (self.model.time_mean <= hi))
+                    z2 = self.disagreement.position_z2(
+                        op.position, operator_position_covariance(command, self.model.hands, self.D), means, self._phase.component_covariances(), cand
+                    )
+                Sigma_u = self.disagreement.update(u_model, Sigma_u, u_op, z2)
+            fusion = self.arbiter.command(u_model, Sigma_u, u_op, Sigma_op)
             u = fusion.u
             K_exec = self.K_op if self.mode == "teleop" else K
             authority = fusion.authority_level
@@ -278,9 +356,13 @@ class Assistant:
         # the gripper changes only where the demonstrations were (within progress_tolerance[1]);
         # far from them it keeps its state: never closes in the air, never drops what it holds
         act = self._phase.active(x)  # once for both (distance, grip)
-        if self._phase.distance(act) <= self.model.progress_tolerance[1]:
-            self._model_grip = self._phase.grip(act) > 0.5
-        model_grip = self._model_grip
+        wanted = self._phase.grip(act) > 0.5 if self._phase.distance(act) <= self.model.progress_tolerance[1] else None
+        if self.mode == "shared" and self.disagreement.yielding and u_op is not None and self.model.hands[0] in op_grasp:
+            # yielded: the model's gripper follows the operator's (it turned the valve on)
+            model_grip = self.gripper.follow(bool(op_grasp[self.model.hands[0]]))
+        else:
+            model_grip = self.gripper.update(wanted, hand_speed, m2_hold)
+        slow = hand_speed <= self.model.grasp_speed
         grasp = {}
         for h in self.model.hands:
             if self.mode == "autonomous":
@@ -290,9 +372,16 @@ class Assistant:
                 grasp[h] = op_grasp.get(h, False) if u_op is not None else self._last_grasp.get(h, False)
             else:
                 # shared: close when either asks (the world checks the hand is at the handle),
-                # open only when both agree: nothing is dropped on a late or mistaken request
+                # the operator's request on a hand at rest (held until it is); open only when
+                # both agree: nothing is dropped on a late or mistaken request
                 req = op_grasp.get(h) if u_op is not None else None
+                if req:
+                    req = slow or self._last_grasp.get(h, False)
                 grasp[h] = model_grip if req is None else (req or model_grip)
+        if self.mode == "shared" and grasp and self.model.hands and grasp[self.model.hands[0]] != self.gripper.closed:
+            # the operator's close was honoured: the model's gripper is the executed one (its phase
+            # does not wait for a grasp that was made)
+            self.gripper.follow(grasp[self.model.hands[0]])
         self._last_grasp = grasp
 
         targets = {}
@@ -313,6 +402,12 @@ class Assistant:
             "stiffness": (self.m_eff * np.stack([K_exec[3 * i : 3 * i + 3, 3 * i : 3 * i + 3] for i in range(self.H)])),
             "stiffness_full": self.m_eff * K_exec,
             "u_model": u_model,
+            "hold_pull": e_I.copy(),
+            "intent_z2": np.array(self.disagreement.z2),
+            "intent_cusum": np.array(self.disagreement.cusum),
+            "intent_fired": np.array(float(self.disagreement.fired)),
+            "intent_lambda": np.array(self.disagreement.lam),
+            "intent_disagree": np.array(float(self.disagreement.z2 > self.disagreement.s.drift)),
             "u_command": u,
             "u_operator": np.full(self.D, np.nan) if u_op is None else u_op,
             # the operator's share of the executed acceleration, Λ u_op [m/s²] (0 when link down)

@@ -37,6 +37,7 @@ __all__ = [
     "damping_from_stiffness",
     "impedance_from_gains",
     "infinite_horizon_stiffness",
+    "rate_limited_stiffness",
     "split_hands",
 ]
 
@@ -145,3 +146,28 @@ def split_hands(M: np.ndarray, n_hands: int) -> np.ndarray:
     M = np.asarray(M)
     d = M.shape[0] // n_hands
     return np.stack([M[h * d : (h + 1) * d, h * d : (h + 1) * d] for h in range(n_hands)])
+
+
+def rate_limited_stiffness(K_prev: np.ndarray, K_target: np.ndarray, max_change: float) -> np.ndarray:
+    """One tick of a multiplicative rate limit on a stiffness matrix [1/s² or N/m].
+
+    In the metric of ``K_prev`` (whitened by its Cholesky factor L, ``M = L⁻¹ K_target L⁻ᵀ``) the
+    eigenvalues of M are clipped to ``[1/(1+r), 1+r]`` with ``r = max_change``, and the result mapped
+    back, ``K = L V diag(w) Vᵀ Lᵀ``. So ``K_prev^{-½} K K_prev^{-½}`` is within ``(1 ± r)`` in every
+    direction and ``‖K − K_prev‖₂ ≤ r ‖K_prev‖₂``: no direction's stiffness changes by more than
+    the fraction r per call, whatever the target does; a target within the bound is returned
+    exactly (up to round-off). Both must be symmetric positive definite.
+    """
+    if not 0.0 < max_change:
+        raise InputError(f"max_change: expected > 0, got {max_change}")
+    L = np.linalg.cholesky(0.5 * (K_prev + K_prev.T))
+    Li = np.linalg.inv(L)  # 3H × 3H lower triangular, H ≤ 2
+    M = Li @ K_target @ Li.T
+    w, V = np.linalg.eigh(0.5 * (M + M.T))
+    lo, hi = 1.0 / (1.0 + max_change), 1.0 + max_change
+    if w[0] >= lo and w[-1] <= hi:
+        return K_target
+    wc = np.clip(w, lo, hi)
+    LV = L @ V
+    K = (LV * wc) @ LV.T
+    return 0.5 * (K + K.T)

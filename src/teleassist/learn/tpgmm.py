@@ -280,3 +280,32 @@ class TPGMM(EMSettings):
         mu = np.einsum("ptij,ptj->pti", A, self.means[:, s]) + b
         Q = np.einsum("ptai,ptab,ptbj->ptij", A_inv, Lam[:, s], A_inv, optimize=True)
         return mu, 0.5 * (Q + np.swapaxes(Q, -1, -2))
+
+    def targets_weighted(self, frames: Sequence[Frame], h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per-frame world targets along a *soft* state sequence: weights ``h (K, T)`` (columns sum
+        to 1) instead of one component per step.
+
+        Each step's target in frame j is the weighted geometric mean of the components (log-linear
+        pooling, ``∏_k N(μ_k^(j), Σ_k^(j))^{h_kt}``):
+        ``Q_t^(j) = Σ_k h_kt Q_k^(j)``, ``μ_t^(j) = Q_t^(j)⁻¹ Σ_k h_kt Q_k^(j) μ_k^(j)`` (world). With
+        one-hot weights it is :meth:`targets`; between components the precision and the mean move
+        continuously with the weights, so the LQT's gains (the stiffness) do too.
+        Static frames only. Returns ``mu (P, T, d)``, ``Q (P, T, d, d)``.
+        """
+        frames = check_frames(frames, self.dim, name="frames")
+        if len(frames) != self.n_frames:
+            raise InputError(f"frames: the model has {self.n_frames} frames, got {len(frames)}")
+        h = np.asarray(h, float)
+        if h.ndim != 2 or h.shape[0] != self.n_components or not np.all(np.isfinite(h)) or np.any(h < 0):
+            raise InputError(f"h: expected non-negative finite weights of shape ({self.n_components}, T), got {h.shape}")
+        A = np.stack([f.A for f in frames])
+        A_inv = np.stack([f.A_inv for f in frames])
+        b = np.stack([f.b for f in frames])
+        mu_w = np.einsum("pij,pkj->pki", A, self.means) + b[:, None, :]  # (P, K, d)
+        Q_w = np.einsum("pai,pkab,pbj->pkij", A_inv, self.precisions, A_inv)  # (P, K, d, d)
+        eta_w = np.einsum("pkij,pkj->pki", Q_w, mu_w)
+        Q = np.einsum("kt,pkij->ptij", h, Q_w)
+        Q = 0.5 * (Q + np.swapaxes(Q, -1, -2))
+        eta = np.einsum("kt,pki->pti", h, eta_w)
+        mu = np.linalg.solve(Q, eta[..., None])[..., 0]
+        return mu, Q

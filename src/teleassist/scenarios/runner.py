@@ -18,6 +18,7 @@ import numpy as np
 
 from ..assistant import Assistant, TaskModel
 from ..errors import InputError
+from .assist_metrics import assist_metrics
 from .task import Scene, Task, load_task
 
 __all__ = ["AssistantController", "Trial", "evaluate", "fit_model", "format_table", "run_trial"]
@@ -145,6 +146,7 @@ def run_trial(
         header["target_turn"] = float(target)
     log = run(world, controller, operator, duration, seed=seed, stop=stop, progress=progress, header=header, realtime=realtime)
     metrics = task.success(log, scene)
+    metrics.update(assist_metrics(log))
     metrics.update(task=task.name, mode=mode, condition=condition, seed=seed)
     return Trial(log, scene, metrics)
 

@@ -232,6 +232,9 @@ class ModelSettings:
     dt: float
     min_rate: float = 0.2
     load_compensation: float = 0.0
+    grasp_speed: float = 0.02
+    grip_wait: float = 0.15
+    stiffness_rate: float = 0.04
 
 
 @dataclass(frozen=True)
@@ -308,6 +311,9 @@ class Task:
             dt=r.number("demonstrations", "dt", positive=True),
             min_rate=r.number(m, "min_rate", 0.2, nonneg=True),
             load_compensation=r.number(m, "load_compensation", 0.0, nonneg=True),
+            grasp_speed=r.number(m, "grasp_speed", 0.02, positive=True),
+            grip_wait=r.number(m, "grip_wait", 0.15, nonneg=True),
+            stiffness_rate=r.number(m, "stiffness_rate", 0.04, positive=True),
         )
         s = "sharing"
         r.table(s)

@@ -1,0 +1,119 @@
+"""The model's gripper: where the demonstrations changed it, and only on a hand at rest.
+
+The demonstrations close the gripper on a hand at rest at the handle and open it once the turn is
+over. The model's gripper state follows :meth:`Phase.grip` (time weight × likelihood of the hands'
+positions) but a *change* is also gated on the hands' speed: it happens only when every hand moves
+slower than ``model.grasp_speed`` [m/s] (relative to the handle, which is at rest before a grasp and
+moves with the hand after it). So a grasp never closes on a hand still travelling, and a release
+does not happen while the hand is still turning the valve (the hand lags the plan along the rim:
+released as soon as it is within the demonstrated spread, the valve was left ~10° short).
+
+The task waits for the gripper: until the gripper has made the next change of the expected gripper
+state (:meth:`TaskModel.grip_changes`), the phase may not run past the time centre of the first
+component after that change (the demonstrations' hold: the hands at rest at the handle, or at the
+end of the turn), nor less than ``model.grip_wait`` [s of the nominal task] past the change. So the
+plan holds the hands where the demonstrations held them instead of moving on without the object
+(and a release waits at the end of the turn, not at its first half).
+
+While the task waits there, the change also waits for the hands to be at that hold (within 1 σ of
+its component, ``m² ≤ 1``; after ``wait_timeout`` [s] the plain likelihood decides, so a hold that
+cannot be reached does not deadlock the task), and an integral pull
+``e_I ← e_I + dt / T_i (μ_hold − x)`` (``‖e_I‖ ≤ e_max``, fed through the stiffness, ``u += K e_I``)
+moves the hands there against what the plan's spring alone cannot overcome (the valve's stiction
+against the compliant end of the turn, where the demonstrations spread 80–100°). It decays over
+``T_i`` once the change is made.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .model import TaskModel
+
+__all__ = ["ModelGripper"]
+
+
+class ModelGripper:
+    """The model's gripper state and the phase limit it imposes (mutable state of one run)."""
+
+    def __init__(self, model: TaskModel) -> None:
+        self.model = model
+        self.changes, self.after = model.grip_changes()
+        margin = model.grip_wait / model.duration
+        self.limits = np.array([max(c + margin, min([m for m in model.time_mean if m > c], default=1.0)) for c in self.changes])
+        after = [[k for k in range(model.n_components) if model.time_mean[k] > c] for c in self.changes]
+        self.holds = np.array([min(ks, key=lambda k: model.time_mean[k]) if ks else -1 for ks in after], dtype=int)
+        self.integral_time = 0.3  # T_i [s]
+        self.integral_max = 0.2  # e_max [m]
+        self.wait_timeout = 1.5  # [s]
+        self.reset()
+
+    def reset(self) -> None:
+        self.closed = False
+        self.next = 0  # index of the next expected change not yet made
+        self.e_I: np.ndarray | None = None  # integral pull towards the hold [m]
+        self.waited = 0.0  # time spent at the phase limit [s]
+
+    @property
+    def phase_limit(self) -> float:
+        """The phase the task may reach before the gripper has made its next change."""
+        if self.next >= len(self.changes) or self.waited >= self.wait_timeout:
+            return 1.0  # nothing awaited, or the hold could not be reached: the task goes on
+        return float(min(1.0, self.limits[self.next]))
+
+    def waiting(self, phase: float) -> bool:
+        """The phase is held at the limit of the next change, which is not made yet."""
+        return self.next < len(self.changes) and phase >= self.phase_limit - 1e-9
+
+    def pull(
+        self, x: np.ndarray, phase: float, means: np.ndarray, precisions: np.ndarray, dt: float, hand_speed: float = 0.0, active: bool = True
+    ) -> tuple[np.ndarray, float]:
+        """The integral pull ``e_I`` [m] (D,) towards the awaited hold and the hands' squared
+        Mahalanobis distance m² [σ²] to it (inf when none); one tick of ``dt`` [s].
+
+        It integrates only while the hands are held up (slower than half ``grasp_speed``), keeps
+        its value while they move and decays once they are at the hold (m² ≤ 1): no wind-up
+        past the hold. ``active`` False (the model yields to the operator): no pull, it decays."""
+        if self.e_I is None:
+            self.e_I = np.zeros_like(x)
+        m2 = math.inf
+        if self.next < len(self.changes) and self.holds[self.next] >= 0:
+            k = self.holds[self.next]
+            e = means[k] - x
+            m2 = float(e @ precisions[k] @ e)
+        if active and self.waiting(phase) and math.isfinite(m2) and m2 > 1.0 and self.waited < self.wait_timeout:
+            if hand_speed < 0.5 * self.model.grasp_speed:
+                self.e_I = self.e_I + (dt / self.integral_time) * e
+            n = float(np.linalg.norm(self.e_I))
+            if n > self.integral_max:
+                self.e_I *= self.integral_max / n
+            self.waited += dt
+        else:
+            self.e_I = self.e_I * max(0.0, 1.0 - dt / self.integral_time)
+            if self.waited < self.wait_timeout:
+                self.waited = 0.0
+        return self.e_I, m2
+
+    def update(self, wanted: bool | None, hand_speed: float, m2_hold: float = 0.0) -> bool:
+        """One tick: ``wanted`` is the model's expected state where the hands are (None: far from
+        the demonstrations, keep the state), ``hand_speed`` the fastest hand's speed [m/s],
+        ``m2_hold`` the distance to the next change's hold from :meth:`pull` (inf: none).
+        Returns the gripper state (True closed)."""
+        at_hold = m2_hold <= 1.0 or math.isinf(m2_hold) or self.waited >= self.wait_timeout
+        if wanted is not None and wanted != self.closed and hand_speed <= self.model.grasp_speed and at_hold:
+            self.closed = wanted
+        # a change the task was waiting for is made (or the task's phase went past it anyway)
+        while self.next < len(self.changes) and bool(self.after[self.next]) == self.closed:
+            self.next += 1
+            self.waited = 0.0
+        return self.closed
+
+    def follow(self, state: bool) -> bool:
+        """Take the operator's gripper state (the model yields to the operator)."""
+        self.closed = bool(state)
+        while self.next < len(self.changes) and bool(self.after[self.next]) == self.closed:
+            self.next += 1
+            self.waited = 0.0
+        return self.closed
