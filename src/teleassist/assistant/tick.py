@@ -35,7 +35,7 @@ from .gripper import ModelGripper
 from .intent import Disagreement, operator_position_covariance
 from .loads import LoadCompensation
 from .model import TaskModel
-from .operator_input import operator_input
+from .operator_input import OperatorReader
 from .phase import Phase
 from .planner import Plan, Planner
 
@@ -63,6 +63,13 @@ class Assistant:
         solver: QP solver name for :class:`teleassist.robot.QPInverseDynamics` (default: its own).
         orientation_stiffness [N·m/rad per unit inertia], orientation_damping: the hands'
             orientation law (each hand held at the default posture's orientation).
+        device: keyword arguments of the :class:`~teleassist.assistant.operator_input.OperatorReader`
+            (rest reading of a still device: ``rest_radius`` [m], ``rest_time`` [s], ``rest_gain``...).
+
+    Operator command semantics: ``None`` = link down; ``engaged=False`` = clutch released, no input
+    (shared: the model alone, authority 0; teleop: the hand holds the pose where the clutch was
+    released); a device at rest is a weak vote in shared mode (see
+    :mod:`teleassist.assistant.operator_input`).
     """
 
     def __init__(
@@ -74,6 +81,7 @@ class Assistant:
         solver: str | None = None,
         orientation_stiffness: float = 100.0,
         orientation_damping: float = 20.0,
+        device: Mapping[str, Any] | None = None,
     ) -> None:
         from ..robot import QPInverseDynamics
 
@@ -103,6 +111,7 @@ class Assistant:
         self.replan_ticks = max(1, int(round(model.replan_every)))
         gain_steps = int(math.ceil(self.replan_ticks * self.control_dt / model.dt)) + 2
         self.planner = Planner(model, self.k_range, gain_steps)
+        self.reader = OperatorReader(model.hands, self.control_dt, reindex=mode == "shared", **dict(device or {}))
         self.orientation_gains = (float(orientation_stiffness), float(orientation_damping))
         self.loads = LoadCompensation(robot, self.hands, model.load_compensation, self.control_dt)
         # orientation of each hand held at the default posture's
@@ -123,6 +132,7 @@ class Assistant:
         self._nominal_stale = True
         self.arbiter = AuthorityArbiter(self.mode, self.control_dt, self.model.ramp_time)
         self.last_op_position: np.ndarray | None = None
+        self.reader.reset()
         self.gripper = ModelGripper(self.model)
         self.disagreement = Disagreement(self.D, self.control_dt)
         self._K_exec: np.ndarray | None = None  # the executed (rate-limited) stiffness [1/s²]
@@ -132,6 +142,15 @@ class Assistant:
         self._replan_time = 0.0
         self._last_grasp: dict[str, bool] = {}
         self.loads.reset()
+
+    def set_mode(self, mode: str) -> None:
+        """Switch between ``teleop``, ``shared`` and ``autonomous`` between two ticks (the console's
+        mode switch). The phase, the plan and the link ramp go on: returning to shared mode after a
+        pause does not restart the task."""
+        if mode not in MODES:
+            raise InputError(f"mode: expected one of {MODES}, got {mode!r}")
+        self.mode = mode
+        self.arbiter.mode = mode
 
     @property
     def phase(self) -> float:
@@ -323,13 +342,13 @@ class Assistant:
         hand_speed = float(np.max(np.linalg.norm(zeta[self.D :].reshape(self.H, 3), axis=1)))
         e_I, m2_hold = self.gripper.pull(x, self.phase, means, precisions, self.control_dt, hand_speed, not self.disagreement.yielding)
         u_model = u_ff + K @ (zeta_ref[: self.D] - x + e_I) + Dm @ (zeta_ref[self.D :] - xd)
-        op = operator_input(command, zeta, self.model.hands, self.K_op, self.D_op, self.model.operator_variance)
+        op = self.reader.read(command, zeta, self.K_op, self.D_op, self.model.operator_variance)
         u_op, Sigma_op, op_grasp = op.u, op.Sigma, op.grasp
         if op.position is not None:
             self.last_op_position = op.position
 
         if self.mode == "teleop" and u_op is None:
-            # link down in pure teleoperation: hold the last commanded pose
+            # link down or clutch released in pure teleoperation: hold the last commanded pose
             hold = x if self.last_op_position is None else self.last_op_position
             u_op_hold = operator_acceleration(hold, np.zeros(self.D), x, xd, self.K_op, self.D_op)
             fusion = self.arbiter.command(u_op_hold, Sigma_u, None, None)
@@ -340,14 +359,14 @@ class Assistant:
             if self.mode == "shared":
                 # evidence of a persistent disagreement widens the model's covariance along it
                 z2 = None
-                if op.position is not None and getattr(command, "engaged", True):
+                if op.position is not None and op.engaged:
                     lo, hi = self.phase - 0.1, self.phase + 0.35
                     cand = np.flatnonzero((self.model.time_mean >= lo) & (self.model.time_mean <= hi))
                     z2 = self.disagreement.position_z2(
                         op.position, operator_position_covariance(command, self.model.hands, self.D), means, self._phase.component_covariances(), cand
                     )
                 Sigma_u = self.disagreement.update(u_model, Sigma_u, u_op, z2)
-            fusion = self.arbiter.command(u_model, Sigma_u, u_op, Sigma_op)
+            fusion = self.arbiter.command(u_model, Sigma_u, u_op, Sigma_op, released=op.link_up and not op.engaged)
             u = fusion.u
             K_exec = self.K_op if self.mode == "teleop" else K
             authority = fusion.authority_level
@@ -412,6 +431,9 @@ class Assistant:
             "u_operator": np.full(self.D, np.nan) if u_op is None else u_op,
             # the operator's share of the executed acceleration, Λ u_op [m/s²] (0 when link down)
             "operator_share": np.zeros(self.D) if u_op is None else fusion.authority @ u_op,
+            # where the operator's command sends the hands (after indexing / rate integration) [m]
+            "operator_target": np.full(self.D, np.nan) if op.position is None else op.position,
+            "operator_rest": np.array(op.rest),
             "plan_target": zeta_ref[: self.D].reshape(self.H, 3),
             "plan_mean": nominal_mean,
             "plan_std": nominal_std,
