@@ -11,7 +11,9 @@ Under agreement the commanded position ``x_op ~ N(μ_k, Σ_k + Σ_x,op)`` for so
 
     z² = min_k (x_op − μ_k)ᵀ (Σ_k + Σ_x,op)⁻¹ (x_op − μ_k) / D   (≈ 1 when they agree, whatever D),
 
-with ``Σ_x,op`` the command's own position covariance (the device's trust; floor (2 mm)²).
+with ``Σ_x,op`` = (5 mm)² I the operator's own precision at holding a position (hand noise and
+tremor, a few mm). The device's trust ``Σ_op`` is not used here: it says how much the command is
+worth as an acceleration, not how far a person's intent can be from where they point.
 
 The test is a one-sided CUSUM with a clipped increment (robust to outliers):
 
@@ -20,8 +22,11 @@ The test is a one-sided CUSUM with a clipped increment (robust to outliers):
 which fires when ``C_t ≥ h``. Since each second adds at most ``c_max − κ``, nothing shorter than
 ``h / (c_max − κ)`` seconds can fire it, however large (a slip, a bad correction, a tremor burst);
 a push of normalised size ``z²`` fires it after ``h / (min(z², c_max) − κ)`` seconds. Settings
-(``YieldSettings``): κ = 3, c_max = 12, h = 4 → no slip under 0.44 s fires, a persistent push fires
-within ~0.5 s. While fired, it stays so until C returns to 0 (hysteresis).
+(``YieldSettings``): κ = 2, c_max = 12, h = 3 → no slip under 0.3 s fires, a push 5 cm past the
+demonstrated end of the turn (the 120° operator, z² ≈ 10) fires after ~0.4 s. While fired, it stays so until C returns to 0 (hysteresis). The assistant feeds evidence
+only while the model holds the object (gripper closed: the grasp and the turn, where the model is
+confident and stiff); elsewhere the demonstrations vary and the product already leaves the
+operator the authority, and the statistic decays.
 
 Yielding: the model's covariance is widened along the disagreement direction n (unit, world; the
 low-passed d, time constant ``direction_time``), ``Σ̂_u' = Σ̂_u + λ n nᵀ``, with λ [(m/s²)²]
@@ -40,36 +45,22 @@ import numpy as np
 
 __all__ = ["Disagreement", "YieldSettings", "operator_position_covariance"]
 
-POSITION_FLOOR = 0.002**2  # [m²]
+POSITION_FLOOR = 0.005**2  # [m²]
 
 
 def operator_position_covariance(command, hands, D: int) -> np.ndarray:
-    """The command's position covariance (D, D) [m²] (its ``covariance`` per hand, if any), at least
-    ``POSITION_FLOOR`` per direction."""
-    C = np.zeros((D, D))
-    cov = getattr(command, "covariance", None)
-    if isinstance(cov, dict):
-        for i, h in enumerate(hands):
-            if h in cov:
-                c = np.asarray(cov[h], float)
-                if c.shape == (3, 3) and np.all(np.isfinite(c)):
-                    C[3 * i : 3 * i + 3, 3 * i : 3 * i + 3] = c
-    elif cov is not None:
-        c = np.asarray(cov, float)
-        if c.ndim == 0 and math.isfinite(float(c)):
-            C = float(c) * np.eye(D)
-        elif c.shape == (D, D) and np.all(np.isfinite(c)):
-            C = c.copy()
-    return C + POSITION_FLOOR * np.eye(D)
+    """The operator's position covariance (D, D) [m²] for the test: ``POSITION_FLOOR`` I (the
+    command's own ``covariance`` is deliberately not used, see the module docstring)."""
+    return POSITION_FLOOR * np.eye(D)
 
 
 @dataclass(frozen=True)
 class YieldSettings:
     """The test's and the yield's settings (see the module docstring; units there)."""
 
-    drift: float = 3.0  # κ [1]
+    drift: float = 2.0  # κ [1]
     clip: float = 12.0  # c_max [1]
-    threshold: float = 4.0  # h [s]
+    threshold: float = 3.0  # h [s]
     cap: float = 8.0  # C_max [s]
     direction_time: float = 0.2  # [s]
     lambda_rate: float = 100.0  # [(m/s²)² / s]

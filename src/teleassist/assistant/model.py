@@ -33,6 +33,8 @@ class TaskModel:
         grip_wait: how far past a gripper change the phase may run while the gripper has not
             changed yet [s of the nominal task].
         stiffness_rate: largest relative change of the executed stiffness per control tick.
+        yield_to_operator: shared mode widens the model's covariance along a persistent
+            disagreement (:mod:`teleassist.assistant.intent`); off by default (see issue 12's note).
     """
 
     tpgmm: Any
@@ -56,6 +58,7 @@ class TaskModel:
     grasp_speed: float = 0.02
     grip_wait: float = 0.15
     stiffness_rate: float = 0.04
+    yield_to_operator: bool = False
 
     @property
     def layout(self) -> StateLayout:
@@ -99,6 +102,7 @@ class TaskModel:
             grasp_speed=ms.grasp_speed,
             grip_wait=ms.grip_wait,
             stiffness_rate=ms.stiffness_rate,
+            yield_to_operator=task.sharing.yield_to_operator,
         )
 
     # -- phase → components ---------------------------------------------------------------------
@@ -168,6 +172,7 @@ class TaskModel:
             grasp_speed=self.grasp_speed,
             grip_wait=self.grip_wait,
             stiffness_rate=self.stiffness_rate,
+            yield_to_operator=self.yield_to_operator,
             reg=float(t.reg),
             init=t.init,
         )
@@ -222,4 +227,5 @@ class TaskModel:
             grasp_speed=float(header.get("grasp_speed", 0.02)),
             grip_wait=float(header.get("grip_wait", 0.15)),
             stiffness_rate=float(header.get("stiffness_rate", 0.04)),
+            yield_to_operator=bool(header.get("yield_to_operator", False)),
         )

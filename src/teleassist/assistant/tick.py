@@ -113,6 +113,8 @@ class Assistant:
         self.planner = Planner(model, self.k_range, gain_steps)
         self.reader = OperatorReader(model.hands, self.control_dt, reindex=mode == "shared", **dict(device or {}))
         self.orientation_gains = (float(orientation_stiffness), float(orientation_damping))
+        self.operator_trust_time = 0.05  # [s] low-pass of Σ_op
+        self._trust_alpha = min(1.0, self.control_dt / self.operator_trust_time)
         self.loads = LoadCompensation(robot, self.hands, model.load_compensation, self.control_dt)
         # orientation of each hand held at the default posture's
         pin.forwardKinematics(robot.model, self.data, robot.q_default)
@@ -140,6 +142,7 @@ class Assistant:
         self._previous_plan: Plan | None = None
         self._plan_tick = 0
         self._replan_time = 0.0
+        self._Sigma_op: np.ndarray | None = None
         self._last_grasp: dict[str, bool] = {}
         self.loads.reset()
 
@@ -344,6 +347,16 @@ class Assistant:
         u_model = u_ff + K @ (zeta_ref[: self.D] - x + e_I) + Dm @ (zeta_ref[self.D :] - xd)
         op = self.reader.read(command, zeta, self.K_op, self.D_op, self.model.operator_variance)
         u_op, Sigma_op, op_grasp = op.u, op.Sigma, op.grasp
+        if Sigma_op is not None:
+            # the operator's trust may change at once (a device at rest, a new variance): low-passed
+            # over operator_trust_time, so the authority (and the command) does not step
+            if self._Sigma_op is None:
+                self._Sigma_op = np.array(Sigma_op, dtype=float)
+            else:
+                self._Sigma_op += self._trust_alpha * (Sigma_op - self._Sigma_op)
+            Sigma_op = self._Sigma_op
+        else:
+            self._Sigma_op = None
         if op.position is not None:
             self.last_op_position = op.position
 
@@ -356,10 +369,10 @@ class Assistant:
             K_exec = self.K_op
             authority = 0.0
         else:
-            if self.mode == "shared":
+            if self.mode == "shared" and self.model.yield_to_operator:
                 # evidence of a persistent disagreement widens the model's covariance along it
                 z2 = None
-                if op.position is not None and op.engaged:
+                if op.position is not None and op.engaged and self.gripper.closed:
                     lo, hi = self.phase - 0.1, self.phase + 0.35
                     cand = np.flatnonzero((self.model.time_mean >= lo) & (self.model.time_mean <= hi))
                     z2 = self.disagreement.position_z2(

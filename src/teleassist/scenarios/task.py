@@ -157,8 +157,8 @@ KEYS: dict[str, tuple[str, ...]] = {
     "scene.out": ("position_min", "position_max", "yaw_deg", "pitch_deg"),
     "demonstrations": ("count", "dt", "speed", "noise", "segments", "standoff", "start_noise", "via_noise"),
     "model": ("n_components", "init", "reg", "horizon", "replan_every", "control_weight", "progress_tolerance",
-              "min_rate", "load_compensation"),
-    "sharing": ("operator_variance", "ramp_time"),
+              "min_rate", "load_compensation", "grasp_speed", "grip_wait", "stiffness_rate"),
+    "sharing": ("operator_variance", "ramp_time", "yield_to_operator"),
     "operator": _OPERATOR_KEYS,
     "conditions.*": _OPERATOR_KEYS + ("scene",),
     "object": (),
@@ -302,6 +302,14 @@ class SharingSettings:
 
     operator_variance: float
     ramp_time: float
+    yield_to_operator: bool = False
+
+
+def _flag(path, table, key: str) -> bool:
+    v = table.get(key, False)
+    if not isinstance(v, bool):
+        raise ConfigError(path, f"sharing.{key}", f"expected true or false, got {v!r}")
+    return v
 
 
 class Task:
@@ -378,6 +386,7 @@ class Task:
         self.sharing = SharingSettings(
             operator_variance=r.number(s, "operator_variance", positive=True),
             ramp_time=r.number(s, "ramp_time", 0.5, nonneg=True),
+            yield_to_operator=_flag(path, r.table(s), "yield_to_operator"),
         )
         self.demo = dict(r.table("demonstrations"))
         self.demo_count = r.integer("demonstrations", "count", 2)

@@ -182,4 +182,12 @@ def success(task: "Task", log: Any, scene: "Scene | None") -> dict:
         target_deg=math.degrees(target),
         completion_time=float(t[reached[0]]) if reached.size and ok_angle else math.nan,
     )
+    lo, hi = task.reader.interval("demonstrations", "turn_deg")
+    if math.degrees(target) > hi and "intent_disagree" in log:
+        # override latency: from the first disagreement while the valve is held to the valve
+        # turning 5° past the demonstrated range (the robot following the operator)
+        held = np.asarray(log["grasped"]).reshape(t.size, -1).any(axis=1)
+        push = np.flatnonzero((np.asarray(log["intent_disagree"]) > 0.5) & held)
+        follow = np.flatnonzero(angle >= math.radians(hi + 5.0))
+        m["override_latency"] = float(t[follow[0]] - t[push[0]]) if push.size and follow.size else math.nan
     return m
