@@ -21,7 +21,13 @@ from .assist_metrics import assist_metrics
 from .metrics import wilson_interval
 from .task import Scene, Task, load_task
 
-__all__ = ["AssistantController", "Trial", "evaluate", "fit_model", "format_table", "run_trial", "runs_autonomous", "split_rows"]
+#: the planner's worker when a trial runs live (the choice is argued in the README's benchmarks)
+LIVE_PLANNER_WORKER = "process"
+
+__all__ = [
+    "AssistantController", "Trial", "evaluate", "fit_model", "format_table", "run_standing_trial", "run_trial",
+    "runs_autonomous", "split_rows",
+]
 
 
 class AssistantController:
@@ -96,6 +102,10 @@ def run_trial(
     early_stop: bool = True,
     realtime: bool = False,
     observer: Any = None,
+    planner_worker: str | None = None,
+    planner_latency: float = 0.0,
+    on_tick: Any = None,
+    rt_priority: int | None = None,
     check_reach: bool = True,
 ) -> Trial:
     """Run one trial of ``task`` in ``mode`` ("teleop" | "autonomous" | "shared").
@@ -103,6 +113,11 @@ def run_trial(
     ``seed`` seeds the scene and the operator (one ``numpy.random.Generator``); ``condition`` names
     a table of the task file's ``[conditions]`` ("nominal", "noisy_delayed", "dropout",
     "out_of_range", ...). ``operator`` replaces the scripted one (e.g. a UDP or recorded operator).
+    ``planner_worker`` / ``planner_latency`` [s]: the assistant's plan hand-over
+    (:mod:`teleassist.assistant.worker`); default ``"sync"`` at 0 s (reproducible; today's logs),
+    ``"process"`` when ``realtime`` (the asynchronous worker is what runs live). ``realtime`` paces
+    the loop to the wall clock (:class:`teleassist.sim.realtime.Pacer`); ``on_tick`` and
+    ``rt_priority`` are passed to :func:`teleassist.sim.run`.
     A scene the robot cannot reach (:meth:`Task.unreachable`) is a ConfigError before the run
     (``check_reach=False`` runs it anyway, e.g. to test the safety layers).
     """
@@ -128,7 +143,9 @@ def run_trial(
         world = StandingWorld(robot, task.objects(scene), control_dt=1e-3)
     else:
         world = World(robot, task.objects(scene), control_dt=1e-3)
-    assistant = Assistant(model, robot, mode=mode, control_dt=world.control_dt)
+    if planner_worker is None:
+        planner_worker = LIVE_PLANNER_WORKER if realtime else "sync"
+    assistant = Assistant(model, robot, mode=mode, control_dt=world.control_dt, planner_worker=planner_worker, planner_latency=planner_latency)
     controller = AssistantController(assistant, scene, observer)
     operator_label = "none"
     if operator is None and mode != "autonomous":
@@ -169,7 +186,13 @@ def run_trial(
     }
     if target is not None:
         header["target_turn"] = float(target)
-    log = run(world, controller, operator, duration, seed=seed, stop=stop, progress=progress, header=header, realtime=realtime)
+    header["planner_worker"] = planner_worker
+    header["planner_latency"] = float(planner_latency)
+    try:
+        log = run(world, controller, operator, duration, seed=seed, stop=stop, progress=progress, header=header,
+                  realtime=realtime, on_tick=on_tick, rt_priority=rt_priority)
+    finally:
+        assistant.close()
     metrics = task.success(log, scene)
     metrics.update(assist_metrics(log))
     metrics.update(task=task.name, mode=mode, condition=condition, seed=seed, operator=operator_label)
@@ -274,3 +297,12 @@ def format_table(rows: list[dict]) -> str:
             f"{r['max_torque_ratio']:.2f} | {r['qp_fallbacks']} |"
         )
     return "\n".join(lines)
+
+
+def run_standing_trial(task, mode: str = "autonomous", seed: int = 0, *, robot=None, **kwargs):
+    """:func:`run_trial` with a standing floating-base robot (default ``talos``); ``run_trial`` builds
+    the :class:`~teleassist.sim.feet.StandingWorld` and the assistant the
+    :class:`~teleassist.robot.wholebody.WholeBodyQP` from ``robot.floating_base``."""
+    from ..robot import load_robot
+
+    return run_trial(task, mode, seed, robot=load_robot("talos") if robot is None else robot, **kwargs)
