@@ -65,6 +65,7 @@ class PlanJob:
     phase: float
     rate: float
     nominal_phase: float | None = None
+    limit: float = 1.0  # the phase the plan's sequence is held at (a gripper change awaited)
 
 
 @dataclass(frozen=True)
@@ -81,7 +82,7 @@ def run_job(planner: Planner, job: PlanJob) -> PlanResult:
     """The planner's work for one job (the nominal first, from the phase before the advance)."""
     c0 = time.perf_counter()
     nominal = None if job.nominal_phase is None else planner.nominal(job.frames, job.zeta, job.nominal_phase)
-    plan = planner.plan(job.t, job.frames, job.zeta, job.phase, job.rate)
+    plan = planner.plan(job.t, job.frames, job.zeta, job.phase, job.rate, job.limit)
     return PlanResult(plan, nominal, time.perf_counter() - c0)
 
 

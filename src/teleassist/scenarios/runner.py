@@ -17,6 +17,7 @@ import numpy as np
 
 from ..assistant import Assistant, TaskModel
 from ..errors import ConfigError, InputError
+from .assist_metrics import assist_metrics
 from .metrics import wilson_interval
 from .task import Scene, Task, load_task
 
@@ -193,6 +194,7 @@ def run_trial(
     finally:
         assistant.close()
     metrics = task.success(log, scene)
+    metrics.update(assist_metrics(log))
     metrics.update(task=task.name, mode=mode, condition=condition, seed=seed, operator=operator_label)
     return Trial(log, scene, metrics)
 
