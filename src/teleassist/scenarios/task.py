@@ -162,8 +162,8 @@ KEYS: dict[str, tuple[str, ...]] = {
     "scene.out": ("position_min", "position_max", "yaw_deg", "pitch_deg"),
     "demonstrations": ("count", "dt", "speed", "noise", "segments", "standoff", "start_noise", "via_noise"),
     "model": ("n_components", "init", "reg", "horizon", "replan_every", "control_weight", "progress_tolerance",
-              "min_rate", "load_compensation"),
-    "sharing": ("operator_variance", "ramp_time"),
+              "min_rate", "load_compensation", "grasp_speed", "grip_wait", "stiffness_rate"),
+    "sharing": ("operator_variance", "ramp_time", "yield_to_operator"),
     "operator": _OPERATOR_KEYS,
     "person": _PERSON_KEYS,
     "conditions.*": tuple(dict.fromkeys(_OPERATOR_KEYS + _PERSON_KEYS + ("scene", "operator"))),
@@ -297,6 +297,9 @@ class ModelSettings:
     dt: float
     min_rate: float = 0.2
     load_compensation: float = 0.0
+    grasp_speed: float = 0.02
+    grip_wait: float = 0.15
+    stiffness_rate: float = 0.04
 
 
 @dataclass(frozen=True)
@@ -305,6 +308,14 @@ class SharingSettings:
 
     operator_variance: float
     ramp_time: float
+    yield_to_operator: bool = False
+
+
+def _flag(path, table, key: str) -> bool:
+    v = table.get(key, False)
+    if not isinstance(v, bool):
+        raise ConfigError(path, f"sharing.{key}", f"expected true or false, got {v!r}")
+    return v
 
 
 class Task:
@@ -372,12 +383,16 @@ class Task:
             dt=r.number("demonstrations", "dt", positive=True),
             min_rate=_fraction(r, m, "min_rate", 0.2),
             load_compensation=r.number(m, "load_compensation", 0.0, nonneg=True),
+            grasp_speed=r.number(m, "grasp_speed", 0.02, positive=True),
+            grip_wait=r.number(m, "grip_wait", 0.15, nonneg=True),
+            stiffness_rate=r.number(m, "stiffness_rate", 0.04, positive=True),
         )
         s = "sharing"
         r.table(s)
         self.sharing = SharingSettings(
             operator_variance=r.number(s, "operator_variance", positive=True),
             ramp_time=r.number(s, "ramp_time", 0.5, nonneg=True),
+            yield_to_operator=_flag(path, r.table(s), "yield_to_operator"),
         )
         self.demo = dict(r.table("demonstrations"))
         self.demo_count = r.integer("demonstrations", "count", 2)
