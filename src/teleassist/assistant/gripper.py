@@ -46,8 +46,11 @@ class ModelGripper:
         after = [[k for k in range(model.n_components) if model.time_mean[k] > c] for c in self.changes]
         self.holds = np.array([min(ks, key=lambda k: model.time_mean[k]) if ks else -1 for ks in after], dtype=int)
         self.integral_time = 0.3  # T_i [s]
-        self.integral_max = 0.2  # e_max [m]
-        self.wait_timeout = 1.5  # [s]
+        # e_max 0.4 m and 3 s of patience: with 0.2 m / 1.5 s the valve's stiction held the hand at
+        # 70-75° and the gripper opened 15° short (valve_turn seed 1, every mode); measured with
+        # 0.4 m / 3 s: seeds 0-5 end at 86-90° (autonomous 0, 1, 2, 3; shared 1, 4, 5)
+        self.integral_max = 0.4  # e_max [m]
+        self.wait_timeout = 3.0  # [s]
         self.reset()
 
     def reset(self) -> None:
