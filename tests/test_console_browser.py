@@ -150,7 +150,7 @@ def test_the_console_page_drives_the_robot(console):
             # a new seeded scene; the finished trial is a run log
             scene = page.evaluate("consoleStats.scene")
             page.keyboard.press("KeyN")
-            page.wait_for_function(f"consoleStats.scene > {scene} && consoleStats.readout.seed === 1", timeout=60000)
+            page.wait_for_function(f"consoleStats.scene > {scene} && consoleStats.readout.seed === 1", timeout=180000)  # a new world and assistant: slow on a busy machine
             assert _readout(page)["trial"] == 2 and _readout(page)["mode"] == "autonomous"
         finally:
             browser.close()

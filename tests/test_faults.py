@@ -290,7 +290,8 @@ def test_the_end_line_of_a_udp_run_gives_the_real_port_and_the_message_counts(tm
     captured = capsys.readouterr()
     port = int(captured.err.split("UDP port ")[1].split()[0])
     assert port > 0
-    line = captured.out.strip().splitlines()[-1]
+    # the end line (a live run prints its real-time summary after it)
+    line = next(ln for ln in captured.out.strip().splitlines() if "QP fallbacks" in ln)
     assert f"UDP port {port}: 0 accepted, rejected: none" in line
     assert "real time:" in line and "QP fallbacks" in line
     assert json.loads((tmp_path / "valve_turn_teleop_nominal_seed0_metrics.json").read_text())["mode"] == "teleop"
