@@ -1,49 +1,75 @@
-"""Yielding to an insistent operator: a sequential test of disagreement and a bounded widening of
-the model's covariance along it (DESIGN.md, "Second wave": sharing over the model's intent).
+"""Yielding to an insistent operator: a sequential test of disagreement, a bounded widening of the
+model's covariance along it, and the model's goal following the operator (DESIGN.md, "Second
+wave": sharing over the model's intent).
 
-Every tick with the operator in the loop, the disagreement between where the operator commands
-the hands and where the model expects them is measured in the model's own metric, normalised by
-what agreement predicts. The model's expectation is its components for the current frames
-(``N(μ_k, Σ_k)``, positions, world) within a window of the phase, ``time_mean ∈ [φ − 0.1, φ + 0.35]``:
-an operator ahead of or behind the model's timing is still on the demonstrated path and explained
-by a component there (no alarm for timing); one who turns on past the demonstrated range is not.
-Under agreement the commanded position ``x_op ~ N(μ_k, Σ_k + Σ_x,op)`` for some k, so
+**The statistic.** Every tick with the operator in the loop (engaged, the object held), the
+disagreement between where the operator commands the hands and where the model expects them is
+measured in the model's own metric, normalised by what agreement predicts. The model's
+expectation is its components for the current frames (``N(μ_k, Σ_k)``, positions, world) within a
+window of the phase, ``time_mean ∈ [φ − 0.1, φ + 0.35]``: an operator ahead of or behind the
+model's timing is still on the demonstrated path and explained by a component there (no alarm for
+timing); one who turns on past the demonstrated range is not. Under agreement (H0) the commanded
+position ``x_op ~ N(μ_k, Σ_k + Σ_x,op)`` for some k, so
 
-    z² = min_k (x_op − μ_k)ᵀ (Σ_k + Σ_x,op)⁻¹ (x_op − μ_k) / D   (≈ 1 when they agree, whatever D),
+    z² = min_k (x_op − μ_k)ᵀ (Σ_k + Σ_x,op)⁻¹ (x_op − μ_k) / D   ~ χ²_D / D   (mean 1, whatever D),
 
 with ``Σ_x,op`` = (5 mm)² I the operator's own precision at holding a position (hand noise and
 tremor, a few mm). The device's trust ``Σ_op`` is not used here: it says how much the command is
-worth as an acceleration, not how far a person's intent can be from where they point.
+worth as an acceleration, not how far a person's intent can be from where they point. The model's
+confident directions are included: z² is large wherever Σ_k is small.
 
-The test is a one-sided CUSUM with a clipped increment (robust to outliers):
+**The test.** A one-sided CUSUM with a clipped increment (robust to outliers),
 
     C_t = min(C_max, max(0, C_{t−1} + dt (min(z², c_max) − κ))),
 
-which fires when ``C_t ≥ h``. Since each second adds at most ``c_max − κ``, nothing shorter than
-``h / (c_max − κ)`` seconds can fire it, however large (a slip, a bad correction, a tremor burst);
-a push of normalised size ``z²`` fires it after ``h / (min(z², c_max) − κ)`` seconds. Settings
-(``YieldSettings``): κ = 2, c_max = 12, h = 3 → no slip under 0.3 s fires, a push 5 cm past the
-demonstrated end of the turn (the 120° operator, z² ≈ 10) fires after ~0.4 s. While fired, it stays so until C returns to 0 (hysteresis). The assistant feeds evidence
-only while the model holds the object (gripper closed: the grasp and the turn, where the model is
-confident and stiff); elsewhere the demonstrations vary and the product already leaves the
-operator the authority, and the statistic decays.
+fires when ``C_t ≥ h`` and stays fired until C returns to 0 (hysteresis). Since each second adds at
+most ``c_max − κ``, nothing shorter than ``h / (c_max − κ)`` seconds can fire it, however large (a
+slip, a bad correction, a tremor burst); a push of normalised size ``z²`` fires it after
+``h / (min(z², c_max) − κ)`` seconds.
 
-Yielding: the model's covariance is widened along the disagreement direction n (unit, world; the
-low-passed d, time constant ``direction_time``), ``Σ̂_u' = Σ̂_u + λ n nᵀ``, with λ [(m/s²)²]
-rising at most ``lambda_rate`` per second up to ``lambda_max`` while fired and falling at the same
-rate afterwards. The operator's authority along n, ``Λ_n = (σ_n² + λ) / (σ_n² + λ + σ_op²)``, thus
-rises smoothly towards 1 (bounded rate: ``|dΛ/dt| ≤ lambda_rate / σ_op²``), and the product of
-Gaussians (:mod:`teleassist.control.sharing`) stays the rule: only the model's Gaussian changed.
+**The threshold from a target false-alarm rate** (:func:`cusum_threshold`). A person's command is
+a sequence of submovements (0.2–0.6 s, endpoint noise drawn once per submovement) held in between,
+so z² is correlated over ``τ_c`` = 0.5 s: over τ_c the CUSUM moves by one independent increment
+``X = τ_c (min(Y, c_max) − κ)``, ``Y ~ χ²_D / D``, with E[X] < 0. For such a random walk each
+excursion from 0 reaches h with probability at most ``exp(−θ* h)`` (Lundberg's inequality; Siegmund
+1985, Sequential Analysis, ch. II), θ* > 0 the root of ``E[exp(θ X)] = 1``. A trial of ``T`` seconds
+has at most ``T / τ_c`` excursions, so ``P(false alarm in a trial) ≤ (T/τ_c) exp(−θ* h)`` and
+
+    h = ln(T / (τ_c α)) / θ*.
+
+With α = 1 % per trial, T = 14 s (the valve's time limit), τ_c = 0.5 s, κ = 2, c_max = 12: h = 3.3 s
+for one hand (D = 3), 1.6 s for two (D = 6). The shortest slip that can fire it is then 0.33 s;
+a push 5 cm past the demonstrated end of the turn (the 120° operator, z² > 12) fires after 0.33 s.
+The false-alarm rate measured on the nominal runs is in the closing note (notes/yield.md).
+
+**Yielding** (only after the test fired). (1) The model's covariance is widened along the
+disagreement direction n (unit, world; the low-passed ``d = u_op − u_model``, time constant
+``direction_time``, frozen when the test fires so that it cannot swing while d crosses zero):
+``Σ̂_u' = Σ̂_u + W`` with W moving towards ``λ_max n nᵀ`` (fired) or 0 (not) by at most
+``lambda_rate · dt`` per tick in Frobenius norm (a bounded rate whatever n does). The operator's
+authority along n, ``Λ_n = (σ_n² + λ) / (σ_n² + λ + σ_op²)``, thus rises smoothly towards 1, and
+the product of Gaussians (:mod:`teleassist.control.sharing`) stays the rule: only the model's
+Gaussian changed. (2) The model's goal follows the operator (:meth:`Disagreement.goal_offset`): an
+offset ``e_Y`` added to the model's reference moves towards where the operator commands the hands
+(``x_op − μ_φ``, μ_φ the model's expected position at the phase; the last commanded position
+after a release of the clutch) at most ``goal_speed`` (0.25 m/s, the reduced speed of an
+operator-guided robot, ISO 10218-1; a rate-limited position, so the force it adds ramps), so the
+model's stiffness takes the hand where the operator sends it and holds it there (no pull back when
+the operator lets go of the clutch). The tick raises the model's stiffness along n to at least the
+teleoperation one, weighted by the yield level ``ρ = tr W / λ_max`` (the demonstrations' spread at
+the end of the turn makes it soft exactly along the turn); the tick also holds the phase and leaves the gripper to the
+operator until the release (:mod:`teleassist.assistant.tick`).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Disagreement", "YieldSettings", "operator_position_covariance"]
+__all__ = ["Disagreement", "YieldSettings", "cusum_threshold", "operator_position_covariance"]
 
 POSITION_FLOOR = 0.005**2  # [m²]
 
@@ -54,21 +80,44 @@ def operator_position_covariance(command, hands, D: int) -> np.ndarray:
     return POSITION_FLOOR * np.eye(D)
 
 
+@functools.lru_cache(maxsize=64)
+def cusum_threshold(D: int, false_alarm: float, horizon: float, correlation_time: float, drift: float, clip: float) -> float:
+    """The CUSUM threshold h [s] for a false-alarm probability ``false_alarm`` per trial of
+    ``horizon`` [s] under agreement (module docstring): ``h = ln(T / (τ_c α)) / θ*`` with θ* [1/s]
+    the positive root of ``E[exp(θ τ_c (min(Y, c_max) − κ))] = 1``, ``Y ~ χ²_D / D``."""
+    from scipy import integrate, optimize, stats
+
+    Y = stats.chi2(D, scale=1.0 / D)
+    tau = float(correlation_time)
+
+    def mgf(s: float) -> float:  # s = θ τ_c [1]
+        body = integrate.quad(lambda y: math.exp(s * (y - drift)) * Y.pdf(y), 0.0, clip, limit=200)[0]
+        return body + math.exp(s * (clip - drift)) * Y.sf(clip) - 1.0
+
+    theta = optimize.brentq(mgf, 1e-6, 60.0 / (clip - drift)) / tau
+    return float(math.log(horizon / (tau * false_alarm)) / theta)
+
+
 @dataclass(frozen=True)
 class YieldSettings:
-    """The test's and the yield's settings (see the module docstring; units there)."""
+    """The test's and the yield's settings (see the module docstring; units there).
+    ``threshold`` None: derived from ``false_alarm`` (:func:`cusum_threshold`)."""
 
     drift: float = 2.0  # κ [1]
     clip: float = 12.0  # c_max [1]
-    threshold: float = 3.0  # h [s]
+    threshold: float | None = None  # h [s]
+    false_alarm: float = 0.01  # α: target false-alarm probability per trial
+    horizon: float = 14.0  # T [s]: a trial's length for α
+    correlation_time: float = 0.5  # τ_c [s]: one submovement with its hold
     cap: float = 8.0  # C_max [s]
     direction_time: float = 0.2  # [s]
     lambda_rate: float = 100.0  # [(m/s²)² / s]
     lambda_max: float = 100.0  # [(m/s²)²]
+    goal_speed: float = 0.25  # [m/s] the model's goal follows the operator at most this fast
 
 
 class Disagreement:
-    """The disagreement test and the covariance widening for one run (mutable state).
+    """The disagreement test, the covariance widening and the goal offset for one run (mutable).
 
     Args:
         D: acceleration dimension (3 × hands); ``control_dt`` [s]; ``settings``.
@@ -78,20 +127,41 @@ class Disagreement:
         self.D = int(D)
         self.dt = float(control_dt)
         self.s = settings or YieldSettings()
+        s = self.s
+        self.threshold = float(s.threshold) if s.threshold is not None else cusum_threshold(
+            self.D, s.false_alarm, s.horizon, s.correlation_time, s.drift, s.clip
+        )  # fmt: skip
         self.reset()
 
     def reset(self) -> None:
         self.cusum = 0.0  # C [s]
         self.fired = False
-        self.lam = 0.0  # λ [(m/s²)²]
+        self.W = np.zeros((self.D, self.D))  # the widening [(m/s²)²]
         self.z2 = 0.0
+        self.evidence = False  # z² was measured this tick
         self.direction = np.zeros(self.D)
         self._d_filtered = np.zeros(self.D)
+        self.offset = np.zeros(self.D)  # e_Y [m]
+
+    @property
+    def lam(self) -> float:
+        """λ = tr W [(m/s²)²] (= λ along n when W is rank one)."""
+        return float(np.trace(self.W))
+
+    @property
+    def level(self) -> float:
+        """The yield level ρ = tr W / λ_max in [0, 1]."""
+        return min(1.0, self.lam / self.s.lambda_max)
 
     @property
     def yielding(self) -> bool:
-        """The model's covariance is widened (λ > 0)."""
+        """The model's covariance is widened (W ≠ 0)."""
         return self.lam > 0.0
+
+    @property
+    def disagrees(self) -> bool:
+        """This tick's evidence drives the CUSUM up (z² > κ)."""
+        return self.evidence and self.z2 > self.s.drift
 
     @staticmethod
     def position_z2(x_op: np.ndarray, cov_op: np.ndarray, means: np.ndarray, covs: np.ndarray, candidates: np.ndarray) -> float:
@@ -106,31 +176,55 @@ class Disagreement:
         z2 = float(m2.min()) / x_op.shape[0]
         return z2 if math.isfinite(z2) else 0.0
 
+    def release(self) -> None:
+        """The object was let go: the evidence is over (C = 0, not fired); W decays at its rate."""
+        self.cusum = 0.0
+        self.fired = False
+
     def update(self, u_model: np.ndarray, Sigma_model: np.ndarray, u_op: np.ndarray | None, z2: float | None) -> np.ndarray:
         """One tick with the normalised disagreement ``z2`` (:meth:`position_z2`); returns the
-        model's covariance to fuse with, ``Σ̂_u + λ n nᵀ`` [(m/s²)²]. ``u_op`` None (link down,
-        clutch released): no evidence, the statistic decays by κ dt."""
+        model's covariance to fuse with, ``Σ̂_u + W`` [(m/s²)²]. ``u_op`` or ``z2`` None (link
+        down, clutch released, object not held): no evidence, the statistic decays by κ dt."""
         s = self.s
         if u_op is None or z2 is None:
-            self.z2 = 0.0
+            self.z2, self.evidence = 0.0, False
             inc = -s.drift
         else:
             d = np.asarray(u_op, float) - np.asarray(u_model, float)
-            self.z2 = float(z2)
+            self.z2, self.evidence = float(z2), True
             a = min(1.0, self.dt / s.direction_time)
             self._d_filtered += a * (d - self._d_filtered)
             inc = min(self.z2, s.clip) - s.drift
         self.cusum = min(s.cap, max(0.0, self.cusum + self.dt * inc))
-        if self.cusum >= s.threshold:
-            self.fired = True
+        if self.cusum >= self.threshold and not self.fired:
+            n = float(np.linalg.norm(self._d_filtered))
+            if n > 1e-9:  # the direction is frozen at firing
+                self.fired = True
+                self.direction = self._d_filtered / n
         elif self.cusum <= 0.0:
             self.fired = False
-        step = s.lambda_rate * self.dt
-        self.lam = min(s.lambda_max, self.lam + step) if self.fired else max(0.0, self.lam - step)
-        n = float(np.linalg.norm(self._d_filtered))
-        if n > 1e-9 and self.fired:
-            self.direction = self._d_filtered / n  # the direction moves only while the test says so
-        if self.lam <= 0.0:
+        target = s.lambda_max * np.outer(self.direction, self.direction) if self.fired else np.zeros((self.D, self.D))
+        step = target - self.W
+        norm = float(np.linalg.norm(step))
+        limit = s.lambda_rate * self.dt
+        self.W = target if norm <= limit else self.W + step * (limit / norm)
+        if not self.yielding:
             return Sigma_model
-        v = self.direction
-        return Sigma_model + self.lam * np.outer(v, v)
+        return Sigma_model + self.W
+
+    def goal_offset(self, error: np.ndarray | None, follow: bool) -> np.ndarray:
+        """The model's goal offset e_Y (D,) [m] this tick. ``follow`` (the model has yielded with
+        the object held): e_Y moves towards ``error`` = where the operator commands the hands minus
+        the model's expected hand positions at the phase [m] (None: no position known; e_Y stays)
+        by at most ``goal_speed · dt``; otherwise it returns to 0 at ``goal_speed``."""
+        s = self.s
+        if follow:
+            if error is None:
+                return self.offset
+            step, limit = np.asarray(error, float) - self.offset, s.goal_speed * self.dt
+        else:
+            step, limit = -self.offset, s.goal_speed * self.dt
+        norm = float(np.linalg.norm(step))
+        if norm > 1e-12:
+            self.offset = self.offset + step * min(1.0, limit / norm)
+        return self.offset

@@ -153,6 +153,7 @@ class Assistant:
         self.orientation_gains = (float(orientation_stiffness), float(orientation_damping))
         self.operator_trust_time = 0.05  # [s] low-pass of Σ_op
         self._trust_alpha = min(1.0, self.control_dt / self.operator_trust_time)
+        self.operator_trust_rate = 0.05  # [1 per tick] largest relative change of Σ_op
         self.loads = LoadCompensation(robot, self.hands, model.load_compensation, self.control_dt)
         # orientation of each hand held at the default posture's
         pin.forwardKinematics(robot.model, self.data, robot.q_default)
@@ -206,6 +207,9 @@ class Assistant:
         self.reader.reset()
         self.gripper = ModelGripper(self.model)
         self.disagreement = Disagreement(self.D, self.control_dt)
+        # the model yielded to the operator with the object held: until the release, the phase
+        # holds, the goal follows the operator and the gripper changes only on the operator's request
+        self.yielded = False
         self._K_exec: np.ndarray | None = None  # the executed (rate-limited) stiffness [1/s²]
         self._D_exec: np.ndarray | None = None
         self._previous_plan: Plan | None = None
@@ -325,9 +329,9 @@ class Assistant:
 
     def _phase_limit(self) -> float:
         """The phase the task may reach now: the gripper's (a change awaited), or the current one
-        while the model yields to the operator with the object held (the valve turns on past the
-        demonstrated range: the phase stays at the hold until the operator lets go)."""
-        if self.disagreement.yielding and self.gripper.closed:
+        once the model has yielded to the operator with the object held (the valve turns on past
+        the demonstrated range: the phase stays until the operator lets go of the object)."""
+        if self.yielded or (self.disagreement.yielding and self.gripper.closed):
             return self.phase
         return self.gripper.phase_limit
 
@@ -438,10 +442,16 @@ class Assistant:
         zeta = self.hand_state(q, v)
         self._step_time = t
         handover = self._handover
+        # the planner plans in the model's coordinates: with the goal offset e_Y (yielded), the hands
+        # are at x − e_Y there, and the plan's reference is shifted back by e_Y below
+        zeta_plan = zeta
+        if self.disagreement.offset.any():
+            zeta_plan = zeta.copy()
+            zeta_plan[: self.D] -= self.disagreement.offset
         if self.plan is None:
-            self.replan(t, zeta)  # the first plan: nothing to track before it
+            self.replan(t, zeta_plan)  # the first plan: nothing to track before it
         elif self.tick % self.replan_ticks == 0 and not handover.busy and handover.alive:
-            self._request_plan(t, zeta)
+            self._request_plan(t, zeta_plan)
         result = handover.poll(t)
         if result is not None:
             self._install(result)
@@ -458,17 +468,44 @@ class Assistant:
             u_ff = np.zeros(self.D)
         means, precisions = self._phase.components_in_world()
         hand_speed = float(np.max(np.linalg.norm(zeta[self.D :].reshape(self.H, 3), axis=1)))
-        e_I, m2_hold = self.gripper.pull(x, self.phase, means, precisions, self.control_dt, hand_speed, not self.disagreement.yielding)
-        u_model = u_ff + K @ (zeta_ref[: self.D] - x + e_I) + Dm @ (zeta_ref[self.D :] - xd)
+        yielding = self.yielded or self.disagreement.yielding
+        e_I, m2_hold = self.gripper.pull(x, self.phase, means, precisions, self.control_dt, hand_speed, not yielding)
         op = self.reader.read(command, zeta, self.K_op, self.D_op, self.model.operator_variance)
         u_op, Sigma_op, op_grasp = op.u, op.Sigma, op.grasp
+        yield_on = self.mode == "shared" and self.model.yield_to_operator
+        if yield_on:
+            # the model's goal follows the operator once it has yielded (intent.Disagreement.goal_offset)
+            # (where the operator commands the hands; after a release of the clutch, where it last did)
+            # minus where the model expects the hands at this phase: the model's goal becomes the operator's
+            target = op.position if (op.position is not None and op.engaged and u_op is not None) else self.last_op_position
+            err = None if target is None else target - self._nominal_at(self.phase)[0].reshape(self.D)
+            e_Y = self.disagreement.goal_offset(err, self.yielded)
+        else:
+            e_Y = np.zeros(self.D)
+        u_model = u_ff + K @ (zeta_ref[: self.D] - x + e_I + e_Y) + Dm @ (zeta_ref[self.D :] - xd)
+        rho = self.disagreement.level if yield_on else 0.0
+        if rho > 0.0:
+            # and the model takes the hands to that goal, g = μ_φ + e_Y, along the yielded direction n
+            # with the teleoperation stiffness weighted by the yield level ρ (the plan alone, from
+            # the demonstrations' spread at the end of the turn, is soft and slow exactly there):
+            # + ρ k_op n nᵀ (g − x) − 2ξ (ρ k_op)^½ n nᵀ ẋ, ξ = 1/√2; logged stiffness K + ρ k_op n nᵀ
+            nn = np.outer(self.disagreement.direction, self.disagreement.direction)
+            k_op = float(self.K_op[0, 0])
+            goal = self._nominal_at(self.phase)[0].reshape(self.D) + e_Y
+            u_model = u_model + rho * k_op * nn @ (goal - x) - 2.0 / math.sqrt(2.0) * math.sqrt(rho * k_op) * nn @ xd
+            K = K + rho * k_op * nn
         if Sigma_op is not None:
             # the operator's trust may change at once (a device at rest, a new variance): low-passed
             # over operator_trust_time, so the authority (and the command) does not step
+            # and rate-limited to operator_trust_rate relative change per tick in any direction (a
+            # device coming to rest multiplies Σ_op by up to 10⁴: a linear low-pass alone still
+            # stepped the authority by 0.06 per tick)
             if self._Sigma_op is None:
-                self._Sigma_op = np.array(Sigma_op, dtype=float)
+                self._Sigma_op_lp = np.array(Sigma_op, dtype=float)
+                self._Sigma_op = self._Sigma_op_lp.copy()
             else:
-                self._Sigma_op += self._trust_alpha * (Sigma_op - self._Sigma_op)
+                self._Sigma_op_lp += self._trust_alpha * (Sigma_op - self._Sigma_op_lp)
+                self._Sigma_op = np.array(rate_limited_stiffness(self._Sigma_op, self._Sigma_op_lp, self.operator_trust_rate), dtype=float)
             Sigma_op = self._Sigma_op
         else:
             self._Sigma_op = None
@@ -484,16 +521,19 @@ class Assistant:
             K_exec = self.K_op
             authority = 0.0
         else:
-            if self.mode == "shared" and self.model.yield_to_operator:
+            if yield_on:
                 # evidence of a persistent disagreement widens the model's covariance along it
                 z2 = None
-                if op.position is not None and op.engaged and self.gripper.closed:
+                if op.position is not None and op.engaged and u_op is not None and self.gripper.closed:
                     lo, hi = self.phase - 0.1, self.phase + 0.35
                     cand = np.flatnonzero((self.model.time_mean >= lo) & (self.model.time_mean <= hi))
                     z2 = self.disagreement.position_z2(
                         op.position, operator_position_covariance(command, self.model.hands, self.D), means, self._phase.component_covariances(), cand
                     )
                 Sigma_u = self.disagreement.update(u_model, Sigma_u, u_op, z2)
+                if self.disagreement.fired and self.gripper.closed and not self.yielded:
+                    self.yielded = True
+                    _log.info("t=%.3f s: yielding to the operator (CUSUM %.2f s >= h = %.2f s)", t, self.disagreement.cusum, self.disagreement.threshold)
             fusion = self.arbiter.command(u_model, Sigma_u, u_op, Sigma_op, released=op.link_up and not op.engaged)
             u = fusion.u
             K_exec = self.K_op if self.mode == "teleop" else K
@@ -504,9 +544,11 @@ class Assistant:
         # far from them it keeps its state: never closes in the air, never drops what it holds
         act = self._phase.active(x)  # once for both (distance, grip)
         wanted = self._phase.grip(act) > 0.5 if self._phase.distance(act) <= self.model.progress_tolerance[1] else None
-        if self.mode == "shared" and self.disagreement.yielding and u_op is not None and self.model.hands[0] in op_grasp:
-            # yielded: the model's gripper follows the operator's (it turned the valve on)
-            model_grip = self.gripper.follow(bool(op_grasp[self.model.hands[0]]))
+        if self.mode == "shared" and self.yielded:
+            # yielded with the object held: the model's gripper changes only on the operator's
+            # request (it is turning the valve on; no release of the model's own while it does)
+            req0 = op_grasp.get(self.model.hands[0]) if u_op is not None else None
+            model_grip = self.gripper.follow(bool(req0)) if req0 is not None else self.gripper.closed
         else:
             model_grip = self.gripper.update(wanted, hand_speed, m2_hold)
         slow = hand_speed <= self.model.grasp_speed
@@ -529,6 +571,10 @@ class Assistant:
             # the operator's close was honoured: the model's gripper is the executed one (its phase
             # does not wait for a grasp that was made)
             self.gripper.follow(grasp[self.model.hands[0]])
+        if self.mode == "shared" and grasp and self._last_grasp.get(self.model.hands[0], False) and not grasp[self.model.hands[0]]:
+            # the object is let go: the evidence about this grasp is over
+            self.disagreement.release()
+            self.yielded = False
         self._last_grasp = grasp
 
         targets = {}
@@ -557,7 +603,10 @@ class Assistant:
             "intent_cusum": np.array(self.disagreement.cusum),
             "intent_fired": np.array(float(self.disagreement.fired)),
             "intent_lambda": np.array(self.disagreement.lam),
-            "intent_disagree": np.array(float(self.disagreement.z2 > self.disagreement.s.drift)),
+            "intent_disagree": np.array(float(self.disagreement.disagrees)),
+            "intent_evidence": np.array(float(self.disagreement.evidence)),
+            "intent_yielded": np.array(float(self.yielded)),
+            "intent_offset": e_Y.copy(),
             "u_command": u,
             "u_operator": np.full(self.D, np.nan) if u_op is None else u_op,
             # the operator's share of the executed acceleration, Λ u_op [m/s²] (0 when link down)

@@ -8,8 +8,15 @@ gentleness of the grasp, and (when logged) disagreement, yielding and the option
 - ``grasp_speed``: the largest hand speed [m/s] at the ticks where a grasp engaged (bound 0.02).
 - ``grasp_refusals``: the world's refused grasp requests (log header), summed over hands.
 - ``grasp_force``: the peak wrist force [N] within 0.3 s after a grasp engaged.
-- ``disagreement_time`` [s], ``yield_fired`` (bool), ``override_time`` [s]: from the ``intent_*``
-  internals (:mod:`teleassist.assistant.intent`) when logged.
+- ``disagreement_time`` [s]: the time the operator and the model disagreed, i.e. the ticks at
+  which the disagreement test had evidence (operator engaged, object held) and it pushed the CUSUM
+  up (``z² > κ``: the commanded position further than κ in the normalised metric from every model
+  component near the phase), times dt.
+- ``yield_fired`` (bool): the test fired (the false alarm on a nominal run); ``yield_time`` [s] when.
+- ``cusum_max`` [s]: the largest value of the test's statistic C (compare with its threshold h).
+- ``push_start`` [s]: the start of the persistent push that fired the test, the CUSUM's own
+  change-point estimate (the last tick before the first alarm at which C was 0); NaN if it never
+  fired. The task's ``override_latency`` runs from it (:func:`teleassist.scenarios.valve.success`).
 """
 
 from __future__ import annotations
@@ -19,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["assist_metrics", "GRASP_WINDOW"]
+__all__ = ["assist_metrics", "push_start", "GRASP_WINDOW"]
 
 GRASP_WINDOW = 0.05  # [s] either side of a grasp or release where the torque may step
 
@@ -76,4 +83,22 @@ def assist_metrics(log: Any) -> dict:
         fired = np.asarray(log["intent_fired"], dtype=float) > 0.5
         out["yield_fired"] = bool(fired.any())
         out["yield_time"] = float(t[np.argmax(fired)]) if fired.any() else math.nan
+        out["push_start"] = push_start(log)
+    if "intent_cusum" in log:
+        c = np.asarray(log["intent_cusum"], dtype=float)
+        out["cusum_max"] = float(np.nanmax(c)) if c.size else 0.0
     return out
+
+
+def push_start(log: Any) -> float:
+    """The start [s] of the persistent push that fired the disagreement test: the last tick before
+    the first alarm at which the CUSUM was 0 (its change-point estimate); NaN if it never fired."""
+    if "intent_fired" not in log or "intent_cusum" not in log:
+        return math.nan
+    fired = np.asarray(log["intent_fired"], dtype=float) > 0.5
+    if not fired.any():
+        return math.nan
+    t = np.asarray(log["t"], dtype=float)
+    first = int(np.argmax(fired))
+    zero = np.flatnonzero(np.asarray(log["intent_cusum"], dtype=float)[: first + 1] <= 0.0)
+    return float(t[zero[-1]]) if zero.size else float(t[0])

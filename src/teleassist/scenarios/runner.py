@@ -275,7 +275,24 @@ def _aggregate(task: str, mode: str, cond: str, trials: list[dict]) -> dict:
         peak_force=med("peak_force"),
         max_torque_ratio=float(np.nanmax([t["max_torque_ratio"] for t in trials])),
         qp_fallbacks=int(np.sum([t["qp_fallbacks"] for t in trials])),
+        disagreement_time=med("disagreement_time"),
+        yield_fired=_fraction(trials, "yield_fired"),
+        override_latency=_median_with_inf(trials, "override_latency"),
     )
+
+
+def _fraction(trials: list[dict], key: str) -> float:
+    """Fraction of the trials where the flag ``key`` is true (NaN when no trial logged it)."""
+    vals = [t[key] for t in trials if key in t and not (isinstance(t[key], float) and math.isnan(t[key]))]
+    return float(np.mean([bool(v) for v in vals])) if vals else math.nan
+
+
+def _median_with_inf(trials: list[dict], key: str) -> float:
+    """Median of ``key`` over the trials that have it, an infinite value (never happened) counted
+    as the largest; NaN when none has it."""
+    vals = np.array([t.get(key, math.nan) for t in trials], dtype=float)
+    vals = vals[~np.isnan(vals)]
+    return float(np.median(vals)) if vals.size else math.nan
 
 
 def format_table(rows: list[dict]) -> str:
@@ -283,9 +300,10 @@ def format_table(rows: list[dict]) -> str:
     error and workload columns are medians over the trials (time over the successful ones)."""
     head = (
         "| task | condition | operator | mode | n | success [95 % CI] | time [s] | final error | device path [m] | "
-        "engaged [s] | submovements | authority share [m/s] | peak force [N] | max τ/τmax | QP fallbacks |"
+        "engaged [s] | submovements | authority share [m/s] | peak force [N] | max τ/τmax | QP fallbacks | "
+        "disagreement [s] | yield fired | override latency [s] |"
     )
-    sep = "|" + "---|" * 15
+    sep = "|" + "---|" * 18
     lines = [head, sep]
     for r in rows:
         lo, hi = r.get("success_low", math.nan), r.get("success_high", math.nan)
@@ -294,9 +312,19 @@ def format_table(rows: list[dict]) -> str:
             f"{100 * r['success_rate']:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}] | "
             f"{r['completion_time']:.1f} | {r['final_error']:.3g} | {r['device_path']:.2f} | {r['engaged_time']:.1f} | "
             f"{r['submovements']:.0f} | {r['authority_share']:.2f} | {r['peak_force']:.1f} | "
-            f"{r['max_torque_ratio']:.2f} | {r['qp_fallbacks']} |"
+            f"{r['max_torque_ratio']:.2f} | {r['qp_fallbacks']} | "
+            f"{_cell(r.get('disagreement_time'), '.2f')} | {_cell(r.get('yield_fired'), '.0%')} | {_cell(r.get('override_latency'), '.2f')} |"
         )
     return "\n".join(lines)
+
+
+def _cell(v, fmt: str) -> str:
+    """A table cell: ``–`` for a metric the cell's trials did not log (NaN)."""
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "–"
+    if fmt.endswith("%"):
+        return f"{100 * v:.0f} %"
+    return f"{v:{fmt}}"
 
 
 def run_standing_trial(task, mode: str = "autonomous", seed: int = 0, *, robot=None, **kwargs):

@@ -19,6 +19,8 @@ if TYPE_CHECKING:  # pragma: no cover
     from .task import Keyframes, Scene, Task
 
 FRAME = "valve"
+#: [°] past the largest demonstrated angle: the valve there means the robot follows the operator
+FOLLOW_MARGIN_DEG = 5.0
 #: this kind's keys of the task file (beside teleassist.scenarios.task.KEYS)
 KEYS = {
     "object": ("radius", "mass", "damping", "coulomb", "stiction", "inertia", "handle_length"),
@@ -183,11 +185,16 @@ def success(task: "Task", log: Any, scene: "Scene | None") -> dict:
         completion_time=float(t[reached[0]]) if reached.size and ok_angle else math.nan,
     )
     lo, hi = task.reader.interval("demonstrations", "turn_deg")
-    if math.degrees(target) > hi and "intent_disagree" in log:
-        # override latency: from the first disagreement while the valve is held to the valve
-        # turning 5° past the demonstrated range (the robot following the operator)
-        held = np.asarray(log["grasped"]).reshape(t.size, -1).any(axis=1)
-        push = np.flatnonzero((np.asarray(log["intent_disagree"]) > 0.5) & held)
-        follow = np.flatnonzero(angle >= math.radians(hi + 5.0))
-        m["override_latency"] = float(t[follow[0]] - t[push[0]]) if push.size and follow.size else math.nan
+    if math.degrees(target) > hi + FOLLOW_MARGIN_DEG and "intent_fired" in log and header.get("mode") == "shared":
+        # override latency [s]: from the start of the persistent push (the disagreement test's
+        # change point, assist_metrics' push_start) to the robot following the operator, the first
+        # tick after it at which the valve is turned FOLLOW_MARGIN_DEG past the largest demonstrated
+        # angle (where the model alone never takes it). inf: the push never made the robot follow
+        # (the test did not fire, or fired and the valve did not get there); a failure, counted in
+        # the median as the slowest. Shared mode only (teleoperation has no model to override).
+        from .assist_metrics import push_start
+
+        start = push_start(log)
+        follow = np.flatnonzero((angle >= math.radians(hi + FOLLOW_MARGIN_DEG)) & (t >= start)) if math.isfinite(start) else np.zeros(0, int)
+        m["override_latency"] = float(t[follow[0]] - start) if follow.size else math.inf
     return m
