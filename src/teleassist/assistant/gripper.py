@@ -22,6 +22,25 @@ cannot be reached does not deadlock the task), and an integral pull
 moves the hands there against what the plan's spring alone cannot overcome (the valve's stiction
 against the compliant end of the turn, where the demonstrations spread 80–100°). It decays over
 ``T_i`` once the change is made.
+
+The pull is a stiction compensator, so it winds up only while the hands are held up and only as
+far as they are from the hold (anti-windup, as for any integral action on a plant with static
+friction: Åström & Hägglund, *Advanced PID Control*, 2006, §3.5; Armstrong-Hélouvry, Dupont &
+Canudas de Wit 1994, Automatica 30: 1083–1138, on stick–slip under integral control):
+
+* it integrates only while the hands are still (slower than half ``grasp_speed``); once they move,
+  the static friction is broken (kinetic friction is lower) and what was integrated to break it is
+  more than it takes to go on: it bleeds off over ``T_i`` (kept, it would carry the hands on past
+  the hold with the whole break-away force: the valve wound on to 111.6° for a 90° target);
+* it never pushes past the hold: it is dropped at once when the hands have passed the hold in the
+  direction it pulls (``e_I · (μ_hold − x) ≤ 0``). (Its size is not capped by the distance to the
+  hold: against stiction the spring set-point must go past the hold, e.g. 4 cm of pull for a hand
+  1.7 cm short of it, valve_turn seed 0.)
+
+It goes on winding up while an engaged operator corrects: with the operator's variance of the task
+files the operator's authority at the hold is ~0.01 (the model's plan is confident there), so the
+person's correction cannot break the stiction itself; a pull frozen while the person steered left
+valve_turn seed 3 stuck at 75.9° (14° short). The two rules above are what keep it from pushing on.
 """
 
 from __future__ import annotations
@@ -71,33 +90,57 @@ class ModelGripper:
         return self.next < len(self.changes) and phase >= self.phase_limit - 1e-9
 
     def pull(
-        self, x: np.ndarray, phase: float, means: np.ndarray, precisions: np.ndarray, dt: float, hand_speed: float = 0.0, active: bool = True
+        self,
+        x: np.ndarray,
+        phase: float,
+        means: np.ndarray,
+        precisions: np.ndarray,
+        dt: float,
+        hand_speed: float = 0.0,
+        active: bool = True,
     ) -> tuple[np.ndarray, float]:
         """The integral pull ``e_I`` [m] (D,) towards the awaited hold and the hands' squared
         Mahalanobis distance m² [σ²] to it (inf when none); one tick of ``dt`` [s].
 
-        It integrates only while the hands are held up (slower than half ``grasp_speed``), keeps
-        its value while they move and decays once they are at the hold (m² ≤ 1): no wind-up
-        past the hold. ``active`` False (the model yields to the operator): no pull, it decays."""
+        It integrates only while the hands are held up (slower than half ``grasp_speed`` [m/s]);
+        it bleeds off over ``T_i`` while they move
+        and once they are at the hold (m² ≤ 1), and it is dropped once the hands are past the
+        hold: no push past the hold. ``active`` False (the model yields to the operator): no pull, it
+        decays."""
         if self.e_I is None:
             self.e_I = np.zeros_like(x)
         m2 = math.inf
+        e = None
         if self.next < len(self.changes) and self.holds[self.next] >= 0:
             k = self.holds[self.next]
             e = means[k] - x
             m2 = float(e @ precisions[k] @ e)
+        bleed = max(0.0, 1.0 - dt / self.integral_time)
         if active and self.waiting(phase) and math.isfinite(m2) and m2 > 1.0 and self.waited < self.wait_timeout:
-            if hand_speed < 0.5 * self.model.grasp_speed:
+            still = hand_speed < 0.5 * self.model.grasp_speed
+            if still:
                 self.e_I = self.e_I + (dt / self.integral_time) * e
-            n = float(np.linalg.norm(self.e_I))
-            if n > self.integral_max:
-                self.e_I *= self.integral_max / n
+            else:
+                self.e_I = self.e_I * bleed  # broken free: the break-away force is not needed any more
+            self.e_I = self._bounded(self.e_I, e)
             self.waited += dt
         else:
-            self.e_I = self.e_I * max(0.0, 1.0 - dt / self.integral_time)
+            self.e_I = self.e_I * bleed
+            if e is not None:
+                self.e_I = self._bounded(self.e_I, e)
             if self.waited < self.wait_timeout:
                 self.waited = 0.0
         return self.e_I, m2
+
+    def _bounded(self, e_I: np.ndarray, e: np.ndarray) -> np.ndarray:
+        """``e_I`` within ``integral_max`` [m], and zero once the hands are at or past the hold
+        (``e`` = μ_hold − x [m]) in the direction it pulls."""
+        if float(e_I @ e) <= 0.0:
+            return np.zeros_like(e_I)
+        n = float(np.linalg.norm(e_I))
+        if n > self.integral_max:
+            e_I = e_I * (self.integral_max / n)
+        return e_I
 
     def update(self, wanted: bool | None, hand_speed: float, m2_hold: float = 0.0) -> bool:
         """One tick: ``wanted`` is the model's expected state where the hands are (None: far from

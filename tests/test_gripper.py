@@ -1,0 +1,90 @@
+"""The model gripper's integral pull towards a hold (assistant/gripper.py): it breaks a stiction
+that the plan's spring cannot, and never pushes the hand past the hold (issue 11: valve_turn seed 3
+was wound on to 111.6° for a 90° target by a pull that kept its value while the hand moved)."""
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from teleassist.assistant.gripper import ModelGripper
+
+SIGMA = 0.002  # [m] the hold component's std per axis (1 σ = "at the hold")
+
+
+def _model():
+    # one expected change (closed -> open, the release) at φ = 0.5; the hold after it at φ = 0.6
+    m = SimpleNamespace(
+        grip_wait=0.0, duration=10.0, time_mean=np.array([0.3, 0.6, 0.8]), n_components=3, grasp_speed=0.02,
+    )
+    m.grip_changes = lambda: (np.array([0.5]), np.array([False]))
+    return m
+
+
+def _hold(offset=0.0):
+    means = np.zeros((3, 3))
+    means[1] = [0.10, offset, 0.0]  # the hold [m]
+    precisions = np.repeat(np.eye(3)[None] / SIGMA**2, 3, axis=0)
+    return means, precisions
+
+
+def _stiction_run(gripper, x0=0.07, offset=0.0, K=100.0, mass=1.0, f_static=6.0, f_kinetic=4.0, T=4.0, dt=1e-3):
+    """A hand (``mass`` [kg]) constrained to the x axis (the valve's rim, straightened) and held by
+    a spring ``K`` [1/s²] (critically damped) at the hold, ``x0`` [m] short of it, against
+    static/kinetic friction [N] that the spring alone cannot break (K (0.1 − x0) mass = 3 N < 6 N);
+    the hold may lie ``offset`` [m] off the axis (a demonstrated hold the hand cannot be at exactly,
+    as on a valve whose rim is not where the demonstrations' was). The pull ``e_I`` moves the
+    spring's set-point. Returns the positions [m] and the pulls along x [m] over time."""
+    means, precisions = _hold(offset)
+    gripper.closed = True  # holding the valve: the release is awaited
+    x, v = x0, 0.0
+    xs, pulls = [], []
+    D = 2.0 * np.sqrt(K)
+    for i in range(int(T / dt)):
+        xv = np.array([x, 0.0, 0.0])
+        e_I, _ = gripper.pull(xv, 0.6, means, precisions, dt, abs(v))
+        f = mass * (K * (means[1, 0] - x + e_I[0]) - D * v)
+        if v == 0.0 and abs(f) <= f_static:
+            a = 0.0
+        else:
+            a = (f - np.sign(v if v != 0.0 else f) * f_kinetic) / mass
+        v_new = v + a * dt
+        if v != 0.0 and np.sign(v_new) != np.sign(v):
+            v_new = 0.0  # kinetic friction stops the hand, it does not reverse it
+        v = v_new
+        x += v * dt
+        xs.append(x)
+        pulls.append(e_I[0])
+    return np.array(xs), np.array(pulls)
+
+
+@pytest.mark.parametrize("offset", [0.0, 2.5 * SIGMA])
+@pytest.mark.parametrize("f_kinetic", [1.0, 2.0])
+def test_the_pull_breaks_the_stiction_and_never_pushes_past_the_hold(offset, f_kinetic):
+    # kinetic friction well below the static one: a pull kept at its break-away value while the
+    # hand moves carried it 17-20 mm past the hold here (the code before issue 11's fix)
+    g = ModelGripper(_model())
+    g.wait_timeout = 10.0
+    xs, pulls = _stiction_run(g, offset=offset, f_kinetic=f_kinetic)
+    hold = 0.10
+    assert xs.max() <= hold + 0.005  # at most 5 mm (2.5 σ) past the hold
+    assert abs(xs[-1] - hold) <= 3 * SIGMA  # ends at the hold within 3 σ (6 mm), not stuck 3 cm short
+    assert pulls.max() > 0.03  # the spring alone could not: the pull did it
+
+
+def test_the_pull_bleeds_off_while_the_hand_moves_and_is_dropped_past_the_hold():
+    means, precisions = _hold()
+    g = ModelGripper(_model())
+    g.closed = True
+    x = np.array([0.07, 0.0, 0.0])
+    for _ in range(300):  # 0.3 s stuck: it winds up
+        e_I, _ = g.pull(x, 0.6, means, precisions, 1e-3, 0.0)
+    wound = float(np.linalg.norm(e_I))
+    assert wound > 0.02
+    for _ in range(300):  # 0.3 s moving at 5 cm/s (still short of the hold): it bleeds off (1/e over T_i)
+        e_I, _ = g.pull(x, 0.6, means, precisions, 1e-3, 0.05)
+    assert np.linalg.norm(e_I) <= wound * np.exp(-1.0) * 1.01
+    for _ in range(300):  # winds up again, then the hand is past the hold: dropped at once
+        g.pull(x, 0.6, means, precisions, 1e-3, 0.0)
+    e_I, _ = g.pull(np.array([0.101, 0.0, 0.0]), 0.6, means, precisions, 1e-3, 0.05)
+    assert np.all(e_I == 0.0)
