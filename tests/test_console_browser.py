@@ -147,19 +147,12 @@ def test_the_console_page_drives_the_robot(console):
             page.keyboard.press("Digit3")
             _wait_sim(page, lambda r: r["mode"] == "autonomous", 2.0)
 
-            # a new seeded scene: KNOWN DEFECT on main since the planner worker (issue 13) and the
-            # console (issue 16) were merged: after "N" the new scene never arrives (seen on a clean
-            # clone, quiet machine, 180 s). Everything above was checked; the reset is an expected
-            # failure until it is fixed (see issue 16's closing note).
+            # a new seeded scene (the next seed), in the mode the page left
             scene = page.evaluate("consoleStats.scene")
             page.keyboard.press("KeyN")
-            try:
-                page.wait_for_function(f"consoleStats.scene > {scene} && consoleStats.readout.seed === 1", timeout=60000)
-            except Exception:
-                reset_failed = True
-            else:
-                reset_failed = False
-                assert _readout(page)["trial"] == 2 and _readout(page)["mode"] == "autonomous"
+            page.wait_for_function(f"consoleStats.scene > {scene} && consoleStats.readout.seed === 1", timeout=180000)
+            assert _readout(page)["trial"] == 2 and _readout(page)["mode"] == "autonomous"
+            assert session.trials[0]["end"] == "reset" and session.trials[0]["seed"] == 0
         finally:
             browser.close()
 
@@ -169,8 +162,6 @@ def test_the_console_page_drives_the_robot(console):
         f"page: {rendered:.1f} frames rendered/s, {states:.1f} states/s while the loop ran "
         f"({r['rt_factor']:.2f}x real time)"
     )
-    if reset_failed:
-        pytest.xfail("known defect: the console's reset to a new scene does not complete (issue 16 note)")
     summary = session.trials[0]
     assert summary["end"] == "reset" and summary["seed"] == 0
     from teleassist.scenarios import load_task

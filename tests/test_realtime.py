@@ -84,3 +84,17 @@ def test_a_paced_run_logs_jitter_work_and_device_to_torque_latency():
     assert lat.size >= 5 and np.all(lat >= 0)
     rt = log.header["realtime"]
     assert rt["ticks"] == n and rt["device_latency_ms"]["messages"] == lat.size
+
+
+def test_a_paced_run_ended_by_a_stop_keeps_every_array_one_per_tick():
+    """A live run ended by ``stop`` (the console's reset / quit) or by Ctrl-C breaks out of the tick
+    before its world step: the paced arrays still have one entry per logged tick (this made the
+    console's new-scene reset fail with a Log shape error)."""
+    robot = load_robot("talos_upper")
+    world = World(robot)
+    log = run(world, GravityCompensation(robot), None, 1.0, realtime=True, stop=lambda obs: "reset" if obs.t >= 0.05 else None)
+    n = len(log["t"])
+    assert 45 <= n <= 55 and log.header["stop_reason"] == "reset"
+    for key in ("tick_jitter", "tick_work", "device_latency"):
+        assert log[key].shape == (n,)
+    assert np.all(log["tick_work"] > 0) and log.header["realtime"]["ticks"] == n

@@ -388,6 +388,8 @@ def run(
             pacer.done()
         bar.update(world.t - t_start)
     if pacer is not None:
+        if len(pacer.work) < len(pacer.jitter):
+            pacer.done()  # a stop or an interrupt ended the last tick before its world step
         pacer.stop()
     bar.update(world.t - t_start, final=True)
     wall = time.perf_counter() - wall0
