@@ -141,3 +141,22 @@ def test_a_killed_planner_process_is_reported_and_the_torques_stay_bounded(valve
         assert not a._handover.alive and a._handover.error
     finally:
         a.close()
+
+
+def test_a_process_worker_is_primed_before_the_first_tick(valve, talos, valve_model):
+    """The child process's imports and kernels are paid for at construction: the worker is alive
+    and idle when the first tick comes, and the first replan it is asked for (at tick 10) is the
+    one it hands back, installed with its own start time (a fresh plan, not the primer's)."""
+    a = _assistant(valve, talos, valve_model, planner_worker="process")
+    try:
+        assert a._handover.alive and not a._handover.busy and getattr(a._handover, "primed", False)
+        q, v = talos.q_default.copy(), np.zeros(talos.nv)
+        for k in range(11):
+            a.step(k * 1e-3, q, v)
+        deadline = time.monotonic() + 30.0
+        while a.plan.t0 == 0.0 and time.monotonic() < deadline:  # the clock stands still: wait for the worker
+            time.sleep(0.005)
+            a.step(0.011, q, v)
+        assert abs(a.plan.t0 - 0.010) < 1e-12 and a.plan_state == PLAN_FRESH
+    finally:
+        a.close()

@@ -46,7 +46,7 @@ from .operator_input import OperatorReader
 from .phase import Phase
 from .planner import Plan, Planner
 from ..threads import pin_blas_threads
-from .worker import PlanJob, PlanResult, make_handover
+from .worker import PlanJob, PlanResult, make_handover, prime
 
 _log = logging.getLogger("teleassist.assistant")
 
@@ -157,9 +157,16 @@ class Assistant:
         # orientation of each hand held at the default posture's
         pin.forwardKinematics(robot.model, self.data, robot.q_default)
         self.rotation_ref = [robot.hand_placement(self.data, h).rotation.copy() for h in self.hands]
+        self._warm = bool(warm_up)
         if warm_up:
             self._warm_up(solver)
         self.reset()
+
+    def _warm_job(self) -> PlanJob:
+        """A throw-away plan job (identity frames, the default posture at rest) to prime a worker."""
+        eye = [Frame.from_pose(np.eye(3), np.zeros(3), layout=self.model.layout, name=n) for n in self.model.frame_names]
+        zeta = self.hand_state(self.robot.q_default, np.zeros(self.robot.model.nv))
+        return PlanJob(0.0, eye, zeta, 0.0, 1.0, 0.95)
 
     def _warm_up(self, solver: str | None) -> None:
         """One QP step and one plan on throw-away objects (this assistant's state untouched)."""
@@ -194,6 +201,8 @@ class Assistant:
         self.tick = 0
         self.close()  # a result in flight belongs to the old run
         self._handover = make_handover(self.planner_worker, self.planner, self.planner_latency, self._blas_threads)
+        if self.planner_worker != "sync" and self._warm:
+            prime(self._handover, self._warm_job())  # the worker's first plans on time in a paced loop
         self.plan_state = PLAN_FRESH
         self.last_plan_compute_time = float("nan")  # [s] wall time of the last plan's computation
         self.plan: Plan | None = None

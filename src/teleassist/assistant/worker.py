@@ -86,6 +86,23 @@ def run_job(planner: Planner, job: PlanJob) -> PlanResult:
     return PlanResult(plan, nominal, time.perf_counter() - c0)
 
 
+def prime(handover, job: PlanJob, timeout: float = 60.0) -> float:
+    """Run one throw-away ``job`` through a worker hand-over and wait for it (at most ``timeout``
+    [s]): the child process's imports and the numba kernels' loading happen here, before a paced
+    loop starts, not in its first replans. Returns the wall time it took [s]; a worker that fails
+    or does not answer in time is left as it is (``alive`` / ``error`` say so; the tick degrades)."""
+    c0 = time.perf_counter()
+    handover.submit(job)
+    while time.perf_counter() - c0 < timeout:
+        if handover.poll(float("inf")) is not None:
+            handover.primed = True
+            break
+        if not handover.alive:
+            break
+        time.sleep(0.002)
+    return time.perf_counter() - c0
+
+
 class SyncPlanning:
     """Plan in the caller at ``submit``; hand it over at the first ``poll(t)`` with
     ``t ≥ t_job + latency`` [s] (deterministic: the simulator's hand-over)."""
