@@ -220,7 +220,41 @@ def _check_em_settings(n_components: int, init: str, reg: float, tol: float, min
         raise InputError(f"min_iter, max_iter: expected 0 <= min_iter <= max_iter, max_iter >= 1, got {min_iter}, {max_iter}")
 
 
-class EMSettings:
+class FittedEM:
+    """The fitted-model accessors shared by every EM-fitted mixture (:class:`GMM`,
+    :class:`~teleassist.learn.tpgmm.TPGMM`, :mod:`teleassist.manifold`'s): the EM result is in
+    ``_result`` (``None`` until fitted); ``_fit_call`` names the call that fits it, for the error."""
+
+    _result = None
+    _fit_call = "fit(...)"
+
+    def _fitted(self):
+        if self._result is None:
+            raise InputError(f"{type(self).__name__}: not fitted yet; call {self._fit_call} first")
+        return self._result
+
+    @property
+    def priors(self) -> np.ndarray:
+        return self._fitted().priors
+
+    @property
+    def log_likelihood(self) -> np.ndarray:
+        return self._fitted().log_likelihood
+
+    @property
+    def responsibilities(self) -> np.ndarray:
+        return self._fitted().responsibilities
+
+    @property
+    def converged(self) -> bool:
+        return self._fitted().converged
+
+    @property
+    def n_iter(self) -> int:
+        return self._fitted().n_iter
+
+
+class EMSettings(FittedEM):
     """The EM settings shared by :class:`GMM` and :class:`~teleassist.learn.tpgmm.TPGMM`, checked on entry."""
 
     def __init__(
@@ -254,6 +288,8 @@ class GMM(EMSettings):
     ``responsibilities (K, N)``.
     """
 
+    _fit_call = "fit(X)"
+
 
     def fit(self, X: np.ndarray, lengths: Sequence[int] | None = None) -> GMM:
         X = check_finite(X, "X")
@@ -269,15 +305,6 @@ class GMM(EMSettings):
         self._result = em_tensor(data, *init, reg=self.reg, tol=self.tol, min_iter=self.min_iter, max_iter=self.max_iter)
         return self
 
-    def _fitted(self) -> EMResult:
-        if self._result is None:
-            raise InputError("GMM: not fitted yet; call fit(X) first")
-        return self._result
-
-    @property
-    def priors(self) -> np.ndarray:
-        return self._fitted().priors
-
     @property
     def means(self) -> np.ndarray:
         return self._fitted().means[0]
@@ -285,18 +312,6 @@ class GMM(EMSettings):
     @property
     def covariances(self) -> np.ndarray:
         return self._fitted().covariances[0]
-
-    @property
-    def log_likelihood(self) -> np.ndarray:
-        return self._fitted().log_likelihood
-
-    @property
-    def responsibilities(self) -> np.ndarray:
-        return self._fitted().responsibilities
-
-    @property
-    def converged(self) -> bool:
-        return self._fitted().converged
 
     def component(self, k: int) -> Gaussian:
         return Gaussian(self.means[k], self.covariances[k])

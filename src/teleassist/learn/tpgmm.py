@@ -58,6 +58,8 @@ class TPGMM(EMSettings):
       ``lengths`` the demos' sample counts (what :mod:`teleassist.learn.sequence` learns from).
     """
 
+    _fit_call = "fit(demos)"
+
     def __init__(
         self,
         n_components: int,
@@ -156,15 +158,6 @@ class TPGMM(EMSettings):
         m.dt = float(dt)
         return m
 
-    def _fitted(self) -> EMResult:
-        if self._result is None:
-            raise InputError("TPGMM: not fitted yet; call fit(demos) first")
-        return self._result
-
-    @property
-    def priors(self) -> np.ndarray:
-        return self._fitted().priors
-
     @property
     def means(self) -> np.ndarray:
         return self._fitted().means
@@ -179,22 +172,6 @@ class TPGMM(EMSettings):
         if self._precisions is None:
             self._precisions = inv_spd(self.covariances, "covariances")
         return self._precisions
-
-    @property
-    def log_likelihood(self) -> np.ndarray:
-        return self._fitted().log_likelihood
-
-    @property
-    def responsibilities(self) -> np.ndarray:
-        return self._fitted().responsibilities
-
-    @property
-    def converged(self) -> bool:
-        return self._fitted().converged
-
-    @property
-    def n_iter(self) -> int:
-        return self._fitted().n_iter
 
     @property
     def n_frames(self) -> int:

@@ -35,6 +35,7 @@ from scipy.special import logsumexp
 
 from ..errors import InputError
 from ..gauss import check_finite
+from ..learn.gmm import FittedEM
 from .gaussian import ManifoldFrame, ManifoldGaussian, log_density, product
 from .geometry import Manifold
 
@@ -173,7 +174,7 @@ def em_manifold(M: Manifold, X: np.ndarray, priors: np.ndarray, means: np.ndarra
     return ManifoldEMResult(priors, means, covs, np.array(history), gamma, n_iter, converged, n_guarded)
 
 
-class _Settings:
+class _Settings(FittedEM):
     def __init__(self, manifold: Manifold, n_components: int, reg: float = 1e-8, tol: float = 1e-6,
                  min_iter: int = 5, max_iter: int = 100) -> None:
         if not isinstance(manifold, Manifold):
@@ -191,30 +192,6 @@ class _Settings:
         self.max_iter = int(max_iter)
         self._result: ManifoldEMResult | None = None
 
-    def _fitted(self) -> ManifoldEMResult:
-        if self._result is None:
-            raise InputError(f"{type(self).__name__}: not fitted yet; call fit(...) first")
-        return self._result
-
-    @property
-    def priors(self) -> np.ndarray:
-        return self._fitted().priors
-
-    @property
-    def log_likelihood(self) -> np.ndarray:
-        return self._fitted().log_likelihood
-
-    @property
-    def responsibilities(self) -> np.ndarray:
-        return self._fitted().responsibilities
-
-    @property
-    def converged(self) -> bool:
-        return self._fitted().converged
-
-    @property
-    def n_iter(self) -> int:
-        return self._fitted().n_iter
 
 
 class ManifoldGMM(_Settings):
