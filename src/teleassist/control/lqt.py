@@ -132,6 +132,39 @@ if HAVE_NUMBA:
     _jit_fast = _numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz", "arcp"})
 
     @_jit
+    def _nb_symmetric_part(Q, j, t, S, L, check, sym_rtol, psd_rtol):  # pragma: no cover - compiled
+        """S = sym(Q[j, t]); with ``check``: status 3 if Q[j, t] is asymmetric beyond ``sym_rtol``
+        (relative to its trace), 4 if it is not PSD (the Cholesky of S + psd_rtol·tr·I, in L, fails
+        iff an eigenvalue < −psd_rtol·tr), else 0. Shared by the position and the pose fusions."""
+        d = S.shape[0]
+        tr = 0.0
+        for i in range(d):
+            tr += Q[j, t, i, i]
+        scale = abs(tr) + 1e-300
+        for i in range(d):
+            for k in range(d):
+                S[i, k] = 0.5 * (Q[j, t, i, k] + Q[j, t, k, i])
+        if not check:
+            return 0
+        for i in range(d):
+            for k in range(i + 1, d):
+                if abs(Q[j, t, i, k] - Q[j, t, k, i]) > sym_rtol * scale:
+                    return 3
+        for k in range(d):
+            s = S[k, k] + psd_rtol * scale
+            for m in range(k):
+                s -= L[k, m] * L[k, m]
+            if not s > 0.0:
+                return 4
+            L[k, k] = np.sqrt(s)
+            for i in range(k + 1, d):
+                s = S[i, k]
+                for m in range(k):
+                    s -= L[i, m] * L[k, m]
+                L[i, k] = s / L[k, k]
+        return 0
+
+    @_jit
     def _nb_fuse(mu, Q, check, sym_rtol, psd_rtol):  # pragma: no cover - compiled
         """Fused Q_t, q_t, c_t; status: 0 ok, 1 NaN mu, 2 NaN Q, 3 asymmetric, 4 not PSD, at (j, t)."""
         P, T, d = mu.shape
@@ -153,31 +186,9 @@ if HAVE_NUMBA:
         L = np.zeros((d, d))
         for j in range(P):
             for t in range(T):
-                tr = 0.0
-                for i in range(d):
-                    tr += Q[j, t, i, i]
-                scale = abs(tr) + 1e-300
-                for i in range(d):
-                    for k in range(d):
-                        S[i, k] = 0.5 * (Q[j, t, i, k] + Q[j, t, k, i])
-                if check:
-                    for i in range(d):
-                        for k in range(i + 1, d):
-                            if abs(Q[j, t, i, k] - Q[j, t, k, i]) > sym_rtol * scale:
-                                return Qs, q, c, 3, j, t
-                    # Cholesky of S + psd_rtol * scale * I: fails iff an eigenvalue < -psd_rtol * scale.
-                    for k in range(d):
-                        s = S[k, k] + psd_rtol * scale
-                        for m in range(k):
-                            s -= L[k, m] * L[k, m]
-                        if not s > 0.0:
-                            return Qs, q, c, 4, j, t
-                        L[k, k] = np.sqrt(s)
-                        for i in range(k + 1, d):
-                            s = S[i, k]
-                            for m in range(k):
-                                s -= L[i, m] * L[k, m]
-                            L[i, k] = s / L[k, k]
+                status = _nb_symmetric_part(Q, j, t, S, L, check, sym_rtol, psd_rtol)
+                if status:
+                    return Qs, q, c, status, j, t
                 for i in range(d):
                     s = 0.0
                     for k in range(d):

@@ -45,6 +45,9 @@ from ..errors import NotPositiveDefiniteError
 from .lifted import double_integrator
 from .lqt import _PSD_RTOL, _SYM_RTOL, HAVE_NUMBA, LQTPlan, MultiFrameLQT, _as_control_precision, _numba, fuse_frames
 
+if HAVE_NUMBA:
+    from .lqt import _nb_symmetric_part
+
 __all__ = ["PoseLQT", "PosePlan", "pose_state_index"]
 
 _S3 = S3()
@@ -173,30 +176,9 @@ if HAVE_NUMBA:
         L = np.zeros((d, d))
         for j in range(P):
             for t in range(T):
-                tr = 0.0
-                for i in range(d):
-                    tr += Q[j, t, i, i]
-                scale = abs(tr) + 1e-300
-                for i in range(d):
-                    for k in range(d):
-                        S[i, k] = 0.5 * (Q[j, t, i, k] + Q[j, t, k, i])
-                if check:
-                    for i in range(d):
-                        for k in range(i + 1, d):
-                            if abs(Q[j, t, i, k] - Q[j, t, k, i]) > sym_rtol * scale:
-                                return Qs, q, c, 3, j, t
-                    for k in range(d):
-                        sk = S[k, k] + psd_rtol * scale
-                        for a in range(k):
-                            sk -= L[k, a] * L[k, a]
-                        if not sk > 0.0:
-                            return Qs, q, c, 4, j, t
-                        L[k, k] = np.sqrt(sk)
-                        for i in range(k + 1, d):
-                            sk = S[i, k]
-                            for a in range(k):
-                                sk -= L[i, a] * L[k, a]
-                            L[i, k] = sk / L[k, k]
+                status = _nb_symmetric_part(Q, j, t, S, L, check, sym_rtol, psd_rtol)
+                if status:
+                    return Qs, q, c, status, j, t
                 for h in range(H):
                     r = 6 * h + 3
                     for a in range(3):  # rows: S[r:r+3, :] = G S[r:r+3, :]
