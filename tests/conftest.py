@@ -44,3 +44,36 @@ def pbdlib_data() -> Path:
 def rng() -> np.random.Generator:
     """A fixed-seed generator, so every test is deterministic."""
     return np.random.default_rng(20261213)
+
+
+# -- the robot, the tasks and the valve's model, built once per test module (tests may change them) --
+
+
+@pytest.fixture(scope="module")
+def talos():
+    """Talos's upper body on a fixed base (``robots/talos_upper.toml``)."""
+    from teleassist.robot import load_robot
+
+    return load_robot("talos_upper")
+
+
+@pytest.fixture(scope="module")
+def valve():
+    from teleassist.scenarios import load_task
+
+    return load_task("valve_turn")
+
+
+@pytest.fixture(scope="module")
+def bimanual():
+    from teleassist.scenarios import load_task
+
+    return load_task("bimanual_reach")
+
+
+@pytest.fixture(scope="module")
+def valve_model(valve):
+    """The valve task's model, learnt from its demonstrations."""
+    from teleassist.scenarios.runner import fit_model
+
+    return fit_model(valve)

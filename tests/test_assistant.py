@@ -19,26 +19,6 @@ from teleassist.scenarios.demofile import demonstrations_from_log, load_demonstr
 from teleassist.scenarios.runner import fit_model, run_trial
 
 
-@pytest.fixture(scope="module")
-def talos():
-    return load_robot("talos_upper")
-
-
-@pytest.fixture(scope="module")
-def valve():
-    return load_task("valve_turn")
-
-
-@pytest.fixture(scope="module")
-def bimanual():
-    return load_task("bimanual_reach")
-
-
-@pytest.fixture(scope="module")
-def valve_model(valve):
-    return fit_model(valve)
-
-
 def _torques_within_limits(log, robot):
     tau = np.asarray(log["tau"])
     assert np.all(np.isfinite(tau))

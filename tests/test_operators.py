@@ -24,11 +24,6 @@ GOAL_A = START + np.array([0.05, 0.0, 0.05])
 GOAL_B = START + np.array([0.0, 0.08, 0.0])
 
 
-@pytest.fixture(scope="module")
-def talos():
-    return load_robot("talos_upper")
-
-
 def script(**kw) -> ScriptedOperator:
     intent = {"right": [Waypoint(GOAL_A, 0.5, hold=0.2, grasp=True), Waypoint(GOAL_B, 0.5, grasp=False)]}
     return ScriptedOperator(intent, start={"right": START}, **kw)

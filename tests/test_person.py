@@ -12,27 +12,6 @@ from teleassist.sim.person import AbsentOperator, Goal, PassiveOperator, Reactin
 DT = 1e-3
 
 
-@pytest.fixture(scope="module")
-def talos():
-    from teleassist.robot import load_robot
-
-    return load_robot("talos_upper")
-
-
-@pytest.fixture(scope="module")
-def valve():
-    from teleassist.scenarios import load_task
-
-    return load_task("valve_turn")
-
-
-@pytest.fixture(scope="module")
-def valve_model(valve):
-    from teleassist.scenarios.runner import fit_model
-
-    return fit_model(valve)
-
-
 @dataclass
 class _Obs:
     t: float

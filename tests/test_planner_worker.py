@@ -19,21 +19,6 @@ from teleassist.scenarios import load_task
 from teleassist.scenarios.runner import fit_model
 
 
-@pytest.fixture(scope="module")
-def talos():
-    return load_robot("talos_upper")
-
-
-@pytest.fixture(scope="module")
-def valve():
-    return load_task("valve_turn")
-
-
-@pytest.fixture(scope="module")
-def valve_model(valve):
-    return fit_model(valve)
-
-
 def _assistant(valve, talos, valve_model, **kwargs):
     a = Assistant(valve_model, talos, mode="autonomous", **kwargs)
     a.set_frames(valve.sample_scene(np.random.default_rng(0)).frames)

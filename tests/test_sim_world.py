@@ -14,11 +14,6 @@ from teleassist.sim.controllers import GravityCompensation, HandImpedanceControl
 
 
 @pytest.fixture(scope="module")
-def talos():
-    return load_robot("talos_upper")
-
-
-@pytest.fixture(scope="module")
 def hands_at_rest(talos):
     """Gripper points [m, world] at the default posture, left then right."""
     return World(talos).observe().hand_pos.copy()

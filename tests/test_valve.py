@@ -14,11 +14,6 @@ I, B, F_DYN, F_STAT = 0.08, 0.5, 1.0, 1.5  # kg·m², N·m·s/rad, N·m, N·m
 
 
 @pytest.fixture(scope="module")
-def talos():
-    return load_robot("talos_upper")
-
-
-@pytest.fixture(scope="module")
 def right_hand(talos):
     return World(talos).observe().hand_pos[1].copy()
 
