@@ -93,6 +93,34 @@ def test_set_values_parse_as_toml_and_grids_multiply():
     assert len(specs) == 2 * 2 * 3 * 2
 
 
+def test_run_settings_are_swept_like_keys_and_reach_run_trial(monkeypatch):
+    """``run.*`` keys are not task-file keys: checked at once, recorded as parameters, and given
+    to run_trial as its keywords (the task itself is not overridden by them)."""
+    from teleassist.scenarios import evaluation, runner
+
+    specs = Sweep("valve_turn", modes=["autonomous"], seeds=1, plain_seeds=True,
+                  sets={"run.planner_worker": ["sync", "thread"], "run.planner_latency": [0.02]}).trials()
+    assert [dict(s.params)["run.planner_worker"] for s in specs] == ["sync", "thread"]
+    assert specs[0].seed == specs[1].seed == 0  # plain seeds: the same scene in both cells (paired)
+    for bad, msg in (({"run.planner": ["sync"]}, "unknown run setting"), ({"run.planner_worker": ["gpu"]}, "expected one of sync"),
+                     ({"run.planner_latency": [-1.0]}, r"in \[0, 1\] s"), ({"run.realtime": ["yes"]}, "true or false")):
+        with pytest.raises(InputError, match=msg):
+            Sweep("valve_turn", modes=["autonomous"], seeds=1, sets=bad).trials()
+    seen = {}
+
+    class _Trial:
+        metrics, log = {"success": True}, None
+
+    def fake_run_trial(task, mode, seed, condition, **kw):
+        seen.update(kw, task_overrides=dict(task.overrides) if hasattr(task, "overrides") else {})
+        return _Trial()
+
+    monkeypatch.setattr(runner, "run_trial", fake_run_trial)
+    evaluation.teleassist_trial(specs[1])
+    assert seen["planner_worker"] == "thread" and seen["planner_latency"] == 0.02
+    assert not any(k.startswith("run.") for k in seen["task_overrides"])
+
+
 def test_wilson_interval():
     lo, hi = wilson_interval(19, 20)
     assert lo == pytest.approx(0.7639, abs=1e-4) and hi == pytest.approx(0.9911, abs=1e-4)

@@ -618,7 +618,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--conditions", default="nominal", help="comma-separated conditions of the task file")
     sw.add_argument("--seeds", type=_count, default=20, help="replicates per cell (>= 1)")
     sw.add_argument(
-        "--set", action="append", metavar="KEY=V1,V2,...", help="a dotted task-file key and its values (repeat: grids multiply; +KEY adds a key)"
+        "--set", action="append", metavar="KEY=V1,V2,...", help="a dotted task-file key and its values (repeat: grids multiply; +KEY adds a key); run.planner_worker=sync,thread,process, run.planner_latency=S, run.realtime=true set how the trial runs"
     )
     sw.add_argument("--duration", type=float, default=None, help="time limit of every trial [s] (default: the task's)")
     sw.add_argument("--out", help="results directory (default: runs/<task>/sweep)")

@@ -153,8 +153,8 @@ class TrialSpec:
 class Sweep:
     """A grid of trials of one task: modes × conditions × every combination of ``sets`` × seeds.
 
-    ``sets`` maps dotted task-file keys to lists of values (:meth:`Task.with_overrides`); grids
-    multiply. ``seeds`` is the number of replicates per cell (or the list of replicate indices). Autonomous mode is not crossed with
+    ``sets`` maps dotted task-file keys to lists of values (:meth:`Task.with_overrides`), or
+    :data:`RUN_KEYS` (``run.planner_worker`` ...) to run settings; grids multiply. ``seeds`` is the number of replicates per cell (or the list of replicate indices). Autonomous mode is not crossed with
     the conditions that only change the operator (it has none) unless ``operatorless=True``.
     ``plain_seeds=True`` uses the replicate index itself as the seed (the seeds of the tables
     measured before this engine); otherwise :func:`trial_seed`.
@@ -192,7 +192,7 @@ class Sweep:
         keys = list(self.sets)
         combos = [dict(zip(keys, vals)) for vals in itertools.product(*(list(self.sets[k]) for k in keys))]
         for combo in combos:
-            _validate_variant(task, combo, conditions)
+            _validate_variant(task, split_run_params(combo)[0], conditions)
         robot = self.robot or task.robot
         specs = []
         for combo in combos:
@@ -210,6 +210,37 @@ class Sweep:
                             TrialSpec(str(self.task), task.name, robot, mode, cond, params, rep, seed, tid, self.duration, keep, self.trial_fn)
                         )
         return specs
+
+
+#: ``--set`` keys that are not task-file keys but settings of the trial's run
+#: (:func:`~teleassist.scenarios.runner.run_trial`'s keyword of the same name): the planner's
+#: hand-over (``sync`` in the tick, ``thread`` / ``process`` the asynchronous workers), its latency in
+#: sync mode [s], and pacing to the wall clock. Swept like any key; recorded as parameters.
+RUN_KEYS = ("run.planner_worker", "run.planner_latency", "run.realtime")
+
+
+def split_run_params(params: Mapping[str, Any] | Iterable[tuple[str, Any]]) -> tuple[dict, dict]:
+    """``(task-file overrides, run_trial keyword arguments)`` from a trial's parameters; the run
+    settings are checked (``--set run.KEY: problem`` errors)."""
+    from ..assistant.worker import HANDOVERS
+
+    items = params.items() if isinstance(params, Mapping) else params
+    task, run = {}, {}
+    for key, value in items:
+        if not key.startswith("run."):
+            task[key] = value
+            continue
+        if key not in RUN_KEYS:
+            raise InputError(f"--set {key}: unknown run setting; expected one of {', '.join(RUN_KEYS)}")
+        name = key[4:]
+        if name == "planner_worker" and value not in HANDOVERS:
+            raise InputError(f"--set {key}: expected one of {', '.join(HANDOVERS)}, got {value!r}")
+        if name == "planner_latency" and (isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value <= 1.0):
+            raise InputError(f"--set {key}: expected a latency in [0, 1] s, got {value!r}")
+        if name == "realtime" and not isinstance(value, bool):
+            raise InputError(f"--set {key}: expected true or false, got {value!r}")
+        run[name] = float(value) if name == "planner_latency" else value
+    return task, run
 
 
 def _validate_variant(task: Any, combo: Mapping[str, Any], conditions: Sequence[str]) -> None:
@@ -317,11 +348,12 @@ def teleassist_trial(spec: TrialSpec) -> tuple[dict, Any, dict]:
     from .runner import fit_model, run_trial
 
     t0 = time.perf_counter()
-    task = _task_variant(spec.task, spec.params)
+    overrides, run = split_run_params(spec.params)
+    task = _task_variant(spec.task, tuple(sorted(overrides.items())))
     robot = _robot(spec.robot)
     model = fit_model(task)
     setup = time.perf_counter() - t0
-    trial = run_trial(task, spec.mode, spec.seed, spec.condition, robot=robot, model=model, duration=spec.duration)
+    trial = run_trial(task, spec.mode, spec.seed, spec.condition, robot=robot, model=model, duration=spec.duration, **run)
     return trial.metrics, trial.log, dict(task_file_hash=task.file_hash(), setup_time=setup)
 
 
