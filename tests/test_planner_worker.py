@@ -19,21 +19,6 @@ from teleassist.scenarios import load_task
 from teleassist.scenarios.runner import fit_model
 
 
-@pytest.fixture(scope="module")
-def talos():
-    return load_robot("talos_upper")
-
-
-@pytest.fixture(scope="module")
-def valve():
-    return load_task("valve_turn")
-
-
-@pytest.fixture(scope="module")
-def valve_model(valve):
-    return fit_model(valve)
-
-
 def _assistant(valve, talos, valve_model, **kwargs):
     a = Assistant(valve_model, talos, mode="autonomous", **kwargs)
     a.set_frames(valve.sample_scene(np.random.default_rng(0)).frames)
@@ -139,5 +124,24 @@ def test_a_killed_planner_process_is_reported_and_the_torques_stay_bounded(valve
         states, ok = _run(a, talos, 1, 2300, q, v)
         assert ok and states[-1] == PLAN_HOLD
         assert not a._handover.alive and a._handover.error
+    finally:
+        a.close()
+
+
+def test_a_process_worker_is_primed_before_the_first_tick(valve, talos, valve_model):
+    """The child process's imports and kernels are paid for at construction: the worker is alive
+    and idle when the first tick comes, and the first replan it is asked for (at tick 10) is the
+    one it hands back, installed with its own start time (a fresh plan, not the primer's)."""
+    a = _assistant(valve, talos, valve_model, planner_worker="process")
+    try:
+        assert a._handover.alive and not a._handover.busy and getattr(a._handover, "primed", False)
+        q, v = talos.q_default.copy(), np.zeros(talos.nv)
+        for k in range(11):
+            a.step(k * 1e-3, q, v)
+        deadline = time.monotonic() + 30.0
+        while a.plan.t0 == 0.0 and time.monotonic() < deadline:  # the clock stands still: wait for the worker
+            time.sleep(0.005)
+            a.step(0.011, q, v)
+        assert abs(a.plan.t0 - 0.010) < 1e-12 and a.plan_state == PLAN_FRESH
     finally:
         a.close()
