@@ -16,7 +16,8 @@ completion time [s], median final error (valve: degrees from the target angle of
 joint; box: metres short of the required lift), the operator's workload (median device path [m],
 engaged time [s], submovements counted from the device signal), median authority share ∫‖Λ u_op‖ dt
 [m/s] (the operator's share of the executed hand acceleration), median peak interaction force at the
-wrists [N], the largest |τ|/τ_max over all trials, and QP fallbacks. Autonomous mode has no
+wrists [N], the largest |τ|/τ_max over all trials, QP fallbacks, the median disagreement time [s],
+the fraction of trials where the yielding test fired, and the median override latency [s]. Autonomous mode has no
 operator, so it runs only in the conditions that change the scene (and nominal).
 """
 

@@ -1,43 +1,123 @@
-"""The disagreement test and the bounded yield (teleassist.assistant.intent)."""
+"""The disagreement test and the bounded yield (teleassist.assistant.intent), and one closed-loop
+override by an insistent operator."""
+
+import math
 
 import numpy as np
+import pytest
 
-from teleassist.assistant.intent import Disagreement, YieldSettings
+from teleassist.assistant.intent import Disagreement, YieldSettings, cusum_threshold
 
 
-def _run(z2_of_t, seconds=3.0, dt=1e-3):
-    d = Disagreement(3, dt)
+def _run(z2_of_t, seconds=3.0, dt=1e-3, u_op_of_t=None, settings=None):
+    d = Disagreement(3, dt, settings)
     Sigma = 0.01 * np.eye(3)
-    fired_at, lams = None, []
+    fired_at, lams, Ws = None, [], []
     for k in range(int(seconds / dt)):
         t = k * dt
-        S = d.update(np.zeros(3), Sigma, np.array([1.0, 0.0, 0.0]), z2_of_t(t))
+        u_op = np.array([1.0, 0.0, 0.0]) if u_op_of_t is None else u_op_of_t(t)
+        S = d.update(np.zeros(3), Sigma, u_op, z2_of_t(t))
         lams.append(d.lam)
+        Ws.append(d.W.copy())
         if d.fired and fired_at is None:
             fired_at = t
-    return d, fired_at, np.array(lams), S
+    return d, fired_at, np.array(lams), S, np.array(Ws)
+
+
+def test_the_threshold_gives_the_target_false_alarm_rate_under_agreement():
+    # H0: z² ~ χ²_3 / 3, held over the correlation time τ_c (one submovement), as the derivation
+    # assumes; 20 000 simulated 14 s trials: the false-alarm fraction is below α = 1 % (Lundberg's
+    # bound is conservative: a few times below)
+    s = YieldSettings()
+    h = cusum_threshold(3, s.false_alarm, s.horizon, s.correlation_time, s.drift, s.clip)
+    assert 3.0 < h < 3.6  # 3.26 s
+    # a smaller α needs a larger h; two hands (D = 6) average more: a smaller h
+    assert cusum_threshold(3, 0.001, s.horizon, s.correlation_time, s.drift, s.clip) > h
+    assert cusum_threshold(6, s.false_alarm, s.horizon, s.correlation_time, s.drift, s.clip) < h
+    rng = np.random.default_rng(0)
+    n, steps = 20000, int(s.horizon / s.correlation_time)
+    X = s.correlation_time * (np.minimum(rng.chisquare(3, (n, steps)) / 3, s.clip) - s.drift)
+    C = np.zeros(n)
+    alarm = np.zeros(n, bool)
+    for k in range(steps):  # C is linear between draws: its maximum is at a draw
+        C = np.minimum(s.cap, np.maximum(0.0, C + X[:, k]))
+        alarm |= C >= h
+    assert alarm.mean() <= s.false_alarm
 
 
 def test_a_slip_shorter_than_the_bound_never_fires_however_large():
     s = YieldSettings()
-    shortest = s.threshold / (s.clip - s.drift)  # 0.3 s
-    d, fired_at, lams, _ = _run(lambda t: 1e6 if t < 0.95 * shortest else 1.0)
+    h = Disagreement(3, 1e-3).threshold
+    shortest = h / (s.clip - s.drift)  # 0.33 s
+    d, fired_at, lams, _, _ = _run(lambda t: 1e6 if t < 0.95 * shortest else 1.0)
     assert fired_at is None and lams.max() == 0.0
 
 
-def test_noise_at_the_agreement_level_never_fires():
+def test_a_noisy_operator_never_fires_it():
+    # agreement-level noise (z² of a 3-D standard normal / 3, redrawn every 0.1 s) with a bad
+    # correction (z² = 50, clipped to 12) of 0.25 s every 3 s (each adds 2.5 s to C, the
+    # agreement in between takes ~2.75 s off): 20 s without an alarm
     rng = np.random.default_rng(0)
-    # z² of a 3-D standard normal / 3: mean 1, occasional large draws
-    d, fired_at, _, _ = _run(lambda t: float(np.sum(rng.normal(size=3) ** 2) / 3), seconds=20.0)
+    draws = np.sum(rng.normal(size=(201, 3)) ** 2, axis=1) / 3
+    d, fired_at, _, _, _ = _run(lambda t: 50.0 if (t % 3.0) < 0.25 else float(draws[int(t / 0.1)]), seconds=20.0)
     assert fired_at is None
 
 
-def test_a_persistent_push_fires_and_widens_the_covariance_along_it_at_a_bounded_rate():
+def test_an_insistent_operator_fires_it_within_the_bound_and_the_widening_has_a_bounded_rate():
     s = YieldSettings()
-    d, fired_at, lams, S = _run(lambda t: 0.0 if t < 0.5 else 10.0, seconds=3.0)
-    # fires after h / (z² − κ) = 3 / 8 s of the push (± a tick)
-    assert abs(fired_at - (0.5 + s.threshold / (10.0 - s.drift))) < 2e-3
-    assert np.max(np.diff(lams)) <= s.lambda_rate * 1e-3 * (1 + 1e-12)
-    assert lams[-1] == s.lambda_max
-    # widened along the push direction (x) only
+    dt = 1e-3
+    # the push starts at 0.5 s (z² = 10); after firing its direction swings to y: the widening
+    # keeps the direction frozen at firing (x)
+    d, fired_at, lams, S, Ws = _run(
+        lambda t: 0.0 if t < 0.5 else 10.0, seconds=3.0, u_op_of_t=lambda t: np.array([1.0, 0.0, 0.0]) if t < 1.0 else np.array([0.0, 1.0, 0.0])
+    )
+    # fires after h / (z² − κ) = 3.26 / 8 s of the push (± a tick)
+    assert abs(fired_at - (0.5 + d.threshold / (10.0 - s.drift))) < 2e-3
+    # the widening moves by at most lambda_rate · dt per tick (Frobenius), whatever d does
+    steps = np.linalg.norm(np.diff(Ws, axis=0), axis=(1, 2))
+    assert steps.max() <= s.lambda_rate * dt * (1 + 1e-9)
+    assert lams[-1] == pytest.approx(s.lambda_max)
     np.testing.assert_allclose(S, 0.01 * np.eye(3) + s.lambda_max * np.diag([1.0, 0.0, 0.0]), atol=1e-9)
+    # the operator's authority along x, Λ = (σ² + λ) / (σ² + λ + σ_op²) with σ_op² = 4: ≥ 0.9 within
+    # 1.5 s of the push's start
+    lam_at = lams[int(round(2.0 / dt))]
+    assert (0.01 + lam_at) / (0.01 + lam_at + 4.0) >= 0.9
+
+
+def test_the_release_ends_the_evidence_and_the_widening_decays_at_its_rate():
+    d, _, _, _, _ = _run(lambda t: 10.0, seconds=2.0)
+    assert d.fired
+    d.release()
+    assert not d.fired and d.cusum == 0.0
+    lam0 = d.lam
+    d.update(np.zeros(3), np.eye(3), np.zeros(3), None)
+    assert lam0 - d.lam == pytest.approx(d.s.lambda_rate * d.dt)
+
+
+def test_the_goal_offset_follows_the_operator_at_a_bounded_speed_and_returns_after():
+    d = Disagreement(3, 1e-3)
+    err = np.array([0.05, 0.0, 0.0])
+    offs = [d.goal_offset(err, True).copy() for _ in range(400)]
+    v = np.linalg.norm(np.diff(offs, axis=0), axis=1) / 1e-3
+    assert v.max() <= d.s.goal_speed * (1 + 1e-9)
+    np.testing.assert_allclose(offs[-1], err)  # 5 cm at 0.25 m/s: there within 0.2 s
+    assert d.goal_offset(None, True) is d.offset  # no position known: it stays
+    for _ in range(400):
+        d.goal_offset(err, False)
+    np.testing.assert_allclose(d.offset, 0.0, atol=1e-12)
+
+
+def test_an_operator_who_wants_120_deg_overrides_the_model_in_closed_loop(valve, talos, valve_model):
+    """The reacting person who wants 120° (demonstrations 80–100°), shared mode, seed 0: the test
+    fires, the robot follows within the issue's 1.5 s of the push's start, the valve ends within
+    the task's 15° of 120°, and the yield makes no step (stiffness ≤ 5 %/tick, torque ≤ 5 N·m/tick
+    outside grasps)."""
+    from teleassist.scenarios.runner import run_trial
+
+    trial = run_trial(valve, "shared", 0, "other_intent", robot=talos, model=valve_model)
+    m = trial.metrics
+    assert m["yield_fired"]
+    assert m["success"], m["final_angle_deg"]
+    assert m["override_latency"] <= 1.5
+    assert m["max_stiffness_change"] <= 0.05
+    assert m["max_torque_step"] <= 5.0

@@ -492,17 +492,19 @@ class Assistant:
         else:
             e_Y = np.zeros(self.D)
         u_model = u_ff + K @ (zeta_ref[: self.D] - x + e_I + e_Y) + Dm @ (zeta_ref[self.D :] - xd)
-        rho = self.disagreement.level if yield_on else 0.0
-        if rho > 0.0:
-            # and the model takes the hands to that goal, g = μ_φ + e_Y, along the yielded direction n
-            # with the teleoperation stiffness weighted by the yield level ρ (the plan alone, from
-            # the demonstrations' spread at the end of the turn, is soft and slow exactly there):
-            # + ρ k_op n nᵀ (g − x) − 2ξ (ρ k_op)^½ n nᵀ ẋ, ξ = 1/√2; logged stiffness K + ρ k_op n nᵀ
-            nn = np.outer(self.disagreement.direction, self.disagreement.direction)
+        if yield_on and self.disagreement.yielding:
+            # and the model takes the hands to that goal, g = μ_φ + e_Y, in the yielded directions
+            # with the teleoperation stiffness, weighted by the widening: A = W / λ_max (PSD, ρ n nᵀ
+            # once W has reached n; continuous whatever n does since W is rate-limited),
+            # + k_op A (g − x) − 2ξ (k_op A)^½ ẋ, ξ = 1/√2 (the plan alone, from the demonstrations'
+            # spread at the end of the turn, is soft and slow exactly there); logged stiffness K + k_op A
+            A = self.disagreement.W / self.disagreement.s.lambda_max
+            w, V = np.linalg.eigh(0.5 * (A + A.T))
+            sqrtA = (V * np.sqrt(np.maximum(w, 0.0))) @ V.T
             k_op = float(self.K_op[0, 0])
             goal = self._nominal_at(self.phase)[0].reshape(self.D) + e_Y
-            u_model = u_model + rho * k_op * nn @ (goal - x) - 2.0 / math.sqrt(2.0) * math.sqrt(rho * k_op) * nn @ xd
-            K = K + rho * k_op * nn
+            u_model = u_model + k_op * A @ (goal - x) - 2.0 / math.sqrt(2.0) * math.sqrt(k_op) * sqrtA @ xd
+            K = K + k_op * A
         if Sigma_op is not None:
             # the operator's trust may change at once (a device at rest, a new variance): low-passed
             # over operator_trust_time, so the authority (and the command) does not step

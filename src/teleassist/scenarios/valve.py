@@ -191,10 +191,15 @@ def success(task: "Task", log: Any, scene: "Scene | None") -> dict:
         # tick after it at which the valve is turned FOLLOW_MARGIN_DEG past the largest demonstrated
         # angle (where the model alone never takes it). inf: the push never made the robot follow
         # (the test did not fire, or fired and the valve did not get there); a failure, counted in
-        # the median as the slowest. Shared mode only (teleoperation has no model to override).
+        # the median as the slowest. NaN: nothing to override (the valve got there without the test
+        # firing). Shared mode only (teleoperation has no model to override).
         from .assist_metrics import push_start
 
         start = push_start(log)
-        follow = np.flatnonzero((angle >= math.radians(hi + FOLLOW_MARGIN_DEG)) & (t >= start)) if math.isfinite(start) else np.zeros(0, int)
-        m["override_latency"] = float(t[follow[0]] - start) if follow.size else math.inf
+        past = angle >= math.radians(hi + FOLLOW_MARGIN_DEG)
+        if math.isfinite(start):
+            follow = np.flatnonzero(past & (t >= start))
+            m["override_latency"] = float(t[follow[0]] - start) if follow.size else math.inf
+        else:
+            m["override_latency"] = math.nan if past.any() else math.inf
     return m
