@@ -303,9 +303,17 @@ def cmd_fit(args: argparse.Namespace) -> int:
             except Exception:  # any damage: empty, truncated, not a zip
                 raise CLIError(f"--demos: {p} is not a readable demonstrations file or run log (.npz)") from None
             demos += demonstrations_from_log(task, p) if "hand_pos" in files else load_demonstrations(p, task)
+    elif task.options:  # one TP-GMM per option, each from its own scripted demonstrations
+        by_option = {o: task.option_task(o).demonstrations(args.n, np.random.default_rng(args.seed)) for o in task.options}
+        demos = [d for ds in by_option.values() for d in ds]
     else:
         demos = task.demonstrations(args.n, np.random.default_rng(args.seed))
-    model = TaskModel.fit(task, demos)
+    if task.options and not args.demos:
+        model = TaskModel.fit_options(task, by_option)
+    elif task.options:
+        raise CLIError(f"--demos: {task.name} has options {list(task.options)}; fitting it from recorded demonstrations is not supported yet")
+    else:
+        model = TaskModel.fit(task, demos)
     out = _out_dir(args, task.name)
     path = model.save(Path(args.model_out) if args.model_out else out / f"{task.name}_model.npz")
     tp = model.tpgmm
@@ -337,7 +345,7 @@ def _sweep_info(args: argparse.Namespace, sweep) -> dict:
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from .scenarios.evaluation import Sweep, evaluation_rows, run_trials
-    from .scenarios.runner import format_table, split_rows
+    from .scenarios.runner import format_option_table, format_table, split_rows
 
     sweep = Sweep(
         args.task,
@@ -353,12 +361,15 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     result = run_trials(
         specs, out=args.results, progress=args.verbose or sys.stderr.isatty(), sweep_info=_sweep_info(args, sweep), **_executor_args(args)
     )
-    reacting, scripted = split_rows(evaluation_rows(result.records, f" ({args.robot})" if args.robot else ""))
+    rows = evaluation_rows(result.records, f" ({args.robot})" if args.robot else "")
+    reacting, scripted = split_rows(rows)
     parts = []
     if reacting:
         parts.append("Reacting operator (simulated person in closed loop), passive and absent:\n\n" + format_table(reacting))
     if scripted:
         parts.append("Scripted operator (open loop):\n\n" + format_table(scripted))
+    if format_option_table(rows):
+        parts.append("Options (the option the operator wanted; autonomous: the one it chose):\n\n" + format_option_table(rows))
     table = "\n\n".join(parts)
     print(table)
     if args.out:

@@ -36,6 +36,10 @@ class TaskModel:
         stiffness_rate: largest relative change of the executed stiffness per control tick.
         yield_to_operator: shared mode widens the model's covariance along a persistent
             disagreement (:mod:`teleassist.assistant.intent`); off by default (see issue 12's note).
+        options: names of the task's options (empty: one way to do the task). With options, the
+            model holds one plain TaskModel per option (``option_models``, same order, each fitted
+            on that option's demonstrations) and the fields above are option 0's (so code that
+            knows no options sees a valid model); ``option_prior`` (n,) their prior probabilities.
     """
 
     tpgmm: Any
@@ -60,6 +64,32 @@ class TaskModel:
     grip_wait: float = 0.15
     stiffness_rate: float = 0.04
     yield_to_operator: bool = False
+    options: tuple[str, ...] = ()
+    option_prior: np.ndarray | None = None
+    option_models: tuple["TaskModel", ...] = ()
+
+    @property
+    def n_options(self) -> int:
+        """How many options the model holds (1: a task without options)."""
+        return max(1, len(self.options))
+
+    def option_model(self, i: int) -> "TaskModel":
+        """The plain model of option ``i`` (the model itself for a task without options)."""
+        return self.option_models[i] if self.option_models else self
+
+    @classmethod
+    def fit_options(cls, task: Any, demos: dict) -> "TaskModel":
+        """One model per option of ``task`` (``demos``: option name → its demonstrations), combined:
+        one TP-GMM per option, each a normal LQT's targets when the assistant plans with it."""
+        import dataclasses
+
+        names = tuple(task.options)
+        if set(demos) != set(names):
+            raise InputError(f"demos: expected demonstrations of the options {list(names)}, got {sorted(demos)}")
+        models = tuple(cls.fit(task.option_task(n), demos[n]) for n in names)
+        return dataclasses.replace(
+            models[0], task_name=task.name, options=names, option_prior=np.asarray(task.option_prior, float), option_models=models
+        )
 
     @property
     def layout(self) -> StateLayout:
@@ -179,19 +209,19 @@ class TaskModel:
             reg=float(t.reg),
             init=t.init,
         )
-        save_npz(
-            path,
-            dict(header=np.array(json.dumps(header)),
-            priors=t.priors,
-            means=t.means,
-            covariances=t.covariances,
-            time_prior=self.time_prior,
-            time_mean=self.time_mean,
-            time_var=self.time_var,
-            grip=self.grip),
-            compressed=False,
-        )
+        arrays = self._arrays()
+        if self.options:
+            header.update(options=list(self.options), option_prior=np.asarray(self.option_prior, float).tolist())
+            for i, m in enumerate(self.option_models):
+                arrays.update({f"option{i}_{k}": v for k, v in m._arrays().items()})
+                header[f"option{i}_duration"] = m.duration
+        save_npz(path, dict(header=np.array(json.dumps(header)), **arrays), compressed=False)
         return path
+
+    def _arrays(self) -> dict:
+        t = self.tpgmm
+        return dict(priors=t.priors, means=t.means, covariances=t.covariances, time_prior=self.time_prior,
+                    time_mean=self.time_mean, time_var=self.time_var, grip=self.grip)
 
     @classmethod
     def load(cls, path: str | Path) -> "TaskModel":
@@ -201,8 +231,23 @@ class TaskModel:
         z = load_npz(path, "model file (.npz from `teleassist fit`)")
         try:
             header = json.loads(str(z["header"]))
-            arrays = {k: np.asarray(z[k]) for k in ("priors", "means", "covariances", "time_prior", "time_mean", "time_var", "grip")}
-            return cls._from_saved(header, arrays)
+            keys = ("priors", "means", "covariances", "time_prior", "time_mean", "time_var", "grip")
+            arrays = {k: np.asarray(z[k]) for k in keys}
+            model = cls._from_saved(header, arrays)
+            if header.get("options"):
+                import dataclasses
+
+                subs = tuple(
+                    dataclasses.replace(
+                        cls._from_saved(header, {k: np.asarray(z[f"option{i}_{k}"]) for k in keys}),
+                        duration=float(header[f"option{i}_duration"]),
+                    )
+                    for i in range(len(header["options"]))
+                )
+                model = dataclasses.replace(
+                    model, options=tuple(header["options"]), option_prior=np.asarray(header["option_prior"], float), option_models=subs
+                )
+            return model
         except (KeyError, TypeError, ValueError) as err:
             raise InputError(f"{path}: not a teleassist model file ({type(err).__name__}: {err})") from None
 

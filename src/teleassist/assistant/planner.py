@@ -65,6 +65,16 @@ class Planner:
         self.R = model.control_weight * np.eye(self.D)
         self.k_range = k_range
         self.gain_steps = int(gain_steps)
+        self._options: dict[int, "Planner"] = {}
+
+    def for_option(self, i: int) -> "Planner":
+        """The planner of option ``i`` of the model (itself for option 0 or a model without
+        options: the model's own fields are option 0's)."""
+        if i == 0 or not self.model.option_models:
+            return self
+        if i not in self._options:
+            self._options[i] = Planner(self.model.option_model(i), self.k_range, self.gain_steps)
+        return self._options[i]
 
     def solve(self, frames: Sequence[Frame], zeta: np.ndarray, phase: float, T: int, rate: float = 1.0, limit: float = 1.0):
         """The LQT over T steps from ζ at phase φ, the phase advancing at ``rate`` × nominal and

@@ -43,6 +43,7 @@ from .intent import Disagreement, operator_position_covariance
 from .loads import LoadCompensation
 from .model import TaskModel
 from .operator_input import OperatorReader
+from .options import OptionPosterior
 from .phase import Phase
 from .planner import Plan, Planner
 from ..threads import pin_blas_threads
@@ -117,7 +118,8 @@ class Assistant:
             raise InputError(f"mode: expected one of {MODES}, got {mode!r}")
         if blas_threads is not None:
             pin_blas_threads(blas_threads)
-        self.model = model
+        self.model = model  # the active option's model (the model itself without options)
+        self.task_model = model  # every option's (teleassist.assistant.options)
         self.robot = robot
         self.mode = mode
         self.control_dt = float(control_dt)
@@ -190,6 +192,14 @@ class Assistant:
 
     def reset(self, phase: float = 0.0) -> None:
         """Forget the plan and the scene; start the task at ``phase``."""
+        top = self.task_model
+        self.options: OptionPosterior | None = None
+        self._option = 0  # the active option (index into task_model.options)
+        self._force_replan = False
+        if top.options:
+            self.options = OptionPosterior([top.option_model(i) for i in range(top.n_options)], top.option_prior, self.control_dt)
+            self._option = self.options.active
+            self.model = top.option_model(self._option)
         self._phase = Phase(self.model, phase)
         self.tick = 0
         self.close()  # a result in flight belongs to the old run
@@ -279,6 +289,8 @@ class Assistant:
         self.frames = new
         self._frame_key = key
         self._phase.set_frames(new)
+        if self.options is not None:
+            self.options.set_frames(new)
         self._nominal_stale = True  # the displayed whole-task plan is redone at the next replan
 
     # -- kinematics -----------------------------------------------------------------------------
@@ -316,12 +328,13 @@ class Assistant:
         """Advance the phase to ``t`` [s] and replan from the measured ζ."""
         if self.frames is None:
             raise InputError("set_frames(...) must be called before the first step")
+        planner = self.planner.for_option(self._option)
         if self._nominal is None or self._nominal_stale:
-            self._nominal = self.planner.nominal(self.frames, zeta, self.phase)
+            self._nominal = planner.nominal(self.frames, zeta, self.phase)
             self._nominal_stale = False
         limit = self._phase_limit()
         rate = self._phase.advance(t, zeta[: self.D], limit)
-        self._install_plan(self.planner.plan(t, self.frames, zeta, self.phase, rate, limit))
+        self._install_plan(planner.plan(t, self.frames, zeta, self.phase, rate, limit))
 
     def _phase_limit(self) -> float:
         """The phase the task may reach now: the gripper's (a change awaited), or the current one
@@ -397,7 +410,23 @@ class Assistant:
         self._nominal_stale = False
         limit = self._phase_limit()
         rate = self._phase.advance(t, zeta[: self.D], limit)
-        self._handover.submit(PlanJob(t, self.frames, zeta.copy(), self.phase, rate, nominal_phase, limit))
+        self._handover.submit(PlanJob(t, self.frames, zeta.copy(), self.phase, rate, nominal_phase, limit, self._option))
+        self._force_replan = False
+
+    def _switch_option(self, i: int) -> None:
+        """Plan with option ``i`` from now on: its model takes over the phase (same φ), the gripper
+        (same state) and the planner; a plan is requested at the next tick."""
+        m = self.task_model.option_model(i)
+        _log.info("option: %s (p = %.2f)", self.task_model.options[i], float(self.options.p[i]))
+        self._option = i
+        self.model = m
+        self._phase.model = m
+        self._phase.set_frames(self._phase.frames)
+        old = self.gripper
+        self.gripper = ModelGripper(m)
+        self.gripper.closed, self.gripper.next, self.gripper.e_I, self.gripper.waited = old.closed, min(old.next, len(self.gripper.changes)), old.e_I, old.waited
+        self._nominal_stale = True
+        self._force_replan = True
 
     def _install(self, result: PlanResult) -> None:
         self._install_plan(result.plan)
@@ -440,7 +469,7 @@ class Assistant:
         handover = self._handover
         if self.plan is None:
             self.replan(t, zeta)  # the first plan: nothing to track before it
-        elif self.tick % self.replan_ticks == 0 and not handover.busy and handover.alive:
+        elif (self.tick % self.replan_ticks == 0 or self._force_replan) and not handover.busy and handover.alive:
             self._request_plan(t, zeta)
         result = handover.poll(t)
         if result is not None:
@@ -474,6 +503,10 @@ class Assistant:
             self._Sigma_op = None
         if op.position is not None:
             self.last_op_position = op.position
+        if self.options is not None:
+            # goal inference: the operator's commanded positions, when it commands (link up, clutch held)
+            x_cmd = op.position if (op.link_up and op.engaged and op.position is not None) else None
+            self.options.update(x_cmd, self.phase, 1.0 - float(op.rest))
 
         if self.mode == "teleop" and u_op is None:
             # link down or clutch released in pure teleoperation: hold the last commanded pose
@@ -545,6 +578,9 @@ class Assistant:
             result = self.qp.step(q, v, targets, hand_forces=wrist_forces if self.limit_forces else None)
         tau = np.asarray(result.tau, dtype=float)
         tau = self.loads(q, tau, wrist_forces)
+        option = self._option
+        if self.options is not None and self.options.active != self._option:
+            self._switch_option(self.options.active)  # from the next tick on
         nominal_mean, nominal_std = self._nominal_at(self.phase)
         internals = {
             "phase": np.array(self.phase),
@@ -580,4 +616,8 @@ class Assistant:
             "plan_age": np.array(t - plan.t0),
             "plan_state": np.array(float(state)),
         }
+        if self.options is not None:
+            internals["option"] = np.array(float(option))  # the option planned with this tick
+            internals["option_p"] = self.options.p  # (n,) the posterior over the options
+            internals["option_evidence"] = self.options.loglik.copy()  # (n,) ℓ(o) − max ℓ [nats], 0 without input
         return AssistantOutput(tau, grasp, internals, result)

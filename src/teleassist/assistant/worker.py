@@ -66,6 +66,7 @@ class PlanJob:
     rate: float
     nominal_phase: float | None = None
     limit: float = 1.0  # the phase the plan's sequence is held at (a gripper change awaited)
+    option: int = 0  # the option planned with (teleassist.assistant.options; 0 without options)
 
 
 @dataclass(frozen=True)
@@ -81,6 +82,7 @@ class PlanResult:
 def run_job(planner: Planner, job: PlanJob) -> PlanResult:
     """The planner's work for one job (the nominal first, from the phase before the advance)."""
     c0 = time.perf_counter()
+    planner = planner.for_option(job.option)
     nominal = None if job.nominal_phase is None else planner.nominal(job.frames, job.zeta, job.nominal_phase)
     plan = planner.plan(job.t, job.frames, job.zeta, job.phase, job.rate, job.limit)
     return PlanResult(plan, nominal, time.perf_counter() - c0)

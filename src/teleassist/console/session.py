@@ -183,7 +183,7 @@ class ConsoleSession:
         for key in ("option", "option_index"):
             if key in internals:
                 option = float(np.asarray(internals[key]).reshape(-1)[0])
-        probs = internals.get("option_posterior")
+        probs = internals.get("option_posterior", internals.get("option_p"))  # option_p: teleassist.assistant.options
         op = self.operator
         readout = {
             "t": round(float(t), 3),

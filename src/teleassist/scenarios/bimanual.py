@@ -26,8 +26,8 @@ def base_rotation() -> np.ndarray:
 #: this kind's keys of the task file (beside teleassist.scenarios.task.KEYS)
 KEYS = {
     "object": ("size", "handle_offset", "mass", "grasp"),
-    "demonstrations": ("lift",),
-    "success": ("lift", "max_force"),
+    "demonstrations": ("lift", "shift"),
+    "success": ("lift", "max_force", "place_tolerance"),
 }
 
 
@@ -49,6 +49,11 @@ def validate(task: "Task") -> None:
         raise ConfigError(task.source, "demonstrations.segments", "durations must be positive")
     for key in ("standoff", "lift", "start_noise", "via_noise"):
         r.number("demonstrations", key, nonneg=True)
+    shift = r.vector("demonstrations", "shift", 2, [0.0, 0.0])
+    if np.hypot(*shift) > 0.3:
+        raise ConfigError(task.source, "demonstrations.shift", f"expected a horizontal shift of at most 0.3 m, got {shift.tolist()}")
+    if "place_tolerance" in task.success_settings:
+        r.number("success", "place_tolerance", positive=True)
     r.number("success", "lift", positive=True)
     r.number("success", "max_force", positive=True)
     if task.object.get("grasp", "weld") not in ("point", "weld"):
@@ -96,7 +101,9 @@ def keyframes(task: "Task", scene: "Scene", rest: np.ndarray, rng: np.random.Gen
     handles = handle_positions(task, scene)
     outward = np.stack([y, -y])  # left handle is at +y
     standoff = float(d["standoff"])
-    lift = np.array([0.0, 0.0, float(d["lift"])])
+    # where the box goes once held: up by `lift` and across by `shift` (world x, y) [m]
+    shift = np.asarray(d.get("shift", [0.0, 0.0]), dtype=float)
+    lift = np.array([shift[0], shift[1], float(d["lift"])])
     start = rest + rng.normal(0.0, float(d["start_noise"]), rest.shape)
     pre = handles + standoff * outward + rng.normal(0.0, float(d["via_noise"]), (2, 3)) * np.array([1.0, 0.3, 1.0])
     pts = np.stack([start, pre, handles, handles, handles + lift, handles + lift])
@@ -122,6 +129,12 @@ def success(task: "Task", log: Any, scene: "Scene | None") -> dict:
     both = grasped.all(axis=1)
     need = task.reader.number("success", "lift")
     ok_lift = bool(both[-1] and rise[-1] >= need)
+    place_error = math.nan
+    if "shift" in task.demo:  # a place beside the start: the box must end there (horizontally)
+        shift = np.asarray(task.demo["shift"], dtype=float)
+        place_error = float(np.linalg.norm(pose[-1, :2] - pose[0, :2] - shift))
+        tol = task.reader.number("success", "place_tolerance", 0.04)
+        ok_lift = ok_lift and place_error <= tol
     ok_force = m["peak_force"] <= task.reader.number("success", "max_force")
     t = np.asarray(log["t"])
     done = np.nonzero(both & (rise >= need))[0]
@@ -130,6 +143,7 @@ def success(task: "Task", log: Any, scene: "Scene | None") -> dict:
         reason="ok" if ok_lift and ok_force else ("lift" if not ok_lift else "force"),
         final_error=float(max(0.0, need - rise[-1])),
         lift=float(rise[-1]),
+        place_error=place_error,
         completion_time=float(t[done[0]]) if done.size and ok_lift else math.nan,
     )
     return m

@@ -75,7 +75,11 @@ def fit_model(task: Task, n_demos: int | None = None, seed: int = 0) -> TaskMode
     if key not in _MODELS:
         if len(_MODELS) >= 8:
             _MODELS.pop(next(iter(_MODELS)))
-        _MODELS[key] = TaskModel.fit(task, task.demonstrations(n, np.random.default_rng(seed)))
+        if task.options:  # one model per option, each from its own demonstrations (same scenes: same seed)
+            demos = {o: task.option_task(o).demonstrations(n, np.random.default_rng(seed)) for o in task.options}
+            _MODELS[key] = TaskModel.fit_options(task, demos)
+        else:
+            _MODELS[key] = TaskModel.fit(task, task.demonstrations(n, np.random.default_rng(seed)))
     return _MODELS[key]
 
 
@@ -148,14 +152,20 @@ def run_trial(
     assistant = Assistant(model, robot, mode=mode, control_dt=world.control_dt, planner_worker=planner_worker, planner_latency=planner_latency)
     controller = AssistantController(assistant, scene, observer)
     operator_label = "none"
+    # a task with options: the operator wants one (the condition's, or by the seed's parity); its
+    # intent, target and success are that option's task's (autonomous mode: the option it chose)
+    wanted = task.wanted_option(condition, seed) if task.options and (mode != "autonomous" or operator is not None) else None
+    intent_task = task.option_task(wanted) if wanted is not None else task
+    if wanted is not None:
+        scene = Scene(scene.frames, {**scene.params, **intent_task.impl.scene_params(intent_task, rng)}, scene.range)
     if operator is None and mode != "autonomous":
-        operator = task.operator(scene, rng, condition)
+        operator = intent_task.operator(scene, rng, condition)
         operator_label = task.operator_kind(condition)
     elif operator is not None:
         operator_label = type(operator).__name__
     if hasattr(operator, "expect_assistance"):
         operator.expect_assistance(mode != "teleop")  # a person knows whether the robot assists
-    target = task.impl.target_turn(task, scene, cond) if hasattr(task.impl, "target_turn") else None
+    target = intent_task.impl.target_turn(intent_task, scene, cond) if hasattr(task.impl, "target_turn") else None
     duration = task.duration if duration is None else float(duration)
     op_end = _operator_end(operator)
 
@@ -186,6 +196,9 @@ def run_trial(
     }
     if target is not None:
         header["target_turn"] = float(target)
+    if task.options:
+        header["options"] = list(task.options)
+        header["option_wanted"] = wanted or ""
     header["planner_worker"] = planner_worker
     header["planner_latency"] = float(planner_latency)
     try:
@@ -193,10 +206,58 @@ def run_trial(
                   realtime=realtime, on_tick=on_tick, rt_priority=rt_priority)
     finally:
         assistant.close()
-    metrics = task.success(log, scene)
+    if task.options:
+        metrics = option_metrics(task, log, scene, cond, wanted)
+    else:
+        metrics = task.success(log, scene)
     metrics.update(assist_metrics(log))
     metrics.update(task=task.name, mode=mode, condition=condition, seed=seed, operator=operator_label)
     return Trial(log, scene, metrics)
+
+
+def option_metrics(task: Task, log: Any, scene: Scene, cond: dict, wanted: str | None) -> dict:
+    """Success of a task with options, judged on the option the operator wanted (autonomous: the
+    option the assistant ended with), and the options' metrics:
+
+    * ``option_wanted``, ``option_chosen`` (the active option at the end), ``option_done``: the
+      judged option was completed (its task's success) and it was the one chosen;
+    * ``time_to_decision`` [s]: from the operator's first motion towards the wanted option (the
+      first tick whose command is more likely under it than under every other, by more than δ = 1 nat:
+      ``option_evidence``) to the first tick at or after it with its probability ≥ 0.9; 0 when it
+      was already decided, NaN when the operator never moved towards it (the robot did it
+      unasked) or it was never decided; ``decision_time`` [s]: when it was first ≥ 0.9 (NaN: never).
+    """
+    names = list(task.options)
+    t = np.asarray(log["t"])
+    chosen_i = int(np.asarray(log["option"])[-1]) if "option" in log else 0
+    chosen = names[chosen_i]
+    judge = wanted if wanted is not None else chosen
+    jt = task.option_task(judge)
+    jscene = Scene(scene.frames, {**scene.params, **jt.impl.scene_params(jt, np.random.default_rng(0))}, scene.range)
+    if hasattr(jt.impl, "target_turn"):
+        log.header["target_turn"] = float(jt.impl.target_turn(jt, jscene, cond))
+    m = jt.success(log, jscene)
+    m.update(option_wanted=wanted or "", option_chosen=chosen, option_done=bool(m["success"] and chosen == judge))
+    m["success"] = m["option_done"]
+    if not m["success"] and m.get("reason") == "ok":
+        m["reason"] = "option"
+    ttd = dec = math.nan
+    if "option_p" in log:
+        j = names.index(judge)
+        p = np.asarray(log["option_p"]).reshape(t.size, -1)[:, j]
+        ev = np.asarray(log["option_evidence"]).reshape(t.size, -1)
+        others = np.delete(ev, j, axis=1)
+        towards = np.flatnonzero(ev[:, j] - others.max(axis=1) > 0.0)  # evidence: 0 for the best, < 0 for one worse by > δ
+        decided = np.flatnonzero(p >= 0.9)
+        dec = float(t[decided[0]]) if decided.size else math.nan
+        if towards.size:
+            after = decided[decided >= towards[0]]
+            if decided.size and decided[0] <= towards[0]:
+                ttd = 0.0
+            elif after.size:
+                ttd = float(t[after[0]] - t[towards[0]])
+    m.update(time_to_decision=ttd, decision_time=dec)
+    return m
 
 
 def _operator_end(operator: Any) -> float | None:
@@ -257,7 +318,22 @@ def _aggregate(task: str, mode: str, cond: str, trials: list[dict]) -> dict:
     k = int(np.sum([bool(t["success"]) for t in trials]))
     lo, hi = wilson_interval(k, len(trials))
     ops = sorted({str(t.get("operator", "?")) for t in trials})
-    return dict(
+    extra = {}
+    if any("option_done" in t for t in trials):  # a task with options (teleassist.assistant.options)
+        done = int(np.sum([bool(t.get("option_done", False)) for t in trials]))
+        dlo, dhi = wilson_interval(done, len(trials))
+        ttd = np.array([t.get("time_to_decision", math.nan) for t in trials], dtype=float)
+        moved = np.isfinite(ttd) | np.array([bool(t.get("option_wanted")) and not math.isfinite(float(t.get("decision_time", math.nan)))
+                                             for t in trials])
+        fast = int(np.sum(np.isfinite(ttd) & (ttd <= 1.0)))
+        extra = dict(
+            option_done_rate=done / len(trials), option_done_low=dlo, option_done_high=dhi,
+            time_to_decision=med("time_to_decision"),
+            time_to_decision_max=float(np.nanmax(ttd)) if np.isfinite(ttd).any() else math.nan,
+            decided_within_1s=fast, decisions=int(np.sum(moved)),
+            wanted=", ".join(f"{o} {sum(t.get('option_wanted') == o for t in trials)}" for o in sorted({t.get("option_wanted") for t in trials} - {"", None})),
+        )
+    return dict(**extra,
         task=task,
         condition=cond,
         mode=mode,
@@ -276,6 +352,26 @@ def _aggregate(task: str, mode: str, cond: str, trials: list[dict]) -> dict:
         max_torque_ratio=float(np.nanmax([t["max_torque_ratio"] for t in trials])),
         qp_fallbacks=int(np.sum([t["qp_fallbacks"] for t in trials])),
     )
+
+
+def format_option_table(rows: list[dict]) -> str:
+    """The option tasks' rows of :func:`evaluate` (those with ``option_done_rate``): the wanted
+    option done (Wilson 95 %), the time to decision (median, max) [s] and how many of the trials in
+    which the operator moved towards its option were decided within 1 s. "" when there are none."""
+    rows = [r for r in rows if "option_done_rate" in r]
+    if not rows:
+        return ""
+    lines = [
+        "| task | condition | mode | n | wanted | option done [95 % CI] | time to decision median / max [s] | decided ≤ 1 s |",
+        "|" + "---|" * 8,
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['task']} | {r['condition']} | {r['mode']} | {r['n']} | {r.get('wanted') or 'none (autonomous)'} | "
+            f"{100 * r['option_done_rate']:.0f} % [{100 * r['option_done_low']:.0f}, {100 * r['option_done_high']:.0f}] | "
+            f"{r['time_to_decision']:.2f} / {r['time_to_decision_max']:.2f} | {r['decided_within_1s']} of {r['decisions']} |"
+        )
+    return "\n".join(lines)
 
 
 def format_table(rows: list[dict]) -> str:

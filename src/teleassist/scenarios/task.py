@@ -156,7 +156,7 @@ _PERSON_KEYS = ("delay", "perception_noise", "depth_noise", "fixation", "thresho
 OPERATOR_KINDS = ("reacting", "scripted", "passive", "absent")
 KEYS: dict[str, tuple[str, ...]] = {
     "": ("name", "kind", "description", "robot", "hands", "frames", "duration", "scene", "object", "demonstrations",
-         "model", "sharing", "operator", "person", "conditions", "success"),
+         "model", "sharing", "operator", "person", "conditions", "success", "options"),
     "scene": ("in", "out"),
     "scene.in": ("position_min", "position_max", "yaw_deg", "pitch_deg"),
     "scene.out": ("position_min", "position_max", "yaw_deg", "pitch_deg"),
@@ -166,7 +166,7 @@ KEYS: dict[str, tuple[str, ...]] = {
     "sharing": ("operator_variance", "ramp_time", "yield_to_operator"),
     "operator": _OPERATOR_KEYS,
     "person": _PERSON_KEYS,
-    "conditions.*": tuple(dict.fromkeys(_OPERATOR_KEYS + _PERSON_KEYS + ("scene", "operator"))),
+    "conditions.*": tuple(dict.fromkeys(_OPERATOR_KEYS + _PERSON_KEYS + ("scene", "operator", "option"))),
     "object": (),
     "success": (),
 }
@@ -325,6 +325,7 @@ class Task:
         from . import bimanual, valve  # kind modules
 
         r = _Reader(path, raw)
+        self._option_tasks: dict[str, "Task"] = {}
         self.source = path
         self.raw = MappingProxyType(dict(raw))
         self.name = r.string("", "name")
@@ -421,6 +422,14 @@ class Task:
             if "scene" in cond and cond["scene"] not in self.scene_ranges:
                 raise ConfigError(path, f"conditions.{name}.scene", f"expected 'in' or 'out', got {cond['scene']!r}")
         self.impl.validate(self)
+        self.options, self.option_prior = _read_options(self, raw)
+        for name, cond in self.conditions.items():
+            if "option" in cond:
+                v = cond["option"]
+                if not self.options:
+                    raise ConfigError(path, f"conditions.{name}.option", "the task declares no [options]")
+                if v not in self.options and v != "alternate":
+                    raise ConfigError(path, f"conditions.{name}.option", f"expected one of {list(self.options) + ['alternate']}, got {v!r}")
 
     def __repr__(self) -> str:
         extra = f", overrides={dict(self.overrides)}" if self.overrides else ""
@@ -478,6 +487,31 @@ class Task:
         """sha256 (hex) of the task's table (file + overrides), without the top-level ``exclude`` keys."""
         raw = {k: v for k, v in _plain(self.raw).items() if k not in exclude}
         return hashlib.sha256(json.dumps([str(self.source), raw], sort_keys=True, default=str).encode()).hexdigest()
+
+    # -- options ----------------------------------------------------------------------------------
+
+    def option_task(self, name: str) -> "Task":
+        """The task as it is done with option ``name``: its ``[demonstrations]`` with the option's
+        parameters in place of the file's, without ``[options]`` (a plain task: its demonstrations,
+        scenes' parameters, the person's intent and success are those of that option)."""
+        if name not in self.options:
+            raise InputError(f"option: expected one of {list(self.options)}, got {name!r}")
+        cached = self._option_tasks.get(name)
+        if cached is None:
+            cached = self._option_tasks[name] = Task(self.source, _option_raw(self.raw, self.options[name]))
+            cached.overrides = self.overrides
+        return cached
+
+    def wanted_option(self, condition: str = "nominal", seed: int = 0) -> str | None:
+        """The option the operator wants in ``condition``: the condition's ``option``, or (a
+        condition without one, or ``option = "alternate"``) option ``seed mod n`` in the file's
+        order: each option in about half the seeds of an evaluation (its seeds are hashes, so half
+        on average; with ``--plain-seeds`` 0, 1, 2, ... exactly alternate). ``None``: no options."""
+        if not self.options:
+            return None
+        v = self.conditions.get(condition, {}).get("option", "alternate")
+        names = list(self.options)
+        return names[int(seed) % len(names)] if v == "alternate" else str(v)
 
     # -- scenes -----------------------------------------------------------------------------------
 
@@ -745,6 +779,66 @@ def _check_person(r: _Reader, name: str, settings: Mapping) -> None:
             raise ConfigError(r.path, f"{name}.{key}", f"expected a finite number >= 0, got {v!r}")
     if "engagement" in settings and settings["engagement"] not in ENGAGEMENT_POLICIES:
         raise ConfigError(r.path, f"{name}.engagement", f"expected one of {list(ENGAGEMENT_POLICIES)}, got {settings['engagement']!r}")
+
+
+def _option_raw(raw: Mapping, params: Mapping) -> dict:
+    """A task file's table for one option: ``params`` over ``[demonstrations]``, no ``[options]``,
+    no condition's ``option`` (the option task has one way to do the task)."""
+    sub = _plain(raw)
+    sub.pop("options", None)
+    sub["demonstrations"].update(copy.deepcopy(dict(params)))
+    for cond in sub.get("conditions", {}).values():
+        if isinstance(cond, dict):
+            cond.pop("option", None)
+    return sub
+
+
+def _read_options(task: "Task", raw: Mapping) -> tuple[dict[str, dict], np.ndarray]:
+    """The ``[options]`` table: one sub-table per option (in the file's order; the first wins a tie
+    of the prior), each with the ``[demonstrations]`` keys that differ for that option and an
+    optional ``prior`` (> 0, normalised over the options; default equal). Each option's task
+    (:meth:`Task.option_task`) is validated like a file, so a wrong value reads
+    ``<file>: options.<name>.<key>: <problem>``. Returns ({name: params}, prior (n,))."""
+    path = task.source
+    table = raw.get("options")
+    if table is None:
+        return {}, np.ones(0)
+    if not isinstance(table, Mapping):
+        raise ConfigError(path, "options", f"expected a table of options, got {table!r}")
+    if len(table) < 2:
+        raise ConfigError(path, "options", f"expected at least 2 options, got {list(table)}")
+    allowed = KEYS["demonstrations"] + tuple(getattr(task.impl, "KEYS", {}).get("demonstrations", ()))
+    options: dict[str, dict] = {}
+    prior = []
+    for name, params in table.items():
+        if name == "alternate":
+            raise ConfigError(path, f"options.{name}", "'alternate' is reserved (a condition's option by seed parity)")
+        if not isinstance(params, Mapping):
+            raise ConfigError(path, f"options.{name}", f"expected a table of demonstration parameters, got {params!r}")
+        params = dict(params)
+        p = params.pop("prior", 1.0)
+        if isinstance(p, bool) or not isinstance(p, (int, float)) or not (math.isfinite(p) and p > 0):
+            raise ConfigError(path, f"options.{name}.prior", f"expected a positive number, got {p!r}")
+        for key in params:
+            if key not in allowed:
+                raise ConfigError(path, f"options.{name}.{key}", f"not a demonstration parameter; valid: {sorted(allowed)}")
+            if key in ("count", "dt", "segments"):
+                raise ConfigError(path, f"options.{name}.{key}", "must be the same for every option (set it in [demonstrations])")
+        if not params:
+            raise ConfigError(path, f"options.{name}", "no demonstration parameter: the option would be the same as the others")
+        options[name] = params
+        prior.append(float(p))
+    for name, params in options.items():
+        try:
+            Task(path, _option_raw(raw, params))
+        except ConfigError as err:
+            field = err.field.split(".", 1)[1] if err.field.startswith("demonstrations.") else err.field
+            raise ConfigError(path, f"options.{name}.{field}", err.problem) from None
+    seen = {json.dumps(v, sort_keys=True) for v in options.values()}
+    if len(seen) < len(options):
+        raise ConfigError(path, "options", "two options have the same demonstration parameters")
+    prior_arr = np.asarray(prior, float)
+    return options, prior_arr / prior_arr.sum()
 
 
 def load_task(name_or_path: str | os.PathLike) -> Task:

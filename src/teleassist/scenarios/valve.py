@@ -44,8 +44,8 @@ def validate(task: "Task") -> None:
     if r.number("object", "stiction") < r.number("object", "coulomb"):
         raise ConfigError(task.source, "object.stiction", "must be >= object.coulomb")
     lo, hi = r.interval("demonstrations", "turn_deg")
-    if not 0 < lo <= hi < 360:
-        raise ConfigError(task.source, "demonstrations.turn_deg", "expected 0 < low <= high < 360")
+    if not (0 < lo <= hi < 360 or -360 < lo <= hi < 0):  # negative: the other way (closing)
+        raise ConfigError(task.source, "demonstrations.turn_deg", f"expected 0 < low <= high < 360 or -360 < low <= high < 0, got {[lo, hi]}")
     seg = r.vector("demonstrations", "segments", 7)
     if np.any(seg <= 0):
         raise ConfigError(task.source, "demonstrations.segments", "durations must be positive")
@@ -56,8 +56,8 @@ def validate(task: "Task") -> None:
     for name, cond in task.conditions.items():
         if "turn_deg" in cond:
             v = cond["turn_deg"]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v < 360:
-                raise ConfigError(task.source, f"conditions.{name}.turn_deg", f"expected an angle in (0, 360) degrees, got {v!r}")
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0 < abs(v) < 360):
+                raise ConfigError(task.source, f"conditions.{name}.turn_deg", f"expected a non-zero angle in (-360, 360) degrees, got {v!r}")
     for key in ("inertia", "handle_length"):
         if key in task.object:
             r.number("object", key, positive=True)

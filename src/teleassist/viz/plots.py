@@ -38,6 +38,7 @@ __all__ = [
     "plot_plan",
     "plot_stiffness",
     "plot_authority",
+    "plot_options",
     "plot_valve",
     "plot_log",
 ]
@@ -387,6 +388,49 @@ def plot_authority(
     return _save(fig, path)
 
 
+def plot_options(
+    t: Any,
+    option_p: Any,
+    path: str | os.PathLike,
+    names: Sequence[str] | None = None,
+    option: Any = None,
+    engaged: Any = None,
+    wanted: str | None = None,
+    decide: float = 0.9,
+    title: str = "Which option the operator wants (goal inference)",
+) -> Path:
+    """The posterior over the task's options over time: ``option_p (N, n)`` (each option's
+    probability, 0..1), the option the assistant plans with ``option (N,)`` (index; a thick line
+    along the top in that option's colour), ``engaged (N,)`` (False: no input, shaded), the
+    decision threshold ``decide`` (dashed) and the ``wanted`` option named in the title."""
+    option_p = _array(option_p, "option_p", 2, finite=False)
+    n, k = option_p.shape
+    t = _time(t, n)
+    names = list(names) if names else [f"option {i}" for i in range(k)]
+    fig, axes = _figure()
+    ax = axes[0][0]
+    if engaged is not None:
+        free = ~np.asarray(engaged).astype(bool).reshape(-1)
+        if free.shape == (n,):
+            _shade_dropouts(ax, t, ~free)
+    for i in range(k):
+        ax.plot(t, option_p[:, i], color=_HAND_COLORS[i % 4], lw=1.5, label=f"p({names[i]})")
+    if option is not None:
+        option = np.asarray(option, float).reshape(-1)
+        for i in range(k):
+            ax.plot(t, np.where(option == i, 1.04, np.nan), color=_HAND_COLORS[i % 4], lw=5, solid_capstyle="butt",
+                    label=f"planning with {names[i]}")
+    ax.axhline(decide, color="0.4", ls="--", lw=1, label=f"decided ({decide:g})")
+    ax.set_ylim(-0.05, 1.1)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("probability [0..1]")
+    ax.set_title(title + (f"; wanted: {wanted}" if wanted else ""))
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="center right", fontsize=9)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
 def plot_valve(
     t: Any,
     angle: Any,
@@ -450,7 +494,8 @@ def plot_log(log: Any, out_dir: str | os.PathLike, k_range: tuple[float, float] 
     Reads ``t`` and, when present: the plan's mean hand position ``plan_target`` (or ``plan_mean``)
     with ``plan_std`` or ``plan_cov`` (N, h, 3[, 3]) [m] against ``hand_pos`` -> ``plan.png``;
     ``stiffness (N, h, 3, 3)`` [N/m] -> ``stiffness.png``; ``authority`` with ``link_up`` ->
-    ``authority.png``; ``<name>_angle`` of each valve -> ``<name>_angle.png`` (target: the header's
+    ``authority.png``; ``option_p (N, n)`` with ``option`` and the header's ``options`` ->
+    ``options.png``; ``<name>_angle`` of each valve -> ``<name>_angle.png`` (target: the header's
     ``target_turn`` [rad] added to the initial angle). ``h`` hands: see :mod:`teleassist.viz.logdata`.
     """
     out = Path(out_dir)
@@ -480,6 +525,10 @@ def plot_log(log: Any, out_dir: str | os.PathLike, k_range: tuple[float, float] 
     if authority is not None:
         names = _controlled(log, authority, hands, "authority")[1] if authority.ndim > 1 else None
         written.append(plot_authority(t, authority, out / "authority.png", link_up=logdata.get(log, "link_up"), hand_names=names))
+    option_p = logdata.get(log, "option_p")
+    if option_p is not None and option_p.ndim == 2:
+        written.append(plot_options(t, option_p, out / "options.png", names=header.get("options"), option=logdata.get(log, "option"),
+                                    engaged=logdata.get(log, "engaged"), wanted=header.get("option_wanted") or None))
     for key in logdata.keys_of(log):
         value = logdata.get(log, key)
         if key.endswith("_angle") and value is not None and value.ndim == 1:

@@ -109,6 +109,11 @@ class ReplayScene:
     planned_path: np.ndarray | None = None
     frames: Mapping[str, np.ndarray] = field(default_factory=dict)
     title: str = "teleassist replay"
+    #: a task with options: their names, the option planned with ``option (N,)`` (index) and the
+    #: posterior ``option_p (N, n)``: shown in the legend as the replay plays
+    option_names: tuple[str, ...] = ()
+    option: np.ndarray | None = None
+    option_p: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         t = np.asarray(self.t, dtype=float)
@@ -263,7 +268,15 @@ def scene_from_log(log: Any, robot: Any = None, objects: Sequence[Any] | None = 
         if isinstance(pose, pin.SE3):
             frames[obj.name] = pose.homogeneous
     title = " ".join(str(header[k]) for k in ("task", "mode") if header.get(k))
+    option, option_p = logdata.get(log, "option"), logdata.get(log, "option_p")
+    names = tuple(header.get("options") or ())
+    if option is None or option_p is None or option_p.ndim != 2 or option_p.shape[1] != len(names):
+        option = option_p = None
+        names = ()
     return ReplayScene(
+        option_names=names,
+        option=None if option is None else np.asarray(option, float).reshape(-1),
+        option_p=None if option_p is None else np.asarray(option_p, float),
         t=t,
         bodies=tuple(bodies),
         hand_names=hands,
@@ -627,8 +640,16 @@ _SEEK_JS = """
 (function () {
   var t0 = parseFloat(document.body.dataset.t0 || "0");
   var label = document.getElementById("replay-time");
+  var optionLabel = document.getElementById("replay-option");
+  var options = optionLabel ? JSON.parse(optionLabel.dataset.options) : null;
   function show() {
-    if (label) { label.textContent = "t = " + (t0 + viewer.animator.time).toFixed(2) + " s"; }
+    var now = t0 + viewer.animator.time;
+    if (label) { label.textContent = "t = " + now.toFixed(2) + " s"; }
+    if (options) {
+      var i = 0;
+      while (i + 1 < options.t.length && options.t[i + 1] <= now) { i++; }
+      optionLabel.textContent = options.text[i];
+    }
   }
   setInterval(show, 100);
   if (replayCamera) {
@@ -724,6 +745,18 @@ def _legend_html(scene: ReplayScene) -> str:
             f'<br><span class="sw" style="background:#{_COMMAND_COLOR:06x}"></span>'
             "operator command (hidden while the link is down)"
         )
+    if scene.option is not None and scene.option_p is not None:
+        # the option planned with and its probability, 10 times a second (read by _SEEK_JS)
+        import json
+
+        rows = _sample_indices(scene.t, 10.0)
+        texts = []
+        for r in rows:
+            i = int(scene.option[r]) if np.isfinite(scene.option[r]) else 0
+            ps = ", ".join(f"{n} {scene.option_p[r, j]:.2f}" for j, n in enumerate(scene.option_names))
+            texts.append(f"option: {scene.option_names[i]} (p: {ps})")
+        data = _html.escape(json.dumps({"t": [round(float(scene.t[r]), 3) for r in rows], "text": texts}), quote=True)
+        parts.append(f'<br><span id="replay-option" data-options="{data}">{_html.escape(texts[0])}</span>')
     parts.append("<br>open at a time: add #t=SECONDS to the address")
     return '<div id="replay-info">' + "".join(parts) + "</div>"
 

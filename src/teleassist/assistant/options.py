@@ -1,0 +1,164 @@
+"""Goal inference over a task's options: which way the operator wants the task done.
+
+A task with options (the valve opened or closed, the box carried to the left or to the right place)
+has one TP-GMM per option (:attr:`TaskModel.option_models`). The assistant keeps a posterior
+``p(o | commands)`` over the options, updated at every control tick from the operator's commanded
+hand positions ``x_op`` (after indexing: where the operator's command sends the hands) by recursive
+Bayes:
+
+    log p_t(o) = log p_{t-1}(o) + w_t · min(0, max(ℓ_t(o) − max_o' ℓ_t(o'), −ℓ_max) + δ),   normalised,
+
+    ℓ_t(o) = log Σ_{k ∈ W(φ)} π_k N(x_op | μ_k^(o), Σ_k^(o) + σ_obs² I)
+
+the likelihood of ``x_op`` under option o's components (position marginal, product over frames,
+in the world) whose time centres lie in a window ``W(φ) = [φ − back, φ + ahead]`` around the
+task's phase (the operator may lead or lag the model), equal weights in the window.
+
+* ``w_t = (dt / τ_e) · (1 − ρ)``: every tick's likelihood counts ``dt / τ_e`` times (the commands at
+  1 kHz are far from independent: one correlation time ``τ_e`` = 0.1 s counts as one observation),
+  less for a device at rest (rest level ρ, :mod:`teleassist.assistant.operator_input`: a hand left
+  on a still device says nothing about what the operator wants).
+* ``δ`` = 1 nat: a dead zone, differences smaller than that do not count (the options' models of a
+  shared motion, fitted on different data, differ by a fraction of a nat there).
+* ``ℓ_max`` = 4 nats bounds what one observation can do (one wild command moves the log odds by at
+  most 4 × dt/τ_e per tick: 40 nats/s), ``σ_obs`` = 1 cm (device noise, tremor) keeps the
+  likelihood finite where the demonstrations spread by millimetres.
+* Floor: no option falls below ``floor`` = 1 % (log odds bounded by ±4.6), so the posterior can
+  change its mind within a bounded time when the operator does (about 0.2 s of clear evidence).
+* Only ticks with the link up and the clutch held count; otherwise the posterior is kept as it is
+  (no forgetting towards the prior: an operator who chose and let go does not want the robot to
+  change its mind while it finishes the chosen option).
+
+The assistant plans with the *active* option: the prior's most likely one (ties: the first in the
+task file's order) until another option's probability reaches ``decide`` = 0.9, then that one (a
+hysteresis: at 50/50 nothing chatters). Blending the options' plans is not done: the options are
+mutually exclusive (+90° and −90° average to a valve left where it was; a box carried half way).
+Autonomous mode has no commands: it does the prior's option.
+
+Where the options are the same motion (the approach and grasp of both valve options, the grasp of
+both box options) their components coincide (the options' demonstrations are made in the same
+scenes, :meth:`Task.option_task`), ℓ is the same and the posterior does not move: it moves where
+the operator's commands follow one option's demonstrations and not the other's.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import numpy as np
+
+from ..frames import Frame
+
+__all__ = ["OptionPosterior"]
+
+
+class OptionPosterior:
+    """The posterior over a model's options (mutable state of one run).
+
+    Args:
+        models: the options' plain :class:`~teleassist.assistant.model.TaskModel` (same hands).
+        prior: (n,) prior probabilities (normalised here).
+        control_dt: the tick's period [s].
+        evidence_time: τ_e [s], see the module docstring; max_evidence: ℓ_max [nats]; margin: δ [nats];
+        floor: smallest probability of an option; decide: the probability at which the active
+        option changes; obs_std: σ_obs [m]; window: (back, ahead) of the phase window.
+    """
+
+    def __init__(
+        self,
+        models: Sequence,
+        prior: np.ndarray | None,
+        control_dt: float,
+        evidence_time: float = 0.1,
+        max_evidence: float = 4.0,
+        floor: float = 0.01,
+        decide: float = 0.9,
+        obs_std: float = 0.01,
+        margin: float = 1.0,
+        window: tuple[float, float] = (0.05, 0.15),
+    ) -> None:
+        self.models = list(models)
+        n = len(self.models)
+        p = np.full(n, 1.0 / n) if prior is None or len(prior) != n else np.asarray(prior, float) / np.sum(prior)
+        self.log_prior = np.log(p)
+        self.dt = float(control_dt)
+        self.evidence_time = float(evidence_time)
+        self.max_evidence = float(max_evidence)
+        self.floor = float(floor)
+        self.decide = float(decide)
+        self.obs_std = float(obs_std)
+        self.margin = float(margin)
+        self.window = (float(window[0]), float(window[1]))
+        self.D = 3 * len(self.models[0].hands)
+        self._components: list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None
+        self.reset()
+
+    @property
+    def n(self) -> int:
+        return len(self.models)
+
+    def reset(self) -> None:
+        self.logp = self.log_prior - _logsumexp(self.log_prior)
+        self.active = int(np.argmax(self.logp))  # ties: the first (np.argmax)
+        self.loglik = np.zeros(self.n)  # the last tick's evidence min(0, ℓ(o) − max ℓ + δ) [nats] (0: none)
+        self.evidence = False  # whether the last tick counted
+
+    @property
+    def p(self) -> np.ndarray:
+        """(n,) the options' probabilities."""
+        return np.exp(self.logp)
+
+    def set_frames(self, frames: Sequence[Frame]) -> None:
+        """The scene's frames: the options' components in the world (position marginal), with
+        σ_obs² I added, as (means (K, D) [m], precisions (K, D, D) [1/m²], log-normalisers (K,))."""
+        comps = []
+        for m in self.models:
+            means, covs = m.tpgmm.in_world(frames)
+            S = covs[:, : self.D, : self.D] + self.obs_std**2 * np.eye(self.D)
+            P = np.linalg.inv(S)
+            logdet = np.linalg.slogdet(S)[1]
+            comps.append((means[:, : self.D].copy(), 0.5 * (P + np.swapaxes(P, -1, -2)), -0.5 * (logdet + self.D * math.log(2 * math.pi))))
+        self._components = comps
+
+    def log_likelihoods(self, x: np.ndarray, phase: float) -> np.ndarray:
+        """ℓ(o) (n,) [nats] of the commanded hand positions ``x`` (D,) [m] at phase φ."""
+        if self._components is None:
+            raise RuntimeError("OptionPosterior.set_frames(...) must be called first")
+        lo, hi = phase - self.window[0], phase + self.window[1]
+        out = np.empty(self.n)
+        for i, (m, (means, P, c)) in enumerate(zip(self.models, self._components)):
+            ks = np.flatnonzero((m.time_mean >= lo) & (m.time_mean <= hi))
+            if ks.size == 0:  # (a window between two components' centres) the nearest in time
+                ks = np.array([int(np.argmin(np.abs(m.time_mean - phase)))])
+            d = x[None, :] - means[ks]
+            q = np.einsum("ki,kij,kj->k", d, P[ks], d)
+            out[i] = _logsumexp(c[ks] - 0.5 * q) - math.log(ks.size)
+        return out
+
+    def update(self, x: np.ndarray | None, phase: float, weight: float = 1.0) -> np.ndarray:
+        """One tick: ``x`` the operator's commanded hand positions (D,) [m], ``None`` when there is
+        no input (link down, clutch released): the posterior is kept. ``weight`` ∈ [0, 1] scales the
+        tick's evidence (1 − the device's rest level). Returns the probabilities (n,)."""
+        self.evidence = x is not None and weight > 0 and self.n > 1
+        if not self.evidence:
+            self.loglik = np.zeros(self.n)
+            return self.p
+        ll = self.log_likelihoods(np.asarray(x, float), phase)
+        d = np.minimum(np.maximum(ll - ll.max(), -self.max_evidence) + self.margin, 0.0)
+        self.loglik = d
+        s = self.logp + (self.dt / self.evidence_time) * float(weight) * d
+        s -= _logsumexp(s)
+        s = np.maximum(s, math.log(self.floor))  # the floor, then renormalised (≤ floor stays ≈ floor)
+        self.logp = s - _logsumexp(s)
+        p = self.p
+        best = int(np.argmax(p))
+        if best != self.active and p[best] >= self.decide:
+            self.active = best
+        return p
+
+
+def _logsumexp(a: np.ndarray) -> float:
+    a = np.asarray(a, float)
+    m = float(np.max(a))
+    return m + math.log(float(np.sum(np.exp(a - m))))

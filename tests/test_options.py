@@ -1,0 +1,177 @@
+"""Tasks with options: the loader, the posterior over the options (goal inference), one closed loop.
+
+Tolerances are stated where they are asserted; the evaluation over seeds is
+``teleassist evaluate valve_options`` / ``box_options`` (numbers in the issue-12 options note).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from teleassist.assistant.options import OptionPosterior
+from teleassist.errors import ConfigError
+from teleassist.scenarios import load_task
+from teleassist.scenarios.task import tasks_dir
+
+DT = 1e-3
+
+
+class _FakeGMM:
+    """A TP-GMM stand-in: components already in the world (``in_world`` ignores the frames)."""
+
+    def __init__(self, means: np.ndarray, std: float) -> None:
+        K, D = means.shape
+        self.means = np.hstack([means, np.zeros((K, D))])
+        self.covs = np.tile(np.eye(2 * D) * std**2, (K, 1, 1))
+
+    def in_world(self, frames):
+        return self.means, self.covs
+
+
+class _FakeModel:
+    def __init__(self, means: np.ndarray, times: np.ndarray, std: float = 0.01) -> None:
+        self.hands = ("right",)
+        self.time_mean = times
+        self.tpgmm = _FakeGMM(means, std)
+
+
+def _two_options():
+    """Option A goes up (+z) after a shared approach, option B down (−z): 11 components each, the
+    first 5 (φ < 0.45) the same for both (a shared approach and grasp)."""
+    times = np.linspace(0.05, 0.95, 11)
+    shared = np.stack([np.array([0.4 - 0.04 * k, -0.2, -0.1]) for k in range(5)])
+    turn = np.array([0.0, 0.0, 1.0])
+    last = shared[-1]
+    up = np.stack([last + 0.02 * (k + 1) * turn for k in range(6)])
+    down = np.stack([last - 0.02 * (k + 1) * turn for k in range(6)])
+    A = _FakeModel(np.vstack([shared, up]), times)
+    B = _FakeModel(np.vstack([shared, down]), times)
+    return A, B, times, shared, up, down
+
+
+def _posterior(prior=None):
+    A, B, times, shared, up, down = _two_options()
+    post = OptionPosterior([A, B], prior, DT)
+    post.set_frames([])
+    return post, times, shared, up, down
+
+
+def _drive(post, path: np.ndarray, phases: np.ndarray, noise: float, rng) -> tuple[np.ndarray, np.ndarray]:
+    """Feed commanded positions along ``path`` (T, 3) at ``phases`` (T,) with white noise [m]."""
+    p = np.empty((path.shape[0], post.n))
+    active = np.empty(path.shape[0], int)
+    for i, (x, ph) in enumerate(zip(path, phases)):
+        p[i] = post.update(x + rng.normal(0.0, noise, 3), ph)
+        active[i] = post.active
+    return p, active
+
+
+def _segment(a: np.ndarray, b: np.ndarray, T: int) -> np.ndarray:
+    s = np.linspace(0.0, 1.0, T)[:, None]
+    return a[None] + s * (b - a)[None]
+
+
+def test_posterior_picks_each_option_from_its_motion():
+    """A's motion (up after the shared part) gives p(A) ≥ 0.9 and A active within 0.5 s of the
+    first move away from the shared components; B's motion the same for B. The shared part (1 s
+    along the common components, 2 mm noise) leaves the posterior at the prior within 0.05."""
+    for which, target in ((0, "up"), (1, "down")):
+        post, times, shared, up, down = _posterior()
+        rng = np.random.default_rng(which)
+        approach = _segment(shared[0], shared[-1], 1000)
+        p, _ = _drive(post, approach, np.linspace(0.05, 0.45, 1000), 0.002, rng)
+        assert np.max(np.abs(p[:, 0] - 0.5)) <= 0.05, "the shared motion must not decide"
+        end = (up if target == "up" else down)[-1]
+        turn = _segment(shared[-1], end, 1500)  # 0.12 m in 1.5 s
+        p, active = _drive(post, turn, np.linspace(0.45, 0.95, 1500), 0.002, rng)
+        decided = np.flatnonzero(p[:, which] >= 0.9)
+        assert decided.size and decided[0] * DT <= 0.5, f"option {which}: p ≥ 0.9 after {decided[:1] * DT} s"
+        assert active[-1] == which and p[-1, which] >= 0.98
+
+
+def test_posterior_changes_its_mind_and_ignores_no_input():
+    """Decided for A, then B's motion: B within 0.5 s (the 1 % floor bounds the evidence needed);
+    ticks without input (clutch released, link down) leave the posterior as it was (exactly)."""
+    post, times, shared, up, down = _posterior()
+    rng = np.random.default_rng(3)
+    _drive(post, _segment(shared[-1], up[2], 500), np.full(500, 0.6), 0.002, rng)
+    assert post.active == 0 and post.p[0] >= 0.98
+    assert post.p.min() >= 0.0099  # the floor
+    before = post.p.copy()
+    for _ in range(2000):
+        post.update(None, 0.6)
+    assert np.array_equal(post.p, before) and post.active == 0
+    p, active = _drive(post, _segment(shared[-1], down[2], 500), np.full(500, 0.6), 0.002, rng)
+    switched = np.flatnonzero(active == 1)
+    assert switched.size and switched[0] * DT <= 0.5
+
+
+def test_posterior_prior_and_tie_break():
+    """Without evidence the active option is the prior's most likely; a tie goes to the first."""
+    post, *_ = _posterior()
+    assert post.active == 0 and np.allclose(post.p, 0.5)
+    post, *_ = _posterior(np.array([1.0, 3.0]))
+    assert post.active == 1 and np.allclose(post.p, [0.25, 0.75])
+
+
+def test_option_tasks_load():
+    v = load_task("valve_options")
+    assert list(v.options) == ["open", "close"] and np.allclose(v.option_prior, 0.5)
+    assert v.option_task("close").demo["turn_deg"] == [-100.0, -80.0]
+    assert [v.wanted_option("nominal", s) for s in range(4)] == ["open", "close", "open", "close"]
+    assert v.wanted_option("want_close", 0) == "close"
+    b = load_task("box_options")
+    assert list(b.options) == ["left", "right"] and b.option_task("right").demo["shift"] == [0.0, -0.1]
+    assert not load_task("valve_turn").options and load_task("valve_turn").wanted_option() is None
+
+
+def _variant(tmp_path: Path, text: str, replace: tuple[str, str] | None = None, name: str = "valve_options") -> Path:
+    src = (tasks_dir() / f"{name}.toml").read_text()
+    if replace is not None:
+        assert replace[0] in src
+        src = src.replace(*replace)
+    p = tmp_path / "t.toml"
+    p.write_text(src + text)
+    return p
+
+
+@pytest.mark.parametrize(
+    "replace, extra, match",
+    [
+        (("[options.close]\nturn_deg = [-100.0, -80.0]\n", ""), "", r"t\.toml: options: expected at least 2 options"),
+        (("turn_deg = [-100.0, -80.0]", "turn_deg = [-100.0, 80.0]"), "", r"t\.toml: options\.close\.turn_deg: expected 0 < low"),
+        (("turn_deg = [-100.0, -80.0]", "turn_dg = [-100.0, -80.0]"), "", r"t\.toml: options\.close\.turn_dg: not a demonstration parameter"),
+        (("turn_deg = [-100.0, -80.0]", "turn_deg = [-100.0, -80.0]\nprior = -1"), "", r"t\.toml: options\.close\.prior: expected a positive"),
+        (("turn_deg = [-100.0, -80.0]", "turn_deg = [80.0, 100.0]"), "", r"t\.toml: options: two options have the same"),
+        (("turn_deg = [-100.0, -80.0]", "turn_deg = [-100.0, -80.0]\ncount = 3"), "", r"t\.toml: options\.close\.count: must be the same"),
+        (('want_close = { option = "close" }', 'want_close = { option = "shut" }'), "", r"t\.toml: conditions\.want_close\.option: expected one of"),
+    ],
+)
+def test_option_loader_errors(tmp_path, replace, extra, match):
+    with pytest.raises(ConfigError, match=match):
+        load_task(_variant(tmp_path, extra, replace))
+
+
+def test_option_condition_without_options_is_an_error(tmp_path):
+    p = _variant(tmp_path, "", ('other_intent = { turn_deg = 120.0, operator = "scripted" }', 'other_intent = { option = "open" }'), "valve_turn")
+    with pytest.raises(ConfigError, match=r"t\.toml: conditions\.other_intent\.option: the task declares no \[options\]"):
+        load_task(p)
+
+
+@pytest.mark.slow
+def test_closed_loop_operator_closes_the_valve():
+    """Shared mode, the reacting person wants to close (−90°) while the prior's option is open:
+    the posterior switches, the valve is closed within the task's 15°, and the decision comes
+    within 1 s of the person's first motion towards closing."""
+    from teleassist.scenarios.runner import run_trial
+
+    trial = run_trial("valve_options", "shared", 0, "want_close")
+    m = trial.metrics
+    assert m["option_wanted"] == "close" and m["option_chosen"] == "close"
+    assert m["option_done"], m
+    assert m["final_angle_deg"] < -75.0
+    assert math.isfinite(m["time_to_decision"]) and m["time_to_decision"] <= 1.0
