@@ -145,3 +145,26 @@ def test_a_process_worker_is_primed_before_the_first_tick(valve, talos, valve_mo
         assert abs(a.plan.t0 - 0.010) < 1e-12 and a.plan_state == PLAN_FRESH
     finally:
         a.close()
+
+
+def test_a_device_coming_to_rest_lowers_the_authority_without_a_step(valve, talos, valve_model):
+    """Shared mode, the robot held at its start posture, an engaged device held still 3 cm from
+    the hand: after the rest time (0.3 s) Σ_op grows by up to 1e4 within 0.2 s. The authority
+    falls to below a tenth of what it was, but by at most 3 % of its value per tick (the operator's
+    precision is low-passed over 50 ms: ≤ 2 % a tick; its covariance low-pass gave −47 % in one)."""
+    from teleassist.sim.operators import HandCommand, OperatorCommand
+
+    a = _assistant(valve, talos, valve_model)
+    a.set_mode("shared")
+    q, v = talos.q_default.copy(), np.zeros(talos.nv)
+    hand = a.hand_state(q, v)[:3]
+    cmd = OperatorCommand.with_variance(0.0, {"right": HandCommand(hand + np.array([0.0, 0.0, 0.03]))}, 1e-6)
+    auth = []
+    for k in range(800):
+        out = a.step(k * 1e-3, q, v, cmd)
+        auth.append(float(out.internals["authority"]))
+    auth = np.array(auth)
+    before, after = auth[200:300].mean(), auth[-1]  # engaged and moving-free, then fully at rest
+    assert before > 0.05 and after < 0.1 * before
+    rel = np.abs(np.diff(auth[300:])) / np.maximum(auth[300:-1], 1e-12)
+    assert rel.max() <= 0.03

@@ -151,7 +151,7 @@ class Assistant:
         self._handover = None
         self.reader = OperatorReader(model.hands, self.control_dt, reindex=mode == "shared", **dict(device or {}))
         self.orientation_gains = (float(orientation_stiffness), float(orientation_damping))
-        self.operator_trust_time = 0.05  # [s] low-pass of Σ_op
+        self.operator_trust_time = 0.05  # [s] low-pass of Σ_op⁻¹
         self._trust_alpha = min(1.0, self.control_dt / self.operator_trust_time)
         self.loads = LoadCompensation(robot, self.hands, model.load_compensation, self.control_dt)
         # orientation of each hand held at the default posture's
@@ -220,7 +220,7 @@ class Assistant:
         self._previous_plan: Plan | None = None
         self._plan_tick = 0
         self._replan_time = 0.0
-        self._Sigma_op: np.ndarray | None = None
+        self._P_op: np.ndarray | None = None  # low-passed operator precision Σ_op⁻¹
         self._last_grasp: dict[str, bool] = {}
         self.loads.reset()
 
@@ -472,15 +472,20 @@ class Assistant:
         op = self.reader.read(command, zeta, self.K_op, self.D_op, self.model.operator_variance)
         u_op, Sigma_op, op_grasp = op.u, op.Sigma, op.grasp
         if Sigma_op is not None:
-            # the operator's trust may change at once (a device at rest, a new variance): low-passed
-            # over operator_trust_time, so the authority (and the command) does not step
-            if self._Sigma_op is None:
-                self._Sigma_op = np.array(Sigma_op, dtype=float)
+            # the operator's trust may change at once (a device coming to rest multiplies Σ_op by up
+            # to 1e4 within 0.2 s; a new variance): its *precision* Σ_op⁻¹, the quantity the product
+            # of Gaussians adds, is low-passed over operator_trust_time, so the authority changes by
+            # at most ~control_dt / operator_trust_time of itself per tick (a low-pass of Σ_op itself
+            # let a 51× step halve the authority in one tick: a 9.7 N·m torque step). The first
+            # tick of an input takes it whole: the arbiter's clutch / link ramp brings it in.
+            P_op = np.linalg.inv(Sigma_op)
+            if self._P_op is None:
+                self._P_op = P_op
             else:
-                self._Sigma_op += self._trust_alpha * (Sigma_op - self._Sigma_op)
-            Sigma_op = self._Sigma_op
+                self._P_op += self._trust_alpha * (P_op - self._P_op)
+            Sigma_op = np.linalg.inv(self._P_op)
         else:
-            self._Sigma_op = None
+            self._P_op = None
         if op.position is not None:
             self.last_op_position = op.position
 
