@@ -47,7 +47,7 @@ from .options import OptionPosterior
 from .phase import Phase
 from .planner import Plan, Planner
 from ..threads import pin_blas_threads
-from .worker import PlanJob, PlanResult, make_handover
+from .worker import PlanJob, PlanResult, make_handover, prime
 
 _log = logging.getLogger("teleassist.assistant")
 
@@ -153,15 +153,22 @@ class Assistant:
         self._handover = None
         self.reader = OperatorReader(model.hands, self.control_dt, reindex=mode == "shared", **dict(device or {}))
         self.orientation_gains = (float(orientation_stiffness), float(orientation_damping))
-        self.operator_trust_time = 0.05  # [s] low-pass of Σ_op
+        self.operator_trust_time = 0.05  # [s] low-pass of Σ_op⁻¹
         self._trust_alpha = min(1.0, self.control_dt / self.operator_trust_time)
         self.loads = LoadCompensation(robot, self.hands, model.load_compensation, self.control_dt)
         # orientation of each hand held at the default posture's
         pin.forwardKinematics(robot.model, self.data, robot.q_default)
         self.rotation_ref = [robot.hand_placement(self.data, h).rotation.copy() for h in self.hands]
+        self._warm = bool(warm_up)
         if warm_up:
             self._warm_up(solver)
         self.reset()
+
+    def _warm_job(self) -> PlanJob:
+        """A throw-away plan job (identity frames, the default posture at rest) to prime a worker."""
+        eye = [Frame.from_pose(np.eye(3), np.zeros(3), layout=self.model.layout, name=n) for n in self.model.frame_names]
+        zeta = self.hand_state(self.robot.q_default, np.zeros(self.robot.model.nv))
+        return PlanJob(0.0, eye, zeta, 0.0, 1.0, 0.95)
 
     def _warm_up(self, solver: str | None) -> None:
         """One QP step and one plan on throw-away objects (this assistant's state untouched)."""
@@ -204,6 +211,8 @@ class Assistant:
         self.tick = 0
         self.close()  # a result in flight belongs to the old run
         self._handover = make_handover(self.planner_worker, self.planner, self.planner_latency, self._blas_threads)
+        if self.planner_worker != "sync" and self._warm:
+            prime(self._handover, self._warm_job())  # the worker's first plans on time in a paced loop
         self.plan_state = PLAN_FRESH
         self.last_plan_compute_time = float("nan")  # [s] wall time of the last plan's computation
         self.plan: Plan | None = None
@@ -221,7 +230,7 @@ class Assistant:
         self._previous_plan: Plan | None = None
         self._plan_tick = 0
         self._replan_time = 0.0
-        self._Sigma_op: np.ndarray | None = None
+        self._P_op: np.ndarray | None = None  # low-passed operator precision Σ_op⁻¹
         self._last_grasp: dict[str, bool] = {}
         self.loads.reset()
 
@@ -492,15 +501,20 @@ class Assistant:
         op = self.reader.read(command, zeta, self.K_op, self.D_op, self.model.operator_variance)
         u_op, Sigma_op, op_grasp = op.u, op.Sigma, op.grasp
         if Sigma_op is not None:
-            # the operator's trust may change at once (a device at rest, a new variance): low-passed
-            # over operator_trust_time, so the authority (and the command) does not step
-            if self._Sigma_op is None:
-                self._Sigma_op = np.array(Sigma_op, dtype=float)
+            # the operator's trust may change at once (a device coming to rest multiplies Σ_op by up
+            # to 1e4 within 0.2 s; a new variance): its *precision* Σ_op⁻¹, the quantity the product
+            # of Gaussians adds, is low-passed over operator_trust_time, so the authority changes by
+            # at most ~control_dt / operator_trust_time of itself per tick (a low-pass of Σ_op itself
+            # let a 51× step halve the authority in one tick: a 9.7 N·m torque step). The first
+            # tick of an input takes it whole: the arbiter's clutch / link ramp brings it in.
+            P_op = np.linalg.inv(Sigma_op)
+            if self._P_op is None:
+                self._P_op = P_op
             else:
-                self._Sigma_op += self._trust_alpha * (Sigma_op - self._Sigma_op)
-            Sigma_op = self._Sigma_op
+                self._P_op += self._trust_alpha * (P_op - self._P_op)
+            Sigma_op = np.linalg.inv(self._P_op)
         else:
-            self._Sigma_op = None
+            self._P_op = None
         if op.position is not None:
             self.last_op_position = op.position
         if self.options is not None:
