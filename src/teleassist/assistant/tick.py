@@ -228,6 +228,9 @@ class Assistant:
         # the model yielded to the operator with the object held: until the release, the phase
         # holds, the goal follows the operator and the gripper changes only on the operator's request
         self.yielded = False
+        self._bump = None  # bumpless transfer when the operator's input ends: (jump [m/s²], ticks left)
+        self._had_input = False
+        self._last_u: np.ndarray | None = None
         self._K_exec: np.ndarray | None = None  # the executed (rate-limited) stiffness [1/s²]
         self._D_exec: np.ndarray | None = None
         self._previous_plan: Plan | None = None
@@ -355,6 +358,22 @@ class Assistant:
         if self.yielded or (self.disagreement.yielding and self.gripper.closed):
             return self.phase
         return self.gripper.phase_limit
+
+    def _bumpless(self, u: np.ndarray, has_input: bool) -> np.ndarray:
+        """Shared mode: when the operator's input ends (clutch released, link down) its share of the
+        command (Λ (u_op − û), large while the model yields to it) would vanish in one tick; the jump
+        ``u_last − u`` is added back and faded out linearly over the arbiter's clutch ramp time
+        (0.1 s: the command moves by a hundredth of it per tick). [m/s²]"""
+        if self._had_input and not has_input and self._last_u is not None:
+            n = max(1, int(round(self.arbiter.clutch_ramp_time / self.control_dt)))
+            self._bump = (self._last_u - u, n, n)
+        if self._bump is not None:
+            jump, left, n = self._bump
+            u = u + jump * (left / n)
+            self._bump = (jump, left - 1, n) if left > 1 else None
+        self._had_input = has_input
+        self._last_u = u.copy()
+        return u
 
     def _install_plan(self, plan: Plan) -> None:
         """Make ``plan`` the newest; the command it replaces is cross-faded out (plan_command)."""
@@ -581,6 +600,8 @@ class Assistant:
             u = fusion.u
             K_exec = self.K_op if self.mode == "teleop" else K
             authority = fusion.authority_level
+            if self.mode == "shared":
+                u = self._bumpless(u, u_op is not None)
 
         # gripper: the model's phase in autonomous mode; the operator's flags where it gives them
         # the gripper changes only where the demonstrations were (within progress_tolerance[1]);
