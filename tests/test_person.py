@@ -143,3 +143,59 @@ def test_shared_mode_finishes_with_a_resting_engaged_device(valve, talos, valve_
     assert trial.log["engaged"].all()
     rest = trial.log["operator_rest"]
     assert np.mean(rest > 0.99) > 0.8  # read as a weak vote most of the run
+
+
+def test_a_person_who_took_over_gives_the_robot_its_patience_at_the_next_goal():
+    """Episodic intervention: the robot does not move towards goal A, the person takes over and
+    drives it there; then the robot moves on to goal B by itself 0.5 s later (within the 1 s
+    patience): the person launches no movement of its own towards B and lets go of the clutch."""
+    A, B = np.array([0.45, -0.2, 0.0]), np.array([0.45, -0.1, 0.0])
+    op = ReactingOperator(
+        [Goal({"right": A}, None, 0.01), Goal({"right": B}, None, 0.01)], rng=np.random.default_rng(0), delay=0.2, patience=1.0
+    )
+    op.expect_assistance(True)
+    start = np.array([0.4, -0.2, 0.0])
+    x, own, offset, anchor, t_A = start.copy(), start.copy(), np.zeros(3), None, None
+    engaged = []
+    for k in range(int(6.0 / DT)):
+        t = k * DT
+        v = np.zeros(3)
+        if t_A is None and op.goal_index >= 1:
+            t_A, base = t, x.copy()  # goal A seen reached: 0.5 s later the robot moves on to B in 1 s
+        if t_A is not None:
+            s = min(max((t - t_A - 0.5) / 1.0, 0.0), 1.0)
+            own = base - offset + (10 * s**3 - 15 * s**4 + 6 * s**5) * (B - base)
+            v = (30 * s**2 - 60 * s**3 + 30 * s**4) * (B - base) if 0.0 < s < 1.0 else np.zeros(3)
+        cmd = op.command(t, _Obs(t, x[None].copy(), v[None]))
+        d = cmd.hands["right"].position
+        if cmd.engaged and anchor is None:
+            anchor = d.copy()
+        if not cmd.engaged and anchor is not None:
+            offset, anchor = offset + d - anchor, None  # indexed device: the offset stays where it was
+        x = own + offset + (d - anchor if anchor is not None else 0.0)
+        engaged.append(cmd.engaged)
+    assert op.takeovers == 1  # it did take over for A
+    towards_B = [e for e in op.events if e[1].startswith("submovement") and e[2] == 1]
+    assert towards_B == []  # and made no movement of its own towards B
+    assert op.finished(6.0) and not engaged[-1]  # B reached by the robot, clutch released
+    assert np.linalg.norm(x - B) < 0.01
+
+
+def test_the_patience_for_a_goal_starts_when_the_previous_one_is_done():
+    """The hand waits at A for its grasp (made at 0.9 s, seen at 1.1 s: within the 1 s patience),
+    then the robot moves on to B at 1.5 s (seen at 1.7 s). The person was unhappy about the grasp,
+    not about B: its patience for B starts at 1.1 s, so it never takes over (it took over at 1.2 s
+    when the wait for the grasp was charged to B)."""
+    A, B = np.array([0.45, -0.2, 0.0]), np.array([0.45, -0.1, 0.0])
+    op = ReactingOperator(
+        [Goal({"right": A}, True, 0.01), Goal({"right": B}, None, 0.01)], rng=np.random.default_rng(0), delay=0.2, patience=1.0,
+        perception_noise=0.0, depth_noise=0.0,
+    )
+    op.expect_assistance(True)
+    for k in range(int(4.0 / DT)):
+        t = k * DT
+        s = min(max((t - 1.5) / 1.0, 0.0), 1.0)
+        x = A + (10 * s**3 - 15 * s**4 + 6 * s**5) * (B - A)
+        v = (30 * s**2 - 60 * s**3 + 30 * s**4) * (B - A) if 0.0 < s < 1.0 else np.zeros(3)
+        op.command(t, _Obs(t, x[None], v[None], {"right": "valve" if t >= 0.9 else None}))
+    assert op.takeovers == 0 and op.submovements == 0 and op.finished(4.0)

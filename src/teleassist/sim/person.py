@@ -54,6 +54,16 @@ Where each number comes from (defaults; the task file may override them per cond
 * The person knows whether the robot assists (:meth:`ReactingOperator.expect_assistance`): in
   teleoperation it holds the clutch from the start (the robot would not move by itself); with
   assistance a ``"clutch"`` person starts by watching.
+* Intervention is episodic: a ``"clutch"`` person who took over to get one goal done does not go on
+  to drive the next one at once, but gives the assisting robot the same ``patience`` to move on
+  towards it as when watching (it corrects only once the robot has not progressed for that long;
+  if the robot moves on, it lets go). In supervisory control the supervisor intervenes on an
+  observed failure and returns to monitoring once it is handled (Sheridan 1992, *Telerobotics,
+  Automation, and Human Supervisory Control*, MIT Press, ch. 1), and reliance on automation
+  follows its observed behaviour rather than a presumed failure (Lee & See 2004, Human Factors 46:
+  50–80). Without it, a person engaged at a goal switch (e.g. at the end of the turn, where the
+  robot pauses for the release as demonstrated) launched its own movement towards the next goal the
+  moment it saw the robot at rest there, expecting its own tempo rather than the robot's.
 """
 
 from __future__ import annotations
@@ -265,6 +275,8 @@ class ReactingOperator(Operator, _Device):
         self._move: _Submovement | None = None
         self._ready_at = 0.0  # no decision before this time [s]
         self._goal = 0
+        self._goal_since = 0.0  # when the current goal became the current one (seen) [s]
+        self._goal_moves = 0  # submovements launched towards the current goal
         self._assisted = getattr(self, "_assisted", True)
         self.engaged = self.engagement == "always" or not self._assisted
         self._unhappy_since: float | None = None
@@ -374,6 +386,9 @@ class ReactingOperator(Operator, _Device):
             if not hit:
                 break
             self._goal = hit[-1] + 1
+            self._goal_since = t
+            self._goal_moves = 0
+            self._unhappy_since = None  # what it was unhappy about is done: the next goal's patience starts now
             self.events.append((t, "goal reached", hit[-1], 0.0))
         if self._goal >= len(self.intent):
             if self.done_at is None:
@@ -423,7 +438,10 @@ class ReactingOperator(Operator, _Device):
                 if not far.any():
                     return  # only the gripper is wrong: the grasp request goes out engaged
         if far.any() and not (self.engagement == "clutch" and progress):
+            if self.engagement == "clutch" and self._assisted and self._goal_moves == 0 and t - self._goal_since < self.patience:
+                return  # engaged at a goal switch: the robot gets its patience to move on first
             self._launch(t, err, 2.0 * goal.tolerance)
+            self._goal_moves += 1
 
     def _launch(self, t: float, err: np.ndarray, width: float) -> None:
         """A minimum-jerk submovement of the device by the perceived error (with signal-dependent
