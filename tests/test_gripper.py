@@ -28,7 +28,7 @@ def _hold(offset=0.0):
     return means, precisions
 
 
-def _stiction_run(gripper, x0=0.07, offset=0.0, K=100.0, mass=1.0, f_static=6.0, f_kinetic=4.0, T=4.0, dt=1e-3):
+def _stiction_run(gripper, x0=0.07, offset=0.0, K=100.0, mass=1.0, f_static=6.0, f_kinetic=4.0, T=4.0, dt=1e-3, with_velocity=True):
     """A hand (``mass`` [kg]) constrained to the x axis (the valve's rim, straightened) and held by
     a spring ``K`` [1/s²] (critically damped) at the hold, ``x0`` [m] short of it, against
     static/kinetic friction [N] that the spring alone cannot break (K (0.1 − x0) mass = 3 N < 6 N);
@@ -42,7 +42,7 @@ def _stiction_run(gripper, x0=0.07, offset=0.0, K=100.0, mass=1.0, f_static=6.0,
     D = 2.0 * np.sqrt(K)
     for i in range(int(T / dt)):
         xv = np.array([x, 0.0, 0.0])
-        e_I, _ = gripper.pull(xv, 0.6, means, precisions, dt, abs(v))
+        e_I, _ = gripper.pull(xv, 0.6, means, precisions, dt, abs(v), velocity=np.array([v, 0.0, 0.0]) if with_velocity else None)
         f = mass * (K * (means[1, 0] - x + e_I[0]) - D * v)
         if v == 0.0 and abs(f) <= f_static:
             a = 0.0
@@ -88,3 +88,25 @@ def test_the_pull_bleeds_off_while_the_hand_moves_and_is_dropped_past_the_hold()
         g.pull(x, 0.6, means, precisions, 1e-3, 0.0)
     e_I, _ = g.pull(np.array([0.101, 0.0, 0.0]), 0.6, means, precisions, 1e-3, 0.05)
     assert np.all(e_I == 0.0)
+
+
+@pytest.mark.parametrize("f_kinetic", [2.0, 4.0, 5.5])
+def test_the_pull_brings_the_hand_to_the_hold_at_a_pace_not_a_creep(f_kinetic):
+    # winding up while the hand is slower towards the hold than d / 0.5 s (not only while it is
+    # still): here it arrives in 0.6-1.2 s; with "still" alone it crept there in 2.1-2.7 s
+    g = ModelGripper(_model())
+    g.wait_timeout = 10.0
+    xs, _ = _stiction_run(g, f_kinetic=f_kinetic)
+    arrived = np.flatnonzero(np.abs(xs - 0.10) <= 3 * SIGMA)
+    assert arrived.size and arrived[0] * 1e-3 <= 1.5  # within 3 σ of the hold in ≤ 1.5 s
+    assert xs.max() <= 0.10 + 0.005  # and still at most 5 mm past it
+
+
+def test_a_hand_past_an_unreachable_hold_lets_the_gripper_change_without_the_timeout():
+    # the hold lies 1 cm (5 σ) off the hand's axis: m² ≤ 1 is never reached; once the hand has
+    # passed it along the axis the release is made (before: only after wait_timeout, 3 s)
+    g = ModelGripper(_model())
+    xs, _ = _stiction_run(g, offset=5 * SIGMA, f_kinetic=2.0, T=2.0)
+    assert g.passed
+    assert g.update(False, 0.0, m2_hold=30.0) is False  # opened: the awaited change is made
+    assert g.waited < g.wait_timeout

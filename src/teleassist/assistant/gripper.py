@@ -28,14 +28,25 @@ far as they are from the hold (anti-windup, as for any integral action on a plan
 friction: Åström & Hägglund, *Advanced PID Control*, 2006, §3.5; Armstrong-Hélouvry, Dupont &
 Canudas de Wit 1994, Automatica 30: 1083–1138, on stick–slip under integral control):
 
-* it integrates only while the hands are still (slower than half ``grasp_speed``); once they move,
-  the static friction is broken (kinetic friction is lower) and what was integrated to break it is
-  more than it takes to go on: it bleeds off over ``T_i`` (kept, it would carry the hands on past
-  the hold with the whole break-away force: the valve wound on to 111.6° for a 90° target);
+* it integrates only while the hands approach the hold slower than they would close the distance
+  ``d`` to it in ``approach_time`` τ (speed towards the hold below ``min(d / τ, approach_speed)``;
+  a still hand always); once they are faster, the static friction is broken (kinetic friction is
+  lower) and what was integrated to break it is more than it takes to go on: it bleeds off over
+  ``T_i`` (kept, it carried the hands on past the hold with the whole break-away force: the valve
+  wound on to 111.6° for a 90° target). With "still" (slower than half ``grasp_speed``) as the only
+  criterion, the pull regulated the hand to creep at 1 cm/s towards the hold (valve_turn seed 4:
+  2.5 s for the last 14°); the speed reference d / τ falls to zero at the hold, so the hand slows
+  down as it arrives instead of being pushed on;
 * it never pushes past the hold: it is dropped at once when the hands have passed the hold in the
-  direction it pulls (``e_I · (μ_hold − x) ≤ 0``). (Its size is not capped by the distance to the
+  direction it pulls (``e_I · (μ_hold − x) ≤ 0``) or along the way they have travelled since the
+  wait began, having moved towards it (``(x − x_0) · (μ_hold − x_0) > 0`` and
+  ``(x − x_0) · (μ_hold − x) ≤ 0``: the pull may also have wound up across that way, towards a
+  hold the hands cannot be at). (Its size is not capped by the distance to the
   hold: against stiction the spring set-point must go past the hold, e.g. 4 cm of pull for a hand
-  1.7 cm short of it, valve_turn seed 0.)
+  1.7 cm short of it, valve_turn seed 0.) A hand that has passed the hold so (with a pull of at
+  least 1 mm to drop) is as close to it as it can get along the way it moves, the rest of the
+  distance being across (a hold the hand cannot be at exactly, e.g. off the rim of this valve):
+  the awaited change may then be made, as at m² ≤ 1, instead of after ``wait_timeout``.
 
 It goes on winding up while an engaged operator corrects: with the operator's variance of the task
 files the operator's authority at the hold is ~0.01 (the model's plan is confident there), so the
@@ -70,6 +81,11 @@ class ModelGripper:
         # 0.4 m / 3 s: seeds 0-5 end at 86-90° (autonomous 0, 1, 2, 3; shared 1, 4, 5)
         self.integral_max = 0.4  # e_max [m]
         self.wait_timeout = 3.0  # [s]
+        # τ [s] and its speed cap [m/s]: the pull winds up while the hands close the distance to the
+        # hold slower than in τ (0.5 s: the demonstrations' holds last 0.4-0.5 s), at most 5 cm/s
+        # (below the demonstrated turn's mean hand speed, ~7 cm/s: 90° of a 0.1 m rim in 2.2 s)
+        self.approach_time = 0.5
+        self.approach_speed = 0.05
         self.reset()
 
     def reset(self) -> None:
@@ -77,6 +93,9 @@ class ModelGripper:
         self.next = 0  # index of the next expected change not yet made
         self.e_I: np.ndarray | None = None  # integral pull towards the hold [m]
         self.waited = 0.0  # time spent at the phase limit [s]
+        self.passed = False  # the hands passed the awaited hold in the direction of the pull
+        self._x_wait: np.ndarray | None = None  # the hands' positions when the wait began [m]
+        self._e_wait: np.ndarray | None = None  # and their offset to the hold then [m]
 
     @property
     def phase_limit(self) -> float:
@@ -98,12 +117,14 @@ class ModelGripper:
         dt: float,
         hand_speed: float = 0.0,
         active: bool = True,
+        velocity: np.ndarray | None = None,
     ) -> tuple[np.ndarray, float]:
         """The integral pull ``e_I`` [m] (D,) towards the awaited hold and the hands' squared
         Mahalanobis distance m² [σ²] to it (inf when none); one tick of ``dt`` [s].
 
-        It integrates only while the hands are held up (slower than half ``grasp_speed`` [m/s]);
-        it bleeds off over ``T_i`` while they move
+        It integrates only while the hands are held up: slower than half ``grasp_speed`` [m/s]
+        (``hand_speed``, the fastest hand's), or, given ``velocity`` (D,) [m/s], slower towards the
+        hold than ``min(d / approach_time, approach_speed)`` (d [m] the distance to it); it bleeds off over ``T_i`` while they move
         and once they are at the hold (m² ≤ 1), and it is dropped once the hands are past the
         hold: no push past the hold. ``active`` False (the model yields to the operator): no pull, it
         decays."""
@@ -117,12 +138,19 @@ class ModelGripper:
             m2 = float(e @ precisions[k] @ e)
         bleed = max(0.0, 1.0 - dt / self.integral_time)
         if active and self.waiting(phase) and math.isfinite(m2) and m2 > 1.0 and self.waited < self.wait_timeout:
+            if self._x_wait is None:
+                self._x_wait = np.array(x, dtype=float)  # where the hands were when the wait began
+                self._e_wait = np.array(e, dtype=float)
             still = hand_speed < 0.5 * self.model.grasp_speed
+            if velocity is not None:
+                d = float(np.linalg.norm(e))
+                towards = float(np.asarray(velocity) @ e) / max(d, 1e-12)
+                still = still or towards < min(d / self.approach_time, self.approach_speed)
             if still:
                 self.e_I = self.e_I + (dt / self.integral_time) * e
             else:
                 self.e_I = self.e_I * bleed  # broken free: the break-away force is not needed any more
-            self.e_I = self._bounded(self.e_I, e)
+            self.e_I = self._bounded(self.e_I, e, waiting=True, x=x)
             self.waited += dt
         else:
             self.e_I = self.e_I * bleed
@@ -130,12 +158,22 @@ class ModelGripper:
                 self.e_I = self._bounded(self.e_I, e)
             if self.waited < self.wait_timeout:
                 self.waited = 0.0
+                self._x_wait = None
         return self.e_I, m2
 
-    def _bounded(self, e_I: np.ndarray, e: np.ndarray) -> np.ndarray:
+    def _bounded(self, e_I: np.ndarray, e: np.ndarray, waiting: bool = False, x: np.ndarray | None = None) -> np.ndarray:
         """``e_I`` within ``integral_max`` [m], and zero once the hands are at or past the hold
-        (``e`` = μ_hold − x [m]) in the direction it pulls."""
-        if float(e_I @ e) <= 0.0:
+        (``e`` = μ_hold − x [m]) in the direction it pulls, or (``waiting``, ``x`` the hands'
+        positions) along the way they have travelled since the wait began."""
+        past = float(e_I @ e) <= 0.0
+        if waiting and x is not None and self._x_wait is not None:
+            travel = x - self._x_wait
+            towards = float(travel @ self._e_wait) > 0.0  # it did move towards the hold
+            if towards and float(np.linalg.norm(travel)) > 1e-3 and float(travel @ e) <= 0.0:
+                past = True  # the hold's projection on the way the hands move is behind them
+        if past:
+            if waiting and float(np.linalg.norm(e_I)) > 1e-3:
+                self.passed = True  # as close to the hold as the hands get along their way
             return np.zeros_like(e_I)
         n = float(np.linalg.norm(e_I))
         if n > self.integral_max:
@@ -147,13 +185,15 @@ class ModelGripper:
         the demonstrations, keep the state), ``hand_speed`` the fastest hand's speed [m/s],
         ``m2_hold`` the distance to the next change's hold from :meth:`pull` (inf: none).
         Returns the gripper state (True closed)."""
-        at_hold = m2_hold <= 1.0 or math.isinf(m2_hold) or self.waited >= self.wait_timeout
+        at_hold = m2_hold <= 1.0 or math.isinf(m2_hold) or self.waited >= self.wait_timeout or self.passed
         if wanted is not None and wanted != self.closed and hand_speed <= self.model.grasp_speed and at_hold:
             self.closed = wanted
         # a change the task was waiting for is made (or the task's phase went past it anyway)
         while self.next < len(self.changes) and bool(self.after[self.next]) == self.closed:
             self.next += 1
             self.waited = 0.0
+            self.passed = False
+            self._x_wait = None
         return self.closed
 
     def follow(self, state: bool) -> bool:
@@ -162,4 +202,6 @@ class ModelGripper:
         while self.next < len(self.changes) and bool(self.after[self.next]) == self.closed:
             self.next += 1
             self.waited = 0.0
+            self.passed = False
+            self._x_wait = None
         return self.closed

@@ -467,7 +467,9 @@ class Assistant:
             u_ff = np.zeros(self.D)
         means, precisions = self._phase.components_in_world()
         hand_speed = float(np.max(np.linalg.norm(zeta[self.D :].reshape(self.H, 3), axis=1)))
-        e_I, m2_hold = self.gripper.pull(x, self.phase, means, precisions, self.control_dt, hand_speed, not self.disagreement.yielding)
+        e_I, m2_hold = self.gripper.pull(
+            x, self.phase, means, precisions, self.control_dt, hand_speed, not self.disagreement.yielding, velocity=xd
+        )
         u_model = u_ff + K @ (zeta_ref[: self.D] - x + e_I) + Dm @ (zeta_ref[self.D :] - xd)
         op = self.reader.read(command, zeta, self.K_op, self.D_op, self.model.operator_variance)
         u_op, Sigma_op, op_grasp = op.u, op.Sigma, op.grasp
