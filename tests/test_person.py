@@ -199,3 +199,25 @@ def test_the_patience_for_a_goal_starts_when_the_previous_one_is_done():
         v = (30 * s**2 - 60 * s**3 + 30 * s**4) * (B - A) if 0.0 < s < 1.0 else np.zeros(3)
         op.command(t, _Obs(t, x[None], v[None], {"right": "valve" if t >= 0.9 else None}))
     assert op.takeovers == 0 and op.submovements == 0 and op.finished(4.0)
+
+
+def test_a_robot_still_converging_on_a_passed_via_is_progressing():
+    """The via V (3 cm tolerance) is seen reached while the robot still converges on it for 1.2 s
+    (the demonstrations stop at each key point), then goes on to the goal G: the person, watching,
+    never takes over (it did at delay + patience, judging only motion towards G)."""
+    S, V, G = np.array([0.40, -0.30, 0.0]), np.array([0.40, -0.20, 0.0]), np.array([0.50, -0.20, 0.0])
+    op = ReactingOperator(
+        [Goal({"right": V}, None, 0.03, via=True), Goal({"right": G}, None, 0.01)], rng=np.random.default_rng(0), delay=0.2,
+        patience=1.0, perception_noise=0.0, depth_noise=0.0,
+    )
+    op.expect_assistance(True)
+
+    def mj(a, b, t0, T, t):
+        s = min(max((t - t0) / T, 0.0), 1.0)
+        return a + (10 * s**3 - 15 * s**4 + 6 * s**5) * (b - a), (30 * s**2 - 60 * s**3 + 30 * s**4) / T * (b - a) if 0 < s < 1 else np.zeros(3)
+
+    for k in range(int(5.0 / DT)):
+        t = k * DT
+        x, v = mj(S, V, 0.0, 2.5, t) if t < 2.5 else mj(V, G, 2.5, 1.5, t)
+        op.command(t, _Obs(t, x[None], v[None]))
+    assert op.takeovers == 0 and op.submovements == 0 and op.finished(5.0)

@@ -54,6 +54,12 @@ Where each number comes from (defaults; the task file may override them per cond
 * The person knows whether the robot assists (:meth:`ReactingOperator.expect_assistance`): in
   teleoperation it holds the clutch from the start (the robot would not move by itself); with
   assistance a ``"clutch"`` person starts by watching.
+* Progress is judged on the path the person wants, not only on the straight line to its current
+  goal: a robot that still converges on a via point the person has seen it come within reach of
+  (the demonstrations stop at each key point) is following the intended process (Lee & See 2004:
+  reliance rests on whether the automation's behaviour matches the process the person knows), so
+  motion towards the via just passed counts as progress too, as motion towards an upcoming via's
+  goal already did.
 * Intervention is episodic: a ``"clutch"`` person who took over to get one goal done does not go on
   to drive the next one at once, but gives the assisting robot the same ``patience`` to move on
   towards it as when watching (it corrects only once the robot has not progressed for that long;
@@ -402,9 +408,12 @@ class ReactingOperator(Operator, _Device):
         threshold = goal.tolerance if self.threshold is None else self.threshold
         far = dist > threshold
         # progress: every hand that is not there moves towards the goal (or towards the goal its via
-        # leads to) on its own
+        # leads to, or still towards the via just passed: the path the person wants) on its own
         progress = not far.any()
-        for j in (self._goal, self._window(self._goal)[-1]):
+        path = [self._goal, self._window(self._goal)[-1]]
+        if self._goal > 0 and self.intent[self._goal - 1].via:
+            path.append(self._goal - 1)
+        for j in path:
             e = self._positions(self.intent[j]) - pos
             d = np.linalg.norm(e, axis=1)
             towards = np.einsum("hi,hi->h", vel, e) / np.maximum(d, 1e-9)
