@@ -174,4 +174,32 @@ def test_closed_loop_operator_closes_the_valve():
     assert m["option_wanted"] == "close" and m["option_chosen"] == "close"
     assert m["option_done"], m
     assert m["final_angle_deg"] < -75.0
-    assert math.isfinite(m["time_to_decision"]) and m["time_to_decision"] <= 1.0
+    assert math.isfinite(m["time_to_decision"]) and m["time_to_decision"] <= 1.0 and m["option_moved"]
+    # logged every tick, plotted, shown in the replay's legend
+    p = np.asarray(trial.log["option_p"])
+    assert p.shape == (len(trial.log), 2) and np.allclose(p.sum(axis=1), 1.0, atol=1e-9)
+    from teleassist.viz.plots import plot_log
+    from teleassist.viz.replay import _legend_html, scene_from_log
+
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        assert "options.png" in {q.name for q in plot_log(trial.log, d)}
+    scene = scene_from_log(trial.log)
+    assert scene.option_names == ("open", "close") and 'id="replay-option"' in _legend_html(scene)
+
+
+def test_option_table_counts_decisions():
+    from teleassist.scenarios.runner import _aggregate, format_option_table
+
+    base = dict(success=True, completion_time=1.0, final_error=1.0, device_path=0.0, engaged_time=0.0, submovements=0,
+                authority_share=0.0, peak_force=1.0, max_torque_ratio=0.1, qp_fallbacks=0)
+    trials = [
+        dict(base, option_done=True, option_wanted="open", option_moved=False, time_to_decision=math.nan, decision_time=math.nan),
+        dict(base, option_done=True, option_wanted="close", option_moved=True, time_to_decision=0.3, decision_time=4.0),
+        dict(base, success=False, option_done=False, option_wanted="close", option_moved=True, time_to_decision=1.5, decision_time=5.0),
+    ]
+    row = _aggregate("valve_options", "shared", "nominal", trials)
+    assert row["decisions"] == 2 and row["decided_within_1s"] == 1 and row["wanted"] == "close 2, open 1"
+    assert abs(row["option_done_rate"] - 2 / 3) < 1e-12 and row["time_to_decision_max"] == 1.5
+    assert "1 of 2" in format_option_table([row]) and format_option_table([_aggregate("v", "shared", "n", [base])]) == ""

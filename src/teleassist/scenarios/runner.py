@@ -154,7 +154,10 @@ def run_trial(
     operator_label = "none"
     # a task with options: the operator wants one (the condition's, or by the seed's parity); its
     # intent, target and success are that option's task's (autonomous mode: the option it chose)
-    wanted = task.wanted_option(condition, seed) if task.options and (mode != "autonomous" or operator is not None) else None
+    # (a passive, absent or outside operator, e.g. udp:, wants what nobody knows unless the condition
+    # names it: judged on the option the assistant chose)
+    wants = "option" in cond or (operator is None and mode != "autonomous" and task.operator_kind(condition) not in ("passive", "absent"))
+    wanted = task.wanted_option(condition, seed) if task.options and wants else None
     intent_task = task.option_task(wanted) if wanted is not None else task
     if wanted is not None:
         scene = Scene(scene.frames, {**scene.params, **intent_task.impl.scene_params(intent_task, rng)}, scene.range)
@@ -225,7 +228,8 @@ def option_metrics(task: Task, log: Any, scene: Scene, cond: dict, wanted: str |
       first tick whose command is more likely under it than under every other, by more than δ = 1 nat:
       ``option_evidence``) to the first tick at or after it with its probability ≥ 0.9; 0 when it
       was already decided, NaN when the operator never moved towards it (the robot did it
-      unasked) or it was never decided; ``decision_time`` [s]: when it was first ≥ 0.9 (NaN: never).
+      unasked) or it was never decided; ``decision_time`` [s]: when it was first ≥ 0.9 (NaN: never);
+      ``option_moved``: the operator moved towards the wanted option at some tick.
     """
     names = list(task.options)
     t = np.asarray(log["t"])
@@ -242,6 +246,7 @@ def option_metrics(task: Task, log: Any, scene: Scene, cond: dict, wanted: str |
     if not m["success"] and m.get("reason") == "ok":
         m["reason"] = "option"
     ttd = dec = math.nan
+    moved = False
     if "option_p" in log:
         j = names.index(judge)
         p = np.asarray(log["option_p"]).reshape(t.size, -1)[:, j]
@@ -250,13 +255,14 @@ def option_metrics(task: Task, log: Any, scene: Scene, cond: dict, wanted: str |
         towards = np.flatnonzero(ev[:, j] - others.max(axis=1) > 0.0)  # evidence: 0 for the best, < 0 for one worse by > δ
         decided = np.flatnonzero(p >= 0.9)
         dec = float(t[decided[0]]) if decided.size else math.nan
+        moved = bool(towards.size)
         if towards.size:
             after = decided[decided >= towards[0]]
             if decided.size and decided[0] <= towards[0]:
                 ttd = 0.0
             elif after.size:
                 ttd = float(t[after[0]] - t[towards[0]])
-    m.update(time_to_decision=ttd, decision_time=dec)
+    m.update(time_to_decision=ttd, decision_time=dec, option_moved=moved)
     return m
 
 
@@ -323,8 +329,7 @@ def _aggregate(task: str, mode: str, cond: str, trials: list[dict]) -> dict:
         done = int(np.sum([bool(t.get("option_done", False)) for t in trials]))
         dlo, dhi = wilson_interval(done, len(trials))
         ttd = np.array([t.get("time_to_decision", math.nan) for t in trials], dtype=float)
-        moved = np.isfinite(ttd) | np.array([bool(t.get("option_wanted")) and not math.isfinite(float(t.get("decision_time", math.nan)))
-                                             for t in trials])
+        moved = np.array([bool(t.get("option_moved", False)) for t in trials])
         fast = int(np.sum(np.isfinite(ttd) & (ttd <= 1.0)))
         extra = dict(
             option_done_rate=done / len(trials), option_done_low=dlo, option_done_high=dhi,
