@@ -25,6 +25,14 @@ task's phase (the operator may lead or lag the model), equal weights in the wind
   likelihood finite where the demonstrations spread by millimetres.
 * Floor: no option falls below ``floor`` = 1 % (log odds bounded by ±4.6), so the posterior can
   change its mind within a bounded time when the operator does (about 0.2 s of clear evidence).
+* Gate: a command further than ``gate`` = 3 σ per dimension (RMS Mahalanobis distance, with
+  σ_obs) from every option's components in the window is explained by none of them (a person
+  going back to a pre-grasp, a correction across the task): which option is "more likely" there
+  is decided by the shapes of the covariances' tails, not by what the person wants, so it does not
+  count. (The reacting person pulls the hands back 4–7 cm right after the grasp, 2.7–4.6 σ away:
+  such a pull decided box_options want_left trials for the right place. A gate of 2 σ stopped that
+  but also the genuine first push of a valve want_close trial; 3 σ is what the tests and the
+  evaluation in the issue-12 options note measured.)
 * Only ticks with the link up and the clutch held count; otherwise the posterior is kept as it is
   (no forgetting towards the prior: an operator who chose and let go does not want the robot to
   change its mind while it finishes the chosen option).
@@ -76,6 +84,7 @@ class OptionPosterior:
         decide: float = 0.9,
         obs_std: float = 0.01,
         margin: float = 1.0,
+        gate: float = 3.0,
         window: tuple[float, float] = (0.05, 0.15),
     ) -> None:
         self.models = list(models)
@@ -89,6 +98,7 @@ class OptionPosterior:
         self.decide = float(decide)
         self.obs_std = float(obs_std)
         self.margin = float(margin)
+        self.gate = float(gate)
         self.window = (float(window[0]), float(window[1]))
         self.D = 3 * len(self.models[0].hands)
         self._components: list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None
@@ -103,6 +113,7 @@ class OptionPosterior:
         self.active = int(np.argmax(self.logp))  # ties: the first (np.argmax)
         self.loglik = np.zeros(self.n)  # the last tick's evidence min(0, ℓ(o) − max ℓ + δ) [nats] (0: none)
         self.evidence = False  # whether the last tick counted
+        self.sigma = 0.0  # the last command's distance to the nearest option's component [σ per dimension]
 
     @property
     def p(self) -> np.ndarray:
@@ -123,18 +134,25 @@ class OptionPosterior:
 
     def log_likelihoods(self, x: np.ndarray, phase: float) -> np.ndarray:
         """ℓ(o) (n,) [nats] of the commanded hand positions ``x`` (D,) [m] at phase φ."""
+        return self._evaluate(x, phase)[0]
+
+    def _evaluate(self, x: np.ndarray, phase: float) -> tuple[np.ndarray, float]:
+        """ℓ(o) (n,) and the smallest RMS Mahalanobis distance per dimension [σ] of ``x`` to any
+        option's components in the window (with σ_obs² I added)."""
         if self._components is None:
             raise RuntimeError("OptionPosterior.set_frames(...) must be called first")
         lo, hi = phase - self.window[0], phase + self.window[1]
         out = np.empty(self.n)
+        best = math.inf
         for i, (m, (means, P, c)) in enumerate(zip(self.models, self._components)):
             ks = np.flatnonzero((m.time_mean >= lo) & (m.time_mean <= hi))
             if ks.size == 0:  # (a window between two components' centres) the nearest in time
                 ks = np.array([int(np.argmin(np.abs(m.time_mean - phase)))])
             d = x[None, :] - means[ks]
             q = np.einsum("ki,kij,kj->k", d, P[ks], d)
+            best = min(best, float(q.min()))
             out[i] = _logsumexp(c[ks] - 0.5 * q) - math.log(ks.size)
-        return out
+        return out, math.sqrt(max(best, 0.0) / self.D)
 
     def update(self, x: np.ndarray | None, phase: float, weight: float = 1.0) -> np.ndarray:
         """One tick: ``x`` the operator's commanded hand positions (D,) [m], ``None`` when there is
@@ -144,7 +162,12 @@ class OptionPosterior:
         if not self.evidence:
             self.loglik = np.zeros(self.n)
             return self.p
-        ll = self.log_likelihoods(np.asarray(x, float), phase)
+        ll, sigma = self._evaluate(np.asarray(x, float), phase)
+        self.sigma = sigma
+        if sigma > self.gate:  # a command none of the options explains: it says nothing about which
+            self.evidence = False
+            self.loglik = np.zeros(self.n)
+            return self.p
         d = np.minimum(np.maximum(ll - ll.max(), -self.max_evidence) + self.margin, 0.0)
         self.loglik = d
         s = self.logp + (self.dt / self.evidence_time) * float(weight) * d
