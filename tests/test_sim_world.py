@@ -409,3 +409,23 @@ def test_a_joint_pushed_into_its_limit_rests_on_the_end_stop(talos, stops):
         assert set(world.stop_ticks) == {"arm_right_4_joint"}
     else:  # without stops the joint goes through its limit: what the issue saw
         assert qs[-1] > talos.q_max[iq] + 0.1 and world.stop_ticks == {}
+
+
+def test_a_run_whose_simulation_diverges_keeps_its_log_and_says_so(talos):
+    """The world's state leaves the finite numbers at step 100 (its own check raises
+    SimulationDiverged, as when a robot falls apart): the run ends at that tick with the 101 ticks
+    before it logged, the header names the divergence, nothing is raised and nothing is lost."""
+    from teleassist.sim import SimulationDiverged
+
+    class Fragile(World):
+        def step(self, tau, object_tau=None):
+            if self.step_count == 100:
+                raise SimulationDiverged(f"state became non-finite at t = {self.t:.4f} s (step {self.step_count})")
+            super().step(tau, object_tau)
+
+    world = Fragile(talos)
+    log = run(world, GravityCompensation(talos), None, 0.5)
+    assert len(log["t"]) == 101 and abs(log["t"][-1] - 0.1) < 1e-9
+    assert "non-finite" in log.header["diverged"] and log.header["stop_reason"].startswith("diverged")
+    assert np.all(np.isfinite(log["q"]))
+    assert run(World(talos), GravityCompensation(talos), None, 0.05).header["diverged"] is None

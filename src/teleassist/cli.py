@@ -9,7 +9,8 @@ recorded:<log>|udp:<port>] [--condition C] [--seed S] [--out DIR] [--replay] [--
 ``teleassist console <task>`` (a browser page to drive the robot yourself).
 
 Errors are one readable line (``teleassist: error: <file>: <field>: <problem>``) and exit code 2;
-``--debug`` shows the traceback instead.
+``--debug`` shows the traceback instead. A run ends with 3 when the QP fell back at most ticks, 4
+when the simulation diverged (its log up to then is saved), 130 / 143 when interrupted.
 """
 
 from __future__ import annotations
@@ -200,6 +201,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     fallbacks = int(m.get("qp_fallbacks", 0))
     if interrupted:
         verdict = f"INTERRUPTED by {interrupted} at {float(log['t'][-1]):.2f} s (partial log)"
+    elif log.header.get("diverged"):
+        verdict = f"failure (the simulation diverged: {log.header['diverged']}; log up to then kept)"
     else:
         verdict = "success" if m["success"] else f"failure ({m['reason']})"
     detail = (
@@ -235,6 +238,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         )
     if interrupted:
         return 130 if interrupted == "SIGINT" else 143
+    if log.header.get("diverged"):
+        return 4
     if fallbacks > 0.5 * n_ticks:
         print(
             f"teleassist: error: the QP controller fell back to its safe command at {fallbacks} of {n_ticks} ticks "

@@ -211,6 +211,10 @@ def run_trial(
     else:
         metrics = task.success(log, scene)
     metrics.update(assist_metrics(log))
+    if log.header.get("diverged"):  # the simulation fell apart: a failed trial, whatever the state then
+        metrics.update(success=False, reason="diverged")
+        if "option_done" in metrics:
+            metrics["option_done"] = False
     metrics.update(task=task.name, mode=mode, condition=condition, seed=seed, operator=operator_label)
     return Trial(log, scene, metrics)
 

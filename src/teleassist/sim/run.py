@@ -59,7 +59,7 @@ from .log import Log
 from .objects import Valve
 from .operators import HAND_MODES, OperatorCommand
 from .realtime import Pacer
-from .world import Observation, World
+from .world import Observation, SimulationDiverged, World
 
 __all__ = ["ControlOutput", "run", "stop_on_signals", "versions"]
 
@@ -304,6 +304,9 @@ def run(
     (default: the system's temporary directory) and the log's arrays are memory maps of them.
     Inside :func:`stop_on_signals` a SIGINT or SIGTERM ends the run after the tick in progress: the
     log so far is returned with ``header["interrupted"]`` the signal's name (``None`` otherwise).
+    A world whose state becomes non-finite (:class:`~teleassist.sim.world.SimulationDiverged`: the
+    robot fell apart) ends the run too: the log up to that tick is returned with
+    ``header["diverged"]`` the simulator's message (``None`` otherwise), never lost.
     """
     try:
         duration = float(duration)
@@ -333,6 +336,7 @@ def run(
     stop_reason, stop_time = None, None
     late_ticks, max_late = 0, 0.0  # realtime: ticks that started more than one tick late, worst lateness [s]
     interrupted = None  # the signal's name when a SIGINT/SIGTERM ended the run (see stop_on_signals)
+    diverged = None  # the simulator's message when its state became non-finite (the run ends there)
     refusals: dict[str, int] = {}  # grasp requests the world refused, per hand
     last_refusal: dict[str, str | None] = {}
     pacer = Pacer(dt, priority=rt_priority) if realtime else None
@@ -383,7 +387,12 @@ def run(
                     last_refusal[hand] = world.last_grasp_refusal
             elif not want and held is not None:
                 world.release(hand)
-        world.step(tau)
+        try:
+            world.step(tau)
+        except SimulationDiverged as err:  # the robot fell apart: end here, keep the log so far
+            diverged = str(err)
+            stop_reason, stop_time = f"diverged ({err})", t
+            break
         if pacer is not None:
             pacer.done()
         bar.update(world.t - t_start)
@@ -410,6 +419,7 @@ def run(
         "stop_time": stop_time,
         "n_ticks": rec.spilled + rec.k,
         "interrupted": interrupted,
+        "diverged": diverged,
         "realtime": {"late_ticks": late_ticks, "max_late": max_late} if realtime else None,
         "grasp_refusals": refusals,
         "joint_stop_ticks": dict(getattr(world, "stop_ticks", {})),  # steps at which an end stop acted, per joint
