@@ -154,7 +154,10 @@ def run_trial(
     operator_label = "none"
     # a task with options: the operator wants one (the condition's, or by the seed's parity); its
     # intent, target and success are that option's task's (autonomous mode: the option it chose)
-    wanted = task.wanted_option(condition, seed) if task.options and (mode != "autonomous" or operator is not None) else None
+    # (a passive, absent or outside operator, e.g. udp:, wants what nobody knows unless the condition
+    # names it: judged on the option the assistant chose)
+    wants = "option" in cond or (operator is None and mode != "autonomous" and task.operator_kind(condition) not in ("passive", "absent"))
+    wanted = task.wanted_option(condition, seed) if task.options and wants else None
     intent_task = task.option_task(wanted) if wanted is not None else task
     if wanted is not None:
         scene = Scene(scene.frames, {**scene.params, **intent_task.impl.scene_params(intent_task, rng)}, scene.range)
@@ -211,6 +214,10 @@ def run_trial(
     else:
         metrics = task.success(log, scene)
     metrics.update(assist_metrics(log))
+    if log.header.get("diverged"):  # the simulation fell apart: a failed trial, whatever the state then
+        metrics.update(success=False, reason="diverged")
+        if "option_done" in metrics:
+            metrics["option_done"] = False
     metrics.update(task=task.name, mode=mode, condition=condition, seed=seed, operator=operator_label)
     return Trial(log, scene, metrics)
 
@@ -225,7 +232,8 @@ def option_metrics(task: Task, log: Any, scene: Scene, cond: dict, wanted: str |
       first tick whose command is more likely under it than under every other, by more than δ = 1 nat:
       ``option_evidence``) to the first tick at or after it with its probability ≥ 0.9; 0 when it
       was already decided, NaN when the operator never moved towards it (the robot did it
-      unasked) or it was never decided; ``decision_time`` [s]: when it was first ≥ 0.9 (NaN: never).
+      unasked) or it was never decided; ``decision_time`` [s]: when it was first ≥ 0.9 (NaN: never);
+      ``option_moved``: the operator moved towards the wanted option at some tick.
     """
     names = list(task.options)
     t = np.asarray(log["t"])
@@ -242,6 +250,7 @@ def option_metrics(task: Task, log: Any, scene: Scene, cond: dict, wanted: str |
     if not m["success"] and m.get("reason") == "ok":
         m["reason"] = "option"
     ttd = dec = math.nan
+    moved = False
     if "option_p" in log:
         j = names.index(judge)
         p = np.asarray(log["option_p"]).reshape(t.size, -1)[:, j]
@@ -250,13 +259,14 @@ def option_metrics(task: Task, log: Any, scene: Scene, cond: dict, wanted: str |
         towards = np.flatnonzero(ev[:, j] - others.max(axis=1) > 0.0)  # evidence: 0 for the best, < 0 for one worse by > δ
         decided = np.flatnonzero(p >= 0.9)
         dec = float(t[decided[0]]) if decided.size else math.nan
+        moved = bool(towards.size)
         if towards.size:
             after = decided[decided >= towards[0]]
             if decided.size and decided[0] <= towards[0]:
                 ttd = 0.0
             elif after.size:
                 ttd = float(t[after[0]] - t[towards[0]])
-    m.update(time_to_decision=ttd, decision_time=dec)
+    m.update(time_to_decision=ttd, decision_time=dec, option_moved=moved)
     return m
 
 
@@ -323,8 +333,7 @@ def _aggregate(task: str, mode: str, cond: str, trials: list[dict]) -> dict:
         done = int(np.sum([bool(t.get("option_done", False)) for t in trials]))
         dlo, dhi = wilson_interval(done, len(trials))
         ttd = np.array([t.get("time_to_decision", math.nan) for t in trials], dtype=float)
-        moved = np.isfinite(ttd) | np.array([bool(t.get("option_wanted")) and not math.isfinite(float(t.get("decision_time", math.nan)))
-                                             for t in trials])
+        moved = np.array([bool(t.get("option_moved", False)) for t in trials])
         fast = int(np.sum(np.isfinite(ttd) & (ttd <= 1.0)))
         extra = dict(
             option_done_rate=done / len(trials), option_done_low=dlo, option_done_high=dhi,
@@ -351,7 +360,24 @@ def _aggregate(task: str, mode: str, cond: str, trials: list[dict]) -> dict:
         peak_force=med("peak_force"),
         max_torque_ratio=float(np.nanmax([t["max_torque_ratio"] for t in trials])),
         qp_fallbacks=int(np.sum([t["qp_fallbacks"] for t in trials])),
+        disagreement_time=med("disagreement_time"),
+        yield_fired=_fraction(trials, "yield_fired"),
+        override_latency=_median_with_inf(trials, "override_latency"),
     )
+
+
+def _fraction(trials: list[dict], key: str) -> float:
+    """Fraction of the trials where the flag ``key`` is true (NaN when no trial logged it)."""
+    vals = [t[key] for t in trials if key in t and not (isinstance(t[key], float) and math.isnan(t[key]))]
+    return float(np.mean([bool(v) for v in vals])) if vals else math.nan
+
+
+def _median_with_inf(trials: list[dict], key: str) -> float:
+    """Median of ``key`` over the trials that have it, an infinite value (never happened) counted
+    as the largest; NaN when none has it."""
+    vals = np.array([t.get(key, math.nan) for t in trials], dtype=float)
+    vals = vals[~np.isnan(vals)]
+    return float(np.median(vals)) if vals.size else math.nan
 
 
 def format_option_table(rows: list[dict]) -> str:
@@ -379,9 +405,10 @@ def format_table(rows: list[dict]) -> str:
     error and workload columns are medians over the trials (time over the successful ones)."""
     head = (
         "| task | condition | operator | mode | n | success [95 % CI] | time [s] | final error | device path [m] | "
-        "engaged [s] | submovements | authority share [m/s] | peak force [N] | max τ/τmax | QP fallbacks |"
+        "engaged [s] | submovements | authority share [m/s] | peak force [N] | max τ/τmax | QP fallbacks | "
+        "disagreement [s] | yield fired | override latency [s] |"
     )
-    sep = "|" + "---|" * 15
+    sep = "|" + "---|" * 18
     lines = [head, sep]
     for r in rows:
         lo, hi = r.get("success_low", math.nan), r.get("success_high", math.nan)
@@ -390,9 +417,19 @@ def format_table(rows: list[dict]) -> str:
             f"{100 * r['success_rate']:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}] | "
             f"{r['completion_time']:.1f} | {r['final_error']:.3g} | {r['device_path']:.2f} | {r['engaged_time']:.1f} | "
             f"{r['submovements']:.0f} | {r['authority_share']:.2f} | {r['peak_force']:.1f} | "
-            f"{r['max_torque_ratio']:.2f} | {r['qp_fallbacks']} |"
+            f"{r['max_torque_ratio']:.2f} | {r['qp_fallbacks']} | "
+            f"{_cell(r.get('disagreement_time'), '.2f')} | {_cell(r.get('yield_fired'), '.0%')} | {_cell(r.get('override_latency'), '.2f')} |"
         )
     return "\n".join(lines)
+
+
+def _cell(v, fmt: str) -> str:
+    """A table cell: ``–`` for a metric the cell's trials did not log (NaN)."""
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "–"
+    if fmt.endswith("%"):
+        return f"{100 * v:.0f} %"
+    return f"{v:{fmt}}"
 
 
 def run_standing_trial(task, mode: str = "autonomous", seed: int = 0, *, robot=None, **kwargs):
