@@ -164,9 +164,10 @@ def test_option_condition_without_options_is_an_error(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.xfail(
-    reason="known defect since main's reacting person of issue 11 (merged 09:35 UTC): it holds the clutch while the robot "
-    "starts the prior's turn, its re-indexed command follows the hand along the open arc and the position likelihood "
-    "decides for open before its correction shows (notes/options.md); passed on the code before that merge",
+    reason="known defect since main's reacting person of issue 11 (merged 09:35 UTC): it pulls the hand back and up right "
+    "after the grasp (evidence for opening) and pushes down only once the valve is at +50°; the posterior then decides "
+    "for closing (0.27 s after that push) but the valve ends at -70° of -90° in the time limit (notes/options.md); "
+    "passed on the code before that merge",
     strict=False,
 )
 def test_closed_loop_operator_closes_the_valve():

@@ -25,14 +25,13 @@ task's phase (the operator may lead or lag the model), equal weights in the wind
   likelihood finite where the demonstrations spread by millimetres.
 * Floor: no option falls below ``floor`` = 1 % (log odds bounded by ±4.6), so the posterior can
   change its mind within a bounded time when the operator does (about 0.2 s of clear evidence).
-* Gate: a command further than ``gate`` = 3 σ per dimension (RMS Mahalanobis distance, with
-  σ_obs) from every option's components in the window is explained by none of them (a person
-  going back to a pre-grasp, a correction across the task): which option is "more likely" there
-  is decided by the shapes of the covariances' tails, not by what the person wants, so it does not
-  count. (The reacting person pulls the hands back 4–7 cm right after the grasp, 2.7–4.6 σ away:
-  such a pull decided box_options want_left trials for the right place. A gate of 2 σ stopped that
-  but also the genuine first push of a valve want_close trial; 3 σ is what the tests and the
-  evaluation in the issue-12 options note measured.)
+* Gate (off by default, ``gate`` = ∞): a command further than ``gate`` σ per dimension (RMS
+  Mahalanobis distance, with σ_obs) from every option's components in the window is explained by
+  none of them and would not count. The reacting person pulls the hands back 4–7 cm right after the
+  grasp (2.4–4.6 σ away), and such a pull decided box_options want_left trials for the right place;
+  but a gate of 2–3 σ also blocks the person's genuine push once the robot has gone some way along
+  the other option (valve_options want_close, seed 0: the push down came at 4–6 σ with the valve
+  at +50°): measured in closed loop, off was the better of the two (issue-12 options note).
 * Only ticks with the link up and the clutch held count; otherwise the posterior is kept as it is
   (no forgetting towards the prior: an operator who chose and let go does not want the robot to
   change its mind while it finishes the chosen option).
@@ -84,7 +83,7 @@ class OptionPosterior:
         decide: float = 0.9,
         obs_std: float = 0.01,
         margin: float = 1.0,
-        gate: float = 3.0,
+        gate: float = math.inf,
         window: tuple[float, float] = (0.05, 0.15),
     ) -> None:
         self.models = list(models)
