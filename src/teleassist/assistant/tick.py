@@ -53,9 +53,6 @@ _log = logging.getLogger("teleassist.assistant")
 
 #: ``plan_state`` values logged every tick
 PLAN_FRESH, PLAN_TAIL, PLAN_HOLD = 0, 1, 2
-#: [s] shared mode with the yield on: the model's own release waits this long after the operator's
-#: last input with the object held (a person's patience, 1 s, plus its visual delay, 0.2 s, plus margin)
-RELEASE_WAIT = 1.5
 
 __all__ = ["Assistant", "AssistantOutput"]
 
@@ -233,7 +230,6 @@ class Assistant:
         self.yielded = False
         self._bump = None  # bumpless transfer when the operator's input ends: (jump [m/s²], ticks left)
         self._had_input = False
-        self._op_held_at = -math.inf  # [s] the operator's last input with the object held
         self._last_u: np.ndarray | None = None
         self._K_exec: np.ndarray | None = None  # the executed (rate-limited) stiffness [1/s²]
         self._D_exec: np.ndarray | None = None
@@ -612,14 +608,6 @@ class Assistant:
         # far from them it keeps its state: never closes in the air, never drops what it holds
         act = self._phase.active(x)  # once for both (distance, grip)
         wanted = self._phase.grip(act) > 0.5 if self._phase.distance(act) <= self.model.progress_tolerance[1] else None
-        if self.mode == "shared" and self.model.yield_to_operator:
-            # the model does not let go of the object on its own while the operator is turning it:
-            # not within RELEASE_WAIT of the operator's last input with the object held (longer
-            # than a person's patience before taking over again, 1 s, plus its visual delay)
-            if u_op is not None and self.gripper.closed:
-                self._op_held_at = t
-            if wanted is False and self.gripper.closed and t - self._op_held_at < RELEASE_WAIT:
-                wanted = None
         if self.mode == "shared" and self.yielded:
             # yielded with the object held: the model's gripper changes only on the operator's
             # request (it is turning the valve on; no release of the model's own while it does)
