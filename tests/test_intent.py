@@ -112,9 +112,12 @@ def test_an_operator_who_wants_120_deg_overrides_the_model_in_closed_loop(valve,
     fires, the robot follows within the issue's 1.5 s of the push's start, the valve ends within
     the task's 15° of 120°, and the yield makes no step (stiffness ≤ 5 %/tick, torque ≤ 5 N·m/tick
     outside grasps)."""
+    import dataclasses
+
     from teleassist.scenarios.runner import run_trial
 
-    trial = run_trial(valve, "shared", 0, "other_intent", robot=talos, model=valve_model)
+    model = dataclasses.replace(valve_model, yield_to_operator=True)  # off in the task file by default
+    trial = run_trial(valve, "shared", 0, "other_intent", robot=talos, model=model)
     m = trial.metrics
     assert m["yield_fired"]
     assert m["success"], m["final_angle_deg"]
