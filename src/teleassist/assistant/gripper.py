@@ -188,17 +188,16 @@ class ModelGripper:
         at_hold = m2_hold <= 1.0 or math.isinf(m2_hold) or self.waited >= self.wait_timeout or self.passed
         if wanted is not None and wanted != self.closed and hand_speed <= self.model.grasp_speed and at_hold:
             self.closed = wanted
-        # a change the task was waiting for is made (or the task's phase went past it anyway)
-        while self.next < len(self.changes) and bool(self.after[self.next]) == self.closed:
-            self.next += 1
-            self.waited = 0.0
-            self.passed = False
-            self._x_wait = None
-        return self.closed
+        return self._advance()
 
     def follow(self, state: bool) -> bool:
         """Take the operator's gripper state (the model yields to the operator)."""
         self.closed = bool(state)
+        return self._advance()
+
+    def _advance(self) -> bool:
+        """A change the task was waiting for is made (or the task's phase went past it anyway): on
+        to the next one, its wait started afresh. Returns the gripper state."""
         while self.next < len(self.changes) and bool(self.after[self.next]) == self.closed:
             self.next += 1
             self.waited = 0.0
