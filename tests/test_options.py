@@ -53,19 +53,27 @@ def _two_options():
     return A, B, times, shared, up, down
 
 
-def _posterior(prior=None):
+def _posterior(prior=None, evidence="direction"):
     A, B, times, shared, up, down = _two_options()
-    post = OptionPosterior([A, B], prior, DT)
+    post = OptionPosterior([A, B], prior, DT, evidence=evidence)
     post.set_frames([])
     return post, times, shared, up, down
 
 
-def _drive(post, path: np.ndarray, phases: np.ndarray, noise: float, rng) -> tuple[np.ndarray, np.ndarray]:
-    """Feed commanded positions along ``path`` (T, 3) at ``phases`` (T,) with white noise [m]."""
+def _drive(post, path: np.ndarray, phases: np.ndarray, noise: float, rng, hands: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Feed commanded positions along ``path`` (T, 3) at ``phases`` (T,) with white noise [m] on the
+    positions (and its finite difference on the device's velocity, so tremor-like: 2 mm per tick is
+    ~2.8 m/s of raw velocity noise); the hands follow the command unless ``hands`` (T, 3) is given
+    (an indexed device: it moves by the command minus the hands)."""
     p = np.empty((path.shape[0], post.n))
     active = np.empty(path.shape[0], int)
+    prev_n = np.zeros(3)
+    dev = path if hands is None else path - hands  # the device moves by the command's part the hand does not
     for i, (x, ph) in enumerate(zip(path, phases)):
-        p[i] = post.update(x + rng.normal(0.0, noise, 3), ph)
+        n = rng.normal(0.0, noise, 3)
+        v = (dev[min(i + 1, len(path) - 1)] - dev[max(i - 1, 0)]) / (2 * DT) + (n - prev_n) / DT
+        prev_n = n
+        p[i] = post.update(x + n, ph, velocity=v, hands=x if hands is None else hands[i])
         active[i] = post.active
     return p, active
 
@@ -75,12 +83,13 @@ def _segment(a: np.ndarray, b: np.ndarray, T: int) -> np.ndarray:
     return a[None] + s * (b - a)[None]
 
 
-def test_posterior_picks_each_option_from_its_motion():
+@pytest.mark.parametrize("evidence", ["direction", "position"])
+def test_posterior_picks_each_option_from_its_motion(evidence):
     """A's motion (up after the shared part) gives p(A) ≥ 0.9 and A active within 0.5 s of the
     first move away from the shared components; B's motion the same for B. The shared part (1 s
     along the common components, 2 mm noise) leaves the posterior at the prior within 0.05."""
     for which, target in ((0, "up"), (1, "down")):
-        post, times, shared, up, down = _posterior()
+        post, times, shared, up, down = _posterior(evidence=evidence)
         rng = np.random.default_rng(which)
         approach = _segment(shared[0], shared[-1], 1000)
         p, _ = _drive(post, approach, np.linspace(0.05, 0.45, 1000), 0.002, rng)
@@ -93,10 +102,11 @@ def test_posterior_picks_each_option_from_its_motion():
         assert active[-1] == which and p[-1, which] >= 0.98
 
 
-def test_posterior_changes_its_mind_and_ignores_no_input():
+@pytest.mark.parametrize("evidence", ["direction", "position"])
+def test_posterior_changes_its_mind_and_ignores_no_input(evidence):
     """Decided for A, then B's motion: B within 0.5 s (the 1 % floor bounds the evidence needed);
     ticks without input (clutch released, link down) leave the posterior as it was (exactly)."""
-    post, times, shared, up, down = _posterior()
+    post, times, shared, up, down = _posterior(evidence=evidence)
     rng = np.random.default_rng(3)
     _drive(post, _segment(shared[-1], up[2], 500), np.full(500, 0.6), 0.002, rng)
     assert post.active == 0 and post.p[0] >= 0.98
@@ -108,6 +118,40 @@ def test_posterior_changes_its_mind_and_ignores_no_input():
     p, active = _drive(post, _segment(shared[-1], down[2], 500), np.full(500, 0.6), 0.002, rng)
     switched = np.flatnonzero(active == 1)
     assert switched.size and switched[0] * DT <= 0.5
+
+
+def test_direction_evidence_reads_the_correction_not_where_the_robot_is():
+    """The robot carries the hand up along A's path (the prior's option) at 0.12 m/s while the
+    operator, whose indexed command is the hand plus its own correction, pushes the device 3 cm down
+    (B) over 0.4 s: p(B) ≥ 0.9 within 0.5 s of the push's start. Reading the commanded positions
+    instead, the command stays on A's path (up to 3 cm behind the hand) and A is kept (p(B) < 0.5)."""
+    for evidence in ("direction", "position"):
+        post, times, shared, up, down = _posterior(evidence=evidence)
+        rng = np.random.default_rng(5)
+        T = 600
+        hand = _segment(shared[-1], up[3], T)  # 8 cm up in 0.6 s, rising to A's components
+        s = np.clip(np.arange(T) / 400.0, 0.0, 1.0)
+        push = -0.03 * (10 * s**3 - 15 * s**4 + 6 * s**5)  # minimum jerk, 3 cm down in 0.4 s
+        cmd = hand + push[:, None] * np.array([0.0, 0.0, 1.0])
+        p, active = _drive(post, cmd, np.linspace(0.5, 0.7, T), 0.0005, rng, hands=hand)
+        decided = np.flatnonzero(p[:, 1] >= 0.9)
+        if evidence == "direction":
+            assert decided.size and decided[0] * DT <= 0.5, f"p(B) ≥ 0.9 after {decided[:1] * DT} s"
+        else:  # the old likelihood, kept as the option: it follows where the command is, not where it goes
+            assert p[-1, 1] < 0.5
+
+
+def test_direction_evidence_ignores_a_pull_across_the_split():
+    """At the grasp (φ = 0.45–0.5, the options about to split up and down) the operator pulls the
+    device 5 cm back (−x, as the reacting person does after a grasp) in 0.3 s and holds it: across
+    both options' directions alike, so the posterior stays within 0.05 of the prior."""
+    post, times, shared, up, down = _posterior()
+    rng = np.random.default_rng(7)
+    T = 500
+    s = np.clip(np.arange(T) / 300.0, 0.0, 1.0)
+    cmd = shared[-1] + (-0.05 * (10 * s**3 - 15 * s**4 + 6 * s**5))[:, None] * np.array([1.0, 0.0, 0.0])
+    p, _ = _drive(post, cmd, np.linspace(0.45, 0.5, T), 0.002, rng, hands=np.tile(shared[-1], (T, 1)))
+    assert np.max(np.abs(p[:, 0] - 0.5)) <= 0.05
 
 
 def test_posterior_prior_and_tie_break():
@@ -210,3 +254,42 @@ def test_option_table_counts_decisions():
     assert row["decisions"] == 2 and row["decided_within_1s"] == 1 and row["wanted"] == "close 2, open 1"
     assert abs(row["option_done_rate"] - 2 / 3) < 1e-12 and row["time_to_decision_max"] == 1.5
     assert "1 of 2" in format_option_table([row]) and format_option_table([_aggregate("v", "shared", "n", [base])]) == ""
+
+
+class _Log(dict):
+    header: dict = {}
+
+
+def _box_log(dy: float, chosen: int) -> _Log:
+    """A 3 s box_options log: both hands hold the box from 1 s, which rises 8 cm and moves ``dy``
+    [m] sideways; the assistant's posterior ends on option ``chosen`` (0 left, 1 right)."""
+    n = 3001
+    t = np.arange(n) * 1e-3
+    s = np.clip((t - 1.0) / 1.5, 0.0, 1.0)[:, None]
+    box = np.array([0.4, 0.0, -0.1]) + s * np.array([0.0, dy, 0.08])
+    p = np.zeros((n, 2))
+    p[:, chosen] = 0.99
+    p[:, 1 - chosen] = 0.01
+    log = _Log(t=t, constraint_force=np.zeros((n, 2, 3)), tau=np.zeros((n, 16)), box_position=box,
+               grasped=np.tile(t[:, None] >= 1.0, (1, 2)), option=np.full(n, float(chosen)), option_p=p,
+               option_evidence=np.zeros((n, 2)))
+    log.header = {"tau_max": [1.0] * 16}
+    return log
+
+
+def test_option_done_is_what_the_world_did_and_the_posterior_is_a_separate_metric():
+    """A person who carried the box to the right place (wanted: right, the box 10 cm right) while
+    the assistant's posterior ended on left (teleop: nobody acted on it): the option is done, the
+    posterior did not agree. The box 4 cm short of the left place (its tolerance) is not done."""
+    from types import SimpleNamespace
+
+    from teleassist.scenarios.runner import option_metrics
+
+    task = load_task("box_options")
+    scene = SimpleNamespace(frames=[], params={}, range="in")
+    m = option_metrics(task, _box_log(-0.10, chosen=0), scene, {}, "right")
+    assert m["option_done"] and m["success"] and not m["option_agreed"], m
+    m = option_metrics(task, _box_log(0.055, chosen=0), scene, {}, "left")
+    assert not m["option_done"] and not m["success"] and m["option_agreed"] and m["reason"] == "lift"
+    m = option_metrics(task, _box_log(0.10, chosen=0), scene, {}, None)  # autonomous: judged on its own choice
+    assert m["option_done"] and m["option_agreed"] and m["option_chosen"] == "left"

@@ -51,6 +51,7 @@ class OperatorInput:
     link_up: bool = False
     engaged: bool = False
     rest: float = 0.0
+    velocity: np.ndarray | None = None  # (D,) [m/s] the device's commanded velocity (goal inference)
 
 
 NONE = OperatorInput()
@@ -106,7 +107,7 @@ def operator_input(
             C = _block_diag(C)
         if C.shape == (D, D) and np.all(np.isfinite(C)):
             Sigma = Sigma + K_op @ C @ K_op.T
-    return OperatorInput(u_op, Sigma, p.copy(), grasp, True, bool(getattr(command, "engaged", True)))
+    return OperatorInput(u_op, Sigma, p.copy(), grasp, True, bool(getattr(command, "engaged", True)), velocity=v.copy())
 
 
 class OperatorReader:
@@ -221,7 +222,7 @@ class OperatorReader:
                 Sigma = Sigma + K_op @ C @ K_op.T
         Sigma = Sigma * (1.0 + (self.rest_gain - 1.0) * self.rest)
         self.target = p.copy()
-        return OperatorInput(u_op, Sigma, p.copy(), grasp, True, True, self.rest)
+        return OperatorInput(u_op, Sigma, p.copy(), grasp, True, True, self.rest, v.copy())
 
     def _update_rest(self, press: bool) -> None:
         """Rest level ρ from the device's stillness (its own coordinates, not the target)."""

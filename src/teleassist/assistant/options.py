@@ -85,6 +85,9 @@ class OptionPosterior:
         margin: float = 1.0,
         gate: float = math.inf,
         window: tuple[float, float] = (0.05, 0.15),
+        evidence: str = "direction",
+        length: float = 0.005,
+        reach: float = 0.02,
     ) -> None:
         self.models = list(models)
         n = len(self.models)
@@ -99,6 +102,11 @@ class OptionPosterior:
         self.margin = float(margin)
         self.gate = float(gate)
         self.window = (float(window[0]), float(window[1]))
+        if evidence not in ("direction", "position"):
+            raise ValueError(f"OptionPosterior: evidence: expected 'direction' or 'position', got {evidence!r}")
+        self.mode = evidence
+        self.length = float(length)
+        self.reach = float(reach)
         self.D = 3 * len(self.models[0].hands)
         self._components: list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None
         self.reset()
@@ -113,6 +121,7 @@ class OptionPosterior:
         self.loglik = np.zeros(self.n)  # the last tick's evidence min(0, ℓ(o) − max ℓ + δ) [nats] (0: none)
         self.evidence = False  # whether the last tick counted
         self.sigma = 0.0  # the last command's distance to the nearest option's component [σ per dimension]
+        self.velocity = np.zeros(self.D)  # the device's velocity low-passed over τ_e [m/s] (direction evidence)
 
     @property
     def p(self) -> np.ndarray:
@@ -153,20 +162,61 @@ class OptionPosterior:
             out[i] = _logsumexp(c[ks] - 0.5 * q) - math.log(ks.size)
         return out, math.sqrt(max(best, 0.0) / self.D)
 
-    def update(self, x: np.ndarray | None, phase: float, weight: float = 1.0) -> np.ndarray:
+    def goals(self, phase: float) -> np.ndarray:
+        """(n, D) [m] where each option takes the hands next: the mean of its last component whose
+        time centre lies in (φ, φ + ahead] (none there: its first one after φ; none after φ: its last)."""
+        if self._components is None:
+            raise RuntimeError("OptionPosterior.set_frames(...) must be called first")
+        out = np.empty((self.n, self.D))
+        for i, (m, (means, _, _)) in enumerate(zip(self.models, self._components)):
+            tm = np.asarray(m.time_mean, float)
+            ks = np.flatnonzero((tm > phase) & (tm <= phase + self.window[1]))
+            if ks.size:
+                k = int(ks[np.argmax(tm[ks])])
+            else:
+                after = np.flatnonzero(tm > phase)
+                k = int(after[np.argmin(tm[after])]) if after.size else int(np.argmax(tm))
+            out[i] = means[k]
+        return out
+
+    def direction_likelihoods(self, velocity: np.ndarray, hands: np.ndarray, phase: float) -> np.ndarray:
+        """ℓ(o) (n,) [nats per observation] of the device's velocity ``velocity`` (D,) [m/s] with the
+        hands at ``hands`` (D,) [m]: ``τ_e Σ_h v_h · (g_oh − x_h) / max(‖g_oh − x_h‖, reach) / λ``,
+        how far one correlation time of this motion goes towards option o's next goal, in units of λ."""
+        g = self.goals(phase)
+        H = self.D // 3
+        d = (g - np.asarray(hands, float)[None, :]).reshape(self.n, H, 3)
+        u = d / np.maximum(np.linalg.norm(d, axis=2, keepdims=True), self.reach)
+        rate = np.einsum("ohj,hj->o", u, np.asarray(velocity, float).reshape(H, 3))  # [m/s]
+        return self.evidence_time * rate / self.length
+
+    def update(
+        self, x: np.ndarray | None, phase: float, weight: float = 1.0, velocity: np.ndarray | None = None,
+        hands: np.ndarray | None = None,
+    ) -> np.ndarray:
         """One tick: ``x`` the operator's commanded hand positions (D,) [m], ``None`` when there is
         no input (link down, clutch released): the posterior is kept. ``weight`` ∈ [0, 1] scales the
-        tick's evidence (1 − the device's rest level). Returns the probabilities (n,)."""
+        tick's evidence (1 − the device's rest level). With direction evidence, ``velocity`` (D,)
+        [m/s] is the device's velocity and ``hands`` (D,) [m] the measured hand positions (either
+        ``None``: no evidence). Returns the probabilities (n,)."""
         self.evidence = x is not None and weight > 0 and self.n > 1
+        if self.mode == "direction":
+            self.evidence = self.evidence and velocity is not None and hands is not None
         if not self.evidence:
             self.loglik = np.zeros(self.n)
+            self.velocity[:] = 0.0
             return self.p
-        ll, sigma = self._evaluate(np.asarray(x, float), phase)
-        self.sigma = sigma
-        if sigma > self.gate:  # a command none of the options explains: it says nothing about which
-            self.evidence = False
-            self.loglik = np.zeros(self.n)
-            return self.p
+        if self.mode == "direction":
+            a = min(1.0, self.dt / self.evidence_time)
+            self.velocity += a * (np.asarray(velocity, float) - self.velocity)
+            ll = self.direction_likelihoods(self.velocity, hands, phase)
+        else:
+            ll, sigma = self._evaluate(np.asarray(x, float), phase)
+            self.sigma = sigma
+            if sigma > self.gate:  # a command none of the options explains: it says nothing about which
+                self.evidence = False
+                self.loglik = np.zeros(self.n)
+                return self.p
         d = np.minimum(np.maximum(ll - ll.max(), -self.max_evidence) + self.margin, 0.0)
         self.loglik = d
         s = self.logp + (self.dt / self.evidence_time) * float(weight) * d

@@ -572,7 +572,7 @@ class Assistant:
         if self.options is not None:
             # goal inference: the operator's commanded positions, when it commands (link up, clutch held)
             x_cmd = op.position if (op.link_up and op.engaged and op.position is not None) else None
-            self.options.update(x_cmd, self.phase, 1.0 - float(op.rest))
+            self.options.update(x_cmd, self.phase, 1.0 - float(op.rest), velocity=op.velocity, hands=x)
 
         if self.mode == "teleop" and u_op is None:
             # link down or clutch released in pure teleoperation: hold the last commanded pose

@@ -226,8 +226,11 @@ def option_metrics(task: Task, log: Any, scene: Scene, cond: dict, wanted: str |
     """Success of a task with options, judged on the option the operator wanted (autonomous: the
     option the assistant ended with), and the options' metrics:
 
-    * ``option_wanted``, ``option_chosen`` (the active option at the end), ``option_done``: the
-      judged option was completed (its task's success) and it was the one chosen;
+    * ``option_wanted``, ``option_chosen`` (the assistant's active option at the end),
+      ``option_done``: the world did the judged option (its task's success, judged on the world's
+      state alone: the valve's angle, the box's place), whatever the assistant's posterior ended on;
+      ``option_agreed``: the assistant's posterior ended on the judged option (its active option;
+      always true in autonomous mode, where the judged option is the chosen one);
     * ``time_to_decision`` [s]: from the operator's first motion towards the wanted option (the
       first tick whose command is more likely under it than under every other, by more than δ = 1 nat:
       ``option_evidence``) to the first tick at or after it with its probability ≥ 0.9; 0 when it
@@ -245,10 +248,7 @@ def option_metrics(task: Task, log: Any, scene: Scene, cond: dict, wanted: str |
     if hasattr(jt.impl, "target_turn"):
         log.header["target_turn"] = float(jt.impl.target_turn(jt, jscene, cond))
     m = jt.success(log, jscene)
-    m.update(option_wanted=wanted or "", option_chosen=chosen, option_done=bool(m["success"] and chosen == judge))
-    m["success"] = m["option_done"]
-    if not m["success"] and m.get("reason") == "ok":
-        m["reason"] = "option"
+    m.update(option_wanted=wanted or "", option_chosen=chosen, option_done=bool(m["success"]), option_agreed=chosen == judge)
     ttd = dec = math.nan
     moved = False
     if "option_p" in log:
@@ -335,7 +335,9 @@ def _aggregate(task: str, mode: str, cond: str, trials: list[dict]) -> dict:
         ttd = np.array([t.get("time_to_decision", math.nan) for t in trials], dtype=float)
         moved = np.array([bool(t.get("option_moved", False)) for t in trials])
         fast = int(np.sum(np.isfinite(ttd) & (ttd <= 1.0)))
+        agreed = int(np.sum([bool(t.get("option_agreed", False)) for t in trials]))
         extra = dict(
+            option_agreed_rate=agreed / len(trials),
             option_done_rate=done / len(trials), option_done_low=dlo, option_done_high=dhi,
             time_to_decision=med("time_to_decision"),
             time_to_decision_max=float(np.nanmax(ttd)) if np.isfinite(ttd).any() else math.nan,
@@ -388,13 +390,14 @@ def format_option_table(rows: list[dict]) -> str:
     if not rows:
         return ""
     lines = [
-        "| task | condition | mode | n | wanted | option done [95 % CI] | time to decision median / max [s] | decided ≤ 1 s |",
-        "|" + "---|" * 8,
+        "| task | condition | mode | n | wanted | option done [95 % CI] | posterior agreed | time to decision median / max [s] | decided ≤ 1 s |",
+        "|" + "---|" * 9,
     ]
     for r in rows:
         lines.append(
             f"| {r['task']} | {r['condition']} | {r['mode']} | {r['n']} | {r.get('wanted') or 'none (autonomous)'} | "
             f"{100 * r['option_done_rate']:.0f} % [{100 * r['option_done_low']:.0f}, {100 * r['option_done_high']:.0f}] | "
+            f"{100 * r.get('option_agreed_rate', math.nan):.0f} % | "
             f"{r['time_to_decision']:.2f} / {r['time_to_decision_max']:.2f} | {r['decided_within_1s']} of {r['decisions']} |"
         )
     return "\n".join(lines)
