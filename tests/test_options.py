@@ -120,32 +120,66 @@ def test_posterior_changes_its_mind_and_ignores_no_input(evidence):
     assert switched.size and switched[0] * DT <= 0.5
 
 
-def test_direction_evidence_reads_the_correction_not_where_the_robot_is():
-    """The robot carries the hand up along A's path (the prior's option) at 0.12 m/s while the
-    operator, whose indexed command is the hand plus its own correction, pushes the device 3 cm down
-    (B) over 0.4 s: p(B) ≥ 0.9 within 0.5 s of the push's start. Reading the commanded positions
-    instead, the command stays on A's path (up to 3 cm behind the hand) and A is kept (p(B) < 0.5)."""
-    for evidence in ("direction", "position"):
-        post, times, shared, up, down = _posterior(evidence=evidence)
-        rng = np.random.default_rng(5)
-        T = 600
-        hand = _segment(shared[-1], up[3], T)  # 8 cm up in 0.6 s, rising to A's components
-        s = np.clip(np.arange(T) / 400.0, 0.0, 1.0)
-        push = -0.03 * (10 * s**3 - 15 * s**4 + 6 * s**5)  # minimum jerk, 3 cm down in 0.4 s
-        cmd = hand + push[:, None] * np.array([0.0, 0.0, 1.0])
-        p, active = _drive(post, cmd, np.linspace(0.5, 0.7, T), 0.0005, rng, hands=hand)
-        decided = np.flatnonzero(p[:, 1] >= 0.9)
-        if evidence == "direction":
-            assert decided.size and decided[0] * DT <= 0.5, f"p(B) ≥ 0.9 after {decided[:1] * DT} s"
-        else:  # the old likelihood, kept as the option: it follows where the command is, not where it goes
-            assert p[-1, 1] < 0.5
+def _box_like_options():
+    """Two options lifting the hand 8 cm and carrying it 10 cm to +y (A) or −y (B) after a shared
+    approach (components every 0.1 of phase; the shared ones up to φ = 0.4)."""
+    times = np.linspace(0.0, 0.9, 10)
+    shared = np.stack([np.array([0.4, 0.0, -0.1 + 0.0 * k]) - np.array([0.03 * (4 - k), 0.0, 0.0]) for k in range(5)])
+    grasp = shared[-1]
+    ends = []
+    for side in (1.0, -1.0):
+        s = np.linspace(0.2, 1.0, 5)[:, None]
+        ends.append(np.vstack([shared, grasp + s * np.array([0.0, 0.10 * side, 0.08])]))
+    A, B = (_FakeModel(e, times) for e in ends)
+    post = OptionPosterior([A, B], None, DT, evidence="direction")
+    post.set_frames([])
+    return post, grasp, ends
+
+
+@pytest.mark.parametrize("evidence", ["direction", "position"])
+def test_direction_evidence_reads_the_correction_not_where_the_robot_is(evidence):
+    """The robot carries the hand up and to +y along A's path (the prior's option) at ~0.2 m/s
+    while the operator, whose indexed command is the hand plus its own correction, pushes the
+    device 4 cm towards −y (B) over 0.4 s: with direction evidence p(B) ≥ 0.9 within 0.5 s of the
+    push's start. Reading the commanded positions instead, the command stays near A's path (4 cm
+    beside the hand) and A is kept (p(B) < 0.5 at the end): the old likelihood fails this."""
+    post, grasp, (a_path, b_path) = _box_like_options()
+    post.mode = evidence
+    rng = np.random.default_rng(5)
+    T = 600
+    hand = _segment(grasp, a_path[7], T)  # to A's third carry component in 0.6 s
+    s = np.clip(np.arange(T) / 400.0, 0.0, 1.0)
+    push = -0.04 * (10 * s**3 - 15 * s**4 + 6 * s**5)  # minimum jerk, 4 cm towards −y in 0.4 s
+    cmd = hand + push[:, None] * np.array([0.0, 1.0, 0.0])
+    p, active = _drive(post, cmd, np.linspace(0.45, 0.65, T), 0.0005, rng, hands=hand)
+    decided = np.flatnonzero(p[:, 1] >= 0.9)
+    if evidence == "direction":
+        assert decided.size and decided[0] * DT <= 0.5, f"p(B) ≥ 0.9 after {decided[:1] * DT} s"
+    else:
+        assert p[-1, 1] < 0.5
+
+
+def test_direction_evidence_ignores_going_back():
+    """The robot has carried the hand half way along A (up and to +y); the operator, who wants A
+    but thinks the robot moved on too early, pulls the device back towards the grasp (down and
+    −y, as the reacting person does): that motion also points towards B, but going back explains
+    it better, and p(A) stays ≥ 0.45 (within 0.05 of the prior)."""
+    post, grasp, (a_path, b_path) = _box_like_options()
+    rng = np.random.default_rng(9)
+    T = 500
+    hand = np.tile(a_path[6], (T, 1))  # 4 cm up, 5 cm to +y: φ = 0.6
+    s = np.clip(np.arange(T) / 400.0, 0.0, 1.0)
+    back = (grasp - a_path[6]) * 0.8
+    cmd = hand + (10 * s**3 - 15 * s**4 + 6 * s**5)[:, None] * back[None]
+    p, _ = _drive(post, cmd, np.full(T, 0.6), 0.0005, rng, hands=hand)
+    assert p[:, 0].min() >= 0.45
 
 
 def test_direction_evidence_ignores_a_pull_across_the_split():
     """At the grasp (φ = 0.45–0.5, the options about to split up and down) the operator pulls the
     device 5 cm back (−x, as the reacting person does after a grasp) in 0.3 s and holds it: across
     both options' directions alike, so the posterior stays within 0.05 of the prior."""
-    post, times, shared, up, down = _posterior()
+    post, times, shared, up, down = _posterior(evidence="direction")
     rng = np.random.default_rng(7)
     T = 500
     s = np.clip(np.arange(T) / 300.0, 0.0, 1.0)
@@ -281,15 +315,36 @@ def test_option_done_is_what_the_world_did_and_the_posterior_is_a_separate_metri
     """A person who carried the box to the right place (wanted: right, the box 10 cm right) while
     the assistant's posterior ended on left (teleop: nobody acted on it): the option is done, the
     posterior did not agree. The box 4 cm short of the left place (its tolerance) is not done."""
-    from types import SimpleNamespace
+    import pinocchio as pin
 
     from teleassist.scenarios.runner import option_metrics
+    from teleassist.scenarios.task import Scene
 
     task = load_task("box_options")
-    scene = SimpleNamespace(frames=[], params={}, range="in")
+    scene = Scene({"robot": pin.SE3.Identity(), "box": pin.SE3.Identity()})  # the box's axes are the world's
     m = option_metrics(task, _box_log(-0.10, chosen=0), scene, {}, "right")
     assert m["option_done"] and m["success"] and not m["option_agreed"], m
     m = option_metrics(task, _box_log(0.055, chosen=0), scene, {}, "left")
     assert not m["option_done"] and not m["success"] and m["option_agreed"] and m["reason"] == "lift"
     m = option_metrics(task, _box_log(0.10, chosen=0), scene, {}, None)  # autonomous: judged on its own choice
     assert m["option_done"] and m["option_agreed"] and m["option_chosen"] == "left"
+
+
+def test_box_place_turns_with_the_box():
+    """box_options' places are along the box's own axes: a box yawed by 30° has its left place
+    10 cm along its y axis (−5.0, +8.66 cm in the world) and its right place opposite (to 1e-12 m);
+    the keyframes end there (handles + lift + that shift)."""
+    import pinocchio as pin
+
+    from teleassist.scenarios.bimanual import handle_positions, keyframes, place_shift
+    from teleassist.scenarios.task import Scene
+
+    task = load_task("box_options")
+    yaw = math.radians(30.0)
+    box = pin.SE3(pin.utils.rpyToMatrix(0.0, 0.0, yaw), np.array([0.4, 0.0, -0.1]))
+    scene = Scene({"robot": pin.SE3.Identity(), "box": box})
+    left, right = (place_shift(task.option_task(o), scene) for o in ("left", "right"))
+    assert np.allclose(left, [-0.1 * math.sin(yaw), 0.1 * math.cos(yaw)], atol=1e-12) and np.allclose(right, -left, atol=1e-12)
+    kf = keyframes(task.option_task("left"), scene, np.zeros((2, 3)), np.random.default_rng(0), 1.0)
+    end = handle_positions(task.option_task("left"), scene) + np.array([*left, task.demo["lift"]])
+    assert np.allclose(np.asarray(kf.points)[-1], end, atol=1e-12)

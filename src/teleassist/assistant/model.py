@@ -64,6 +64,7 @@ class TaskModel:
     grip_wait: float = 0.15
     stiffness_rate: float = 0.04
     yield_to_operator: bool = False
+    option_evidence: str = "position"
     options: tuple[str, ...] = ()
     option_prior: np.ndarray | None = None
     option_models: tuple["TaskModel", ...] = ()
@@ -134,6 +135,7 @@ class TaskModel:
             grip_wait=ms.grip_wait,
             stiffness_rate=ms.stiffness_rate,
             yield_to_operator=task.sharing.yield_to_operator,
+            option_evidence=ms.option_evidence,
         )
 
     # -- phase → components ---------------------------------------------------------------------
@@ -206,6 +208,7 @@ class TaskModel:
             grip_wait=self.grip_wait,
             stiffness_rate=self.stiffness_rate,
             yield_to_operator=self.yield_to_operator,
+            option_evidence=self.option_evidence,
             reg=float(t.reg),
             init=t.init,
         )
@@ -281,4 +284,5 @@ class TaskModel:
             grip_wait=float(header.get("grip_wait", 0.15)),
             stiffness_rate=float(header.get("stiffness_rate", 0.04)),
             yield_to_operator=bool(header.get("yield_to_operator", False)),
+            option_evidence=str(header.get("option_evidence", "position")),
         )

@@ -85,7 +85,7 @@ class OptionPosterior:
         margin: float = 1.0,
         gate: float = math.inf,
         window: tuple[float, float] = (0.05, 0.15),
-        evidence: str = "direction",
+        evidence: str = "position",
         length: float = 0.005,
         reach: float = 0.02,
     ) -> None:
@@ -179,16 +179,37 @@ class OptionPosterior:
             out[i] = means[k]
         return out
 
+    def backs(self, phase: float) -> np.ndarray:
+        """(n, D) [m] where each option had the hands before: the mean of its last component whose
+        time centre is at or before φ − back (none: its first)."""
+        if self._components is None:
+            raise RuntimeError("OptionPosterior.set_frames(...) must be called first")
+        out = np.empty((self.n, self.D))
+        for i, (m, (means, _, _)) in enumerate(zip(self.models, self._components)):
+            tm = np.asarray(m.time_mean, float)
+            ks = np.flatnonzero(tm <= phase - self.window[0])
+            out[i] = means[int(ks[np.argmax(tm[ks])])] if ks.size else means[int(np.argmin(tm))]
+        return out
+
+    def _progress(self, targets: np.ndarray, velocity: np.ndarray, hands: np.ndarray) -> np.ndarray:
+        """τ_e Σ_h v_h · (g_h − x_h) / max(‖g_h − x_h‖, reach) / λ for each row g of ``targets``."""
+        H = self.D // 3
+        d = (targets - np.asarray(hands, float)[None, :]).reshape(targets.shape[0], H, 3)
+        u = d / np.maximum(np.linalg.norm(d, axis=2, keepdims=True), self.reach)
+        rate = np.einsum("ohj,hj->o", u, np.asarray(velocity, float).reshape(H, 3))  # [m/s]
+        return self.evidence_time * rate / self.length
+
     def direction_likelihoods(self, velocity: np.ndarray, hands: np.ndarray, phase: float) -> np.ndarray:
         """ℓ(o) (n,) [nats per observation] of the device's velocity ``velocity`` (D,) [m/s] with the
         hands at ``hands`` (D,) [m]: ``τ_e Σ_h v_h · (g_oh − x_h) / max(‖g_oh − x_h‖, reach) / λ``,
         how far one correlation time of this motion goes towards option o's next goal, in units of λ."""
-        g = self.goals(phase)
-        H = self.D // 3
-        d = (g - np.asarray(hands, float)[None, :]).reshape(self.n, H, 3)
-        u = d / np.maximum(np.linalg.norm(d, axis=2, keepdims=True), self.reach)
-        rate = np.einsum("ohj,hj->o", u, np.asarray(velocity, float).reshape(H, 3))  # [m/s]
-        return self.evidence_time * rate / self.length
+        return self._progress(self.goals(phase), velocity, hands)
+
+    def back_likelihood(self, velocity: np.ndarray, hands: np.ndarray, phase: float) -> float:
+        """The same for going back (max over the options' :meth:`backs`): an operator who pulls the
+        hands back towards where the task just was ("not yet", "wait") wants no option more than
+        another, although with opposite options that motion also points towards the other one."""
+        return float(np.max(self._progress(self.backs(phase), velocity, hands)))
 
     def update(
         self, x: np.ndarray | None, phase: float, weight: float = 1.0, velocity: np.ndarray | None = None,
@@ -210,6 +231,10 @@ class OptionPosterior:
             a = min(1.0, self.dt / self.evidence_time)
             self.velocity += a * (np.asarray(velocity, float) - self.velocity)
             ll = self.direction_likelihoods(self.velocity, hands, phase)
+            if self.back_likelihood(self.velocity, hands, phase) >= ll.max():
+                self.evidence = False  # the motion is best explained by going back: it says nothing
+                self.loglik = np.zeros(self.n)
+                return self.p
         else:
             ll, sigma = self._evaluate(np.asarray(x, float), phase)
             self.sigma = sigma

@@ -204,7 +204,9 @@ class Assistant:
         self._option = 0  # the active option (index into task_model.options)
         self._force_replan = False
         if top.options:
-            self.options = OptionPosterior([top.option_model(i) for i in range(top.n_options)], top.option_prior, self.control_dt)
+            self.options = OptionPosterior(
+                [top.option_model(i) for i in range(top.n_options)], top.option_prior, self.control_dt, evidence=top.option_evidence
+            )
             self._option = self.options.active
             self.model = top.option_model(self._option)
         self._phase = Phase(self.model, phase)

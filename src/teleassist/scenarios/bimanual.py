@@ -26,7 +26,7 @@ def base_rotation() -> np.ndarray:
 #: this kind's keys of the task file (beside teleassist.scenarios.task.KEYS)
 KEYS = {
     "object": ("size", "handle_offset", "mass", "grasp"),
-    "demonstrations": ("lift", "shift"),
+    "demonstrations": ("lift", "shift", "shift_axes"),
     "success": ("lift", "max_force", "place_tolerance"),
 }
 
@@ -52,6 +52,8 @@ def validate(task: "Task") -> None:
     shift = r.vector("demonstrations", "shift", 2, [0.0, 0.0])
     if np.hypot(*shift) > 0.3:
         raise ConfigError(task.source, "demonstrations.shift", f"expected a horizontal shift of at most 0.3 m, got {shift.tolist()}")
+    if task.demo.get("shift_axes", "world") not in ("world", "box"):
+        raise ConfigError(task.source, "demonstrations.shift_axes", f"expected 'world' or 'box', got {task.demo['shift_axes']!r}")
     if "place_tolerance" in task.success_settings:
         r.number("success", "place_tolerance", positive=True)
     r.number("success", "lift", positive=True)
@@ -92,6 +94,19 @@ def handle_positions(task: "Task", scene: "Scene") -> np.ndarray:
     return np.stack([(box.pose * h.placement).translation for h in box.handles])
 
 
+def place_shift(task: "Task", scene: "Scene") -> np.ndarray:
+    """Where the box goes once held, horizontally, relative to where it stood: (2,) [m, world x, y].
+    ``demonstrations.shift`` [dx, dy] is along the world's x, y (``shift_axes = "world"``, the
+    default) or along the box's own x, y (``"box"``: y towards its left handle, so a place "10 cm
+    to the left" turns with the box's yaw; the box frame of the TP-GMM then sees the same end point
+    in every scene, where a world shift spreads it by ±shift·sin(yaw) across scenes)."""
+    shift = np.asarray(task.demo.get("shift", [0.0, 0.0]), dtype=float)
+    if task.demo.get("shift_axes", "world") == "box":
+        R = scene.pose(FRAME).rotation
+        shift = (R[:, 0] * shift[0] + R[:, 1] * shift[1])[:2]
+    return shift
+
+
 def keyframes(task: "Task", scene: "Scene", rest: np.ndarray, rng: np.random.Generator, speed: float) -> "Keyframes":
     from .task import Keyframes
 
@@ -102,7 +117,7 @@ def keyframes(task: "Task", scene: "Scene", rest: np.ndarray, rng: np.random.Gen
     outward = np.stack([y, -y])  # left handle is at +y
     standoff = float(d["standoff"])
     # where the box goes once held: up by `lift` and across by `shift` (world x, y) [m]
-    shift = np.asarray(d.get("shift", [0.0, 0.0]), dtype=float)
+    shift = place_shift(task, scene)
     lift = np.array([shift[0], shift[1], float(d["lift"])])
     start = rest + rng.normal(0.0, float(d["start_noise"]), rest.shape)
     pre = handles + standoff * outward + rng.normal(0.0, float(d["via_noise"]), (2, 3)) * np.array([1.0, 0.3, 1.0])
@@ -131,7 +146,7 @@ def success(task: "Task", log: Any, scene: "Scene | None") -> dict:
     ok_lift = bool(both[-1] and rise[-1] >= need)
     place_error = math.nan
     if "shift" in task.demo:  # a place beside the start: the box must end there (horizontally)
-        shift = np.asarray(task.demo["shift"], dtype=float)
+        shift = np.asarray(task.demo["shift"], dtype=float) if scene is None else place_shift(task, scene)
         place_error = float(np.linalg.norm(pose[-1, :2] - pose[0, :2] - shift))
         tol = task.reader.number("success", "place_tolerance", 0.04)
         ok_lift = ok_lift and place_error <= tol

@@ -162,7 +162,7 @@ KEYS: dict[str, tuple[str, ...]] = {
     "scene.out": ("position_min", "position_max", "yaw_deg", "pitch_deg"),
     "demonstrations": ("count", "dt", "speed", "noise", "segments", "standoff", "start_noise", "via_noise"),
     "model": ("n_components", "init", "reg", "horizon", "replan_every", "control_weight", "progress_tolerance",
-              "min_rate", "load_compensation", "grasp_speed", "grip_wait", "stiffness_rate"),
+              "min_rate", "load_compensation", "grasp_speed", "grip_wait", "stiffness_rate", "option_evidence"),
     "sharing": ("operator_variance", "ramp_time", "yield_to_operator"),
     "operator": _OPERATOR_KEYS,
     "person": _PERSON_KEYS,
@@ -300,6 +300,7 @@ class ModelSettings:
     grasp_speed: float = 0.02
     grip_wait: float = 0.15
     stiffness_rate: float = 0.04
+    option_evidence: str = "position"
 
 
 @dataclass(frozen=True)
@@ -309,6 +310,13 @@ class SharingSettings:
     operator_variance: float
     ramp_time: float
     yield_to_operator: bool = False
+
+
+def _option_evidence(path, value: str) -> str:
+    """``model.option_evidence``: what the options' posterior reads (teleassist.assistant.options)."""
+    if value not in ("position", "direction"):
+        raise ConfigError(path, "model.option_evidence", f"expected 'position' or 'direction', got {value!r}")
+    return value
 
 
 def _flag(path, table, key: str) -> bool:
@@ -387,6 +395,7 @@ class Task:
             grasp_speed=r.number(m, "grasp_speed", 0.02, positive=True),
             grip_wait=r.number(m, "grip_wait", 0.15, nonneg=True),
             stiffness_rate=r.number(m, "stiffness_rate", 0.04, positive=True),
+            option_evidence=_option_evidence(path, r.string(m, "option_evidence", "position")),
         )
         s = "sharing"
         r.table(s)
