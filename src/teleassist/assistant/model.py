@@ -65,6 +65,7 @@ class TaskModel:
     stiffness_rate: float = 0.04
     yield_to_operator: bool = False
     option_evidence: str = "position"
+    held_orientation_gain: float = 1.0
     options: tuple[str, ...] = ()
     option_prior: np.ndarray | None = None
     option_models: tuple["TaskModel", ...] = ()
@@ -136,6 +137,7 @@ class TaskModel:
             stiffness_rate=ms.stiffness_rate,
             yield_to_operator=task.sharing.yield_to_operator,
             option_evidence=ms.option_evidence,
+            held_orientation_gain=ms.held_orientation_gain,
         )
 
     # -- phase → components ---------------------------------------------------------------------
@@ -209,6 +211,7 @@ class TaskModel:
             stiffness_rate=self.stiffness_rate,
             yield_to_operator=self.yield_to_operator,
             option_evidence=self.option_evidence,
+            held_orientation_gain=self.held_orientation_gain,
             reg=float(t.reg),
             init=t.init,
         )
@@ -285,4 +288,5 @@ class TaskModel:
             stiffness_rate=float(header.get("stiffness_rate", 0.04)),
             yield_to_operator=bool(header.get("yield_to_operator", False)),
             option_evidence=str(header.get("option_evidence", "position")),
+            held_orientation_gain=float(header.get("held_orientation_gain", 1.0)),
         )

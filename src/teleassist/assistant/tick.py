@@ -240,6 +240,7 @@ class Assistant:
         self._replan_time = 0.0
         self._P_op: np.ndarray | None = None  # low-passed operator precision Σ_op⁻¹
         self._last_grasp: dict[str, bool] = {}
+        self._orientation_scale = np.ones(len(self.hands))  # of the orientation law (held_orientation_gain)
         self.loads.reset()
 
     def set_mode(self, mode: str) -> None:
@@ -645,11 +646,17 @@ class Assistant:
 
         targets = {}
         for i, h in enumerate(self.hands):
+            # a hand holding the object keeps held_orientation_gain of its orientation law (a
+            # point-grasped box leaves the hands free to turn: the full law, kept, would make the
+            # QP trade the hands' positions for their orientation); changed over 0.2 s, no step
+            goal = self.model.held_orientation_gain if grasp.get(h.name, False) else 1.0
+            self._orientation_scale[i] += min(1.0, self.control_dt / 0.2) * (goal - self._orientation_scale[i])
+            g = float(self._orientation_scale[i])
             targets[h.name] = HandTarget(
                 acceleration=u[3 * i : 3 * i + 3],
                 rotation=self.rotation_ref[i],
-                angular_stiffness=self.orientation_gains[0],
-                angular_damping=self.orientation_gains[1],
+                angular_stiffness=g * self.orientation_gains[0],
+                angular_damping=g * self.orientation_gains[1],
             )
         if self._floating:
             result = self.qp.step(q, v, targets)

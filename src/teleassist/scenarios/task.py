@@ -162,7 +162,8 @@ KEYS: dict[str, tuple[str, ...]] = {
     "scene.out": ("position_min", "position_max", "yaw_deg", "pitch_deg"),
     "demonstrations": ("count", "dt", "speed", "noise", "segments", "standoff", "start_noise", "via_noise"),
     "model": ("n_components", "init", "reg", "horizon", "replan_every", "control_weight", "progress_tolerance",
-              "min_rate", "load_compensation", "grasp_speed", "grip_wait", "stiffness_rate", "option_evidence"),
+              "min_rate", "load_compensation", "grasp_speed", "grip_wait", "stiffness_rate", "option_evidence",
+              "held_orientation_gain"),
     "sharing": ("operator_variance", "ramp_time", "yield_to_operator"),
     "operator": _OPERATOR_KEYS,
     "person": _PERSON_KEYS,
@@ -301,6 +302,7 @@ class ModelSettings:
     grip_wait: float = 0.15
     stiffness_rate: float = 0.04
     option_evidence: str = "position"
+    held_orientation_gain: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -396,6 +398,7 @@ class Task:
             grip_wait=r.number(m, "grip_wait", 0.15, nonneg=True),
             stiffness_rate=r.number(m, "stiffness_rate", 0.04, positive=True),
             option_evidence=_option_evidence(path, r.string(m, "option_evidence", "position")),
+            held_orientation_gain=_fraction(r, m, "held_orientation_gain", 1.0),
         )
         s = "sharing"
         r.table(s)
