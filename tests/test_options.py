@@ -234,6 +234,27 @@ def test_option_loader_errors(tmp_path, replace, extra, match):
         load_task(_variant(tmp_path, extra, replace))
 
 
+@pytest.mark.parametrize(
+    "line, match",
+    [
+        (('option_evidence = "direction"', 'option_evidence = "velocity"'), r"t\.toml: model\.option_evidence: expected 'position' or 'direction'"),
+        (("held_orientation_gain = 0.1", "held_orientation_gain = 0.0"), r"t\.toml: model\.held_orientation_gain: expected a fraction in \(0, 1\]"),
+        (("held_orientation_gain = 0.1", "held_orientation_gain = 1.5"), r"t\.toml: model\.held_orientation_gain: expected a fraction"),
+    ],
+)
+def test_option_model_settings_are_checked(tmp_path, line, match):
+    with pytest.raises(ConfigError, match=match):
+        load_task(_variant(tmp_path, "", line, "box_options"))
+
+
+def test_option_model_settings_reach_the_model():
+    """box_options reads the device's direction and keeps 0.1 of the orientation law while held;
+    valve_options (and every task without the keys) the commanded positions and all of it."""
+    b, v = load_task("box_options"), load_task("valve_options")
+    assert b.model.option_evidence == "direction" and b.model.held_orientation_gain == 0.1
+    assert v.model.option_evidence == "position" and v.model.held_orientation_gain == 1.0
+
+
 def test_option_condition_without_options_is_an_error(tmp_path):
     p = _variant(tmp_path, "", ('passive = { operator = "passive" }', 'passive = { option = "open" }'), "valve_turn")
     with pytest.raises(ConfigError, match=r"t\.toml: conditions\.passive\.option: the task declares no \[options\]"):
