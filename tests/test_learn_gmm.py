@@ -138,6 +138,21 @@ def test_reg_is_added_to_each_covariance():
     np.testing.assert_allclose(g.covariances[:, 1, 1], 1e-4, rtol=1e-9)
 
 
+def test_reg_per_dimension_is_a_floor_per_dimension(rng, tmp_path):
+    # two constant coordinates (say a position [m] and a velocity [m/s]): each ends at its own floor
+    X = np.c_[np.random.default_rng(0).standard_normal(100), np.full(100, 3.0), np.full(100, -1.0)]
+    g = GMM(2, reg=[0.0, 1e-6, 1e-4]).fit(X)
+    np.testing.assert_allclose(g.covariances[:, 1, 1], 1e-6, rtol=1e-9)
+    np.testing.assert_allclose(g.covariances[:, 2, 2], 1e-4, rtol=1e-9)
+    with pytest.raises(InputError, match="reg"):
+        GMM(2, reg=[1e-4, 1e-4]).fit(X)  # 2 floors for 3 dimensions
+    with pytest.raises(InputError, match="reg"):
+        TPGMM(3, reg=[1e-4, -1.0])
+    m = TPGMM(3, reg=[1e-6, 1e-6, 1e-4, 1e-4]).fit(reaching_demos(rng))  # [x, y, ẋ, ẏ]
+    m.save(tmp_path / "m.npz")
+    np.testing.assert_array_equal(TPGMM.load(tmp_path / "m.npz").reg, [1e-6, 1e-6, 1e-4, 1e-4])
+
+
 def test_far_away_points_do_not_underflow_the_e_step():
     # two very tight clusters 2000 apart: naive densities underflow to 0 for every component
     rng = np.random.default_rng(2)

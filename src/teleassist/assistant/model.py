@@ -105,7 +105,7 @@ class TaskModel:
         from ..learn import TPGMM, TimeModel
 
         ms = task.model
-        tpgmm = TPGMM(ms.n_components, init=ms.init, reg=ms.reg).fit(demos)
+        tpgmm = TPGMM(ms.n_components, init=ms.init, reg=ms.reg_vector(3 * len(task.hands))).fit(demos)
         tm = TimeModel.fit(tpgmm)
         h = tpgmm.responsibilities
         grip_samples = np.concatenate([np.asarray(getattr(d, "grip", np.zeros(d.n_steps))) for d in demos])
@@ -206,7 +206,7 @@ class TaskModel:
             grip_wait=self.grip_wait,
             stiffness_rate=self.stiffness_rate,
             yield_to_operator=self.yield_to_operator,
-            reg=float(t.reg),
+            reg=float(t.reg) if np.ndim(t.reg) == 0 else np.asarray(t.reg, float).tolist(),
             init=t.init,
         )
         arrays = self._arrays()

@@ -7,7 +7,9 @@ The core works on data observed in P frames at once, ``X (P, N, d)``: component 
     gamma_{k,n} ∝ pi_k prod_j N(X^(j)_n | mu_k^(j), Sigma_k^(j)),
 
 computed in the log domain with log-sum-exp. The M-step updates ``pi_k`` and, per frame, ``mu_k^(j)``
-and ``Sigma_k^(j) + reg I``. A plain GMM is the case P = 1.
+and ``Sigma_k^(j) + reg I``. A plain GMM is the case P = 1. ``reg`` is a number or one floor per
+dimension, (d,): ``Sigma + diag(reg)`` (a state of positions [m] and velocities [m/s] needs one floor
+per unit: a single number is either a loose position floor or a tight velocity one).
 
 Initializations: ``"kbins"`` (pbdlib's ``init_tensorGMM_kbins``: each demonstration cut into K bins of
 equal length with edges ``round(linspace(1, T, K+1))``, 1-based and inclusive, so adjacent bins share their
@@ -71,12 +73,22 @@ def _check_data(X: np.ndarray) -> np.ndarray:
     return X
 
 
+def _reg_matrix(reg, d: int) -> np.ndarray:
+    """``reg I`` for a number, ``diag(reg)`` for one floor per dimension (d,)."""
+    r = np.asarray(reg, dtype=float)
+    if r.ndim == 0:
+        return float(r) * np.eye(d)
+    if r.shape != (d,):
+        raise InputError(f"reg: expected a number or {d} floors (one per dimension), got shape {r.shape}")
+    return np.diag(r)
+
+
 def _stats(X: np.ndarray, w: np.ndarray, reg: float) -> tuple[np.ndarray, np.ndarray]:
     """Weighted means (P, d) and covariances (P, d, d) of X (P, N, d) with normalized weights w (N,)."""
     mu = np.einsum("n,pnd->pd", w, X)
     diff = X - mu[:, None, :]
     S = np.einsum("n,pni,pnj->pij", w, diff, diff)
-    return mu, S + reg * np.eye(X.shape[-1])
+    return mu, S + _reg_matrix(reg, X.shape[-1])
 
 
 def init_kbins(X: np.ndarray, lengths: Sequence[int], n_components: int, reg: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -111,7 +123,7 @@ def init_kbins(X: np.ndarray, lengths: Sequence[int], n_components: int, reg: fl
         Xk = X[:, idx, :]
         means[:, k] = Xk.mean(axis=1)
         diff = Xk - means[:, k, None, :]
-        covs[:, k] = np.einsum("pni,pnj->pij", diff, diff) / (idx.size - 1) + reg * np.eye(d)
+        covs[:, k] = np.einsum("pni,pnj->pij", diff, diff) / (idx.size - 1) + _reg_matrix(reg, d)
     return priors / priors.sum(), means, covs
 
 
@@ -142,7 +154,7 @@ def init_kmeans(X: np.ndarray, n_components: int, rng: np.random.Generator, reg:
         priors[k] = idx.size
         w = np.full(idx.size, 1.0 / idx.size)
         means[:, k], covs[:, k] = _stats(X[:, idx, :], w, 0.0)
-        covs[:, k] = covs[:, k] * idx.size / (idx.size - 1) + reg * np.eye(d)
+        covs[:, k] = covs[:, k] * idx.size / (idx.size - 1) + _reg_matrix(reg, d)
     return priors / priors.sum(), means, covs
 
 
@@ -181,7 +193,7 @@ def em_tensor(
     priors = np.array(priors, float)
     means = np.array(means, float)
     covs = np.array(covs, float)
-    eye = np.eye(d)
+    eye = _reg_matrix(reg, d)
     history = []
     converged = False
     n_iter = 0
@@ -197,7 +209,7 @@ def em_tensor(
         diff = X[:, None, :, :] - mu[:, :, None, :]  # (P, K', N, d)
         S = np.swapaxes(diff * W[None, :, :, None], -1, -2) @ diff  # sum_n w_kn d_n d_n^T, batched BLAS
         means[:, alive] = mu
-        covs[:, alive] = 0.5 * (S + np.swapaxes(S, -1, -2)) + reg * eye
+        covs[:, alive] = 0.5 * (S + np.swapaxes(S, -1, -2)) + eye
         # E-step for the new parameters
         gamma, ll = _e_step(X, priors, means, covs)
         history.append(ll)
@@ -212,8 +224,9 @@ def _check_em_settings(n_components: int, init: str, reg: float, tol: float, min
         raise InputError(f"n_components: expected a positive integer, got {n_components!r}")
     if init not in INITS:
         raise InputError(f"init: expected one of {INITS}, got {init!r}")
-    if not np.isfinite(reg) or reg < 0:
-        raise InputError(f"reg: expected a finite non-negative number, got {reg!r}")
+    r = np.asarray(reg, dtype=float) if isinstance(reg, (int, float, np.ndarray, list, tuple)) else np.array(np.nan)
+    if r.ndim > 1 or r.size == 0 or not np.all(np.isfinite(r)) or np.any(r < 0):
+        raise InputError(f"reg: expected a finite non-negative number (or one per dimension), got {reg!r}")
     if np.isnan(tol):
         raise InputError(f"tol: expected a number (the mean log-likelihood gain that stops EM), got {tol!r}")
     if min_iter < 0 or max_iter < 1 or min_iter > max_iter:
@@ -270,7 +283,7 @@ class EMSettings(FittedEM):
         _check_em_settings(n_components, init, reg, tol, min_iter, max_iter)
         self.n_components = int(n_components)
         self.init = init
-        self.reg = float(reg)
+        self.reg = float(reg) if np.ndim(reg) == 0 else np.asarray(reg, float).copy()
         self.tol = float(tol)
         self.min_iter = int(min_iter)
         self.max_iter = int(max_iter)

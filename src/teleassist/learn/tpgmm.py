@@ -105,8 +105,8 @@ class TPGMM(EMSettings):
             path, priors=r.priors, means=r.means, covariances=r.covariances, log_likelihood=r.log_likelihood,
             responsibilities=r.responsibilities, n_iter=r.n_iter, converged=r.converged,
             lengths=np.asarray(self.lengths), phase=self.phase, dt=self.dt,
-            settings=np.array([self.n_components, self.reg, self.tol, self.min_iter, self.max_iter], float),
-            init=np.array(self.init),
+            settings=np.array([self.n_components, np.nan if np.ndim(self.reg) else self.reg, self.tol, self.min_iter, self.max_iter], float),
+            reg=np.asarray(self.reg, float), init=np.array(self.init),
         )
 
     @classmethod
@@ -120,6 +120,8 @@ class TPGMM(EMSettings):
             if missing:
                 raise InputError(f"{path}: not a saved TPGMM (missing {missing})")
             K, reg, tol, min_iter, max_iter = z["settings"]
+            if "reg" in z.files and np.ndim(z["reg"]):  # one floor per dimension
+                reg = np.asarray(z["reg"], float)
             m = cls.from_parameters(
                 z["priors"], z["means"], z["covariances"], init=str(z["init"]), reg=reg, tol=tol,
                 min_iter=int(min_iter), max_iter=int(max_iter), dt=float(z["dt"]),

@@ -289,7 +289,7 @@ class ModelSettings:
 
     n_components: int
     init: str
-    reg: float
+    reg: float | tuple[float, float]
     horizon: int
     replan_every: int
     control_weight: float
@@ -300,6 +300,13 @@ class ModelSettings:
     grasp_speed: float = 0.02
     grip_wait: float = 0.15
     stiffness_rate: float = 0.04
+
+    def reg_vector(self, n_positions: int) -> float | np.ndarray:
+        """The TP-GMM's ``reg`` for a state of ``n_positions`` positions then as many velocities:
+        the number itself, or ``[position] * n + [velocity] * n`` [m², (m/s)²]."""
+        if np.ndim(self.reg) == 0:
+            return float(self.reg)
+        return np.repeat(np.asarray(self.reg, float), int(n_positions))
 
 
 @dataclass(frozen=True)
@@ -376,7 +383,7 @@ class Task:
         self.model = ModelSettings(
             n_components=int(K),
             init=init,
-            reg=r.number(m, "reg", 1e-5, positive=True),
+            reg=_read_reg(r, m),
             horizon=max(2, int(horizon)),
             replan_every=max(1, int(every)),
             control_weight=r.number(m, "control_weight", positive=True),
@@ -723,6 +730,17 @@ def _toml_kind(v: Any) -> str:
     if isinstance(v, Mapping):
         return "table"
     return type(v).__name__
+
+
+def _read_reg(r: _Reader, table: str) -> float | tuple[float, float]:
+    """``model.reg``: the TP-GMM's covariance floor, one number for every dimension, or
+    ``[position, velocity]`` [m², (m/s)²] (the state's two units need their own floors)."""
+    if isinstance(r.table(table).get("reg"), list):
+        v = r.vector(table, "reg", 2)
+        if np.any(v <= 0):
+            raise ConfigError(r.path, f"{table}.reg", f"expected [position m², velocity (m/s)²], both positive, got {v.tolist()}")
+        return (float(v[0]), float(v[1]))
+    return r.number(table, "reg", 1e-5, positive=True)
 
 
 def _fraction(r: _Reader, table: str, key: str, default: float) -> float:
