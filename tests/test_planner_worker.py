@@ -168,3 +168,25 @@ def test_a_device_coming_to_rest_lowers_the_authority_without_a_step(valve, talo
     assert before > 0.05 and after < 0.1 * before
     rel = np.abs(np.diff(auth[300:])) / np.maximum(auth[300:-1], 1e-12)
     assert rel.max() <= 0.03
+
+
+_SCRIPT_WITHOUT_MAIN_GUARD = """
+import numpy as np
+from teleassist.assistant.worker import ProcessPlanning
+ProcessPlanning(np.zeros(200_000))  # a 1.6 MB 'planner': far more than a pipe's buffer
+print("constructed")
+"""
+
+
+def test_a_planner_process_that_dies_at_start_up_is_a_clear_error_not_a_hang(tmp_path):
+    """A script without ``if __name__ == "__main__":`` re-runs itself in the spawned child, which
+    dies at start-up. The parent must say so within seconds (it used to block for ever while
+    multiprocessing wrote a large planner argument into a pipe nobody read)."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "no_guard.py"
+    script.write_text(_SCRIPT_WITHOUT_MAIN_GUARD)
+    done = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert done.returncode != 0 and "constructed" not in done.stdout
+    assert "WorkerError" in done.stderr and '__name__ == "__main__"' in done.stderr

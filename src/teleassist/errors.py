@@ -12,6 +12,10 @@ class TeleassistError(Exception):
     """Base class of every teleassist error."""
 
 
+class WorkerError(TeleassistError, RuntimeError):
+    """A worker process the controller needs (the planner's) could not be started or died."""
+
+
 class InputError(TeleassistError, ValueError):
     """An argument, array or value has the wrong shape, type or content."""
 

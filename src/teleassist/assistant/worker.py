@@ -35,7 +35,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, WorkerError
 from ..frames import Frame
 from ..threads import pin_blas_threads
 from .planner import Plan, Planner
@@ -194,8 +194,12 @@ class ThreadPlanning:
             self._wake.notify()
 
 
-def _process_main(conn, planner: Planner, blas_threads: int) -> None:
+def _process_main(conn, blas_threads: int) -> None:
     pin_blas_threads(blas_threads)
+    try:
+        planner = conn.recv()  # the planner comes over the pipe, not as an argument: see ProcessPlanning
+    except (EOFError, OSError):
+        return
     while True:
         try:
             job = conn.recv()
@@ -217,11 +221,28 @@ class ProcessPlanning:
     def __init__(self, planner: Planner, blas_threads: int = 1) -> None:
         ctx = mp.get_context("spawn")
         self._conn, child = ctx.Pipe()
-        self.process = ctx.Process(target=_process_main, args=(child, planner, blas_threads), name="teleassist-planner", daemon=True)
+        # The planner (the model and its frames, larger than a pipe's buffer) is sent over the pipe
+        # once the child runs, not passed as the Process's argument: multiprocessing writes the
+        # arguments while it still holds the child's end of that pipe open, so a child that dies at
+        # start-up (a script without ``if __name__ == "__main__":`` re-running itself under
+        # ``spawn``) would leave this constructor blocked for ever. Here its death closes the pipe
+        # and the send below fails with a clear error.
+        self.process = ctx.Process(target=_process_main, args=(child, blas_threads), name="teleassist-planner", daemon=True)
         self.process.start()
         child.close()
         self._busy = False
         self.error: str | None = None
+        try:
+            self._conn.send(planner)
+        except (OSError, EOFError, ValueError) as exc:
+            self.process.join(timeout=5.0)
+            self._conn.close()
+            raise WorkerError(
+                f"planner process: it exited at start-up (code {self.process.exitcode}; {type(exc).__name__}) "
+                "before it took the planner. With planner_worker='process' the child is started with "
+                "multiprocessing's 'spawn', which imports the main module again: a script must start its "
+                "work under `if __name__ == \"__main__\":`. The child's own error is printed above."
+            ) from exc
 
     @property
     def busy(self) -> bool:
