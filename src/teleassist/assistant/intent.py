@@ -106,9 +106,12 @@ class YieldSettings:
     drift: float = 2.0  # κ [1]
     clip: float = 12.0  # c_max [1]
     threshold: float | None = None  # h [s]
-    false_alarm: float = 0.01  # α: target false-alarm probability per trial
+    false_alarm: float = 0.02  # α: target false-alarm probability per trial
     horizon: float = 14.0  # T [s]: a trial's length for α
-    correlation_time: float = 0.5  # τ_c [s]: one submovement with its hold
+    correlation_time: float = 1.0  # τ_c [s]: twice z²'s integrated correlation time on nominal runs
+    behind: float = 0.25  # [1 of phase] candidates back to φ − behind (an operator lagging the model)
+    ahead: float = 0.35  # [1 of phase] and up to φ + ahead (an operator ahead of it)
+    release_window: float = 1.5  # [s] the model's own release of a held object waits this long for the operator
     cap: float = 8.0  # C_max [s]
     direction_time: float = 0.2  # [s]
     lambda_rate: float = 100.0  # [(m/s²)² / s]

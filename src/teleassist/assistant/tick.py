@@ -230,6 +230,8 @@ class Assistant:
         self.yielded = False
         self._bump = None  # bumpless transfer when the operator's input ends: (jump [m/s²], ticks left)
         self._had_input = False
+        self._release_since: float | None = None  # [s] the model would have let go of the object since
+        self._release_held = False  # its release waits for the operator (shared, yield on)
         self._last_u: np.ndarray | None = None
         self._K_exec: np.ndarray | None = None  # the executed (rate-limited) stiffness [1/s²]
         self._D_exec: np.ndarray | None = None
@@ -355,9 +357,36 @@ class Assistant:
         """The phase the task may reach now: the gripper's (a change awaited), or the current one
         once the model has yielded to the operator with the object held (the valve turns on past
         the demonstrated range: the phase stays until the operator lets go of the object)."""
-        if self.yielded or (self.disagreement.yielding and self.gripper.closed):
+        if self.yielded or self._release_held or (self.disagreement.yielding and self.gripper.closed):
             return self.phase
         return self.gripper.phase_limit
+
+    def _release_wait(self, t: float, wanted: bool | None, hand_speed: float, m2_hold: float, op_grasp) -> bool | None:
+        """Shared mode with the yield on: the model's own release of the object it holds waits for
+        the operator. Letting go cannot be undone, and a person who supervises with the clutch let
+        go corrects a robot that stops short only after it has seemed not to progress for a while
+        (ReactingOperator's ``patience``, 1 s, plus its 0.2 s visual delay, plus the start of its
+        submovement), by which time the model had let go (the valve left at ~87° while the person
+        wanted 120°: other_intent 5 of 20, session 4). So from the first tick at which the model
+        would let go (``wanted`` False, the object held, the hands slow and at the hold), it holds
+        the object and the phase for ``release_window`` [s], and on while the operator is engaged
+        with the disagreement test's statistic above 0 (C > 0: evidence of a push is accumulating).
+        It lets go at once when the operator asks for the release (engaged, grasp False: consent).
+        Returns the ``wanted`` the gripper gets (None: keep the state)."""
+        s = self.disagreement.s
+        would = (
+            wanted is False and self.gripper.closed and hand_speed <= self.model.grasp_speed
+            and (m2_hold <= 1.0 or math.isinf(m2_hold) or self.gripper.waited >= self.gripper.wait_timeout or self.gripper.passed)
+        )  # fmt: skip
+        if not would:
+            self._release_since, self._release_held = None, False
+            return wanted
+        if self._release_since is None:
+            self._release_since = t
+        consent = op_grasp is not None and any(v is False for v in op_grasp.values())
+        objecting = op_grasp is not None and self.disagreement.cusum > 0.0
+        self._release_held = not consent and (t - self._release_since < s.release_window or objecting)
+        return None if self._release_held else wanted
 
     def _bumpless(self, u: np.ndarray, has_input: bool) -> np.ndarray:
         """Shared mode: when the operator's input ends (clutch released, link down) its share of the
@@ -587,7 +616,7 @@ class Assistant:
                 # evidence of a persistent disagreement widens the model's covariance along it
                 z2 = None
                 if op.position is not None and op.engaged and u_op is not None and self.gripper.closed:
-                    lo, hi = self.phase - 0.1, self.phase + 0.35
+                    lo, hi = self.phase - self.disagreement.s.behind, self.phase + self.disagreement.s.ahead
                     cand = np.flatnonzero((self.model.time_mean >= lo) & (self.model.time_mean <= hi))
                     z2 = self.disagreement.position_z2(
                         op.position, operator_position_covariance(command, self.model.hands, self.D), means, self._phase.component_covariances(), cand
@@ -608,6 +637,8 @@ class Assistant:
         # far from them it keeps its state: never closes in the air, never drops what it holds
         act = self._phase.active(x)  # once for both (distance, grip)
         wanted = self._phase.grip(act) > 0.5 if self._phase.distance(act) <= self.model.progress_tolerance[1] else None
+        if yield_on and not self.yielded:
+            wanted = self._release_wait(t, wanted, hand_speed, m2_hold, op_grasp if u_op is not None else None)
         if self.mode == "shared" and self.yielded:
             # yielded with the object held: the model's gripper changes only on the operator's
             # request (it is turning the valve on; no release of the model's own while it does)
@@ -673,6 +704,7 @@ class Assistant:
             "intent_disagree": np.array(float(self.disagreement.disagrees)),
             "intent_evidence": np.array(float(self.disagreement.evidence)),
             "intent_yielded": np.array(float(self.yielded)),
+            "intent_release_held": np.array(float(self._release_held)),
             "intent_offset": e_Y.copy(),
             "u_command": u,
             "u_operator": np.full(self.D, np.nan) if u_op is None else u_op,
