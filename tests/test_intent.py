@@ -25,12 +25,14 @@ def _run(z2_of_t, seconds=3.0, dt=1e-3, u_op_of_t=None, settings=None):
 
 
 def test_the_threshold_gives_the_target_false_alarm_rate_under_agreement():
-    # H0: z² ~ χ²_3 / 3, held over the correlation time τ_c (one submovement), as the derivation
-    # assumes; 20 000 simulated 14 s trials: the false-alarm fraction is below α = 1 % (Lundberg's
-    # bound is conservative: a few times below)
+    # H0: z² ~ χ²_3 / 3, held over the correlation time τ_c (1 s: twice the integrated correlation
+    # time measured on nominal runs), as the derivation assumes; 20 000 simulated 14 s trials: the
+    # false-alarm fraction is below α = 2 % (Lundberg's bound is conservative: a few times below)
     s = YieldSettings()
     h = cusum_threshold(3, s.false_alarm, s.horizon, s.correlation_time, s.drift, s.clip)
-    assert 3.0 < h < 3.6  # 3.26 s
+    assert 5.0 < h < 5.8  # 5.38 s
+    # a longer correlation time needs a larger h (0.5 s: 2.9 s at α = 2 %)
+    assert cusum_threshold(3, s.false_alarm, s.horizon, 0.5, s.drift, s.clip) < 0.6 * h
     # a smaller α needs a larger h; two hands (D = 6) average more: a smaller h
     assert cusum_threshold(3, 0.001, s.horizon, s.correlation_time, s.drift, s.clip) > h
     assert cusum_threshold(6, s.false_alarm, s.horizon, s.correlation_time, s.drift, s.clip) < h
@@ -69,9 +71,9 @@ def test_an_insistent_operator_fires_it_within_the_bound_and_the_widening_has_a_
     # the push starts at 0.5 s (z² = 10); after firing its direction swings to y: the widening
     # keeps the direction frozen at firing (x)
     d, fired_at, lams, S, Ws = _run(
-        lambda t: 0.0 if t < 0.5 else 10.0, seconds=3.0, u_op_of_t=lambda t: np.array([1.0, 0.0, 0.0]) if t < 1.0 else np.array([0.0, 1.0, 0.0])
+        lambda t: 0.0 if t < 0.5 else 10.0, seconds=3.0, u_op_of_t=lambda t: np.array([1.0, 0.0, 0.0]) if t < 1.5 else np.array([0.0, 1.0, 0.0])
     )
-    # fires after h / (z² − κ) = 3.26 / 8 s of the push (± a tick)
+    # fires after h / (z² − κ) = 5.38 / 8 s of the push (± a tick), before the swing at 1.5 s
     assert abs(fired_at - (0.5 + d.threshold / (10.0 - s.drift))) < 2e-3
     # the widening moves by at most lambda_rate · dt per tick (Frobenius), whatever d does
     steps = np.linalg.norm(np.diff(Ws, axis=0), axis=(1, 2))
@@ -108,19 +110,39 @@ def test_the_goal_offset_follows_the_operator_at_a_bounded_speed_and_returns_aft
 
 
 def test_an_operator_who_wants_120_deg_overrides_the_model_in_closed_loop(valve, talos, valve_model):
-    """The reacting person who wants 120° (demonstrations 80–100°), shared mode, seed 0: the test
+    """The reacting person who wants 120° (demonstrations 80–100°), shared mode, seed 2: the test
     fires, the robot follows within the issue's 1.5 s of the push's start, the valve ends within
     the task's 15° of 120°, and the yield makes no step (stiffness ≤ 5 %/tick, torque ≤ 5 N·m/tick
-    outside grasps)."""
+    outside grasps). Seed 2 is one where the person, supervising with the clutch let go, took over
+    only after the model had let go of the valve at 86° (session 4: failed, 86.1°): the model's
+    release now waits for the operator (Assistant._release_wait)."""
     import dataclasses
 
     from teleassist.scenarios.runner import run_trial
 
     model = dataclasses.replace(valve_model, yield_to_operator=True)  # off in the task file by default
-    trial = run_trial(valve, "shared", 0, "other_intent", robot=talos, model=model)
+    trial = run_trial(valve, "shared", 2, "other_intent", robot=talos, model=model)
     m = trial.metrics
     assert m["yield_fired"]
     assert m["success"], m["final_angle_deg"]
     assert m["override_latency"] <= 1.5
     assert m["max_stiffness_change"] <= 0.05
     assert m["max_torque_step"] <= 5.0
+
+
+def test_a_person_lagging_the_model_after_the_grasp_does_not_fire_it_in_closed_loop(valve, talos, valve_model):
+    """The nominal reacting person (wants the demonstrated 90°), shared mode, seed 10: it takes over
+    for the grasp and stays engaged, its device still at the handle, while the model turns the
+    first 20° (up to 0.14 of phase behind it). Session 4's test (candidates from φ − 0.1, τ_c =
+    0.5 s) fired there (C = 3.58 ≥ h = 3.26): a false alarm. Now C stays below half the threshold
+    and the trial succeeds with the release waiting for the operator."""
+    import dataclasses
+
+    from teleassist.scenarios.runner import run_trial
+
+    model = dataclasses.replace(valve_model, yield_to_operator=True)
+    trial = run_trial(valve, "shared", 10, "nominal", robot=talos, model=model)
+    m = trial.metrics
+    assert not m["yield_fired"]
+    assert m["cusum_max"] < 0.5 * Disagreement(3, 1e-3).threshold
+    assert m["success"], m["final_angle_deg"]

@@ -6,9 +6,12 @@ wave": sharing over the model's intent).
 disagreement between where the operator commands the hands and where the model expects them is
 measured in the model's own metric, normalised by what agreement predicts. The model's
 expectation is its components for the current frames (``N(μ_k, Σ_k)``, positions, world) within a
-window of the phase, ``time_mean ∈ [φ − 0.1, φ + 0.35]``: an operator ahead of or behind the
-model's timing is still on the demonstrated path and explained by a component there (no alarm for
-timing); one who turns on past the demonstrated range is not. Under agreement (H0) the commanded
+window of the phase, ``time_mean ∈ [φ − behind, φ + ahead]`` = [φ − 0.25, φ + 0.35]: an operator
+ahead of or behind the model's timing is still on the demonstrated path and explained by a
+component there (no alarm for timing); one who turns on past the demonstrated range is not. (With
+φ − 0.1, a person who had taken over for the grasp and was still engaged, its device still at the
+handle, while the model turned the first 20° — up to 0.14 of phase behind it — gave z² ≈ 6 for
+0.8 s: 7 of the 9 false alarms of session 4's 80 nominal-type runs, valve seeds 6, 10 and 15.) Under agreement (H0) the commanded
 position ``x_op ~ N(μ_k, Σ_k + Σ_x,op)`` for some k, so
 
     z² = min_k (x_op − μ_k)ᵀ (Σ_k + Σ_x,op)⁻¹ (x_op − μ_k) / D   ~ χ²_D / D   (mean 1, whatever D),
@@ -29,7 +32,12 @@ slip, a bad correction, a tremor burst); a push of normalised size ``z²`` fires
 
 **The threshold from a target false-alarm rate** (:func:`cusum_threshold`). A person's command is
 a sequence of submovements (0.2–0.6 s, endpoint noise drawn once per submovement) held in between,
-so z² is correlated over ``τ_c`` = 0.5 s: over τ_c the CUSUM moves by one independent increment
+so z² is correlated in time. Measured on session 4's nominal-type valve runs with the yield on
+(nine logs of /work/runs/final/A: nominal, noisy_delayed, dropout, out_of_range; 20–28 s of
+evidence), the autocorrelation of ``min(z², c_max)`` falls to 1/e after 0.55–0.65 s and its
+integrated correlation time is 0.38–0.67 s; a correlated sequence carries as much information as
+independent blocks of twice the integrated time (the effective sample size of a time series), so
+``τ_c`` = 1.0 s (it was 0.5 s, one submovement: optimistic). Over τ_c the CUSUM moves by one independent increment
 ``X = τ_c (min(Y, c_max) − κ)``, ``Y ~ χ²_D / D``, with E[X] < 0. For such a random walk each
 excursion from 0 reaches h with probability at most ``exp(−θ* h)`` (Lundberg's inequality; Siegmund
 1985, Sequential Analysis, ch. II), θ* > 0 the root of ``E[exp(θ X)] = 1``. A trial of ``T`` seconds
@@ -37,10 +45,17 @@ has at most ``T / τ_c`` excursions, so ``P(false alarm in a trial) ≤ (T/τ_c)
 
     h = ln(T / (τ_c α)) / θ*.
 
-With α = 1 % per trial, T = 14 s (the valve's time limit), τ_c = 0.5 s, κ = 2, c_max = 12: h = 3.3 s
-for one hand (D = 3), 1.6 s for two (D = 6). The shortest slip that can fire it is then 0.33 s;
-a push 5 cm past the demonstrated end of the turn (the 120° operator, z² > 12) fires after 0.33 s.
-The false-alarm rate measured on the nominal runs is in the closing note (notes/yield.md).
+With α = 2 % per trial (the issue's target is ≤ 5 % on the nominal runs; the bound is
+conservative), T = 14 s (the valve's time limit), τ_c = 1.0 s, κ = 2, c_max = 12: h = 5.4 s for
+one hand (D = 3), 2.7 s for two (D = 6). The shortest slip that can fire it is then 0.54 s; a push
+5 cm past the demonstrated end of the turn (the 120° operator, z² > 12) fires after 0.54 s.
+The false-alarm rate measured on the nominal runs is in the closing notes (notes/yield.md,
+notes/yield2.md). The H0 is still an idealisation: on those runs the clipped z² has a mean of
+2.5–2.8, not 1 (the hand's offset from the demonstrations' product, a person correcting).
+
+**The release waits for the operator** (:meth:`teleassist.assistant.tick.Assistant._release_wait`):
+the model's own release of a held object waits ``release_window`` = 1.5 s, and on while an engaged
+operator's C > 0; at once on the operator's release request.
 
 **Yielding** (only after the test fired). (1) The model's covariance is widened along the
 disagreement direction n (unit, world; the low-passed ``d = u_op − u_model``, time constant

@@ -232,6 +232,8 @@ class Assistant:
         self._had_input = False
         self._release_since: float | None = None  # [s] the model would have let go of the object since
         self._release_held = False  # its release waits for the operator (shared, yield on)
+        self._e_I_last: np.ndarray | None = None  # the integral pull as commanded last tick [m]
+        self._e_I_fade: tuple | None = None  # (jump [m], ticks left, ticks) of a dropped pull
         self._last_u: np.ndarray | None = None
         self._K_exec: np.ndarray | None = None  # the executed (rate-limited) stiffness [1/s²]
         self._D_exec: np.ndarray | None = None
@@ -360,6 +362,29 @@ class Assistant:
         if self.yielded or self._release_held or (self.disagreement.yielding and self.gripper.closed):
             return self.phase
         return self.gripper.phase_limit
+
+    def _pull_fade(self, e_I: np.ndarray) -> np.ndarray:
+        """The gripper drops its integral pull at once when the hands pass the hold (no push past
+        it); that drop, ``K e_I`` in the command, used to coincide with the release (masked by the
+        grasp's 50 ms), but with the release waiting for the operator it is a torque step of its
+        own (up to 13.5 N·m in one tick, valve nominal seeds 4, 5, 7). A drop (a change larger than
+        the pull's own bleed, 2 ‖e_I‖ dt / T_i + 0.1 mm) is faded out linearly over the arbiter's
+        clutch ramp time (0.1 s). [m]"""
+        e_I = np.asarray(e_I, float)
+        last = self._e_I_last
+        if last is not None:
+            jump = last - e_I
+            if float(np.linalg.norm(jump)) > 2.0 * float(np.linalg.norm(last)) * self.control_dt / self.gripper.integral_time + 1e-4:
+                n = max(1, int(round(self.arbiter.clutch_ramp_time / self.control_dt)))
+                pending = self._e_I_fade[0] * (self._e_I_fade[1] / self._e_I_fade[2]) if self._e_I_fade is not None else 0.0
+                self._e_I_fade = (jump + pending, n, n)
+        out = e_I
+        if self._e_I_fade is not None:
+            jump, left, n = self._e_I_fade
+            out = e_I + jump * (left / n)
+            self._e_I_fade = (jump, left - 1, n) if left > 1 else None
+        self._e_I_last = e_I.copy()
+        return out
 
     def _release_wait(self, t: float, wanted: bool | None, hand_speed: float, m2_hold: float, op_grasp) -> bool | None:
         """Shared mode with the yield on: the model's own release of the object it holds waits for
@@ -555,6 +580,8 @@ class Assistant:
         hand_speed = float(np.max(np.linalg.norm(zeta[self.D :].reshape(self.H, 3), axis=1)))
         yielding = self.yielded or self.disagreement.yielding
         e_I, m2_hold = self.gripper.pull(x, self.phase, means, precisions, self.control_dt, hand_speed, not yielding, velocity=xd)
+        if self.mode == "shared" and self.model.yield_to_operator:
+            e_I = self._pull_fade(e_I)
         op = self.reader.read(command, zeta, self.K_op, self.D_op, self.model.operator_variance)
         u_op, Sigma_op, op_grasp = op.u, op.Sigma, op.grasp
         yield_on = self.mode == "shared" and self.model.yield_to_operator
