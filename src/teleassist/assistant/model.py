@@ -66,6 +66,7 @@ class TaskModel:
     yield_to_operator: bool = False
     option_evidence: str = "position"
     held_orientation_gain: float = 1.0
+    option_hold: float = 0.0
     options: tuple[str, ...] = ()
     option_prior: np.ndarray | None = None
     option_models: tuple["TaskModel", ...] = ()
@@ -138,6 +139,7 @@ class TaskModel:
             yield_to_operator=task.sharing.yield_to_operator,
             option_evidence=ms.option_evidence,
             held_orientation_gain=ms.held_orientation_gain,
+            option_hold=ms.option_hold,
         )
 
     # -- phase → components ---------------------------------------------------------------------
@@ -212,6 +214,7 @@ class TaskModel:
             yield_to_operator=self.yield_to_operator,
             option_evidence=self.option_evidence,
             held_orientation_gain=self.held_orientation_gain,
+            option_hold=self.option_hold,
             reg=float(t.reg) if np.ndim(t.reg) == 0 else np.asarray(t.reg, float).tolist(),
             init=t.init,
         )
@@ -289,4 +292,5 @@ class TaskModel:
             yield_to_operator=bool(header.get("yield_to_operator", False)),
             option_evidence=str(header.get("option_evidence", "position")),
             held_orientation_gain=float(header.get("held_orientation_gain", 1.0)),
+            option_hold=float(header.get("option_hold", 0.0)),
         )

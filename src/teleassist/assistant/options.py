@@ -109,6 +109,7 @@ class OptionPosterior:
         self.reach = float(reach)
         self.D = 3 * len(self.models[0].hands)
         self._components: list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None
+        self.split = 1.0  # the phase where the options part (set_frames)
         self.reset()
 
     @property
@@ -122,6 +123,11 @@ class OptionPosterior:
         self.evidence = False  # whether the last tick counted
         self.sigma = 0.0  # the last command's distance to the nearest option's component [σ per dimension]
         self.velocity = np.zeros(self.D)  # the device's velocity low-passed over τ_e [m/s] (direction evidence)
+
+    @property
+    def decided(self) -> bool:
+        """Some option's probability has reached ``decide``."""
+        return bool(np.max(self.logp) >= math.log(self.decide))
 
     @property
     def p(self) -> np.ndarray:
@@ -139,6 +145,24 @@ class OptionPosterior:
             logdet = np.linalg.slogdet(S)[1]
             comps.append((means[:, : self.D].copy(), 0.5 * (P + np.swapaxes(P, -1, -2)), -0.5 * (logdet + self.D * math.log(2 * math.pi))))
         self._components = comps
+        self.split = self._split_phase()
+
+    def _split_phase(self, tolerance: float = 0.02) -> float:
+        """The phase where the options part: the time centre of option 0's last component before
+        the first one that some other option does not share (its component nearest in time more
+        than ``tolerance`` [m] away for some hand); 1 when they never part."""
+        m0, (means0, _, _) = self.models[0], self._components[0]
+        t0 = np.asarray(m0.time_mean, float)
+        order = np.argsort(t0)
+        last = 0.0
+        H = self.D // 3
+        for k in order:
+            for m, (means, _, _) in zip(self.models[1:], self._components[1:]):
+                j = int(np.argmin(np.abs(np.asarray(m.time_mean, float) - t0[k])))
+                if np.max(np.linalg.norm((means[j] - means0[k]).reshape(H, 3), axis=1)) > tolerance:
+                    return last
+            last = float(t0[k])
+        return 1.0
 
     def log_likelihoods(self, x: np.ndarray, phase: float) -> np.ndarray:
         """ℓ(o) (n,) [nats] of the commanded hand positions ``x`` (D,) [m] at phase φ."""

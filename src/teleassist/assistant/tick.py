@@ -245,6 +245,7 @@ class Assistant:
         self._P_op: np.ndarray | None = None  # low-passed operator precision Σ_op⁻¹
         self._last_grasp: dict[str, bool] = {}
         self._orientation_scale = np.ones(len(self.hands))  # of the orientation law (held_orientation_gain)
+        self._option_waited = 0.0  # [s] waited where the options part (option_hold)
         self.loads.reset()
 
     def set_mode(self, mode: str) -> None:
@@ -364,7 +365,17 @@ class Assistant:
         the demonstrated range: the phase stays until the operator lets go of the object)."""
         if self.yielded or self._release_held or (self.disagreement.yielding and self.gripper.closed):
             return self.phase
+        if self._option_holding():
+            return min(self.gripper.phase_limit, self.options.split)
         return self.gripper.phase_limit
+
+    def _option_holding(self) -> bool:
+        """Shared mode with ``option_hold`` > 0: the task waits where the options part until one is
+        decided (p ≥ 0.9) or it has waited ``option_hold`` [s] there (then the active option goes on)."""
+        return (
+            self.options is not None and self.mode == "shared" and self.model.option_hold > 0
+            and not self.options.decided and self._option_waited < self.model.option_hold
+        )
 
     def _pull_fade(self, e_I: np.ndarray) -> np.ndarray:
         """The gripper drops its integral pull at once when the hands pass the hold (no push past
@@ -632,6 +643,8 @@ class Assistant:
             # goal inference: the operator's commanded positions, when it commands (link up, clutch held)
             x_cmd = op.position if (op.link_up and op.engaged and op.position is not None) else None
             self.options.update(x_cmd, self.phase, 1.0 - float(op.rest), velocity=op.velocity, hands=x)
+            if self._option_holding() and self.phase >= self.options.split - 1e-6:
+                self._option_waited += self.control_dt
 
         if self.mode == "teleop" and u_op is None:
             # link down or clutch released in pure teleoperation: hold the last commanded pose

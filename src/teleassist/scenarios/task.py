@@ -163,7 +163,7 @@ KEYS: dict[str, tuple[str, ...]] = {
     "demonstrations": ("count", "dt", "speed", "noise", "segments", "standoff", "start_noise", "via_noise"),
     "model": ("n_components", "init", "reg", "horizon", "replan_every", "control_weight", "progress_tolerance",
               "min_rate", "load_compensation", "grasp_speed", "grip_wait", "stiffness_rate", "option_evidence",
-              "held_orientation_gain"),
+              "held_orientation_gain", "option_hold"),
     "sharing": ("operator_variance", "ramp_time", "yield_to_operator"),
     "operator": _OPERATOR_KEYS,
     "person": _PERSON_KEYS,
@@ -303,6 +303,7 @@ class ModelSettings:
     stiffness_rate: float = 0.04
     option_evidence: str = "position"
     held_orientation_gain: float = 1.0
+    option_hold: float = 0.0
 
     def reg_vector(self, n_positions: int) -> float | np.ndarray:
         """The TP-GMM's ``reg`` for a state of ``n_positions`` positions then as many velocities:
@@ -406,6 +407,7 @@ class Task:
             stiffness_rate=r.number(m, "stiffness_rate", 0.04, positive=True),
             option_evidence=_option_evidence(path, r.string(m, "option_evidence", "position")),
             held_orientation_gain=_fraction(r, m, "held_orientation_gain", 1.0),
+            option_hold=r.number(m, "option_hold", 0.0, nonneg=True),
         )
         s = "sharing"
         r.table(s)
