@@ -369,3 +369,15 @@ def test_box_place_turns_with_the_box():
     kf = keyframes(task.option_task("left"), scene, np.zeros((2, 3)), np.random.default_rng(0), 1.0)
     end = handle_positions(task.option_task("left"), scene) + np.array([*left, task.demo["lift"]])
     assert np.allclose(np.asarray(kf.points)[-1], end, atol=1e-12)
+
+
+def test_split_phase_and_decided():
+    """The options part after their last common component (φ = 0.4 in the box-like pair: the
+    first carry components are 4 cm apart, over the 2 cm tolerance; 0.41 in the up/down pair);
+    ``decided`` once an option reaches 0.9."""
+    post, grasp, _ = _box_like_options()
+    assert abs(post.split - 0.4) < 1e-12 and not post.decided
+    post2, *_ = _posterior()
+    assert abs(post2.split - 0.41) < 1e-12
+    post2.logp = np.log(np.array([0.91, 0.09]))
+    assert post2.decided
