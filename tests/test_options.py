@@ -381,3 +381,18 @@ def test_split_phase_and_decided():
     assert abs(post2.split - 0.41) < 1e-12
     post2.logp = np.log(np.array([0.91, 0.09]))
     assert post2.decided
+
+
+@pytest.mark.slow
+def test_closed_loop_box_the_person_gets_the_other_place():
+    """Shared mode, seed 3: the reacting person wants the right place while the prior's option is
+    the left one (before session 5 the assistant carried the box left: its posterior read the
+    person's pull back to the grasp, made while the robot lifted, for the left place). Now the task
+    waits at the grasp until one is decided, the direction evidence decides for right within 1 s of
+    the person's first motion towards it, and the box ends within the 4 cm tolerance of its place."""
+    from teleassist.scenarios.runner import run_trial
+
+    m = run_trial("box_options", "shared", 3).metrics
+    assert m["option_wanted"] == "right" and m["option_chosen"] == "right" and m["option_agreed"], m
+    assert m["option_done"] and m["place_error"] <= 0.04, m
+    assert math.isfinite(m["time_to_decision"]) and m["time_to_decision"] <= 1.0 and m["option_moved"]
