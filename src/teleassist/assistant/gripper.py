@@ -86,6 +86,16 @@ class ModelGripper:
         # (below the demonstrated turn's mean hand speed, ~7 cm/s: 90° of a 0.1 m rim in 2.2 s)
         self.approach_time = 0.5
         self.approach_speed = 0.05
+        # a held hand that stalls short of the awaited release's hold (the valve's stiction at the end
+        # of the turn) is pulled at once, not only once the phase has run to the limit: within
+        # stall_lead [s of the nominal task] before the limit, a still held hand starts the pull
+        # (valve_turn seed 1: stalled at 74.5° from 5.8 s, the phase at the limit only at 6.4 s)
+        self.stall_lead = 0.5
+        # the set-point winds up at least at pull_floor / T_i [m/s] (0.17 m/s): e/T_i alone, with the
+        # hand 2.4 cm short, took 1.4 s to build the ~11 cm of pull that breaks the stiction
+        # (valve_turn seed 1, K ≈ 43 1/s²); what is wound up at the break-away is the same, the
+        # anti-windup rules below bleed and drop it as before
+        self.pull_floor = 0.05
         self.reset()
 
     def reset(self) -> None:
@@ -107,6 +117,17 @@ class ModelGripper:
     def waiting(self, phase: float) -> bool:
         """The phase is held at the limit of the next change, which is not made yet."""
         return self.next < len(self.changes) and phase >= self.phase_limit - 1e-9
+
+    def holding_near_release(self, phase: float) -> bool:
+        """Holding, the next change is a release, and the phase is within ``stall_lead`` of its
+        limit: a still hand here is stalled short of the end of the turn."""
+        return (
+            self.closed
+            and self.next < len(self.changes)
+            and not bool(self.after[self.next])
+            and self.waited < self.wait_timeout
+            and phase >= self.phase_limit - self.stall_lead / self.model.duration - 1e-9
+        )
 
     def pull(
         self,
@@ -137,7 +158,13 @@ class ModelGripper:
             e = means[k] - x
             m2 = float(e @ precisions[k] @ e)
         bleed = max(0.0, 1.0 - dt / self.integral_time)
-        if active and self.waiting(phase) and math.isfinite(m2) and m2 > 1.0 and self.waited < self.wait_timeout:
+        at_limit = self.waiting(phase)
+        stalled = (
+            not at_limit
+            and self.holding_near_release(phase)
+            and hand_speed < 0.5 * self.model.grasp_speed
+        )
+        if active and (at_limit or stalled or (self.holding_near_release(phase) and float(np.linalg.norm(self.e_I)) > 0.0)) and math.isfinite(m2) and m2 > 1.0 and self.waited < self.wait_timeout:
             if self._x_wait is None:
                 self._x_wait = np.array(x, dtype=float)  # where the hands were when the wait began
                 self._e_wait = np.array(e, dtype=float)
@@ -147,11 +174,13 @@ class ModelGripper:
                 towards = float(np.asarray(velocity) @ e) / max(d, 1e-12)
                 still = still or towards < min(d / self.approach_time, self.approach_speed)
             if still:
-                self.e_I = self.e_I + (dt / self.integral_time) * e
+                d = float(np.linalg.norm(e))
+                self.e_I = self.e_I + (dt / self.integral_time) * e * max(1.0, self.pull_floor / max(d, 1e-12))
             else:
                 self.e_I = self.e_I * bleed  # broken free: the break-away force is not needed any more
             self.e_I = self._bounded(self.e_I, e, waiting=True, x=x)
-            self.waited += dt
+            if at_limit:
+                self.waited += dt
         else:
             self.e_I = self.e_I * bleed
             if e is not None:

@@ -56,6 +56,7 @@ class TaskModel:
     control_weight: float = 0.05
     progress_tolerance: tuple[float, float] = (2.0, 4.0)
     min_rate: float = 0.2
+    max_rate: float = 1.0
     load_compensation: float = 0.0
     operator_variance: float = 4.0
     ramp_time: float = 0.5
@@ -126,6 +127,7 @@ class TaskModel:
             control_weight=ms.control_weight,
             progress_tolerance=tuple(ms.progress_tolerance),
             min_rate=ms.min_rate,
+            max_rate=ms.max_rate,
             load_compensation=ms.load_compensation,
             operator_variance=task.sharing.operator_variance,
             ramp_time=task.sharing.ramp_time,
@@ -198,6 +200,7 @@ class TaskModel:
             control_weight=self.control_weight,
             progress_tolerance=list(self.progress_tolerance),
             min_rate=self.min_rate,
+            max_rate=self.max_rate,
             load_compensation=self.load_compensation,
             operator_variance=self.operator_variance,
             ramp_time=self.ramp_time,
@@ -273,6 +276,7 @@ class TaskModel:
             control_weight=float(header["control_weight"]),
             progress_tolerance=tuple(header["progress_tolerance"]),
             min_rate=float(header.get("min_rate", 0.2)),
+            max_rate=float(header.get("max_rate", 1.0)),
             load_compensation=float(header.get("load_compensation", 0.0)),
             operator_variance=float(header["operator_variance"]),
             ramp_time=float(header["ramp_time"]),

@@ -1,12 +1,27 @@
 """The task's phase φ ∈ [0, 1] and where the hands are with respect to the demonstrations.
 
-φ advances with progress, not only with the clock: at full speed while the hands are within
+φ advances with progress, not only with the clock: at full speed (``max_rate`` × the nominal
+speed, the task's tempo: 1 = the demonstrations' mean pace) while the hands are within
 ``progress_tolerance[0]`` standard deviations (Mahalanobis distance) of the components the
 demonstrations were in at φ, at ``min_rate`` of it beyond ``progress_tolerance[1]`` (linear in
 between; never quite stopped, so a hand that cannot be where the demonstrations were, e.g. a valve
 that turned less, does not deadlock the task), so a held-up operator (or a stiff valve) does not
 make the plan run away, and a precise phase (grasp, turn) waits for the hand where a loose one
 (approach) does not.
+
+The distance alone reads a constant offset *across* the path as a lag: the frames' product (the
+plan) runs ~1–3 cm off the rim the grasped hand is constrained to (more out of the demonstrated
+range), so the phase crept at ``min_rate`` through turns the hand was making on time (valve_turn
+out_of_range seed 0: 20° → 75° in 2.2 s, the demonstrations' pace being ~1.2 s). So φ is also
+localised in time against the plan (Dynamic-time-warping-style phase estimation, as in
+probabilistic movement primitives' phase estimation, Maeda et al. 2017, Auton. Robots 41: 593–612):
+the phase φ* of the point of the nominal path ``μ(φ') = Σ_k h_k(φ') μ_k`` nearest to the hands
+within ``[φ − lag_window[0], φ + lag_window[1]]`` (the latest within ``lag_tie`` [m] of the
+nearest: in a hold every point of it is as near), the lag ``(φ − φ*) · duration`` [s] read along
+the path. Full speed below ``lag_tolerance[0]``, ``min_rate`` beyond ``lag_tolerance[1]``; the
+phase takes the faster of the two readings, the lag's only while the hands are within
+``across_max`` [m] of the path (a hand pushed far off the path still holds the task up). A hand
+held up or a stalled valve lags in both readings, so it is still waited for.
 
 The gripper follows the same components: among those active at φ, each weighs by its time weight
 times the likelihood of the hands' positions, so the gripper closes (or opens) where the
@@ -43,6 +58,17 @@ class Phase:
         self.frames: Sequence[Frame] | None = None
         self._world_components: tuple[np.ndarray, np.ndarray] | None = None
         self._world_covariances: np.ndarray | None = None
+        self.lag = 0.0  # the hands' lag behind φ along the nominal path [s] (negative: ahead)
+        self.across = 0.0  # their distance to the nominal path [m]
+        self.lag_window = (1.0, 0.3)  # [s of the nominal task] searched behind and ahead of φ
+        self.lag_step = 0.02  # [s] grid of the search
+        self.lag_tie = 0.0005  # [m]
+        # [s]: full speed while the hands are at most 0.2 s behind the plan's phase, min_rate beyond
+        # 0.6 s (a demonstrated segment is 0.4-2.2 s long)
+        self.lag_tolerance = (0.2, 0.6)
+        # [m]: measured (valve_turn out_of_range seed 0) 4-12 mm through the turn, 1.4-2.1 cm in the
+        # approach; a hand held at the rest pose is 2.5-4.7 cm from the whole approach path
+        self.across_max = 0.02
 
     def set_frames(self, frames: Sequence[Frame]) -> None:
         self.frames = frames
@@ -91,11 +117,34 @@ class Phase:
         w = np.exp(logit - logit.max())
         return float(w @ self.model.grip[active] / w.sum())
 
+    def path(self, phases: np.ndarray) -> np.ndarray:
+        """The nominal path ``μ(φ') = Σ_k h_k(φ') μ_k`` [m] (P, D) at ``phases`` (P,): the
+        components' positions for the current frames weighed by their time responsibilities."""
+        means, _ = self.components_in_world()
+        lw = self.model._log_weights(np.asarray(phases, float))
+        w = np.exp(lw - lw.max(axis=0))
+        return (w / w.sum(axis=0)).T @ means
+
+    def localise(self, x: np.ndarray, phase: float | None = None) -> tuple[float, float]:
+        """The hands' lag [s] behind φ along the nominal path (negative: ahead) and their distance
+        to it [m]: φ* is the phase of the nearest point of the path to ``x`` within the window
+        around φ (the latest within ``lag_tie`` of the nearest)."""
+        phase = self.phase if phase is None else phase
+        T = self.model.duration
+        lo, hi = max(0.0, phase - self.lag_window[0] / T), min(1.0, phase + self.lag_window[1] / T)
+        n = max(2, int(math.ceil((hi - lo) * T / self.lag_step)) + 1)
+        phis = np.linspace(lo, hi, n)
+        dist = np.linalg.norm(self.path(phis) - x[None, :], axis=1)
+        d_min = float(dist.min())
+        star = float(phis[np.flatnonzero(dist <= d_min + self.lag_tie)[-1]])
+        return (phase - star) * T, d_min
+
     def advance(self, t: float, x: np.ndarray, limit: float = 1.0) -> float:
         """Move φ forward by the time elapsed since the last call, slowed when the hands' positions
         ``x`` [m] are far (in σ) from where the demonstrations were at φ: full speed below
         ``progress_tolerance[0]``, ``min_rate`` above ``progress_tolerance[1]``; never beyond
-        ``limit`` (a gripper change the task waits for), never backwards. Returns the rate."""
+        ``limit`` (a gripper change the task waits for), never backwards; or at the pace the lag
+        along the path allows, when that is faster (:meth:`localise`). Returns the rate."""
         if self.t_last is None:
             self.t_last = t
             self.rate = 1.0
@@ -104,6 +153,11 @@ class Phase:
         self.t_last = t
         m0, m1 = self.model.progress_tolerance
         self.progress_sigma = self.distance(self.active(x))
-        self.rate = float(np.clip((m1 - self.progress_sigma) / (m1 - m0), self.model.min_rate, 1.0))
+        top = float(getattr(self.model, "max_rate", 1.0))
+        self.rate = float(np.clip(top * (m1 - self.progress_sigma) / (m1 - m0), self.model.min_rate, top))
+        self.lag, self.across = self.localise(x)
+        if self.rate < top and self.across <= self.across_max:
+            l0, l1 = self.lag_tolerance
+            self.rate = max(self.rate, float(np.clip(top * (l1 - self.lag) / (l1 - l0), self.model.min_rate, top)))
         self.phase = max(self.phase, min(1.0, limit, self.phase + self.rate * dt / self.model.duration))
         return self.rate

@@ -86,10 +86,11 @@ class Planner:
         from ..control.lqt import solve_lqt
 
         # a slower phase is the demonstration played slower: the sequence stretches and the
-        # demonstrated velocities shrink by the phase rate (a hand held up does not drift on)
+        # demonstrated velocities shrink by the phase rate (a hand held up does not drift on); a
+        # faster one (up to the task's max_rate) played faster: they grow by it
         h = self.model.sequence_weights(phase, T, rate, limit)
         mu, Q = self.model.tpgmm.targets_weighted(frames, h)
-        if rate < 1.0:
+        if rate != 1.0:
             mu = mu.copy()
             mu[:, :, self.D :] *= rate
         return solve_lqt(mu, Q, self.R, zeta, self.A, self.B, method="recursive")

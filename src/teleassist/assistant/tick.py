@@ -686,6 +686,7 @@ class Assistant:
             "plan_std": nominal_std,
             "phase_rate": np.array(self.rate),
             "progress_sigma": np.array(self.progress_sigma),
+            "phase_lag": np.array([self._phase.lag, self._phase.across]),  # [s] behind the plan, [m] off its path
             "plan_path": plan.zeta[:: max(1, plan.zeta.shape[0] // 10), : self.D][:10].reshape(-1, self.H, 3)
             if plan.zeta.shape[0] >= 10
             else np.repeat(plan.zeta[-1:, : self.D], 10, 0).reshape(-1, self.H, 3),

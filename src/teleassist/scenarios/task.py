@@ -162,7 +162,7 @@ KEYS: dict[str, tuple[str, ...]] = {
     "scene.out": ("position_min", "position_max", "yaw_deg", "pitch_deg"),
     "demonstrations": ("count", "dt", "speed", "noise", "segments", "standoff", "start_noise", "via_noise"),
     "model": ("n_components", "init", "reg", "horizon", "replan_every", "control_weight", "progress_tolerance",
-              "min_rate", "load_compensation", "grasp_speed", "grip_wait", "stiffness_rate"),
+              "min_rate", "max_rate", "load_compensation", "grasp_speed", "grip_wait", "stiffness_rate"),
     "sharing": ("operator_variance", "ramp_time", "yield_to_operator"),
     "operator": _OPERATOR_KEYS,
     "person": _PERSON_KEYS,
@@ -296,6 +296,7 @@ class ModelSettings:
     progress_tolerance: tuple[float, float]
     dt: float
     min_rate: float = 0.2
+    max_rate: float = 1.0
     load_compensation: float = 0.0
     grasp_speed: float = 0.02
     grip_wait: float = 0.15
@@ -383,6 +384,7 @@ class Task:
             progress_tolerance=tol,
             dt=r.number("demonstrations", "dt", positive=True),
             min_rate=_fraction(r, m, "min_rate", 0.2),
+            max_rate=_max_rate(r, m),
             load_compensation=r.number(m, "load_compensation", 0.0, nonneg=True),
             grasp_speed=r.number(m, "grasp_speed", 0.02, positive=True),
             grip_wait=r.number(m, "grip_wait", 0.15, nonneg=True),
@@ -723,6 +725,14 @@ def _toml_kind(v: Any) -> str:
     if isinstance(v, Mapping):
         return "table"
     return type(v).__name__
+
+
+def _max_rate(r: _Reader, table: str) -> float:
+    """``[model] max_rate``: the phase's top speed relative to the nominal one, in [1, 2]."""
+    v = r.number(table, "max_rate", 1.0, positive=True)
+    if not 1.0 <= v <= 2.0:
+        raise ConfigError(r.path, f"{table}.max_rate", f"expected a number in [1, 2], got {v!r}")
+    return float(v)
 
 
 def _fraction(r: _Reader, table: str, key: str, default: float) -> float:

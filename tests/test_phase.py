@@ -1,0 +1,56 @@
+"""The phase's time-localisation (assistant/phase.py): a constant offset across the nominal path
+does not slow the phase, a lag along it does (issue 11: the valve's turn crept at min_rate with the
+grasped hand on the rim ~1-3 cm off the frames' product, on time)."""
+
+import numpy as np
+import pytest
+
+from teleassist.assistant.phase import Phase
+from teleassist.frames import Frame
+
+
+def _phase_at(valve, valve_model, phase):
+    p = Phase(valve_model, phase)
+    poses = valve.sample_scene(np.random.default_rng(0)).frames
+    p.set_frames([Frame.from_pose(poses[n], layout=valve_model.layout, name=n) for n in valve_model.frame_names])
+    return p
+
+
+def _across(p, phase, offset):
+    """A point ``offset`` [m] off the nominal path at ``phase``, perpendicular to it."""
+    T = p.model.duration
+    mu = p.path(np.array([phase - 0.05 / T, phase, phase + 0.05 / T]))
+    tangent = mu[2] - mu[0]
+    tangent /= np.linalg.norm(tangent)
+    n = np.cross(tangent, [0.0, 0.0, 1.0])
+    n /= np.linalg.norm(n)
+    return mu[1] + offset * n, np.linalg.norm(mu[2] - mu[0]) / 0.1  # and the path's speed [m/s]
+
+
+@pytest.mark.parametrize("phase", [0.5, 0.55, 0.6])  # during the turn
+def test_an_offset_across_the_path_does_not_slow_the_phase(valve, valve_model, phase):
+    p = _phase_at(valve, valve_model, phase)
+    x, speed = _across(p, phase, 0.015)  # 1.5 cm (measured: ~1 cm in range, ≤ 1.2 cm out of it)
+    assert speed > 0.02  # the path moves here (a turn, not a hold)
+    p.advance(0.0, x)
+    p.advance(0.02, x)
+    # the distance alone reads the offset as far from the demonstrations (the old rate: < 1) ...
+    assert p.progress_sigma > valve_model.progress_tolerance[0]
+    # ... and not behind along it (on the curved path an offset may read as ahead): full speed
+    assert p.lag <= p.lag_tolerance[0]
+    assert p.rate == valve_model.max_rate
+
+
+def test_a_hand_behind_along_the_path_slows_the_phase(valve, valve_model):
+    phase = 0.6
+    p = _phase_at(valve, valve_model, phase)
+    behind = phase - 0.8 / valve_model.duration  # where the plan was 0.8 s ago, on the path
+    x, _ = _across(p, behind, 0.0)
+    p.advance(0.0, x)
+    p.advance(0.02, x)
+    assert p.lag == pytest.approx(0.8, abs=0.05)
+    assert p.rate == pytest.approx(valve_model.min_rate)
+    # and one pushed off the path by more than across_max is not let through by its lag
+    x, _ = _across(p, phase, 0.06)
+    p.advance(0.04, x)
+    assert p.rate < 1.0
