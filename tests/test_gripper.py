@@ -28,7 +28,7 @@ def _hold(offset=0.0):
     return means, precisions
 
 
-def _stiction_run(gripper, x0=0.07, offset=0.0, K=100.0, mass=1.0, f_static=6.0, f_kinetic=4.0, T=4.0, dt=1e-3, with_velocity=True):
+def _stiction_run(gripper, x0=0.07, offset=0.0, K=100.0, mass=1.0, f_static=6.0, f_kinetic=4.0, T=4.0, dt=1e-3, with_velocity=True, phase=0.6):
     """A hand (``mass`` [kg]) constrained to the x axis (the valve's rim, straightened) and held by
     a spring ``K`` [1/s²] (critically damped) at the hold, ``x0`` [m] short of it, against
     static/kinetic friction [N] that the spring alone cannot break (K (0.1 − x0) mass = 3 N < 6 N);
@@ -42,7 +42,7 @@ def _stiction_run(gripper, x0=0.07, offset=0.0, K=100.0, mass=1.0, f_static=6.0,
     D = 2.0 * np.sqrt(K)
     for i in range(int(T / dt)):
         xv = np.array([x, 0.0, 0.0])
-        e_I, _ = gripper.pull(xv, 0.6, means, precisions, dt, abs(v), velocity=np.array([v, 0.0, 0.0]) if with_velocity else None)
+        e_I, _ = gripper.pull(xv, phase, means, precisions, dt, abs(v), velocity=np.array([v, 0.0, 0.0]) if with_velocity else None)
         f = mass * (K * (means[1, 0] - x + e_I[0]) - D * v)
         if v == 0.0 and abs(f) <= f_static:
             a = 0.0
@@ -110,3 +110,20 @@ def test_a_hand_past_an_unreachable_hold_lets_the_gripper_change_without_the_tim
     assert g.passed
     assert g.update(False, 0.0, m2_hold=30.0) is False  # opened: the awaited change is made
     assert g.waited < g.wait_timeout
+
+
+def test_a_held_hand_stalled_before_the_limit_is_pulled_at_once_and_soon():
+    # the phase 0.3 s of the nominal task short of the release's limit (0.6): a held hand stalled
+    # there is pulled at once (before: only once the phase had reached the limit, 0.6 s later on
+    # valve_turn seed 1), fast enough to arrive within 1 s (the set-point winds up at >= 0.17 m/s;
+    # at e/T_i alone, 1.4 s to break the valve's stiction), and still no push past the hold
+    g = ModelGripper(_model())
+    xs, pulls = _stiction_run(g, phase=0.6 - 0.3 / 10.0, T=2.0)
+    arrived = np.flatnonzero(np.abs(xs - 0.10) <= 3 * SIGMA)
+    assert arrived.size and arrived[0] * 1e-3 <= 1.0
+    assert xs.max() <= 0.10 + 0.005
+    assert g.waited == 0.0  # not at the limit: the wait (and its timeout) has not begun
+    # earlier in the turn (1 s of the nominal task short of the limit) a still hand is not pulled
+    g = ModelGripper(_model())
+    xs, pulls = _stiction_run(g, phase=0.6 - 1.0 / 10.0, T=0.5)
+    assert np.all(pulls == 0.0) and xs.max() == pytest.approx(0.07)

@@ -94,8 +94,13 @@ class ModelGripper:
         # the set-point winds up at least at pull_floor / T_i [m/s] (0.17 m/s): e/T_i alone, with the
         # hand 2.4 cm short, took 1.4 s to build the ~11 cm of pull that breaks the stiction
         # (valve_turn seed 1, K ≈ 43 1/s²); what is wound up at the break-away is the same, the
-        # anti-windup rules below bleed and drop it as before
+        # anti-windup rules below bleed and drop it as before. Only up to pull_floor_cap [m] (the
+        # break-away of the valve's stiction needed ~0.11 m): beyond, e/T_i alone, as before; a
+        # floor without it wound up to 0.3 m within 2 s against a hold the hand cannot reach (off the
+        # rim, out of the demonstrated range: valve_turn out_of_range seed 7), and the arm chattered
+        # at 5.9 N·m per tick pressing into the handle
         self.pull_floor = 0.05
+        self.pull_floor_cap = 0.15
         self.reset()
 
     def reset(self) -> None:
@@ -175,7 +180,8 @@ class ModelGripper:
                 still = still or towards < min(d / self.approach_time, self.approach_speed)
             if still:
                 d = float(np.linalg.norm(e))
-                self.e_I = self.e_I + (dt / self.integral_time) * e * max(1.0, self.pull_floor / max(d, 1e-12))
+                floor = self.pull_floor if float(np.linalg.norm(self.e_I)) < self.pull_floor_cap else 0.0
+                self.e_I = self.e_I + (dt / self.integral_time) * e * max(1.0, floor / max(d, 1e-12))
             else:
                 self.e_I = self.e_I * bleed  # broken free: the break-away force is not needed any more
             self.e_I = self._bounded(self.e_I, e, waiting=True, x=x)
