@@ -204,7 +204,9 @@ class Assistant:
         self._option = 0  # the active option (index into task_model.options)
         self._force_replan = False
         if top.options:
-            self.options = OptionPosterior([top.option_model(i) for i in range(top.n_options)], top.option_prior, self.control_dt)
+            self.options = OptionPosterior(
+                [top.option_model(i) for i in range(top.n_options)], top.option_prior, self.control_dt, evidence=top.option_evidence
+            )
             self._option = self.options.active
             self.model = top.option_model(self._option)
         self._phase = Phase(self.model, phase)
@@ -230,6 +232,10 @@ class Assistant:
         self.yielded = False
         self._bump = None  # bumpless transfer when the operator's input ends: (jump [m/s²], ticks left)
         self._had_input = False
+        self._release_since: float | None = None  # [s] the model would have let go of the object since
+        self._release_held = False  # its release waits for the operator (shared, yield on)
+        self._e_I_last: np.ndarray | None = None  # the integral pull as commanded last tick [m]
+        self._e_I_fade: tuple | None = None  # (jump [m], ticks left, ticks) of a dropped pull
         self._last_u: np.ndarray | None = None
         self._K_exec: np.ndarray | None = None  # the executed (rate-limited) stiffness [1/s²]
         self._D_exec: np.ndarray | None = None
@@ -238,6 +244,7 @@ class Assistant:
         self._replan_time = 0.0
         self._P_op: np.ndarray | None = None  # low-passed operator precision Σ_op⁻¹
         self._last_grasp: dict[str, bool] = {}
+        self._orientation_scale = np.ones(len(self.hands))  # of the orientation law (held_orientation_gain)
         self.loads.reset()
 
     def set_mode(self, mode: str) -> None:
@@ -355,9 +362,59 @@ class Assistant:
         """The phase the task may reach now: the gripper's (a change awaited), or the current one
         once the model has yielded to the operator with the object held (the valve turns on past
         the demonstrated range: the phase stays until the operator lets go of the object)."""
-        if self.yielded or (self.disagreement.yielding and self.gripper.closed):
+        if self.yielded or self._release_held or (self.disagreement.yielding and self.gripper.closed):
             return self.phase
         return self.gripper.phase_limit
+
+    def _pull_fade(self, e_I: np.ndarray) -> np.ndarray:
+        """The gripper drops its integral pull at once when the hands pass the hold (no push past
+        it); that drop, ``K e_I`` in the command, used to coincide with the release (masked by the
+        grasp's 50 ms), but with the release waiting for the operator it is a torque step of its
+        own (up to 13.5 N·m in one tick, valve nominal seeds 4, 5, 7). A drop (a change larger than
+        the pull's own bleed, 2 ‖e_I‖ dt / T_i + 0.1 mm) is faded out linearly over the arbiter's
+        clutch ramp time (0.1 s). [m]"""
+        e_I = np.asarray(e_I, float)
+        last = self._e_I_last
+        if last is not None:
+            jump = last - e_I
+            if float(np.linalg.norm(jump)) > 2.0 * float(np.linalg.norm(last)) * self.control_dt / self.gripper.integral_time + 1e-4:
+                n = max(1, int(round(self.arbiter.clutch_ramp_time / self.control_dt)))
+                pending = self._e_I_fade[0] * (self._e_I_fade[1] / self._e_I_fade[2]) if self._e_I_fade is not None else 0.0
+                self._e_I_fade = (jump + pending, n, n)
+        out = e_I
+        if self._e_I_fade is not None:
+            jump, left, n = self._e_I_fade
+            out = e_I + jump * (left / n)
+            self._e_I_fade = (jump, left - 1, n) if left > 1 else None
+        self._e_I_last = e_I.copy()
+        return out
+
+    def _release_wait(self, t: float, wanted: bool | None, hand_speed: float, m2_hold: float, op_grasp) -> bool | None:
+        """Shared mode with the yield on: the model's own release of the object it holds waits for
+        the operator. Letting go cannot be undone, and a person who supervises with the clutch let
+        go corrects a robot that stops short only after it has seemed not to progress for a while
+        (ReactingOperator's ``patience``, 1 s, plus its 0.2 s visual delay, plus the start of its
+        submovement), by which time the model had let go (the valve left at ~87° while the person
+        wanted 120°: other_intent 5 of 20, session 4). So from the first tick at which the model
+        would let go (``wanted`` False, the object held, the hands slow and at the hold), it holds
+        the object and the phase for ``release_window`` [s], and on while the operator is engaged
+        with the disagreement test's statistic above 0 (C > 0: evidence of a push is accumulating).
+        It lets go at once when the operator asks for the release (engaged, grasp False: consent).
+        Returns the ``wanted`` the gripper gets (None: keep the state)."""
+        s = self.disagreement.s
+        would = (
+            wanted is False and self.gripper.closed and hand_speed <= self.model.grasp_speed
+            and (m2_hold <= 1.0 or math.isinf(m2_hold) or self.gripper.waited >= self.gripper.wait_timeout or self.gripper.passed)
+        )  # fmt: skip
+        if not would:
+            self._release_since, self._release_held = None, False
+            return wanted
+        if self._release_since is None:
+            self._release_since = t
+        consent = op_grasp is not None and any(v is False for v in op_grasp.values())
+        objecting = op_grasp is not None and self.disagreement.cusum > 0.0
+        self._release_held = not consent and (t - self._release_since < s.release_window or objecting)
+        return None if self._release_held else wanted
 
     def _bumpless(self, u: np.ndarray, has_input: bool) -> np.ndarray:
         """Shared mode: when the operator's input ends (clutch released, link down) its share of the
@@ -526,6 +583,8 @@ class Assistant:
         hand_speed = float(np.max(np.linalg.norm(zeta[self.D :].reshape(self.H, 3), axis=1)))
         yielding = self.yielded or self.disagreement.yielding
         e_I, m2_hold = self.gripper.pull(x, self.phase, means, precisions, self.control_dt, hand_speed, not yielding, velocity=xd)
+        if self.mode == "shared" and self.model.yield_to_operator:
+            e_I = self._pull_fade(e_I)
         op = self.reader.read(command, zeta, self.K_op, self.D_op, self.model.operator_variance)
         u_op, Sigma_op, op_grasp = op.u, op.Sigma, op.grasp
         yield_on = self.mode == "shared" and self.model.yield_to_operator
@@ -572,7 +631,7 @@ class Assistant:
         if self.options is not None:
             # goal inference: the operator's commanded positions, when it commands (link up, clutch held)
             x_cmd = op.position if (op.link_up and op.engaged and op.position is not None) else None
-            self.options.update(x_cmd, self.phase, 1.0 - float(op.rest))
+            self.options.update(x_cmd, self.phase, 1.0 - float(op.rest), velocity=op.velocity, hands=x)
 
         if self.mode == "teleop" and u_op is None:
             # link down or clutch released in pure teleoperation: hold the last commanded pose
@@ -587,7 +646,7 @@ class Assistant:
                 # evidence of a persistent disagreement widens the model's covariance along it
                 z2 = None
                 if op.position is not None and op.engaged and u_op is not None and self.gripper.closed:
-                    lo, hi = self.phase - 0.1, self.phase + 0.35
+                    lo, hi = self.phase - self.disagreement.s.behind, self.phase + self.disagreement.s.ahead
                     cand = np.flatnonzero((self.model.time_mean >= lo) & (self.model.time_mean <= hi))
                     z2 = self.disagreement.position_z2(
                         op.position, operator_position_covariance(command, self.model.hands, self.D), means, self._phase.component_covariances(), cand
@@ -608,6 +667,8 @@ class Assistant:
         # far from them it keeps its state: never closes in the air, never drops what it holds
         act = self._phase.active(x)  # once for both (distance, grip)
         wanted = self._phase.grip(act) > 0.5 if self._phase.distance(act) <= self.model.progress_tolerance[1] else None
+        if yield_on and not self.yielded:
+            wanted = self._release_wait(t, wanted, hand_speed, m2_hold, op_grasp if u_op is not None else None)
         if self.mode == "shared" and self.yielded:
             # yielded with the object held: the model's gripper changes only on the operator's
             # request (it is turning the valve on; no release of the model's own while it does)
@@ -643,11 +704,17 @@ class Assistant:
 
         targets = {}
         for i, h in enumerate(self.hands):
+            # a hand holding the object keeps held_orientation_gain of its orientation law (a
+            # point-grasped box leaves the hands free to turn: the full law, kept, would make the
+            # QP trade the hands' positions for their orientation); changed over 0.2 s, no step
+            goal = self.model.held_orientation_gain if grasp.get(h.name, False) else 1.0
+            self._orientation_scale[i] += min(1.0, self.control_dt / 0.2) * (goal - self._orientation_scale[i])
+            g = float(self._orientation_scale[i])
             targets[h.name] = HandTarget(
                 acceleration=u[3 * i : 3 * i + 3],
                 rotation=self.rotation_ref[i],
-                angular_stiffness=self.orientation_gains[0],
-                angular_damping=self.orientation_gains[1],
+                angular_stiffness=g * self.orientation_gains[0],
+                angular_damping=g * self.orientation_gains[1],
             )
         if self._floating:
             result = self.qp.step(q, v, targets)
@@ -673,6 +740,7 @@ class Assistant:
             "intent_disagree": np.array(float(self.disagreement.disagrees)),
             "intent_evidence": np.array(float(self.disagreement.evidence)),
             "intent_yielded": np.array(float(self.yielded)),
+            "intent_release_held": np.array(float(self._release_held)),
             "intent_offset": e_Y.copy(),
             "u_command": u,
             "u_operator": np.full(self.D, np.nan) if u_op is None else u_op,
