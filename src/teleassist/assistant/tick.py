@@ -138,6 +138,7 @@ class Assistant:
             self.qp = QPInverseDynamics(robot) if solver is None else QPInverseDynamics(robot, solver=solver)
         self.data = robot.model.createData()
         self.m_eff = self._effective_mass()
+        self._push_scale = np.zeros(len(self.hands))  # per hand, the fraction of its push removed (_limit_push)
         k_min, k_max = robot.stiffness_range
         self.k_range = (k_min / self.m_eff, k_max / self.m_eff)  # [1/s²]
         self.K_op = robot.teleop_stiffness / self.m_eff * np.eye(self.D)
@@ -264,6 +265,46 @@ class Assistant:
     def progress_sigma(self) -> float:
         """The hands' distance to the demonstrations at the last replan [σ per dimension]."""
         return self._phase.progress_sigma
+
+    def _limit_push(self, u: np.ndarray, wrist_forces: Mapping[str, np.ndarray] | None) -> np.ndarray:
+        """The command ``u`` (D,) [m/s²] with each hand's push on what it holds limited to the
+        robot's ``hand_force_limit`` f_lim [N] (``[stiffness] force_limit``; ∞: ``u`` unchanged).
+
+        f is the force the held object exerts on the hand (wrist sensor), f̂ = f/‖f‖. Above ½ f_lim
+        the part of the hand's command that pushes against f, p = max(0, −f̂·u_h), is removed by the
+        fraction s = (‖f‖ − ½ f_lim) / (½ f_lim) ∈ [0, 1] (continuous: no step in the command);
+        above f_lim the hand is also made to give way along f̂ by κ (‖f‖ − f_lim) / m_eff, a force
+        feedback with gain κ = 0.2 on the hands' effective mass (a rigid hold answers a change of
+        commanded acceleration with about m_eff times it in force). Whatever the operator, the model
+        or the sharing asks for, a robot standing on its feet cannot then be pulled over through
+        its own hand (standing Talos, valve_turn teleop seed 2: ~100 N through the grasped handle
+        tipped it over before). Per hand, the factor s is logged as ``push_limit``.
+        """
+        f_lim = self.robot.hand_force_limit
+        scale = self._push_scale
+        scale[:] = 0.0
+        if not math.isfinite(f_lim) or not wrist_forces:
+            return u
+        u = np.array(u, dtype=float)
+        f_on = 0.5 * f_lim
+        for i, h in enumerate(self.hands):
+            f = wrist_forces.get(h.name)
+            if f is None:
+                continue
+            f = np.asarray(f, dtype=float).reshape(-1)[:3]
+            n = float(np.linalg.norm(f))
+            if not math.isfinite(n) or n <= f_on:
+                continue  # a bad sensor reading is ignored, never acted on
+            f_hat = f / n
+            u_h = u[3 * i : 3 * i + 3]
+            s = min(1.0, (n - f_on) / (f_lim - f_on))
+            push = -float(f_hat @ u_h)
+            if push > 0.0:
+                u_h += s * push * f_hat
+            if n > f_lim:
+                u_h += 0.2 * (n - f_lim) / self.m_eff * f_hat
+            scale[i] = s
+        return u
 
     def _effective_mass(self) -> float:
         """Mean translational operational-space inertia of the hands at the default posture [kg]."""
@@ -641,6 +682,7 @@ class Assistant:
             self.yielded = False
         self._last_grasp = grasp
 
+        u = self._limit_push(u, wrist_forces)
         targets = {}
         for i, h in enumerate(self.hands):
             targets[h.name] = HandTarget(
@@ -666,6 +708,7 @@ class Assistant:
             "stiffness_full": self.m_eff * K_exec,
             "u_model": u_model,
             "hold_pull": e_I.copy(),
+            "push_limit": self._push_scale.copy(),
             "intent_z2": np.array(self.disagreement.z2),
             "intent_cusum": np.array(self.disagreement.cusum),
             "intent_fired": np.array(float(self.disagreement.fired)),

@@ -99,6 +99,9 @@ class Robot:
     ``teleop_stiffness`` [N/m] the fixed stiffness of the pure teleoperation mode.
     ``rotational_stiffness_range`` is the safe rotational stiffness range of a hand ``(k_min, k_max)``
     [N·m/rad] (``[rotational_stiffness]``; default :data:`DEFAULT_ROTATIONAL_STIFFNESS`).
+    ``hand_force_limit`` [N] (``[stiffness] force_limit``, default ∞): the largest force a hand
+    may push on what it holds; the assistant makes the hand yield beyond it
+    (:meth:`teleassist.assistant.Assistant.step`).
     """
 
     name: str
@@ -123,6 +126,7 @@ class Robot:
     full_model: pin.Model | None = field(default=None, repr=False)
     description: str = ""
     rotational_stiffness_range: tuple[float, float] = (1.0, 30.0)
+    hand_force_limit: float = math.inf
 
     @property
     def nq(self) -> int:
@@ -507,7 +511,7 @@ def load_robot(name_or_path: str | os.PathLike) -> Robot:
         if x < 0 or (key == "limit_horizon" and x == 0):
             raise qsec.err(key, f"must be positive, got {x}")
         qp[key] = x
-    ssec = root.get("stiffness", kind="table").only("k_min", "k_max", "teleop")
+    ssec = root.get("stiffness", kind="table").only("k_min", "k_max", "teleop", "force_limit")
     k_min = ssec.get("k_min", kind="number")
     k_max = ssec.get("k_max", kind="number")
     k_teleop = ssec.get("teleop", kind="number")
@@ -517,6 +521,11 @@ def load_robot(name_or_path: str | os.PathLike) -> Robot:
         raise ssec.err("k_max", f"must be above k_min = {k_min} [N/m], got {k_max}")
     if not k_min <= k_teleop <= k_max:
         raise ssec.err("teleop", f"must lie in [k_min, k_max] = [{k_min}, {k_max}] N/m, got {k_teleop}")
+    force_limit = math.inf
+    if "force_limit" in ssec.table:
+        force_limit = ssec.get("force_limit", kind="number")
+        if not (math.isfinite(force_limit) and force_limit > 0):
+            raise ssec.err("force_limit", f"must be a positive force [N], got {force_limit}")
     rot_range = DEFAULT_ROTATIONAL_STIFFNESS
     if "rotational_stiffness" in root.table:
         rsec = root.get("rotational_stiffness", kind="table").only("k_min", "k_max")
@@ -544,6 +553,7 @@ def load_robot(name_or_path: str | os.PathLike) -> Robot:
         stiffness_range=(k_min, k_max),
         teleop_stiffness=k_teleop,
         rotational_stiffness_range=rot_range,
+        hand_force_limit=float(force_limit),
         urdf_path=urdf,
         package_dirs=tuple(package_dirs),
         srdf_path=srdf,

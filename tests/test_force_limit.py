@@ -1,0 +1,68 @@
+"""The hand's push on what it holds is limited (``[stiffness] force_limit``): below half the limit the
+command is untouched, at the limit its pushing part is gone, beyond it the hand gives way; continuous
+in the force; a bad sensor reading is ignored. A robot without the setting is never changed."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from teleassist.assistant import Assistant
+from teleassist.robot import load_robot
+
+
+@pytest.fixture(scope="module")
+def limited(talos, valve_model):
+    robot = dataclasses.replace(talos, hand_force_limit=40.0)
+    return Assistant(valve_model, robot, mode="shared", warm_up=False)
+
+
+def _push(a, u, f):
+    return a._limit_push(np.array(u, float), {a.hands[0].name: np.array(f, float)})
+
+
+def test_below_half_the_limit_the_command_is_untouched(limited):
+    u = np.array([1.0, -2.0, 0.5])
+    assert np.array_equal(_push(limited, u, [-19.9, 0.0, 0.0]), u)
+    assert limited._push_scale[0] == 0.0
+
+
+def test_at_the_limit_the_push_is_removed_and_the_rest_kept(limited):
+    # the object pushes the hand along −x (the hand pushes it along +x): the +x command is removed
+    u = _push(limited, [3.0, -2.0, 0.5], [-40.0, 0.0, 0.0])
+    assert abs(u[0]) < 1e-12 and u[1] == -2.0 and u[2] == 0.5
+    assert limited._push_scale[0] == pytest.approx(1.0)
+    # a command that pulls away from the object (along the object's force) is left alone
+    u = _push(limited, [-3.0, 0.0, 0.0], [-40.0, 0.0, 0.0])
+    assert u[0] == pytest.approx(-3.0, abs=1e-12)
+
+
+def test_beyond_the_limit_the_hand_gives_way_along_the_force(limited):
+    u = _push(limited, [0.0, 0.0, 0.0], [0.0, 0.0, 60.0])
+    expect = 0.2 * 20.0 / limited.m_eff
+    assert u[2] == pytest.approx(expect, rel=1e-12) and u[0] == 0.0 and u[1] == 0.0
+
+
+def test_the_command_is_continuous_in_the_force(limited):
+    forces = np.linspace(0.0, 80.0, 801)
+    out = np.array([_push(limited, [2.0, 0.0, 0.0], [-f, 0.0, 0.0])[0] for f in forces])
+    # 0.1 N apart: the command changes by at most 2 m/s² × 0.1 N / 20 N (the ramp) plus the give-way's slope
+    slope = 2.0 / 20.0 + 0.2 / limited.m_eff
+    assert np.max(np.abs(np.diff(out))) <= slope * 0.1 * (1 + 1e-9)
+    assert out[0] == 2.0 and abs(out[400]) < 1e-12  # 0 N: untouched; 40 N: the push is gone
+
+
+def test_a_non_finite_reading_is_ignored(limited):
+    u = np.array([1.0, 2.0, 3.0])
+    assert np.array_equal(_push(limited, u, [np.nan, 0.0, 0.0]), u)
+    assert np.array_equal(_push(limited, u, [np.inf, 0.0, 0.0]), u)
+
+
+def test_a_robot_without_a_limit_is_never_changed(talos, valve_model):
+    assert talos.hand_force_limit == np.inf
+    a = Assistant(valve_model, talos, mode="shared", warm_up=False)
+    u = np.array([1.0, 2.0, 3.0] * a.H)
+    assert np.array_equal(_push(a, u, [-500.0, 0.0, 0.0]), u)
+    assert load_robot("talos").hand_force_limit == 40.0
