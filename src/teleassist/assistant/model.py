@@ -64,6 +64,8 @@ class TaskModel:
     grip_wait: float = 0.15
     stiffness_rate: float = 0.04
     yield_to_operator: bool = False
+    option_evidence: str = "position"
+    held_orientation_gain: float = 1.0
     options: tuple[str, ...] = ()
     option_prior: np.ndarray | None = None
     option_models: tuple["TaskModel", ...] = ()
@@ -105,7 +107,7 @@ class TaskModel:
         from ..learn import TPGMM, TimeModel
 
         ms = task.model
-        tpgmm = TPGMM(ms.n_components, init=ms.init, reg=ms.reg).fit(demos)
+        tpgmm = TPGMM(ms.n_components, init=ms.init, reg=ms.reg_vector(3 * len(task.hands))).fit(demos)
         tm = TimeModel.fit(tpgmm)
         h = tpgmm.responsibilities
         grip_samples = np.concatenate([np.asarray(getattr(d, "grip", np.zeros(d.n_steps))) for d in demos])
@@ -134,6 +136,8 @@ class TaskModel:
             grip_wait=ms.grip_wait,
             stiffness_rate=ms.stiffness_rate,
             yield_to_operator=task.sharing.yield_to_operator,
+            option_evidence=ms.option_evidence,
+            held_orientation_gain=ms.held_orientation_gain,
         )
 
     # -- phase → components ---------------------------------------------------------------------
@@ -206,7 +210,9 @@ class TaskModel:
             grip_wait=self.grip_wait,
             stiffness_rate=self.stiffness_rate,
             yield_to_operator=self.yield_to_operator,
-            reg=float(t.reg),
+            option_evidence=self.option_evidence,
+            held_orientation_gain=self.held_orientation_gain,
+            reg=float(t.reg) if np.ndim(t.reg) == 0 else np.asarray(t.reg, float).tolist(),
             init=t.init,
         )
         arrays = self._arrays()
@@ -281,4 +287,6 @@ class TaskModel:
             grip_wait=float(header.get("grip_wait", 0.15)),
             stiffness_rate=float(header.get("stiffness_rate", 0.04)),
             yield_to_operator=bool(header.get("yield_to_operator", False)),
+            option_evidence=str(header.get("option_evidence", "position")),
+            held_orientation_gain=float(header.get("held_orientation_gain", 1.0)),
         )

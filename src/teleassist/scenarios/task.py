@@ -162,7 +162,8 @@ KEYS: dict[str, tuple[str, ...]] = {
     "scene.out": ("position_min", "position_max", "yaw_deg", "pitch_deg"),
     "demonstrations": ("count", "dt", "speed", "noise", "segments", "standoff", "start_noise", "via_noise"),
     "model": ("n_components", "init", "reg", "horizon", "replan_every", "control_weight", "progress_tolerance",
-              "min_rate", "load_compensation", "grasp_speed", "grip_wait", "stiffness_rate"),
+              "min_rate", "load_compensation", "grasp_speed", "grip_wait", "stiffness_rate", "option_evidence",
+              "held_orientation_gain"),
     "sharing": ("operator_variance", "ramp_time", "yield_to_operator"),
     "operator": _OPERATOR_KEYS,
     "person": _PERSON_KEYS,
@@ -289,7 +290,7 @@ class ModelSettings:
 
     n_components: int
     init: str
-    reg: float
+    reg: float | tuple[float, float]
     horizon: int
     replan_every: int
     control_weight: float
@@ -300,6 +301,15 @@ class ModelSettings:
     grasp_speed: float = 0.02
     grip_wait: float = 0.15
     stiffness_rate: float = 0.04
+    option_evidence: str = "position"
+    held_orientation_gain: float = 1.0
+
+    def reg_vector(self, n_positions: int) -> float | np.ndarray:
+        """The TP-GMM's ``reg`` for a state of ``n_positions`` positions then as many velocities:
+        the number itself, or ``[position] * n + [velocity] * n`` [m², (m/s)²]."""
+        if np.ndim(self.reg) == 0:
+            return float(self.reg)
+        return np.repeat(np.asarray(self.reg, float), int(n_positions))
 
 
 @dataclass(frozen=True)
@@ -309,6 +319,13 @@ class SharingSettings:
     operator_variance: float
     ramp_time: float
     yield_to_operator: bool = False
+
+
+def _option_evidence(path, value: str) -> str:
+    """``model.option_evidence``: what the options' posterior reads (teleassist.assistant.options)."""
+    if value not in ("position", "direction"):
+        raise ConfigError(path, "model.option_evidence", f"expected 'position' or 'direction', got {value!r}")
+    return value
 
 
 def _flag(path, table, key: str) -> bool:
@@ -376,7 +393,7 @@ class Task:
         self.model = ModelSettings(
             n_components=int(K),
             init=init,
-            reg=r.number(m, "reg", 1e-5, positive=True),
+            reg=_read_reg(r, m),
             horizon=max(2, int(horizon)),
             replan_every=max(1, int(every)),
             control_weight=r.number(m, "control_weight", positive=True),
@@ -387,6 +404,8 @@ class Task:
             grasp_speed=r.number(m, "grasp_speed", 0.02, positive=True),
             grip_wait=r.number(m, "grip_wait", 0.15, nonneg=True),
             stiffness_rate=r.number(m, "stiffness_rate", 0.04, positive=True),
+            option_evidence=_option_evidence(path, r.string(m, "option_evidence", "position")),
+            held_orientation_gain=_fraction(r, m, "held_orientation_gain", 1.0),
         )
         s = "sharing"
         r.table(s)
@@ -723,6 +742,17 @@ def _toml_kind(v: Any) -> str:
     if isinstance(v, Mapping):
         return "table"
     return type(v).__name__
+
+
+def _read_reg(r: _Reader, table: str) -> float | tuple[float, float]:
+    """``model.reg``: the TP-GMM's covariance floor, one number for every dimension, or
+    ``[position, velocity]`` [m², (m/s)²] (the state's two units need their own floors)."""
+    if isinstance(r.table(table).get("reg"), list):
+        v = r.vector(table, "reg", 2)
+        if np.any(v <= 0):
+            raise ConfigError(r.path, f"{table}.reg", f"expected [position m², velocity (m/s)²], both positive, got {v.tolist()}")
+        return (float(v[0]), float(v[1]))
+    return r.number(table, "reg", 1e-5, positive=True)
 
 
 def _fraction(r: _Reader, table: str, key: str, default: float) -> float:
