@@ -209,7 +209,7 @@ def test_torso_push_of_100N_for_0_1s_is_absorbed(talos, force):
 def test_a_push_beyond_what_the_feet_can_take_tips_the_robot(talos):
     """The simulator lets the robot fall: 3000 N for 0.1 s releases a foot (reported, with a reason)."""
     push = lambda t: {"torso_2_link": [3000.0, 0.0, 0.0]} if 0.2 <= t < 0.3 else None
-    world, _, _ = run(talos, 0.35, push=push)
+    world, _, _ = run(talos, 0.35, push=push, world=StandingWorld(talos, fall_tilt=None, fall_height=None))
     assert any(e.event == "release" for e in world.foot_events)
     assert all(e.reason for e in world.foot_events)
 
@@ -414,3 +414,23 @@ def test_impossible_hand_targets_give_finite_torques_within_limits(talos):
     assert np.all(np.isfinite(res.tau)) and np.all(np.abs(res.tau) <= talos.tau_max + 1e-9)
     assert np.all(res.tau[:6] == 0.0)
     assert qp._torque_rows_hold == qp.settings["torque_rows_hold"]
+
+
+def test_a_robot_that_falls_ends_the_run_with_its_log_and_says_so(talos):
+    """Unpowered (τ = 0), the standing Talos collapses: the run ends once the base is below 0.35 m
+    above the ground (or tilted 0.6 rad), the header says it fell and every logged state is finite."""
+    from teleassist.sim import ControlOutput, run as sim_run
+
+    class Limp:
+        def step(self, t, observation, command):
+            return ControlOutput(np.zeros(talos.nv))
+
+    world = StandingWorld(talos)
+    log = sim_run(world, Limp(), None, 5.0)
+    assert log.header["fell"] is True and log.header["stop_reason"].startswith("fell")
+    assert "above the ground" in log.header["diverged"]
+    assert len(log["t"]) < 4000 and np.all(np.isfinite(log["q"]))
+    q_end = log["q"][-1]
+    assert q_end[2] - world.ground_height < 0.4 or abs(q_end[3]) + abs(q_end[4]) > 0.2
+    with pytest.raises(InputError, match="fall_height"):
+        StandingWorld(talos, fall_height=-1.0)

@@ -10,7 +10,7 @@ recorded:<log>|udp:<port>] [--condition C] [--seed S] [--out DIR] [--replay] [--
 
 Errors are one readable line (``teleassist: error: <file>: <field>: <problem>``) and exit code 2;
 ``--debug`` shows the traceback instead. A run ends with 3 when the QP fell back at most ticks, 4
-when the simulation diverged (its log up to then is saved), 130 / 143 when interrupted.
+when the robot fell or the simulation diverged (its log up to then is saved), 130 / 143 when interrupted.
 """
 
 from __future__ import annotations
@@ -201,6 +201,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     fallbacks = int(m.get("qp_fallbacks", 0))
     if interrupted:
         verdict = f"INTERRUPTED by {interrupted} at {float(log['t'][-1]):.2f} s (partial log)"
+    elif log.header.get("fell"):
+        verdict = f"failure ({log.header['diverged']}; log up to then kept)"
     elif log.header.get("diverged"):
         verdict = f"failure (the simulation diverged: {log.header['diverged']}; log up to then kept)"
     else:

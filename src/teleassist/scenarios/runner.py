@@ -214,8 +214,8 @@ def run_trial(
     else:
         metrics = task.success(log, scene)
     metrics.update(assist_metrics(log))
-    if log.header.get("diverged"):  # the simulation fell apart: a failed trial, whatever the state then
-        metrics.update(success=False, reason="diverged")
+    if log.header.get("diverged"):  # the robot fell or the simulation fell apart: a failed trial, whatever the state then
+        metrics.update(success=False, reason="fell" if log.header.get("fell") else "diverged")
         if "option_done" in metrics:
             metrics["option_done"] = False
     metrics.update(task=task.name, mode=mode, condition=condition, seed=seed, operator=operator_label)

@@ -19,7 +19,7 @@ from .operators import (
     Waypoint,
 )
 from .run import ControlOutput, run, stop_on_signals
-from .world import Observation, ObjectState, SimulationDiverged, World
+from .world import Observation, ObjectState, RobotFell, SimulationDiverged, World
 
 __all__ = [
     "BimanualBox",
@@ -34,6 +34,7 @@ __all__ = [
     "RecordedOperator",
     "ScriptedOperator",
     "SimObject",
+    "RobotFell",
     "SimulationDiverged",
     "UDPOperator",
     "Valve",

@@ -54,12 +54,17 @@ class StandingWorld(World):
     soles' height at ``q0``); ``touchdown_height`` [m], ``touchdown_tilt`` [rad], ``touchdown_speed``
     [m/s] for a released foot to be welded again; ``friction_margin`` (≥ 1) divides μ, μ_z and the
     sole rectangle of the *simulated* contact (1 = exactly the controller's numbers, a larger value =
-    a slipperier, smaller foot than the controller believes). Other parameters as :class:`World`.
+    a slipperier, smaller foot than the controller believes). ``fall_tilt`` [rad] and ``fall_height``
+    [m]: the robot has fallen (:class:`~teleassist.sim.world.RobotFell` from :meth:`step`; a run
+    ends there) once its base tilts more than ``fall_tilt`` from upright or comes lower than
+    ``fall_height`` above the ground (Talos's pelvis stands at about 1.0 m and squats to 0.6 m);
+    ``None`` turns either check off. Other parameters as :class:`World`.
     """
 
     def __init__(self, robot, objects: Sequence = (), *, feet=None, ground_height: float | None = None,
                  touchdown_height: float = 2e-3, touchdown_tilt: float = 0.05, touchdown_speed: float = 0.05,
-                 friction_margin: float = 1.0, **kwargs) -> None:
+                 friction_margin: float = 1.0, fall_tilt: float | None = 0.6, fall_height: float | None = 0.35,
+                 **kwargs) -> None:
         from ..robot.wholebody import load_feet
 
         if not getattr(robot, "floating_base", False):
@@ -68,6 +73,11 @@ class StandingWorld(World):
         if not (math.isfinite(friction_margin) and friction_margin >= 1.0):
             raise InputError(f"friction_margin: expected a number >= 1, got {friction_margin!r}")
         self.friction_margin = float(friction_margin)
+        for name, val in (("fall_tilt", fall_tilt), ("fall_height", fall_height)):
+            if val is not None and not (isinstance(val, (int, float)) and math.isfinite(val) and val > 0.0):
+                raise InputError(f"{name}: expected a positive number or None, got {val!r}")
+        self.fall_tilt = math.inf if fall_tilt is None else float(fall_tilt)
+        self.fall_height = -math.inf if fall_height is None else float(fall_height)
         self.touchdown_height = float(touchdown_height)
         self.touchdown_tilt = float(touchdown_tilt)
         self.touchdown_speed = float(touchdown_speed)
@@ -185,6 +195,23 @@ class StandingWorld(World):
         if len(self._foot_cms) != n_before:
             self._rebuild_constraints()  # a foot let go during this step: keep the rows consistent
         self._touchdowns()
+        self._check_fall()
+
+    def _check_fall(self) -> None:
+        """Raise :class:`RobotFell` once the base is tilted past ``fall_tilt`` or lower than
+        ``fall_height`` above the ground (the free-flyer's quaternion q[3:7] is x, y, z, w)."""
+        x, y = self.q[3], self.q[4]
+        n2 = float(self.q[3:7] @ self.q[3:7])
+        cos_tilt = 1.0 - 2.0 * (x * x + y * y) / n2  # R[2, 2]: the base's z axis against the world's
+        tilt = math.acos(max(-1.0, min(1.0, cos_tilt)))
+        height = float(self.q[2]) - self.ground_height
+        if tilt > self.fall_tilt or height < self.fall_height:
+            from .world import RobotFell
+
+            raise RobotFell(
+                f"the robot fell at t = {self.t:.3f} s (step {self.step_count}): base tilted {math.degrees(tilt):.0f}° "
+                f"(bound {math.degrees(self.fall_tilt):.0f}°), base {height:.2f} m above the ground (bound {self.fall_height:.2f} m)"
+            )
 
     def _touchdowns(self) -> None:
         for f, fid in zip(self.feet, self._foot_frames):

@@ -59,7 +59,7 @@ from .log import Log
 from .objects import Valve
 from .operators import HAND_MODES, OperatorCommand
 from .realtime import Pacer
-from .world import Observation, SimulationDiverged, World
+from .world import Observation, RobotFell, SimulationDiverged, World
 
 __all__ = ["ControlOutput", "run", "stop_on_signals", "versions"]
 
@@ -305,8 +305,9 @@ def run(
     Inside :func:`stop_on_signals` a SIGINT or SIGTERM ends the run after the tick in progress: the
     log so far is returned with ``header["interrupted"]`` the signal's name (``None`` otherwise).
     A world whose state becomes non-finite (:class:`~teleassist.sim.world.SimulationDiverged`: the
-    robot fell apart) ends the run too: the log up to that tick is returned with
-    ``header["diverged"]`` the simulator's message (``None`` otherwise), never lost.
+    robot fell apart) or whose standing robot fell (:class:`~teleassist.sim.world.RobotFell`)
+    ends the run too: the log up to that tick is returned with ``header["diverged"]`` the
+    simulator's message (``None`` otherwise) and ``header["fell"]`` True for a fall, never lost.
     """
     try:
         duration = float(duration)
@@ -336,7 +337,8 @@ def run(
     stop_reason, stop_time = None, None
     late_ticks, max_late = 0, 0.0  # realtime: ticks that started more than one tick late, worst lateness [s]
     interrupted = None  # the signal's name when a SIGINT/SIGTERM ended the run (see stop_on_signals)
-    diverged = None  # the simulator's message when its state became non-finite (the run ends there)
+    diverged = None  # the simulator's message when its state became non-finite or the robot fell (the run ends there)
+    fell = False
     refusals: dict[str, int] = {}  # grasp requests the world refused, per hand
     last_refusal: dict[str, str | None] = {}
     pacer = Pacer(dt, priority=rt_priority) if realtime else None
@@ -389,9 +391,10 @@ def run(
                 world.release(hand)
         try:
             world.step(tau)
-        except SimulationDiverged as err:  # the robot fell apart: end here, keep the log so far
+        except SimulationDiverged as err:  # the robot fell (or fell apart): end here, keep the log so far
             diverged = str(err)
-            stop_reason, stop_time = f"diverged ({err})", t
+            fell = isinstance(err, RobotFell)
+            stop_reason, stop_time = f"{'fell' if fell else 'diverged'} ({err})", t
             break
         if pacer is not None:
             pacer.done()
@@ -420,6 +423,7 @@ def run(
         "n_ticks": rec.spilled + rec.k,
         "interrupted": interrupted,
         "diverged": diverged,
+        "fell": fell,
         "realtime": {"late_ticks": late_ticks, "max_late": max_late} if realtime else None,
         "grasp_refusals": refusals,
         "joint_stop_ticks": dict(getattr(world, "stop_ticks", {})),  # steps at which an end stop acted, per joint

@@ -54,11 +54,16 @@ import pinocchio as pin
 from ..errors import InputError, TeleassistError
 from .objects import BimanualBox, SimObject, Valve
 
-__all__ = ["World", "Observation", "ObjectState", "SimulationDiverged", "GraspRecord"]
+__all__ = ["World", "Observation", "ObjectState", "SimulationDiverged", "RobotFell", "GraspRecord"]
 
 
 class SimulationDiverged(TeleassistError, RuntimeError):
     """The simulated state became non-finite (never integrated further)."""
+
+
+class RobotFell(SimulationDiverged):
+    """A robot standing on its feet fell (its base tilted or dropped past the world's bounds): the
+    run ends there, as when the state diverges (a fallen robot's simulation is not a result)."""
 
 
 @dataclass(frozen=True)
