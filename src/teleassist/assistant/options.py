@@ -59,6 +59,11 @@ from ..frames import Frame
 
 __all__ = ["OptionPosterior"]
 
+#: components whose time centres are this close in phase count as the same instant (the options'
+#: models are fitted apart: option 1's grasp hold may be centred 1e-4 after option 0's, which is
+#: where the task waits; it is not a goal ahead)
+_SAME = 0.01
+
 
 class OptionPosterior:
     """The posterior over a model's options (mutable state of one run).
@@ -188,30 +193,33 @@ class OptionPosterior:
 
     def goals(self, phase: float) -> np.ndarray:
         """(n, D) [m] where each option takes the hands next: the mean of its last component whose
-        time centre lies in (φ, φ + ahead] (none there: its first one after φ; none after φ: its last)."""
+        time centre lies in (φ + 0.01, φ + ahead] (none there: its first one after φ + 0.01; none:
+        its last)."""
         if self._components is None:
             raise RuntimeError("OptionPosterior.set_frames(...) must be called first")
         out = np.empty((self.n, self.D))
         for i, (m, (means, _, _)) in enumerate(zip(self.models, self._components)):
             tm = np.asarray(m.time_mean, float)
-            ks = np.flatnonzero((tm > phase) & (tm <= phase + self.window[1]))
+            ks = np.flatnonzero((tm > phase + _SAME) & (tm <= phase + self.window[1]))
             if ks.size:
                 k = int(ks[np.argmax(tm[ks])])
             else:
-                after = np.flatnonzero(tm > phase)
+                after = np.flatnonzero(tm > phase + _SAME)
                 k = int(after[np.argmin(tm[after])]) if after.size else int(np.argmax(tm))
             out[i] = means[k]
         return out
 
     def backs(self, phase: float) -> np.ndarray:
         """(n, D) [m] where each option had the hands before: the mean of its last component whose
-        time centre is at or before φ − back (none: its first)."""
+        time centre is at or before min(φ, split) (the options' last common one once past it;
+        none: its first). Not further back: at the split, the pre-grasp standoff lies outwards from
+        each handle, and a hand carried to one side moves towards one of them."""
         if self._components is None:
             raise RuntimeError("OptionPosterior.set_frames(...) must be called first")
         out = np.empty((self.n, self.D))
         for i, (m, (means, _, _)) in enumerate(zip(self.models, self._components)):
             tm = np.asarray(m.time_mean, float)
-            ks = np.flatnonzero(tm <= phase - self.window[0])
+            ks = np.flatnonzero(tm <= min(phase, self.split) + _SAME)
             out[i] = means[int(ks[np.argmax(tm[ks])])] if ks.size else means[int(np.argmin(tm))]
         return out
 
