@@ -32,13 +32,14 @@ def test_an_offset_across_the_path_does_not_slow_the_phase(valve, valve_model, p
     p = _phase_at(valve, valve_model, phase)
     x, speed = _across(p, phase, 0.015)  # 1.5 cm (measured: ~1 cm in range, ≤ 1.2 cm out of it)
     assert speed > 0.02  # the path moves here (a turn, not a hold)
-    p.advance(0.0, x)
-    p.advance(0.02, x)
+    for k in range(25):  # 0.5 s of replans (the rate moves at a bounded speed), the hand on time
+        x, _ = _across(p, p.phase, 0.015)
+        p.advance(0.02 * k, x)
     # the distance alone reads the offset as far from the demonstrations (the old rate: < 1) ...
     assert p.progress_sigma > valve_model.progress_tolerance[0]
     # ... and not behind along it (on the curved path an offset may read as ahead): full speed
     assert p.lag <= p.lag_tolerance[0]
-    assert p.rate == valve_model.max_rate
+    assert p.rate >= 1.0  # not slowed (up to max_rate)
 
 
 def test_a_hand_behind_along_the_path_slows_the_phase(valve, valve_model):
@@ -46,11 +47,25 @@ def test_a_hand_behind_along_the_path_slows_the_phase(valve, valve_model):
     p = _phase_at(valve, valve_model, phase)
     behind = phase - 0.8 / valve_model.duration  # where the plan was 0.8 s ago, on the path
     x, _ = _across(p, behind, 0.0)
-    p.advance(0.0, x)
-    p.advance(0.02, x)
-    assert p.lag == pytest.approx(0.8, abs=0.05)
+    for k in range(50):
+        p.advance(0.02 * k, x)
+    assert p.lag == pytest.approx(0.8, abs=0.05 + 1.0 * valve_model.min_rate)  # the phase crept on for 1 s
     assert p.rate == pytest.approx(valve_model.min_rate)
     # and one pushed off the path by more than across_max is not let through by its lag
     x, _ = _across(p, phase, 0.06)
-    p.advance(0.04, x)
+    for k in range(50, 100):
+        p.advance(0.02 * k, x)
     assert p.rate < 1.0
+
+
+def test_the_rate_moves_at_a_bounded_speed(valve, valve_model):
+    # readings that flip between full speed and min_rate every replan move the rate by at most
+    # rate_slew × dt (they flipped it 1.25 -> 0.44 within 80 ms: a 6 N·m torque step)
+    p = _phase_at(valve, valve_model, 0.5)
+    on, _ = _across(p, 0.5, 0.0)
+    far = on + np.array([0.0, 0.0, 0.2])
+    rates = []
+    for k in range(100):
+        p.advance(0.02 * k, on if k % 2 else far)
+        rates.append(p.rate)
+    assert np.max(np.abs(np.diff(rates))) <= p.rate_slew * 0.02 + 1e-12

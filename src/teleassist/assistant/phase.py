@@ -69,6 +69,11 @@ class Phase:
         # [m]: measured (valve_turn out_of_range seed 0) 4-12 mm through the turn, 1.4-2.1 cm in the
         # approach; a hand held at the rest pose is 2.5-4.7 cm from the whole approach path
         self.across_max = 0.02
+        # [1/s]: the rate moves towards what the readings give by at most this per second (min_rate to
+        # max_rate in ~0.5 s): the two readings flip it between 0.44 and 1.25 within 80 ms at the
+        # retract, and the plan's velocities, scaled by it, stepped the torque by 6 N·m
+        # (valve_turn out_of_range seed 4)
+        self.rate_slew = 2.0
 
     def set_frames(self, frames: Sequence[Frame]) -> None:
         self.frames = frames
@@ -154,10 +159,12 @@ class Phase:
         m0, m1 = self.model.progress_tolerance
         self.progress_sigma = self.distance(self.active(x))
         top = float(getattr(self.model, "max_rate", 1.0))
-        self.rate = float(np.clip(top * (m1 - self.progress_sigma) / (m1 - m0), self.model.min_rate, top))
+        rate = float(np.clip(top * (m1 - self.progress_sigma) / (m1 - m0), self.model.min_rate, top))
         self.lag, self.across = self.localise(x)
-        if self.rate < top and self.across <= self.across_max:
+        if rate < top and self.across <= self.across_max:
             l0, l1 = self.lag_tolerance
-            self.rate = max(self.rate, float(np.clip(top * (l1 - self.lag) / (l1 - l0), self.model.min_rate, top)))
+            rate = max(rate, float(np.clip(top * (l1 - self.lag) / (l1 - l0), self.model.min_rate, top)))
+        step = self.rate_slew * dt
+        self.rate = float(np.clip(rate, self.rate - step, self.rate + step))
         self.phase = max(self.phase, min(1.0, limit, self.phase + self.rate * dt / self.model.duration))
         return self.rate
