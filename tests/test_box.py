@@ -51,3 +51,15 @@ def test_reg_is_one_number_or_a_position_and_a_velocity_floor(bimanual, tmp_path
         with pytest.raises(ConfigError) as err:
             bimanual.with_overrides({"model.reg": bad})
         assert err.value.field == "model.reg"
+
+
+def test_the_first_plan_from_rest_is_faded_in_without_a_torque_step(bimanual, talos):
+    """A box out of range, from rest: the first plan's opening kick (10 m/s² for one step of dt, then
+    ramped out over the next) stepped the torso's torque by 4.7 N·m per tick in the first 20 ms;
+    faded in over two replan periods, at most 2.3 N·m (asserted ≤ 3 N·m over the first 0.1 s)."""
+    from teleassist.scenarios.runner import run_trial
+
+    trial = run_trial(bimanual, "autonomous", 9, "out_of_range", robot=talos, duration=0.1)
+    tau = np.asarray(trial.log["tau"])
+    assert tau.shape[0] >= 99
+    assert np.abs(np.diff(tau, axis=0)).max() <= 3.0

@@ -143,6 +143,7 @@ class Assistant:
         self.K_op = robot.teleop_stiffness / self.m_eff * np.eye(self.D)
         self.D_op = damping_from_stiffness(self.K_op, ratio=1.0)
         self.replan_ticks = max(1, int(round(model.replan_every)))
+        self.start_fade_ticks = 2 * self.replan_ticks  # the first plan's feedforward fades in (plan_command)
         gain_steps = int(math.ceil(self.replan_ticks * self.control_dt / model.dt)) + 2
         self.planner = Planner(model, self.k_range, gain_steps)
         self.planner_worker, self.planner_latency = planner_worker, float(planner_latency)
@@ -405,10 +406,23 @@ class Assistant:
         correction); over the ``replan_every`` ticks after it, the command the previous plan was
         giving when it was replaced (its û and Σ̂_u then, its reference now) is cross-faded into
         the new plan's, weight ``j / replan_every`` at the j-th tick: the command moves by a tenth
-        of the step per tick, the average push over a replan period is kept."""
+        of the step per tick, the average push over a replan period is kept.
+
+        The run's first plan is faded in from the command before it, no feedforward (the robot at
+        rest, its weight held), over two replan periods (``start_fade_ticks``): the first plan from
+        rest opens with one step of large acceleration (the LQT reaching its velocity targets in one
+        step of dt; 10 m/s² for a box out of the demonstrated range), which, held for dt and then
+        ramped out over the next one, stepped the torso's torque by 4.7 N·m per tick
+        (bimanual_reach out_of_range seed 9; 3.9 N·m faded over one period, the kick being as long
+        as that). Faded over two, a quarter of that kick is given and the stiffness, following the
+        plan's reference, moves the hands on smoothly."""
         plan = self.plan
         zeta_ref, u_ff, Sigma_u, kk = self._plan_at(plan, t)
         prev = self._previous_plan
+        if prev is None and self._plan_tick == 0:
+            beta = self.tick / self.start_fade_ticks  # tick counts from 1 at the first step
+            if beta < 1.0:
+                u_ff = beta * u_ff
         if prev is not None:
             beta = (self.tick - self._plan_tick) / self.replan_ticks
             if beta < 1.0:
