@@ -408,8 +408,10 @@ class Assistant:
         the new plan's, weight ``j / replan_every`` at the j-th tick: the command moves by a tenth
         of the step per tick, the average push over a replan period is kept.
 
-        The run's first plan is faded in from the command before it, no feedforward (the robot at
-        rest, its weight held), over two replan periods (``start_fade_ticks``): the first plan from
+        The run's feedforward is faded in from the command before it, none (the robot at rest, its
+        weight held), over the first two replan periods (``start_fade_ticks``; the same weight on
+        whichever plan, or cross-fade of two, is tracked then, so a replan inside it does not step
+        the command): the first plan from
         rest opens with one step of large acceleration (the LQT reaching its velocity targets in one
         step of dt; 10 m/s² for a box out of the demonstrated range), which, held for dt and then
         ramped out over the next one, stepped the torso's torque by 4.7 N·m per tick
@@ -419,10 +421,6 @@ class Assistant:
         plan = self.plan
         zeta_ref, u_ff, Sigma_u, kk = self._plan_at(plan, t)
         prev = self._previous_plan
-        if prev is None and self._plan_tick == 0:
-            beta = self.tick / self.start_fade_ticks  # tick counts from 1 at the first step
-            if beta < 1.0:
-                u_ff = beta * u_ff
         if prev is not None:
             beta = (self.tick - self._plan_tick) / self.replan_ticks
             if beta < 1.0:
@@ -431,6 +429,8 @@ class Assistant:
                 zeta_ref = beta * zeta_ref + (1 - beta) * zr0
                 u_ff = beta * u_ff + (1 - beta) * uf0
                 Sigma_u = beta * Sigma_u + (1 - beta) * S0
+        if self.tick < self.start_fade_ticks:  # the run's start (tick counts from 1 at the first step)
+            u_ff = (self.tick / self.start_fade_ticks) * u_ff
         return zeta_ref, u_ff, Sigma_u, plan.K[kk], plan.Dm[kk]
 
     def executed_impedance(self, K_plan: np.ndarray, D_plan: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
