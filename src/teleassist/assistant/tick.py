@@ -138,6 +138,7 @@ class Assistant:
             self.qp = QPInverseDynamics(robot) if solver is None else QPInverseDynamics(robot, solver=solver)
         self.data = robot.model.createData()
         self.m_eff = self._effective_mass()
+        self._push_scale = np.zeros(len(self.hands))  # per hand, the fraction of its push removed (_limit_push)
         k_min, k_max = robot.stiffness_range
         self.k_range = (k_min / self.m_eff, k_max / self.m_eff)  # [1/s²]
         self.K_op = robot.teleop_stiffness / self.m_eff * np.eye(self.D)
@@ -205,7 +206,9 @@ class Assistant:
         self._option = 0  # the active option (index into task_model.options)
         self._force_replan = False
         if top.options:
-            self.options = OptionPosterior([top.option_model(i) for i in range(top.n_options)], top.option_prior, self.control_dt)
+            self.options = OptionPosterior(
+                [top.option_model(i) for i in range(top.n_options)], top.option_prior, self.control_dt, evidence=top.option_evidence
+            )
             self._option = self.options.active
             self.model = top.option_model(self._option)
         self._phase = Phase(self.model, phase)
@@ -231,6 +234,10 @@ class Assistant:
         self.yielded = False
         self._bump = None  # bumpless transfer when the operator's input ends: (jump [m/s²], ticks left)
         self._had_input = False
+        self._release_since: float | None = None  # [s] the model would have let go of the object since
+        self._release_held = False  # its release waits for the operator (shared, yield on)
+        self._e_I_last: np.ndarray | None = None  # the integral pull as commanded last tick [m]
+        self._e_I_fade: tuple | None = None  # (jump [m], ticks left, ticks) of a dropped pull
         self._last_u: np.ndarray | None = None
         self._K_exec: np.ndarray | None = None  # the executed (rate-limited) stiffness [1/s²]
         self._D_exec: np.ndarray | None = None
@@ -239,6 +246,8 @@ class Assistant:
         self._replan_time = 0.0
         self._P_op: np.ndarray | None = None  # low-passed operator precision Σ_op⁻¹
         self._last_grasp: dict[str, bool] = {}
+        self._orientation_scale = np.ones(len(self.hands))  # of the orientation law (held_orientation_gain)
+        self._option_waited = 0.0  # [s] waited where the options part (option_hold)
         self.loads.reset()
 
     def set_mode(self, mode: str) -> None:
@@ -265,6 +274,46 @@ class Assistant:
     def progress_sigma(self) -> float:
         """The hands' distance to the demonstrations at the last replan [σ per dimension]."""
         return self._phase.progress_sigma
+
+    def _limit_push(self, u: np.ndarray, wrist_forces: Mapping[str, np.ndarray] | None) -> np.ndarray:
+        """The command ``u`` (D,) [m/s²] with each hand's push on what it holds limited to the
+        robot's ``hand_force_limit`` f_lim [N] (``[stiffness] force_limit``; ∞: ``u`` unchanged).
+
+        f is the force the held object exerts on the hand (wrist sensor), f̂ = f/‖f‖. Above ½ f_lim
+        the part of the hand's command that pushes against f, p = max(0, −f̂·u_h), is removed by the
+        fraction s = (‖f‖ − ½ f_lim) / (½ f_lim) ∈ [0, 1] (continuous: no step in the command);
+        above f_lim the hand is also made to give way along f̂ by κ (‖f‖ − f_lim) / m_eff, a force
+        feedback with gain κ = 0.2 on the hands' effective mass (a rigid hold answers a change of
+        commanded acceleration with about m_eff times it in force). Whatever the operator, the model
+        or the sharing asks for, a robot standing on its feet cannot then be pulled over through
+        its own hand (standing Talos, valve_turn teleop seed 2: ~100 N through the grasped handle
+        tipped it over before). Per hand, the factor s is logged as ``push_limit``.
+        """
+        f_lim = self.robot.hand_force_limit
+        scale = self._push_scale
+        scale[:] = 0.0
+        if not math.isfinite(f_lim) or not wrist_forces:
+            return u
+        u = np.array(u, dtype=float)
+        f_on = 0.5 * f_lim
+        for i, h in enumerate(self.hands):
+            f = wrist_forces.get(h.name)
+            if f is None:
+                continue
+            f = np.asarray(f, dtype=float).reshape(-1)[:3]
+            n = float(np.linalg.norm(f))
+            if not math.isfinite(n) or n <= f_on:
+                continue  # a bad sensor reading is ignored, never acted on
+            f_hat = f / n
+            u_h = u[3 * i : 3 * i + 3]
+            s = min(1.0, (n - f_on) / (f_lim - f_on))
+            push = -float(f_hat @ u_h)
+            if push > 0.0:
+                u_h += s * push * f_hat
+            if n > f_lim:
+                u_h += 0.2 * (n - f_lim) / self.m_eff * f_hat
+            scale[i] = s
+        return u
 
     def _effective_mass(self) -> float:
         """Mean translational operational-space inertia of the hands at the default posture [kg]."""
@@ -356,9 +405,69 @@ class Assistant:
         """The phase the task may reach now: the gripper's (a change awaited), or the current one
         once the model has yielded to the operator with the object held (the valve turns on past
         the demonstrated range: the phase stays until the operator lets go of the object)."""
-        if self.yielded or (self.disagreement.yielding and self.gripper.closed):
+        if self.yielded or self._release_held or (self.disagreement.yielding and self.gripper.closed):
             return self.phase
+        if self._option_holding():
+            return min(self.gripper.phase_limit, self.options.split)
         return self.gripper.phase_limit
+
+    def _option_holding(self) -> bool:
+        """Shared mode with ``option_hold`` > 0: the task waits where the options part until one is
+        decided (p ≥ 0.9) or it has waited ``option_hold`` [s] there (then the active option goes on)."""
+        return (
+            self.options is not None and self.mode == "shared" and self.model.option_hold > 0
+            and not self.options.decided and self._option_waited < self.model.option_hold
+        )
+
+    def _pull_fade(self, e_I: np.ndarray) -> np.ndarray:
+        """The gripper drops its integral pull at once when the hands pass the hold (no push past
+        it); that drop, ``K e_I`` in the command, used to coincide with the release (masked by the
+        grasp's 50 ms), but with the release waiting for the operator it is a torque step of its
+        own (up to 13.5 N·m in one tick, valve nominal seeds 4, 5, 7). A drop (a change larger than
+        the pull's own bleed, 2 ‖e_I‖ dt / T_i + 0.1 mm) is faded out linearly over the arbiter's
+        clutch ramp time (0.1 s). [m]"""
+        e_I = np.asarray(e_I, float)
+        last = self._e_I_last
+        if last is not None:
+            jump = last - e_I
+            if float(np.linalg.norm(jump)) > 2.0 * float(np.linalg.norm(last)) * self.control_dt / self.gripper.integral_time + 1e-4:
+                n = max(1, int(round(self.arbiter.clutch_ramp_time / self.control_dt)))
+                pending = self._e_I_fade[0] * (self._e_I_fade[1] / self._e_I_fade[2]) if self._e_I_fade is not None else 0.0
+                self._e_I_fade = (jump + pending, n, n)
+        out = e_I
+        if self._e_I_fade is not None:
+            jump, left, n = self._e_I_fade
+            out = e_I + jump * (left / n)
+            self._e_I_fade = (jump, left - 1, n) if left > 1 else None
+        self._e_I_last = e_I.copy()
+        return out
+
+    def _release_wait(self, t: float, wanted: bool | None, hand_speed: float, m2_hold: float, op_grasp) -> bool | None:
+        """Shared mode with the yield on: the model's own release of the object it holds waits for
+        the operator. Letting go cannot be undone, and a person who supervises with the clutch let
+        go corrects a robot that stops short only after it has seemed not to progress for a while
+        (ReactingOperator's ``patience``, 1 s, plus its 0.2 s visual delay, plus the start of its
+        submovement), by which time the model had let go (the valve left at ~87° while the person
+        wanted 120°: other_intent 5 of 20, session 4). So from the first tick at which the model
+        would let go (``wanted`` False, the object held, the hands slow and at the hold), it holds
+        the object and the phase for ``release_window`` [s], and on while the operator is engaged
+        with the disagreement test's statistic above 0 (C > 0: evidence of a push is accumulating).
+        It lets go at once when the operator asks for the release (engaged, grasp False: consent).
+        Returns the ``wanted`` the gripper gets (None: keep the state)."""
+        s = self.disagreement.s
+        would = (
+            wanted is False and self.gripper.closed and hand_speed <= self.model.grasp_speed
+            and (m2_hold <= 1.0 or math.isinf(m2_hold) or self.gripper.waited >= self.gripper.wait_timeout or self.gripper.passed)
+        )  # fmt: skip
+        if not would:
+            self._release_since, self._release_held = None, False
+            return wanted
+        if self._release_since is None:
+            self._release_since = t
+        consent = op_grasp is not None and any(v is False for v in op_grasp.values())
+        objecting = op_grasp is not None and self.disagreement.cusum > 0.0
+        self._release_held = not consent and (t - self._release_since < s.release_window or objecting)
+        return None if self._release_held else wanted
 
     def _bumpless(self, u: np.ndarray, has_input: bool) -> np.ndarray:
         """Shared mode: when the operator's input ends (clutch released, link down) its share of the
@@ -540,6 +649,8 @@ class Assistant:
         hand_speed = float(np.max(np.linalg.norm(zeta[self.D :].reshape(self.H, 3), axis=1)))
         yielding = self.yielded or self.disagreement.yielding
         e_I, m2_hold = self.gripper.pull(x, self.phase, means, precisions, self.control_dt, hand_speed, not yielding, velocity=xd)
+        if self.mode == "shared" and self.model.yield_to_operator:
+            e_I = self._pull_fade(e_I)
         op = self.reader.read(command, zeta, self.K_op, self.D_op, self.model.operator_variance)
         u_op, Sigma_op, op_grasp = op.u, op.Sigma, op.grasp
         yield_on = self.mode == "shared" and self.model.yield_to_operator
@@ -586,7 +697,9 @@ class Assistant:
         if self.options is not None:
             # goal inference: the operator's commanded positions, when it commands (link up, clutch held)
             x_cmd = op.position if (op.link_up and op.engaged and op.position is not None) else None
-            self.options.update(x_cmd, self.phase, 1.0 - float(op.rest))
+            self.options.update(x_cmd, self.phase, 1.0 - float(op.rest), velocity=op.velocity, hands=x)
+            if self._option_holding() and self.phase >= self.options.split - 1e-6:
+                self._option_waited += self.control_dt
 
         if self.mode == "teleop" and u_op is None:
             # link down or clutch released in pure teleoperation: hold the last commanded pose
@@ -601,7 +714,7 @@ class Assistant:
                 # evidence of a persistent disagreement widens the model's covariance along it
                 z2 = None
                 if op.position is not None and op.engaged and u_op is not None and self.gripper.closed:
-                    lo, hi = self.phase - 0.1, self.phase + 0.35
+                    lo, hi = self.phase - self.disagreement.s.behind, self.phase + self.disagreement.s.ahead
                     cand = np.flatnonzero((self.model.time_mean >= lo) & (self.model.time_mean <= hi))
                     z2 = self.disagreement.position_z2(
                         op.position, operator_position_covariance(command, self.model.hands, self.D), means, self._phase.component_covariances(), cand
@@ -622,6 +735,8 @@ class Assistant:
         # far from them it keeps its state: never closes in the air, never drops what it holds
         act = self._phase.active(x)  # once for both (distance, grip)
         wanted = self._phase.grip(act) > 0.5 if self._phase.distance(act) <= self.model.progress_tolerance[1] else None
+        if yield_on and not self.yielded:
+            wanted = self._release_wait(t, wanted, hand_speed, m2_hold, op_grasp if u_op is not None else None)
         if self.mode == "shared" and self.yielded:
             # yielded with the object held: the model's gripper changes only on the operator's
             # request (it is turning the valve on; no release of the model's own while it does)
@@ -655,13 +770,20 @@ class Assistant:
             self.yielded = False
         self._last_grasp = grasp
 
+        u = self._limit_push(u, wrist_forces)
         targets = {}
         for i, h in enumerate(self.hands):
+            # a hand holding the object keeps held_orientation_gain of its orientation law (a
+            # point-grasped box leaves the hands free to turn: the full law, kept, would make the
+            # QP trade the hands' positions for their orientation); changed over 0.2 s, no step
+            goal = self.model.held_orientation_gain if grasp.get(h.name, False) else 1.0
+            self._orientation_scale[i] += min(1.0, self.control_dt / 0.2) * (goal - self._orientation_scale[i])
+            g = float(self._orientation_scale[i])
             targets[h.name] = HandTarget(
                 acceleration=u[3 * i : 3 * i + 3],
                 rotation=self.rotation_ref[i],
-                angular_stiffness=self.orientation_gains[0],
-                angular_damping=self.orientation_gains[1],
+                angular_stiffness=g * self.orientation_gains[0],
+                angular_damping=g * self.orientation_gains[1],
             )
         if self._floating:
             result = self.qp.step(q, v, targets)
@@ -680,6 +802,7 @@ class Assistant:
             "stiffness_full": self.m_eff * K_exec,
             "u_model": u_model,
             "hold_pull": e_I.copy(),
+            "push_limit": self._push_scale.copy(),
             "intent_z2": np.array(self.disagreement.z2),
             "intent_cusum": np.array(self.disagreement.cusum),
             "intent_fired": np.array(float(self.disagreement.fired)),
@@ -687,6 +810,7 @@ class Assistant:
             "intent_disagree": np.array(float(self.disagreement.disagrees)),
             "intent_evidence": np.array(float(self.disagreement.evidence)),
             "intent_yielded": np.array(float(self.yielded)),
+            "intent_release_held": np.array(float(self._release_held)),
             "intent_offset": e_Y.copy(),
             "u_command": u,
             "u_operator": np.full(self.D, np.nan) if u_op is None else u_op,
@@ -700,6 +824,7 @@ class Assistant:
             "plan_std": nominal_std,
             "phase_rate": np.array(self.rate),
             "progress_sigma": np.array(self.progress_sigma),
+            "phase_lag": np.array([self._phase.lag, self._phase.across]),  # [s] behind the plan, [m] off its path
             "plan_path": plan.zeta[:: max(1, plan.zeta.shape[0] // 10), : self.D][:10].reshape(-1, self.H, 3)
             if plan.zeta.shape[0] >= 10
             else np.repeat(plan.zeta[-1:, : self.D], 10, 0).reshape(-1, self.H, 3),
