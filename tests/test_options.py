@@ -53,19 +53,27 @@ def _two_options():
     return A, B, times, shared, up, down
 
 
-def _posterior(prior=None):
+def _posterior(prior=None, evidence="direction"):
     A, B, times, shared, up, down = _two_options()
-    post = OptionPosterior([A, B], prior, DT)
+    post = OptionPosterior([A, B], prior, DT, evidence=evidence)
     post.set_frames([])
     return post, times, shared, up, down
 
 
-def _drive(post, path: np.ndarray, phases: np.ndarray, noise: float, rng) -> tuple[np.ndarray, np.ndarray]:
-    """Feed commanded positions along ``path`` (T, 3) at ``phases`` (T,) with white noise [m]."""
+def _drive(post, path: np.ndarray, phases: np.ndarray, noise: float, rng, hands: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Feed commanded positions along ``path`` (T, 3) at ``phases`` (T,) with white noise [m] on the
+    positions (and its finite difference on the device's velocity, so tremor-like: 2 mm per tick is
+    ~2.8 m/s of raw velocity noise); the hands follow the command unless ``hands`` (T, 3) is given
+    (an indexed device: it moves by the command minus the hands)."""
     p = np.empty((path.shape[0], post.n))
     active = np.empty(path.shape[0], int)
+    prev_n = np.zeros(3)
+    dev = path if hands is None else path - hands  # the device moves by the command's part the hand does not
     for i, (x, ph) in enumerate(zip(path, phases)):
-        p[i] = post.update(x + rng.normal(0.0, noise, 3), ph)
+        n = rng.normal(0.0, noise, 3)
+        v = (dev[min(i + 1, len(path) - 1)] - dev[max(i - 1, 0)]) / (2 * DT) + (n - prev_n) / DT
+        prev_n = n
+        p[i] = post.update(x + n, ph, velocity=v, hands=x if hands is None else hands[i])
         active[i] = post.active
     return p, active
 
@@ -75,12 +83,13 @@ def _segment(a: np.ndarray, b: np.ndarray, T: int) -> np.ndarray:
     return a[None] + s * (b - a)[None]
 
 
-def test_posterior_picks_each_option_from_its_motion():
+@pytest.mark.parametrize("evidence", ["direction", "position"])
+def test_posterior_picks_each_option_from_its_motion(evidence):
     """A's motion (up after the shared part) gives p(A) ≥ 0.9 and A active within 0.5 s of the
     first move away from the shared components; B's motion the same for B. The shared part (1 s
     along the common components, 2 mm noise) leaves the posterior at the prior within 0.05."""
     for which, target in ((0, "up"), (1, "down")):
-        post, times, shared, up, down = _posterior()
+        post, times, shared, up, down = _posterior(evidence=evidence)
         rng = np.random.default_rng(which)
         approach = _segment(shared[0], shared[-1], 1000)
         p, _ = _drive(post, approach, np.linspace(0.05, 0.45, 1000), 0.002, rng)
@@ -93,10 +102,11 @@ def test_posterior_picks_each_option_from_its_motion():
         assert active[-1] == which and p[-1, which] >= 0.98
 
 
-def test_posterior_changes_its_mind_and_ignores_no_input():
+@pytest.mark.parametrize("evidence", ["direction", "position"])
+def test_posterior_changes_its_mind_and_ignores_no_input(evidence):
     """Decided for A, then B's motion: B within 0.5 s (the 1 % floor bounds the evidence needed);
     ticks without input (clutch released, link down) leave the posterior as it was (exactly)."""
-    post, times, shared, up, down = _posterior()
+    post, times, shared, up, down = _posterior(evidence=evidence)
     rng = np.random.default_rng(3)
     _drive(post, _segment(shared[-1], up[2], 500), np.full(500, 0.6), 0.002, rng)
     assert post.active == 0 and post.p[0] >= 0.98
@@ -108,6 +118,74 @@ def test_posterior_changes_its_mind_and_ignores_no_input():
     p, active = _drive(post, _segment(shared[-1], down[2], 500), np.full(500, 0.6), 0.002, rng)
     switched = np.flatnonzero(active == 1)
     assert switched.size and switched[0] * DT <= 0.5
+
+
+def _box_like_options():
+    """Two options lifting the hand 8 cm and carrying it 10 cm to +y (A) or −y (B) after a shared
+    approach (components every 0.1 of phase; the shared ones up to φ = 0.4)."""
+    times = np.linspace(0.0, 0.9, 10)
+    shared = np.stack([np.array([0.4, 0.0, -0.1 + 0.0 * k]) - np.array([0.03 * (4 - k), 0.0, 0.0]) for k in range(5)])
+    grasp = shared[-1]
+    ends = []
+    for side in (1.0, -1.0):
+        s = np.linspace(0.2, 1.0, 5)[:, None]
+        ends.append(np.vstack([shared, grasp + s * np.array([0.0, 0.10 * side, 0.08])]))
+    A, B = (_FakeModel(e, times) for e in ends)
+    post = OptionPosterior([A, B], None, DT, evidence="direction")
+    post.set_frames([])
+    return post, grasp, ends
+
+
+@pytest.mark.parametrize("evidence", ["direction", "position"])
+def test_direction_evidence_reads_the_correction_not_where_the_robot_is(evidence):
+    """The robot carries the hand up and to +y along A's path (the prior's option) at ~0.2 m/s
+    while the operator, whose indexed command is the hand plus its own correction, pushes the
+    device 4 cm towards −y (B) over 0.4 s: with direction evidence p(B) ≥ 0.9 within 0.5 s of the
+    push's start. Reading the commanded positions instead, the command stays near A's path (4 cm
+    beside the hand) and A is kept (p(B) < 0.5 at the end): the old likelihood fails this."""
+    post, grasp, (a_path, b_path) = _box_like_options()
+    post.mode = evidence
+    rng = np.random.default_rng(5)
+    T = 600
+    hand = _segment(grasp, a_path[7], T)  # to A's third carry component in 0.6 s
+    s = np.clip(np.arange(T) / 400.0, 0.0, 1.0)
+    push = -0.04 * (10 * s**3 - 15 * s**4 + 6 * s**5)  # minimum jerk, 4 cm towards −y in 0.4 s
+    cmd = hand + push[:, None] * np.array([0.0, 1.0, 0.0])
+    p, active = _drive(post, cmd, np.linspace(0.45, 0.65, T), 0.0005, rng, hands=hand)
+    decided = np.flatnonzero(p[:, 1] >= 0.9)
+    if evidence == "direction":
+        assert decided.size and decided[0] * DT <= 0.5, f"p(B) ≥ 0.9 after {decided[:1] * DT} s"
+    else:
+        assert p[-1, 1] < 0.5
+
+
+def test_direction_evidence_ignores_going_back():
+    """The robot has carried the hand half way along A (up and to +y); the operator, who wants A
+    but thinks the robot moved on too early, pulls the device back towards the grasp (down and
+    −y, as the reacting person does): that motion also points towards B, but going back explains
+    it better, and p(A) stays ≥ 0.45 (within 0.05 of the prior)."""
+    post, grasp, (a_path, b_path) = _box_like_options()
+    rng = np.random.default_rng(9)
+    T = 500
+    hand = np.tile(a_path[6], (T, 1))  # 4 cm up, 5 cm to +y: φ = 0.6
+    s = np.clip(np.arange(T) / 400.0, 0.0, 1.0)
+    back = (grasp - a_path[6]) * 0.8
+    cmd = hand + (10 * s**3 - 15 * s**4 + 6 * s**5)[:, None] * back[None]
+    p, _ = _drive(post, cmd, np.full(T, 0.6), 0.0005, rng, hands=hand)
+    assert p[:, 0].min() >= 0.45
+
+
+def test_direction_evidence_ignores_a_pull_across_the_split():
+    """At the grasp (φ = 0.45–0.5, the options about to split up and down) the operator pulls the
+    device 5 cm back (−x, as the reacting person does after a grasp) in 0.3 s and holds it: across
+    both options' directions alike, so the posterior stays within 0.05 of the prior."""
+    post, times, shared, up, down = _posterior(evidence="direction")
+    rng = np.random.default_rng(7)
+    T = 500
+    s = np.clip(np.arange(T) / 300.0, 0.0, 1.0)
+    cmd = shared[-1] + (-0.05 * (10 * s**3 - 15 * s**4 + 6 * s**5))[:, None] * np.array([1.0, 0.0, 0.0])
+    p, _ = _drive(post, cmd, np.linspace(0.45, 0.5, T), 0.002, rng, hands=np.tile(shared[-1], (T, 1)))
+    assert np.max(np.abs(p[:, 0] - 0.5)) <= 0.05
 
 
 def test_posterior_prior_and_tie_break():
@@ -154,6 +232,27 @@ def _variant(tmp_path: Path, text: str, replace: tuple[str, str] | None = None, 
 def test_option_loader_errors(tmp_path, replace, extra, match):
     with pytest.raises(ConfigError, match=match):
         load_task(_variant(tmp_path, extra, replace))
+
+
+@pytest.mark.parametrize(
+    "line, match",
+    [
+        (('option_evidence = "direction"', 'option_evidence = "velocity"'), r"t\.toml: model\.option_evidence: expected 'position' or 'direction'"),
+        (("held_orientation_gain = 0.1", "held_orientation_gain = 0.0"), r"t\.toml: model\.held_orientation_gain: expected a fraction in \(0, 1\]"),
+        (("held_orientation_gain = 0.1", "held_orientation_gain = 1.5"), r"t\.toml: model\.held_orientation_gain: expected a fraction"),
+    ],
+)
+def test_option_model_settings_are_checked(tmp_path, line, match):
+    with pytest.raises(ConfigError, match=match):
+        load_task(_variant(tmp_path, "", line, "box_options"))
+
+
+def test_option_model_settings_reach_the_model():
+    """box_options reads the device's direction and keeps 0.1 of the orientation law while held;
+    valve_options (and every task without the keys) the commanded positions and all of it."""
+    b, v = load_task("box_options"), load_task("valve_options")
+    assert b.model.option_evidence == "direction" and b.model.held_orientation_gain == 0.1
+    assert v.model.option_evidence == "position" and v.model.held_orientation_gain == 1.0
 
 
 def test_option_condition_without_options_is_an_error(tmp_path):
@@ -210,3 +309,90 @@ def test_option_table_counts_decisions():
     assert row["decisions"] == 2 and row["decided_within_1s"] == 1 and row["wanted"] == "close 2, open 1"
     assert abs(row["option_done_rate"] - 2 / 3) < 1e-12 and row["time_to_decision_max"] == 1.5
     assert "1 of 2" in format_option_table([row]) and format_option_table([_aggregate("v", "shared", "n", [base])]) == ""
+
+
+class _Log(dict):
+    header: dict = {}
+
+
+def _box_log(dy: float, chosen: int) -> _Log:
+    """A 3 s box_options log: both hands hold the box from 1 s, which rises 8 cm and moves ``dy``
+    [m] sideways; the assistant's posterior ends on option ``chosen`` (0 left, 1 right)."""
+    n = 3001
+    t = np.arange(n) * 1e-3
+    s = np.clip((t - 1.0) / 1.5, 0.0, 1.0)[:, None]
+    box = np.array([0.4, 0.0, -0.1]) + s * np.array([0.0, dy, 0.08])
+    p = np.zeros((n, 2))
+    p[:, chosen] = 0.99
+    p[:, 1 - chosen] = 0.01
+    log = _Log(t=t, constraint_force=np.zeros((n, 2, 3)), tau=np.zeros((n, 16)), box_position=box,
+               grasped=np.tile(t[:, None] >= 1.0, (1, 2)), option=np.full(n, float(chosen)), option_p=p,
+               option_evidence=np.zeros((n, 2)))
+    log.header = {"tau_max": [1.0] * 16}
+    return log
+
+
+def test_option_done_is_what_the_world_did_and_the_posterior_is_a_separate_metric():
+    """A person who carried the box to the right place (wanted: right, the box 10 cm right) while
+    the assistant's posterior ended on left (teleop: nobody acted on it): the option is done, the
+    posterior did not agree. The box 4 cm short of the left place (its tolerance) is not done."""
+    import pinocchio as pin
+
+    from teleassist.scenarios.runner import option_metrics
+    from teleassist.scenarios.task import Scene
+
+    task = load_task("box_options")
+    scene = Scene({"robot": pin.SE3.Identity(), "box": pin.SE3.Identity()})  # the box's axes are the world's
+    m = option_metrics(task, _box_log(-0.10, chosen=0), scene, {}, "right")
+    assert m["option_done"] and m["success"] and not m["option_agreed"], m
+    m = option_metrics(task, _box_log(0.055, chosen=0), scene, {}, "left")
+    assert not m["option_done"] and not m["success"] and m["option_agreed"] and m["reason"] == "lift"
+    m = option_metrics(task, _box_log(0.10, chosen=0), scene, {}, None)  # autonomous: judged on its own choice
+    assert m["option_done"] and m["option_agreed"] and m["option_chosen"] == "left"
+
+
+def test_box_place_turns_with_the_box():
+    """box_options' places are along the box's own axes: a box yawed by 30° has its left place
+    10 cm along its y axis (−5.0, +8.66 cm in the world) and its right place opposite (to 1e-12 m);
+    the keyframes end there (handles + lift + that shift)."""
+    import pinocchio as pin
+
+    from teleassist.scenarios.bimanual import handle_positions, keyframes, place_shift
+    from teleassist.scenarios.task import Scene
+
+    task = load_task("box_options")
+    yaw = math.radians(30.0)
+    box = pin.SE3(pin.utils.rpyToMatrix(0.0, 0.0, yaw), np.array([0.4, 0.0, -0.1]))
+    scene = Scene({"robot": pin.SE3.Identity(), "box": box})
+    left, right = (place_shift(task.option_task(o), scene) for o in ("left", "right"))
+    assert np.allclose(left, [-0.1 * math.sin(yaw), 0.1 * math.cos(yaw)], atol=1e-12) and np.allclose(right, -left, atol=1e-12)
+    kf = keyframes(task.option_task("left"), scene, np.zeros((2, 3)), np.random.default_rng(0), 1.0)
+    end = handle_positions(task.option_task("left"), scene) + np.array([*left, task.demo["lift"]])
+    assert np.allclose(np.asarray(kf.points)[-1], end, atol=1e-12)
+
+
+def test_split_phase_and_decided():
+    """The options part after their last common component (φ = 0.4 in the box-like pair: the
+    first carry components are 4 cm apart, over the 2 cm tolerance; 0.41 in the up/down pair);
+    ``decided`` once an option reaches 0.9."""
+    post, grasp, _ = _box_like_options()
+    assert abs(post.split - 0.4) < 1e-12 and not post.decided
+    post2, *_ = _posterior()
+    assert abs(post2.split - 0.41) < 1e-12
+    post2.logp = np.log(np.array([0.91, 0.09]))
+    assert post2.decided
+
+
+@pytest.mark.slow
+def test_closed_loop_box_the_person_gets_the_other_place():
+    """Shared mode, seed 3: the reacting person wants the right place while the prior's option is
+    the left one (before session 5 the assistant carried the box left: its posterior read the
+    person's pull back to the grasp, made while the robot lifted, for the left place). Now the task
+    waits at the grasp until one is decided, the direction evidence decides for right within 1 s of
+    the person's first motion towards it, and the box ends within the 4 cm tolerance of its place."""
+    from teleassist.scenarios.runner import run_trial
+
+    m = run_trial("box_options", "shared", 3).metrics
+    assert m["option_wanted"] == "right" and m["option_chosen"] == "right" and m["option_agreed"], m
+    assert m["option_done"] and m["place_error"] <= 0.04, m
+    assert math.isfinite(m["time_to_decision"]) and m["time_to_decision"] <= 1.0 and m["option_moved"]

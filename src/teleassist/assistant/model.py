@@ -56,6 +56,7 @@ class TaskModel:
     control_weight: float = 0.05
     progress_tolerance: tuple[float, float] = (2.0, 4.0)
     min_rate: float = 0.2
+    max_rate: float = 1.0
     load_compensation: float = 0.0
     operator_variance: float = 4.0
     ramp_time: float = 0.5
@@ -64,6 +65,9 @@ class TaskModel:
     grip_wait: float = 0.15
     stiffness_rate: float = 0.04
     yield_to_operator: bool = False
+    option_evidence: str = "position"
+    held_orientation_gain: float = 1.0
+    option_hold: float = 0.0
     options: tuple[str, ...] = ()
     option_prior: np.ndarray | None = None
     option_models: tuple["TaskModel", ...] = ()
@@ -126,6 +130,7 @@ class TaskModel:
             control_weight=ms.control_weight,
             progress_tolerance=tuple(ms.progress_tolerance),
             min_rate=ms.min_rate,
+            max_rate=ms.max_rate,
             load_compensation=ms.load_compensation,
             operator_variance=task.sharing.operator_variance,
             ramp_time=task.sharing.ramp_time,
@@ -134,6 +139,9 @@ class TaskModel:
             grip_wait=ms.grip_wait,
             stiffness_rate=ms.stiffness_rate,
             yield_to_operator=task.sharing.yield_to_operator,
+            option_evidence=ms.option_evidence,
+            held_orientation_gain=ms.held_orientation_gain,
+            option_hold=ms.option_hold,
         )
 
     # -- phase → components ---------------------------------------------------------------------
@@ -198,6 +206,7 @@ class TaskModel:
             control_weight=self.control_weight,
             progress_tolerance=list(self.progress_tolerance),
             min_rate=self.min_rate,
+            max_rate=self.max_rate,
             load_compensation=self.load_compensation,
             operator_variance=self.operator_variance,
             ramp_time=self.ramp_time,
@@ -206,6 +215,9 @@ class TaskModel:
             grip_wait=self.grip_wait,
             stiffness_rate=self.stiffness_rate,
             yield_to_operator=self.yield_to_operator,
+            option_evidence=self.option_evidence,
+            held_orientation_gain=self.held_orientation_gain,
+            option_hold=self.option_hold,
             reg=float(t.reg) if np.ndim(t.reg) == 0 else np.asarray(t.reg, float).tolist(),
             init=t.init,
         )
@@ -273,6 +285,7 @@ class TaskModel:
             control_weight=float(header["control_weight"]),
             progress_tolerance=tuple(header["progress_tolerance"]),
             min_rate=float(header.get("min_rate", 0.2)),
+            max_rate=float(header.get("max_rate", 1.0)),
             load_compensation=float(header.get("load_compensation", 0.0)),
             operator_variance=float(header["operator_variance"]),
             ramp_time=float(header["ramp_time"]),
@@ -281,4 +294,7 @@ class TaskModel:
             grip_wait=float(header.get("grip_wait", 0.15)),
             stiffness_rate=float(header.get("stiffness_rate", 0.04)),
             yield_to_operator=bool(header.get("yield_to_operator", False)),
+            option_evidence=str(header.get("option_evidence", "position")),
+            held_orientation_gain=float(header.get("held_orientation_gain", 1.0)),
+            option_hold=float(header.get("option_hold", 0.0)),
         )

@@ -138,6 +138,7 @@ class Assistant:
             self.qp = QPInverseDynamics(robot) if solver is None else QPInverseDynamics(robot, solver=solver)
         self.data = robot.model.createData()
         self.m_eff = self._effective_mass()
+        self._push_scale = np.zeros(len(self.hands))  # per hand, the fraction of its push removed (_limit_push)
         k_min, k_max = robot.stiffness_range
         self.k_range = (k_min / self.m_eff, k_max / self.m_eff)  # [1/s²]
         self.K_op = robot.teleop_stiffness / self.m_eff * np.eye(self.D)
@@ -204,7 +205,9 @@ class Assistant:
         self._option = 0  # the active option (index into task_model.options)
         self._force_replan = False
         if top.options:
-            self.options = OptionPosterior([top.option_model(i) for i in range(top.n_options)], top.option_prior, self.control_dt)
+            self.options = OptionPosterior(
+                [top.option_model(i) for i in range(top.n_options)], top.option_prior, self.control_dt, evidence=top.option_evidence
+            )
             self._option = self.options.active
             self.model = top.option_model(self._option)
         self._phase = Phase(self.model, phase)
@@ -242,6 +245,8 @@ class Assistant:
         self._replan_time = 0.0
         self._P_op: np.ndarray | None = None  # low-passed operator precision Σ_op⁻¹
         self._last_grasp: dict[str, bool] = {}
+        self._orientation_scale = np.ones(len(self.hands))  # of the orientation law (held_orientation_gain)
+        self._option_waited = 0.0  # [s] waited where the options part (option_hold)
         self.loads.reset()
 
     def set_mode(self, mode: str) -> None:
@@ -268,6 +273,46 @@ class Assistant:
     def progress_sigma(self) -> float:
         """The hands' distance to the demonstrations at the last replan [σ per dimension]."""
         return self._phase.progress_sigma
+
+    def _limit_push(self, u: np.ndarray, wrist_forces: Mapping[str, np.ndarray] | None) -> np.ndarray:
+        """The command ``u`` (D,) [m/s²] with each hand's push on what it holds limited to the
+        robot's ``hand_force_limit`` f_lim [N] (``[stiffness] force_limit``; ∞: ``u`` unchanged).
+
+        f is the force the held object exerts on the hand (wrist sensor), f̂ = f/‖f‖. Above ½ f_lim
+        the part of the hand's command that pushes against f, p = max(0, −f̂·u_h), is removed by the
+        fraction s = (‖f‖ − ½ f_lim) / (½ f_lim) ∈ [0, 1] (continuous: no step in the command);
+        above f_lim the hand is also made to give way along f̂ by κ (‖f‖ − f_lim) / m_eff, a force
+        feedback with gain κ = 0.2 on the hands' effective mass (a rigid hold answers a change of
+        commanded acceleration with about m_eff times it in force). Whatever the operator, the model
+        or the sharing asks for, a robot standing on its feet cannot then be pulled over through
+        its own hand (standing Talos, valve_turn teleop seed 2: ~100 N through the grasped handle
+        tipped it over before). Per hand, the factor s is logged as ``push_limit``.
+        """
+        f_lim = self.robot.hand_force_limit
+        scale = self._push_scale
+        scale[:] = 0.0
+        if not math.isfinite(f_lim) or not wrist_forces:
+            return u
+        u = np.array(u, dtype=float)
+        f_on = 0.5 * f_lim
+        for i, h in enumerate(self.hands):
+            f = wrist_forces.get(h.name)
+            if f is None:
+                continue
+            f = np.asarray(f, dtype=float).reshape(-1)[:3]
+            n = float(np.linalg.norm(f))
+            if not math.isfinite(n) or n <= f_on:
+                continue  # a bad sensor reading is ignored, never acted on
+            f_hat = f / n
+            u_h = u[3 * i : 3 * i + 3]
+            s = min(1.0, (n - f_on) / (f_lim - f_on))
+            push = -float(f_hat @ u_h)
+            if push > 0.0:
+                u_h += s * push * f_hat
+            if n > f_lim:
+                u_h += 0.2 * (n - f_lim) / self.m_eff * f_hat
+            scale[i] = s
+        return u
 
     def _effective_mass(self) -> float:
         """Mean translational operational-space inertia of the hands at the default posture [kg]."""
@@ -361,7 +406,17 @@ class Assistant:
         the demonstrated range: the phase stays until the operator lets go of the object)."""
         if self.yielded or self._release_held or (self.disagreement.yielding and self.gripper.closed):
             return self.phase
+        if self._option_holding():
+            return min(self.gripper.phase_limit, self.options.split)
         return self.gripper.phase_limit
+
+    def _option_holding(self) -> bool:
+        """Shared mode with ``option_hold`` > 0: the task waits where the options part until one is
+        decided (p ≥ 0.9) or it has waited ``option_hold`` [s] there (then the active option goes on)."""
+        return (
+            self.options is not None and self.mode == "shared" and self.model.option_hold > 0
+            and not self.options.decided and self._option_waited < self.model.option_hold
+        )
 
     def _pull_fade(self, e_I: np.ndarray) -> np.ndarray:
         """The gripper drops its integral pull at once when the hands pass the hold (no push past
@@ -628,7 +683,9 @@ class Assistant:
         if self.options is not None:
             # goal inference: the operator's commanded positions, when it commands (link up, clutch held)
             x_cmd = op.position if (op.link_up and op.engaged and op.position is not None) else None
-            self.options.update(x_cmd, self.phase, 1.0 - float(op.rest))
+            self.options.update(x_cmd, self.phase, 1.0 - float(op.rest), velocity=op.velocity, hands=x)
+            if self._option_holding() and self.phase >= self.options.split - 1e-6:
+                self._option_waited += self.control_dt
 
         if self.mode == "teleop" and u_op is None:
             # link down or clutch released in pure teleoperation: hold the last commanded pose
@@ -699,13 +756,20 @@ class Assistant:
             self.yielded = False
         self._last_grasp = grasp
 
+        u = self._limit_push(u, wrist_forces)
         targets = {}
         for i, h in enumerate(self.hands):
+            # a hand holding the object keeps held_orientation_gain of its orientation law (a
+            # point-grasped box leaves the hands free to turn: the full law, kept, would make the
+            # QP trade the hands' positions for their orientation); changed over 0.2 s, no step
+            goal = self.model.held_orientation_gain if grasp.get(h.name, False) else 1.0
+            self._orientation_scale[i] += min(1.0, self.control_dt / 0.2) * (goal - self._orientation_scale[i])
+            g = float(self._orientation_scale[i])
             targets[h.name] = HandTarget(
                 acceleration=u[3 * i : 3 * i + 3],
                 rotation=self.rotation_ref[i],
-                angular_stiffness=self.orientation_gains[0],
-                angular_damping=self.orientation_gains[1],
+                angular_stiffness=g * self.orientation_gains[0],
+                angular_damping=g * self.orientation_gains[1],
             )
         if self._floating:
             result = self.qp.step(q, v, targets)
@@ -724,6 +788,7 @@ class Assistant:
             "stiffness_full": self.m_eff * K_exec,
             "u_model": u_model,
             "hold_pull": e_I.copy(),
+            "push_limit": self._push_scale.copy(),
             "intent_z2": np.array(self.disagreement.z2),
             "intent_cusum": np.array(self.disagreement.cusum),
             "intent_fired": np.array(float(self.disagreement.fired)),
@@ -745,6 +810,7 @@ class Assistant:
             "plan_std": nominal_std,
             "phase_rate": np.array(self.rate),
             "progress_sigma": np.array(self.progress_sigma),
+            "phase_lag": np.array([self._phase.lag, self._phase.across]),  # [s] behind the plan, [m] off its path
             "plan_path": plan.zeta[:: max(1, plan.zeta.shape[0] // 10), : self.D][:10].reshape(-1, self.H, 3)
             if plan.zeta.shape[0] >= 10
             else np.repeat(plan.zeta[-1:, : self.D], 10, 0).reshape(-1, self.H, 3),
