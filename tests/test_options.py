@@ -248,11 +248,13 @@ def test_option_model_settings_are_checked(tmp_path, line, match):
 
 
 def test_option_model_settings_reach_the_model():
-    """box_options reads the device's direction and keeps 0.1 of the orientation law while held;
-    valve_options (and every task without the keys) the commanded positions and all of it."""
-    b, v = load_task("box_options"), load_task("valve_options")
-    assert b.model.option_evidence == "direction" and b.model.held_orientation_gain == 0.1
-    assert v.model.option_evidence == "position" and v.model.held_orientation_gain == 1.0
+    """box_options reads the device's direction, waits 2.5 s at the split and keeps 0.1 of the
+    orientation law while held; valve_options the direction and the wait with all of the law; a
+    task without the keys the commanded positions, no wait, all of it."""
+    b, v, p = load_task("box_options"), load_task("valve_options"), load_task("valve_turn")
+    assert b.model.option_evidence == "direction" and b.model.held_orientation_gain == 0.1 and b.model.option_hold == 2.5
+    assert v.model.option_evidence == "direction" and v.model.held_orientation_gain == 1.0 and v.model.option_hold == 2.5
+    assert p.model.option_evidence == "position" and p.model.held_orientation_gain == 1.0 and p.model.option_hold == 0.0
 
 
 def test_option_condition_without_options_is_an_error(tmp_path):
@@ -262,17 +264,12 @@ def test_option_condition_without_options_is_an_error(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    reason="known defect since main's reacting person of issue 11 (merged 09:35 UTC): it pulls the hand back and up right "
-    "after the grasp (evidence for opening) and pushes down only once the valve is at +50°; the posterior then decides "
-    "for closing (0.27 s after that push) but the valve ends at -70° of -90° in the time limit (notes/options.md); "
-    "passed on the code before that merge",
-    strict=False,
-)
 def test_closed_loop_operator_closes_the_valve():
     """Shared mode, the reacting person wants to close (−90°) while the prior's option is open:
     the posterior switches, the valve is closed within the task's 15°, and the decision comes
-    within 1 s of the person's first motion towards closing."""
+    within 1 s of the person's first motion towards closing. (xfail in session 4: the valve ended
+    at −70°; with the direction evidence and the wait at the grasp it ends at −90.4°, decided 0.14 s
+    after the person's first motion towards closing.)"""
     from teleassist.scenarios.runner import run_trial
 
     trial = run_trial("valve_options", "shared", 0, "want_close")
