@@ -181,6 +181,9 @@ def _signal_at(monkeypatch, t_signal: float, signum: int):
 
 @pytest.mark.parametrize("signum, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_a_signal_during_the_run_saves_the_partial_log_marked_interrupted(tmp_path, monkeypatch, capsys, signum, code):
+    # the handlers as this process had them: SIG_IGN when the suite runs in the background (nohup,
+    # `&` in a script), Python's default_int_handler otherwise; the run must put them back as they were
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     _signal_at(monkeypatch, 0.2, signum)
     rc = main(["run", "valve_turn", "--duration", "5", "--out", str(tmp_path)])
     assert rc == code
@@ -189,7 +192,7 @@ def test_a_signal_during_the_run_saves_the_partial_log_marked_interrupted(tmp_pa
     assert log.header["interrupted"] == name and log.header["stop_reason"] == f"interrupted ({name})"
     assert abs(log["t"][-1] - 0.2) < 1e-9  # every tick up to the signal, none after
     assert f"INTERRUPTED by {name}" in capsys.readouterr().out
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handlers restored
+    assert all(signal.getsignal(s) is h for s, h in before.items())  # handlers restored
 
 
 def test_an_unwritable_out_is_refused_before_the_run(tmp_path, monkeypatch, capsys):
