@@ -123,6 +123,11 @@ class ModelGripper:
         """The phase is held at the limit of the next change, which is not made yet."""
         return self.next < len(self.changes) and phase >= self.phase_limit - 1e-9
 
+    def at_hold(self, m2_hold: float) -> bool:
+        """The hands are where the next change may be made: within 1 σ of its hold (``m2_hold``, the
+        squared Mahalanobis distance; ∞: no hold), or its wait timed out, or the phase went past it."""
+        return m2_hold <= 1.0 or math.isinf(m2_hold) or self.waited >= self.wait_timeout or self.passed
+
     def holding_near_release(self, phase: float) -> bool:
         """Holding, the next change is a release, and the phase is within ``stall_lead`` of its
         limit: a still hand here is stalled short of the end of the turn."""
@@ -164,12 +169,10 @@ class ModelGripper:
             m2 = float(e @ precisions[k] @ e)
         bleed = max(0.0, 1.0 - dt / self.integral_time)
         at_limit = self.waiting(phase)
-        stalled = (
-            not at_limit
-            and self.holding_near_release(phase)
-            and hand_speed < 0.5 * self.model.grasp_speed
-        )
-        if active and (at_limit or stalled or (self.holding_near_release(phase) and float(np.linalg.norm(self.e_I)) > 0.0)) and math.isfinite(m2) and m2 > 1.0 and self.waited < self.wait_timeout:
+        near = self.holding_near_release(phase)
+        stalled = not at_limit and near and hand_speed < 0.5 * self.model.grasp_speed
+        pulling = near and float(np.linalg.norm(self.e_I)) > 0.0  # a pull under way carries on
+        if active and (at_limit or stalled or pulling) and math.isfinite(m2) and m2 > 1.0 and self.waited < self.wait_timeout:
             if self._x_wait is None:
                 self._x_wait = np.array(x, dtype=float)  # where the hands were when the wait began
                 self._e_wait = np.array(e, dtype=float)
@@ -220,7 +223,7 @@ class ModelGripper:
         the demonstrations, keep the state), ``hand_speed`` the fastest hand's speed [m/s],
         ``m2_hold`` the distance to the next change's hold from :meth:`pull` (inf: none).
         Returns the gripper state (True closed)."""
-        at_hold = m2_hold <= 1.0 or math.isinf(m2_hold) or self.waited >= self.wait_timeout or self.passed
+        at_hold = self.at_hold(m2_hold)
         if wanted is not None and wanted != self.closed and hand_speed <= self.model.grasp_speed and at_hold:
             self.closed = wanted
         return self._advance()

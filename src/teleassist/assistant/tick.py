@@ -455,10 +455,7 @@ class Assistant:
         It lets go at once when the operator asks for the release (engaged, grasp False: consent).
         Returns the ``wanted`` the gripper gets (None: keep the state)."""
         s = self.disagreement.s
-        would = (
-            wanted is False and self.gripper.closed and hand_speed <= self.model.grasp_speed
-            and (m2_hold <= 1.0 or math.isinf(m2_hold) or self.gripper.waited >= self.gripper.wait_timeout or self.gripper.passed)
-        )  # fmt: skip
+        would = wanted is False and self.gripper.closed and hand_speed <= self.model.grasp_speed and self.gripper.at_hold(m2_hold)
         if not would:
             self._release_since, self._release_held = None, False
             return wanted
