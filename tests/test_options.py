@@ -393,3 +393,97 @@ def test_closed_loop_box_the_person_gets_the_other_place():
     assert m["option_wanted"] == "right" and m["option_chosen"] == "right" and m["option_agreed"], m
     assert m["option_done"] and m["place_error"] <= 0.04, m
     assert math.isfinite(m["time_to_decision"]) and m["time_to_decision"] <= 1.0 and m["option_moved"]
+
+
+def test_split_ignores_starts_fitted_apart_and_the_approach_says_nothing():
+    """The options' first components 2.8 cm apart (the start's spread, fitted on different
+    demonstrations; the valve's were 2.2–2.8 cm apart in half the scenes, which put the split at 0)
+    before they come together: the split is still the last shared component before they part
+    (φ = 0.41). An approach to the grasp aimed 45° towards A's first turn component (the goals
+    beyond the split no longer count before it) leaves the posterior within 0.02 of the prior."""
+    A, B, times, shared, up, down = _two_options()
+    B.tpgmm.means[0, :3] += np.array([0.0, 0.028, 0.0])
+    post = OptionPosterior([A, B], None, DT, evidence="direction")
+    post.set_frames([])
+    assert abs(post.split - 0.41) < 1e-12
+    rng = np.random.default_rng(11)
+    start = shared[-1] + 0.08 * np.array([1.0, 0.0, -1.0]) / math.sqrt(2.0)  # from below: along up's goals
+    p, _ = _drive(post, _segment(start, shared[-1], 800), np.linspace(0.2, 0.395, 800), 0.0005, rng)
+    assert np.max(np.abs(p[:, 0] - 0.5)) <= 0.02
+
+
+def test_a_slip_and_tremor_at_the_split_do_not_decide_but_a_push_does():
+    """At the split (φ = 0.41, the robot waiting) the hand is held still while the device shakes
+    with a 2 mm, 9 Hz tremor and makes a 1 cm slip towards B and back within 0.1 s (the largest
+    slip the reacting person's motor noise gives: 7 % of a 14 cm submovement): neither option
+    reaches 0.9 (p(B) ≤ 0.75). Then a 3 cm minimum-jerk push towards A in 0.3 s
+    decides A (p ≥ 0.9) within 0.3 s of its start."""
+    post, times, shared, up, down = _posterior(evidence="direction")
+    T = 1500
+    tt = np.arange(T) * DT
+    hand = np.tile(shared[-1], (T, 1))
+    dev = 0.002 * np.sin(2 * math.pi * 9.0 * tt)[:, None] * np.array([0.0, 0.0, 1.0])
+    s = np.clip((tt - 0.8) / 0.05, 0.0, 2.0)
+    bump = np.where(s <= 1.0, 10 * s**3 - 15 * s**4 + 6 * s**5, 1.0 - (10 * (s - 1) ** 3 - 15 * (s - 1) ** 4 + 6 * (s - 1) ** 5))
+    dev = dev - 0.01 * bump[:, None] * np.array([0.0, 0.0, 1.0])  # down: towards B, and back
+    p, _ = _drive(post, hand + dev, np.full(T, 0.41), 0.0, np.random.default_rng(0), hands=hand)
+    assert p.max() < 0.9 and p[:, 1].max() <= 0.75, p[:, 1].max()
+    sp = np.clip(np.arange(600) / 300.0, 0.0, 1.0)
+    push = 0.03 * (10 * sp**3 - 15 * sp**4 + 6 * sp**5)[:, None] * np.array([0.0, 0.0, 1.0])
+    p, _ = _drive(post, np.tile(shared[-1], (600, 1)) + push, np.full(600, 0.41), 0.0, np.random.default_rng(1), hands=np.tile(shared[-1], (600, 1)))
+    decided = np.flatnonzero(p[:, 0] >= 0.9)
+    assert decided.size and decided[0] * DT <= 0.3, decided[:1]
+
+
+def test_first_motion_towards_reads_the_device_not_the_posterior():
+    """``first_motion_towards`` on a 2 s log: the device shakes (2 mm, 9 Hz tremor: up to 11 cm/s,
+    but 4 mm each way) the first second towards either option's goal (above and below the hand),
+    then a minimum-jerk push of 3 cm towards option 0's starts at 1.2 s: the motion is found
+    within 20 ms of its start, and there is none towards option 1; the posterior's own evidence
+    is not in the log at all."""
+    from teleassist.scenarios.runner import first_motion_towards
+
+    n = 2000
+    t = np.arange(n) * DT
+    hand = np.array([0.4, -0.2, -0.1])
+    goals = np.stack([hand + [0.0, 0.0, 0.05], hand - [0.0, 0.0, 0.05]])
+    v = np.zeros((n, 2, 3))
+    v[:, 1, 2] = 0.002 * 2 * math.pi * 9.0 * np.cos(2 * math.pi * 9.0 * t) * (t < 1.0)
+    s = np.clip((t - 1.2) / 0.3, 0.0, 1.0)
+    v[:, 1, 2] += 0.03 * (30 * s**2 - 60 * s**3 + 30 * s**4) / 0.3 * (t >= 1.2)
+    log = _Log(t=t, hand_pos=np.tile(hand, (n, 2, 1)), cmd_vel=v, engaged=np.ones(n, bool), link_up=np.ones(n, bool),
+               option_goals=np.tile(goals, (n, 1, 1)))
+    log.header = {"hands": ["left", "right"], "controlled_hands": ["right"]}
+    k = first_motion_towards(log, 0)
+    assert k.size == 1 and 1.2 <= t[k[0]] <= 1.22, t[k]
+    assert first_motion_towards(log, 1).size == 0
+
+
+def test_each_option_is_wanted_in_half_the_seeds():
+    """A sweep of 20 hashed seeds (root seed 7) of valve_options: in every cell 10 trials want
+    open and 10 close (the seed's parity is the replicate's), the seeds all distinct."""
+    from teleassist.scenarios.evaluation import Sweep
+
+    task = load_task("valve_options")
+    specs = Sweep("valve_options", modes=("teleop", "shared"), conditions=("nominal",), seeds=20, root_seed=7).trials()
+    for mode in ("teleop", "shared"):
+        wanted = [task.wanted_option(s.condition, s.seed) for s in specs if s.mode == mode]
+        assert wanted.count("open") == 10 and wanted.count("close") == 10
+    assert len({s.seed for s in specs}) == len(specs)
+
+
+@pytest.mark.slow
+def test_closed_loop_option_switch_mid_turn_is_smooth():
+    """valve_options shared, want_close, seed 0, without the wait at the split (option_hold = 0):
+    the robot starts opening (the prior's option), the person pushes the other way, and the
+    posterior switches to close with the valve at about +50°. The torque steps by ≤ 5 N·m per tick
+    over the first 6 s (measured 3.8 N·m; 20.6 before the cross-fades started from the command
+    given and lasted 0.2 s after a switch)."""
+    from teleassist.scenarios.runner import run_trial
+
+    task = load_task("valve_options").with_overrides({"model.option_hold": 0.0})
+    log = run_trial(task, "shared", 0, "want_close", duration=6.0).log
+    opt = np.asarray(log["option"]).ravel()
+    assert opt[0] == 0 and opt[-1] == 1, "the test needs a switch"
+    assert np.degrees(np.asarray(log["valve_angle"]).ravel()[np.argmax(opt > 0.5)]) > 30.0
+    assert np.abs(np.diff(np.asarray(log["tau"]), axis=0)).max() <= 5.0

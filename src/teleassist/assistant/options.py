@@ -153,21 +153,34 @@ class OptionPosterior:
         self.split = self._split_phase()
 
     def _split_phase(self, tolerance: float = 0.02) -> float:
-        """The phase where the options part: the time centre of option 0's last component before
-        the first one that some other option does not share (its component nearest in time more
-        than ``tolerance`` [m] away for some hand); 1 when they never part."""
+        """The phase where the options part: the time centre of option 0's last shared component
+        before the first one, after a shared one, that some other option does not share (its
+        component nearest in time more than ``tolerance`` [m] away for some hand); 1 when they
+        never part, 0 when they share none.
+
+        "After a shared one": the options' first components (the start, spread by the
+        demonstrations' start noise, 1.5 cm per axis for the valve) are fitted apart on different
+        demonstrations and may differ by more than ``tolerance`` before the options come
+        together: the valve's opening components differed by 2.2–2.8 cm in about half the scenes
+        (0.5–0.6 σ), which put the split at phase 0 and held the whole approach there for
+        ``option_hold`` (session-5 D, valve shared: decided at ~5 s, 1.2 s slower than teleop)."""
         m0, (means0, _, _) = self.models[0], self._components[0]
         t0 = np.asarray(m0.time_mean, float)
         order = np.argsort(t0)
         last = 0.0
+        together = False
         H = self.D // 3
         for k in order:
+            apart = False
             for m, (means, _, _) in zip(self.models[1:], self._components[1:]):
                 j = int(np.argmin(np.abs(np.asarray(m.time_mean, float) - t0[k])))
-                if np.max(np.linalg.norm((means[j] - means0[k]).reshape(H, 3), axis=1)) > tolerance:
-                    return last
-            last = float(t0[k])
-        return 1.0
+                apart = apart or bool(np.max(np.linalg.norm((means[j] - means0[k]).reshape(H, 3), axis=1)) > tolerance)
+            if apart and together:
+                return last
+            if not apart:
+                together = True
+                last = float(t0[k])
+        return 1.0 if together else 0.0
 
     def log_likelihoods(self, x: np.ndarray, phase: float) -> np.ndarray:
         """ℓ(o) (n,) [nats] of the commanded hand positions ``x`` (D,) [m] at phase φ."""
@@ -194,13 +207,20 @@ class OptionPosterior:
     def goals(self, phase: float) -> np.ndarray:
         """(n, D) [m] where each option takes the hands next: the mean of its last component whose
         time centre lies in (φ + 0.01, φ + ahead] (none there: its first one after φ + 0.01; none:
-        its last)."""
+        its last). Before the split (φ + 0.01 < split) the window ends at the split: there the
+        options are one motion, and their goals beyond it would turn the approach to the shared
+        grasp into evidence for whichever option's next goal happens to lie along it (session-5
+        D, valve seed 8835529699773735067: p(open) 0.83 from the approach of a person who wanted
+        to close)."""
         if self._components is None:
             raise RuntimeError("OptionPosterior.set_frames(...) must be called first")
         out = np.empty((self.n, self.D))
+        hi = phase + self.window[1]
+        if phase + _SAME < self.split:
+            hi = min(hi, self.split + _SAME)
         for i, (m, (means, _, _)) in enumerate(zip(self.models, self._components)):
             tm = np.asarray(m.time_mean, float)
-            ks = np.flatnonzero((tm > phase + _SAME) & (tm <= phase + self.window[1]))
+            ks = np.flatnonzero((tm > phase + _SAME) & (tm <= hi))
             if ks.size:
                 k = int(ks[np.argmax(tm[ks])])
             else:

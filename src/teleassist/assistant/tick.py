@@ -44,6 +44,9 @@ from .loads import LoadCompensation
 from .model import TaskModel
 from .operator_input import OperatorReader
 from .options import OptionPosterior
+
+#: [s] after an option switch, the cross-fades into the other option's plans last this long
+OPTION_SWITCH_FADE = 0.2
 from .phase import Phase
 from .planner import Plan, Planner
 from ..threads import pin_blas_threads
@@ -244,6 +247,10 @@ class Assistant:
         self._previous_plan: Plan | None = None
         self._plan_tick = 0
         self._replan_time = 0.0
+        self._commanded: tuple | None = None  # (ζ̂, û, Σ̂_u) plan_command gave last tick (before the start fade)
+        self._fade_from: tuple | None = None  # (ζ̂ offset from the previous plan's [m, m/s], û, Σ̂_u) a cross-fade starts from
+        self._fade_ticks = self.replan_ticks  # the current cross-fade's length [ticks]
+        self._switch_fade_until = 0  # tick until which the cross-fades of an option switch last
         self._P_op: np.ndarray | None = None  # low-passed operator precision Σ_op⁻¹
         self._last_grasp: dict[str, bool] = {}
         self._orientation_scale = np.ones(len(self.hands))  # of the orientation law (held_orientation_gain)
@@ -487,6 +494,15 @@ class Assistant:
         self._previous_plan = self.plan
         self._plan_tick = self.tick
         self._replan_time = float(getattr(self, "_step_time", plan.t0))
+        # the cross-fade starts from what was commanded last tick, which is the previous plan's own
+        # command unless a cross-fade was still under way (then the blend: a replan 3 ticks after a
+        # forced one used to restart from the newer plan's raw first step, -32 m/s², in one tick)
+        self._fade_from = None
+        if self.plan is not None and self._commanded is not None:
+            zc, uc, Sc = self._commanded
+            z_prev = self._plan_at(self.plan, self._replan_time - self.control_dt)[0]
+            self._fade_from = (zc - z_prev, uc, Sc)
+        self._fade_ticks = max(self.replan_ticks, self._switch_fade_until - self.tick)
         self.plan = plan
 
     def _plan_at(self, plan: Plan, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
@@ -512,7 +528,9 @@ class Assistant:
         correction); over the ``replan_every`` ticks after it, the command the previous plan was
         giving when it was replaced (its û and Σ̂_u then, its reference now) is cross-faded into
         the new plan's, weight ``j / replan_every`` at the j-th tick: the command moves by a tenth
-        of the step per tick, the average push over a replan period is kept.
+        of the step per tick, the average push over a replan period is kept. The cross-fade starts
+        from the command given the tick before (the previous plan's, or the blend when a replan
+        came inside a cross-fade); after an option switch the cross-fades last until ``OPTION_SWITCH_FADE`` (0.2 s) after it.
 
         The run's feedforward is faded in from the command before it, none (the robot at rest, its
         weight held), over the first two replan periods (``start_fade_ticks``; the same weight on
@@ -527,14 +545,15 @@ class Assistant:
         plan = self.plan
         zeta_ref, u_ff, Sigma_u, kk = self._plan_at(plan, t)
         prev = self._previous_plan
-        if prev is not None:
-            beta = (self.tick - self._plan_tick) / self.replan_ticks
+        if prev is not None and self._fade_from is not None:
+            beta = (self.tick - self._plan_tick) / self._fade_ticks
             if beta < 1.0:
-                zr0, _, _, _ = self._plan_at(prev, t)
-                _, uf0, S0, _ = self._plan_at(prev, self._replan_time - self.control_dt)
+                dz0, uf0, S0 = self._fade_from
+                zr0 = self._plan_at(prev, t)[0] + dz0
                 zeta_ref = beta * zeta_ref + (1 - beta) * zr0
                 u_ff = beta * u_ff + (1 - beta) * uf0
                 Sigma_u = beta * Sigma_u + (1 - beta) * S0
+        self._commanded = (zeta_ref, u_ff, Sigma_u)
         if self.tick < self.start_fade_ticks:  # the run's start (tick counts from 1 at the first step)
             u_ff = (self.tick / self.start_fade_ticks) * u_ff
         return zeta_ref, u_ff, Sigma_u, plan.K[kk], plan.Dm[kk]
@@ -578,6 +597,11 @@ class Assistant:
         self.gripper.closed, self.gripper.next, self.gripper.e_I, self.gripper.waited = old.closed, min(old.next, len(self.gripper.changes)), old.e_I, old.waited
         self._nominal_stale = True
         self._force_replan = True
+        # the other option's plan is another motion (its first step: up to 37 m/s² the other way,
+        # valve_options seed 8835529699773735067 mid-turn; the replans after it stepped the torque
+        # by up to 20 N·m per tick, want_close seed 0 with option_hold = 0): the cross-fades into it
+        # last OPTION_SWITCH_FADE (0.2 s; 0.1 s left 4.5 N·m there) instead of one replan period
+        self._switch_fade_until = self.tick + max(self.replan_ticks, int(round(OPTION_SWITCH_FADE / self.control_dt)))
 
     def _install(self, result: PlanResult) -> None:
         self._install_plan(result.plan)
@@ -836,4 +860,7 @@ class Assistant:
             internals["option"] = np.array(float(option))  # the option planned with this tick
             internals["option_p"] = self.options.p  # (n,) the posterior over the options
             internals["option_evidence"] = self.options.loglik.copy()  # (n,) ℓ(o) − max ℓ [nats], 0 without input
+            # (n, D) [m, world] where each option takes the hands next (OptionPosterior.goals): the
+            # metric's "motion towards an option" reads the device against these, not the posterior
+            internals["option_goals"] = self.options.goals(self.phase)
         return AssistantOutput(tau, grasp, internals, result)

@@ -194,6 +194,7 @@ class Sweep:
         for combo in combos:
             _validate_variant(task, split_run_params(combo)[0], conditions)
         robot = self.robot or task.robot
+        alternate = {c: bool(task.options) and task.conditions.get(c, {}).get("option", "alternate") == "alternate" for c in conditions}
         specs = []
         for combo in combos:
             params = tuple(sorted(combo.items()))
@@ -204,6 +205,14 @@ class Sweep:
                     ident = dict(task=task.name, robot=robot, mode=mode, condition=cond, params=dict(params))
                     for rep in reps:
                         seed = rep if self.plain_seeds else trial_seed(self.root_seed, ident, rep)
+                        if alternate.get(cond) and not self.plain_seeds:
+                            # the wanted option is the seed's parity (Task.wanted_option): the hashed
+                            # seed's lowest bit set to the replicate's, so each option is wanted in
+                            # exactly half the replicates (a hash gives half only on average: 7 of 20
+                            # is as likely as not at some cell) and `teleassist run --seed` still
+                            # reproduces the trial
+                            n_opt = len(task.options)
+                            seed = seed - seed % n_opt + rep % n_opt
                         tid = _digest([ident, rep, int(self.root_seed), self.duration, bool(self.plain_seeds), self.trial_fn]).hex()[:16]
                         keep = self.log_every > 0 and rep % self.log_every == 0
                         specs.append(

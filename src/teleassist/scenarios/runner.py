@@ -231,12 +231,12 @@ def option_metrics(task: Task, log: Any, scene: Scene, cond: dict, wanted: str |
       state alone: the valve's angle, the box's place), whatever the assistant's posterior ended on;
       ``option_agreed``: the assistant's posterior ended on the judged option (its active option;
       always true in autonomous mode, where the judged option is the chosen one);
-    * ``time_to_decision`` [s]: from the operator's first motion towards the wanted option (the
-      first tick whose command is more likely under it than under every other, by more than δ = 1 nat:
-      ``option_evidence``) to the first tick at or after it with its probability ≥ 0.9; 0 when it
-      was already decided, NaN when the operator never moved towards it (the robot did it
-      unasked) or it was never decided; ``decision_time`` [s]: when it was first ≥ 0.9 (NaN: never);
-      ``option_moved``: the operator moved towards the wanted option at some tick.
+    * ``time_to_decision`` [s]: from the operator's first motion towards the wanted option
+      (:func:`first_motion_towards`: read from the device and the hands, not from the posterior)
+      to the first tick at or after it with its probability ≥ 0.9; 0 when it was already decided,
+      NaN when the operator never moved towards it (the robot did it unasked) or it was never
+      decided; ``decision_time`` [s]: when it was first ≥ 0.9 (NaN: never); ``option_moved``: the
+      operator moved towards the wanted option; ``motion_start`` [s]: when (NaN: never).
     """
     names = list(task.options)
     t = np.asarray(log["t"])
@@ -254,9 +254,11 @@ def option_metrics(task: Task, log: Any, scene: Scene, cond: dict, wanted: str |
     if "option_p" in log:
         j = names.index(judge)
         p = np.asarray(log["option_p"]).reshape(t.size, -1)[:, j]
-        ev = np.asarray(log["option_evidence"]).reshape(t.size, -1)
-        others = np.delete(ev, j, axis=1)
-        towards = np.flatnonzero(ev[:, j] - others.max(axis=1) > 0.0)  # evidence: 0 for the best, < 0 for one worse by > δ
+        if "option_goals" in log:
+            towards = first_motion_towards(log, j)
+        else:  # logs from before session 6: the posterior's own evidence (0 for the best, < 0 for one worse by > δ)
+            ev = np.asarray(log["option_evidence"]).reshape(t.size, -1)
+            towards = np.flatnonzero(ev[:, j] - np.delete(ev, j, axis=1).max(axis=1) > 0.0)[:1]
         decided = np.flatnonzero(p >= 0.9)
         dec = float(t[decided[0]]) if decided.size else math.nan
         moved = bool(towards.size)
@@ -266,8 +268,59 @@ def option_metrics(task: Task, log: Any, scene: Scene, cond: dict, wanted: str |
                 ttd = 0.0
             elif after.size:
                 ttd = float(t[after[0]] - t[towards[0]])
-    m.update(time_to_decision=ttd, decision_time=dec, option_moved=moved)
+    m.update(time_to_decision=ttd, decision_time=dec, option_moved=moved, motion_start=float(t[towards[0]]) if moved else math.nan)
     return m
+
+
+#: [m/s] the device moves this much faster towards the wanted option's next goal than towards any
+#: other's at every tick of a motion towards it, and [m] goes at least this far towards that goal
+MOTION_SPEED = 0.01
+MOTION_DISTANCE = 0.01
+
+
+def first_motion_towards(log: Any, j: int) -> np.ndarray:
+    """The operator's first motion towards option ``j``: (0,) or (1,) the tick index where it starts.
+
+    At each tick with the link up and the clutch held, the device's velocity v_h (``cmd_vel``, the
+    controlled hands) gives the speed towards each option's next goal g_oh (``option_goals``, from
+    the measured hands x_h): s_o = Σ_h v_h · (g_oh − x_h) / max(‖g_oh − x_h‖, 2 cm) [m/s]. A motion
+    towards j is a run of ticks with s_j − max_{o≠j} s_o ≥ ``MOTION_SPEED`` (1 cm/s) over which
+    the device goes ``MOTION_DISTANCE`` (1 cm) or more towards j's goal (∫ s_j dt); its first tick
+    (the onset, 17 ms into a 3 cm minimum-jerk push of 0.3 s) is returned. A 2 mm tremor goes 4 mm
+    each way; the reacting person's submovements go several cm. Before the options part their
+    next goals are the same (:meth:`OptionPosterior.goals`), so no motion there is towards one.
+    The posterior's own state (its low-pass, dead zone, "going back") plays no part."""
+    t = np.asarray(log["t"], float)
+    n = t.size
+    G = np.asarray(log["option_goals"], float).reshape(n, -1, np.asarray(log["option_goals"]).shape[-1])
+    D = G.shape[2]
+    names = list(log.header.get("hands", [])) if hasattr(log, "header") else []
+    ctrl = list(log.header.get("controlled_hands", [])) if hasattr(log, "header") else []
+    idx = [names.index(h) for h in ctrl] if ctrl and all(h in names for h in ctrl) else list(range(D // 3))
+    x = np.asarray(log["hand_pos"], float).reshape(n, -1, 3)[:, idx].reshape(n, D)
+    v = np.asarray(log["cmd_vel"], float).reshape(n, -1, 3)[:, idx].reshape(n, D)
+    on = np.ones(n, bool)
+    for key in ("link_up", "engaged"):
+        if key in log:
+            on &= np.asarray(log[key], bool).reshape(n)
+    on &= np.all(np.isfinite(v), axis=1)
+    d = (G - x[:, None, :]).reshape(n, G.shape[1], -1, 3)
+    u = d / np.maximum(np.linalg.norm(d, axis=3, keepdims=True), 0.02)
+    s = np.einsum("nohj,nhj->no", u, np.nan_to_num(v).reshape(n, -1, 3))
+    lead = s[:, j] - np.delete(s, j, axis=1).max(axis=1) if G.shape[1] > 1 else s[:, j]
+    ok = on & (lead >= MOTION_SPEED)
+    dt = float(np.median(np.diff(t))) if n > 1 else 1e-3
+    start, went = -1, 0.0
+    for i in np.flatnonzero(ok | np.r_[False, ok[:-1]]):  # the run's ticks and the tick after each
+        if not ok[i]:
+            start, went = -1, 0.0
+            continue
+        if start < 0 or not ok[i - 1]:
+            start, went = int(i), 0.0
+        went += float(s[i, j]) * dt
+        if went >= MOTION_DISTANCE:
+            return np.array([start])
+    return np.zeros(0, int)
 
 
 def _operator_end(operator: Any) -> float | None:

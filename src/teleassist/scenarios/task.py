@@ -528,8 +528,9 @@ class Task:
     def wanted_option(self, condition: str = "nominal", seed: int = 0) -> str | None:
         """The option the operator wants in ``condition``: the condition's ``option``, or (a
         condition without one, or ``option = "alternate"``) option ``seed mod n`` in the file's
-        order: each option in about half the seeds of an evaluation (its seeds are hashes, so half
-        on average; with ``--plain-seeds`` 0, 1, 2, ... exactly alternate). ``None``: no options."""
+        order: each option in half the seeds of an evaluation (the sweep sets a hashed seed's
+        residue mod n to the replicate's, :meth:`Sweep.trials`; ``--plain-seeds`` 0, 1, 2, ...
+        alternate by themselves). ``None``: no options."""
         if not self.options:
             return None
         v = self.conditions.get(condition, {}).get("option", "alternate")
