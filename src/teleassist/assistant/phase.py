@@ -136,13 +136,28 @@ class Phase:
         around φ (the latest within ``lag_tie`` of the nearest)."""
         phase = self.phase if phase is None else phase
         T = self.model.duration
-        lo, hi = max(0.0, phase - self.lag_window[0] / T), min(1.0, phase + self.lag_window[1] / T)
+        star, d_min = self.nearest(x, phase - self.lag_window[0] / T, phase + self.lag_window[1] / T)
+        return (phase - star) * T, d_min
+
+    def nearest(self, x: np.ndarray, lo: float, hi: float) -> tuple[float, float]:
+        """The phase φ* ∈ [lo, hi] of the point of the nominal path nearest to the hands' positions
+        ``x`` [m] (the latest within ``lag_tie`` [m] of the nearest: in a hold every point of it is
+        as near), on a grid of ``lag_step`` [s of the nominal task], and that distance [m]."""
+        T = self.model.duration
+        lo, hi = max(0.0, float(lo)), min(1.0, float(hi))
+        hi = max(lo, hi)
         n = max(2, int(math.ceil((hi - lo) * T / self.lag_step)) + 1)
         phis = np.linspace(lo, hi, n)
         dist = np.linalg.norm(self.path(phis) - x[None, :], axis=1)
         d_min = float(dist.min())
-        star = float(phis[np.flatnonzero(dist <= d_min + self.lag_tie)[-1]])
-        return (phase - star) * T, d_min
+        return float(phis[np.flatnonzero(dist <= d_min + self.lag_tie)[-1]]), d_min
+
+    def relocalise(self, x: np.ndarray, lo: float = 0.0, hi: float = 1.0) -> float:
+        """Put φ where the hands ``x`` [m] are along the nominal path within ``[lo, hi]``
+        (:meth:`nearest`; backwards too): after a stretch in which φ did not drive the hands (pure
+        teleoperation), the task resumes where the person left it. Returns the new φ."""
+        self.phase, _ = self.nearest(x, lo, hi)
+        return self.phase
 
     def advance(self, t: float, x: np.ndarray, limit: float = 1.0) -> float:
         """Move φ forward by the time elapsed since the last call, slowed when the hands' positions

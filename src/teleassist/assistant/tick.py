@@ -246,6 +246,8 @@ class Assistant:
         self._replan_time = 0.0
         self._P_op: np.ndarray | None = None  # low-passed operator precision Σ_op⁻¹
         self._last_grasp: dict[str, bool] = {}
+        self._last_x: np.ndarray | None = None  # the hands' measured positions at the last tick [m]
+        self._changes_made = 0  # the task's gripper changes the executed gripper made (relocalise)
         self._orientation_scale = np.ones(len(self.hands))  # of the orientation law (held_orientation_gain)
         self._option_waited = 0.0  # [s] waited where the options part (option_hold)
         self.loads.reset()
@@ -253,12 +255,69 @@ class Assistant:
     def set_mode(self, mode: str) -> None:
         """Switch between ``teleop``, ``shared`` and ``autonomous`` between two ticks (the console's
         mode switch). The phase, the plan and the link ramp go on: returning to shared mode after a
-        pause does not restart the task."""
+        pause does not restart the task. Leaving teleop, where the phase did not drive the hands,
+        the phase and the model's gripper are re-localised from the measured state
+        (:meth:`relocalise`): the assistant carries on from where the person left the task."""
         if mode not in MODES:
             raise InputError(f"mode: expected one of {MODES}, got {mode!r}")
+        leaving_teleop = self.mode == "teleop" and mode != "teleop"
         self.mode = mode
+        if leaving_teleop and self._last_x is not None and self.frames is not None:
+            self.relocalise()
         self.arbiter.mode = mode
         self.reader.reindex = mode == "shared"  # a resting device follows the hand only when sharing
+
+    def relocalise(self) -> float:
+        """Put the phase and the model's gripper where the measured state says the task is.
+
+        The gripper's executed state (closed / open, as commanded last tick) and the task's gripper
+        changes made so far (:attr:`changes_made`) pick the segment of the task between two of the
+        demonstrations' gripper changes (the rest pose before the grasp and after the release look
+        alike; what the gripper did tells them apart): the latest segment, not past the changes
+        made, whose gripper state is the executed one (else the next one that has it). Within it,
+        from that segment's change to the hold of the next one, φ goes to the nearest point of the
+        nominal path to the hands (:meth:`Phase.relocalise`); the model's gripper takes the
+        executed state and awaits the segment's next change; the plan is replaced at the next tick.
+        Returns the new φ."""
+        g = self.gripper
+        closed = bool(self._last_grasp.get(self.model.hands[0], False)) if self.model.hands else g.closed
+        changes, after = g.changes, g.after
+        segments = len(changes) + 1
+        state = [bool(not after[0]) if len(changes) else closed] + [bool(a) for a in after]
+        n = min(self._changes_made, len(changes))
+        same = [j for j in range(segments) if state[j] == closed]
+        j = max((k for k in same if k <= n), default=min((k for k in same if k > n), default=n))
+        lo = float(changes[j - 1]) if j > 0 else 0.0
+        hi = float(g.limits[j]) if j < len(changes) else 1.0
+        phase = self._phase.relocalise(self._last_x, lo, hi)
+        g.closed, g.next, g.waited, g.passed = closed, j, 0.0, False
+        g.e_I, g._x_wait, g._e_wait = None, None, None
+        self._changes_made = j
+        self._release_since, self._release_held = None, False
+        self._nominal_stale = True
+        self._force_replan = True
+        _log.info("mode %s: phase re-localised to %.3f (gripper %s, change %d of %d)", self.mode, phase, "closed" if closed else "open", j, len(changes))
+        return phase
+
+    def _count_change(self, closed: bool, x: np.ndarray) -> None:
+        """Teleop: the executed gripper made a change. It is the task's next one (:attr:`changes_made`)
+        if it is the expected one and, for a close, the hands are within ``progress_tolerance[1]``
+        σ per dimension of that change's hold (a close in the air grasps nothing); a release after
+        the counted close is the next change wherever it happens (the object is let go)."""
+        g, k = self.gripper, self._changes_made
+        if k >= len(g.changes) or bool(g.after[k]) != closed:
+            return
+        if closed and g.holds[k] >= 0:
+            means, precisions = self._phase.components_in_world()
+            d = x - means[g.holds[k]]
+            if float(d @ precisions[g.holds[k]] @ d) / self.D > self.model.progress_tolerance[1] ** 2:
+                return
+        self._changes_made = k + 1
+
+    @property
+    def changes_made(self) -> int:
+        """How many of the demonstrations' gripper changes the executed gripper has made so far."""
+        return self._changes_made
 
     @property
     def phase(self) -> float:
@@ -765,7 +824,14 @@ class Assistant:
             # the object is let go: the evidence about this grasp is over
             self.disagreement.release()
             self.yielded = False
+        if self.model.hands:
+            h0 = self.model.hands[0]
+            if self.mode != "teleop":
+                self._changes_made = self.gripper.next
+            elif grasp.get(h0, False) != self._last_grasp.get(h0, False):
+                self._count_change(bool(grasp.get(h0, False)), x)
         self._last_grasp = grasp
+        self._last_x = x.copy()
 
         u = self._limit_push(u, wrist_forces)
         targets = {}
