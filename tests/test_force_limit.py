@@ -20,7 +20,7 @@ def limited(talos, valve_model):
 
 
 def _push(a, u, f):
-    return a._limit_push(np.array(u, float), {a.hands[0].name: np.array(f, float)})
+    return a._limit_push(np.array(u, float), a.wrist.read({a.hands[0].name: np.array(f, float)}).raw)
 
 
 def test_below_half_the_limit_the_command_is_untouched(limited):

@@ -9,7 +9,6 @@ they are internal forces, and feeding them back would only squeeze harder.
 
 from __future__ import annotations
 
-import math
 from typing import Any, Mapping, Sequence
 
 import numpy as np
@@ -39,14 +38,14 @@ class LoadCompensation:
 
     def __call__(self, q: np.ndarray, tau: np.ndarray, wrist_forces: Mapping[str, np.ndarray] | None) -> np.ndarray:
         """``tau`` (nv,) [N·m] with the load's weight fed forward; ``wrist_forces`` hand name →
-        (3,) force [N, world] the held object exerts on the hand."""
+        (3,) force [N, world] the held object exerts on the hand, as guarded by
+        :class:`~teleassist.assistant.wrist.WristForces` (a hand without a good reading is left
+        out: its load decays towards 0)."""
         if self.gain <= 0.0:
             return tau
         for i, h in enumerate(self.hands):
             f = None if wrist_forces is None else wrist_forces.get(h.name)
-            fz = float(np.asarray(f, dtype=float).reshape(-1)[2]) if f is not None else 0.0
-            if not math.isfinite(fz):
-                fz = 0.0  # a bad sensor reading is ignored, never passed on
+            fz = float(f[2]) if f is not None else 0.0
             self.load[i] += self.alpha * (fz - self.load[i])
         if not np.any(self.load):
             return tau

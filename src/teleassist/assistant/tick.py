@@ -41,6 +41,7 @@ from ..frames import Frame
 from .gripper import ModelGripper
 from .intent import Disagreement, operator_position_covariance
 from .loads import LoadCompensation
+from .wrist import WristForces
 from .model import TaskModel
 from .operator_input import OperatorReader
 from .options import OptionPosterior
@@ -158,6 +159,7 @@ class Assistant:
         self.operator_trust_time = 0.05  # [s] low-pass of Σ_op⁻¹
         self._trust_alpha = min(1.0, self.control_dt / self.operator_trust_time)
         self.loads = LoadCompensation(robot, self.hands, model.load_compensation, self.control_dt)
+        self.wrist = WristForces([h.name for h in self.hands], self.control_dt)  # read once per tick
         # orientation of each hand held at the default posture's
         pin.forwardKinematics(robot.model, self.data, robot.q_default)
         self.rotation_ref = [robot.hand_placement(self.data, h).rotation.copy() for h in self.hands]
@@ -249,6 +251,7 @@ class Assistant:
         self._orientation_scale = np.ones(len(self.hands))  # of the orientation law (held_orientation_gain)
         self._option_waited = 0.0  # [s] waited where the options part (option_hold)
         self.loads.reset()
+        self.wrist.reset()
 
     def set_mode(self, mode: str) -> None:
         """Switch between ``teleop``, ``shared`` and ``autonomous`` between two ticks (the console's
@@ -279,7 +282,9 @@ class Assistant:
         """The command ``u`` (D,) [m/s²] with each hand's push on what it holds limited to the
         robot's ``hand_force_limit`` f_lim [N] (``[stiffness] force_limit``; ∞: ``u`` unchanged).
 
-        f is the force the held object exerts on the hand (wrist sensor), f̂ = f/‖f‖. Above ½ f_lim
+        f is the force the held object exerts on the hand (wrist sensor; ``wrist_forces``: hand name
+        → (3,) [N, world], the tick's guarded raw reading, :class:`~teleassist.assistant.wrist.WristForces`:
+        a safety limit is not delayed by a filter), f̂ = f/‖f‖. Above ½ f_lim
         the part of the hand's command that pushes against f, p = max(0, −f̂·u_h), is removed by the
         fraction s = (‖f‖ − ½ f_lim) / (½ f_lim) ∈ [0, 1] (continuous: no step in the command);
         above f_lim the hand is also made to give way along f̂ by κ (‖f‖ − f_lim) / m_eff, a force
@@ -299,11 +304,10 @@ class Assistant:
         for i, h in enumerate(self.hands):
             f = wrist_forces.get(h.name)
             if f is None:
-                continue
-            f = np.asarray(f, dtype=float).reshape(-1)[:3]
+                continue  # no (good) reading: WristForces left it out
             n = float(np.linalg.norm(f))
-            if not math.isfinite(n) or n <= f_on:
-                continue  # a bad sensor reading is ignored, never acted on
+            if n <= f_on:
+                continue
             f_hat = f / n
             u_h = u[3 * i : 3 * i + 3]
             s = min(1.0, (n - f_on) / (f_lim - f_on))
@@ -466,12 +470,18 @@ class Assistant:
         self._release_held = not consent and (t - self._release_since < s.release_window or objecting)
         return None if self._release_held else wanted
 
-    def _bumpless(self, u: np.ndarray, has_input: bool) -> np.ndarray:
+    def _bumpless(self, u: np.ndarray, has_input: bool, on_start: bool = False) -> np.ndarray:
         """Shared mode: when the operator's input ends (clutch released, link down) its share of the
         command (Λ (u_op − û), large while the model yields to it) would vanish in one tick; the jump
         ``u_last − u`` is added back and faded out linearly over the arbiter's clutch ramp time
-        (0.1 s: the command moves by a hundredth of it per tick). [m/s²]"""
-        if self._had_input and not has_input and self._last_u is not None:
+        (0.1 s: the command moves by a hundredth of it per tick). [m/s²]
+
+        ``on_start`` (teleoperation): also when the input starts again. Without input the hand is
+        held by the teleoperation spring at the last commanded pose; a hand holding the valve cannot
+        reach it and presses with K_op (x_hold − x) (31 N, 9.5 m/s²); the indexed device, engaged
+        again, commands from where the hand is, so that push vanished in one tick: a 31 N·m torque
+        step (valve_turn teleop nominal seed 8732833583936592079; 13–28 N·m on three others)."""
+        if self._had_input != has_input and (on_start or not has_input) and self._last_u is not None:
             n = max(1, int(round(self.arbiter.clutch_ramp_time / self.control_dt)))
             self._bump = (self._last_u - u, n, n)
         if self._bump is not None:
@@ -706,6 +716,7 @@ class Assistant:
             u = u_op_hold
             K_exec = self.K_op
             authority = 0.0
+            u = self._bumpless(u, False, on_start=True)
         else:
             if yield_on:
                 # evidence of a persistent disagreement widens the model's covariance along it
@@ -726,6 +737,8 @@ class Assistant:
             authority = fusion.authority_level
             if self.mode == "shared":
                 u = self._bumpless(u, u_op is not None)
+            elif self.mode == "teleop":
+                u = self._bumpless(u, True, on_start=True)  # between the hold and the operator's command
 
         # gripper: the model's phase in autonomous mode; the operator's flags where it gives them
         # the gripper changes only where the demonstrations were (within progress_tolerance[1]);
@@ -747,8 +760,12 @@ class Assistant:
             if self.mode == "autonomous":
                 grasp[h] = model_grip
             elif self.mode == "teleop":
-                # link down: keep the gripper as the operator last left it
-                grasp[h] = op_grasp.get(h, False) if u_op is not None else self._last_grasp.get(h, False)
+                # link down: keep the gripper as the operator last left it. The operator's close is
+                # carried out on hands at rest (≤ grasp_speed, as the model's own and shared mode's):
+                # held until they are, not sent to the gripper at every tick while the hand still
+                # travels (closing at up to the gripper's own 0.1 m/s, after up to 110 refusals)
+                req = op_grasp.get(h, False) if u_op is not None else self._last_grasp.get(h, False)
+                grasp[h] = bool(req) and (slow or self._last_grasp.get(h, False))
             else:
                 # shared: close when either asks (the world checks the hand is at the handle),
                 # the operator's request on a hand at rest (held until it is); open only when
@@ -767,7 +784,8 @@ class Assistant:
             self.yielded = False
         self._last_grasp = grasp
 
-        u = self._limit_push(u, wrist_forces)
+        wrist = self.wrist.read(wrist_forces)  # parsed, guarded, filtered once (assistant.wrist)
+        u = self._limit_push(u, wrist.raw)
         targets = {}
         for i, h in enumerate(self.hands):
             # a hand holding the object keeps held_orientation_gain of its orientation law (a
@@ -785,9 +803,10 @@ class Assistant:
         if self._floating:
             result = self.qp.step(q, v, targets)
         else:  # the held object's force enters the joint-limit bounds (issue 17)
-            result = self.qp.step(q, v, targets, hand_forces=wrist_forces if self.limit_forces else None)
+            # low-passed: the raw reading closes a 1 kHz loop through the bounds (assistant.wrist)
+            result = self.qp.step(q, v, targets, hand_forces=wrist.filtered if self.limit_forces else None)
         tau = np.asarray(result.tau, dtype=float)
-        tau = self.loads(q, tau, wrist_forces)
+        tau = self.loads(q, tau, wrist.raw)
         option = self._option
         if self.options is not None and self.options.active != self._option:
             self._switch_option(self.options.active)  # from the next tick on

@@ -1,0 +1,65 @@
+"""Issue 12, items 3-4, in teleoperation: the wrist forces are read once per tick (guarded, low-passed
+for the QP's joint-limit bounds), the command is bumpless when the clutch is pressed or released,
+and the operator's grasp closes on a hand at rest."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from teleassist.assistant import Assistant
+from teleassist.assistant.wrist import WristForces
+from teleassist.scenarios.runner import run_trial
+
+
+def test_the_bounds_force_follows_a_step_over_its_time_constant_and_holds_over_a_bad_reading():
+    w = WristForces(["right"], control_dt=1e-3, time_constant=0.02)
+    w.read({"right": np.zeros(3)})
+    for _ in range(20):  # one time constant after a 10 N step: 1 − (1 − 0.05)^20 = 64 % of it
+        r = w.read({"right": np.array([10.0, 0.0, 0.0])})
+    assert r.filtered["right"][0] == pytest.approx(10.0 * (1 - 0.95**20), rel=1e-9)
+    assert 6.0 < r.filtered["right"][0] < 6.6  # ≈ 1 − e⁻¹ of the step
+    held = r.filtered["right"].copy()
+    bad = w.read({"right": np.array([np.nan, 0.0, 0.0])})
+    assert "right" not in bad.raw  # never acted on
+    assert np.array_equal(bad.filtered["right"], held) and w.bad_readings == 1
+    assert w.read(None).filtered == {}  # no reading: nothing acts on the bounds
+
+
+def test_pressing_the_clutch_again_does_not_step_the_teleop_command(valve, valve_model, talos):
+    """Released, the hand is held at the last commanded pose; a hand that cannot get there (it holds
+    the valve) is pushed by K_op (x_hold − x). Engaged again, the indexed device commands from where
+    the hand is: that push is faded out over 0.1 s, at most ~1/100 of it per tick (old code: all of
+    it in one tick, 9.5 m/s² → 31 N·m in a closed-loop trial)."""
+    from teleassist.sim.operators import HandCommand, OperatorCommand
+
+    a = Assistant(valve_model, talos, mode="teleop", warm_up=False)
+    a.set_frames(valve.sample_scene(np.random.default_rng(0)).frames)
+    q, v = talos.q_default.copy(), np.zeros(talos.model.nv)  # the hand stays where it is
+    device = np.array([0.3, 0.0, 0.0])  # [m], the device's own coordinates
+    hands = valve_model.hands
+
+    def cmd(k, engaged, d):
+        return OperatorCommand.with_variance(k * 1e-3, {h: HandCommand(d, np.zeros(3), None, None, "indexed") for h in hands}, 1e-4, engaged)
+
+    script = [(True, device)] * 10 + [(True, device + [0.05, 0, 0])] * 10  # pressed, then moved 5 cm
+    script += [(False, device + [0.05, 0, 0])] * 20 + [(True, device + [0.05, 0, 0])] * 30  # released, pressed
+    u = np.array([a.step(k * 1e-3, q, v, cmd(k, e, d)).internals["u_command"] for k, (e, d) in enumerate(script)])
+    push = float(np.linalg.norm(u[39]))
+    assert push > 1.0  # released, the hold's spring pushes the hand towards the last command [m/s²]
+    steps = np.linalg.norm(np.diff(u[39:], axis=0), axis=1)
+    assert steps.max() <= 0.02 * push, (steps.max(), push)
+
+
+@pytest.mark.slow
+def test_a_teleoperated_valve_is_smooth_and_its_grasp_gentle_in_closed_loop(valve):
+    """The reacting person turns the valve by teleoperation (nominal scene, seed 2479739405193902315
+    of session 5's evaluation; old code: a 6.6 N·m torque step at a clutch press, the grasp refused
+    40 times and closed at 0.099 m/s): torque steps ≤ 5 N·m per tick outside 50 ms of a grasp or
+    release, stiffness changes ≤ 5 % per tick, the grasp closes at ≤ 0.02 m/s, never refused."""
+    m = run_trial(valve, "teleop", 2479739405193902315, condition="nominal").metrics
+    assert m["success"], m
+    assert m["max_torque_step"] <= 5.0, m
+    assert m["max_stiffness_change"] <= 0.05, m
+    assert m["grasp_speed"] <= 0.02, m
+    assert m["grasp_refusals"] == 0, m
