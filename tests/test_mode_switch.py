@@ -21,7 +21,9 @@ from teleassist.sim import World, run
 pytestmark = pytest.mark.slow
 
 
-def _teleop_then_shared(seed: int, t_switch: float, duration: float):
+def _teleop_then_shared(seed: int, t_switch: float, duration: float, after_release: bool = False):
+    """Teleop until ``t_switch`` [s] (and, with ``after_release``, until the person has let go of
+    the handle it held: when that is depends on the closed loop), then shared with nobody."""
     task = load_task("valve_turn")
     robot = load_robot(task.robot)
     rng = np.random.default_rng(seed)
@@ -34,10 +36,12 @@ def _teleop_then_shared(seed: int, t_switch: float, duration: float):
 
     class PersonThenNobody:
         def command(self, t, observation):
-            if t < t_switch:
+            if assistant.mode == "teleop" and observation.grasped["right"] is not None:
+                seen["gripped"] = True
+            if t < t_switch or (after_release and assistant.mode == "teleop" and not (seen.get("gripped") and observation.grasped["right"] is None)):
                 return person.command(t, observation)
             if assistant.mode == "teleop":
-                seen.update(phase_before=assistant.phase, angle=observation.objects["valve"].angle, held=observation.grasped["right"] is not None)
+                seen.update(t=t, phase_before=assistant.phase, angle=observation.objects["valve"].angle, held=observation.grasped["right"] is not None)
                 assistant.set_mode("shared")
                 seen["phase_after"] = assistant.phase
             return None
@@ -65,10 +69,11 @@ def test_switched_to_shared_mid_turn_the_assistant_turns_on_without_letting_go()
 
 
 def test_switched_to_shared_after_the_persons_release_the_assistant_does_not_start_again():
-    task, scene, log, assistant, seen = _teleop_then_shared(seed=4, t_switch=7.0, duration=9.0)
+    task, scene, log, assistant, seen = _teleop_then_shared(seed=4, t_switch=5.0, duration=11.0, after_release=True)
     assert not seen["held"] and math.degrees(seen["angle"]) > 60.0  # the person turned it and let go
+    assert seen["t"] <= 9.0  # and 2 s of shared mode follow
     assert seen["phase_after"] >= assistant.gripper.changes[-1]  # the retract, not the rest pose at the start
-    after = log["t"] >= 7.0
+    after = log["t"] >= seen["t"]
     right = log.header["hands"].index("right")
     assert not log["grasped"][after][:, right].any()  # no second grasp
     assert np.degrees(np.ptp(log["valve_angle"][after])) < 1.0  # the valve is left as the person left it

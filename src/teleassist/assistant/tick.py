@@ -129,6 +129,7 @@ class Assistant:
         self.D = 3 * self.H
         self._floating = bool(getattr(robot, "floating_base", False))
         self.limit_forces = True  # put the wrist forces into the QP's joint-limit bounds
+        self.grasp_retry = 0.2  # [s] teleop: a close that did not take is tried again after this
         if getattr(robot, "floating_base", False):
             # whole body on its feet: the floating-base QP with contact wrenches (same interface)
             from ..robot.wholebody import WholeBodyQP
@@ -248,6 +249,7 @@ class Assistant:
         self._replan_time = 0.0
         self._P_op: np.ndarray | None = None  # low-passed operator precision Σ_op⁻¹
         self._last_grasp: dict[str, bool] = {}
+        self._grasp_retry_at: dict[str, float] = {}  # [s] teleop: the next close attempt of a hand
         self._last_x: np.ndarray | None = None  # the hands' measured positions at the last tick [m]
         self._changes_made = 0  # the task's gripper changes the executed gripper made (relocalise)
         self._orientation_scale = np.ones(len(self.hands))  # of the orientation law (held_orientation_gain)
@@ -672,13 +674,23 @@ class Assistant:
     # -- fast rate --------------------------------------------------------------------------------
 
     def step(
-        self, t: float, q: np.ndarray, v: np.ndarray, command: Any = None, wrist_forces: Mapping[str, np.ndarray] | None = None
+        self,
+        t: float,
+        q: np.ndarray,
+        v: np.ndarray,
+        command: Any = None,
+        wrist_forces: Mapping[str, np.ndarray] | None = None,
+        holding: Mapping[str, bool] | None = None,
     ) -> AssistantOutput:
         """One control tick at time ``t`` [s] from the measured (q, q̇) and the operator's command.
 
         ``wrist_forces``: hand name → (3,) force [N, world] that the held object exerts on the
         hand (the wrist force/torque sensor), for the load feed-forward
         (:class:`~teleassist.assistant.loads.LoadCompensation`).
+
+        ``holding``: hand name → the gripper reports it holds an object (``None``: no report; the
+        last request is taken for the state). Teleop reads it to tell a close that took from one
+        that did not (an attempt, tried again after ``grasp_retry``).
         """
         from ..robot import HandTarget
 
@@ -822,9 +834,17 @@ class Assistant:
                 # link down: keep the gripper as the operator last left it. The operator's close is
                 # carried out on hands at rest (≤ grasp_speed, as the model's own and shared mode's):
                 # held until they are, not sent to the gripper at every tick while the hand still
-                # travels (closing at up to the gripper's own 0.1 m/s, after up to 110 refusals)
-                req = op_grasp.get(h, False) if u_op is not None else self._last_grasp.get(h, False)
-                grasp[h] = bool(req) and (slow or self._last_grasp.get(h, False))
+                # travels (closing at up to the gripper's own 0.1 m/s, after up to 110 refusals).
+                # A close that did not take (the gripper reports it holds nothing: the hand was
+                # not at the handle) is one attempt; the next waits grasp_retry [s], the time a
+                # gripper takes to close on nothing and open again, and a hand at rest again
+                req = bool(op_grasp.get(h, False) if u_op is not None else self._last_grasp.get(h, False))
+                held = holding.get(h, False) if holding is not None else self._last_grasp.get(h, False)
+                if req and not held:
+                    req = slow and t >= self._grasp_retry_at.get(h, -math.inf)
+                    if req:
+                        self._grasp_retry_at[h] = t + self.grasp_retry
+                grasp[h] = req
             else:
                 # shared: close when either asks (the world checks the hand is at the handle),
                 # the operator's request on a hand at rest (held until it is); open only when

@@ -54,7 +54,8 @@ class AssistantController:
         if self.observer is not None:
             self.observer(observation)
         forces = {h: observation.constraint_force[i] for i, h in enumerate(observation.hand_names)}
-        out = self.assistant.step(t, observation.q, observation.v, command, wrist_forces=forces)
+        holding = {h: observation.grasped.get(h) is not None for h in observation.hand_names}  # the gripper's report
+        out = self.assistant.step(t, observation.q, observation.v, command, wrist_forces=forces, holding=holding)
         return ControlOutput(out.tau, out.grasp, out.internals)
 
 
