@@ -43,7 +43,7 @@ def console(tmp_path_factory):
 
     out = tmp_path_factory.mktemp("console")
     session = ConsoleSession("valve_turn", mode="shared", seed=0, out=out, duration=60.0)
-    server = ConsoleServer(session, port=0, mesh_cell=0.01)  # software rendering: half the triangles
+    server = ConsoleServer(session, port=0)  # a software-rendering page asks for the lighter robot itself
     url = server.start()
     try:
         yield chromium, sync_api, session, server, url
@@ -71,6 +71,7 @@ def _wait_sim(page, predicate, sim_timeout: float, wall_timeout: float = 240.0) 
 
 def test_the_console_page_drives_the_robot(console):
     chromium, sync_api, session, server, url = console
+    load0 = os.getloadavg()[0]
     with sync_api.sync_playwright() as p:
         browser = p.chromium.launch(executable_path=chromium, headless=True, args=ARGS)
         try:
@@ -160,7 +161,7 @@ def test_the_console_page_drives_the_robot(console):
         f"\nconsole: key press -> first torque using it: median {np.median(lat):.1f} ms (n = {len(lat)}, max {np.max(lat):.1f}; "
         f"of which message arrival -> torque {np.median(server_lat):.1f} ms); "
         f"page: {rendered:.1f} frames rendered/s, {states:.1f} states/s while the loop ran "
-        f"({r['rt_factor']:.2f}x real time)"
+        f"({r['rt_factor']:.2f}x real time); load average {load0:.2f} -> {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores"
     )
     summary = session.trials[0]
     assert summary["end"] == "reset" and summary["seed"] == 0

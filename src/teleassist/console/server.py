@@ -20,6 +20,7 @@ The link is *up* while the controlling page is connected and has sent something 
 from __future__ import annotations
 
 import asyncio
+import base64
 import ipaddress
 import json
 import os
@@ -48,8 +49,8 @@ def is_loopback(host: str) -> bool:
 
 
 class _Client:
-    def __init__(self, ws, role: str) -> None:
-        self.ws, self.role = ws, role
+    def __init__(self, ws, role: str, lite: bool = False) -> None:
+        self.ws, self.role, self.lite = ws, role, lite
         self.scene_sent = -1
         self.robot_sent = False
         self.tokens, self.refill = 100.0, time.monotonic()
@@ -68,8 +69,12 @@ class ConsoleServer:
         link_timeout: [s] silence after which the controlling page's link is down.
         max_rate: [messages/s] per client; beyond it messages are dropped as ``flood``.
         mesh_cell: [m] > 0 sends the robot's meshes vertex-clustered into cubes of that side
-            (:func:`teleassist.console.view.decimate`; 1 cm halves Talos's triangles, for a page
-            that renders in software); 0 sends them whole.
+            (:func:`teleassist.console.view.decimate`; 1 cm halves Talos's triangles); 0 sends them
+            whole.
+        lite_cell: [m] the same for a page that renders in software (it says so when it connects,
+            ``/ws?view=lite``): 5 cm leaves Talos ~10 000 triangles, which headless Chromium's
+            SwiftShader draws at the loop's frame rate (77 000 at 1 cm: 6 frames/s, and the page's
+            main thread then held key presses back ~55 ms; ``benchmarks/console_page.py``).
     """
 
     def __init__(
@@ -81,6 +86,7 @@ class ConsoleServer:
         link_timeout: float = 1.0,
         max_rate: float = 200.0,
         mesh_cell: float = 0.0,
+        lite_cell: float = 0.05,
     ) -> None:
         if not is_loopback(host) and not allow_remote:
             raise InputError(f"--host: {host} is not a loopback address; the console drives a robot: pass --allow-remote to listen on it")
@@ -94,6 +100,8 @@ class ConsoleServer:
         self._link = False
         self._view: SceneView | None = None
         self._robot_blobs, self._robot_body = robot_commands(session.robot, mesh_cell)
+        self.lite_cell = float(lite_cell)
+        self._lite_blobs: list[bytes] | None = None  # built when a software-rendering page first connects
         self._page = resources.files("teleassist.console").joinpath("page.html").read_bytes()
         from meshcat.servers.zmqserver import VIEWER_ROOT
 
@@ -172,7 +180,8 @@ class ConsoleServer:
 
     async def _handler(self, ws) -> None:
         role = "control" if self.controller is None else "watch"
-        client = _Client(ws, role)
+        path = getattr(getattr(ws, "request", None), "path", "") or ""
+        client = _Client(ws, role, lite="view=lite" in path.partition("?")[2].split("&"))
         self.clients.append(client)
         if role == "control":
             self.controller = client
@@ -227,7 +236,12 @@ class ConsoleServer:
     async def _send_scene(self, client: _Client) -> None:
         view = self._view
         if not client.robot_sent:
-            for blob in self._robot_blobs:
+            blobs = self._robot_blobs
+            if client.lite and self.lite_cell > 0:
+                if self._lite_blobs is None:
+                    self._lite_blobs = robot_commands(self.session.robot, self.lite_cell)[0]
+                blobs = self._lite_blobs
+            for blob in blobs:
                 await client.ws.send(blob)
             client.robot_sent = True
         await client.ws.send(json.dumps({"type": "scene_begin", "scene": view.scene_id}))
@@ -241,8 +255,12 @@ class ConsoleServer:
 
     async def _broadcast(self) -> None:
         period = 1.0 / self.session.view_rate
+        deadline = time.monotonic()
+        last = None
         while True:
-            await asyncio.sleep(period)
+            # at fixed deadlines (a sleep of one period after the work sent ~27 of 50 frames/s)
+            deadline = max(deadline + period, time.monotonic() - period)
+            await asyncio.sleep(max(0.0, deadline - time.monotonic()))
             s = self.session
             snap, trial = s.snapshot, s.trial
             if s.error is not None:
@@ -257,7 +275,11 @@ class ConsoleServer:
                 view.scene_id = trial.scene_id
                 self._view = view
             view = self._view
-            tf = view.frame(snap)
+            key = (id(snap), len(s.acks), sum(s.rejected.values()), len(s.trials), len(self.clients))
+            if key == last:
+                continue  # nothing new since the last frame (the loop has not published)
+            last = key
+            tf = base64.b64encode(view.frame(snap).tobytes()).decode("ascii")
             acks = []
             while s.acks:
                 acks.append(s.acks.popleft())

@@ -4,8 +4,8 @@ The page runs meshcat's own viewer (three.js, from the ``meshcat`` package's bun
 sent once per client (robot) and once per trial (objects and overlays) as meshcat's wire format
 (msgpack commands, recorded without a meshcat server by
 :class:`teleassist.viz.replay.RecordingWindow`, as the static replay does). Then each frame is one
-JSON message with a 4×4 matrix per moving node (column-major, three.js's ``Matrix4.fromArray``),
-in the order of :attr:`SceneView.nodes`:
+JSON message with a 4×4 matrix per moving node (column-major, three.js's ``Matrix4.fromArray``;
+little-endian float32, base64), in the order of :attr:`SceneView.nodes`:
 
 - every visual geometry of the robot and of the objects (``oMg`` with the mesh scale: Talos's
   right-side meshes are mirrored),
@@ -61,8 +61,9 @@ def decimate(vertices: np.ndarray, faces: np.ndarray, cell: float) -> tuple[np.n
 
 
 def robot_commands(robot: Any, cell: float = 0.0) -> tuple[list[bytes], Body]:
-    """The robot's meshes under ``/meshcat/robot`` (vertex-clustered into ``cell`` [m] cubes; 0 keeps
-    them whole) and the grid at its feet (sent once per client)."""
+    """The robot's meshes under ``/meshcat/robot`` (vertex-clustered into ``cell`` [m] cubes, or a
+    tenth of a mesh's size where that is smaller; 0 keeps them whole) and the grid at its feet
+    (sent once per client)."""
     import meshcat
     import meshcat.geometry as mg
 
@@ -76,7 +77,9 @@ def robot_commands(robot: Any, cell: float = 0.0) -> tuple[list[bytes], Body]:
         for g in body.geometry_model.geometryObjects:
             mesh = _indexed_mesh(g) if g.meshPath and os.path.isfile(g.meshPath) else None
             if mesh is not None and len(mesh.faces) > 200:
-                vertices, faces = decimate(mesh.vertices, mesh.faces, cell)
+                # a small part (a finger) keeps its shape: cubes of at most a tenth of its size
+                size = float(np.linalg.norm(np.ptp(np.asarray(mesh.vertices, float), axis=0)))
+                vertices, faces = decimate(mesh.vertices, mesh.faces, min(cell, max(0.1 * size, 1e-3)))
                 vis[f"robot/visuals/{g.name}"].set_object(mg.TriangularMeshGeometry(vertices, faces), _material(g))
     from ..viz.replay import ReplayScene
 
@@ -86,11 +89,11 @@ def robot_commands(robot: Any, cell: float = 0.0) -> tuple[list[bytes], Body]:
     return _blobs(window), body
 
 
-def _matrix(R: np.ndarray, p: np.ndarray, scale=(1.0, 1.0, 1.0)) -> list[float]:
+def _matrix(R: np.ndarray, p: np.ndarray, scale=(1.0, 1.0, 1.0)) -> np.ndarray:
     T = np.eye(4)
     T[:3, :3] = R * np.asarray(scale, float)[None, :]
     T[:3, 3] = p
-    return T.T.ravel().round(5).tolist()  # column-major
+    return T.T.ravel()  # column-major
 
 
 _SCALES: dict[int, np.ndarray] = {}
@@ -150,29 +153,30 @@ class SceneView:
         self.nodes += self.target_nodes + [f"/meshcat/scene/stiffness/{h}" for h in self.hands]
 
     @staticmethod
-    def _placements(body: Body, data, geometry_data, q: np.ndarray) -> list[float]:
+    def _placements(body: Body, data, geometry_data, q: np.ndarray) -> np.ndarray:
         pin.updateGeometryPlacements(body.model, data, body.geometry_model, geometry_data, np.asarray(q, float))
         T = np.array([placement.homogeneous for placement in geometry_data.oMg])  # (G, 4, 4)
         T[:, :3, :3] *= body_scales(body)[:, None, :]
-        return T.transpose(0, 2, 1).reshape(-1).round(5).tolist()  # column-major per node
+        return T.transpose(0, 2, 1).reshape(-1)  # column-major per node
 
-    def frame(self, snapshot) -> list[float]:
-        """The flat list of 16 numbers per node of :attr:`nodes` for ``snapshot``
-        (a :class:`~teleassist.console.session.Snapshot`)."""
-        tf = self._placements(self.robot_body, self.robot_data, self.robot_geometry_data, snapshot.q)
+    def frame(self, snapshot) -> np.ndarray:
+        """16 numbers per node of :attr:`nodes` for ``snapshot`` (a
+        :class:`~teleassist.console.session.Snapshot`), flat, float32 (sent as its bytes, base64:
+        a JSON list of them cost the server ~1 ms of the GIL a frame)."""
+        tf = [self._placements(self.robot_body, self.robot_data, self.robot_geometry_data, snapshot.q)]
         for (body, data, geometry_data), q in zip(self.objects, snapshot.objects_q):
-            tf += self._placements(body, data, geometry_data, q)
+            tf.append(self._placements(body, data, geometry_data, q))
         for i in range(len(self.hands)):
             p = snapshot.target[i] if snapshot.target is not None else snapshot.hand_pos[i]
-            tf += _matrix(np.eye(3), p)
+            tf.append(_matrix(np.eye(3), p))
         for i in range(len(self.hands)):
             K = snapshot.stiffness[i]
             if np.all(np.isfinite(K)):
                 R, axes = stiffness_ellipsoid(K)
             else:
                 R, axes = np.eye(3), np.full(3, 1e-3)
-            tf += _matrix(R, snapshot.hand_pos[i], axes)
-        return tf
+            tf.append(_matrix(R, snapshot.hand_pos[i], axes))
+        return np.concatenate(tf).astype("<f4")
 
     def camera(self, hand_pos: np.ndarray) -> str:
         """The camera (position and orbit target [m], world, z up) as JSON: in front of the robot
