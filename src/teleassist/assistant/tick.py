@@ -255,6 +255,9 @@ class Assistant:
         self._last_grasp: dict[str, bool] = {}
         self._last_x: np.ndarray | None = None  # the hands' measured positions at the last tick [m]
         self._changes_made = 0  # the task's gripper changes the executed gripper made (relocalise)
+        self._mode_switched = False  # set_mode was called since the last tick (_mode_fade)
+        self._mode_bump: tuple | None = None  # (jump [m/s²], ticks left, ticks)
+        self._u_executed: np.ndarray | None = None  # the hands' command of the last tick [m/s²]
         self._orientation_scale = np.ones(len(self.hands))  # of the orientation law (held_orientation_gain)
         self._option_waited = 0.0  # [s] waited where the options part (option_hold)
         self.loads.reset()
@@ -268,6 +271,9 @@ class Assistant:
         if mode not in MODES:
             raise InputError(f"mode: expected one of {MODES}, got {mode!r}")
         leaving_teleop = self.mode == "teleop" and mode != "teleop"
+        if mode != self.mode:
+            self._mode_switched = True  # the command's jump is faded out (_mode_fade)
+            self._had_input, self._last_u, self._bump = False, None, None  # shared's own fade: from now on
         self.mode = mode
         if leaving_teleop and self._last_x is not None and self.frames is not None:
             self.relocalise()
@@ -531,6 +537,24 @@ class Assistant:
         objecting = op_grasp is not None and self.disagreement.cusum > 0.0
         self._release_held = not consent and (t - self._release_since < s.release_window or objecting)
         return None if self._release_held else wanted
+
+    def _mode_fade(self, u: np.ndarray) -> np.ndarray:
+        """A mode switch (:meth:`set_mode`) changes the command in one tick: teleop's spring to the
+        operator's (or to the held pose), the shared or autonomous plan's, from where the phase was
+        re-localised (a 108-139 N peak on the grasped handle, valve_turn teleop -> shared mid-turn,
+        root seed 7). The jump ``u_last − u`` is added back and faded out linearly over the
+        arbiter's clutch ramp time (0.1 s), as for the end of the operator's input. [m/s²]"""
+        if self._mode_switched:
+            self._mode_switched = False
+            if self._u_executed is not None:
+                n = max(1, int(round(self.arbiter.clutch_ramp_time / self.control_dt)))
+                self._mode_bump = (self._u_executed - u, n, n)
+        if self._mode_bump is not None:
+            jump, left, n = self._mode_bump
+            u = u + jump * (left / n)
+            self._mode_bump = (jump, left - 1, n) if left > 1 else None
+        self._u_executed = u.copy()
+        return u
 
     def _bumpless(self, u: np.ndarray, has_input: bool) -> np.ndarray:
         """Shared mode: when the operator's input ends (clutch released, link down) its share of the
@@ -857,6 +881,7 @@ class Assistant:
         self._last_grasp = grasp
         self._last_x = x.copy()
 
+        u = self._mode_fade(u)
         u = self._limit_push(u, wrist_forces)
         targets = {}
         for i, h in enumerate(self.hands):
