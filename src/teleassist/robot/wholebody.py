@@ -9,6 +9,7 @@ free-flyer root (nv = 6 + n_a) and the feet in contact with flat ground, over x 
              + w_b ‖J_b,ω q̈ + J̇_b,ω q̇ − ω̇_des‖²                 base (pelvis) kept upright
              + w_p ‖q̈_a − q̈_p‖²                                  posture of the actuated joints
              + ε ‖q̈‖² + ε_f ‖f‖²                                 regularization
+             + w_Δτ ‖M_a q̈ + h_a − J_c,aᵀ f − τ⁻‖²               torque rate (τ⁻ the last command)
     subject to M_u q̈ + h_u = J_c,uᵀ f                            floating-base rows (unactuated, 6)
                J_c q̈ + J̇_c q̇ = −K_p e_c − K_d J_c q̇              feet do not move (6 per foot, Baumgarte)
                τ_lo ≤ M_a q̈ + h_a − J_c,aᵀ f ≤ τ_hi              torque limits, τ = S(M q̈ + h − J_cᵀ f)
@@ -29,6 +30,14 @@ free-flyer root (nv = 6 + n_a) and the feet in contact with flat ground, over x 
   LOCAL_WORLD_ALIGNED.
 * A foot out of contact follows a 6-D pose task (``set_foot_target``; by default it is held where it
   stood when its contact was removed), in the same weighted sum.
+* Torque rate: w_Δτ (``torque_rate_weight`` [1/(N·m)²]) pulls τ towards the previous step's command
+  τ⁻. Without it the QP's optimum moves with an active set: once the feet's yaw torque |τ_z| reaches
+  μ_z f_z (the torso turning, the hands on the valve), the remaining yaw moment is made by an
+  internal couple, opposite f_x of up to 100 N on the two soles, built at ~15 N per step, which steps
+  the hip and knee torques by 10–14 N·m per step (Talos, valve and box, autonomous and shared). The
+  cost of such a couple is ε_f ‖f‖² alone (≈ 0.01 for 100 N), nothing against the tasks; w_Δτ = 0.01
+  makes a 5 N·m step cost as much as a 0.5 m/s² hand-acceleration error, so the change is spread
+  over a few ms. 0 turns it off (the earlier behaviour).
 * Adding/removing a contact is ramped: :meth:`WholeBodyQP.remove_contact` lowers s (thus the largest
   normal force, and the smallest) linearly to 0 over ``duration`` [s] and then drops the contact's
   rows; :meth:`add_contact` enters it with s rising from 0, so the force never jumps.
@@ -290,6 +299,7 @@ class WholeBodyQP:
         "fallback_damping": 2.0,  # joint damping of the safe command, per unit of tau_max [s/rad]
         "torque_rows_hold": 50,  # steps the torque rows stay in the QP after a torque came within 1 % of its limit
         "lazy_torque_rows": 1.0,  # 1: solve without the torque rows first (see step); 0: always with them
+        "torque_rate_weight": 2e-2,  # w_Δτ [1/(N·m)²] on ‖τ − τ⁻‖² (see the module docstring); 0: off
     }
 
     def __init__(self, robot: Robot, solver: str = "daqp", *, feet: tuple[FootContact, ...] | None = None,
@@ -365,6 +375,7 @@ class WholeBodyQP:
         self._proj = np.zeros((self.nv, self.nv))  # A_nᵀ(A_nA_nᵀ + λ²I)⁻¹A_n = I − N, cached
         self._proj_key, self._proj_age = None, 0
         self._tau = np.zeros(self.nv)
+        self._tau_prev: np.ndarray | None = None  # τ⁻ (n_a,) [N·m], the last step's command (torque rate term)
         self._fz = np.zeros((2, len(self.feet)))  # normal-force bounds of the active feet (ramped)
         self._inv_tau_max_a = 1.0 / self.tau_max_a
         nh = len(robot.hands)
@@ -593,6 +604,21 @@ class WholeBodyQP:
                                   {"terms": t1 - t0}, t0, time.perf_counter(), {"active": active, "com_ref": com_ref})
         if refresh:
             self._proj_key, self._proj_age = rows_key, 0
+        w_dtau = s["torque_rate_weight"]
+        if w_dtau > 0 and self._tau_prev is not None:  # + w_Δτ ‖B x + h_a − τ⁻‖², B = [M_a, −J_c,aᵀ]
+            n = ws["n"]
+            B = ws.setdefault("B", np.empty((self.na, n)))
+            B[:, :nv] = T.M[6:]
+            B[:, nv:] = -Jc[:, 6:].T
+            BtB = w_dtau * (B.T @ B)
+            P[:nv, :nv] += BtB[:nv, :nv]
+            P[:nv, nv:] = BtB[:nv, nv:]
+            P[nv:, :nv] = BtB[nv:, :nv]
+            P[nv:, nv:] = BtB[nv:, nv:]
+            P.flat[nv * (n + 1) :: n + 1] += s["force_regularization"]
+            c = ws["c"]
+            c[nv:] = 0.0  # the kernel writes c[:nv] only
+            c += w_dtau * (B.T @ (T.h[6:] - self._tau_prev))
         if nc and s["contact_stiffness"] > 0:  # Baumgarte position term (off by default)
             n = ws["n"]
             for j, (k, f, ramp) in enumerate(active):
@@ -647,6 +673,7 @@ class WholeBodyQP:
             name = active[j][1].name
             wrenches[name] = W[j]
             cop[name] = np.array([-w[4] / w[2], w[3] / w[2]]) if w[2] > 1e-9 else np.full(2, np.nan)
+        self._tau_prev = tau[6:].copy()
         t4 = time.perf_counter()
         timings["checks"] = t4 - t3
         timings["total"] = t4 - t0
@@ -767,6 +794,7 @@ class WholeBodyQP:
                 qdd = sol[:nv]
         except np.linalg.LinAlgError:
             pass  # qdd stays 0: reported, the torque is what matters
+        self._tau_prev = tau[6:].copy()
         t4 = time.perf_counter()
         timings["checks"] = t4 - t3
         timings["total"] = t4 - t0
