@@ -52,6 +52,8 @@ class OperatorInput:
     engaged: bool = False
     rest: float = 0.0
     velocity: np.ndarray | None = None  # (D,) [m/s] the device's commanded velocity (goal inference)
+    # per hand, the commanded orientation (3, 3) in the world (after indexing), or None (none given)
+    rotation: tuple | None = None
 
 
 NONE = OperatorInput()
@@ -152,19 +154,31 @@ class OperatorReader:
         self.device = np.zeros((H, 3))  # device coordinates [m] (rate hands: integrated velocity)
         self.device_anchor = np.zeros((H, 3))  # device at clutch press
         self.hand_anchor = np.zeros((H, 3))  # hand at clutch press (the index)
+        # orientation index: the device's and the hand's orientations when the device's first
+        # orientation after a clutch press arrived (None: not yet)
+        self.device_rot_anchor: list = [None] * H
+        self.hand_rot_anchor: list = [None] * H
         self._rest_centre: np.ndarray | None = None
         self._still = 0.0
         self.rest = 0.0
         self.target: np.ndarray | None = None  # last commanded positions (D,) [m]
 
     def read(
-        self, command: Any, zeta: np.ndarray, K_op: np.ndarray, D_op: np.ndarray, operator_variance: float
+        self,
+        command: Any,
+        zeta: np.ndarray,
+        K_op: np.ndarray,
+        D_op: np.ndarray,
+        operator_variance: float,
+        hand_rotations: Sequence[np.ndarray] | None = None,
     ) -> OperatorInput:
         """(u_op, Σ_op, grasp flags, link/clutch state) from this tick's command (``None``: link down).
 
         ``zeta`` = [x; ẋ] (2D,) the measured hand state [m, m/s]. A hand the command does not drive
         is held where it is. A link that comes back counts as a new clutch press (the index is set
-        again, so nothing jumps).
+        again, so nothing jumps). ``hand_rotations``: the hands' measured orientations (H × (3, 3),
+        world), needed to index an ``"indexed"`` hand's orientation; the commanded orientations are
+        in ``rotation`` of the result (:meth:`_rotations`).
         """
         if command is None or not getattr(command, "hands", None):
             self.engaged = False
@@ -222,7 +236,33 @@ class OperatorReader:
                 Sigma = Sigma + K_op @ C @ K_op.T
         Sigma = Sigma * (1.0 + (self.rest_gain - 1.0) * self.rest)
         self.target = p.copy()
-        return OperatorInput(u_op, Sigma, p.copy(), grasp, True, True, self.rest, v.copy())
+        rotation = self._rotations(command, press, hand_rotations)
+        return OperatorInput(u_op, Sigma, p.copy(), grasp, True, True, self.rest, v.copy(), rotation)
+
+    def _rotations(self, command: Any, press: bool, hand_rotations: Sequence[np.ndarray] | None) -> tuple | None:
+        """Per hand, the orientation (3, 3) the command asks for, or None (no rotation given, rate
+        mode, or an indexed hand whose measured orientation is unknown): ``"absolute"``: the
+        device's; ``"indexed"``: the hand's orientation at the first orientation after the press,
+        turned by the device's rotation since then, in world axes, ``R_dev R_dev,0ᵀ R_hand,0``."""
+        out = []
+        for i, h in enumerate(self.hands):
+            hc = command.hands.get(h)
+            R = None if hc is None else getattr(hc, "rotation", None)
+            mode = "absolute" if hc is None else getattr(hc, "mode", "absolute")
+            if press or R is None:
+                self.device_rot_anchor[i] = self.hand_rot_anchor[i] = None
+            if R is None or mode == "rate":
+                out.append(None)
+            elif mode == "absolute":
+                out.append(np.asarray(R, float))
+            elif hand_rotations is None:
+                out.append(None)
+            else:
+                if self.device_rot_anchor[i] is None:
+                    self.device_rot_anchor[i] = np.asarray(R, float).copy()
+                    self.hand_rot_anchor[i] = np.asarray(hand_rotations[i], float).copy()
+                out.append(np.asarray(R, float) @ self.device_rot_anchor[i].T @ self.hand_rot_anchor[i])
+        return None if all(r is None for r in out) else tuple(out)
 
     def _update_rest(self, press: bool) -> None:
         """Rest level ρ from the device's stillness (its own coordinates, not the target)."""

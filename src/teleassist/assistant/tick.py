@@ -77,7 +77,10 @@ class Assistant:
         control_dt: inner-loop period [s].
         solver: QP solver name for :class:`teleassist.robot.QPInverseDynamics` (default: its own).
         orientation_stiffness [N·m/rad per unit inertia], orientation_damping: the hands'
-            orientation law (each hand held at the default posture's orientation).
+            orientation law (each hand held at the default posture's orientation, or at the
+            operator's commanded orientation, see below).
+        max_angular_speed: [rad/s] the orientation target moves towards the commanded one at most
+            this fast (a device's orientation that jumps, or a clutch press, is no torque step).
         planner_worker: where plans are made: ``"sync"`` (in the tick, handed over
             ``planner_latency`` [s] after the request: reproducible, the simulator's default with
             latency 0, i.e. the plan used in the tick that asks for it), ``"thread"`` or
@@ -94,6 +97,13 @@ class Assistant:
     (shared: the model alone, authority 0; teleop: the hand holds the pose where the clutch was
     released); a device at rest is a weak vote in shared mode (see
     :mod:`teleassist.assistant.operator_input`).
+
+    Orientation: the learned model is about hand positions only, so it has no say on the hands'
+    orientation (an infinitely wide model Gaussian there: the product is the operator's). A hand
+    whose command carries a ``rotation`` (engaged, teleop or shared) turns to it; without one, and
+    in autonomous mode, it turns back to the default posture's orientation (shared: the model
+    carries on; teleop: it keeps the last commanded one, as it holds its position). The target moves
+    at most ``max_angular_speed``; the QP keeps the wrist within its joint limits.
     """
 
     def __init__(
@@ -111,6 +121,7 @@ class Assistant:
         blas_threads: int | None = 1,
         warm_up: bool = True,
         device: Mapping[str, Any] | None = None,
+        max_angular_speed: float = 2.0,
     ) -> None:
         from ..robot import QPInverseDynamics
 
@@ -155,6 +166,9 @@ class Assistant:
         self._handover = None
         self.reader = OperatorReader(model.hands, self.control_dt, reindex=mode == "shared", **dict(device or {}))
         self.orientation_gains = (float(orientation_stiffness), float(orientation_damping))
+        if not (math.isfinite(float(max_angular_speed)) and float(max_angular_speed) > 0):
+            raise InputError(f"max_angular_speed: expected a finite number > 0 rad/s, got {max_angular_speed!r}")
+        self.max_angular_speed = float(max_angular_speed)
         self.operator_trust_time = 0.05  # [s] low-pass of Σ_op⁻¹
         self._trust_alpha = min(1.0, self.control_dt / self.operator_trust_time)
         self.loads = LoadCompensation(robot, self.hands, model.load_compensation, self.control_dt)
@@ -227,6 +241,9 @@ class Assistant:
         self.arbiter = AuthorityArbiter(self.mode, self.control_dt, self.model.ramp_time)
         self.last_op_position: np.ndarray | None = None
         self.reader.reset()
+        # the hands' orientation targets (3, 3) (the default posture's until an operator turns them)
+        self.rotation_target = [R.copy() for R in self.rotation_ref]
+        self._rotation_at_ref = [True] * self.H
         self.gripper = ModelGripper(self.model)
         self.disagreement = Disagreement(self.D, self.control_dt)
         # the model yielded to the operator with the object held: until the release, the phase
@@ -602,6 +619,44 @@ class Assistant:
 
     # -- fast rate --------------------------------------------------------------------------------
 
+    def _rotation_quaternions(self) -> np.ndarray:
+        """(H, 4) the orientation targets as quaternions (x, y, z, w); the default ones cached."""
+        if getattr(self, "_ref_quaternions", None) is None:
+            self._ref_quaternions = np.stack([pin.Quaternion(R).coeffs() for R in self.rotation_ref])
+        out = self._ref_quaternions.copy()
+        for i in range(self.H):
+            if not self._rotation_at_ref[i]:
+                out[i] = pin.Quaternion(self.rotation_target[i]).coeffs()
+        return out
+
+    def _turn_hands(self, op) -> None:
+        """Move each hand's orientation target towards its goal by at most ``max_angular_speed``
+        × dt along the geodesic: the operator's commanded orientation when the operator is engaged
+        and gives one (teleop, shared), else the default posture's (shared, autonomous) or the last
+        target (teleop: the hand holds)."""
+        step = self.max_angular_speed * self.control_dt
+        for i in range(self.H):
+            R_op = None
+            if self.mode != "autonomous" and op.engaged and op.u is not None and op.rotation is not None:
+                R_op = op.rotation[i]
+            if R_op is None:
+                if self.mode == "teleop" or self._rotation_at_ref[i]:
+                    continue  # holds (teleop) / already at the default orientation
+                R_goal = self.rotation_ref[i]
+            else:
+                R_goal = R_op
+            R = self.rotation_target[i]
+            w = pin.log3(R.T @ R_goal)
+            angle = float(np.linalg.norm(w))
+            if not math.isfinite(angle):
+                continue  # never turn towards a non-rotation
+            if angle <= step:
+                self.rotation_target[i] = np.array(R_goal, dtype=float)
+                self._rotation_at_ref[i] = R_op is None
+            else:
+                self.rotation_target[i] = R @ pin.exp3(w * (step / angle))
+                self._rotation_at_ref[i] = False
+
     def step(
         self, t: float, q: np.ndarray, v: np.ndarray, command: Any = None, wrist_forces: Mapping[str, np.ndarray] | None = None
     ) -> AssistantOutput:
@@ -648,7 +703,9 @@ class Assistant:
         e_I, m2_hold = self.gripper.pull(x, self.phase, means, precisions, self.control_dt, hand_speed, not yielding, velocity=xd)
         if self.mode == "shared" and self.model.yield_to_operator:
             e_I = self._pull_fade(e_I)
-        op = self.reader.read(command, zeta, self.K_op, self.D_op, self.model.operator_variance)
+        hand_rotations = [self.data.oMf[h.tool_frame_id].rotation for h in self.hands]
+        op = self.reader.read(command, zeta, self.K_op, self.D_op, self.model.operator_variance, hand_rotations)
+        self._turn_hands(op)
         u_op, Sigma_op, op_grasp = op.u, op.Sigma, op.grasp
         yield_on = self.mode == "shared" and self.model.yield_to_operator
         if yield_on:
@@ -778,7 +835,7 @@ class Assistant:
             g = float(self._orientation_scale[i])
             targets[h.name] = HandTarget(
                 acceleration=u[3 * i : 3 * i + 3],
-                rotation=self.rotation_ref[i],
+                rotation=self.rotation_target[i],
                 angular_stiffness=g * self.orientation_gains[0],
                 angular_damping=g * self.orientation_gains[1],
             )
@@ -829,6 +886,8 @@ class Assistant:
             "grip_model": np.array(float(model_grip)),
             "qp_ok": np.array(float(result.status == "ok")),
             "load": self.loads.load.copy(),
+            # the hands' orientation targets as unit quaternions (H, 4) in Pinocchio's order x, y, z, w
+            "rotation_target": self._rotation_quaternions(),
             "plan_age": np.array(t - plan.t0),
             "plan_state": np.array(float(state)),
         }

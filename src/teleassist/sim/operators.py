@@ -99,10 +99,12 @@ class HandCommand:
 
     ``position`` (3,) [m], ``velocity`` (3,) [m/s], ``rotation`` (3, 3) or ``None`` (orientation left
     to the controller), ``grasp``: ``True`` close, ``False`` open, ``None`` no request.
-    ``mode``: ``"absolute"`` (``position`` is the desired world position), ``"indexed"`` (``position``
-    is the device's position [m, axes of the world]: the hand is sent to its pose at clutch press plus
-    the device's displacement since then) or ``"rate"`` (``velocity`` [m/s] is integrated into a target
-    from the hand's pose at clutch press; ``position`` is ignored).
+    ``mode``: ``"absolute"`` (``position`` is the desired world position, ``rotation`` the desired
+    world orientation), ``"indexed"`` (``position`` is the device's position [m, axes of the world]:
+    the hand is sent to its pose at clutch press plus the device's displacement since then; likewise
+    ``rotation`` is the device's orientation, and the hand turns by the device's rotation since clutch
+    press, in world axes) or ``"rate"`` (``velocity`` [m/s] is integrated into a target from the
+    hand's pose at clutch press; ``position`` is ignored; no angular rate: ``rotation`` is ignored).
     """
 
     position: np.ndarray = field(default_factory=lambda: np.zeros(3))
@@ -445,6 +447,26 @@ def _is_vec3(x) -> bool:
     return isinstance(x, list) and len(x) == 3 and all(_is_number(v) for v in x)
 
 
+#: a quaternion whose norm is further than this from 1 is refused (``out_of_range``): a device
+#: sends unit quaternions up to round-off; anything else is a wrong field, not an orientation
+QUATERNION_NORM_TOLERANCE = 1e-3
+
+
+def _quaternion_rotation(x) -> np.ndarray | str:
+    """The rotation (3, 3) of a JSON quaternion ``[x, y, z, w]`` (Pinocchio's order), renormalised,
+    or the reason it is refused: ``malformed`` (not four numbers), ``nonfinite``, ``out_of_range``
+    (norm not within :data:`QUATERNION_NORM_TOLERANCE` of 1)."""
+    if not (isinstance(x, list) and len(x) == 4 and all(_is_number(c) for c in x)):
+        return "malformed"
+    qv = np.array(x, dtype=float)
+    if not np.all(np.isfinite(qv)):
+        return "nonfinite"
+    n = float(np.linalg.norm(qv))
+    if abs(n - 1.0) > QUATERNION_NORM_TOLERANCE:
+        return "out_of_range"
+    return pin.Quaternion(qv / n).toRotationMatrix()
+
+
 class UDPOperator(Operator):
     """Commands as JSON lines over UDP from another process.
 
@@ -452,14 +474,17 @@ class UDPOperator(Operator):
     ``command`` call drains the datagrams waiting (a datagram may hold several lines). A line reads::
 
         {"t": 12.5, "seq": 42, "engaged": true, "hands": {"left": {"position": [x, y, z],
-         "velocity": [vx, vy, vz], "grasp": true, "mode": "absolute"}}, "variance": 1e-4}
+         "velocity": [vx, vy, vz], "rotation": [qx, qy, qz, qw], "grasp": true, "mode": "absolute"}},
+         "variance": 1e-4}
 
     ``t`` [s] is the sender's clock, ``seq`` an increasing integer, positions [m] and velocities [m/s]
     in the robot's world frame, ``velocity``/``grasp``/``variance``/``engaged``/``mode`` optional (``variance`` [m²] within
     [``min_variance``, ``max_variance``], default ``variance``; ``engaged`` the clutch, default
     ``true``: ``false`` means no input, not link down; ``mode`` ``"absolute"`` | ``"indexed"`` |
     ``"rate"`` (:class:`HandCommand`), default ``"absolute"``; in rate mode ``position`` may be left
-    out). Rejected, counted by reason in
+    out; ``rotation`` the gripper's orientation as a unit quaternion in Pinocchio's order x, y, z, w,
+    world frame (indexed mode: the device's orientation, applied as a change since clutch press), norm
+    within 1e-3 of 1). Rejected, counted by reason in
     ``.rejected`` and never passed on: ``malformed`` (not JSON, nested or longer than a message is,
     missing/ill-typed fields, unknown hand), ``nonfinite`` (NaN/inf, or an integer too large for a
     double), ``out_of_range`` (a position outside the ``workspace`` box (lo (3,), hi (3,)) [m], a speed
@@ -600,7 +625,12 @@ class UDPOperator(Operator):
             grasp = hm.get("grasp")
             if grasp is not None and not isinstance(grasp, bool):
                 return "malformed"
-            hands[h] = HandCommand(p, v, None, grasp, mode)
+            R = None
+            if "rotation" in hm:
+                R = _quaternion_rotation(hm["rotation"])
+                if isinstance(R, str):
+                    return R
+            hands[h] = HandCommand(p, v, R, grasp, mode)
         offset = arrival - t_msg
         estimate = self._clock_offset(arrival, offset)
         if offset < estimate - self.max_age:
