@@ -44,6 +44,9 @@ from .loads import LoadCompensation
 from .model import TaskModel
 from .operator_input import OperatorReader
 from .options import OptionPosterior
+
+#: [s] after an option switch, the cross-fades into the other option's plans last this long
+OPTION_SWITCH_FADE = 0.2
 from .phase import Phase
 from .planner import Plan, Planner
 from ..threads import pin_blas_threads
@@ -77,7 +80,10 @@ class Assistant:
         control_dt: inner-loop period [s].
         solver: QP solver name for :class:`teleassist.robot.QPInverseDynamics` (default: its own).
         orientation_stiffness [N·m/rad per unit inertia], orientation_damping: the hands'
-            orientation law (each hand held at the default posture's orientation).
+            orientation law (each hand held at the default posture's orientation, or at the
+            operator's commanded orientation, see below).
+        max_angular_speed: [rad/s] the orientation target moves towards the commanded one at most
+            this fast (a device's orientation that jumps, or a clutch press, is no torque step).
         planner_worker: where plans are made: ``"sync"`` (in the tick, handed over
             ``planner_latency`` [s] after the request: reproducible, the simulator's default with
             latency 0, i.e. the plan used in the tick that asks for it), ``"thread"`` or
@@ -94,6 +100,13 @@ class Assistant:
     (shared: the model alone, authority 0; teleop: the hand holds the pose where the clutch was
     released); a device at rest is a weak vote in shared mode (see
     :mod:`teleassist.assistant.operator_input`).
+
+    Orientation: the learned model is about hand positions only, so it has no say on the hands'
+    orientation (an infinitely wide model Gaussian there: the product is the operator's). A hand
+    whose command carries a ``rotation`` (engaged, teleop or shared) turns to it; without one, and
+    in autonomous mode, it turns back to the default posture's orientation (shared: the model
+    carries on; teleop: it keeps the last commanded one, as it holds its position). The target moves
+    at most ``max_angular_speed``; the QP keeps the wrist within its joint limits.
     """
 
     def __init__(
@@ -111,6 +124,7 @@ class Assistant:
         blas_threads: int | None = 1,
         warm_up: bool = True,
         device: Mapping[str, Any] | None = None,
+        max_angular_speed: float = 2.0,
     ) -> None:
         from ..robot import QPInverseDynamics
 
@@ -155,6 +169,9 @@ class Assistant:
         self._handover = None
         self.reader = OperatorReader(model.hands, self.control_dt, reindex=mode == "shared", **dict(device or {}))
         self.orientation_gains = (float(orientation_stiffness), float(orientation_damping))
+        if not (math.isfinite(float(max_angular_speed)) and float(max_angular_speed) > 0):
+            raise InputError(f"max_angular_speed: expected a finite number > 0 rad/s, got {max_angular_speed!r}")
+        self.max_angular_speed = float(max_angular_speed)
         self.operator_trust_time = 0.05  # [s] low-pass of Σ_op⁻¹
         self._trust_alpha = min(1.0, self.control_dt / self.operator_trust_time)
         self.loads = LoadCompensation(robot, self.hands, model.load_compensation, self.control_dt)
@@ -227,6 +244,9 @@ class Assistant:
         self.arbiter = AuthorityArbiter(self.mode, self.control_dt, self.model.ramp_time)
         self.last_op_position: np.ndarray | None = None
         self.reader.reset()
+        # the hands' orientation targets (3, 3) (the default posture's until an operator turns them)
+        self.rotation_target = [R.copy() for R in self.rotation_ref]
+        self._rotation_at_ref = [True] * self.H
         self.gripper = ModelGripper(self.model)
         self.disagreement = Disagreement(self.D, self.control_dt)
         # the model yielded to the operator with the object held: until the release, the phase
@@ -244,8 +264,14 @@ class Assistant:
         self._previous_plan: Plan | None = None
         self._plan_tick = 0
         self._replan_time = 0.0
+        self._commanded: tuple | None = None  # (ζ̂, û, Σ̂_u) plan_command gave last tick (before the start fade)
+        self._fade_from: tuple | None = None  # (ζ̂ offset from the previous plan's [m, m/s], û, Σ̂_u) a cross-fade starts from
+        self._fade_ticks = self.replan_ticks  # the current cross-fade's length [ticks]
+        self._switch_fade_until = 0  # tick until which the cross-fades of an option switch last
         self._P_op: np.ndarray | None = None  # low-passed operator precision Σ_op⁻¹
         self._last_grasp: dict[str, bool] = {}
+        self._last_x: np.ndarray | None = None  # the hands' measured positions at the last tick [m]
+        self._changes_made = 0  # the task's gripper changes the executed gripper made (relocalise)
         self._orientation_scale = np.ones(len(self.hands))  # of the orientation law (held_orientation_gain)
         self._option_waited = 0.0  # [s] waited where the options part (option_hold)
         self.loads.reset()
@@ -253,12 +279,69 @@ class Assistant:
     def set_mode(self, mode: str) -> None:
         """Switch between ``teleop``, ``shared`` and ``autonomous`` between two ticks (the console's
         mode switch). The phase, the plan and the link ramp go on: returning to shared mode after a
-        pause does not restart the task."""
+        pause does not restart the task. Leaving teleop, where the phase did not drive the hands,
+        the phase and the model's gripper are re-localised from the measured state
+        (:meth:`relocalise`): the assistant carries on from where the person left the task."""
         if mode not in MODES:
             raise InputError(f"mode: expected one of {MODES}, got {mode!r}")
+        leaving_teleop = self.mode == "teleop" and mode != "teleop"
         self.mode = mode
+        if leaving_teleop and self._last_x is not None and self.frames is not None:
+            self.relocalise()
         self.arbiter.mode = mode
         self.reader.reindex = mode == "shared"  # a resting device follows the hand only when sharing
+
+    def relocalise(self) -> float:
+        """Put the phase and the model's gripper where the measured state says the task is.
+
+        The gripper's executed state (closed / open, as commanded last tick) and the task's gripper
+        changes made so far (:attr:`changes_made`) pick the segment of the task between two of the
+        demonstrations' gripper changes (the rest pose before the grasp and after the release look
+        alike; what the gripper did tells them apart): the latest segment, not past the changes
+        made, whose gripper state is the executed one (else the next one that has it). Within it,
+        from that segment's change to the hold of the next one, φ goes to the nearest point of the
+        nominal path to the hands (:meth:`Phase.relocalise`); the model's gripper takes the
+        executed state and awaits the segment's next change; the plan is replaced at the next tick.
+        Returns the new φ."""
+        g = self.gripper
+        closed = bool(self._last_grasp.get(self.model.hands[0], False)) if self.model.hands else g.closed
+        changes, after = g.changes, g.after
+        segments = len(changes) + 1
+        state = [bool(not after[0]) if len(changes) else closed] + [bool(a) for a in after]
+        n = min(self._changes_made, len(changes))
+        same = [j for j in range(segments) if state[j] == closed]
+        j = max((k for k in same if k <= n), default=min((k for k in same if k > n), default=n))
+        lo = float(changes[j - 1]) if j > 0 else 0.0
+        hi = float(g.limits[j]) if j < len(changes) else 1.0
+        phase = self._phase.relocalise(self._last_x, lo, hi)
+        g.closed, g.next, g.waited, g.passed = closed, j, 0.0, False
+        g.e_I, g._x_wait, g._e_wait = None, None, None
+        self._changes_made = j
+        self._release_since, self._release_held = None, False
+        self._nominal_stale = True
+        self._force_replan = True
+        _log.info("mode %s: phase re-localised to %.3f (gripper %s, change %d of %d)", self.mode, phase, "closed" if closed else "open", j, len(changes))
+        return phase
+
+    def _count_change(self, closed: bool, x: np.ndarray) -> None:
+        """Teleop: the executed gripper made a change. It is the task's next one (:attr:`changes_made`)
+        if it is the expected one and, for a close, the hands are within ``progress_tolerance[1]``
+        σ per dimension of that change's hold (a close in the air grasps nothing); a release after
+        the counted close is the next change wherever it happens (the object is let go)."""
+        g, k = self.gripper, self._changes_made
+        if k >= len(g.changes) or bool(g.after[k]) != closed:
+            return
+        if closed and g.holds[k] >= 0:
+            means, precisions = self._phase.components_in_world()
+            d = x - means[g.holds[k]]
+            if float(d @ precisions[g.holds[k]] @ d) / self.D > self.model.progress_tolerance[1] ** 2:
+                return
+        self._changes_made = k + 1
+
+    @property
+    def changes_made(self) -> int:
+        """How many of the demonstrations' gripper changes the executed gripper has made so far."""
+        return self._changes_made
 
     @property
     def phase(self) -> float:
@@ -487,6 +570,15 @@ class Assistant:
         self._previous_plan = self.plan
         self._plan_tick = self.tick
         self._replan_time = float(getattr(self, "_step_time", plan.t0))
+        # the cross-fade starts from what was commanded last tick, which is the previous plan's own
+        # command unless a cross-fade was still under way (then the blend: a replan 3 ticks after a
+        # forced one used to restart from the newer plan's raw first step, -32 m/s², in one tick)
+        self._fade_from = None
+        if self.plan is not None and self._commanded is not None:
+            zc, uc, Sc = self._commanded
+            z_prev = self._plan_at(self.plan, self._replan_time - self.control_dt)[0]
+            self._fade_from = (zc - z_prev, uc, Sc)
+        self._fade_ticks = max(self.replan_ticks, self._switch_fade_until - self.tick)
         self.plan = plan
 
     def _plan_at(self, plan: Plan, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
@@ -512,7 +604,9 @@ class Assistant:
         correction); over the ``replan_every`` ticks after it, the command the previous plan was
         giving when it was replaced (its û and Σ̂_u then, its reference now) is cross-faded into
         the new plan's, weight ``j / replan_every`` at the j-th tick: the command moves by a tenth
-        of the step per tick, the average push over a replan period is kept.
+        of the step per tick, the average push over a replan period is kept. The cross-fade starts
+        from the command given the tick before (the previous plan's, or the blend when a replan
+        came inside a cross-fade); after an option switch the cross-fades last until ``OPTION_SWITCH_FADE`` (0.2 s) after it.
 
         The run's feedforward is faded in from the command before it, none (the robot at rest, its
         weight held), over the first two replan periods (``start_fade_ticks``; the same weight on
@@ -527,14 +621,15 @@ class Assistant:
         plan = self.plan
         zeta_ref, u_ff, Sigma_u, kk = self._plan_at(plan, t)
         prev = self._previous_plan
-        if prev is not None:
-            beta = (self.tick - self._plan_tick) / self.replan_ticks
+        if prev is not None and self._fade_from is not None:
+            beta = (self.tick - self._plan_tick) / self._fade_ticks
             if beta < 1.0:
-                zr0, _, _, _ = self._plan_at(prev, t)
-                _, uf0, S0, _ = self._plan_at(prev, self._replan_time - self.control_dt)
+                dz0, uf0, S0 = self._fade_from
+                zr0 = self._plan_at(prev, t)[0] + dz0
                 zeta_ref = beta * zeta_ref + (1 - beta) * zr0
                 u_ff = beta * u_ff + (1 - beta) * uf0
                 Sigma_u = beta * Sigma_u + (1 - beta) * S0
+        self._commanded = (zeta_ref, u_ff, Sigma_u)
         if self.tick < self.start_fade_ticks:  # the run's start (tick counts from 1 at the first step)
             u_ff = (self.tick / self.start_fade_ticks) * u_ff
         return zeta_ref, u_ff, Sigma_u, plan.K[kk], plan.Dm[kk]
@@ -578,6 +673,11 @@ class Assistant:
         self.gripper.closed, self.gripper.next, self.gripper.e_I, self.gripper.waited = old.closed, min(old.next, len(self.gripper.changes)), old.e_I, old.waited
         self._nominal_stale = True
         self._force_replan = True
+        # the other option's plan is another motion (its first step: up to 37 m/s² the other way,
+        # valve_options seed 8835529699773735067 mid-turn; the replans after it stepped the torque
+        # by up to 20 N·m per tick, want_close seed 0 with option_hold = 0): the cross-fades into it
+        # last OPTION_SWITCH_FADE (0.2 s; 0.1 s left 4.5 N·m there) instead of one replan period
+        self._switch_fade_until = self.tick + max(self.replan_ticks, int(round(OPTION_SWITCH_FADE / self.control_dt)))
 
     def _install(self, result: PlanResult) -> None:
         self._install_plan(result.plan)
@@ -601,6 +701,44 @@ class Assistant:
         return mean[i].reshape(self.H, 3), std[i].reshape(self.H, 3)
 
     # -- fast rate --------------------------------------------------------------------------------
+
+    def _rotation_quaternions(self) -> np.ndarray:
+        """(H, 4) the orientation targets as quaternions (x, y, z, w); the default ones cached."""
+        if getattr(self, "_ref_quaternions", None) is None:
+            self._ref_quaternions = np.stack([pin.Quaternion(R).coeffs() for R in self.rotation_ref])
+        out = self._ref_quaternions.copy()
+        for i in range(self.H):
+            if not self._rotation_at_ref[i]:
+                out[i] = pin.Quaternion(self.rotation_target[i]).coeffs()
+        return out
+
+    def _turn_hands(self, op) -> None:
+        """Move each hand's orientation target towards its goal by at most ``max_angular_speed``
+        × dt along the geodesic: the operator's commanded orientation when the operator is engaged
+        and gives one (teleop, shared), else the default posture's (shared, autonomous) or the last
+        target (teleop: the hand holds)."""
+        step = self.max_angular_speed * self.control_dt
+        for i in range(self.H):
+            R_op = None
+            if self.mode != "autonomous" and op.engaged and op.u is not None and op.rotation is not None:
+                R_op = op.rotation[i]
+            if R_op is None:
+                if self.mode == "teleop" or self._rotation_at_ref[i]:
+                    continue  # holds (teleop) / already at the default orientation
+                R_goal = self.rotation_ref[i]
+            else:
+                R_goal = R_op
+            R = self.rotation_target[i]
+            w = pin.log3(R.T @ R_goal)
+            angle = float(np.linalg.norm(w))
+            if not math.isfinite(angle):
+                continue  # never turn towards a non-rotation
+            if angle <= step:
+                self.rotation_target[i] = np.array(R_goal, dtype=float)
+                self._rotation_at_ref[i] = R_op is None
+            else:
+                self.rotation_target[i] = R @ pin.exp3(w * (step / angle))
+                self._rotation_at_ref[i] = False
 
     def step(
         self, t: float, q: np.ndarray, v: np.ndarray, command: Any = None, wrist_forces: Mapping[str, np.ndarray] | None = None
@@ -648,7 +786,9 @@ class Assistant:
         e_I, m2_hold = self.gripper.pull(x, self.phase, means, precisions, self.control_dt, hand_speed, not yielding, velocity=xd)
         if self.mode == "shared" and self.model.yield_to_operator:
             e_I = self._pull_fade(e_I)
-        op = self.reader.read(command, zeta, self.K_op, self.D_op, self.model.operator_variance)
+        hand_rotations = [self.data.oMf[h.tool_frame_id].rotation for h in self.hands]
+        op = self.reader.read(command, zeta, self.K_op, self.D_op, self.model.operator_variance, hand_rotations)
+        self._turn_hands(op)
         u_op, Sigma_op, op_grasp = op.u, op.Sigma, op.grasp
         yield_on = self.mode == "shared" and self.model.yield_to_operator
         if yield_on:
@@ -765,7 +905,14 @@ class Assistant:
             # the object is let go: the evidence about this grasp is over
             self.disagreement.release()
             self.yielded = False
+        if self.model.hands:
+            h0 = self.model.hands[0]
+            if self.mode != "teleop":
+                self._changes_made = self.gripper.next
+            elif grasp.get(h0, False) != self._last_grasp.get(h0, False):
+                self._count_change(bool(grasp.get(h0, False)), x)
         self._last_grasp = grasp
+        self._last_x = x.copy()
 
         u = self._limit_push(u, wrist_forces)
         targets = {}
@@ -778,7 +925,7 @@ class Assistant:
             g = float(self._orientation_scale[i])
             targets[h.name] = HandTarget(
                 acceleration=u[3 * i : 3 * i + 3],
-                rotation=self.rotation_ref[i],
+                rotation=self.rotation_target[i],
                 angular_stiffness=g * self.orientation_gains[0],
                 angular_damping=g * self.orientation_gains[1],
             )
@@ -829,6 +976,8 @@ class Assistant:
             "grip_model": np.array(float(model_grip)),
             "qp_ok": np.array(float(result.status == "ok")),
             "load": self.loads.load.copy(),
+            # the hands' orientation targets as unit quaternions (H, 4) in Pinocchio's order x, y, z, w
+            "rotation_target": self._rotation_quaternions(),
             "plan_age": np.array(t - plan.t0),
             "plan_state": np.array(float(state)),
         }
@@ -836,4 +985,7 @@ class Assistant:
             internals["option"] = np.array(float(option))  # the option planned with this tick
             internals["option_p"] = self.options.p  # (n,) the posterior over the options
             internals["option_evidence"] = self.options.loglik.copy()  # (n,) ℓ(o) − max ℓ [nats], 0 without input
+            # (n, D) [m, world] where each option takes the hands next (OptionPosterior.goals): the
+            # metric's "motion towards an option" reads the device against these, not the posterior
+            internals["option_goals"] = self.options.goals(self.phase)
         return AssistantOutput(tau, grasp, internals, result)
