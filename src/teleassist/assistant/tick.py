@@ -300,23 +300,19 @@ class Assistant:
     def relocalise(self) -> float:
         """Put the phase and the model's gripper where the measured state says the task is.
 
-        The gripper's executed state (closed / open, as commanded last tick) and the task's gripper
-        changes made so far (:attr:`changes_made`) pick the segment of the task between two of the
-        demonstrations' gripper changes (the rest pose before the grasp and after the release look
-        alike; what the gripper did tells them apart): the latest segment, not past the changes
-        made, whose gripper state is the executed one (else the next one that has it). Within it,
-        from that segment's change to the hold of the next one, φ goes to the nearest point of the
-        nominal path to the hands (:meth:`Phase.relocalise`); the model's gripper takes the
-        executed state and awaits the segment's next change; the plan is replaced at the next tick.
-        Returns the new φ."""
+        The task's gripper changes made so far (:attr:`changes_made`: the demonstrations' changes the
+        executed gripper made where they made them) pick the segment of the task between two of
+        them (the rest pose before the grasp and after the release look alike; what the gripper did
+        tells them apart). Within it, from that segment's change to the hold of the next one, φ goes
+        to the nearest point of the nominal path to the hands (:meth:`Phase.relocalise`); the
+        model's gripper takes the segment's state (a close in the air, which grasped nothing, is
+        undone: shared mode opens only when the model agrees, and it now does) and awaits the
+        segment's next change; the plan is replaced at the next tick. Returns the new φ."""
         g = self.gripper
-        closed = bool(self._last_grasp.get(self.model.hands[0], False)) if self.model.hands else g.closed
         changes, after = g.changes, g.after
-        segments = len(changes) + 1
-        state = [bool(not after[0]) if len(changes) else closed] + [bool(a) for a in after]
-        n = min(self._changes_made, len(changes))
-        same = [j for j in range(segments) if state[j] == closed]
-        j = max((k for k in same if k <= n), default=min((k for k in same if k > n), default=n))
+        j = min(self._changes_made, len(changes))
+        executed = bool(self._last_grasp.get(self.model.hands[0], False)) if self.model.hands else g.closed
+        closed = bool(after[j - 1]) if j > 0 else (bool(not after[0]) if len(changes) else executed)
         lo = float(changes[j - 1]) if j > 0 else 0.0
         hi = float(g.limits[j]) if j < len(changes) else 1.0
         phase = self._phase.relocalise(self._last_x, lo, hi)
@@ -331,16 +327,17 @@ class Assistant:
 
     def _count_change(self, closed: bool, x: np.ndarray) -> None:
         """Teleop: the executed gripper made a change. It is the task's next one (:attr:`changes_made`)
-        if it is the expected one and, for a close, the hands are within ``progress_tolerance[1]``
-        σ per dimension of that change's hold (a close in the air grasps nothing); a release after
-        the counted close is the next change wherever it happens (the object is let go)."""
+        if it is the expected one and, for a close, the hands are within twice ``progress_tolerance[1]``
+        σ per dimension of that change's hold (a close in the air grasps nothing; the person of
+        valve_turn seed 0 closed 1.5 cm from the grasp hold, 2.8 σ: its spread is ~5 mm); a
+        release after the counted close is the next change wherever it happens (the object is let go)."""
         g, k = self.gripper, self._changes_made
         if k >= len(g.changes) or bool(g.after[k]) != closed:
             return
         if closed and g.holds[k] >= 0:
             means, precisions = self._phase.components_in_world()
             d = x - means[g.holds[k]]
-            if float(d @ precisions[g.holds[k]] @ d) / self.D > self.model.progress_tolerance[1] ** 2:
+            if float(d @ precisions[g.holds[k]] @ d) / self.D > (2.0 * self.model.progress_tolerance[1]) ** 2:
                 return
         self._changes_made = k + 1
 
