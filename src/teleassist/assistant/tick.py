@@ -41,6 +41,7 @@ from ..frames import Frame
 from .gripper import ModelGripper
 from .intent import Disagreement, operator_position_covariance
 from .loads import LoadCompensation
+from .wrist import WristForces
 from .model import TaskModel
 from .operator_input import OperatorReader
 from .options import OptionPosterior
@@ -80,7 +81,10 @@ class Assistant:
         control_dt: inner-loop period [s].
         solver: QP solver name for :class:`teleassist.robot.QPInverseDynamics` (default: its own).
         orientation_stiffness [N·m/rad per unit inertia], orientation_damping: the hands'
-            orientation law (each hand held at the default posture's orientation).
+            orientation law (each hand held at the default posture's orientation, or at the
+            operator's commanded orientation, see below).
+        max_angular_speed: [rad/s] the orientation target moves towards the commanded one at most
+            this fast (a device's orientation that jumps, or a clutch press, is no torque step).
         planner_worker: where plans are made: ``"sync"`` (in the tick, handed over
             ``planner_latency`` [s] after the request: reproducible, the simulator's default with
             latency 0, i.e. the plan used in the tick that asks for it), ``"thread"`` or
@@ -97,6 +101,13 @@ class Assistant:
     (shared: the model alone, authority 0; teleop: the hand holds the pose where the clutch was
     released); a device at rest is a weak vote in shared mode (see
     :mod:`teleassist.assistant.operator_input`).
+
+    Orientation: the learned model is about hand positions only, so it has no say on the hands'
+    orientation (an infinitely wide model Gaussian there: the product is the operator's). A hand
+    whose command carries a ``rotation`` (engaged, teleop or shared) turns to it; without one, and
+    in autonomous mode, it turns back to the default posture's orientation (shared: the model
+    carries on; teleop: it keeps the last commanded one, as it holds its position). The target moves
+    at most ``max_angular_speed``; the QP keeps the wrist within its joint limits.
     """
 
     def __init__(
@@ -114,6 +125,7 @@ class Assistant:
         blas_threads: int | None = 1,
         warm_up: bool = True,
         device: Mapping[str, Any] | None = None,
+        max_angular_speed: float = 2.0,
     ) -> None:
         from ..robot import QPInverseDynamics
 
@@ -131,6 +143,7 @@ class Assistant:
         self.D = 3 * self.H
         self._floating = bool(getattr(robot, "floating_base", False))
         self.limit_forces = True  # put the wrist forces into the QP's joint-limit bounds
+        self.grasp_retry = 0.2  # [s] teleop: a close that did not take is tried again after this
         if getattr(robot, "floating_base", False):
             # whole body on its feet: the floating-base QP with contact wrenches (same interface)
             from ..robot.wholebody import WholeBodyQP
@@ -158,9 +171,13 @@ class Assistant:
         self._handover = None
         self.reader = OperatorReader(model.hands, self.control_dt, reindex=mode == "shared", **dict(device or {}))
         self.orientation_gains = (float(orientation_stiffness), float(orientation_damping))
+        if not (math.isfinite(float(max_angular_speed)) and float(max_angular_speed) > 0):
+            raise InputError(f"max_angular_speed: expected a finite number > 0 rad/s, got {max_angular_speed!r}")
+        self.max_angular_speed = float(max_angular_speed)
         self.operator_trust_time = 0.05  # [s] low-pass of Σ_op⁻¹
         self._trust_alpha = min(1.0, self.control_dt / self.operator_trust_time)
         self.loads = LoadCompensation(robot, self.hands, model.load_compensation, self.control_dt)
+        self.wrist = WristForces([h.name for h in self.hands], self.control_dt)  # read once per tick
         # orientation of each hand held at the default posture's
         pin.forwardKinematics(robot.model, self.data, robot.q_default)
         self.rotation_ref = [robot.hand_placement(self.data, h).rotation.copy() for h in self.hands]
@@ -230,6 +247,9 @@ class Assistant:
         self.arbiter = AuthorityArbiter(self.mode, self.control_dt, self.model.ramp_time)
         self.last_op_position: np.ndarray | None = None
         self.reader.reset()
+        # the hands' orientation targets (3, 3) (the default posture's until an operator turns them)
+        self.rotation_target = [R.copy() for R in self.rotation_ref]
+        self._rotation_at_ref = [True] * self.H
         self.gripper = ModelGripper(self.model)
         self.disagreement = Disagreement(self.D, self.control_dt)
         # the model yielded to the operator with the object held: until the release, the phase
@@ -253,11 +273,16 @@ class Assistant:
         self._switch_fade_until = 0  # tick until which the cross-fades of an option switch last
         self._P_op: np.ndarray | None = None  # low-passed operator precision Σ_op⁻¹
         self._last_grasp: dict[str, bool] = {}
+        self._grasp_retry_at: dict[str, float] = {}  # [s] teleop: the next close attempt of a hand
         self._last_x: np.ndarray | None = None  # the hands' measured positions at the last tick [m]
         self._changes_made = 0  # the task's gripper changes the executed gripper made (relocalise)
+        self._mode_switched = False  # set_mode was called since the last tick (_mode_fade)
+        self._mode_bump: tuple | None = None  # (jump [m/s²], ticks left, ticks)
+        self._u_executed: np.ndarray | None = None  # the hands' command of the last tick [m/s²]
         self._orientation_scale = np.ones(len(self.hands))  # of the orientation law (held_orientation_gain)
         self._option_waited = 0.0  # [s] waited where the options part (option_hold)
         self.loads.reset()
+        self.wrist.reset()
 
     def set_mode(self, mode: str) -> None:
         """Switch between ``teleop``, ``shared`` and ``autonomous`` between two ticks (the console's
@@ -268,6 +293,9 @@ class Assistant:
         if mode not in MODES:
             raise InputError(f"mode: expected one of {MODES}, got {mode!r}")
         leaving_teleop = self.mode == "teleop" and mode != "teleop"
+        if mode != self.mode:
+            self._mode_switched = True  # the command's jump is faded out (_mode_fade)
+            self._had_input, self._last_u, self._bump = False, None, None  # shared's own fade: from now on
         self.mode = mode
         if leaving_teleop and self._last_x is not None and self.frames is not None:
             self.relocalise()
@@ -277,23 +305,19 @@ class Assistant:
     def relocalise(self) -> float:
         """Put the phase and the model's gripper where the measured state says the task is.
 
-        The gripper's executed state (closed / open, as commanded last tick) and the task's gripper
-        changes made so far (:attr:`changes_made`) pick the segment of the task between two of the
-        demonstrations' gripper changes (the rest pose before the grasp and after the release look
-        alike; what the gripper did tells them apart): the latest segment, not past the changes
-        made, whose gripper state is the executed one (else the next one that has it). Within it,
-        from that segment's change to the hold of the next one, φ goes to the nearest point of the
-        nominal path to the hands (:meth:`Phase.relocalise`); the model's gripper takes the
-        executed state and awaits the segment's next change; the plan is replaced at the next tick.
-        Returns the new φ."""
+        The task's gripper changes made so far (:attr:`changes_made`: the demonstrations' changes the
+        executed gripper made where they made them) pick the segment of the task between two of
+        them (the rest pose before the grasp and after the release look alike; what the gripper did
+        tells them apart). Within it, from that segment's change to the hold of the next one, φ goes
+        to the nearest point of the nominal path to the hands (:meth:`Phase.relocalise`); the
+        model's gripper takes the segment's state (a close in the air, which grasped nothing, is
+        undone: shared mode opens only when the model agrees, and it now does) and awaits the
+        segment's next change; the plan is replaced at the next tick. Returns the new φ."""
         g = self.gripper
-        closed = bool(self._last_grasp.get(self.model.hands[0], False)) if self.model.hands else g.closed
         changes, after = g.changes, g.after
-        segments = len(changes) + 1
-        state = [bool(not after[0]) if len(changes) else closed] + [bool(a) for a in after]
-        n = min(self._changes_made, len(changes))
-        same = [j for j in range(segments) if state[j] == closed]
-        j = max((k for k in same if k <= n), default=min((k for k in same if k > n), default=n))
+        j = min(self._changes_made, len(changes))
+        executed = bool(self._last_grasp.get(self.model.hands[0], False)) if self.model.hands else g.closed
+        closed = bool(after[j - 1]) if j > 0 else (bool(not after[0]) if len(changes) else executed)
         lo = float(changes[j - 1]) if j > 0 else 0.0
         hi = float(g.limits[j]) if j < len(changes) else 1.0
         phase = self._phase.relocalise(self._last_x, lo, hi)
@@ -308,16 +332,17 @@ class Assistant:
 
     def _count_change(self, closed: bool, x: np.ndarray) -> None:
         """Teleop: the executed gripper made a change. It is the task's next one (:attr:`changes_made`)
-        if it is the expected one and, for a close, the hands are within ``progress_tolerance[1]``
-        σ per dimension of that change's hold (a close in the air grasps nothing); a release after
-        the counted close is the next change wherever it happens (the object is let go)."""
+        if it is the expected one and, for a close, the hands are within twice ``progress_tolerance[1]``
+        σ per dimension of that change's hold (a close in the air grasps nothing; the person of
+        valve_turn seed 0 closed 1.5 cm from the grasp hold, 2.8 σ: its spread is ~5 mm); a
+        release after the counted close is the next change wherever it happens (the object is let go)."""
         g, k = self.gripper, self._changes_made
         if k >= len(g.changes) or bool(g.after[k]) != closed:
             return
         if closed and g.holds[k] >= 0:
             means, precisions = self._phase.components_in_world()
             d = x - means[g.holds[k]]
-            if float(d @ precisions[g.holds[k]] @ d) / self.D > self.model.progress_tolerance[1] ** 2:
+            if float(d @ precisions[g.holds[k]] @ d) / self.D > (2.0 * self.model.progress_tolerance[1]) ** 2:
                 return
         self._changes_made = k + 1
 
@@ -345,7 +370,9 @@ class Assistant:
         """The command ``u`` (D,) [m/s²] with each hand's push on what it holds limited to the
         robot's ``hand_force_limit`` f_lim [N] (``[stiffness] force_limit``; ∞: ``u`` unchanged).
 
-        f is the force the held object exerts on the hand (wrist sensor), f̂ = f/‖f‖. Above ½ f_lim
+        f is the force the held object exerts on the hand (wrist sensor; ``wrist_forces``: hand name
+        → (3,) [N, world], the tick's guarded raw reading, :class:`~teleassist.assistant.wrist.WristForces`:
+        a safety limit is not delayed by a filter), f̂ = f/‖f‖. Above ½ f_lim
         the part of the hand's command that pushes against f, p = max(0, −f̂·u_h), is removed by the
         fraction s = (‖f‖ − ½ f_lim) / (½ f_lim) ∈ [0, 1] (continuous: no step in the command);
         above f_lim the hand is also made to give way along f̂ by κ (‖f‖ − f_lim) / m_eff, a force
@@ -365,11 +392,10 @@ class Assistant:
         for i, h in enumerate(self.hands):
             f = wrist_forces.get(h.name)
             if f is None:
-                continue
-            f = np.asarray(f, dtype=float).reshape(-1)[:3]
+                continue  # no (good) reading: WristForces left it out
             n = float(np.linalg.norm(f))
-            if not math.isfinite(n) or n <= f_on:
-                continue  # a bad sensor reading is ignored, never acted on
+            if n <= f_on:
+                continue
             f_hat = f / n
             u_h = u[3 * i : 3 * i + 3]
             s = min(1.0, (n - f_on) / (f_lim - f_on))
@@ -532,12 +558,36 @@ class Assistant:
         self._release_held = not consent and (t - self._release_since < s.release_window or objecting)
         return None if self._release_held else wanted
 
-    def _bumpless(self, u: np.ndarray, has_input: bool) -> np.ndarray:
+    def _mode_fade(self, u: np.ndarray) -> np.ndarray:
+        """A mode switch (:meth:`set_mode`) changes the command in one tick: teleop's spring to the
+        operator's (or to the held pose), the shared or autonomous plan's, from where the phase was
+        re-localised (a 108-139 N peak on the grasped handle, valve_turn teleop -> shared mid-turn,
+        root seed 7). The jump ``u_last − u`` is added back and faded out linearly over the
+        arbiter's clutch ramp time (0.1 s), as for the end of the operator's input. [m/s²]"""
+        if self._mode_switched:
+            self._mode_switched = False
+            if self._u_executed is not None:
+                n = max(1, int(round(self.arbiter.clutch_ramp_time / self.control_dt)))
+                self._mode_bump = (self._u_executed - u, n, n)
+        if self._mode_bump is not None:
+            jump, left, n = self._mode_bump
+            u = u + jump * (left / n)
+            self._mode_bump = (jump, left - 1, n) if left > 1 else None
+        self._u_executed = u.copy()
+        return u
+
+    def _bumpless(self, u: np.ndarray, has_input: bool, on_start: bool = False) -> np.ndarray:
         """Shared mode: when the operator's input ends (clutch released, link down) its share of the
         command (Λ (u_op − û), large while the model yields to it) would vanish in one tick; the jump
         ``u_last − u`` is added back and faded out linearly over the arbiter's clutch ramp time
-        (0.1 s: the command moves by a hundredth of it per tick). [m/s²]"""
-        if self._had_input and not has_input and self._last_u is not None:
+        (0.1 s: the command moves by a hundredth of it per tick). [m/s²]
+
+        ``on_start`` (teleoperation): also when the input starts again. Without input the hand is
+        held by the teleoperation spring at the last commanded pose; a hand holding the valve cannot
+        reach it and presses with K_op (x_hold − x) (31 N, 9.5 m/s²); the indexed device, engaged
+        again, commands from where the hand is, so that push vanished in one tick: a 31 N·m torque
+        step (valve_turn teleop nominal seed 8732833583936592079; 13–28 N·m on three others)."""
+        if self._had_input != has_input and (on_start or not has_input) and self._last_u is not None:
             n = max(1, int(round(self.arbiter.clutch_ramp_time / self.control_dt)))
             self._bump = (self._last_u - u, n, n)
         if self._bump is not None:
@@ -685,14 +735,62 @@ class Assistant:
 
     # -- fast rate --------------------------------------------------------------------------------
 
+    def _rotation_quaternions(self) -> np.ndarray:
+        """(H, 4) the orientation targets as quaternions (x, y, z, w); the default ones cached."""
+        if getattr(self, "_ref_quaternions", None) is None:
+            self._ref_quaternions = np.stack([pin.Quaternion(R).coeffs() for R in self.rotation_ref])
+        out = self._ref_quaternions.copy()
+        for i in range(self.H):
+            if not self._rotation_at_ref[i]:
+                out[i] = pin.Quaternion(self.rotation_target[i]).coeffs()
+        return out
+
+    def _turn_hands(self, op) -> None:
+        """Move each hand's orientation target towards its goal by at most ``max_angular_speed``
+        × dt along the geodesic: the operator's commanded orientation when the operator is engaged
+        and gives one (teleop, shared), else the default posture's (shared, autonomous) or the last
+        target (teleop: the hand holds)."""
+        step = self.max_angular_speed * self.control_dt
+        for i in range(self.H):
+            R_op = None
+            if self.mode != "autonomous" and op.engaged and op.u is not None and op.rotation is not None:
+                R_op = op.rotation[i]
+            if R_op is None:
+                if self.mode == "teleop" or self._rotation_at_ref[i]:
+                    continue  # holds (teleop) / already at the default orientation
+                R_goal = self.rotation_ref[i]
+            else:
+                R_goal = R_op
+            R = self.rotation_target[i]
+            w = pin.log3(R.T @ R_goal)
+            angle = float(np.linalg.norm(w))
+            if not math.isfinite(angle):
+                continue  # never turn towards a non-rotation
+            if angle <= step:
+                self.rotation_target[i] = np.array(R_goal, dtype=float)
+                self._rotation_at_ref[i] = R_op is None
+            else:
+                self.rotation_target[i] = R @ pin.exp3(w * (step / angle))
+                self._rotation_at_ref[i] = False
+
     def step(
-        self, t: float, q: np.ndarray, v: np.ndarray, command: Any = None, wrist_forces: Mapping[str, np.ndarray] | None = None
+        self,
+        t: float,
+        q: np.ndarray,
+        v: np.ndarray,
+        command: Any = None,
+        wrist_forces: Mapping[str, np.ndarray] | None = None,
+        holding: Mapping[str, bool] | None = None,
     ) -> AssistantOutput:
         """One control tick at time ``t`` [s] from the measured (q, q̇) and the operator's command.
 
         ``wrist_forces``: hand name → (3,) force [N, world] that the held object exerts on the
         hand (the wrist force/torque sensor), for the load feed-forward
         (:class:`~teleassist.assistant.loads.LoadCompensation`).
+
+        ``holding``: hand name → the gripper reports it holds an object (``None``: no report; the
+        last request is taken for the state). Teleop reads it to tell a close that took from one
+        that did not (an attempt, tried again after ``grasp_retry``).
         """
         from ..robot import HandTarget
 
@@ -731,7 +829,9 @@ class Assistant:
         e_I, m2_hold = self.gripper.pull(x, self.phase, means, precisions, self.control_dt, hand_speed, not yielding, velocity=xd)
         if self.mode == "shared" and self.model.yield_to_operator:
             e_I = self._pull_fade(e_I)
-        op = self.reader.read(command, zeta, self.K_op, self.D_op, self.model.operator_variance)
+        hand_rotations = [self.data.oMf[h.tool_frame_id].rotation for h in self.hands]
+        op = self.reader.read(command, zeta, self.K_op, self.D_op, self.model.operator_variance, hand_rotations)
+        self._turn_hands(op)
         u_op, Sigma_op, op_grasp = op.u, op.Sigma, op.grasp
         yield_on = self.mode == "shared" and self.model.yield_to_operator
         if yield_on:
@@ -789,6 +889,7 @@ class Assistant:
             u = u_op_hold
             K_exec = self.K_op
             authority = 0.0
+            u = self._bumpless(u, False, on_start=True)
         else:
             if yield_on:
                 # evidence of a persistent disagreement widens the model's covariance along it
@@ -809,6 +910,8 @@ class Assistant:
             authority = fusion.authority_level
             if self.mode == "shared":
                 u = self._bumpless(u, u_op is not None)
+            elif self.mode == "teleop":
+                u = self._bumpless(u, True, on_start=True)  # between the hold and the operator's command
 
         # gripper: the model's phase in autonomous mode; the operator's flags where it gives them
         # the gripper changes only where the demonstrations were (within progress_tolerance[1]);
@@ -830,8 +933,20 @@ class Assistant:
             if self.mode == "autonomous":
                 grasp[h] = model_grip
             elif self.mode == "teleop":
-                # link down: keep the gripper as the operator last left it
-                grasp[h] = op_grasp.get(h, False) if u_op is not None else self._last_grasp.get(h, False)
+                # link down: keep the gripper as the operator last left it. The operator's close is
+                # carried out on hands at rest (≤ grasp_speed, as the model's own and shared mode's):
+                # held until they are, not sent to the gripper at every tick while the hand still
+                # travels (closing at up to the gripper's own 0.1 m/s, after up to 110 refusals).
+                # A close that did not take (the gripper reports it holds nothing: the hand was
+                # not at the handle) is one attempt; the next waits grasp_retry [s], the time a
+                # gripper takes to close on nothing and open again, and a hand at rest again
+                req = bool(op_grasp.get(h, False) if u_op is not None else self._last_grasp.get(h, False))
+                held = holding.get(h, False) if holding is not None else self._last_grasp.get(h, False)
+                if req and not held:
+                    req = slow and t >= self._grasp_retry_at.get(h, -math.inf)
+                    if req:
+                        self._grasp_retry_at[h] = t + self.grasp_retry
+                grasp[h] = req
             else:
                 # shared: close when either asks (the world checks the hand is at the handle),
                 # the operator's request on a hand at rest (held until it is); open only when
@@ -857,7 +972,9 @@ class Assistant:
         self._last_grasp = grasp
         self._last_x = x.copy()
 
-        u = self._limit_push(u, wrist_forces)
+        u = self._mode_fade(u)
+        wrist = self.wrist.read(wrist_forces)  # parsed, guarded, filtered once (assistant.wrist)
+        u = self._limit_push(u, wrist.raw)
         targets = {}
         for i, h in enumerate(self.hands):
             # a hand holding the object keeps held_orientation_gain of its orientation law (a
@@ -868,16 +985,17 @@ class Assistant:
             g = float(self._orientation_scale[i])
             targets[h.name] = HandTarget(
                 acceleration=u[3 * i : 3 * i + 3],
-                rotation=self.rotation_ref[i],
+                rotation=self.rotation_target[i],
                 angular_stiffness=g * self.orientation_gains[0],
                 angular_damping=g * self.orientation_gains[1],
             )
         if self._floating:
             result = self.qp.step(q, v, targets)
         else:  # the held object's force enters the joint-limit bounds (issue 17)
-            result = self.qp.step(q, v, targets, hand_forces=wrist_forces if self.limit_forces else None)
+            # low-passed: the raw reading closes a 1 kHz loop through the bounds (assistant.wrist)
+            result = self.qp.step(q, v, targets, hand_forces=wrist.filtered if self.limit_forces else None)
         tau = np.asarray(result.tau, dtype=float)
-        tau = self.loads(q, tau, wrist_forces)
+        tau = self.loads(q, tau, wrist.raw)
         option = self._option
         if self.options is not None and self.options.active != self._option:
             self._switch_option(self.options.active)  # from the next tick on
@@ -919,6 +1037,8 @@ class Assistant:
             "grip_model": np.array(float(model_grip)),
             "qp_ok": np.array(float(result.status == "ok")),
             "load": self.loads.load.copy(),
+            # the hands' orientation targets as unit quaternions (H, 4) in Pinocchio's order x, y, z, w
+            "rotation_target": self._rotation_quaternions(),
             "plan_age": np.array(t - plan.t0),
             "plan_state": np.array(float(state)),
         }
