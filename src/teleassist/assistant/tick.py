@@ -61,6 +61,15 @@ PLAN_FRESH, PLAN_TAIL, PLAN_HOLD = 0, 1, 2
 __all__ = ["Assistant", "AssistantOutput"]
 
 
+def _faded(u: np.ndarray, fade: tuple | None) -> tuple[np.ndarray, tuple | None]:
+    """``u`` plus what is left of a linear fade ``(jump, left, n)`` (``left / n`` of ``jump``
+    [m/s²]), and the fade's state for the next tick (``None`` once it is over)."""
+    if fade is None:
+        return u, None
+    jump, left, n = fade
+    return u + jump * (left / n), ((jump, left - 1, n) if left > 1 else None)
+
+
 @dataclass
 class AssistantOutput:
     """One tick's result: torques [N·m], gripper requests and the internals worth logging."""
@@ -558,6 +567,11 @@ class Assistant:
         self._release_held = not consent and (t - self._release_since < s.release_window or objecting)
         return None if self._release_held else wanted
 
+    def _start_fade(self, jump: np.ndarray) -> tuple:
+        """A linear fade of ``jump`` [m/s²] over the arbiter's clutch ramp time (see :func:`_faded`)."""
+        n = max(1, int(round(self.arbiter.clutch_ramp_time / self.control_dt)))
+        return (jump, n, n)
+
     def _mode_fade(self, u: np.ndarray) -> np.ndarray:
         """A mode switch (:meth:`set_mode`) changes the command in one tick: teleop's spring to the
         operator's (or to the held pose), the shared or autonomous plan's, from where the phase was
@@ -567,12 +581,8 @@ class Assistant:
         if self._mode_switched:
             self._mode_switched = False
             if self._u_executed is not None:
-                n = max(1, int(round(self.arbiter.clutch_ramp_time / self.control_dt)))
-                self._mode_bump = (self._u_executed - u, n, n)
-        if self._mode_bump is not None:
-            jump, left, n = self._mode_bump
-            u = u + jump * (left / n)
-            self._mode_bump = (jump, left - 1, n) if left > 1 else None
+                self._mode_bump = self._start_fade(self._u_executed - u)
+        u, self._mode_bump = _faded(u, self._mode_bump)
         self._u_executed = u.copy()
         return u
 
@@ -588,12 +598,8 @@ class Assistant:
         again, commands from where the hand is, so that push vanished in one tick: a 31 N·m torque
         step (valve_turn teleop nominal seed 8732833583936592079; 13–28 N·m on three others)."""
         if self._had_input != has_input and (on_start or not has_input) and self._last_u is not None:
-            n = max(1, int(round(self.arbiter.clutch_ramp_time / self.control_dt)))
-            self._bump = (self._last_u - u, n, n)
-        if self._bump is not None:
-            jump, left, n = self._bump
-            u = u + jump * (left / n)
-            self._bump = (jump, left - 1, n) if left > 1 else None
+            self._bump = self._start_fade(self._last_u - u)
+        u, self._bump = _faded(u, self._bump)
         self._had_input = has_input
         self._last_u = u.copy()
         return u
