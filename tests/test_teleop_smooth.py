@@ -63,3 +63,16 @@ def test_a_teleoperated_valve_is_smooth_and_its_grasp_gentle_in_closed_loop(valv
     assert m["max_stiffness_change"] <= 0.05, m
     assert m["grasp_speed"] <= 0.02, m
     assert m["grasp_refusals"] == 0, m
+
+
+@pytest.mark.slow
+def test_a_tremoring_script_s_close_is_carried_out_on_each_hand_at_rest(bimanual):
+    """The open-loop script asks both hands to close on the box while its 2 mm, 10 Hz tremor moves
+    each hand at up to ~0.055 m/s about a still point, the two out of phase (bimanual_reach
+    scripted_nominal seed 4706112004663096307 of session 6's S; old code, which waited for *every*
+    hand at ≤ 0.02 m/s at once: never grasped, the box not lifted): each hand closes when it is
+    itself at rest, at ≤ 0.02 m/s, never refused, and the box is lifted."""
+    m = run_trial(bimanual, "teleop", 4706112004663096307, condition="scripted_nominal").metrics
+    assert m["success"], m
+    assert m["grasp_speed"] <= 0.02, m
+    assert m["grasp_refusals"] == 0, m

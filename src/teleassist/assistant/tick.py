@@ -934,13 +934,17 @@ class Assistant:
         else:
             model_grip = self.gripper.update(wanted, hand_speed, m2_hold)
         slow = hand_speed <= self.model.grasp_speed
+        # each hand's own speed [m/s]: teleop's close of a hand waits for that hand at rest, not for
+        # every hand at once (a 2 mm tremor at 10 Hz moves each hand at up to ~0.055 m/s about a still
+        # point; each hand's speed falls below grasp_speed twice a period, the fastest hand's never)
+        speeds = np.linalg.norm(xd.reshape(self.H, 3), axis=1)
         grasp = {}
-        for h in self.model.hands:
+        for i_h, h in enumerate(self.model.hands):
             if self.mode == "autonomous":
                 grasp[h] = model_grip
             elif self.mode == "teleop":
                 # link down: keep the gripper as the operator last left it. The operator's close is
-                # carried out on hands at rest (≤ grasp_speed, as the model's own and shared mode's):
+                # carried out on a hand at rest (its own speed ≤ grasp_speed, as the model's own):
                 # held until they are, not sent to the gripper at every tick while the hand still
                 # travels (closing at up to the gripper's own 0.1 m/s, after up to 110 refusals).
                 # A close that did not take (the gripper reports it holds nothing: the hand was
@@ -949,7 +953,7 @@ class Assistant:
                 req = bool(op_grasp.get(h, False) if u_op is not None else self._last_grasp.get(h, False))
                 held = holding.get(h, False) if holding is not None else self._last_grasp.get(h, False)
                 if req and not held:
-                    req = slow and t >= self._grasp_retry_at.get(h, -math.inf)
+                    req = bool(speeds[i_h] <= self.model.grasp_speed) and t >= self._grasp_retry_at.get(h, -math.inf)
                     if req:
                         self._grasp_retry_at[h] = t + self.grasp_retry
                 grasp[h] = req
