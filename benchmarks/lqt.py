@@ -21,7 +21,15 @@ or ``python3 benchmarks/lqt.py --quick`` (a few sizes, fewer repetitions). Print
   covariances, planned orientations); beside it, in the same run, the 3-D baseline (D = 6) solved the
   same way from per-frame targets (``solve_lqt``: checks, fusion, both passes).
 
-BLAS runs on one thread by default (``--blas-threads``). Each entry is the median wall time over repetitions in the same run (the machine is shared, so
+``--pose-only`` runs only that comparison: ``--rounds`` rounds, each timing the 3-D baseline and the 6-D
+replan interleaved (median wall time per round and thread CPU time), the reported figure the median over
+the rounds; once with the second core idle (as far as this benchmark is concerned: other users of a
+shared machine are not under its control, hence the load average printed) and once with it busy, the
+benchmark keeping it busy itself (a spinning child process pinned to the other CPU, this process pinned to
+its own; ``--busy no`` skips it).
+
+BLAS runs on one thread by default (``--blas-threads``; set before numpy loads and again with
+threadpoolctl). Each entry is the median wall time over repetitions in the same run (the machine is shared, so
 medians); ratios are against the recursive solver measured in the same run.
 """
 
@@ -129,6 +137,105 @@ def pose_replan_time(budget_s: float, T: int = 100, P: int = 2, check_inputs: bo
     return median_time(replan, budget_s, 50, 2000), cpu_time(replan)
 
 
+def _spin(stop) -> None:  # the busy second core: a pure-Python loop until told to stop
+    x = 0
+    while not stop.is_set():
+        for _ in range(10000):
+            x += 1
+
+
+class BusyCore:
+    """Context manager: a child process spinning on another CPU than this process's, both pinned
+    (``os.sched_setaffinity``, Linux); a no-op on a single CPU."""
+
+    def __enter__(self):
+        import multiprocessing as mp
+
+        self.proc = None
+        cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+        if len(cpus) < 2:
+            return self
+        self.saved = set(cpus)
+        mine, other = cpus[0], cpus[1]
+        ctx = mp.get_context("fork")
+        self.stop = ctx.Event()
+        self.proc = ctx.Process(target=_spin, args=(self.stop,), daemon=True)
+        self.proc.start()
+        os.sched_setaffinity(self.proc.pid, {other})
+        os.sched_setaffinity(0, {mine})
+        time.sleep(0.2)
+        return self
+
+    def __exit__(self, *exc):
+        if self.proc is not None:
+            self.stop.set()
+            self.proc.join(2.0)
+            if self.proc.is_alive():
+                self.proc.terminate()
+            os.sched_setaffinity(0, self.saved)
+        return False
+
+
+def pose_rounds(rounds: int, reps: int = 100) -> dict:
+    """``rounds`` rounds of ``reps`` interleaved calls of the 3-D baseline (``solve_lqt``, D = 6, checks
+    included), the 6-D replan (``PoseLQT`` around the previous plan, checks included) and the 6-D replan
+    with targets checked once; per round the median wall time and the median thread CPU time [s]; returns
+    per problem the medians over the rounds and the per-round medians."""
+    from teleassist.control import PoseLQT
+
+    mu, Q, pose0, twist0 = make_pose_problem(2, 2, 100, seed=5)
+    lqt = PoseLQT(2, 0.01, 100)
+    ref = lqt.solve(mu, Q, 1e-3, pose0, twist0, n_iter=2).orientations  # compile / warm up
+    mu3, Q3, R3, z3, A3, B3 = make_problem(6, 2, 100, seed=11)
+    fns = {
+        "3-D": lambda: solve_lqt(mu3, Q3, R3, z3, A3, B3),
+        "6-D": lambda: lqt.solve(mu, Q, 1e-3, pose0, twist0, reference=ref),
+        "6-D checked once": lambda: lqt.solve(mu, Q, 1e-3, pose0, twist0, reference=ref, check_inputs=False),
+    }
+    for f in fns.values():
+        f()
+    per = {k: ([], []) for k in fns}
+    for _ in range(rounds):
+        wall = {k: [] for k in fns}
+        cpu = {k: [] for k in fns}
+        for _ in range(reps):
+            for k, f in fns.items():
+                t0, c0 = time.perf_counter(), time.thread_time()
+                f()
+                cpu[k].append(time.thread_time() - c0)
+                wall[k].append(time.perf_counter() - t0)
+        for k in fns:
+            per[k][0].append(float(np.median(wall[k])))
+            per[k][1].append(float(np.median(cpu[k])))
+    return {k: dict(wall=float(np.median(w)), cpu=float(np.median(c)), rounds=w) for k, (w, c) in per.items()}
+
+
+def pose_only(rounds: int, busy: bool) -> int:
+    print("## Bimanual replan, T = 100, P = 2: median over rounds of the per-round median [ms]\n")
+    print("| second core | problem | wall | thread CPU | wall, per round | load average |")
+    print("|---|---|---:|---:|---|---:|")
+    verdicts = []
+    for label in (["idle", "busy (this benchmark)"] if busy else ["idle"]):
+        cm = BusyCore() if label.startswith("busy") else None
+        if cm is not None:
+            cm.__enter__()
+        try:
+            res = pose_rounds(rounds)
+        finally:
+            if cm is not None:
+                cm.__exit__(None, None, None)
+        load = os.getloadavg()[0]
+        for k, r in res.items():
+            print(f"| {label} | {k} | {fmt_ms(r['wall'])} | {fmt_ms(r['cpu'])} | "
+                  f"{' '.join(fmt_ms(w) for w in r['rounds'])} | {load:.1f} |", flush=True)
+        verdicts.append((label, res["6-D"]["wall"], res["3-D"]["wall"], load))
+    print("\n## Target: bimanual 6-D replan (D = 12, checks included) <= 3 ms, median wall time\n")
+    for label, six, three, load in verdicts:
+        print(f"- second core {label}: {fmt_ms(six)} ms ({'met' if six <= 3e-3 else 'NOT met'}); 3-D baseline "
+              f"{fmt_ms(three)} ms; load average {load:.1f} on {os.cpu_count()} CPUs")
+    return 0
+
+
 def cpu_time(fn, reps: int = 100) -> float:
     """Mean process CPU time [s] of ``fn()`` (on a shared, loaded machine the wall time also counts the
     time other processes hold the cores; this does not)."""
@@ -163,7 +270,21 @@ def main(argv=None) -> int:
     ap.add_argument("--blas-threads", default="1",
                     help="BLAS threads (default 1: the machine is shared and threaded OpenBLAS on mid-size "
                          "matrices then thrashes; 0 keeps the library default)")
+    ap.add_argument("--pose-only", action="store_true",
+                    help="only the bimanual 6-D vs 3-D replan, in rounds, second core idle and busy")
+    ap.add_argument("--rounds", type=int, default=7, help="rounds of --pose-only (each 100 calls per problem)")
+    ap.add_argument("--busy", choices=("yes", "no"), default="yes",
+                    help="--pose-only: also with the second core kept busy by this benchmark")
     args = ap.parse_args(argv)
+    from threadpoolctl import threadpool_limits
+
+    if BLAS_THREADS != "0":
+        threadpool_limits(limits=int(BLAS_THREADS))  # also if numpy was loaded before the variables were set
+    if args.pose_only:
+        threads = "library default" if BLAS_THREADS == "0" else BLAS_THREADS
+        print(f"BLAS threads: {threads}; numpy {np.__version__}; numba {HAVE_NUMBA}; {os.cpu_count()} CPUs; "
+              f"load average {os.getloadavg()[0]:.2f} at start\n")
+        return pose_only(args.rounds, args.busy == "yes")
     if args.quick:
         grid = [(50, 2, 1), (200, 2, 1), (200, 2, 3), (100, 6, 2)]
         budget = dict(rec=0.3, bat=0.5, den=0.5)

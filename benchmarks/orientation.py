@@ -43,10 +43,15 @@ import time
 import numpy as np
 
 
-def euclidean_demo(d, rates: str = "recomputed"):
+def euclidean_demo(d, rates: str = "recomputed", frame_signs: str = "aligned"):
+    """The 14-D Euclidean demonstration of ``d``. ``frame_signs``: the sign of each frame's quaternion
+    ``o``: ``"aligned"`` to the unrotated valve's (or the identity's) hemisphere, the same for every scene
+    (the best case: local quaternions ``o^-1 (x) q`` then keep one sign across scenes whatever the valve's
+    rotation); ``"canonical"``: ``w >= 0`` as a rotation-matrix conversion gives."""
     from teleassist.frames import Frame, StateLayout
     from teleassist.learn import Demonstration
     from teleassist.manifold import quat_from_matrix, quat_multiply
+    from teleassist.scenarios.valve import base_rotation as valve_base_rotation
 
     if rates == "fine-both":  # dq/dt = 1/2 [omega; 0] (x) q from the manifold model's rates: the same numbers in both charts
         dq = 0.5 * quat_multiply(np.hstack([d.angular_velocities, np.zeros((d.t.size, 1))]), d.quaternions)
@@ -57,6 +62,9 @@ def euclidean_demo(d, rates: str = "recomputed"):
     for name, pose in zip(("robot", "valve"), d.poses):
         R = pose.rotation
         o = quat_from_matrix(R)
+        if frame_signs == "aligned":
+            ref = quat_from_matrix(valve_base_rotation() if name == "valve" else np.eye(3))
+            o = o if o @ ref >= 0 else -o
         L = np.column_stack([quat_multiply(o, e) for e in np.eye(4)])
         A = np.zeros((14, 14))
         A[:3, :3], A[3:7, 3:7], A[7:10, 7:10], A[10:, 10:] = R, L, R, L
@@ -66,8 +74,13 @@ def euclidean_demo(d, rates: str = "recomputed"):
     return Demonstration(d.t, states, frames, layout=StateLayout(1, 7, 2))
 
 
+#: scene sets: the task file's valve poses (yaw +-15, pitch +-10 deg), or ``wide``: the wheel also turned
+#: about its own axis by U(-90, 90) deg (where the handle starts on the rim) and yaw U(-40, 40) deg
+SCENES = {"task": {}, "wide": dict(roll_deg=(-90.0, 90.0), yaw_deg=(-40.0, 40.0))}
+
+
 def run(seed: int, signs: str = "continuous", step: int = 4, n_iter: int = 3, n_train: int = 4,
-        rates: str = "recomputed") -> dict:
+        rates: str = "recomputed", scenes: str = "task") -> dict:
     from teleassist.control import PoseLQT, double_integrator, solve_lqt
     from teleassist.learn import TPGMM, time_based
     from teleassist.manifold import ManifoldTPGMM, pose_manifold
@@ -76,7 +89,8 @@ def run(seed: int, signs: str = "continuous", step: int = 4, n_iter: int = 3, n_
     from teleassist.scenarios.oriented import oriented_valve_demonstrations
 
     task = load_task("valve_turn")
-    demos = oriented_valve_demonstrations(task, n_train + 4, np.random.default_rng(seed))
+    demos = oriented_valve_demonstrations(task, n_train + 4, np.random.default_rng(seed), **SCENES[scenes])
+    q_ref = demos[0].quaternions[0]  # one hemisphere for every demo in the best case
 
     def sub(d):
         # angular velocities recomputed on the subsampled grid, as the Euclidean model's dq/dt is: both
@@ -88,6 +102,8 @@ def run(seed: int, signs: str = "continuous", step: int = 4, n_iter: int = 3, n_
         else:
             d = d.subsampled(step)
         kw = {f.name: getattr(d, f.name) for f in dataclasses.fields(d)}
+        if signs == "continuous" and kw["quaternions"][0] @ q_ref < 0:  # continuous in time, one hemisphere across demos
+            kw["quaternions"] = -kw["quaternions"]
         if signs == "canonical":
             kw["quaternions"] = kw["quaternions"] * np.where(kw["quaternions"][:, 3:] < 0, -1.0, 1.0)
         elif signs == "random":
@@ -96,6 +112,7 @@ def run(seed: int, signs: str = "continuous", step: int = 4, n_iter: int = 3, n_
         return type(d)(**kw)
 
     demos = [sub(d) for d in demos]
+    fs = "aligned" if signs == "continuous" else "canonical"  # frames' quaternions as the data's
     train, test = demos[:n_train], demos[n_train:]
     K, reg, r, dt = task.model.n_components, task.model.reg, task.model.control_weight, task.model.dt * step
     S = S3()
@@ -104,12 +121,12 @@ def run(seed: int, signs: str = "continuous", step: int = 4, n_iter: int = 3, n_
     tpm = ManifoldTPGMM(pose_manifold(1, velocities=True), K, reg=reg, tol=tpe_tol).fit([d.manifold_demonstration() for d in train])
     t_fit_m = time.process_time() - t0
     t0 = time.process_time()
-    tpe = TPGMM(K, reg=reg).fit([euclidean_demo(d, rates) for d in train])
+    tpe = TPGMM(K, reg=reg).fit([euclidean_demo(d, rates, fs) for d in train])
     t_fit_e = time.process_time() - t0
     rows = []
     for d in test:
         T = d.t.size
-        md, ed = d.manifold_demonstration(), euclidean_demo(d, rates)
+        md, ed = d.manifold_demonstration(), euclidean_demo(d, rates, fs)
         mu, cov = tpm.targets(md.frames, time_based(tpm, T))
         Q = np.linalg.inv(cov)
         plan = PoseLQT(1, dt, T).solve(mu, 0.5 * (Q + np.swapaxes(Q, -1, -2)), r, np.r_[d.positions[0], d.quaternions[0]],
@@ -136,13 +153,16 @@ def main(argv=None) -> int:
                     help="angular velocities: recomputed on the subsampled grid (both models, default); fine: the "
                          "0.01 s rates subsampled for the manifold model (the old defect); fine-both: those rates for "
                          "both models (Euclidean dq/dt = 1/2 [omega; 0] q)")
+    ap.add_argument("--scenes", choices=tuple(SCENES), default="task",
+                    help="task: the task file's valve poses; wide: the wheel turned about its axis U(-90, 90) deg, "
+                         "yaw U(-40, 40) deg (large frame rotations)")
     args = ap.parse_args(argv)
-    print(f"signs: {args.signs}; rates: {args.rates}; step {args.step} x 0.01 s; {args.train} train / 4 test demos per seed\n")
+    print(f"scenes: {args.scenes}; signs: {args.signs}; rates: {args.rates}; step {args.step} x 0.01 s; {args.train} train / 4 test demos per seed\n")
     print("| seed | manifold [deg] | euclidean [deg] | reduction | manifold, grasp | euclidean, grasp | reduction, grasp |")
     print("|---:|---:|---:|---:|---:|---:|---:|")
     out = []
     for seed in args.seeds:
-        r = run(seed, args.signs, args.step, n_train=args.train, rates=args.rates)
+        r = run(seed, args.signs, args.step, n_train=args.train, rates=args.rates, scenes=args.scenes)
         out.append(r)
         print(f"| {seed} | {r['manifold']:.2f} | {r['euclidean']:.2f} | {1 - r['manifold'] / r['euclidean']:+.0%} "
               f"| {r['manifold_grasp']:.2f} | {r['euclidean_grasp']:.2f} | {1 - r['manifold_grasp'] / r['euclidean_grasp']:+.0%} |",

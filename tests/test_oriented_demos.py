@@ -6,7 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from teleassist.manifold import ManifoldTPGMM, pose_manifold, quat_conjugate, quat_log, quat_multiply
+from teleassist.errors import InputError
+from teleassist.manifold import ManifoldTPGMM, pose_manifold, quat_conjugate, quat_from_matrix, quat_log, quat_multiply
 from teleassist.manifold.geometry import S3
 from teleassist.scenarios import load_task
 from teleassist.scenarios.oriented import oriented_valve_demonstrations
@@ -66,3 +67,24 @@ def test_subsampled_demo_recomputes_angular_velocities_on_its_grid(demos):
         assert rms(s.angular_velocities - w_chart) < 2e-3  # same differences, O(dt^2) apart [rad/s]
         assert rms(d.angular_velocities[::4] - w_chart) > 0.1  # what the benchmark fed the manifold model before
         np.testing.assert_array_equal(d.subsampled(1).angular_velocities, d.angular_velocities)
+
+
+def test_wide_scenes_rotate_the_grasp_with_the_valve_frame():
+    """``roll_deg``/``yaw_deg``: the grasp orientation varies with the scene by large angles (> 100 deg apart in
+    the world) while, in the valve frame, it is the same grip for every demo (within the 2 deg grip noise per axis
+    and the 0.2 deg sample noise); the valve frame turned about its own axis by the drawn roll."""
+    task = load_task("valve_turn")
+    ds = oriented_valve_demonstrations(task, 6, np.random.default_rng(3), roll_deg=(-90.0, 90.0), yaw_deg=(-40.0, 40.0))
+    S = S3()
+    world, local = [], []
+    for d in ds:
+        g = np.flatnonzero(d.grip > 0.5)[0]
+        o = quat_from_matrix(np.asarray(d.poses[1].rotation))
+        world.append(d.quaternions[g])
+        local.append(quat_multiply(quat_conjugate(o), d.quaternions[g]))
+        assert d.poses[1].rotation[:, 2] @ np.array([-1.0, 0.0, 0.0]) > np.cos(np.radians(45.0))  # axis still faces the robot
+    spread_world = max(np.degrees(S.distance(a, b)) for a in world for b in world)  # rotation angles [deg]
+    spread_local = max(np.degrees(S.distance(a, b)) for a in local for b in local)
+    assert spread_world > 100.0 and spread_local < 12.0  # task-file scenes (same seed): 33 and 10 deg
+    with pytest.raises(InputError, match="roll_deg"):
+        oriented_valve_demonstrations(task, 2, np.random.default_rng(0), roll_deg=(10.0, -10.0))

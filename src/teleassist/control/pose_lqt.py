@@ -162,6 +162,65 @@ if HAVE_NUMBA:
                     m[j, t, D + a] = mu[j, t, 7 * H + a]
         return m, G, c
 
+    @_numba.njit(cache=True, nogil=True)
+    def _nb_state(pose0, twist0, ref0, H):  # pragma: no cover - compiled
+        """zeta_0 (12H,) of ``PoseLQT.state`` (reference ``ref0 (H, 4)`` unit); ok False if a quaternion of
+        pose0 is not finite or is zero."""
+        D = 6 * H
+        z = np.empty(2 * D)
+        q = np.empty(4)
+        w = np.empty(3)
+        for h in range(H):
+            n = 0.0
+            for a in range(4):
+                q[a] = pose0[7 * h + 3 + a]
+                n += q[a] * q[a]
+            n = np.sqrt(n)
+            if not (n >= 1e-12 and n < np.inf):
+                return z, False
+            for a in range(4):
+                q[a] /= n
+            for a in range(3):
+                z[6 * h + a] = pose0[7 * h + a]
+            _nb_qlog_rel(q, ref0[h], w)
+            for a in range(3):
+                z[6 * h + 3 + a] = w[a]
+        for a in range(D):
+            z[D + a] = twist0[a]
+        return z, True
+
+    @_numba.njit(cache=True, nogil=True)
+    def _nb_poses(z, ref, c, H):  # pragma: no cover - compiled
+        """Positions (T, H, 3), orientations ``Exp_{r_t}(theta_t - c_t) = exp(theta_t - c_t) (x) r_t``
+        (T, H, 4) and angular velocities (T, H, 3) of the LQT states ``z (T, 12H)``; ``ref`` unit."""
+        T = z.shape[0]
+        D = 6 * H
+        pos = np.empty((T, H, 3))
+        q = np.empty((T, H, 4))
+        om = np.empty((T, H, 3))
+        for t in range(T):
+            for h in range(H):
+                wx = z[t, 6 * h + 3] - c[t, h, 0]
+                wy = z[t, 6 * h + 4] - c[t, h, 1]
+                wz = z[t, 6 * h + 5] - c[t, h, 2]
+                th = np.sqrt(wx * wx + wy * wy + wz * wz)
+                half = 0.5 * th
+                if half < 1e-8:
+                    k = 0.5 - th * th / 48.0
+                else:
+                    k = np.sin(half) / th
+                ex, ey, ez, ew = k * wx, k * wy, k * wz, np.cos(half)
+                rx, ry, rz, rw = ref[t, h, 0], ref[t, h, 1], ref[t, h, 2], ref[t, h, 3]
+                # e (x) r
+                q[t, h, 0] = ew * rx + rw * ex + (ey * rz - ez * ry)
+                q[t, h, 1] = ew * ry + rw * ey + (ez * rx - ex * rz)
+                q[t, h, 2] = ew * rz + rw * ez + (ex * ry - ey * rx)
+                q[t, h, 3] = ew * rw - (ex * rx + ey * ry + ez * rz)
+                for a in range(3):
+                    pos[t, h, a] = z[t, 6 * h + a]
+                    om[t, h, a] = z[t, D + 6 * h + 3 + a]
+        return pos, q, om
+
     @_numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz", "arcp"})
     def _nb_transport_fuse(m, Q, G, check, sym_rtol, psd_rtol):  # pragma: no cover - compiled
         """Fused ``Q_t = sum_j Gamma Q_t^(j) Gamma^T``, ``q_t``, ``c_t`` with Gamma = blockdiag(I, G_h, ...)
@@ -324,13 +383,24 @@ class PoseLQT:
         ref = self.default_reference(mu, Q) if reference is None else np.asarray(reference, float)
         Rt = self._control_precision(R)
         plan = None
+        compiled = self.solver.backend == "numba"
+        if compiled:
+            pose0 = np.ascontiguousarray(pose0, dtype=float).reshape(-1)
+            twist0 = np.ascontiguousarray(twist0, dtype=float).reshape(-1)
+            if pose0.shape != (7 * self.H,) or twist0.shape != (6 * self.H,):
+                raise InputError(f"pose0, twist0: expected ({7 * self.H},) and ({6 * self.H},), got {pose0.shape}, {twist0.shape}")
         for _ in range(int(n_iter)):
-            zeta0 = self.state(pose0, twist0, quat_normalize(ref[0], "reference"))
-            if self.solver.backend == "numba":
+            if compiled:
                 r = np.ascontiguousarray(ref, dtype=float)
                 if r.shape != (self.T, self.H, 4):
                     raise InputError(f"reference: expected ({self.T}, {self.H}, 4), got {r.shape}")
-                r = r / np.linalg.norm(r, axis=-1, keepdims=True)
+                n = np.sqrt(np.einsum("thi,thi->th", r, r))[..., None]
+                if not (np.all(np.isfinite(r)) and np.all(n >= 1e-12)):
+                    raise InputError("reference: quaternions must be finite and nonzero")
+                r = r / n
+                zeta0, ok = _nb_state(pose0, twist0, r[0], self.H)
+                if not ok:
+                    raise InputError("pose0: quaternions must be finite and nonzero")
                 m, G, c = _nb_linearise(mu, r, self.H)
                 Qs, q, cc, status, j, t = _nb_transport_fuse(np.ascontiguousarray(m), np.ascontiguousarray(Q),
                                                               np.ascontiguousarray(G), check_inputs, _SYM_RTOL, _PSD_RTOL)
@@ -338,10 +408,15 @@ class PoseLQT:
                     what = "not symmetric" if status == 3 else "not positive semidefinite"
                     raise NotPositiveDefiniteError(f"Q: precision of frame {j} at step {t} is {what}")
             else:
+                zeta0 = self.state(pose0, twist0, quat_normalize(ref[0], "reference"))
                 m, Qt, c = self.linearise(mu, Q, ref)
                 Qs, q, cc = fuse_frames(m, Qt, 2 * self.D, check=check_inputs, backend="numpy")
             lqt = self.solver.solve_fused(Qs, q, cc, Rt, zeta0)
-            plan = self._poses(lqt, ref, c)
+            if compiled:
+                pos, qo, om = _nb_poses(np.ascontiguousarray(lqt.zeta), r, c, self.H)
+                plan = PosePlan(lqt, pos, qo, om, np.asarray(ref, float), c)
+            else:
+                plan = self._poses(lqt, ref, c)
             ref = plan.orientations
         return plan
 

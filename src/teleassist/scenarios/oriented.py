@@ -108,8 +108,20 @@ def _noisy(q: np.ndarray, deg: float, rng: np.random.Generator) -> np.ndarray:
     return quat_multiply(quat_exp(rng.normal(0.0, math.radians(deg), q.shape[:-1] + (3,))), q)
 
 
-def oriented_valve_demonstrations(task, n: int, rng: np.random.Generator, robot=None) -> list[OrientedDemonstration]:
-    """``n`` valve demonstrations with the hand's orientation (module docstring)."""
+def oriented_valve_demonstrations(task, n: int, rng: np.random.Generator, robot=None,
+                                  roll_deg: tuple[float, float] | None = None,
+                                  yaw_deg: tuple[float, float] | None = None) -> list[OrientedDemonstration]:
+    """``n`` valve demonstrations with the hand's orientation (module docstring).
+
+    ``roll_deg = (lo, hi)`` [deg]: each scene's valve frame is also rotated about its own axis by an
+    angle drawn uniformly from it -- where the handle starts on the wheel (a valve stays where its last
+    turn left it), so the grasp orientation varies with the scene by large angles, not only by noise.
+    ``yaw_deg = (lo, hi)`` [deg]: the valve's yaw about the world z axis drawn from this range instead of
+    the task file's. ``None`` (default): the task file's scenes, and no extra random draw (the data are
+    those of earlier sessions for the same ``rng``)."""
+    for name, rng_ in (("roll_deg", roll_deg), ("yaw_deg", yaw_deg)):
+        if rng_ is not None and (len(rng_) != 2 or not np.all(np.isfinite(rng_)) or rng_[0] > rng_[1]):
+            raise InputError(f"{name}: expected (low, high) [deg] with low <= high, got {rng_!r}")
     if task.kind != "valve":
         raise InputError(f"task: oriented demonstrations exist for the valve task, got kind {task.kind!r}")
     from ..robot import load_robot
@@ -128,6 +140,17 @@ def oriented_valve_demonstrations(task, n: int, rng: np.random.Generator, robot=
     out = []
     for _ in range(int(n)):
         scene = task.sample_scene(rng, "in", **valve_kind.demo_params(task, rng))
+        if roll_deg is not None or yaw_deg is not None:
+            pose = scene.pose(valve_kind.FRAME)
+            R = pose.rotation
+            if yaw_deg is not None:  # replace the task file's yaw (world z), keep its pitch
+                rpy = pin.rpy.matrixToRpy(R @ valve_kind.base_rotation().T)
+                R = pin.rpy.rpyToMatrix(0.0, rpy[1], math.radians(rng.uniform(*yaw_deg))) @ valve_kind.base_rotation()
+            if roll_deg is not None:  # the wheel turned about its own axis: the handle elsewhere on the rim
+                R = R @ pin.utils.rotate("z", math.radians(rng.uniform(*roll_deg)))
+            frames = dict(scene.frames)
+            frames[valve_kind.FRAME] = pin.SE3(R, pose.translation)
+            scene = type(scene)(frames, scene.params, scene.range)
         kf = task.keyframes(scene, rest, rng, speed=rng.uniform(*task.speed))
         t, x, xd, grip = kf.sample(dt)
         if noise > 0:
