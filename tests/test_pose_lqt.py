@@ -140,3 +140,34 @@ def test_robot_files_carry_a_rotational_stiffness_range(tmp_path):
     bad.write_text(src.replace("[rotational_stiffness]   # per hand [N·m/rad]: the clamp of the stiffness of the hands' orientation\nk_min = 1.0", "[rotational_stiffness]\nk_min = -1.0"))
     with pytest.raises(ConfigError, match="k_min"):
         load_robot(bad)
+
+
+def test_compiled_and_numpy_backends_agree_and_refuse_bad_poses():
+    """The compiled path (numba linearisation, fusion, state and poses) gives the numpy path's plan (1e-12);
+    a NaN or zero quaternion in ``pose0`` is refused by both, never planned on."""
+    from teleassist.control.lqt import HAVE_NUMBA
+
+    if not HAVE_NUMBA:
+        pytest.skip("numba not installed")
+    rng = np.random.default_rng(2)
+    T, P, H = 40, 2, 2
+    mu = np.zeros((P, T, 13 * H))
+    for h in range(H):
+        mu[..., 7 * h : 7 * h + 3] = rng.normal(scale=0.1, size=(P, 1, 3))
+        mu[..., 7 * h + 3 : 7 * h + 7] = quat_exp(rng.normal(size=(P, 1, 3)) + np.linspace(0, 1, T)[:, None])
+    V = np.linalg.qr(rng.normal(size=(P, T, 12 * H, 12 * H)))[0]
+    Q = V @ (rng.uniform(1.0, 100.0, size=(P, T, 12 * H))[..., None] * np.swapaxes(V, -1, -2))
+    Q = 0.5 * (Q + np.swapaxes(Q, -1, -2))
+    pose0 = np.r_[0.1, 0.0, 0.2, quat_exp(np.array([0.3, -0.2, 1.0])), -0.1, 0.1, 0.2, quat_exp(np.array([2.0, 0.5, 0.1]))]
+    twist0 = rng.normal(scale=0.1, size=6 * H)
+    a = PoseLQT(H, 0.01, T, backend="numba").solve(mu, Q, 1e-3, pose0, twist0, n_iter=3)
+    b = PoseLQT(H, 0.01, T, backend="numpy").solve(mu, Q, 1e-3, pose0, twist0, n_iter=3)
+    for x, y in ((a.orientations, b.orientations), (a.positions, b.positions),
+                 (a.angular_velocities, b.angular_velocities), (a.u, b.u), (a.offsets, b.offsets)):
+        np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-12)
+    for bad in (np.nan, 0.0):
+        p = pose0.copy()
+        p[10:14] = bad
+        for backend in ("numba", "numpy"):
+            with pytest.raises(InputError, match="pose0"):
+                PoseLQT(H, 0.01, T, backend=backend).solve(mu, Q, 1e-3, p, twist0)
