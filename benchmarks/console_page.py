@@ -2,21 +2,27 @@
 
 Starts ``teleassist console``'s session and server in this process (valve_turn, shared mode, real
 time), opens the page in Debian's chromium (headless, software WebGL: SwiftShader) through
-playwright, lets it run ``--seconds`` and then, in teleop with the clutch held, taps D ``--taps``
-times (60 ms down, 60 ms up: each press and release is one change of the command). Printed, per
-run: key press -> first torque (median, p90, max) [ms] and its part from the message's arrival in
-the server; the page's handler delay (key event created -> handled, the main thread's backlog);
-scene renders, animation frames and states received per second; the robot's triangle count; the
-loop's real-time factor; the load average before and after (the machine is shared).
+playwright and makes ``--repeat`` runs in the one page session. A run: the frame rate over
+``--seconds``, then in teleop with the clutch held ``--taps`` taps of D (A on even runs; 60 ms down,
+60 ms up: each press and release is one change of the command), then back to shared mode.
+Printed per run, and as medians over the runs: key press -> first torque (median, p90) [ms] and its
+parts: key event created -> the page's handler (the main thread's backlog: a software-rendered
+frame holds it while SwiftShader draws, the canvas being read back for the software compositor),
+the page's send -> the server's handler (Chromium's network process, the socket, the server
+thread's wake-up and the GIL), arrival in the server -> torque (waiting for the loop's tick); scene
+renders, animation frames and states received per second; the loop's real-time factor; the load
+average before and after each run (the machine is shared: compare against a baseline measured
+in the same session, e.g. the previous commit's source with another PYTHONPATH).
 ``--busy`` also runs a process that spins on the machine's cores for the whole run (the second
-core busy). ``--query quality=high`` forces the full-resolution view.
+core busy). ``--query quality=high`` forces the full view, ``--query scale=0.5`` the pixel ratio.
 
-    python3 benchmarks/console_page.py [--seconds 5] [--taps 20] [--busy] [--lite-cell 0.05]
+    python3 benchmarks/console_page.py [--repeat 5] [--seconds 5] [--taps 20] [--busy] [--lite-cell 0.05]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import multiprocessing as mp
 import os
 import time
@@ -38,6 +44,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seconds", type=float, default=5.0)
     p.add_argument("--taps", type=int, default=20)
+    p.add_argument("--repeat", type=int, default=5, help="runs (frame rate, then taps) in one page session; medians over them")
     p.add_argument("--busy", action="store_true", help="a process spinning on the other core")
     p.add_argument("--lite-cell", type=float, default=0.05, help="ConsoleServer's lite_cell [m]")
     p.add_argument("--query", default="", help="page query, e.g. quality=high")
@@ -49,14 +56,23 @@ def main() -> None:
     from teleassist.console.server import ConsoleServer
     from teleassist.console.session import ConsoleSession
 
-    load0 = os.getloadavg()[0]
     stop = mp.Event()
     spinner = mp.Process(target=_spin, args=(stop,), daemon=True) if args.busy else None
     if spinner is not None:
         spinner.start()
-    session = ConsoleSession("valve_turn", mode="shared", seed=0, duration=120.0, save=False)
+    session = ConsoleSession("valve_turn", mode="shared", seed=0, duration=600.0, save=False)
     server = ConsoleServer(session, port=0, lite_cell=args.lite_cell)
+    received: dict[int, float] = {}  # seq -> wall clock [ms since the epoch] at the server's handler
+    on_message = server._on_message
+
+    def timed(client, message):
+        if isinstance(message, str) and '"seq"' in message:
+            received.setdefault(json.loads(message).get("seq"), time.time() * 1e3)
+        on_message(client, message)
+
+    server._on_message = timed
     url = server.start()
+    runs = []
     try:
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=args.chromium, headless=True, args=ARGS)
@@ -68,42 +84,66 @@ def main() -> None:
                 window.addEventListener('keydown', ev => bench.handler.push(performance.now() - ev.timeStamp), true);
                 window.addEventListener('keyup', ev => bench.handler.push(performance.now() - ev.timeStamp), true);
                 (function f() { bench.raf++; requestAnimationFrame(f); })();
+                bench.sent = {};
+                var send0 = window.send;  // the page's own send(): the wall clock at which each message leaves
+                window.send = function (msg) { if (msg.seq !== undefined) { bench.sent[msg.seq] = performance.timeOrigin + performance.now(); } send0(msg); };
             }""")
             page.wait_for_timeout(1000)
-            t0, s0 = time.monotonic(), page.evaluate("consoleStats.readout.t")
-            r0, n0, raf0 = page.evaluate("[consoleStats.renders, consoleStats.received, bench.raf]")
-            page.wait_for_timeout(1000 * args.seconds)
-            wall = time.monotonic() - t0
-            r1, n1, raf1 = page.evaluate("[consoleStats.renders, consoleStats.received, bench.raf]")
-            rt = (page.evaluate("consoleStats.readout.t") - s0) / wall
-            triangles = page.evaluate("viewer.renderer.info.render.triangles")
-            page.keyboard.press("Digit1")
-            page.keyboard.down("Space")
-            page.wait_for_timeout(300)
-            for _ in range(args.taps):
-                page.keyboard.down("KeyD")
-                page.wait_for_timeout(60)
-                page.keyboard.up("KeyD")
-                page.wait_for_timeout(60)
-            page.keyboard.up("Space")
-            page.wait_for_timeout(1000)
-            acks = [a for a in page.evaluate("consoleStats.acks") if a[1] is not None]
-            handler = np.array(page.evaluate("bench.handler"))
             quality = page.evaluate("consoleStats.quality")
+            triangles = page.evaluate("viewer.renderer.info.render.triangles")
+            for k in range(args.repeat):
+                runs.append(_window(page, args, received, key="KeyD" if k % 2 == 0 else "KeyA"))
+                r = runs[-1]
+                print(f"run {k + 1}: load {r['load'][0]:.2f} -> {r['load'][1]:.2f}; key -> torque median {r['latency']:.1f} ms (p90 {r['latency_p90']:.1f}, "
+                      f"key event -> handler {r['handler']:.1f}, page sends -> server's handler {r['transit']:.1f}, arrival -> torque {r['arrival']:.1f}); {r['renders']:.1f} renders/s, "
+                      f"{r['raf']:.1f} animation frames/s, {r['received']:.1f} states/s; loop {r['rt']:.2f}x", flush=True)
             browser.close()
     finally:
         server.stop()
         if spinner is not None:
             stop.set()
             spinner.join(5)
+    med = {key: float(np.median([r[key] for r in runs])) for key in runs[0] if key != "load"}
+    print(f"{len(runs)} runs, load average {runs[0]['load'][0]:.2f} -> {runs[-1]['load'][1]:.2f} on {os.cpu_count()} cores"
+          f"{', second core busy' if args.busy else ''}; page quality {quality}, {triangles} triangles; medians over the runs:")
+    print(f"| key press -> first torque | median {med['latency']:.1f} ms | p90 {med['latency_p90']:.1f} ms |")
+    print(f"| of which key event -> page handler | median {med['handler']:.1f} ms | |")
+    print(f"| page sends -> the server's handler has it | median {med['transit']:.1f} ms | |")
+    print(f"| arrival in the server -> torque | median {med['arrival']:.1f} ms | |")
+    print(f"page: {med['renders']:.1f} scene renders/s, {med['raf']:.1f} animation frames/s, {med['received']:.1f} states received/s; loop {med['rt']:.2f}x real time")
+
+
+def _window(page, args, received: dict, key: str) -> dict:
+    """One run: the frame rate over ``args.seconds``, then ``args.taps`` taps of ``key`` in teleop
+    with the clutch held; back to shared mode at the end."""
+    load0 = os.getloadavg()[0]
+    n_acks0 = page.evaluate("consoleStats.acks.length")
+    page.evaluate("bench.handler = []")
+    t0, s0 = time.monotonic(), page.evaluate("consoleStats.readout.t")
+    r0, n0, raf0 = page.evaluate("[consoleStats.renders, consoleStats.received, bench.raf]")
+    page.wait_for_timeout(1000 * args.seconds)
+    wall = time.monotonic() - t0
+    r1, n1, raf1 = page.evaluate("[consoleStats.renders, consoleStats.received, bench.raf]")
+    rt = (page.evaluate("consoleStats.readout.t") - s0) / wall
+    page.keyboard.press("Digit1")
+    page.keyboard.down("Space")
+    page.wait_for_timeout(300)
+    for _ in range(args.taps):
+        page.keyboard.down(key)
+        page.wait_for_timeout(60)
+        page.keyboard.up(key)
+        page.wait_for_timeout(60)
+    page.keyboard.up("Space")
+    page.wait_for_timeout(1000)
+    page.keyboard.press("Digit2")
+    acks = [a for a in page.evaluate(f"consoleStats.acks.slice({n_acks0})") if a[1] is not None]
+    handler = np.array(page.evaluate("bench.handler"))
     lat, arrival = np.array([a[1] for a in acks]), np.array([a[2] for a in acks])
-    print(f"load average {load0:.2f} -> {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores{', second core busy' if args.busy else ''}; "
-          f"page quality {quality}, {triangles} triangles")
-    print(f"| key press -> first torque | median {np.median(lat):.1f} ms | p90 {np.percentile(lat, 90):.1f} ms | max {lat.max():.1f} ms | n = {lat.size} |")
-    print(f"| of which arrival in the server -> torque | median {np.median(arrival):.1f} ms | p90 {np.percentile(arrival, 90):.1f} ms | max {arrival.max():.1f} ms | |")
-    print(f"| key event -> page handler | median {np.median(handler):.1f} ms | p90 {np.percentile(handler, 90):.1f} ms | max {handler.max():.1f} ms | |")
-    print(f"page: {(r1 - r0) / wall:.1f} scene renders/s, {(raf1 - raf0) / wall:.1f} animation frames/s, {(n1 - n0) / wall:.1f} states received/s; "
-          f"loop {rt:.2f}x real time")
+    sent = page.evaluate("bench.sent")
+    transit = np.array([received[a[0]] - sent[str(a[0])] for a in acks if a[0] in received and str(a[0]) in sent])
+    return {"load": (load0, os.getloadavg()[0]), "latency": float(np.median(lat)), "latency_p90": float(np.percentile(lat, 90)),
+            "arrival": float(np.median(arrival)), "handler": float(np.median(handler)), "transit": float(np.median(transit)),
+            "renders": (r1 - r0) / wall, "raf": (raf1 - raf0) / wall, "received": (n1 - n0) / wall, "rt": rt}
 
 
 if __name__ == "__main__":

@@ -82,6 +82,10 @@ def test_the_console_page_drives_the_robot(console):
             page.wait_for_function("window.consoleStats && consoleStats.sceneReady && consoleStats.frames > 5", timeout=120000)
             assert requests and all(u.startswith(url) for u in requests), f"requests outside the console: {requests}"
             assert page.evaluate("consoleStats.role") == "control"
+            # software rendering (SwiftShader): the low view, lit per vertex (no Phong material left)
+            assert page.evaluate("consoleStats.quality") == "low"
+            materials = page.evaluate("(() => { var n = {}; viewer.scene.traverse(o => { if (o.isMesh) { n[o.material.type] = (n[o.material.type] || 0) + 1; } }); return n; })()")
+            assert materials.get("MeshLambertMaterial", 0) > 50 and "MeshPhongMaterial" not in materials, materials
 
             # a second page watches: same frames, its control messages are refused
             watcher = browser.new_page(viewport={"width": 640, "height": 360})
