@@ -14,9 +14,15 @@ from teleassist.robot import load_robot
 
 
 @pytest.fixture(scope="module")
-def limited(talos, valve_model):
+def _limited(talos, valve_model):
     robot = dataclasses.replace(talos, hand_force_limit=40.0)
     return Assistant(valve_model, robot, mode="shared", warm_up=False)
+
+
+@pytest.fixture
+def limited(_limited):
+    _limited._push_scale[:] = 0.0  # the limit's factor s is held from tick to tick: start each test from none
+    return _limited
 
 
 def _push(a, u, f):
@@ -66,3 +72,21 @@ def test_a_robot_without_a_limit_is_never_changed(talos, valve_model):
     u = np.array([1.0, 2.0, 3.0] * a.H)
     assert np.array_equal(_push(a, u, [-500.0, 0.0, 0.0]), u)
     assert load_robot("talos").hand_force_limit == 40.0
+
+
+def test_a_rigid_hold_settles_instead_of_oscillating_tick_by_tick(limited):
+    """A rigid hold answers the command of the last tick in force: ‖f‖ = 10 N + m_eff u_x. With the
+    hand asking 40 N worth of push (loop gain m_eff p / (½ f_lim) = 2), a factor s that followed the
+    raw reading both ways alternated every tick between s = 0 (50 N) and 1 (8 N), the whole push
+    stepping in and out (standing Talos valve, shared passive: torso yaw τ stepping 11.3 N·m). s
+    falls by at most Δt/τ_r a tick: it settles near the fixed point ‖f‖ = 30 N, s = ½."""
+    p = 40.0 / limited.m_eff  # [m/s²]
+    u_x, forces, commands = p, [], []
+    for _ in range(500):  # 0.5 s at 1 kHz
+        n = 10.0 + limited.m_eff * u_x
+        u_x = _push(limited, [p, 0.0, 0.0], [-n, 0.0, 0.0])[0]
+        forces.append(n)
+        commands.append(u_x)
+    last = slice(-200, None)
+    assert np.max(np.abs(np.diff(commands)[last])) <= 0.05 * p
+    assert 25.0 <= min(forces[last]) and max(forces[last]) <= 35.0

@@ -242,6 +242,7 @@ class Assistant:
             self.model = top.option_model(self._option)
         self._phase = Phase(self.model, phase)
         self.tick = 0
+        self._push_scale[:] = 0.0
         self.close()  # a result in flight belongs to the old run
         self._handover = make_handover(self.planner_worker, self.planner, self.planner_latency, self._blas_threads)
         if self.planner_worker != "sync" and self._warm:
@@ -375,6 +376,8 @@ class Assistant:
         """The hands' distance to the demonstrations at the last replan [σ per dimension]."""
         return self._phase.progress_sigma
 
+    PUSH_RELEASE = 0.1  # [s] τ_r: the push limit's factor s falls from 1 to 0 in no less (_limit_push)
+
     def _limit_push(self, u: np.ndarray, wrist_forces: Mapping[str, np.ndarray] | None) -> np.ndarray:
         """The command ``u`` (D,) [m/s²] with each hand's push on what it holds limited to the
         robot's ``hand_force_limit`` f_lim [N] (``[stiffness] force_limit``; ∞: ``u`` unchanged).
@@ -390,30 +393,39 @@ class Assistant:
         or the sharing asks for, a robot standing on its feet cannot then be pulled over through
         its own hand (standing Talos, valve_turn teleop seed 2: ~100 N through the grasped handle
         tipped it over before). Per hand, the factor s is logged as ``push_limit``.
+
+        s rises at once with the reading (the limit is not delayed) but falls by at most
+        Δt/τ_r per tick (τ_r = ``PUSH_RELEASE`` [s]): s acts on the force of the same tick (a rigid
+        hold), with a loop gain m_eff·p/(½ f_lim) that exceeds 1 once the removed push p is worth
+        more than ½ f_lim, and an s that followed the raw reading both ways oscillated with period
+        2 ticks (standing Talos, valve shared passive seed 6152666263337889155: s 0.32 ↔ 1.0,
+        ‖f‖ 26 ↔ 47 N, torso yaw τ stepping 11.3 N·m every tick).
         """
         f_lim = self.robot.hand_force_limit
         scale = self._push_scale
-        scale[:] = 0.0
         if not math.isfinite(f_lim) or not wrist_forces:
+            scale[:] = 0.0
             return u
         u = np.array(u, dtype=float)
         f_on = 0.5 * f_lim
+        release = self.control_dt / self.PUSH_RELEASE
         for i, h in enumerate(self.hands):
             f = wrist_forces.get(h.name)
             if f is None:
+                scale[i] = 0.0
                 continue  # no (good) reading: WristForces left it out
             n = float(np.linalg.norm(f))
-            if n <= f_on:
+            s = max(min(1.0, (n - f_on) / (f_lim - f_on)), scale[i] - release, 0.0)
+            scale[i] = s
+            if n <= 1e-9 or s <= 0.0:
                 continue
             f_hat = f / n
             u_h = u[3 * i : 3 * i + 3]
-            s = min(1.0, (n - f_on) / (f_lim - f_on))
             push = -float(f_hat @ u_h)
             if push > 0.0:
                 u_h += s * push * f_hat
             if n > f_lim:
                 u_h += 0.2 * (n - f_lim) / self.m_eff * f_hat
-            scale[i] = s
         return u
 
     def _effective_mass(self) -> float:

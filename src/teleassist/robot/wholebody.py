@@ -38,6 +38,16 @@ free-flyer root (nv = 6 + n_a) and the feet in contact with flat ground, over x 
   cost of such a couple is ε_f ‖f‖² alone (≈ 0.01 for 100 N), nothing against the tasks; w_Δτ = 0.01
   makes a 5 N·m step cost as much as a 0.5 m/s² hand-acceleration error, so the change is spread
   over a few ms. 0 turns it off (the earlier behaviour).
+* Joint limits against what is realised: the bounds q̈_lo(q, q̇) ≤ q̈_a ≤ q̈_hi(q, q̇) (a critically damped
+  approach over ``limit_horizon``) assume the q̈_a the QP gives is the one the robot makes. With an
+  object held in both hands (a closed chain through it, and the load feed-forward added after the
+  QP) it is not: standing Talos holding the box, the torso pitch made 1.3 rad/s² of the 4.8 its
+  bound asked (d = −3.5 rad/s² for the whole hold, 0 to 1e-3 before the grasp) and hit its end stop
+  at 0.24 rad/s, the stop stepping τ by 5.1 N·m. Both bounds are shifted by d̂ (n_a,) [rad/s²], the
+  measured q̈_a − commanded q̈_a of the last step ((q̇ − q̇⁻)/Δt − q̈⁻), low-passed over
+  ``limit_disturbance_filter`` τ_d [s], each step's sample clipped to ±``limit_disturbance_max``: the window keeps its
+  width and bounds the acceleration the robot makes. Nothing else in the QP sees d̂ (logged as
+  :attr:`WholeBodyQP.limit_disturbance`); 0 turns it off.
 * Adding/removing a contact is ramped: :meth:`WholeBodyQP.remove_contact` lowers s (thus the largest
   normal force, and the smallest) linearly to 0 over ``duration`` [s] and then drops the contact's
   rows; :meth:`add_contact` enters it with s rising from 0, so the force never jumps.
@@ -300,6 +310,8 @@ class WholeBodyQP:
         "torque_rows_hold": 50,  # steps the torque rows stay in the QP after a torque came within 1 % of its limit
         "lazy_torque_rows": 1.0,  # 1: solve without the torque rows first (see step); 0: always with them
         "torque_rate_weight": 2e-2,  # w_Δτ [1/(N·m)²] on ‖τ − τ⁻‖² (see the module docstring); 0: off
+        "limit_disturbance_filter": 0.02,  # τ_d [s] of d̂, the q̈_a the limits' bounds expect and do not get (module docstring); 0: off
+        "limit_disturbance_max": 10.0,  # |d̂| ≤ this [rad/s²] per joint
     }
 
     def __init__(self, robot: Robot, solver: str = "daqp", *, feet: tuple[FootContact, ...] | None = None,
@@ -376,6 +388,8 @@ class WholeBodyQP:
         self._proj_key, self._proj_age = None, 0
         self._tau = np.zeros(self.nv)
         self._tau_prev: np.ndarray | None = None  # τ⁻ (n_a,) [N·m], the last step's command (torque rate term)
+        self._limit_prev: tuple[np.ndarray, np.ndarray] | None = None  # (q̇_a, q̈_a) of the last step (limits' d̂)
+        self.limit_disturbance = np.zeros(self.na)  # d̂ (n_a,) [rad/s²], see the module docstring
         self._fz = np.zeros((2, len(self.feet)))  # normal-force bounds of the active feet (ramped)
         self._inv_tau_max_a = 1.0 / self.tau_max_a
         nh = len(robot.hands)
@@ -436,6 +450,8 @@ class WholeBodyQP:
         self.com_ref = None
         self._centre_key = None
         self._proj_key = None
+        self._limit_prev = None
+        self.limit_disturbance[:] = 0.0
 
     # ------------------------------------------------------------------------------------------
     _check_state = QPInverseDynamics._check_state  # same checks: shapes, finiteness
@@ -619,6 +635,15 @@ class WholeBodyQP:
             c = ws["c"]
             c[nv:] = 0.0  # the kernel writes c[:nv] only
             c += w_dtau * (B.T @ (T.h[6:] - self._tau_prev))
+        tau_d = s["limit_disturbance_filter"]
+        if tau_d > 0 and self._limit_prev is not None:  # the limits bound the q̈_a realised: shift by d̂
+            v_prev, qdd_prev = self._limit_prev
+            d_hat = self.limit_disturbance
+            d_max = s["limit_disturbance_max"]  # an end stop's impact (q̇ → 0 in a step) is not a disturbance to learn
+            e = np.clip((v[6:] - v_prev) / self.control_dt - qdd_prev, -d_max, d_max)
+            d_hat += min(1.0, self.control_dt / tau_d) * (e - d_hat)
+            ws["bl"][6:nv] -= d_hat
+            ws["bu"][6:nv] -= d_hat
         if nc and s["contact_stiffness"] > 0:  # Baumgarte position term (off by default)
             n = ws["n"]
             for j, (k, f, ramp) in enumerate(active):
@@ -674,6 +699,7 @@ class WholeBodyQP:
             wrenches[name] = W[j]
             cop[name] = np.array([-w[4] / w[2], w[3] / w[2]]) if w[2] > 1e-9 else np.full(2, np.nan)
         self._tau_prev = tau[6:].copy()
+        self._limit_prev = (v[6:].copy(), qdd[6:].copy())
         t4 = time.perf_counter()
         timings["checks"] = t4 - t3
         timings["total"] = t4 - t0
@@ -795,6 +821,7 @@ class WholeBodyQP:
         except np.linalg.LinAlgError:
             pass  # qdd stays 0: reported, the torque is what matters
         self._tau_prev = tau[6:].copy()
+        self._limit_prev = None
         t4 = time.perf_counter()
         timings["checks"] = t4 - t3
         timings["total"] = t4 - t0
