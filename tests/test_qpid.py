@@ -371,3 +371,26 @@ def test_a_held_objects_force_cannot_push_a_joint_through_its_limit_behind_the_q
     aware = qp.step(q, v, target, hand_forces={"right": f})
     assert aware.status == "ok"
     assert real_acceleration(aware)[j] <= ub[j] + 1e-6
+
+
+def test_the_torque_rate_term_spreads_a_commanded_step_and_converges_to_the_same_optimum(robots):
+    """w_Δτ ‖τ − τ⁻‖²: a 4 m/s² step of both hands' commanded accelerations changes τ by less than
+    half of the step the QP without it makes (talos_upper, w_Δτ = 0.1 [1/(N·m)²]), and held on the
+    same state the torques reach that QP's optimum within 1e-3 N·m in 200 steps (it is a cost that
+    pulls towards the last command, not a different optimum)."""
+    robot = robots["talos_upper"]
+    q, v = _state(robot, 0)
+    before = {h: HandTarget(acceleration=np.zeros(3)) for h in ("left", "right")}
+    after = {h: HandTarget(acceleration=np.array([0.0, 0.0, 4.0])) for h in ("left", "right")}
+    plain = QPInverseDynamics(robot)
+    tau0, tau1 = plain.step(q, v, before).tau, plain.step(q, v, after).tau
+    full = float(np.max(np.abs(tau1 - tau0)))
+    assert full > 1.0, full
+    rated = QPInverseDynamics(robot, torque_rate_weight=0.1)
+    start = rated.step(q, v, before).tau
+    first = rated.step(q, v, after)
+    assert first.status == "ok", first.reason
+    assert float(np.max(np.abs(first.tau - start))) < 0.5 * full
+    for _ in range(200):
+        res = rated.step(q, v, after)
+    np.testing.assert_allclose(res.tau, tau1, atol=1e-3)

@@ -64,6 +64,7 @@ DEFAULT_QP: Mapping[str, float] = MappingProxyType(
         "singular_damping": 0.1,  # ...λ grows towards this (damped least squares near singularities)
         "max_hand_acceleration": 20.0,  # the spring part K (p_ref − p) is saturated to this norm [m/s²]
         "max_hand_angular_acceleration": 200.0,  # and the angular one to this [rad/s²]
+        "torque_rate_weight": 0.0,  # w_Δτ on ½‖τ − τ⁻‖², τ⁻ the last step's torques [1/(N·m)²]; 0: off
     }
 )
 

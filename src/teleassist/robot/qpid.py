@@ -6,6 +6,7 @@ targets solves, with τ eliminated through the dynamics τ = M(q) q̈ + h(q, q̇
     minimize_q̈   Σ_hands ‖W½ (J q̈ + J̇ q̇ − ẍ_des)‖²            hand tasks (linear, optional angular)
                + w_p (q̈ − q̈_p)ᵀ N (q̈ − q̈_p)                 posture, in the hands' null space
                + ε ‖q̈‖²                                      regularization
+               + w_Δτ ‖M q̈ + h − τ⁻‖²                          torque rate (τ⁻ the last step's)
     subject to  −τ_max ≤ M q̈ + h ≤ τ_max                     torque limits
                 q̈_lo(q, q̇) ≤ q̈ ≤ q̈_hi(q, q̇)                 position/velocity limits over a horizon
 
@@ -20,6 +21,14 @@ targets solves, with τ eliminated through the dynamics τ = M(q) q̈ + h(q, q̇
   spinning in its self-motion.
 * A reference's spring part K (p_ref − p) is saturated to ``max_hand_acceleration`` (its damping
   part is not): a target far outside the workspace pulls with a bounded, still damped, command.
+* Torque rate (``torque_rate_weight`` w_Δτ [1/(N·m)²], 0: off): pulls τ towards the last step's
+  command τ⁻, so a change of the active set (a wrist joint leaving its torque limit or its
+  acceleration bound while a held valve keeps the hand from following the command) is spread over
+  a few steps instead of handed to the rest of the chain within 3 ms (the torso's torque stepped
+  7.8 N·m per step so, valve_turn teleop nominal seed 7858312209457358635). It is a cost, not a
+  bound: the hard limits below are kept exactly and the QP's solution stays the constrained optimum
+  of a cost it knows. w_Δτ = 0.02 makes a 5 N·m step cost as much as a 0.7 m/s² hand-acceleration
+  error (the whole-body QP's term, ``wholebody.py``).
 * Limits over a horizon T (``robot.qp["limit_horizon"]``): a critically damped approach to each
   position limit, q̈ ≤ (q_max − q)/T² − 2 q̇/T (and symmetrically below), which never overshoots in
   continuous time, and q̈ ≤ (v_max − q̇)/T for the velocity. A one-step bound (T = dt) was seen to
@@ -371,6 +380,8 @@ class QPInverseDynamics:
         self._alpha4_flat = self._alpha4.ravel().copy()
         self._beta4_flat = self._beta4.ravel().copy()
         self._p_diag = cfg["posture"] + cfg["regularization"]
+        self._w_dtau = cfg["torque_rate_weight"]  # w_Δτ [1/(N·m)²]
+        self._tau_prev: np.ndarray | None = None  # τ⁻ (nv,) [N·m], the last step's command
         self._qdd_p = np.zeros(nv)
         n_rows = 6 * len(robot.hands)
         self._sw = np.zeros(n_rows)
@@ -519,6 +530,9 @@ class QPInverseDynamics:
         if problem:
             return self._fallback(q, v, problem, commanded, {"terms": t1 - t0, "assembly": t2 - t1, "solve": 0.0}, t0, t2)
         P, c, lb, ub, lo, hi = self._P, self._c, self._lb, self._ub, self._lo, self._hi
+        if self._w_dtau > 0 and self._tau_prev is not None:  # + ½ w_Δτ ‖M q̈ + h − τ⁻‖²
+            P += self._w_dtau * (M @ M)
+            c += self._w_dtau * (M @ (h - self._tau_prev))
         if hand_forces:
             self._shift_bounds_by_forces(hand_forces, lb, ub)
 
@@ -558,6 +572,7 @@ class QPInverseDynamics:
         t4 = time.perf_counter()
         timings["checks"] = t4 - t3
         timings["total"] = t4 - t0
+        self._tau_prev = tau.copy()
         return StepResult(tau, x, "ok", "", violation, violation, accel_violation, commanded, timings)
 
     def _shift_bounds_by_forces(self, hand_forces: Mapping[str, np.ndarray], lb: np.ndarray, ub: np.ndarray) -> None:
@@ -705,6 +720,7 @@ class QPInverseDynamics:
             )
         tau = np.clip(tau, -self.tau_max, self.tau_max)
         qdd = np.linalg.solve(T.M, tau - T.h)
+        self._tau_prev = tau.copy()
         t4 = time.perf_counter()
         timings["checks"] = t4 - t3
         timings["total"] = t4 - t0
