@@ -71,6 +71,14 @@ def main() -> None:
         on_message(client, message)
 
     server._on_message = timed
+    published = [0]  # snapshots the loop published (what the page could get)
+    publish = session._publish
+
+    def counted(*a, **k):
+        published[0] += 1
+        publish(*a, **k)
+
+    session._publish = counted
     url = server.start()
     runs = []
     try:
@@ -92,11 +100,11 @@ def main() -> None:
             quality = page.evaluate("consoleStats.quality")
             triangles = page.evaluate("viewer.renderer.info.render.triangles")
             for k in range(args.repeat):
-                runs.append(_window(page, args, received, key="KeyD" if k % 2 == 0 else "KeyA"))
+                runs.append(_window(page, args, received, published, key="KeyD" if k % 2 == 0 else "KeyA"))
                 r = runs[-1]
                 print(f"run {k + 1}: load {r['load'][0]:.2f} -> {r['load'][1]:.2f}; key -> torque median {r['latency']:.1f} ms (p90 {r['latency_p90']:.1f}, "
                       f"key event -> handler {r['handler']:.1f}, page sends -> server's handler {r['transit']:.1f}, arrival -> torque {r['arrival']:.1f}); {r['renders']:.1f} renders/s, "
-                      f"{r['raf']:.1f} animation frames/s, {r['received']:.1f} states/s; loop {r['rt']:.2f}x", flush=True)
+                      f"{r['raf']:.1f} animation frames/s, {r['received']:.1f} states/s (of {r['published']:.1f} published); loop {r['rt']:.2f}x", flush=True)
             browser.close()
     finally:
         server.stop()
@@ -110,10 +118,10 @@ def main() -> None:
     print(f"| of which key event -> page handler | median {med['handler']:.1f} ms | |")
     print(f"| page sends -> the server's handler has it | median {med['transit']:.1f} ms | |")
     print(f"| arrival in the server -> torque | median {med['arrival']:.1f} ms | |")
-    print(f"page: {med['renders']:.1f} scene renders/s, {med['raf']:.1f} animation frames/s, {med['received']:.1f} states received/s; loop {med['rt']:.2f}x real time")
+    print(f"page: {med['renders']:.1f} scene renders/s, {med['raf']:.1f} animation frames/s, {med['received']:.1f} states received/s (the loop published {med['published']:.1f}/s); loop {med['rt']:.2f}x real time")
 
 
-def _window(page, args, received: dict, key: str) -> dict:
+def _window(page, args, received: dict, published: list, key: str) -> dict:
     """One run: the frame rate over ``args.seconds``, then ``args.taps`` taps of ``key`` in teleop
     with the clutch held; back to shared mode at the end."""
     load0 = os.getloadavg()[0]
@@ -121,8 +129,10 @@ def _window(page, args, received: dict, key: str) -> dict:
     page.evaluate("bench.handler = []")
     t0, s0 = time.monotonic(), page.evaluate("consoleStats.readout.t")
     r0, n0, raf0 = page.evaluate("[consoleStats.renders, consoleStats.received, bench.raf]")
+    p0 = published[0]
     page.wait_for_timeout(1000 * args.seconds)
     wall = time.monotonic() - t0
+    p1 = published[0]
     r1, n1, raf1 = page.evaluate("[consoleStats.renders, consoleStats.received, bench.raf]")
     rt = (page.evaluate("consoleStats.readout.t") - s0) / wall
     page.keyboard.press("Digit1")
@@ -143,7 +153,7 @@ def _window(page, args, received: dict, key: str) -> dict:
     transit = np.array([received[a[0]] - sent[str(a[0])] for a in acks if a[0] in received and str(a[0]) in sent])
     return {"load": (load0, os.getloadavg()[0]), "latency": float(np.median(lat)), "latency_p90": float(np.percentile(lat, 90)),
             "arrival": float(np.median(arrival)), "handler": float(np.median(handler)), "transit": float(np.median(transit)),
-            "renders": (r1 - r0) / wall, "raf": (raf1 - raf0) / wall, "received": (n1 - n0) / wall, "rt": rt}
+            "renders": (r1 - r0) / wall, "published": (p1 - p0) / wall, "raf": (raf1 - raf0) / wall, "received": (n1 - n0) / wall, "rt": rt}
 
 
 if __name__ == "__main__":

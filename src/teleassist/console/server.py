@@ -109,6 +109,7 @@ class ConsoleServer:
             self._meshcat_js = f.read()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop: asyncio.Event | None = None
+        self._published: asyncio.Event | None = None  # set when the loop publishes a snapshot
         self._thread: threading.Thread | None = None
         self._bound = threading.Event()
         self.sim_thread: threading.Thread | None = None
@@ -253,14 +254,27 @@ class ConsoleServer:
         )
         client.scene_sent = view.scene_id
 
+    def _notify(self) -> None:
+        """The loop published a snapshot (called in the simulation thread)."""
+        loop, published = self._loop, self._published
+        if loop is not None and published is not None:
+            try:
+                loop.call_soon_threadsafe(published.set)
+            except RuntimeError:
+                pass  # the server's loop has closed
+
     async def _broadcast(self) -> None:
         period = 1.0 / self.session.view_rate
-        deadline = time.monotonic()
         last = None
         while True:
-            # at fixed deadlines (a sleep of one period after the work sent ~27 of 50 frames/s)
-            deadline = max(deadline + period, time.monotonic() - period)
-            await asyncio.sleep(max(0.0, deadline - time.monotonic()))
+            # each snapshot as soon as the loop publishes it (polling at the server's own deadlines
+            # beat against the loop's publishing: 21-30 of its ~45 snapshots/s reached the page
+            # under load); at least once a period for the errors, acks and new clients
+            try:
+                await asyncio.wait_for(self._published.wait(), period)
+            except asyncio.TimeoutError:
+                pass
+            self._published.clear()
             s = self.session
             snap, trial = s.snapshot, s.trial
             if s.error is not None:
@@ -306,6 +320,7 @@ class ConsoleServer:
         from websockets.asyncio.server import serve
 
         self._stop = asyncio.Event()
+        self._published = asyncio.Event()
         async with serve(
             self._handler,
             self.host,
@@ -341,6 +356,7 @@ class ConsoleServer:
         self._bound.wait(30)
         if self.bind_error is not None or not self._bound.is_set():
             raise InputError(f"--port: cannot listen on {self.host}:{self.port} ({self.bind_error or 'timed out'})")
+        self.session.on_publish.append(self._notify)
         self._start_sim()
         return self.url
 
@@ -365,6 +381,8 @@ class ConsoleServer:
     def stop(self) -> None:
         """End the session (the current trial's log is saved) and the server."""
         self.session.stop()
+        if self._notify in self.session.on_publish:
+            self.session.on_publish.remove(self._notify)
         if self._loop is not None and self._stop is not None and not self._loop.is_closed():
             self._loop.call_soon_threadsafe(self._stop.set)
         if self._thread is not None:

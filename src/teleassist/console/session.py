@@ -10,7 +10,8 @@ on a reset (a new seeded scene follows), on quit, or at the time limit (then a n
 
 What the page shows is published by the simulation thread as an immutable snapshot at most
 ``view_rate`` times a second of wall time (:attr:`ConsoleSession.snapshot`); the server thread only
-reads it.
+reads it, woken by :attr:`ConsoleSession.on_publish` (so a frame goes out when it is new, not at
+the next of the server's own deadlines).
 """
 
 from __future__ import annotations
@@ -155,6 +156,7 @@ class ConsoleSession:
         self.assistant = None
         self.trial: TrialScene | None = None
         self.snapshot: Snapshot | None = None
+        self.on_publish: list[Any] = []  # called (no arguments) in the simulation thread after each new snapshot
         self.trials: list[dict] = []  # one summary per finished trial
         self.logs: list[Any] = []  # the finished trials' logs (kept when save=False)
         self.latencies: collections.deque = collections.deque(maxlen=2000)  # (seq, key->torque ms, arrival->torque ms)
@@ -222,6 +224,8 @@ class ConsoleSession:
             None if op.target is None or not op.engaged else op.target.copy(),
             readout,
         )
+        for notify in list(self.on_publish):
+            notify()
 
     def _build(self, seed: int):
         """World, assistant and controller of a new trial (as ``scenarios.runner.run_trial``)."""
