@@ -21,17 +21,46 @@ model); ``canonical``: ``w >= 0`` at every sample, as a rotation-matrix-to-quate
 Errors: mean geodesic angle [deg] between the reproduced and the test demo's orientation, over the whole
 demo and over the grasp (gripper closed).
 
-Measured here (2026-12-16, after the follow-up fix): the target is NOT met -- the two models are
-within a few per cent (seed 0: manifold 8.70 vs Euclidean 8.27 deg, -5 %; seed 1: 10.48 vs 10.15, -3 %).
+``--scenes wide`` (session 7): the wheel also turned about its own axis by U(-90, 90) deg (where the handle
+starts on the rim) and the yaw U(-40, 40) deg: the grasp orientation then varies with the valve frame by
+large angles (> 100 deg apart in the world over 6 demos, the same grip within 12 deg in the valve frame:
+``tests/test_oriented_demos.py``), which is what frames on S^3 are for; the task file's scenes vary the
+valve by +-15 / +-10 deg only. Signs: ``canonical`` is the realistic input (a sensor's or a rotation-matrix
+conversion's ``w >= 0``, the frames' quaternions too); ``continuous`` is the best case for the Euclidean
+model (each demo sign-continuous, every demo on the first demo's hemisphere, the frames' quaternions on the
+unrotated frame's: its local quaternions then keep one sign across scenes).
+
+Measured (2026-12-16, session 7; mean geodesic error over the 4 test demos, seeds 0-5 (tuned on none) and
+7, 11; ``--seeds 0 1 2 3 4 5 7 11 [--scenes wide] [--signs canonical]``), manifold vs Euclidean, mean
+over the 8 seeds, and the per-seed reduction range:
+
+| scenes | signs | manifold [deg] | Euclidean [deg] | reduction | seeds >= 30 % |
+|---|---|---:|---:|---:|---:|
+| task | continuous (best case) | 9.12 | 8.68 | -5 % (-12..-3) | 0 / 8 |
+| task | canonical (realistic) | 9.12 | 10.17 | +10 % (-10..+48) | 1 / 8 |
+| wide | continuous (best case) | 18.63 | 19.66 | +5 % (-20..+36) | 1 / 8 |
+| wide | canonical (realistic) | 18.63 | 24.52 | +24 % (+3..+56) | 3 / 8 |
+| wide, 8 train (not the target's 4) | continuous | 8.30 | 8.85 | +6 % (seeds 0-2) | 0 / 3 |
+| wide, 8 train (not the target's 4) | canonical | 8.30 | 15.32 | +46 % (seeds 0-2) | 2 / 3 |
+
+The target (>= 30 %, 4 train / 4 test) is not met in any case as a mean. The realistic case comes closest
+(+24 %); with 4 demonstrations over a +-90 deg roll neither model generalises to every test scene (both
+about 20-28 deg on seeds 1, 2, 4, 5, 11: the training scenes do not span the test ones); with 8 it does
+(about 8 deg) and the realistic case then meets it (+46 %). In the best case the two are equal (within
+-5..+6 %): every orientation variation the frames explain is a left multiplication, exactly linear on the
+4-vector, so the Euclidean model with consistent signs is a first-order-exact chart of the manifold one.
+The manifold model does not depend on the signs at all (the same numbers in every row pair).
+
+Session 6's note (task scenes, continuous signs): seed 0: manifold 8.70 vs Euclidean 8.27 deg, -5 %; seed 1:
+10.48 vs 10.15, -3 % (the same numbers today: the default data are unchanged).
 The earlier -14..-21 % (9.44 vs 8.27, 12.25 vs 10.15) was a defect of this benchmark, not of the model:
 it subsampled the 0.01 s angular velocities (differenced over 0.02 s from 0.2 deg-noisy quaternions,
 about 0.25 rad/s rms noise) while the Euclidean model's dq/dt was differentiated on the subsampled grid;
 :meth:`~teleassist.scenarios.oriented.OrientedDemonstration.subsampled` now recomputes the rates, so both
 models see the same data. ``--rates fine`` reproduces the defect (9.44 vs 8.27, 11.96 vs 10.15);
 ``--rates fine-both`` gives both models those noisy rates (Euclidean dq/dt = 1/2 [omega; 0] (x) q): 9.44 vs
-9.45, 11.96 vs 11.40 -- equal within a few per cent again. The rest of the gap is mostly the Euclidean product's radial constraints (see
-notes/orient.md, "Follow-up: the gap"). With each sample's sign drawn at random (``--signs random``, a
-robustness check) the Euclidean model breaks.
+9.45, 11.96 vs 11.40 -- equal within a few per cent again. With each sample's sign drawn at random
+(``--signs random``, a robustness check) the Euclidean model breaks.
 """
 
 from __future__ import annotations

@@ -221,3 +221,50 @@ def test_a_robot_still_converging_on_a_passed_via_is_progressing():
         x, v = mj(S, V, 0.0, 2.5, t) if t < 2.5 else mj(V, G, 2.5, 1.5, t)
         op.command(t, _Obs(t, x[None], v[None]))
     assert op.takeovers == 0 and op.submovements == 0 and op.finished(5.0)
+
+
+@dataclass
+class _Obs6(_Obs):
+    hand_rot: np.ndarray = field(default_factory=lambda: np.eye(3)[None])
+
+
+def _rz(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def test_a_person_with_an_orientation_goal_turns_the_hand_there_and_one_without_sends_no_rotation():
+    """Ideal 6-D teleoperation (the hand follows the indexed device in position and rotation): a goal 0.8 rad
+    away about z and 10 cm away is reached within its tolerances (1 cm, 0.1 rad) by a few submovements,
+    the same for a seed; a position-only intent sends no rotation and draws the same numbers as before."""
+    R0 = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
+    goal_R = _rz(0.8) @ R0
+    finals = []
+    for _ in range(2):
+        op = ReactingOperator([Goal({"right": GOAL}, None, 0.01, rotations={"right": goal_R})], rng=np.random.default_rng(3), delay=0.2)
+        op.expect_assistance(False)
+        x, R = np.array([0.45, -0.1, 0.1]), R0.copy()
+        anchor = None
+        for k in range(int(5.0 / DT)):
+            t = k * DT
+            cmd = op.command(t, _Obs6(t, x[None].copy(), np.zeros((1, 3)), hand_rot=R[None].copy()))
+            hc = cmd.hands["right"]
+            assert hc.rotation is not None and hc.mode == "indexed"
+            if cmd.engaged:
+                if anchor is None:
+                    anchor = (hc.position.copy(), x.copy(), hc.rotation.copy(), R.copy())
+                x = anchor[1] + hc.position - anchor[0]
+                R = hc.rotation @ anchor[2].T @ anchor[3]
+            else:
+                anchor = None
+        ang = np.arccos(np.clip(0.5 * (np.trace(goal_R @ R.T) - 1.0), -1.0, 1.0))
+        assert op.finished(t) and np.linalg.norm(x - GOAL) < 0.015 and ang < 0.1 + 3 * 0.035, (x, ang)
+        assert 1 <= op.submovements <= 15
+        finals.append(R)
+    np.testing.assert_array_equal(finals[0], finals[1])
+    op = _person(0.2, seed=7)
+    op.expect_assistance(False)
+    cmd = op.command(0.0, _Obs(0.0, GOAL[None].copy(), np.zeros((1, 3))))  # no hand_rot needed without rotations
+    assert cmd.hands["right"].rotation is None
+    with pytest.raises(Exception, match="Goal.rotations"):
+        Goal({"right": GOAL}, rotations={"right": np.ones((3, 3))})

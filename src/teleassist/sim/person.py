@@ -70,6 +70,20 @@ Where each number comes from (defaults; the task file may override them per cond
   50–80). Without it, a person engaged at a goal switch (e.g. at the end of the turn, where the
   robot pauses for the release as demonstrated) launched its own movement towards the next goal the
   moment it saw the robot at rest there, expecting its own tempo rather than the robot's.
+* Orientation (issue 14): a goal may also say how each hand should be turned (``Goal.rotations``,
+  world rotation matrices, reached within ``angle_tolerance`` = 0.1 rad, about 6 deg). The person then
+  sees the hand's orientation through the same delay, with ``rotation_noise`` = 0.035 rad (2 deg) per
+  axis drawn per fixation (judging an object's orientation by eye is good to a few degrees; a
+  modelling choice, not a measured constant), the device turns too (an indexed 6-D master: its
+  orientation starts at the hand's, the command's ``rotation`` is the device's), and a correction is
+  one minimum-jerk submovement in position and rotation (about a fixed world axis, by the seen
+  rotation error, with the same signal-dependent endpoint noise ``motor_cv`` per axis on the angle),
+  its duration from Fitts' law for the larger of the two (the rotation's amplitude over twice the
+  angular tolerance) and at most ``max_angular_speed`` = 1 rad/s at its peak (a wrist turns a master
+  at a few rad/s; the assistant turns the hand at up to 2 rad/s). A hand turning towards its goal
+  orientation at more than ``progress_rate`` = 0.05 rad/s (seen between two decisions) is
+  progressing. An intent without rotations is the position-only person: no orientation is sent, no
+  extra random draw (the same runs, bit for bit).
 """
 
 from __future__ import annotations
@@ -103,6 +117,8 @@ class Goal:
     grasp: bool | None = None
     tolerance: float = 0.015
     via: bool = False
+    rotations: Mapping[str, np.ndarray] | None = None  # hand -> (3, 3) world orientation, or no request
+    angle_tolerance: float = 0.1  # [rad] reached when every seen hand is turned this close
 
     def __post_init__(self) -> None:
         if not isinstance(self.positions, Mapping) or not self.positions:
@@ -112,6 +128,42 @@ class Goal:
             raise InputError(f"Goal.tolerance: expected a finite number > 0 [m], got {self.tolerance!r}")
         if self.grasp is not None and not isinstance(self.grasp, (bool, np.bool_)):
             raise InputError(f"Goal.grasp: expected True, False or None, got {self.grasp!r}")
+        if self.rotations is not None:
+            if not isinstance(self.rotations, Mapping) or set(self.rotations) != set(self.positions):
+                raise InputError("Goal.rotations: expected a mapping with the hands of Goal.positions -> (3, 3) rotation")
+            rots = {}
+            for h, R in self.rotations.items():
+                R = np.array(R, dtype=float)
+                if R.shape != (3, 3) or not np.all(np.isfinite(R)) or np.abs(R.T @ R - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
+                    raise InputError(f"Goal.rotations[{h!r}]: expected a finite (3, 3) rotation matrix")
+                rots[h] = R
+            object.__setattr__(self, "rotations", rots)
+        if not (math.isfinite(float(self.angle_tolerance)) and float(self.angle_tolerance) > 0):
+            raise InputError(f"Goal.angle_tolerance: expected a finite number > 0 [rad], got {self.angle_tolerance!r}")
+
+
+def _exp3(w: np.ndarray) -> np.ndarray:
+    """Rotation matrix of the rotation vector ``w`` (3,) [rad] (Rodrigues)."""
+    th = float(np.linalg.norm(w))
+    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if th < 1e-9:
+        return np.eye(3) + K
+    return np.eye(3) + math.sin(th) / th * K + (1.0 - math.cos(th)) / th**2 * (K @ K)
+
+
+def _log3(R: np.ndarray) -> np.ndarray:
+    """Rotation vector (3,) [rad] of a rotation matrix (angle in [0, pi])."""
+    c = min(max(0.5 * (np.trace(R) - 1.0), -1.0), 1.0)
+    th = math.acos(c)
+    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if th < 1e-6:
+        return 0.5 * v
+    if math.pi - th < 1e-4:  # near pi: the axis from the symmetric part
+        B = 0.5 * (R + np.eye(3))
+        k = int(np.argmax(np.diag(B)))
+        a = B[:, k] / math.sqrt(max(B[k, k], 1e-300))
+        return th * a * (1.0 if a @ v >= 0 else -1.0)
+    return th / (2.0 * math.sin(th)) * v
 
 
 @dataclass
@@ -120,6 +172,8 @@ class _Submovement:
     end: np.ndarray
     t0: float
     duration: float
+    rot_start: np.ndarray | None = None  # (H, 3, 3) device orientations at the start
+    turn: np.ndarray | None = None  # (H, 3) [rad] world rotation vector of the whole submovement
 
     def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         s = min(max((t - self.t0) / self.duration, 0.0), 1.0)
@@ -127,6 +181,12 @@ class _Submovement:
         dshape = (30 * s**2 - 60 * s**3 + 30 * s**4) / self.duration
         d = self.end - self.start
         return self.start + shape * d, dshape * d
+
+    def rotation_at(self, t: float) -> np.ndarray:
+        """Device orientations (H, 3, 3): ``exp(shape(s) turn) R_start`` (about a fixed world axis)."""
+        s = min(max((t - self.t0) / self.duration, 0.0), 1.0)
+        shape = 10 * s**3 - 15 * s**4 + 6 * s**5
+        return np.stack([_exp3(shape * w) @ R for w, R in zip(self.turn, self.rot_start)])
 
 
 class _Device:
@@ -146,11 +206,13 @@ class _Device:
     def link_up(self, t: float) -> bool:
         return not any(a <= t < b for a, b in self.dropouts)
 
-    def _command(self, t: float, device: np.ndarray, velocity: np.ndarray, grasp, engaged: bool) -> OperatorCommand | None:
+    def _command(self, t: float, device: np.ndarray, velocity: np.ndarray, grasp, engaged: bool,
+                 rotation: np.ndarray | None = None) -> OperatorCommand | None:
         if not self.link_up(t):
             return None
         hands = {
-            h: HandCommand(device[i], velocity[i], None, grasp.get(h) if grasp else None, "indexed")
+            h: HandCommand(device[i], velocity[i], None if rotation is None else rotation[i],
+                           grasp.get(h) if grasp else None, "indexed")
             for i, h in enumerate(self.hands)
         }
         return OperatorCommand(t, hands, self.covariance, engaged)
@@ -206,6 +268,9 @@ class ReactingOperator(Operator, _Device):
     progress_speed : [m/s] seen hand speed towards the goal that counts as progress.
     dropouts : ``(start, end)`` intervals [s] of link loss (the person goes on moving the device).
     variance : the trust ``Sigma_op`` sent along [m²].
+    rotation_noise : [rad] std per axis of the seen hand orientations. max_angular_speed : [rad/s] peak
+        device rotation speed. progress_rate : [rad/s] seen turning towards the goal orientation that
+        counts as progress. (Used only when a goal has ``rotations``.)
     """
 
     def __init__(
@@ -232,6 +297,9 @@ class ReactingOperator(Operator, _Device):
         progress_speed: float = 0.02,
         dropouts: Sequence[tuple[float, float]] = (),
         variance=1e-4,
+        rotation_noise: float = 0.035,
+        max_angular_speed: float = 1.0,
+        progress_rate: float = 0.05,
     ) -> None:
         intent = tuple(intent)
         if not intent or not all(isinstance(g, Goal) for g in intent):
@@ -248,12 +316,14 @@ class ReactingOperator(Operator, _Device):
         nums = dict(
             delay=delay, perception_noise=perception_noise, depth_noise=depth_noise, motor_cv=motor_cv, fitts_a=fitts_a, fitts_b=fitts_b,
             refractory=refractory, patience=patience, progress_speed=progress_speed,
+            rotation_noise=rotation_noise, progress_rate=progress_rate,
         )
         for name, val in nums.items():
             if not (math.isfinite(float(val)) and float(val) >= 0):
                 raise InputError(f"{name}: expected a finite number >= 0, got {val!r}")
             setattr(self, name, float(val))
-        for name, val in (("fixation", fixation), ("min_duration", min_duration), ("max_duration", max_duration), ("max_speed", max_speed)):
+        for name, val in (("fixation", fixation), ("min_duration", min_duration), ("max_duration", max_duration), ("max_speed", max_speed),
+                          ("max_angular_speed", max_angular_speed)):
             if not (math.isfinite(float(val)) and float(val) > 0):
                 raise InputError(f"{name}: expected a finite number > 0, got {val!r}")
             setattr(self, name, float(val))
@@ -269,6 +339,7 @@ class ReactingOperator(Operator, _Device):
         if engagement not in ENGAGEMENT_POLICIES:
             raise InputError(f"engagement: expected one of {ENGAGEMENT_POLICIES}, got {engagement!r}")
         self.engagement = engagement
+        self.turns = any(g.rotations is not None for g in intent)  # orientation in the intent: a 6-D person
         self.reset()
 
     # -- state ------------------------------------------------------------------------------------
@@ -278,6 +349,10 @@ class ReactingOperator(Operator, _Device):
         self._seen: collections.deque = collections.deque()
         self._device: np.ndarray | None = None
         self._velocity: np.ndarray | None = None
+        self._device_rot: np.ndarray | None = None  # (H, 3, 3) when the intent has rotations
+        self._rot_noise = None
+        self._last_angles: tuple | None = None  # (t, seen angle errors (H,), fixation, goal) at the last decision
+        self._turning: np.ndarray | None = None  # (H,) [rad/s] seen turning towards the goal orientation
         self._move: _Submovement | None = None
         self._ready_at = 0.0  # no decision before this time [s]
         self._goal = 0
@@ -335,7 +410,8 @@ class ReactingOperator(Operator, _Device):
         the held perception noise; ``None`` before anything is seen."""
         idx = [observation.hand_index(h) for h in self.hands]
         grasped = tuple(observation.grasped.get(h) is not None for h in self.hands)
-        self._seen.append((t, observation.hand_pos[idx].copy(), observation.hand_vel[idx].copy(), grasped))
+        rot = observation.hand_rot[idx].copy() if self.turns else None
+        self._seen.append((t, observation.hand_pos[idx].copy(), observation.hand_vel[idx].copy(), grasped, rot))
         snap = None
         while self._seen and self._seen[0][0] <= t - self.delay + 1e-9:
             snap = self._seen.popleft()
@@ -346,17 +422,32 @@ class ReactingOperator(Operator, _Device):
             H = len(self.hands)
             self._noise = self.rng.normal(0.0, 1.0, (H, 3)) * self.perception_noise
             self._noise += self.rng.normal(0.0, 1.0, (H, 1)) * self.depth_noise * self.view_axis
+            if self.turns:  # only a person with orientation goals draws this (position-only runs unchanged)
+                self._rot_noise = self.rng.normal(0.0, 1.0, (H, 3)) * self.rotation_noise
             self._next_fixation = t + self.fixation
-        return snap[1] + self._noise, snap[2], snap[3]
+        if not self.turns:
+            return snap[1] + self._noise, snap[2], snap[3], None
+        rot = np.stack([_exp3(w) @ R for w, R in zip(self._rot_noise, snap[4])])
+        return snap[1] + self._noise, snap[2], snap[3], rot
 
     # -- the intent -------------------------------------------------------------------------------
 
     def _positions(self, goal: Goal) -> np.ndarray:
         return np.stack([goal.positions[h] for h in self.hands])
 
-    def _reached(self, k: int, pos: np.ndarray, grasped: tuple) -> bool:
+    def _rotation_errors(self, goal: Goal, rot: np.ndarray | None) -> np.ndarray | None:
+        """World rotation vectors (H, 3) [rad] from the seen orientations to the goal's, ``log(R_goal R_seen^T)``;
+        ``None`` when the goal has no rotations."""
+        if goal.rotations is None or rot is None:
+            return None
+        return np.stack([_log3(goal.rotations[h] @ R.T) for h, R in zip(self.hands, rot)])
+
+    def _reached(self, k: int, pos: np.ndarray, grasped: tuple, rot: np.ndarray | None = None) -> bool:
         g = self.intent[k]
         if g.grasp is not None and any(bool(s) != bool(g.grasp) for s in grasped):
+            return False
+        e = self._rotation_errors(g, rot)
+        if e is not None and np.linalg.norm(e, axis=1).max() > g.angle_tolerance:
             return False
         return bool(np.linalg.norm(self._positions(g) - pos, axis=1).max() <= g.tolerance)
 
@@ -375,20 +466,25 @@ class ReactingOperator(Operator, _Device):
         if self._device is None:
             self._device = np.stack([observation.hand_pos[observation.hand_index(h)] for h in self.hands])
             self._velocity = np.zeros((H, 3))
+            if self.turns:  # the device's orientation starts at the hand's (indexed)
+                self._device_rot = np.stack([observation.hand_rot[observation.hand_index(h)] for h in self.hands]).copy()
         seen = self._perceive(t, observation)
         if self._move is not None:
             self._device, self._velocity = self._move.at(t)
+            if self._move.turn is not None:
+                self._device_rot = self._move.rotation_at(t)
             if t >= self._move.t0 + self._move.duration:
                 self._move = None
                 self._velocity = np.zeros((H, 3))
                 self._ready_at = t + self.delay + self.refractory
         if seen is not None:
             self._decide(t, *seen)
-        return self._command(t, self._device, self._velocity, self._grip if self.engaged else None, self.engaged)
+        return self._command(t, self._device, self._velocity, self._grip if self.engaged else None, self.engaged,
+                             self._device_rot)
 
-    def _decide(self, t: float, pos: np.ndarray, vel: np.ndarray, grasped: tuple) -> None:
+    def _decide(self, t: float, pos: np.ndarray, vel: np.ndarray, grasped: tuple, rot: np.ndarray | None = None) -> None:
         while self._goal < len(self.intent):
-            hit = [j for j in self._window(self._goal) if self._reached(j, pos, grasped)]
+            hit = [j for j in self._window(self._goal) if self._reached(j, pos, grasped, rot)]
             if not hit:
                 break
             self._goal = hit[-1] + 1
@@ -407,6 +503,22 @@ class ReactingOperator(Operator, _Device):
         dist = np.linalg.norm(err, axis=1)
         threshold = goal.tolerance if self.threshold is None else self.threshold
         far = dist > threshold
+        rot_err = self._rotation_errors(goal, rot)
+        turning = None
+        if rot_err is not None:
+            angles = np.linalg.norm(rot_err, axis=1)
+            far_rot = angles > goal.angle_tolerance
+            # [rad/s] towards the goal, differenced within one fixation (the held perception noise cancels;
+            # across a new fixation's draw the last rate is kept)
+            last = self._last_angles
+            if last is not None and last[2] == self._next_fixation and t > last[0] and last[3] == self._goal:
+                self._turning = (last[1] - angles) / (t - last[0])
+            elif last is None or last[3] != self._goal:
+                self._turning = None
+            turning = self._turning
+            self._last_angles = (t, angles, self._next_fixation, self._goal)
+            far_pos = far
+            far = far_pos | far_rot
         # progress: every hand that is not there moves towards the goal (or towards the goal its via
         # leads to, or still towards the via just passed: the path the person wants) on its own
         progress = not far.any()
@@ -417,7 +529,11 @@ class ReactingOperator(Operator, _Device):
             e = self._positions(self.intent[j]) - pos
             d = np.linalg.norm(e, axis=1)
             towards = np.einsum("hi,hi->h", vel, e) / np.maximum(d, 1e-9)
-            progress = progress or bool(np.all(towards[far] > self.progress_speed))
+            if rot_err is None:
+                progress = progress or bool(np.all(towards[far] > self.progress_speed))
+            else:  # hands off in position progress in position; hands off in rotation turn towards the goal
+                ok_rot = turning is not None and bool(np.all(turning[far_rot] > self.progress_rate))
+                progress = progress or (bool(np.all(towards[far_pos] > self.progress_speed)) and (ok_rot or not far_rot.any()))
         # the gripper: ask for the goal's grasp once the hands are there
         want_grip = goal.grasp is not None and not far.any()
         grip_wrong = want_grip and any(bool(s) != bool(goal.grasp) for s in grasped)
@@ -449,13 +565,16 @@ class ReactingOperator(Operator, _Device):
         if far.any() and not (self.engagement == "clutch" and progress):
             if self.engagement == "clutch" and self._assisted and self._goal_moves == 0 and t - self._goal_since < self.patience:
                 return  # engaged at a goal switch: the robot gets its patience to move on first
-            self._launch(t, err, 2.0 * goal.tolerance)
+            self._launch(t, err, 2.0 * goal.tolerance, rot_err, 2.0 * goal.angle_tolerance)
             self._goal_moves += 1
 
-    def _launch(self, t: float, err: np.ndarray, width: float) -> None:
+    def _launch(self, t: float, err: np.ndarray, width: float, rot_err: np.ndarray | None = None,
+                rot_width: float = 1.0) -> None:
         """A minimum-jerk submovement of the device by the perceived error (with signal-dependent
         endpoint noise), duration from Fitts' law within [min_duration, max_duration] and the speed
-        bound."""
+        bound; with ``rot_err`` (H, 3) [rad] it also turns the device by it (module docstring)."""
+        if rot_err is not None:
+            return self._launch_pose(t, err, width, rot_err, rot_width)
         amp = float(np.linalg.norm(err, axis=1).max())
         a_max = self.max_speed * self.max_duration / 1.875
         if amp > a_max:
@@ -468,4 +587,30 @@ class ReactingOperator(Operator, _Device):
         end = self._device + err + sd * self.rng.normal(size=err.shape)
         self._move = _Submovement(self._device.copy(), end, t, T)
         self.events.append((t, f"submovement {amp:.3f} m in {T:.2f} s", self._goal, amp))
+        self.submovements += 1
+
+    def _launch_pose(self, t: float, err: np.ndarray, width: float, rot_err: np.ndarray, rot_width: float) -> None:
+        """:meth:`_launch` in position and rotation: one submovement, duration from Fitts' law for the
+        larger index of difficulty, bounded by both peak speeds; endpoint noise ``motor_cv`` x amplitude per
+        axis on each."""
+        amp = float(np.linalg.norm(err, axis=1).max())
+        a_max = self.max_speed * self.max_duration / 1.875
+        if amp > a_max:
+            err = err * (a_max / amp)
+            amp = a_max
+        ang = float(np.linalg.norm(rot_err, axis=1).max())
+        w_max = self.max_angular_speed * self.max_duration / 1.875
+        if ang > w_max:
+            rot_err = rot_err * (w_max / ang)
+            ang = w_max
+        bits = max(math.log2(amp / width + 1.0), math.log2(ang / rot_width + 1.0))
+        T = self.fitts_a + self.fitts_b * bits
+        T = min(max(T, self.min_duration), self.max_duration)
+        T = max(T, 1.875 * amp / self.max_speed, 1.875 * ang / self.max_angular_speed)
+        sd = self.motor_cv * np.linalg.norm(err, axis=1, keepdims=True)
+        end = self._device + err + sd * self.rng.normal(size=err.shape)
+        sd_r = self.motor_cv * np.linalg.norm(rot_err, axis=1, keepdims=True)
+        turn = rot_err + sd_r * self.rng.normal(size=rot_err.shape)
+        self._move = _Submovement(self._device.copy(), end, t, T, self._device_rot.copy(), turn)
+        self.events.append((t, f"submovement {amp:.3f} m, {ang:.3f} rad in {T:.2f} s", self._goal, amp))
         self.submovements += 1
