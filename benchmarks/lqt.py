@@ -29,7 +29,14 @@ benchmark keeping it busy itself (a spinning child process pinned to the other C
 its own; ``--busy no`` skips it).
 
 BLAS runs on one thread by default (``--blas-threads``; set before numpy loads and again with
-threadpoolctl). Each entry is the median wall time over repetitions in the same run (the machine is shared, so
+threadpoolctl).
+
+Measured 2026-12-16 (session 7, ``nice -n 10 python3 benchmarks/lqt.py --pose-only --rounds 7``, twice, load
+average 8.9-9.3 on 2 CPUs from other users): 6-D replan 1.50 / 1.76 ms thread CPU, median wall 1.71 / 5.01 ms
+(second core idle) and 5.56 / 5.70 ms (busy); 3-D baseline 0.61-0.87 ms wall; 6-D with targets checked
+once 1.18-1.40 ms CPU, 1.34-2.21 ms wall (idle), 1.56-1.95 ms (busy). The 6-D replan's wall time is its CPU
+time plus waits behind other processes (per-round medians 1.5-11.5 ms in the same run; the 0.6 ms 3-D
+solve mostly fits between them): <= 3 ms in CPU time, in wall time only on a quiet core. Each entry is the median wall time over repetitions in the same run (the machine is shared, so
 medians); ratios are against the recursive solver measured in the same run.
 """
 
