@@ -378,7 +378,8 @@ class Assistant:
 
     PUSH_RELEASE = 0.1  # [s] τ_r: the push limit's factor s falls from 1 to 0 in no less (_limit_push)
 
-    def _limit_push(self, u: np.ndarray, wrist_forces: Mapping[str, np.ndarray] | None) -> np.ndarray:
+    def _limit_push(self, u: np.ndarray, wrist_forces: Mapping[str, np.ndarray] | None,
+                    directions: Mapping[str, np.ndarray] | None = None) -> np.ndarray:
         """The command ``u`` (D,) [m/s²] with each hand's push on what it holds limited to the
         robot's ``hand_force_limit`` f_lim [N] (``[stiffness] force_limit``; ∞: ``u`` unchanged).
 
@@ -399,7 +400,12 @@ class Assistant:
         hold), with a loop gain m_eff·p/(½ f_lim) that exceeds 1 once the removed push p is worth
         more than ½ f_lim, and an s that followed the raw reading both ways oscillated with period
         2 ticks (standing Talos, valve shared passive seed 6152666263337889155: s 0.32 ↔ 1.0,
-        ‖f‖ 26 ↔ 47 N, torso yaw τ stepping 11.3 N·m every tick).
+        ‖f‖ 26 ↔ 47 N, torso yaw τ stepping 11.3 N·m every tick). For the same reason the
+        direction f̂ is taken from ``directions`` (hand name → (3,) [N, world], the reading low-passed
+        over 20 ms, :attr:`WristReading.filtered`) when given: the removed part s p f̂ turns with f̂,
+        and with a large push (teleop, the operator asking 25–45 m/s² into the handle) the raw f̂
+        flipped between two directions 35° apart every tick (valve teleop out_of_range seed
+        1858609068346072299: torso yaw 24 N·m steps at a steady s).
         """
         f_lim = self.robot.hand_force_limit
         scale = self._push_scale
@@ -419,7 +425,9 @@ class Assistant:
             scale[i] = s
             if n <= 1e-9 or s <= 0.0:
                 continue
-            f_hat = f / n
+            f_dir = None if directions is None else directions.get(h.name)
+            n_dir = 0.0 if f_dir is None else float(np.linalg.norm(f_dir))
+            f_hat = f_dir / n_dir if n_dir > 1e-9 else f / n
             u_h = u[3 * i : 3 * i + 3]
             push = -float(f_hat @ u_h)
             if push > 0.0:
@@ -992,7 +1000,7 @@ class Assistant:
 
         u = self._mode_fade(u)
         wrist = self.wrist.read(wrist_forces)  # parsed, guarded, filtered once (assistant.wrist)
-        u = self._limit_push(u, wrist.raw)
+        u = self._limit_push(u, wrist.raw, wrist.filtered)
         targets = {}
         for i, h in enumerate(self.hands):
             # a hand holding the object keeps held_orientation_gain of its orientation law (a
