@@ -435,6 +435,34 @@ def test_a_slip_and_tremor_at_the_split_do_not_decide_but_a_push_does():
     assert decided.size and decided[0] * DT <= 0.3, decided[:1]
 
 
+def test_a_push_at_the_turns_slow_start_decides_and_a_pull_back_does_not():
+    """At the split (φ = 0.41, the hands waiting at the grasp) each option's first turn component
+    is only 10.5 mm away (the turn's minimum-jerk start; the valve's were 5–13 mm), its next 6 cm:
+    a 3 cm minimum-jerk push down in 0.4 s (the reacting person's) decides B within 0.3 s of its
+    start (with those near goals as the direction it stayed below 0.9: valve seed
+    2297711745802710481 at p 0.88 until a second push 0.8 s later). A 7 cm pull back to the
+    pre-grasp standoff (+x) carried 2 cm to A's side (+z) in 0.6 s, the hands held, is going
+    back: p(A) stays ≤ 0.6."""
+    A, B, times, shared, up, down = _two_options()
+    turn = np.array([0.0, 0.0, 1.0])
+    for m, sign in ((A, 1.0), (B, -1.0)):
+        m.tpgmm.means[5, :3] = shared[-1] + sign * 0.0105 * turn
+        m.tpgmm.means[6:, :3] = shared[-1] + sign * (0.06 + 0.03 * np.arange(5))[:, None] * turn
+    hand = np.tile(shared[-1], (600, 1))
+    s4, s6 = (np.clip(np.arange(600) / n, 0.0, 1.0)[:, None] for n in (400.0, 600.0))
+    push = hand - 0.03 * (10 * s4**3 - 15 * s4**4 + 6 * s4**5) * turn
+    pull = hand + (0.07 * np.array([1.0, 0.0, 0.0]) + 0.02 * turn) * (10 * s6**3 - 15 * s6**4 + 6 * s6**5)
+    for path, j in ((push, 1), (pull, 0)):
+        post = OptionPosterior([A, B], None, DT, evidence="direction")
+        post.set_frames([])
+        p, _ = _drive(post, path, np.full(600, 0.41), 0.0, np.random.default_rng(2), hands=hand)
+        if path is push:
+            decided = np.flatnonzero(p[:, 1] >= 0.9)
+            assert decided.size and decided[0] * DT <= 0.3, (decided[:1], p[:, 1].max())
+        else:
+            assert p[:, 0].max() <= 0.6, p[:, 0].max()
+
+
 def test_first_motion_towards_reads_the_device_not_the_posterior():
     """``first_motion_towards`` on a 2 s log: the device shakes (2 mm, 9 Hz tremor: up to 11 cm/s,
     but 4 mm each way) the first second towards either option's goal (above and below the hand),

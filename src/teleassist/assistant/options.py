@@ -216,8 +216,11 @@ class OptionPosterior:
             raise RuntimeError("OptionPosterior.set_frames(...) must be called first")
         out = np.empty((self.n, self.D))
         hi = phase + self.window[1]
-        if phase + _SAME < self.split:
+        before = phase + _SAME < self.split
+        if before:
             hi = min(hi, self.split + _SAME)
+        backs = None if before else self.backs(phase)
+        H = self.D // 3
         for i, (m, (means, _, _)) in enumerate(zip(self.models, self._components)):
             tm = np.asarray(m.time_mean, float)
             ks = np.flatnonzero((tm > phase + _SAME) & (tm <= hi))
@@ -226,21 +229,49 @@ class OptionPosterior:
             else:
                 after = np.flatnonzero(tm > phase + _SAME)
                 k = int(after[np.argmin(tm[after])]) if after.size else int(np.argmax(tm))
+            if backs is not None:
+                # at the split the window's last component is the option's first few mm (the
+                # turn's minimum-jerk start: 7–10 mm from the grasp, the two options' 1.8 cm apart,
+                # valve seed 2297711745802710481): a goal that close to where the hands wait gives
+                # a clear push a fraction of its speed as evidence (p 0.88 after a 3 cm push down,
+                # decided only by a second one 0.9 s later). The goal is then the option's next
+                # component further than ``reach`` from there, along the option's own time order.
+                later = np.flatnonzero(tm > tm[k] + _SAME)
+                for kk in [k] + [int(j) for j in later[np.argsort(tm[later])]]:
+                    k = kk
+                    if np.max(np.linalg.norm((means[k] - backs[i]).reshape(H, 3), axis=1)) >= self.reach:
+                        break
             out[i] = means[k]
         return out
 
-    def backs(self, phase: float) -> np.ndarray:
+    def backs(self, phase: float, hands: np.ndarray | None = None) -> np.ndarray:
         """(n, D) [m] where each option had the hands before: the mean of its last component whose
         time centre is at or before min(φ, split) (the options' last common one once past it;
-        none: its first). Not further back: at the split, the pre-grasp standoff lies outwards from
-        each handle, and a hand carried to one side moves towards one of them."""
+        none: its first). With ``hands`` (D,) [m] at or after the split: a point within ``reach``
+        of the hands (for every hand) is no direction to go back in (the hands wait at the grasp,
+        3 mm from it: a pull back to the pre-grasp standoff went *away* from it and read as 2.2
+        nats per observation for the option whose first turn component lay to that side, valve
+        seed 5484389480993454498), so the option's previous component further than ``reach`` from
+        the hands is: a hand no further back than the standoff has not gone back."""
         if self._components is None:
             raise RuntimeError("OptionPosterior.set_frames(...) must be called first")
         out = np.empty((self.n, self.D))
+        H = self.D // 3
         for i, (m, (means, _, _)) in enumerate(zip(self.models, self._components)):
             tm = np.asarray(m.time_mean, float)
             ks = np.flatnonzero(tm <= min(phase, self.split) + _SAME)
-            out[i] = means[int(ks[np.argmax(tm[ks])])] if ks.size else means[int(np.argmin(tm))]
+            if not ks.size:
+                out[i] = means[int(np.argmin(tm))]
+                continue
+            ks = ks[np.argsort(tm[ks])[::-1]]  # latest first
+            k = int(ks[0])
+            if hands is not None and phase + _SAME >= self.split:
+                x = np.asarray(hands, float).reshape(H, 3)
+                for kk in ks:
+                    k = int(kk)
+                    if np.max(np.linalg.norm(means[k].reshape(H, 3) - x, axis=1)) >= self.reach:
+                        break
+            out[i] = means[k]
         return out
 
     def _progress(self, targets: np.ndarray, velocity: np.ndarray, hands: np.ndarray) -> np.ndarray:
@@ -261,7 +292,7 @@ class OptionPosterior:
         """The same for going back (max over the options' :meth:`backs`): an operator who pulls the
         hands back towards where the task just was ("not yet", "wait") wants no option more than
         another, although with opposite options that motion also points towards the other one."""
-        return float(np.max(self._progress(self.backs(phase), velocity, hands)))
+        return float(np.max(self._progress(self.backs(phase, hands), velocity, hands)))
 
     def update(
         self, x: np.ndarray | None, phase: float, weight: float = 1.0, velocity: np.ndarray | None = None,

@@ -1055,4 +1055,7 @@ class Assistant:
             # (n, D) [m, world] where each option takes the hands next (OptionPosterior.goals): the
             # metric's "motion towards an option" reads the device against these, not the posterior
             internals["option_goals"] = self.options.goals(self.phase)
+            # (n, D) [m, world] where each option had the hands before (OptionPosterior.backs, from
+            # the measured hands): a motion faster back there than towards an option is not towards it
+            internals["option_backs"] = self.options.backs(self.phase, x)
         return AssistantOutput(tau, grasp, internals, result)

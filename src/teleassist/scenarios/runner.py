@@ -290,7 +290,12 @@ def first_motion_towards(log: Any, j: int) -> np.ndarray:
     (the onset, 17 ms into a 3 cm minimum-jerk push of 0.3 s) is returned. A 2 mm tremor goes 4 mm
     each way; the reacting person's submovements go several cm. Before the options part their
     next goals are the same (:meth:`OptionPosterior.goals`), so no motion there is towards one.
-    The posterior's own state (its low-pass, dead zone, "going back") plays no part."""
+    Nor is a motion faster back towards where the hands were (``option_backs``, the options'
+    :meth:`OptionPosterior.backs`: at the grasp, the pre-grasp standoff) than towards j's goal:
+    s_j − max_o s_back,o ≥ ``MOTION_SPEED`` too (valve seed 5484389480993454498: the person took
+    over to go back 7 cm to the standoff, 0.16 m/s back and 0.04 m/s of it towards open; its real
+    push towards open came 1 s later). The posterior's own state (its low-pass, dead zone) plays
+    no part."""
     t = np.asarray(log["t"], float)
     n = t.size
     G = np.asarray(log["option_goals"], float).reshape(n, -1, np.asarray(log["option_goals"]).shape[-1])
@@ -309,6 +314,12 @@ def first_motion_towards(log: Any, j: int) -> np.ndarray:
     u = d / np.maximum(np.linalg.norm(d, axis=3, keepdims=True), 0.02)
     s = np.einsum("nohj,nhj->no", u, np.nan_to_num(v).reshape(n, -1, 3))
     lead = s[:, j] - np.delete(s, j, axis=1).max(axis=1) if G.shape[1] > 1 else s[:, j]
+    if "option_backs" in log:  # (logs from before session 7 have none)
+        B = np.asarray(log["option_backs"], float).reshape(n, G.shape[1], -1, 3)
+        b = B - x.reshape(n, 1, -1, 3)
+        ub = b / np.maximum(np.linalg.norm(b, axis=3, keepdims=True), 0.02)
+        back = np.einsum("nohj,nhj->no", ub, np.nan_to_num(v).reshape(n, -1, 3)).max(axis=1)
+        lead = np.minimum(lead, s[:, j] - back)
     ok = on & (lead >= MOTION_SPEED)
     dt = float(np.median(np.diff(t))) if n > 1 else 1e-3
     start, went = -1, 0.0
