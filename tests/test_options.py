@@ -487,6 +487,28 @@ def test_first_motion_towards_reads_the_device_not_the_posterior():
     assert first_motion_towards(log, 1).size == 0
 
 
+def test_first_motion_towards_is_not_a_pull_back():
+    """A 7 cm minimum-jerk pull of the device in 0.6 s back towards where the hands were
+    (``option_backs``, 7 cm along +x) carried 2 cm towards option 0's goal (5 cm up) is no motion
+    towards option 0 (at its peak 0.22 m/s back, 0.06 m/s up); the same pull without the
+    backs in the log (a log from before them) is."""
+    from teleassist.scenarios.runner import first_motion_towards
+
+    n = 1000
+    t = np.arange(n) * DT
+    hand = np.array([0.4, -0.2, -0.1])
+    goals = np.stack([hand + [0.0, 0.0, 0.05], hand - [0.0, 0.0, 0.05]])
+    s = np.clip((t - 0.1) / 0.6, 0.0, 1.0)[:, None]
+    v = np.zeros((n, 2, 3))
+    v[:, 1] = (30 * s**2 - 60 * s**3 + 30 * s**4) / 0.6 * np.array([0.07, 0.0, 0.02])
+    log = _Log(t=t, hand_pos=np.tile(hand, (n, 2, 1)), cmd_vel=v, engaged=np.ones(n, bool), link_up=np.ones(n, bool),
+               option_goals=np.tile(goals, (n, 1, 1)))
+    log.header = {"hands": ["left", "right"], "controlled_hands": ["right"]}
+    assert first_motion_towards(log, 0).size == 1
+    log["option_backs"] = np.tile(hand + [0.07, 0.0, 0.0], (n, 2, 1))
+    assert first_motion_towards(log, 0).size == 0
+
+
 def test_each_option_is_wanted_in_half_the_seeds():
     """A sweep of 20 hashed seeds (root seed 7) of valve_options: in every cell 10 trials want
     open and 10 close (the seed's parity is the replicate's), the seeds all distinct."""
