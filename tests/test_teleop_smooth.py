@@ -76,3 +76,13 @@ def test_a_tremoring_script_s_close_is_carried_out_on_each_hand_at_rest(bimanual
     assert m["success"], m
     assert m["grasp_speed"] <= 0.02, m
     assert m["grasp_refusals"] == 0, m
+
+
+@pytest.mark.slow
+def test_a_saturated_wrist_on_the_valve_does_not_step_the_torso(valve):
+    """The reacting person over-turns the valve by teleoperation (nominal, seed 7858312209457358635
+    of session 6's A): the held wrist is at its torque limits and its roll's position limit, and
+    when one of them lets go the QP without a torque-rate cost moved the torso by 7.8 N·m a tick
+    (t = 10.05 s): torque steps ≤ 5 N·m per tick outside 50 ms of a grasp or release."""
+    m = run_trial(valve, "teleop", 7858312209457358635, condition="nominal", duration=10.5).metrics
+    assert m["max_torque_step"] <= 5.0, m

@@ -160,7 +160,15 @@ class Assistant:
             kwargs = {} if solver is None else {"solver": solver}
             self.qp = WholeBodyQP(robot, control_dt=control_dt, **kwargs)
         else:
-            self.qp = QPInverseDynamics(robot) if solver is None else QPInverseDynamics(robot, solver=solver)
+            # the assistant's QP pulls τ towards its last command (qpid.py, "Torque rate"): in teleop a
+            # held valve keeps the hand from following the operator's command, the wrist saturates
+            # (its torque limits, 3-6.6 N·m, and its roll's position limit) and every change of
+            # that active set was handed to the torso within 3 ms (valve_turn teleop, root seed
+            # 7121606: 5.9-12.8 N·m per tick; nominal seed 7858312209457358635: 7.8 -> 0.68 N·m
+            # with w_Δτ = 0.1, 7.0 with 0.02). A robot file's nonzero torque_rate_weight replaces it.
+            w_dtau = robot.qp.get("torque_rate_weight", 0.0) or self.TORQUE_RATE_WEIGHT
+            kwargs = {"torque_rate_weight": w_dtau} if solver is None else {"solver": solver, "torque_rate_weight": w_dtau}
+            self.qp = QPInverseDynamics(robot, **kwargs)
         self.data = robot.model.createData()
         self.m_eff = self._effective_mass()
         self._push_scale = np.zeros(len(self.hands))  # per hand, the fraction of its push removed (_limit_push)
@@ -375,6 +383,8 @@ class Assistant:
     def progress_sigma(self) -> float:
         """The hands' distance to the demonstrations at the last replan [σ per dimension]."""
         return self._phase.progress_sigma
+
+    TORQUE_RATE_WEIGHT = 0.1  # w_Δτ [1/(N·m)²] of the fixed-base QP (a 5 N·m step costs as much as a 1.6 m/s² hand error)
 
     PUSH_RELEASE = 0.1  # [s] τ_r: the push limit's factor s falls from 1 to 0 in no less (_limit_push)
 
