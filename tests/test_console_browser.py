@@ -86,6 +86,7 @@ def test_the_console_page_drives_the_robot(console):
             assert page.evaluate("consoleStats.quality") == "low"
             materials = page.evaluate("(() => { var n = {}; viewer.scene.traverse(o => { if (o.isMesh) { n[o.material.type] = (n[o.material.type] || 0) + 1; } }); return n; })()")
             assert materials.get("MeshLambertMaterial", 0) > 50 and "MeshPhongMaterial" not in materials, materials
+            assert page.evaluate("viewer.scene.background === null")  # cleared to one colour, no sky texture
 
             # a second page watches: same frames, its control messages are refused
             watcher = browser.new_page(viewport={"width": 640, "height": 360})
