@@ -240,3 +240,26 @@ def test_a_moved_valve_moves_the_plan(valve, talos, valve_model):
     # the handle target follows the valve (the valve frame dominates while grasping): ≥ 80 % of the shift
     assert moved @ shift / (shift @ shift) > 0.8
     assert np.linalg.norm(moved - shift) < 0.3 * np.linalg.norm(shift)
+
+
+def test_the_torque_rate_weight_is_a_setting_and_a_reset_forgets_the_last_torques(valve, talos, valve_model):
+    """The fixed-base QP's torque-rate cost: 0.1 by default, ``torque_rate_weight=0`` turns it off,
+    a negative weight is refused; after ``reset`` the first step is a fresh assistant's first step
+    (the cost does not pull towards the old run's torques)."""
+    assert Assistant(valve_model, talos, mode="shared", warm_up=False).qp.settings["torque_rate_weight"] == pytest.approx(0.1)
+    assert Assistant(valve_model, talos, mode="shared", warm_up=False, torque_rate_weight=0).qp.settings["torque_rate_weight"] == 0.0
+    with pytest.raises(InputError):
+        Assistant(valve_model, talos, mode="shared", warm_up=False, torque_rate_weight=-1.0)
+    scene = valve.sample_scene(np.random.default_rng(0))
+    q, v = talos.q_default.copy(), np.zeros(talos.nv)
+    fresh = Assistant(valve_model, talos, mode="autonomous", warm_up=False)
+    fresh.set_frames(scene.frames)
+    tau_fresh = fresh.step(0.0, q, v).tau
+    used = Assistant(valve_model, talos, mode="autonomous", warm_up=False)
+    used.set_frames(scene.frames)
+    rng = np.random.default_rng(3)
+    for i in range(5):
+        used.step(i * 1e-3, q + 0.05 * rng.standard_normal(talos.nq), 0.3 * rng.standard_normal(talos.nv))
+    used.reset()
+    used.set_frames(scene.frames)
+    np.testing.assert_allclose(used.step(0.0, q, v).tau, tau_fresh, rtol=0, atol=1e-9)

@@ -394,3 +394,18 @@ def test_the_torque_rate_term_spreads_a_commanded_step_and_converges_to_the_same
     for _ in range(200):
         res = rated.step(q, v, after)
     np.testing.assert_allclose(res.tau, tau1, atol=1e-3)
+
+
+def test_forgetting_the_last_command_makes_the_torque_rate_term_start_afresh(robots):
+    """After ``forget_last_command`` the next step is exactly a fresh QP's first step (the
+    torque-rate term has no τ⁻ yet): a reset robot is not pulled towards the last run's torques."""
+    robot = robots["talos_upper"]
+    q, v = _state(robot, 1)
+    target = {h: HandTarget(acceleration=np.array([0.0, 0.0, 4.0])) for h in ("left", "right")}
+    fresh = QPInverseDynamics(robot, torque_rate_weight=0.1).step(q, v, target).tau
+    used = QPInverseDynamics(robot, torque_rate_weight=0.1)
+    used.step(*_state(robot, 2), {h: HandTarget(acceleration=np.array([3.0, 0.0, 0.0])) for h in ("left", "right")})
+    pulled = used.step(q, v, target).tau
+    assert float(np.max(np.abs(pulled - fresh))) > 1e-3  # the term acts: the test can fail
+    used.forget_last_command()
+    np.testing.assert_array_equal(used.step(q, v, target).tau, fresh)

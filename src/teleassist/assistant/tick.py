@@ -105,6 +105,9 @@ class Assistant:
             kernels are loaded before the first tick (they are compiled once per machine, cached).
         device: keyword arguments of the :class:`~teleassist.assistant.operator_input.OperatorReader`
             (rest reading of a still device: ``rest_radius`` [m], ``rest_time`` [s], ``rest_gain``...).
+        torque_rate_weight: w_Δτ [1/(N·m)²] of the QP's torque-rate cost ½ w_Δτ ‖τ − τ⁻‖² (0: off).
+            ``None``: the robot file's ``[qp] torque_rate_weight`` if nonzero, else
+            :attr:`TORQUE_RATE_WEIGHT` (0.1) on a fixed base; the whole-body QP's own default standing.
 
     Operator command semantics: ``None`` = link down; ``engaged=False`` = clutch released, no input
     (shared: the model alone, authority 0; teleop: the hand holds the pose where the clutch was
@@ -135,6 +138,7 @@ class Assistant:
         warm_up: bool = True,
         device: Mapping[str, Any] | None = None,
         max_angular_speed: float = 2.0,
+        torque_rate_weight: float | None = None,
     ) -> None:
         from ..robot import QPInverseDynamics
 
@@ -158,6 +162,8 @@ class Assistant:
             from ..robot.wholebody import WholeBodyQP
 
             kwargs = {} if solver is None else {"solver": solver}
+            if torque_rate_weight is not None:
+                kwargs["torque_rate_weight"] = torque_rate_weight
             self.qp = WholeBodyQP(robot, control_dt=control_dt, **kwargs)
         else:
             # the assistant's QP pulls τ towards its last command (qpid.py, "Torque rate"): in teleop a
@@ -165,8 +171,12 @@ class Assistant:
             # (its torque limits, 3-6.6 N·m, and its roll's position limit) and every change of
             # that active set was handed to the torso within 3 ms (valve_turn teleop, root seed
             # 7121606: 5.9-12.8 N·m per tick; nominal seed 7858312209457358635: 7.8 -> 0.68 N·m
-            # with w_Δτ = 0.1, 7.0 with 0.02). A robot file's nonzero torque_rate_weight replaces it.
-            w_dtau = robot.qp.get("torque_rate_weight", 0.0) or self.TORQUE_RATE_WEIGHT
+            # with w_Δτ = 0.1, 7.0 with 0.02). A robot file's nonzero torque_rate_weight replaces it;
+            # ``torque_rate_weight=`` (0: off) replaces both.
+            if torque_rate_weight is None:
+                w_dtau = robot.qp.get("torque_rate_weight", 0.0) or self.TORQUE_RATE_WEIGHT
+            else:
+                w_dtau = torque_rate_weight
             kwargs = {"torque_rate_weight": w_dtau} if solver is None else {"solver": solver, "torque_rate_weight": w_dtau}
             self.qp = QPInverseDynamics(robot, **kwargs)
         self.data = robot.model.createData()
@@ -251,6 +261,7 @@ class Assistant:
         self._phase = Phase(self.model, phase)
         self.tick = 0
         self._push_scale[:] = 0.0
+        self.qp.forget_last_command()  # the torque-rate term pulls towards this run's last τ, not the old run's
         self.close()  # a result in flight belongs to the old run
         self._handover = make_handover(self.planner_worker, self.planner, self.planner_latency, self._blas_threads)
         if self.planner_worker != "sync" and self._warm:

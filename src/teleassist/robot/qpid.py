@@ -508,6 +508,11 @@ class QPInverseDynamics:
                     a[3:] += target.angular_damping @ (wref - w)
         return a
 
+    def forget_last_command(self) -> None:
+        """Forget τ⁻, the last step's torques [N·m]: the next step's torque-rate term (``torque_rate_weight``)
+        is off, as on the first step (a new run, a reset robot)."""
+        self._tau_prev = None
+
     def step(self, q, v, hand_targets: Mapping[str, HandTarget] | None = None, hand_forces: Mapping[str, np.ndarray] | None = None) -> StepResult:
         """One control step: torques for state (q [rad], v [rad/s]) and the hands' targets.
 

@@ -442,6 +442,11 @@ class WholeBodyQP:
             raise InputError("set_foot_target: placement must be a finite pinocchio.SE3")
         self._swing[name] = pin.SE3(placement)
 
+    def forget_last_command(self) -> None:
+        """Forget τ⁻, the last step's torques [N·m]: the next step's torque-rate term (``torque_rate_weight``)
+        is off, as on the first step (a new run, a reset robot)."""
+        self._tau_prev = None
+
     def reset_references(self) -> None:
         """Forget the sole, CoM and base references (taken again at the next step)."""
         for c in self._contacts.values():
