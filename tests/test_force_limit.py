@@ -22,6 +22,7 @@ def _limited(talos, valve_model):
 @pytest.fixture
 def limited(_limited):
     _limited._push_scale[:] = 0.0  # the limit's factor s is held from tick to tick: start each test from none
+    _limited.wrist.reset()  # and so is the wrist reading's low-pass
     return _limited
 
 
@@ -90,3 +91,26 @@ def test_a_rigid_hold_settles_instead_of_oscillating_tick_by_tick(limited):
     last = slice(-200, None)
     assert np.max(np.abs(np.diff(commands)[last])) <= 0.05 * p
     assert 25.0 <= min(forces[last]) and max(forces[last]) <= 35.0
+
+
+def test_a_large_push_through_a_lagging_hold_settles_instead_of_cycling(limited):
+    """The hold answers the command over ~2 ticks (‖f‖ = 10 N + m_eff y, y ← y + ½ (u_x − y)) and
+    the hand asks 200 N worth of push (loop gain K = 10). With s read from the raw force it jumped
+    up at once, cut the push, the force fell and s crept back at Δt/τ_r: a relaxation cycle,
+    force 27 ↔ 39 N, the command stepping 0.09 p in one tick (standing Talos, valve teleop
+    noisy_delayed seed 2524374817027161662: torso yaw 5.97 N·m). Read from the 20 ms low-passed
+    force (the tick's ``filtered``), s settles: steps ≤ 0.01 p, the force within 1 N."""
+    a, h = limited, limited.hands[0].name
+    p = 200.0 / a.m_eff  # [m/s²]
+    u_x = y = p
+    forces, commands = [], []
+    for _ in range(600):  # 0.6 s at 1 kHz
+        y += 0.5 * (u_x - y)
+        n = 10.0 + a.m_eff * y
+        reading = a.wrist.read({h: np.array([-n, 0.0, 0.0])})
+        u_x = a._limit_push(np.array([p, 0.0, 0.0] * a.H), reading.raw, reading.filtered)[0]
+        forces.append(n)
+        commands.append(u_x)
+    last = slice(-300, None)
+    assert np.max(np.abs(np.diff(commands)[last])) <= 0.01 * p
+    assert max(forces[last]) - min(forces[last]) <= 1.0 and max(forces[last]) <= 40.0

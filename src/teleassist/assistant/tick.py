@@ -400,33 +400,38 @@ class Assistant:
     PUSH_RELEASE = 0.1  # [s] τ_r: the push limit's factor s falls from 1 to 0 in no less (_limit_push)
 
     def _limit_push(self, u: np.ndarray, wrist_forces: Mapping[str, np.ndarray] | None,
-                    directions: Mapping[str, np.ndarray] | None = None) -> np.ndarray:
+                    filtered: Mapping[str, np.ndarray] | None = None) -> np.ndarray:
         """The command ``u`` (D,) [m/s²] with each hand's push on what it holds limited to the
         robot's ``hand_force_limit`` f_lim [N] (``[stiffness] force_limit``; ∞: ``u`` unchanged).
 
         f is the force the held object exerts on the hand (wrist sensor; ``wrist_forces``: hand name
-        → (3,) [N, world], the tick's guarded raw reading, :class:`~teleassist.assistant.wrist.WristForces`:
-        a safety limit is not delayed by a filter), f̂ = f/‖f‖. Above ½ f_lim
-        the part of the hand's command that pushes against f, p = max(0, −f̂·u_h), is removed by the
-        fraction s = (‖f‖ − ½ f_lim) / (½ f_lim) ∈ [0, 1] (continuous: no step in the command);
-        above f_lim the hand is also made to give way along f̂ by κ (‖f‖ − f_lim) / m_eff, a force
-        feedback with gain κ = 0.2 on the hands' effective mass (a rigid hold answers a change of
-        commanded acceleration with about m_eff times it in force). Whatever the operator, the model
-        or the sharing asks for, a robot standing on its feet cannot then be pulled over through
-        its own hand (standing Talos, valve_turn teleop seed 2: ~100 N through the grasped handle
-        tipped it over before). Per hand, the factor s is logged as ``push_limit``.
+        → (3,) [N, world], the tick's guarded raw reading, :class:`~teleassist.assistant.wrist.WristForces`),
+        f̄ the same reading low-passed over 20 ms (``filtered``, :attr:`WristReading.filtered`;
+        without it f̄ = f), f̂ = f̄/‖f̄‖. Above ½ f_lim the part of the hand's command that pushes
+        against f̄, p = max(0, −f̂·u_h), is removed by the fraction s = (‖f̄‖ − ½ f_lim) / (½ f_lim)
+        ∈ [0, 1] (continuous: no step in the command); above f_lim the hand is also made to give way
+        along f̂ by κ (‖f‖ − f_lim) / m_eff, on the *raw* ‖f‖ (the immediate safety: not delayed by the
+        filter), a force feedback with gain κ = 0.2 on the hands' effective mass (a rigid hold answers
+        a change of commanded acceleration with about m_eff times it in force). Whatever the
+        operator, the model or the sharing asks for, a robot standing on its feet cannot then be
+        pulled over through its own hand (standing Talos, valve_turn teleop seed 2: ~100 N through
+        the grasped handle tipped it over before). Per hand, the factor s is logged as ``push_limit``.
 
-        s rises at once with the reading (the limit is not delayed) but falls by at most
-        Δt/τ_r per tick (τ_r = ``PUSH_RELEASE`` [s]): s acts on the force of the same tick (a rigid
-        hold), with a loop gain m_eff·p/(½ f_lim) that exceeds 1 once the removed push p is worth
-        more than ½ f_lim, and an s that followed the raw reading both ways oscillated with period
-        2 ticks (standing Talos, valve shared passive seed 6152666263337889155: s 0.32 ↔ 1.0,
-        ‖f‖ 26 ↔ 47 N, torso yaw τ stepping 11.3 N·m every tick). For the same reason the
-        direction f̂ is taken from ``directions`` (hand name → (3,) [N, world], the reading low-passed
-        over 20 ms, :attr:`WristReading.filtered`) when given: the removed part s p f̂ turns with f̂,
-        and with a large push (teleop, the operator asking 25–45 m/s² into the handle) the raw f̂
-        flipped between two directions 35° apart every tick (valve teleop out_of_range seed
-        1858609068346072299: torso yaw 24 N·m steps at a steady s).
+        s acts on the force of the same tick through a rigid hold: the loop force → s → command →
+        force has a gain K = m_eff·p/(½ f_lim), above 1 once the removed push p is worth more than
+        ½ f_lim. Two things keep it stable. (1) s falls by at most Δt/τ_r per tick (τ_r =
+        ``PUSH_RELEASE`` [s]): an s that followed the raw reading both ways oscillated with period 2
+        ticks (standing Talos, valve shared passive seed 6152666263337889155: s 0.32 ↔ 1.0, ‖f‖
+        26 ↔ 47 N, torso yaw τ stepping 11.3 N·m every tick). (2) s and f̂ are read from f̄, not f:
+        through the 20 ms low-pass (α = Δt/T_f = 0.05) the loop's pole is 1 − α(1 + K), inside the
+        unit circle up to K = 39 and without sign change up to K = 19. With s from the raw reading
+        (session 7) a large push made a relaxation cycle: s jumped up at once with the reading (0.63
+        → 0.74 in one tick), removed 5 m/s² of push at once (torso yaw 6 N·m in one tick), the force
+        fell 35 → 20 N, s crept back at Δt/τ_r and the force with it, every 10–40 ms (standing Talos,
+        valve teleop noisy_delayed seed 2524374817027161662, 5.97 N·m); and the raw f̂ flipped between
+        two directions 35° apart every tick (valve teleop out_of_range seed 1858609068346072299:
+        torso yaw 24 N·m steps at a steady s). The filter delays the push's removal by ~20 ms
+        (63 %); a push beyond f_lim meanwhile meets the raw give-way.
         """
         f_lim = self.robot.hand_force_limit
         scale = self._push_scale
@@ -442,16 +447,21 @@ class Assistant:
                 scale[i] = 0.0
                 continue  # no (good) reading: WristForces left it out
             n = float(np.linalg.norm(f))
-            s = max(min(1.0, (n - f_on) / (f_lim - f_on)), scale[i] - release, 0.0)
+            f_dir = None if filtered is None else filtered.get(h.name)
+            n_dir = n if f_dir is None else float(np.linalg.norm(f_dir))
+            s = max(min(1.0, (n_dir - f_on) / (f_lim - f_on)), scale[i] - release, 0.0)
             scale[i] = s
-            if n <= 1e-9 or s <= 0.0:
+            if s <= 0.0 and n <= f_lim:
                 continue
-            f_dir = None if directions is None else directions.get(h.name)
-            n_dir = 0.0 if f_dir is None else float(np.linalg.norm(f_dir))
-            f_hat = f_dir / n_dir if n_dir > 1e-9 else f / n
+            if f_dir is not None and n_dir > 1e-9:
+                f_hat = f_dir / n_dir
+            elif n > 1e-9:
+                f_hat = f / n
+            else:
+                continue
             u_h = u[3 * i : 3 * i + 3]
             push = -float(f_hat @ u_h)
-            if push > 0.0:
+            if push > 0.0 and s > 0.0:
                 u_h += s * push * f_hat
             if n > f_lim:
                 u_h += 0.2 * (n - f_lim) / self.m_eff * f_hat

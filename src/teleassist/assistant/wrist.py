@@ -5,13 +5,15 @@ parsed and guarded here, once, and the result serves every user in the tick:
 
 * ``raw``: the finite readings of this tick (a hand whose reading is missing, not 3 numbers or not
   finite is left out: a bad sensor reading is never acted on; the first one is logged). Read by the
-  hand-force limit (:meth:`Assistant._limit_push`: a safety limit, not to be delayed; its give-way
-  feedback has a loop gain of 0.2 by design, stable at the tick rate) and by the load feed-forward
+  hand-force limit's give-way above the limit (:meth:`Assistant._limit_push`: the immediate safety,
+  not delayed; a loop gain of 0.2 by design, stable at the tick rate) and by the load feed-forward
   (:class:`~teleassist.assistant.loads.LoadCompensation`, which low-passes the weight over 0.2 s
   itself).
 * ``filtered``: f̄_h ← f̄_h + (dt / T_f) (f_h − f̄_h), a first-order low-pass with time constant
   ``T_f`` [s] (20 ms), held over a bad reading and reset to zero when the hand's reading is absent.
-  Read by the QP's joint-limit bounds (:meth:`QPInverseDynamics.step` ``hand_forces``). Those bounds
+  Read by the hand-force limit's factor s and direction (its loop through a rigid hold has a gain
+  above 1: on the raw reading it made a relaxation cycle) and by the QP's joint-limit bounds
+  (:meth:`QPInverseDynamics.step` ``hand_forces``). Those bounds
   assume the force persists over the step; fed the raw reading they close a loop at the tick rate
   (force → bound → torque → force) that, with a joint at its limit while a person pushes the held
   handle, is a 1 kHz limit cycle (valve_turn teleop out_of_range seed 6821323092808422836: torso
