@@ -299,6 +299,8 @@ class Assistant:
         self._commanded: tuple | None = None  # (ζ̂, û, Σ̂_u) plan_command gave last tick (before the start fade)
         self._fade_from: tuple | None = None  # (ζ̂ offset from the previous plan's [m, m/s], û, Σ̂_u) a cross-fade starts from
         self._fade_ticks = self.replan_ticks  # the current cross-fade's length [ticks]
+        self._ff_u: np.ndarray | None = None  # (replan_ticks, D) the last ticks' û [m/s²] (_replan_average)
+        self._ff_S: np.ndarray | None = None  # (replan_ticks, D, D) their Σ̂_u [(m/s²)²]
         self._switch_fade_until = 0  # tick until which the cross-fades of an option switch last
         self._P_op: np.ndarray | None = None  # low-passed operator precision Σ_op⁻¹
         self._last_grasp: dict[str, bool] = {}
@@ -712,7 +714,40 @@ class Assistant:
         self._commanded = (zeta_ref, u_ff, Sigma_u)
         if self.tick < self.start_fade_ticks:  # the run's start (tick counts from 1 at the first step)
             u_ff = (self.tick / self.start_fade_ticks) * u_ff
+        u_ff, Sigma_u = self._replan_average(u_ff, Sigma_u)
         return zeta_ref, u_ff, Sigma_u, plan.K[kk], plan.Dm[kk]
+
+    def _replan_average(self, u_ff: np.ndarray, Sigma_u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """û [m/s²] and Σ̂_u [(m/s²)²] averaged over the last ``replan_every`` ticks (a moving
+        average over one replan period T_r; before the run's first tick: none, the robot at rest).
+
+        Each plan is solved from the measured state, and its first step û_0 carries the LQT's own
+        correction of the hands' deviation from the last plan at the raw gain (velocity targets
+        reached in one step of dt: ~1/dt = 100 1/s, against the clamped damping's ~28 1/s that
+        the tick feeds back with). Where the hands do not follow the plan, that correction is
+        given again at every replan: a pulse of the feedforward repeated with period T_r, with no
+        information of the plan in it (the plan is a sample every T_r, Nyquist at 1/(2 T_r)).
+        bimanual_reach shared noisy_delayed seed 1794922045167220530 (session 7's final): the
+        person holds the lifted box lower than the model's lift, the hands rise at 0.11 m/s
+        against the plan's 0.33 m/s, every plan opens with û_0 = 23 m/s² in z and û_1 ≈ 0, and
+        the cross-fade made it a 50 Hz sawtooth of u_model 9 ↔ 21 m/s² that stepped the torso
+        pitch by 5.5 N·m per tick. The average over T_r has its zeros at 1/T_r and its
+        harmonics (that periodic part goes to 0 whatever its shape), −3 dB at ≈ 0.44/T_r
+        (22 Hz for T_r = 20 ms) and a delay of T_r/2 (10 ms): the demonstrated motion (segments
+        of 0.4–2.2 s) and the hands' impedance (√k_max ≈ 20 rad/s, 3 Hz) are far below it.
+        Σ̂_u, which sets the model's share in the product of Gaussians, has the same pulse and is
+        averaged with û (a mean of covariances stays one). The reference ζ̂ and the gains are not
+        averaged: they follow the plan as before."""
+        n = self.replan_ticks
+        if n <= 1:
+            return u_ff, Sigma_u
+        if self._ff_u is None:
+            self._ff_u = np.zeros((n,) + u_ff.shape)
+            self._ff_S = np.repeat(Sigma_u[None], n, axis=0)  # at rest: no feedforward, the first plan's Σ̂_u
+        j = self.tick % n
+        self._ff_u[j] = u_ff
+        self._ff_S[j] = Sigma_u
+        return self._ff_u.mean(axis=0), self._ff_S.mean(axis=0)
 
     def executed_impedance(self, K_plan: np.ndarray, D_plan: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The stiffness [1/s²] and damping [1/s] this tick executes: the plan's, rate-limited
