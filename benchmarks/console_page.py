@@ -16,7 +16,7 @@ in the same session, e.g. the previous commit's source with another PYTHONPATH).
 ``--busy`` also runs a process that spins on the machine's cores for the whole run (the second
 core busy). ``--query quality=high`` forces the full view, ``--query scale=0.5`` the pixel ratio.
 
-    python3 benchmarks/console_page.py [--repeat 5] [--seconds 5] [--taps 20] [--busy] [--lite-cell 0.05]
+    python3 benchmarks/console_page.py [--repeat 5] [--seconds 5] [--taps 20] [--busy] [--lite-cell 0.05] [--lite-triangles 6000]
 """
 
 from __future__ import annotations
@@ -47,6 +47,7 @@ def main() -> None:
     p.add_argument("--repeat", type=int, default=5, help="runs (frame rate, then taps) in one page session; medians over them")
     p.add_argument("--busy", action="store_true", help="a process spinning on the other core")
     p.add_argument("--lite-cell", type=float, default=0.05, help="ConsoleServer's lite_cell [m]")
+    p.add_argument("--lite-triangles", type=int, default=6000, help="ConsoleServer's lite_triangles (0: lite_cell's clustering)")
     p.add_argument("--query", default="", help="page query, e.g. quality=high")
     p.add_argument("--chromium", default="/usr/bin/chromium")
     args = p.parse_args()
@@ -61,7 +62,7 @@ def main() -> None:
     if spinner is not None:
         spinner.start()
     session = ConsoleSession("valve_turn", mode="shared", seed=0, duration=600.0, save=False)
-    server = ConsoleServer(session, port=0, lite_cell=args.lite_cell)
+    server = ConsoleServer(session, port=0, lite_cell=args.lite_cell, lite_triangles=args.lite_triangles)
     received: dict[int, float] = {}  # seq -> wall clock [ms since the epoch] at the server's handler
     on_message = server._on_message
 

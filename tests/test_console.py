@@ -273,6 +273,21 @@ def test_vertex_clustering_keeps_the_shape_with_fewer_triangles():
     assert np.abs(np.linalg.norm(vertices, axis=1) - 1.0).max() < 0.1  # merged points stay on it (within a cell)
 
 
+def test_quadric_simplification_meets_the_triangle_budget_and_keeps_the_shape():
+    pytest.importorskip("fast_simplification")
+    from teleassist.console.view import _mesh_triangles, simplify
+
+    n = 100  # a unit sphere of ~20 000 triangles, as above
+    th, ph = np.meshgrid(np.linspace(0, np.pi, n), np.linspace(0, 2 * np.pi, n), indexing="ij")
+    v = np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)], -1).reshape(-1, 3)
+    i = np.arange(n * n).reshape(n, n)[:-1, :-1].ravel()
+    faces = np.concatenate([np.stack([i, i + n, i + 1], 1), np.stack([i + 1, i + n, i + n + 1], 1)])
+    vertices, kept = simplify(v, faces, 500)
+    assert len(kept) <= 1.1 * 500 and kept.max() < len(vertices)
+    assert np.abs(np.linalg.norm(vertices, axis=1) - 1.0).max() < 0.05  # the points stay on the sphere (5 %)
+    assert _mesh_triangles([10000, 1000, 10], 1101) == [1000, 100, 10]  # shares of the budget, a floor, never more than a mesh has
+
+
 def test_the_udp_bridge_drives_while_the_page_clutch_is_released():
     from teleassist.sim.operators import HandCommand, OperatorCommand
 

@@ -87,6 +87,9 @@ def test_the_console_page_drives_the_robot(console):
             materials = page.evaluate("(() => { var n = {}; viewer.scene.traverse(o => { if (o.isMesh) { n[o.material.type] = (n[o.material.type] || 0) + 1; } }); return n; })()")
             assert materials.get("MeshLambertMaterial", 0) > 50 and "MeshPhongMaterial" not in materials, materials
             assert page.evaluate("viewer.scene.background === null")  # cleared to one colour, no sky texture
+            # ... meshcat's primitives with fewer facets (cylinders 16 segments around, spheres 12 x 8)
+            facets = page.evaluate("(() => { var n = []; viewer.scene.traverse(o => { var p = o.isMesh && o.geometry.parameters; if (p) { n.push(p.radialSegments || p.widthSegments || 0); } }); return n; })()")
+            assert facets and max(facets) <= 16, facets
 
             # a second page watches: same frames, its control messages are refused
             watcher = browser.new_page(viewport={"width": 640, "height": 360})

@@ -74,7 +74,13 @@ class ConsoleServer:
         lite_cell: [m] the same for a page that renders in software (it says so when it connects,
             ``/ws?view=lite``): 5 cm leaves Talos ~10 000 triangles, which headless Chromium's
             SwiftShader draws at the loop's frame rate (77 000 at 1 cm: 6 frames/s, and the page's
-            main thread then held key presses back ~55 ms; ``benchmarks/console_page.py``).
+            main thread then held key presses back ~55 ms; ``benchmarks/console_page.py``); the
+            fallback of ``lite_triangles``.
+        lite_triangles: > 0: a software-rendering page gets the robot simplified to about that
+            many triangles instead (quadric edge collapse, :func:`teleassist.console.view.simplify`,
+            the optional ``fast-simplification`` package; without it ``lite_cell`` applies). A
+            SwiftShader frame costs ~1 ms per 1 000 triangles and barely depends on draw calls
+            (measured in the page, session 8): 6 000 instead of the 5 cm clustering's 15 000.
     """
 
     def __init__(
@@ -87,6 +93,7 @@ class ConsoleServer:
         max_rate: float = 200.0,
         mesh_cell: float = 0.0,
         lite_cell: float = 0.05,
+        lite_triangles: int = 6000,
     ) -> None:
         if not is_loopback(host) and not allow_remote:
             raise InputError(f"--host: {host} is not a loopback address; the console drives a robot: pass --allow-remote to listen on it")
@@ -101,6 +108,7 @@ class ConsoleServer:
         self._view: SceneView | None = None
         self._robot_blobs, self._robot_body = robot_commands(session.robot, mesh_cell)
         self.lite_cell = float(lite_cell)
+        self.lite_triangles = int(lite_triangles)
         self._lite_blobs: list[bytes] | None = None  # built when a software-rendering page first connects
         self._page = resources.files("teleassist.console").joinpath("page.html").read_bytes()
         from meshcat.servers.zmqserver import VIEWER_ROOT
@@ -238,9 +246,9 @@ class ConsoleServer:
         view = self._view
         if not client.robot_sent:
             blobs = self._robot_blobs
-            if client.lite and self.lite_cell > 0:
+            if client.lite and (self.lite_cell > 0 or self.lite_triangles > 0):
                 if self._lite_blobs is None:
-                    self._lite_blobs = robot_commands(self.session.robot, self.lite_cell)[0]
+                    self._lite_blobs = robot_commands(self.session.robot, self.lite_cell, self.lite_triangles)[0]
                 blobs = self._lite_blobs
             for blob in blobs:
                 await client.ws.send(blob)

@@ -91,8 +91,11 @@ class _Controller:
         out.internals["console_mode"] = np.array(float(MODES.index(session.assistant.mode)))
         if self._t0 is None:
             self._t0, self._wall0 = t, now
-        if now - self._last_publish >= 1.0 / session.view_rate:
-            self._last_publish = now
+        period = 1.0 / session.view_rate
+        if now - self._last_publish >= period:
+            # on a grid of deadlines, not "a period after the last one": with ticks of ~10-17 ms wall
+            # (the loop below real time) the latter published every 2nd tick, ~30/s instead of 50
+            self._last_publish = now if now - self._last_publish >= 2 * period else self._last_publish + period
             session._publish(t, observation, out, self.trial, (t - self._t0) / max(now - self._wall0, 1e-9))
         return out
 

@@ -60,27 +60,78 @@ def decimate(vertices: np.ndarray, faces: np.ndarray, cell: float) -> tuple[np.n
     return merged.astype(np.float32), f[np.sort(first)].astype(np.uint32)
 
 
-def robot_commands(robot: Any, cell: float = 0.0) -> tuple[list[bytes], Body]:
-    """The robot's meshes under ``/meshcat/robot`` (vertex-clustered into ``cell`` [m] cubes, or a
-    tenth of a mesh's size where that is smaller; 0 keeps them whole) and the grid at its feet
-    (sent once per client)."""
+def simplify(vertices: np.ndarray, faces: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """Quadric edge-collapse simplification (the optional ``fast-simplification`` package, extra
+    ``console``) to about ``count`` triangles; None when the package is not installed."""
+    try:
+        import fast_simplification
+    except ImportError:
+        return None
+    v, f = np.asarray(vertices, np.float64), np.asarray(faces, np.int32)
+    for _ in range(4):  # one pass stops short of the target on some meshes (up to 2x): go on from its result
+        if len(f) <= 1.1 * count:
+            break
+        v, f = fast_simplification.simplify(v, f, target_count=int(count))
+        f = np.asarray(f, np.int32)
+    return np.asarray(v, np.float32), np.asarray(f, np.uint32)
+
+
+def _mesh_triangles(mesh_faces: Sequence[int], budget: int, floor: int = 24) -> list[int]:
+    """Each mesh's share of a triangle ``budget``: proportional to its own count, at least ``floor``
+    (a small part keeps a recognisable shape), never more than it has."""
+    n = np.asarray(mesh_faces, float)
+    share = np.maximum(np.round(budget * n / max(n.sum(), 1.0)), floor)
+    return [int(k) for k in np.minimum(share, n)]
+
+
+_LITE_CACHE: dict[tuple, tuple[list[bytes], Any]] = {}
+
+
+def robot_commands(robot: Any, cell: float = 0.0, triangles: int = 0) -> tuple[list[bytes], Body]:
+    """The robot's meshes under ``/meshcat/robot`` and the grid at its feet (sent once per client).
+
+    ``triangles`` > 0: the whole robot simplified to about that many triangles (quadric edge
+    collapse, :func:`simplify`; made once per robot and process and cached); without the
+    ``fast-simplification`` package, or with ``triangles`` 0, ``cell`` [m] > 0 clusters the vertices
+    into cubes of that side (or a tenth of a mesh's size where that is smaller, :func:`decimate`);
+    both 0 keep the meshes whole."""
+    key = (id(robot), float(cell), int(triangles))
+    if key in _LITE_CACHE and (cell > 0 or triangles > 0):
+        return _LITE_CACHE[key]
+    out = _robot_commands(robot, cell, triangles)
+    if cell > 0 or triangles > 0:
+        _LITE_CACHE[key] = out
+    return out
+
+
+def _robot_commands(robot: Any, cell: float, triangles: int) -> tuple[list[bytes], Body]:
     import meshcat
     import meshcat.geometry as mg
 
     body = _robot_body(robot, np.atleast_2d(np.asarray(robot.q_default, float)))
     window = RecordingWindow()
     vis = meshcat.Visualizer(window=window)
-    _load_body(vis, body, meshes="file" if cell > 0 else "indexed")  # "file": replaced just below
-    if cell > 0:
+    lighter = cell > 0 or triangles > 0
+    _load_body(vis, body, meshes="file" if lighter else "indexed")  # "file": replaced just below
+    if lighter:
         from ..viz.replay import _indexed_mesh, _material
 
-        for g in body.geometry_model.geometryObjects:
-            mesh = _indexed_mesh(g) if g.meshPath and os.path.isfile(g.meshPath) else None
-            if mesh is not None and len(mesh.faces) > 200:
+        geoms = list(body.geometry_model.geometryObjects)
+        meshes = [_indexed_mesh(g) if g.meshPath and os.path.isfile(g.meshPath) else None for g in geoms]
+        counts = _mesh_triangles([len(m.faces) if m is not None else 0 for m in meshes], triangles) if triangles > 0 else None
+        for i, (g, mesh) in enumerate(zip(geoms, meshes)):
+            if mesh is None:
+                continue
+            light = None
+            if counts is not None and counts[i] < len(mesh.faces):
+                light = simplify(mesh.vertices, mesh.faces, counts[i])
+            if light is None and cell > 0 and len(mesh.faces) > 200:
                 # a small part (a finger) keeps its shape: cubes of at most a tenth of its size
                 size = float(np.linalg.norm(np.ptp(np.asarray(mesh.vertices, float), axis=0)))
-                vertices, faces = decimate(mesh.vertices, mesh.faces, min(cell, max(0.1 * size, 1e-3)))
-                vis[f"robot/visuals/{g.name}"].set_object(mg.TriangularMeshGeometry(vertices, faces), _material(g))
+                light = decimate(mesh.vertices, mesh.faces, min(cell, max(0.1 * size, 1e-3)))
+            if light is None:
+                light = (mesh.vertices, mesh.faces)
+            vis[f"robot/visuals/{g.name}"].set_object(mg.TriangularMeshGeometry(*light), _material(g))
     from ..viz.replay import ReplayScene
 
     floor = np.eye(4)
