@@ -94,8 +94,10 @@ class _Controller:
         period = 1.0 / session.view_rate
         if now - self._last_publish >= period:
             # on a grid of deadlines, not "a period after the last one": with ticks of ~10-17 ms wall
-            # (the loop below real time) the latter published every 2nd tick, ~30/s instead of 50
-            self._last_publish = now if now - self._last_publish >= 2 * period else self._last_publish + period
+            # (the loop below real time) the latter published every 2nd tick, ~30/s instead of 50;
+            # at most half a period late, so that a late tick is not followed by a burst (the page
+            # draws only the newest state of an animation frame)
+            self._last_publish = max(self._last_publish + period, now - 0.5 * period)
             session._publish(t, observation, out, self.trial, (t - self._t0) / max(now - self._wall0, 1e-9))
         return out
 
