@@ -68,11 +68,10 @@ def test_a_non_finite_reading_is_ignored(limited):
 
 
 def test_a_robot_without_a_limit_is_never_changed(talos, valve_model):
-    assert talos.hand_force_limit == np.inf
-    a = Assistant(valve_model, talos, mode="shared", warm_up=False)
+    a = Assistant(valve_model, dataclasses.replace(talos, hand_force_limit=np.inf), mode="shared", warm_up=False)
     u = np.array([1.0, 2.0, 3.0] * a.H)
     assert np.array_equal(_push(a, u, [-500.0, 0.0, 0.0]), u)
-    assert load_robot("talos").hand_force_limit == 40.0
+    assert load_robot("talos").hand_force_limit == 40.0 and talos.hand_force_limit == 40.0
 
 
 def test_a_rigid_hold_settles_instead_of_oscillating_tick_by_tick(limited):
