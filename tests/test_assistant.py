@@ -189,6 +189,37 @@ def test_a_refused_shared_close_stays_requested_and_the_model_waits_for_the_hold
     assert a.gripper.closed
 
 
+def test_a_teleop_close_holds_the_hand_still_until_it_is_at_rest_for_at_most_grasp_brake(valve, talos, valve_model):
+    """Teleop: a close request while the operator's command moves on at 0.1 m/s (a script that closes
+    and turns at once; with tremor the hand never came to rest and the close was never carried out)
+    holds the hand where the request found it: the command fades to the spring at that point (0 for
+    a hand at rest there) within the 0.1 s clutch ramp, and is the operator's again after
+    grasp_brake (0.3 s) without a grasp."""
+    from teleassist.sim.operators import HandCommand, OperatorCommand
+
+    scene = valve.sample_scene(np.random.default_rng(0))
+    a = Assistant(valve_model, talos, mode="teleop", warm_up=False)
+    a.set_frames(scene.frames)
+    q, v = talos.q_default.copy(), np.zeros(talos.nv)
+    x = a.hand_state(q, v)[:3].copy()
+    vel = np.array([0.0, 0.1, 0.0])  # [m/s]
+
+    def cmd(t, close):
+        return OperatorCommand.with_variance(t, {"right": HandCommand(position=x + vel * t, velocity=vel, grasp=close)}, 1e-4)
+
+    for k in range(200):  # 0.2 s of the operator's motion, open
+        out = a.step(k * 1e-3, q, v, cmd(k * 1e-3, False), holding={"right": False})
+    u_free = float(np.linalg.norm(out.internals["u_command"]))
+    assert u_free > 1.0  # [m/s²] the spring pulls the (frozen) hand after the command
+    u = []
+    for k in range(200, 800):
+        out = a.step(k * 1e-3, q, v, cmd(k * 1e-3, True), holding={"right": False})
+        u.append(float(np.linalg.norm(out.internals["u_command"])))
+    u = np.array(u)  # index j: t = 0.2 s + j ms, the close requested from 0.2 s
+    assert u[110:290].max() < 1e-6  # held at the request's point: nothing to do for a hand there
+    assert u[450:].min() > u_free  # the operator's command again, further away by now
+
+
 def test_bad_inputs_are_rejected_or_handled(valve, talos, valve_model):
     a = Assistant(valve_model, talos, mode="shared")
     with pytest.raises(InputError):

@@ -157,6 +157,7 @@ class Assistant:
         self._floating = bool(getattr(robot, "floating_base", False))
         self.limit_forces = True  # put the wrist forces into the QP's joint-limit bounds
         self.grasp_retry = 0.2  # [s] teleop: a close that did not take is tried again after this
+        self.grasp_brake = 0.3  # [s] teleop: longest a close request holds the hand still (_grasp_brake)
         if getattr(robot, "floating_base", False):
             # whole body on its feet: the floating-base QP with contact wrenches (same interface)
             from ..robot.wholebody import WholeBodyQP
@@ -303,6 +304,8 @@ class Assistant:
         self._P_op: np.ndarray | None = None  # low-passed operator precision Σ_op⁻¹
         self._last_grasp: dict[str, bool] = {}
         self._grasp_retry_at: dict[str, float] = {}  # [s] teleop: the next close attempt of a hand
+        self._brake_from: dict[str, tuple] = {}  # teleop: hand -> (t [s], x [m], gave up) of its pending close
+        self._braking: set[str] = set()  # teleop: the hands _grasp_brake holds this tick
         self._last_x: np.ndarray | None = None  # the hands' measured positions at the last tick [m]
         self._changes_made = 0  # the task's gripper changes the executed gripper made (relocalise)
         self._mode_switched = False  # set_mode was called since the last tick (_mode_fade)
@@ -626,6 +629,43 @@ class Assistant:
         u, self._mode_bump = _faded(u, self._mode_bump)
         self._u_executed = u.copy()
         return u
+
+    def _grasp_brake(self, t: float, u: np.ndarray, x: np.ndarray, xd: np.ndarray, op_grasp, holding) -> np.ndarray:
+        """Teleoperation: a close request holds its hand where the request found it, with the
+        teleoperation spring and no feed-forward (K_op (x_c − x) − D_op ẋ [m/s²]), until the grasp is
+        held, the operator opens, or ``grasp_brake`` [s] have passed (then the operator's command
+        again, logged). The close itself waits for the hand at rest (≤ grasp_speed); a noisy,
+        tremoring operator who closes and moves on at once (a script) gave a hand that never was:
+        its speed oscillated at 0.03–0.13 m/s and the close was never carried out (valve_turn
+        teleop scripted_noisy_delayed, session 7's final, 2 of 10 without a grasp). Once per request.
+        Where the brake starts or ends, the jump in the command is faded out over the arbiter's
+        clutch ramp time (0.1 s), as at the end of the operator's input (_bumpless)."""
+        braking = set()
+        u_in = u
+        for i, h in enumerate(self.model.hands):
+            req = bool((op_grasp or {}).get(h, False))
+            held = holding.get(h, False) if holding is not None else self._last_grasp.get(h, False)
+            if not req or held:
+                self._brake_from.pop(h, None)
+                continue
+            sl = slice(3 * i, 3 * i + 3)
+            if h not in self._brake_from:
+                self._brake_from[h] = (t, x[sl].copy(), False)
+            t0, x_c, gave_up = self._brake_from[h]
+            if t - t0 <= self.grasp_brake:
+                hold = x.copy()
+                hold[sl] = x_c
+                u_hold = operator_acceleration(hold, np.zeros(self.D), x, xd, self.K_op, self.D_op)
+                u = u.copy()
+                u[sl] = u_hold[sl]
+                braking.add(h)
+            elif not gave_up:
+                self._brake_from[h] = (t0, x_c, True)
+                _log.info("t=%.3f s: teleop: hand %r held for its close %.1f s without a grasp: the operator's command again", t, h, self.grasp_brake)
+        if braking != self._braking and self._last_u is not None:
+            self._bump = self._start_fade(self._last_u - u)
+        self._braking = braking
+        return u if braking else u_in
 
     def _bumpless(self, u: np.ndarray, has_input: bool, on_start: bool = False) -> np.ndarray:
         """Shared mode: when the operator's input ends (clutch released, link down) its share of the
@@ -958,6 +998,7 @@ class Assistant:
             if self.mode == "shared":
                 u = self._bumpless(u, u_op is not None)
             elif self.mode == "teleop":
+                u = self._grasp_brake(t, u, x, xd, op_grasp, holding)
                 u = self._bumpless(u, True, on_start=True)  # between the hold and the operator's command
 
         # gripper: the model's phase in autonomous mode; the operator's flags where it gives them
