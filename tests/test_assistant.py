@@ -164,31 +164,6 @@ def test_phase_waits_for_a_held_up_hand(valve, talos, valve_model):
     assert a.rate <= valve_model.min_rate + 1e-12
 
 
-def test_a_refused_shared_close_stays_requested_and_the_model_waits_for_the_hold(valve, talos, valve_model):
-    """Shared mode: the operator's close on a hand at rest that the gripper does not report holding
-    (the world refused it: the hand is 3 cm from a handle out of the demonstrated range) is passed on
-    every tick, but the model's gripper stays open, so its phase waits at the grasp instead of going
-    on with an empty hand (bimanual_reach shared scripted_out_of_range, session 7's final: 4 of 10
-    lifted nothing in time). Once the gripper reports the hold the model's gripper follows at once."""
-    from teleassist.sim.operators import HandCommand, OperatorCommand
-
-    scene = valve.sample_scene(np.random.default_rng(0))
-    a = Assistant(valve_model, talos, mode="shared", warm_up=False)
-    a.set_frames(scene.frames)
-    q, v = talos.q_default.copy(), np.zeros(talos.nv)
-    x = a.hand_state(q, v)[:3].copy()
-
-    def cmd(t):
-        return OperatorCommand.with_variance(t, {"right": HandCommand(position=x, grasp=True)}, 1e-4)
-
-    for k in range(300):  # 0.3 s of refusals
-        out = a.step(k * 1e-3, q, v, cmd(k * 1e-3), holding={"right": False})
-        assert out.grasp["right"]  # the close stays requested
-        assert not a.gripper.closed  # the model does not take it for a grasp
-    a.step(0.3, q, v, cmd(0.3), holding={"right": True})
-    assert a.gripper.closed
-
-
 def test_a_teleop_close_holds_the_hand_still_until_it_is_at_rest_for_at_most_grasp_brake(valve, talos, valve_model):
     """Teleop: a close request while the operator's command moves on at 0.1 m/s (a script that closes
     and turns at once; with tremor the hand never came to rest and the close was never carried out)

@@ -1084,16 +1084,8 @@ class Assistant:
                 grasp[h] = model_grip if req is None else (req or model_grip)
         if self.mode == "shared" and grasp and self.model.hands and grasp[self.model.hands[0]] != self.gripper.closed:
             # the operator's close was honoured: the model's gripper is the executed one (its phase
-            # does not wait for a grasp that was made). A close is honoured when the gripper reports
-            # that every hand holds (``holding``; None: no report, the request is taken for the
-            # state): a close the world refused (the hands still 3 cm from a box out of the
-            # demonstrated range) leaves the model waiting at its grasp, the request latched and
-            # carried out once the hands are there. Followed before that, the model went on to
-            # the lift with empty hands (its gripper closed, the world's open).
-            closing = bool(grasp[self.model.hands[0]])
-            took = holding is None or not closing or all(holding.get(h, False) for h in self.model.hands)
-            if took:
-                self.gripper.follow(closing)
+            # does not wait for a grasp that was made)
+            self.gripper.follow(grasp[self.model.hands[0]])
         if self.mode == "shared" and grasp and self._last_grasp.get(self.model.hands[0], False) and not grasp[self.model.hands[0]]:
             # the object is let go: the evidence about this grasp is over
             self.disagreement.release()
