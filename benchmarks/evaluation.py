@@ -1,17 +1,23 @@
-"""The evaluation engine's executors: throughput of 1 and 2 Dask workers, Dask's overhead per trial.
+"""The evaluation engine's executors: Dask's overhead per trial against in-process, 2 workers' speed-up.
 
-    python3 benchmarks/evaluation.py [--trials 40] [--duration 3] [--quick]
+    python3 benchmarks/evaluation.py [--trials 12] [--duration 2] [--rounds 5] [--quick]
 
 The same sweep (valve_turn, teleop and shared, ``--trials`` closed-loop trials of ``--duration``
-simulated seconds) runs in this process, on a 1-worker and on a 2-worker Dask ``LocalCluster``,
-in the same run. Per row: the makespan (first submission to last result, the cluster's start and
-its workers' imports excluded and shown apart), the trials' own time (``wall_time`` measured inside
-the trial, plus the per-process set-up: task, robot, model fit), throughput, the overhead per trial
-= (makespan × workers − the trials' own worker time) / trials (makespan: to the last result), i.e. the worker-seconds a trial
-costs beyond itself (scheduling, serialization, the result's trip, the dataset's writes, the
-tail where a worker waits for the last trial), and the speed-up of throughput against 1 worker.
-Also: whether every metric is identical across the three (it must be). The machine's load
-average is printed before and after: the machine is shared, the numbers move with it.
+simulated seconds) runs ``--rounds`` times on each executor: in this process, on a 1-worker and on
+a 2-worker Dask ``LocalCluster`` (made by the engine's own :func:`make_executor`, so with its
+configuration). The executors are **interleaved** (round r runs them in a rotated order), so a
+change of the machine's load falls on all of them; the clusters start once (start-up shown apart)
+and every executor runs one untimed trial first (the per-process set-up: task, robot, model fit).
+
+Per run: the makespan (first submission to the last result, dataset writes included), the
+trials' own time (``wall_time``, measured inside the trial) and the **cost per trial** = makespan ×
+workers / trials (worker-seconds a trial occupies). Dask's overhead per trial = its cost per trial
+− in-process's cost per trial **in the same round**, as a fraction of in-process's trial time;
+split into the part inside the trial (Dask's mean ``wall_time`` − in-process's) and the bookkeeping
+(the rest: scheduling, serialization, the result's trip, the tail where a worker waits for the
+last trial). Medians over rounds; the target is ≤ 2 %. In-process's own bookkeeping (cost −
+trial time) is shown too. Every metric of every trial must be identical on the three executors.
+The machine's load average is printed: the machine may be shared, the numbers move with it.
 """
 
 from __future__ import annotations
@@ -19,79 +25,99 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import statistics
 import sys
 import tempfile
 import time
 
 
-def _row(name, workers, n, startup, makespan, trial_time, setup_time):
-    thr = n / makespan
-    over = (makespan * workers - trial_time - setup_time) / n
-    return dict(name=name, workers=workers, n=n, startup=startup, makespan=makespan, trial=trial_time / n, setup=setup_time, thr=thr, over=over)
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--trials", type=int, default=40)
-    p.add_argument("--duration", type=float, default=3.0, help="simulated seconds per trial")
-    p.add_argument("--quick", action="store_true", help="8 trials of 1 s (a smoke run)")
+    p.add_argument("--trials", type=int, default=12)
+    p.add_argument("--duration", type=float, default=2.0, help="simulated seconds per trial")
+    p.add_argument("--rounds", type=int, default=5, help="runs of the sweep per executor, interleaved")
+    p.add_argument("--quick", action="store_true", help="4 trials of 1 s, 2 rounds (a smoke run)")
     args = p.parse_args(argv)
     if args.quick:
-        args.trials, args.duration = 8, 1.0
+        args.trials, args.duration, args.rounds = 4, 1.0, 2
 
     import pandas  # noqa: F401  (imported once before timing: the dataset's writer and reader)
     import pyarrow.parquet  # noqa: F401
 
-    from teleassist.scenarios.evaluation import Sweep, make_executor, run_trials
+    from teleassist.scenarios.evaluation import Sweep, execute, make_executor, run_trials
 
-    print(f"load average before: {', '.join(f'{x:.2f}' for x in os.getloadavg())}", flush=True)
-    specs = Sweep("valve_turn", modes=["teleop", "shared"], seeds=args.trials // 2, duration=args.duration, log_every=0).trials()
-    rows, results = [], {}
-    configs = [("in-process", "inprocess", None, 1), ("Dask LocalCluster", "dask", "local:1", 1), ("Dask LocalCluster", "dask", "local:2", 2)]
+    load0 = os.getloadavg()
+    print(f"load average before: {', '.join(f'{x:.2f}' for x in load0)}", flush=True)
+    specs = Sweep("valve_turn", modes=["teleop", "shared"], seeds=max(1, args.trials // 2), duration=args.duration, log_every=0).trials()
+    configs = [("in-process", "inprocess", None, 1), ("Dask (local:1)", "dask", "local:1", 1), ("Dask (local:2)", "dask", "local:2", 2)]
+    executors, startup = {}, {}
+    warm = Sweep("valve_turn", modes=["shared"], seeds=1, duration=0.2, log_every=0).trials()[0]
     for name, kind, cluster, workers in configs:
         t0 = time.perf_counter()
         ex = make_executor(kind, cluster=cluster)
-        if kind == "inprocess":  # the same warm-up the Dask workers get
-            from teleassist.scenarios import runner  # noqa: F401
-        startup = time.perf_counter() - t0
-        last = []
-        with tempfile.TemporaryDirectory() as out:
-            t1 = time.perf_counter()
-            res = run_trials(specs, out=out, executor=ex, on_result=lambda spec, r: last.append(time.perf_counter()))
-            makespan = last[-1] - t1  # to the last result; the dataset's final merge is shown apart
-            tail = time.perf_counter() - last[-1]
-        ex.close()
-        assert not res.errors, res.errors
-        recs = res.records
-        rows.append(_row(f"{name}" + (f" ({cluster})" if cluster else ""), workers, len(recs), startup, makespan,
-                         sum(r["wall_time"] for r in recs), sum(r["setup_time"] for r in recs)))  # fmt: skip
-        results[rows[-1]["name"]] = {r["trial_id"]: r for r in recs}
-        print(f"  {rows[-1]['name']}: {makespan:.1f} s (+ {tail:.1f} s merging the dataset), load {os.getloadavg()[0]:.2f}", file=sys.stderr, flush=True)
+        startup[name] = time.perf_counter() - t0
+        if kind == "inprocess":
+            execute(warm)  # the set-up of this process (task, robot, model fit), as each worker's below
+        else:
+            ex.client.run(execute, warm)
+        executors[name] = (ex, workers)
 
-    volatile = {"worker", "finished_at", "wall_time", "setup_time", "log", "code_version", "code_dirty"}
+    runs = {name: [] for name, *_ in configs}  # per round: dict(makespan, trial, cost, n)
+    results = {}
+    names = [c[0] for c in configs]
+    try:
+        for r in range(args.rounds):
+            order = names[r % len(names):] + names[: r % len(names)]
+            for name in order:
+                ex, workers = executors[name]
+                last = []
+                with tempfile.TemporaryDirectory() as out:
+                    t1 = time.perf_counter()
+                    res = run_trials(specs, out=out, executor=ex, on_result=lambda spec, x: last.append(time.perf_counter()))
+                makespan = last[-1] - t1
+                assert not res.errors, res.errors
+                recs = res.records
+                n = len(recs)
+                trial = sum(x["wall_time"] for x in recs) / n
+                setup = sum(x["setup_time"] for x in recs) / n
+                runs[name].append(dict(makespan=makespan, trial=trial, setup=setup, cost=(makespan * workers) / n - setup, n=n))
+                results.setdefault(name, {}).update({x["trial_id"]: x for x in recs}) if r == 0 else None
+                print(f"  round {r + 1}/{args.rounds} {name}: makespan {makespan:.1f} s, trial {trial:.3f} s, "
+                      f"cost/trial {runs[name][-1]['cost']:.3f} s, load {os.getloadavg()[0]:.2f}", file=sys.stderr, flush=True)  # fmt: skip
+    finally:
+        for ex, _ in executors.values():
+            ex.close()
+
+    volatile = {"worker", "finished_at", "wall_time", "cpu_time", "setup_time", "log", "code_version", "code_dirty"}
 
     def differ(a, b):
         return [k for k in a if k not in volatile and not (a[k] == b[k] or (isinstance(a[k], float) and math.isnan(a[k]) and math.isnan(b[k])))]
 
-    ref = next(iter(results.values()))
+    ref = results[names[0]]
     diffs = sorted({k for other in results.values() for t in ref for k in differ(ref[t], other[t])})
-    identical = not diffs
-    one = next(r for r in rows if r["name"].endswith("(local:1)"))
-    inproc = rows[0]
-    print(f"\nvalve_turn, teleop + shared, {len(specs)} trials of {args.duration:g} s simulated; load average after: "
-          f"{', '.join(f'{x:.2f}' for x in os.getloadavg())}\n")  # fmt: skip
-    print("| executor | workers | trials | start-up [s] | makespan [s] | trial time, mean [s] | set-up in trials [s] | throughput [trials/s] | overhead per trial [ms] | overhead / trial time | throughput vs 1 Dask worker |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
-    for r in rows:
+    med = statistics.median
+    ip = runs[names[0]]
+    print(f"\nvalve_turn, teleop + shared, {len(specs)} trials of {args.duration:g} s simulated, {args.rounds} rounds interleaved; "
+          f"load average before {load0[0]:.2f}, after {os.getloadavg()[0]:.2f} (1 min)\n")  # fmt: skip
+    print("| executor | workers | start-up [s] | makespan [s] | trial time [s] | cost per trial [s] | bookkeeping per trial [ms] | "
+          "overhead vs in-process | of which inside the trial | of which bookkeeping | overhead range over rounds | throughput [trials/s] |")  # fmt: skip
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    thr = {}
+    for name, _, _, workers in configs:
+        rr = runs[name]
+        over = [(x["cost"] - y["cost"]) / y["trial"] for x, y in zip(rr, ip)]
+        inside = [(x["trial"] - y["trial"]) / y["trial"] for x, y in zip(rr, ip)]
+        book = [o - i for o, i in zip(over, inside)]
+        thr[name] = med([x["n"] / x["makespan"] for x in rr])
+        pct = (lambda v: "—") if name == names[0] else (lambda v: f"{100 * v:+.1f} %")
         print(
-            f"| {r['name']} | {r['workers']} | {r['n']} | {r['startup']:.1f} | {r['makespan']:.1f} | {r['trial']:.2f} | {r['setup']:.1f} | "
-            f"{r['thr']:.3f} | {1e3 * r['over']:.0f} | {100 * r['over'] / r['trial']:.1f} % | {r['thr'] / one['thr']:.2f}× |"
+            f"| {name} | {workers} | {startup[name]:.1f} | {med(x['makespan'] for x in rr):.1f} | {med(x['trial'] for x in rr):.3f} | "
+            f"{med(x['cost'] for x in rr):.3f} | {1e3 * med(x['cost'] - x['trial'] for x in rr):.0f} | {pct(med(over))} | {pct(med(inside))} | "
+            f"{pct(med(book))} | {'—' if name == names[0] else f'{100 * min(over):+.1f} … {100 * max(over):+.1f} %'} | {thr[name]:.3f} |"
         )
-    print(
-        f"\nDask (1 worker) against in-process, end to end: {100 * (one['makespan'] - inproc['makespan']) / inproc['makespan']:+.1f} % "
-        f"makespan; metrics identical on all three: {'yes' if identical else 'NO: ' + ', '.join(diffs)}"
-    )
-    return 0 if identical else 1
+    print(f"\n2 workers' throughput: {thr[names[2]] / thr[names[1]]:.2f}× one Dask worker, {thr[names[2]] / thr[names[0]]:.2f}× in-process "
+          f"(target ≥ 1.8× one); metrics identical on all three: {'yes' if not diffs else 'NO: ' + ', '.join(diffs)}")  # fmt: skip
+    return 0 if not diffs else 1
 
 
 if __name__ == "__main__":

@@ -23,7 +23,7 @@ from teleassist.scenarios.evaluation import Sweep, load_results, parse_sets, run
 
 SYNTH = "teleassist.scenarios.evaluation:synthetic_trial"
 # what differs between two runs of the same trial: where and when it ran, how long it took
-VOLATILE = {"worker", "finished_at", "wall_time", "setup_time", "log"}
+VOLATILE = {"worker", "finished_at", "wall_time", "cpu_time", "setup_time", "log"}
 
 
 def _same(a: dict, b: dict) -> bool:
@@ -142,6 +142,15 @@ def test_closed_loop_metrics_identical_in_process_and_on_a_2_worker_local_cluste
     r = next(iter(a.values()))
     assert {"success", "peak_force", "max_torque_ratio", "qp_fallbacks", "set.operator.latency", "seed"} <= set(r)
     assert isinstance(r["seed"], int) and r["code_version"] and len(r["task_file_hash"]) == 64
+    # an unsuccessful trial's log is kept, and reads back as the log the trial made
+    from teleassist.scenarios.evaluation import _log_bytes, teleassist_trial
+    from teleassist.sim.log import Log
+
+    failed = next(r for r in local.records if not r["success"])
+    kept = Log.load(tmp_path / "inprocess" / failed["log"])
+    spec = next(s for s in specs if s.trial_id == failed["trial_id"])
+    assert kept.equal(teleassist_trial(spec)[1]) and kept.equal(Log.load(tmp_path / "dask" / b[failed["trial_id"]]["log"]))
+    assert _log_bytes(kept)[:2] == b"PK"
     # a rerun skips everything
     again = run_trials(specs, out=tmp_path / "inprocess")
     assert again.ran == 0 and again.skipped == 4
@@ -158,19 +167,25 @@ def test_a_killed_worker_s_trial_is_retried_by_dask(tmp_path):
     specs = Sweep("valve_turn", modes=["teleop", "shared"], seeds=2, duration=1.0, trial_fn=SYNTH).trials()
     reference = _by_id(run_trials(specs).records)
     killed = []
+    inherited = os.environ.get("MALLOC_TRIM_THRESHOLD_")  # Dask's nannies would set 65536 here too
 
     def kill_the_other_worker(spec, res):
         if killed:
             return
+        import dask
         from distributed import default_client
 
         me = int(res["record"]["worker"].rsplit(":", 1)[1])
+        # the engine's cluster settings reached the workers (LOCAL_CLUSTER_CONFIG): no trim threshold
+        # set by Dask (only one inherited from this process), no statistical profiler
+        seen = default_client().run(lambda: (os.environ.get("MALLOC_TRIM_THRESHOLD_"), dask.config.get("distributed.worker.profile.enabled")))
+        assert set(seen.values()) == {(inherited, False)}, seen
         pids = [p for p in default_client().run(os.getpid).values() if p != me]
         os.kill(pids[0], signal.SIGKILL)  # it is in the middle of its trial (1 s)
         killed.append(pids[0])
 
     out = run_trials(specs, out=tmp_path / "r", cluster="local:2", on_result=kill_the_other_worker)
-    assert killed and not out.errors
+    assert killed and not out.errors and os.environ.get("MALLOC_TRIM_THRESHOLD_") == inherited
     got = _by_id(out.records)
     assert got.keys() == reference.keys()
     assert all(_same(got[k], reference[k]) for k in got)

@@ -44,7 +44,6 @@ import os
 import socket
 import subprocess
 import sys
-import tempfile
 import time
 import traceback
 import uuid
@@ -351,19 +350,19 @@ def _robot(name: str) -> Any:
 def teleassist_trial(spec: TrialSpec) -> tuple[dict, Any, dict]:
     """Run one closed-loop trial with :func:`~teleassist.scenarios.runner.run_trial`.
 
-    Returns ``(metrics, log, info)``; ``info`` has the task file hash and the setup time [s]
+    Returns ``(metrics, log, info)``; ``info`` has the task file hash and the setup wall / CPU time [s]
     (loading the task and robot, fitting the model: cached per process, so ~0 after the first).
     """
     from .runner import fit_model, run_trial
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.thread_time()
     overrides, run = split_run_params(spec.params)
     task = _task_variant(spec.task, tuple(sorted(overrides.items())))
     robot = _robot(spec.robot)
     model = fit_model(task)
-    setup = time.perf_counter() - t0
+    setup, setup_cpu = time.perf_counter() - t0, time.thread_time() - c0
     trial = run_trial(task, spec.mode, spec.seed, spec.condition, robot=robot, model=model, duration=spec.duration, **run)
-    return trial.metrics, trial.log, dict(task_file_hash=task.file_hash(), setup_time=setup)
+    return trial.metrics, trial.log, dict(task_file_hash=task.file_hash(), setup_time=setup, setup_cpu_time=setup_cpu)
 
 
 def synthetic_trial(spec: TrialSpec) -> tuple[dict, Any, dict]:
@@ -444,13 +443,14 @@ def execute(spec: TrialSpec) -> dict:
 
     ``{"record": {...} | None, "log": bytes | None, "error": str | None}``: the record has the
     identity, seed, every metric (numpy scalars as Python ones, anything else as JSON text), code
-    version, task file hash, wall time [s] of the trial itself, setup time [s], worker host:pid.
+    version, task file hash, wall time [s] and CPU time [s] (of the thread running it) of the trial
+    itself, setup time [s], worker host:pid.
     """
     try:
         from threadpoolctl import threadpool_limits
     except ImportError:  # pragma: no cover
         threadpool_limits = None
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.thread_time()
     try:
         fn = _resolve(spec.trial_fn)
         if threadpool_limits is not None:  # the same BLAS threading in every executor
@@ -460,7 +460,7 @@ def execute(spec: TrialSpec) -> dict:
             metrics, log, info = fn(spec)
     except Exception:  # a trial that raises is reported, not retried by Dask (it would raise again)
         return dict(record=None, log=None, error=traceback.format_exc(), trial_id=spec.trial_id)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.thread_time() - c0
     setup = float(info.get("setup_time", 0.0))
     rec: dict[str, Any] = dict(
         trial_id=spec.trial_id,
@@ -482,15 +482,34 @@ def execute(spec: TrialSpec) -> dict:
         task_file_hash=str(info.get("task_file_hash", "")),
         duration_override=spec.duration,
         wall_time=wall - setup,
+        cpu_time=max(0.0, cpu - float(info.get("setup_cpu_time", 0.0))),
         setup_time=setup,
         worker=f"{socket.gethostname()}:{os.getpid()}",
         finished_at=time.time(),
     )
     blob = None
     if log is not None and (spec.keep_log or not bool(metrics.get("success", True))):
-        with tempfile.TemporaryDirectory() as d:
-            blob = Path(log.save(Path(d) / "log.npz")).read_bytes()
+        blob = _log_bytes(log)
     return dict(record=rec, log=blob, error=None, trial_id=spec.trial_id)
+
+
+def _log_bytes(log: Any, level: int = 1) -> bytes:
+    """A trial log as the bytes of the ``.npz`` :meth:`Log.save` writes (``Log.load`` reads it), built
+    in memory and deflated at zlib level ``level``: level 1 makes a 3 s valve_turn log (5.7 MB raw)
+    2.24 MB against 2.21 MB at numpy's default level 6, in about half the time (the in-process
+    engine's own cost per unsuccessful trial; ``benchmarks/evaluation.py``)."""
+    import zipfile
+
+    from ..sim.log import HEADER_KEY
+
+    payload = dict(log.arrays)
+    payload[HEADER_KEY] = np.array(json.dumps(log.header, sort_keys=True))
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED, compresslevel=level) as zf:
+        for k, a in payload.items():
+            with zf.open(f"{k}.npy", "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.asanyarray(a), allow_pickle=False)
+    return buf.getvalue()
 
 
 # -- the dataset -------------------------------------------------------------------------------------
@@ -652,6 +671,34 @@ class _Pool(_Executor):
         self.pool.shutdown(wait=True, cancel_futures=True)
 
 
+#: Dask settings of the ``LocalCluster`` the engine starts (``cluster="local:N"``); a cluster started
+#: elsewhere (``scheduler=``) keeps its own: set the same with ``DASK_DISTRIBUTED__...`` variables.
+#: - ``MALLOC_TRIM_THRESHOLD_`` not set in the workers' environment (Dask sets it to 65536 before
+#:   spawning a worker, to hand freed memory back to the OS at once): a fixed trim threshold also
+#:   turns off glibc's adaptive mmap threshold, so every large numpy temporary of a trial is a fresh
+#:   ``mmap`` and its pages fault again: ~4400 minor page faults per simulated second of a
+#:   valve_turn trial against 5 without (``benchmarks/evaluation.py``). Trials hold no data between
+#:   tasks, so the memory it would return is a few MB. A variable set in the user's own environment
+#:   is still inherited.
+#: - the statistical profiler off (``distributed.worker.profile``: every 10 ms the worker's event
+#:   loop takes the GIL and walks the stack of the thread running the trial): nobody reads the
+#:   profile of a trial (there is no dashboard), and it costs the trial's thread the GIL.
+#: - the periodic callbacks slower: the event loop's tick (20 ms → 1 s; it only detects a loop
+#:   blocked for > 3 s), the memory monitor (100 ms → 1 s; a worker past 95 % of its memory is
+#:   still restarted, within 1 s) and the system monitor (500 ms → 2 s; the dashboard's plots).
+#: Measured on one worker, CPU of the worker's other threads while a 1 s valve_turn trial runs
+#: (medians of 2 interleaved rounds of 6 trials, load ~10 from other users; /work/notes/s8/dask.md):
+#: Dask's defaults 0.07-0.32 s, profiler off + no trim 0.06-0.07 s, all of the above 0.009-0.013 s,
+#: against the trial's own 1.2 s (thread CPU).
+LOCAL_CLUSTER_CONFIG = {
+    "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "1s",
+    "distributed.worker.memory.monitor-interval": "1s",
+    "distributed.admin.system-monitor.interval": "2s",
+}
+
+
 class _Dask(_Executor):
     def __init__(self, cluster: str | None, scheduler: str | None) -> None:
         from distributed import Client, LocalCluster
@@ -663,9 +710,12 @@ class _Dask(_Executor):
             n = int(str(cluster or "local:2").split(":", 1)[1]) if cluster and ":" in str(cluster) else 2
             if not str(cluster or "local").startswith("local"):
                 raise InputError(f"--cluster: expected local:N, got {cluster!r}")
-            self.cluster = LocalCluster(
-                n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None, silence_logs=40
-            )
+            import dask
+
+            with dask.config.set(LOCAL_CLUSTER_CONFIG):  # read by the nannies and passed to their workers
+                self.cluster = LocalCluster(
+                    n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None, silence_logs=40
+                )
             self.client = Client(self.cluster)
         self.client.run(_warm_up)  # imports in every worker now, not inside the first trial
 
@@ -874,7 +924,7 @@ def wilson_interval(k: int, n: int, z: float = 1.959963984540054) -> tuple[float
 
 IDENTITY_COLUMNS = ("trial_id", "task", "robot", "mode", "condition", "replicate", "seed")
 BOOKKEEPING_COLUMNS = (
-    "code_version", "code_dirty", "task_file_hash", "duration_override", "wall_time", "setup_time",
+    "code_version", "code_dirty", "task_file_hash", "duration_override", "wall_time", "cpu_time", "setup_time",
     "worker", "finished_at", "log", "reason",
 )  # fmt: skip
 
