@@ -10,7 +10,10 @@ change of the machine's load falls on all of them; the clusters start once (star
 and every executor runs one untimed trial first (the per-process set-up: task, robot, model fit).
 
 Per run: the makespan (first submission to the last result, dataset writes included), the
-trials' own time (``wall_time``, measured inside the trial) and the **cost per trial** = makespan ×
+trials' own time (``wall_time``, measured inside the trial; its thread's ``cpu_time`` too, which
+moves less with the machine's load), the CPU the trials' processes spent outside the trial's
+thread (in-process: this process, the engine's bookkeeping and the idle clusters' schedulers; on
+Dask: the workers, their event loops) and their minor page faults, per trial, and the **cost per trial** = makespan ×
 workers / trials (worker-seconds a trial occupies). Dask's overhead per trial = its cost per trial
 − in-process's cost per trial **in the same round**, as a fraction of in-process's trial time;
 split into the part inside the trial (Dask's mean ``wall_time`` − in-process's) and the bookkeeping
@@ -25,10 +28,21 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import resource
 import statistics
 import sys
 import tempfile
 import time
+
+
+def _usage() -> tuple[float, int]:
+    """This process's CPU time [s] (user + system, every thread) and minor page faults so far."""
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime, r.ru_minflt
+
+
+def _usages(ex) -> list[tuple[float, int]]:
+    return [_usage()] if not hasattr(ex, "client") else list(ex.client.run(_usage).values())
 
 
 def main(argv=None) -> int:
@@ -37,6 +51,8 @@ def main(argv=None) -> int:
     p.add_argument("--duration", type=float, default=2.0, help="simulated seconds per trial")
     p.add_argument("--rounds", type=int, default=5, help="runs of the sweep per executor, interleaved")
     p.add_argument("--quick", action="store_true", help="4 trials of 1 s, 2 rounds (a smoke run)")
+    p.add_argument("--dask-defaults", action="store_true",
+                   help="also a 1-worker LocalCluster with Dask's own settings (without the engine's LOCAL_CLUSTER_CONFIG): the before/after")  # fmt: skip
     args = p.parse_args(argv)
     if args.quick:
         args.trials, args.duration, args.rounds = 4, 1.0, 2
@@ -44,17 +60,29 @@ def main(argv=None) -> int:
     import pandas  # noqa: F401  (imported once before timing: the dataset's writer and reader)
     import pyarrow.parquet  # noqa: F401
 
+    from teleassist.scenarios import evaluation
     from teleassist.scenarios.evaluation import Sweep, execute, make_executor, run_trials
 
     load0 = os.getloadavg()
     print(f"load average before: {', '.join(f'{x:.2f}' for x in load0)}", flush=True)
     specs = Sweep("valve_turn", modes=["teleop", "shared"], seeds=max(1, args.trials // 2), duration=args.duration, log_every=0).trials()
     configs = [("in-process", "inprocess", None, 1), ("Dask (local:1)", "dask", "local:1", 1), ("Dask (local:2)", "dask", "local:2", 2)]
+    if args.dask_defaults:  # made last: Dask's nanny writes MALLOC_TRIM_THRESHOLD_ into this process's environment
+        configs.append(("Dask (local:1), Dask's defaults", "dask", "local:1", 1))
     executors, startup = {}, {}
     warm = Sweep("valve_turn", modes=["shared"], seeds=1, duration=0.2, log_every=0).trials()[0]
     for name, kind, cluster, workers in configs:
         t0 = time.perf_counter()
-        ex = make_executor(kind, cluster=cluster)
+        if name.endswith("defaults"):
+            mine, env = evaluation.LOCAL_CLUSTER_CONFIG, os.environ.get("MALLOC_TRIM_THRESHOLD_")
+            evaluation.LOCAL_CLUSTER_CONFIG = {}
+            try:
+                ex = make_executor(kind, cluster=cluster)
+            finally:
+                evaluation.LOCAL_CLUSTER_CONFIG = mine
+                os.environ.pop("MALLOC_TRIM_THRESHOLD_", None) if env is None else os.environ.__setitem__("MALLOC_TRIM_THRESHOLD_", env)
+        else:
+            ex = make_executor(kind, cluster=cluster)
         startup[name] = time.perf_counter() - t0
         if kind == "inprocess":
             execute(warm)  # the set-up of this process (task, robot, model fit), as each worker's below
@@ -71,16 +99,21 @@ def main(argv=None) -> int:
             for name in order:
                 ex, workers = executors[name]
                 last = []
+                u0 = _usages(ex)
                 with tempfile.TemporaryDirectory() as out:
                     t1 = time.perf_counter()
                     res = run_trials(specs, out=out, executor=ex, on_result=lambda spec, x: last.append(time.perf_counter()))
                 makespan = last[-1] - t1
+                u1 = _usages(ex)
                 assert not res.errors, res.errors
                 recs = res.records
                 n = len(recs)
                 trial = sum(x["wall_time"] for x in recs) / n
                 setup = sum(x["setup_time"] for x in recs) / n
-                runs[name].append(dict(makespan=makespan, trial=trial, setup=setup, cost=(makespan * workers) / n - setup, n=n))
+                cpu = sum(x["cpu_time"] for x in recs) / n
+                proc_cpu = sum(b[0] - a[0] for a, b in zip(u0, u1)) / n  # every thread of the processes running trials
+                faults = sum(b[1] - a[1] for a, b in zip(u0, u1)) / n
+                runs[name].append(dict(makespan=makespan, trial=trial, cpu=cpu, outside=proc_cpu - cpu, faults=faults, setup=setup, cost=(makespan * workers) / n - setup, n=n))
                 results.setdefault(name, {}).update({x["trial_id"]: x for x in recs}) if r == 0 else None
                 print(f"  round {r + 1}/{args.rounds} {name}: makespan {makespan:.1f} s, trial {trial:.3f} s, "
                       f"cost/trial {runs[name][-1]['cost']:.3f} s, load {os.getloadavg()[0]:.2f}", file=sys.stderr, flush=True)  # fmt: skip
@@ -99,9 +132,9 @@ def main(argv=None) -> int:
     ip = runs[names[0]]
     print(f"\nvalve_turn, teleop + shared, {len(specs)} trials of {args.duration:g} s simulated, {args.rounds} rounds interleaved; "
           f"load average before {load0[0]:.2f}, after {os.getloadavg()[0]:.2f} (1 min)\n")  # fmt: skip
-    print("| executor | workers | start-up [s] | makespan [s] | trial time [s] | cost per trial [s] | bookkeeping per trial [ms] | "
+    print("| executor | workers | start-up [s] | makespan [s] | trial time [s] | trial CPU [s] | CPU outside the trial [ms] | page faults per trial | cost per trial [s] | bookkeeping per trial [ms] | "
           "overhead vs in-process | of which inside the trial | of which bookkeeping | overhead range over rounds | throughput [trials/s] |")  # fmt: skip
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     thr = {}
     for name, _, _, workers in configs:
         rr = runs[name]
@@ -111,8 +144,8 @@ def main(argv=None) -> int:
         thr[name] = med([x["n"] / x["makespan"] for x in rr])
         pct = (lambda v: "—") if name == names[0] else (lambda v: f"{100 * v:+.1f} %")
         print(
-            f"| {name} | {workers} | {startup[name]:.1f} | {med(x['makespan'] for x in rr):.1f} | {med(x['trial'] for x in rr):.3f} | "
-            f"{med(x['cost'] for x in rr):.3f} | {1e3 * med(x['cost'] - x['trial'] for x in rr):.0f} | {pct(med(over))} | {pct(med(inside))} | "
+            f"| {name} | {workers} | {startup[name]:.1f} | {med(x['makespan'] for x in rr):.1f} | {med(x['trial'] for x in rr):.3f} | {med(x['cpu'] for x in rr):.3f} | "
+            f"{1e3 * med(x['outside'] for x in rr):.0f} | {med(x['faults'] for x in rr):.0f} | {med(x['cost'] for x in rr):.3f} | {1e3 * med(x['cost'] - x['trial'] for x in rr):.0f} | {pct(med(over))} | {pct(med(inside))} | "
             f"{pct(med(book))} | {'—' if name == names[0] else f'{100 * min(over):+.1f} … {100 * max(over):+.1f} %'} | {thr[name]:.3f} |"
         )
     print(f"\n2 workers' throughput: {thr[names[2]] / thr[names[1]]:.2f}× one Dask worker, {thr[names[2]] / thr[names[0]]:.2f}× in-process "
