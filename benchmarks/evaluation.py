@@ -6,8 +6,10 @@ The same sweep (valve_turn, teleop and shared, ``--trials`` closed-loop trials o
 simulated seconds) runs ``--rounds`` times on each executor: in this process, on a 1-worker and on
 a 2-worker Dask ``LocalCluster`` (made by the engine's own :func:`make_executor`, so with its
 configuration). The executors are **interleaved** (round r runs them in a rotated order), so a
-change of the machine's load falls on all of them; the clusters start once (start-up shown apart)
-and every executor runs one untimed trial first (the per-process set-up: task, robot, model fit).
+change of the machine's load falls on all of them. Each cluster is started for its own run and
+closed after it (start-up shown apart, median): an idle cluster's scheduler and nannies live in
+this process, and their event loops would slow the in-process trials. Every executor runs one
+untimed trial first (the per-process set-up: task, robot, model fit).
 
 Per run: the makespan (first submission to the last result, dataset writes included), the
 trials' own time (``wall_time``, measured inside the trial; its thread's ``cpu_time`` too, which
@@ -69,35 +71,39 @@ def main(argv=None) -> int:
     configs = [("in-process", "inprocess", None, 1), ("Dask (local:1)", "dask", "local:1", 1), ("Dask (local:2)", "dask", "local:2", 2)]
     if args.dask_defaults:  # made last: Dask's nanny writes MALLOC_TRIM_THRESHOLD_ into this process's environment
         configs.append(("Dask (local:1), Dask's defaults", "dask", "local:1", 1))
-    executors, startup = {}, {}
+    startup = {name: [] for name, *_ in configs}
     warm = Sweep("valve_turn", modes=["shared"], seeds=1, duration=0.2, log_every=0).trials()[0]
-    for name, kind, cluster, workers in configs:
+
+    def start(name, kind, cluster):
+        """An executor, warmed (the per-process set-up: task, robot, model fit, outside the timing)."""
         t0 = time.perf_counter()
         if name.endswith("defaults"):
             mine, env = evaluation.LOCAL_CLUSTER_CONFIG, os.environ.get("MALLOC_TRIM_THRESHOLD_")
             evaluation.LOCAL_CLUSTER_CONFIG = {}
             try:
                 ex = make_executor(kind, cluster=cluster)
-            finally:
+            finally:  # the nanny wrote MALLOC_TRIM_THRESHOLD_ into this process's environment: undo it
                 evaluation.LOCAL_CLUSTER_CONFIG = mine
                 os.environ.pop("MALLOC_TRIM_THRESHOLD_", None) if env is None else os.environ.__setitem__("MALLOC_TRIM_THRESHOLD_", env)
         else:
             ex = make_executor(kind, cluster=cluster)
-        startup[name] = time.perf_counter() - t0
-        if kind == "inprocess":
-            execute(warm)  # the set-up of this process (task, robot, model fit), as each worker's below
-        else:
-            ex.client.run(execute, warm)
-        executors[name] = (ex, workers)
+        startup[name].append(time.perf_counter() - t0)
+        execute(warm) if kind == "inprocess" else ex.client.run(execute, warm)
+        return ex
 
+    inprocess = start(*configs[0][:3])
     runs = {name: [] for name, *_ in configs}  # per round: dict(makespan, trial, cost, n)
     results = {}
     names = [c[0] for c in configs]
-    try:
-        for r in range(args.rounds):
-            order = names[r % len(names):] + names[: r % len(names)]
-            for name in order:
-                ex, workers = executors[name]
+    by_name = {c[0]: c for c in configs}
+    for r in range(args.rounds):
+        order = names[r % len(names):] + names[: r % len(names)]
+        for name in order:
+            _, kind, cluster, workers = by_name[name]
+            # a cluster lives for its own run only: an idle one's event loops (the scheduler's and
+            # the nannies' live in this process) would take the in-process trials' GIL and CPU
+            ex = inprocess if kind == "inprocess" else start(name, kind, cluster)
+            try:
                 last = []
                 u0 = _usages(ex)
                 with tempfile.TemporaryDirectory() as out:
@@ -105,21 +111,22 @@ def main(argv=None) -> int:
                     res = run_trials(specs, out=out, executor=ex, on_result=lambda spec, x: last.append(time.perf_counter()))
                 makespan = last[-1] - t1
                 u1 = _usages(ex)
-                assert not res.errors, res.errors
-                recs = res.records
-                n = len(recs)
-                trial = sum(x["wall_time"] for x in recs) / n
-                setup = sum(x["setup_time"] for x in recs) / n
-                cpu = sum(x["cpu_time"] for x in recs) / n
-                proc_cpu = sum(b[0] - a[0] for a, b in zip(u0, u1)) / n  # every thread of the processes running trials
-                faults = sum(b[1] - a[1] for a, b in zip(u0, u1)) / n
-                runs[name].append(dict(makespan=makespan, trial=trial, cpu=cpu, outside=proc_cpu - cpu, faults=faults, setup=setup, cost=(makespan * workers) / n - setup, n=n))
-                results.setdefault(name, {}).update({x["trial_id"]: x for x in recs}) if r == 0 else None
-                print(f"  round {r + 1}/{args.rounds} {name}: makespan {makespan:.1f} s, trial {trial:.3f} s, "
-                      f"cost/trial {runs[name][-1]['cost']:.3f} s, load {os.getloadavg()[0]:.2f}", file=sys.stderr, flush=True)  # fmt: skip
-    finally:
-        for ex, _ in executors.values():
-            ex.close()
+            finally:
+                if ex is not inprocess:
+                    ex.close()
+            assert not res.errors, res.errors
+            recs = res.records
+            n = len(recs)
+            trial = sum(x["wall_time"] for x in recs) / n
+            setup = sum(x["setup_time"] for x in recs) / n
+            cpu = sum(x["cpu_time"] for x in recs) / n
+            proc_cpu = sum(b[0] - a[0] for a, b in zip(u0, u1)) / n  # every thread of the processes running trials
+            faults = sum(b[1] - a[1] for a, b in zip(u0, u1)) / n
+            runs[name].append(dict(makespan=makespan, trial=trial, cpu=cpu, outside=proc_cpu - cpu, faults=faults, setup=setup, cost=(makespan * workers) / n - setup, n=n))  # fmt: skip
+            if r == 0:
+                results[name] = {x["trial_id"]: x for x in recs}
+            print(f"  round {r + 1}/{args.rounds} {name}: makespan {makespan:.1f} s, trial {trial:.3f} s, "
+                  f"cost/trial {runs[name][-1]['cost']:.3f} s, load {os.getloadavg()[0]:.2f}", file=sys.stderr, flush=True)  # fmt: skip
 
     volatile = {"worker", "finished_at", "wall_time", "cpu_time", "setup_time", "log", "code_version", "code_dirty"}
 
@@ -144,7 +151,7 @@ def main(argv=None) -> int:
         thr[name] = med([x["n"] / x["makespan"] for x in rr])
         pct = (lambda v: "—") if name == names[0] else (lambda v: f"{100 * v:+.1f} %")
         print(
-            f"| {name} | {workers} | {startup[name]:.1f} | {med(x['makespan'] for x in rr):.1f} | {med(x['trial'] for x in rr):.3f} | {med(x['cpu'] for x in rr):.3f} | "
+            f"| {name} | {workers} | {med(startup[name]):.1f} | {med(x['makespan'] for x in rr):.1f} | {med(x['trial'] for x in rr):.3f} | {med(x['cpu'] for x in rr):.3f} | "
             f"{1e3 * med(x['outside'] for x in rr):.0f} | {med(x['faults'] for x in rr):.0f} | {med(x['cost'] for x in rr):.3f} | {1e3 * med(x['cost'] - x['trial'] for x in rr):.0f} | {pct(med(over))} | {pct(med(inside))} | "
             f"{pct(med(book))} | {'—' if name == names[0] else f'{100 * min(over):+.1f} … {100 * max(over):+.1f} %'} | {thr[name]:.3f} |"
         )
