@@ -431,7 +431,7 @@ class Assistant:
         through the 20 ms low-pass (α = Δt/T_f = 0.05) the loop's pole is 1 − α(1 + K), inside the
         unit circle up to K = 39 and without sign change up to K = 19. With s from the raw reading
         (session 7) a large push made a relaxation cycle: s jumped up at once with the reading (0.63
-        → 0.74 in one tick), removed 5 m/s² of push at once (torso yaw 6 N·m in one tick), the force
+        → 0.74 in one tick), removed 3.75 m/s² of push at once (torso yaw 6 N·m in one tick), the force
         fell 35 → 20 N, s crept back at Δt/τ_r and the force with it, every 10–40 ms (standing Talos,
         valve teleop noisy_delayed seed 2524374817027161662, 5.97 N·m); and the raw f̂ flipped between
         two directions 35° apart every tick (valve teleop out_of_range seed 1858609068346072299:
