@@ -5,7 +5,8 @@
 The same sweep (valve_turn, teleop and shared, ``--trials`` closed-loop trials of ``--duration``
 simulated seconds) runs ``--rounds`` times on each executor: in this process, on a 1-worker and on
 a 2-worker Dask ``LocalCluster`` (made by the engine's own :func:`make_executor`, so with its
-configuration). The executors are **interleaved** (round r runs them in a rotated order), so a
+configuration), and in a fresh 1-process pool (:data:`FRESH`: the like-for-like baseline, since
+every Dask run is a fresh worker process; Dask's overhead is also given against it). The executors are **interleaved** (round r runs them in a rotated order), so a
 change of the machine's load falls on all of them. Each cluster is started for its own run and
 closed after it (start-up shown apart, median): an idle cluster's scheduler and nannies live in
 this process, and their event loops would slow the in-process trials. Every executor runs one
@@ -21,7 +22,7 @@ workers / trials (worker-seconds a trial occupies). Dask's overhead per trial = 
 split into the part inside the trial (Dask's mean ``wall_time`` − in-process's) and the bookkeeping
 (the rest: scheduling, serialization, the result's trip, the tail where a worker waits for the
 last trial). Medians over rounds; the target is ≤ 2 %. In-process's own bookkeeping (cost −
-trial time) is shown too. Every metric of every trial must be identical on the three executors.
+trial time) is shown too. Every metric of every trial must be identical on every executor.
 The machine's load average is printed: the machine may be shared, the numbers move with it.
 """
 
@@ -36,6 +37,12 @@ import sys
 import tempfile
 import time
 
+#: the like-for-like baseline: the in-process engine's code in a fresh process (a 1-process pool
+#: started for each round, as each round's Dask cluster is): a process's speed at these trials is a
+#: draw that varies by 25-35 % from one process to the next and lasts its life (plain processes, no
+#: Dask; /work/notes/s8/dask.md), so one long-lived process against fresh workers measures that draw
+FRESH = "in-process code, fresh process (process:1)"
+
 
 def _usage() -> tuple[float, int]:
     """This process's CPU time [s] (user + system, every thread) and minor page faults so far."""
@@ -44,7 +51,11 @@ def _usage() -> tuple[float, int]:
 
 
 def _usages(ex) -> list[tuple[float, int]]:
-    return [_usage()] if not hasattr(ex, "client") else list(ex.client.run(_usage).values())
+    if hasattr(ex, "client"):  # Dask: every worker
+        return list(ex.client.run(_usage).values())
+    if hasattr(ex, "pool"):  # a 1-process pool: its process
+        return [ex.pool.submit(_usage).result()]
+    return [_usage()]
 
 
 def main(argv=None) -> int:
@@ -68,7 +79,8 @@ def main(argv=None) -> int:
     load0 = os.getloadavg()
     print(f"load average before: {', '.join(f'{x:.2f}' for x in load0)}", flush=True)
     specs = Sweep("valve_turn", modes=["teleop", "shared"], seeds=max(1, args.trials // 2), duration=args.duration, log_every=0).trials()
-    configs = [("in-process", "inprocess", None, 1), ("Dask (local:1)", "dask", "local:1", 1), ("Dask (local:2)", "dask", "local:2", 2)]
+    configs = [("in-process", "inprocess", None, 1), ("Dask (local:1)", "dask", "local:1", 1), ("Dask (local:2)", "dask", "local:2", 2),
+               (FRESH, "process:1", None, 1)]
     if args.dask_defaults:  # made last: Dask's nanny writes MALLOC_TRIM_THRESHOLD_ into this process's environment
         configs.append(("Dask (local:1), Dask's defaults", "dask", "local:1", 1))
     startup = {name: [] for name, *_ in configs}
@@ -88,7 +100,12 @@ def main(argv=None) -> int:
         else:
             ex = make_executor(kind, cluster=cluster)
         startup[name].append(time.perf_counter() - t0)
-        execute(warm) if kind == "inprocess" else ex.client.run(execute, warm)
+        if kind == "inprocess":
+            execute(warm)
+        elif hasattr(ex, "pool"):
+            ex.pool.submit(execute, warm).result()
+        else:
+            ex.client.run(execute, warm)
         return ex
 
     inprocess = start(*configs[0][:3])
@@ -134,14 +151,15 @@ def main(argv=None) -> int:
         return [k for k in a if k not in volatile and not (a[k] == b[k] or (isinstance(a[k], float) and math.isnan(a[k]) and math.isnan(b[k])))]
 
     ref = results[names[0]]
+    fresh = runs[FRESH]
     diffs = sorted({k for other in results.values() for t in ref for k in differ(ref[t], other[t])})
     med = statistics.median
     ip = runs[names[0]]
     print(f"\nvalve_turn, teleop + shared, {len(specs)} trials of {args.duration:g} s simulated, {args.rounds} rounds interleaved; "
           f"load average before {load0[0]:.2f}, after {os.getloadavg()[0]:.2f} (1 min)\n")  # fmt: skip
     print("| executor | workers | start-up [s] | makespan [s] | trial time [s] | trial CPU [s] | CPU outside the trial [ms] | page faults per trial | cost per trial [s] | bookkeeping per trial [ms] | "
-          "overhead vs in-process | of which inside the trial | of which bookkeeping | overhead range over rounds | throughput [trials/s] |")  # fmt: skip
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+          "overhead vs in-process | of which inside the trial | of which bookkeeping | overhead range over rounds | vs a fresh in-process worker (median; range) | throughput [trials/s] |")  # fmt: skip
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     thr = {}
     for name, _, _, workers in configs:
         rr = runs[name]
@@ -150,13 +168,15 @@ def main(argv=None) -> int:
         book = [o - i for o, i in zip(over, inside)]
         thr[name] = med([x["n"] / x["makespan"] for x in rr])
         pct = (lambda v: "—") if name == names[0] else (lambda v: f"{100 * v:+.1f} %")
+        vf = [(x["cost"] - y["cost"]) / y["trial"] for x, y in zip(rr, fresh)]
+        vs_fresh = "—" if name in (names[0], FRESH) else f"{100 * med(vf):+.1f} % ({100 * min(vf):+.1f} … {100 * max(vf):+.1f} %)"
         print(
             f"| {name} | {workers} | {med(startup[name]):.1f} | {med(x['makespan'] for x in rr):.1f} | {med(x['trial'] for x in rr):.3f} | {med(x['cpu'] for x in rr):.3f} | "
             f"{1e3 * med(x['outside'] for x in rr):.0f} | {med(x['faults'] for x in rr):.0f} | {med(x['cost'] for x in rr):.3f} | {1e3 * med(x['cost'] - x['trial'] for x in rr):.0f} | {pct(med(over))} | {pct(med(inside))} | "
-            f"{pct(med(book))} | {'—' if name == names[0] else f'{100 * min(over):+.1f} … {100 * max(over):+.1f} %'} | {thr[name]:.3f} |"
+            f"{pct(med(book))} | {'—' if name == names[0] else f'{100 * min(over):+.1f} … {100 * max(over):+.1f} %'} | {vs_fresh} | {thr[name]:.3f} |"
         )
     print(f"\n2 workers' throughput: {thr[names[2]] / thr[names[1]]:.2f}× one Dask worker, {thr[names[2]] / thr[names[0]]:.2f}× in-process "
-          f"(target ≥ 1.8× one); metrics identical on all three: {'yes' if not diffs else 'NO: ' + ', '.join(diffs)}")  # fmt: skip
+          f"(target ≥ 1.8× one); metrics identical on every executor: {'yes' if not diffs else 'NO: ' + ', '.join(diffs)}")  # fmt: skip
     return 0 if not diffs else 1
 
 
