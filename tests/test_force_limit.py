@@ -113,3 +113,26 @@ def test_a_large_push_through_a_lagging_hold_settles_instead_of_cycling(limited)
     last = slice(-300, None)
     assert np.max(np.abs(np.diff(commands)[last])) <= 0.01 * p
     assert max(forces[last]) - min(forces[last]) <= 1.0 and max(forces[last]) <= 40.0
+
+
+def test_a_fresh_grasp_has_the_lower_limit_then_rises_back_without_a_step(limited):
+    """For GRASP_GENTLE [s] after a hand's grasp closes its limit is the robot's grasp_force_limit,
+    then it rises linearly to hand_force_limit over GRASP_GENTLE_RAMP [s]; an open hand and a grasp
+    held longer have the robot's limit (None: nothing to change)."""
+    a, name = limited, limited.hands[0].name
+    f_g, f_lim = a.robot.grasp_force_limit, a.robot.hand_force_limit
+    assert f_g == 14.0 and f_lim == 40.0  # robots/talos_upper.toml
+    a._closed_at[:] = np.nan
+    assert a._grasp_limits(0.0, {name: False}) is None
+    t_g, t_r = a.GRASP_GENTLE, a.GRASP_GENTLE_RAMP
+    ts = np.arange(0.0, t_g + t_r + 0.1, 1e-3) + 2.0  # closes at t = 2.0 s
+    lim = [a._grasp_limits(t, {name: True}) for t in ts]
+    first = np.array([np.inf if x is None else x[0] for x in lim])
+    assert np.all(first[ts - 2.0 <= t_g] == f_g)
+    ramp = (ts - 2.0 > t_g) & (ts - 2.0 < t_g + t_r)
+    assert np.max(np.diff(first[ramp])) <= (f_lim - f_g) * 1e-3 / t_r * (1 + 1e-9)  # [N per tick]
+    assert lim[-1] is None  # held longer: the robot's limit again
+    # the push is limited at the fresh grasp's limit: at f_g the pushing part is gone
+    u = a._limit_push(np.array([3.0, -2.0, 0.5]), a.wrist.read({name: np.array([-f_g, 0.0, 0.0])}).raw, None, np.array([f_g]))
+    assert abs(u[0]) < 1e-12 and u[1] == -2.0
+    a._closed_at[:] = np.nan

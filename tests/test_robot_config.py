@@ -133,6 +133,7 @@ def _error(tmp_path: Path, text: str) -> ConfigError:
         ("k_max = 2000.0", "k_max = 10.0", "stiffness.k_max", "above k_min"),
         (TELEOP_LINE, "teleop = 5000.0", "stiffness.teleop", "[k_min, k_max]"),
         ("force_limit = 40.0", "force_limit = -5.0", "stiffness.force_limit", "positive force"),
+        ("grasp_force_limit = 14.0", "grasp_force_limit = 50.0", "stiffness.grasp_force_limit", "no larger than force_limit"),
         ("# effort = { arm_left_5_joint = 3.0 }   [N·m]", "effort = { arm_left_5_joint = -3.0 }", "limits.effort.arm_left_5_joint", "positive"),
         ("# position = { torso_1_joint = [-1.0, 1.0] }  [rad]", "position = { torso_1_joint = [1.0, -1.0] }", "limits.position.torso_1_joint", "lower < upper"),
         ("arm_left_4_joint = -1.3", "arm_left_4_joint = 0.5", "posture.arm_left_4_joint", "outside the limits"),

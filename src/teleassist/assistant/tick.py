@@ -183,6 +183,7 @@ class Assistant:
         self.data = robot.model.createData()
         self.m_eff = self._effective_mass()
         self._push_scale = np.zeros(len(self.hands))  # per hand, the fraction of its push removed (_limit_push)
+        self._closed_at = np.full(len(self.hands), np.nan)  # per hand, t [s] its grasp closed (nan: open; _grasp_limits)
         k_min, k_max = robot.stiffness_range
         self.k_range = (k_min / self.m_eff, k_max / self.m_eff)  # [1/s²]
         self.K_op = robot.teleop_stiffness / self.m_eff * np.eye(self.D)
@@ -262,6 +263,7 @@ class Assistant:
         self._phase = Phase(self.model, phase)
         self.tick = 0
         self._push_scale[:] = 0.0
+        self._closed_at[:] = np.nan
         self.qp.forget_last_command()  # the torque-rate term pulls towards this run's last τ, not the old run's
         self.close()  # a result in flight belongs to the old run
         self._handover = make_handover(self.planner_worker, self.planner, self.planner_latency, self._blas_threads)
@@ -404,8 +406,49 @@ class Assistant:
 
     PUSH_RELEASE = 0.1  # [s] τ_r: the push limit's factor s falls from 1 to 0 in no less (_limit_push)
 
+    GRASP_GENTLE = 0.5  # [s] T_g: a fresh grasp's hand force limit is the robot's grasp_force_limit this long...
+    GRASP_GENTLE_RAMP = 0.5  # [s] T_r: ...then rises linearly to hand_force_limit over this (_grasp_limits)
+
+    def _grasp_limits(self, t: float, closed: Mapping[str, bool]) -> np.ndarray | None:
+        """Per hand, the force limit f_lim,i [N] of :meth:`_limit_push` at time ``t`` [s]; ``closed``:
+        hand name → its gripper holds (the gripper's report, else the request). ``None``: the robot's
+        ``hand_force_limit`` for every hand (no ``grasp_force_limit``, or no fresh grasp).
+
+        A gentle grasp, whoever commands the hand: for T_g = ``GRASP_GENTLE`` after a hand's grasp
+        closes its limit is the robot's ``grasp_force_limit`` f_g, then it rises linearly to f_lim
+        over T_r = ``GRASP_GENTLE_RAMP`` (no step in s: it falls at most Δt/τ_r per tick). Why: in
+        teleoperation the person starts the turn ~0.2 s after the close with a submovement whose
+        target leaves the handle along the valve's axis (1.7 cm) as much as along the rim, and the
+        teleoperation spring pulls the handle with 25–36 N, 80–90 % of it across the rim where the
+        valve cannot move (session 8's final, valve teleop dropout seed 921930182244289749: 34 N,
+        29 N of it axial, 5 N tangential); the model's own grasps put 7–17 N on the handle, also
+        mostly axial. The turn needs ~6 N along the rim; :meth:`_limit_push` removes only the part of
+        the command along the force, so the tangential push that turns the valve is kept."""
+        f_g = self.robot.grasp_force_limit
+        if not math.isfinite(f_g):
+            return None
+        f_lim = self.robot.hand_force_limit
+        limits = np.full(len(self.hands), f_lim)
+        fresh = False
+        for i, h in enumerate(self.hands):
+            if not closed.get(h.name, False):
+                self._closed_at[i] = np.nan
+                continue
+            if math.isnan(self._closed_at[i]):
+                self._closed_at[i] = t
+            age = t - self._closed_at[i]
+            if age <= self.GRASP_GENTLE:
+                limits[i] = f_g
+            elif age < self.GRASP_GENTLE + self.GRASP_GENTLE_RAMP:
+                w = (age - self.GRASP_GENTLE) / self.GRASP_GENTLE_RAMP
+                limits[i] = f_g + w * (f_lim - f_g)
+            else:
+                continue
+            fresh = True
+        return limits if fresh else None
+
     def _limit_push(self, u: np.ndarray, wrist_forces: Mapping[str, np.ndarray] | None,
-                    filtered: Mapping[str, np.ndarray] | None = None) -> np.ndarray:
+                    filtered: Mapping[str, np.ndarray] | None = None, limits: np.ndarray | None = None) -> np.ndarray:
         """The command ``u`` (D,) [m/s²] with each hand's push on what it holds limited to the
         robot's ``hand_force_limit`` f_lim [N] (``[stiffness] force_limit``; ∞: ``u`` unchanged).
 
@@ -421,6 +464,7 @@ class Assistant:
         operator, the model or the sharing asks for, a robot standing on its feet cannot then be
         pulled over through its own hand (standing Talos, valve_turn teleop seed 2: ~100 N through
         the grasped handle tipped it over before). Per hand, the factor s is logged as ``push_limit``.
+        ``limits`` (H,) [N]: per hand f_lim instead of the robot's (a fresh grasp's, :meth:`_grasp_limits`).
 
         s acts on the force of the same tick through a rigid hold: the loop force → s → command →
         force has a gain K = m_eff·p/(½ f_lim), above 1 once the removed push p is worth more than
@@ -438,17 +482,18 @@ class Assistant:
         torso yaw 24 N·m steps at a steady s). The filter delays the push's removal by ~20 ms
         (63 %); a push beyond f_lim meanwhile meets the raw give-way.
         """
-        f_lim = self.robot.hand_force_limit
+        f_lims = np.full(len(self.hands), self.robot.hand_force_limit) if limits is None else limits
         scale = self._push_scale
-        if not math.isfinite(f_lim) or not wrist_forces:
+        if not np.isfinite(f_lims).any() or not wrist_forces:
             scale[:] = 0.0
             return u
         u = np.array(u, dtype=float)
-        f_on = 0.5 * f_lim
         release = self.control_dt / self.PUSH_RELEASE
         for i, h in enumerate(self.hands):
             f = wrist_forces.get(h.name)
-            if f is None:
+            f_lim = float(f_lims[i])
+            f_on = 0.5 * f_lim
+            if f is None or not math.isfinite(f_lim):
                 scale[i] = 0.0
                 continue  # no (good) reading: WristForces left it out
             n = float(np.linalg.norm(f))
@@ -1111,7 +1156,8 @@ class Assistant:
 
         u = self._mode_fade(u)
         wrist = self.wrist.read(wrist_forces)  # parsed, guarded, filtered once (assistant.wrist)
-        u = self._limit_push(u, wrist.raw, wrist.filtered)
+        closed = {h.name: bool(holding.get(h.name, False) if holding is not None else grasp.get(h.name, False)) for h in self.hands}
+        u = self._limit_push(u, wrist.raw, wrist.filtered, self._grasp_limits(t, closed))
         targets = {}
         for i, h in enumerate(self.hands):
             # a hand holding the object keeps held_orientation_gain of its orientation law (a

@@ -102,7 +102,10 @@ class Robot:
     [N·m/rad] (``[rotational_stiffness]``; default :data:`DEFAULT_ROTATIONAL_STIFFNESS`).
     ``hand_force_limit`` [N] (``[stiffness] force_limit``, default ∞): the largest force a hand
     may push on what it holds; the assistant makes the hand yield beyond it
-    (:meth:`teleassist.assistant.Assistant.step`).
+    (:meth:`teleassist.assistant.Assistant.step`). ``grasp_force_limit`` [N] (``[stiffness]
+    grasp_force_limit``, default ∞, at most ``hand_force_limit``): the same limit, lower, while a grasp
+    is fresh (:meth:`teleassist.assistant.Assistant._limit_push`: the contact it has just made is
+    protected, whoever commands the hand).
     """
 
     name: str
@@ -128,6 +131,7 @@ class Robot:
     description: str = ""
     rotational_stiffness_range: tuple[float, float] = (1.0, 30.0)
     hand_force_limit: float = math.inf
+    grasp_force_limit: float = math.inf
 
     @property
     def nq(self) -> int:
@@ -512,7 +516,7 @@ def load_robot(name_or_path: str | os.PathLike) -> Robot:
         if x < 0 or (key == "limit_horizon" and x == 0):
             raise qsec.err(key, f"must be positive, got {x}")
         qp[key] = x
-    ssec = root.get("stiffness", kind="table").only("k_min", "k_max", "teleop", "force_limit")
+    ssec = root.get("stiffness", kind="table").only("k_min", "k_max", "teleop", "force_limit", "grasp_force_limit")
     k_min = ssec.get("k_min", kind="number")
     k_max = ssec.get("k_max", kind="number")
     k_teleop = ssec.get("teleop", kind="number")
@@ -527,6 +531,13 @@ def load_robot(name_or_path: str | os.PathLike) -> Robot:
         force_limit = ssec.get("force_limit", kind="number")
         if not (math.isfinite(force_limit) and force_limit > 0):
             raise ssec.err("force_limit", f"must be a positive force [N], got {force_limit}")
+    grasp_force_limit = math.inf
+    if "grasp_force_limit" in ssec.table:
+        grasp_force_limit = ssec.get("grasp_force_limit", kind="number")
+        if not math.isfinite(force_limit):
+            raise ssec.err("grasp_force_limit", "needs force_limit (the limit it rises back to after the grasp)")
+        if not (math.isfinite(grasp_force_limit) and 0 < grasp_force_limit <= force_limit):
+            raise ssec.err("grasp_force_limit", f"must be a positive force [N] no larger than force_limit = {force_limit}, got {grasp_force_limit}")
     rot_range = DEFAULT_ROTATIONAL_STIFFNESS
     if "rotational_stiffness" in root.table:
         rsec = root.get("rotational_stiffness", kind="table").only("k_min", "k_max")
@@ -555,6 +566,7 @@ def load_robot(name_or_path: str | os.PathLike) -> Robot:
         teleop_stiffness=k_teleop,
         rotational_stiffness_range=rot_range,
         hand_force_limit=float(force_limit),
+        grasp_force_limit=float(grasp_force_limit),
         urdf_path=urdf,
         package_dirs=tuple(package_dirs),
         srdf_path=srdf,
