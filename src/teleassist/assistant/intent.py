@@ -164,7 +164,7 @@ class Disagreement:
     @property
     def lam(self) -> float:
         """λ = tr W [(m/s²)²] (= λ along n when W is rank one)."""
-        return float(np.trace(self.W))
+        return float(self.W.trace())
 
     @property
     def level(self) -> float:

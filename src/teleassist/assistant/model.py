@@ -147,13 +147,17 @@ class TaskModel:
     # -- phase → components ---------------------------------------------------------------------
 
     def _log_weights(self, phase: np.ndarray) -> np.ndarray:
+        """(K, P) log of the components' time weights π_k N(φ | μ_k^φ, σ_k^φ²) at the phases (P,)."""
         phi = np.asarray(phase, float).reshape(-1)
-        with np.errstate(divide="ignore"):
-            return (
-                np.log(self.time_prior)[:, None]
-                - 0.5 * (phi[None, :] - self.time_mean[:, None]) ** 2 / self.time_var[:, None]
-                - 0.5 * np.log(2 * np.pi * self.time_var)[:, None]
-            )
+        # the per-component constants (log π_k, ½ log 2π σ_k²) once per model, not every tick: the
+        # same expressions in the same order (bit-identical); recomputed if the arrays are replaced
+        c = self.__dict__.get("_log_weight_terms")
+        if c is None or c[0] is not self.time_prior or c[1] is not self.time_mean or c[2] is not self.time_var:
+            with np.errstate(divide="ignore"):
+                c = (self.time_prior, self.time_mean, self.time_var, np.log(self.time_prior)[:, None],
+                     self.time_mean[:, None], self.time_var[:, None], 0.5 * np.log(2 * np.pi * self.time_var)[:, None])
+            self.__dict__["_log_weight_terms"] = c
+        return c[3] - 0.5 * (phi[None, :] - c[4]) ** 2 / c[5] - c[6]
 
     def sequence(self, phase: float, T: int, rate: float = 1.0) -> np.ndarray:
         """State sequence s (T,) from phase φ over T steps of dt at ``rate`` × the nominal speed."""

@@ -54,6 +54,7 @@ from ..threads import pin_blas_threads
 from .worker import PlanJob, PlanResult, make_handover, prime
 
 _log = logging.getLogger("teleassist.assistant")
+_add_reduce = np.add.reduce
 
 #: ``plan_state`` values logged every tick
 PLAN_FRESH, PLAN_TAIL, PLAN_HOLD = 0, 1, 2
@@ -797,14 +798,17 @@ class Assistant:
         j = self.tick % n
         self._ff_u[j] = u_ff
         self._ff_S[j] = Sigma_u
-        return self._ff_u.mean(axis=0), self._ff_S.mean(axis=0)
+        # np.add.reduce(·, axis=0) / n is exactly what ndarray.mean computes (the same sum in the
+        # same order, the same division: bit-identical), without its Python wrapper (~10 µs a tick).
+        # A running sum would be cheaper still but rounds differently (the trials would change).
+        return _add_reduce(self._ff_u, 0) / n, _add_reduce(self._ff_S, 0) / n
 
     def executed_impedance(self, K_plan: np.ndarray, D_plan: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The stiffness [1/s²] and damping [1/s] this tick executes: the plan's, rate-limited
         (:func:`~teleassist.control.impedance.rate_limited_stiffness`, at most
         ``model.stiffness_rate`` relative change per tick in any direction) with the damping
         recomputed from the limited stiffness while the limit acts."""
-        if self._K_exec is None or not np.array_equal(K_plan, self._K_exec):
+        if self._K_exec is None or K_plan.shape != self._K_exec.shape or not (K_plan == self._K_exec).all():
             K = K_plan if self._K_exec is None else rate_limited_stiffness(self._K_exec, K_plan, self.model.stiffness_rate)
             if K is K_plan:
                 self._K_exec, self._D_exec = K_plan.copy(), D_plan.copy()
@@ -860,9 +864,25 @@ class Assistant:
             self.plan_state = state
         return state
 
+    def _plan_summary(self, plan: Plan) -> tuple[np.ndarray, np.ndarray]:
+        """What the log shows of ``plan`` (computed once per plan, not every tick): ten points of
+        its reference path (10, H, 3) [m] and the standard deviation of its first feedforward
+        (D,) [m/s²]."""
+        cached = getattr(self, "_summary", None)
+        if cached is not None and cached[0] is plan:
+            return cached[1], cached[2]
+        path = (
+            plan.zeta[:: max(1, plan.zeta.shape[0] // 10), : self.D][:10].reshape(-1, self.H, 3)
+            if plan.zeta.shape[0] >= 10
+            else np.repeat(plan.zeta[-1:, : self.D], 10, 0).reshape(-1, self.H, 3)
+        )
+        sigma = np.sqrt(np.maximum(np.einsum("kii->ki", plan.Sigma_u[:1]), 0))[0]
+        self._summary = (plan, path, sigma)
+        return path, sigma
+
     def _nominal_at(self, phase: float) -> tuple[np.ndarray, np.ndarray]:
         phases, mean, std = self._nominal
-        i = int(np.clip(np.searchsorted(phases, phase), 0, len(phases) - 1))
+        i = min(max(int(phases.searchsorted(phase)), 0), len(phases) - 1)
         return mean[i].reshape(self.H, 3), std[i].reshape(self.H, 3)
 
     # -- fast rate --------------------------------------------------------------------------------
@@ -956,7 +976,10 @@ class Assistant:
             zeta_ref = np.concatenate([plan.zeta[-1, : self.D], np.zeros(self.D)])
             u_ff = np.zeros(self.D)
         means, precisions = self._phase.components_in_world()
-        hand_speed = float(np.max(np.linalg.norm(zeta[self.D :].reshape(self.H, 3), axis=1)))
+        # each hand's speed [m/s] (what np.linalg.norm(·, axis=1) computes, without its wrapper)
+        xd3 = xd.reshape(self.H, 3)
+        speeds = np.sqrt(_add_reduce(xd3 * xd3, 1))
+        hand_speed = float(speeds.max())
         yielding = self.yielded or self.disagreement.yielding
         e_I, m2_hold = self.gripper.pull(x, self.phase, means, precisions, self.control_dt, hand_speed, not yielding, velocity=xd)
         if self.mode == "shared" and self.model.yield_to_operator:
@@ -1064,7 +1087,6 @@ class Assistant:
         # each hand's own speed [m/s]: teleop's close of a hand waits for that hand at rest, not for
         # every hand at once (a 2 mm tremor at 10 Hz moves each hand at up to ~0.055 m/s about a still
         # point; each hand's speed falls below grasp_speed twice a period, the fastest hand's never)
-        speeds = np.linalg.norm(xd.reshape(self.H, 3), axis=1)
         grasp = {}
         for i_h, h in enumerate(self.model.hands):
             if self.mode == "autonomous":
@@ -1137,10 +1159,12 @@ class Assistant:
         if self.options is not None and self.options.active != self._option:
             self._switch_option(self.options.active)  # from the next tick on
         nominal_mean, nominal_std = self._nominal_at(self.phase)
+        plan_path, plan_sigma = self._plan_summary(plan)
         internals = {
             "phase": np.array(self.phase),
             "authority": np.array(authority),
-            "stiffness": (self.m_eff * np.stack([K_exec[3 * i : 3 * i + 3, 3 * i : 3 * i + 3] for i in range(self.H)])),
+            # the hands' own 3 × 3 blocks of the diagonal (H, 3, 3)
+            "stiffness": self.m_eff * K_exec.reshape(self.H, 3, self.H, 3).diagonal(axis1=0, axis2=2).transpose(2, 0, 1),
             "stiffness_full": self.m_eff * K_exec,
             "u_model": u_model,
             "hold_pull": e_I.copy(),
@@ -1167,10 +1191,8 @@ class Assistant:
             "phase_rate": np.array(self.rate),
             "progress_sigma": np.array(self.progress_sigma),
             "phase_lag": np.array([self._phase.lag, self._phase.across]),  # [s] behind the plan, [m] off its path
-            "plan_path": plan.zeta[:: max(1, plan.zeta.shape[0] // 10), : self.D][:10].reshape(-1, self.H, 3)
-            if plan.zeta.shape[0] >= 10
-            else np.repeat(plan.zeta[-1:, : self.D], 10, 0).reshape(-1, self.H, 3),
-            "plan_sigma": np.sqrt(np.maximum(np.einsum("kii->ki", plan.Sigma_u[:1]), 0))[0],
+            "plan_path": plan_path,
+            "plan_sigma": plan_sigma,
             "grip_model": np.array(float(model_grip)),
             "qp_ok": np.array(float(result.status == "ok")),
             "load": self.loads.load.copy(),

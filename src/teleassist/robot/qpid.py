@@ -166,7 +166,8 @@ class HandTarget:
             put(self, name, _mat3(getattr(self, name), name))
         if self.rotation is not None:
             R = np.asarray(self.rotation, dtype=float)
-            if R.shape != (3, 3) or not np.all(np.isfinite(R)) or np.abs(R @ R.T - np.eye(3)).max() > 1e-6:
+            # (a NaN or inf makes R Rᵀ − I non-finite, and the comparison below False: caught by isfinite)
+            if R.shape != (3, 3) or not math.isfinite((e := np.abs(R @ R.T - _EYE3).max())) or e > 1e-6:
                 raise InputError("HandTarget.rotation: expected a finite 3×3 rotation matrix")
             put(self, "rotation", R)
         if self.impedance not in ("acceleration", "force"):
