@@ -61,6 +61,7 @@ import math
 import numpy as np
 
 from .model import TaskModel
+from ._vec import norm as _norm
 
 __all__ = ["ModelGripper"]
 
@@ -171,19 +172,19 @@ class ModelGripper:
         at_limit = self.waiting(phase)
         near = self.holding_near_release(phase)
         stalled = not at_limit and near and hand_speed < 0.5 * self.model.grasp_speed
-        pulling = near and float(np.linalg.norm(self.e_I)) > 0.0  # a pull under way carries on
+        pulling = near and _norm(self.e_I) > 0.0  # a pull under way carries on
         if active and (at_limit or stalled or pulling) and math.isfinite(m2) and m2 > 1.0 and self.waited < self.wait_timeout:
             if self._x_wait is None:
                 self._x_wait = np.array(x, dtype=float)  # where the hands were when the wait began
                 self._e_wait = np.array(e, dtype=float)
             still = hand_speed < 0.5 * self.model.grasp_speed
             if velocity is not None:
-                d = float(np.linalg.norm(e))
+                d = _norm(e)
                 towards = float(np.asarray(velocity) @ e) / max(d, 1e-12)
                 still = still or towards < min(d / self.approach_time, self.approach_speed)
             if still:
-                d = float(np.linalg.norm(e))
-                floor = self.pull_floor if float(np.linalg.norm(self.e_I)) < self.pull_floor_cap else 0.0
+                d = _norm(e)
+                floor = self.pull_floor if _norm(self.e_I) < self.pull_floor_cap else 0.0
                 self.e_I = self.e_I + (dt / self.integral_time) * e * max(1.0, floor / max(d, 1e-12))
             else:
                 self.e_I = self.e_I * bleed  # broken free: the break-away force is not needed any more
@@ -207,13 +208,13 @@ class ModelGripper:
         if waiting and x is not None and self._x_wait is not None:
             travel = x - self._x_wait
             towards = float(travel @ self._e_wait) > 0.0  # it did move towards the hold
-            if towards and float(np.linalg.norm(travel)) > 1e-3 and float(travel @ e) <= 0.0:
+            if towards and _norm(travel) > 1e-3 and float(travel @ e) <= 0.0:
                 past = True  # the hold's projection on the way the hands move is behind them
         if past:
-            if waiting and float(np.linalg.norm(e_I)) > 1e-3:
+            if waiting and _norm(e_I) > 1e-3:
                 self.passed = True  # as close to the hold as the hands get along their way
             return np.zeros_like(e_I)
-        n = float(np.linalg.norm(e_I))
+        n = _norm(e_I)
         if n > self.integral_max:
             e_I = e_I * (self.integral_max / n)
         return e_I

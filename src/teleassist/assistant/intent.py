@@ -84,6 +84,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._vec import norm as _norm
+
 __all__ = ["Disagreement", "YieldSettings", "cusum_threshold", "operator_position_covariance"]
 
 POSITION_FLOOR = 0.005**2  # [m²]
@@ -215,7 +217,7 @@ class Disagreement:
             inc = min(self.z2, s.clip) - s.drift
         self.cusum = min(s.cap, max(0.0, self.cusum + self.dt * inc))
         if self.cusum >= self.threshold and not self.fired:
-            n = float(np.linalg.norm(self._d_filtered))
+            n = _norm(self._d_filtered)
             if n > 1e-9:  # the direction is frozen at firing
                 self.fired = True
                 self.direction = self._d_filtered / n
@@ -223,7 +225,7 @@ class Disagreement:
             self.fired = False
         target = s.lambda_max * np.outer(self.direction, self.direction) if self.fired else np.zeros((self.D, self.D))
         step = target - self.W
-        norm = float(np.linalg.norm(step))
+        norm = _norm(step)
         limit = s.lambda_rate * self.dt
         self.W = target if norm <= limit else self.W + step * (limit / norm)
         if not self.yielding:
@@ -242,7 +244,7 @@ class Disagreement:
             step, limit = np.asarray(error, float) - self.offset, s.goal_speed * self.dt
         else:
             step, limit = -self.offset, s.goal_speed * self.dt
-        norm = float(np.linalg.norm(step))
+        norm = _norm(step)
         if norm > 1e-12:
             self.offset = self.offset + step * min(1.0, limit / norm)
         return self.offset

@@ -42,6 +42,7 @@ from .gripper import ModelGripper
 from .intent import Disagreement, operator_position_covariance
 from .loads import LoadCompensation
 from .wrist import WristForces
+from ._vec import norm as _norm
 from .model import TaskModel
 from .operator_input import OperatorReader
 from .options import OptionPosterior
@@ -55,6 +56,7 @@ from .worker import PlanJob, PlanResult, make_handover, prime
 
 _log = logging.getLogger("teleassist.assistant")
 _add_reduce = np.add.reduce
+_LWA = pin.LOCAL_WORLD_ALIGNED
 
 #: ``plan_state`` values logged every tick
 PLAN_FRESH, PLAN_TAIL, PLAN_HOLD = 0, 1, 2
@@ -452,9 +454,9 @@ class Assistant:
             if f is None:
                 scale[i] = 0.0
                 continue  # no (good) reading: WristForces left it out
-            n = float(np.linalg.norm(f))
+            n = _norm(f)
             f_dir = None if filtered is None else filtered.get(h.name)
-            n_dir = n if f_dir is None else float(np.linalg.norm(f_dir))
+            n_dir = n if f_dir is None else _norm(f_dir)
             s = max(min(1.0, (n_dir - f_on) / (f_lim - f_on)), scale[i] - release, 0.0)
             scale[i] = s
             if s <= 0.0 and n <= f_lim:
@@ -522,13 +524,13 @@ class Assistant:
         """ζ = [x_1..x_H, ẋ_1..ẋ_H] of the model's hands [m, m/s] (world)."""
         m, d = self.robot.model, self.data
         pin.forwardKinematics(m, d, q, v)
-        x = np.empty(self.D)
-        xd = np.empty(self.D)
+        zeta = np.empty(2 * self.D)
+        D = self.D
         for i, h in enumerate(self.hands):
-            pin.updateFramePlacement(m, d, h.tool_frame_id)
-            x[3 * i : 3 * i + 3] = d.oMf[h.tool_frame_id].translation
-            xd[3 * i : 3 * i + 3] = pin.getFrameVelocity(m, d, h.tool_frame_id, pin.LOCAL_WORLD_ALIGNED).linear
-        return np.concatenate([x, xd])
+            fid = h.tool_frame_id
+            zeta[3 * i : 3 * i + 3] = pin.updateFramePlacement(m, d, fid).translation
+            zeta[D + 3 * i : D + 3 * i + 3] = pin.getFrameVelocity(m, d, fid, _LWA).linear
+        return zeta
 
     # -- where the hands are with respect to the demonstrations ---------------------------------
 
@@ -588,7 +590,7 @@ class Assistant:
         last = self._e_I_last
         if last is not None:
             jump = last - e_I
-            if float(np.linalg.norm(jump)) > 2.0 * float(np.linalg.norm(last)) * self.control_dt / self.gripper.integral_time + 1e-4:
+            if _norm(jump) > 2.0 * _norm(last) * self.control_dt / self.gripper.integral_time + 1e-4:
                 n = max(1, int(round(self.arbiter.clutch_ramp_time / self.control_dt)))
                 pending = self._e_I_fade[0] * (self._e_I_fade[1] / self._e_I_fade[2]) if self._e_I_fade is not None else 0.0
                 self._e_I_fade = (jump + pending, n, n)
@@ -915,7 +917,7 @@ class Assistant:
                 R_goal = R_op
             R = self.rotation_target[i]
             w = pin.log3(R.T @ R_goal)
-            angle = float(np.linalg.norm(w))
+            angle = _norm(w)
             if not math.isfinite(angle):
                 continue  # never turn towards a non-rotation
             if angle <= step:
