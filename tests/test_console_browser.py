@@ -91,18 +91,22 @@ def test_the_console_page_drives_the_robot(console):
             facets = page.evaluate("(() => { var n = []; viewer.scene.traverse(o => { var p = o.isMesh && o.geometry.parameters; if (p) { n.push(p.radialSegments || p.widthSegments || 0); } }); return n; })()")
             assert facets and max(facets) <= 16, facets
             # states that arrive together are drawn one per animation frame, oldest first, at most
-            # 2 waiting: three at once (the loop's own held back) -> the 2nd and 3rd, in two frames
-            drawn = page.evaluate("""() => new Promise(done => {
-                var real = onFrameMessage, apply = applyFrame, out = [], raf = 0;
+            # 2 waiting: three at once (the loop's own held back) -> the 2nd and 3rd, in two frames;
+            # when the animation frames come late (LATE_FRAME [ms]; 0 here: always), only the newest
+            burst = """late => new Promise(done => {
+                var real = onFrameMessage, apply = applyFrame, late0 = LATE_FRAME, out = [], raf = 0;
                 window.onFrameMessage = function (m) {
                     window.onFrameMessage = function () {};
                     window.applyFrame = function (x) { out.push([x.tag, raf]); apply(x); };
+                    LATE_FRAME = late;
                     for (var k = 1; k <= 3; k++) { real(Object.assign({}, m, { tag: k })); }
                     (function f() { if (++raf < 6) { requestAnimationFrame(f); } else {
-                        window.onFrameMessage = real; window.applyFrame = apply; done(out); } })();
+                        window.onFrameMessage = real; window.applyFrame = apply; LATE_FRAME = late0; done(out); } })();
                 };
-            })""")
+            })"""
+            drawn = page.evaluate(burst, 1e9)
             assert [tag for tag, _ in drawn] == [2, 3] and drawn[0][1] < drawn[1][1], drawn
+            assert [tag for tag, _ in page.evaluate(burst, 0)] == [3]
 
             # a second page watches: same frames, its control messages are refused
             watcher = browser.new_page(viewport={"width": 640, "height": 360})
