@@ -1,0 +1,164 @@
+"""A trial's CPU in different processes, measured side by side: is a process's speed a per-process draw?
+
+    python3 benchmarks/trial_cpu.py [--fresh 4] [--dask 2] [--rounds 8] [--duration 1] [--variants thread,norand]
+
+Session 8 saw the same trials cost 25-35 % more thread CPU in one fresh process than in another
+(two runs each, minutes apart) and read it as a per-process draw that lasts the process's life;
+session 8's benchmark (``benchmarks/evaluation.py``) compares executors whose trials run ~25 s
+apart, so a change of the machine's speed over time falls on one executor and not the other.
+
+Here every process is alive **at once** and they take turns, **one trial at a time** (round r
+starts at a rotated place), so every round's trials see the same machine: this process
+(``in-process``), ``--fresh`` fresh interpreters (``multiprocessing`` spawn, the in-process code),
+``--dask`` workers of one engine ``LocalCluster`` (:func:`make_executor`, so with the engine's
+settings; each task pinned to its worker), and per ``--variants`` name two more fresh processes:
+``thread`` (the trial in a non-main thread, as Dask runs it), ``norand`` (address-space layout
+randomisation off: ``setarch -R``), ``arena1`` (``MALLOC_ARENA_MAX=1``), ``nothp`` (transparent huge
+pages off for the process: ``prctl(PR_SET_THP_DISABLE)``). Measured: the trial thread's CPU
+(``time.thread_time``; excludes the time it waits for a core). Each trial is divided by its round's
+median: a process's **factor** is the median of those ratios over rounds. If processes had their own
+speed, the factors would spread more than the ratios' own noise allows (sd of the ratios within a
+process / √rounds): both are printed. A kind's slowdown = (median of its ratios) / (the fresh
+processes' median) − 1, with the range of its processes' factors.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import os
+import statistics
+import sys
+import tempfile
+import time
+
+VARIANTS = ("thread", "norand", "arena1", "nothp")
+
+
+def measured(spec) -> float:
+    """One trial; its thread's CPU time [s]."""
+    from teleassist.scenarios.evaluation import execute
+
+    c0 = time.thread_time()
+    execute(spec)
+    return time.thread_time() - c0
+
+
+def _child(conn, variant: str) -> None:
+    if variant == "nothp":
+        import ctypes
+
+        ctypes.CDLL(None).prctl(41, 1, 0, 0, 0)  # PR_SET_THP_DISABLE: this process's new mappings
+    from teleassist.scenarios.evaluation import _warm_up
+
+    _warm_up()
+
+    def serve():
+        while (spec := conn.recv()) is not None:
+            conn.send(measured(spec))
+
+    if variant == "thread":
+        import threading
+
+        t = threading.Thread(target=serve)
+        t.start()
+        t.join()
+    else:
+        serve()
+
+
+def _spawn(ctx, variant: str, tmp: str):
+    """A fresh interpreter running :func:`_child`; returns (its pipe, its process)."""
+    saved = dict(os.environ)
+    if variant == "arena1":
+        os.environ["MALLOC_ARENA_MAX"] = "1"
+    if variant == "norand":
+        wrapper = os.path.join(tmp, "python-norand")
+        with open(wrapper, "w") as f:
+            f.write(f'#!/bin/sh\nexec setarch -R "{sys.executable}" "$@"\n')
+        os.chmod(wrapper, 0o755)
+        ctx.set_executable(wrapper)
+    a, b = ctx.Pipe()
+    p = ctx.Process(target=_child, args=(b, variant), daemon=True)
+    try:
+        p.start()
+    finally:
+        os.environ.clear()
+        os.environ.update(saved)
+        ctx.set_executable(sys.executable)
+    return a, p
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--fresh", type=int, default=4, help="fresh plain processes")
+    p.add_argument("--dask", type=int, default=2, help="workers of one LocalCluster (0: none)")
+    p.add_argument("--rounds", type=int, default=8)
+    p.add_argument("--duration", type=float, default=1.0, help="simulated seconds per trial")
+    p.add_argument("--variants", default="", help=f"comma-separated, two processes each: {', '.join(VARIANTS)}")
+    args = p.parse_args(argv)
+    variants = [v for v in args.variants.split(",") if v]
+    for v in variants:
+        if v not in VARIANTS:
+            p.error(f"--variants: {v!r}: expected one of {', '.join(VARIANTS)}")
+
+    from teleassist.scenarios.evaluation import Sweep, _warm_up, make_executor
+
+    spec = Sweep("valve_turn", modes=["shared"], seeds=1, duration=args.duration, log_every=0).trials()[0]
+    print(f"load average before: {', '.join(f'{x:.2f}' for x in os.getloadavg())}", flush=True)
+    ctx = mp.get_context("spawn")
+    units, procs = [], []  # (name, kind, run one trial -> thread CPU [s])
+    with tempfile.TemporaryDirectory() as tmp:
+        for kind, n in [("fresh", args.fresh)] + [(v, 2) for v in variants]:
+            for i in range(n):
+                a, pr = _spawn(ctx, "plain" if kind == "fresh" else kind, tmp)
+                procs.append((a, pr))
+                units.append((f"{kind}{i}", kind, lambda s, a=a: (a.send(s), a.recv())[1]))
+        _warm_up()
+        units.append(("in-process", "in-process", measured))
+        ex = None
+        if args.dask:
+            ex = make_executor(cluster=f"local:{args.dask}")
+            for i, w in enumerate(sorted(ex.client.scheduler_info()["workers"])):
+                units.append((f"dask{i}", "Dask worker", lambda s, w=w: ex.client.submit(measured, s, pure=False, workers=[w]).result()))
+        try:
+            for _, _, run in units:  # one untimed trial each: the per-process set-up
+                run(spec)
+            t = {name: [] for name, _, _ in units}
+            for r in range(args.rounds):
+                k = r % len(units)
+                for name, _, run in units[k:] + units[:k]:
+                    t[name].append(run(spec))
+                print(f"round {r + 1}/{args.rounds}, load {os.getloadavg()[0]:.2f}", file=sys.stderr, flush=True)
+        finally:
+            for a, pr in procs:
+                a.send(None)
+                pr.join(10)
+            if ex is not None:
+                ex.close()
+    med = statistics.median
+    rmed = [med(t[n][r] for n in t) for r in range(args.rounds)]
+    rel = {n: [x / m for x, m in zip(xs, rmed)] for n, xs in t.items()}
+    print(f"\nround medians of the trial's thread CPU [s]: {' '.join(f'{m:.3f}' for m in rmed)}")
+    print("\n| process | kind | trial CPU [s] (median) | factor (median ratio to the round) | ratios per round |")
+    print("|---|---|---:|---:|---|")
+    for name, kind, _ in units:
+        print(f"| {name} | {kind} | {med(t[name]):.3f} | {med(rel[name]):.3f} | {' '.join(f'{x:.2f}' for x in rel[name])} |")
+    factors = [med(rel[n]) for n in rel]
+    noise = med(statistics.stdev(r) for r in rel.values()) / args.rounds**0.5
+    print(f"\nspread of the processes' factors (sd): {statistics.stdev(factors):.3f}; "
+          f"expected from the ratios' noise alone (median sd within a process / sqrt(rounds)): {noise:.3f}")  # fmt: skip
+    kinds = dict.fromkeys(k for _, k, _ in units)
+    base = med([x for (n, k, _) in units if k == "fresh" for x in rel[n]])
+    print("\n| kind | processes | slowdown vs fresh processes (pooled median ratio) | processes' factors |")
+    print("|---|---:|---:|---|")
+    for kind in kinds:
+        names = [n for n, k, _ in units if k == kind]
+        pooled = med([x for n in names for x in rel[n]])
+        fs = sorted(med(rel[n]) for n in names)
+        print(f"| {kind} | {len(names)} | {100 * (pooled / base - 1):+.1f} % | {fs[0]:.3f} … {fs[-1]:.3f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
