@@ -38,9 +38,11 @@ import tempfile
 import time
 
 #: the like-for-like baseline: the in-process engine's code in a fresh process (a 1-process pool
-#: started for each round, as each round's Dask cluster is): a process's speed at these trials is a
-#: draw that varies by 25-35 % from one process to the next and lasts its life (plain processes, no
-#: Dask; /work/notes/s8/dask.md), so one long-lived process against fresh workers measures that draw
+#: started for each round, as each round's Dask cluster is). Session 8 read the 25-35 % between two
+#: plain processes minutes apart as a per-process draw; measured side by side (benchmarks/trial_cpu.py,
+#: session 9) the processes' factors spread no more than the trial-to-trial noise: it is the machine's
+#: speed changing over time (round medians 1.13-1.56 s in one run), which falls on whichever executor
+#: runs then. So read the per-round ranges here as that, and the in-trial part with trial_cpu.py.
 FRESH = "in-process code, fresh process (process:1)"
 
 
