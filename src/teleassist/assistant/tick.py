@@ -42,6 +42,7 @@ from .gripper import ModelGripper
 from .intent import Disagreement, operator_position_covariance
 from .loads import LoadCompensation
 from .wrist import WristForces
+from ._vec import norm as _norm
 from .model import TaskModel
 from .operator_input import OperatorReader
 from .options import OptionPosterior
@@ -54,6 +55,8 @@ from ..threads import pin_blas_threads
 from .worker import PlanJob, PlanResult, make_handover, prime
 
 _log = logging.getLogger("teleassist.assistant")
+_add_reduce = np.add.reduce
+_LWA = pin.LOCAL_WORLD_ALIGNED
 
 #: ``plan_state`` values logged every tick
 PLAN_FRESH, PLAN_TAIL, PLAN_HOLD = 0, 1, 2
@@ -451,9 +454,9 @@ class Assistant:
             if f is None:
                 scale[i] = 0.0
                 continue  # no (good) reading: WristForces left it out
-            n = float(np.linalg.norm(f))
+            n = _norm(f)
             f_dir = None if filtered is None else filtered.get(h.name)
-            n_dir = n if f_dir is None else float(np.linalg.norm(f_dir))
+            n_dir = n if f_dir is None else _norm(f_dir)
             s = max(min(1.0, (n_dir - f_on) / (f_lim - f_on)), scale[i] - release, 0.0)
             scale[i] = s
             if s <= 0.0 and n <= f_lim:
@@ -521,13 +524,13 @@ class Assistant:
         """ζ = [x_1..x_H, ẋ_1..ẋ_H] of the model's hands [m, m/s] (world)."""
         m, d = self.robot.model, self.data
         pin.forwardKinematics(m, d, q, v)
-        x = np.empty(self.D)
-        xd = np.empty(self.D)
+        zeta = np.empty(2 * self.D)
+        D = self.D
         for i, h in enumerate(self.hands):
-            pin.updateFramePlacement(m, d, h.tool_frame_id)
-            x[3 * i : 3 * i + 3] = d.oMf[h.tool_frame_id].translation
-            xd[3 * i : 3 * i + 3] = pin.getFrameVelocity(m, d, h.tool_frame_id, pin.LOCAL_WORLD_ALIGNED).linear
-        return np.concatenate([x, xd])
+            fid = h.tool_frame_id
+            zeta[3 * i : 3 * i + 3] = pin.updateFramePlacement(m, d, fid).translation
+            zeta[D + 3 * i : D + 3 * i + 3] = pin.getFrameVelocity(m, d, fid, _LWA).linear
+        return zeta
 
     # -- where the hands are with respect to the demonstrations ---------------------------------
 
@@ -587,7 +590,7 @@ class Assistant:
         last = self._e_I_last
         if last is not None:
             jump = last - e_I
-            if float(np.linalg.norm(jump)) > 2.0 * float(np.linalg.norm(last)) * self.control_dt / self.gripper.integral_time + 1e-4:
+            if _norm(jump) > 2.0 * _norm(last) * self.control_dt / self.gripper.integral_time + 1e-4:
                 n = max(1, int(round(self.arbiter.clutch_ramp_time / self.control_dt)))
                 pending = self._e_I_fade[0] * (self._e_I_fade[1] / self._e_I_fade[2]) if self._e_I_fade is not None else 0.0
                 self._e_I_fade = (jump + pending, n, n)
@@ -797,14 +800,17 @@ class Assistant:
         j = self.tick % n
         self._ff_u[j] = u_ff
         self._ff_S[j] = Sigma_u
-        return self._ff_u.mean(axis=0), self._ff_S.mean(axis=0)
+        # np.add.reduce(·, axis=0) / n is exactly what ndarray.mean computes (the same sum in the
+        # same order, the same division: bit-identical), without its Python wrapper (~10 µs a tick).
+        # A running sum would be cheaper still but rounds differently (the trials would change).
+        return _add_reduce(self._ff_u, 0) / n, _add_reduce(self._ff_S, 0) / n
 
     def executed_impedance(self, K_plan: np.ndarray, D_plan: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The stiffness [1/s²] and damping [1/s] this tick executes: the plan's, rate-limited
         (:func:`~teleassist.control.impedance.rate_limited_stiffness`, at most
         ``model.stiffness_rate`` relative change per tick in any direction) with the damping
         recomputed from the limited stiffness while the limit acts."""
-        if self._K_exec is None or not np.array_equal(K_plan, self._K_exec):
+        if self._K_exec is None or K_plan.shape != self._K_exec.shape or not (K_plan == self._K_exec).all():
             K = K_plan if self._K_exec is None else rate_limited_stiffness(self._K_exec, K_plan, self.model.stiffness_rate)
             if K is K_plan:
                 self._K_exec, self._D_exec = K_plan.copy(), D_plan.copy()
@@ -860,9 +866,25 @@ class Assistant:
             self.plan_state = state
         return state
 
+    def _plan_summary(self, plan: Plan) -> tuple[np.ndarray, np.ndarray]:
+        """What the log shows of ``plan`` (computed once per plan, not every tick): ten points of
+        its reference path (10, H, 3) [m] and the standard deviation of its first feedforward
+        (D,) [m/s²]."""
+        cached = getattr(self, "_summary", None)
+        if cached is not None and cached[0] is plan:
+            return cached[1], cached[2]
+        path = (
+            plan.zeta[:: max(1, plan.zeta.shape[0] // 10), : self.D][:10].reshape(-1, self.H, 3)
+            if plan.zeta.shape[0] >= 10
+            else np.repeat(plan.zeta[-1:, : self.D], 10, 0).reshape(-1, self.H, 3)
+        )
+        sigma = np.sqrt(np.maximum(np.einsum("kii->ki", plan.Sigma_u[:1]), 0))[0]
+        self._summary = (plan, path, sigma)
+        return path, sigma
+
     def _nominal_at(self, phase: float) -> tuple[np.ndarray, np.ndarray]:
         phases, mean, std = self._nominal
-        i = int(np.clip(np.searchsorted(phases, phase), 0, len(phases) - 1))
+        i = min(max(int(phases.searchsorted(phase)), 0), len(phases) - 1)
         return mean[i].reshape(self.H, 3), std[i].reshape(self.H, 3)
 
     # -- fast rate --------------------------------------------------------------------------------
@@ -895,7 +917,7 @@ class Assistant:
                 R_goal = R_op
             R = self.rotation_target[i]
             w = pin.log3(R.T @ R_goal)
-            angle = float(np.linalg.norm(w))
+            angle = _norm(w)
             if not math.isfinite(angle):
                 continue  # never turn towards a non-rotation
             if angle <= step:
@@ -956,7 +978,10 @@ class Assistant:
             zeta_ref = np.concatenate([plan.zeta[-1, : self.D], np.zeros(self.D)])
             u_ff = np.zeros(self.D)
         means, precisions = self._phase.components_in_world()
-        hand_speed = float(np.max(np.linalg.norm(zeta[self.D :].reshape(self.H, 3), axis=1)))
+        # each hand's speed [m/s] (what np.linalg.norm(·, axis=1) computes, without its wrapper)
+        xd3 = xd.reshape(self.H, 3)
+        speeds = np.sqrt(_add_reduce(xd3 * xd3, 1))
+        hand_speed = float(speeds.max())
         yielding = self.yielded or self.disagreement.yielding
         e_I, m2_hold = self.gripper.pull(x, self.phase, means, precisions, self.control_dt, hand_speed, not yielding, velocity=xd)
         if self.mode == "shared" and self.model.yield_to_operator:
@@ -1064,7 +1089,6 @@ class Assistant:
         # each hand's own speed [m/s]: teleop's close of a hand waits for that hand at rest, not for
         # every hand at once (a 2 mm tremor at 10 Hz moves each hand at up to ~0.055 m/s about a still
         # point; each hand's speed falls below grasp_speed twice a period, the fastest hand's never)
-        speeds = np.linalg.norm(xd.reshape(self.H, 3), axis=1)
         grasp = {}
         for i_h, h in enumerate(self.model.hands):
             if self.mode == "autonomous":
@@ -1137,10 +1161,12 @@ class Assistant:
         if self.options is not None and self.options.active != self._option:
             self._switch_option(self.options.active)  # from the next tick on
         nominal_mean, nominal_std = self._nominal_at(self.phase)
+        plan_path, plan_sigma = self._plan_summary(plan)
         internals = {
             "phase": np.array(self.phase),
             "authority": np.array(authority),
-            "stiffness": (self.m_eff * np.stack([K_exec[3 * i : 3 * i + 3, 3 * i : 3 * i + 3] for i in range(self.H)])),
+            # the hands' own 3 × 3 blocks of the diagonal (H, 3, 3)
+            "stiffness": self.m_eff * K_exec.reshape(self.H, 3, self.H, 3).diagonal(axis1=0, axis2=2).transpose(2, 0, 1),
             "stiffness_full": self.m_eff * K_exec,
             "u_model": u_model,
             "hold_pull": e_I.copy(),
@@ -1167,10 +1193,8 @@ class Assistant:
             "phase_rate": np.array(self.rate),
             "progress_sigma": np.array(self.progress_sigma),
             "phase_lag": np.array([self._phase.lag, self._phase.across]),  # [s] behind the plan, [m] off its path
-            "plan_path": plan.zeta[:: max(1, plan.zeta.shape[0] // 10), : self.D][:10].reshape(-1, self.H, 3)
-            if plan.zeta.shape[0] >= 10
-            else np.repeat(plan.zeta[-1:, : self.D], 10, 0).reshape(-1, self.H, 3),
-            "plan_sigma": np.sqrt(np.maximum(np.einsum("kii->ki", plan.Sigma_u[:1]), 0))[0],
+            "plan_path": plan_path,
+            "plan_sigma": plan_sigma,
             "grip_model": np.array(float(model_grip)),
             "qp_ok": np.array(float(result.status == "ok")),
             "load": self.loads.load.copy(),
