@@ -136,3 +136,17 @@ def test_a_fresh_grasp_has_the_lower_limit_then_rises_back_without_a_step(limite
     u = a._limit_push(np.array([3.0, -2.0, 0.5]), a.wrist.read({name: np.array([-f_g, 0.0, 0.0])}).raw, None, np.array([f_g]))
     assert abs(u[0]) < 1e-12 and u[1] == -2.0
     a._closed_at[:] = np.nan
+
+
+@pytest.mark.slow
+def test_a_teleoperated_valve_grasp_is_gentle(valve):
+    """valve_turn teleop nominal, plain seed 5: the person closes on the handle at t ≈ 1.9 s and
+    starts the turn with a pull across the rim. Old code (the 40 N limit only): 31.6 N on the handle
+    within 0.3 s of the grasp. With the fresh grasp's 14 N limit: ≤ 18 N (3 × the ~6 N the turn
+    needs; measured 14.8 N), torque steps outside the grasp window ≤ 5 N·m (measured 0.57)."""
+    from teleassist.scenarios.runner import run_trial
+
+    m = run_trial(valve, "teleop", 5, condition="nominal", duration=2.5).metrics
+    assert np.isfinite(m["grasp_force"]), m  # the grasp was made
+    assert m["grasp_force"] <= 18.0, m
+    assert m["max_torque_step"] <= 5.0, m
