@@ -190,3 +190,33 @@ def test_a_planner_process_that_dies_at_start_up_is_a_clear_error_not_a_hang(tmp
     done = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert done.returncode != 0 and "constructed" not in done.stdout
     assert "WorkerError" in done.stderr and '__name__ == "__main__"' in done.stderr
+
+
+def test_the_process_worker_plans_exactly_what_the_tick_would_and_resends_frames_on_a_change(valve, talos, valve_model):
+    """Jobs with the same frame objects go to the child without them (it keeps the last ones); the
+    plans are bit for bit those of the planner in this process, and new frames reach the child."""
+    from teleassist.assistant.worker import PlanJob, ProcessPlanning, run_job
+
+    a = _assistant(valve, talos, valve_model, warm_up=False)
+    other = valve.sample_scene(np.random.default_rng(1))
+    a2 = _assistant(valve, talos, valve_model, warm_up=False)
+    a2.set_frames(other.frames)
+    zeta = a.hand_state(talos.q_default, np.zeros(talos.nv))
+    jobs = [PlanJob(0.0, a.frames, zeta, 0.1, 1.0), PlanJob(0.02, a.frames, zeta, 0.2, 0.9), PlanJob(0.04, a2.frames, zeta, 0.2, 0.9)]
+    w = ProcessPlanning(a.planner)
+    try:
+        for k, job in enumerate(jobs):
+            w.submit(job)
+            deadline = time.monotonic() + 60.0
+            while (res := w.poll(job.t)) is None and w.alive and time.monotonic() < deadline:
+                time.sleep(0.002)
+            assert res is not None, w.error
+            ref = run_job(a.planner, job).plan
+            for name in ("zeta", "u", "Sigma_u", "K", "Dm"):
+                assert np.array_equal(getattr(res.plan, name), getattr(ref, name)), (k, name)
+        assert w._sent_frames[0] is a2.frames[0]
+        assert not np.array_equal(run_job(a.planner, jobs[1]).plan.zeta, run_job(a.planner, jobs[2]).plan.zeta)  # the frames matter
+    finally:
+        w.close()
+        a.close()
+        a2.close()
