@@ -6,7 +6,9 @@ Workers (:mod:`teleassist.assistant.worker`): ``sync`` = the plan made inside th
 for it (the in-run baseline: what the simulator does by default), ``thread`` and ``process`` = the
 planner off the tick. Baseline in the same run: the QP layer's own ``step`` inside those ticks. The
 first tick (the first plan, from scratch) is left out. Each table twice: quiet, then with the second
-core kept busy by a spinning child process. A tick has 1 ms at 1 kHz.
+core kept busy by a spinning child process. A tick has 1 ms at 1 kHz. The last three columns are
+the tick's thread CPU time (``time.thread_time``): what the tick itself costs, without the time the
+scheduler gave the core to other processes (on a loaded machine the wall times are mostly that).
 
     python3 benchmarks/assist_tick.py [--robots talos_upper,talos] [--workers sync,process] [--seconds 20]
     python3 benchmarks/assist_tick.py --first-ticks     # the first 100 ticks of fresh processes
@@ -33,13 +35,14 @@ from teleassist.scenarios.runner import fit_model, run_trial  # noqa: E402
 
 
 def measure(robot, model, task: str, worker: str, seconds: float, max_trial: float | None = None) -> dict:
-    ticks, qp_times, asked = [], [], []
+    ticks, cpu, qp_times, asked = [], [], [], []
     orig_step, orig_replan, orig_request = Assistant.step, Assistant.replan, Assistant._request_plan
 
     def step(self, *a, **k):
-        t0 = time.perf_counter()
+        c0, t0 = time.thread_time(), time.perf_counter()
         out = orig_step(self, *a, **k)
         ticks.append(time.perf_counter() - t0)
+        cpu.append(time.thread_time() - c0)
         qp_times.append(out.qp.timings.get("total", np.nan) if out.qp is not None else np.nan)
         return out
 
@@ -65,21 +68,23 @@ def measure(robot, model, task: str, worker: str, seconds: float, max_trial: flo
     keep[starts] = False  # each trial's first tick: its first plan from scratch
     is_ask = np.zeros(len(ticks), bool)
     is_ask[[i for i in asked if i < len(ticks)]] = True
-    return {"t": 1e6 * np.array(ticks)[keep], "qp": 1e6 * np.array(qp_times)[keep], "ask": is_ask[keep], "trials": len(starts)}
+    return {"t": 1e6 * np.array(ticks)[keep], "cpu": 1e6 * np.array(cpu)[keep], "qp": 1e6 * np.array(qp_times)[keep],
+            "ask": is_ask[keep], "trials": len(starts)}
 
 
 def table(robots, models, task, workers, seconds, quick):
     print("| robot | worker | ticks | median | p99 | max | replan ticks: median | other ticks: median | other: p99 | "
-          "QP step inside (median) | ticks over 1 ms |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+          "QP step inside (median) | ticks over 1 ms | thread CPU: median | CPU p99 | CPU other: p99 |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name in robots:
         for worker in workers:
             r = measure(robots[name], models, task, worker, seconds, 3.0 if quick else None)
-            t, ask = r["t"], r["ask"]
+            t, ask, c = r["t"], r["ask"], r["cpu"]
             other = t[~ask]
             print(f"| {name} | {worker} | {len(t)} | {np.median(t):.0f} | {np.percentile(t, 99):.0f} | {t.max():.0f} | "
                   f"{np.median(t[ask]):.0f} | {np.median(other):.0f} | {np.percentile(other, 99):.0f} | "
-                  f"{np.nanmedian(r['qp']):.0f} | {int(np.sum(t > 1000.0))} ({100.0 * np.mean(t > 1000.0):.2f} %) |", flush=True)
+                  f"{np.nanmedian(r['qp']):.0f} | {int(np.sum(t > 1000.0))} ({100.0 * np.mean(t > 1000.0):.2f} %) | "
+                  f"{np.median(c):.0f} | {np.percentile(c, 99):.0f} | {np.percentile(c[~ask], 99):.0f} |", flush=True)
 
 
 def first_ticks_child(robot_name: str, warm_up: bool) -> None:
