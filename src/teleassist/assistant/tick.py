@@ -187,6 +187,7 @@ class Assistant:
         self.m_eff = self._effective_mass()
         self._push_scale = np.zeros(len(self.hands))  # per hand, the fraction of its push removed (_limit_push)
         self._closed_at = np.full(len(self.hands), np.nan)  # per hand, t [s] its grasp closed (nan: open; _grasp_limits)
+        self._summary: tuple | None = None  # (plan, plan_path, plan_sigma) of the last plan logged (_plan_summary)
         k_min, k_max = robot.stiffness_range
         self.k_range = (k_min / self.m_eff, k_max / self.m_eff)  # [1/s²]
         self.K_op = robot.teleop_stiffness / self.m_eff * np.eye(self.D)
@@ -915,7 +916,7 @@ class Assistant:
         """What the log shows of ``plan`` (computed once per plan, not every tick): ten points of
         its reference path (10, H, 3) [m] and the standard deviation of its first feedforward
         (D,) [m/s²]."""
-        cached = getattr(self, "_summary", None)
+        cached = self._summary
         if cached is not None and cached[0] is plan:
             return cached[1], cached[2]
         path = (
