@@ -8,7 +8,9 @@ gripper requests, and what happened inside (logged by whoever runs it).
 Every ``replan_every`` ticks the tick advances the :class:`~teleassist.assistant.phase.Phase` and
 asks the :class:`~teleassist.assistant.planner.Planner` for a plan from the measured hand state,
 through a hand-over (:mod:`teleassist.assistant.worker`: in the tick's thread at a set latency, a
-thread or a process); it never waits for one and uses the newest finished plan. The plan's age
+thread or a process; with a thread or a process the worker advances the phase too, and the
+advanced phase arrives with the plan made from it); it never waits for one and uses the newest
+finished plan. The plan's age
 ``t − t0`` [s] is logged every tick (``plan_age``) with its state (``plan_state``): 0 fresh (age ≤
 ``max_plan_age``), 1 tail (older: the tick tracks the rest of the last plan), 2 hold (past that plan's
 end: the hands are held at its last point with its last stiffness, no feed-forward); it recovers
@@ -303,6 +305,7 @@ class Assistant:
         self._previous_plan: Plan | None = None
         self._plan_tick = 0
         self._replan_time = 0.0
+        self._advance_from: tuple | None = None  # (φ, t_last [s], option) a worker's phase advance started from (_install)
         self._commanded: tuple | None = None  # (ζ̂, û, Σ̂_u) plan_command gave last tick (before the start fade)
         self._fade_from: tuple | None = None  # (ζ̂ offset from the previous plan's [m, m/s], û, Σ̂_u) a cross-fade starts from
         self._fade_ticks = self.replan_ticks  # the current cross-fade's length [ticks]
@@ -872,8 +875,16 @@ class Assistant:
         nominal_phase = self.phase if (self._nominal is None or self._nominal_stale) else None
         self._nominal_stale = False
         limit = self._phase_limit()
-        rate = self._phase.advance(t, zeta[: self.D], limit)
-        self._handover.submit(PlanJob(t, self.frames, zeta.copy(), self.phase, rate, nominal_phase, limit, self._option))
+        ph = self._phase
+        if self.planner_worker == "sync":  # the simulator's: the phase advanced here, as always (bit for bit)
+            rate = ph.advance(t, zeta[: self.D], limit)
+            job = PlanJob(t, self.frames, zeta.copy(), ph.phase, rate, nominal_phase, limit, self._option)
+        else:
+            # a worker: it advances the phase too (the lag search, ~200 µs, off the tick); the
+            # advanced phase comes back with the plan made from it (_install)
+            job = PlanJob(t, self.frames, zeta.copy(), ph.phase, ph.rate, nominal_phase, limit, self._option, True, ph.t_last)
+            self._advance_from = (ph.phase, ph.t_last, self._option)
+        self._handover.submit(job)
         self._force_replan = False
 
     def _switch_option(self, i: int) -> None:
@@ -897,6 +908,12 @@ class Assistant:
         self._switch_fade_until = self.tick + max(self.replan_ticks, int(round(OPTION_SWITCH_FADE / self.control_dt)))
 
     def _install(self, result: PlanResult) -> None:
+        if result.phase_state is not None:
+            ph = self._phase
+            # the worker's phase advance, unless the phase was moved meanwhile (relocalise, an
+            # option switch, a reset): then it is dropped (the next advance covers the time)
+            if self._advance_from == (ph.phase, ph.t_last, self._option):
+                ph.phase, ph.rate, ph.progress_sigma, ph.lag, ph.across, ph.t_last = result.phase_state
         self._install_plan(result.plan)
         if result.nominal is not None:
             self._nominal = result.nominal

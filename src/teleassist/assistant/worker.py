@@ -16,8 +16,11 @@ Three hand-overs, one interface (``submit``, ``poll``, ``busy``, ``alive``, ``er
 * :class:`ThreadPlanning` — a daemon thread. The LQT's numba kernels release the GIL
   (``nogil=True``) but the TP-GMM products and the gains' eigen-decompositions are numpy calls on
   small matrices that hold it.
-* :class:`ProcessPlanning` — a child process (its own interpreter, no shared GIL) fed through a
-  pipe; a plan costs one pickle round trip.
+* :class:`ProcessPlanning` — a child process (its own interpreter, no shared GIL). A job goes
+  through a pipe as a tuple of plain floats (no array to pickle); the plan comes back through a
+  shared-memory buffer the child writes before it sends a short notice down the pipe, and the tick
+  copies it out (~30 kB: a few µs) instead of unpickling it (the hand-over tick paid ~150 µs of
+  CPU for that, in situ, and ~100 µs for pickling the job as a dataclass holding an array).
 
 A job is submitted only when the hand-over is idle, so the planner always starts from the newest
 state the tick has (not from a queue of old ones).
@@ -27,10 +30,12 @@ The worker process pins its BLAS / LAPACK pools as the tick's process does (:mod
 
 from __future__ import annotations
 
+import math
 import multiprocessing as mp
+import os
 import threading
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
@@ -38,6 +43,7 @@ import numpy as np
 from ..errors import InputError, WorkerError
 from ..frames import Frame
 from ..threads import pin_blas_threads
+from .phase import Phase
 from .planner import Plan, Planner
 
 __all__ = [
@@ -67,6 +73,11 @@ class PlanJob:
     nominal_phase: float | None = None
     limit: float = 1.0  # the phase the plan's sequence is held at (a gripper change awaited)
     option: int = 0  # the option planned with (teleassist.assistant.options; 0 without options)
+    # the worker advances the phase itself (Phase.advance, ~200 µs of lag search: off the tick);
+    # then ``phase``, ``rate`` are the phase's state *before* the advance and ``t_last`` [s] its
+    # last advance's time; the result carries the advanced state (PlanResult.phase_state)
+    advance: bool = False
+    t_last: float | None = None
 
 
 @dataclass(frozen=True)
@@ -77,15 +88,37 @@ class PlanResult:
     plan: Plan
     nominal: tuple[np.ndarray, np.ndarray, np.ndarray] | None
     compute_time: float
+    # a job with ``advance``: the phase after it, (φ, rate, progress_sigma [σ], lag [s], across [m],
+    # t_last [s]) (Phase's fields of those names); ``None`` otherwise
+    phase_state: tuple | None = None
 
 
-def run_job(planner: Planner, job: PlanJob) -> PlanResult:
-    """The planner's work for one job (the nominal first, from the phase before the advance)."""
+def _advance(phases: dict, planner: Planner, job: PlanJob) -> tuple:
+    """The phase advance of a job with ``advance`` (:meth:`Phase.advance` from the state the job
+    carries, on the worker's own :class:`Phase` per option, its frames' components cached while
+    the frames are the same objects). Returns :attr:`PlanResult.phase_state`."""
+    ph = phases.get(job.option)
+    if ph is None or ph.model is not planner.model:
+        ph = phases[job.option] = Phase(planner.model)
+    if ph.frames is not job.frames:
+        ph.set_frames(job.frames)
+    ph.phase, ph.rate, ph.t_last = job.phase, job.rate, job.t_last
+    rate = ph.advance(job.t, job.zeta[: planner.D], job.limit)
+    return (ph.phase, rate, ph.progress_sigma, ph.lag, ph.across, ph.t_last)
+
+
+def run_job(planner: Planner, job: PlanJob, phases: dict | None = None) -> PlanResult:
+    """The planner's work for one job (the nominal first, from the phase before the advance; a job
+    with ``advance``: the phase advance first, on ``phases``, the worker's :class:`Phase` objects)."""
     c0 = time.perf_counter()
     planner = planner.for_option(job.option)
     nominal = None if job.nominal_phase is None else planner.nominal(job.frames, job.zeta, job.nominal_phase)
-    plan = planner.plan(job.t, job.frames, job.zeta, job.phase, job.rate, job.limit)
-    return PlanResult(plan, nominal, time.perf_counter() - c0)
+    state, phase, rate = None, job.phase, job.rate
+    if job.advance:
+        state = _advance({} if phases is None else phases, planner, job)
+        phase, rate = state[0], state[1]
+    plan = planner.plan(job.t, job.frames, job.zeta, phase, rate, job.limit)
+    return PlanResult(plan, nominal, time.perf_counter() - c0, state)
 
 
 def prime(handover, job: PlanJob, timeout: float = 60.0) -> float:
@@ -114,6 +147,7 @@ class SyncPlanning:
         if not (latency >= 0.0 and np.isfinite(latency)):
             raise InputError(f"planner_latency: expected a finite latency >= 0 s, got {latency!r}")
         self.planner, self.latency = planner, latency
+        self._phases: dict = {}
         self._pending: tuple[float, PlanResult] | None = None
         self.error: str | None = None
 
@@ -126,7 +160,7 @@ class SyncPlanning:
         return True
 
     def submit(self, job: PlanJob) -> None:
-        self._pending = (job.t + self.latency, run_job(self.planner, job))
+        self._pending = (job.t + self.latency, run_job(self.planner, job, self._phases))
 
     def poll(self, t: float) -> PlanResult | None:
         if self._pending is not None and t >= self._pending[0] - 1e-9:
@@ -145,6 +179,7 @@ class ThreadPlanning:
 
     def __init__(self, planner: Planner) -> None:
         self.planner = planner
+        self._phases: dict = {}  # the thread's own Phase objects (jobs with advance)
         self._wake = threading.Condition()
         self._job: PlanJob | None = None
         self._result: PlanResult | None = None
@@ -163,7 +198,7 @@ class ThreadPlanning:
                     return
                 job, self._job = self._job, None
             try:
-                result = run_job(self.planner, job)
+                result = run_job(self.planner, job, self._phases)
             except BaseException as exc:  # the tick must hear of it, not die with it
                 self.error = f"{type(exc).__name__}: {exc}"
                 return
@@ -194,45 +229,89 @@ class ThreadPlanning:
             self._wake.notify()
 
 
-def _process_main(conn, blas_threads: int) -> None:
+#: the plan's arrays, in the order they are packed into the shared buffer (ProcessPlanning)
+_PLAN_ARRAYS = ("zeta", "u", "Sigma_u", "K", "Dm", "raw_eig")
+
+
+def _job_message(job: PlanJob, frames_changed: bool) -> tuple:
+    """A job as the pipe carries it: plain Python floats (pickled in a few µs; a dataclass holding
+    an array took ~100 µs in situ), the frames only when they changed (else ``None``)."""
+    return (job.t, job.zeta.tolist(), job.phase, job.rate, job.nominal_phase, job.limit, job.option,
+            list(job.frames) if frames_changed else None, job.advance, job.t_last)
+
+
+def _plan_capacity(planner: Planner) -> int:
+    """Floats of the shared buffer: one plan of the longest horizon among the model's options."""
+    models = [planner.model.option_model(i) for i in range(max(1, len(planner.model.option_models)))]
+    T, D = max(int(m.horizon) for m in models), planner.D
+    n = min(T - 1, planner.gain_steps)
+    return T * 2 * D + (T - 1) * (D + D * D) + n * (2 * D * D + D)
+
+
+def _process_main(conn, blas_threads: int, buffer=None) -> None:
     pin_blas_threads(blas_threads)
+    try:
+        # SCHED_BATCH: the same share of the CPU, but a job's arrival does not preempt the tick that
+        # sent it when both are on one core (a loaded machine: the tick's send took ~2 ms of wall
+        # time, the whole plan, for ~0.1 ms of its own CPU)
+        os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+    except (AttributeError, OSError):
+        pass  # not Linux: the normal policy
     try:
         planner = conn.recv()  # the planner comes over the pipe, not as an argument: see ProcessPlanning
     except (EOFError, OSError):
         return
-    frames = None
+    shared = None if buffer is None else np.frombuffer(buffer, dtype=np.float64)
+    frames, phases = None, {}
     while True:
         try:
-            job = conn.recv()
+            msg = conn.recv()
         except (EOFError, OSError):
             return
-        if job is None:
+        if msg is None:
             return
-        if job.frames is None:  # the scene's frames as in the last job (ProcessPlanning.submit)
-            job = replace(job, frames=frames)
-        else:
-            frames = job.frames
+        t, zeta, phase, rate, nominal_phase, limit, option, new_frames, advance, t_last = msg
+        if new_frames is not None:  # else the scene's frames as in the last job (ProcessPlanning.submit)
+            frames = new_frames
+        job = PlanJob(t, frames, np.array(zeta, dtype=np.float64), phase, rate, nominal_phase, limit, option, advance, t_last)
         try:
-            conn.send(run_job(planner, job))
+            result = run_job(planner, job, phases)
+            arrays = [getattr(result.plan, name) for name in _PLAN_ARRAYS]
+            size = sum(a.size for a in arrays)
+            if shared is None or size > shared.size:
+                conn.send(result)  # does not fit: pickled whole
+                continue
+            offset, shapes = 0, []
+            for a in arrays:  # written before the notice is sent: the pipe orders the two
+                shared[offset : offset + a.size] = a.ravel()
+                offset += a.size
+                shapes.append(a.shape)
+            conn.send(("plan", result.plan.t0, tuple(shapes), result.nominal, result.compute_time, result.phase_state))
         except BaseException as exc:
             conn.send(f"{type(exc).__name__}: {exc}")
             return
 
 
 class ProcessPlanning:
-    """The planner in a child process (``spawn``: its own interpreter and GIL), jobs and results
-    pickled through a pipe. A dead or failing child sets ``error``; the tick then degrades."""
+    """The planner in a child process (``spawn``: its own interpreter and GIL). Jobs go through a
+    pipe as plain floats; each plan comes back in a shared buffer (``multiprocessing.RawArray``,
+    one plan long) written by the child before its notice, and is copied out at the ``poll`` that
+    reads the notice. The child writes it again only after the next ``submit``, which waits for that
+    ``poll`` (one job in flight), so a plan is never read half-written. A dead or failing child sets
+    ``error``; the tick then degrades."""
 
     def __init__(self, planner: Planner, blas_threads: int = 1) -> None:
         ctx = mp.get_context("spawn")
         self._conn, child = ctx.Pipe()
+        self._buffer = ctx.RawArray("d", _plan_capacity(planner)) if isinstance(planner, Planner) else None
+        self._shared = None if self._buffer is None else np.frombuffer(self._buffer, dtype=np.float64)
         # The planner (the model and its frames, larger than a pipe's buffer) is sent over the pipe
         # once the child runs, not passed as the Process's argument: multiprocessing writes the
         # arguments while it still holds the child's end of that pipe open, so a child that dies at
         # start-up (a script without ``if __name__ == "__main__":`` re-running itself under
         # ``spawn``) would leave this constructor blocked for ever. Here its death closes the pipe
         # and the send below fails with a clear error.
-        self.process = ctx.Process(target=_process_main, args=(child, blas_threads), name="teleassist-planner", daemon=True)
+        self.process = ctx.Process(target=_process_main, args=(child, blas_threads, self._buffer), name="teleassist-planner", daemon=True)
         self.process.start()
         child.close()
         self._busy = False
@@ -265,12 +344,11 @@ class ProcessPlanning:
         # (set_frames makes new ones on a change): pickling them was ~40 % of the job's bytes and of
         # the request tick's pickling (1906 -> 354 B); the child keeps the last ones it received
         sent = self._sent_frames
-        if sent is not None and len(sent) == len(job.frames) and all(a is b for a, b in zip(sent, job.frames)):
-            job = replace(job, frames=None)
-        else:
+        changed = not (sent is not None and len(sent) == len(job.frames) and all(a is b for a, b in zip(sent, job.frames)))
+        if changed:
             self._sent_frames = list(job.frames)
         try:
-            self._conn.send(job)
+            self._conn.send(_job_message(job, changed))
             self._busy = True
         except (OSError, EOFError, ValueError) as exc:
             self.error = f"planner process: {type(exc).__name__}: {exc}"
@@ -279,9 +357,9 @@ class ProcessPlanning:
         if not self._busy or self.error is not None:
             return None
         try:
+            # a child that died closes its end of the pipe: poll is then true and recv raises
+            # EOFError (no waitpid(2) here every tick while it plans: `alive` asks the process)
             if not self._conn.poll(0):
-                if not self.process.is_alive():
-                    self.error = f"planner process exited with code {self.process.exitcode}"
                 return None
             msg = self._conn.recv()
         except (OSError, EOFError) as exc:
@@ -291,6 +369,14 @@ class ProcessPlanning:
         if isinstance(msg, str):
             self.error = msg
             return None
+        if isinstance(msg, tuple):  # the plan is in the shared buffer: copied out (the child may reuse it)
+            _, t0, shapes, nominal, compute_time, phase_state = msg
+            arrays, offset = [], 0
+            for shape in shapes:
+                n = math.prod(shape)
+                arrays.append(self._shared[offset : offset + n].reshape(shape).copy())
+                offset += n
+            return PlanResult(Plan(t0, *arrays), nominal, compute_time, phase_state)
         return msg
 
     def close(self) -> None:
