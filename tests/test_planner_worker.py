@@ -220,3 +220,33 @@ def test_the_process_worker_plans_exactly_what_the_tick_would_and_resends_frames
         w.close()
         a.close()
         a2.close()
+
+
+def test_the_process_worker_advances_the_phase_exactly_as_the_tick_would(valve, talos, valve_model):
+    """A job with ``advance``: the child advances the phase from the state the job carries (the
+    hands 3 cm off the path) and plans from it; the advanced state (φ, rate, lag...) and the
+    plan (through the shared buffer) are bit for bit those of Phase.advance + Planner.plan here."""
+    from teleassist.assistant.phase import Phase
+    from teleassist.assistant.worker import PlanJob, ProcessPlanning
+
+    a = _assistant(valve, talos, valve_model, warm_up=False)
+    zeta = a.hand_state(talos.q_default, np.zeros(talos.nv))
+    zeta[:3] += np.array([0.0, 0.03, 0.0])
+    ph = Phase(a.model, 0.2)
+    ph.set_frames(a.frames)
+    ph.rate, ph.t_last = 0.9, 0.0
+    rate = ph.advance(0.02, zeta[: a.D], 1.0)
+    ref = a.planner.plan(0.02, a.frames, zeta, ph.phase, rate, 1.0)
+    w = ProcessPlanning(a.planner)
+    try:
+        w.submit(PlanJob(0.02, a.frames, zeta, 0.2, 0.9, None, 1.0, 0, advance=True, t_last=0.0))
+        deadline = time.monotonic() + 60.0
+        while (res := w.poll(0.02)) is None and w.alive and time.monotonic() < deadline:
+            time.sleep(0.002)
+        assert res is not None, w.error
+        assert ph.phase > 0.2 and rate != 0.9 and res.phase_state == (ph.phase, rate, ph.progress_sigma, ph.lag, ph.across, ph.t_last)
+        for name in ("zeta", "u", "Sigma_u", "K", "Dm", "raw_eig"):
+            assert np.array_equal(getattr(res.plan, name), getattr(ref, name)), name
+    finally:
+        w.close()
+        a.close()
