@@ -146,3 +146,21 @@ def test_a_person_lagging_the_model_after_the_grasp_does_not_fire_it_in_closed_l
     assert not m["yield_fired"]
     assert m["cusum_max"] < 0.5 * Disagreement(3, 1e-3).threshold
     assert m["success"], m["final_angle_deg"]
+
+
+def test_after_a_yield_the_persons_release_is_not_undone_by_the_models_gripper(valve, talos, valve_model):
+    """Valve shared noisy_delayed, the seed of session 8's 27 N re-grasp (8658557041578716436):
+    the test fires at 4.46 s (a false alarm: the person lags the model), the person finishes the
+    turn and, at 8.17 s, engages with "open". The gripper must stay open while the person pulls
+    away: the yield handed the gripper to them until they close it again. Before the fix it opened
+    for one tick (the release cleared ``yielded``) and the model's own gripper, its phase held at
+    "grip", closed it again at once (opened for 1 ms at 8.168 s, re-grasped at 8.169 s)."""
+    from teleassist.scenarios.runner import run_trial
+
+    trial = run_trial(valve, "shared", 8658557041578716436, "noisy_delayed", robot=talos, model=valve_model, duration=8.4)
+    assert trial.metrics["yield_fired"]
+    g = np.asarray(trial.log["grasped"], bool)[:, 1]  # the right hand holds the handle
+    edges = np.diff(g.astype(int))
+    assert (edges < 0).sum() == 1, "the person's release after the yield happens in the 8.4 s"
+    assert (edges > 0).sum() == 1, "one grasp only: no re-grasp after the person's release"
+    assert not g[-1]

@@ -291,6 +291,9 @@ class Assistant:
         # the model yielded to the operator with the object held: until the release, the phase
         # holds, the goal follows the operator and the gripper changes only on the operator's request
         self.yielded = False
+        # after a yield the person let go of the object: the gripper is theirs until they close it
+        # again (the model's own gripper does not re-close on its phase's "grip"; see step)
+        self._gripper_handed = False
         self._bump = None  # bumpless transfer when the operator's input ends: (jump [m/s²], ticks left)
         self._had_input = False
         self._release_since: float | None = None  # [s] the model would have let go of the object since
@@ -336,6 +339,7 @@ class Assistant:
         if mode != self.mode:
             self._mode_switched = True  # the command's jump is faded out (_mode_fade)
             self._had_input, self._last_u, self._bump = False, None, None  # shared's own fade: from now on
+            self._gripper_handed = False  # a mode switch says who has the gripper
         self.mode = mode
         if leaving_teleop and self._last_x is not None and self.frames is not None:
             self.relocalise()
@@ -1124,11 +1128,19 @@ class Assistant:
         wanted = self._phase.grip(act) > 0.5 if self._phase.distance(act) <= self.model.progress_tolerance[1] else None
         if yield_on and not self.yielded:
             wanted = self._release_wait(t, wanted, hand_speed, m2_hold, op_grasp if u_op is not None else None)
+        if self.mode == "shared" and self._gripper_handed and u_op is not None and op_grasp.get(self.model.hands[0]):
+            self._gripper_handed = False  # the person closes again: a new grasp, the model's gripper is back
         if self.mode == "shared" and self.yielded:
             # yielded with the object held: the model's gripper changes only on the operator's
             # request (it is turning the valve on; no release of the model's own while it does)
             req0 = op_grasp.get(self.model.hands[0]) if u_op is not None else None
             model_grip = self.gripper.follow(bool(req0)) if req0 is not None else self.gripper.closed
+        elif self.mode == "shared" and self._gripper_handed:
+            # the person let go of what the model had yielded to them: the model does not grasp it
+            # again on its own (its phase still says "grip": it held while yielded) while the person
+            # pulls away; session 8, valve shared noisy_delayed seed 8658557041578716436: opened for
+            # one tick, re-closed at once, 27 N on the handle
+            model_grip = self.gripper.closed
         else:
             model_grip = self.gripper.update(wanted, hand_speed, m2_hold)
         slow = hand_speed <= self.model.grasp_speed
@@ -1169,6 +1181,7 @@ class Assistant:
         if self.mode == "shared" and grasp and self._last_grasp.get(self.model.hands[0], False) and not grasp[self.model.hands[0]]:
             # the object is let go: the evidence about this grasp is over
             self.disagreement.release()
+            self._gripper_handed = self.yielded  # let go after a yield: the person's gripper until they close it
             self.yielded = False
         if self.model.hands:
             h0 = self.model.hands[0]
