@@ -20,6 +20,12 @@ median: a process's **factor** is the median of those ratios over rounds. If pro
 speed, the factors would spread more than the ratios' own noise allows (sd of the ratios within a
 process / √rounds): both are printed. A kind's slowdown = (median of its ratios) / (the fresh
 processes' median) − 1, with the range of its processes' factors.
+
+The last table is **Dask's overhead per trial**, with 95 % bootstrap intervals over rounds: per
+round, each kind's mean against the fresh processes' mean, for the trial thread's CPU and for the
+**round trip** the caller sees (spec sent → the trial's record and log received: the pipe of a plain
+process against Dask's scheduling, serialization and the result's trip). Every trial ships its full
+result back, as the engine's executors do.
 """
 
 from __future__ import annotations
@@ -35,13 +41,14 @@ import time
 VARIANTS = ("thread", "norand", "arena1", "nothp")
 
 
-def measured(spec) -> float:
-    """One trial; its thread's CPU time [s]."""
+def measured(spec) -> tuple[float, dict]:
+    """One trial: its thread's CPU time [s] and the engine's result (record and log, shipped back
+    to the caller as every executor ships it)."""
     from teleassist.scenarios.evaluation import execute
 
     c0 = time.thread_time()
-    execute(spec)
-    return time.thread_time() - c0
+    res = execute(spec)
+    return time.thread_time() - c0, res
 
 
 def _child(conn, variant: str) -> None:
@@ -55,7 +62,7 @@ def _child(conn, variant: str) -> None:
 
     def serve():
         while (spec := conn.recv()) is not None:
-            conn.send(measured(spec))
+            conn.send(measured(spec))  # the result pickled through the pipe, as a process pool does
 
     if variant == "thread":
         import threading
@@ -125,10 +132,14 @@ def main(argv=None) -> int:
             for _, _, run in units:  # one untimed trial each: the per-process set-up
                 run(spec)
             t = {name: [] for name, _, _ in units}
+            w = {name: [] for name, _, _ in units}  # round trip: the spec sent -> the result back [s]
             for r in range(args.rounds):
                 k = r % len(units)
                 for name, _, run in units[k:] + units[:k]:
-                    t[name].append(run(spec))
+                    w0 = time.perf_counter()
+                    cpu, _ = run(spec)
+                    w[name].append(time.perf_counter() - w0)
+                    t[name].append(cpu)
                 print(f"round {r + 1}/{args.rounds}, load {os.getloadavg()[0]:.2f}", file=sys.stderr, flush=True)
         finally:
             for a, pr in procs:
@@ -157,7 +168,40 @@ def main(argv=None) -> int:
         pooled = med([x for n in names for x in rel[n]])
         fs = sorted(med(rel[n]) for n in names)
         print(f"| {kind} | {len(names)} | {100 * (pooled / base - 1):+.1f} % | {fs[0]:.3f} … {fs[-1]:.3f} |")
+    _per_trial_cost(units, t, w, args.rounds)
     return 0
+
+
+def _per_trial_cost(units, t, w, rounds: int, boots: int = 5000) -> None:
+    """Each kind against the fresh processes, per round (the same machine), with a bootstrap over rounds.
+
+    Two measures: the trial thread's CPU (inside the trial) and the round trip seen by the caller
+    (spec sent -> result received: serialization, scheduling, the result's trip, and the trial's
+    wall time, waits for a core included). Per round, a kind's value is the mean of its processes'
+    (so every round weighs the same); the slowdown is the median over rounds of kind / fresh − 1
+    and the ratio of the means over rounds, each with a 95 % bootstrap interval (rounds resampled).
+    """
+    import numpy as np
+
+    kinds = list(dict.fromkeys(k for _, k, _ in units))
+    rng = np.random.default_rng(0)
+    idx = rng.integers(0, rounds, (boots, rounds))
+    print("\n| kind | measure | median of per-round ratios − 1 [95 % CI] | ratio of means − 1 [95 % CI] |")
+    print("|---|---|---:|---:|")
+    for label, d in (("trial thread CPU", t), ("round trip (wall)", w)):
+        per = {k: np.mean([d[n] for n, kk, _ in units if kk == k], axis=0) for k in kinds}
+        for k in kinds:
+            if k == "fresh":
+                continue
+            r = per[k] / per["fresh"]
+            med_b = np.median(r[idx], axis=1)
+            mean_b = per[k][idx].mean(1) / per["fresh"][idx].mean(1)
+            lo, hi = np.percentile(med_b, [2.5, 97.5])
+            mlo, mhi = np.percentile(mean_b, [2.5, 97.5])
+            m = per[k].mean() / per["fresh"].mean()
+            print(f"| {k} | {label} | {100 * (np.median(r) - 1):+.1f} % [{100 * (lo - 1):+.1f}, {100 * (hi - 1):+.1f}] "
+                  f"| {100 * (m - 1):+.1f} % [{100 * (mlo - 1):+.1f}, {100 * (mhi - 1):+.1f}] |")  # fmt: skip
+    print("\nround trip medians [s]: " + ", ".join(f"{n} {statistics.median(w[n]):.3f}" for n, _, _ in units))
 
 
 if __name__ == "__main__":
