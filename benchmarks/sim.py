@@ -2,7 +2,9 @@
 
 The closed loop of ``teleassist.sim.run`` at 1 kHz: the world (robot + valve, a 3-D grasp constraint,
 stiction solved in the step) and the QP inverse-dynamics layer (``QPInverseDynamics``, hand impedance
-along the rim) in the loop. The time is split into simulation (``World.step`` and ``World.observe``),
+along the rim) in the loop. The rim reference (minimum jerk) is tabulated on the control grid before
+the timed runs (:func:`tabulated`), so "control" is the controller's work alone (until session 10 the
+reference was computed inside the timed controller step, ≈ 0.1 ms a tick). The time is split into simulation (``World.step`` and ``World.observe``),
 control (the controller's ``step``) and the rest of the loop (logging, operator). Baselines measured in
 the same run: the same loop with a Cartesian-impedance controller (J^T, no QP), and a bare
 ``pinocchio.aba`` + ``integrate`` step of the robot alone (the cheapest possible simulator step).
@@ -69,6 +71,20 @@ def turn_reference(valve: Valve, turn: float, period: float):
     return ref
 
 
+def tabulated(ref, duration: float, dt: float = 1e-3):
+    """``ref`` evaluated once on the control grid (t = k dt, k = 0 … duration / dt + 1), looked up
+    per tick: the benchmark's own minimum-jerk reference (≈ 0.1 ms a call) is then not timed as the
+    controller's work."""
+    n = int(round(duration / dt)) + 2
+    table = [ref(k * dt) for k in range(n)]
+
+    def lookup(t: float):
+        k = int(round(t / dt))
+        return table[k] if 0 <= k < n else ref(t)
+
+    return lookup
+
+
 class QPTurner:
     """The QP layer tracking the rim with a force-level impedance (K [N/m], D [N·s/m]); ``layer`` is
     QPInverseDynamics (fixed base) or WholeBodyQP (floating base, feet in contact)."""
@@ -132,7 +148,7 @@ def main() -> None:
         robot = load_robot(robot_name)
         hand = (StandingWorld if robot.floating_base else World)(robot).observe().hand_pos[1]
         valve = Valve.with_handle_at(hand)
-        ref = turn_reference(valve, 0.8, 1.0)
+        ref = tabulated(turn_reference(valve, 0.8, 1.0), duration)
         if robot.floating_base:
             rows[f"{robot_name} standing: whole-body QP (WholeBodyQP, daqp)"] = (
                 robot, valve, lambda robot=robot, ref=ref: QPTurner(robot, ref, layer=WholeBodyQP))
