@@ -14,7 +14,8 @@ renders, animation frames and states received per second; the loop's real-time f
 average before and after each run (the machine is shared: compare against a baseline measured
 in the same session, e.g. the previous commit's source with another PYTHONPATH).
 ``--busy`` also runs a process that spins on the machine's cores for the whole run (the second
-core busy). ``--query quality=high`` forces the full view, ``--query scale=0.5`` the pixel ratio.
+core busy). ``--query quality=high`` forces the full view, ``--query scale=0.4`` fixes the pixel ratio
+(session 9's page; by default a software page adapts it: the ratio at each run's end is printed).
 
     python3 benchmarks/console_page.py [--repeat 5] [--seconds 5] [--taps 20] [--busy] [--lite-cell 0.05] [--lite-triangles 6000]
 """
@@ -100,12 +101,13 @@ def main() -> None:
             page.wait_for_timeout(1000)
             quality = page.evaluate("consoleStats.quality")
             triangles = page.evaluate("viewer.renderer.info.render.triangles")
+            adaptive = page.evaluate("!!consoleStats.adaptiveScale")
             for k in range(args.repeat):
                 runs.append(_window(page, args, received, published, key="KeyD" if k % 2 == 0 else "KeyA"))
                 r = runs[-1]
                 print(f"run {k + 1}: load {r['load'][0]:.2f} -> {r['load'][1]:.2f}; key -> torque median {r['latency']:.1f} ms (p90 {r['latency_p90']:.1f}, "
                       f"key event -> handler {r['handler']:.1f}, page sends -> server's handler {r['transit']:.1f}, arrival -> torque {r['arrival']:.1f}); {r['renders']:.1f} renders/s, "
-                      f"{r['raf']:.1f} animation frames/s, {r['received']:.1f} states/s (of {r['published']:.1f} published); loop {r['rt']:.2f}x", flush=True)
+                      f"{r['raf']:.1f} animation frames/s, {r['received']:.1f} states/s (of {r['published']:.1f} published); loop {r['rt']:.2f}x; pixel ratio {r['scale']:.2f}", flush=True)
             browser.close()
     finally:
         server.stop()
@@ -119,7 +121,7 @@ def main() -> None:
     print(f"| of which key event -> page handler | median {med['handler']:.1f} ms | |")
     print(f"| page sends -> the server's handler has it | median {med['transit']:.1f} ms | |")
     print(f"| arrival in the server -> torque | median {med['arrival']:.1f} ms | |")
-    print(f"page: {med['renders']:.1f} scene renders/s, {med['raf']:.1f} animation frames/s, {med['received']:.1f} states received/s (the loop published {med['published']:.1f}/s); loop {med['rt']:.2f}x real time")
+    print(f"page: {med['renders']:.1f} scene renders/s, {med['raf']:.1f} animation frames/s, {med['received']:.1f} states received/s (the loop published {med['published']:.1f}/s); loop {med['rt']:.2f}x real time; pixel ratio {med['scale']:.2f}{' (adaptive)' if adaptive else ''}")
 
 
 def _window(page, args, received: dict, published: list, key: str) -> dict:
@@ -154,7 +156,8 @@ def _window(page, args, received: dict, published: list, key: str) -> dict:
     transit = np.array([received[a[0]] - sent[str(a[0])] for a in acks if a[0] in received and str(a[0]) in sent])
     return {"load": (load0, os.getloadavg()[0]), "latency": float(np.median(lat)), "latency_p90": float(np.percentile(lat, 90)),
             "arrival": float(np.median(arrival)), "handler": float(np.median(handler)), "transit": float(np.median(transit)),
-            "renders": (r1 - r0) / wall, "published": (p1 - p0) / wall, "raf": (raf1 - raf0) / wall, "received": (n1 - n0) / wall, "rt": rt}
+            "renders": (r1 - r0) / wall, "published": (p1 - p0) / wall, "raf": (raf1 - raf0) / wall, "received": (n1 - n0) / wall, "rt": rt,
+            "scale": page.evaluate("consoleStats.pixelScale")}
 
 
 if __name__ == "__main__":
