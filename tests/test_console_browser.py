@@ -112,8 +112,9 @@ def test_the_console_page_drives_the_robot(console):
             # window) and no further; frames that fit (16.7 ms) raise it to 1; the readout says so
             adapt = """([interval, n]) => { var t = scaleWindow0; renderedFrames = 0; lateFrames = 0;
                 for (var i = 0; i < n; i++) { renderedLast = true; adaptScale(t += interval, interval); } return pixelScale; }"""
-            scale0 = page.evaluate("pixelScale")
-            assert page.evaluate("consoleStats.adaptiveScale") and scale0 == pytest.approx(0.4)
+            scale0 = page.evaluate("pixelScale")  # where the page's own frames took it
+            assert page.evaluate("consoleStats.adaptiveScale") and 0.25 <= scale0 <= 1
+            page.evaluate("setPixelScale(0.4)")
             assert page.evaluate(adapt, [33.3, 16]) == pytest.approx(0.32)  # one 500 ms window: 0.4 x 0.8
             assert page.evaluate(adapt, [33.3, 300]) == pytest.approx(180 / 720)
             assert page.evaluate(adapt, [16.7, 1200]) == pytest.approx(1.0)
