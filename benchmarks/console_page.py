@@ -107,7 +107,7 @@ def main() -> None:
                 r = runs[-1]
                 print(f"run {k + 1}: load {r['load'][0]:.2f} -> {r['load'][1]:.2f}; key -> torque median {r['latency']:.1f} ms (p90 {r['latency_p90']:.1f}, "
                       f"key event -> handler {r['handler']:.1f}, page sends -> server's handler {r['transit']:.1f}, arrival -> torque {r['arrival']:.1f}); {r['renders']:.1f} renders/s, "
-                      f"{r['raf']:.1f} animation frames/s, {r['received']:.1f} states/s (of {r['published']:.1f} published); loop {r['rt']:.2f}x; pixel ratio {r['scale']:.2f}", flush=True)
+                      f"{r['raf']:.1f} animation frames/s, {r['received']:.1f} states/s (of {r['published']:.1f} published); loop {r['rt']:.2f}x; pixel ratio {r['scale']:.2f} ({r['scale_changes']} changes)", flush=True)
             browser.close()
     finally:
         server.stop()
@@ -128,7 +128,7 @@ def _window(page, args, received: dict, published: list, key: str) -> dict:
     """One run: the frame rate over ``args.seconds``, then ``args.taps`` taps of ``key`` in teleop
     with the clutch held; back to shared mode at the end."""
     load0 = os.getloadavg()[0]
-    n_acks0 = page.evaluate("consoleStats.acks.length")
+    n_acks0, changes0 = page.evaluate("[consoleStats.acks.length, consoleStats.scaleChanges || 0]")
     page.evaluate("bench.handler = []")
     t0, s0 = time.monotonic(), page.evaluate("consoleStats.readout.t")
     r0, n0, raf0 = page.evaluate("[consoleStats.renders, consoleStats.received, bench.raf]")
@@ -157,7 +157,7 @@ def _window(page, args, received: dict, published: list, key: str) -> dict:
     return {"load": (load0, os.getloadavg()[0]), "latency": float(np.median(lat)), "latency_p90": float(np.percentile(lat, 90)),
             "arrival": float(np.median(arrival)), "handler": float(np.median(handler)), "transit": float(np.median(transit)),
             "renders": (r1 - r0) / wall, "published": (p1 - p0) / wall, "raf": (raf1 - raf0) / wall, "received": (n1 - n0) / wall, "rt": rt,
-            "scale": page.evaluate("consoleStats.pixelScale")}
+            "scale": page.evaluate("consoleStats.pixelScale"), "scale_changes": page.evaluate("consoleStats.scaleChanges") - changes0}
 
 
 if __name__ == "__main__":
