@@ -118,7 +118,7 @@ def test_the_console_page_drives_the_robot(console):
             assert page.evaluate(adapt, [33.3, 16]) == pytest.approx(0.32)  # one 500 ms window: 0.4 x 0.8
             assert page.evaluate(adapt, [33.3, 300]) == pytest.approx(180 / 720)
             assert page.evaluate(adapt, [16.7, 3000]) == pytest.approx(1.0)
-            page.wait_for_function("document.getElementById('r-page').textContent.includes('pixel ratio 1.00 (adaptive)')", timeout=10000)
+            page.wait_for_function("document.getElementById('r-scale').textContent.startsWith('1.00 (adaptive')", timeout=10000)
             page.evaluate(f"setPixelScale({scale0}); scaleWindow0 = performance.now(); renderedFrames = 0; lateFrames = 0")
 
             # a second page watches: same frames, its control messages are refused
