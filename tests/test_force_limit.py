@@ -138,6 +138,20 @@ def test_a_fresh_grasp_has_the_lower_limit_then_rises_back_without_a_step(limite
     a._closed_at[:] = np.nan
 
 
+def test_a_teleoperated_hold_keeps_the_fresh_grasps_limit_for_the_whole_hold(talos, valve_model):
+    """Teleop: the person's pull on a held handle along its constrained directions is limited all
+    through the hold: f_g for GRASP_GENTLE, then up to f_h = ½ f_lim = 20 N without a step, and
+    there until the hand opens (session 9's code rose back to 40 N after 1 s); open, the robot's."""
+    a = Assistant(valve_model, dataclasses.replace(talos, hand_force_limit=40.0), mode="teleop", warm_up=False)
+    name, f_g = a.hands[0].name, a.robot.grasp_force_limit
+    ts = np.arange(2.0, 8.0, 1e-3)  # closes at 2.0 s, held 6 s
+    lim = np.array([a._grasp_limits(t, {name: True})[0] for t in ts])
+    assert np.all(lim[ts - 2.0 <= a.GRASP_GENTLE] == f_g)
+    assert np.all(lim[ts - 2.0 >= a.GRASP_GENTLE + a.GRASP_GENTLE_RAMP] == 20.0)
+    assert np.max(np.diff(lim)) <= (20.0 - f_g) * 1e-3 / a.GRASP_GENTLE_RAMP * (1 + 1e-9)  # [N per tick]
+    assert a._grasp_limits(8.0, {name: False}) is None
+
+
 @pytest.mark.slow
 def test_a_teleoperated_valve_grasp_is_gentle(valve):
     """valve_turn teleop nominal, plain seed 5: the person closes on the handle at t ≈ 1.9 s and

@@ -416,6 +416,7 @@ class Assistant:
 
     GRASP_GENTLE = 0.5  # [s] T_g: a fresh grasp's hand force limit is the robot's grasp_force_limit this long...
     GRASP_GENTLE_RAMP = 0.5  # [s] T_r: ...then rises linearly to hand_force_limit over this (_grasp_limits)
+    TELEOP_HOLD_LIMIT = 0.5  # f_h / f_lim: a teleoperated hand's limit on what it holds rises to f_h only (_grasp_limits)
 
     def _grasp_limits(self, t: float, closed: Mapping[str, bool]) -> np.ndarray | None:
         """Per hand, the force limit f_lim,i [N] of :meth:`_limit_push` at time ``t`` [s]; ``closed``:
@@ -431,12 +432,26 @@ class Assistant:
         valve cannot move (session 8's final, valve teleop dropout seed 921930182244289749: 34 N,
         29 N of it axial, 5 N tangential); the model's own grasps put 7–17 N on the handle, also
         mostly axial. The turn needs ~6 N along the rim; :meth:`_limit_push` removes only the part of
-        the command along the force, so the tangential push that turns the valve is kept."""
+        the command along the force, so the tangential push that turns the valve is kept.
+
+        In teleoperation the limit rises only to f_h = max(f_g, ``TELEOP_HOLD_LIMIT`` · f_lim) (20 N
+        on talos_upper and talos) and stays there for the rest of the hold. The person's spring keeps
+        pulling a held handle along the directions it cannot move (the valve's axis: 25–36 N all
+        through the turn in session 9's final) and that pull is what lost teleop turns: it drives the
+        arm into its joint stops (torso_2 at its lower stop 63–83 % of the hold, the right wrist at
+        its own) and, through the arm's coupled inertia, pushes the handle *back* along the rim
+        (−6 … −14° one second after the grasp in 4 of session 9's 5 failed valve teleop trials, e.g.
+        dropout seed 7845857183768146937: −5.9°, then stuck, 28.5°). f_h = 14 N all through the hold
+        (tried) slowed the turns by ~1.1 s (median of 8 plain-seed pairs): the turn's own push meets
+        the valve's friction above ½ f_g = 7 N; ½ f_h = 10 N leaves it alone. Shared and autonomous
+        hands (the model's own turns) rise back to f_lim."""
         f_g = self.robot.grasp_force_limit
         if not math.isfinite(f_g):
             return None
         f_lim = self.robot.hand_force_limit
         limits = np.full(len(self.hands), f_lim)
+        teleop = self.mode == "teleop"
+        f_rise = max(f_g, self.TELEOP_HOLD_LIMIT * f_lim) if teleop else f_lim  # f_h in teleop
         fresh = False
         for i, h in enumerate(self.hands):
             if not closed.get(h.name, False):
@@ -449,7 +464,9 @@ class Assistant:
                 limits[i] = f_g
             elif age < self.GRASP_GENTLE + self.GRASP_GENTLE_RAMP:
                 w = (age - self.GRASP_GENTLE) / self.GRASP_GENTLE_RAMP
-                limits[i] = f_g + w * (f_lim - f_g)
+                limits[i] = f_g + w * (f_rise - f_g)
+            elif teleop:
+                limits[i] = f_rise  # held on in teleop: f_h for the rest of the hold
             else:
                 continue
             fresh = True
