@@ -159,6 +159,19 @@ class Phase:
         self.phase, _ = self.nearest(x, lo, hi)
         return self.phase
 
+    #: the fields :meth:`advance` moves, in the order of :meth:`state` (a planner worker advances a
+    #: copy of the phase and hands them back with its plan: :class:`~teleassist.assistant.worker.PlanResult`)
+    STATE = ("phase", "rate", "progress_sigma", "lag", "across", "t_last")
+
+    def state(self) -> tuple:
+        """(φ, rate, progress_sigma [σ], lag [s], across [m], t_last [s]): see :data:`STATE`."""
+        return tuple(getattr(self, name) for name in self.STATE)
+
+    def restore(self, state: tuple) -> None:
+        """Set the fields of :data:`STATE` from a :meth:`state` tuple."""
+        for name, value in zip(self.STATE, state, strict=True):
+            setattr(self, name, value)
+
     def advance(self, t: float, x: np.ndarray, limit: float = 1.0) -> float:
         """Move φ forward by the time elapsed since the last call, slowed when the hands' positions
         ``x`` [m] are far (in σ) from where the demonstrations were at φ: full speed below

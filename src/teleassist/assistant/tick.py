@@ -934,7 +934,7 @@ class Assistant:
             # the worker's phase advance, unless the phase was moved meanwhile (relocalise, an
             # option switch, a reset): then it is dropped (the next advance covers the time)
             if self._advance_from == (ph.phase, ph.t_last, self._option):
-                ph.phase, ph.rate, ph.progress_sigma, ph.lag, ph.across, ph.t_last = result.phase_state
+                ph.restore(result.phase_state)
         self._install_plan(result.plan)
         if result.nominal is not None:
             self._nominal = result.nominal

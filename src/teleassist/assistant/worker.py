@@ -88,8 +88,7 @@ class PlanResult:
     plan: Plan
     nominal: tuple[np.ndarray, np.ndarray, np.ndarray] | None
     compute_time: float
-    # a job with ``advance``: the phase after it, (φ, rate, progress_sigma [σ], lag [s], across [m],
-    # t_last [s]) (Phase's fields of those names); ``None`` otherwise
+    # a job with ``advance``: the phase after it, ``Phase.state()`` (Phase.restore sets it); ``None`` otherwise
     phase_state: tuple | None = None
 
 
@@ -103,8 +102,8 @@ def _advance(phases: dict, planner: Planner, job: PlanJob) -> tuple:
     if ph.frames is not job.frames:
         ph.set_frames(job.frames)
     ph.phase, ph.rate, ph.t_last = job.phase, job.rate, job.t_last
-    rate = ph.advance(job.t, job.zeta[: planner.D], job.limit)
-    return (ph.phase, rate, ph.progress_sigma, ph.lag, ph.across, ph.t_last)
+    ph.advance(job.t, job.zeta[: planner.D], job.limit)
+    return ph.state()
 
 
 def run_job(planner: Planner, job: PlanJob, phases: dict | None = None) -> PlanResult:
@@ -376,7 +375,7 @@ class ProcessPlanning:
                 n = math.prod(shape)
                 arrays.append(self._shared[offset : offset + n].reshape(shape).copy())
                 offset += n
-            return PlanResult(Plan(t0, *arrays), nominal, compute_time, phase_state)
+            return PlanResult(Plan(t0, **dict(zip(_PLAN_ARRAYS, arrays, strict=True))), nominal, compute_time, phase_state)
         return msg
 
     def close(self) -> None:
