@@ -138,18 +138,27 @@ def test_a_fresh_grasp_has_the_lower_limit_then_rises_back_without_a_step(limite
     a._closed_at[:] = np.nan
 
 
-def test_a_teleoperated_hold_keeps_the_fresh_grasps_limit_for_the_whole_hold(talos, valve_model):
-    """Teleop: the person's pull on a held handle along its constrained directions is limited all
-    through the hold: f_g for GRASP_GENTLE, then up to f_h = ½ f_lim = 20 N without a step, and
-    there until the hand opens (session 9's code rose back to 40 N after 1 s); open, the robot's."""
-    a = Assistant(valve_model, dataclasses.replace(talos, hand_force_limit=40.0), mode="teleop", warm_up=False)
-    name, f_g = a.hands[0].name, a.robot.grasp_force_limit
-    ts = np.arange(2.0, 8.0, 1e-3)  # closes at 2.0 s, held 6 s
-    lim = np.array([a._grasp_limits(t, {name: True})[0] for t in ts])
-    assert np.all(lim[ts - 2.0 <= a.GRASP_GENTLE] == f_g)
-    assert np.all(lim[ts - 2.0 >= a.GRASP_GENTLE + a.GRASP_GENTLE_RAMP] == 20.0)
-    assert np.max(np.diff(lim)) <= (20.0 - f_g) * 1e-3 / a.GRASP_GENTLE_RAMP * (1 + 1e-9)  # [N per tick]
-    assert a._grasp_limits(8.0, {name: False}) is None
+def test_a_teleoperated_hand_holding_the_valve_loses_its_command_along_the_axis(valve, talos, valve_model):
+    """Teleop: the held handle's constrained direction n̂ is the plane normal of the demonstrations'
+    grip positions (the valve's axis, the valve frame's z, within 5°); once the hand holds, the
+    command's part along n̂ is removed over HELD_AXIS_RAMP without a step (≤ |n̂·u| Δt/ramp per
+    tick), the rest kept; it comes back the same way once the hand opens."""
+    scene = valve.sample_scene(np.random.default_rng(3))
+    a = Assistant(valve_model, talos, mode="teleop", warm_up=False)
+    a.set_frames(scene.frames)
+    means = a._phase.components_in_world()[0]
+    n = a._held_axes(means)[0]
+    axis = scene.frames["valve"].rotation[:, 2]
+    assert np.degrees(np.arccos(min(1.0, abs(float(n @ axis))))) <= 5.0
+    u = np.array([1.0, -2.0, 0.5])
+    ticks = int(round(a.HELD_AXIS_RAMP / a.control_dt))
+    outs = np.array([a._limit_axial(u, [k < 2 * ticks], means) for k in range(4 * ticks)])
+    along = outs @ n
+    assert abs(along[2 * ticks - 1]) <= 1e-9  # held for 2 ramps: none of it along n̂
+    kept = outs[2 * ticks - 1] - along[2 * ticks - 1] * n
+    assert np.allclose(kept, u - float(u @ n) * n, atol=1e-12)  # the rest untouched
+    assert np.max(np.abs(np.diff(outs, axis=0))) <= abs(float(u @ n)) * a.control_dt / a.HELD_AXIS_RAMP * (1 + 1e-9) + 1e-12
+    assert np.allclose(outs[-1], u, atol=1e-12)  # open again: the whole command
 
 
 @pytest.mark.slow

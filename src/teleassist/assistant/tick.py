@@ -317,6 +317,10 @@ class Assistant:
         self._switch_fade_until = 0  # tick until which the cross-fades of an option switch last
         self._P_op: np.ndarray | None = None  # low-passed operator precision Σ_op⁻¹
         self._last_grasp: dict[str, bool] = {}
+        self._held_hold: np.ndarray | None = None  # teleop, no input: where the hands holding an object are held [m] (step)
+        self._axial_scale = np.zeros(len(self.hands))  # teleop: per hand, the fraction r of its command along n̂ removed (_limit_axial)
+        self._axes_key: np.ndarray | None = None  # the world means (K, D) _held_axes was computed from
+        self._axes: np.ndarray | None = None  # (H, 3) n̂ per hand (nan: none)
         self._grasp_retry_at: dict[str, float] = {}  # [s] teleop: the next close attempt of a hand
         self._brake_from: dict[str, tuple] = {}  # teleop: hand -> (t [s], x [m], gave up) of its pending close
         self._braking: set[str] = set()  # teleop: the hands _grasp_brake holds this tick
@@ -419,7 +423,6 @@ class Assistant:
 
     GRASP_GENTLE = 0.5  # [s] T_g: a fresh grasp's hand force limit is the robot's grasp_force_limit this long...
     GRASP_GENTLE_RAMP = 0.5  # [s] T_r: ...then rises linearly to hand_force_limit over this (_grasp_limits)
-    TELEOP_HOLD_LIMIT = 0.5  # f_h / f_lim: a teleoperated hand's limit on what it holds rises to f_h only (_grasp_limits)
 
     def _grasp_limits(self, t: float, closed: Mapping[str, bool]) -> np.ndarray | None:
         """Per hand, the force limit f_lim,i [N] of :meth:`_limit_push` at time ``t`` [s]; ``closed``:
@@ -437,24 +440,16 @@ class Assistant:
         mostly axial. The turn needs ~6 N along the rim; :meth:`_limit_push` removes only the part of
         the command along the force, so the tangential push that turns the valve is kept.
 
-        In teleoperation the limit rises only to f_h = max(f_g, ``TELEOP_HOLD_LIMIT`` · f_lim) (20 N
-        on talos_upper and talos) and stays there for the rest of the hold. The person's spring keeps
-        pulling a held handle along the directions it cannot move (the valve's axis: 25–36 N all
-        through the turn in session 9's final) and that pull is what lost teleop turns: it drives the
-        arm into its joint stops (torso_2 at its lower stop 63–83 % of the hold, the right wrist at
-        its own) and, through the arm's coupled inertia, pushes the handle *back* along the rim
-        (−6 … −14° one second after the grasp in 4 of session 9's 5 failed valve teleop trials, e.g.
-        dropout seed 7845857183768146937: −5.9°, then stuck, 28.5°). f_h = 14 N all through the hold
-        (tried) slowed the turns by ~1.1 s (median of 8 plain-seed pairs): the turn's own push meets
-        the valve's friction above ½ f_g = 7 N; ½ f_h = 10 N leaves it alone. Shared and autonomous
-        hands (the model's own turns) rise back to f_lim."""
+        In teleoperation, the person's pull on a held handle along the direction it cannot move
+        is removed from the command itself (:meth:`_limit_axial`); session 10's limit of the whole
+        teleoperated hold to 20 N (TELEOP_HOLD_LIMIT) also cut the turn's own push and lost turns
+        (session 10's final, valve teleop dropout 20/20 on session 9's code → 18/20), so it is gone:
+        every hand rises back to f_lim."""
         f_g = self.robot.grasp_force_limit
         if not math.isfinite(f_g):
             return None
         f_lim = self.robot.hand_force_limit
         limits = np.full(len(self.hands), f_lim)
-        teleop = self.mode == "teleop"
-        f_rise = max(f_g, self.TELEOP_HOLD_LIMIT * f_lim) if teleop else f_lim  # f_h in teleop
         fresh = False
         for i, h in enumerate(self.hands):
             if not closed.get(h.name, False):
@@ -467,9 +462,7 @@ class Assistant:
                 limits[i] = f_g
             elif age < self.GRASP_GENTLE + self.GRASP_GENTLE_RAMP:
                 w = (age - self.GRASP_GENTLE) / self.GRASP_GENTLE_RAMP
-                limits[i] = f_g + w * (f_rise - f_g)
-            elif teleop:
-                limits[i] = f_rise  # held on in teleop: f_h for the rest of the hold
+                limits[i] = f_g + w * (f_lim - f_g)
             else:
                 continue
             fresh = True
@@ -544,6 +537,56 @@ class Assistant:
             if n > f_lim:
                 u_h += 0.2 * (n - f_lim) / self.m_eff * f_hat
         return u
+
+    HELD_AXIS_RAMP = 0.1  # [s] the fraction r of a held hand's command along n̂ that is removed changes from 0 to 1 in this (_limit_axial)
+    HELD_AXIS_PLANAR = 0.05  # λ_3 / λ_2 below which the demonstrations' held positions are taken to lie in a plane (_held_axes)
+
+    def _held_axes(self, means: np.ndarray) -> np.ndarray:
+        """Per hand, the direction n̂ (H, 3) [unit, world] along which what it holds does not move
+        in the demonstrations (nan rows: none): the normal of the plane of the positions of the
+        components in which the hand grips (``model.grip`` > ½; ``means`` (K, D) [m], the current
+        frames'), when they lie in a plane: the least eigenvalue λ_3 of their covariance below
+        ``HELD_AXIS_PLANAR`` λ_2 and λ_2 ≥ (5 mm)². A valve's handle moves on its rim: n̂ is the
+        valve's axis. A lift (the held positions on a line) has no such normal."""
+        if self._axes is not None and self._axes_key.shape == means.shape and np.array_equal(self._axes_key, means):
+            return self._axes
+        axes = np.full((self.H, 3), np.nan)
+        grip = np.asarray(self.model.grip) > 0.5
+        for i in range(self.H):
+            P = means[grip, 3 * i : 3 * i + 3]
+            if P.shape[0] < 3:
+                continue
+            w, V = np.linalg.eigh(np.cov(P.T))
+            if w[1] >= 2.5e-5 and w[0] <= self.HELD_AXIS_PLANAR * w[1]:
+                axes[i] = V[:, 0]
+        self._axes, self._axes_key = axes, np.array(means)
+        return axes
+
+    def _limit_axial(self, u: np.ndarray, held: Sequence[bool], means: np.ndarray) -> np.ndarray:
+        """Teleoperation: the command ``u`` (D,) [m/s²] without the fraction r of each held hand's
+        part along n̂ (:meth:`_held_axes`), u_h ← u_h − r (n̂·u_h) n̂; r rises to 1 over
+        ``HELD_AXIS_RAMP`` [s] once the hand holds (``held`` (H,)) and falls back to 0 as fast once
+        it lets go (no step in the command). Why: the person's target leaves a grasped valve's
+        handle 1.6–4.4 cm along the valve's axis, where it cannot move, and the teleoperation spring
+        pulls it there with 25–36 N (80–90 % of the handle's force), through the arm's coupled
+        inertia drags it back along the rim and drives the arm into its joint stops (session 9's
+        final: 4 of 5 failed valve teleop trials at −6 … −14° one second after the grasp). The push
+        along the rim that turns the valve is untouched (a limit on the whole push along the
+        measured force, session 10's 20 N hold, also cut the turn's push: slower, stuck turns)."""
+        axes = self._held_axes(means)
+        step = self.control_dt / self.HELD_AXIS_RAMP
+        r = self._axial_scale
+        out = None
+        for i in range(self.H):
+            n = axes[i]
+            goal = 1.0 if (held[i] and n[0] == n[0]) else 0.0
+            r[i] = min(r[i] + step, goal) if goal > r[i] else max(r[i] - step, goal)
+            if r[i] > 0.0 and n[0] == n[0]:
+                if out is None:
+                    out = np.array(u, dtype=float)
+                u_h = out[3 * i : 3 * i + 3]
+                u_h -= r[i] * float(n @ u_h) * n
+        return u if out is None else out
 
     def _effective_mass(self) -> float:
         """Mean translational operational-space inertia of the hands at the default posture [kg]."""
@@ -1123,8 +1166,20 @@ class Assistant:
                 self._option_waited += self.control_dt
 
         if self.mode == "teleop" and u_op is None:
-            # link down or clutch released in pure teleoperation: hold the last commanded pose
+            # link down or clutch released in pure teleoperation: hold the last commanded pose,
+            # except a hand that holds an object: it is held where it was when the input ended.
+            # The last commanded pose of a hand on a valve's handle is where the handle cannot go
+            # (the person's target 1.6–4.4 cm along the valve's axis): held there, the spring kept
+            # pulling the handle with ~27 N for a whole 2 s dropout (session 9's final, valve
+            # teleop dropout seed 7845857183768146937: the valve slid back to −5.9°, then stuck)
             hold = x if self.last_op_position is None else self.last_op_position
+            if self._last_grasp and any(self._last_grasp.get(h.name, False) for h in self.hands):
+                if self._held_hold is None:
+                    self._held_hold = np.array(hold, dtype=float)
+                    for i, h in enumerate(self.hands):
+                        if self._last_grasp.get(h.name, False):
+                            self._held_hold[3 * i : 3 * i + 3] = x[3 * i : 3 * i + 3]
+                hold = self._held_hold
             u_op_hold = operator_acceleration(hold, np.zeros(self.D), x, xd, self.K_op, self.D_op)
             fusion = self.arbiter.command(u_op_hold, Sigma_u, None, None)
             u = u_op_hold
@@ -1132,6 +1187,7 @@ class Assistant:
             authority = 0.0
             u = self._bumpless(u, False, on_start=True)
         else:
+            self._held_hold = None
             if yield_on:
                 # evidence of a persistent disagreement widens the model's covariance along it
                 z2 = None
@@ -1153,6 +1209,8 @@ class Assistant:
                 u = self._bumpless(u, u_op is not None)
             elif self.mode == "teleop":
                 u = self._grasp_brake(t, u, x, xd, op_grasp, holding)
+                held = [bool(holding.get(h.name, False) if holding is not None else self._last_grasp.get(h.name, False)) for h in self.hands]
+                u = self._limit_axial(u, held, means)
                 u = self._bumpless(u, True, on_start=True)  # between the hold and the operator's command
 
         # gripper: the model's phase in autonomous mode; the operator's flags where it gives them
