@@ -187,6 +187,20 @@ def test_bad_hand_targets_are_rejected(kwargs, words):
         HandTarget(**kwargs)
 
 
+def test_the_ticks_oriented_target_is_the_constructors_and_checked_the_same_way():
+    a, R = np.array([0.3, -2.0, 9.0]), pin.exp3(np.array([0.1, 0.2, -0.3]))
+    fast = HandTarget.oriented(a, R, 40.0, 12.5)
+    full = HandTarget(acceleration=a, rotation=R, angular_stiffness=40.0, angular_damping=12.5)
+    assert set(vars(fast)) == set(vars(full))
+    for name, value in vars(full).items():  # every field exactly equal (values and types)
+        assert type(vars(fast)[name]) is type(value), name
+        assert np.array_equal(vars(fast)[name], value) if isinstance(value, np.ndarray) else vars(fast)[name] == value, name
+    for bad, words in (((np.array([np.nan, 0, 0]), R, 1.0, 1.0), "non-finite"), ((a, np.ones((3, 3)), 1.0, 1.0), "rotation"),
+                       ((a, R, -1.0, 1.0), "positive semi-definite"), ((a[:2], R, 1.0, 1.0), "shape")):
+        with pytest.raises(InputError, match=words):
+            HandTarget.oriented(*bad)
+
+
 def test_bad_state_and_unknown_hands_are_rejected(robots):
     robot = robots["talos_upper"]
     qp = QPInverseDynamics(robot)

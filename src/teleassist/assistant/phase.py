@@ -38,7 +38,15 @@ import numpy as np
 from ..frames import Frame
 from .model import TaskModel
 
+try:  # the kernel np.einsum calls (optimize=False), without its Python wrapper (~1 µs a call)
+    from numpy._core._multiarray_umath import c_einsum as _c_einsum
+except ImportError:  # another numpy layout: the public function, the same numbers
+    _c_einsum = np.einsum
+
 __all__ = ["Phase"]
+
+_max, _min, _add = np.maximum.reduce, np.minimum.reduce, np.add.reduce  # = ndarray.max/min/sum of a vector
+_LOG_TENTH = math.log(0.1)
 
 
 class Phase:
@@ -102,25 +110,27 @@ class Phase:
         the model's prediction for the current frames (the product over frames)."""
         phase = self.phase if phase is None else phase
         means, precisions = self.components_in_world()
+        # (the 1 kHz tick's: numpy's reductions and einsum's kernel without their Python wrappers,
+        # the same numbers as lw.max(), np.flatnonzero, np.einsum)
         lw = self.model._log_weights(np.array([phase]))[:, 0]
-        active = np.flatnonzero(lw >= lw.max() + math.log(0.1))
+        active = (lw >= _max(lw) + _LOG_TENTH).nonzero()[0]
         diff = x[None, :] - means[active]
-        m2 = np.einsum("ki,kij,kj->k", diff, precisions[active], diff)
+        m2 = _c_einsum("ki,kij,kj->k", diff, precisions[active], diff)
         return active, lw[active], np.maximum(m2, 0.0)
 
     def distance(self, act) -> float:
         """RMS Mahalanobis distance per dimension [σ], ``sqrt(m² / D)``, the smallest over the
         active components ``act`` (from :meth:`active`): about 1 for a point drawn from the
         demonstrations, whatever D."""
-        return float(np.sqrt(act[2].min() / self.D))
+        return float(np.sqrt(_min(act[2]) / self.D))
 
     def grip(self, act) -> float:
         """Expected gripper state [0, 1] over the active components ``act``, each weighed by its
         time weight times the likelihood of the hands' positions."""
         active, lw, m2 = act
         logit = lw - 0.5 * m2
-        w = np.exp(logit - logit.max())
-        return float(w @ self.model.grip[active] / w.sum())
+        w = np.exp(logit - _max(logit))
+        return float(w @ self.model.grip[active] / _add(w))
 
     def path(self, phases: np.ndarray) -> np.ndarray:
         """The nominal path ``μ(φ') = Σ_k h_k(φ') μ_k`` [m] (P, D) at ``phases`` (P,): the

@@ -1238,11 +1238,8 @@ class Assistant:
             goal = self.model.held_orientation_gain if grasp.get(h.name, False) else 1.0
             self._orientation_scale[i] += min(1.0, self.control_dt / 0.2) * (goal - self._orientation_scale[i])
             g = float(self._orientation_scale[i])
-            targets[h.name] = HandTarget(
-                acceleration=u[3 * i : 3 * i + 3],
-                rotation=self.rotation_target[i],
-                angular_stiffness=g * self.orientation_gains[0],
-                angular_damping=g * self.orientation_gains[1],
+            targets[h.name] = HandTarget.oriented(
+                u[3 * i : 3 * i + 3], self.rotation_target[i], g * self.orientation_gains[0], g * self.orientation_gains[1]
             )
         if self._floating:
             result = self.qp.step(q, v, targets)

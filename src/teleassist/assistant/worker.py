@@ -33,6 +33,7 @@ from __future__ import annotations
 import math
 import multiprocessing as mp
 import os
+import select
 import threading
 import time
 from dataclasses import dataclass
@@ -313,6 +314,11 @@ class ProcessPlanning:
         self.process = ctx.Process(target=_process_main, args=(child, blas_threads, self._buffer), name="teleassist-planner", daemon=True)
         self.process.start()
         child.close()
+        # whether the child's notice (or its end: a dead child closes the pipe, POLLHUP) is there:
+        # one poll(2) on the pipe's fd, ~0.3 µs, instead of Connection.poll's selector (~3 µs quiet;
+        # it is asked at every tick while the child plans)
+        self._ready = select.poll()
+        self._ready.register(self._conn.fileno(), select.POLLIN | select.POLLHUP | select.POLLERR)
         self._busy = False
         self.error: str | None = None
         self._sent_frames: list | None = None  # the frames the child has (submit)
@@ -356,9 +362,9 @@ class ProcessPlanning:
         if not self._busy or self.error is not None:
             return None
         try:
-            # a child that died closes its end of the pipe: poll is then true and recv raises
-            # EOFError (no waitpid(2) here every tick while it plans: `alive` asks the process)
-            if not self._conn.poll(0):
+            # a child that died closes its end of the pipe: poll then reports POLLHUP and recv
+            # raises EOFError (no waitpid(2) here every tick while it plans: `alive` asks the process)
+            if not self._ready.poll(0):
                 return None
             msg = self._conn.recv()
         except (OSError, EOFError) as exc:

@@ -31,6 +31,43 @@ import numpy as np
 
 from ..errors import InputError
 
+try:  # the LAPACK gufuncs numpy.linalg's eigh / cholesky / inv call, without their Python wrappers
+    from numpy.linalg import _umath_linalg as _ul
+except ImportError:  # another numpy layout: the public functions
+    _ul = None
+
+
+def _eigh(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.linalg.eigh(M)`` of a real symmetric (n, n) matrix: the same numbers (the same LAPACK
+    call), ~3 µs instead of ~8 µs for n = 6 (these run on the 1 kHz tick's stiffness changes). A
+    failure (no convergence, NaN in M) goes to numpy's own function, which raises its error."""
+    if _ul is not None and M.dtype == np.float64:
+        with np.errstate(invalid="ignore"):
+            w, V = _ul.eigh_lo(M)
+        if np.isfinite(w).all():
+            return w, V
+    return np.linalg.eigh(M)
+
+
+def _cholesky(M: np.ndarray) -> np.ndarray:
+    """``np.linalg.cholesky(M)`` (lower), the same numbers; not positive definite: numpy's error."""
+    if _ul is not None and M.dtype == np.float64:
+        with np.errstate(invalid="ignore"):
+            L = _ul.cholesky_lo(M)
+        if np.isfinite(L).all():
+            return L
+    return np.linalg.cholesky(M)
+
+
+def _inv(M: np.ndarray) -> np.ndarray:
+    """``np.linalg.inv(M)``, the same numbers; singular: numpy's error."""
+    if _ul is not None and M.dtype == np.float64:
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            Mi = _ul.inv(M)
+        if np.isfinite(Mi).all():
+            return Mi
+    return np.linalg.inv(M)
+
 __all__ = [
     "Impedance",
     "PoseImpedance",
@@ -87,7 +124,7 @@ def clamp_stiffness(K_P: np.ndarray, k_min: float, k_max: float) -> tuple[np.nda
     K_P = _check_square(K_P, "K_P")
     _check_range(k_min, k_max)
     sym = 0.5 * (K_P + K_P.T)
-    w, V = np.linalg.eigh(sym)
+    w, V = _eigh(sym)
     wc = np.clip(w, k_min, k_max)
     K = (V * wc) @ V.T
     return 0.5 * (K + K.T), w
@@ -101,7 +138,7 @@ def damping_from_stiffness(K: np.ndarray, ratio: float = 1.0 / np.sqrt(2.0)) -> 
     K = _check_square(K, "stiffness")
     if not ratio > 0:
         raise InputError(f"damping ratio: expected > 0, got {ratio}")
-    w, V = np.linalg.eigh(0.5 * (K + K.T))
+    w, V = _eigh(0.5 * (K + K.T))
     if w[0] < -1e-9 * max(1.0, abs(w[-1])):
         raise InputError(f"stiffness: not positive semidefinite (smallest eigenvalue {w[0]:.3g})")
     D = (V * (2.0 * ratio * np.sqrt(np.clip(w, 0.0, None)))) @ V.T
@@ -162,10 +199,10 @@ def rate_limited_stiffness(K_prev: np.ndarray, K_target: np.ndarray, max_change:
     """
     if not 0.0 < max_change:
         raise InputError(f"max_change: expected > 0, got {max_change}")
-    L = np.linalg.cholesky(0.5 * (K_prev + K_prev.T))
-    Li = np.linalg.inv(L)  # 3H × 3H lower triangular, H ≤ 2
+    L = _cholesky(0.5 * (K_prev + K_prev.T))
+    Li = _inv(L)  # 3H × 3H lower triangular, H ≤ 2
     M = Li @ K_target @ Li.T
-    w, V = np.linalg.eigh(0.5 * (M + M.T))
+    w, V = _eigh(0.5 * (M + M.T))
     lo, hi = 1.0 / (1.0 + max_change), 1.0 + max_change
     if w[0] >= lo and w[-1] <= hi:
         return K_target
