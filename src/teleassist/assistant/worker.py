@@ -33,7 +33,9 @@ from __future__ import annotations
 import math
 import multiprocessing as mp
 import os
+import pickle
 import select
+import struct
 import threading
 import time
 from dataclasses import dataclass
@@ -236,8 +238,25 @@ _PLAN_ARRAYS = ("zeta", "u", "Sigma_u", "K", "Dm", "raw_eig")
 def _job_message(job: PlanJob, frames_changed: bool) -> tuple:
     """A job as the pipe carries it: plain Python floats (pickled in a few µs; a dataclass holding
     an array took ~100 µs in situ), the frames only when they changed (else ``None``)."""
-    return (job.t, job.zeta.tolist(), job.phase, job.rate, job.nominal_phase, job.limit, job.option,
-            list(job.frames) if frames_changed else None, job.advance, job.t_last)
+    f = _float_or_none
+    return (float(job.t), job.zeta.tolist(), float(job.phase), float(job.rate), f(job.nominal_phase), f(job.limit), job.option,
+            list(job.frames) if frames_changed else None, job.advance, f(job.t_last))
+
+
+def _float_or_none(x):
+    # a numpy scalar pickles through its reduce (~2 µs each; 4 of them tripled the job's pickling)
+    return None if x is None else float(x)
+
+
+def _send_framed(fd: int, obj) -> None:
+    """What ``Connection.send(obj)`` writes (a 4-byte big-endian length, then the pickle), with
+    the plain pickler (``pickle.dumps``: ~1 µs for a job against ~5 µs for multiprocessing's
+    ForkingPickler, which a job of floats, lists and frames does not need); the child's
+    ``Connection.recv`` reads it as before."""
+    buf = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+    view = memoryview(struct.pack("!i", len(buf)) + buf)
+    while view:
+        view = view[os.write(fd, view):]
 
 
 def _plan_capacity(planner: Planner) -> int:
@@ -353,7 +372,7 @@ class ProcessPlanning:
         if changed:
             self._sent_frames = list(job.frames)
         try:
-            self._conn.send(_job_message(job, changed))
+            _send_framed(self._conn.fileno(), _job_message(job, changed))
             self._busy = True
         except (OSError, EOFError, ValueError) as exc:
             self.error = f"planner process: {type(exc).__name__}: {exc}"

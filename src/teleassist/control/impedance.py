@@ -25,6 +25,7 @@ Everything here is pure numpy: arrays in, arrays out.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,37 +37,52 @@ try:  # the LAPACK gufuncs numpy.linalg's eigh / cholesky / inv call, without th
 except ImportError:  # another numpy layout: the public functions
     _ul = None
 
+_sum = np.add.reduce
+_F64 = np.dtype(np.float64)
+
 
 def _eigh(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``np.linalg.eigh(M)`` of a real symmetric (n, n) matrix: the same numbers (the same LAPACK
-    call), ~3 µs instead of ~8 µs for n = 6 (these run on the 1 kHz tick's stiffness changes). A
-    failure (no convergence, NaN in M) goes to numpy's own function, which raises its error."""
-    if _ul is not None and M.dtype == np.float64:
-        with np.errstate(invalid="ignore"):
+    """``np.linalg.eigh(M)`` of a real symmetric (n, n) float64 matrix: the same numbers (the same
+    LAPACK call, numpy's gufunc), ~2 µs instead of ~8 µs for n ≤ 6 (these run on the 1 kHz tick's
+    stiffness changes). A failure (no convergence, NaN in M: NaN out) goes to numpy's own function,
+    which raises its error."""
+    if _ul is not None and M.dtype == _F64:
+        try:
             w, V = _ul.eigh_lo(M)
-        if np.isfinite(w).all():
-            return w, V
+        except RuntimeWarning:  # (warnings turned into errors) numpy's error below
+            pass
+        else:
+            if math.isfinite(_sum(w, None)):
+                return w, V
     return np.linalg.eigh(M)
 
 
 def _cholesky(M: np.ndarray) -> np.ndarray:
-    """``np.linalg.cholesky(M)`` (lower), the same numbers; not positive definite: numpy's error."""
-    if _ul is not None and M.dtype == np.float64:
-        with np.errstate(invalid="ignore"):
+    """``np.linalg.cholesky(M)`` (lower), the same numbers; not positive definite (NaN out): numpy's
+    function and its error."""
+    if _ul is not None and M.dtype == _F64:
+        try:
             L = _ul.cholesky_lo(M)
-        if np.isfinite(L).all():
-            return L
+        except RuntimeWarning:  # (warnings turned into errors) numpy's error below
+            pass
+        else:
+            if math.isfinite(_sum(L, None)):
+                return L
     return np.linalg.cholesky(M)
 
 
 def _inv(M: np.ndarray) -> np.ndarray:
-    """``np.linalg.inv(M)``, the same numbers; singular: numpy's error."""
-    if _ul is not None and M.dtype == np.float64:
-        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+    """``np.linalg.inv(M)``, the same numbers; singular: numpy's function and its error."""
+    if _ul is not None and M.dtype == _F64:
+        try:
             Mi = _ul.inv(M)
-        if np.isfinite(Mi).all():
-            return Mi
+        except RuntimeWarning:  # (warnings turned into errors) numpy's error below
+            pass
+        else:
+            if math.isfinite(_sum(Mi, None)):
+                return Mi
     return np.linalg.inv(M)
+
 
 __all__ = [
     "Impedance",

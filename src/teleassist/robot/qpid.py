@@ -81,6 +81,23 @@ _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 _EYE3 = np.eye(3)
 _max, _min = np.maximum.reduce, np.minimum.reduce  # the ufunc reductions, without ndarray.max()'s Python wrapper
 _EYE3.flags.writeable = False
+try:  # the LAPACK gufunc np.linalg.solve calls for a vector right-hand side, without its wrapper
+    from numpy.linalg._umath_linalg import solve1 as _solve1
+except ImportError:
+    _solve1 = None
+
+
+def _solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.linalg.solve(A, b)`` for float64 (n, n) and (n,): the same numbers (the same LAPACK
+    call); a singular A goes to numpy's function and its error."""
+    if _solve1 is not None:
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            x = _solve1(A, b)
+        if math.isfinite(x @ x):
+            return x
+    return np.linalg.solve(A, b)
+
+
 _ONES3 = np.ones(3)  # unit weights (read-only: shared by the targets HandTarget.oriented builds)
 _ONES3.flags.writeable = False
 
@@ -620,7 +637,7 @@ class QPInverseDynamics:
             tau_ext += T.J[i][:3].T @ f
         if not tau_ext.any():
             return
-        a_ext = np.linalg.solve(T.M, tau_ext)
+        a_ext = _solve(T.M, tau_ext)
         lb -= a_ext
         ub -= a_ext
 
