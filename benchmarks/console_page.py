@@ -96,7 +96,7 @@ def main() -> None:
                 (function f() { bench.raf++; requestAnimationFrame(f); })();
                 bench.sent = {};
                 var send0 = window.send;  // the page's own send(): the wall clock at which each message leaves
-                window.send = function (msg) { if (msg.seq !== undefined) { bench.sent[msg.seq] = performance.timeOrigin + performance.now(); } send0(msg); };
+                window.send = function (msg) { if (msg.seq !== undefined) { bench.sent[msg.seq] = Date.now(); } send0(msg); };
             }""")
             page.wait_for_timeout(1000)
             quality = page.evaluate("consoleStats.quality")

@@ -3,8 +3,10 @@
 One page session, in order: the page loads with nothing from the network; a second page only
 watches; garbage is counted and ignored; in teleop, keys move the target and the hand follows; in
 shared mode with the clutch released the assistant turns the valve by itself; the mode switch; a new
-seeded scene, whose predecessor's log is a ``teleassist run`` log. Measured and printed (not
-asserted): key press -> first torque using it, and the page's frame rate while the loop runs.
+seeded scene, whose predecessor's log is a ``teleassist run`` log; nothing is requested from outside
+the console. Measured and printed (not asserted): key press -> first torque using it (16 key
+changes in teleop), and the page's frame rate while the loop runs (FPS_WINDOW of wall time in shared
+mode, counted in the page, before the synthetic drive of the pixel-ratio controller).
 ``TELEASSIST_CONSOLE_SCREENSHOT=<png>`` also saves a screenshot of the page there.
 """
 
@@ -69,18 +71,39 @@ def _wait_sim(page, predicate, sim_timeout: float, wall_timeout: float = 240.0) 
     raise AssertionError(f"not reached within {sim_timeout} s simulated: {r}")
 
 
+FPS_WINDOW = 5.0  # [s] of wall time over which the page's frame rate is counted
+
+
+def _page_rates(page, seconds: float) -> dict:
+    """The page's rates over ``seconds`` [s] of wall time, counted in the page (one read at each
+    end, so the counts and the interval agree): scene renders, states drawn, states received and
+    animation frames per second [1/s], the loop's real-time factor over the window, the pixel
+    ratio at its end and its changes during it."""
+    read = """() => ({ renders: consoleStats.renders, drawn: consoleStats.frames, received: consoleStats.received,
+                       raf: windowRaf, now: performance.now(), t: consoleStats.readout.t, scale: consoleStats.pixelScale,
+                       changes: consoleStats.scaleChanges })"""
+    page.evaluate("() => { if (window.windowRaf === undefined) { window.windowRaf = 0; (function f() { windowRaf++; requestAnimationFrame(f); })(); } }")
+    a = page.evaluate(read)
+    page.wait_for_timeout(1000 * seconds)
+    b = page.evaluate(read)
+    wall = (b["now"] - a["now"]) / 1000
+    rates = {k: (b[k] - a[k]) / wall for k in ("renders", "drawn", "received", "raf")}
+    return {**rates, "wall": wall, "loop": (b["t"] - a["t"]) / wall, "scale": b["scale"], "changes": b["changes"] - a["changes"]}
+
+
 def test_the_console_page_drives_the_robot(console):
     chromium, sync_api, session, server, url = console
     load0 = os.getloadavg()[0]
     with sync_api.sync_playwright() as p:
         browser = p.chromium.launch(executable_path=chromium, headless=True, args=ARGS)
         try:
-            page = browser.new_page(viewport={"width": 1280, "height": 720})
-            requests = []
-            page.on("request", lambda r: requests.append(r.url))
+            context = browser.new_context(viewport={"width": 1280, "height": 720})
+            requests = []  # every request of the context's pages, the watcher's too, for the whole test
+            context.on("request", lambda r: requests.append(r.url))
+            page = context.new_page()
             page.goto(url)
             page.wait_for_function("window.consoleStats && consoleStats.sceneReady && consoleStats.frames > 5", timeout=120000)
-            assert requests and all(u.startswith(url) for u in requests), f"requests outside the console: {requests}"
+            assert url in requests and url + "meshcat.js" in requests, requests
             assert page.evaluate("consoleStats.role") == "control"
             # software rendering (SwiftShader): the low view, lit per vertex (no Phong material left)
             assert page.evaluate("consoleStats.quality") == "low"
@@ -107,22 +130,9 @@ def test_the_console_page_drives_the_robot(console):
             drawn = page.evaluate(burst, 1e9)
             assert [tag for tag, _ in drawn] == [2, 3] and drawn[0][1] < drawn[1][1], drawn
             assert [tag for tag, _ in page.evaluate(burst, 0)] == [3]
-            # the software page's pixel ratio adapts: rendering frames that miss the display's next
-            # frame (33 ms apart) lower it to the floor (180 canvas rows: 0.25 in this 720 px
-            # window) and no further; frames that fit (16.7 ms), 4 windows in a row each step, raise it to 1; the readout says so
-            adapt = """([interval, n]) => { var t = scaleWindow0; renderedFrames = 0; lateFrames = 0; calmWindows = 0;
-                for (var i = 0; i < n; i++) { renderedLast = true; adaptScale(t += interval, interval); } return pixelScale; }"""
-            scale0 = page.evaluate("pixelScale")  # where the page's own frames took it
-            assert page.evaluate("consoleStats.adaptiveScale") and 0.25 <= scale0 <= 1
-            page.evaluate("setPixelScale(0.4)")
-            assert page.evaluate(adapt, [33.3, 16]) == pytest.approx(0.32)  # one 500 ms window: 0.4 x 0.8
-            assert page.evaluate(adapt, [33.3, 300]) == pytest.approx(180 / 720)
-            assert page.evaluate(adapt, [16.7, 3000]) == pytest.approx(1.0)
-            page.wait_for_function("document.getElementById('r-scale').textContent.startsWith('1.00 (adaptive')", timeout=10000)
-            page.evaluate(f"setPixelScale({scale0}); scaleWindow0 = performance.now(); renderedFrames = 0; lateFrames = 0")
-
             # a second page watches: same frames, its control messages are refused
-            watcher = browser.new_page(viewport={"width": 640, "height": 360})
+            watcher = context.new_page()
+            watcher.set_viewport_size({"width": 640, "height": 360})
             watcher.goto(url)
             watcher.wait_for_function("window.consoleStats && consoleStats.role === 'watch' && consoleStats.frames > 2", timeout=60000)
             refused = session.rejected["not_controller"]
@@ -151,11 +161,11 @@ def test_the_console_page_drives_the_robot(console):
             page.keyboard.up("KeyE")
             page.keyboard.up("Space")
             r = _wait_sim(page, lambda r: r["mode"] == "shared" and not r["clutch"], 2.0)
-            t_fps, frames0, renders0 = time.monotonic(), page.evaluate("consoleStats.frames"), page.evaluate("consoleStats.renders")
+            # the page's frame rate while the loop runs: FPS_WINDOW [s] of wall time, nothing else
+            # happening (the synthetic pixel-ratio drive comes last), counted in the page
+            fps = _page_rates(page, FPS_WINDOW)
+            assert fps["renders"] > 0 and fps["loop"] > 0, fps
             r = _wait_sim(page, lambda r: r["valve_deg"] >= r["target_deg"] - 15.0, 20.0)
-            wall = time.monotonic() - t_fps
-            rendered = (page.evaluate("consoleStats.renders") - renders0) / wall
-            states = (page.evaluate("consoleStats.frames") - frames0) / wall
             if os.environ.get("TELEASSIST_CONSOLE_SCREENSHOT"):
                 page.screenshot(path=os.environ["TELEASSIST_CONSOLE_SCREENSHOT"])
             _wait_sim(page, lambda r: not r["grasped"][0], 10.0)  # it lets go at the end
@@ -182,6 +192,20 @@ def test_the_console_page_drives_the_robot(console):
             assert len(lat) >= 4
             page.keyboard.up("Space")
 
+            # the software page's pixel ratio adapts: rendering frames that miss the display's next
+            # frame (33 ms apart) lower it to the floor (180 canvas rows: 0.25 in this 720 px
+            # window) and no further; frames that fit (16.7 ms), 4 windows in a row each step, raise it to 1; the readout says so
+            adapt = """([interval, n]) => { var t = scaleWindow0; renderedFrames = 0; lateFrames = 0; calmWindows = 0;
+                for (var i = 0; i < n; i++) { renderedLast = true; adaptScale(t += interval, interval); } return pixelScale; }"""
+            scale0 = page.evaluate("pixelScale")  # where the page's own frames took it
+            assert page.evaluate("consoleStats.adaptiveScale") and 0.25 <= scale0 <= 1
+            page.evaluate("setPixelScale(0.4)")
+            assert page.evaluate(adapt, [33.3, 16]) == pytest.approx(0.32)  # one 500 ms window: 0.4 x 0.8
+            assert page.evaluate(adapt, [33.3, 300]) == pytest.approx(180 / 720)
+            assert page.evaluate(adapt, [16.7, 3000]) == pytest.approx(1.0)
+            page.wait_for_function("document.getElementById('r-scale').textContent.startsWith('1.00 (adaptive')", timeout=10000)
+            page.evaluate(f"setPixelScale({scale0}); scaleWindow0 = performance.now(); renderedFrames = 0; lateFrames = 0; calmWindows = 0")
+
             # the mode switch
             page.keyboard.press("Digit3")
             _wait_sim(page, lambda r: r["mode"] == "autonomous", 2.0)
@@ -192,14 +216,19 @@ def test_the_console_page_drives_the_robot(console):
             page.wait_for_function(f"consoleStats.scene > {scene} && consoleStats.readout.seed === 1", timeout=180000)
             assert _readout(page)["trial"] == 2 and _readout(page)["mode"] == "autonomous"
             assert session.trials[0]["end"] == "reset" and session.trials[0]["seed"] == 0
+            # nothing came from the network: every request went to the console (data: and blob: URLs
+            # are the page's own memory)
+            outside = [u for u in requests if not u.startswith(url) and not u.startswith(("data:", "blob:"))]
+            assert not outside, f"requests outside the console {url}: {outside} (all: {requests})"
         finally:
             browser.close()
 
     print(
         f"\nconsole: key press -> first torque using it: median {np.median(lat):.1f} ms (n = {len(lat)}, max {np.max(lat):.1f}; "
         f"of which message arrival -> torque {np.median(server_lat):.1f} ms); "
-        f"page: {rendered:.1f} frames rendered/s, {states:.1f} states/s while the loop ran "
-        f"({r['rt_factor']:.2f}x real time); load average {load0:.2f} -> {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores"
+        f"page, {fps['wall']:.1f} s while the loop ran: {fps['renders']:.1f} scene renders/s ({fps['drawn']:.1f} states drawn/s of "
+        f"{fps['received']:.1f} received/s; {fps['raf']:.1f} animation frames/s; pixel ratio {fps['scale']:.2f}, {fps['changes']} changes), "
+        f"loop {fps['loop']:.2f}x real time; load average {load0:.2f} -> {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores"
     )
     summary = session.trials[0]
     assert summary["end"] == "reset" and summary["seed"] == 0
