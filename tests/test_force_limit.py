@@ -173,3 +173,24 @@ def test_a_teleoperated_valve_grasp_is_gentle(valve):
     assert np.isfinite(m["grasp_force"]), m  # the grasp was made
     assert m["grasp_force"] <= 18.0, m
     assert m["max_torque_step"] <= 5.0, m
+
+
+@pytest.mark.slow
+def test_a_teleoperated_hold_through_a_dropout_does_not_pull_the_handle_along_its_axis(valve):
+    """valve_turn teleop dropout seed 2561564972324415082 (session 9's final, failed there at −10.9°):
+    the person grasps at ~2.1 s, the link is down 3.0–5.0 s with the handle held. The hold's spring
+    towards the last commanded pose loses its part along the valve's axis: peak handle force while the
+    link is down ≤ 10 N (measured 5.5 N; main before: 15.2 N under the 20 N hold limit), the valve
+    not dragged back past −4° (measured −2.3°; before −5.6°); the grasp ≤ 18 N (8.0 N)."""
+    from teleassist.scenarios.runner import run_trial
+
+    trial = run_trial(valve, "teleop", 2561564972324415082, condition="dropout", duration=5.2)
+    log, m = trial.log, trial.metrics
+    t = np.asarray(log["t"])
+    held = np.asarray(log["grasped"]).reshape(len(t), -1).any(axis=1)
+    down = held & ~np.asarray(log["link_up"], bool)
+    assert down.sum() >= 1500, down.sum()  # the dropout came while the handle was held
+    f = np.nan_to_num(np.linalg.norm(np.asarray(log["constraint_force"], float), axis=-1)).reshape(len(t), -1).max(axis=1)
+    assert f[down].max() <= 10.0, f[down].max()
+    assert np.degrees(np.asarray(log["valve_angle"], float)).min() >= -4.0
+    assert m["grasp_force"] <= 18.0, m
