@@ -33,6 +33,9 @@ from __future__ import annotations
 import math
 import multiprocessing as mp
 import os
+import pickle
+import select
+import struct
 import threading
 import time
 from dataclasses import dataclass
@@ -235,8 +238,25 @@ _PLAN_ARRAYS = ("zeta", "u", "Sigma_u", "K", "Dm", "raw_eig")
 def _job_message(job: PlanJob, frames_changed: bool) -> tuple:
     """A job as the pipe carries it: plain Python floats (pickled in a few µs; a dataclass holding
     an array took ~100 µs in situ), the frames only when they changed (else ``None``)."""
-    return (job.t, job.zeta.tolist(), job.phase, job.rate, job.nominal_phase, job.limit, job.option,
-            list(job.frames) if frames_changed else None, job.advance, job.t_last)
+    f = _float_or_none
+    return (float(job.t), job.zeta.tolist(), float(job.phase), float(job.rate), f(job.nominal_phase), f(job.limit), job.option,
+            list(job.frames) if frames_changed else None, job.advance, f(job.t_last))
+
+
+def _float_or_none(x):
+    # a numpy scalar pickles through its reduce (~2 µs each; 4 of them tripled the job's pickling)
+    return None if x is None else float(x)
+
+
+def _send_framed(fd: int, obj) -> None:
+    """What ``Connection.send(obj)`` writes (a 4-byte big-endian length, then the pickle), with
+    the plain pickler (``pickle.dumps``: ~1 µs for a job against ~5 µs for multiprocessing's
+    ForkingPickler, which a job of floats, lists and frames does not need); the child's
+    ``Connection.recv`` reads it as before."""
+    buf = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+    view = memoryview(struct.pack("!i", len(buf)) + buf)
+    while view:
+        view = view[os.write(fd, view):]
 
 
 def _plan_capacity(planner: Planner) -> int:
@@ -313,6 +333,11 @@ class ProcessPlanning:
         self.process = ctx.Process(target=_process_main, args=(child, blas_threads, self._buffer), name="teleassist-planner", daemon=True)
         self.process.start()
         child.close()
+        # whether the child's notice (or its end: a dead child closes the pipe, POLLHUP) is there:
+        # one poll(2) on the pipe's fd, ~0.3 µs, instead of Connection.poll's selector (~3 µs quiet;
+        # it is asked at every tick while the child plans)
+        self._ready = select.poll()
+        self._ready.register(self._conn.fileno(), select.POLLIN | select.POLLHUP | select.POLLERR)
         self._busy = False
         self.error: str | None = None
         self._sent_frames: list | None = None  # the frames the child has (submit)
@@ -347,7 +372,7 @@ class ProcessPlanning:
         if changed:
             self._sent_frames = list(job.frames)
         try:
-            self._conn.send(_job_message(job, changed))
+            _send_framed(self._conn.fileno(), _job_message(job, changed))
             self._busy = True
         except (OSError, EOFError, ValueError) as exc:
             self.error = f"planner process: {type(exc).__name__}: {exc}"
@@ -356,9 +381,9 @@ class ProcessPlanning:
         if not self._busy or self.error is not None:
             return None
         try:
-            # a child that died closes its end of the pipe: poll is then true and recv raises
-            # EOFError (no waitpid(2) here every tick while it plans: `alive` asks the process)
-            if not self._conn.poll(0):
+            # a child that died closes its end of the pipe: poll then reports POLLHUP and recv
+            # raises EOFError (no waitpid(2) here every tick while it plans: `alive` asks the process)
+            if not self._ready.poll(0):
                 return None
             msg = self._conn.recv()
         except (OSError, EOFError) as exc:
