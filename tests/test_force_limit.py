@@ -178,10 +178,10 @@ def test_a_teleoperated_valve_grasp_is_gentle(valve):
 @pytest.mark.slow
 def test_a_teleoperated_hold_through_a_dropout_does_not_pull_the_handle_along_its_axis(valve):
     """valve_turn teleop dropout seed 2561564972324415082 (session 9's final, failed there at −10.9°):
-    the person grasps at ~2.1 s, the link is down 3.0–5.0 s with the handle held. The hold's spring
-    towards the last commanded pose loses its part along the valve's axis: peak handle force while the
-    link is down ≤ 10 N (measured 5.5 N; main before: 15.2 N under the 20 N hold limit), the valve
-    not dragged back past −4° (measured −2.3°; before −5.6°); the grasp ≤ 18 N (8.0 N)."""
+    the person grasps at ~2.1 s, the link is down 3.0–5.0 s with the handle held. The held hand is
+    held where it was, not pulled towards the last commanded pose (off the handle along the valve's
+    axis): peak handle force while the link is down ≤ 10 N (main before: 15.2 N under the 20 N hold
+    limit), the valve not dragged back past −4° (before −5.6°); the grasp ≤ 18 N."""
     from teleassist.scenarios.runner import run_trial
 
     trial = run_trial(valve, "teleop", 2561564972324415082, condition="dropout", duration=5.2)

@@ -317,6 +317,7 @@ class Assistant:
         self._switch_fade_until = 0  # tick until which the cross-fades of an option switch last
         self._P_op: np.ndarray | None = None  # low-passed operator precision Σ_op⁻¹
         self._last_grasp: dict[str, bool] = {}
+        self._held_hold: np.ndarray | None = None  # teleop, no input: where the hands are held [m] (step)
         self._axial_scale = np.zeros(len(self.hands))  # teleop: per hand, the fraction r of its command along n̂ removed (_limit_axial)
         self._axes_key: np.ndarray | None = None  # the world means (K, D) _held_axes was computed from
         self._axes: np.ndarray | None = None  # (H, 3) n̂ per hand (nan: none)
@@ -1165,24 +1166,30 @@ class Assistant:
                 self._option_waited += self.control_dt
 
         if self.mode == "teleop" and u_op is None:
-            # link down or clutch released in pure teleoperation: hold the last commanded pose; a
-            # hand that holds an object without its part along n̂ (_limit_axial): that part of the
-            # last commanded pose of a hand on a valve's handle is where the handle cannot go (the
-            # person's target 1.6–4.4 cm along the valve's axis), and the spring kept pulling the
-            # handle there with ~27 N for a whole 2 s dropout (session 9's final, valve teleop
-            # dropout seed 7845857183768146937: the valve slid back to −5.9°, then stuck). The part
-            # along the rim is kept: the hand finishes the turn the person commanded (held where it
-            # was instead, tried: plain seed 0 noisy_delayed stopped 14° short, 80.2 → 65.9°)
+            # link down or clutch released in pure teleoperation: hold the last commanded pose,
+            # except a hand that holds an object: it is held where it was when the input ended.
+            # The last commanded pose of a hand on a valve's handle is where the handle cannot go
+            # (the person's target 1.6–4.4 cm along the valve's axis): held there, the spring kept
+            # pulling the handle with ~27 N for a whole 2 s dropout (session 9's final, valve
+            # teleop dropout seed 7845857183768146937: the valve slid back to −5.9°, then stuck).
+            # (Tried: the last commanded pose without its part along n̂, _limit_axial: plain seeds
+            # 0–4 noisy_delayed 3/5 against 4/5 this way.)
             hold = x if self.last_op_position is None else self.last_op_position
+            if any(self._last_grasp.get(h.name, False) for h in self.hands):
+                if self._held_hold is None:
+                    self._held_hold = np.array(hold, dtype=float)
+                    for i, h in enumerate(self.hands):
+                        if self._last_grasp.get(h.name, False):
+                            self._held_hold[3 * i : 3 * i + 3] = x[3 * i : 3 * i + 3]
+                hold = self._held_hold
             u_op_hold = operator_acceleration(hold, np.zeros(self.D), x, xd, self.K_op, self.D_op)
-            held = [bool(holding.get(h.name, False) if holding is not None else self._last_grasp.get(h.name, False)) for h in self.hands]
-            u_op_hold = self._limit_axial(u_op_hold, held, means)
             fusion = self.arbiter.command(u_op_hold, Sigma_u, None, None)
             u = u_op_hold
             K_exec = self.K_op
             authority = 0.0
             u = self._bumpless(u, False, on_start=True)
         else:
+            self._held_hold = None
             if yield_on:
                 # evidence of a persistent disagreement widens the model's covariance along it
                 z2 = None
