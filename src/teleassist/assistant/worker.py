@@ -259,6 +259,34 @@ def _send_framed(fd: int, obj) -> None:
         view = view[os.write(fd, view):]
 
 
+def _recv_framed(fd: int):
+    """What ``Connection.recv()`` returns for one message the child's ``Connection.send`` wrote
+    (a 4-byte big-endian length, then the pickle), read with one read(2) where it fits (a notice,
+    ~150 B; Connection reads the length and the body with two) and unpickled by the plain
+    unpickler. Only one message is ever in flight (one job, one answer), so nothing past it is
+    read. The child gone (its end closed): EOFError, as Connection.recv raises."""
+    data = os.read(fd, 65536)
+    if len(data) < 4:
+        while 0 < len(data) < 4:
+            more = os.read(fd, 4 - len(data))
+            if not more:
+                break
+            data += more
+        if len(data) < 4:
+            raise EOFError("the planner process closed its pipe")
+    (n,) = struct.unpack("!i", data[:4])
+    if n < 0:  # Connection's header for a message over 2 GiB: never a plan notice
+        raise OSError("planner process: a message too large for the pipe reader")
+    parts, have = [data[4:]], len(data) - 4
+    while have < n:
+        more = os.read(fd, min(n - have, 1 << 20))
+        if not more:
+            raise EOFError("the planner process closed its pipe mid-message")
+        parts.append(more)
+        have += len(more)
+    return pickle.loads(b"".join(parts) if len(parts) > 1 else parts[0])
+
+
 def _plan_capacity(planner: Planner) -> int:
     """Floats of the shared buffer: one plan of the longest horizon among the model's options."""
     models = [planner.model.option_model(i) for i in range(max(1, len(planner.model.option_models)))]
@@ -385,7 +413,7 @@ class ProcessPlanning:
             # raises EOFError (no waitpid(2) here every tick while it plans: `alive` asks the process)
             if not self._ready.poll(0):
                 return None
-            msg = self._conn.recv()
+            msg = _recv_framed(self._conn.fileno())
         except (OSError, EOFError) as exc:
             self.error = f"planner process: {type(exc).__name__}: {exc}"
             return None
