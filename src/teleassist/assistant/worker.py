@@ -244,7 +244,7 @@ def _job_message(job: PlanJob, frames_changed: bool) -> tuple:
 
 
 def _float_or_none(x):
-    # a numpy scalar pickles through its reduce (~2 µs each; 4 of them tripled the job's pickling)
+    # a guard: a numpy scalar pickles through its reduce (~5 µs each under load); the tick passes floats
     return None if x is None else float(x)
 
 
@@ -414,7 +414,7 @@ class ProcessPlanning:
             if not self._ready.poll(0):
                 return None
             msg = _recv_framed(self._conn.fileno())
-        except (OSError, EOFError) as exc:
+        except (OSError, EOFError, pickle.UnpicklingError) as exc:
             self.error = f"planner process: {type(exc).__name__}: {exc}"
             return None
         self._busy = False
