@@ -228,8 +228,9 @@ class HandTarget:
         """``HandTarget(acceleration=…, rotation=…, angular_stiffness=…, angular_damping=…)``: the
         1 kHz tick's own target (a commanded linear acceleration ẍ (3,) [m/s²], an orientation
         R_ref (3, 3) with scalar gains [1/s², 1/s], unit weights), checked as the constructor checks
-        it and equal to what it builds, in ~3 µs instead of ~14 µs (the frozen dataclass's 13 field
-        assignments and the general checks of every field)."""
+        it and equal to what it builds, in about half the time (24.6 → 11.6 µs measured on the loaded
+        machine: without the frozen dataclass's 13 field assignments and the general checks of every
+        field)."""
         a = np.array(acceleration, dtype=float)
         if a.shape != (3,) or not math.isfinite(a @ a):
             return cls(acceleration=acceleration, rotation=rotation, angular_stiffness=angular_stiffness, angular_damping=angular_damping)
