@@ -226,6 +226,8 @@ def rate_limited_stiffness(K_prev: np.ndarray, K_target: np.ndarray, max_change:
     LV = L @ V
     K = (LV * wc) @ LV.T
     return 0.5 * (K + K.T)
+
+
 @dataclass(frozen=True)
 class PoseImpedance:
     """Translational and rotational impedance of H hands from a 6-D-per-hand LQT gain.
