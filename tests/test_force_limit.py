@@ -161,6 +161,41 @@ def test_a_teleoperated_hand_holding_the_valve_loses_its_command_along_the_axis(
     assert np.allclose(outs[-1], u, atol=1e-12)  # open again: the whole command
 
 
+def test_a_teleoperated_hold_of_a_free_object_keeps_a_lower_limit_a_valves_handle_does_not(valve, bimanual, talos, valve_model):
+    """Teleop, after the fresh grasp's ramp: a hand on a free object (the box of bimanual_reach: no
+    constrained direction n̂) keeps f_h = max(f_g, TELEOP_HOLD_LIMIT · f_lim) = 20 N for the whole hold,
+    reached without a step; a hand on the valve's handle (n̂ = its axis) rises back to f_lim (None);
+    shared mode rises back to f_lim for either."""
+    from teleassist.scenarios.runner import fit_model
+
+    rng = np.random.default_rng(5)
+    box = Assistant(fit_model(bimanual), talos, mode="teleop", warm_up=False)
+    box.set_frames(bimanual.sample_scene(rng).frames)
+    wheel = Assistant(valve_model, talos, mode="teleop", warm_up=False)
+    wheel.set_frames(valve.sample_scene(rng).frames)
+    f_g, f_lim = talos.grasp_force_limit, talos.hand_force_limit
+    f_h = max(f_g, box.TELEOP_HOLD_LIMIT * f_lim)
+    assert f_g < f_h < f_lim
+    ts = np.arange(0.0, box.GRASP_GENTLE + box.GRASP_GENTLE_RAMP + 2.0, 1e-3)
+    for a, free in ((box, True), (wheel, False)):
+        axes = a._held_axes(a._phase.components_in_world()[0])
+        assert bool(np.isnan(axes[0, 0])) == free  # a lift has no n̂; the valve's handle has one
+        closed = {h.name: True for h in a.hands}
+        a._closed_at[:] = np.nan
+        lim = [a._grasp_limits(t, closed, axes) for t in ts]
+        first = np.array([f_lim if x is None else x[0] for x in lim])
+        assert first[0] == f_g
+        assert np.max(np.abs(np.diff(first))) <= (f_lim - f_g) * 1e-3 / a.GRASP_GENTLE_RAMP * (1 + 1e-9)  # no step [N per tick]
+        if free:
+            assert np.all(first[ts > a.GRASP_GENTLE + a.GRASP_GENTLE_RAMP] == f_h)  # held on: f_h
+        else:
+            assert lim[-1] is None  # the robot's limit again
+        a.mode = "shared"
+        a._closed_at[:] = np.nan
+        assert [a._grasp_limits(t, closed, axes) for t in ts][-1] is None  # shared: back to f_lim
+        a.mode = "teleop"
+
+
 @pytest.mark.slow
 def test_a_teleoperated_valve_grasp_is_gentle(valve):
     """valve_turn teleop nominal, plain seed 5: the person closes on the handle at t ≈ 1.9 s and

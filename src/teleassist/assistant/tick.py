@@ -424,7 +424,9 @@ class Assistant:
     GRASP_GENTLE = 0.5  # [s] T_g: a fresh grasp's hand force limit is the robot's grasp_force_limit this long...
     GRASP_GENTLE_RAMP = 0.5  # [s] T_r: ...then rises linearly to hand_force_limit over this (_grasp_limits)
 
-    def _grasp_limits(self, t: float, closed: Mapping[str, bool]) -> np.ndarray | None:
+    TELEOP_HOLD_LIMIT = 0.5  # f_h / f_lim: a teleoperated hand's limit on a held free object (no n̂) rises to f_h only (_grasp_limits)
+
+    def _grasp_limits(self, t: float, closed: Mapping[str, bool], axes: np.ndarray | None = None) -> np.ndarray | None:
         """Per hand, the force limit f_lim,i [N] of :meth:`_limit_push` at time ``t`` [s]; ``closed``:
         hand name → its gripper holds (the gripper's report, else the request). ``None``: the robot's
         ``hand_force_limit`` for every hand (no ``grasp_force_limit``, or no fresh grasp).
@@ -443,13 +445,21 @@ class Assistant:
         In teleoperation, the person's pull on a held handle along the direction it cannot move
         is removed from the command itself (:meth:`_limit_axial`); session 10's limit of the whole
         teleoperated hold to 20 N (TELEOP_HOLD_LIMIT) also cut the turn's own push and lost turns
-        (session 10's final, valve teleop dropout 20/20 on session 9's code → 18/20), so it is gone:
-        every hand rises back to f_lim."""
+        (session 10's final, valve teleop dropout 20/20 on session 9's code → 18/20), so a hand on a
+        constrained handle (``axes`` (H, 3), :meth:`_held_axes`: its row not nan) rises back to f_lim.
+        A teleoperated hand on a free object (a lifted box: no n̂, nothing the push turns) keeps
+        session 10's f_h = max(f_g, ``TELEOP_HOLD_LIMIT`` · f_lim) (20 N on talos_upper and talos) for
+        the rest of the hold: without it the person's squeeze of the box grew to 25–31 N and a
+        lift was lost (session 11's final, bimanual_reach teleop noisy_delayed seed
+        7148364069257352841: lifted 4.0 cm with f_h, −0.6 cm without). Shared and autonomous hands
+        (the model's own pushes) rise back to f_lim."""
         f_g = self.robot.grasp_force_limit
         if not math.isfinite(f_g):
             return None
         f_lim = self.robot.hand_force_limit
         limits = np.full(len(self.hands), f_lim)
+        teleop = self.mode == "teleop"
+        f_free = max(f_g, self.TELEOP_HOLD_LIMIT * f_lim)  # f_h
         fresh = False
         for i, h in enumerate(self.hands):
             if not closed.get(h.name, False):
@@ -458,11 +468,15 @@ class Assistant:
             if math.isnan(self._closed_at[i]):
                 self._closed_at[i] = t
             age = t - self._closed_at[i]
+            free = teleop and axes is not None and not (axes[i, 0] == axes[i, 0])
+            f_rise = f_free if free else f_lim
             if age <= self.GRASP_GENTLE:
                 limits[i] = f_g
             elif age < self.GRASP_GENTLE + self.GRASP_GENTLE_RAMP:
                 w = (age - self.GRASP_GENTLE) / self.GRASP_GENTLE_RAMP
-                limits[i] = f_g + w * (f_lim - f_g)
+                limits[i] = f_g + w * (f_rise - f_g)
+            elif free:
+                limits[i] = f_rise  # a free object held on in teleop: f_h for the rest of the hold
             else:
                 continue
             fresh = True
@@ -1174,12 +1188,19 @@ class Assistant:
             # teleop dropout seed 7845857183768146937: the valve slid back to −5.9°, then stuck).
             # (Tried: the last commanded pose without its part along n̂, _limit_axial: plain seeds
             # 0–4 noisy_delayed 3/5 against 4/5 this way.)
+            # Only a hand whose held object has a constrained direction n̂ (_held_axes: a valve's
+            # handle); a hand that carries a free object (a lift: no n̂) keeps the last commanded
+            # pose: held where it was, it would be held where the load's weight has let it sag, and
+            # each clutch release of a lift would lower the box (session 11's final, bimanual_reach
+            # teleop noisy_delayed seed 7148364069257352841: lifted 4.0 cm before, -0.6 cm).
             hold = x if self.last_op_position is None else self.last_op_position
-            if any(self._last_grasp.get(h.name, False) for h in self.hands):
+            axes = self._held_axes(means)
+            pinned = [bool(self._last_grasp.get(h.name, False)) and axes[i, 0] == axes[i, 0] for i, h in enumerate(self.hands)]
+            if any(pinned):
                 if self._held_hold is None:
                     self._held_hold = np.array(hold, dtype=float)
-                    for i, h in enumerate(self.hands):
-                        if self._last_grasp.get(h.name, False):
+                    for i in range(self.H):
+                        if pinned[i]:
                             self._held_hold[3 * i : 3 * i + 3] = x[3 * i : 3 * i + 3]
                 hold = self._held_hold
             u_op_hold = operator_acceleration(hold, np.zeros(self.D), x, xd, self.K_op, self.D_op)
@@ -1289,7 +1310,7 @@ class Assistant:
         u = self._mode_fade(u)
         wrist = self.wrist.read(wrist_forces)  # parsed, guarded, filtered once (assistant.wrist)
         closed = {h.name: bool(holding.get(h.name, False) if holding is not None else grasp.get(h.name, False)) for h in self.hands}
-        u = self._limit_push(u, wrist.raw, wrist.filtered, self._grasp_limits(t, closed))
+        u = self._limit_push(u, wrist.raw, wrist.filtered, self._grasp_limits(t, closed, self._held_axes(means) if self.mode == "teleop" else None))
         targets = {}
         for i, h in enumerate(self.hands):
             # a hand holding the object keeps held_orientation_gain of its orientation law (a
