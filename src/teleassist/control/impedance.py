@@ -41,47 +41,36 @@ _sum = np.add.reduce
 _F64 = np.dtype(np.float64)
 
 
-def _eigh(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``np.linalg.eigh(M)`` of a real symmetric (n, n) float64 matrix: the same numbers (the same
-    LAPACK call, numpy's gufunc), ~2 µs instead of ~8 µs for n ≤ 6 (these run on the 1 kHz tick's
-    stiffness changes). A failure (no convergence, NaN in M: NaN out) goes to numpy's own function,
-    which raises its error."""
+def _lapack(kernel: str, fallback, M: np.ndarray):
+    """``fallback(M)`` (numpy.linalg's public function) computed by its own LAPACK gufunc
+    ``_umath_linalg.<kernel>`` without the Python wrapper: the same numbers, ~2 µs instead of ~8 µs
+    for n ≤ 6 (these run on the 1 kHz tick's stiffness changes). A failure (no convergence, not
+    positive definite, singular, NaN in M: NaN out, or a RuntimeWarning turned into an error) goes
+    to ``fallback``, which raises numpy's error."""
     if _ul is not None and M.dtype == _F64:
         try:
-            w, V = _ul.eigh_lo(M)
+            out = getattr(_ul, kernel)(M)
         except RuntimeWarning:  # (warnings turned into errors) numpy's error below
             pass
         else:
-            if math.isfinite(_sum(w, None)):
-                return w, V
-    return np.linalg.eigh(M)
+            if math.isfinite(_sum(out[0] if isinstance(out, tuple) else out, None)):
+                return out
+    return fallback(M)
+
+
+def _eigh(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.linalg.eigh(M)`` of a real symmetric (n, n) float64 matrix (eigenvalues, eigenvectors)."""
+    return _lapack("eigh_lo", np.linalg.eigh, M)
 
 
 def _cholesky(M: np.ndarray) -> np.ndarray:
-    """``np.linalg.cholesky(M)`` (lower), the same numbers; not positive definite (NaN out): numpy's
-    function and its error."""
-    if _ul is not None and M.dtype == _F64:
-        try:
-            L = _ul.cholesky_lo(M)
-        except RuntimeWarning:  # (warnings turned into errors) numpy's error below
-            pass
-        else:
-            if math.isfinite(_sum(L, None)):
-                return L
-    return np.linalg.cholesky(M)
+    """``np.linalg.cholesky(M)`` (lower)."""
+    return _lapack("cholesky_lo", np.linalg.cholesky, M)
 
 
 def _inv(M: np.ndarray) -> np.ndarray:
-    """``np.linalg.inv(M)``, the same numbers; singular: numpy's function and its error."""
-    if _ul is not None and M.dtype == _F64:
-        try:
-            Mi = _ul.inv(M)
-        except RuntimeWarning:  # (warnings turned into errors) numpy's error below
-            pass
-        else:
-            if math.isfinite(_sum(Mi, None)):
-                return Mi
-    return np.linalg.inv(M)
+    """``np.linalg.inv(M)``."""
+    return _lapack("inv", np.linalg.inv, M)
 
 
 __all__ = [
