@@ -34,6 +34,8 @@ class TaskModel:
         grip_wait: how far past a gripper change the phase may run while the gripper has not
             changed yet [s of the nominal task].
         stiffness_rate: largest relative change of the executed stiffness per control tick.
+        command_filter_hz: corner frequency [Hz] of the filter on the operator's command (0: off;
+            :class:`~teleassist.assistant.operator_input.OperatorReader`'s ``filter_hz``).
         yield_to_operator: shared mode widens the model's covariance along a persistent
             disagreement (:mod:`teleassist.assistant.intent`); off by default (see issue 12's note).
         options: names of the task's options (empty: one way to do the task). With options, the
@@ -68,6 +70,7 @@ class TaskModel:
     option_evidence: str = "position"
     held_orientation_gain: float = 1.0
     option_hold: float = 0.0
+    command_filter_hz: float = 8.0
     options: tuple[str, ...] = ()
     option_prior: np.ndarray | None = None
     option_models: tuple["TaskModel", ...] = ()
@@ -134,6 +137,7 @@ class TaskModel:
             load_compensation=ms.load_compensation,
             operator_variance=task.sharing.operator_variance,
             ramp_time=task.sharing.ramp_time,
+            command_filter_hz=task.sharing.command_filter_hz,
             task_name=task.name,
             grasp_speed=ms.grasp_speed,
             grip_wait=ms.grip_wait,
@@ -214,6 +218,7 @@ class TaskModel:
             load_compensation=self.load_compensation,
             operator_variance=self.operator_variance,
             ramp_time=self.ramp_time,
+            command_filter_hz=self.command_filter_hz,
             task_name=self.task_name,
             grasp_speed=self.grasp_speed,
             grip_wait=self.grip_wait,
@@ -293,6 +298,7 @@ class TaskModel:
             load_compensation=float(header.get("load_compensation", 0.0)),
             operator_variance=float(header["operator_variance"]),
             ramp_time=float(header["ramp_time"]),
+            command_filter_hz=float(header.get("command_filter_hz", 8.0)),
             task_name=header.get("task_name", ""),
             grasp_speed=float(header.get("grasp_speed", 0.02)),
             grip_wait=float(header.get("grip_wait", 0.15)),

@@ -27,12 +27,14 @@ teleoperation there is nobody else: a still device means "hold here" and is read
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
 from ..control.sharing import operator_acceleration
+from ..errors import InputError
 
 __all__ = ["OperatorInput", "OperatorReader", "operator_input"]
 
@@ -126,6 +128,14 @@ class OperatorReader:
         rest_gain: Σ_op multiplier at full rest (1: a still device is read like a moving one).
         reindex: let the index of indexed/rate hands follow the hand at rest (shared mode).
         reindex_time: [s] time constant of that.
+        filter_hz: [Hz] corner frequency f_c of the command filter (0: off): the commanded
+            positions and velocities (after indexing) pass two first-order low-pass stages, each
+            with time constant τ = 1/(2π f_c) (a critically damped second-order filter, gain
+            1/(1 + (f/f_c)²), delay 2τ at low frequency), reset to the command at each clutch press
+            or link return. A person's voluntary motion lies below ~3 Hz, physiological tremor at
+            8–12 Hz and a device's sensor noise at every tick: the default 8 Hz keeps the first
+            (−3 dB at 5.1 Hz, 40 ms delay), divides a 10 Hz tremor by 2.6 and a 1 kHz white
+            noise's per-tick step by ~100 (see :meth:`_filter`).
     """
 
     def __init__(
@@ -140,12 +150,19 @@ class OperatorReader:
         rest_gain: float = 1e4,
         reindex: bool = False,
         reindex_time: float = 0.2,
+        filter_hz: float = 8.0,
     ) -> None:
         self.hands = tuple(hands)
         self.dt = float(control_dt)
         self.rest_radius, self.rest_time, self.rest_ramp = float(rest_radius), float(rest_time), float(rest_ramp)
         self.rest_release, self.rest_gain = float(rest_release), float(rest_gain)
         self.reindex, self.reindex_time = bool(reindex), float(reindex_time)
+        f_c = float(filter_hz)
+        if not (math.isfinite(f_c) and f_c >= 0.0):
+            raise InputError(f"filter_hz: expected a finite number >= 0 Hz (0: off), got {filter_hz!r}")
+        self.filter_hz = f_c
+        # each stage's gain per tick: the exact discretisation of dy/dt = (u − y)/τ for u held over a tick
+        self._alpha = 1.0 - math.exp(-2.0 * math.pi * f_c * self.dt) if f_c > 0 else 1.0
         self.reset()
 
     def reset(self) -> None:
@@ -162,6 +179,7 @@ class OperatorReader:
         self._still = 0.0
         self.rest = 0.0
         self.target: np.ndarray | None = None  # last commanded positions (D,) [m]
+        self._stages: np.ndarray | None = None  # (2, 2D) the command filter's two stages over [p; v]
 
     def read(
         self,
@@ -226,7 +244,7 @@ class OperatorReader:
             gain = min(1.0, self.rest * self.dt / self.reindex_time)
             self.hand_anchor[relative] += gain * (x[relative] - p[relative])
             p[relative] = self.hand_anchor[relative] + self.device[relative] - self.device_anchor[relative]
-        p, v = p.reshape(D), v.reshape(D)
+        p, v = self._filter(p.reshape(D), v.reshape(D), press)
         u_op = operator_acceleration(p, v, zeta[:D], zeta[D:], K_op, D_op)
         Sigma = operator_variance * np.eye(D)
         cov = getattr(command, "covariance", None)
@@ -238,6 +256,29 @@ class OperatorReader:
         self.target = p.copy()
         rotation = self._rotations(command, press, hand_rotations)
         return OperatorInput(u_op, Sigma, p.copy(), grasp, True, True, self.rest, v.copy(), rotation)
+
+    def _filter(self, p: np.ndarray, v: np.ndarray, press: bool) -> tuple[np.ndarray, np.ndarray]:
+        """The command filter (``filter_hz``) on the commanded positions ``p`` and velocities ``v``.
+
+        Why: in teleoperation the command goes straight into the hands' spring, u_op = K_op (p − x)
+        + D_op (v − ẋ), with K_op = 1000 N/m on Talos: a device's position noise of 1 cm at every
+        tick is a 10 N step of the commanded force at every tick, and the torque follows (the
+        scripted operator with 1 cm noise and 4 mm tremor: torque steps up to 12 N·m). Both stages
+        start at the command on a clutch press or a link's return, so a press is no step; the
+        same filter acts on p and v, so a v that is p's derivative stays its derivative.
+        """
+        if self.filter_hz <= 0:
+            return p, v
+        z = np.concatenate([p, v])
+        if press or self._stages is None or self._stages.shape[1] != z.shape[0]:
+            self._stages = np.stack([z, z])
+        else:
+            s = self._stages
+            s[0] += self._alpha * (z - s[0])
+            s[1] += self._alpha * (s[0] - s[1])
+        D = p.shape[0]
+        out = self._stages[1]
+        return out[:D].copy(), out[D:].copy()
 
     def _rotations(self, command: Any, press: bool, hand_rotations: Sequence[np.ndarray] | None) -> tuple | None:
         """Per hand, the orientation (3, 3) the command asks for, or None (no rotation given, rate

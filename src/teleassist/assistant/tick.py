@@ -204,7 +204,8 @@ class Assistant:
             raise InputError(f"max_plan_age: expected > 0 s, got {max_plan_age!r}")
         self._blas_threads = 1 if blas_threads is None else int(blas_threads)
         self._handover = None
-        self.reader = OperatorReader(model.hands, self.control_dt, reindex=mode == "shared", **dict(device or {}))
+        reader_kwargs = {"filter_hz": model.command_filter_hz, **dict(device or {})}
+        self.reader = OperatorReader(model.hands, self.control_dt, reindex=mode == "shared", **reader_kwargs)
         self.orientation_gains = (float(orientation_stiffness), float(orientation_damping))
         if not (math.isfinite(float(max_angular_speed)) and float(max_angular_speed) > 0):
             raise InputError(f"max_angular_speed: expected a finite number > 0 rad/s, got {max_angular_speed!r}")

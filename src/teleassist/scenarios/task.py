@@ -164,7 +164,7 @@ KEYS: dict[str, tuple[str, ...]] = {
     "model": ("n_components", "init", "reg", "horizon", "replan_every", "control_weight", "progress_tolerance",
               "min_rate", "max_rate", "load_compensation", "grasp_speed", "grip_wait", "stiffness_rate", "option_evidence",
               "held_orientation_gain", "option_hold"),
-    "sharing": ("operator_variance", "ramp_time", "yield_to_operator"),
+    "sharing": ("operator_variance", "ramp_time", "yield_to_operator", "command_filter_hz"),
     "operator": _OPERATOR_KEYS,
     "person": _PERSON_KEYS,
     "conditions.*": tuple(dict.fromkeys(_OPERATOR_KEYS + _PERSON_KEYS + ("scene", "operator", "option"))),
@@ -321,6 +321,7 @@ class SharingSettings:
     operator_variance: float
     ramp_time: float
     yield_to_operator: bool = False
+    command_filter_hz: float = 8.0  # the operator's command filter's corner frequency [Hz] (0: off)
 
 
 def _option_evidence(path, value: str) -> str:
@@ -417,6 +418,7 @@ class Task:
             operator_variance=r.number(s, "operator_variance", positive=True),
             ramp_time=r.number(s, "ramp_time", 0.5, nonneg=True),
             yield_to_operator=_flag(path, r.table(s), "yield_to_operator"),
+            command_filter_hz=r.number(s, "command_filter_hz", 8.0, nonneg=True),
         )
         self.demo = dict(r.table("demonstrations"))
         self.demo_count = r.integer("demonstrations", "count", 2)
