@@ -425,6 +425,7 @@ class Assistant:
     GRASP_GENTLE = 0.5  # [s] T_g: a fresh grasp's hand force limit is the robot's grasp_force_limit this long...
     GRASP_GENTLE_RAMP = 0.5  # [s] T_r: ...then rises linearly to hand_force_limit over this (_grasp_limits)
 
+    GRASP_ACCEL = 1.0  # [m/s²] a_g: teleop: a braked hand's close also waits for its commanded acceleration ≤ a_g (step)
     TELEOP_HOLD_LIMIT = 0.5  # f_h / f_lim: a teleoperated hand's limit on a held free object (no n̂) rises to f_h only (_grasp_limits)
 
     def _grasp_limits(self, t: float, closed: Mapping[str, bool], axes: np.ndarray | None = None) -> np.ndarray | None:
@@ -1275,10 +1276,18 @@ class Assistant:
                 # A close that did not take (the gripper reports it holds nothing: the hand was
                 # not at the handle) is one attempt; the next waits grasp_retry [s], the time a
                 # gripper takes to close on nothing and open again, and a hand at rest again
+                # While the brake holds the hand for its close (_grasp_brake), the close also waits
+                # for the hand's commanded acceleration ‖u_h‖ ≤ GRASP_ACCEL: a weld made while the
+                # arm is driven to decelerate hands that drive to the handle (its effective mass
+                # ~8 kg at the handle: 2.5 m/s² is ~20 N at once, faster than _limit_push's 20 ms
+                # reading; session 11's scripted teleop grasps, 20 of 50 above 18 N within 0.3 s).
+                # The brake's critically damped hold settles within its 0.3 s; once it gives up,
+                # the speed alone (a close must still be possible for a hand that never settles).
                 req = bool(op_grasp.get(h, False) if u_op is not None else self._last_grasp.get(h, False))
                 held = holding.get(h, False) if holding is not None else self._last_grasp.get(h, False)
                 if req and not held:
-                    req = bool(speeds[i_h] <= self.model.grasp_speed) and t >= self._grasp_retry_at.get(h, -math.inf)
+                    settled = h not in self._braking or _norm(u[3 * i_h : 3 * i_h + 3]) <= self.GRASP_ACCEL
+                    req = bool(speeds[i_h] <= self.model.grasp_speed) and settled and t >= self._grasp_retry_at.get(h, -math.inf)
                     if req:
                         self._grasp_retry_at[h] = t + self.grasp_retry
                 grasp[h] = req
