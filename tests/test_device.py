@@ -1,4 +1,7 @@
-"""Device semantics: clutch (engaged), indexing, rate mode, a resting device, the UDP fields."""
+"""Device semantics: clutch (engaged), indexing, rate mode, a resting device, the UDP fields.
+
+The readers here have the command filter off (``filter_hz=0``): these tests are about what a command
+means; the filter, a separate stage after it, is tested in test_command_filter.py."""
 
 import json
 
@@ -23,7 +26,7 @@ def _zeta(x):
 
 
 def test_a_released_clutch_is_no_input_and_is_told_apart_from_a_link_down():
-    r = OperatorReader(["right"], DT)
+    r = OperatorReader(["right"], DT, filter_hz=0.0)
     released = r.read(_cmd(engaged=False), _zeta([0.4, 0, 0]), K, DM, 4.0)
     down = r.read(None, _zeta([0.4, 0, 0]), K, DM, 4.0)
     assert released.u is None and released.link_up and not released.engaged
@@ -33,7 +36,7 @@ def test_a_released_clutch_is_no_input_and_is_told_apart_from_a_link_down():
 
 
 def test_indexed_commands_add_the_device_displacement_to_the_hand_pose_at_clutch_press():
-    r = OperatorReader(["right"], DT)
+    r = OperatorReader(["right"], DT, filter_hz=0.0)
     hand = np.array([0.45, -0.2, -0.1])
     r.read(_cmd((1.0, 2.0, 3.0), mode="indexed"), _zeta(hand), K, DM, 4.0)  # press: device at (1, 2, 3)
     op = r.read(_cmd((1.05, 2.0, 2.98), mode="indexed"), _zeta(hand + 0.01), K, DM, 4.0)
@@ -46,7 +49,7 @@ def test_indexed_commands_add_the_device_displacement_to_the_hand_pose_at_clutch
 
 
 def test_rate_mode_integrates_the_velocity_into_a_target_from_the_pose_at_clutch_press():
-    r = OperatorReader(["right"], DT)
+    r = OperatorReader(["right"], DT, filter_hz=0.0)
     hand = np.array([0.45, -0.2, -0.1])
     v = np.array([0.1, 0.0, -0.05])  # [m/s]
     r.read(_cmd(vel=v, mode="rate"), _zeta(hand), K, DM, 4.0)  # press
@@ -57,7 +60,7 @@ def test_rate_mode_integrates_the_velocity_into_a_target_from_the_pose_at_clutch
 
 
 def test_a_still_device_becomes_a_weak_vote_and_a_moving_one_a_whole_vote_again():
-    r = OperatorReader(["right"], DT, rest_time=0.3, rest_ramp=0.2, rest_gain=1e4)
+    r = OperatorReader(["right"], DT, filter_hz=0.0, rest_time=0.3, rest_ramp=0.2, rest_gain=1e4)
     hand = _zeta([0.45, -0.2, -0.1])
     sig = [r.read(_cmd((0.4, 0, 0)), hand, K, DM, 4.0).Sigma[0, 0] for _ in range(600)]
     assert sig[250] == pytest.approx(sig[0], rel=1e-12)  # still for less than rest_time: a whole vote
@@ -69,7 +72,7 @@ def test_a_still_device_becomes_a_weak_vote_and_a_moving_one_a_whole_vote_again(
 
 
 def test_in_shared_mode_a_resting_indexed_device_is_reindexed_onto_the_hand():
-    r = OperatorReader(["right"], DT, reindex=True)
+    r = OperatorReader(["right"], DT, filter_hz=0.0, reindex=True)
     r.read(_cmd((0, 0, 0), mode="indexed"), _zeta([0.4, 0, 0]), K, DM, 4.0)  # press at the hand
     for _ in range(2000):  # the robot moves the hand by 10 cm on its own while the device rests
         op = r.read(_cmd((0, 0, 0), mode="indexed"), _zeta([0.5, 0, 0]), K, DM, 4.0)

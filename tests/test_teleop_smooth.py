@@ -42,12 +42,14 @@ def test_pressing_the_clutch_again_does_not_step_the_teleop_command(valve, valve
     def cmd(k, engaged, d):
         return OperatorCommand.with_variance(k * 1e-3, {h: HandCommand(d, np.zeros(3), None, None, "indexed") for h in hands}, 1e-4, engaged)
 
-    script = [(True, device)] * 10 + [(True, device + [0.05, 0, 0])] * 10  # pressed, then moved 5 cm
+    # pressed, then moved 5 cm (held 0.2 s: the command filter's 8 Hz has let it through by then)
+    script = [(True, device)] * 10 + [(True, device + [0.05, 0, 0])] * 200
     script += [(False, device + [0.05, 0, 0])] * 20 + [(True, device + [0.05, 0, 0])] * 30  # released, pressed
     u = np.array([a.step(k * 1e-3, q, v, cmd(k, e, d)).internals["u_command"] for k, (e, d) in enumerate(script)])
-    push = float(np.linalg.norm(u[39]))
+    last = 10 + 200 + 20 - 1  # the last released tick
+    push = float(np.linalg.norm(u[last]))
     assert push > 1.0  # released, the hold's spring pushes the hand towards the last command [m/s²]
-    steps = np.linalg.norm(np.diff(u[39:], axis=0), axis=1)
+    steps = np.linalg.norm(np.diff(u[last:], axis=0), axis=1)
     assert steps.max() <= 0.02 * push, (steps.max(), push)
 
 
@@ -86,3 +88,19 @@ def test_a_saturated_wrist_on_the_valve_does_not_step_the_torso(valve):
     (t = 10.05 s): torque steps ≤ 5 N·m per tick outside 50 ms of a grasp or release."""
     m = run_trial(valve, "teleop", 7858312209457358635, condition="nominal", duration=10.5).metrics
     assert m["max_torque_step"] <= 5.0, m
+
+
+@pytest.mark.slow
+def test_a_noisy_tremoring_script_s_teleoperated_valve_is_smooth_and_its_grasp_gentle(valve):
+    """The open-loop script with 1 cm of white noise at every tick, a 4 mm tremor at 10 Hz and
+    150 ms of latency turns the valve by teleoperation (scripted_noisy_delayed, plain seed 0).
+    Without the command filter (session 11) the noise went straight into the teleoperation spring
+    (1000 N/m: 10 N per cm): torque steps of 10–12 N·m in every such trial, and the close, made
+    while the arm was driven to brake the hand, put 22–32 N on the handle at once (session 11's S:
+    9 of 10 above 18 N). Now: torque steps ≤ 5 N·m outside 50 ms of a grasp or release, the peak
+    wrist force within 0.3 s of the grasp ≤ 18 N (3 × the 6 N the turn needs), and the turn done."""
+    m = run_trial(valve, "teleop", 0, condition="scripted_noisy_delayed").metrics
+    assert m["success"], m
+    assert m["max_torque_step"] <= 5.0, m
+    assert m["grasp_force"] <= 18.0, m
+    assert m["grasp_speed"] <= 0.02, m
