@@ -53,6 +53,58 @@ def test_pressing_the_clutch_again_does_not_step_the_teleop_command(valve, valve
     assert steps.max() <= 0.02 * push, (steps.max(), push)
 
 
+def test_a_braked_hands_close_waits_for_its_commanded_acceleration_to_settle(valve, valve_model, talos):
+    """Teleop: the operator asks to close; the brake holds the hand where the request found it
+    (x_c). The hand, moving when asked, drifts 1 cm on at 0.1 m/s (above grasp_speed: no close) and stops:
+    at rest, but driven back at K_op · 1 cm ≈ 2 m/s² > GRASP_ACCEL (K_op = 1000 N/m / m_eff), so no close (the old rule,
+    speed alone, closed here: a weld made then puts m_eff × that on the handle at once). Back at
+    x_c, the commanded acceleration settles and the close is carried out, within the brake's 0.3 s."""
+    from teleassist.sim.operators import HandCommand, OperatorCommand
+
+    a = Assistant(valve_model, talos, mode="teleop", warm_up=False)
+    a.set_frames(valve.sample_scene(np.random.default_rng(0)).frames)
+    q0, v0 = talos.q_default.copy(), np.zeros(talos.model.nv)
+    h = valve_model.hands[0]
+    x0 = a.hand_state(q0, v0)[:3]
+
+    def cmd(k, grasp):
+        return OperatorCommand.with_variance(k * 1e-3, {h: HandCommand(x0, np.zeros(3), None, grasp)}, 1e-4, True)
+
+    # the joint that moves the hand most, and the change of it that moves the hand by 1 cm
+    moves = []
+    for j in range(talos.model.nv):
+        q = q0.copy()
+        q[j] += 1e-4
+        moves.append(np.linalg.norm(a.hand_state(q, v0)[:3] - x0) / 1e-4)
+    j = int(np.argmax(moves))
+    dq = np.zeros(talos.model.nv)
+    dq[j] = 0.01 / moves[j]
+    ramp = 100  # ticks: 1 cm in 0.1 s
+    k = 0
+    outs = []
+
+    def run(n, q_of, v):
+        nonlocal k
+        for i in range(n):
+            outs.append(a.step(k * 1e-3, q_of(i), v, cmd(k, True if k >= 5 else None)))
+            k += 1
+        return outs[-n:]
+
+    run(5, lambda i: q0, v0)
+    # the request (from tick 5 on) finds the hand moving: x_c ≈ x0; the hand goes on ...
+    away = run(ramp, lambda i: q0 + dq * i / ramp, dq / (ramp * 1e-3))
+    still = run(50, lambda i: q0 + dq, v0)  # ... at rest 1 cm from it
+    assert np.linalg.norm(a.hand_state(q0 + dq, v0)[:3] - x0) == pytest.approx(0.01, rel=0.05)
+    assert not any(o.grasp[h] for o in away + still)
+    assert min(np.linalg.norm(o.internals["u_command"][:3]) for o in still) > Assistant.GRASP_ACCEL
+    run(ramp, lambda i: q0 + dq * (1 - (i + 1) / ramp), -dq / (ramp * 1e-3))
+    back = run(40, lambda i: q0, v0)  # back at x_c, at rest
+    closed = [i for i, o in enumerate(back) if o.grasp[h]]
+    assert closed, "never closed at x_c"
+    assert np.linalg.norm(back[closed[0]].internals["u_command"][:3]) <= Assistant.GRASP_ACCEL
+    assert k * 1e-3 - 5e-3 <= a.grasp_brake  # all within the brake's time
+
+
 @pytest.mark.slow
 def test_a_teleoperated_valve_is_smooth_and_its_grasp_gentle_in_closed_loop(valve):
     """The reacting person turns the valve by teleoperation (nominal scene, seed 2479739405193902315
