@@ -305,6 +305,10 @@ class Assistant:
         self._last_u: np.ndarray | None = None
         self._K_exec: np.ndarray | None = None  # the executed (rate-limited) stiffness [1/s²]
         self._D_exec: np.ndarray | None = None
+        # (plan, gain index) whose stiffness _K_exec equals (a copy of it, the rate limit not acting):
+        # while plan_command reads the same one, executed_impedance has nothing to compare or limit
+        self._K_settled: tuple | None = None
+        self._K_source: tuple | None = None  # (plan, gain index) plan_command read this tick
         self._previous_plan: Plan | None = None
         self._plan_tick = 0
         self._replan_time = 0.0
@@ -895,6 +899,7 @@ class Assistant:
         if self.tick < self.start_fade_ticks:  # the run's start (tick counts from 1 at the first step)
             u_ff = (self.tick / self.start_fade_ticks) * u_ff
         u_ff, Sigma_u = self._replan_average(u_ff, Sigma_u)
+        self._K_source = (plan, kk)
         return zeta_ref, u_ff, Sigma_u, plan.K[kk], plan.Dm[kk]
 
     def _replan_average(self, u_ff: np.ndarray, Sigma_u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -932,20 +937,31 @@ class Assistant:
         # A running sum would be cheaper still but rounds differently (the trials would change).
         return _add_reduce(self._ff_u, 0) / n, _add_reduce(self._ff_S, 0) / n
 
-    def executed_impedance(self, K_plan: np.ndarray, D_plan: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def executed_impedance(self, K_plan: np.ndarray, D_plan: np.ndarray, source: tuple | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The stiffness [1/s²] and damping [1/s] this tick executes: the plan's, rate-limited
         (:func:`~teleassist.control.impedance.rate_limited_stiffness`, at most
         ``model.stiffness_rate`` relative change per tick in any direction) with the damping
-        recomputed from the limited stiffness while the limit acts."""
+        recomputed from the limited stiffness while the limit acts.
+
+        ``source``: (plan, gain index) the two were read from (plan_command's); while it is the one
+        the executed stiffness was last set equal to, they are that stiffness and damping (a plan
+        is immutable) and nothing is compared (~4 in 5 ticks; the comparison's ~3-15 µs)."""
+        settled = self._K_settled
+        if source is not None and settled is not None and settled[0] is source[0] and settled[1] == source[1]:
+            return self._K_exec, self._D_exec
         if self._K_exec is None or K_plan.shape != self._K_exec.shape or not (K_plan == self._K_exec).all():
             K = K_plan if self._K_exec is None else rate_limited_stiffness(self._K_exec, K_plan, self.model.stiffness_rate)
             if K is K_plan:
                 self._K_exec, self._D_exec = K_plan.copy(), D_plan.copy()
+                self._K_settled = source
             else:
+                self._K_settled = None
                 # between two clamped stiffnesses the limited one may leave the safe range by
                 # round-off-sized amounts: clamp again (never beyond the robot's range)
                 K = clamp_stiffness(K, *self.k_range)[0]
                 self._K_exec, self._D_exec = K, damping_from_stiffness(K)
+        else:  # equal: kept as it is, as long as this source is read
+            self._K_settled = source
         return self._K_exec, self._D_exec
 
     def _request_plan(self, t: float, zeta: np.ndarray) -> None:
@@ -1112,7 +1128,7 @@ class Assistant:
         tau_k = (t - plan.t0) / self.model.dt
         state = self._plan_state(t - plan.t0, tau_k >= plan.u.shape[0] - 1)
         zeta_ref, u_ff, Sigma_u, K_plan, D_plan = self.plan_command(t)
-        K, Dm = self.executed_impedance(K_plan, D_plan)
+        K, Dm = self.executed_impedance(K_plan, D_plan, self._K_source)
         x, xd = zeta[: self.D], zeta[self.D :]
         if state == PLAN_HOLD:
             # the planner is gone past the plan's end: hold its last point, last stiffness, no feed-forward

@@ -232,7 +232,7 @@ class ThreadPlanning:
 
 
 #: the plan's arrays, in the order they are packed into the shared buffer (ProcessPlanning)
-_PLAN_ARRAYS = ("zeta", "u", "Sigma_u", "K", "Dm", "raw_eig")
+_PLAN_ARRAYS = ("zeta", "u", "Sigma_u", "K", "Dm", "raw_eig")  # Plan's array fields, in its order (after t0)
 
 
 def _job_message(job: PlanJob, frames_changed: bool) -> tuple:
@@ -423,12 +423,15 @@ class ProcessPlanning:
             return None
         if isinstance(msg, tuple):  # the plan is in the shared buffer: copied out (the child may reuse it)
             _, t0, shapes, nominal, compute_time, phase_state = msg
+            sizes = [math.prod(shape) for shape in shapes]
+            # one copy of the plan's part of the buffer (one memcpy instead of six array copies),
+            # the arrays views of it (a plan is never written to: the same values as six copies)
+            block = self._shared[: sum(sizes)].copy()
             arrays, offset = [], 0
-            for shape in shapes:
-                n = math.prod(shape)
-                arrays.append(self._shared[offset : offset + n].reshape(shape).copy())
+            for shape, n in zip(shapes, sizes):
+                arrays.append(block[offset : offset + n].reshape(shape))
                 offset += n
-            return PlanResult(Plan(t0, **dict(zip(_PLAN_ARRAYS, arrays, strict=True))), nominal, compute_time, phase_state)
+            return PlanResult(Plan(t0, *arrays), nominal, compute_time, phase_state)  # _PLAN_ARRAYS is Plan's field order
         return msg
 
     def close(self) -> None:

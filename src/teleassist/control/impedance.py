@@ -20,12 +20,15 @@ this limit). We
    ξ = 1/√2 by default, which is exactly the ``K^V = (2 K^P)^½`` of the Riccati limit), so damping
    stays consistent with what the clamp left of the stiffness.
 
-Everything here is pure numpy: arrays in, arrays out.
+Everything here is numpy (arrays in, arrays out), but for one small compiled check: whether a
+stiffness is within the rate limit of the one before (:func:`rate_limited_stiffness`, numba when
+installed).
 """
 
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -56,6 +59,58 @@ def _lapack(kernel: str, fallback, M: np.ndarray):
             if math.isfinite(_sum(out[0] if isinstance(out, tuple) else out, None)):
                 return out
     return fallback(M)
+
+
+# The rate limit's test, "K_target within [1/(1+r), 1+r] of K_prev in every direction", without
+# LAPACK: most of the 1 kHz tick's stiffness changes (a new plan, the next gain step: ~1 tick in 5)
+# are within it, and the exact test (a Cholesky, a triangular inverse and an eigh of 3H x 3H) took
+# 60-90 µs of a tick in situ (cold LAPACK code on a loaded machine; ~25 µs hot). Here: the
+# generalised eigenvalues of (sym K_target, sym K_prev) are > lo' iff sym K_target − lo'·sym K_prev
+# is positive definite, and < hi' iff hi'·sym K_prev − sym K_target is: two Cholesky
+# factorisations of 3H x 3H in one compiled call (~1 µs). With lo' = lo (1 + ε), hi' = hi (1 − ε),
+# ε = _RATE_MARGIN, a "within" here is a "within" of the exact test too (its eigenvalues' round-off
+# is ~n u κ(K_prev) ≈ 1e-13 for κ ≤ k_max / k_min = 40, against ε = 1e-7), so the same K_target is
+# returned; anything else (outside, within ε of a bound, NaN) goes to the exact test, as before.
+_RATE_MARGIN = 1e-7
+
+try:
+    if os.environ.get("TELEASSIST_NUMBA", "1") == "0":
+        raise ImportError("disabled by TELEASSIST_NUMBA=0")
+    from numba import njit as _njit
+except Exception:  # pragma: no cover - absent or disabled: the exact test only
+    _within_rate = None
+else:
+
+    @_njit("boolean(float64[:, :], float64[:, :], float64, float64)", cache=True, nogil=True)
+    def _within_rate(K_prev, K_target, lo, hi):  # pragma: no cover - compiled
+        """True iff sym(K_target) − lo·sym(K_prev) and hi·sym(K_prev) − sym(K_target) are both
+        positive definite (their Cholesky factorisations succeed with pivots > 0)."""
+        n = K_prev.shape[0]
+        if K_prev.shape[1] != n or K_target.shape[0] != n or K_target.shape[1] != n:
+            return False
+        A = np.empty((2, n, n))
+        for i in range(n):
+            for j in range(n):
+                p = 0.5 * (K_prev[i, j] + K_prev[j, i])
+                t = 0.5 * (K_target[i, j] + K_target[j, i])
+                A[0, i, j] = t - lo * p
+                A[1, i, j] = hi * p - t
+        for m in range(2):
+            L = A[m]  # factorised in place (lower triangle)
+            for j in range(n):
+                s = L[j, j]
+                for k in range(j):
+                    s -= L[j, k] * L[j, k]
+                if not s > 0.0:  # also NaN
+                    return False
+                d = math.sqrt(s)
+                L[j, j] = d
+                for i in range(j + 1, n):
+                    s = L[i, j]
+                    for k in range(j):
+                        s -= L[i, k] * L[j, k]
+                    L[i, j] = s / d
+        return True
 
 
 def _eigh(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -204,11 +259,17 @@ def rate_limited_stiffness(K_prev: np.ndarray, K_target: np.ndarray, max_change:
     """
     if not 0.0 < max_change:
         raise InputError(f"max_change: expected > 0, got {max_change}")
+    lo, hi = 1.0 / (1.0 + max_change), 1.0 + max_change
+    if (
+        _within_rate is not None and type(K_prev) is np.ndarray and type(K_target) is np.ndarray
+        and K_prev.dtype == _F64 and K_target.dtype == _F64 and K_prev.ndim == 2 and K_target.ndim == 2
+        and _within_rate(K_prev, K_target, lo * (1.0 + _RATE_MARGIN), hi * (1.0 - _RATE_MARGIN))
+    ):
+        return K_target  # within the bound by more than round-off: what the exact test returns (see _within_rate)
     L = _cholesky(0.5 * (K_prev + K_prev.T))
     Li = _inv(L)  # 3H × 3H lower triangular, H ≤ 2
     M = Li @ K_target @ Li.T
     w, V = _eigh(0.5 * (M + M.T))
-    lo, hi = 1.0 / (1.0 + max_change), 1.0 + max_change
     if w[0] >= lo and w[-1] <= hi:
         return K_target
     wc = np.clip(w, lo, hi)
