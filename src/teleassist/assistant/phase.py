@@ -66,6 +66,9 @@ class Phase:
         self.frames: Sequence[Frame] | None = None
         self._world_components: tuple[np.ndarray, np.ndarray] | None = None
         self._world_covariances: np.ndarray | None = None
+        # (φ, model, its time arrays, active, their log weights) of the last call of active(): φ
+        # moves at the phase's advance (once per replan), the tick asks every tick
+        self._active_at: tuple | None = None
         self.lag = 0.0  # the hands' lag behind φ along the nominal path [s] (negative: ahead)
         self.across = 0.0  # their distance to the nominal path [m]
         self.lag_window = (1.0, 0.3)  # [s of the nominal task] searched behind and ahead of φ
@@ -112,11 +115,17 @@ class Phase:
         means, precisions = self.components_in_world()
         # (the 1 kHz tick's: numpy's reductions and einsum's kernel without their Python wrappers,
         # the same numbers as lw.max(), np.flatnonzero, np.einsum)
-        lw = self.model._log_weights(np.array([phase]))[:, 0]
-        active = (lw >= _max(lw) + _LOG_TENTH).nonzero()[0]
+        m, c = self.model, self._active_at
+        if c is not None and c[0] == phase and c[1] is m and c[2] is m.time_prior and c[3] is m.time_mean and c[4] is m.time_var:
+            active, lw_active = c[5], c[6]  # the same φ and model as the last call: the same numbers
+        else:
+            lw = m._log_weights(np.array([phase]))[:, 0]
+            active = (lw >= _max(lw) + _LOG_TENTH).nonzero()[0]
+            lw_active = lw[active]
+            self._active_at = (phase, m, m.time_prior, m.time_mean, m.time_var, active, lw_active)
         diff = x[None, :] - means[active]
         m2 = _c_einsum("ki,kij,kj->k", diff, precisions[active], diff)
-        return active, lw[active], np.maximum(m2, 0.0)
+        return active, lw_active, np.maximum(m2, 0.0)
 
     def distance(self, act) -> float:
         """RMS Mahalanobis distance per dimension [σ], ``sqrt(m² / D)``, the smallest over the

@@ -309,6 +309,7 @@ class Assistant:
         # while plan_command reads the same one, executed_impedance has nothing to compare or limit
         self._K_settled: tuple | None = None
         self._K_source: tuple | None = None  # (plan, gain index) plan_command read this tick
+        self._nominal_read: tuple | None = None  # (φ, the nominal, its mean and σ there) of the last _nominal_at
         self._previous_plan: Plan | None = None
         self._plan_tick = 0
         self._replan_time = 0.0
@@ -842,7 +843,7 @@ class Assistant:
         self._fade_from = None
         if self.plan is not None and self._commanded is not None:
             zc, uc, Sc = self._commanded
-            z_prev = self._plan_at(self.plan, self._replan_time - self.control_dt)[0]
+            z_prev = self._plan_reference_at(self.plan, self._replan_time - self.control_dt)
             self._fade_from = (zc - z_prev, uc, Sc)
         self._fade_ticks = max(self.replan_ticks, self._switch_fade_until - self.tick)
         self.plan = plan
@@ -861,6 +862,14 @@ class Assistant:
         u_ff = (1 - a) * plan.u[k - 1] + a * plan.u[k]
         Sigma_u = (1 - a) * plan.Sigma_u[k - 1] + a * plan.Sigma_u[k]
         return zeta_ref, u_ff, Sigma_u, min(k, plan.K.shape[0] - 1)
+
+    def _plan_reference_at(self, plan: Plan, t: float) -> np.ndarray:
+        """The reference ζ̂ (2D,) of ``plan`` at ``t`` [s]: :meth:`_plan_at`'s first value alone (the
+        same expressions; the previous plan's during a cross-fade, whose û and Σ̂_u are not used)."""
+        tau_k = (t - plan.t0) / self.model.dt
+        k = int(min(max(tau_k, 0.0), plan.u.shape[0] - 1))
+        a = min(max(tau_k - k, 0.0), 1.0)
+        return (1 - a) * plan.zeta[k] + a * plan.zeta[min(k + 1, plan.zeta.shape[0] - 1)]
 
     def plan_command(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The model's reference ζ̂, feedforward û, Σ̂_u and the plan's stiffness and damping at
@@ -891,7 +900,7 @@ class Assistant:
             beta = (self.tick - self._plan_tick) / self._fade_ticks
             if beta < 1.0:
                 dz0, uf0, S0 = self._fade_from
-                zr0 = self._plan_at(prev, t)[0] + dz0
+                zr0 = self._plan_reference_at(prev, t) + dz0
                 zeta_ref = beta * zeta_ref + (1 - beta) * zr0
                 u_ff = beta * u_ff + (1 - beta) * uf0
                 Sigma_u = beta * Sigma_u + (1 - beta) * S0
@@ -1040,9 +1049,14 @@ class Assistant:
         return path, sigma
 
     def _nominal_at(self, phase: float) -> tuple[np.ndarray, np.ndarray]:
-        phases, mean, std = self._nominal
+        nominal, c = self._nominal, self._nominal_read
+        if c is not None and c[0] == phase and c[1] is nominal:  # asked 1-3 times a tick, φ moves once per replan
+            return c[2], c[3]
+        phases, mean, std = nominal
         i = min(max(int(phases.searchsorted(phase)), 0), len(phases) - 1)
-        return mean[i].reshape(self.H, 3), std[i].reshape(self.H, 3)
+        out = mean[i].reshape(self.H, 3), std[i].reshape(self.H, 3)
+        self._nominal_read = (phase, nominal) + out
+        return out
 
     # -- fast rate --------------------------------------------------------------------------------
 
