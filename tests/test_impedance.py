@@ -120,3 +120,43 @@ def test_rate_limited_stiffness_bounds_the_change_per_call_in_every_direction():
     K0 = np.diag([100.0, 200.0, 300.0])
     assert rate_limited_stiffness(K0, 1.01 * K0, 0.05) is not K0
     np.testing.assert_allclose(rate_limited_stiffness(K0, 1.01 * K0, 0.05), 1.01 * K0, rtol=1e-12)
+
+
+def test_the_rate_limits_compiled_within_test_decides_as_the_exact_one_at_and_near_the_bound(monkeypatch):
+    """The compiled test (two Cholesky factorisations, margin 1e-7) returns K_target only where the
+    exact test (Cholesky, inverse, eigh) does; at and within round-off of the bound it defers to
+    the exact one: every output equals the exact-only function's, bit for bit."""
+    from teleassist.control import impedance as imp
+
+    if imp._within_rate is None:
+        pytest.skip("numba not available: the exact test only")
+    rng = np.random.default_rng(3)
+    r = 0.05
+    lo, hi = 1 / (1 + r), 1 + r
+    cases, fast_within = [], 0
+    for n in (3, 6):
+        for _ in range(40):
+            A = rng.normal(size=(n, n))
+            K0 = A @ A.T + 50.0 * np.eye(n)
+            L = np.linalg.cholesky(K0)
+            V = np.linalg.qr(rng.normal(size=(n, n)))[0]
+            for edge in (lo, hi):
+                for rel in (-1e-3, -1e-7, -1e-9, -1e-14, 0.0, 1e-14, 1e-9, 1e-7, 1e-3):
+                    w = rng.uniform(lo * (1 + 1e-3), hi * (1 - 1e-3), n)
+                    w[0] = edge * (1 + rel)
+                    LV = L @ V
+                    cases.append((K0, (LV * w) @ LV.T))
+    for K0, K1 in cases:
+        got = imp.rate_limited_stiffness(K0, K1, r)
+        fast_within += got is K1 and bool(imp._within_rate(K0, K1, lo * (1 + imp._RATE_MARGIN), hi * (1 - imp._RATE_MARGIN)))
+        with monkeypatch.context() as m:
+            m.setattr(imp, "_within_rate", None)
+            ref = imp.rate_limited_stiffness(K0, K1, r)
+        assert (got is K1) == (ref is K1)
+        assert np.array_equal(got, ref)
+    assert fast_within >= len(cases) // 9  # it decides those clearly within (2 of the 18 offsets, and some of ±1e-7)
+    # NaN, a shape mismatch, a non-SPD previous stiffness: not "within" (the exact test raises or decides)
+    K0 = np.diag([100.0, 200.0, 300.0])
+    assert not imp._within_rate(K0, np.full((3, 3), np.nan), lo, hi)
+    assert not imp._within_rate(K0, np.eye(2), lo, hi)
+    assert not imp._within_rate(-K0, -K0, lo, hi)

@@ -69,3 +69,29 @@ def test_the_rate_moves_at_a_bounded_speed(valve, valve_model):
         p.advance(0.02 * k, on if k % 2 else far)
         rates.append(p.rate)
     assert np.max(np.abs(np.diff(rates))) <= p.rate_slew * 0.02 + 1e-12
+
+
+def test_the_active_components_kept_between_ticks_are_those_of_the_current_phase(valve, valve_model):
+    """Phase.active keeps the active set while φ and the model are the same objects' (the tick asks
+    every tick, φ moves at each advance): after a move of φ, another model or replaced time arrays
+    it is recomputed, equal to a fresh Phase's, bit for bit."""
+    import dataclasses
+
+    p = _phase_at(valve, valve_model, 0.2)
+    x = p.components_in_world()[0][0] + 0.01
+
+    def same(a, b):
+        return all(np.array_equal(u, v) for u, v in zip(a, b, strict=True))
+
+    first = p.active(x)
+    assert same(p.active(x), first)
+    for phase in (0.2, 0.55, 0.9):
+        p.phase = phase
+        fresh = _phase_at(valve, valve_model, phase)
+        assert same(p.active(x), fresh.active(x))
+    assert not same(p.active(x), first)  # the phase moved: other components
+    other = dataclasses.replace(valve_model, time_mean=valve_model.time_mean + 0.3)  # another model
+    p.model = other
+    q = Phase(other, 0.9)
+    q.set_frames(p.frames)
+    assert same(p.active(x), q.active(x))

@@ -250,3 +250,37 @@ def test_the_process_worker_advances_the_phase_exactly_as_the_tick_would(valve, 
     finally:
         w.close()
         a.close()
+
+
+def test_the_plan_arrays_the_process_worker_sends_are_the_plans_fields_in_order():
+    """The poll builds a Plan positionally from the buffer's arrays (worker._PLAN_ARRAYS)."""
+    import dataclasses
+
+    from teleassist.assistant.planner import Plan
+    from teleassist.assistant.worker import _PLAN_ARRAYS
+
+    assert tuple(f.name for f in dataclasses.fields(Plan)) == ("t0",) + _PLAN_ARRAYS
+
+
+def test_the_executed_stiffness_is_the_same_with_and_without_its_source(valve, talos, valve_model):
+    """executed_impedance(K, D, source) skips the comparison while the source (plan, gain index)
+    is the one the executed stiffness was set equal to: over a sequence of sources (the same one
+    again, the next gain step, another plan, back to a rate-limited one) it gives what the call
+    without a source gives, bit for bit."""
+    a = _assistant(valve, talos, valve_model, warm_up=False)
+    b = _assistant(valve, talos, valve_model, warm_up=False)
+    try:
+        zeta = a.hand_state(talos.q_default, np.zeros(talos.nv))
+        p1 = a.planner.plan(0.0, a.frames, zeta, 0.1, 1.0)
+        p2 = a.planner.plan(0.02, a.frames, zeta, 0.5, 1.0)
+        seq = [(p1, 0), (p1, 0), (p1, 1), (p1, 1), (p2, 0), (p2, 0), (p2, 0), (p1, 2), (p1, 2)] + [(p2, 1)] * 30
+        limited = 0
+        for plan, k in seq:
+            K, D = a.executed_impedance(plan.K[k], plan.Dm[k], (plan, k))
+            K_ref, D_ref = b.executed_impedance(plan.K[k], plan.Dm[k])
+            assert np.array_equal(K, K_ref) and np.array_equal(D, D_ref), (k,)
+            limited += not np.array_equal(K, plan.K[k])
+        assert limited > 0  # the rate limit acted somewhere in the sequence (the source then is not settled)
+    finally:
+        a.close()
+        b.close()

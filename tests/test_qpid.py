@@ -199,6 +199,14 @@ def test_the_ticks_oriented_target_is_the_constructors_and_checked_the_same_way(
                        ((a, R, -1.0, 1.0), "positive semi-definite"), ((a[:2], R, 1.0, 1.0), "shape")):
         with pytest.raises(InputError, match=words):
             HandTarget.oriented(*bad)
+    # rotation_checked (the tick passes the same, unchanged array it passed last tick): the same target
+    again = HandTarget.oriented(a, R, 40.0, 12.5, rotation_checked=True)
+    assert all(np.array_equal(vars(again)[k], v) if isinstance(v, np.ndarray) else vars(again)[k] == v for k, v in vars(fast).items())
+    # it skips only the rotation's check of that very array: a copy or another shape is checked
+    with pytest.raises(InputError, match="rotation"):
+        HandTarget.oriented(a, np.ones((3, 3)).tolist(), 1.0, 1.0, rotation_checked=True)
+    with pytest.raises(InputError):
+        HandTarget.oriented(a, np.ones((2, 2)), 1.0, 1.0, rotation_checked=True)
 
 
 def test_bad_state_and_unknown_hands_are_rejected(robots):

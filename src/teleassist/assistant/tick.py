@@ -287,6 +287,7 @@ class Assistant:
         self.reader.reset()
         # the hands' orientation targets (3, 3) (the default posture's until an operator turns them)
         self.rotation_target = [R.copy() for R in self.rotation_ref]
+        self._rotation_checked: list = [None] * len(self.rotation_ref)  # the targets HandTarget.oriented last checked (step)
         self._rotation_at_ref = [True] * self.H
         self.gripper = ModelGripper(self.model)
         self.disagreement = Disagreement(self.D, self.control_dt)
@@ -1349,9 +1350,14 @@ class Assistant:
             goal = self.model.held_orientation_gain if grasp.get(h.name, False) else 1.0
             self._orientation_scale[i] += min(1.0, self.control_dt / 0.2) * (goal - self._orientation_scale[i])
             g = float(self._orientation_scale[i])
+            # the orientation target is replaced, never written to (_turn_hands): the same array as
+            # last tick was checked then
+            R_i = self.rotation_target[i]
             targets[h.name] = HandTarget.oriented(
-                u[3 * i : 3 * i + 3], self.rotation_target[i], g * self.orientation_gains[0], g * self.orientation_gains[1]
+                u[3 * i : 3 * i + 3], R_i, g * self.orientation_gains[0], g * self.orientation_gains[1],
+                rotation_checked=R_i is self._rotation_checked[i],
             )
+            self._rotation_checked[i] = R_i
         if self._floating:
             result = self.qp.step(q, v, targets)
         else:  # the held object's force enters the joint-limit bounds (issue 17)

@@ -224,18 +224,22 @@ class HandTarget:
         return self._has_angular
 
     @classmethod
-    def oriented(cls, acceleration: np.ndarray, rotation: np.ndarray, angular_stiffness: float, angular_damping: float) -> "HandTarget":
+    def oriented(cls, acceleration: np.ndarray, rotation: np.ndarray, angular_stiffness: float, angular_damping: float,
+                 rotation_checked: bool = False) -> "HandTarget":
         """``HandTarget(acceleration=…, rotation=…, angular_stiffness=…, angular_damping=…)``: the
         1 kHz tick's own target (a commanded linear acceleration ẍ (3,) [m/s²], an orientation
         R_ref (3, 3) with scalar gains [1/s², 1/s], unit weights), checked as the constructor checks
         it and equal to what it builds, in about half the time (24.6 → 11.6 µs measured on the loaded
         machine: without the frozen dataclass's 13 field assignments and the general checks of every
-        field)."""
+        field). ``rotation_checked``: the caller passes the very array a previous call checked, not
+        changed since (the tick's orientation target between two turns): its check is not redone."""
         a = np.array(acceleration, dtype=float)
         if a.shape != (3,) or not math.isfinite(a @ a):
             return cls(acceleration=acceleration, rotation=rotation, angular_stiffness=angular_stiffness, angular_damping=angular_damping)
         R = np.asarray(rotation, dtype=float)
-        if R.shape != (3, 3) or not math.isfinite((e := _max(np.abs(R @ R.T - _EYE3), None))) or e > 1e-6:
+        if not (rotation_checked and R is rotation and R.shape == (3, 3)) and (
+            R.shape != (3, 3) or not math.isfinite((e := _max(np.abs(R @ R.T - _EYE3), None))) or e > 1e-6
+        ):
             raise InputError("HandTarget.rotation: expected a finite 3×3 rotation matrix")
         k, d = angular_stiffness, angular_damping
         if not (isinstance(k, float) and isinstance(d, float) and math.isfinite(k) and math.isfinite(d) and k >= 0 and d >= 0):
