@@ -288,6 +288,7 @@ class Assistant:
         self.reader.reset()
         # the hands' orientation targets (3, 3) (the default posture's until an operator turns them)
         self.rotation_target = [R.copy() for R in self.rotation_ref]
+        self._rotation_checked: list = [None] * len(self.rotation_ref)  # the targets HandTarget.oriented last checked (step)
         self._rotation_at_ref = [True] * self.H
         self.gripper = ModelGripper(self.model)
         self.disagreement = Disagreement(self.D, self.control_dt)
@@ -306,6 +307,11 @@ class Assistant:
         self._last_u: np.ndarray | None = None
         self._K_exec: np.ndarray | None = None  # the executed (rate-limited) stiffness [1/s²]
         self._D_exec: np.ndarray | None = None
+        # (plan, gain index) whose stiffness _K_exec equals (a copy of it, the rate limit not acting):
+        # while plan_command reads the same one, executed_impedance has nothing to compare or limit
+        self._K_settled: tuple | None = None
+        self._K_source: tuple | None = None  # (plan, gain index) plan_command read this tick
+        self._nominal_read: tuple | None = None  # (φ, the nominal, its mean and σ there) of the last _nominal_at
         self._previous_plan: Plan | None = None
         self._plan_tick = 0
         self._replan_time = 0.0
@@ -840,7 +846,7 @@ class Assistant:
         self._fade_from = None
         if self.plan is not None and self._commanded is not None:
             zc, uc, Sc = self._commanded
-            z_prev = self._plan_at(self.plan, self._replan_time - self.control_dt)[0]
+            z_prev = self._plan_reference_at(self.plan, self._replan_time - self.control_dt)
             self._fade_from = (zc - z_prev, uc, Sc)
         self._fade_ticks = max(self.replan_ticks, self._switch_fade_until - self.tick)
         self.plan = plan
@@ -859,6 +865,14 @@ class Assistant:
         u_ff = (1 - a) * plan.u[k - 1] + a * plan.u[k]
         Sigma_u = (1 - a) * plan.Sigma_u[k - 1] + a * plan.Sigma_u[k]
         return zeta_ref, u_ff, Sigma_u, min(k, plan.K.shape[0] - 1)
+
+    def _plan_reference_at(self, plan: Plan, t: float) -> np.ndarray:
+        """The reference ζ̂ (2D,) of ``plan`` at ``t`` [s]: :meth:`_plan_at`'s first value alone (the
+        same expressions; the previous plan's during a cross-fade, whose û and Σ̂_u are not used)."""
+        tau_k = (t - plan.t0) / self.model.dt
+        k = int(min(max(tau_k, 0.0), plan.u.shape[0] - 1))
+        a = min(max(tau_k - k, 0.0), 1.0)
+        return (1 - a) * plan.zeta[k] + a * plan.zeta[min(k + 1, plan.zeta.shape[0] - 1)]
 
     def plan_command(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The model's reference ζ̂, feedforward û, Σ̂_u and the plan's stiffness and damping at
@@ -889,7 +903,7 @@ class Assistant:
             beta = (self.tick - self._plan_tick) / self._fade_ticks
             if beta < 1.0:
                 dz0, uf0, S0 = self._fade_from
-                zr0 = self._plan_at(prev, t)[0] + dz0
+                zr0 = self._plan_reference_at(prev, t) + dz0
                 zeta_ref = beta * zeta_ref + (1 - beta) * zr0
                 u_ff = beta * u_ff + (1 - beta) * uf0
                 Sigma_u = beta * Sigma_u + (1 - beta) * S0
@@ -897,6 +911,7 @@ class Assistant:
         if self.tick < self.start_fade_ticks:  # the run's start (tick counts from 1 at the first step)
             u_ff = (self.tick / self.start_fade_ticks) * u_ff
         u_ff, Sigma_u = self._replan_average(u_ff, Sigma_u)
+        self._K_source = (plan, kk)
         return zeta_ref, u_ff, Sigma_u, plan.K[kk], plan.Dm[kk]
 
     def _replan_average(self, u_ff: np.ndarray, Sigma_u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -934,20 +949,31 @@ class Assistant:
         # A running sum would be cheaper still but rounds differently (the trials would change).
         return _add_reduce(self._ff_u, 0) / n, _add_reduce(self._ff_S, 0) / n
 
-    def executed_impedance(self, K_plan: np.ndarray, D_plan: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def executed_impedance(self, K_plan: np.ndarray, D_plan: np.ndarray, source: tuple | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The stiffness [1/s²] and damping [1/s] this tick executes: the plan's, rate-limited
         (:func:`~teleassist.control.impedance.rate_limited_stiffness`, at most
         ``model.stiffness_rate`` relative change per tick in any direction) with the damping
-        recomputed from the limited stiffness while the limit acts."""
+        recomputed from the limited stiffness while the limit acts.
+
+        ``source``: (plan, gain index) the two were read from (plan_command's); while it is the one
+        the executed stiffness was last set equal to, they are that stiffness and damping (a plan
+        is immutable) and nothing is compared (~4 in 5 ticks; the comparison's ~3-15 µs)."""
+        settled = self._K_settled
+        if source is not None and settled is not None and settled[0] is source[0] and settled[1] == source[1]:
+            return self._K_exec, self._D_exec
         if self._K_exec is None or K_plan.shape != self._K_exec.shape or not (K_plan == self._K_exec).all():
             K = K_plan if self._K_exec is None else rate_limited_stiffness(self._K_exec, K_plan, self.model.stiffness_rate)
             if K is K_plan:
                 self._K_exec, self._D_exec = K_plan.copy(), D_plan.copy()
+                self._K_settled = source
             else:
+                self._K_settled = None
                 # between two clamped stiffnesses the limited one may leave the safe range by
                 # round-off-sized amounts: clamp again (never beyond the robot's range)
                 K = clamp_stiffness(K, *self.k_range)[0]
                 self._K_exec, self._D_exec = K, damping_from_stiffness(K)
+        else:  # equal: kept as it is, as long as this source is read
+            self._K_settled = source
         return self._K_exec, self._D_exec
 
     def _request_plan(self, t: float, zeta: np.ndarray) -> None:
@@ -1026,9 +1052,14 @@ class Assistant:
         return path, sigma
 
     def _nominal_at(self, phase: float) -> tuple[np.ndarray, np.ndarray]:
-        phases, mean, std = self._nominal
+        nominal, c = self._nominal, self._nominal_read
+        if c is not None and c[0] == phase and c[1] is nominal:  # asked 1-3 times a tick, φ moves once per replan
+            return c[2], c[3]
+        phases, mean, std = nominal
         i = min(max(int(phases.searchsorted(phase)), 0), len(phases) - 1)
-        return mean[i].reshape(self.H, 3), std[i].reshape(self.H, 3)
+        out = mean[i].reshape(self.H, 3), std[i].reshape(self.H, 3)
+        self._nominal_read = (phase, nominal) + out
+        return out
 
     # -- fast rate --------------------------------------------------------------------------------
 
@@ -1114,7 +1145,7 @@ class Assistant:
         tau_k = (t - plan.t0) / self.model.dt
         state = self._plan_state(t - plan.t0, tau_k >= plan.u.shape[0] - 1)
         zeta_ref, u_ff, Sigma_u, K_plan, D_plan = self.plan_command(t)
-        K, Dm = self.executed_impedance(K_plan, D_plan)
+        K, Dm = self.executed_impedance(K_plan, D_plan, self._K_source)
         x, xd = zeta[: self.D], zeta[self.D :]
         if state == PLAN_HOLD:
             # the planner is gone past the plan's end: hold its last point, last stiffness, no feed-forward
@@ -1329,9 +1360,14 @@ class Assistant:
             goal = self.model.held_orientation_gain if grasp.get(h.name, False) else 1.0
             self._orientation_scale[i] += min(1.0, self.control_dt / 0.2) * (goal - self._orientation_scale[i])
             g = float(self._orientation_scale[i])
+            # the orientation target is replaced, never written to (_turn_hands): the same array as
+            # last tick was checked then
+            R_i = self.rotation_target[i]
             targets[h.name] = HandTarget.oriented(
-                u[3 * i : 3 * i + 3], self.rotation_target[i], g * self.orientation_gains[0], g * self.orientation_gains[1]
+                u[3 * i : 3 * i + 3], R_i, g * self.orientation_gains[0], g * self.orientation_gains[1],
+                rotation_checked=R_i is self._rotation_checked[i],
             )
+            self._rotation_checked[i] = R_i
         if self._floating:
             result = self.qp.step(q, v, targets)
         else:  # the held object's force enters the joint-limit bounds (issue 17)
