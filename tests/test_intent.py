@@ -154,10 +154,15 @@ def test_after_a_yield_the_persons_release_is_not_undone_by_the_models_gripper(v
     turn and, at 8.17 s, engages with "open". The gripper must stay open while the person pulls
     away: the yield handed the gripper to them until they close it again. Before the fix it opened
     for one tick (the release cleared ``yielded``) and the model's own gripper, its phase held at
-    "grip", closed it again at once (opened for 1 ms at 8.168 s, re-grasped at 8.169 s)."""
+    "grip", closed it again at once (opened for 1 ms at 8.168 s, re-grasped at 8.169 s).
+    With the command filter off (session 12's filter takes the person's noise out of the command and
+    this false alarm with it; the trial is the scenario of the gripper's hand-over, not of the test)."""
+    import dataclasses
+
     from teleassist.scenarios.runner import run_trial
 
-    trial = run_trial(valve, "shared", 8658557041578716436, "noisy_delayed", robot=talos, model=valve_model, duration=8.4)
+    model = dataclasses.replace(valve_model, command_filter_hz=0.0)
+    trial = run_trial(valve, "shared", 8658557041578716436, "noisy_delayed", robot=talos, model=model, duration=8.4)
     assert trial.metrics["yield_fired"]
     g = np.asarray(trial.log["grasped"], bool)[:, 1]  # the right hand holds the handle
     edges = np.diff(g.astype(int))
