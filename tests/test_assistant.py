@@ -195,6 +195,45 @@ def test_a_teleop_close_holds_the_hand_still_until_it_is_at_rest_for_at_most_gra
     assert u[450:].min() > u_free  # the operator's command again, further away by now
 
 
+def test_a_shared_close_that_did_not_take_is_tried_again_after_grasp_retry_not_at_every_tick(valve, talos, valve_model):
+    """Shared: an operator's close with the hand away from the handle (the gripper reports it holds
+    nothing) is one attempt, tried again every ``grasp_retry`` (0.2 s) while the hand is at rest, and
+    the model's gripper is not left closed on nothing (session 12's evaluation: a refused close sent
+    at every tick, 1 860 refusals, then taken at 0.10 m/s). A close that takes is kept at every tick."""
+    from teleassist.sim.operators import HandCommand, OperatorCommand
+
+    scene = valve.sample_scene(np.random.default_rng(0))
+    a = Assistant(valve_model, talos, mode="shared", warm_up=False)
+    a.set_frames(scene.frames)
+    q, v = talos.q_default.copy(), np.zeros(talos.nv)
+    x = a.hand_state(q, v)[:3].copy()
+
+    def cmd(t, close):
+        return OperatorCommand.with_variance(t, {"right": HandCommand(position=x, velocity=np.zeros(3), grasp=close)}, 1e-4)
+
+    for k in range(100):  # engaged, at rest, open
+        a.step(k * 1e-3, q, v, cmd(k * 1e-3, False), holding={"right": False})
+    sent = []
+    for k in range(100, 1100):  # 1 s of a close request the gripper never makes
+        out = a.step(k * 1e-3, q, v, cmd(k * 1e-3, True), holding={"right": False})
+        sent.append(bool(out.grasp["right"]))
+    sent = np.array(sent)
+    attempts = np.flatnonzero(sent)
+    assert 4 <= len(attempts) <= 6, attempts  # one per 0.2 s (old code: 1 000)
+    assert np.all(np.diff(attempts) >= round(a.grasp_retry / 1e-3) - 1)
+    assert not a.gripper.closed  # the model's gripper is back open after each attempt
+    # the gripper now makes it: kept closed at every tick from the next attempt on
+    held = False
+    kept = []
+    for k in range(1100, 1600):
+        out = a.step(k * 1e-3, q, v, cmd(k * 1e-3, True), holding={"right": held})
+        held = held or bool(out.grasp["right"])
+        kept.append(bool(out.grasp["right"]))
+    first = kept.index(True)
+    assert first <= round(a.grasp_retry / 1e-3) and all(kept[first:])
+    assert a.gripper.closed
+
+
 def test_bad_inputs_are_rejected_or_handled(valve, talos, valve_model):
     a = Assistant(valve_model, talos, mode="shared")
     with pytest.raises(InputError):

@@ -234,6 +234,14 @@ class ModelGripper:
         self.closed = bool(state)
         return self._advance()
 
+    def state(self) -> tuple:
+        """The gripper's state, for :meth:`restore` (an operator's close that may not take)."""
+        return (self.closed, self.next, self.waited, self.passed, self._x_wait, self._e_wait)
+
+    def restore(self, state: tuple) -> None:
+        """Back to a :meth:`state`: the change followed since was not made (the close did not take)."""
+        self.closed, self.next, self.waited, self.passed, self._x_wait, self._e_wait = state
+
     def _advance(self) -> bool:
         """A change the task was waiting for is made (or the task's phase went past it anyway): on
         to the next one, its wait started afresh. Returns the gripper state."""

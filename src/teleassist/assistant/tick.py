@@ -161,7 +161,7 @@ class Assistant:
         self.D = 3 * self.H
         self._floating = bool(getattr(robot, "floating_base", False))
         self.limit_forces = True  # put the wrist forces into the QP's joint-limit bounds
-        self.grasp_retry = 0.2  # [s] teleop: a close that did not take is tried again after this
+        self.grasp_retry = 0.2  # [s] teleop, shared: a close that did not take is tried again after this
         self.grasp_brake = 0.3  # [s] teleop: longest a close request holds the hand still (_grasp_brake)
         if getattr(robot, "floating_base", False):
             # whole body on its feet: the floating-base QP with contact wrenches (same interface)
@@ -328,6 +328,7 @@ class Assistant:
         self._axial_scale = np.zeros(len(self.hands))  # teleop: per hand, the fraction r of its command along n̂ removed (_limit_axial)
         self._axes_key: np.ndarray | None = None  # the world means (K, D) _held_axes was computed from
         self._axes: np.ndarray | None = None  # (H, 3) n̂ per hand (nan: none)
+        self._follow_undo: tuple | None = None  # shared: the model's gripper before it followed an operator's close
         self._grasp_retry_at: dict[str, float] = {}  # [s] teleop: the next close attempt of a hand
         self._brake_from: dict[str, tuple] = {}  # teleop: hand -> (t [s], x [m], gave up) of its pending close
         self._braking: set[str] = set()  # teleop: the hands _grasp_brake holds this tick
@@ -1117,8 +1118,8 @@ class Assistant:
         (:class:`~teleassist.assistant.loads.LoadCompensation`).
 
         ``holding``: hand name → the gripper reports it holds an object (``None``: no report; the
-        last request is taken for the state). Teleop reads it to tell a close that took from one
-        that did not (an attempt, tried again after ``grasp_retry``).
+        last request is taken for the state). Teleop and shared read it to tell an operator's close
+        that took from one that did not (an attempt, tried again after ``grasp_retry``).
         """
         from ..robot import HandTarget
 
@@ -1290,7 +1291,10 @@ class Assistant:
             # one tick, re-closed at once, 27 N on the handle
             model_grip = self.gripper.closed
         else:
+            if self._follow_undo is not None and holding is not None and not holding.get(self.model.hands[0], False):
+                self.gripper.restore(self._follow_undo)  # the operator's close, followed last tick, did not take
             model_grip = self.gripper.update(wanted, hand_speed, m2_hold)
+        self._follow_undo = None
         slow = hand_speed <= self.model.grasp_speed
         # each hand's own speed [m/s]: teleop's close of a hand waits for that hand at rest, not for
         # every hand at once (a 2 mm tremor at 10 Hz moves each hand at up to ~0.055 m/s about a still
@@ -1325,16 +1329,34 @@ class Assistant:
             else:
                 # shared: close when either asks (the world checks the hand is at the handle),
                 # the operator's request on a hand at rest (held until it is); open only when
-                # both agree: nothing is dropped on a late or mistaken request
+                # both agree: nothing is dropped on a late or mistaken request. As in teleop, a
+                # close is kept while the gripper *holds* (its report), and one that did not take
+                # (the hand not at the handle) is an attempt, tried again after grasp_retry: not
+                # sent at every tick while the hands travel on (session 12's evaluation: 1 560
+                # refusals in one trial, then a close at 0.10 m/s).
                 req = op_grasp.get(h) if u_op is not None else None
                 if req:
-                    req = slow or self._last_grasp.get(h, False)
+                    held = holding.get(h, False) if holding is not None else self._last_grasp.get(h, False)
+                    if not held:
+                        req = slow and t >= self._grasp_retry_at.get(h, -math.inf)
+                        if req:
+                            self._grasp_retry_at[h] = t + self.grasp_retry
                 grasp[h] = model_grip if req is None else (req or model_grip)
         if self.mode == "shared" and grasp and self.model.hands and grasp[self.model.hands[0]] != self.gripper.closed:
             # the operator's close was honoured: the model's gripper is the executed one (its phase
-            # does not wait for a grasp that was made)
+            # does not wait for a grasp that was made). With a gripper that reports, whether it was
+            # made is known at the next tick: if it did not take, the model's gripper goes back
+            # to where it was (above), not closed on nothing (and re-sent at every tick)
+            if holding is not None and grasp[self.model.hands[0]]:
+                self._follow_undo = self.gripper.state()
             self.gripper.follow(grasp[self.model.hands[0]])
-        if self.mode == "shared" and grasp and self._last_grasp.get(self.model.hands[0], False) and not grasp[self.model.hands[0]]:
+        if (
+            self.mode == "shared"
+            and grasp
+            and self._last_grasp.get(self.model.hands[0], False)
+            and not grasp[self.model.hands[0]]
+            and (holding is None or holding.get(self.model.hands[0], False))
+        ):
             # the object is let go: the evidence about this grasp is over
             self.disagreement.release()
             self._gripper_handed = self.yielded  # let go after a yield: the person's gripper until they close it
