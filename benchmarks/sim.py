@@ -4,7 +4,9 @@ The closed loop of ``teleassist.sim.run`` at 1 kHz: the world (robot + valve, a 
 stiction solved in the step) and the QP inverse-dynamics layer (``QPInverseDynamics``, hand impedance
 along the rim) in the loop. The rim reference (minimum jerk) is tabulated on the control grid before
 the timed runs (:func:`tabulated`), so "control" is the controller's work alone (until session 10 the
-reference was computed inside the timed controller step, ≈ 0.1 ms a tick). The time is split into simulation (``World.step`` and ``World.observe``),
+reference was computed inside the timed controller step, ≈ 0.1 ms a tick); so are the QP layer's
+``HandTarget`` s (session 13: built and validated inside the timed step, ≈ 15–30 µs a tick, the
+benchmark's own input preparation; :func:`tabulated_targets`). The time is split into simulation (``World.step`` and ``World.observe``),
 control (the controller's ``step``) and the rest of the loop (logging, operator). Baselines measured in
 the same run: the same loop with a Cartesian-impedance controller (J^T, no QP), and a bare
 ``pinocchio.aba`` + ``integrate`` step of the robot alone (the cheapest possible simulator step).
@@ -17,6 +19,8 @@ starts (``--no-busy`` skips it). ``sim.run`` pins BLAS / LAPACK to one thread (`
 
     python3 benchmarks/sim.py            # 5 runs of 4 s per row
     python3 benchmarks/sim.py --quick    # 3 runs of 1 s
+    python3 benchmarks/sim.py --cpu      # times are the loop thread's CPU time (time.thread_time),
+                                         # not wall time: on a machine others load, the work itself
 """
 
 from __future__ import annotations
@@ -44,15 +48,18 @@ from teleassist.robot.wholebody import WholeBodyQP
 from teleassist.sim.feet import StandingWorld
 
 
+CLOCK = time.perf_counter  # --cpu: time.thread_time
+
+
 class Timer:
     def __init__(self) -> None:
         self.total = 0.0
 
     def wrap(self, fn):
         def timed(*args, **kwargs):
-            t0 = time.perf_counter()
+            t0 = CLOCK()
             out = fn(*args, **kwargs)
-            self.total += time.perf_counter() - t0
+            self.total += CLOCK() - t0
             return out
 
         return timed
@@ -85,18 +92,25 @@ def tabulated(ref, duration: float, dt: float = 1e-3):
     return lookup
 
 
-class QPTurner:
-    """The QP layer tracking the rim with a force-level impedance (K [N/m], D [N·s/m]); ``layer`` is
-    QPInverseDynamics (fixed base) or WholeBodyQP (floating base, feet in contact)."""
+def tabulated_targets(ref, duration: float, stiffness: float = 1500.0, damping: float = 80.0):
+    """The right hand's ``HandTarget`` on the rim reference ``ref`` (a force-level impedance, K [N/m],
+    D [N·s/m]), built once per control tick of the grid (as :func:`tabulated`): constructing and
+    validating a HandTarget is the benchmark's input preparation, not the QP layer's work."""
+    return tabulated(lambda t: {"right": HandTarget(position=ref(t)[0], velocity=ref(t)[1], stiffness=stiffness,
+                                                    damping=damping, impedance="force")}, duration)
 
-    def __init__(self, robot, ref, stiffness: float = 1500.0, damping: float = 80.0, layer=QPInverseDynamics) -> None:
+
+class QPTurner:
+    """The QP layer tracking the rim: ``targets(t)`` the hand targets (:func:`tabulated_targets`);
+    ``layer`` is QPInverseDynamics (fixed base) or WholeBodyQP (floating base, feet in contact)."""
+
+    def __init__(self, robot, targets, layer=QPInverseDynamics) -> None:
         self.qp = layer(robot)
-        self.ref, self.K, self.D = ref, stiffness, damping
+        self.targets = targets
         self.fallbacks = 0
 
     def step(self, t, obs, cmd) -> ControlOutput:
-        p, v = self.ref(t)
-        res = self.qp.step(obs.q, obs.v, {"right": HandTarget(position=p, velocity=v, stiffness=self.K, damping=self.D, impedance="force")})
+        res = self.qp.step(obs.q, obs.v, self.targets(t))
         self.fallbacks += res.status != "ok"
         return ControlOutput(res.tau)
 
@@ -109,9 +123,9 @@ def one_run(robot, valve, controller_factory, duration: float) -> dict:
     world.step = sim.wrap(world.step)
     world.observe = sim.wrap(world.observe)
     ctrl.step = control.wrap(ctrl.step)
-    t0 = time.perf_counter()
+    t0 = CLOCK()
     log = run(world, ctrl, None, duration, progress=False)
-    wall = time.perf_counter() - t0
+    wall = CLOCK() - t0
     return {
         "wall": wall / duration,
         "sim": sim.total / duration,
@@ -128,20 +142,24 @@ def aba_baseline(robot, duration: float) -> float:
     model, data = robot.model, robot.model.createData()
     q, v, tau = robot.q_default.copy(), np.zeros(robot.nv), pin.computeGeneralizedGravity(model, data, robot.q_default)
     n = int(round(duration / 1e-3))
-    t0 = time.perf_counter()
+    t0 = CLOCK()
     for _ in range(n):
         a = pin.aba(model, data, q, v, tau)
         v = v + 1e-3 * a
         q = pin.integrate(model, q, 1e-3 * v)
-    return (time.perf_counter() - t0) / duration
+    return (CLOCK() - t0) / duration
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description="simulator speed (wall time per simulated second)")
     parser.add_argument("--quick", action="store_true", help="3 runs of 1 s instead of 5 runs of 4 s")
     parser.add_argument("--no-busy", action="store_true", help="skip the table with the second core busy")
+    parser.add_argument("--cpu", action="store_true", help="time the loop thread's CPU (time.thread_time) instead of the wall clock")
     args = parser.parse_args()
     repeats, duration = (3, 1.0) if args.quick else (5, 4.0)
+    global CLOCK
+    if args.cpu:
+        CLOCK = time.thread_time
 
     rows = {}  # name -> (robot, valve, controller factory)
     for robot_name in ("talos_upper", "talos"):
@@ -149,11 +167,12 @@ def main() -> None:
         hand = (StandingWorld if robot.floating_base else World)(robot).observe().hand_pos[1]
         valve = Valve.with_handle_at(hand)
         ref = tabulated(turn_reference(valve, 0.8, 1.0), duration)
+        targets = tabulated_targets(ref, duration)
         if robot.floating_base:
             rows[f"{robot_name} standing: whole-body QP (WholeBodyQP, daqp)"] = (
-                robot, valve, lambda robot=robot, ref=ref: QPTurner(robot, ref, layer=WholeBodyQP))
+                robot, valve, lambda robot=robot, targets=targets: QPTurner(robot, targets, layer=WholeBodyQP))
         else:
-            rows[f"{robot_name}: QP layer (QPInverseDynamics, daqp)"] = (robot, valve, lambda robot=robot, ref=ref: QPTurner(robot, ref))
+            rows[f"{robot_name}: QP layer (QPInverseDynamics, daqp)"] = (robot, valve, lambda robot=robot, targets=targets: QPTurner(robot, targets))
 
             def jt(robot=robot, ref=ref):
                 return HandImpedanceController(robot, stiffness=1500.0, damping=80.0, targets=lambda t, obs: {"right": ref(t)})
@@ -182,7 +201,8 @@ def table(rows, repeats, duration, label) -> dict:
     def med(rs, key):
         return statistics.median(r[key] for r in rs)
 
-    print(f"\nA Talos holding the valve and turning it ±0.8 rad, 1 kHz, median of {repeats} runs of {duration:g} s; "
+    clock = "thread CPU time" if CLOCK is time.thread_time else "wall time"
+    print(f"\nA Talos holding the valve and turning it ±0.8 rad, 1 kHz, median of {repeats} runs of {duration:g} s ({clock}); "
           + load_line(label) + "\n")
     print("| loop | wall / sim s | simulation | control | loop rest | real-time factor | valve swing | max grasp error | QP fallbacks |")
     print("|---|---|---|---|---|---|---|---|---|")

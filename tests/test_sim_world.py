@@ -429,3 +429,49 @@ def test_a_run_whose_simulation_diverges_keeps_its_log_and_says_so(talos):
     assert "non-finite" in log.header["diverged"] and log.header["stop_reason"].startswith("diverged")
     assert np.all(np.isfinite(log["q"]))
     assert run(World(talos), GravityCompensation(talos), None, 0.05).header["diverged"] is None
+
+
+# ---------------------------------------------------------------------------------------------------------
+# the step's shortcuts are the same numbers
+
+
+def test_the_valve_friction_probe_on_the_kept_factorisation_is_bit_identical_to_a_full_solve(talos, hands_at_rest):
+    """A held valve at rest costs a second dynamics solve per step (the friction probe, τ + e_valve):
+    World re-solves only the last stage of constraintDynamics on its factorisation. Its
+    acceleration and constraint forces are those of the full call, bit for bit (a = x[nc:],
+    λ = −x[:nc]), the factorisation being the one of the same (q, v, constraints)."""
+    valve = Valve.with_handle_at(hands_at_rest[1])
+    world = World(talos, [valve], joint_damping=0.1)
+    assert world.grasp("right", "valve")
+    ctrl = GravityCompensation(talos)
+    rng = np.random.default_rng(3)
+    iv = world.object_slices("valve")[1].start
+    for k in range(60):
+        obs = world.observe()
+        tau = np.asarray(ctrl.step(obs.t, obs, None).tau) + rng.normal(scale=2.0, size=talos.nv)
+        tau_full = np.zeros(world.nv)
+        tau_full[: talos.nv] = tau
+        a, lam = world._solve(tau_full)
+        probe = tau_full.copy()
+        probe[iv] += 1.0
+        a_fast, lam_fast = world._solve(probe, again=True)
+        a_full, lam_full = world._solve(probe)
+        assert a_fast.tobytes() == a_full.tobytes() and lam_fast.tobytes() == lam_full.tobytes()
+        assert lam.shape == (3,) and not np.array_equal(a_fast, a)  # a real constrained probe
+        world.step(tau)
+
+
+def test_an_observation_carries_every_field_of_its_dataclass(talos, hands_at_rest):
+    """observe() fills the frozen dataclasses without their __init__ (half the cost): every field
+    is there and the objects equal the ones __init__ builds."""
+    from teleassist.sim.world import ObjectState, Observation
+
+    world = World(talos, [Valve.with_handle_at(hands_at_rest[1]), BimanualBox(pin.SE3(np.eye(3), np.array([0.6, 0.0, -0.2])))])
+    obs = world.observe()
+    assert list(vars(obs)) == list(Observation.__dataclass_fields__)
+    again = Observation(**vars(obs))
+    assert again.t == obs.t and again.objects == obs.objects and again.grasped == obs.grasped
+    assert list(obs.objects) == ["valve", "box"]
+    for state in obs.objects.values():
+        assert list(vars(state)) == list(ObjectState.__dataclass_fields__)
+    assert obs.objects["valve"] == ObjectState("valve", angle=0.0, velocity=0.0)

@@ -140,7 +140,7 @@ class StandingWorld(World):
         return {k: w.copy() for k, w in self._foot_wrench.items() if k in self._foot_cms}
 
     def _violation(self, foot, lam: np.ndarray) -> str:
-        fx, fy, fz, tx, ty, tz = lam
+        fx, fy, fz, tx, ty, tz = lam.tolist()  # Python floats: the same doubles, cheaper arithmetic
         mu = foot.mu / self.friction_margin
         if fz < 0.0:
             return f"normal force {fz:.1f} N < 0 (the foot would pull on the ground)"
@@ -155,9 +155,9 @@ class StandingWorld(World):
                 return f"centre of pressure ({px:.3f}, {py:.3f}) m outside the sole (tipping)"
         return ""
 
-    def _solve(self, tau: np.ndarray):
-        for _ in range(len(self.feet) + 1):
-            a, lam = super()._solve(tau)
+    def _solve(self, tau: np.ndarray, again: bool = False):
+        for k in range(len(self.feet) + 1):
+            a, lam = super()._solve(tau, again=again and k == 0)
             released = False
             for f in self.feet:
                 row = self._foot_rows.get(f.name)
@@ -180,7 +180,7 @@ class StandingWorld(World):
         """Advance by ``control_dt`` with robot torques ``tau`` (nv_robot,) [N·m] (free-flyer rows must be 0)
         and optional pushes ``{frame name: force (3,) [N] in the world frame}`` at the frames' origins."""
         tau = self._check_vector(tau, self.nv_robot, "tau")
-        if np.any(tau[:6] != 0.0):
+        if np.logical_or.reduce(tau[:6] != 0.0):
             raise InputError(f"tau: the 6 free-flyer rows must be zero (unactuated), got {tau[:6]}")
         if push:
             tau = tau.copy()
@@ -191,7 +191,7 @@ class StandingWorld(World):
                 J = pin.getFrameJacobian(self.model, self.data, fid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)[:3, : self.nv_robot]
                 tau += J.T @ F
         n_before = len(self._foot_cms)
-        super().step(tau, object_tau)
+        self._step(tau, object_tau)  # World.step without checking tau again
         if len(self._foot_cms) != n_before:
             self._rebuild_constraints()  # a foot let go during this step: keep the rows consistent
         self._touchdowns()
@@ -200,7 +200,7 @@ class StandingWorld(World):
     def _check_fall(self) -> None:
         """Raise :class:`RobotFell` once the base is tilted past ``fall_tilt`` or lower than
         ``fall_height`` above the ground (the free-flyer's quaternion q[3:7] is x, y, z, w)."""
-        x, y = self.q[3], self.q[4]
+        x, y = float(self.q[3]), float(self.q[4])
         n2 = float(self.q[3:7] @ self.q[3:7])
         cos_tilt = 1.0 - 2.0 * (x * x + y * y) / n2  # R[2, 2]: the base's z axis against the world's
         tilt = math.acos(max(-1.0, min(1.0, cos_tilt)))

@@ -176,6 +176,11 @@ class _Recorder:
             "link_up": np.zeros(n, dtype=bool),
             "engaged": np.zeros(n, dtype=bool),
         }
+        self._object_keys = {  # object name -> its arrays' keys (built once, not formatted at every tick)
+            o.name: (f"{o.name}_angle", f"{o.name}_velocity") if isinstance(o, Valve)
+            else (f"{o.name}_position", f"{o.name}_quaternion", f"{o.name}_supported")
+            for o in world.objects
+        }
         for o in world.objects:
             if isinstance(o, Valve):
                 self.a[f"{o.name}_angle"] = np.zeros(n)
@@ -199,12 +204,15 @@ class _Recorder:
         a["constraint_force"][k], a["constraint_torque"][k] = obs.constraint_force, obs.constraint_torque
         a["grasped"][k] = [obs.grasped[h] is not None for h in self.hands]
         a["grasp_error"][k] = obs.grasp_error
+        keys = self._object_keys
         for name, st in obs.objects.items():
             if st.kind == "valve":
-                a[f"{name}_angle"][k], a[f"{name}_velocity"][k] = st.angle, st.velocity
+                ka, kv = keys[name]
+                a[ka][k], a[kv][k] = st.angle, st.velocity
             else:
-                a[f"{name}_position"][k], a[f"{name}_quaternion"][k] = st.position, st.quaternion
-                a[f"{name}_supported"][k] = st.supported
+                kp, kq, ks = keys[name]
+                a[kp][k], a[kq][k] = st.position, st.quaternion
+                a[ks][k] = st.supported
         if cmd is not None:
             a["link_up"][k] = True
             a["engaged"][k] = bool(getattr(cmd, "engaged", True))

@@ -120,6 +120,11 @@ class Observation:
             raise InputError(f"hand: expected one of {self.hand_names}, got {hand!r}") from None
 
 
+for _cls in (ObjectState, Observation):  # what _record relies on
+    assert not hasattr(_cls, "__post_init__") and "__slots__" not in vars(_cls), _cls
+_VALVE_STATE = {f: None for f in ObjectState.__dataclass_fields__} | {"kind": "valve"}
+
+
 @dataclass
 class GraspRecord:
     """An active grasp: which hand holds which handle, with what constraint."""
@@ -144,6 +149,23 @@ class _ObjectSlot:
     inv_inertia: float = 0.0  # valve: 1 / M_vv when not part of any constraint [1/(kg·m²)]
     supported: bool = False
     support: pin.RigidConstraintModel | None = None
+
+
+def _record(cls, fields: dict):
+    """``cls(**fields)`` for the frozen dataclasses below, which have neither ``__post_init__`` nor
+    ``__slots__``: their generated ``__init__`` only stores every field in the instance ``__dict__``
+    (one ``object.__setattr__`` each); ``fields`` must name every field. Half the cost, the same object."""
+    obj = object.__new__(cls)
+    obj.__dict__.update(fields)
+    return obj
+
+
+_any = np.logical_or.reduce  # ndarray.any without its Python-level wrapper (numpy 2)
+
+
+def _finite(x: np.ndarray) -> bool:
+    """``np.isfinite(x).all()`` for a 1-D float array, without the Python-level wrapper of ``all``."""
+    return bool(np.logical_and.reduce(np.isfinite(x)))
 
 
 def _as_per_joint(value, n: int, name: str) -> np.ndarray:
@@ -301,10 +323,33 @@ class World:
         self.stop_ticks: dict[str, int] = {}
 
         self.prox = pin.ProximalSettings(1e-12, float(proximal_mu), 1 if proximal_mu == 0 else 20)
+        self._step_caches()
         if q0 is None:
             q0 = robot.q_default
         self._q0_robot = self._check_vector(q0, self.nq_robot, "q0")
         self.reset()
+
+    def _step_caches(self) -> None:
+        """What step/observe look up at every tick, found once (the model and the data are never
+        replaced): the valves' slots, live views of the gripper and handle placements in
+        ``data.oMf`` (numpy views of pinocchio's memory, refreshed by every ``updateFramePlacements``),
+        contiguous index ranges of the end stops as slices."""
+        self._nv = self.model.nv
+        self._valve_slots = tuple(s for s in self._slots.values() if isinstance(s.obj, Valve))
+        self._has_supports = any(s.support is not None for s in self._slots.values())
+        oMf = self.data.oMf
+        self._grip_views = tuple((oMf[f].translation, oMf[f].rotation) for f in self._grip_frames)
+        self._handle_views = tuple((name, oMf[fid].translation, oMf[fid].rotation) for name, (_, fid) in self._handles.items())
+        self._object_slots = tuple((name, s, isinstance(s.obj, Valve)) for name, s in self._slots.items())
+        self._nan_hands = np.full(len(self.hand_names), np.nan)
+
+        def as_index(idx: np.ndarray):
+            n = idx.size
+            if n and np.array_equal(idx, np.arange(idx[0], idx[0] + n)):
+                return slice(int(idx[0]), int(idx[0]) + n)  # the same elements, a view instead of a copy
+            return idx
+
+        self._stop_q, self._stop_v = as_index(self._stop_iq), as_index(self._stop_iv)
 
     # ------------------------------------------------------------------------------------------------
     # state
@@ -367,7 +412,7 @@ class World:
             raise InputError(f"{name}: expected {n} numbers, got {type(x).__name__}") from None
         if arr.shape != (n,):
             raise InputError(f"{name}: expected shape ({n},), got {np.shape(x)}")
-        if not np.isfinite(arr).all():
+        if not _finite(arr):
             raise InputError(f"{name}: contains NaN or inf at index {int(np.flatnonzero(~np.isfinite(arr))[0])}")
         return arr
 
@@ -412,6 +457,12 @@ class World:
             k += n
         if len(self._cms):
             pin.initConstraintDynamics(self.model, self.data, self._cms, self._cds)
+        # observe's grasp errors: (hand index, live data.oMi[joint2], joint2_placement.translation) per grasp
+        oMi = self.data.oMi
+        self._grasp_anchors = tuple(
+            (self.hand_names.index(h), oMi[g.constraint.joint2_id], g.constraint.joint2_placement.translation.copy())
+            for h, g in self._grasps.items()
+        )
         # valves whose joint is part of a constraint (friction then needs the constrained response)
         held_joints = set()
         for g in self._grasps.values():
@@ -509,11 +560,32 @@ class World:
     # ------------------------------------------------------------------------------------------------
     # stepping
 
-    def _solve(self, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _solve(self, tau: np.ndarray, again: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """(acceleration, constraint forces λ) of the world at (q, v) under ``tau``. ``again``: the
+        world's q, v and constraints are those of the last solve, only the torque differs (the valve
+        friction's probe): then only the last stage of ``constraintDynamics`` is repeated on its
+        factorisation (same numbers, same operations, see :meth:`_resolve`)."""
         if len(self._cms):
+            if again and self.prox.mu == 0.0:
+                return self._resolve(tau)
             a = pin.constraintDynamics(self.model, self.data, self.q, self.v, tau, self._cms, self._cds, self.prox)
             return a.copy(), self.data.lambda_c.copy()
         return pin.aba(self.model, self.data, self.q, self.v, tau).copy(), np.zeros(0)
+
+    def _resolve(self, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``constraintDynamics(q, v, tau)`` at the (q, v, constraints) of the last call, without
+        redoing its kinematics, mass matrix and Cholesky factorisation: its final solve (pinocchio 4.1,
+        ``constrained-dynamics.hxx``, proximal μ = 0: one iteration, λ_prox = 0) on the kept
+        factorisation, rhs = [primal_rhs_contact + 0·μ; τ − nle], a = x[nc:], λ = −x[:nc] — bit for
+        bit what the full call returns (checked on whole trials, see tests/test_sim_world.py)."""
+        d = self.data
+        chol = d.constraint_chol
+        nc = chol.constraintDim()
+        rhs = np.empty(nc + self.model.nv)
+        rhs[:nc] = d.primal_rhs_contact[:nc] + 0.0
+        rhs[nc:] = tau - d.nle
+        x = np.asarray(chol.solve(rhs)).reshape(-1)
+        return x[nc:].copy(), -x[:nc]
 
     def step(self, tau: np.ndarray, object_tau: Mapping[str, np.ndarray] | None = None) -> None:
         """Advance by ``control_dt`` with robot joint torques ``tau`` (nv_robot,) [N·m].
@@ -523,47 +595,52 @@ class World:
         body frame). Raises :class:`~teleassist.errors.InputError` on a non-finite or misshapen ``tau``
         (never integrated) and :class:`SimulationDiverged` if the state became non-finite.
         """
-        tau_r = self._check_vector(tau, self.nv_robot, "tau")
-        tau_full = np.zeros(self.model.nv)
-        vr = self.v[: self.nv_robot]
-        tau_full[: self.nv_robot] = tau_r
+        self._step(self._check_vector(tau, self.nv_robot, "tau"), object_tau)
+
+    def _step(self, tau_r: np.ndarray, object_tau: Mapping[str, np.ndarray] | None) -> None:
+        """:meth:`step` with ``tau_r`` already checked (a float array of shape (nv_robot,))."""
+        nvr = self.nv_robot
+        v = self.v
+        tau_full = np.zeros(self._nv)
+        vr = v[:nvr]
+        tau_full[:nvr] = tau_r
         if self._has_damping:
-            tau_full[: self.nv_robot] -= self.joint_damping * vr
+            tau_full[:nvr] -= self.joint_damping * vr
         if self._has_friction:
-            tau_full[: self.nv_robot] -= self.joint_friction * np.tanh(vr / self.friction_velocity)
+            tau_full[:nvr] -= self.joint_friction * np.tanh(vr / self.friction_velocity)
         if object_tau:
             for name, f in object_tau.items():
                 slot = self._slot(name)
                 tau_full[slot.idx_v : slot.idx_v + slot.nv] += self._check_vector(f, slot.nv, f"object_tau[{name!r}]")
-        for slot in self._slots.values():
-            if isinstance(slot.obj, Valve):
-                tau_full[slot.idx_v] -= slot.obj.damping * self.v[slot.idx_v]
+        valves = self._valve_slots
+        for slot in valves:
+            tau_full[slot.idx_v] -= slot.obj.damping * v[slot.idx_v]
 
         dt = self.control_dt
         # Coulomb friction of the valves: guess "keeps sliding" (-F_dyn sign(v)) for moving wheels,
         # nothing for wheels at rest; one solve settles it unless a wheel stops or is at rest
         friction = []
-        for slot in self._slots.values():
+        for slot in valves:
             valve = slot.obj
-            if isinstance(valve, Valve):
-                iv = slot.idx_v
-                at_rest = abs(self.v[iv]) < valve.stick_velocity
-                limit = valve.friction_static if at_rest else valve.friction_dynamic
-                guess = 0.0 if at_rest else -limit * math.copysign(1.0, self.v[iv])
-                tau_full[iv] += guess
-                friction.append((slot, iv, at_rest, limit, guess))
+            iv = slot.idx_v
+            vi = float(v[iv])  # the same double as v[iv]: every operation below is the same IEEE one
+            at_rest = abs(vi) < valve.stick_velocity
+            limit = valve.friction_static if at_rest else valve.friction_dynamic
+            guess = 0.0 if at_rest else -limit * math.copysign(1.0, vi)
+            tau_full[iv] += guess
+            friction.append((slot, iv, vi, at_rest, limit, guess))
         a, lam = self._solve(tau_full)
         stopped: list[int] = []
-        for slot, iv, at_rest, limit, guess in friction:
+        for slot, iv, vi, at_rest, limit, guess in friction:
             if limit <= 0.0:
                 continue
-            v_free = self.v[iv] + dt * a[iv]
-            if not at_rest and v_free * self.v[iv] > 0.0:
+            v_free = vi + dt * float(a[iv])
+            if not at_rest and v_free * vi > 0.0:
                 continue  # still sliding the same way: the guess was right
             if self._valve_coupled[slot.obj.name]:
                 probe = tau_full.copy()
                 probe[iv] += 1.0
-                a_probe, lam_probe = self._solve(probe)
+                a_probe, lam_probe = self._solve(probe, again=True)
                 da, dlam = a_probe - a, lam_probe - lam
             else:
                 da = np.zeros_like(a)
@@ -580,12 +657,13 @@ class World:
             if abs(f_stop) <= limit:
                 stopped.append(iv)
 
-        v_next = self.v + dt * a
-        v_next[stopped] = 0.0  # held by stiction: exactly at rest, no creep from rounding
+        v_next = v + dt * a
+        if stopped:
+            v_next[stopped] = 0.0  # held by stiction: exactly at rest, no creep from rounding
         if self._stop_iq.size:
             self._joint_stops(v_next)
         q_next = pin.integrate(self.model, self.q, v_next * dt)
-        if not (np.isfinite(v_next).all() and np.isfinite(q_next).all()):
+        if not (_finite(v_next) and _finite(q_next)):
             raise SimulationDiverged(f"state became non-finite at t = {self.t:.4f} s (step {self.step_count})")
         self._store_forces(lam)
         self.tau = tau_full
@@ -593,34 +671,35 @@ class World:
         self.t = (self.step_count + 1) * dt
         self.step_count += 1
         self._kinematics()
-        if any(s.support is not None for s in self._slots.values()) and self._update_supports():
+        if self._has_supports and self._update_supports():
             self._rebuild_constraints()
 
     def _joint_stops(self, v_next: np.ndarray) -> None:
         """End stops: a joint that would pass a position limit in this step gets the velocity that
         lands it on the limit (never one that moves it further out); counted in ``stop_ticks``."""
-        q = self.q[self._stop_iq]
-        v = v_next[self._stop_iv]
+        q = self.q[self._stop_q]
+        v = v_next[self._stop_v]
         q_free = q + self.control_dt * v
         over, under = q_free > self._stop_hi, q_free < self._stop_lo
-        if not (over.any() or under.any()):
+        if not (_any(over) or _any(under)):
             return
         v_hi = np.maximum(self._stop_hi - q, 0.0) / self.control_dt
         v_lo = np.minimum(self._stop_lo - q, 0.0) / self.control_dt
         v = np.where(over, np.minimum(v, v_hi), np.where(under, np.maximum(v, v_lo), v))
-        v_next[self._stop_iv] = v
+        v_next[self._stop_v] = v
         for k in np.flatnonzero(over | under):
             name = self._stop_names[k]
             self.stop_ticks[name] = self.stop_ticks.get(name, 0) + 1
 
     def _store_forces(self, lam: np.ndarray) -> None:
         # called before the kinematics move on: data.oMf still holds the gripper frames of the solve
-        self._forces[:] = 0.0
+        forces = self._forces
+        forces.fill(0.0)
         for hand, k, n in self._force_rows:
-            R = self.data.oMf[self._grip_frames[hand]].rotation  # λ is in the gripper's frame (LOCAL)
-            self._forces[hand, :3] = R @ lam[k : k + 3]
+            R = self._grip_views[hand][1]  # data.oMf[gripper].rotation; λ is in the gripper's frame (LOCAL)
+            forces[hand, :3] = R @ lam[k : k + 3]
             if n == 6:
-                self._forces[hand, 3:] = R @ lam[k + 3 : k + 6]
+                forces[hand, 3:] = R @ lam[k + 3 : k + 6]
 
     # ------------------------------------------------------------------------------------------------
     # reading
@@ -644,44 +723,45 @@ class World:
     def observe(self) -> Observation:
         """The current :class:`Observation` (copies)."""
         H = len(self.hand_names)
+        model, data = self.model, self.data
         hand_pos, hand_rot, hand_vel = np.zeros((H, 3)), np.zeros((H, 3, 3)), np.zeros((H, 3))
-        grasp_error = np.full(H, np.nan)
+        grasp_error = self._nan_hands.copy()  # np.full(H, nan)
         for i, fid in enumerate(self._grip_frames):
-            M = self.data.oMf[fid]
-            hand_pos[i], hand_rot[i] = M.translation, M.rotation
-            hand_vel[i] = pin.getFrameVelocity(self.model, self.data, fid, pin.LOCAL_WORLD_ALIGNED).linear
-        for hand, g in self._grasps.items():
-            i = self.hand_names.index(hand)
-            cm = g.constraint
-            anchor = self.data.oMi[cm.joint2_id] * cm.joint2_placement
-            grasp_error[i] = np.linalg.norm(anchor.translation - hand_pos[i])
+            p, R = self._grip_views[i]  # data.oMf[fid].translation, .rotation
+            hand_pos[i], hand_rot[i] = p, R
+            hand_vel[i] = pin.getFrameVelocity(model, data, fid, pin.LOCAL_WORLD_ALIGNED).linear
+        for i, oMi, anchor in self._grasp_anchors:
+            e = oMi.act(anchor) - hand_pos[i]  # (data.oMi[joint2] * joint2_placement).translation
+            grasp_error[i] = math.sqrt(e.dot(e))  # np.linalg.norm of a 1-D float array, the same double
+        q, v = self.q, self.v
         objects = {}
-        for name, slot in self._slots.items():
-            if isinstance(slot.obj, Valve):
-                objects[name] = ObjectState("valve", angle=float(self.q[slot.idx_q]), velocity=float(self.v[slot.idx_v]))
+        for name, slot, is_valve in self._object_slots:
+            if is_valve:
+                objects[name] = _record(ObjectState, {**_VALVE_STATE, "angle": float(q[slot.idx_q]), "velocity": float(v[slot.idx_v])})
             else:
-                M = self.data.oMi[slot.joint_id]
-                vel = pin.getFrameVelocity(self.model, self.data, slot.body_frame, pin.LOCAL_WORLD_ALIGNED).linear
+                M = data.oMi[slot.joint_id]
+                vel = pin.getFrameVelocity(model, data, slot.body_frame, pin.LOCAL_WORLD_ALIGNED).linear
                 objects[name] = ObjectState(
                     "box", position=M.translation.copy(), rotation=M.rotation.copy(),
-                    quaternion=self.q[slot.idx_q + 3 : slot.idx_q + 7].copy(), linear_velocity=vel.copy(), supported=slot.supported,
+                    quaternion=q[slot.idx_q + 3 : slot.idx_q + 7].copy(), linear_velocity=vel.copy(), supported=slot.supported,
                 )
-        handles = {n: (self.data.oMf[fid].translation.copy(), self.data.oMf[fid].rotation.copy()) for n, (_, fid) in self._handles.items()}
-        return Observation(
-            t=self.t,
-            q=self.q[: self.nq_robot].copy(),
-            v=self.v[: self.nv_robot].copy(),
-            hand_names=self.hand_names,
-            hand_pos=hand_pos,
-            hand_rot=hand_rot,
-            hand_vel=hand_vel,
-            constraint_force=self._forces[:, :3].copy(),
-            constraint_torque=self._forces[:, 3:].copy(),
-            grasped={h: (self._grasps[h].handle if h in self._grasps else None) for h in self.hand_names},
-            grasp_error=grasp_error,
-            objects=objects,
-            handles=handles,
-        )
+        handles = {n: (p.copy(), R.copy()) for n, p, R in self._handle_views}
+        grasps = self._grasps
+        return _record(Observation, {
+            "t": self.t,
+            "q": q[: self.nq_robot].copy(),
+            "v": v[: self.nv_robot].copy(),
+            "hand_names": self.hand_names,
+            "hand_pos": hand_pos,
+            "hand_rot": hand_rot,
+            "hand_vel": hand_vel,
+            "constraint_force": self._forces[:, :3].copy(),
+            "constraint_torque": self._forces[:, 3:].copy(),
+            "grasped": {h: (grasps[h].handle if h in grasps else None) for h in self.hand_names},
+            "grasp_error": grasp_error,
+            "objects": objects,
+            "handles": handles,
+        })
 
     @property
     def state(self) -> Observation:
