@@ -105,6 +105,58 @@ def test_a_braked_hands_close_waits_for_its_commanded_acceleration_to_settle(val
     assert k * 1e-3 - 5e-3 <= a.grasp_brake  # all within the brake's time
 
 
+
+def test_a_fresh_teleoperated_grasp_fades_the_operator_s_command_in_from_the_grasp_point(valve, valve_model, talos):
+    """Teleop: a tremoring device (5 mm at 10 Hz along a fixed direction, about a still hand) asks
+    to close; the hand at rest is closed at once and the gripper reports it holds from the next
+    tick. Through a rigid hold the handle's force follows the commanded acceleration within a tick
+    (~11 N per m/s² at the valve's handle), faster than the fresh grasp's 20 ms limit: the
+    operator's command is faded in from the grasp point over GRASP_FADE_IN (T_in), so at
+    w = (t − t_g) / T_in the hand's command is at most w times the operator's largest (+ 0.02 m/s²);
+    from T_in on it is the operator's again (less its part along the valve's axis,
+    _limit_axial), within 1e-9. Old code: the operator's whole command within a few ticks of the
+    weld (session 12's evaluation, scripted_noisy_delayed: 20.1 N 16 ms after the close)."""
+    from teleassist.sim.operators import HandCommand, OperatorCommand
+
+    a = Assistant(valve_model, talos, mode="teleop", warm_up=False)
+    a.set_frames(valve.sample_scene(np.random.default_rng(0)).frames)
+    q0, v0 = talos.q_default.copy(), np.zeros(talos.model.nv)
+    h = valve_model.hands[0]
+    x0 = a.hand_state(q0, v0)[:3]
+    d = np.array([0.6, 0.0, 0.8])
+    w_t = 2 * np.pi * 10.0
+
+    def cmd(k):
+        t = k * 1e-3
+        p = x0 + 0.005 * np.sin(w_t * t) * d
+        return OperatorCommand.with_variance(t, {h: HandCommand(p, 0.005 * w_t * np.cos(w_t * t) * d, None, True if k >= 200 else None)}, 1e-4, True)
+
+    n_fade = int(round(Assistant.GRASP_FADE_IN / 1e-3))
+    outs, held, k, k_g = [], False, 0, None
+    while k_g is None or k < k_g + n_fade + 150:
+        o = a.step(k * 1e-3, q0, v0, cmd(k), holding={h: held})
+        outs.append(o)
+        if o.grasp[h] and not held:
+            held, k_g = True, k + 1  # the gripper reports it holds from the next tick on
+        k += 1
+        assert k < 200 + 1000, "never closed"
+    u = np.array([o.internals["u_command"][:3] for o in outs])
+    u_op = np.array([o.internals["u_operator"][:3] for o in outs])
+    op_max = np.linalg.norm(u_op[k_g : k_g + n_fade], axis=1).max()
+    assert op_max > 1.0  # the tremor's command is worth > 11 N on a held handle [m/s²]
+    # at the weld the brake's residual (≤ GRASP_ACCEL) is faded out over 0.1 s; the operator's share is w
+    residual = np.linalg.norm(u[k_g])
+    assert residual <= Assistant.GRASP_ACCEL + 0.05  # the close waited for ≤ GRASP_ACCEL (before _limit_axial)
+    for j in range(n_fade):
+        bound = residual * max(0.0, 1.0 - j / 100) + (j / n_fade) * op_max + 0.02
+        assert np.linalg.norm(u[k_g + j]) <= bound, (j, u[k_g + j], bound)
+    n = a._axes[0]
+    assert n[0] == n[0]  # the valve's handle has an axis
+    for k in range(k_g + n_fade, len(outs)):
+        expected = u_op[k] - float(n @ u_op[k]) * n
+        assert np.allclose(u[k], expected, atol=1e-9), (k, u[k], expected)
+
+
 @pytest.mark.slow
 def test_a_teleoperated_valve_is_smooth_and_its_grasp_gentle_in_closed_loop(valve):
     """The reacting person turns the valve by teleoperation (nominal scene, seed 2479739405193902315
@@ -155,4 +207,21 @@ def test_a_noisy_tremoring_script_s_teleoperated_valve_is_smooth_and_its_grasp_g
     assert m["success"], m
     assert m["max_torque_step"] <= 5.0, m
     assert m["grasp_force"] <= 18.0, m
+    assert m["grasp_speed"] <= 0.02, m
+
+
+@pytest.mark.slow
+def test_a_tremoring_script_s_fresh_grasp_fades_its_command_in_from_the_grasp_point(valve):
+    """Bug reproduction (session 12's evaluation, valve_turn teleop scripted_noisy_delayed seed
+    6158759891282046906): the close is made at 0.003 m/s with the brake's residual command
+    (≤ GRASP_ACCEL: ~10 N at the weld), then the operator's command came in whole, faded only from
+    its value at the close; its 4 mm, 10 Hz tremor swung it by ~2.3 m/s² within 15 ms, before the
+    fresh grasp's limit (20 ms reading) and _limit_axial (0.1 s ramp) acted: 20.1 N on the handle
+    16 ms after the close. Now the fresh grasp is held at its grasp point and the operator's command
+    faded in over GRASP_FADE_IN: the peak wrist force within 0.3 s of the grasp ≤ 14 N (measured
+    10.8 N, at the weld itself: the brake's residual 0.97 m/s²), the close at ≤ 0.02 m/s. The run
+    ends 0.4 s after the close (t ≈ 3.44 s)."""
+    m = run_trial(valve, "teleop", 6158759891282046906, condition="scripted_noisy_delayed", duration=3.85).metrics
+    assert np.isfinite(m["grasp_force"]), m  # the grasp was made
+    assert m["grasp_force"] <= 14.0, m
     assert m["grasp_speed"] <= 0.02, m

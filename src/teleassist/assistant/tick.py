@@ -332,6 +332,9 @@ class Assistant:
         self._grasp_retry_at: dict[str, float] = {}  # [s] teleop: the next close attempt of a hand
         self._brake_from: dict[str, tuple] = {}  # teleop: hand -> (t [s], x [m], gave up) of its pending close
         self._braking: set[str] = set()  # teleop: the hands _grasp_brake holds this tick
+        self._grasp_from: dict[str, tuple] = {}  # teleop: hand -> (t [s], x [m]) of its fresh grasp (_grasp_brake)
+        self._was_held: dict[str, bool] = {}  # teleop: hand -> it held at the last _grasp_brake
+        self._fading: set[str] = set()  # teleop: the fresh grasps whose operator command is being faded in
         self._last_x: np.ndarray | None = None  # the hands' measured positions at the last tick [m]
         self._changes_made = 0  # the task's gripper changes the executed gripper made (relocalise)
         self._mode_switched = False  # set_mode was called since the last tick (_mode_fade)
@@ -355,6 +358,7 @@ class Assistant:
             self._mode_switched = True  # the command's jump is faded out (_mode_fade)
             self._had_input, self._last_u, self._bump = False, None, None  # shared's own fade: from now on
             self._gripper_handed = False  # a mode switch says who has the gripper
+            self._was_held, self._grasp_from = {}, {}  # a grasp held across the switch is not fresh (_grasp_brake)
         self.mode = mode
         if leaving_teleop and self._last_x is not None and self.frames is not None:
             self.relocalise()
@@ -432,6 +436,7 @@ class Assistant:
     GRASP_GENTLE = 0.5  # [s] T_g: a fresh grasp's hand force limit is the robot's grasp_force_limit this long...
     GRASP_GENTLE_RAMP = 0.5  # [s] T_r: ...then rises linearly to hand_force_limit over this (_grasp_limits)
 
+    GRASP_FADE_IN = 0.2  # [s] T_in: teleop: a fresh grasp is held at its grasp point, the operator's command faded in over this (_grasp_brake)
     GRASP_ACCEL = 1.0  # [m/s²] a_g: teleop: a braked hand's close also waits for its commanded acceleration ≤ a_g (step)
     TELEOP_HOLD_LIMIT = 0.5  # f_h / f_lim: a teleoperated hand's limit on a held free object (no n̂) rises to f_h only (_grasp_limits)
 
@@ -789,17 +794,55 @@ class Assistant:
         tremoring operator who closes and moves on at once (a script) gave a hand that never was:
         its speed oscillated at 0.03–0.13 m/s and the close was never carried out (valve_turn
         teleop scripted_noisy_delayed, session 7's final, 2 of 10 without a grasp). Once per request.
-        Where the brake starts or ends, the jump in the command is faded out over the arbiter's
-        clutch ramp time (0.1 s), as at the end of the operator's input (_bumpless)."""
-        braking = set()
+
+        A fresh grasp (the hand holds, it did not at the last tick) is then held at its grasp point
+        x_g, K_op (x_g − x) − D_op ẋ, and the operator's command is faded in over T_in =
+        ``GRASP_FADE_IN`` [s]: u_h = (1 − w) u_hold + w u_op, w = (t − t_g) / T_in (the spring's
+        target moves linearly from x_g to the operator's, its velocity from 0 to the operator's).
+        Why: through a rigid hold the handle's force follows the commanded acceleration within a
+        tick (~11 N per m/s² at the valve's handle), while the fresh grasp's limit (_limit_push)
+        reads the wrist through 20 ms and _limit_axial ramps in over 0.1 s; the operator's command
+        at the weld came in whole, faded only from its value at the close. A 4 mm, 10 Hz tremor is
+        ±2–3 m/s² in u_op (its velocity through D_op), so within 15–35 ms of the close the command
+        swung by 2–3 m/s² on top of the brake's residual ≤ GRASP_ACCEL (10 N at the weld): 20.1 N
+        and 18.1 N within 0.3 s of the grasp (valve_turn teleop scripted_noisy_delayed, seeds
+        6158759891282046906 and 4027697302990605364 of session 12's evaluation), where the rest of
+        the hold stays ≤ 15.5 N until the limit rises. Any fresh teleoperated grasp, braked or not;
+        not a grasp held across a mode switch.
+
+        Where the brake or the hold starts or ends, the jump in the command is faded out over the
+        arbiter's clutch ramp time (0.1 s), as at the end of the operator's input (_bumpless): the
+        brake's residual K_op (x_c − x_g) at the weld is faded out so. Not where the fade-in ends
+        (w = 1, no jump): that fade, from the command before _limit_axial to the one after it,
+        pushed the hand along the valve's axis with −(n̂·u_op) n̂ for 0.1 s (12.7 N at +225 ms)."""
+        braking, fading, done = set(), set(), set()
         u_in = u
         for i, h in enumerate(self.model.hands):
             req = bool((op_grasp or {}).get(h, False))
             held = holding.get(h, False) if holding is not None else self._last_grasp.get(h, False)
+            sl = slice(3 * i, 3 * i + 3)
+            was_held = self._was_held.get(h, held)
+            self._was_held[h] = held
+            if not held:
+                self._grasp_from.pop(h, None)
+            elif not was_held:
+                self._grasp_from[h] = (t, x[sl].copy())
+            if held and h in self._grasp_from:
+                t_g, x_g = self._grasp_from[h]
+                w = (t - t_g) / self.GRASP_FADE_IN
+                if w < 1.0:
+                    hold = x.copy()
+                    hold[sl] = x_g
+                    u_hold = operator_acceleration(hold, np.zeros(self.D), x, xd, self.K_op, self.D_op)
+                    u = u.copy()
+                    u[sl] = (1.0 - w) * u_hold[sl] + w * u[sl]
+                    fading.add(h)
+                else:
+                    del self._grasp_from[h]
+                    done.add(h)
             if not req or held:
                 self._brake_from.pop(h, None)
                 continue
-            sl = slice(3 * i, 3 * i + 3)
             if h not in self._brake_from:
                 self._brake_from[h] = (t, x[sl].copy(), False)
             t0, x_c, gave_up = self._brake_from[h]
@@ -813,10 +856,13 @@ class Assistant:
             elif not gave_up:
                 self._brake_from[h] = (t0, x_c, True)
                 _log.info("t=%.3f s: teleop: hand %r held for its close %.1f s without a grasp: the operator's command again", t, h, self.grasp_brake)
-        if braking != self._braking and self._last_u is not None:
+        # a hold that ends with its fade-in done (w = 1: u_h is the operator's already) is no jump
+        broken = (self._fading - fading) - done
+        if (braking != self._braking or fading - self._fading or broken) and self._last_u is not None:
             self._bump = self._start_fade(self._last_u - u)
         self._braking = braking
-        return u if braking else u_in
+        self._fading = fading
+        return u if (braking or fading) else u_in
 
     def _bumpless(self, u: np.ndarray, has_input: bool, on_start: bool = False) -> np.ndarray:
         """Shared mode: when the operator's input ends (clutch released, link down) its share of the
