@@ -329,7 +329,7 @@ class Assistant:
         self._axes_key: np.ndarray | None = None  # the world means (K, D) _held_axes was computed from
         self._axes: np.ndarray | None = None  # (H, 3) n̂ per hand (nan: none)
         self._follow_undo: tuple | None = None  # shared: the model's gripper before it followed an operator's close
-        self._grasp_retry_at: dict[str, float] = {}  # [s] teleop: the next close attempt of a hand
+        self._grasp_retry_at: dict[str, float] = {}  # [s] teleop, shared: the next close attempt of a hand (_close_attempt)
         self._brake_from: dict[str, tuple] = {}  # teleop: hand -> (t [s], x [m], gave up) of its pending close
         self._braking: set[str] = set()  # teleop: the hands _grasp_brake holds this tick
         self._grasp_from: dict[str, tuple] = {}  # teleop: hand -> (t [s], x [m]) of its fresh grasp (_grasp_brake)
@@ -864,6 +864,14 @@ class Assistant:
         self._fading = fading
         return u if (braking or fading) else u_in
 
+    def _close_attempt(self, h: str, t: float, ready: bool) -> bool:
+        """An operator's close of hand ``h`` whose gripper holds nothing (teleop, shared): sent at
+        time ``t`` [s] if the hand is ``ready`` and its last attempt is ``grasp_retry`` old, else not."""
+        if ready and t >= self._grasp_retry_at.get(h, -math.inf):
+            self._grasp_retry_at[h] = t + self.grasp_retry
+            return True
+        return False
+
     def _bumpless(self, u: np.ndarray, has_input: bool, on_start: bool = False) -> np.ndarray:
         """Shared mode: when the operator's input ends (clutch released, link down) its share of the
         command (Λ (u_op − û), large while the model yields to it) would vanish in one tick; the jump
@@ -1368,9 +1376,7 @@ class Assistant:
                 held = holding.get(h, False) if holding is not None else self._last_grasp.get(h, False)
                 if req and not held:
                     settled = h not in self._braking or _norm(u[3 * i_h : 3 * i_h + 3]) <= self.GRASP_ACCEL
-                    req = bool(speeds[i_h] <= self.model.grasp_speed) and settled and t >= self._grasp_retry_at.get(h, -math.inf)
-                    if req:
-                        self._grasp_retry_at[h] = t + self.grasp_retry
+                    req = self._close_attempt(h, t, bool(speeds[i_h] <= self.model.grasp_speed) and settled)
                 grasp[h] = req
             else:
                 # shared: close when either asks (the world checks the hand is at the handle),
@@ -1384,9 +1390,7 @@ class Assistant:
                 if req:
                     held = holding.get(h, False) if holding is not None else self._last_grasp.get(h, False)
                     if not held:
-                        req = slow and t >= self._grasp_retry_at.get(h, -math.inf)
-                        if req:
-                            self._grasp_retry_at[h] = t + self.grasp_retry
+                        req = self._close_attempt(h, t, slow)
                 grasp[h] = model_grip if req is None else (req or model_grip)
         if self.mode == "shared" and grasp and self.model.hands and grasp[self.model.hands[0]] != self.gripper.closed:
             # the operator's close was honoured: the model's gripper is the executed one (its phase
