@@ -158,6 +158,39 @@ def test_a_fresh_teleoperated_grasp_fades_the_operator_s_command_in_from_the_gra
 
 
 @pytest.mark.slow
+def test_a_braked_hands_close_waits_for_it_near_rest_not_just_below_grasp_speed(valve, valve_model, talos):
+    """Teleop: while the brake holds a hand for its close, the close also waits for the hand's speed
+    ≤ GRASP_SETTLE_SPEED (7 mm/s), not only ≤ grasp_speed (0.02 m/s): session 13's evaluation had a
+    close at 13.5 mm/s put 18.5 N on the valve's handle at the weld's own tick (valve_turn teleop
+    scripted_nominal seed 8952881550389589706; ~1 400 N per m/s there). A hand at the request's point
+    moving at 12 mm/s (commanded acceleration ≤ GRASP_ACCEL) is not closed; at rest, it is."""
+    from teleassist.sim.operators import HandCommand, OperatorCommand
+
+    a = Assistant(valve_model, talos, mode="teleop", warm_up=False)
+    a.set_frames(valve.sample_scene(np.random.default_rng(0)).frames)
+    q0, v0 = talos.q_default.copy(), np.zeros(talos.model.nv)
+    h = valve_model.hands[0]
+    x0 = a.hand_state(q0, v0)[:3]
+    moves = []
+    for j in range(talos.model.nv):
+        q = q0.copy()
+        q[j] += 1e-4
+        moves.append(np.linalg.norm(a.hand_state(q, v0)[:3] - x0) / 1e-4)
+    j = int(np.argmax(moves))
+    v_mov = np.zeros(talos.model.nv)
+    v_mov[j] = 0.012 / moves[j]  # the hand at 12 mm/s: below grasp_speed, above GRASP_SETTLE_SPEED
+    assert np.linalg.norm(a.hand_state(q0, v_mov)[3:6]) == pytest.approx(0.012, rel=0.05)
+    outs = []
+    for k in range(60):
+        grasp = True if k >= 5 else None
+        cmd = OperatorCommand.with_variance(k * 1e-3, {h: HandCommand(x0, np.zeros(3), None, grasp)}, 1e-4, True)
+        outs.append(a.step(k * 1e-3, q0, v_mov if k < 50 else v0, cmd, holding={h: False}))
+    moving, resting = outs[5:50], outs[50:]
+    assert all(np.linalg.norm(o.internals["u_command"][:3]) <= Assistant.GRASP_ACCEL for o in moving[20:])
+    assert not any(o.grasp[h] for o in moving)  # the old rule (speed ≤ 0.02 m/s) closed here
+    assert any(o.grasp[h] for o in resting)
+
+
 def test_a_teleoperated_valve_is_smooth_and_its_grasp_gentle_in_closed_loop(valve):
     """The reacting person turns the valve by teleoperation (nominal scene, seed 2479739405193902315
     of session 5's evaluation; old code: a 6.6 N·m torque step at a clutch press, the grasp refused

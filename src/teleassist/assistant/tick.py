@@ -438,6 +438,7 @@ class Assistant:
 
     GRASP_FADE_IN = 0.2  # [s] T_in: teleop: a fresh grasp is held at its grasp point, the operator's command faded in over this (_grasp_brake)
     GRASP_ACCEL = 1.0  # [m/s²] a_g: teleop: a braked hand's close also waits for its commanded acceleration ≤ a_g (step)
+    GRASP_SETTLE_SPEED = 0.007  # [m/s] teleop: ...and for its speed ≤ this (a weld at 13.5 mm/s: 18.5 N at the handle at once)
     TELEOP_HOLD_LIMIT = 0.5  # f_h / f_lim: a teleoperated hand's limit on a held free object (no n̂) rises to f_h only (_grasp_limits)
 
     def _grasp_limits(self, t: float, closed: Mapping[str, bool], axes: np.ndarray | None = None) -> np.ndarray | None:
@@ -1370,13 +1371,17 @@ class Assistant:
                 # arm is driven to decelerate hands that drive to the handle (its effective mass
                 # ~8 kg at the handle: 2.5 m/s² is ~20 N at once, faster than _limit_push's 20 ms
                 # reading; session 11's scripted teleop grasps, 20 of 50 above 18 N within 0.3 s).
-                # The brake's critically damped hold settles within its 0.3 s; once it gives up,
-                # the speed alone (a close must still be possible for a hand that never settles).
+                # The brake's critically damped hold settles within its 0.3 s; while it holds, the
+                # close also waits for the hand near rest (≤ GRASP_SETTLE_SPEED: a weld at 13.5 mm/s
+                # put 18.5 N on the handle at its own tick, ~1 400 N per m/s there); once it gives
+                # up, the speed alone (a close must still be possible for a hand that never settles).
                 req = bool(op_grasp.get(h, False) if u_op is not None else self._last_grasp.get(h, False))
                 held = holding.get(h, False) if holding is not None else self._last_grasp.get(h, False)
                 if req and not held:
-                    settled = h not in self._braking or _norm(u[3 * i_h : 3 * i_h + 3]) <= self.GRASP_ACCEL
-                    req = self._close_attempt(h, t, bool(speeds[i_h] <= self.model.grasp_speed) and settled)
+                    braked = h in self._braking
+                    settled = not braked or _norm(u[3 * i_h : 3 * i_h + 3]) <= self.GRASP_ACCEL
+                    v_close = min(self.model.grasp_speed, self.GRASP_SETTLE_SPEED) if braked else self.model.grasp_speed
+                    req = self._close_attempt(h, t, bool(speeds[i_h] <= v_close) and settled)
                 grasp[h] = req
             else:
                 # shared: close when either asks (the world checks the hand is at the handle),
