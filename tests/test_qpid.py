@@ -431,3 +431,26 @@ def test_forgetting_the_last_command_makes_the_torque_rate_term_start_afresh(rob
     assert float(np.max(np.abs(pulled - fresh))) > 1e-3  # the term acts: the test can fail
     used.forget_last_command()
     np.testing.assert_array_equal(used.step(q, v, target).tau, fresh)
+
+
+def test_scalar_orientation_gains_give_the_matrix_gains_numbers_bit_for_bit(robots):
+    # HandTarget.oriented (the tick's target) carries its scalar gains k, d: commanded_acceleration
+    # multiplies by them instead of by k I, d I; the command must be the same bytes as with the
+    # gains given as 3 x 3 matrices (the general path), saturated spring or not, over random states
+    robot = robots["talos_upper"]
+    qp = QPInverseDynamics(robot)
+    hand = robot.hands[0].name
+    rng = np.random.default_rng(5)
+    for seed in range(300):
+        q, v = _state(robot, seed)
+        v = v * rng.uniform(0.0, 30.0)
+        qp.terms.update(q, v)
+        a = rng.normal(size=3)
+        R = pin.exp3(rng.normal(size=3) * rng.uniform(0.0, 3.0))
+        k, d = float(rng.uniform(0.0, 500.0)), float(rng.uniform(0.0, 60.0))
+        fast = HandTarget.oriented(a, R, k, d)
+        assert fast._angular_gains == (k, d)
+        full = HandTarget(acceleration=a, rotation=R, angular_stiffness=k * np.eye(3), angular_damping=d * np.eye(3))
+        assert full._angular_gains is None  # matrices given: the matrix products
+        i = qp.terms.index[hand]
+        assert qp.commanded_acceleration(i, fast).tobytes() == qp.commanded_acceleration(i, full).tobytes()

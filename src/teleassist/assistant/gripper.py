@@ -107,7 +107,9 @@ class ModelGripper:
     def reset(self) -> None:
         self.closed = False
         self.next = 0  # index of the next expected change not yet made
-        self.e_I: np.ndarray | None = None  # integral pull towards the hold [m]
+        self.e_I: np.ndarray | None = None  # integral pull towards the hold [m] (replaced, never written into)
+        self._e_I_zero: np.ndarray | None = None  # the all-zero e_I the no-pull branch of pull() keeps (see there)
+        self._zero_made: np.ndarray | None = None  # the zeros _bounded returned last
         self.waited = 0.0  # time spent at the phase limit [s]
         self.passed = False  # the hands passed the awaited hold in the direction of the pull
         self._x_wait: np.ndarray | None = None  # the hands' positions when the wait began [m]
@@ -191,10 +193,18 @@ class ModelGripper:
             self.e_I = self._bounded(self.e_I, e, waiting=True, x=x)
             if at_limit:
                 self.waited += dt
+        elif self.e_I is self._e_I_zero:
+            # no pull under way: e_I is the zero array _bounded made and stays it (0 · bleed = 0; with a
+            # hold, 0 · e ≤ 0 is "past": zeros again): the numbers below, without their arithmetic
+            if self.waited < self.wait_timeout:
+                self.waited = 0.0
+                self._x_wait = None
         else:
             self.e_I = self.e_I * bleed
             if e is not None:
                 self.e_I = self._bounded(self.e_I, e)
+                if self.e_I is self._zero_made:
+                    self._e_I_zero = self.e_I
             if self.waited < self.wait_timeout:
                 self.waited = 0.0
                 self._x_wait = None
@@ -213,7 +223,8 @@ class ModelGripper:
         if past:
             if waiting and _norm(e_I) > 1e-3:
                 self.passed = True  # as close to the hold as the hands get along their way
-            return np.zeros_like(e_I)
+            self._zero_made = np.zeros_like(e_I)
+            return self._zero_made
         n = _norm(e_I)
         if n > self.integral_max:
             e_I = e_I * (self.integral_max / n)

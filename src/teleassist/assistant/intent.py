@@ -156,17 +156,25 @@ class Disagreement:
     def reset(self) -> None:
         self.cusum = 0.0  # C [s]
         self.fired = False
-        self.W = np.zeros((self.D, self.D))  # the widening [(m/s²)²]
+        self.W = np.zeros((self.D, self.D))  # the widening [(m/s²)²] (replaced, never written into)
+        self._W_zero = self.W  # the W that is the all-zero target update() set (None: W is not it)
+        self._lam: tuple | None = None  # (W, tr W) of the last lam read
         self.z2 = 0.0
         self.evidence = False  # z² was measured this tick
         self.direction = np.zeros(self.D)
         self._d_filtered = np.zeros(self.D)
-        self.offset = np.zeros(self.D)  # e_Y [m]
+        self.offset = np.zeros(self.D)  # e_Y [m] (replaced, never written into)
+        self._offset0 = self.offset  # the reset's zero offset (goal_offset keeps it while it stays 0)
 
     @property
     def lam(self) -> float:
         """λ = tr W [(m/s²)²] (= λ along n when W is rank one)."""
-        return float(self.W.trace())
+        W, c = self.W, self._lam
+        if c is not None and c[0] is W:  # read 3-5 times a tick; W is replaced once per update
+            return c[1]
+        lam = float(W.trace())
+        self._lam = (W, lam)
+        return lam
 
     @property
     def level(self) -> float:
@@ -223,11 +231,15 @@ class Disagreement:
                 self.direction = self._d_filtered / n
         elif self.cusum <= 0.0:
             self.fired = False
-        target = s.lambda_max * np.outer(self.direction, self.direction) if self.fired else np.zeros((self.D, self.D))
-        step = target - self.W
-        norm = _norm(step)
         limit = s.lambda_rate * self.dt
-        self.W = target if norm <= limit else self.W + step * (limit / norm)
+        if not self.fired and self.W is self._W_zero and limit >= 0.0:
+            pass  # W is the zero target and stays it: step 0 ≤ limit, W ← 0 (the numbers below, without them)
+        else:
+            target = s.lambda_max * np.outer(self.direction, self.direction) if self.fired else np.zeros((self.D, self.D))
+            step = target - self.W
+            norm = _norm(step)
+            self.W = target if norm <= limit else self.W + step * (limit / norm)
+            self._W_zero = target if (self.W is target and not self.fired) else None
         if not self.yielding:
             return Sigma_model
         return Sigma_model + self.W
@@ -243,6 +255,8 @@ class Disagreement:
                 return self.offset
             step, limit = np.asarray(error, float) - self.offset, s.goal_speed * self.dt
         else:
+            if self.offset is self._offset0:
+                return self.offset  # 0 and going to 0: step 0, norm 0 ≤ 1e-12 (the numbers below, without them)
             step, limit = -self.offset, s.goal_speed * self.dt
         norm = _norm(step)
         if norm > 1e-12:

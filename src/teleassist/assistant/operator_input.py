@@ -38,6 +38,8 @@ from ..errors import InputError
 
 __all__ = ["OperatorInput", "OperatorReader", "operator_input"]
 
+_and_reduce, _add_reduce, _max_reduce = np.logical_and.reduce, np.add.reduce, np.maximum.reduce
+
 
 @dataclass(frozen=True)
 class OperatorInput:
@@ -180,6 +182,7 @@ class OperatorReader:
         self.rest = 0.0
         self.target: np.ndarray | None = None  # last commanded positions (D,) [m]
         self._stages: np.ndarray | None = None  # (2, 2D) the command filter's two stages over [p; v]
+        self._eye: np.ndarray | None = None  # (D, D) identity (read)
 
     def read(
         self,
@@ -237,16 +240,19 @@ class OperatorReader:
             if g is not None:
                 grasp[h] = bool(g)
         self.engaged = True
-        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v))):
+        if not (_and_reduce(np.isfinite(p), None) and _and_reduce(np.isfinite(v), None)):  # (np.all, without its wrapper)
             return OperatorInput(link_up=True, engaged=True)  # never pass a bad command on
         self._update_rest(press)
-        if self.reindex and self.rest > 0 and relative.any():
+        if self.reindex and self.rest > 0 and any(relative.tolist()):
             gain = min(1.0, self.rest * self.dt / self.reindex_time)
             self.hand_anchor[relative] += gain * (x[relative] - p[relative])
             p[relative] = self.hand_anchor[relative] + self.device[relative] - self.device_anchor[relative]
         p, v = self._filter(p.reshape(D), v.reshape(D), press)
         u_op = operator_acceleration(p, v, zeta[:D], zeta[D:], K_op, D_op)
-        Sigma = operator_variance * np.eye(D)
+        eye = self._eye
+        if eye is None or eye.shape[0] != D:
+            eye = self._eye = np.eye(D)  # (read only here: Sigma below is a new array)
+        Sigma = operator_variance * eye
         cov = getattr(command, "covariance", None)
         if isinstance(cov, Mapping):
             C = _block_diag(np.stack([np.asarray(cov[h], float) if h in cov else np.zeros((3, 3)) for h in self.hands]))
@@ -308,7 +314,7 @@ class OperatorReader:
     def _update_rest(self, press: bool) -> None:
         """Rest level ρ from the device's stillness (its own coordinates, not the target)."""
         dev = self.device
-        if press or self._rest_centre is None or np.max(np.linalg.norm(dev - self._rest_centre, axis=1)) > self.rest_radius:
+        if press or self._rest_centre is None or _max_row_norm(dev - self._rest_centre) > self.rest_radius:
             self._rest_centre = dev.copy()
             self._still = 0.0
         else:
@@ -318,6 +324,13 @@ class OperatorReader:
             goal = 1.0
         drop = 1.0 if self.rest_release <= 0 else self.dt / self.rest_release
         self.rest = goal if goal >= self.rest else max(goal, self.rest - drop)
+
+
+def _max_row_norm(d: np.ndarray) -> float:
+    """max_h ‖d_h‖ of the rows of ``d`` (H, 3): what ``np.max(np.linalg.norm(d, axis=1))`` computes
+    (the square root of each row's sum of squares, then the largest; NaN propagates), without
+    their Python wrappers."""
+    return _max_reduce(np.sqrt(_add_reduce(d * d, 1)), None)
 
 
 def _block_diag(C: np.ndarray) -> np.ndarray:

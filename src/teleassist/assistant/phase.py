@@ -69,6 +69,8 @@ class Phase:
         # (φ, model, its time arrays, active, their log weights) of the last call of active(): φ
         # moves at the phase's advance (once per replan), the tick asks every tick
         self._active_at: tuple | None = None
+        self._selected: tuple | None = None  # (active, world components, their means and precisions there) (active())
+        self._grip_at: tuple | None = None  # (active, model.grip, model.grip[active]) (grip())
         self.lag = 0.0  # the hands' lag behind φ along the nominal path [s] (negative: ahead)
         self.across = 0.0  # their distance to the nominal path [m]
         self.lag_window = (1.0, 0.3)  # [s of the nominal task] searched behind and ahead of φ
@@ -112,7 +114,8 @@ class Phase:
         and the squared Mahalanobis distances [σ²] of the hands' positions ``x`` to them, under
         the model's prediction for the current frames (the product over frames)."""
         phase = self.phase if phase is None else phase
-        means, precisions = self.components_in_world()
+        world = self.components_in_world()
+        means, precisions = world
         # (the 1 kHz tick's: numpy's reductions and einsum's kernel without their Python wrappers,
         # the same numbers as lw.max(), np.flatnonzero, np.einsum)
         m, c = self.model, self._active_at
@@ -123,15 +126,21 @@ class Phase:
             active = (lw >= _max(lw) + _LOG_TENTH).nonzero()[0]
             lw_active = lw[active]
             self._active_at = (phase, m, m.time_prior, m.time_mean, m.time_var, active, lw_active)
-        diff = x[None, :] - means[active]
-        m2 = _c_einsum("ki,kij,kj->k", diff, precisions[active], diff)
+        sel = self._selected
+        if sel is not None and sel[0] is active and sel[1] is world:
+            means_a, precisions_a = sel[2], sel[3]  # the same rows of the same world components
+        else:
+            means_a, precisions_a = means[active], precisions[active]
+            self._selected = (active, world, means_a, precisions_a)
+        diff = x[None, :] - means_a
+        m2 = _c_einsum("ki,kij,kj->k", diff, precisions_a, diff)
         return active, lw_active, np.maximum(m2, 0.0)
 
     def distance(self, act) -> float:
         """RMS Mahalanobis distance per dimension [σ], ``sqrt(m² / D)``, the smallest over the
         active components ``act`` (from :meth:`active`): about 1 for a point drawn from the
         demonstrations, whatever D."""
-        return float(np.sqrt(_min(act[2]) / self.D))
+        return math.sqrt(_min(act[2]) / self.D)  # (m² ≥ 0 or NaN: math.sqrt's result is np.sqrt's)
 
     def grip(self, act) -> float:
         """Expected gripper state [0, 1] over the active components ``act``, each weighed by its
@@ -139,7 +148,13 @@ class Phase:
         active, lw, m2 = act
         logit = lw - 0.5 * m2
         w = np.exp(logit - _max(logit))
-        return float(w @ self.model.grip[active] / _add(w))
+        grip, c = self.model.grip, self._grip_at
+        if c is not None and c[0] is active and c[1] is grip:
+            grip_a = c[2]
+        else:
+            grip_a = grip[active]
+            self._grip_at = (active, grip, grip_a)
+        return float(w @ grip_a / _add(w))
 
     def path(self, phases: np.ndarray) -> np.ndarray:
         """The nominal path ``μ(φ') = Σ_k h_k(φ') μ_k`` [m] (P, D) at ``phases`` (P,): the

@@ -58,6 +58,18 @@ from .worker import PlanJob, PlanResult, make_handover, prime
 
 _log = logging.getLogger("teleassist.assistant")
 _add_reduce = np.add.reduce
+_max_reduce = np.maximum.reduce  # ndarray.max() without its Python wrapper (NaN propagates the same)
+_HandTarget = None  # teleassist.robot.HandTarget, imported at the first tick (not with this module: numba)
+
+
+def _hand_target_class():
+    """``teleassist.robot.HandTarget``, imported once (a ``from ..robot import`` inside the tick
+    went through the import machinery at every tick: ~1-2 µs, more under load)."""
+    global _HandTarget
+    from ..robot import HandTarget
+
+    _HandTarget = HandTarget
+    return HandTarget
 _LWA = pin.LOCAL_WORLD_ALIGNED
 
 #: ``plan_state`` values logged every tick
@@ -186,10 +198,17 @@ class Assistant:
             kwargs = {"torque_rate_weight": w_dtau} if solver is None else {"solver": solver, "torque_rate_weight": w_dtau}
             self.qp = QPInverseDynamics(robot, **kwargs)
         self.data = robot.model.createData()
+        # live views of the hands' frame placements in self.data (never replaced): the numpy arrays
+        # data.oMf[fid].translation / .rotation return, refreshed by every updateFramePlacement
+        self._hand_translations = [self.data.oMf[h.tool_frame_id].translation for h in self.hands]
+        self._hand_rotations = [self.data.oMf[h.tool_frame_id].rotation for h in self.hands]
         self.m_eff = self._effective_mass()
         self._push_scale = np.zeros(len(self.hands))  # per hand, the fraction of its push removed (_limit_push)
+        self._f_lims: tuple | None = None  # (f_lim [N], (H,) f_lim, finite) the last _limit_push without limits read
         self._closed_at = np.full(len(self.hands), np.nan)  # per hand, t [s] its grasp closed (nan: open; _grasp_limits)
         self._summary: tuple | None = None  # (plan, plan_path, plan_sigma) of the last plan logged (_plan_summary)
+        self._stiffness_logged: tuple | None = None  # (K, blocks, full) of the last stiffness logged (_logged_stiffness)
+        self._nan_D = np.full(self.D, np.nan)  # template of a logged vector that is absent this tick (copied)
         k_min, k_max = robot.stiffness_range
         self.k_range = (k_min / self.m_eff, k_max / self.m_eff)  # [1/s²]
         self.K_op = robot.teleop_stiffness / self.m_eff * np.eye(self.D)
@@ -303,6 +322,7 @@ class Assistant:
         self._release_since: float | None = None  # [s] the model would have let go of the object since
         self._release_held = False  # its release waits for the operator (shared, yield on)
         self._e_I_last: np.ndarray | None = None  # the integral pull as commanded last tick [m]
+        self._e_I_in: np.ndarray | None = None  # the array _pull_fade was given last tick
         self._e_I_fade: tuple | None = None  # (jump [m], ticks left, ticks) of a dropped pull
         self._last_u: np.ndarray | None = None
         self._K_exec: np.ndarray | None = None  # the executed (rate-limited) stiffness [1/s²]
@@ -472,7 +492,7 @@ class Assistant:
         if not math.isfinite(f_g):
             return None
         f_lim = self.robot.hand_force_limit
-        limits = np.full(len(self.hands), f_lim)
+        limits = None  # made when a hand's limit differs from f_lim (most ticks: none)
         teleop = self.mode == "teleop"
         f_free = max(f_g, self.TELEOP_HOLD_LIMIT * f_lim)  # f_h
         fresh = False
@@ -486,14 +506,17 @@ class Assistant:
             free = teleop and axes is not None and not (axes[i, 0] == axes[i, 0])
             f_rise = f_free if free else f_lim
             if age <= self.GRASP_GENTLE:
-                limits[i] = f_g
+                limit = f_g
             elif age < self.GRASP_GENTLE + self.GRASP_GENTLE_RAMP:
                 w = (age - self.GRASP_GENTLE) / self.GRASP_GENTLE_RAMP
-                limits[i] = f_g + w * (f_rise - f_g)
+                limit = f_g + w * (f_rise - f_g)
             elif free:
-                limits[i] = f_rise  # a free object held on in teleop: f_h for the rest of the hold
+                limit = f_rise  # a free object held on in teleop: f_h for the rest of the hold
             else:
                 continue
+            if limits is None:
+                limits = np.full(len(self.hands), f_lim)
+            limits[i] = limit
             fresh = True
         return limits if fresh else None
 
@@ -532,9 +555,16 @@ class Assistant:
         torso yaw 24 N·m steps at a steady s). The filter delays the push's removal by ~20 ms
         (63 %); a push beyond f_lim meanwhile meets the raw give-way.
         """
-        f_lims = np.full(len(self.hands), self.robot.hand_force_limit) if limits is None else limits
+        if limits is None:  # the robot's f_lim for every hand (built once per value)
+            f_lim = self.robot.hand_force_limit
+            cached = self._f_lims
+            if cached is None or not (cached[0] == f_lim):
+                cached = self._f_lims = (f_lim, np.full(len(self.hands), f_lim), math.isfinite(f_lim))
+            f_lims, any_finite = cached[1], cached[2]
+        else:
+            f_lims, any_finite = limits, bool(np.isfinite(limits).any())
         scale = self._push_scale
-        if not np.isfinite(f_lims).any() or not wrist_forces:
+        if not any_finite or not wrist_forces:
             scale[:] = 0.0
             return u
         u = np.array(u, dtype=float)
@@ -668,9 +698,11 @@ class Assistant:
         pin.forwardKinematics(m, d, q, v)
         zeta = np.empty(2 * self.D)
         D = self.D
+        translations = self._hand_translations
         for i, h in enumerate(self.hands):
             fid = h.tool_frame_id
-            zeta[3 * i : 3 * i + 3] = pin.updateFramePlacement(m, d, fid).translation
+            pin.updateFramePlacement(m, d, fid)  # into data.oMf[fid]: its live view below
+            zeta[3 * i : 3 * i + 3] = translations[i]
             zeta[D + 3 * i : D + 3 * i + 3] = pin.getFrameVelocity(m, d, fid, _LWA).linear
         return zeta
 
@@ -730,7 +762,12 @@ class Assistant:
         clutch ramp time (0.1 s). [m]"""
         e_I = np.asarray(e_I, float)
         last = self._e_I_last
-        if last is not None:
+        # the very array of last tick (the gripper keeps its e_I while no pull is under way, and
+        # replaces it, never writes into it): last equals it, the jump is 0 and no drop (the test
+        # below is 0 > a bound ≥ 1e-4 whenever dt / T_i ≥ 0)
+        same = e_I is self._e_I_in and self.control_dt / self.gripper.integral_time >= 0.0
+        self._e_I_in = e_I
+        if last is not None and not same:
             jump = last - e_I
             if _norm(jump) > 2.0 * _norm(last) * self.control_dt / self.gripper.integral_time + 1e-4:
                 n = max(1, int(round(self.arbiter.clutch_ramp_time / self.control_dt)))
@@ -820,7 +857,7 @@ class Assistant:
         u_in = u
         for i, h in enumerate(self.model.hands):
             req = bool((op_grasp or {}).get(h, False))
-            held = holding.get(h, False) if holding is not None else self._last_grasp.get(h, False)
+            held = self._holds(h, holding)
             sl = slice(3 * i, 3 * i + 3)
             was_held = self._was_held.get(h, held)
             self._was_held[h] = held
@@ -864,6 +901,11 @@ class Assistant:
         self._braking = braking
         self._fading = fading
         return u if (braking or fading) else u_in
+
+    def _holds(self, h: str, holding: Mapping[str, bool] | None) -> bool:
+        """Whether hand ``h`` holds its object: the gripper's report ``holding`` (hand name →
+        bool) when there is one, else the last gripper request (:attr:`_last_grasp`)."""
+        return holding.get(h, False) if holding is not None else self._last_grasp.get(h, False)
 
     def _close_attempt(self, h: str, t: float, ready: bool) -> bool:
         """An operator's close of hand ``h`` whose gripper holds nothing (teleop, shared): sent at
@@ -1107,6 +1149,21 @@ class Assistant:
         self._summary = (plan, path, sigma)
         return path, sigma
 
+    def _logged_stiffness(self, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """What the log shows of the executed stiffness ``K`` (D, D) [1/s²]: the hands' own 3 × 3
+        blocks of its diagonal (H, 3, 3) and the whole of it, in N/m (× m_eff); computed once per
+        stiffness array (the tick replaces K, never writes into it: the plan's, the rate limit's,
+        K + k_op A, K_op) and read-only (the same arrays may be logged at many ticks)."""
+        cached = self._stiffness_logged
+        if cached is not None and cached[0] is K:
+            return cached[1], cached[2]
+        blocks = self.m_eff * K.reshape(self.H, 3, self.H, 3).diagonal(axis1=0, axis2=2).transpose(2, 0, 1)
+        full = self.m_eff * K
+        blocks.flags.writeable = False
+        full.flags.writeable = False
+        self._stiffness_logged = (K, blocks, full)
+        return blocks, full
+
     def _nominal_at(self, phase: float) -> tuple[np.ndarray, np.ndarray]:
         nominal, c = self._nominal, self._nominal_read
         if c is not None and c[0] == phase and c[1] is nominal:  # asked 1-3 times a tick, φ moves once per replan
@@ -1176,7 +1233,7 @@ class Assistant:
         last request is taken for the state). Teleop and shared read it to tell an operator's close
         that took from one that did not (an attempt, tried again after ``grasp_retry``).
         """
-        from ..robot import HandTarget
+        HandTarget = _HandTarget or _hand_target_class()
 
         q = np.asarray(q, dtype=float)
         v = np.asarray(v, dtype=float)
@@ -1186,7 +1243,7 @@ class Assistant:
         # the planner plans in the model's coordinates: with the goal offset e_Y (yielded), the hands
         # are at x − e_Y there, and the plan's reference is shifted back by e_Y below
         zeta_plan = zeta
-        if self.disagreement.offset.any():
+        if any(self.disagreement.offset.tolist()):  # (ndarray.any() without its Python wrapper)
             zeta_plan = zeta.copy()
             zeta_plan[: self.D] -= self.disagreement.offset
         if self.plan is None:
@@ -1211,12 +1268,12 @@ class Assistant:
         # each hand's speed [m/s] (what np.linalg.norm(·, axis=1) computes, without its wrapper)
         xd3 = xd.reshape(self.H, 3)
         speeds = np.sqrt(_add_reduce(xd3 * xd3, 1))
-        hand_speed = float(speeds.max())
+        hand_speed = float(_max_reduce(speeds))
         yielding = self.yielded or self.disagreement.yielding
         e_I, m2_hold = self.gripper.pull(x, self.phase, means, precisions, self.control_dt, hand_speed, not yielding, velocity=xd)
         if self.mode == "shared" and self.model.yield_to_operator:
             e_I = self._pull_fade(e_I)
-        hand_rotations = [self.data.oMf[h.tool_frame_id].rotation for h in self.hands]
+        hand_rotations = self._hand_rotations  # live views of data.oMf, set by hand_state above
         op = self.reader.read(command, zeta, self.K_op, self.D_op, self.model.operator_variance, hand_rotations)
         self._turn_hands(op)
         u_op, Sigma_op, op_grasp = op.u, op.Sigma, op.grasp
@@ -1321,7 +1378,7 @@ class Assistant:
                 u = self._bumpless(u, u_op is not None)
             elif self.mode == "teleop":
                 u = self._grasp_brake(t, u, x, xd, op_grasp, holding)
-                held = [bool(holding.get(h.name, False) if holding is not None else self._last_grasp.get(h.name, False)) for h in self.hands]
+                held = [bool(self._holds(h.name, holding)) for h in self.hands]
                 u = self._limit_axial(u, held, means)
                 u = self._bumpless(u, True, on_start=True)  # between the hold and the operator's command
 
@@ -1376,7 +1433,7 @@ class Assistant:
                 # put 18.5 N on the handle at its own tick, ~1 400 N per m/s there); once it gives
                 # up, the speed alone (a close must still be possible for a hand that never settles).
                 req = bool(op_grasp.get(h, False) if u_op is not None else self._last_grasp.get(h, False))
-                held = holding.get(h, False) if holding is not None else self._last_grasp.get(h, False)
+                held = self._holds(h, holding)
                 if req and not held:
                     braked = h in self._braking
                     settled = not braked or _norm(u[3 * i_h : 3 * i_h + 3]) <= self.GRASP_ACCEL
@@ -1393,7 +1450,7 @@ class Assistant:
                 # refusals in one trial, then a close at 0.10 m/s).
                 req = op_grasp.get(h) if u_op is not None else None
                 if req:
-                    held = holding.get(h, False) if holding is not None else self._last_grasp.get(h, False)
+                    held = self._holds(h, holding)
                     if not held:
                         req = self._close_attempt(h, t, slow)
                 grasp[h] = model_grip if req is None else (req or model_grip)
@@ -1427,7 +1484,7 @@ class Assistant:
 
         u = self._mode_fade(u)
         wrist = self.wrist.read(wrist_forces)  # parsed, guarded, filtered once (assistant.wrist)
-        closed = {h.name: bool(holding.get(h.name, False) if holding is not None else grasp.get(h.name, False)) for h in self.hands}
+        closed = {h.name: bool(self._holds(h.name, holding)) for h in self.hands}  # (_last_grasp is this tick's grasp now)
         u = self._limit_push(u, wrist.raw, wrist.filtered, self._grasp_limits(t, closed, self._held_axes(means) if self.mode == "teleop" else None))
         targets = {}
         for i, h in enumerate(self.hands):
@@ -1457,12 +1514,13 @@ class Assistant:
             self._switch_option(self.options.active)  # from the next tick on
         nominal_mean, nominal_std = self._nominal_at(self.phase)
         plan_path, plan_sigma = self._plan_summary(plan)
+        stiffness, stiffness_full = self._logged_stiffness(K_exec)
         internals = {
             "phase": np.array(self.phase),
             "authority": np.array(authority),
             # the hands' own 3 × 3 blocks of the diagonal (H, 3, 3)
-            "stiffness": self.m_eff * K_exec.reshape(self.H, 3, self.H, 3).diagonal(axis1=0, axis2=2).transpose(2, 0, 1),
-            "stiffness_full": self.m_eff * K_exec,
+            "stiffness": stiffness,
+            "stiffness_full": stiffness_full,
             "u_model": u_model,
             "hold_pull": e_I.copy(),
             "push_limit": self._push_scale.copy(),
@@ -1476,11 +1534,11 @@ class Assistant:
             "intent_release_held": np.array(float(self._release_held)),
             "intent_offset": e_Y.copy(),
             "u_command": u,
-            "u_operator": np.full(self.D, np.nan) if u_op is None else u_op,
+            "u_operator": self._nan_D.copy() if u_op is None else u_op,
             # the operator's share of the executed acceleration, Λ u_op [m/s²] (0 when link down)
             "operator_share": np.zeros(self.D) if u_op is None else fusion.authority @ u_op,
             # where the operator's command sends the hands (after indexing / rate integration) [m]
-            "operator_target": np.full(self.D, np.nan) if op.position is None else op.position,
+            "operator_target": self._nan_D.copy() if op.position is None else op.position,
             "operator_rest": np.array(op.rest),
             "plan_target": zeta_ref[: self.D].reshape(self.H, 3),
             "plan_mean": nominal_mean,

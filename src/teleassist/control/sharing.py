@@ -33,6 +33,10 @@ from scipy.linalg.lapack import dpotrf as _dpotrf, dpotrs as _dpotrs
 
 from ..errors import InputError, NotPositiveDefiniteError
 
+# ndarray.all() / .any() / .max() over every axis without their Python wrappers (numpy 2's
+# _methods): the ufunc reductions they call, the same results (run every tick)
+_and_reduce, _or_reduce, _max_reduce = np.logical_and.reduce, np.logical_or.reduce, np.maximum.reduce
+
 __all__ = [
     "MODES",
     "AuthorityArbiter",
@@ -61,14 +65,14 @@ class Fusion:
     @property
     def authority_level(self) -> float:
         """Scalar summary of Λ: trace(Λ) / D in [0, 1]."""
-        return float(np.trace(self.authority) / self.authority.shape[0])
+        return float(self.authority.trace() / self.authority.shape[0])  # (np.trace's call, without its wrapper)
 
 
 def _vec(x: np.ndarray, name: str, D: int | None = None) -> np.ndarray:
     x = np.asarray(x, dtype=float).reshape(-1)
     if D is not None and x.shape[0] != D:
         raise InputError(f"{name}: expected {D} values, got {x.shape[0]}")
-    if not np.isfinite(x).all():
+    if not _and_reduce(np.isfinite(x), None):
         raise InputError(f"{name}: contains NaN or inf")
     return x
 
@@ -81,11 +85,11 @@ def _cov(S: np.ndarray | float, name: str, D: int) -> np.ndarray:
         S = np.diag(S)
     if S.shape != (D, D):
         raise InputError(f"{name}: expected a scalar, ({D},) or ({D}, {D}), got shape {S.shape}")
-    if not np.isfinite(S).all():
+    if not _and_reduce(np.isfinite(S), None):
         raise InputError(f"{name}: contains NaN or inf")
     # np.allclose(S, Sᵀ, rtol=1e-8, atol=1e-12 max(1, max|S|)), written out (it runs every tick)
     absS = np.abs(S)
-    if (np.abs(S - S.T) > 1e-12 * max(1.0, absS.max()) + 1e-8 * absS.T).any():
+    if _or_reduce(np.abs(S - S.T) > 1e-12 * max(1.0, _max_reduce(absS, None)) + 1e-8 * absS.T, None):
         raise NotPositiveDefiniteError(f"{name}: not symmetric")
     return 0.5 * (S + S.T)
 
@@ -93,7 +97,7 @@ def _cov(S: np.ndarray | float, name: str, D: int) -> np.ndarray:
 def nominal_authority(Sigma_model: np.ndarray, Sigma_op: np.ndarray) -> np.ndarray:
     """Operator authority ``Λ = Σ̂_u (Σ̂_u + Σ_op)⁻¹`` (D × D), through a Cholesky solve."""
     S = Sigma_model + Sigma_op
-    if not np.isfinite(S).all():
+    if not _and_reduce(np.isfinite(S), None):
         raise InputError("Sigma_model + Sigma_op: contains NaN or inf")
     L, info = _dpotrf(S, lower=1)
     if info != 0:

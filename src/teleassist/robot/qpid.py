@@ -99,6 +99,7 @@ def _solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 _ONES3 = np.ones(3)  # unit weights (read-only: shared by the targets HandTarget.oriented builds)
+_ORIENTED_GAINS: list = [None]  # (k, d, k I, d I) HandTarget.oriented built last (the tick's gains change rarely)
 _ONES3.flags.writeable = False
 
 
@@ -179,6 +180,11 @@ class HandTarget:
 
     def __post_init__(self):
         put = object.__setattr__
+        # scalar orientation gains k I, d I with no angular feed-forward: commanded_acceleration
+        # multiplies by k, d instead of the 3 × 3 matrices (the same numbers, see there)
+        ks, ds = self.angular_stiffness, self.angular_damping
+        scalar = isinstance(ks, (int, float)) and (ds is None or isinstance(ds, (int, float)))
+        gains = (float(ks), None if ds is None else float(ds)) if scalar and self.angular_acceleration is None else None
         for name in ("acceleration", "angular_acceleration", "position", "velocity", "angular_velocity"):
             put(self, name, _vec3(getattr(self, name), name))
         for name in ("stiffness", "damping", "angular_stiffness", "angular_damping"):
@@ -217,6 +223,7 @@ class HandTarget:
         put(self, "_uniform_weight", bool(w[0] == w[1] == w[2]))
         put(self, "_sqrt_angular_weight", math.sqrt(wa))
         put(self, "_has_angular", self.angular_acceleration is not None or self.rotation is not None)
+        put(self, "_angular_gains", gains if self.rotation is not None else None)  # (k, d) of the gains k I, d I
 
     @property
     def has_angular(self) -> bool:
@@ -244,12 +251,19 @@ class HandTarget:
         k, d = angular_stiffness, angular_damping
         if not (isinstance(k, float) and isinstance(d, float) and math.isfinite(k) and math.isfinite(d) and k >= 0 and d >= 0):
             return cls(acceleration=a, rotation=R, angular_stiffness=k, angular_damping=d)  # its checks and errors
+        eyes = _ORIENTED_GAINS[0]
+        if eyes is not None and eyes[0] == k and eyes[1] == d and k > 0.0 and d > 0.0:  # (±0: built anew)
+            K, Dm = eyes[2], eyes[3]  # the last gains' matrices (read-only, shared): the same k I, d I
+        else:
+            K, Dm = k * _EYE3, d * _EYE3
+            K.flags.writeable = Dm.flags.writeable = False
+            _ORIENTED_GAINS[0] = (k, d, K, Dm)
         t = object.__new__(cls)
         t.__dict__.update(
             acceleration=a, angular_acceleration=None, position=None, velocity=None, stiffness=None, damping=None,
-            rotation=R, angular_velocity=None, angular_stiffness=k * _EYE3, angular_damping=d * _EYE3,
+            rotation=R, angular_velocity=None, angular_stiffness=K, angular_damping=Dm,
             impedance="acceleration", weight=_ONES3, angular_weight=1.0, _sqrt_weight=_ONES3,
-            _uniform_weight=True, _sqrt_angular_weight=1.0, _has_angular=True,
+            _uniform_weight=True, _sqrt_angular_weight=1.0, _has_angular=True, _angular_gains=(k, d),
         )
         return t
 
@@ -309,6 +323,9 @@ class DynamicsTerms:
         # symmetrized. Check once which one we have, and symmetrize only if needed.
         pin.crba(self.model, self.data, pin.randomConfiguration(self.model))
         self._crba_symmetric = bool(np.array_equal(self.data.M, self.data.M.T))
+        # data.M and data.nle as numpy views of pinocchio's memory (each attribute read builds a new
+        # view, ~1 µs; the data is never replaced and its matrices never resized)
+        self._data_M, self._data_nle = self.data.M, self.data.nle
 
     def update(self, q: np.ndarray, v: np.ndarray) -> None:
         m, d = self.model, self.data
@@ -316,10 +333,10 @@ class DynamicsTerms:
         pin.nonLinearEffects(m, d, q, v)
         pin.forwardKinematics(m, d, q, v, self._zero)  # data.a = J̇ q̇ terms (no gravity)
         pin.computeJointJacobians(m, d)  # uses data.oMi from forwardKinematics
-        np.copyto(self.M, d.M)  # a copy: data.M is a view that the next algorithm overwrites
+        np.copyto(self.M, self._data_M)  # a copy: data.M is a view that the next algorithm overwrites
         if not self._crba_symmetric:
             self.M[self._lower] = self.M.T[self._lower]
-        np.copyto(self.h, d.nle)
+        np.copyto(self.h, self._data_nle)
         for i, fid in enumerate(self.frame_ids):  # hands (2), not joints
             self.placement[i] = pin.updateFramePlacement(m, d, fid)
             self.J[i] = pin.getFrameJacobian(m, d, fid, _LWA)
@@ -446,6 +463,7 @@ class QPInverseDynamics:
         self._ub = np.zeros(nv)
         self._lo = np.zeros(nv)
         self._hi = np.zeros(nv)
+        self._MM, self._dh, self._Mdh = np.zeros((nv, nv)), np.zeros(nv), np.zeros(nv)  # torque-rate term buffers (step)
 
     # ------------------------------------------------------------------------------------------
     def _check_state(self, q, v) -> tuple[np.ndarray, np.ndarray]:
@@ -548,14 +566,21 @@ class QPInverseDynamics:
                 a[3:] = target.angular_acceleration
             if target.rotation is not None:
                 R, w = T.placement[i].rotation, T.velocity[i, 3:]
-                spring = target.angular_stiffness @ pin.log3(target.rotation @ R.T)
+                # scalar gains (HandTarget.oriented: K_r = k I, D_r = d I, no α_ff): k e instead of
+                # (k I) e, the same numbers where it matters: (k I) e's row i sums k e_i and two exact
+                # zeros (0 · e_j), which is k e_i rounded once in any order, with or without FMA, but
+                # for the sign of a zero; a[3:] starts at +0 here, and +0 + (±0) is +0 either way
+                gains = target._angular_gains
+                e = pin.log3(target.rotation @ R.T)
+                spring = target.angular_stiffness @ e if gains is None else gains[0] * e
                 n2 = spring @ spring
                 if n2 > self._alpha_max2:
                     spring *= self._alpha_max / math.sqrt(n2)
                 a[3:] += spring
                 if target.angular_damping is not None:
                     wref = target.angular_velocity if target.angular_velocity is not None else 0.0
-                    a[3:] += target.angular_damping @ (wref - w)
+                    dw = wref - w
+                    a[3:] += target.angular_damping @ dw if gains is None else gains[1] * dw
         return a
 
     def forget_last_command(self) -> None:
@@ -586,8 +611,15 @@ class QPInverseDynamics:
             return self._fallback(q, v, problem, commanded, {"terms": t1 - t0, "assembly": t2 - t1, "solve": 0.0}, t0, t2)
         P, c, lb, ub, lo, hi = self._P, self._c, self._lb, self._ub, self._lo, self._hi
         if self._w_dtau > 0 and self._tau_prev is not None:  # + ½ w_Δτ ‖M q̈ + h − τ⁻‖²
-            P += self._w_dtau * (M @ M)
-            c += self._w_dtau * (M @ (h - self._tau_prev))
+            # P += w (M M), c += w M (h − τ⁻): the same products and multiplications, into buffers
+            MM, dh, Mdh = self._MM, self._dh, self._Mdh
+            np.matmul(M, M, out=MM)
+            MM *= self._w_dtau
+            P += MM
+            np.subtract(h, self._tau_prev, out=dh)
+            np.matmul(M, dh, out=Mdh)
+            Mdh *= self._w_dtau
+            c += Mdh
         if hand_forces:
             self._shift_bounds_by_forces(hand_forces, lb, ub)
 
@@ -637,10 +669,11 @@ class QPInverseDynamics:
         for name, f in hand_forces.items():
             i = T.index.get(name)
             f = np.asarray(f, dtype=float).reshape(-1)[:3]
-            if i is None or f.shape != (3,) or not math.isfinite(f @ f) or not f.any():
+            # (any(tolist()): ndarray.any() without its Python wrapper, the same test)
+            if i is None or f.shape != (3,) or not math.isfinite(f @ f) or not any(f.tolist()):
                 continue
             tau_ext += T.J[i][:3].T @ f
-        if not tau_ext.any():
+        if not any(tau_ext.tolist()):
             return
         a_ext = _solve(T.M, tau_ext)
         lb -= a_ext
@@ -651,7 +684,12 @@ class QPInverseDynamics:
         T = self.terms
         commanded: dict[str, np.ndarray] = {}
         slot = 0
-        for name, i, target, a in self.hand_commands(hand_targets):  # hands (≤ 2), not joints
+        index = T.index
+        for name, target in hand_targets.items():  # hands (≤ 2), not joints: hand_commands, inlined
+            i = index.get(name)
+            if i is None or not isinstance(target, HandTarget):
+                next(iter(self.checked_hand_targets({name: target})))  # its InputError
+            a = self.commanded_acceleration(i, target)
             commanded[name] = a
             k = a.shape[0]
             self._k_cmd[slot, :k] = a
