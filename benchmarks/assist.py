@@ -37,6 +37,7 @@ def main(argv=None) -> int:
     p.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="local process pool (1: in this process)")
     p.add_argument("--cluster", help="local:N: a Dask LocalCluster")
     p.add_argument("--scheduler", help="tcp://HOST:PORT: an existing Dask cluster")
+    p.add_argument("--dask-trials", choices=("child", "thread"), default="child", help="a Dask worker runs a trial in its child process or its thread")
     p.add_argument("--results", help="keep the trials as a dataset in this directory (resumable)")
     p.add_argument("--root-seed", type=int, default=0)
     p.add_argument("--plain-seeds", action="store_true", help="seed = replicate index")
@@ -65,7 +66,8 @@ def main(argv=None) -> int:
     else:
         executor, workers = ("inprocess" if args.jobs <= 1 else f"process:{args.jobs}"), f"{args.jobs} processes"
     t0 = time.perf_counter()
-    result = run_trials(specs, out=args.results, executor=executor, cluster=args.cluster, scheduler=args.scheduler, progress=True)
+    result = run_trials(specs, out=args.results, executor=executor, cluster=args.cluster, scheduler=args.scheduler, progress=True,
+                         dask_trials=args.dask_trials)
     label = f" ({args.robot})" if args.robot else ""
     reacting, scripted = split_rows(evaluation_rows(result.records, label))
     parts = []

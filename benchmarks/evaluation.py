@@ -1,11 +1,11 @@
 """The evaluation engine's executors: Dask's overhead per trial against in-process, 2 workers' speed-up.
 
-    python3 benchmarks/evaluation.py [--trials 12] [--duration 2] [--rounds 5] [--quick]
+    python3 benchmarks/evaluation.py [--trials 12] [--duration 2] [--rounds 5] [--quick] [--dask-trials child|thread]
 
 The same sweep (valve_turn, teleop and shared, ``--trials`` closed-loop trials of ``--duration``
 simulated seconds) runs ``--rounds`` times on each executor: in this process, on a 1-worker and on
 a 2-worker Dask ``LocalCluster`` (made by the engine's own :func:`make_executor`, so with its
-configuration), and in a fresh 1-process pool (:data:`FRESH`: the like-for-like baseline, since
+configuration; the trials in each worker's trial child, or with ``--dask-trials thread`` in its thread), and in a fresh 1-process pool (:data:`FRESH`: the like-for-like baseline, since
 every Dask run is a fresh worker process; Dask's overhead is also given against it). The executors are **interleaved** (round r runs them in a rotated order), so a
 change of the machine's load falls on all of them. Each cluster is started for its own run and
 closed after it (start-up shown apart, median): an idle cluster's scheduler and nannies live in
@@ -47,9 +47,20 @@ FRESH = "in-process code, fresh process (process:1)"
 
 
 def _usage() -> tuple[float, int]:
-    """This process's CPU time [s] (user + system, every thread) and minor page faults so far."""
+    """This process's CPU time [s] (user + system, every thread) and minor page faults so far, its
+    trial children's included (a Dask worker's, ``dask_trials="child"``: the trials run there)."""
     r = resource.getrusage(resource.RUSAGE_SELF)
-    return r.ru_utime + r.ru_stime, r.ru_minflt
+    cpu, faults = r.ru_utime + r.ru_stime, r.ru_minflt
+    mod = sys.modules.get("teleassist.scenarios.trial_child")
+    for pid in mod.child_pids() if mod else []:
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        cpu += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        faults += int(fields[7])
+    return cpu, faults
 
 
 def _usages(ex) -> list[tuple[float, int]]:
@@ -68,6 +79,7 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true", help="4 trials of 1 s, 2 rounds (a smoke run)")
     p.add_argument("--dask-defaults", action="store_true",
                    help="also a 1-worker LocalCluster with Dask's own settings (without the engine's LOCAL_CLUSTER_CONFIG): the before/after")  # fmt: skip
+    p.add_argument("--dask-trials", choices=("child", "thread"), default="child", help="how the Dask workers run a trial (the engine's dask_trials)")
     args = p.parse_args(argv)
     if args.quick:
         args.trials, args.duration, args.rounds = 4, 1.0, 2
@@ -95,19 +107,19 @@ def main(argv=None) -> int:
             mine, env = evaluation.LOCAL_CLUSTER_CONFIG, os.environ.get("MALLOC_TRIM_THRESHOLD_")
             evaluation.LOCAL_CLUSTER_CONFIG = {}
             try:
-                ex = make_executor(kind, cluster=cluster)
+                ex = make_executor(kind, cluster=cluster, dask_trials=args.dask_trials)
             finally:  # the nanny wrote MALLOC_TRIM_THRESHOLD_ into this process's environment: undo it
                 evaluation.LOCAL_CLUSTER_CONFIG = mine
                 os.environ.pop("MALLOC_TRIM_THRESHOLD_", None) if env is None else os.environ.__setitem__("MALLOC_TRIM_THRESHOLD_", env)
         else:
-            ex = make_executor(kind, cluster=cluster)
+            ex = make_executor(kind, cluster=cluster, dask_trials=args.dask_trials)
         startup[name].append(time.perf_counter() - t0)
         if kind == "inprocess":
             execute(warm)
         elif hasattr(ex, "pool"):
             ex.pool.submit(execute, warm).result()
         else:
-            ex.client.run(execute, warm)
+            ex.client.run(evaluation.execute_in_child if args.dask_trials == "child" else execute, warm)
         return ex
 
     inprocess = start(*configs[0][:3])
@@ -157,7 +169,8 @@ def main(argv=None) -> int:
     diffs = sorted({k for other in results.values() for t in ref for k in differ(ref[t], other[t])})
     med = statistics.median
     ip = runs[names[0]]
-    print(f"\nvalve_turn, teleop + shared, {len(specs)} trials of {args.duration:g} s simulated, {args.rounds} rounds interleaved; "
+    print(f"\nvalve_turn, teleop + shared, {len(specs)} trials of {args.duration:g} s simulated, {args.rounds} rounds interleaved, "
+          f"Dask trials in the worker's {args.dask_trials}; "
           f"load average before {load0[0]:.2f}, after {os.getloadavg()[0]:.2f} (1 min)\n")  # fmt: skip
     print("| executor | workers | start-up [s] | makespan [s] | trial time [s] | trial CPU [s] | CPU outside the trial [ms] | page faults per trial | cost per trial [s] | bookkeeping per trial [ms] | "
           "overhead vs in-process | of which inside the trial | of which bookkeeping | overhead range over rounds | vs a fresh in-process worker (median; range) | throughput [trials/s] |")  # fmt: skip

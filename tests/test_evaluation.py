@@ -163,33 +163,57 @@ def test_a_local_process_pool_gives_the_same_records():
     assert a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
 
 
-def test_a_killed_worker_s_trial_is_retried_by_dask(tmp_path):
+def _alive(pid: int) -> bool:
+    """Whether a process runs (a zombie, dead but not reaped by its new parent, does not)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def test_a_killed_worker_s_or_trial_child_s_trial_is_retried(tmp_path):
+    # a Dask worker runs each trial in its own child process (dask_trials="child", the default): a
+    # child killed mid-trial is replaced and its trial rerun by the worker; a killed worker (its
+    # child dies with it) has its trial rerun by Dask; no record lost, none twice, no orphan process
     specs = Sweep("valve_turn", modes=["teleop", "shared"], seeds=2, duration=1.0, trial_fn=SYNTH).trials()
     reference = _by_id(run_trials(specs).records)
-    killed = []
+    killed, seen = [], []
     inherited = os.environ.get("MALLOC_TRIM_THRESHOLD_")  # Dask's nannies would set 65536 here too
 
-    def kill_the_other_worker(spec, res):
-        if killed:
-            return
+    def kill(spec, res):
         import dask
         from distributed import default_client
 
-        me = int(res["record"]["worker"].rsplit(":", 1)[1])
-        # the engine's cluster settings reached the workers (LOCAL_CLUSTER_CONFIG): no trim threshold
-        # set by Dask (only one inherited from this process), no statistical profiler
-        seen = default_client().run(lambda: (os.environ.get("MALLOC_TRIM_THRESHOLD_"), dask.config.get("distributed.worker.profile.enabled")))
-        assert set(seen.values()) == {(inherited, False)}, seen
-        pids = [p for p in default_client().run(os.getpid).values() if p != me]
-        os.kill(pids[0], signal.SIGKILL)  # it is in the middle of its trial (1 s)
-        killed.append(pids[0])
+        from teleassist.scenarios import trial_child
 
-    out = run_trials(specs, out=tmp_path / "r", cluster="local:2", on_result=kill_the_other_worker)
-    assert killed and not out.errors and os.environ.get("MALLOC_TRIM_THRESHOLD_") == inherited
+        client = default_client()
+        seen.append(client.run(trial_child.stats))
+        if len(seen) not in (1, 3):
+            return
+        me = int(res["record"]["worker"].rsplit(":", 1)[1])  # the Dask worker (its child ran the trial)
+        other = next(addr for addr, pid in client.run(os.getpid).items() if pid != me)
+        if len(seen) == 1:
+            # the engine's cluster settings reached the workers (LOCAL_CLUSTER_CONFIG): no trim
+            # threshold set by Dask (only one inherited from this process), no statistical profiler
+            env = client.run(lambda: (os.environ.get("MALLOC_TRIM_THRESHOLD_"), dask.config.get("distributed.worker.profile.enabled")))
+            assert set(env.values()) == {(inherited, False)}, env
+            (child,) = seen[-1][other]["pids"]
+            os.kill(child, signal.SIGKILL)  # the other worker's child, in the middle of its trial (1 s)
+        else:
+            os.kill(client.run(os.getpid)[other], signal.SIGKILL)  # the other worker, in the middle of its trial
+        killed.append(other)
+
+    out = run_trials(specs, out=tmp_path / "r", cluster="local:2", on_result=kill)
+    assert len(killed) == 2 and not out.errors and os.environ.get("MALLOC_TRIM_THRESHOLD_") == inherited
+    # the killed child was replaced (at once if it was in a trial, at the worker's next trial if not)
+    assert any(s[killed[0]]["died"] == 1 and s[killed[0]]["started"] == 2 for s in seen[1:3]), seen
     got = _by_id(out.records)
     assert got.keys() == reference.keys()
     assert all(_same(got[k], reference[k]) for k in got)
     assert len(load_results(tmp_path / "r")) == len(specs)
+    children = {p for s in seen for w in s.values() for p in w["pids"]}
+    assert len(children) >= 3 and not [p for p in children if _alive(p)], "a trial child outlived its worker or the cluster"
 
 
 def test_a_killed_client_restarts_losing_and_duplicating_nothing(tmp_path):

@@ -339,7 +339,7 @@ def _executor_args(args: argparse.Namespace) -> dict:
     if args.cluster and not (args.cluster.startswith("local:") and args.cluster[6:].isdigit() and int(args.cluster[6:]) > 0):
         raise CLIError(f"--cluster: expected local:N (N workers), got {args.cluster!r}")
     executor = f"process:{args.jobs}" if args.jobs else "inprocess"
-    return dict(executor=executor, cluster=args.cluster, scheduler=args.scheduler)
+    return dict(executor=executor, cluster=args.cluster, scheduler=args.scheduler, dask_trials=args.dask_trials)
 
 
 def _sweep_info(args: argparse.Namespace, sweep) -> dict:
@@ -615,6 +615,10 @@ def build_parser() -> argparse.ArgumentParser:
         g.add_argument("--jobs", type=int, default=None, help="a local process pool of N workers")
         g.add_argument("--cluster", help="local:N: a Dask LocalCluster of N single-threaded workers")
         g.add_argument("--scheduler", help="tcp://HOST:PORT: join an existing Dask cluster")
+        g.add_argument(
+            "--dask-trials", choices=("child", "thread"), default="child",
+            help="how a Dask worker runs a trial: in its own child process (default; the worker's event loop off the trial's process) or in the worker's thread",
+        )  # fmt: skip
         sp.add_argument("--root-seed", type=int, default=0, help="the sweep's seed (every trial's is spawned from it)")
         sp.add_argument("--plain-seeds", action="store_true", help="seed = replicate index (the tables measured before the engine)")
         sp.add_argument("--robot", help="robot for every trial (default: the task's)")

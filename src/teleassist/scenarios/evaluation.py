@@ -10,7 +10,9 @@ the order), so a trial gets the same seed, and the same metrics bit for bit, wha
 - ``executor="dask"``: a Dask.distributed cluster, ``cluster="local:N"`` (a ``LocalCluster`` of N
   single-threaded worker processes started here) or ``scheduler="tcp://host:port"`` (an existing
   cluster). Dask does the distribution and the worker loss: a trial whose worker dies is run again
-  elsewhere (up to ``distributed.scheduler.allowed-failures`` times).
+  elsewhere (up to ``distributed.scheduler.allowed-failures`` times). Each worker runs its trials
+  in a persistent child process of its own (:mod:`.trial_child`; ``dask_trials="thread"``: in the
+  worker's thread, beside its event loop), see :data:`DASK_TRIALS`.
 
 Results (:class:`ResultStore`) are one record per trial: identity, seed, every metric the trial
 returned (generic columns: whatever ``run_trial`` puts in ``metrics``), code version, task file
@@ -699,10 +701,26 @@ LOCAL_CLUSTER_CONFIG = {
 }
 
 
+#: How a Dask worker runs a trial (``make_executor(dask_trials=...)``, ``--dask-trials``):
+#: - ``"child"`` (the default): in a persistent child process of the worker (:mod:`.trial_child`,
+#:   started at the warm-up and reused); the Dask task's thread only waits for it. The trial then
+#:   runs in a process as plain as a fresh interpreter, not beside the worker's event loop (its
+#:   heartbeats and periodic callbacks take the GIL and the caches from the trial's thread: +4.6 %
+#:   [+1.6, +8.6] thread CPU, session 13). A child that dies mid-trial is replaced and the trial
+#:   rerun, up to ``distributed.scheduler.allowed-failures`` times (then the trial is reported as
+#:   failed and the next run retries it); a worker that dies takes its child with it (the lifeline)
+#:   and Dask reruns the trial elsewhere. The nanny's memory limit watches the worker, not the child.
+#: - ``"thread"``: in the worker's own thread (Dask's usual way; sessions 7-13).
+DASK_TRIALS = ("child", "thread")
+
+
 class _Dask(_Executor):
-    def __init__(self, cluster: str | None, scheduler: str | None) -> None:
+    def __init__(self, cluster: str | None, scheduler: str | None, trials: str = "child") -> None:
         from distributed import Client, LocalCluster
 
+        if trials not in DASK_TRIALS:
+            raise InputError(f"dask_trials: expected one of {', '.join(DASK_TRIALS)}, got {trials!r}")
+        self.trials = trials
         self.cluster = None
         if scheduler:
             self.client = Client(scheduler)
@@ -717,7 +735,8 @@ class _Dask(_Executor):
                     n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None, silence_logs=40
                 )
             self.client = Client(self.cluster)
-        self.client.run(_warm_up)  # imports in every worker now, not inside the first trial
+        # imports in every worker (or its trial child) now, not inside the first trial
+        self.client.run(_warm_up_child if trials == "child" else _warm_up)
 
     @property
     def workers(self) -> int:
@@ -729,9 +748,10 @@ class _Dask(_Executor):
     def run(self, specs):
         from distributed import as_completed
 
+        fn = execute_in_child if self.trials == "child" else execute
         futs = {}
         for s in specs:
-            f = self.client.submit(execute, s, key=f"trial-{s.trial_id}", pure=False)
+            f = self.client.submit(fn, s, key=f"trial-{s.trial_id}", pure=False)
             futs[f.key] = (f, s)
         for f in as_completed([f for f, _ in futs.values()]):
             s = futs[f.key][1]
@@ -748,14 +768,55 @@ class _Dask(_Executor):
             self.cluster.close()
 
 
+def _child_retries() -> int:
+    try:
+        import dask
+
+        return int(dask.config.get("distributed.scheduler.allowed-failures", 3))
+    except Exception:  # pragma: no cover
+        return 3
+
+
+def execute_in_child(spec: TrialSpec) -> dict:
+    """:func:`execute` in this process's trial child (:mod:`.trial_child`); the result's ``worker`` is
+    this process (the Dask worker), its times the child's. A child that dies mid-trial is replaced
+    and the trial run again (up to ``distributed.scheduler.allowed-failures`` times, then it is
+    reported like a trial that raised: no record, retried by the next run)."""
+    from . import trial_child
+
+    error = None
+    for _ in range(1 + _child_retries()):
+        try:
+            res = trial_child.call(execute, spec)
+        except trial_child.ChildDied:
+            error = traceback.format_exc()
+            continue
+        except trial_child.ChildError as e:  # pragma: no cover  (execute does not raise)
+            return dict(record=None, log=None, error=str(e), trial_id=spec.trial_id)
+        if res.get("record") is not None:
+            res["record"]["worker"] = f"{socket.gethostname()}:{os.getpid()}"
+        return res
+    return dict(record=None, log=None, error=error, trial_id=spec.trial_id)
+
+
+def _warm_up_child() -> int:
+    """:func:`_warm_up` in this process's trial child (started now); returns the child's pid."""
+    from . import trial_child
+
+    return trial_child.call(_warm_up)
+
+
 def _warm_up() -> int:
     from . import runner  # noqa: F401  (the simulator, the assistant, numba's cached kernels)
 
     return os.getpid()
 
 
-def make_executor(executor: str = "inprocess", cluster: str | None = None, scheduler: str | None = None) -> _Executor:
-    """``"inprocess"``, ``"process:N"`` or ``"dask"`` (with ``cluster="local:N"`` or ``scheduler``)."""
+def make_executor(
+    executor: str = "inprocess", cluster: str | None = None, scheduler: str | None = None, dask_trials: str | None = None
+) -> _Executor:
+    """``"inprocess"``, ``"process:N"`` or ``"dask"`` (with ``cluster="local:N"`` or ``scheduler``);
+    ``dask_trials``: how a Dask worker runs a trial, ``"child"`` (default) or ``"thread"`` (:data:`DASK_TRIALS`)."""
     if cluster or scheduler:
         executor = "dask"
     if executor == "inprocess":
@@ -764,7 +825,7 @@ def make_executor(executor: str = "inprocess", cluster: str | None = None, sched
         n = int(executor.split(":", 1)[1]) if ":" in executor else (os.cpu_count() or 1)
         return _Pool(n)
     if executor == "dask":
-        return _Dask(cluster, scheduler)
+        return _Dask(cluster, scheduler, dask_trials or "child")
     raise InputError(f"executor: expected inprocess, process:N or dask, got {executor!r}")
 
 
@@ -840,10 +901,12 @@ def run_trials(
     sweep_info: Mapping | None = None,
     flush_every: float | None = None,
     on_result: Callable[[TrialSpec, dict], None] | None = None,
+    dask_trials: str | None = None,
 ) -> SweepResult:
     """Run the trials not yet in ``out`` on the executor; write each record as it arrives.
 
-    ``executor`` may also be one made by :func:`make_executor` (then it is left open).
+    ``executor`` may also be one made by :func:`make_executor` (then it is left open); ``dask_trials``
+    is :func:`make_executor`'s (a Dask worker runs each trial in its child process, or in its thread).
     Returns every record of the sweep (those already in ``out`` included, in ``specs`` order).
     Records are written every ``flush_every`` seconds (default ``$TELEASSIST_FLUSH_EVERY`` or 5 s):
     a killed client loses at most that much finished work (rerun on restart), never a record.
@@ -867,7 +930,7 @@ def run_trials(
         if progress:
             bar = Progress(len(specs), skipped, stream=None if progress is True else progress)
         own = isinstance(executor, str)
-        ex = (make_executor(executor, cluster, scheduler) if todo else _InProcess()) if own else executor
+        ex = (make_executor(executor, cluster, scheduler, dask_trials) if todo else _InProcess()) if own else executor
         try:
             if bar:
                 bar.update(ex.running(len(todo)), force=True)
