@@ -12,6 +12,23 @@ from teleassist.assistant.wrist import WristForces
 from teleassist.scenarios.runner import run_trial
 
 
+def _teleop_at_rest(valve, valve_model, talos):
+    """A teleop assistant in scene 0, the robot at rest at its default posture: (assistant, q0, v0,
+    the first hand, its position x0 [m], the joint j that moves it most, its speed [m/s] per rad/s of j)."""
+    a = Assistant(valve_model, talos, mode="teleop", warm_up=False)
+    a.set_frames(valve.sample_scene(np.random.default_rng(0)).frames)
+    q0, v0 = talos.q_default.copy(), np.zeros(talos.model.nv)
+    h = valve_model.hands[0]
+    x0 = a.hand_state(q0, v0)[:3]
+    moves = []
+    for j in range(talos.model.nv):
+        q = q0.copy()
+        q[j] += 1e-4
+        moves.append(np.linalg.norm(a.hand_state(q, v0)[:3] - x0) / 1e-4)
+    j = int(np.argmax(moves))
+    return a, q0, v0, h, x0, j, moves[j]
+
+
 def test_the_bounds_force_follows_a_step_over_its_time_constant_and_holds_over_a_bad_reading():
     w = WristForces(["right"], control_dt=1e-3, time_constant=0.02)
     w.read({"right": np.zeros(3)})
@@ -61,24 +78,14 @@ def test_a_braked_hands_close_waits_for_its_commanded_acceleration_to_settle(val
     x_c, the commanded acceleration settles and the close is carried out, within the brake's 0.3 s."""
     from teleassist.sim.operators import HandCommand, OperatorCommand
 
-    a = Assistant(valve_model, talos, mode="teleop", warm_up=False)
-    a.set_frames(valve.sample_scene(np.random.default_rng(0)).frames)
-    q0, v0 = talos.q_default.copy(), np.zeros(talos.model.nv)
-    h = valve_model.hands[0]
-    x0 = a.hand_state(q0, v0)[:3]
+    a, q0, v0, h, x0, j, gain = _teleop_at_rest(valve, valve_model, talos)
 
     def cmd(k, grasp):
         return OperatorCommand.with_variance(k * 1e-3, {h: HandCommand(x0, np.zeros(3), None, grasp)}, 1e-4, True)
 
     # the joint that moves the hand most, and the change of it that moves the hand by 1 cm
-    moves = []
-    for j in range(talos.model.nv):
-        q = q0.copy()
-        q[j] += 1e-4
-        moves.append(np.linalg.norm(a.hand_state(q, v0)[:3] - x0) / 1e-4)
-    j = int(np.argmax(moves))
     dq = np.zeros(talos.model.nv)
-    dq[j] = 0.01 / moves[j]
+    dq[j] = 0.01 / gain
     ramp = 100  # ticks: 1 cm in 0.1 s
     k = 0
     outs = []
@@ -118,11 +125,7 @@ def test_a_fresh_teleoperated_grasp_fades_the_operator_s_command_in_from_the_gra
     weld (session 12's evaluation, scripted_noisy_delayed: 20.1 N 16 ms after the close)."""
     from teleassist.sim.operators import HandCommand, OperatorCommand
 
-    a = Assistant(valve_model, talos, mode="teleop", warm_up=False)
-    a.set_frames(valve.sample_scene(np.random.default_rng(0)).frames)
-    q0, v0 = talos.q_default.copy(), np.zeros(talos.model.nv)
-    h = valve_model.hands[0]
-    x0 = a.hand_state(q0, v0)[:3]
+    a, q0, v0, h, x0, j, gain = _teleop_at_rest(valve, valve_model, talos)
     d = np.array([0.6, 0.0, 0.8])
     w_t = 2 * np.pi * 10.0
 
@@ -166,19 +169,9 @@ def test_a_braked_hands_close_waits_for_it_near_rest_not_just_below_grasp_speed(
     moving at 12 mm/s (commanded acceleration ≤ GRASP_ACCEL) is not closed; at rest, it is."""
     from teleassist.sim.operators import HandCommand, OperatorCommand
 
-    a = Assistant(valve_model, talos, mode="teleop", warm_up=False)
-    a.set_frames(valve.sample_scene(np.random.default_rng(0)).frames)
-    q0, v0 = talos.q_default.copy(), np.zeros(talos.model.nv)
-    h = valve_model.hands[0]
-    x0 = a.hand_state(q0, v0)[:3]
-    moves = []
-    for j in range(talos.model.nv):
-        q = q0.copy()
-        q[j] += 1e-4
-        moves.append(np.linalg.norm(a.hand_state(q, v0)[:3] - x0) / 1e-4)
-    j = int(np.argmax(moves))
+    a, q0, v0, h, x0, j, gain = _teleop_at_rest(valve, valve_model, talos)
     v_mov = np.zeros(talos.model.nv)
-    v_mov[j] = 0.012 / moves[j]  # the hand at 12 mm/s: below grasp_speed, above GRASP_SETTLE_SPEED
+    v_mov[j] = 0.012 / gain  # the hand at 12 mm/s: below grasp_speed, above GRASP_SETTLE_SPEED
     assert np.linalg.norm(a.hand_state(q0, v_mov)[3:6]) == pytest.approx(0.012, rel=0.05)
     outs = []
     for k in range(60):
