@@ -74,6 +74,12 @@ class TaskModel:
     options: tuple[str, ...] = ()
     option_prior: np.ndarray | None = None
     option_models: tuple["TaskModel", ...] = ()
+    pose_tpgmm: Any = None
+
+    @property
+    def orientation(self) -> bool:
+        """Whether the model's hands are poses (position and orientation: :attr:`pose_tpgmm`)."""
+        return self.pose_tpgmm is not None
 
     @property
     def n_options(self) -> int:
@@ -112,10 +118,34 @@ class TaskModel:
         from ..learn import TPGMM, TimeModel
 
         ms = task.model
-        tpgmm = TPGMM(ms.n_components, init=ms.init, reg=ms.reg_vector(3 * len(task.hands))).fit(demos)
-        tm = TimeModel.fit(tpgmm)
-        h = tpgmm.responsibilities
-        grip_samples = np.concatenate([np.asarray(getattr(d, "grip", np.zeros(d.n_steps))) for d in demos])
+        demos = list(demos)
+        oriented = bool(demos) and all(hasattr(d, "manifold_demonstration") for d in demos)
+        pose_tpgmm = None
+        if oriented:
+            from ..manifold import ManifoldTPGMM, pose_manifold
+            from .pose import POSE_FIT_STEP, position_marginal
+
+            H = len(task.hands)
+            if H != 1:
+                raise InputError(f"demos: oriented demonstrations are of one hand; the task has {H} hands {list(task.hands)}")
+            fit_demos = [d.subsampled(POSE_FIT_STEP) for d in demos]
+            pose_tpgmm = ManifoldTPGMM(pose_manifold(H, velocities=True), ms.n_components, reg=float(np.max(ms.reg))).fit(
+                [d.manifold_demonstration(f"demo {i}") for i, d in enumerate(fit_demos)]
+            )
+            tpgmm = position_marginal(pose_tpgmm, H, ms.reg_vector(3 * H), ms.init)
+            tm = TimeModel.fit(pose_tpgmm)
+            h = pose_tpgmm.responsibilities
+            grip_samples = np.concatenate([np.asarray(d.grip, float) for d in fit_demos])
+        else:
+            if getattr(task, "orientation", False):
+                raise InputError(
+                    f"task {task.name!r} has orientation = true: its model is learned from demonstrations with the hands' "
+                    "orientation (teleassist.scenarios.oriented.OrientedDemonstration: task.oriented_demonstrations(...))"
+                )
+            tpgmm = TPGMM(ms.n_components, init=ms.init, reg=ms.reg_vector(3 * len(task.hands))).fit(demos)
+            tm = TimeModel.fit(tpgmm)
+            h = tpgmm.responsibilities
+            grip_samples = np.concatenate([np.asarray(getattr(d, "grip", np.zeros(d.n_steps))) for d in demos])
         grip = (h @ grip_samples) / np.maximum(h.sum(axis=1), 1e-300)
         duration = float(np.mean([d.t[-1] - d.t[0] for d in demos]))
         return cls(
@@ -146,6 +176,7 @@ class TaskModel:
             option_evidence=ms.option_evidence,
             held_orientation_gain=ms.held_orientation_gain,
             option_hold=ms.option_hold,
+            pose_tpgmm=pose_tpgmm,
         )
 
     # -- phase → components ---------------------------------------------------------------------
@@ -231,6 +262,11 @@ class TaskModel:
             init=t.init,
         )
         arrays = self._arrays()
+        if self.pose_tpgmm is not None:
+            p = self.pose_tpgmm
+            header.update(orientation=True, pose_reg=float(p.reg) if np.ndim(p.reg) == 0 else np.asarray(p.reg, float).tolist(),
+                          pose_dt=float(p.dt))
+            arrays.update(pose_priors=p.priors, pose_means=p.means, pose_covariances=p.covariances)
         if self.options:
             header.update(options=list(self.options), option_prior=np.asarray(self.option_prior, float).tolist())
             for i, m in enumerate(self.option_models):
@@ -255,6 +291,18 @@ class TaskModel:
             keys = ("priors", "means", "covariances", "time_prior", "time_mean", "time_var", "grip")
             arrays = {k: np.asarray(z[k]) for k in keys}
             model = cls._from_saved(header, arrays)
+            if header.get("orientation"):
+                import dataclasses
+
+                from .pose import pose_tpgmm_from_parameters
+
+                pose = pose_tpgmm_from_parameters(
+                    len(model.hands), np.asarray(z["pose_priors"]), np.asarray(z["pose_means"]), np.asarray(z["pose_covariances"]),
+                    reg=header["pose_reg"], dt=float(header.get("pose_dt", "nan")),
+                )
+                if pose.n_components != model.n_components:
+                    raise ValueError(f"pose model of {pose.n_components} components, position model of {model.n_components}")
+                model = dataclasses.replace(model, pose_tpgmm=pose)
             if header.get("options"):
                 import dataclasses
 

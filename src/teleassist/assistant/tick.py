@@ -36,7 +36,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import pinocchio as pin
 
-from ..control.impedance import clamp_stiffness, damping_from_stiffness, rate_limited_stiffness
+from ..control.impedance import clamp_stiffness, damping_from_stiffness, rate_limited_stiffness, split_hands
 from ..control.sharing import MODES, AuthorityArbiter, operator_acceleration
 from ..errors import InputError
 from ..frames import Frame
@@ -137,6 +137,20 @@ class Assistant:
     in autonomous mode, it turns back to the default posture's orientation (shared: the model
     carries on; teleop: it keeps the last commanded one, as it holds its position). The target moves
     at most ``max_angular_speed``; the QP keeps the wrist within its joint limits.
+
+    Hands as poses (a model with orientation, :attr:`TaskModel.pose_tpgmm`): the plans carry the
+    hands' orientations (:class:`~teleassist.assistant.planner.Plan`). In autonomous and shared mode
+    each hand's orientation target ``R̂`` and angular velocity ``ω̂`` are the plan's, and its angular
+    acceleration is ``α_model = α̂ + K_r log(R̂ Rᵀ) + D_r (ω̂ − ω)`` with the feedforward α̂ and Σ̂_α
+    from the plan (faded in at the start and averaged over a replan period as û and Σ̂_u), and the
+    rotational stiffness ``K_r`` from the gains' rotational block, clamped to the robot's
+    ``rotational_stiffness_range`` [N·m/rad] divided by the hands' effective rotational inertia
+    (:attr:`I_eff` [kg·m²]), rate-limited by ``stiffness_rate`` as the stiffness is; ``D_r`` from it.
+    Shared mode fuses it with the operator's rotation, ``α_op = k_o log(R_op Rᵀ) − d_o ω`` (the
+    orientation law's gains) with the operator's variance (the mean of the hand's block of Σ_op), as a
+    product of Gaussians with its own authority ramp; teleop keeps the operator's orientation law above.
+    Logged: ``rotation_target`` (the plan's), ``rotational_stiffness`` (H, 3, 3) [N·m/rad],
+    ``u_angular`` (3H,) [rad/s²] and ``rotation_error`` (H,) [deg] (hand to target).
     """
 
     def __init__(
@@ -211,12 +225,20 @@ class Assistant:
         self._nan_D = np.full(self.D, np.nan)  # template of a logged vector that is absent this tick (copied)
         k_min, k_max = robot.stiffness_range
         self.k_range = (k_min / self.m_eff, k_max / self.m_eff)  # [1/s²]
+        self.pose = model.pose_tpgmm is not None  # the hands are poses: the plans carry orientations
+        self.k_rot_range = None
+        if self.pose:
+            if model.options:
+                raise InputError("model: a pose model (orientation) with options is not supported")
+            self.I_eff = self._effective_inertia()  # [kg·m²]
+            r_min, r_max = robot.rotational_stiffness_range
+            self.k_rot_range = (r_min / self.I_eff, r_max / self.I_eff)  # [1/s²] per unit rotational inertia
         self.K_op = robot.teleop_stiffness / self.m_eff * np.eye(self.D)
         self.D_op = damping_from_stiffness(self.K_op, ratio=1.0)
         self.replan_ticks = max(1, int(round(model.replan_every)))
         self.start_fade_ticks = 2 * self.replan_ticks  # the first plan's feedforward fades in (plan_command)
         gain_steps = int(math.ceil(self.replan_ticks * self.control_dt / model.dt)) + 2
-        self.planner = Planner(model, self.k_range, gain_steps)
+        self.planner = Planner(model, self.k_range, gain_steps, self.k_rot_range)
         self.planner_worker, self.planner_latency = planner_worker, float(planner_latency)
         self.max_plan_age = float(max_plan_age)
         if not (self.max_plan_age > 0):
@@ -255,7 +277,7 @@ class Assistant:
         q, v = self.robot.q_default, np.zeros(self.robot.model.nv)
         qp.step(q, v, {h.name: HandTarget(acceleration=np.zeros(3)) for h in self.hands})
         eye = [Frame.from_pose(np.eye(3), np.zeros(3), layout=self.model.layout, name=n) for n in self.model.frame_names]
-        planner = Planner(self.model, self.k_range, self.planner.gain_steps)
+        planner = Planner(self.model, self.k_range, self.planner.gain_steps, self.k_rot_range)
         zeta = self.hand_state(q, v)
         planner.plan(0.0, eye, zeta, 0.0, 1.0)
         planner.nominal(eye, zeta, 0.95)  # the whole-task plan's kernels (a short one)
@@ -292,6 +314,13 @@ class Assistant:
         self._closed_at[:] = np.nan
         self.qp.forget_last_command()  # the torque-rate term pulls towards this run's last τ, not the old run's
         self.close()  # a result in flight belongs to the old run
+        self.planner.forget()  # a pose plan is linearised around the last one: not the old run's
+        self._Kr_exec = self._Dr_exec = None  # the executed rotational stiffness [1/s²] and damping [1/s] (pose)
+        self._ff_a = self._ff_Sa = None  # the last ticks' α̂ [rad/s²], Σ̂_α (pose, _replan_average_rot)
+        self._rot_bump = None  # (jump [rad/s²], ticks left, ticks): the operator's rotation input ended (pose, shared)
+        self._had_rot_input = False
+        self._last_alpha = None
+        self._pose_log = None  # (R̂ quaternions (H, 4), K_r [1/s²], α [rad/s²], errors [deg]) of the last pose tick
         self._handover = make_handover(self.planner_worker, self.planner, self.planner_latency, self._blas_threads)
         if self.planner_worker != "sync" and self._warm:
             prime(self._handover, self._warm_job())  # the worker's first plans on time in a paced loop
@@ -303,6 +332,7 @@ class Assistant:
         self._nominal: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._nominal_stale = True
         self.arbiter = AuthorityArbiter(self.mode, self.control_dt, self.model.ramp_time)
+        self.arbiter_rot = AuthorityArbiter(self.mode, self.control_dt, self.model.ramp_time)  # the rotations' (pose)
         self.last_op_position: np.ndarray | None = None
         self.reader.reset()
         # the hands' orientation targets (3, 3) (the default posture's until an operator turns them)
@@ -383,6 +413,7 @@ class Assistant:
         if leaving_teleop and self._last_x is not None and self.frames is not None:
             self.relocalise()
         self.arbiter.mode = mode
+        self.arbiter_rot.mode = mode
         self.reader.reindex = mode == "shared"  # a resting device follows the hand only when sharing
 
     def relocalise(self) -> float:
@@ -662,6 +693,32 @@ class Assistant:
             masses.append(np.trace(Lam) / 3.0)
         return float(np.mean(masses))
 
+    def _effective_inertia(self) -> float:
+        """The hands' effective rotational inertia at the default posture [kg·m²]: the mean over the
+        hands of trace(Λ_ω) / 3, Λ_ω = (J_ω M⁻¹ J_ωᵀ)⁻¹ the angular operational-space inertia (as
+        :meth:`_effective_mass` for the positions)."""
+        m, d = self.robot.model, self.robot.model.createData()
+        q = self.robot.q_default
+        pin.computeJointJacobians(m, d, q)
+        pin.framesForwardKinematics(m, d, q)
+        M = pin.crba(m, d, q)
+        M = np.triu(M) + np.triu(M, 1).T
+        out = []
+        for h in self.hands:
+            J = pin.getFrameJacobian(m, d, h.tool_frame_id, pin.LOCAL_WORLD_ALIGNED)[3:]
+            out.append(np.trace(np.linalg.inv(J @ np.linalg.solve(M, J.T))) / 3.0)
+        return float(np.mean(out))
+
+    def hand_pose_state(self) -> np.ndarray:
+        """``[q_1..q_H, ω_1..ω_H]`` (7H,): the hands' orientations (unit quaternions x, y, z, w) and
+        angular velocities [rad/s] (world) at the state of the last :meth:`hand_state`."""
+        m, d = self.robot.model, self.data
+        out = np.empty(7 * self.H)
+        for i, h in enumerate(self.hands):
+            out[4 * i : 4 * i + 4] = pin.Quaternion(self._hand_rotations[i]).coeffs()
+            out[4 * self.H + 3 * i : 4 * self.H + 3 * i + 3] = pin.getFrameVelocity(m, d, h.tool_frame_id, _LWA).angular
+        return out
+
     def set_frames(self, frames: Mapping[str, Any] | Sequence[Any]) -> None:
         """The scene's frames: a mapping name → pose (``pin.SE3`` or (R, p)) or a sequence in order.
 
@@ -733,7 +790,10 @@ class Assistant:
             self._nominal_stale = False
         limit = self._phase_limit()
         rate = self._phase.advance(t, zeta[: self.D], limit)
-        self._install_plan(planner.plan(t, self.frames, zeta, self.phase, rate, limit))
+        if self.pose:
+            self._install_plan(planner.plan(t, self.frames, zeta, self.phase, rate, limit, self._pose_now))
+        else:
+            self._install_plan(planner.plan(t, self.frames, zeta, self.phase, rate, limit))
 
     def _phase_limit(self) -> float:
         """The phase the task may reach now: the gripper's (a change awaited), or the current one
@@ -1082,11 +1142,13 @@ class Assistant:
         ph = self._phase
         if self.planner_worker == "sync":  # the simulator's: the phase advanced here, as always (bit for bit)
             rate = ph.advance(t, zeta[: self.D], limit)
-            job = PlanJob(t, self.frames, zeta.copy(), ph.phase, rate, nominal_phase, limit, self._option)
+            job = PlanJob(t, self.frames, zeta.copy(), ph.phase, rate, nominal_phase, limit, self._option,
+                          pose=None if not self.pose else self._pose_now.copy())
         else:
             # a worker: it advances the phase too (the lag search, ~200 µs, off the tick); the
             # advanced phase comes back with the plan made from it (_install)
-            job = PlanJob(t, self.frames, zeta.copy(), ph.phase, ph.rate, nominal_phase, limit, self._option, True, ph.t_last)
+            job = PlanJob(t, self.frames, zeta.copy(), ph.phase, ph.rate, nominal_phase, limit, self._option, True, ph.t_last,
+                          pose=None if not self.pose else self._pose_now.copy())
             self._advance_from = (ph.phase, ph.t_last, self._option)
         self._handover.submit(job)
         self._force_replan = False
@@ -1214,6 +1276,94 @@ class Assistant:
                 self.rotation_target[i] = R @ pin.exp3(w * (step / angle))
                 self._rotation_at_ref[i] = False
 
+    def _replan_average_rot(self, a: np.ndarray, S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """α̂ [rad/s²] and Σ̂_α averaged over the last ``replan_every`` ticks (:meth:`_replan_average`'s
+        moving average, for the plan's angular feedforward)."""
+        n = self.replan_ticks
+        if n <= 1:
+            return a, S
+        if self._ff_a is None:
+            self._ff_a = np.zeros((n,) + a.shape)
+            self._ff_Sa = np.repeat(S[None], n, axis=0)
+        j = self.tick % n
+        self._ff_a[j] = a
+        self._ff_Sa[j] = S
+        return _add_reduce(self._ff_a, 0) / n, _add_reduce(self._ff_Sa, 0) / n
+
+    def _pose_command(self, t: float, state: int, op, Sigma_op) -> np.ndarray:
+        """A pose model's angular accelerations α (3H,) [rad/s²] at ``t`` [s] (autonomous, shared;
+        the class docstring): the plan's orientation target, feedforward and rotational impedance
+        (rate-limited), fused in shared mode with the operator's rotation. Sets :attr:`_pose_log`."""
+        plan, H, D = self.plan, self.H, self.D
+        tau_k = (t - plan.t0) / self.model.dt
+        k = int(min(max(tau_k, 0.0), plan.alpha.shape[0] - 1))
+        a = min(max(tau_k - k, 0.0), 1.0)
+        T = plan.orientations.shape[0]
+        q0, q1 = plan.orientations[k], plan.orientations[min(k + 1, T - 1)]
+        q1 = np.where((np.einsum("hi,hi->h", q0, q1) < 0)[:, None], -q1, q1)
+        q_ref = (1 - a) * q0 + a * q1
+        q_ref /= np.linalg.norm(q_ref, axis=1, keepdims=True)
+        w_ref = ((1 - a) * plan.angular_velocities[k] + a * plan.angular_velocities[min(k + 1, T - 1)]).reshape(D)
+        if k == 0:
+            a_ff, S_ff = plan.alpha[0], plan.Sigma_alpha[0]
+        else:
+            a_ff = (1 - a) * plan.alpha[k - 1] + a * plan.alpha[k]
+            S_ff = (1 - a) * plan.Sigma_alpha[k - 1] + a * plan.Sigma_alpha[k]
+        kk = min(k, plan.K_rot.shape[0] - 1)
+        if state == PLAN_HOLD:
+            q_ref, w_ref, a_ff = plan.orientations[-1].copy(), np.zeros(D), np.zeros(D)
+        if self.tick < self.start_fade_ticks:
+            a_ff = (self.tick / self.start_fade_ticks) * a_ff
+        a_ff, S_ff = self._replan_average_rot(a_ff, S_ff)
+        # the executed rotational stiffness: the plan's, rate-limited as the stiffness (executed_impedance)
+        K_plan, D_plan = plan.K_rot[kk], plan.D_rot[kk]
+        if self._Kr_exec is None:
+            self._Kr_exec, self._Dr_exec = K_plan.copy(), D_plan.copy()
+        elif not np.array_equal(K_plan, self._Kr_exec):
+            Kr = rate_limited_stiffness(self._Kr_exec, K_plan, self.model.stiffness_rate)
+            if Kr is K_plan:
+                self._Kr_exec, self._Dr_exec = K_plan.copy(), D_plan.copy()
+            else:
+                Kr = clamp_stiffness(Kr, *self.k_rot_range)[0]
+                self._Kr_exec, self._Dr_exec = Kr, damping_from_stiffness(Kr)
+        Kr, Dr = self._Kr_exec, self._Dr_exec
+        w = self._pose_now[4 * H :]
+        e = np.empty(D)
+        R_ref = []
+        for i in range(H):
+            R_i = pin.Quaternion(q_ref[i, 3], q_ref[i, 0], q_ref[i, 1], q_ref[i, 2]).toRotationMatrix()
+            R_ref.append(R_i)
+            e[3 * i : 3 * i + 3] = pin.log3(R_i @ self._hand_rotations[i].T)
+        spring = Kr @ e
+        a_max = float(getattr(self.qp, "_alpha_max", math.inf))
+        for i in range(H):  # the spring saturated per hand, as the QP's orientation law does
+            n = _norm(spring[3 * i : 3 * i + 3])
+            if n > a_max:
+                spring[3 * i : 3 * i + 3] *= a_max / n
+        alpha_model = a_ff + spring + Dr @ (w_ref - w)
+        a_op, S_op = None, None
+        if self.mode == "shared" and op.engaged and op.u is not None and op.rotation is not None and Sigma_op is not None:
+            k_o, d_o = self.orientation_gains
+            a_op = alpha_model.copy()
+            s_op = np.full(D, 1e12)  # a hand without a commanded rotation: the model's
+            for i in range(H):
+                R_op = op.rotation[i]
+                if R_op is None:
+                    continue
+                a_op[3 * i : 3 * i + 3] = k_o * pin.log3(np.asarray(R_op, float) @ self._hand_rotations[i].T) - d_o * w[3 * i : 3 * i + 3]
+                s_op[3 * i : 3 * i + 3] = float(np.trace(Sigma_op[3 * i : 3 * i + 3, 3 * i : 3 * i + 3])) / 3.0
+            S_op = np.diag(s_op)
+        fusion = self.arbiter_rot.command(alpha_model, S_ff, a_op, S_op, released=op.link_up and not op.engaged)
+        alpha = fusion.u
+        has = a_op is not None
+        if self._had_rot_input and not has and self._last_alpha is not None:  # the operator's share ends: faded out
+            self._rot_bump = self._start_fade(self._last_alpha - alpha)
+        alpha, self._rot_bump = _faded(alpha, self._rot_bump)
+        self._had_rot_input, self._last_alpha = has, alpha.copy()
+        err = np.array([math.degrees(_norm(e[3 * i : 3 * i + 3])) for i in range(H)])
+        self._pose_log = (q_ref, Kr, alpha, err)
+        return alpha
+
     def step(
         self,
         t: float,
@@ -1238,6 +1388,8 @@ class Assistant:
         q = np.asarray(q, dtype=float)
         v = np.asarray(v, dtype=float)
         zeta = self.hand_state(q, v)
+        if self.pose:
+            self._pose_now = self.hand_pose_state()
         self._step_time = t
         handover = self._handover
         # the planner plans in the model's coordinates: with the goal offset e_Y (yielded), the hands
@@ -1486,8 +1638,14 @@ class Assistant:
         wrist = self.wrist.read(wrist_forces)  # parsed, guarded, filtered once (assistant.wrist)
         closed = {h.name: bool(self._holds(h.name, holding)) for h in self.hands}  # (_last_grasp is this tick's grasp now)
         u = self._limit_push(u, wrist.raw, wrist.filtered, self._grasp_limits(t, closed, self._held_axes(means) if self.mode == "teleop" else None))
+        alpha = None
+        if self.pose and self.mode != "teleop":
+            alpha = self._pose_command(t, state, op, Sigma_op)
         targets = {}
         for i, h in enumerate(self.hands):
+            if alpha is not None:  # the plan's orientation (_pose_command): its angular acceleration
+                targets[h.name] = HandTarget(acceleration=u[3 * i : 3 * i + 3], angular_acceleration=alpha[3 * i : 3 * i + 3])
+                continue
             # a hand holding the object keeps held_orientation_gain of its orientation law (a
             # point-grasped box leaves the hands free to turn: the full law, kept, would make the
             # QP trade the hands' positions for their orientation); changed over 0.2 s, no step
@@ -1552,10 +1710,21 @@ class Assistant:
             "qp_ok": np.array(float(result.status == "ok")),
             "load": self.loads.load.copy(),
             # the hands' orientation targets as unit quaternions (H, 4) in Pinocchio's order x, y, z, w
-            "rotation_target": self._rotation_quaternions(),
+            "rotation_target": self._rotation_quaternions() if alpha is None else self._pose_log[0],
             "plan_age": np.array(t - plan.t0),
             "plan_state": np.array(float(state)),
         }
+        if self.pose:
+            if alpha is None:  # teleop: the operator's orientation law (the orientation gains)
+                Kr = self.orientation_gains[0] * np.eye(self.D)
+                R_t = self.rotation_target
+                err = np.array([math.degrees(_norm(pin.log3(R_t[i] @ self._hand_rotations[i].T))) for i in range(self.H)])
+                internals["u_angular"] = self._nan_D.copy()
+            else:
+                _, Kr, a_cmd, err = self._pose_log
+                internals["u_angular"] = a_cmd
+            internals["rotational_stiffness"] = self.I_eff * split_hands(Kr, self.H)  # [N·m/rad]
+            internals["rotation_error"] = err  # [deg]
         if self.options is not None:
             internals["option"] = np.array(float(option))  # the option planned with this tick
             internals["option_p"] = self.options.p  # (n,) the posterior over the options

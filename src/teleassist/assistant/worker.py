@@ -81,6 +81,8 @@ class PlanJob:
     # last advance's time; the result carries the advanced state (PlanResult.phase_state)
     advance: bool = False
     t_last: float | None = None
+    # a pose model's: the hands' orientations and angular velocities (7H,) [q_1..q_H, ω_1..ω_H] (Planner.plan)
+    pose: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -119,7 +121,10 @@ def run_job(planner: Planner, job: PlanJob, phases: dict | None = None) -> PlanR
     if job.advance:
         state = _advance({} if phases is None else phases, planner, job)
         phase, rate = state[0], state[1]
-    plan = planner.plan(job.t, job.frames, job.zeta, phase, rate, job.limit)
+    if job.pose is not None:
+        plan = planner.plan(job.t, job.frames, job.zeta, phase, rate, job.limit, job.pose)
+    else:
+        plan = planner.plan(job.t, job.frames, job.zeta, phase, rate, job.limit)
     return PlanResult(plan, nominal, time.perf_counter() - c0, state)
 
 
@@ -233,6 +238,8 @@ class ThreadPlanning:
 
 #: the plan's arrays, in the order they are packed into the shared buffer (ProcessPlanning)
 _PLAN_ARRAYS = ("zeta", "u", "Sigma_u", "K", "Dm", "raw_eig")  # Plan's array fields, in its order (after t0)
+#: a pose plan's (hands as poses): those, then its pose fields, in Plan's order
+_POSE_PLAN_ARRAYS = _PLAN_ARRAYS + ("orientations", "angular_velocities", "alpha", "Sigma_alpha", "K_rot", "D_rot", "raw_rot_eig")
 
 
 def _job_message(job: PlanJob, frames_changed: bool) -> tuple:
@@ -240,7 +247,8 @@ def _job_message(job: PlanJob, frames_changed: bool) -> tuple:
     an array took ~100 µs in situ), the frames only when they changed (else ``None``)."""
     f = _float_or_none
     return (float(job.t), job.zeta.tolist(), float(job.phase), float(job.rate), f(job.nominal_phase), f(job.limit), job.option,
-            list(job.frames) if frames_changed else None, job.advance, f(job.t_last))
+            list(job.frames) if frames_changed else None, job.advance, f(job.t_last),
+            None if job.pose is None else job.pose.tolist())
 
 
 def _float_or_none(x):
@@ -292,7 +300,11 @@ def _plan_capacity(planner: Planner) -> int:
     models = [planner.model.option_model(i) for i in range(max(1, len(planner.model.option_models)))]
     T, D = max(int(m.horizon) for m in models), planner.D
     n = min(T - 1, planner.gain_steps)
-    return T * 2 * D + (T - 1) * (D + D * D) + n * (2 * D * D + D)
+    size = T * 2 * D + (T - 1) * (D + D * D) + n * (2 * D * D + D)
+    if getattr(planner, "pose", False):  # the pose fields: orientations, angular velocities, α̂, Σ̂_α, K_r, D_r, raw
+        H = D // 3
+        size += T * H * 7 + (T - 1) * (D + D * D) + n * (2 * D * D + D)
+    return size
 
 
 def _process_main(conn, blas_threads: int, buffer=None) -> None:
@@ -317,13 +329,15 @@ def _process_main(conn, blas_threads: int, buffer=None) -> None:
             return
         if msg is None:
             return
-        t, zeta, phase, rate, nominal_phase, limit, option, new_frames, advance, t_last = msg
+        t, zeta, phase, rate, nominal_phase, limit, option, new_frames, advance, t_last, pose = msg
         if new_frames is not None:  # else the scene's frames as in the last job (ProcessPlanning.submit)
             frames = new_frames
-        job = PlanJob(t, frames, np.array(zeta, dtype=np.float64), phase, rate, nominal_phase, limit, option, advance, t_last)
+        job = PlanJob(t, frames, np.array(zeta, dtype=np.float64), phase, rate, nominal_phase, limit, option, advance, t_last,
+                      None if pose is None else np.array(pose, dtype=np.float64))
         try:
             result = run_job(planner, job, phases)
-            arrays = [getattr(result.plan, name) for name in _PLAN_ARRAYS]
+            names = _POSE_PLAN_ARRAYS if result.plan.orientations is not None else _PLAN_ARRAYS
+            arrays = [getattr(result.plan, name) for name in names]
             size = sum(a.size for a in arrays)
             if shared is None or size > shared.size:
                 conn.send(result)  # does not fit: pickled whole

@@ -79,6 +79,15 @@ def fit_model(task: Task, n_demos: int | None = None, seed: int = 0) -> TaskMode
         if task.options:  # one model per option, each from its own demonstrations (same scenes: same seed)
             demos = {o: task.option_task(o).demonstrations(n, np.random.default_rng(seed)) for o in task.options}
             _MODELS[key] = TaskModel.fit_options(task, demos)
+        elif getattr(task, "orientation", False):  # hands as poses: demonstrations with the hands' orientation
+            rng = np.random.default_rng(seed)
+            if hasattr(task, "oriented_demonstrations"):
+                demos = task.oriented_demonstrations(n, rng)
+            else:
+                from .oriented import oriented_valve_demonstrations
+
+                demos = oriented_valve_demonstrations(task, n, rng)
+            _MODELS[key] = TaskModel.fit(task, demos)
         else:
             _MODELS[key] = TaskModel.fit(task, task.demonstrations(n, np.random.default_rng(seed)))
     return _MODELS[key]

@@ -1,0 +1,148 @@
+"""Hand poses in the assistant (issue 14): the pose model's pieces the model, the planner and the tick share.
+
+A task whose hands are poses (``[model] orientation = true``) is learned on ``(R^3 x S^3)^H x R^{6H}``
+(:func:`teleassist.manifold.pose_manifold` with velocities; points ``[p_1, q_1, ..., v_1, omega_1, ...]``
+[m, unit quaternion (x, y, z, w), m/s, rad/s], tangent vectors ``[dp_1, dtheta_1, ..., dv_1, domega_1, ...]``)
+by the Riemannian TP-GMM (:class:`~teleassist.manifold.ManifoldTPGMM`). Its *position marginal* (the same
+components, their means' positions and linear velocities and the covariances' blocks of them) is an ordinary
+Euclidean :class:`~teleassist.learn.TPGMM` over ``[x_1..x_H, xd_1..xd_H]``: a frame's action on positions
+and velocities is the same in both (``R x + p``, ``R v``), so the phase, the gripper per component, the
+progress test and the displayed whole-task plan read that marginal exactly as they read a position model,
+with the pose model's components and time model.
+
+Pure numpy (no robot): the tick's use of the plans is in :mod:`.tick`.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from ..errors import InputError
+from ..manifold import ManifoldFrame, ManifoldTPGMM, pose_manifold
+from ..manifold.mixture import ManifoldEMResult
+
+__all__ = [
+    "POSE_FIT_STEP",
+    "marginal_indices",
+    "pose_frames",
+    "pose_targets_weighted",
+    "pose_tpgmm_from_parameters",
+    "position_marginal",
+]
+
+#: the pose model is fitted on every ``POSE_FIT_STEP``-th sample of the demonstrations (0.04 s at the
+#: task's 0.01 s): the Riemannian EM costs ~20-35 s on the 8 full-rate valve demonstrations, ~6 s so;
+#: the angular velocities are recomputed on that grid (:meth:`OrientedDemonstration.subsampled`).
+POSE_FIT_STEP = 4
+
+
+def marginal_indices(n_hands: int) -> tuple[np.ndarray, np.ndarray]:
+    """Indices of the position marginal ``[x_1..x_H, xd_1..xd_H]`` in a pose point (13H) and in its
+    tangent space (12H): ``(point (6H,), tangent (6H,))``."""
+    H = int(n_hands)
+    pt = np.concatenate([np.arange(7 * h, 7 * h + 3) for h in range(H)] + [7 * H + np.arange(6 * h, 6 * h + 3) for h in range(H)])
+    tg = np.concatenate([np.arange(6 * h, 6 * h + 3) for h in range(H)] + [6 * H + np.arange(6 * h, 6 * h + 3) for h in range(H)])
+    return pt, tg
+
+
+def position_marginal(tp: ManifoldTPGMM, n_hands: int, reg, init: str):
+    """The Euclidean :class:`~teleassist.learn.TPGMM` of the pose model's positions and linear
+    velocities (module docstring): its priors, the means' and covariances' position blocks."""
+    from ..learn import TPGMM
+
+    pt, tg = marginal_indices(n_hands)
+    return TPGMM.from_parameters(tp.priors, tp.means[..., pt], tp.covariances[..., tg[:, None], tg[None, :]],
+                                 dt=float(tp.dt), reg=reg, init=init)
+
+
+def pose_tpgmm_from_parameters(n_hands: int, priors: np.ndarray, means: np.ndarray, covariances: np.ndarray,
+                               reg=1e-8, dt: float = float("nan")) -> ManifoldTPGMM:
+    """A :class:`ManifoldTPGMM` on the hands' pose manifold from its parameters (a saved model):
+    ``priors (K,)``, ``means (P, K, 13H)`` (unit quaternions), ``covariances (P, K, 12H, 12H)``
+    (symmetric positive definite), each checked (:class:`~teleassist.errors.InputError`)."""
+    M = pose_manifold(int(n_hands), velocities=True)
+    priors = np.asarray(priors, float)
+    means = np.asarray(means, float)
+    covs = np.asarray(covariances, float)
+    n_p, n = M.point_dim, M.tangent_dim
+    if means.ndim != 3 or means.shape[2] != n_p or priors.shape != (means.shape[1],) or covs.shape != means.shape[:2] + (n, n):
+        raise InputError(f"pose model: inconsistent shapes priors {priors.shape}, means {means.shape} (P, K, {n_p}), "
+                         f"covariances {covs.shape} (P, K, {n}, {n})")
+    if not (np.all(np.isfinite(priors)) and np.all(np.isfinite(means)) and np.all(np.isfinite(covs))) or np.any(priors < 0):
+        raise InputError("pose model: priors, means and covariances must be finite (priors >= 0)")
+    q = np.stack([means[..., 7 * h + 3 : 7 * h + 7] for h in range(int(n_hands))], axis=-2)
+    if np.any(np.abs(np.linalg.norm(q, axis=-1) - 1.0) > 1e-6):
+        raise InputError("pose model: the means' orientations are not unit quaternions")
+    if np.any(np.abs(covs - np.swapaxes(covs, -1, -2)) > 1e-9 * np.maximum(1.0, np.abs(covs).max())):
+        raise InputError("pose model: covariances not symmetric")
+    if np.any(np.linalg.eigvalsh(covs)[..., 0] <= 0):
+        raise InputError("pose model: covariances not positive definite")
+    K = means.shape[1]
+    tp = ManifoldTPGMM(M, K, reg=reg)
+    tp._result = ManifoldEMResult(priors, means, covs, np.zeros(1), np.zeros((K, 0)), 0, True, 0)
+    tp.dt = float(dt)
+    return tp
+
+
+def pose_frames(manifold, frames: Sequence) -> list[ManifoldFrame]:
+    """The :class:`ManifoldFrame` of each task frame (a :class:`teleassist.frames.Frame` of a rigid
+    pose: its first 3 x 3 block the rotation, its ``b[:3]`` the origin [m])."""
+    out = []
+    for f in frames:
+        A, b = np.asarray(f.A, float), np.asarray(f.b, float)
+        out.append(ManifoldFrame.from_pose(manifold, A[:3, :3], b[:3], name=getattr(f, "name", "frame")))
+    return out
+
+
+def world_components(tp: ManifoldTPGMM, mframes: Sequence[ManifoldFrame]) -> tuple[np.ndarray, np.ndarray]:
+    """Each component seen from each frame, in the world: means ``(P, K, n_p)`` and precisions
+    ``(P, K, n, n)`` in the tangent space at each world mean."""
+    mu = np.stack([f.to_world(tp.means[j]) for j, f in enumerate(mframes)])
+    Q = np.stack([f.precision_to_world(tp.covariances[j]) for j, f in enumerate(mframes)])
+    return mu, 0.5 * (Q + np.swapaxes(Q, -1, -2))
+
+
+def pose_targets_weighted(M, mu_w: np.ndarray, Q_w: np.ndarray, h: np.ndarray, cache: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Per-frame world targets along a *soft* state sequence ``h (K, T)`` on the manifold: the
+    manifold version of :meth:`teleassist.learn.TPGMM.targets_weighted` (log-linear pooling of the
+    components, ``prod_k N_M(mu_k, Sigma_k)^{h_kt}``), computed in the tangent space at each step's
+    dominant component ``b_t = argmax_k h_kt`` (one Gauss-Newton step of the pooled mean):
+
+    ``Q_t = sum_k h_kt G_k Q_k G_k^T``, ``mu_t = Exp_{b_t}(Q_t^-1 sum_k h_kt G_k Q_k G_k^T Log_{b_t}(mu_k))``
+
+    with ``G_k`` the parallel transport from ``T_{mu_k}`` to ``T_{b_t}``; ``Q_t`` is left in ``T_{b_t}``
+    (the pooled mean is within the components' spread of ``b_t``: a second-order difference). With
+    one-hot weights it is the components themselves. ``mu_w (P, K, n_p)``, ``Q_w (P, K, n, n)``
+    (:func:`world_components`); returns ``mu (P, T, n_p)``, ``Q (P, T, n, n)``. ``cache``: a dict
+    kept while ``mu_w, Q_w`` are the same (the frames), holding each dominant component's transported
+    terms (they depend on the frames only)."""
+    h = np.asarray(h, float)
+    P, K, n_p = mu_w.shape
+    n = Q_w.shape[-1]
+    if h.ndim != 2 or h.shape[0] != K or not np.all(np.isfinite(h)) or np.any(h < 0):
+        raise InputError(f"h: expected non-negative finite weights of shape ({K}, T), got {h.shape}")
+    T = h.shape[1]
+    base = np.argmax(h, axis=0)
+    mu = np.empty((P, T, n_p))
+    Q = np.empty((P, T, n, n))
+    for b in np.unique(base):
+        cols = np.flatnonzero(base == b)
+        at = mu_w[:, b : b + 1]  # (P, 1, n_p)
+        terms = None if cache is None else cache.get(int(b))
+        if terms is None:
+            U = M.log(at, mu_w)  # (P, K, n) at b
+            G = M.transport_matrix(mu_w, at)  # (P, K, n, n): T_mu_k -> T_b
+            Qb = G @ Q_w @ np.swapaxes(G, -1, -2)
+            terms = (Qb, np.einsum("pkij,pkj->pki", Qb, U))
+            if cache is not None:
+                cache[int(b)] = terms
+        Qb, eta_b = terms
+        hc = h[:, cols]
+        Qc = np.einsum("kt,pkij->ptij", hc, Qb)
+        Qc = 0.5 * (Qc + np.swapaxes(Qc, -1, -2))
+        delta = np.linalg.solve(Qc, np.einsum("kt,pki->pti", hc, eta_b)[..., None])[..., 0]
+        mu[:, cols] = M.exp(np.broadcast_to(at, (P, cols.size, n_p)), delta)
+        Q[:, cols] = Qc
+    return mu, Q

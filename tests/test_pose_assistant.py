@@ -1,0 +1,187 @@
+"""The assistant with the hands as poses (issue 14): the pose model (Riemannian TP-GMM), its file, the
+pose plans (PoseLQT) through the planner and its workers, the rotational stiffness, and a short closed
+loop. One model of the valve task's 8 oriented demonstrations (rng 0) is fitted once for the file."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+
+import numpy as np
+import pytest
+
+from teleassist.assistant.model import TaskModel
+from teleassist.assistant.planner import Planner
+from teleassist.assistant.worker import PlanJob, ProcessPlanning, run_job
+from teleassist.errors import InputError
+from teleassist.frames import Frame
+from teleassist.manifold.geometry import S3
+from teleassist.scenarios import list_tasks, load_task
+from teleassist.scenarios.oriented import oriented_valve_demonstrations
+
+_S3 = S3()
+#: the scenario's task with the hands as poses once it exists (weld15), else valve_turn (a point grasp)
+TASK = "valve_turn_pose" if "valve_turn_pose" in list_tasks() else "valve_turn"
+
+
+def _demos(task, n, seed):
+    if hasattr(task, "oriented_demonstrations"):
+        return task.oriented_demonstrations(n, np.random.default_rng(seed))
+    return oriented_valve_demonstrations(task, n, np.random.default_rng(seed))
+
+
+@pytest.fixture(scope="module")
+def task():
+    return load_task(TASK)
+
+
+@pytest.fixture(scope="module")
+def model(task):
+    return TaskModel.fit(task, _demos(task, 8, 0))
+
+
+@pytest.fixture(scope="module")
+def tests(task):
+    """Three demonstrations in new scenes (rng 100: none of the training scenes)."""
+    return _demos(task, 3, 100)
+
+
+@pytest.fixture(scope="module")
+def ranges(model):
+    """(k_range, k_rot_range, I_eff) of talos_upper as the assistant computes them [1/s², kg·m²]."""
+    from teleassist.assistant.tick import Assistant
+    from teleassist.robot import load_robot
+
+    a = Assistant(model, load_robot("talos_upper"), mode="autonomous", warm_up=False)
+    return a.k_range, a.k_rot_range, a.I_eff
+
+
+def _frames(model, d):
+    return [Frame.from_pose(p, layout=model.layout, name=n) for p, n in zip(d.poses, model.frame_names)]
+
+
+def _state(d, k):
+    return np.r_[d.positions[k], d.velocities[k]], np.r_[d.quaternions[k], d.angular_velocities[k]]
+
+
+def test_pose_model_fit_save_load(model, tests, ranges, tmp_path):
+    assert model.orientation and model.pose_tpgmm.n_components == model.n_components
+    # the position marginal is the pose model's positions and linear velocities (same components)
+    assert np.array_equal(model.tpgmm.means, model.pose_tpgmm.means[..., [0, 1, 2, 7, 8, 9]])
+    assert model.grip.shape == (model.n_components,) and model.grip.max() > 0.9 and model.grip.min() < 0.1
+    path = model.save(tmp_path / "pose.npz")
+    loaded = TaskModel.load(path)
+    assert loaded.orientation
+    for a, b in ((loaded.pose_tpgmm.means, model.pose_tpgmm.means), (loaded.pose_tpgmm.covariances, model.pose_tpgmm.covariances),
+                 (loaded.pose_tpgmm.priors, model.pose_tpgmm.priors), (loaded.tpgmm.means, model.tpgmm.means),
+                 (loaded.time_mean, model.time_mean), (loaded.grip, model.grip)):
+        assert np.array_equal(a, b)
+    # the loaded model plans the same plan, bit for bit
+    d = tests[0]
+    zeta, pose = _state(d, 0)
+    p1 = Planner(model, ranges[0], 4, ranges[1]).plan(0.0, _frames(model, d), zeta, 0.0, 1.0, 1.0, pose)
+    p2 = Planner(loaded, ranges[0], 4, ranges[1]).plan(0.0, _frames(loaded, d), zeta, 0.0, 1.0, 1.0, pose)
+    for f in dataclasses.fields(p1):
+        assert np.array_equal(getattr(p1, f.name), getattr(p2, f.name)), f.name
+    # malformed files: a clear InputError
+    z = dict(np.load(path))
+    bad = dict(z, pose_means=2.0 * z["pose_means"])
+    np.savez(tmp_path / "bad.npz", **bad)
+    with pytest.raises(InputError, match="unit quaternions"):
+        TaskModel.load(tmp_path / "bad.npz")
+    missing = {k: v for k, v in z.items() if k != "pose_covariances"}
+    np.savez(tmp_path / "missing.npz", **missing)
+    with pytest.raises(InputError, match="pose_covariances"):
+        TaskModel.load(tmp_path / "missing.npz")
+    header = json.loads(str(z["header"]))
+    assert header["orientation"] is True
+
+
+def test_pose_plan_follows_the_rim_in_new_scenes(model, tests, ranges):
+    """The whole task planned at once from each new scene's start (the phase rate set to that
+    demonstration's pace): measured mean geodesic error 5.7-7.2 deg over the task, 2.3-5.0 deg at the
+    close, the planned rotation over the grasp within 6.1 deg of the demonstration's (88-97 deg)."""
+    for d in tests:
+        T = d.t.size
+        zeta, pose = _state(d, 0)
+        rate = model.duration / (d.t[-1] - d.t[0])
+        pl = Planner(dataclasses.replace(model, horizon=T), ranges[0], 4, ranges[1])
+        p = pl.plan(0.0, _frames(model, d), zeta, 0.0, rate, 1.0, pose)
+        assert p.is_pose and p.orientations.shape == (T, 1, 4) and p.alpha.shape == (T - 1, 3)
+        err = np.degrees(_S3.distance(p.orientations[:, 0], d.quaternions))
+        idx = np.flatnonzero(d.grip > 0.5)
+        assert err.mean() <= 10.0
+        assert err[idx[0]] <= 8.0  # where the gripper closes
+        turn_demo = np.degrees(_S3.distance(d.quaternions[idx[0]], d.quaternions[idx[-1]]))
+        turn_plan = np.degrees(_S3.distance(p.orientations[idx[0], 0], p.orientations[idx[-1], 0]))
+        assert turn_demo > 70.0 and abs(turn_plan - turn_demo) <= 10.0
+
+
+def test_rotational_stiffness_from_the_demonstrations(model, tests, ranges):
+    """Stiff in rotation where the demonstrations agree (the grip on the handle: 2 deg of grip noise),
+    compliant where they vary (the way home: 6 deg per demonstration). Measured, raw smallest
+    eigenvalue: 63-77 1/s² at phases 0.35-0.6, 16-34 at 0.85-0.9; every clamped one within
+    talos_upper's rotational_stiffness_range / I_eff."""
+    k_lo, k_hi = ranges[1]
+    d = tests[0]
+    T = d.t.size
+    rate = model.duration / (d.t[-1] - d.t[0])
+    pl = Planner(model, ranges[0], 4, ranges[1])
+    low = {}
+    for ph in (0.4, 0.5, 0.9):
+        k = int(ph * (T - 1))
+        zeta, pose = _state(d, k)
+        pl.forget()
+        p = pl.plan(0.0, _frames(model, d), zeta, ph, rate, 1.0, pose)
+        eig = np.linalg.eigvalsh(p.K_rot)
+        assert eig.min() >= k_lo * (1 - 1e-9) and eig.max() <= k_hi * (1 + 1e-9)
+        low[ph] = float(np.linalg.eigvalsh(p.K_rot[0]).min())
+    assert min(low[0.4], low[0.5]) > 1.5 * low[0.9]
+
+
+def test_process_worker_delivers_the_sync_pose_plan(model, tests, ranges):
+    """Two jobs (the second re-linearised around the first plan) through the process worker's shared
+    buffer and in the caller: the same pose plans, bit for bit."""
+    d = tests[1]
+    frames = _frames(model, d)
+    jobs = []
+    for i, k in enumerate((40, 42)):
+        zeta, pose = _state(d, k)
+        jobs.append(PlanJob(0.02 * i, frames, zeta, 0.1 + 0.002 * i, 1.0, None, 1.0, 0, pose=pose))
+    sync = Planner(model, ranges[0], 4, ranges[1])
+    expected = [run_job(sync, j).plan for j in jobs]
+    worker = ProcessPlanning(Planner(model, ranges[0], 4, ranges[1]))
+    try:
+        for j, want in zip(jobs, expected):
+            worker.submit(j)
+            t0, got = time.perf_counter(), None
+            while got is None and time.perf_counter() - t0 < 120.0 and worker.alive:
+                r = worker.poll(0.0)
+                got = None if r is None else r.plan
+                time.sleep(0.002)
+            assert got is not None, worker.error
+            assert got.is_pose
+            for f in dataclasses.fields(want):
+                assert np.array_equal(np.asarray(getattr(got, f.name)), np.asarray(getattr(want, f.name))), f.name
+    finally:
+        worker.close()
+
+
+def test_closed_loop_autonomous_pose(task, model, ranges):
+    """A short autonomous run: the hand's orientation follows the plan's (within 1 deg every tick:
+    measured <= 0.06 deg), turns from its rest orientation as the demonstrations' approach does, with
+    the rotational stiffness within the robot's range; logged per tick."""
+    from teleassist.scenarios.runner import run_trial
+
+    trial = run_trial(task, "autonomous", 0, "nominal", model=model, duration=2.5)
+    A = trial.log.arrays
+    n = A["t"].shape[0]
+    assert A["rotation_target"].shape == (n, 1, 4) and A["rotational_stiffness"].shape == (n, 1, 3, 3)
+    assert A["u_angular"].shape == (n, 3) and A["rotation_error"].shape == (n, 1)
+    assert np.all(A["qp_ok"] == 1.0)
+    assert np.max(A["rotation_error"]) <= 1.0
+    eig = np.linalg.eigvalsh(A["rotational_stiffness"][:, 0]) / ranges[2]
+    assert eig.min() >= ranges[1][0] * (1 - 1e-9) and eig.max() <= ranges[1][1] * (1 + 1e-9)
+    q = A["rotation_target"][:, 0]
+    assert np.degrees(_S3.distance(q[0], q[-1])) > 10.0  # the approach turns the hand towards the grip
