@@ -253,13 +253,15 @@ def test_the_process_worker_advances_the_phase_exactly_as_the_tick_would(valve, 
 
 
 def test_the_plan_arrays_the_process_worker_sends_are_the_plans_fields_in_order():
-    """The poll builds a Plan positionally from the buffer's arrays (worker._PLAN_ARRAYS)."""
+    """The poll builds a Plan positionally from the buffer's arrays (worker._PLAN_ARRAYS; a pose
+    plan's: worker._POSE_PLAN_ARRAYS, the same then the pose fields)."""
     import dataclasses
 
     from teleassist.assistant.planner import Plan
-    from teleassist.assistant.worker import _PLAN_ARRAYS
+    from teleassist.assistant.worker import _PLAN_ARRAYS, _POSE_PLAN_ARRAYS
 
-    assert tuple(f.name for f in dataclasses.fields(Plan)) == ("t0",) + _PLAN_ARRAYS
+    assert tuple(f.name for f in dataclasses.fields(Plan)) == ("t0",) + _POSE_PLAN_ARRAYS
+    assert _POSE_PLAN_ARRAYS[: len(_PLAN_ARRAYS)] == _PLAN_ARRAYS
 
 
 def test_the_executed_stiffness_is_the_same_with_and_without_its_source(valve, talos, valve_model):
