@@ -185,3 +185,84 @@ def test_closed_loop_autonomous_pose(task, model, ranges):
     assert eig.min() >= ranges[1][0] * (1 - 1e-9) and eig.max() <= ranges[1][1] * (1 + 1e-9)
     q = A["rotation_target"][:, 0]
     assert np.degrees(_S3.distance(q[0], q[-1])) > 10.0  # the approach turns the hand towards the grip
+
+
+def test_shared_mode_fuses_the_operators_rotation(model, tests):
+    """Shared mode: each hand's angular acceleration is the product of the model's N(α_model, Σ̂_α) and
+    the operator's N(α_op, σ² I), α_op = k_o log(R_op Rᵀ) − d_o ω (sharing.fuse's formula, once the
+    authority ramp is in); without the operator's rotation, the model's alone."""
+    from teleassist.assistant.operator_input import OperatorInput
+    from teleassist.assistant.tick import PLAN_FRESH, Assistant
+    from teleassist.control.sharing import fuse
+    from teleassist.robot import load_robot
+
+    robot = load_robot("talos_upper")
+    a = Assistant(model, robot, mode="shared", warm_up=False)
+    d = tests[0]
+    a.set_frames(dict(zip(model.frame_names, d.poses)))
+    a.step(0.0, robot.q_default, np.zeros(robot.model.nv))
+    t = 0.0
+    none = OperatorInput(np.zeros(3), np.eye(3), np.zeros(3), {}, True, True, rotation=None)
+    for _ in range(2 * a.replan_ticks):
+        alpha_model = a._pose_command(t, PLAN_FRESH, none, np.eye(3)).copy()
+    S_model = a._ff_Sa.mean(axis=0)
+    R_op = a._hand_rotations[0] @ pin_exp3(np.array([0.0, 0.0, 0.3]))  # the operator turns the hand by 0.3 rad
+    for var in (1e-6, 1e6, 4.0):
+        op = OperatorInput(np.zeros(3), var * np.eye(3), np.zeros(3), {}, True, True, rotation=(R_op,))
+        for _ in range(int(a.model.ramp_time / a.control_dt) + 2):  # the authority ramp in
+            alpha = a._pose_command(t, PLAN_FRESH, op, var * np.eye(3))
+        k_o, d_o = a.orientation_gains
+        a_op = k_o * pin_log3(R_op @ a._hand_rotations[0].T) - d_o * a._pose_now[4:7]
+        want = fuse(alpha_model, S_model, a_op, var * np.eye(3)).u
+        assert np.allclose(alpha, want, rtol=1e-9, atol=1e-9)
+        if var < 1:
+            assert np.allclose(alpha, a_op, atol=1e-3)
+        elif var > 1e5:
+            assert np.allclose(alpha, alpha_model, atol=1e-3)
+        # the next variance starts from no rotation input (its share faded out, the ramp from 0)
+        for _ in range(int(0.2 / a.control_dt)):
+            a._pose_command(t, PLAN_FRESH, none, np.eye(3))
+
+
+def pin_exp3(w):
+    import pinocchio as pin
+
+    return pin.exp3(w)
+
+
+def pin_log3(R):
+    import pinocchio as pin
+
+    return pin.log3(R)
+
+
+def test_posture_reference_holds_the_hand_at_the_next_hold(model, tests):
+    """Autonomous / shared with a pose model: the QP's posture reference ramps (over POSTURE_RAMP) from
+    the default posture to a configuration within the joint limits whose hand is at the next gripper
+    change's hold pose (the close's, before the grasp): within 1 cm and 3 deg."""
+    import pinocchio as pin
+
+    from teleassist.assistant.pose import pose_frames
+    from teleassist.assistant.tick import Assistant
+    from teleassist.robot import load_robot
+
+    robot = load_robot("talos_upper")
+    a = Assistant(model, robot, mode="autonomous", warm_up=False)
+    d = tests[0]
+    a.set_frames(dict(zip(model.frame_names, d.poses)))
+    q, v = robot.q_default, np.zeros(robot.model.nv)
+    a.step(0.0, q, v)
+    half = a.qp.q_default.copy()
+    a.step(a.POSTURE_RAMP, q, v)
+    target = a.qp.q_default.copy()
+    assert not np.array_equal(target, robot.q_default)
+    assert np.all(target >= robot.q_min - 1e-9) and np.all(target <= robot.q_max + 1e-9)
+    assert np.allclose(half, robot.q_default)  # the ramp starts from the default posture
+    tp = model.pose_tpgmm
+    hold = tp.in_world(pose_frames(tp.manifold, a.frames))[int(a.gripper.holds[0])].mean
+    data = robot.model.createData()
+    pin.framesForwardKinematics(robot.model, data, target)
+    M = data.oMf[a.hands[0].tool_frame_id]
+    assert np.linalg.norm(M.translation - hold[:3]) <= 0.01
+    R_hold = pin.Quaternion(hold[6], *hold[3:6]).toRotationMatrix()
+    assert np.degrees(np.linalg.norm(pin.log3(R_hold @ M.rotation.T))) <= 3.0

@@ -146,3 +146,53 @@ def pose_targets_weighted(M, mu_w: np.ndarray, Q_w: np.ndarray, h: np.ndarray, c
         mu[:, cols] = M.exp(np.broadcast_to(at, (P, cols.size, n_p)), delta)
         Q[:, cols] = Qc
     return mu, Q
+
+
+def pose_ik(robot, frame_ids: Sequence[int], poses: Sequence[tuple[np.ndarray, np.ndarray]], q0: np.ndarray,
+            iterations: int = 200, tol: tuple[float, float] = (1e-4, 1e-3)) -> tuple[np.ndarray, float, float]:
+    """A configuration within the joint limits that puts each frame ``frame_ids[i]`` at ``poses[i] =
+    (position (3,) [m], rotation (3, 3))`` (world): damped least squares from ``q0`` with an active set
+    on the limits (a joint on a limit that the step would push further out is left out of that step, the
+    others make up for it), in the tasks' null space back towards ``robot.q_default``, each step at most
+    0.3 rad. Returns (q, largest position error [m], largest orientation error [rad])."""
+    import pinocchio as pin
+
+    model = robot.model
+    data = model.createData()
+    q = np.array(q0, float)
+    lo, hi = np.asarray(robot.q_min, float), np.asarray(robot.q_max, float)
+    limited = np.isfinite(lo) & np.isfinite(hi)
+    n = 6 * len(frame_ids)
+    ep = eo = np.inf
+    for _ in range(int(iterations)):
+        pin.computeJointJacobians(model, data, q)
+        pin.updateFramePlacements(model, data)
+        e = np.empty(n)
+        J = np.empty((n, model.nv))
+        for i, (fid, (p, R)) in enumerate(zip(frame_ids, poses)):
+            M = data.oMf[fid]
+            e[6 * i : 6 * i + 3] = np.asarray(p, float) - M.translation
+            e[6 * i + 3 : 6 * i + 6] = pin.log3(np.asarray(R, float) @ M.rotation.T)  # world rotation error
+            J[6 * i : 6 * i + 6] = pin.getFrameJacobian(model, data, fid, pin.LOCAL_WORLD_ALIGNED)
+        ep = max(float(np.linalg.norm(e[6 * i : 6 * i + 3])) for i in range(len(frame_ids)))
+        eo = max(float(np.linalg.norm(e[6 * i + 3 : 6 * i + 6])) for i in range(len(frame_ids)))
+        if ep < tol[0] and eo < tol[1]:
+            break
+        back = 0.1 * pin.difference(model, q, robot.q_default)
+        free = np.ones(model.nv, bool)
+        dq = np.zeros(model.nv)
+        for _k in range(4):
+            Jf = J[:, free]
+            A = Jf.T @ np.linalg.inv(Jf @ Jf.T + 1e-4 * np.eye(n))
+            dq = np.zeros(model.nv)
+            dq[free] = A @ e + back[free] - A @ (Jf @ back[free])
+            out = limited & (((q <= lo + 1e-9) & (dq < 0)) | ((q >= hi - 1e-9) & (dq > 0)))
+            if not out.any():
+                break
+            free &= ~out
+        norm = float(np.linalg.norm(dq))
+        if norm > 0.3:
+            dq *= 0.3 / norm
+        q = pin.integrate(model, q, dq)
+        q[limited] = np.clip(q[limited], lo[limited], hi[limited])
+    return q, ep, eo

@@ -71,6 +71,7 @@ def _hand_target_class():
     _HandTarget = HandTarget
     return HandTarget
 _LWA = pin.LOCAL_WORLD_ALIGNED
+_S3_TICK = None  # teleassist.manifold.S3(), made at the first pose tick (_hold_rotation_m2)
 
 #: ``plan_state`` values logged every tick
 PLAN_FRESH, PLAN_TAIL, PLAN_HOLD = 0, 1, 2
@@ -321,6 +322,9 @@ class Assistant:
         self._had_rot_input = False
         self._last_alpha = None
         self._pose_log = None  # (R̂ quaternions (H, 4), K_r [1/s²], α [rad/s²], errors [deg]) of the last pose tick
+        self._posture = None  # (key, q_from, q_to, t0 [s]) the QP's posture reference's ramp (pose, _pose_posture)
+        if self.pose and hasattr(self.qp, "q_default"):
+            self.qp.q_default = np.array(self.robot.q_default, dtype=float)
         self._handover = make_handover(self.planner_worker, self.planner, self.planner_latency, self._blas_threads)
         if self.planner_worker != "sync" and self._warm:
             prime(self._handover, self._warm_job())  # the worker's first plans on time in a paced loop
@@ -1276,6 +1280,86 @@ class Assistant:
                 self.rotation_target[i] = R @ pin.exp3(w * (step / angle))
                 self._rotation_at_ref[i] = False
 
+    #: a pose model's gripper closes with each hand's orientation within this many σ (per dimension) of
+    #: the hold's (_hold_rotation_m2), or once the gripper's wait for the hold times out
+    HOLD_ROTATION_SIGMA = 2.0
+
+    def _hold_rotation_m2(self) -> float:
+        """A pose model's hands' orientation against the next gripper change's hold component (its
+        world Gaussian, the product over the frames on the manifold): the largest over the hands of
+        the squared Mahalanobis distance per dimension, eᵀ Σ_rot⁻¹ e / 3, e = Log_μ(q) [rad] (0: no
+        hold). The close waits for it ≤ ``HOLD_ROTATION_SIGMA``² as for the positions' m2_hold ≤ 1: a
+        hand welded to the handle keeps the orientation it closes with (session 15, valve_turn_pose
+        autonomous seed 2: closed 18° from the grip while the approach still turned the hand)."""
+        g = self.gripper
+        if g.next >= len(g.changes) or g.holds[g.next] < 0:
+            return 0.0
+        cached = getattr(self, "_hold_world", None)
+        if cached is None or cached[0] is not self.frames:
+            from .pose import pose_frames
+
+            tp = self.model.pose_tpgmm
+            cached = self._hold_world = (self.frames, tp.in_world(pose_frames(tp.manifold, self.frames)))
+        comp = cached[1][int(g.holds[g.next])]
+        global _S3_TICK
+        if _S3_TICK is None:
+            from ..manifold import S3
+
+            _S3_TICK = S3()
+        q = self._pose_now
+        worst = 0.0
+        for i in range(self.H):
+            mu = comp.mean[7 * i + 3 : 7 * i + 7]
+            e = _S3_TICK.log(mu, q[4 * i : 4 * i + 4])
+            C = comp.cov[6 * i + 3 : 6 * i + 6, 6 * i + 3 : 6 * i + 6]
+            worst = max(worst, float(e @ np.linalg.solve(C, e)) / 3.0)
+        return worst
+
+    #: [s] a pose model's posture reference moves to a new one linearly over this (_pose_posture)
+    POSTURE_RAMP = 0.5
+
+    def _pose_posture(self, t: float, q: np.ndarray) -> None:
+        """A pose model's posture (the QP's null-space reference, fixed-base QP only): while the next
+        gripper change is a close, a configuration that holds the hands at that close's hold pose (the
+        hold component's world mean, :func:`~teleassist.assistant.pose.pose_ik` from the default
+        posture), kept while the hands hold (a release awaited), the default posture after the last
+        change; a new reference is reached linearly over ``POSTURE_RAMP``. (Tried: the release's hold
+        pose as the reference while the valve turns: seed 5 turned 24°, arm_right_7_joint on its
+        limit; the default posture from the close on: peak forces on the welded handle up to 180 N.) Why: with the default posture as the null space's pull, the approach that
+        turns the wrist by ~110° to the grip drove arm_right_2_joint onto its limit and the arm
+        stalled there (a local minimum of the QP, not of the kinematics: the grip pose is reachable
+        within the limits); the gripper then closed at its 3 s timeout up to 32° off the grip
+        (session 15, valve_turn_pose autonomous seeds 0-9: 4-32°; with this reference seeds 0, 2:
+        2.8°, 2.4°, closed at 3.0 s)."""
+        if self._floating or not hasattr(self.qp, "q_default"):
+            return
+        g = self.gripper
+        cur = self._posture
+        closing = g.next < len(g.changes) and bool(g.after[g.next])
+        if closing or g.next >= len(g.changes) or cur is None:
+            key = (id(self.frames), g.next if g.next < len(g.changes) else -1)
+        else:  # holding, a release awaited: the grasp's reference is kept (the arm is welded to the handle)
+            key = cur[0]
+        if cur is None or cur[0] != key:
+            target = np.array(self.robot.q_default, dtype=float)
+            if key[1] >= 0 and g.holds[key[1]] >= 0 and bool(g.after[key[1]]):  # the next change is a close
+                from .pose import pose_frames, pose_ik
+
+                tp = self.model.pose_tpgmm
+                cached = getattr(self, "_hold_world", None)
+                if cached is None or cached[0] is not self.frames:
+                    cached = self._hold_world = (self.frames, tp.in_world(pose_frames(tp.manifold, self.frames)))
+                mean = cached[1][int(g.holds[key[1]])].mean
+                poses = [(mean[7 * i : 7 * i + 3], pin.Quaternion(mean[7 * i + 6], *mean[7 * i + 3 : 7 * i + 6]).toRotationMatrix())
+                         for i in range(self.H)]
+                q_ik, ep, eo = pose_ik(self.robot, [h.tool_frame_id for h in self.hands], poses, self.robot.q_default)
+                if ep <= 0.01 and eo <= 0.05:  # else the hold is out of reach: the default posture
+                    target = q_ik
+            start = np.array(self.qp.q_default, dtype=float)
+            cur = self._posture = (key, start, target, t)
+        w = min(1.0, max(0.0, (t - cur[3]) / self.POSTURE_RAMP))
+        self.qp.q_default = cur[2] if w >= 1.0 else cur[1] + w * (cur[2] - cur[1])
+
     def _replan_average_rot(self, a: np.ndarray, S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """α̂ [rad/s²] and Σ̂_α averaged over the last ``replan_every`` ticks (:meth:`_replan_average`'s
         moving average, for the plan's angular feedforward)."""
@@ -1557,7 +1641,10 @@ class Assistant:
         else:
             if self._follow_undo is not None and holding is not None and not holding.get(self.model.hands[0], False):
                 self.gripper.restore(self._follow_undo)  # the operator's close, followed last tick, did not take
-            model_grip = self.gripper.update(wanted, hand_speed, m2_hold)
+            m2_grip = m2_hold
+            if self.pose and not self.gripper.closed:  # a pose model's close also waits for the hand's orientation
+                m2_grip = max(m2_hold, self._hold_rotation_m2() / self.HOLD_ROTATION_SIGMA**2)
+            model_grip = self.gripper.update(wanted, hand_speed, m2_grip)
         self._follow_undo = None
         slow = hand_speed <= self.model.grasp_speed
         # each hand's own speed [m/s]: teleop's close of a hand waits for that hand at rest, not for
@@ -1641,6 +1728,7 @@ class Assistant:
         alpha = None
         if self.pose and self.mode != "teleop":
             alpha = self._pose_command(t, state, op, Sigma_op)
+            self._pose_posture(t, q)
         targets = {}
         for i, h in enumerate(self.hands):
             if alpha is not None:  # the plan's orientation (_pose_command): its angular acceleration
