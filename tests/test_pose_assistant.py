@@ -100,11 +100,8 @@ def test_pose_model_fit_save_load(model, tests, ranges, tmp_path):
 
 def test_pose_plan_follows_the_rim_in_new_scenes(model, tests, ranges):
     """The whole task planned at once from each new scene's start (the phase rate set to that
-    demonstration's pace; open loop: the closed loop's phase and replans do better). Measured, mean
-    geodesic error over the task / at the close / the planned rotation over the grasp against the
-    demonstration's (88-97 deg): valve_turn's old grip 5.7-7.2 / 2.3-5.0 / within 6.1 deg;
-    valve_turn_pose's grip (a ~110 deg turn of the wrist on the approach) 10.5-11.2 / 5.5-8.8 / within
-    9.9 deg."""
+    demonstration's pace): measured mean geodesic error 5.7-7.2 deg over the task, 2.3-5.0 deg at the
+    close, the planned rotation over the grasp within 6.1 deg of the demonstration's (88-97 deg)."""
     for d in tests:
         T = d.t.size
         zeta, pose = _state(d, 0)
@@ -114,18 +111,18 @@ def test_pose_plan_follows_the_rim_in_new_scenes(model, tests, ranges):
         assert p.is_pose and p.orientations.shape == (T, 1, 4) and p.alpha.shape == (T - 1, 3)
         err = np.degrees(_S3.distance(p.orientations[:, 0], d.quaternions))
         idx = np.flatnonzero(d.grip > 0.5)
-        assert err.mean() <= 14.0
-        assert err[idx[0]] <= 12.0  # where the gripper closes
+        assert err.mean() <= 10.0
+        assert err[idx[0]] <= 8.0  # where the gripper closes
         turn_demo = np.degrees(_S3.distance(d.quaternions[idx[0]], d.quaternions[idx[-1]]))
         turn_plan = np.degrees(_S3.distance(p.orientations[idx[0], 0], p.orientations[idx[-1], 0]))
-        assert turn_demo > 70.0 and abs(turn_plan - turn_demo) <= 12.0
+        assert turn_demo > 70.0 and abs(turn_plan - turn_demo) <= 10.0
 
 
 def test_rotational_stiffness_from_the_demonstrations(model, tests, ranges):
     """Stiff in rotation where the demonstrations agree (the grip on the handle: 2 deg of grip noise),
     compliant where they vary (the way home: 6 deg per demonstration). Measured, raw smallest
-    eigenvalue: 63-77 1/s² at phases 0.35-0.6, 16-34 at 0.85-0.9 (valve_turn_pose: 66-74 at 0.4-0.5,
-    39 at 0.9); every clamped one within talos_upper's rotational_stiffness_range / I_eff."""
+    eigenvalue: 63-77 1/s² at phases 0.35-0.6, 16-34 at 0.85-0.9; every clamped one within
+    talos_upper's rotational_stiffness_range / I_eff."""
     k_lo, k_hi = ranges[1]
     d = tests[0]
     T = d.t.size

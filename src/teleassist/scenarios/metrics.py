@@ -21,7 +21,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["common_metrics", "workload_metrics", "wilson_interval"]
+__all__ = ["closes", "common_metrics", "grasp_orientation_errors", "joint_limit_margins", "wrist_joints", "workload_metrics",
+           "wilson_interval"]
 
 _SMOOTH = 0.1  # [s] moving average of the device signal
 _V_ON, _V_OFF = 0.03, 0.01  # [m/s] submovement onset / rest speeds
@@ -129,4 +130,51 @@ def common_metrics(log: Any, tau_max: np.ndarray | None = None) -> dict:
     fallbacks = int(np.sum(np.asarray(log["qp_ok"]) < 0.5)) if "qp_ok" in log else 0
     out = dict(peak_force=peak_force, max_torque_ratio=max_ratio, authority_share=effort, command_gap=gap, qp_fallbacks=fallbacks, duration=float(t[-1] - t[0] + dt) if t.size else 0.0)
     out.update(workload_metrics(log))
+    return out
+
+
+def closes(log: Any, hand: int = 0) -> np.ndarray:
+    """Tick indices at which hand ``hand``'s grasp engaged (``grasped`` false, then true; a run that
+    starts holding counts its first tick)."""
+    g = np.asarray(log["grasped"], dtype=bool).reshape(np.asarray(log["t"]).size, -1)[:, hand]
+    return np.flatnonzero(g & ~np.concatenate([[False], g[:-1]]))
+
+
+def rotation_angle(R_a: np.ndarray, R_b: np.ndarray) -> float:
+    """The angle [rad] of the rotation between two rotation matrices (3, 3), ``‖log(R_aᵀ R_b)‖``, in
+    [0, π] (from the trace, clipped against round-off)."""
+    c = 0.5 * (float(np.trace(np.asarray(R_a).T @ np.asarray(R_b))) - 1.0)
+    return float(np.arccos(min(1.0, max(-1.0, c))))
+
+
+def grasp_orientation_errors(log: Any, nominal, hand: int = 0) -> np.ndarray:
+    """The orientation error [deg] of hand ``hand`` at each close (:func:`closes`): the angle between
+    the gripper's orientation then (``hand_rot``) and ``nominal(k)`` (3, 3), the orientation it should
+    have at tick ``k`` (a valve: the demonstrated grip in the valve frame at the valve's angle then).
+    (n_closes,); empty when the hand never closed."""
+    R = np.asarray(log["hand_rot"], dtype=float)
+    R = R.reshape(R.shape[0], -1, 3, 3)[:, hand]
+    return np.array([np.degrees(rotation_angle(R[k], nominal(int(k)))) for k in closes(log, hand)])
+
+
+def wrist_joints(model, frame_id: int, n: int = 3) -> list[int]:
+    """The ``n`` one-dof joints nearest a hand frame on its kinematic chain (the wrist: Talos'
+    arm_<side>_7, 6, 5), hand first, as joint indices of ``model``."""
+    out = []
+    j = model.frames[frame_id].parentJoint
+    while j > 0 and len(out) < n:
+        if model.joints[j].nq == 1:
+            out.append(int(j))
+        j = model.parents[j]
+    return out
+
+
+def joint_limit_margins(q: np.ndarray, model, joints, q_min: np.ndarray, q_max: np.ndarray) -> dict[str, float]:
+    """Per joint (name → [rad]) the closest approach of a trajectory ``q`` (N, nq) to the joint's
+    position limits (negative: beyond a limit)."""
+    q = np.asarray(q, dtype=float)
+    out = {}
+    for j in joints:
+        iq = model.joints[j].idx_q
+        out[model.names[j]] = float(np.min(np.minimum(q[:, iq] - q_min[iq], q_max[iq] - q[:, iq])))
     return out

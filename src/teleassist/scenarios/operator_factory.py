@@ -43,6 +43,7 @@ def scripted_operator(task: "Task", intent: "Scene", rng: np.random.Generator, c
     rest = task.rest_positions() if rest is None else np.asarray(rest, dtype=float)
     kf = task.keyframes(intent, rest, rng, speed=rng.uniform(lo, hi))
     n = kf.points.shape[0]
+    rots, arc_rots = _keyframe_rotations(task, intent, n)
     intent_wps: dict[str, list] = {h: [] for h in task.hands}
     for i in range(n - 1):
         # on reaching point i+1 the operator asks for the gripper state of the segment it has just
@@ -52,11 +53,14 @@ def scripted_operator(task: "Task", intent: "Scene", rng: np.random.Generator, c
         if i in kf.arcs:
             pieces = [kf.arcs[i]((k + 1) / _ARC_PIECES).reshape(len(task.hands), 3) for k in range(_ARC_PIECES)]
             for k, p in enumerate(pieces):
+                R = arc_rots[i]((k + 1) / _ARC_PIECES) if i in arc_rots else None
                 for hi_, h in enumerate(task.hands):
-                    intent_wps[h].append(Waypoint(p[hi_], kf.durations[i] / _ARC_PIECES, grasp=grasp if k == _ARC_PIECES - 1 else None))
+                    intent_wps[h].append(Waypoint(p[hi_], kf.durations[i] / _ARC_PIECES, grasp=grasp if k == _ARC_PIECES - 1 else None,
+                                                  rotation=None if R is None else R[hi_]))
             continue
         for hi_, h in enumerate(task.hands):
-            intent_wps[h].append(Waypoint(kf.points[i + 1, hi_], kf.durations[i], grasp=grasp))
+            intent_wps[h].append(Waypoint(kf.points[i + 1, hi_], kf.durations[i], grasp=grasp,
+                                          rotation=None if rots is None else rots[i + 1, hi_]))
     dropouts = [tuple(d) for d in settings.get("dropouts", [])]
     return ScriptedOperator(
         intent_wps,
@@ -68,6 +72,20 @@ def scripted_operator(task: "Task", intent: "Scene", rng: np.random.Generator, c
         variance=float(settings.get("variance", 1e-4)),
         start={h: kf.points[0, i] for i, h in enumerate(task.hands)},
     )
+
+
+def _keyframe_rotations(task: "Task", intent: "Scene", n: int):
+    """(rotations (n, H, 3, 3) at the key points, {segment: callable(s) -> (H, 3, 3)}) of a task with
+    orientation (``[model] orientation = true``, its kind's ``keyframe_rotations``); (None, {}) for a
+    positions-only task (its operators send no orientation)."""
+    if not getattr(task, "orientation", False):
+        return None, {}
+    if not hasattr(task.impl, "keyframe_rotations"):
+        raise ConfigError(task.source, "model.orientation", f"a {task.kind} task has no scripted orientation yet")
+    rots, arcs = task.impl.keyframe_rotations(task, intent)
+    if rots.shape[0] != n:
+        raise ConfigError(task.source, "model.orientation", f"{rots.shape[0]} key orientations for {n} key points")
+    return rots, arcs
 
 
 def make_operator(task: "Task", intent: "Scene", rng: np.random.Generator, condition: dict, rest: Any):
@@ -97,25 +115,29 @@ def person_intent(task: "Task", intent: "Scene", rng: np.random.Generator, rest:
     rest = task.rest_positions() if rest is None else np.asarray(rest, dtype=float)
     kf = task.keyframes(intent, rest, rng, speed=1.0)
     n = kf.points.shape[0]
-    raw: list[tuple[np.ndarray, bool, bool]] = []  # (positions (H, 3), grasp, on an arc)
+    rots, arc_rots = _keyframe_rotations(task, intent, n)
+    # (positions (H, 3), grasp, on an arc, rotations (H, 3, 3) or None)
+    raw: list[tuple[np.ndarray, bool, bool, np.ndarray | None]] = []
     for i in range(n - 1):
         grasp = bool(kf.grip[i] > 0.5)
         if i in kf.arcs:
             for k in range(_ARC_PIECES):
-                raw.append((np.asarray(kf.arcs[i]((k + 1) / _ARC_PIECES), float).reshape(len(task.hands), 3), grasp, True))
+                s = (k + 1) / _ARC_PIECES
+                raw.append((np.asarray(kf.arcs[i](s), float).reshape(len(task.hands), 3), grasp, True,
+                            arc_rots[i](s) if i in arc_rots else None))
         else:
-            raw.append((kf.points[i + 1].copy(), grasp, False))
+            raw.append((kf.points[i + 1].copy(), grasp, False, None if rots is None else rots[i + 1]))
     if len(raw) > 2 and not raw[-1][1] and not raw[-2][1]:
         raw = raw[:-1]  # the way home after the task is done is not part of what the person wants
     merged: list[list] = []
-    for pos, grasp, arc in raw:  # a hold (same point) only changes the gripper: one goal
+    for pos, grasp, arc, rot in raw:  # a hold (same point) only changes the gripper: one goal
         if merged and np.max(np.abs(merged[-1][0] - pos)) < 1e-4:
             merged[-1][1] = grasp
             continue
-        merged.append([pos, grasp, arc])
+        merged.append([pos, grasp, arc, rot])
     goals = []
     prev = False
-    for k, (pos, grasp, arc) in enumerate(merged):
+    for k, (pos, grasp, arc, rot) in enumerate(merged):
         last = k == len(merged) - 1
         if grasp != prev:
             tol, via = (_TOL_GRASP if grasp else _TOL_ARC), False
@@ -123,7 +145,11 @@ def person_intent(task: "Task", intent: "Scene", rng: np.random.Generator, rest:
             tol, via = _TOL_ARC, False
         else:
             tol, via = (_TOL_END, False) if last else (_TOL_VIA, True)
-        goals.append(Goal({h: pos[i] for i, h in enumerate(task.hands)}, grasp, tol, via))
+        if rot is None:
+            goals.append(Goal({h: pos[i] for i, h in enumerate(task.hands)}, grasp, tol, via))
+        else:  # a task with orientation: the person also turns the wrist (the grip, along the rim)
+            goals.append(Goal({h: pos[i] for i, h in enumerate(task.hands)}, grasp, tol, via,
+                              rotations={h: rot[i] for i, h in enumerate(task.hands)}))
         prev = grasp
     return goals
 

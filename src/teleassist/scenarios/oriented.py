@@ -29,9 +29,15 @@ from ..errors import InputError
 from ..manifold import ManifoldDemonstration, ManifoldFrame, pose_manifold, quat_conjugate, quat_exp, quat_from_matrix
 from ..manifold.geometry import S3, quat_multiply
 
-__all__ = ["OrientedDemonstration", "angular_velocities", "oriented_valve_demonstrations"]
+__all__ = ["OrientedDemonstration", "angular_velocities", "grip_rotation", "oriented_valve_demonstrations",
+           "rest_rotation", "turn_joint_margins", "valve_grip"]
 
 GRASP_TILT_DEG = 35.0
+#: [deg] the valve tasks' nominal grip (:func:`valve_grip`): the hand's rest orientation turned by this
+#: rotation vector, in the gripper's own frame. Chosen so that a turn of 0-120 deg keeps the right
+#: wrist (arm_right_5/6/7_joint) inside its limits with margin (README, "Scenarios"); the old tilt
+#: (``GRASP_TILT_DEG`` about the gripper's x) puts arm_right_7_joint on its limit during the turn.
+GRIP_ROTVEC_DEG = (-30.0, 30.0, -90.0)
 ORIENTATION_NOISE_DEG = 6.0
 GRIP_NOISE_DEG = 2.0
 SAMPLE_NOISE_DEG = 0.2
@@ -108,10 +114,103 @@ def _noisy(q: np.ndarray, deg: float, rng: np.random.Generator) -> np.ndarray:
     return quat_multiply(quat_exp(rng.normal(0.0, math.radians(deg), q.shape[:-1] + (3,))), q)
 
 
+_GRIPS: dict = {}
+
+
+def valve_grip(task, robot=None) -> np.ndarray:
+    """The task's nominal grip (3, 3): the gripper's orientation in the valve frame when the valve is
+    at angle 0, i.e. in the handle's frame (the handle frame is the valve frame turned by the valve's
+    angle, :class:`teleassist.sim.objects.Valve`): the rest orientation of the task's hand (robot at
+    its default posture) turned by ``GRIP_ROTVEC_DEG`` in the gripper's frame, expressed in the
+    unrotated valve frame (:func:`teleassist.scenarios.valve.base_rotation`). What the oriented
+    demonstrations hold, what the operators command and what ``grasp_orientation_error`` measures
+    against (in world: :func:`grip_rotation`)."""
+    from . import valve as valve_kind
+
+    key = (task.robot, task.hands[0])
+    if robot is None and key in _GRIPS:
+        return _GRIPS[key].copy()
+    R = valve_kind.base_rotation().T @ rest_rotation(task, robot) @ pin.exp3(np.radians(np.asarray(GRIP_ROTVEC_DEG, float)))
+    if robot is None:
+        _GRIPS[key] = R.copy()
+    return R
+
+
+def rest_rotation(task, robot=None) -> np.ndarray:
+    """World orientation (3, 3) of the task's (first) hand at the robot's default posture."""
+    from ..robot import load_robot
+
+    key = ("rest", task.robot, task.hands[0])
+    if robot is None and key in _GRIPS:
+        return _GRIPS[key].copy()
+    cache = robot is None
+    robot = load_robot(task.robot) if robot is None else robot
+    data = robot.model.createData()
+    pin.forwardKinematics(robot.model, data, robot.q_default)
+    R = np.array(robot.hand_placement(data, task.hands[0]).rotation)
+    if cache:
+        _GRIPS[key] = R.copy()
+    return R
+
+
+def grip_rotation(task, scene, angle: float, grip: np.ndarray | None = None) -> np.ndarray:
+    """World orientation (3, 3) of the nominal grip when the valve of ``scene`` is at ``angle``
+    [rad]: ``R_v Rz(angle) R_grip`` (``grip`` default :func:`valve_grip`)."""
+    from . import valve as valve_kind
+
+    R_grip = valve_grip(task) if grip is None else np.asarray(grip, float)
+    return scene.pose(valve_kind.FRAME).rotation @ pin.utils.rotate("z", float(angle)) @ R_grip
+
+
+def turn_joint_margins(task, scene, turn_deg: float, grip: np.ndarray | None = None, robot=None, steps: int = 7) -> dict:
+    """How close the hand's joints come to their limits when the hand holds the grip ``grip``
+    (default the task's) on the handle of ``scene``'s valve while it turns from 0 to ``turn_deg``
+    [deg]: 6-D inverse kinematics (within the limits, back towards the default posture in the null
+    space, warm-started from the default posture and then from the previous angle) at ``steps``
+    angles, the arm's redundancy spent on keeping the wrist centred (the wrist joints,
+    :func:`teleassist.scenarios.metrics.wrist_joints`, pulled back to the default posture ten times
+    harder than the others) and away from limits closer than 0.3 rad. Returns ``{"margins": {joint:
+    smallest distance to a limit [rad]}, "position_error": [m], "orientation_error": [rad]}`` (the
+    largest IK residuals: a pose the arm cannot take within its limits shows there)."""
+    from ..robot import load_robot
+    from . import valve as valve_kind
+    from .metrics import wrist_joints
+    from .task import _pose_ik
+
+    robot = load_robot(task.robot) if robot is None else robot
+    m, d = robot.model, robot.model.createData()
+    hand = robot.hand(task.hands[0])
+    limited = np.isfinite(robot.q_min) & np.isfinite(robot.q_max)
+    valve = valve_kind.make_valve(task, scene)
+    joints = [j for j in range(1, m.njoints) if m.joints[j].nq == 1 and limited[m.joints[j].idx_q]]
+    margins = {m.names[j]: math.inf for j in joints}
+    gain = np.full(m.nv, 0.1)
+    q_rest = robot.q_default.copy()
+    for j in wrist_joints(m, hand.frame_id)[:2]:  # Talos: arm_<side>_7, 6 to the middle of their ranges
+        gain[m.joints[j].idx_v] = 1.0
+        q_rest[m.joints[j].idx_q] = 0.5 * (robot.q_min[m.joints[j].idx_q] + robot.q_max[m.joints[j].idx_q])
+    q = robot.q_default.copy()
+    ep = er = 0.0
+    for a in np.radians(np.linspace(0.0, float(turn_deg), int(steps))):
+        q, e_p, e_r = _pose_ik(m, d, hand.tool_frame_id, q, valve.handle_point(a), grip_rotation(task, scene, a, grip),
+                               robot.q_min, robot.q_max, limited, q_rest, rest_gain=gain)
+        ep, er = max(ep, e_p), max(er, e_r)
+        for j in joints:
+            iq = m.joints[j].idx_q
+            margins[m.names[j]] = min(margins[m.names[j]], float(min(q[iq] - robot.q_min[iq], robot.q_max[iq] - q[iq])))
+    return {"margins": margins, "position_error": ep, "orientation_error": er}
+
+
 def oriented_valve_demonstrations(task, n: int, rng: np.random.Generator, robot=None,
                                   roll_deg: tuple[float, float] | None = None,
-                                  yaw_deg: tuple[float, float] | None = None) -> list[OrientedDemonstration]:
+                                  yaw_deg: tuple[float, float] | None = None,
+                                  grip: np.ndarray | None = None) -> list[OrientedDemonstration]:
     """``n`` valve demonstrations with the hand's orientation (module docstring).
+
+    ``grip`` (3, 3): the gripper's orientation on the handle in the valve frame at angle 0 (the
+    handle frame's orientation there); ``None``: the rest orientation tilted by ``GRASP_TILT_DEG``
+    (what ``benchmarks/orientation.py`` measures on). :meth:`Task.oriented_demonstrations` passes the
+    task's nominal grip, :func:`valve_grip`.
 
     ``roll_deg = (lo, hi)`` [deg]: each scene's valve frame is also rotated about its own axis by an
     angle drawn uniformly from it -- where the handle starts on the wheel (a valve stays where its last
@@ -134,7 +233,12 @@ def oriented_valve_demonstrations(task, n: int, rng: np.random.Generator, robot=
     rest = np.array([rest_pose.translation])
     q_rest = quat_from_matrix(rest_pose.rotation)
     # the gripper on the handle: the rest orientation expressed in the unrotated valve frame, tilted
-    R_grip = valve_kind.base_rotation().T @ rest_pose.rotation @ pin.utils.rotate("x", math.radians(GRASP_TILT_DEG))
+    if grip is None:
+        R_grip = valve_kind.base_rotation().T @ rest_pose.rotation @ pin.utils.rotate("x", math.radians(GRASP_TILT_DEG))
+    else:
+        R_grip = np.asarray(grip, dtype=float)
+        if R_grip.shape != (3, 3) or not np.all(np.isfinite(R_grip)) or np.abs(R_grip.T @ R_grip - np.eye(3)).max() > 1e-6:
+            raise InputError("grip: expected a (3, 3) rotation matrix (the gripper in the valve frame)")
     dt = task.model.dt
     noise = float(task.demo.get("noise", 0.0))
     out = []

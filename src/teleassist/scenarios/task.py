@@ -151,7 +151,8 @@ def _rotation(yaw: float, pitch: float) -> np.ndarray:
 _OPERATOR_KEYS = ("speed", "noise", "tremor", "latency", "dropouts", "bias", "variance")
 #: the reacting operator's settings ([person] and per condition; teleassist.sim.person.ReactingOperator)
 _PERSON_KEYS = ("delay", "perception_noise", "depth_noise", "fixation", "threshold", "motor_cv", "fitts_a", "fitts_b", "min_duration",
-                "max_duration", "max_speed", "refractory", "engagement", "patience", "progress_speed", "variance", "dropouts")
+                "max_duration", "max_speed", "refractory", "engagement", "patience", "progress_speed", "variance", "dropouts",
+                "max_angular_speed", "rotation_noise", "progress_rate")
 #: which operator a condition runs with ("operator" key of a condition; default "reacting")
 OPERATOR_KINDS = ("reacting", "scripted", "passive", "absent")
 KEYS: dict[str, tuple[str, ...]] = {
@@ -163,7 +164,7 @@ KEYS: dict[str, tuple[str, ...]] = {
     "demonstrations": ("count", "dt", "speed", "noise", "segments", "standoff", "start_noise", "via_noise"),
     "model": ("n_components", "init", "reg", "horizon", "replan_every", "control_weight", "progress_tolerance",
               "min_rate", "max_rate", "load_compensation", "grasp_speed", "grip_wait", "stiffness_rate", "option_evidence",
-              "held_orientation_gain", "option_hold"),
+              "held_orientation_gain", "option_hold", "orientation"),
     "sharing": ("operator_variance", "ramp_time", "yield_to_operator", "command_filter_hz"),
     "operator": _OPERATOR_KEYS,
     "person": _PERSON_KEYS,
@@ -331,10 +332,10 @@ def _option_evidence(path, value: str) -> str:
     return value
 
 
-def _flag(path, table, key: str) -> bool:
+def _flag(path, table, key: str, name: str = "sharing") -> bool:
     v = table.get(key, False)
     if not isinstance(v, bool):
-        raise ConfigError(path, f"sharing.{key}", f"expected true or false, got {v!r}")
+        raise ConfigError(path, f"{name}.{key}", f"expected true or false, got {v!r}")
     return v
 
 
@@ -412,6 +413,10 @@ class Task:
             held_orientation_gain=_fraction(r, m, "held_orientation_gain", 1.0),
             option_hold=r.number(m, "option_hold", 0.0, nonneg=True),
         )
+        #: the task's hands are poses (issue 14): demonstrations with orientation
+        #: (:meth:`oriented_demonstrations`), operators that turn the wrist, the grasp's orientation
+        #: error in the metrics. ``[model] orientation`` (default false: positions only)
+        self.orientation = _flag(path, r.table(m), "orientation", m)
         s = "sharing"
         r.table(s)
         self.sharing = SharingSettings(
@@ -595,6 +600,24 @@ class Task:
             )
         return demos
 
+    def oriented_demonstrations(self, n: int | None = None, rng: np.random.Generator | None = None) -> list:
+        """``n`` (default the file's ``count``) scripted demonstrations with the hand's orientation,
+        each a :class:`teleassist.scenarios.oriented.OrientedDemonstration` (times, positions,
+        velocities, unit quaternions x, y, z, w, angular velocities [rad/s], grip, frame poses): the
+        scenes and positions of :meth:`demonstrations` drawn the same way, the orientation that of the
+        task's nominal grip (:func:`teleassist.scenarios.oriented.valve_grip`, the one the operators
+        and the metric use). ``rng`` default ``numpy.random.default_rng(0)``. Valve tasks only
+        (InputError otherwise)."""
+        from .oriented import oriented_valve_demonstrations, valve_grip
+
+        n = self.demo_count if n is None else int(n)
+        if n < 2:
+            raise InputError(f"n: need at least 2 demonstrations, got {n}")
+        if self.kind != "valve":
+            raise InputError(f"{self.name}: oriented demonstrations exist for valve tasks, not kind {self.kind!r}")
+        rng = np.random.default_rng(0) if rng is None else rng
+        return oriented_valve_demonstrations(self, n, rng, grip=valve_grip(self))
+
     def unreachable(self, scene: Scene, robot: Any = None, tolerance: float = 0.02, torque_margin: float = 0.8) -> str | None:
         """Why ``robot`` (default the task's) cannot do the task in ``scene``, or ``None`` when it can.
 
@@ -712,6 +735,53 @@ def _hand_ik(model, data, hands, q, target, free, q_min, q_max, limited, iterati
         q = pin.integrate(model, q, dq)
         q[limited] = np.clip(q[limited], q_min[limited], q_max[limited])
     return q, err
+
+
+def _pose_ik(model, data, frame_id: int, q, position, rotation, q_min, q_max, limited, q_rest, iterations: int = 200,
+             rest_gain=0.1, avoid: float = 0.3):
+    """Damped least-squares IK of frame ``frame_id``'s pose to (``position`` (3,) [m], ``rotation``
+    (3, 3)), world frame, within the joint limits: a joint on a limit that the step would push further
+    out is left out of that step (an active set, so the others make up for it), every joint clipped
+    after each step. In the hand's null space: back towards ``q_rest`` (gain ``rest_gain`` per step,
+    a number or one per velocity dof) and away from a limit closer than ``avoid`` [rad] (the
+    redundancy spent on margin). Returns (q, position error [m], orientation error [rad])."""
+    e = np.full(6, np.inf)
+    lim_v = np.zeros(model.nv, bool)  # the limited one-dof joints, by velocity index
+    iq_of_v = np.zeros(model.nv, int)
+    for j in range(1, model.njoints):
+        if model.joints[j].nq == 1 and model.joints[j].nv == 1 and limited[model.joints[j].idx_q]:
+            lim_v[model.joints[j].idx_v] = True
+            iq_of_v[model.joints[j].idx_v] = model.joints[j].idx_q
+    iq = iq_of_v[lim_v]
+    for _ in range(iterations):
+        pin.computeJointJacobians(model, data, q)
+        pin.updateFramePlacements(model, data)
+        M = data.oMf[frame_id]
+        e = np.concatenate([position - M.translation, M.rotation @ pin.log3(M.rotation.T @ rotation)])
+        back = rest_gain * pin.difference(model, q, q_rest)
+        back[lim_v] += np.maximum(0.0, avoid - (q[iq] - q_min[iq])) - np.maximum(0.0, avoid - (q_max[iq] - q[iq]))
+        if np.linalg.norm(e[:3]) < 1e-5 and np.linalg.norm(e[3:]) < 1e-4 and np.linalg.norm(back) < 1e-3:
+            break
+        J = pin.getFrameJacobian(model, data, frame_id, pin.LOCAL_WORLD_ALIGNED)
+        free = np.ones(model.nv, bool)
+        dq = np.zeros(model.nv)
+        for _k in range(4):
+            Jf = J[:, free]
+            A = Jf.T @ np.linalg.inv(Jf @ Jf.T + 1e-4 * np.eye(6))
+            dq = np.zeros(model.nv)
+            dq[free] = A @ e + back[free] - A @ (Jf @ back[free])
+            at_lo, at_hi = np.zeros(model.nv, bool), np.zeros(model.nv, bool)
+            at_lo[lim_v], at_hi[lim_v] = q[iq] <= q_min[iq] + 1e-9, q[iq] >= q_max[iq] - 1e-9
+            out = (at_lo & (dq < 0)) | (at_hi & (dq > 0))
+            if not out.any():
+                break
+            free &= ~out
+        norm = np.linalg.norm(dq)
+        if norm > 0.3:
+            dq *= 0.3 / norm
+        q = pin.integrate(model, q, dq)
+        q[limited] = np.clip(q[limited], q_min[limited], q_max[limited])
+    return q, float(np.linalg.norm(e[:3])), float(np.linalg.norm(e[3:]))
 
 
 def _joint_of_v(model, iv: int) -> int:

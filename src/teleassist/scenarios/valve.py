@@ -23,7 +23,7 @@ FRAME = "valve"
 FOLLOW_MARGIN_DEG = 5.0
 #: this kind's keys of the task file (beside teleassist.scenarios.task.KEYS)
 KEYS = {
-    "object": ("radius", "mass", "damping", "coulomb", "stiction", "inertia", "handle_length"),
+    "object": ("radius", "mass", "damping", "coulomb", "stiction", "inertia", "handle_length", "grasp"),
     "demonstrations": ("turn_deg",),
     "conditions.*": ("turn_deg",),
     "success": ("turn_tolerance_deg", "max_force"),
@@ -63,6 +63,9 @@ def validate(task: "Task") -> None:
     for key in ("inertia", "handle_length"):
         if key in task.object:
             r.number("object", key, positive=True)
+    grasp = task.object.get("grasp", "point")
+    if grasp not in ("point", "weld"):
+        raise ConfigError(task.source, "object.grasp", f"expected \"point\" (3-D, the hand turns freely about the handle) or \"weld\" (6-D), got {grasp!r}")
 
 
 def scene_params(task: "Task", rng: np.random.Generator) -> dict:
@@ -92,6 +95,7 @@ def make_valve(task: "Task", scene: "Scene"):
         friction_dynamic=float(o["coulomb"]),
         friction_static=float(o["stiction"]),
         handle_length=float(o.get("handle_length", 0.1)),
+        grasp=str(o.get("grasp", "point")),
     )
 
 
@@ -143,6 +147,23 @@ def keyframes(task: "Task", scene: "Scene", rest: np.ndarray, rng: np.random.Gen
     return Keyframes(np.array(pts)[:, None, :], seg, grip, arcs)
 
 
+def keyframe_rotations(task: "Task", scene: "Scene") -> tuple[np.ndarray, dict]:
+    """The hand's orientation along :func:`keyframes` for a task with orientation: (rotations
+    (n, H, 3, 3) at the n key points, {segment: callable(s) -> (H, 3, 3)} on the turn's arc, s its
+    minimum-jerk phase). The rest orientation (the robot's default posture) at the start and home,
+    the task's nominal grip (:func:`teleassist.scenarios.oriented.grip_rotation`) from the pre-grasp
+    point on (the gripper oriented before its last approach), turning with the handle along the rim
+    (``R_v Rz(θ s) R_grip``), held at ``θ`` through the release and the retract."""
+    from .oriented import grip_rotation, rest_rotation
+
+    theta = float(scene.params["turn"])
+    rest = rest_rotation(task)
+    g0, g1 = grip_rotation(task, scene, 0.0), grip_rotation(task, scene, theta)
+    rots = np.stack([rest, g0, g0, g0, g1, g1, g1, rest])[:, None]
+    arcs = {3: lambda s: grip_rotation(task, scene, theta * float(s))[None]}
+    return rots, arcs
+
+
 def operator(task: "Task", scene: "Scene", rng: np.random.Generator, condition: dict, rest: Any):
     from .operator_factory import make_operator
 
@@ -184,6 +205,8 @@ def success(task: "Task", log: Any, scene: "Scene | None") -> dict:
         target_deg=math.degrees(target),
         completion_time=float(t[reached[0]]) if reached.size and ok_angle else math.nan,
     )
+    if task.orientation:
+        m.update(orientation_metrics(task, log, scene))
     lo, hi = task.reader.interval("demonstrations", "turn_deg")
     if math.degrees(target) > hi + FOLLOW_MARGIN_DEG and "intent_fired" in log and header.get("mode") == "shared":
         # override latency [s]: from the start of the persistent push (the disagreement test's
@@ -203,3 +226,54 @@ def success(task: "Task", log: Any, scene: "Scene | None") -> dict:
         else:
             m["override_latency"] = math.nan if past.any() else math.inf
     return m
+
+
+_ROBOTS: dict = {}
+
+
+def orientation_metrics(task: "Task", log: Any, scene: "Scene | None") -> dict:
+    """A task with orientation (``[model] orientation = true``): how the hand was turned.
+
+    * ``grasp_orientation_error`` [deg]: the largest, over the closes of the gripper on the handle, of
+      the angle between the hand's orientation at the close and the task's nominal grip there
+      (:func:`teleassist.scenarios.oriented.grip_rotation` at the valve's angle then: the demonstrated
+      grip in the valve frame); NaN when the hand never closed. ``grasp_orientation_error_first``: at
+      the first close;
+    * ``wrist_margin`` [rad]: the wrist joints' (the three nearest the hand,
+      :func:`teleassist.scenarios.metrics.wrist_joints`) closest approach to their position limits over
+      the trial, ``wrist_margin_<joint>`` per joint; ``wrist_stop_ticks``: steps at which a wrist
+      joint's end stop acted (the log header's ``joint_stop_ticks``);
+    * ``peak_torque`` [N·m]: the largest interaction torque at the wrist (a weld transmits torque,
+      a point grasp none).
+    """
+    from ..robot import load_robot
+    from .metrics import grasp_orientation_errors, joint_limit_margins, wrist_joints
+    from .oriented import grip_rotation
+    from .task import Scene
+
+    header = log.header
+    if scene is None:
+        scene = Scene.from_dict(header["scene"])
+    name = (header.get("robot") or {}).get("name") or task.robot
+    if name not in _ROBOTS:
+        _ROBOTS[name] = load_robot(name)
+    robot = _ROBOTS[name]
+    hands = list(header.get("hands", task.hands))
+    h = task.hands[0]
+    i = hands.index(h) if h in hands else 0
+    angle = np.asarray(log["valve_angle"], dtype=float).reshape(-1)
+    errors = grasp_orientation_errors(log, lambda k: grip_rotation(task, scene, float(angle[k])), i)
+    out = {
+        "grasp_orientation_error": float(errors.max()) if errors.size else math.nan,
+        "grasp_orientation_error_first": float(errors[0]) if errors.size else math.nan,
+    }
+    joints = wrist_joints(robot.model, robot.hand(h).frame_id)
+    margins = joint_limit_margins(np.asarray(log["q"]), robot.model, joints, robot.q_min, robot.q_max)
+    out["wrist_margin"] = min(margins.values()) if margins else math.nan
+    for jn, v in margins.items():
+        out[f"wrist_margin_{jn}"] = v
+    stops = header.get("joint_stop_ticks") or {}
+    out["wrist_stop_ticks"] = int(sum(int(stops.get(robot.model.names[j], 0)) for j in joints))
+    tq = np.asarray(log["constraint_torque"], dtype=float) if "constraint_torque" in log else np.zeros((1, 1, 3))
+    out["peak_torque"] = float(np.nanmax(np.linalg.norm(tq, axis=-1))) if tq.size else 0.0
+    return out

@@ -14,6 +14,11 @@ Units: SI (m, kg, kg·m², N·m, rad, s). Poses are ``pinocchio.SE3`` in the wor
 **Valve.** A wheel on a revolute joint about the z axis of ``pose`` (the scene's valve frame: its
 origin is the wheel centre, z the axis). The handle sits on the rim at ``handle_angle`` (rad) from the
 frame's x axis when the valve angle is 0, and points along +z (towards a robot standing on the +z side).
+The handle frame has the wheel's orientation (the valve frame turned by the valve's angle about z).
+``grasp``: the constraint a hand closing on the handle makes, ``"point"`` (3-D, default: the hand may
+turn about the grasp point) or ``"weld"`` (6-D: the hand's whole pose is fixed relative to the handle
+where it closed, so the wrist turns with the wheel; the wrench, force and torque, is what the wrist
+sensor reads, :class:`~teleassist.sim.world.World`).
 Friction on the joint (applied by the world at every step, see ``World.step``):
 
 * viscous: ``-damping * θ̇``;
@@ -158,7 +163,7 @@ class Valve(SimObject):
     ``mass`` [kg] (its centre on the axis, so gravity exerts no torque); ``damping`` [N·m·s/rad];
     ``friction_dynamic``, ``friction_static`` [N·m]; ``stick_velocity`` [rad/s] below which the wheel is
     considered at rest (stiction applies); ``handle_angle`` [rad]; ``handle_length`` [m];
-    ``angle0`` [rad] the initial angle.
+    ``angle0`` [rad] the initial angle; ``grasp`` ``"point"`` or ``"weld"`` (module docstring).
     """
 
     pose: pin.SE3
@@ -172,6 +177,7 @@ class Valve(SimObject):
     handle_angle: float = 0.0
     handle_length: float = 0.1
     angle0: float = 0.0
+    grasp: str = "point"
     name: str = "valve"
     kind: str = field(default="valve", init=False)
 
@@ -191,6 +197,8 @@ class Valve(SimObject):
                 f"{self.name}.friction_static ({self.friction_static}) must be >= friction_dynamic "
                 f"({self.friction_dynamic})"
             )
+        if self.grasp not in ("point", "weld"):
+            raise InputError(f"{self.name}.grasp: expected 'point' or 'weld', got {self.grasp!r}")
         if not isinstance(self.name, str) or not self.name or "/" in self.name:
             raise InputError(f"name: expected a non-empty string without '/', got {self.name!r}")
 
@@ -227,7 +235,7 @@ class Valve(SimObject):
     def handles(self) -> tuple[Handle, ...]:
         c, s = math.cos(self.handle_angle), math.sin(self.handle_angle)
         # the grasp point is the middle of the handle bar, which sticks out of the rim along +z
-        return (Handle("handle", pin.SE3(np.eye(3), np.array([self.radius * c, self.radius * s, 0.5 * self.handle_length])), "point"),)
+        return (Handle("handle", pin.SE3(np.eye(3), np.array([self.radius * c, self.radius * s, 0.5 * self.handle_length])), self.grasp),)
 
     def q0(self) -> np.ndarray:
         return np.array([self.angle0])
@@ -286,6 +294,7 @@ class Valve(SimObject):
             "handle_angle": self.handle_angle,
             "handle_length": self.handle_length,
             "angle0": self.angle0,
+            "grasp": self.grasp,
         }
 
 

@@ -1,0 +1,185 @@
+"""The valve handle grasped as a 6-D weld (issue 14): the sim's weld, the oriented task's nominal grip
+within the wrist's limits over the turn, the grasp's orientation error metric, the task file's keys."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from teleassist.errors import ConfigError, InputError
+from teleassist.manifold.geometry import quat_to_matrix
+from teleassist.robot import load_robot
+from teleassist.scenarios import load_task
+from teleassist.scenarios.oriented import (
+    GRASP_TILT_DEG,
+    OrientedDemonstration,
+    grip_rotation,
+    turn_joint_margins,
+    valve_grip,
+)
+from teleassist.scenarios.task import tasks_dir
+from teleassist.sim.objects import Valve, object_from_spec
+from teleassist.sim.world import World
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return load_robot("talos_upper")
+
+
+@pytest.fixture(scope="module")
+def pose_task():
+    return load_task("valve_turn_pose")
+
+
+def _turn_held(robot, grasp: str, steps: int = 600):
+    """A valve whose handle is at the right gripper at the default posture, grasped with ``grasp``
+    and turned by a 2 N·m torque on its joint for ``steps`` ms, the arm gravity-compensated and
+    damped: (world, the gripper in the handle frame at the close, the largest change of it over the
+    run: rotation [rad], translation [m])."""
+    d = robot.model.createData()
+    pin.forwardKinematics(robot.model, d, robot.q_default)
+    p = robot.hand_placement(d, "right").translation
+    valve = Valve.with_handle_at(p, axis=(-1.0, 0.0, 0.0), radius=0.1, mass=1.5, inertia=0.015, damping=0.2,
+                                 friction_dynamic=0.4, friction_static=0.6, handle_angle=0.0, grasp=grasp)
+    world = World(robot, [valve], control_dt=1e-3, joint_damping=2.0)
+    assert world.grasp("right", "valve/handle"), world.last_grasp_refusal
+    rel0 = world.handle_placement("valve/handle").actInv(world.gripper_placement("right"))
+    d_rot = d_pos = 0.0
+    for _ in range(steps):
+        world.step(pin.computeGeneralizedGravity(robot.model, d, world.q[: world.nq_robot]), {"valve": np.array([2.0])})
+        rel = world.handle_placement("valve/handle").actInv(world.gripper_placement("right"))
+        d_rot = max(d_rot, float(np.linalg.norm(pin.log3(rel0.rotation.T @ rel.rotation))))
+        d_pos = max(d_pos, float(np.linalg.norm(rel.translation - rel0.translation)))
+    return world, d_rot, d_pos
+
+
+def test_weld_holds_the_hand_orientation_relative_to_the_turning_handle(robot):
+    world, d_rot, d_pos = _turn_held(robot, "weld")
+    obs = world.observe()
+    angle = math.degrees(obs.objects["valve"].angle)
+    assert angle > 5.0  # the wheel turned (measured 11.0 deg in 0.6 s), the hand with it
+    # the gripper's pose in the handle frame is fixed: measured 5.7e-4 deg and 3.2e-6 m
+    assert math.degrees(d_rot) < 0.01 and d_pos < 1e-4
+    assert np.linalg.norm(obs.constraint_torque[obs.hand_index("right")]) > 0.1  # a weld transmits torque
+    assert world.spec()["objects"][0]["grasp"] == "weld"
+
+
+def test_point_grasp_unchanged(robot):
+    """The default is the 3-D point grasp: no torque through it, the hand turns freely about the
+    handle (measured: the wheel at 54 deg after 0.3 s turned the gripper by 56 deg relative to the handle),
+    the grasp point held (7e-5 m)."""
+    assert Valve(pin.SE3.Identity()).grasp == "point" and Valve(pin.SE3.Identity()).handles[0].constraint == "point"
+    task = load_task("valve_turn")
+    scene = task.sample_scene(np.random.default_rng(0))
+    assert task.objects(scene)[0].handles[0].constraint == "point"
+    world, d_rot, d_pos = _turn_held(robot, "point", steps=300)
+    obs = world.observe()
+    assert np.all(obs.constraint_torque == 0.0)
+    assert math.degrees(d_rot) > 5.0 and d_pos < 1e-3
+    spec = Valve(pin.SE3.Identity(), grasp="weld").spec()
+    assert object_from_spec(spec).grasp == "weld"
+    assert object_from_spec({k: v for k, v in spec.items() if k != "grasp"}).grasp == "point"  # old logs' specs
+    with pytest.raises(InputError, match="grasp"):
+        Valve(pin.SE3.Identity(), grasp="glue")
+
+
+def test_oriented_demos_grip_within_the_wrist_limits_over_the_turn(pose_task, robot):
+    """The nominal grip, held over a turn to 120 deg (other_intent's; the demonstrations turn 80-100
+    deg) in in-range scenes: 6-D inverse kinematics within the joint limits reaches every pose, and
+    the wrist (arm_right_5/6/7) keeps >= 0.1 rad from its limits. The old grip (the rest orientation
+    tilted by GRASP_TILT_DEG) puts arm_right_7_joint on its limit."""
+    rng = np.random.default_rng(3)
+    scenes = [pose_task.sample_scene(rng, "in") for _ in range(2)]
+    wrist = ("arm_right_5_joint", "arm_right_6_joint", "arm_right_7_joint")
+    for scene in scenes:
+        r = turn_joint_margins(pose_task, scene, 120.0, robot=robot)
+        assert r["position_error"] < 1e-3 and math.degrees(r["orientation_error"]) < 0.5, r
+        assert min(r["margins"][j] for j in wrist) >= 0.1, r["margins"]  # measured 0.185, 0.349 (arm_right_7)
+    from teleassist.scenarios import valve as valve_kind
+
+    d = robot.model.createData()
+    pin.forwardKinematics(robot.model, d, robot.q_default)
+    old = valve_kind.base_rotation().T @ robot.hand_placement(d, "right").rotation @ pin.utils.rotate("x", math.radians(GRASP_TILT_DEG))
+    r_old = turn_joint_margins(pose_task, scenes[0], 120.0, grip=old, robot=robot)
+    assert min(r_old["margins"][j] for j in wrist) < 0.02
+
+    demos = pose_task.oriented_demonstrations(2, np.random.default_rng(1))
+    assert len(demos) == 2 and all(isinstance(x, OrientedDemonstration) for x in demos)
+    for x in demos:
+        k = np.flatnonzero(x.grip > 0.5)[0]  # the close: the demonstrated grip, in the handle frame at angle 0
+        Rv = x.poses[1].rotation
+        R = quat_to_matrix(x.quaternions[k])
+        err = np.degrees(np.linalg.norm(pin.log3((Rv @ valve_grip(pose_task)).T @ R)))
+        assert err < 8.0  # the grip noise (2 deg per axis) and the sample noise (0.2 deg)
+
+
+class _Log:
+    def __init__(self, arrays, header):
+        self.arrays, self.header = arrays, header
+
+    def __getitem__(self, k):
+        return self.arrays[k]
+
+    def __contains__(self, k):
+        return k in self.arrays
+
+
+def test_grasp_orientation_error_on_a_constructed_log(pose_task, robot):
+    """Two closes: at valve angle 0 the hand 3 deg off the nominal grip (about the valve's x), at 40
+    deg 7 deg off (about an oblique axis); the wrist joint arm_right_7 at 0.6 rad (limit 0.698)."""
+    scene = pose_task.sample_scene(np.random.default_rng(0))
+    N = 30
+    angle = np.zeros(N)
+    angle[12:] = math.radians(40.0)
+    grasped = np.zeros((N, 1), bool)
+    grasped[5:10] = True
+    grasped[15:20] = True
+    R = np.empty((N, 1, 3, 3))
+    axis = np.array([1.0, 2.0, -1.0]) / math.sqrt(6.0)
+    for k in range(N):
+        nominal = grip_rotation(pose_task, scene, angle[k])
+        off = pin.exp3(np.array([math.radians(3.0), 0.0, 0.0])) if k < 12 else pin.exp3(math.radians(7.0) * axis)
+        R[k, 0] = nominal @ off
+    q = np.tile(robot.q_default, (N, 1))
+    iq = robot.model.joints[robot.model.getJointId("arm_right_7_joint")].idx_q
+    q[20, iq] = 0.6
+    arrays = {
+        "t": np.arange(N) * 1e-3, "grasped": grasped, "hand_rot": R, "valve_angle": angle, "q": q,
+        "constraint_torque": np.zeros((N, 1, 3)),
+    }
+    header = {"scene": scene.to_dict(), "robot": {"name": "talos_upper"}, "hands": ["right"], "joint_stop_ticks": {"arm_right_7_joint": 4}}
+    from teleassist.scenarios.valve import orientation_metrics
+
+    m = orientation_metrics(pose_task, _Log(arrays, header), None)
+    assert m["grasp_orientation_error_first"] == pytest.approx(3.0, abs=1e-9)
+    assert m["grasp_orientation_error"] == pytest.approx(7.0, abs=1e-9)
+    assert m["wrist_margin"] == pytest.approx(0.698 - 0.6, abs=2e-3)
+    assert m["wrist_margin_arm_right_7_joint"] == pytest.approx(m["wrist_margin"])
+    assert m["wrist_stop_ticks"] == 4 and m["peak_torque"] == 0.0
+    arrays["grasped"] = np.zeros((N, 1), bool)
+    assert math.isnan(orientation_metrics(pose_task, _Log(arrays, header), scene)["grasp_orientation_error"])
+
+
+@pytest.mark.parametrize(
+    "old, new, field",
+    [
+        ('grasp = "weld"', 'grasp = "glue"', "object.grasp"),
+        ('grasp = "weld"', "grasp = 6", "object.grasp"),
+        ("orientation = true", 'orientation = "yes"', "model.orientation"),
+        ("orientation = true", "orientation = 1", "model.orientation"),
+        ("orientation = true", "orientatoin = true", "model.orientatoin"),
+    ],
+)
+def test_malformed_grasp_or_orientation_key(tmp_path, old, new, field):
+    text = (tasks_dir() / "valve_turn_pose.toml").read_text()
+    assert old in text
+    path = tmp_path / "bad.toml"
+    path.write_text(text.replace(old, new))
+    with pytest.raises(ConfigError) as err:
+        load_task(path)
+    assert err.value.field == field
+    assert load_task("valve_turn").orientation is False and load_task("valve_turn_pose").orientation is True
