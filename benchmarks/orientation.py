@@ -51,6 +51,19 @@ about 20-28 deg on seeds 1, 2, 4, 5, 11: the training scenes do not span the tes
 4-vector, so the Euclidean model with consistent signs is a first-order-exact chart of the manifold one.
 The manifold model does not depend on the signs at all (the same numbers in every row pair).
 
+Session 15 (``--task valve_turn_pose``: the closed loop's task, its own demonstrations with the grip the operators,
+the weld and the metric use, ``GRIP_ROTVEC_DEG`` (-30, 30, -90): the approach turns the hand by ~100 deg; seeds 0-15,
+none tuned on; ``--task valve_turn_pose --seeds $(seq 0 15) --signs canonical|continuous``), mean over the 16 seeds:
+
+| task | signs | manifold [deg] | Euclidean [deg] | reduction | reduction over the grasp | seeds >= 30 % |
+|---|---|---:|---:|---:|---:|---:|
+| valve_turn_pose | canonical (realistic) | 9.61 | 12.15 | +21 % (-27..+55) | +42 % | 4 / 16 |
+| valve_turn_pose | continuous (best case) | 9.61 | 8.90 | -8 % | -6 % | 0 / 16 |
+
+Session 7's 8 seeds alone give +30 % in the realistic case (29.9 %, below the target by round-off); the 16 give +21 %: the
+target is not met as a mean over the whole demonstration; over the grasp (gripper closed, where the orientation
+matters to the weld) the realistic case is 42 % below (9.00 vs 15.42 deg), the best case 6 % above.
+
 Session 6's note (task scenes, continuous signs): seed 0: manifold 8.70 vs Euclidean 8.27 deg, -5 %; seed 1:
 10.48 vs 10.15, -3 % (the same numbers today: the default data are unchanged).
 The earlier -14..-21 % (9.44 vs 8.27, 12.25 vs 10.15) was a defect of this benchmark, not of the model:
@@ -109,7 +122,7 @@ SCENES = {"task": {}, "wide": dict(roll_deg=(-90.0, 90.0), yaw_deg=(-40.0, 40.0)
 
 
 def run(seed: int, signs: str = "continuous", step: int = 4, n_iter: int = 3, n_train: int = 4,
-        rates: str = "recomputed", scenes: str = "task") -> dict:
+        rates: str = "recomputed", scenes: str = "task", task_name: str = "valve_turn") -> dict:
     from teleassist.control import PoseLQT, double_integrator, solve_lqt
     from teleassist.learn import TPGMM, time_based
     from teleassist.manifold import ManifoldTPGMM, pose_manifold
@@ -117,8 +130,13 @@ def run(seed: int, signs: str = "continuous", step: int = 4, n_iter: int = 3, n_
     from teleassist.scenarios import load_task
     from teleassist.scenarios.oriented import oriented_valve_demonstrations
 
-    task = load_task("valve_turn")
-    demos = oriented_valve_demonstrations(task, n_train + 4, np.random.default_rng(seed), **SCENES[scenes])
+    task = load_task(task_name)
+    if task.orientation:  # the task's own demonstrations: its nominal grip (the closed loop's, the metric's)
+        if scenes != "task":
+            raise SystemExit("--scenes wide: only with the valve_turn task's data (a task with orientation has its own)")
+        demos = task.oriented_demonstrations(n_train + 4, np.random.default_rng(seed))
+    else:
+        demos = oriented_valve_demonstrations(task, n_train + 4, np.random.default_rng(seed), **SCENES[scenes])
     q_ref = demos[0].quaternions[0]  # one hemisphere for every demo in the best case
 
     def sub(d):
@@ -185,13 +203,16 @@ def main(argv=None) -> int:
     ap.add_argument("--scenes", choices=tuple(SCENES), default="task",
                     help="task: the task file's valve poses; wide: the wheel turned about its axis U(-90, 90) deg, "
                          "yaw U(-40, 40) deg (large frame rotations)")
+    ap.add_argument("--task", default="valve_turn",
+                    help="valve_turn (session 7's data: GRASP_TILT_DEG's grip) or a valve task with orientation, e.g. "
+                         "valve_turn_pose (Task.oriented_demonstrations: the closed loop's grip)")
     args = ap.parse_args(argv)
-    print(f"scenes: {args.scenes}; signs: {args.signs}; rates: {args.rates}; step {args.step} x 0.01 s; {args.train} train / 4 test demos per seed\n")
+    print(f"task: {args.task}; scenes: {args.scenes}; signs: {args.signs}; rates: {args.rates}; step {args.step} x 0.01 s; {args.train} train / 4 test demos per seed\n")
     print("| seed | manifold [deg] | euclidean [deg] | reduction | manifold, grasp | euclidean, grasp | reduction, grasp |")
     print("|---:|---:|---:|---:|---:|---:|---:|")
     out = []
     for seed in args.seeds:
-        r = run(seed, args.signs, args.step, n_train=args.train, rates=args.rates, scenes=args.scenes)
+        r = run(seed, args.signs, args.step, n_train=args.train, rates=args.rates, scenes=args.scenes, task_name=args.task)
         out.append(r)
         print(f"| {seed} | {r['manifold']:.2f} | {r['euclidean']:.2f} | {1 - r['manifold'] / r['euclidean']:+.0%} "
               f"| {r['manifold_grasp']:.2f} | {r['euclidean_grasp']:.2f} | {1 - r['manifold_grasp'] / r['euclidean_grasp']:+.0%} |",
