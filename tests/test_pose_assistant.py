@@ -189,8 +189,8 @@ def test_closed_loop_autonomous_pose(task, model, ranges):
 
 def test_shared_mode_fuses_the_operators_rotation(model, tests):
     """Shared mode: each hand's angular acceleration is the product of the model's N(α_model, Σ̂_α) and
-    the operator's N(α_op, σ² I), α_op = k_o log(R_op Rᵀ) − d_o ω (sharing.fuse's formula, once the
-    authority ramp is in); without the operator's rotation, the model's alone."""
+    the operator's N(α_op, σ²/ℓ² I), α_op = k_o log(R_op Rᵀ) − d_o ω, ℓ = ROTATION_LEVER (sharing.fuse's
+    formula, once the authority ramp is in); without the operator's rotation, the model's alone."""
     from teleassist.assistant.operator_input import OperatorInput
     from teleassist.assistant.tick import PLAN_FRESH, Assistant
     from teleassist.control.sharing import fuse
@@ -213,7 +213,7 @@ def test_shared_mode_fuses_the_operators_rotation(model, tests):
             alpha = a._pose_command(t, PLAN_FRESH, op, var * np.eye(3))
         k_o, d_o = a.orientation_gains
         a_op = k_o * pin_log3(R_op @ a._hand_rotations[0].T) - d_o * a._pose_now[4:7]
-        want = fuse(alpha_model, S_model, a_op, var * np.eye(3)).u
+        want = fuse(alpha_model, S_model, a_op, var / a.ROTATION_LEVER**2 * np.eye(3)).u
         assert np.allclose(alpha, want, rtol=1e-9, atol=1e-9)
         if var < 1:
             assert np.allclose(alpha, a_op, atol=1e-3)

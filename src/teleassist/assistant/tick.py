@@ -148,8 +148,8 @@ class Assistant:
     ``rotational_stiffness_range`` [N·m/rad] divided by the hands' effective rotational inertia
     (:attr:`I_eff` [kg·m²]), rate-limited by ``stiffness_rate`` as the stiffness is; ``D_r`` from it.
     Shared mode fuses it with the operator's rotation, ``α_op = k_o log(R_op Rᵀ) − d_o ω`` (the
-    orientation law's gains) with the operator's variance (the mean of the hand's block of Σ_op), as a
-    product of Gaussians with its own authority ramp; teleop keeps the operator's orientation law above.
+    orientation law's gains) with the operator's variance (the mean of the hand's block of Σ_op, over
+    ``ROTATION_LEVER``² to bring it to (rad/s²)²), as a product of Gaussians with its own authority ramp; teleop keeps the operator's orientation law above.
     Logged: ``rotation_target`` (the plan's), ``rotational_stiffness`` (H, 3, 3) [N·m/rad],
     ``u_angular`` (3H,) [rad/s²] and ``rotation_error`` (H,) [deg] (hand to target).
     """
@@ -321,7 +321,7 @@ class Assistant:
         self._rot_bump = None  # (jump [rad/s²], ticks left, ticks): the operator's rotation input ended (pose, shared)
         self._had_rot_input = False
         self._last_alpha = None
-        self._pose_log = None  # (R̂ quaternions (H, 4), K_r [1/s²], α [rad/s²], errors [deg]) of the last pose tick
+        self._pose_log = None  # (R̂ quaternions (H, 4), K_r [1/s²], α [rad/s²], errors [deg], rotation authority) of the last pose tick
         self._posture = None  # (key, q_from, q_to, t0 [s]) the QP's posture reference's ramp (pose, _pose_posture)
         if self.pose and hasattr(self.qp, "q_default"):
             self.qp.q_default = np.array(self.robot.q_default, dtype=float)
@@ -1374,6 +1374,13 @@ class Assistant:
         self._ff_Sa[j] = S
         return _add_reduce(self._ff_a, 0) / n, _add_reduce(self._ff_Sa, 0) / n
 
+    #: [m] shared mode weighs the operator's angular acceleration α [rad/s²] as the linear one, ℓα, of a
+    #: point this far from the wrist (the handle's lever): its variance is Σ_op's (hand block, mean
+    #: diagonal) / ℓ². With ℓ = 1 (the variance taken in rad/s² as it is in m/s²) the person had about
+    #: half the say on the rotations (trace Λ_r / 3 ≈ 0.5 against 0.02 on the positions) and their
+    #: delayed rotation held the welded turn back (valve_turn_pose shared seed 1: stalled at 49°)
+    ROTATION_LEVER = 0.1
+
     def _pose_command(self, t: float, state: int, op, Sigma_op) -> np.ndarray:
         """A pose model's angular accelerations α (3H,) [rad/s²] at ``t`` [s] (autonomous, shared;
         the class docstring): the plan's orientation target, feedforward and rotational impedance
@@ -1396,6 +1403,13 @@ class Assistant:
         kk = min(k, plan.K_rot.shape[0] - 1)
         if state == PLAN_HOLD:
             q_ref, w_ref, a_ff = plan.orientations[-1].copy(), np.zeros(D), np.zeros(D)
+        if self.gripper.closed and (self.yielded or self._release_held or self.disagreement.yielding):
+            # the model yields with the object held (shared, intent.py): its rotations too. Its plan, held
+            # at the phase past the turn, would turn the held handle back to the retract's orientation
+            # (valve_turn_pose shared seed 1: the valve back from 85° to −10°, 126 N); the hand's
+            # orientation is left to what it holds and to the operator, damped (target: where it is)
+            q_ref = self._pose_now[: 4 * H].reshape(H, 4).copy()
+            w_ref, a_ff = np.zeros(D), np.zeros(D)
         if self.tick < self.start_fade_ticks:
             a_ff = (self.tick / self.start_fade_ticks) * a_ff
         a_ff, S_ff = self._replan_average_rot(a_ff, S_ff)
@@ -1435,7 +1449,7 @@ class Assistant:
                 if R_op is None:
                     continue
                 a_op[3 * i : 3 * i + 3] = k_o * pin.log3(np.asarray(R_op, float) @ self._hand_rotations[i].T) - d_o * w[3 * i : 3 * i + 3]
-                s_op[3 * i : 3 * i + 3] = float(np.trace(Sigma_op[3 * i : 3 * i + 3, 3 * i : 3 * i + 3])) / 3.0
+                s_op[3 * i : 3 * i + 3] = float(np.trace(Sigma_op[3 * i : 3 * i + 3, 3 * i : 3 * i + 3])) / 3.0 / self.ROTATION_LEVER**2
             S_op = np.diag(s_op)
         fusion = self.arbiter_rot.command(alpha_model, S_ff, a_op, S_op, released=op.link_up and not op.engaged)
         alpha = fusion.u
@@ -1445,7 +1459,7 @@ class Assistant:
         alpha, self._rot_bump = _faded(alpha, self._rot_bump)
         self._had_rot_input, self._last_alpha = has, alpha.copy()
         err = np.array([math.degrees(_norm(e[3 * i : 3 * i + 3])) for i in range(H)])
-        self._pose_log = (q_ref, Kr, alpha, err)
+        self._pose_log = (q_ref, Kr, alpha, err, fusion.authority_level)
         return alpha
 
     def step(
@@ -1808,9 +1822,11 @@ class Assistant:
                 R_t = self.rotation_target
                 err = np.array([math.degrees(_norm(pin.log3(R_t[i] @ self._hand_rotations[i].T))) for i in range(self.H)])
                 internals["u_angular"] = self._nan_D.copy()
+                internals["authority_rotation"] = np.array(1.0)
             else:
-                _, Kr, a_cmd, err = self._pose_log
+                _, Kr, a_cmd, err, auth_r = self._pose_log
                 internals["u_angular"] = a_cmd
+                internals["authority_rotation"] = np.array(auth_r)  # trace(Λ_r) / 3H: the operator's share of the rotations
             internals["rotational_stiffness"] = self.I_eff * split_hands(Kr, self.H)  # [N·m/rad]
             internals["rotation_error"] = err  # [deg]
         if self.options is not None:
