@@ -183,3 +183,26 @@ def test_malformed_grasp_or_orientation_key(tmp_path, old, new, field):
         load_task(path)
     assert err.value.field == field
     assert load_task("valve_turn").orientation is False and load_task("valve_turn_pose").orientation is True
+
+
+def test_orientation_table_of_an_oriented_cell():
+    """The evaluation's orientation table: a cell of three trials (one never closed on the handle)."""
+    from teleassist.scenarios.runner import _aggregate, format_orientation_table, format_table
+
+    base = dict(success=True, max_torque_ratio=0.5, qp_fallbacks=0, operator="scripted", completion_time=5.0, final_error=1.0,
+                device_path=0.5, engaged_time=5.0, submovements=3, authority_share=1.0, peak_force=15.0)
+    trials = [
+        {**base, "grasp_orientation_error": 2.0, "wrist_margin": 0.2, "wrist_stop_ticks": 0, "peak_torque": 3.0, "grasp_force": 9.0},
+        {**base, "grasp_orientation_error": 7.0, "wrist_margin": 0.0, "wrist_stop_ticks": 12, "peak_torque": 5.0, "grasp_force": 11.0},
+        {**base, "success": False, "grasp_orientation_error": math.nan, "wrist_margin": 0.1, "wrist_stop_ticks": 0, "peak_torque": 0.0,
+         "grasp_force": math.nan},
+    ]
+    row = _aggregate("valve_turn_pose", "teleop", "scripted_nominal", trials)
+    assert row["grasp_orientation_error"] == 4.5 and row["grasp_orientation_error_max"] == 7.0
+    assert (row["grasp_orientation_within_5"], row["grasp_closes"]) == (1, 2)
+    assert row["wrist_margin"] == 0.0 and row["wrist_margin_median"] == 0.1 and row["wrist_stop_trials"] == 1
+    table = format_orientation_table([row])
+    assert "| valve_turn_pose | scripted_nominal | teleop | 3 | 67 % | 4.5 / 7.0 | 1 of 2 | 0.000 / 0.100 | 1 of 3 |" in table
+    plain = _aggregate("valve_turn", "teleop", "scripted_nominal", [base])
+    assert "grasp_orientation_error" not in plain and format_orientation_table([plain]) == ""
+    assert format_table([plain]).count("\n") == 2  # the README's table itself is unchanged

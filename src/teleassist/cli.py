@@ -352,7 +352,7 @@ def _sweep_info(args: argparse.Namespace, sweep) -> dict:
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from .scenarios.evaluation import Sweep, evaluation_rows, run_trials
-    from .scenarios.runner import format_option_table, format_table, split_rows
+    from .scenarios.runner import format_option_table, format_orientation_table, format_table, split_rows
 
     sweep = Sweep(
         args.task,
@@ -377,6 +377,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         parts.append("Scripted operator (open loop):\n\n" + format_table(scripted))
     if format_option_table(rows):
         parts.append("Options (the option the operator wanted; autonomous: the one it chose):\n\n" + format_option_table(rows))
+    if format_orientation_table(rows):
+        parts.append("Orientation (tasks with the hands as poses):\n\n" + format_orientation_table(rows))
     table = "\n\n".join(parts)
     print(table)
     if args.out:

@@ -185,7 +185,12 @@ def write_report(results: str | os.PathLike, out: str | os.PathLike | None = Non
     try:
         from .runner import format_table
 
-        readme_table = format_table(evaluation_rows(df.to_dict("records")))
+        from .runner import format_orientation_table
+
+        erows = evaluation_rows(df.to_dict("records"))
+        readme_table = format_table(erows)
+        if format_orientation_table(erows):
+            readme_table += "\n\n" + format_orientation_table(erows)
     except (KeyError, TypeError, ValueError):
         pass  # not run_trial's metrics: the generic table only
     pngs = _plots(df, out.parent / "plots")

@@ -25,7 +25,7 @@ from .task import Scene, Task, load_task
 LIVE_PLANNER_WORKER = "process"
 
 __all__ = [
-    "AssistantController", "Trial", "evaluate", "fit_model", "format_table", "run_standing_trial", "run_trial",
+    "AssistantController", "Trial", "evaluate", "fit_model", "format_orientation_table", "format_table", "run_standing_trial", "run_trial",
     "runs_autonomous", "split_rows",
 ]
 
@@ -418,6 +418,20 @@ def _aggregate(task: str, mode: str, cond: str, trials: list[dict]) -> dict:
             decided_within_1s=fast, decisions=int(np.sum(moved)),
             wanted=", ".join(f"{o} {sum(t.get('option_wanted') == o for t in trials)}" for o in sorted({t.get("option_wanted") for t in trials} - {"", None})),
         )
+    if any("grasp_orientation_error" in t for t in trials):  # a task with orientation (valve.orientation_metrics)
+        goe = np.array([t.get("grasp_orientation_error", math.nan) for t in trials], dtype=float)
+        wm = np.array([t.get("wrist_margin", math.nan) for t in trials], dtype=float)
+        closed = goe[np.isfinite(goe)]
+        extra.update(
+            grasp_orientation_error=med("grasp_orientation_error"),
+            grasp_orientation_error_max=float(closed.max()) if closed.size else math.nan,
+            grasp_orientation_within_5=int(np.sum(closed <= 5.0)), grasp_closes=int(closed.size),
+            wrist_margin=float(np.nanmin(wm)) if np.isfinite(wm).any() else math.nan,
+            wrist_margin_median=med("wrist_margin"),
+            wrist_stop_trials=int(np.sum([int(t.get("wrist_stop_ticks", 0)) > 0 for t in trials])),
+            peak_torque=med("peak_torque"),
+            grasp_force=med("grasp_force"),
+        )
     return dict(**extra,
         task=task,
         condition=cond,
@@ -473,6 +487,31 @@ def format_option_table(rows: list[dict]) -> str:
             f"{100 * r['option_done_rate']:.0f} % [{100 * r['option_done_low']:.0f}, {100 * r['option_done_high']:.0f}] | "
             f"{100 * r.get('option_agreed_rate', math.nan):.0f} % | "
             f"{r['time_to_decision']:.2f} / {r['time_to_decision_max']:.2f} | {r['decided_within_1s']} of {r['decisions']} |"
+        )
+    return "\n".join(lines)
+
+
+def format_orientation_table(rows: list[dict]) -> str:
+    """The rows of tasks with the hands as poses (those with ``grasp_orientation_error``): the grasp's
+    orientation error (median and largest over the trials that closed on the handle, how many within
+    5°), the wrist's closest approach to its joint limits (smallest over the cell's trials and median),
+    the trials in which a wrist end stop acted, the median peak wrist torque and grasp force. "" when
+    no row has them."""
+    rows = [r for r in rows if "grasp_orientation_error" in r]
+    if not rows:
+        return ""
+    lines = [
+        "| task | condition | mode | n | success | grasp orient. error median / max [°] | ≤ 5° | wrist margin min / median [rad] | "
+        "wrist at a stop | peak torque [N·m] | grasp force [N] |",
+        "|" + "---|" * 11,
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['task']} | {r['condition']} | {r['mode']} | {r['n']} | {100 * r['success_rate']:.0f} % | "
+            f"{_cell(r['grasp_orientation_error'], '.1f')} / {_cell(r['grasp_orientation_error_max'], '.1f')} | "
+            f"{r['grasp_orientation_within_5']} of {r['grasp_closes']} | "
+            f"{_cell(r['wrist_margin'], '.3f')} / {_cell(r['wrist_margin_median'], '.3f')} | {r['wrist_stop_trials']} of {r['n']} | "
+            f"{_cell(r['peak_torque'], '.1f')} | {_cell(r['grasp_force'], '.1f')} |"
         )
     return "\n".join(lines)
 
