@@ -684,24 +684,19 @@ class Assistant:
 
     def _effective_mass(self) -> float:
         """Mean translational operational-space inertia of the hands at the default posture [kg]."""
-        m, d = self.robot.model, self.data
-        q = self.robot.q_default
-        pin.computeJointJacobians(m, d, q)
-        pin.framesForwardKinematics(m, d, q)
-        M = pin.crba(m, d, q)
-        M = np.triu(M) + np.triu(M, 1).T
-        masses = []
-        for h in self.hands:
-            J = pin.getFrameJacobian(m, d, h.tool_frame_id, pin.LOCAL_WORLD_ALIGNED)[:3]
-            Lam = np.linalg.inv(J @ np.linalg.solve(M, J.T))
-            masses.append(np.trace(Lam) / 3.0)
-        return float(np.mean(masses))
+        return self._operational_inertia(slice(0, 3), self.data)
 
     def _effective_inertia(self) -> float:
         """The hands' effective rotational inertia at the default posture [kg·m²]: the mean over the
         hands of trace(Λ_ω) / 3, Λ_ω = (J_ω M⁻¹ J_ωᵀ)⁻¹ the angular operational-space inertia (as
         :meth:`_effective_mass` for the positions)."""
-        m, d = self.robot.model, self.robot.model.createData()
+        return self._operational_inertia(slice(3, 6), self.robot.model.createData())
+
+    def _operational_inertia(self, rows: slice, d) -> float:
+        """Mean over the hands of trace(Λ) / 3, Λ = (J M⁻¹ Jᵀ)⁻¹ with J the ``rows`` (linear 0:3 or
+        angular 3:6) of the hand's LOCAL_WORLD_ALIGNED frame Jacobian, at the default posture, computed
+        in the pinocchio data ``d``."""
+        m = self.robot.model
         q = self.robot.q_default
         pin.computeJointJacobians(m, d, q)
         pin.framesForwardKinematics(m, d, q)
@@ -709,7 +704,7 @@ class Assistant:
         M = np.triu(M) + np.triu(M, 1).T
         out = []
         for h in self.hands:
-            J = pin.getFrameJacobian(m, d, h.tool_frame_id, pin.LOCAL_WORLD_ALIGNED)[3:]
+            J = pin.getFrameJacobian(m, d, h.tool_frame_id, pin.LOCAL_WORLD_ALIGNED)[rows]
             out.append(np.trace(np.linalg.inv(J @ np.linalg.solve(M, J.T))) / 3.0)
         return float(np.mean(out))
 
