@@ -11,7 +11,6 @@ import pytest
 
 from teleassist.errors import ConfigError, InputError
 from teleassist.manifold.geometry import quat_to_matrix
-from teleassist.robot import load_robot
 from teleassist.scenarios import load_task
 from teleassist.scenarios.oriented import (
     GRASP_TILT_DEG,
@@ -23,11 +22,6 @@ from teleassist.scenarios.oriented import (
 from teleassist.scenarios.task import tasks_dir
 from teleassist.sim.objects import Valve, object_from_spec
 from teleassist.sim.world import World
-
-
-@pytest.fixture(scope="module")
-def robot():
-    return load_robot("talos_upper")
 
 
 @pytest.fixture(scope="module")
@@ -57,8 +51,8 @@ def _turn_held(robot, grasp: str, steps: int = 600):
     return world, d_rot, d_pos
 
 
-def test_weld_holds_the_hand_orientation_relative_to_the_turning_handle(robot):
-    world, d_rot, d_pos = _turn_held(robot, "weld")
+def test_weld_holds_the_hand_orientation_relative_to_the_turning_handle(talos):
+    world, d_rot, d_pos = _turn_held(talos, "weld")
     obs = world.observe()
     angle = math.degrees(obs.objects["valve"].angle)
     assert angle > 5.0  # the wheel turned (measured 11.0 deg in 0.6 s), the hand with it
@@ -68,7 +62,7 @@ def test_weld_holds_the_hand_orientation_relative_to_the_turning_handle(robot):
     assert world.spec()["objects"][0]["grasp"] == "weld"
 
 
-def test_point_grasp_unchanged(robot):
+def test_point_grasp_unchanged(talos):
     """The default is the 3-D point grasp: no torque through it, the hand turns freely about the
     handle (measured: the wheel at 54 deg after 0.3 s turned the gripper by 56 deg relative to the handle),
     the grasp point held (7e-5 m)."""
@@ -76,7 +70,7 @@ def test_point_grasp_unchanged(robot):
     task = load_task("valve_turn")
     scene = task.sample_scene(np.random.default_rng(0))
     assert task.objects(scene)[0].handles[0].constraint == "point"
-    world, d_rot, d_pos = _turn_held(robot, "point", steps=300)
+    world, d_rot, d_pos = _turn_held(talos, "point", steps=300)
     obs = world.observe()
     assert np.all(obs.constraint_torque == 0.0)
     assert math.degrees(d_rot) > 5.0 and d_pos < 1e-3
@@ -87,7 +81,7 @@ def test_point_grasp_unchanged(robot):
         Valve(pin.SE3.Identity(), grasp="glue")
 
 
-def test_oriented_demos_grip_within_the_wrist_limits_over_the_turn(pose_task, robot):
+def test_oriented_demos_grip_within_the_wrist_limits_over_the_turn(pose_task, talos):
     """The nominal grip, held over a turn to 120 deg (other_intent's; the demonstrations turn 80-100
     deg) in in-range scenes: 6-D inverse kinematics within the joint limits reaches every pose, and
     the wrist (arm_right_5/6/7) keeps >= 0.1 rad from its limits. The old grip (the rest orientation
@@ -96,15 +90,15 @@ def test_oriented_demos_grip_within_the_wrist_limits_over_the_turn(pose_task, ro
     scenes = [pose_task.sample_scene(rng, "in") for _ in range(2)]
     wrist = ("arm_right_5_joint", "arm_right_6_joint", "arm_right_7_joint")
     for scene in scenes:
-        r = turn_joint_margins(pose_task, scene, 120.0, robot=robot)
+        r = turn_joint_margins(pose_task, scene, 120.0, robot=talos)
         assert r["position_error"] < 1e-3 and math.degrees(r["orientation_error"]) < 0.5, r
         assert min(r["margins"][j] for j in wrist) >= 0.1, r["margins"]  # measured 0.185, 0.349 (arm_right_7)
     from teleassist.scenarios import valve as valve_kind
 
-    d = robot.model.createData()
-    pin.forwardKinematics(robot.model, d, robot.q_default)
-    old = valve_kind.base_rotation().T @ robot.hand_placement(d, "right").rotation @ pin.utils.rotate("x", math.radians(GRASP_TILT_DEG))
-    r_old = turn_joint_margins(pose_task, scenes[0], 120.0, grip=old, robot=robot)
+    d = talos.model.createData()
+    pin.forwardKinematics(talos.model, d, talos.q_default)
+    old = valve_kind.base_rotation().T @ talos.hand_placement(d, "right").rotation @ pin.utils.rotate("x", math.radians(GRASP_TILT_DEG))
+    r_old = turn_joint_margins(pose_task, scenes[0], 120.0, grip=old, robot=talos)
     assert min(r_old["margins"][j] for j in wrist) < 0.02
 
     demos = pose_task.oriented_demonstrations(2, np.random.default_rng(1))
@@ -128,7 +122,7 @@ class _Log:
         return k in self.arrays
 
 
-def test_grasp_orientation_error_on_a_constructed_log(pose_task, robot):
+def test_grasp_orientation_error_on_a_constructed_log(pose_task, talos):
     """Two closes: at valve angle 0 the hand 3 deg off the nominal grip (about the valve's x), at 40
     deg 7 deg off (about an oblique axis); the wrist joint arm_right_7 at 0.6 rad (limit 0.698)."""
     scene = pose_task.sample_scene(np.random.default_rng(0))
@@ -144,8 +138,8 @@ def test_grasp_orientation_error_on_a_constructed_log(pose_task, robot):
         nominal = grip_rotation(pose_task, scene, angle[k])
         off = pin.exp3(np.array([math.radians(3.0), 0.0, 0.0])) if k < 12 else pin.exp3(math.radians(7.0) * axis)
         R[k, 0] = nominal @ off
-    q = np.tile(robot.q_default, (N, 1))
-    iq = robot.model.joints[robot.model.getJointId("arm_right_7_joint")].idx_q
+    q = np.tile(talos.q_default, (N, 1))
+    iq = talos.model.joints[talos.model.getJointId("arm_right_7_joint")].idx_q
     q[20, iq] = 0.6
     arrays = {
         "t": np.arange(N) * 1e-3, "grasped": grasped, "hand_rot": R, "valve_angle": angle, "q": q,
