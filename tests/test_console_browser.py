@@ -195,12 +195,13 @@ def test_the_console_page_drives_the_robot(console):
             # the software page's pixel ratio adapts: rendering frames that miss the display's next
             # frame (33 ms apart) lower it to the floor (180 canvas rows: 0.25 in this 720 px
             # window) and no further; frames that fit (16.7 ms), 4 windows in a row each step, raise it to 1; the readout says so
-            adapt = """([interval, n]) => { var t = scaleWindow0; renderedFrames = 0; lateFrames = 0; calmWindows = 0;
+            # s0: the start scale, set in the same synchronous call (no page frame can adapt it in between)
+            adapt = """([interval, n, s0]) => { if (s0 !== undefined) setPixelScale(s0);
+                var t = scaleWindow0; renderedFrames = 0; lateFrames = 0; calmWindows = 0;
                 for (var i = 0; i < n; i++) { renderedLast = true; adaptScale(t += interval, interval); } return pixelScale; }"""
             scale0 = page.evaluate("pixelScale")  # where the page's own frames took it
             assert page.evaluate("consoleStats.adaptiveScale") and 0.25 <= scale0 <= 1
-            page.evaluate("setPixelScale(0.4)")
-            assert page.evaluate(adapt, [33.3, 16]) == pytest.approx(0.32)  # one 500 ms window: 0.4 x 0.8
+            assert page.evaluate(adapt, [33.3, 16, 0.4]) == pytest.approx(0.32)  # one 500 ms window: 0.4 x 0.8
             assert page.evaluate(adapt, [33.3, 300]) == pytest.approx(180 / 720)
             assert page.evaluate(adapt, [16.7, 3000]) == pytest.approx(1.0)
             page.wait_for_function("document.getElementById('r-scale').textContent.startsWith('1.00 (adaptive')", timeout=10000)
