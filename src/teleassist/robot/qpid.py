@@ -81,6 +81,7 @@ _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 _EYE3 = np.eye(3)
 _max, _min = np.maximum.reduce, np.minimum.reduce  # the ufunc reductions, without ndarray.max()'s Python wrapper
 _EYE3.flags.writeable = False
+_F64 = np.dtype(np.float64)
 try:  # the LAPACK gufunc np.linalg.solve calls for a vector right-hand side, without its wrapper
     from numpy.linalg._umath_linalg import solve1 as _solve1
 except ImportError:
@@ -292,6 +293,19 @@ class StepResult:
     timings: dict[str, float] = field(default_factory=dict)
 
 
+assert not hasattr(StepResult, "__post_init__") and "__slots__" not in vars(StepResult)  # what _ok_result relies on
+
+
+def _ok_result(tau, qdd, violation, accel_violation, commanded, timings) -> StepResult:
+    """``StepResult(tau, qdd, "ok", "", violation, violation, accel_violation, commanded, timings)``:
+    the dataclass's generated ``__init__`` (no ``__post_init__``, no slots) only stores each field in
+    the instance ``__dict__``; this stores the same fields at once (the same object, a third of the cost)."""
+    res = object.__new__(StepResult)
+    res.__dict__.update(tau=tau, qdd=qdd, status="ok", reason="", residual=violation, bound_violation=violation,
+                        accel_bound_violation=accel_violation, commanded=commanded, timings=timings)
+    return res
+
+
 class DynamicsTerms:
     """The one place that computes the Pinocchio terms of a control step (cached per (q, q̇)).
 
@@ -388,6 +402,7 @@ class QPInverseDynamics:
         self.robot = robot
         self.solver_name = solver
         nv = self.nv = model.nv
+        self._q_shape, self._v_shape = (model.nq,), (nv,)  # what _check_state compares (read once)
         self.terms = DynamicsTerms(robot)
         self.backend = make_backend(solver, nv, solver_settings)
         cfg = {**robot.weights, **robot.qp, "torque_tolerance": 1e-5, "accel_tolerance": 1e-5}
@@ -467,15 +482,17 @@ class QPInverseDynamics:
 
     # ------------------------------------------------------------------------------------------
     def _check_state(self, q, v) -> tuple[np.ndarray, np.ndarray]:
-        if not (isinstance(q, np.ndarray) and q.dtype == np.float64):
+        if not (isinstance(q, np.ndarray) and q.dtype is _F64):  # the native float64 descriptor (a singleton)
             q = np.asarray(q, dtype=float)
-        if not (isinstance(v, np.ndarray) and v.dtype == np.float64):
+        if not (isinstance(v, np.ndarray) and v.dtype is _F64):
             v = np.asarray(v, dtype=float)
-        if q.shape != (self.robot.model.nq,):
+        if q.shape != self._q_shape:
             raise InputError(f"q: expected shape ({self.robot.model.nq},), got {q.shape}")
-        if v.shape != (self.nv,):
+        if v.shape != self._v_shape:
             raise InputError(f"v: expected shape ({self.nv},), got {v.shape}")
-        if not math.isfinite(q @ q + v @ v):  # one reduction: NaN/inf anywhere makes it non-finite
+        # one reduction: NaN/inf anywhere makes it non-finite (ndarray.dot of two vectors: the same
+        # dot function as q @ q, without the matmul operator's dispatch)
+        if not math.isfinite(q.dot(q) + v.dot(v)):
             raise InputError("q, v: non-finite values in the measured state")
         return q, v
 
@@ -532,7 +549,7 @@ class QPInverseDynamics:
         if not target._has_angular and target.position is not None and target.impedance == "acceleration":
             # fast path of the common linear impedance target (same law as below)
             a = target.stiffness @ (target.position - T.placement[i].translation)
-            n2 = a @ a
+            n2 = a.dot(a)  # the same dot function as a @ a
             if n2 > self._a_max2:
                 a *= self._a_max / math.sqrt(n2)
             if target.damping is not None:
@@ -555,7 +572,7 @@ class QPInverseDynamics:
                 spring = inv_lambda @ spring
                 if damper is not None:
                     damper = inv_lambda @ damper
-            n2 = spring @ spring
+            n2 = spring.dot(spring)  # the same dot function as spring @ spring
             if n2 > self._a_max2:
                 spring *= self._a_max / math.sqrt(n2)
             a[:3] += spring
@@ -660,7 +677,7 @@ class QPInverseDynamics:
         timings["checks"] = t4 - t3
         timings["total"] = t4 - t0
         self._tau_prev = tau.copy()
-        return StepResult(tau, x, "ok", "", violation, violation, accel_violation, commanded, timings)
+        return _ok_result(tau, x, violation, accel_violation, commanded, timings)
 
     def _shift_bounds_by_forces(self, hand_forces: Mapping[str, np.ndarray], lb: np.ndarray, ub: np.ndarray) -> None:
         """lb, ub −= M⁻¹ Σ J_pᵀ f (see :meth:`step`); a non-finite or unknown entry is ignored."""

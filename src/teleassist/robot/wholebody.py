@@ -233,6 +233,7 @@ class WholeBodyTerms(DynamicsTerms):
         self.hand_rot = np.zeros((len(robot.hands), 3, 3))  # and its rotation
         self._J_flat = self.J.reshape(-1, nv)  # views for one 2-D matmul
         self._velocity_flat = self.velocity.reshape(-1)
+        self._data_Jcom = self.data.Jcom  # a numpy view of pinocchio's (3, nv) buffer, as data.M / data.nle
 
     def update(self, q: np.ndarray, v: np.ndarray) -> None:
         """Same quantities as :meth:`DynamicsTerms.update` (one ``computeAllTerms`` instead of crba +
@@ -241,11 +242,11 @@ class WholeBodyTerms(DynamicsTerms):
         # M (symmetric in pin 4.1's binding), nle, joint Jacobians, com, vcom, Jcom, and the joints'
         # spatial accelerations at q̈ = 0 (data.a: the J̇ q̇ terms, checked against forwardKinematics)
         pin.computeAllTerms(m, d, q, v)
-        np.copyto(self.M, d.M)
+        np.copyto(self.M, self._data_M)  # the live views of data.M, data.nle, data.Jcom (see __init__)
         if not self._crba_symmetric:
             self.M[self._lower] = self.M.T[self._lower]
-        np.copyto(self.h, d.nle)
-        np.copyto(self.Jcom, d.Jcom)
+        np.copyto(self.h, self._data_nle)
+        np.copyto(self.Jcom, self._data_Jcom)
         self.com[:] = d.com[0]
         self.vcom[:] = d.vcom[0]
         for i, fid in enumerate(self.frame_ids):  # hands (2), not joints
@@ -354,6 +355,7 @@ class WholeBodyQP:
             raise InputError(f"solver: expected 'daqp' or 'qpsolvers:<name>', got {solver!r}")
         m = robot.model
         self.nv, self.na = m.nv, m.nv - 6
+        self._q_shape, self._v_shape = (m.nq,), (m.nv,)  # what _check_state compares (read once)
         self.terms = WholeBodyTerms(robot, self.feet)
         self.tau_max = np.array(robot.tau_max, dtype=float)
         self.tau_max_a = self.tau_max[6:].copy()
@@ -628,10 +630,16 @@ class WholeBodyQP:
         w_dtau = s["torque_rate_weight"]
         if w_dtau > 0 and self._tau_prev is not None:  # + w_Δτ ‖B x + h_a − τ⁻‖², B = [M_a, −J_c,aᵀ]
             n = ws["n"]
-            B = ws.setdefault("B", np.empty((self.na, n)))
+            B = ws.get("B")
+            if B is None:
+                B = ws["B"] = np.empty((self.na, n))
+                ws["BtB"] = np.empty((n, n))
             B[:, :nv] = T.M[6:]
-            B[:, nv:] = -Jc[:, 6:].T
-            BtB = w_dtau * (B.T @ B)
+            np.negative(Jc[:, 6:].T, out=B[:, nv:])
+            # BtB = w_Δτ (Bᵀ B): the same product (matmul into a buffer) and the same multiplications
+            BtB = ws["BtB"]
+            np.matmul(B.T, B, out=BtB)
+            BtB *= w_dtau
             P[:nv, :nv] += BtB[:nv, :nv]
             P[:nv, nv:] = BtB[:nv, nv:]
             P[nv:, :nv] = BtB[nv:, :nv]
@@ -645,7 +653,13 @@ class WholeBodyQP:
             v_prev, qdd_prev = self._limit_prev
             d_hat = self.limit_disturbance
             d_max = s["limit_disturbance_max"]  # an end stop's impact (q̇ → 0 in a step) is not a disturbance to learn
-            e = np.clip((v[6:] - v_prev) / self.control_dt - qdd_prev, -d_max, d_max)
+            e = (v[6:] - v_prev) / self.control_dt - qdd_prev
+            if d_max > 0.0:  # np.clip(e, −d_max, d_max) as min(max(e, −d_max), d_max): the same selections
+                # (no signed-zero bound; NaN propagates through both), without np.clip's Python wrappers
+                np.maximum(e, -d_max, out=e)
+                np.minimum(e, d_max, out=e)
+            else:
+                e = np.clip(e, -d_max, d_max)
             d_hat += min(1.0, self.control_dt / tau_d) * (e - d_hat)
             ws["bl"][6:nv] -= d_hat
             ws["bu"][6:nv] -= d_hat

@@ -180,7 +180,7 @@ class StandingWorld(World):
         """Advance by ``control_dt`` with robot torques ``tau`` (nv_robot,) [N·m] (free-flyer rows must be 0)
         and optional pushes ``{frame name: force (3,) [N] in the world frame}`` at the frames' origins."""
         tau = self._check_vector(tau, self.nv_robot, "tau")
-        if np.logical_or.reduce(tau[:6] != 0.0):
+        if any((tau[:6] != 0.0).tolist()):  # np.any of the six tests (a Python any of their list: cheaper)
             raise InputError(f"tau: the 6 free-flyer rows must be zero (unactuated), got {tau[:6]}")
         if push:
             tau = tau.copy()

@@ -63,6 +63,8 @@ from .world import Observation, RobotFell, SimulationDiverged, World
 
 __all__ = ["ControlOutput", "run", "stop_on_signals", "versions"]
 
+_F64 = np.dtype(np.float64)
+
 _SIGNALLED: list[str] = []  # the names of the signals received inside stop_on_signals
 
 
@@ -202,7 +204,9 @@ class _Recorder:
         a["q"][k], a["v"][k], a["tau"][k] = obs.q, obs.v, tau
         a["hand_pos"][k], a["hand_rot"][k], a["hand_vel"][k] = obs.hand_pos, obs.hand_rot, obs.hand_vel
         a["constraint_force"][k], a["constraint_torque"][k] = obs.constraint_force, obs.constraint_torque
-        a["grasped"][k] = [obs.grasped[h] is not None for h in self.hands]
+        row, grasped = a["grasped"][k], obs.grasped
+        for i, h in enumerate(self.hands):  # hands (≤ 2): element stores, no list → array conversion
+            row[i] = grasped[h] is not None
         a["grasp_error"][k] = obs.grasp_error
         keys = self._object_keys
         for name, st in obs.objects.items():
@@ -226,9 +230,12 @@ class _Recorder:
                 a["cmd_mode"][k, i] = HAND_MODES.index(getattr(hc, "mode", "absolute"))
                 if hc.grasp is not None:
                     a["cmd_grasp"][k, i] = float(hc.grasp)
+        internals = self.internals
         for key, val in out.internals.items():
-            arr = np.asarray(val, dtype=float)
-            store = self.internals.get(key)
+            # a float64 array is stored as it is (np.asarray(val, dtype=float) would return that very
+            # array); anything else is converted as before: the same stored doubles
+            arr = val if type(val) is np.ndarray and val.dtype is _F64 else np.asarray(val, dtype=float)
+            store = internals.get(key)
             if store is None:
                 if key in self.a:
                     raise InputError(f"ControlOutput.internals[{key!r}]: the name is taken by a logged array")
@@ -354,6 +361,7 @@ def run(
     last_arrival = None
     wall0 = time.perf_counter()
     t_start = world.t
+    tau_shape = (world.nv_robot,)
     if pacer is not None:
         pacer.start()
     for k in range(n):
@@ -370,7 +378,7 @@ def run(
         if not isinstance(out, ControlOutput):
             raise InputError(f"controller.step: expected a ControlOutput, got {type(out).__name__}")
         tau = np.asarray(out.tau, dtype=float)
-        if tau.shape != (world.nv_robot,) or not np.all(np.isfinite(tau)):
+        if tau.shape != tau_shape or not all(np.isfinite(tau).tolist()):  # np.all(np.isfinite(tau)), cheaper
             raise InputError(
                 f"controller.step: tau at t = {t:.4f} s must be {world.nv_robot} finite torques [N·m], got "
                 f"shape {tau.shape}{'' if tau.shape != (world.nv_robot,) else ' with NaN/inf'}"

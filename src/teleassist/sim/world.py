@@ -160,12 +160,15 @@ def _record(cls, fields: dict):
     return obj
 
 
-_any = np.logical_or.reduce  # ndarray.any without its Python-level wrapper (numpy 2)
+def _any(b: np.ndarray) -> bool:
+    """``b.any()`` for a 1-D bool array: Python's ``any`` of its list (the same truth values; a ufunc
+    reduction costs ~1–2 µs of set-up for the ~20 entries here, the list ~0.3 µs)."""
+    return any(b.tolist())
 
 
 def _finite(x: np.ndarray) -> bool:
-    """``np.isfinite(x).all()`` for a 1-D float array, without the Python-level wrapper of ``all``."""
-    return bool(np.logical_and.reduce(np.isfinite(x)))
+    """``np.isfinite(x).all()`` for a 1-D float array, as ``all`` of the element tests' list (see :func:`_any`)."""
+    return all(np.isfinite(x).tolist())
 
 
 def _as_per_joint(value, n: int, name: str) -> np.ndarray:
