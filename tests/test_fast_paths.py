@@ -15,10 +15,10 @@ def test_ok_result_is_the_dataclass_the_constructor_builds():
     fast = qpid._ok_result(tau, qdd, 0.25, 0.5, commanded, timings)
     slow = qpid.StepResult(tau, qdd, "ok", "", 0.25, 0.25, 0.5, commanded, timings)
     assert type(fast) is qpid.StepResult
-    assert vars(fast) == vars(slow) or all(
-        (vars(fast)[k] is vars(slow)[k]) or vars(fast)[k] == vars(slow)[k] for k in vars(slow)
-    )
     assert list(vars(fast)) == list(vars(slow))  # the same fields in the same order (repr, asdict)
+    for key, value in vars(slow).items():  # the very objects, or equal scalars and strings
+        assert vars(fast)[key] is value or (not isinstance(value, (np.ndarray, dict)) and vars(fast)[key] == value), key
+    assert repr(fast) == repr(slow)
 
 
 def test_check_state_still_converts_and_rejects(talos):
