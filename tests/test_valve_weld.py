@@ -82,7 +82,7 @@ def test_point_grasp_unchanged(talos):
 
 
 def test_oriented_demos_grip_within_the_wrist_limits_over_the_turn(pose_task, talos):
-    """The nominal grip, held over a turn to 120 deg (other_intent's; the demonstrations turn 80-100
+    """The scene's grip (oriented.scene_grip), held over a turn to 120 deg (other_intent's; the demonstrations turn 80-100
     deg) in in-range scenes: 6-D inverse kinematics within the joint limits reaches every pose, and
     the wrist (arm_right_5/6/7) keeps >= 0.1 rad from its limits. The old grip (the rest orientation
     tilted by GRASP_TILT_DEG) puts arm_right_7_joint on its limit."""
@@ -101,14 +101,18 @@ def test_oriented_demos_grip_within_the_wrist_limits_over_the_turn(pose_task, ta
     r_old = turn_joint_margins(pose_task, scenes[0], 120.0, grip=old, robot=talos)
     assert min(r_old["margins"][j] for j in wrist) < 0.02
 
+    from teleassist.scenarios.oriented import scene_grip
+    from teleassist.scenarios.task import Scene
+
     demos = pose_task.oriented_demonstrations(2, np.random.default_rng(1))
     assert len(demos) == 2 and all(isinstance(x, OrientedDemonstration) for x in demos)
     for x in demos:
         k = np.flatnonzero(x.grip > 0.5)[0]  # the close: the demonstrated grip, in the handle frame at angle 0
         Rv = x.poses[1].rotation
         R = quat_to_matrix(x.quaternions[k])
-        err = np.degrees(np.linalg.norm(pin.log3((Rv @ valve_grip(pose_task)).T @ R)))
-        assert err < 8.0  # the grip noise (2 deg per axis) and the sample noise (0.2 deg)
+        scene = Scene({"robot": x.poses[0], "valve": x.poses[1]}, {"turn": x.turn}, "in")
+        err = np.degrees(np.linalg.norm(pin.log3((Rv @ scene_grip(pose_task, scene)).T @ R)))
+        assert err < 8.0  # the scene's grip; the grip noise (2 deg per axis) and the sample noise (0.2 deg)
 
 
 class _Log:
@@ -200,3 +204,28 @@ def test_orientation_table_of_an_oriented_cell():
     plain = _aggregate("valve_turn", "teleop", "scripted_nominal", [base])
     assert "grasp_orientation_error" not in plain and format_orientation_table([plain]) == ""
     assert format_table([plain]).count("\n") == 2  # the README's table itself is unchanged
+
+
+def test_out_of_range_scene_grip_keeps_the_wrist_off_its_stops_over_the_turn(pose_task, talos):
+    """The grip is the scene's (oriented.scene_grip: the habitual grip rolled about the handle's axis so
+    that the wrist keeps furthest from its limits over the turn): in an out-of-range scene (the valve
+    further, yawed 27 deg), held over a turn to 120 deg, 6-D IK reaches every pose with the wrist
+    (arm_right_5/6/7) >= GRIP_WRIST_MARGIN (0.15 rad) from its limits. Session 15's one fixed grip
+    (oriented.valve_grip) put arm_right_5/6 on their limits and missed the rim by 10 mm there. The
+    reacting person's grasp goal holds the same grip as the metric."""
+    from teleassist.scenarios.operator_factory import person_intent
+    from teleassist.scenarios.oriented import GRIP_WRIST_MARGIN, scene_grip
+
+    rng = np.random.default_rng(100)
+    scene = [pose_task.sample_scene(rng, "out") for _ in range(3)][2]
+    wrist = ("arm_right_5_joint", "arm_right_6_joint", "arm_right_7_joint")
+    r = turn_joint_margins(pose_task, scene, 120.0, robot=talos)  # the scene's grip (the default)
+    assert r["position_error"] < 2e-3 and math.degrees(r["orientation_error"]) < 1.0, r
+    assert min(r["margins"][j] for j in wrist) >= GRIP_WRIST_MARGIN, r["margins"]  # measured 0.364 (arm_right_7)
+    G = scene_grip(pose_task, scene)
+    roll = pin.log3(G @ valve_grip(pose_task).T)  # about the handle's axis (the valve frame's z) only
+    assert np.allclose(roll[:2], 0.0, atol=1e-9) and math.degrees(abs(roll[2])) == pytest.approx(40.0, abs=1e-6)
+    goal = next(g for g in person_intent(pose_task, scene, np.random.default_rng(0)) if g.grasp)
+    assert np.allclose(goal.rotations["right"], grip_rotation(pose_task, scene, 0.0), atol=1e-12)
+    r_old = turn_joint_margins(pose_task, scene, 120.0, grip=valve_grip(pose_task), robot=talos)
+    assert min(r_old["margins"][j] for j in wrist) < 0.02 and r_old["position_error"] > 5e-3  # measured 0.0, 10.3 mm

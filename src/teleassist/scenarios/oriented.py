@@ -4,8 +4,10 @@
 (:meth:`~teleassist.scenarios.task.Task.keyframes`, the same scenes, segments and positions as
 :meth:`~teleassist.scenarios.task.Task.demonstrations`) and adds the orientation a real gripper must
 have: from the rest orientation it turns during the approach (minimum-jerk in rotation) to the grasp
-orientation ``R_valve Rz(a) R_grip`` (``R_grip`` a fixed gripper pose on the handle, tilted by
-``GRASP_TILT_DEG`` from the rest orientation so the approach rotates), follows the rim while the valve
+orientation ``R_valve Rz(a) R_grip`` (``R_grip`` the gripper's pose on the handle: per scene for a task
+with orientation, :func:`scene_grip`, the habitual grip rolled about the handle's axis for the wrist's
+margin over the turn; by default one fixed grip tilted by ``GRASP_TILT_DEG`` from the rest orientation
+so the approach rotates), follows the rim while the valve
 turns by ``theta`` (``a = theta s(t)`` with the segment's minimum-jerk phase), holds, and turns back to
 a rest orientation while retracting. Per-demonstration variation: the start and home orientations
 (``ORIENTATION_NOISE_DEG``), the grip on the handle (``GRIP_NOISE_DEG``), and sensor noise on every
@@ -29,8 +31,8 @@ from ..errors import InputError
 from ..manifold import ManifoldDemonstration, ManifoldFrame, pose_manifold, quat_conjugate, quat_exp, quat_from_matrix
 from ..manifold.geometry import S3, quat_multiply
 
-__all__ = ["OrientedDemonstration", "angular_velocities", "grip_rotation", "oriented_valve_demonstrations",
-           "rest_rotation", "turn_joint_margins", "valve_grip"]
+__all__ = ["OrientedDemonstration", "angular_velocities", "grip_roll", "grip_rotation", "oriented_valve_demonstrations",
+           "rest_rotation", "scene_grip", "turn_joint_margins", "valve_grip"]
 
 GRASP_TILT_DEG = 35.0
 #: [deg] the valve tasks' nominal grip (:func:`valve_grip`): the hand's rest orientation turned by this
@@ -38,6 +40,19 @@ GRASP_TILT_DEG = 35.0
 #: wrist (arm_right_5/6/7_joint) inside its limits with margin (README, "Scenarios"); the old tilt
 #: (``GRASP_TILT_DEG`` about the gripper's x) puts arm_right_7_joint on its limit during the turn.
 GRIP_ROTVEC_DEG = (-30.0, 30.0, -90.0)
+#: the per-scene grip (:func:`scene_grip`, :func:`grip_roll`): the grip ``valve_grip`` rolled about the
+#: handle's axis (the valve's z) on a grid of ``GRIP_ROLL_STEP_DEG`` up to ``GRIP_ROLL_MAX_DEG`` the way the
+#: valve turns [deg], the roll for which 6-D inverse kinematics holds the handle over a turn to ``GRIP_CHECK_TURN_DEG``
+#: [deg] (the demonstrations' 80-100 deg and other_intent's 120 deg) with the wrist joints furthest from
+#: their limits (the smallest roll within ``GRIP_MARGIN_SLACK`` [rad] of the best); reachable: position
+#: and orientation residuals below ``GRIP_IK_TOLERANCE`` ([m], [rad]). ``GRIP_WRIST_MARGIN`` [rad]: what
+#: the tests ask of the chosen grip over the turn
+GRIP_ROLL_STEP_DEG = 20.0
+GRIP_ROLL_MAX_DEG = 60.0
+GRIP_CHECK_TURN_DEG = 120.0
+GRIP_WRIST_MARGIN = 0.15
+GRIP_IK_TOLERANCE = (2e-3, math.radians(1.0))
+GRIP_MARGIN_SLACK = 0.05
 ORIENTATION_NOISE_DEG = 6.0
 GRIP_NOISE_DEG = 2.0
 SAMPLE_NOISE_DEG = 0.2
@@ -122,9 +137,10 @@ def valve_grip(task, robot=None) -> np.ndarray:
     at angle 0, i.e. in the handle's frame (the handle frame is the valve frame turned by the valve's
     angle, :class:`teleassist.sim.objects.Valve`): the rest orientation of the task's hand (robot at
     its default posture) turned by ``GRIP_ROTVEC_DEG`` in the gripper's frame, expressed in the
-    unrotated valve frame (:func:`teleassist.scenarios.valve.base_rotation`). What the oriented
-    demonstrations hold, what the operators command and what ``grasp_orientation_error`` measures
-    against (in world: :func:`grip_rotation`)."""
+    unrotated valve frame (:func:`teleassist.scenarios.valve.base_rotation`). The habitual grip: a
+    scene's grip (:func:`scene_grip`, what the demonstrations hold, the operators command and
+    ``grasp_orientation_error`` measures against) is this one rolled about the handle's axis by as
+    little as the wrist needs in that scene."""
     from . import valve as valve_kind
 
     key = (task.robot, task.hands[0])
@@ -153,12 +169,71 @@ def rest_rotation(task, robot=None) -> np.ndarray:
     return R
 
 
+def _scene_key(task, scene) -> tuple:
+    pose = scene.pose("valve")
+    return ("scene", task.fingerprint() if hasattr(task, "fingerprint") else str(task.source), task.robot, task.hands[0],
+            np.asarray(pose.rotation, float).tobytes(), np.asarray(pose.translation, float).tobytes())
+
+
+def grip_roll(task, scene, robot=None) -> float:
+    """The roll [rad] about the handle's axis (the valve frame's z) of ``scene``'s grip relative to the
+    habitual one (:func:`valve_grip`), chosen as a person grasps a handle for the turn to come: of the
+    rolls on a grid (0, ``GRIP_ROLL_STEP_DEG``, ... up to ``GRIP_ROLL_MAX_DEG``, the way the valve turns:
+    the sign of the scene's ``turn``) at which
+    :func:`turn_joint_margins` over a turn to ``GRIP_CHECK_TURN_DEG`` reaches every pose (residuals below
+    ``GRIP_IK_TOLERANCE``), the one that keeps the wrist joints
+    (:func:`teleassist.scenarios.metrics.wrist_joints`) furthest from their limits over the whole turn
+    (the smallest of their margins largest), or the smallest roll within ``GRIP_MARGIN_SLACK`` [rad] of
+    that margin (no roll the wrist does not need); 0 if no roll is reachable. Rolls against the turn
+    are not offered: in the scenes demonstrated they are the ones IK prefers (-20 to -40 deg), and a
+    TP-GMM learned from them turns the hand out of range to grips the arm cannot reach (autonomous
+    out_of_range, plain seeds 0-9: 3/10, no grasp in 7, against 7/10 with the habitual grip; README).
+    A function of the scene
+    only (deterministic, cached per scene): the demonstrator, the operators and the metric see the same
+    grip."""
+    key = _scene_key(task, scene)
+    if robot is None and key in _GRIPS:
+        return _GRIPS[key]
+    from ..robot import load_robot
+    from .metrics import wrist_joints
+
+    if robot is None:
+        rob = _GRIPS.get(("robot", task.robot))
+        if rob is None:
+            rob = _GRIPS[("robot", task.robot)] = load_robot(task.robot)
+    else:
+        rob = robot
+    G0 = valve_grip(task)
+    wrist = [rob.model.names[j] for j in wrist_joints(rob.model, rob.hand(task.hands[0]).frame_id)]
+    n = int(round(GRIP_ROLL_MAX_DEG / GRIP_ROLL_STEP_DEG))
+    found = []  # (wrist margin [rad], |roll| [rad], roll [rad])
+    sign = -1.0 if float(scene.params.get("turn", 1.0)) < 0 else 1.0  # rolls the way the valve turns
+    for k in range(n + 1):
+        phi = sign * math.radians(k * GRIP_ROLL_STEP_DEG)
+        r = turn_joint_margins(task, scene, GRIP_CHECK_TURN_DEG, grip=pin.utils.rotate("z", phi) @ G0, robot=rob)
+        if r["position_error"] <= GRIP_IK_TOLERANCE[0] and r["orientation_error"] <= GRIP_IK_TOLERANCE[1]:
+            found.append((min(r["margins"][j] for j in wrist), abs(phi), phi))
+    phi = 0.0
+    if found:
+        best = max(f[0] for f in found)
+        phi = min((f for f in found if f[0] >= best - GRIP_MARGIN_SLACK), key=lambda f: f[1])[2]
+    if robot is None:
+        _GRIPS[key] = phi
+    return phi
+
+
+def scene_grip(task, scene, robot=None) -> np.ndarray:
+    """The grip (3, 3) for ``scene``: the gripper's orientation in the valve frame at angle 0,
+    ``Rz(grip_roll) R_grip`` (:func:`grip_roll`, :func:`valve_grip`)."""
+    return pin.utils.rotate("z", grip_roll(task, scene, robot)) @ valve_grip(task)
+
+
 def grip_rotation(task, scene, angle: float, grip: np.ndarray | None = None) -> np.ndarray:
-    """World orientation (3, 3) of the nominal grip when the valve of ``scene`` is at ``angle``
-    [rad]: ``R_v Rz(angle) R_grip`` (``grip`` default :func:`valve_grip`)."""
+    """World orientation (3, 3) of the scene's grip when the valve of ``scene`` is at ``angle``
+    [rad]: ``R_v Rz(angle) R_grip`` (``grip`` default :func:`scene_grip`)."""
     from . import valve as valve_kind
 
-    R_grip = valve_grip(task) if grip is None else np.asarray(grip, float)
+    R_grip = scene_grip(task, scene) if grip is None else np.asarray(grip, float)
     return scene.pose(valve_kind.FRAME).rotation @ pin.utils.rotate("z", float(angle)) @ R_grip
 
 
@@ -204,13 +279,14 @@ def turn_joint_margins(task, scene, turn_deg: float, grip: np.ndarray | None = N
 def oriented_valve_demonstrations(task, n: int, rng: np.random.Generator, robot=None,
                                   roll_deg: tuple[float, float] | None = None,
                                   yaw_deg: tuple[float, float] | None = None,
-                                  grip: np.ndarray | None = None) -> list[OrientedDemonstration]:
+                                  grip=None) -> list[OrientedDemonstration]:
     """``n`` valve demonstrations with the hand's orientation (module docstring).
 
     ``grip`` (3, 3): the gripper's orientation on the handle in the valve frame at angle 0 (the
-    handle frame's orientation there); ``None``: the rest orientation tilted by ``GRASP_TILT_DEG``
-    (what ``benchmarks/orientation.py`` measures on). :meth:`Task.oriented_demonstrations` passes the
-    task's nominal grip, :func:`valve_grip`.
+    handle frame's orientation there), or a callable ``grip(scene) -> (3, 3)`` giving it per
+    demonstration scene; ``None``: the rest orientation tilted by ``GRASP_TILT_DEG`` (what
+    ``benchmarks/orientation.py`` measures on). :meth:`Task.oriented_demonstrations` passes each
+    scene's grip, :func:`scene_grip`.
 
     ``roll_deg = (lo, hi)`` [deg]: each scene's valve frame is also rotated about its own axis by an
     angle drawn uniformly from it -- where the handle starts on the wheel (a valve stays where its last
@@ -233,12 +309,17 @@ def oriented_valve_demonstrations(task, n: int, rng: np.random.Generator, robot=
     rest = np.array([rest_pose.translation])
     q_rest = quat_from_matrix(rest_pose.rotation)
     # the gripper on the handle: the rest orientation expressed in the unrotated valve frame, tilted
+    def checked(R) -> np.ndarray:
+        R = np.asarray(R, dtype=float)
+        if R.shape != (3, 3) or not np.all(np.isfinite(R)) or np.abs(R.T @ R - np.eye(3)).max() > 1e-6:
+            raise InputError("grip: expected a (3, 3) rotation matrix (the gripper in the valve frame)")
+        return R
+
     if grip is None:
         R_grip = valve_kind.base_rotation().T @ rest_pose.rotation @ pin.utils.rotate("x", math.radians(GRASP_TILT_DEG))
-    else:
-        R_grip = np.asarray(grip, dtype=float)
-        if R_grip.shape != (3, 3) or not np.all(np.isfinite(R_grip)) or np.abs(R_grip.T @ R_grip - np.eye(3)).max() > 1e-6:
-            raise InputError("grip: expected a (3, 3) rotation matrix (the gripper in the valve frame)")
+    elif not callable(grip):
+        R_grip = checked(grip)
+    grip_of = grip if callable(grip) else None  # (``grip`` below is each demonstration's gripper signal)
     dt = task.model.dt
     noise = float(task.demo.get("noise", 0.0))
     out = []
@@ -261,6 +342,8 @@ def oriented_valve_demonstrations(task, n: int, rng: np.random.Generator, robot=
             x = x + rng.normal(0.0, noise, x.shape)
         theta = float(scene.params["turn"])
         R_v = scene.pose(valve_kind.FRAME).rotation
+        if grip_of is not None:
+            R_grip = checked(grip_of(scene))
         g = _noisy(quat_from_matrix(R_v @ R_grip), GRIP_NOISE_DEG, rng)  # grasp at angle 0 with this demo's grip
         g_local = quat_multiply(quat_conjugate(quat_from_matrix(R_v)), g)  # the grip in the valve frame
         start = _noisy(q_rest, ORIENTATION_NOISE_DEG, rng)

@@ -605,10 +605,11 @@ class Task:
         each a :class:`teleassist.scenarios.oriented.OrientedDemonstration` (times, positions,
         velocities, unit quaternions x, y, z, w, angular velocities [rad/s], grip, frame poses): the
         scenes and positions of :meth:`demonstrations` drawn the same way, the orientation that of the
-        task's nominal grip (:func:`teleassist.scenarios.oriented.valve_grip`, the one the operators
-        and the metric use). ``rng`` default ``numpy.random.default_rng(0)``. Valve tasks only
-        (InputError otherwise)."""
-        from .oriented import oriented_valve_demonstrations, valve_grip
+        scene's grip (:func:`teleassist.scenarios.oriented.scene_grip`: the habitual grip rolled about
+        the handle's axis as the wrist needs for the turn in that scene, the one the operators and the
+        metric use), so the demonstrations show how the grip depends on the scene. ``rng`` default
+        ``numpy.random.default_rng(0)``. Valve tasks only (InputError otherwise)."""
+        from .oriented import oriented_valve_demonstrations, scene_grip
 
         n = self.demo_count if n is None else int(n)
         if n < 2:
@@ -616,7 +617,7 @@ class Task:
         if self.kind != "valve":
             raise InputError(f"{self.name}: oriented demonstrations exist for valve tasks, not kind {self.kind!r}")
         rng = np.random.default_rng(0) if rng is None else rng
-        return oriented_valve_demonstrations(self, n, rng, grip=valve_grip(self))
+        return oriented_valve_demonstrations(self, n, rng, grip=lambda scene: scene_grip(self, scene))
 
     def unreachable(self, scene: Scene, robot: Any = None, tolerance: float = 0.02, torque_margin: float = 0.8) -> str | None:
         """Why ``robot`` (default the task's) cannot do the task in ``scene``, or ``None`` when it can.

@@ -151,7 +151,9 @@ def keyframe_rotations(task: "Task", scene: "Scene") -> tuple[np.ndarray, dict]:
     """The hand's orientation along :func:`keyframes` for a task with orientation: (rotations
     (n, H, 3, 3) at the n key points, {segment: callable(s) -> (H, 3, 3)} on the turn's arc, s its
     minimum-jerk phase). The rest orientation (the robot's default posture) at the start and home,
-    the task's nominal grip (:func:`teleassist.scenarios.oriented.grip_rotation`) from the pre-grasp
+    the scene's grip (:func:`teleassist.scenarios.oriented.grip_rotation` of
+    :func:`~teleassist.scenarios.oriented.scene_grip`: rolled about the handle's axis as the wrist
+    needs for the turn in this scene) from the pre-grasp
     point on (the gripper oriented before its last approach), turning with the handle along the rim
     (``R_v Rz(θ s) R_grip``), held at ``θ`` through the release and the retract."""
     from .oriented import grip_rotation, rest_rotation
@@ -235,10 +237,12 @@ def orientation_metrics(task: "Task", log: Any, scene: "Scene | None") -> dict:
     """A task with orientation (``[model] orientation = true``): how the hand was turned.
 
     * ``grasp_orientation_error`` [deg]: the largest, over the closes of the gripper on the handle, of
-      the angle between the hand's orientation at the close and the task's nominal grip there
-      (:func:`teleassist.scenarios.oriented.grip_rotation` at the valve's angle then: the demonstrated
-      grip in the valve frame); NaN when the hand never closed. ``grasp_orientation_error_first``: at
-      the first close;
+      the angle between the hand's orientation at the close and the grip the task defines for this
+      scene there (:func:`teleassist.scenarios.oriented.grip_rotation` at the valve's angle then, of
+      :func:`~teleassist.scenarios.oriented.scene_grip`: the habitual grip rolled about the handle's
+      axis by as little as keeps the wrist off its stops over the turn in this scene -- the grip the
+      demonstrations hold and the operators aim at); NaN when the hand never closed.
+      ``grasp_orientation_error_first``: at the first close;
     * ``wrist_margin`` [rad]: the wrist joints' (the three nearest the hand,
       :func:`teleassist.scenarios.metrics.wrist_joints`) closest approach to their position limits over
       the trial, ``wrist_margin_<joint>`` per joint; ``wrist_stop_ticks``: steps at which a wrist
