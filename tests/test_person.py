@@ -268,3 +268,28 @@ def test_a_person_with_an_orientation_goal_turns_the_hand_there_and_one_without_
     assert cmd.hands["right"].rotation is None
     with pytest.raises(Exception, match="Goal.rotations"):
         Goal({"right": GOAL}, rotations={"right": np.ones((3, 3))})
+
+
+def test_a_person_who_sees_the_hand_holding_does_not_insist_on_the_grasp_goals_orientation():
+    """The hand at a grasp goal, seen holding, 0.3 rad (17 deg) off the goal's orientation (tolerance 0.1 rad):
+    the grasp is done (the hand's orientation is the held object's), the person goes on to the next goal
+    and never takes over to drive the hand back to the grasp; a goal where it lets go is still judged in
+    orientation (through a weld it shows how far the wheel turned): no release request 0.3 rad off."""
+    R0 = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
+    handle, turned = np.array([0.45, -0.2, 0.0]), np.array([0.45, -0.1, 0.1])
+    intent = [Goal({"right": handle}, True, 0.01, rotations={"right": R0}),
+              Goal({"right": turned}, True, 0.01, rotations={"right": R0})]
+    op = ReactingOperator(intent, rng=np.random.default_rng(1), delay=0.2, engagement="clutch")
+    op.expect_assistance(True)
+    R = _rz(0.3) @ R0
+    for k in range(int(2.0 / DT)):  # the robot holds the handle, turned 0.3 rad, for 2 s
+        t = k * DT
+        op.command(t, _Obs6(t, handle[None].copy(), np.zeros((1, 3)), grasped={"right": "handle"}, hand_rot=R[None].copy()))
+    assert op.goal_index == 1, op.events  # (old code: 0)
+    assert not any(e[1] == "take over" and e[2] == 0 for e in op.events), op.events
+    release = ReactingOperator([Goal({"right": handle}, False, 0.05, rotations={"right": R0})], rng=np.random.default_rng(1), delay=0.2)
+    release.expect_assistance(False)
+    for k in range(int(0.5 / DT)):
+        t = k * DT
+        release.command(t, _Obs6(t, handle[None].copy(), np.zeros((1, 3)), grasped={"right": "handle"}, hand_rot=R[None].copy()))
+    assert release._grip.get("right") is not False and release.submovements >= 1, release.events

@@ -269,3 +269,40 @@ def test_posture_reference_holds_the_hand_at_the_next_hold(model, tests):
     assert np.linalg.norm(M.translation - hold[:3]) <= 0.01
     R_hold = pin.Quaternion(hold[6], *hold[3:6]).toRotationMatrix()
     assert np.degrees(np.linalg.norm(pin.log3(R_hold @ M.rotation.T))) <= 3.0
+
+
+def test_a_command_off_the_welded_handles_plane_towards_the_retract_is_a_leave_not_a_push(model, tests):
+    """Assistant._leaving_weld on the learnt pose model in a new scene, the hand at the last gripping
+    component (the end of the turn): the retract's component (where the demonstrations go with the
+    gripper open, 8 cm along the valve's axis) is a leave; a push along the rim past the demonstrated
+    end (the 120-deg person) and one 1 cm off the plane are not (they are the yield's)."""
+    from teleassist.assistant.tick import Assistant
+    from teleassist.robot import load_robot
+
+    robot = load_robot("talos_upper")
+    a = Assistant(model, robot, mode="shared", warm_up=False)
+    d = tests[0]
+    a.set_frames(dict(zip(model.frame_names, d.poses)))
+    a.step(0.0, robot.q_default, np.zeros(robot.model.nv))
+    means, precisions = a._phase.components_in_world()
+    grip = np.asarray(model.grip) > 0.5
+    order = np.argsort(model.time_mean)
+    held = [k for k in order if grip[k]]
+    after = [k for k in order if not grip[k] and model.time_mean[k] > model.time_mean[held[-1]]]
+    x = means[held[-1]]
+    n = a._held_axes(means)[0]
+    assert np.all(np.isfinite(n))
+    retract = means[max(after, key=lambda k: abs(n @ (means[k] - x)))]  # (the first is the release hold, on the plane)
+    assert abs(n @ (retract - x)) > 0.05  # the retract is off the plane
+    assert a._leaving_weld(retract, x, means, precisions)
+    past = x + 1.5 * (x - means[held[-2]])
+    past = past - n * (n @ (past - x))  # on the plane, along the turn
+    assert not a._leaving_weld(past, x, means, precisions)
+    assert not a._leaving_weld(x + 0.01 * n, x, means, precisions)
+    assert not a._leaving_weld(x + 0.01 * np.sign(n @ (retract - x)) * n, x, means, precisions)
+    # the 120-deg person's device 3 cm off the plane on the side away from the retract is still a push
+    assert not a._leaving_weld(past - 0.03 * np.sign(n @ (retract - x)) * n, x, means, precisions)
+    # ...and 2.5 cm off it on the retract's side (other_intent seed 3's person, 2.4 cm): less than halfway to the retract
+    assert not a._leaving_weld(past + 0.025 * np.sign(n @ (retract - x)) * n, x, means, precisions)
+    # the way back to the pre-grasp / the retract, 6 cm off the plane there (the pulling person): a leave
+    assert a._leaving_weld(x + 0.06 * np.sign(n @ (retract - x)) * n, x, means, precisions)

@@ -656,6 +656,54 @@ class Assistant:
         self._axes, self._axes_key = axes, np.array(means)
         return axes
 
+    #: [m] a command this far off the plane a held object moves in (:meth:`_held_axes`) may be a
+    #: leave (:meth:`_leaving_weld`). Measured (valve_turn_pose shared, session 16, plain seeds): the
+    #: person's device on its way back to the pre-grasp 6–9 cm off the valve's plane (noisy_delayed
+    #: 2 and 5, out_of_range 0; the standoff is 8 cm); the 120-deg person turning up to 2.4 cm off
+    #: it on the retract's side (other_intent 3: a 2 cm rule took it for a leave and the valve was
+    #: released at 90 deg) and 2.9 cm on the other: 4 cm lies between
+    WELD_LEAVE_DISTANCE = 0.04
+    #: [m] the model's components farther than this from the plane are off it (not on the object's path)
+    WELD_ON_PLANE = 0.02
+    #: the operator's Σ_op is multiplied by this while it is leaving a welded object: its authority
+    #: over the held object, Λ = Σ̂ (Σ̂ + Σ_op)⁻¹, falls to ~1e-4 of itself (through the trust low-pass)
+    WELD_LEAVE_TRUST = 1e4
+
+    def _leaving_weld(self, x_op: np.ndarray, x: np.ndarray, means: np.ndarray, precisions: np.ndarray) -> bool:
+        """Shared mode, a pose model (the gripper holds the hand's whole pose: a 6-D weld), the
+        gripper closed: does the operator command the hands *away* from what they hold (to release
+        and go, e.g. to the retract or back to the pre-grasp) rather than move it (turn further or
+        less)? True when, for a hand whose held object moves in a plane (n̂, :meth:`_held_axes`),
+        the commanded position ``x_op`` (D,) [m] is more than ``WELD_LEAVE_DISTANCE`` off that
+        plane through the hand ``x`` (D,) [m], *and* the component that explains it best (least
+        Mahalanobis distance, ``means`` (K, D) [m], ``precisions`` (K, D, D) [1/m²], every phase)
+        is one in which the demonstrations had the gripper open (``model.grip`` ≤ ½) *and* were
+        themselves off the plane (``WELD_ON_PLANE``) on the command's side (the pre-grasp, the retract, the way home;
+        not the release hold nor the approach's last point, which lie on the plane where the
+        object is): the command is where the task goes without the object, not where the object
+        can go. (A push along the object's path, past the demonstrated turn or short of it, stays
+        near the plane and nearest a component on it: the yield's case.) Why: through a 6-D weld the operator's pull off the
+        plane turns the wheel through the wrist (session 15, valve_turn_pose shared: in 13 of 18
+        failures the valve was dragged back by a person who went for the pre-grasp or the release);
+        a point grasp passes no moment and the same pull does not turn it."""
+        axes = self._held_axes(means)
+        grip = np.asarray(self.model.grip) > 0.5
+        away = np.zeros(means.shape[0], dtype=bool)  # open-gripper components off the plane, on the command's side
+        for i in range(self.H):
+            n = axes[i]
+            if n[0] != n[0]:
+                continue
+            s = float(n @ (x_op[3 * i : 3 * i + 3] - x[3 * i : 3 * i + 3]))
+            if abs(s) <= self.WELD_LEAVE_DISTANCE:
+                continue
+            s_k = (means[:, 3 * i : 3 * i + 3] - x[3 * i : 3 * i + 3]) @ n
+            away |= ~grip & (np.abs(s_k) > self.WELD_ON_PLANE) & (s_k * s > 0.0)
+        if not away.any():
+            return False
+        diff = x_op[None, :] - means
+        m2 = np.einsum("ki,kij,kj->k", diff, precisions, diff)
+        return bool(away[int(np.argmin(m2))])
+
     def _limit_axial(self, u: np.ndarray, held: Sequence[bool], means: np.ndarray) -> np.ndarray:
         """Teleoperation: the command ``u`` (D,) [m/s²] without the fraction r of each held hand's
         part along n̂ (:meth:`_held_axes`), u_h ← u_h − r (n̂·u_h) n̂; r rises to 1 over
@@ -1523,12 +1571,19 @@ class Assistant:
         self._turn_hands(op)
         u_op, Sigma_op, op_grasp = op.u, op.Sigma, op.grasp
         yield_on = self.mode == "shared" and self.model.yield_to_operator
+        # a pose model's gripper closed on its object (a 6-D weld) and the operator commanding away
+        # from it (_leaving_weld): no evidence for the yield, no authority over the object, the goal
+        # offset kept, and the operator's leave is its release (open first, then the hand moves)
+        leaving = bool(
+            yield_on and self.pose and self.gripper.closed and op.position is not None and op.engaged
+            and u_op is not None and self._leaving_weld(op.position, x, means, precisions)
+        )
         if yield_on:
             # the model's goal follows the operator once it has yielded (intent.Disagreement.goal_offset)
             # (where the operator commands the hands; after a release of the clutch, where it last did)
             # minus where the model expects the hands at this phase: the model's goal becomes the operator's
             target = op.position if (op.position is not None and op.engaged and u_op is not None) else self.last_op_position
-            err = None if target is None else target - self._nominal_at(self.phase)[0].reshape(self.D)
+            err = None if (target is None or leaving) else target - self._nominal_at(self.phase)[0].reshape(self.D)
             e_Y = self.disagreement.goal_offset(err, self.yielded)
         else:
             e_Y = np.zeros(self.D)
@@ -1546,6 +1601,8 @@ class Assistant:
             goal = self._nominal_at(self.phase)[0].reshape(self.D) + e_Y
             u_model = u_model + k_op * A @ (goal - x) - 2.0 / math.sqrt(2.0) * math.sqrt(k_op) * sqrtA @ xd
             K = K + k_op * A
+        if Sigma_op is not None and leaving:
+            Sigma_op = Sigma_op * self.WELD_LEAVE_TRUST
         if Sigma_op is not None:
             # the operator's trust may change at once (a device coming to rest multiplies Σ_op by up
             # to 1e4 within 0.2 s; a new variance): its *precision* Σ_op⁻¹, the quantity the product
@@ -1605,12 +1662,14 @@ class Assistant:
             if yield_on:
                 # evidence of a persistent disagreement widens the model's covariance along it
                 z2 = None
-                if op.position is not None and op.engaged and u_op is not None and self.gripper.closed:
+                if op.position is not None and op.engaged and u_op is not None and self.gripper.closed and not leaving:
                     lo, hi = self.phase - self.disagreement.s.behind, self.phase + self.disagreement.s.ahead
                     cand = np.flatnonzero((self.model.time_mean >= lo) & (self.model.time_mean <= hi))
                     z2 = self.disagreement.position_z2(
                         op.position, operator_position_covariance(command, self.model.hands, self.D), means, self._phase.component_covariances(), cand
                     )
+                if leaving and (self.disagreement.cusum > 0.0 or self.disagreement.fired):
+                    self.disagreement.release()  # the evidence was about the object; the operator leaves it
                 Sigma_u = self.disagreement.update(u_model, Sigma_u, u_op, z2)
                 if self.disagreement.fired and self.gripper.closed and not self.yielded:
                     self.yielded = True
@@ -1630,6 +1689,8 @@ class Assistant:
         # gripper: the model's phase in autonomous mode; the operator's flags where it gives them
         # the gripper changes only where the demonstrations were (within progress_tolerance[1]);
         # far from them it keeps its state: never closes in the air, never drops what it holds
+        if leaving:  # the operator leaves the welded object: its release request (consent to the model's release)
+            op_grasp = {h: False for h in self.model.hands}
         act = self._phase.active(x)  # once for both (distance, grip)
         wanted = self._phase.grip(act) > 0.5 if self._phase.distance(act) <= self.model.progress_tolerance[1] else None
         if yield_on and not self.yielded:
@@ -1640,6 +1701,8 @@ class Assistant:
             # yielded with the object held: the model's gripper changes only on the operator's
             # request (it is turning the valve on; no release of the model's own while it does)
             req0 = op_grasp.get(self.model.hands[0]) if u_op is not None else None
+            if leaving and hand_speed > self.model.grasp_speed:
+                req0 = None  # the release on a leave waits for the hand at rest (open first, then the hand moves)
             model_grip = self.gripper.follow(bool(req0)) if req0 is not None else self.gripper.closed
         elif self.mode == "shared" and self._gripper_handed:
             # the person let go of what the model had yielded to them: the model does not grasp it

@@ -84,6 +84,18 @@ Where each number comes from (defaults; the task file may override them per cond
   orientation at more than ``progress_rate`` = 0.05 rad/s (seen between two decisions) is
   progressing. An intent without rotations is the position-only person: no orientation is sent, no
   extra random draw (the same runs, bit for bit).
+* Holding: once the person sees the hands hold (the gripper closed on the object), it judges the goals
+  that keep holding (the grasp that was made, the turn along the rim) by the hands' positions and the
+  gripper only, not by the orientation: a grasp ends an action phase at its contact event, and the
+  next phase starts from the grasp that was made (Johansson & Flanagan 2009, Nat. Rev. Neurosci. 10:
+  345–359, contact events as the sensory subgoals of manipulation; Flanagan, Bowman & Johansson 2006,
+  Curr. Opin. Neurobiol. 16: 650–659). A person does not re-grasp a welded handle for a few degrees of
+  wrist angle. At the goal where it lets go the orientation is still judged: through the weld it shows
+  how far the wheel has turned (the position tolerance there, 2.5 cm on a 10 cm rim, is 14 deg; judged
+  on positions alone, the person who wanted 120 deg let go at 104, other_intent seed 3, session 16). Without it, a grasp made by the assisting robot up
+  to 4.8 deg off the demonstrated grip, seen with 2 deg of noise per axis, was never "reached"
+  (tolerance 0.1 rad): the person took over and dragged the welded hand, and the valve, back
+  towards the pre-grasp (valve_turn_pose shared noisy_delayed seeds 2 and 5, session 16).
 """
 
 from __future__ import annotations
@@ -435,10 +447,13 @@ class ReactingOperator(Operator, _Device):
     def _positions(self, goal: Goal) -> np.ndarray:
         return np.stack([goal.positions[h] for h in self.hands])
 
-    def _rotation_errors(self, goal: Goal, rot: np.ndarray | None) -> np.ndarray | None:
+    def _rotation_errors(self, goal: Goal, rot: np.ndarray | None, grasped: tuple = ()) -> np.ndarray | None:
         """World rotation vectors (H, 3) [rad] from the seen orientations to the goal's, ``log(R_goal R_seen^T)``;
-        ``None`` when the goal has no rotations."""
+        ``None`` when the goal has no rotations, or when it asks the hands to hold and they are seen
+        holding (``grasped``): the hand's orientation is then the held object's (module docstring, "Holding")."""
         if goal.rotations is None or rot is None:
+            return None
+        if goal.grasp and grasped and all(bool(s) for s in grasped):
             return None
         return np.stack([_log3(goal.rotations[h] @ R.T) for h, R in zip(self.hands, rot)])
 
@@ -446,7 +461,7 @@ class ReactingOperator(Operator, _Device):
         g = self.intent[k]
         if g.grasp is not None and any(bool(s) != bool(g.grasp) for s in grasped):
             return False
-        e = self._rotation_errors(g, rot)
+        e = self._rotation_errors(g, rot, grasped)
         if e is not None and np.linalg.norm(e, axis=1).max() > g.angle_tolerance:
             return False
         return bool(np.linalg.norm(self._positions(g) - pos, axis=1).max() <= g.tolerance)
@@ -503,7 +518,7 @@ class ReactingOperator(Operator, _Device):
         dist = np.linalg.norm(err, axis=1)
         threshold = goal.tolerance if self.threshold is None else self.threshold
         far = dist > threshold
-        rot_err = self._rotation_errors(goal, rot)
+        rot_err = self._rotation_errors(goal, rot, grasped)
         turning = None
         if rot_err is not None:
             angles = np.linalg.norm(rot_err, axis=1)
