@@ -162,6 +162,38 @@ def test_grasp_orientation_error_on_a_constructed_log(pose_task, talos):
     assert math.isnan(orientation_metrics(pose_task, _Log(arrays, header), scene)["grasp_orientation_error"])
 
 
+def test_grasp_swing_error_leaves_out_the_roll_about_the_valve_axis(pose_task, talos):
+    """First close: the hand rolled 30 deg about the valve's axis from the scene's grip (a handle
+    grasped with another roll): orientation error 30 deg, swing error 0. Second close (valve at 40 deg):
+    rolled 30 deg and tilted 4 deg about an axis across the valve's: swing 4 deg, the full error more."""
+    from teleassist.scenarios.valve import orientation_metrics
+
+    scene = pose_task.sample_scene(np.random.default_rng(3))
+    z = scene.pose("valve").rotation[:, 2]
+    across = np.cross(z, [1.0, 0.0, 0.0])
+    across /= np.linalg.norm(across)
+    N = 30
+    angle = np.zeros(N)
+    angle[12:] = math.radians(40.0)
+    grasped = np.zeros((N, 1), bool)
+    grasped[5:10] = True
+    grasped[15:20] = True
+    R = np.empty((N, 1, 3, 3))
+    for k in range(N):
+        roll = pin.exp3(math.radians(30.0) * z)
+        tilt = pin.exp3(math.radians(4.0) * across) if k >= 12 else np.eye(3)
+        R[k, 0] = tilt @ roll @ grip_rotation(pose_task, scene, angle[k])
+    arrays = {"t": np.arange(N) * 1e-3, "grasped": grasped, "hand_rot": R, "valve_angle": angle,
+              "q": np.tile(talos.q_default, (N, 1)), "constraint_torque": np.zeros((N, 1, 3))}
+    header = {"scene": scene.to_dict(), "robot": {"name": "talos_upper"}, "hands": ["right"]}
+    m = orientation_metrics(pose_task, _Log(arrays, header), None)
+    assert m["grasp_orientation_error_first"] == pytest.approx(30.0, abs=1e-9)
+    assert m["grasp_swing_error"] == pytest.approx(4.0, abs=1e-9)
+    assert m["grasp_orientation_error"] > 30.0
+    arrays["grasped"] = np.zeros((N, 1), bool)
+    assert math.isnan(orientation_metrics(pose_task, _Log(arrays, header), scene)["grasp_swing_error"])
+
+
 @pytest.mark.parametrize(
     "old, new, field",
     [
@@ -201,6 +233,7 @@ def test_orientation_table_of_an_oriented_cell():
     assert row["wrist_margin"] == 0.0 and row["wrist_margin_median"] == 0.1 and row["wrist_stop_trials"] == 1
     table = format_orientation_table([row])
     assert "| valve_turn_pose | scripted_nominal | teleop | 3 | 67 % | 4.5 / 7.0 | 1 of 2 | 0.000 / 0.100 | 1 of 3 |" in table
+    assert table.splitlines()[2].endswith("| – / –, 0 |")  # no swing errors in these trials: the column says so
     plain = _aggregate("valve_turn", "teleop", "scripted_nominal", [base])
     assert "grasp_orientation_error" not in plain and format_orientation_table([plain]) == ""
     assert format_table([plain]).count("\n") == 2  # the README's table itself is unchanged

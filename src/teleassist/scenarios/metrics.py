@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["closes", "common_metrics", "grasp_orientation_errors", "joint_limit_margins", "wrist_joints", "workload_metrics",
+__all__ = ["closes", "common_metrics", "grasp_orientation_errors", "grasp_swing_errors", "joint_limit_margins", "wrist_joints", "workload_metrics",
            "wilson_interval"]
 
 _SMOOTH = 0.1  # [s] moving average of the device signal
@@ -155,6 +155,26 @@ def grasp_orientation_errors(log: Any, nominal, hand: int = 0) -> np.ndarray:
     R = np.asarray(log["hand_rot"], dtype=float)
     R = R.reshape(R.shape[0], -1, 3, 3)[:, hand]
     return np.array([np.degrees(rotation_angle(R[k], nominal(int(k)))) for k in closes(log, hand)])
+
+
+def swing_angle(R_a: np.ndarray, R_b: np.ndarray, axis: np.ndarray) -> float:
+    """The angle [rad] of the rotation between ``R_a`` and ``R_b`` (3, 3) with its twist about the
+    world ``axis`` (3,) taken out: ``min_φ ∠(R_a, Rot(axis, φ) R_b)``, which is the angle between
+    ``axis`` and ``E axis`` for ``E = R_a R_bᵀ`` (the swing of the swing-twist decomposition of ``E``
+    about ``axis``). Zero when the two differ by a rotation about ``axis`` alone."""
+    a = np.asarray(axis, dtype=float)
+    a = a / np.linalg.norm(a)
+    c = float(a @ (np.asarray(R_a) @ (np.asarray(R_b).T @ a)))
+    return float(np.arccos(min(1.0, max(-1.0, c))))
+
+
+def grasp_swing_errors(log: Any, nominal, axis, hand: int = 0) -> np.ndarray:
+    """Like :func:`grasp_orientation_errors` [deg], with the error's twist about ``axis(k)`` (3,) (a
+    valve: its axis, the handle's axis of symmetry) left out (:func:`swing_angle`): a handle grasped
+    with another roll about its own axis is grasped as well. (n_closes,)."""
+    R = np.asarray(log["hand_rot"], dtype=float)
+    R = R.reshape(R.shape[0], -1, 3, 3)[:, hand]
+    return np.array([np.degrees(swing_angle(R[k], nominal(int(k)), axis(int(k)))) for k in closes(log, hand)])
 
 
 def wrist_joints(model, frame_id: int, n: int = 3) -> list[int]:

@@ -422,7 +422,12 @@ def _aggregate(task: str, mode: str, cond: str, trials: list[dict]) -> dict:
         goe = np.array([t.get("grasp_orientation_error", math.nan) for t in trials], dtype=float)
         wm = np.array([t.get("wrist_margin", math.nan) for t in trials], dtype=float)
         closed = goe[np.isfinite(goe)]
+        sw = np.array([t.get("grasp_swing_error", math.nan) for t in trials], dtype=float)
+        sw = sw[np.isfinite(sw)]
         extra.update(
+            grasp_swing_error=float(np.median(sw)) if sw.size else math.nan,
+            grasp_swing_error_max=float(sw.max()) if sw.size else math.nan,
+            grasp_swing_within_5=int(np.sum(sw <= 5.0)),
             grasp_orientation_error=med("grasp_orientation_error"),
             grasp_orientation_error_max=float(closed.max()) if closed.size else math.nan,
             grasp_orientation_within_5=int(np.sum(closed <= 5.0)), grasp_closes=int(closed.size),
@@ -495,15 +500,16 @@ def format_orientation_table(rows: list[dict]) -> str:
     """The rows of tasks with the hands as poses (those with ``grasp_orientation_error``): the grasp's
     orientation error (median and largest over the trials that closed on the handle, how many within
     5°), the wrist's closest approach to its joint limits (smallest over the cell's trials and median),
-    the trials in which a wrist end stop acted, the median peak wrist torque and grasp force. "" when
-    no row has them."""
+    the trials in which a wrist end stop acted, the median peak wrist torque and grasp force, and the
+    grasp's swing error (the orientation error with its roll about the valve's axis left out: median,
+    largest, how many closes within 5°). "" when no row has them."""
     rows = [r for r in rows if "grasp_orientation_error" in r]
     if not rows:
         return ""
     lines = [
         "| task | condition | mode | n | success | grasp orient. error median / max [°] | ≤ 5° | wrist margin min / median [rad] | "
-        "wrist at a stop | peak torque [N·m] | grasp force [N] |",
-        "|" + "---|" * 11,
+        "wrist at a stop | peak torque [N·m] | grasp force [N] | swing error (roll about the axis left out) median / max [°], ≤ 5° |",
+        "|" + "---|" * 12,
     ]
     for r in rows:
         lines.append(
@@ -511,7 +517,9 @@ def format_orientation_table(rows: list[dict]) -> str:
             f"{_cell(r['grasp_orientation_error'], '.1f')} / {_cell(r['grasp_orientation_error_max'], '.1f')} | "
             f"{r['grasp_orientation_within_5']} of {r['grasp_closes']} | "
             f"{_cell(r['wrist_margin'], '.3f')} / {_cell(r['wrist_margin_median'], '.3f')} | {r['wrist_stop_trials']} of {r['n']} | "
-            f"{_cell(r['peak_torque'], '.1f')} | {_cell(r['grasp_force'], '.1f')} |"
+            f"{_cell(r['peak_torque'], '.1f')} | {_cell(r['grasp_force'], '.1f')} | "
+            f"{_cell(r.get('grasp_swing_error', math.nan), '.1f')} / {_cell(r.get('grasp_swing_error_max', math.nan), '.1f')}, "
+            f"{r.get('grasp_swing_within_5', 0)} |"
         )
     return "\n".join(lines)
 

@@ -243,6 +243,10 @@ def orientation_metrics(task: "Task", log: Any, scene: "Scene | None") -> dict:
       axis by as little as keeps the wrist off its stops over the turn in this scene -- the grip the
       demonstrations hold and the operators aim at); NaN when the hand never closed.
       ``grasp_orientation_error_first``: at the first close;
+    * ``grasp_swing_error`` [deg]: the same largest error with its twist about the valve's axis left
+      out (:func:`teleassist.scenarios.metrics.swing_angle`): the handle is symmetric about that axis,
+      so this part does not depend on which roll the grip has (the scene's, the habitual one's or
+      any other); what the roll adds is in ``grasp_orientation_error``;
     * ``wrist_margin`` [rad]: the wrist joints' (the three nearest the hand,
       :func:`teleassist.scenarios.metrics.wrist_joints`) closest approach to their position limits over
       the trial, ``wrist_margin_<joint>`` per joint; ``wrist_stop_ticks``: steps at which a wrist
@@ -251,7 +255,7 @@ def orientation_metrics(task: "Task", log: Any, scene: "Scene | None") -> dict:
       a point grasp none).
     """
     from ..robot import load_robot
-    from .metrics import grasp_orientation_errors, joint_limit_margins, wrist_joints
+    from .metrics import grasp_orientation_errors, grasp_swing_errors, joint_limit_margins, wrist_joints
     from .oriented import grip_rotation
     from .task import Scene
 
@@ -271,6 +275,9 @@ def orientation_metrics(task: "Task", log: Any, scene: "Scene | None") -> dict:
         "grasp_orientation_error": float(errors.max()) if errors.size else math.nan,
         "grasp_orientation_error_first": float(errors[0]) if errors.size else math.nan,
     }
+    axis = scene.pose(FRAME).rotation[:, 2].copy()
+    swing = grasp_swing_errors(log, lambda k: grip_rotation(task, scene, float(angle[k])), lambda k: axis, i)
+    out["grasp_swing_error"] = float(swing.max()) if swing.size else math.nan
     joints = wrist_joints(robot.model, robot.hand(h).frame_id)
     margins = joint_limit_margins(np.asarray(log["q"]), robot.model, joints, robot.q_min, robot.q_max)
     out["wrist_margin"] = min(margins.values()) if margins else math.nan
