@@ -287,6 +287,13 @@ def test_a_person_who_sees_the_hand_holding_does_not_insist_on_the_grasp_goals_o
         op.command(t, _Obs6(t, handle[None].copy(), np.zeros((1, 3)), grasped={"right": "handle"}, hand_rot=R[None].copy()))
     assert op.goal_index == 1, op.events  # (old code: 0)
     assert not any(e[1] == "take over" and e[2] == 0 for e in op.events), op.events
+    # without assistance (teleoperation) nobody else turns the wrist: the person keeps judging the orientation
+    alone = ReactingOperator(intent, rng=np.random.default_rng(1), delay=0.2, engagement="clutch")
+    alone.expect_assistance(False)
+    for k in range(int(2.0 / DT)):
+        t = k * DT
+        alone.command(t, _Obs6(t, handle[None].copy(), np.zeros((1, 3)), grasped={"right": "handle"}, hand_rot=R[None].copy()))
+    assert alone.goal_index == 0 and alone.submovements >= 1, alone.events
     release = ReactingOperator([Goal({"right": handle}, False, 0.05, rotations={"right": R0})], rng=np.random.default_rng(1), delay=0.2)
     release.expect_assistance(False)
     for k in range(int(0.5 / DT)):

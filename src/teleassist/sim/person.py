@@ -95,7 +95,12 @@ Where each number comes from (defaults; the task file may override them per cond
   on positions alone, the person who wanted 120 deg let go at 104, other_intent seed 3, session 16). Without it, a grasp made by the assisting robot up
   to 4.8 deg off the demonstrated grip, seen with 2 deg of noise per axis, was never "reached"
   (tolerance 0.1 rad): the person took over and dragged the welded hand, and the valve, back
-  towards the pre-grasp (valve_turn_pose shared noisy_delayed seeds 2 and 5, session 16).
+  towards the pre-grasp (valve_turn_pose shared noisy_delayed seeds 2 and 5, session 16). Only with
+  assistance (``expect_assistance(True)``): in teleoperation nobody but the person turns the wrist, the
+  device's rotation is what the hand is asked to do, so the person keeps judging it along the rim (applied
+  to teleoperation as well, the rule stopped the person's corrections of the wrist and the welded wheel
+  under-turned: valve_turn_pose teleop nominal and noisy_delayed, session 16's evaluation scenes, 2 of 15
+  against 12 of 15 without it, the same 15 scenes).
 """
 
 from __future__ import annotations
@@ -449,11 +454,12 @@ class ReactingOperator(Operator, _Device):
 
     def _rotation_errors(self, goal: Goal, rot: np.ndarray | None, grasped: tuple = ()) -> np.ndarray | None:
         """World rotation vectors (H, 3) [rad] from the seen orientations to the goal's, ``log(R_goal R_seen^T)``;
-        ``None`` when the goal has no rotations, or when it asks the hands to hold and they are seen
-        holding (``grasped``): the hand's orientation is then the held object's (module docstring, "Holding")."""
+        ``None`` when the goal has no rotations, or when the robot assists and the goal asks the hands to
+        hold and they are seen holding (``grasped``): the hand's orientation is then the held object's
+        (module docstring, "Holding")."""
         if goal.rotations is None or rot is None:
             return None
-        if goal.grasp and grasped and all(bool(s) for s in grasped):
+        if self._assisted and goal.grasp and grasped and all(bool(s) for s in grasped):
             return None
         return np.stack([_log3(goal.rotations[h] @ R.T) for h, R in zip(self.hands, rot)])
 
