@@ -126,16 +126,23 @@ class _Log:
         return k in self.arrays
 
 
-def test_grasp_orientation_error_on_a_constructed_log(pose_task, talos):
-    """Two closes: at valve angle 0 the hand 3 deg off the nominal grip (about the valve's x), at 40
-    deg 7 deg off (about an oblique axis); the wrist joint arm_right_7 at 0.6 rad (limit 0.698)."""
-    scene = pose_task.sample_scene(np.random.default_rng(0))
-    N = 30
+def _two_closes(N):
+    """A constructed log's valve angle (N,) [rad] (0, then 40 deg from tick 12) and gripper (N, 1): closed on
+    the handle over ticks 5-9 and 15-19."""
     angle = np.zeros(N)
     angle[12:] = math.radians(40.0)
     grasped = np.zeros((N, 1), bool)
     grasped[5:10] = True
     grasped[15:20] = True
+    return angle, grasped
+
+
+def test_grasp_orientation_error_on_a_constructed_log(pose_task, talos):
+    """Two closes: at valve angle 0 the hand 3 deg off the nominal grip (about the valve's x), at 40
+    deg 7 deg off (about an oblique axis); the wrist joint arm_right_7 at 0.6 rad (limit 0.698)."""
+    scene = pose_task.sample_scene(np.random.default_rng(0))
+    N = 30
+    angle, grasped = _two_closes(N)
     R = np.empty((N, 1, 3, 3))
     axis = np.array([1.0, 2.0, -1.0]) / math.sqrt(6.0)
     for k in range(N):
@@ -173,11 +180,7 @@ def test_grasp_swing_error_leaves_out_the_roll_about_the_valve_axis(pose_task, t
     across = np.cross(z, [1.0, 0.0, 0.0])
     across /= np.linalg.norm(across)
     N = 30
-    angle = np.zeros(N)
-    angle[12:] = math.radians(40.0)
-    grasped = np.zeros((N, 1), bool)
-    grasped[5:10] = True
-    grasped[15:20] = True
+    angle, grasped = _two_closes(N)
     R = np.empty((N, 1, 3, 3))
     for k in range(N):
         roll = pin.exp3(math.radians(30.0) * z)

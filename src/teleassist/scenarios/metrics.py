@@ -152,9 +152,14 @@ def grasp_orientation_errors(log: Any, nominal, hand: int = 0) -> np.ndarray:
     the gripper's orientation then (``hand_rot``) and ``nominal(k)`` (3, 3), the orientation it should
     have at tick ``k`` (a valve: the demonstrated grip in the valve frame at the valve's angle then).
     (n_closes,); empty when the hand never closed."""
+    return np.array([np.degrees(rotation_angle(R, nominal(k))) for k, R in _close_rotations(log, hand)])
+
+
+def _close_rotations(log: Any, hand: int):
+    """(tick, the hand's orientation (3, 3) then) at each close of hand ``hand`` (:func:`closes`)."""
     R = np.asarray(log["hand_rot"], dtype=float)
     R = R.reshape(R.shape[0], -1, 3, 3)[:, hand]
-    return np.array([np.degrees(rotation_angle(R[k], nominal(int(k)))) for k in closes(log, hand)])
+    return [(int(k), R[k]) for k in closes(log, hand)]
 
 
 def swing_angle(R_a: np.ndarray, R_b: np.ndarray, axis: np.ndarray) -> float:
@@ -172,9 +177,7 @@ def grasp_swing_errors(log: Any, nominal, axis, hand: int = 0) -> np.ndarray:
     """Like :func:`grasp_orientation_errors` [deg], with the error's twist about ``axis(k)`` (3,) (a
     valve: its axis, the handle's axis of symmetry) left out (:func:`swing_angle`): a handle grasped
     with another roll about its own axis is grasped as well. (n_closes,)."""
-    R = np.asarray(log["hand_rot"], dtype=float)
-    R = R.reshape(R.shape[0], -1, 3, 3)[:, hand]
-    return np.array([np.degrees(swing_angle(R[k], nominal(int(k)), axis(int(k)))) for k in closes(log, hand)])
+    return np.array([np.degrees(swing_angle(R, nominal(k), axis(k))) for k, R in _close_rotations(log, hand)])
 
 
 def wrist_joints(model, frame_id: int, n: int = 3) -> list[int]:
