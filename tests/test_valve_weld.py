@@ -193,6 +193,10 @@ def test_grasp_swing_error_leaves_out_the_roll_about_the_valve_axis(pose_task, t
     assert m["grasp_orientation_error_first"] == pytest.approx(30.0, abs=1e-9)
     assert m["grasp_swing_error"] == pytest.approx(4.0, abs=1e-9)
     assert m["grasp_orientation_error"] > 30.0
+    from teleassist.scenarios.metrics import rotation_angle, swing_angle
+
+    bad = np.full((3, 3), np.nan)  # a non-finite orientation is no angle, not 180 deg (old code: pi for both)
+    assert math.isnan(swing_angle(bad, np.eye(3), z)) and math.isnan(rotation_angle(bad, np.eye(3)))
     arrays["grasped"] = np.zeros((N, 1), bool)
     assert math.isnan(orientation_metrics(pose_task, _Log(arrays, header), scene)["grasp_swing_error"])
 

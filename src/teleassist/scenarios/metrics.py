@@ -142,9 +142,9 @@ def closes(log: Any, hand: int = 0) -> np.ndarray:
 
 def rotation_angle(R_a: np.ndarray, R_b: np.ndarray) -> float:
     """The angle [rad] of the rotation between two rotation matrices (3, 3), ``‖log(R_aᵀ R_b)‖``, in
-    [0, π] (from the trace, clipped against round-off)."""
+    [0, π] (from the trace, clipped against round-off); NaN when either holds a NaN."""
     c = 0.5 * (float(np.trace(np.asarray(R_a).T @ np.asarray(R_b))) - 1.0)
-    return float(np.arccos(min(1.0, max(-1.0, c))))
+    return float(np.arccos(np.clip(c, -1.0, 1.0)))  # NaN stays NaN (a non-finite rotation is not 180 deg off)
 
 
 def grasp_orientation_errors(log: Any, nominal, hand: int = 0) -> np.ndarray:
@@ -170,7 +170,7 @@ def swing_angle(R_a: np.ndarray, R_b: np.ndarray, axis: np.ndarray) -> float:
     a = np.asarray(axis, dtype=float)
     a = a / np.linalg.norm(a)
     c = float(a @ (np.asarray(R_a) @ (np.asarray(R_b).T @ a)))
-    return float(np.arccos(min(1.0, max(-1.0, c))))
+    return float(np.arccos(np.clip(c, -1.0, 1.0)))  # NaN stays NaN
 
 
 def grasp_swing_errors(log: Any, nominal, axis, hand: int = 0) -> np.ndarray:
