@@ -123,13 +123,14 @@ class TaskModel:
         pose_tpgmm = None
         if oriented:
             from ..manifold import ManifoldTPGMM, pose_manifold
-            from .pose import POSE_FIT_STEP, position_marginal
+            from .pose import POSE_FIT_STEP, pose_reg, position_marginal
 
             H = len(task.hands)
-            if H != 1:
-                raise InputError(f"demos: oriented demonstrations are of one hand; the task has {H} hands {list(task.hands)}")
+            wrong = [d.n_hands for d in demos if getattr(d, "n_hands", 1) != H]
+            if wrong:
+                raise InputError(f"demos: oriented demonstrations of {wrong[0]} hand(s); the task has {H} hands {list(task.hands)}")
             fit_demos = [d.subsampled(POSE_FIT_STEP) for d in demos]
-            pose_tpgmm = ManifoldTPGMM(pose_manifold(H, velocities=True), ms.n_components, reg=float(np.max(ms.reg))).fit(
+            pose_tpgmm = ManifoldTPGMM(pose_manifold(H, velocities=True), ms.n_components, reg=pose_reg(ms.reg, H)).fit(
                 [d.manifold_demonstration(f"demo {i}") for i, d in enumerate(fit_demos)]
             )
             tpgmm = position_marginal(pose_tpgmm, H, ms.reg_vector(3 * H), ms.init)

@@ -27,6 +27,7 @@ __all__ = [
     "POSE_FIT_STEP",
     "marginal_indices",
     "pose_frames",
+    "pose_reg",
     "pose_targets_weighted",
     "pose_tpgmm_from_parameters",
     "position_marginal",
@@ -36,6 +37,20 @@ __all__ = [
 #: task's 0.01 s): the Riemannian EM costs ~20-35 s on the 8 full-rate valve demonstrations, ~6 s so;
 #: the angular velocities are recomputed on that grid (:meth:`OrientedDemonstration.subsampled`).
 POSE_FIT_STEP = 4
+
+
+def pose_reg(reg, n_hands: int) -> float | np.ndarray:
+    """The pose model's covariance floor from the task's ``[model] reg``: a number as it is (every
+    tangent coordinate: m², rad², (m/s)², (rad/s)²), or ``[pose, velocity]`` as the tangent vector
+    ``[pose] * 6 per hand + [velocity] * 6 per hand`` (positions and rotation coordinates, then linear
+    and angular velocities; a bimanual task's 1 mm floor on the grasp poses, 1 cm/s on the rates)."""
+    r = np.asarray(reg, float)
+    if r.ndim == 0:
+        return float(r)
+    if r.shape != (2,):
+        raise InputError(f"reg: expected a number or [pose, velocity], got {np.asarray(reg).tolist()!r}")
+    H = int(n_hands)
+    return np.concatenate([np.full(6 * H, r[0]), np.full(6 * H, r[1])])
 
 
 def marginal_indices(n_hands: int) -> tuple[np.ndarray, np.ndarray]:

@@ -11,6 +11,7 @@ import math
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import pinocchio as pin
 
 from ..errors import ConfigError
 
@@ -18,6 +19,10 @@ if TYPE_CHECKING:  # pragma: no cover
     from .task import Keyframes, Scene, Task
 
 FRAME = "box"
+#: both hands' orientations along the keyframe segments of a task with orientation (the oriented
+#: demonstrator, :func:`teleassist.scenarios.oriented.oriented_box_demonstrations`): approach and reach the
+#: handles turning to the grips, hold, lift and hold with the grips kept relative to the box
+ORIENTATION_SEGMENTS = ("approach", "approach", "grasp", "held", "held")
 
 
 def base_rotation() -> np.ndarray:
@@ -127,6 +132,82 @@ def keyframes(task: "Task", scene: "Scene", rest: np.ndarray, rng: np.random.Gen
     return Keyframes(pts, seg, grip)
 
 
+def keyframe_rotations(task: "Task", scene: "Scene") -> tuple[np.ndarray, dict]:
+    """Both hands' orientations along :func:`keyframes` for a task with orientation: (rotations
+    (6, 2, 3, 3) at the key points, {} (no arcs)). Each hand's rest orientation (the robot's default
+    posture) at the start, its grip on its handle (:func:`teleassist.scenarios.oriented.box_grip_rotations`
+    of the scene's box) from the pre-grasp point on (the gripper oriented before its last approach),
+    kept through the lift (the box translates: the grip turns with the box, which does not turn)."""
+    from .oriented import _hand_rest_rotation, box_grip_rotations
+
+    rest = np.stack([_hand_rest_rotation(task, h) for h in task.hands])
+    g = box_grip_rotations(task, scene.pose(FRAME).rotation)
+    return np.stack([rest, g, g, g, g, g]), {}
+
+
+def orientation_metrics(task: "Task", log: Any, scene: "Scene | None") -> dict:
+    """A box task with orientation (``[model] orientation = true``): how the hands were turned, per hand
+    and the worst over the hands.
+
+    * ``grasp_orientation_error_<hand>`` [deg]: the largest, over the closes of the hand's gripper, of
+      the angle between the hand's orientation at the close and its grip on its handle at the box's
+      orientation then (:func:`teleassist.scenarios.oriented.box_grip_rotations` of the logged box
+      quaternion); ``grasp_orientation_error``: the largest over the hands (NaN when no hand closed);
+      ``grasp_orientation_error_first``: the worst hand's at its first close;
+    * ``grasp_swing_error`` (``_<hand>``) [deg]: the same with its twist about the handle's bar (the
+      box's x axis, the bar's axis of symmetry) left out (:func:`teleassist.scenarios.metrics.swing_angle`);
+    * ``wrist_margin`` [rad]: both wrists' (the three joints nearest each hand,
+      :func:`teleassist.scenarios.metrics.wrist_joints`) closest approach to their position limits,
+      ``wrist_margin_<joint>`` per joint; ``wrist_stop_ticks``: steps at which a wrist end stop acted;
+    * ``peak_torque`` [N·m]: the largest interaction torque at a wrist (the weld passes the box's moment).
+    """
+    from ..robot import load_robot
+    from .metrics import grasp_orientation_errors, grasp_swing_errors, joint_limit_margins, wrist_joints
+    from .oriented import box_grip_rotations
+
+    header = log.header
+    name = (header.get("robot") or {}).get("name") or task.robot
+    robot = _ROBOTS.get(name)
+    if robot is None:
+        robot = _ROBOTS[name] = load_robot(name)
+    hands = list(header.get("hands", task.hands))
+    quat = np.asarray(log["box_quaternion"], dtype=float)  # (N, 4) x, y, z, w
+
+    def box_rotation(k: int) -> np.ndarray:
+        x, y, z, w = quat[k]
+        return np.array(pin.Quaternion(w, x, y, z).normalized().toRotationMatrix())
+
+    out: dict = {}
+    worst, worst_first, worst_swing = math.nan, math.nan, math.nan
+    joints: list[int] = []
+    for hi, h in enumerate(task.hands):
+        i = hands.index(h) if h in hands else hi
+        errors = grasp_orientation_errors(log, lambda k: box_grip_rotations(task, box_rotation(k))[hi], i)
+        swing = grasp_swing_errors(log, lambda k: box_grip_rotations(task, box_rotation(k))[hi], lambda k: box_rotation(k)[:, 0], i)
+        e = float(errors.max()) if errors.size else math.nan
+        s = float(swing.max()) if swing.size else math.nan
+        out[f"grasp_orientation_error_{h}"] = e
+        out[f"grasp_swing_error_{h}"] = s
+        if errors.size and not (e <= worst):
+            worst, worst_first = e, float(errors[0])
+        if swing.size and not (s <= worst_swing):
+            worst_swing = s
+        joints += wrist_joints(robot.model, robot.hand(h).frame_id)
+    out.update(grasp_orientation_error=worst, grasp_orientation_error_first=worst_first, grasp_swing_error=worst_swing)
+    margins = joint_limit_margins(np.asarray(log["q"]), robot.model, joints, robot.q_min, robot.q_max)
+    out["wrist_margin"] = min(margins.values()) if margins else math.nan
+    for jn, v in margins.items():
+        out[f"wrist_margin_{jn}"] = v
+    stops = header.get("joint_stop_ticks") or {}
+    out["wrist_stop_ticks"] = int(sum(int(stops.get(robot.model.names[j], 0)) for j in joints))
+    tq = np.asarray(log["constraint_torque"], dtype=float) if "constraint_torque" in log else np.zeros((1, 1, 3))
+    out["peak_torque"] = float(np.nanmax(np.linalg.norm(tq, axis=-1))) if tq.size else 0.0
+    return out
+
+
+_ROBOTS: dict = {}
+
+
 def operator(task: "Task", scene: "Scene", rng: np.random.Generator, condition: dict, rest: Any):
     from .operator_factory import make_operator
 
@@ -161,4 +242,6 @@ def success(task: "Task", log: Any, scene: "Scene | None") -> dict:
         place_error=place_error,
         completion_time=float(t[done[0]]) if done.size and ok_lift else math.nan,
     )
+    if getattr(task, "orientation", False):
+        m.update(orientation_metrics(task, log, scene))
     return m

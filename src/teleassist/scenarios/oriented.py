@@ -1,4 +1,11 @@
-"""Scripted demonstrations that carry the hand's orientation (issue 14), for learning on R^3 x S^3.
+"""Scripted demonstrations that carry the hands' orientations (issue 14), for learning on (R^3 x S^3)^H.
+
+One demonstrator for the kinds (``_oriented_demonstrations``): the kind's scripted keyframes (positions
+as :meth:`~teleassist.scenarios.task.Task.demonstrations`) and, per hand, an orientation along the
+keyframe segments as the kind's ``ORIENTATION_SEGMENTS`` says (approach to the grip, hold it, turn with
+the object, hold the turned grip, go home). The valve's (one hand) is below; the box's
+(:func:`oriented_box_demonstrations`, two hands) holds each hand's grip on its handle in the box frame
+(:func:`box_grip`) from the close through the lift. :func:`oriented_demonstrations` picks by kind.
 
 :func:`oriented_valve_demonstrations` runs the valve task's scripted demonstrator
 (:meth:`~teleassist.scenarios.task.Task.keyframes`, the same scenes, segments and positions as
@@ -31,8 +38,9 @@ from ..errors import InputError
 from ..manifold import ManifoldDemonstration, ManifoldFrame, pose_manifold, quat_conjugate, quat_exp, quat_from_matrix
 from ..manifold.geometry import S3, quat_multiply
 
-__all__ = ["OrientedDemonstration", "angular_velocities", "grip_roll", "grip_rotation", "oriented_valve_demonstrations",
-           "rest_rotation", "scene_grip", "turn_joint_margins", "valve_grip"]
+__all__ = ["OrientedDemonstration", "angular_velocities", "box_grip", "box_grip_rotations", "grip_roll", "grip_rotation",
+           "oriented_box_demonstrations", "oriented_demonstrations", "oriented_valve_demonstrations", "rest_rotation",
+           "scene_grip", "turn_joint_margins", "valve_grip"]
 
 GRASP_TILT_DEG = 35.0
 #: [deg] the valve tasks' nominal grip (:func:`valve_grip`): the hand's rest orientation turned by this
@@ -78,10 +86,11 @@ def angular_velocities(q: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class OrientedDemonstration:
-    """One valve demonstration with orientation: times ``t`` (T,) [s], ``positions`` (T, 3) [m],
-    ``velocities`` (T, 3) [m/s], ``quaternions`` (T, 4) (x, y, z, w; sign continuous along time, w >= 0
-    at the start), ``angular_velocities`` (T, 3) [rad/s] (world), ``grip`` (T,), the frame poses
-    ``poses`` (robot, valve) as :class:`pinocchio.SE3` and the ``turn`` [rad] demonstrated."""
+    """One demonstration with the hands' orientations, H hands (a valve's one, a box's two): times ``t``
+    (T,) [s], ``positions`` (T, 3H) [m], ``velocities`` (T, 3H) [m/s], ``quaternions`` (T, 4H) (x, y, z, w
+    per hand; sign continuous along time, w >= 0 at the start), ``angular_velocities`` (T, 3H) [rad/s]
+    (world), ``grip`` (T,), the frame poses ``poses`` as :class:`pinocchio.SE3` (of ``frame_names``: the
+    robot and the object) and the ``turn`` [rad] demonstrated (0 for a box)."""
 
     t: np.ndarray
     positions: np.ndarray
@@ -91,12 +100,24 @@ class OrientedDemonstration:
     grip: np.ndarray
     poses: tuple
     turn: float
+    frame_names: tuple = ("robot", "valve")
+
+    @property
+    def n_hands(self) -> int:
+        return int(self.positions.shape[1]) // 3
 
     def manifold_demonstration(self, name: str = "demo") -> ManifoldDemonstration:
-        """As points ``[p, q, v, omega]`` on ``R^3 x S^3 x R^6`` with the robot and valve frames."""
-        M = pose_manifold(1, velocities=True)
-        pts = np.hstack([self.positions, self.quaternions, self.velocities, self.angular_velocities])
-        frames = tuple(ManifoldFrame.from_pose(M, pose, name=n) for n, pose in zip(("robot", "valve"), self.poses))
+        """As points ``[p_1, q_1, ..., p_H, q_H, v_1, omega_1, ..., v_H, omega_H]`` on
+        ``(R^3 x S^3)^H x R^{6H}`` with the task's frames (:func:`teleassist.manifold.pose_manifold`)."""
+        H = self.n_hands
+        M = pose_manifold(H, velocities=True)
+        cols = []
+        for h in range(H):
+            cols += [self.positions[:, 3 * h : 3 * h + 3], self.quaternions[:, 4 * h : 4 * h + 4]]
+        for h in range(H):
+            cols += [self.velocities[:, 3 * h : 3 * h + 3], self.angular_velocities[:, 3 * h : 3 * h + 3]]
+        pts = np.hstack(cols)
+        frames = tuple(ManifoldFrame.from_pose(M, pose, name=n) for n, pose in zip(self.frame_names, self.poses))
         return ManifoldDemonstration(self.t, pts, frames, name=name)
 
     def subsampled(self, step: int) -> OrientedDemonstration:
@@ -110,8 +131,9 @@ class OrientedDemonstration:
             raise InputError(f"step: expected a positive integer, got {step!r}")
         k = int(step)
         t, q = self.t[::k], self.quaternions[::k]
-        return OrientedDemonstration(t, self.positions[::k], self.velocities[::k], q, angular_velocities(q, t),
-                                     self.grip[::k], self.poses, self.turn)
+        w = np.hstack([angular_velocities(q[:, 4 * h : 4 * h + 4], t) for h in range(self.n_hands)])
+        return OrientedDemonstration(t, self.positions[::k], self.velocities[::k], q, w,
+                                     self.grip[::k], self.poses, self.turn, self.frame_names)
 
 
 def _minjerk(s: np.ndarray) -> np.ndarray:
@@ -154,19 +176,7 @@ def valve_grip(task, robot=None) -> np.ndarray:
 
 def rest_rotation(task, robot=None) -> np.ndarray:
     """World orientation (3, 3) of the task's (first) hand at the robot's default posture."""
-    from ..robot import load_robot
-
-    key = ("rest", task.robot, task.hands[0])
-    if robot is None and key in _GRIPS:
-        return _GRIPS[key].copy()
-    cache = robot is None
-    robot = load_robot(task.robot) if robot is None else robot
-    data = robot.model.createData()
-    pin.forwardKinematics(robot.model, data, robot.q_default)
-    R = np.array(robot.hand_placement(data, task.hands[0]).rotation)
-    if cache:
-        _GRIPS[key] = R.copy()
-    return R
+    return _hand_rest_rotation(task, task.hands[0], robot)
 
 
 def _scene_key(task, scene) -> tuple:
@@ -298,87 +308,208 @@ def oriented_valve_demonstrations(task, n: int, rng: np.random.Generator, robot=
         if rng_ is not None and (len(rng_) != 2 or not np.all(np.isfinite(rng_)) or rng_[0] > rng_[1]):
             raise InputError(f"{name}: expected (low, high) [deg] with low <= high, got {rng_!r}")
     if task.kind != "valve":
-        raise InputError(f"task: oriented demonstrations exist for the valve task, got kind {task.kind!r}")
+        raise InputError(f"task: oriented valve demonstrations need a valve task, got kind {task.kind!r}")
     from ..robot import load_robot
     from . import valve as valve_kind
 
     robot = load_robot(task.robot) if robot is None else robot
-    data = robot.model.createData()
-    pin.forwardKinematics(robot.model, data, robot.q_default)
-    rest_pose = robot.hand_placement(data, task.hands[0])
-    rest = np.array([rest_pose.translation])
-    q_rest = quat_from_matrix(rest_pose.rotation)
-    # the gripper on the handle: the rest orientation expressed in the unrotated valve frame, tilted
-    def checked(R) -> np.ndarray:
-        R = np.asarray(R, dtype=float)
-        if R.shape != (3, 3) or not np.all(np.isfinite(R)) or np.abs(R.T @ R - np.eye(3)).max() > 1e-6:
-            raise InputError("grip: expected a (3, 3) rotation matrix (the gripper in the valve frame)")
-        return R
-
-    if grip is None:
-        R_grip = valve_kind.base_rotation().T @ rest_pose.rotation @ pin.utils.rotate("x", math.radians(GRASP_TILT_DEG))
+    if grip is None:  # the rest orientation expressed in the unrotated valve frame, tilted
+        R_fixed = valve_kind.base_rotation().T @ rest_rotation(task, robot) @ pin.utils.rotate("x", math.radians(GRASP_TILT_DEG))
     elif not callable(grip):
-        R_grip = checked(grip)
-    grip_of = grip if callable(grip) else None  # (``grip`` below is each demonstration's gripper signal)
-    dt = task.model.dt
-    noise = float(task.demo.get("noise", 0.0))
-    out = []
-    for _ in range(int(n)):
-        scene = task.sample_scene(rng, "in", **valve_kind.demo_params(task, rng))
+        R_fixed = _checked_grip(grip)
+
+    def grips(scene) -> np.ndarray:
+        return (_checked_grip(grip(scene)) if callable(grip) else R_fixed)[None]
+
+    def scene_of(rng_: np.random.Generator):
+        scene = task.sample_scene(rng_, "in", **valve_kind.demo_params(task, rng_))
         if roll_deg is not None or yaw_deg is not None:
             pose = scene.pose(valve_kind.FRAME)
             R = pose.rotation
             if yaw_deg is not None:  # replace the task file's yaw (world z), keep its pitch
                 rpy = pin.rpy.matrixToRpy(R @ valve_kind.base_rotation().T)
-                R = pin.rpy.rpyToMatrix(0.0, rpy[1], math.radians(rng.uniform(*yaw_deg))) @ valve_kind.base_rotation()
+                R = pin.rpy.rpyToMatrix(0.0, rpy[1], math.radians(rng_.uniform(*yaw_deg))) @ valve_kind.base_rotation()
             if roll_deg is not None:  # the wheel turned about its own axis: the handle elsewhere on the rim
-                R = R @ pin.utils.rotate("z", math.radians(rng.uniform(*roll_deg)))
+                R = R @ pin.utils.rotate("z", math.radians(rng_.uniform(*roll_deg)))
             frames = dict(scene.frames)
             frames[valve_kind.FRAME] = pin.SE3(R, pose.translation)
             scene = type(scene)(frames, scene.params, scene.range)
+        return scene
+
+    return _oriented_demonstrations(task, n, rng, robot, scene_of, grips, valve_kind.FRAME, valve_kind.ORIENTATION_SEGMENTS,
+                                    turn=lambda scene: float(scene.params["turn"]))
+
+
+def oriented_box_demonstrations(task, n: int, rng: np.random.Generator, robot=None, grip=None) -> list[OrientedDemonstration]:
+    """``n`` bimanual box demonstrations with both hands' orientations: the scenes, segments and
+    positions of :meth:`~teleassist.scenarios.task.Task.demonstrations` for a ``bimanual`` task, each
+    hand turning from its rest orientation during the approach (minimum-jerk in rotation, over the
+    approach and the reach to the handles) to its grip on its handle, ``R_box R_grip,h`` (``grip``: a
+    callable ``grip(scene) -> (2, 3, 3)`` of the grips in the box frame, left then right; default
+    :func:`box_grip`), which it keeps relative to the box while the box is lifted (and carried: the
+    demonstrations translate the box, so the grip's world orientation stays that at the grasp).
+    Per-demonstration variation as for the valve: start orientations (``ORIENTATION_NOISE_DEG``),
+    the grip per hand (``GRIP_NOISE_DEG``), sensor noise per sample (``SAMPLE_NOISE_DEG``)."""
+    if task.kind != "bimanual":
+        raise InputError(f"task: oriented box demonstrations need a bimanual task, got kind {task.kind!r}")
+    from ..robot import load_robot
+    from . import bimanual as box_kind
+
+    robot = load_robot(task.robot) if robot is None else robot
+    if grip is not None and not callable(grip):
+        raise InputError("grip: expected a callable grip(scene) -> (2, 3, 3) (the grips in the box frame)")
+
+    def grips(scene) -> np.ndarray:
+        G = np.asarray(grip(scene) if grip is not None else box_grip(task), float)
+        if G.shape != (len(task.hands), 3, 3):
+            raise InputError(f"grip: expected ({len(task.hands)}, 3, 3) grips in the box frame, got {G.shape}")
+        return np.stack([_checked_grip(g) for g in G])
+
+    def scene_of(rng_: np.random.Generator):
+        return task.sample_scene(rng_, "in", **box_kind.demo_params(task, rng_))
+
+    return _oriented_demonstrations(task, n, rng, robot, scene_of, grips, box_kind.FRAME, box_kind.ORIENTATION_SEGMENTS,
+                                    turn=lambda scene: 0.0)
+
+
+def oriented_demonstrations(task, n: int, rng: np.random.Generator, robot=None) -> list[OrientedDemonstration]:
+    """The task's demonstrations with its hands' orientations, by kind: a valve's with each scene's
+    grip (:func:`oriented_valve_demonstrations` with :func:`scene_grip`), a box's with each hand's
+    grip (:func:`oriented_box_demonstrations` with :func:`box_grip`)."""
+    if task.kind == "valve":
+        return oriented_valve_demonstrations(task, n, rng, robot=robot, grip=lambda scene: scene_grip(task, scene))
+    if task.kind == "bimanual":
+        return oriented_box_demonstrations(task, n, rng, robot=robot)
+    raise InputError(f"{task.name}: oriented demonstrations exist for valve and bimanual tasks, not kind {task.kind!r}")
+
+
+#: [deg] the box tasks' grip per hand (:func:`box_grip`): the hand's rest orientation turned by this
+#: rotation vector in the gripper's own frame (the right hand's; the left hand's is mirrored about the
+#: box's x-z plane). 0: the hands hold the handles as they hang at the default posture, turned with the box
+BOX_GRIP_ROTVEC_DEG = (0.0, 0.0, 0.0)
+
+
+def box_grip(task, robot=None) -> np.ndarray:
+    """The box task's grips (H, 3, 3), left then right: each gripper's orientation in the box frame
+    (its handle's frame: :class:`teleassist.sim.objects.BimanualBox` gives both handles the box's
+    orientation), the hand's rest orientation at the robot's default posture (the box frame at yaw 0
+    is the world's) turned by ``BOX_GRIP_ROTVEC_DEG`` in the gripper's frame (mirrored for the left
+    hand). In the world the grip turns with the box: ``R_box R_grip,h``
+    (:func:`box_grip_rotations`)."""
+    out = []
+    for h in task.hands:
+        w = np.radians(np.asarray(BOX_GRIP_ROTVEC_DEG, float))
+        if h == "left":
+            w = w * np.array([-1.0, 1.0, -1.0])
+        out.append(_hand_rest_rotation(task, h, robot) @ pin.exp3(w))
+    return np.stack(out)
+
+
+def box_grip_rotations(task, R_box: np.ndarray) -> np.ndarray:
+    """World orientations (H, 3, 3) of the box grips (:func:`box_grip`) for a box at orientation
+    ``R_box`` (3, 3)."""
+    return np.einsum("ij,hjk->hik", np.asarray(R_box, float), box_grip(task))
+
+
+def _hand_rest_rotation(task, hand: str, robot=None) -> np.ndarray:
+    """World orientation (3, 3) of ``hand`` at the robot's default posture (cached without ``robot``)."""
+    from ..robot import load_robot
+
+    key = ("rest", task.robot, hand)
+    if robot is None and key in _GRIPS:
+        return _GRIPS[key].copy()
+    cache = robot is None
+    robot = load_robot(task.robot) if robot is None else robot
+    data = robot.model.createData()
+    pin.forwardKinematics(robot.model, data, robot.q_default)
+    R = np.array(robot.hand_placement(data, hand).rotation)
+    if cache:
+        _GRIPS[key] = R.copy()
+    return R
+
+
+def _checked_grip(R) -> np.ndarray:
+    R = np.asarray(R, dtype=float)
+    if R.shape != (3, 3) or not np.all(np.isfinite(R)) or np.abs(R.T @ R - np.eye(3)).max() > 1e-6:
+        raise InputError("grip: expected a (3, 3) rotation matrix (the gripper in the object's frame)")
+    return R
+
+
+def _oriented_demonstrations(task, n: int, rng: np.random.Generator, robot, scene_of, grips, frame: str,
+                             segments: tuple, turn) -> list[OrientedDemonstration]:
+    """The demonstrator shared by the kinds: per demonstration a scene ``scene_of(rng)``, the kind's
+    keyframes (:meth:`Task.keyframes`, positions as :meth:`Task.demonstrations`) and per hand the
+    orientation along ``segments`` (one word per keyframe segment): ``"approach"`` (the consecutive
+    approach segments from the start: one minimum-jerk rotation from the noisy rest orientation to the
+    grasp orientation), ``"grasp"`` (held at the grasp orientation), ``"turn"`` (the grip turned with the
+    object about the frame's z by ``turn(scene) s`` [rad], s the segment's minimum-jerk phase),
+    ``"held"`` (the grip at the object's end of the turn), ``"home"`` (minimum-jerk back to a noisy rest
+    orientation). ``grips(scene)`` (H, 3, 3): each hand's grip in the object frame ``frame``. Random
+    draws per demonstration: the scene, the keyframes, the position noise, then per hand the grip noise,
+    per hand the start, per hand the home orientation, and the sample noise (for one hand the draws of
+    the valve demonstrator of earlier sessions)."""
+    H = len(task.hands)
+    n_app = 0
+    while n_app < len(segments) and segments[n_app] == "approach":
+        n_app += 1
+    data = robot.model.createData()
+    pin.forwardKinematics(robot.model, data, robot.q_default)
+    rest_poses = [robot.hand_placement(data, h) for h in task.hands]
+    rest = np.stack([p.translation for p in rest_poses])
+    q_rest = [quat_from_matrix(p.rotation) for p in rest_poses]
+    dt = task.model.dt
+    noise = float(task.demo.get("noise", 0.0))
+    out = []
+    for _ in range(int(n)):
+        scene = scene_of(rng)
         kf = task.keyframes(scene, rest, rng, speed=rng.uniform(*task.speed))
+        if len(kf.durations) != len(segments):
+            raise InputError(f"{task.name}: {len(segments)} orientation segments for {len(kf.durations)} keyframe segments")
         t, x, xd, grip = kf.sample(dt)
         if noise > 0:
             x = x + rng.normal(0.0, noise, x.shape)
-        theta = float(scene.params["turn"])
-        R_v = scene.pose(valve_kind.FRAME).rotation
-        if grip_of is not None:
-            R_grip = checked(grip_of(scene))
-        g = _noisy(quat_from_matrix(R_v @ R_grip), GRIP_NOISE_DEG, rng)  # grasp at angle 0 with this demo's grip
-        g_local = quat_multiply(quat_conjugate(quat_from_matrix(R_v)), g)  # the grip in the valve frame
-        start = _noisy(q_rest, ORIENTATION_NOISE_DEG, rng)
-        home = _noisy(q_rest, ORIENTATION_NOISE_DEG, rng)
+        theta = float(turn(scene))
+        R_o = scene.pose(frame).rotation
+        q_o = quat_from_matrix(R_o)
+        R_grips = grips(scene)
+        g = [_noisy(quat_from_matrix(R_o @ R_grips[h]), GRIP_NOISE_DEG, rng) for h in range(H)]  # each hand's grasp
+        g_local = [quat_multiply(quat_conjugate(q_o), g[h]) for h in range(H)]  # the grips in the object frame
+        start = [_noisy(q_rest[h], ORIENTATION_NOISE_DEG, rng) for h in range(H)]
+        home = [_noisy(q_rest[h], ORIENTATION_NOISE_DEG, rng) for h in range(H)]
         edges = np.concatenate([[0.0], np.cumsum(kf.durations)])
-
-        def grasp_at(a: np.ndarray) -> np.ndarray:
-            # R_v Rz(a) (R_v^T g): the grip turned with the valve about its axis
-            qa = quat_exp(np.outer(a, [0.0, 0.0, 1.0]))
-            return quat_multiply(quat_from_matrix(R_v), quat_multiply(qa, g_local))
-
-        q = np.empty((t.size, 4))
         segment = np.searchsorted(edges[1:-1], t, side="right")  # index of the segment of each sample
-        for i in range(len(kf.durations)):
-            m = segment == i
-            if i in (0, 1):  # approach and reach the handle: one minimum-jerk rotation over both segments
-                s = _minjerk((t[m] - edges[0]) / (edges[2] - edges[0]))
-                q[m] = _slerp(start, g, s)
-            elif i == 2:
-                q[m] = g
-            elif i == 3:
-                q[m] = grasp_at(theta * _minjerk((t[m] - edges[3]) / (edges[4] - edges[3])))
-            elif i in (4, 5):
-                q[m] = grasp_at(np.array([theta]))[0]
-            else:
-                q[m] = _slerp(grasp_at(np.array([theta]))[0], home, _minjerk((t[m] - edges[6]) / (edges[7] - edges[6])))
+
+        def grasp_at(a: np.ndarray, h: int) -> np.ndarray:
+            # R_o Rz(a) (R_o^T g): the grip turned with the object about its z axis
+            qa = quat_exp(np.outer(a, [0.0, 0.0, 1.0]))
+            return quat_multiply(q_o, quat_multiply(qa, g_local[h]))
+
+        q = np.empty((t.size, H, 4))
+        for h in range(H):
+            for i, kind in enumerate(segments):
+                m = segment == i
+                if kind == "approach":  # one minimum-jerk rotation over the approach segments
+                    q[m, h] = _slerp(start[h], g[h], _minjerk((t[m] - edges[0]) / (edges[n_app] - edges[0])))
+                elif kind == "grasp":
+                    q[m, h] = g[h]
+                elif kind == "turn":
+                    q[m, h] = grasp_at(theta * _minjerk((t[m] - edges[i]) / (edges[i + 1] - edges[i])), h)
+                elif kind == "held":
+                    q[m, h] = grasp_at(np.array([theta]), h)[0]
+                elif kind == "home":
+                    q[m, h] = _slerp(grasp_at(np.array([theta]), h)[0], home[h], _minjerk((t[m] - edges[i]) / (edges[i + 1] - edges[i])))
+                else:
+                    raise InputError(f"segments: unknown orientation segment {kind!r}")
         q = _noisy(q, SAMPLE_NOISE_DEG, rng)
-        if q[0, 3] < 0:
-            q[0] = -q[0]
-        for k in range(1, q.shape[0]):  # sign-continuous along time
-            if q[k] @ q[k - 1] < 0:
-                q[k] = -q[k]
+        for h in range(H):
+            if q[0, h, 3] < 0:
+                q[0, h] = -q[0, h]
+            for k in range(1, q.shape[0]):  # sign-continuous along time
+                if q[k, h] @ q[k - 1, h] < 0:
+                    q[k, h] = -q[k, h]
         # angular velocities [rad/s] by differences on the manifold, central inside (as numpy.gradient
         # does for the positions' velocities), one-sided at the ends
-        w = angular_velocities(q, t)
+        w = np.hstack([angular_velocities(q[:, h], t) for h in range(H)])
         poses = tuple(scene.frames[nm] for nm in task.frame_names)
-        out.append(OrientedDemonstration(t, x, xd, q, w, grip, poses, theta))
+        out.append(OrientedDemonstration(t, x, xd, q.reshape(t.size, 4 * H), w, grip, poses, theta, tuple(task.frame_names)))
     return out

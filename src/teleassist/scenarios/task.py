@@ -601,23 +601,22 @@ class Task:
         return demos
 
     def oriented_demonstrations(self, n: int | None = None, rng: np.random.Generator | None = None) -> list:
-        """``n`` (default the file's ``count``) scripted demonstrations with the hand's orientation,
+        """``n`` (default the file's ``count``) scripted demonstrations with the hands' orientations,
         each a :class:`teleassist.scenarios.oriented.OrientedDemonstration` (times, positions,
-        velocities, unit quaternions x, y, z, w, angular velocities [rad/s], grip, frame poses): the
-        scenes and positions of :meth:`demonstrations` drawn the same way, the orientation that of the
-        scene's grip (:func:`teleassist.scenarios.oriented.scene_grip`: the habitual grip rolled about
-        the handle's axis as the wrist needs for the turn in that scene, the one the operators and the
-        metric use), so the demonstrations show how the grip depends on the scene. ``rng`` default
-        ``numpy.random.default_rng(0)``. Valve tasks only (InputError otherwise)."""
-        from .oriented import oriented_valve_demonstrations, scene_grip
+        velocities, unit quaternions x, y, z, w per hand, angular velocities [rad/s], grip, frame poses):
+        the scenes and positions of :meth:`demonstrations` drawn the same way, the orientations those of
+        the grips the operators and the metrics use -- a valve's scene grip
+        (:func:`teleassist.scenarios.oriented.scene_grip`: the habitual grip rolled about the handle's
+        axis as the wrist needs for the turn in that scene), a box's grip per hand in the box frame
+        (:func:`teleassist.scenarios.oriented.box_grip`, turning with the box). ``rng`` default
+        ``numpy.random.default_rng(0)``. Valve and bimanual tasks (InputError otherwise)."""
+        from .oriented import oriented_demonstrations
 
         n = self.demo_count if n is None else int(n)
         if n < 2:
             raise InputError(f"n: need at least 2 demonstrations, got {n}")
-        if self.kind != "valve":
-            raise InputError(f"{self.name}: oriented demonstrations exist for valve tasks, not kind {self.kind!r}")
         rng = np.random.default_rng(0) if rng is None else rng
-        return oriented_valve_demonstrations(self, n, rng, grip=lambda scene: scene_grip(self, scene))
+        return oriented_demonstrations(self, n, rng)
 
     def unreachable(self, scene: Scene, robot: Any = None, tolerance: float = 0.02, torque_margin: float = 0.8) -> str | None:
         """Why ``robot`` (default the task's) cannot do the task in ``scene``, or ``None`` when it can.

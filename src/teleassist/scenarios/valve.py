@@ -19,6 +19,11 @@ if TYPE_CHECKING:  # pragma: no cover
     from .task import Keyframes, Scene, Task
 
 FRAME = "valve"
+#: the hand's orientation along the keyframe segments of a task with orientation (the oriented
+#: demonstrator, :func:`teleassist.scenarios.oriented.oriented_valve_demonstrations`): approach and reach
+#: the handle turning to the grip, hold, turn with the wheel, held through the release and the retract,
+#: back to rest on the way home
+ORIENTATION_SEGMENTS = ("approach", "approach", "grasp", "turn", "held", "held", "home")
 #: [°] past the largest demonstrated angle: the valve there means the robot follows the operator
 FOLLOW_MARGIN_DEG = 5.0
 #: this kind's keys of the task file (beside teleassist.scenarios.task.KEYS)
