@@ -91,3 +91,154 @@ def test_whole_body_terms_live_views_follow_pinocchio_data():
         for view, fresh in ((terms._data_M, d.M), (terms._data_nle, d.nle), (terms._data_Jcom, d.Jcom)):
             assert np.shares_memory(view, fresh) and view.tobytes() == fresh.tobytes()
         assert terms.Jcom.tobytes() == d.Jcom.tobytes() and terms.h.tobytes() == d.nle.tobytes()
+
+
+# -- session 17: the world's elementwise arithmetic and the hands' Λ⁻¹ in compiled kernels ------------
+
+
+def _fused_multiply_adds(dispatcher) -> int:
+    """vfmadd/vfmsub/vfnmadd instructions in the machine code of every signature ``dispatcher`` has
+    compiled, recompiled from its source with its options (numba cannot show the code of a kernel it
+    loaded from its cache); asserts that the code multiplies at all (the check is not vacuous)."""
+    import re
+
+    from numba import njit
+
+    assert dispatcher.signatures
+    fresh = njit(**{k: v for k, v in dispatcher.targetoptions.items() if k not in ("cache", "nopython")})(dispatcher.py_func)
+    for sig in dispatcher.signatures:
+        fresh.compile(sig)
+    code = "\n".join(fresh.inspect_asm().values())
+    assert re.search(r"\bvmul[sp]d\b", code), "no multiplication in the machine code: wrong kernel?"
+    return len(re.findall(r"\bv?fn?m(?:add|sub)\w*", code))
+
+
+def test_world_kernels_give_the_numpy_numbers_bit_for_bit():
+    """sim/_kernels.py against the numpy code World.step ran before (session 16), on random inputs
+    over 16 decades, NaN included; and no fused multiply-add in their machine code."""
+    from teleassist.sim import _kernels as K
+
+    rng = np.random.default_rng(17)
+    for _ in range(3000):
+        nr = int(rng.integers(1, 40))
+        nv = nr + int(rng.integers(0, 3))
+        scale = 10.0 ** rng.uniform(-8, 8, size=3)
+        tau_r, v = rng.normal(size=nr) * scale[0], rng.normal(size=nv) * scale[1]
+        damping, has_damping = np.abs(rng.normal(size=nr)) * scale[2], bool(rng.random() < 0.7)
+        valve_v, valve_damping = np.arange(nr, nv, dtype=np.int64), np.abs(rng.normal(size=nv - nr))
+        ref = np.zeros(nv)
+        ref[:nr] = tau_r
+        if has_damping:
+            ref[:nr] -= damping * v[:nr]
+        for iv, d in zip(valve_v, valve_damping):
+            ref[iv] -= d * v[iv]
+        out = np.empty(nv)
+        K.generalized_forces(tau_r, v, damping, has_damping, valve_v, valve_damping, out)
+        assert out.tobytes() == ref.tobytes()
+
+        a, q, dt = rng.normal(size=nv) * scale[2], rng.normal(size=nv), float(10.0 ** rng.uniform(-4, -1))
+        if rng.random() < 0.05:
+            a[rng.integers(nv)] = np.nan
+        stopped = [int(i) for i in valve_v if rng.random() < 0.5]
+        stop_q = np.sort(rng.choice(nr, size=min(nr, 7), replace=False)).astype(np.int64)
+        lo, hi = q[stop_q] - rng.uniform(0, 1e-2, stop_q.size), q[stop_q] + rng.uniform(0, 1e-2, stop_q.size)
+        v_ref = v + dt * a
+        if stopped:
+            v_ref[stopped] = 0.0
+        q_free = q[stop_q] + dt * v_ref[stop_q]
+        buf = np.zeros(2, dtype=np.int64)
+        buf[: len(stopped)] = stopped
+        v_next, dq = np.empty(nv), np.empty(nv)
+        finite, hits = K.advance_velocity(v, a, dt, buf, len(stopped), q, stop_q, stop_q, lo, hi, v_next, dq)
+        assert v_next.tobytes() == v_ref.tobytes() and dq.tobytes() == (v_ref * dt).tobytes()
+        assert finite == bool(np.isfinite(v_ref).all()) and hits == bool(((q_free > hi) | (q_free < lo)).any())
+    assert _fused_multiply_adds(K.generalized_forces) == 0 and _fused_multiply_adds(K.advance_velocity) == 0
+
+
+def test_compiled_world_step_logs_the_numpy_steps_numbers(talos):
+    """A closed loop whose valve sticks and slides, with joint damping and an arm driven into its end
+    stops: every logged array of the compiled World.step equals the numpy path's, bit for bit."""
+    from teleassist.sim import Valve, _kernels
+    from teleassist.sim.controllers import GravityCompensation
+
+    assert _kernels.HAVE_NUMBA
+    hand = World(talos).observe().hand_pos[1]
+    logs = []
+    for compiled in (True, False):
+        world = World(talos, [Valve.with_handle_at(hand)], joint_damping=0.1)
+        world._compiled = compiled
+        assert world.grasp("right", "valve")
+        base = GravityCompensation(talos, joint_damping=0.5)
+
+        class Push:  # gravity compensation plus a torque that drives the left arm into its stops
+            def step(self, t, obs, cmd):
+                out = base.step(t, obs, cmd)
+                tau = out.tau.copy()
+                tau[2:6] += 40.0 * np.sin(7.0 * t)
+                return ControlOutput(tau)
+
+        logs.append((run(world, Push(), None, 0.3), dict(world.stop_ticks)))
+    (fast, stops), (slow, stops_slow) = logs
+    assert stops and stops == stops_slow  # the end stops acted, the same ticks
+    assert set(fast.arrays) == set(slow.arrays)
+    for key in fast.arrays:
+        assert fast[key].tobytes() == slow[key].tobytes(), key
+
+
+def test_inverse_lambda_kernel_gives_scipy_lapack_numbers(talos):
+    """DynamicsTerms.inverse_lambda through the compiled LAPACK calls equals scipy.linalg.lapack's
+    dpotrf + dtrtrs + YᵀY bit for bit (random states, both hands); cholesky() is dpotrf's clean factor."""
+    from scipy.linalg.lapack import dpotrf, dtrtrs
+    import pinocchio as pin
+
+    terms = qpid.DynamicsTerms(talos)
+    assert terms._lapack
+    rng = np.random.default_rng(5)
+    for _ in range(100):
+        terms.update(pin.randomConfiguration(talos.model), rng.normal(size=talos.nv))
+        L, _ = dpotrf(terms.M, lower=1, clean=1)
+        for i in range(len(talos.hands)):
+            Y, _ = dtrtrs(L, terms.J[i, :3].T, lower=1)
+            assert terms.inverse_lambda(i).tobytes() == (Y.T @ Y).tobytes()
+        assert terms.cholesky().tobytes() == L.tobytes()
+
+
+def test_whole_body_elementwise_kernels_give_the_numpy_numbers_bit_for_bit():
+    """The torque-rate and limit-disturbance kernels of WholeBodyQP.step against the numpy lines they
+    replace (random inputs, NaN, −0 and clipped samples included); no fused multiply-add."""
+    from teleassist.robot import _kernels as K
+
+    rng = np.random.default_rng(3)
+    for _ in range(500):
+        nv, nf = int(rng.integers(1, 40)), int(rng.integers(0, 13))
+        n = nv + nf
+        BtB, g = rng.normal(size=(n, n)) * 10.0 ** rng.uniform(-6, 6), rng.normal(size=n)
+        g[rng.random(n) < 0.1] = -0.0
+        w, eps = float(10.0 ** rng.uniform(-4, 0)), float(10.0 ** rng.uniform(-8, -4))
+        P, c = rng.normal(size=(n, n)), rng.normal(size=n)
+        P_ref, c_ref, B_ref = P.copy(), c.copy(), BtB.copy()
+        B_ref *= w
+        P_ref[:nv, :nv] += B_ref[:nv, :nv]
+        P_ref[:nv, nv:] = B_ref[:nv, nv:]
+        P_ref[nv:, :nv] = B_ref[nv:, :nv]
+        P_ref[nv:, nv:] = B_ref[nv:, nv:]
+        P_ref.flat[nv * (n + 1) :: n + 1] += eps
+        c_ref[nv:] = 0.0
+        c_ref += w * g
+        K.wb_torque_rate(BtB, g, w, eps, nv, P, c)
+        assert P.tobytes() == P_ref.tobytes() and c.tobytes() == c_ref.tobytes() and BtB.tobytes() == B_ref.tobytes()
+
+        na, dt, d_max = int(rng.integers(1, 40)), 1e-3, float(rng.choice([1e-3, 1.0, 10.0]))
+        v_a, v_prev, qdd_prev = rng.normal(size=na), rng.normal(size=na), rng.normal(size=na) * 1e3
+        v_a[rng.random(na) < 0.05] = np.nan
+        d_hat, bl, bu = rng.normal(size=na), rng.normal(size=na + 6), rng.normal(size=na + 6)
+        d_ref, bl_ref, bu_ref = d_hat.copy(), bl.copy(), bu.copy()
+        e = (v_a - v_prev) / dt - qdd_prev
+        np.maximum(e, -d_max, out=e)
+        np.minimum(e, d_max, out=e)
+        d_ref += min(1.0, dt / 0.02) * (e - d_ref)
+        bl_ref[6:] -= d_ref
+        bu_ref[6:] -= d_ref
+        K.wb_limit_disturbance(v_a, v_prev, qdd_prev, dt, d_max, min(1.0, dt / 0.02), d_hat, bl, bu, 6)
+        assert d_hat.tobytes() == d_ref.tobytes() and bl.tobytes() == bl_ref.tobytes() and bu.tobytes() == bu_ref.tobytes()
+    assert _fused_multiply_adds(K.wb_torque_rate) == 0 and _fused_multiply_adds(K.wb_limit_disturbance) == 0

@@ -26,6 +26,21 @@ except ImportError:  # pragma: no cover - numba is a declared dependency
 
         return wrap
 
+if HAVE_NUMBA:
+    # scipy's LAPACK (scipy.linalg.cython_lapack: the very functions scipy.linalg.lapack's f2py
+    # wrappers call) under symbols of their own, so that compiled kernels can call them and still be
+    # cached (numba resolves an external symbol by name when it loads a cached kernel)
+    import llvmlite.binding as _llvm
+    from numba import types as _nbt
+    from numba.core.extending import get_cython_function_address as _cython_address
+
+    for _name in ("dpotrf", "dtrtrs"):
+        _llvm.add_symbol(f"teleassist_{_name}", _cython_address("scipy.linalg.cython_lapack", _name))
+    _vp = _nbt.voidptr
+    _lapack_dpotrf = _nbt.ExternalFunction("teleassist_dpotrf", _nbt.void(_vp, _vp, _vp, _vp, _vp))  # uplo, n, a, lda, info
+    _lapack_dtrtrs = _nbt.ExternalFunction(  # uplo, trans, diag, n, nrhs, a, lda, b, ldb, info
+        "teleassist_dtrtrs", _nbt.void(_vp, _vp, _vp, _vp, _vp, _vp, _vp, _vp, _vp, _vp))
+
 
 @njit(cache=True, nogil=True)
 def assemble(
@@ -160,6 +175,41 @@ else:  # pragma: no cover - numba is a declared dependency
     def _forward(L, B):
         """L⁻¹ B (LAPACK through numpy)."""
         return np.linalg.solve(L, B)
+
+
+if HAVE_NUMBA:
+
+    @njit(cache=True, nogil=True)
+    def inverse_lambda_factors(M, Jp, L, Y, ints, chars, factor):  # pragma: no cover - compiled
+        """The LAPACK calls of Λ⁻¹ = J_p M⁻¹ J_pᵀ = YᵀY, Y = L⁻¹ J_pᵀ (M = L Lᵀ), without f2py's
+        argument handling: ``factor`` (bool): ``L`` ← dpotrf("L") of M; then ``Y`` ← dtrtrs("L", "N",
+        "N") of J_pᵀ on ``L``. The same LAPACK functions as ``scipy.linalg.lapack.dpotrf(M, lower=1)``
+        and ``dtrtrs(L, J_p.T, lower=1)`` on the same input (M is exactly symmetric, so its C-order
+        copy is also its Fortran-order copy), hence the same numbers: ``L`` (n, n) C-order holds the
+        Fortran-order factor (its lower triangle is ``L.T``'s; the rest is M's), ``Y`` (3, n) C-order
+        is the Fortran-order (n, 3) solution (``Y.T`` is what dtrtrs returns). ``ints`` (4,) int32 and
+        ``chars`` (2,) uint8 are scratch for the Fortran arguments. Returns LAPACK's info (0: done)."""
+        n = M.shape[0]
+        ints[0] = n
+        ints[1] = 0
+        ints[2] = Jp.shape[0]
+        chars[0] = 76  # "L"
+        chars[1] = 78  # "N"
+        if factor:
+            for a in range(n):
+                for b in range(n):
+                    L[a, b] = M[a, b]
+            _lapack_dpotrf(chars.ctypes, ints.ctypes, L.ctypes, ints.ctypes, ints[1:].ctypes)
+            if ints[1] != 0:
+                return ints[1]
+        if Jp.shape[0] == 0:
+            return 0
+        for k in range(Jp.shape[0]):
+            for j in range(n):
+                Y[k, j] = Jp[k, j]
+        _lapack_dtrtrs(chars.ctypes, chars[1:].ctypes, chars[1:].ctypes, ints.ctypes, ints[2:].ctypes, L.ctypes, ints.ctypes,
+                       Y.ctypes, ints.ctypes, ints[1:].ctypes)
+        return ints[1]
 
 
 @njit(cache=True, nogil=True)
@@ -362,3 +412,49 @@ def wb_check(A, x, bl, bu, h, tau_max_a, nv, nc, tau):  # pragma: no cover - com
     tau[6:] = np.minimum(np.maximum(tau_a, -tau_max_a), tau_max_a)
     finite = finite and np.isfinite(tau).all()
     return finite, eq_err, e_fb, violation, fr_violation, accel_violation
+
+
+@njit(cache=True, nogil=True)
+def wb_torque_rate(BtB, g, w, eps_f, nv, P, c):  # pragma: no cover - compiled
+    """The torque-rate term's elementwise part (:meth:`WholeBodyQP.step`, w_Δτ ‖B x + h_a − τ⁻‖²):
+    ``BtB`` ← w BᵀB (BᵀB, (n, n), and g = Bᵀ(h_a − τ⁻), (n,), are numpy's products), P[:nv, :nv] +=
+    that block, P's other blocks = it, + ε_f on the force diagonal, c[:nv] += w g[:nv], c[nv:] = 0 +
+    w g[nv:]. The operations of ``BtB *= w; P[:nv, :nv] += BtB[:nv, :nv]; P[:nv, nv:] = BtB[:nv, nv:];
+    …; P.flat[nv (n + 1)::n + 1] += ε_f; c[nv:] = 0; c += w * g`` element by element (the same
+    numbers)."""
+    n = P.shape[0]
+    for i in range(n):
+        for j in range(n):
+            b = BtB[i, j] * w
+            BtB[i, j] = b
+            if i < nv and j < nv:
+                P[i, j] = P[i, j] + b
+            else:
+                P[i, j] = b
+    for i in range(nv, n):
+        P[i, i] = P[i, i] + eps_f
+    for j in range(n):
+        t = w * g[j]
+        if j < nv:
+            c[j] = c[j] + t
+        else:
+            c[j] = 0.0 + t
+
+
+@njit(cache=True, nogil=True)
+def wb_limit_disturbance(v_a, v_prev, qdd_prev, dt, d_max, alpha, d_hat, bl, bu, first):  # pragma: no cover - compiled
+    """The limit disturbance d̂ of :meth:`WholeBodyQP.step` for ``d_max`` > 0: per actuated joint the
+    sample e = (q̇ − q̇⁻)/Δt − q̈⁻ clipped to ±d_max (np.maximum, then np.minimum: NaN propagates),
+    d̂ += α (e − d̂), and the q̈ bounds ``bl``, ``bu`` from index ``first`` shifted by −d̂: numpy's
+    operations element by element (the same numbers)."""
+    lo = -d_max
+    for j in range(v_a.shape[0]):
+        e = (v_a[j] - v_prev[j]) / dt - qdd_prev[j]
+        if not (e >= lo or e != e):
+            e = lo
+        if not (e <= d_max or e != e):
+            e = d_max
+        d = d_hat[j] + alpha * (e - d_hat[j])
+        d_hat[j] = d
+        bl[first + j] = bl[first + j] - d
+        bu[first + j] = bu[first + j] - d

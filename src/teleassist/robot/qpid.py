@@ -333,6 +333,13 @@ class DynamicsTerms:
         self.J_linear = [self.J[i, :3] for i in range(len(robot.hands))]  # views (3,nv)
         self.Jdqd_linear = [self.Jdqd[i, :3] for i in range(len(robot.hands))]  # views (3,)
         self._chol: np.ndarray | None = None
+        # inverse_lambda through the compiled LAPACK calls (see _kernels.inverse_lambda_factors):
+        # the factor's buffer, Y's, the Fortran arguments' scratch, whether the factor is this step's
+        self._lapack = _kernels.HAVE_NUMBA
+        self._L_f = np.zeros((nv, nv))
+        self._Y_f = np.zeros((3, nv))
+        self._ints, self._chars = np.zeros(4, dtype=np.int32), np.zeros(2, dtype=np.uint8)
+        self._factored = False
         # C++ crba fills only the upper triangle of data.M; pin 4.1's Python binding returns it
         # symmetrized. Check once which one we have, and symmetrize only if needed.
         pin.crba(self.model, self.data, pin.randomConfiguration(self.model))
@@ -357,19 +364,45 @@ class DynamicsTerms:
             self.Jdqd[i] = pin.getFrameClassicalAcceleration(m, d, fid, _LWA).vector
         np.matmul(self.J, v, out=self.velocity)
         self._chol = None
+        self._factored = False
 
     def cholesky(self) -> np.ndarray:
         """Lower Cholesky factor L of M (M = L Lᵀ; computed on first request in this step, LAPACK
         ``dpotrf``: measured 36 -> 14 µs with the solve below for Talos' nv = 34)."""
         if self._chol is None:
-            L, info = _dpotrf(self.M, lower=1, clean=1)
-            if info != 0:
-                raise np.linalg.LinAlgError(f"mass matrix not positive definite (dpotrf info {info})")
-            self._chol = L
+            if self._lapack:  # the factor inverse_lambda computed (or computes now), cleaned
+                self._factor()
+                self._chol = np.tril(self._L_f.T)
+            else:
+                L, info = _dpotrf(self.M, lower=1, clean=1)
+                if info != 0:
+                    raise np.linalg.LinAlgError(f"mass matrix not positive definite (dpotrf info {info})")
+                self._chol = L
         return self._chol
 
+    def _factor(self) -> None:
+        if not self._factored:
+            info = _kernels.inverse_lambda_factors(self.M, self.J[0, :0], self._L_f, self._Y_f, self._ints, self._chars, True)
+            if info != 0:
+                raise np.linalg.LinAlgError(f"mass matrix not positive definite (dpotrf info {info})")
+            self._factored = True
+
     def inverse_lambda(self, i: int) -> np.ndarray:
-        """Λ⁻¹ = J_p M⁻¹ J_pᵀ (3,3) [1/kg] of hand i's linear part."""
+        """Λ⁻¹ = J_p M⁻¹ J_pᵀ (3,3) [1/kg] of hand i's linear part.
+
+        Y = L⁻¹ J_pᵀ (LAPACK ``dtrtrs`` on M's factor ``dpotrf``), Λ⁻¹ = YᵀY. With numba both LAPACK
+        calls run in one compiled kernel (:func:`._kernels.inverse_lambda_factors`: the same LAPACK
+        functions on the same arrays as the f2py wrappers of scipy.linalg.lapack, without their
+        argument handling; the same numbers, tests/test_fast_paths.py), and YᵀY is the same numpy
+        product of the same strided arrays (Y is (nv, 3) Fortran-ordered either way)."""
+        if self._lapack:
+            info = _kernels.inverse_lambda_factors(self.M, self.J[i, :3], self._L_f, self._Y_f, self._ints, self._chars,
+                                                   not self._factored)
+            if info != 0:
+                raise np.linalg.LinAlgError(f"mass matrix not positive definite (dpotrf info {info})")
+            self._factored = True
+            Y = self._Y_f.T
+            return Y.T @ Y
         Y, info = _dtrtrs(self.cholesky(), self.J[i, :3].T, lower=1)
         return Y.T @ Y
 

@@ -222,6 +222,7 @@ class WholeBodyTerms(DynamicsTerms):
         self.Jc_all = np.zeros((6 * nf, nv))  # the feet's Jacobians stacked (rows 6k..6k+5: foot k)
         self.Jc = self.Jc_all.reshape(nf, 6, nv)  # a view
         self.Jc_drift = np.zeros((nf, 6))
+        self.Jc_drift_flat = self.Jc_drift.reshape(-1)  # a view (6 nf,)
         self.foot_placement: list[pin.SE3] = [pin.SE3.Identity() for _ in feet]
         self.com = np.zeros(3)
         self.vcom = np.zeros(3)
@@ -234,6 +235,11 @@ class WholeBodyTerms(DynamicsTerms):
         self._J_flat = self.J.reshape(-1, nv)  # views for one 2-D matmul
         self._velocity_flat = self.velocity.reshape(-1)
         self._data_Jcom = self.data.Jcom  # a numpy view of pinocchio's (3, nv) buffer, as data.M / data.nle
+        # the same for the CoM, its velocity and drift acceleration and the pelvis rotation (each read of
+        # data.com[0] or data.oMi[1].rotation builds a new view of the same memory, ~2–4 µs)
+        d = self.data
+        self._data_com, self._data_vcom, self._data_acom = d.com[0], d.vcom[0], d.acom[0]
+        self._data_base_rotation = d.oMi[1].rotation
 
     def update(self, q: np.ndarray, v: np.ndarray) -> None:
         """Same quantities as :meth:`DynamicsTerms.update` (one ``computeAllTerms`` instead of crba +
@@ -247,8 +253,8 @@ class WholeBodyTerms(DynamicsTerms):
             self.M[self._lower] = self.M.T[self._lower]
         np.copyto(self.h, self._data_nle)
         np.copyto(self.Jcom, self._data_Jcom)
-        self.com[:] = d.com[0]
-        self.vcom[:] = d.vcom[0]
+        self.com[:] = self._data_com
+        self.vcom[:] = self._data_vcom
         for i, fid in enumerate(self.frame_ids):  # hands (2), not joints
             self.placement[i] = oMf = pin.updateFramePlacement(m, d, fid)
             self.hand_pos[i] = oMf.translation
@@ -257,13 +263,14 @@ class WholeBodyTerms(DynamicsTerms):
             self.Jdqd[i] = pin.getFrameClassicalAcceleration(m, d, fid, _LWA).vector
         np.matmul(self._J_flat, v, out=self._velocity_flat)
         self._chol = None
+        self._factored = False
         for k, fid in enumerate(self.foot_ids):  # feet (2), not joints
             self.foot_placement[k] = pin.updateFramePlacement(m, d, fid)
             self.Jc[k] = pin.getFrameJacobian(m, d, fid, _LOCAL)
             self.Jc_drift[k] = pin.getFrameAcceleration(m, d, fid, _LOCAL).vector
         pin.centerOfMass(m, d, pin.KinematicLevel.ACCELERATION, False)  # subtree CoMs: from computeAllTerms
-        self.acom_drift[:] = d.acom[0]
-        R = d.oMi[1].rotation
+        self.acom_drift[:] = self._data_acom
+        R = self._data_base_rotation  # a live view of data.oMi[1].rotation, as a fresh read gives
         self.base_rotation = R
         np.matmul(R, v[3:6], out=self.base_omega)  # the free-flyer's v[3:6] is ω in the pelvis frame
 
@@ -351,6 +358,10 @@ class WholeBodyQP:
         self.assembly = "numba" if compiled else "numpy"
         self._assemble = _kernels.wb_assemble if compiled else getattr(_kernels.wb_assemble, "py_func", _kernels.wb_assemble)
         self._check = _kernels.wb_check if compiled else getattr(_kernels.wb_check, "py_func", _kernels.wb_check)
+        # the torque-rate term's and the limit disturbance's elementwise arithmetic (compiled only; the
+        # numpy lines in step otherwise)
+        self._torque_rate = _kernels.wb_torque_rate if compiled else None
+        self._limit_kernel = _kernels.wb_limit_disturbance if compiled else None
         if solver != "daqp" and not solver.startswith("qpsolvers:"):
             raise InputError(f"solver: expected 'daqp' or 'qpsolvers:<name>', got {solver!r}")
         m = robot.model
@@ -405,6 +416,7 @@ class WholeBodyQP:
         self._k_rows = np.zeros(nh, dtype=np.int64)
         self._no_rows, self._no_rhs = np.zeros((0, self.nv)), np.zeros(0)
         self._steady: list | None = None  # the active contacts while none ramps (see step)
+        self._steady_key: tuple = ()  # their feet's indices (the workspace's key)
         self._torque_rows_hold = 0  # steps left during which the torque rows stay in the QP
         self.com_ref: np.ndarray | None = None
         self.base_rotation_ref = np.eye(3)
@@ -515,6 +527,7 @@ class WholeBodyQP:
                 fz[1, j] = ramp[0] * f.f_max
             if all(c[1] == 0.0 for _, _, c in active):
                 self._steady = active
+                self._steady_key = tuple(k for k, _, _ in active)
         nc = len(active)
         if self.com_ref is None:
             self.com_ref = np.array(T.com)
@@ -530,13 +543,13 @@ class WholeBodyQP:
 
         # --- workspace of this contact set (rows: 6 floating-base equalities, 6 contact equalities and
         # 11 contact rows per foot, then the n_a torque rows; see _workspace)
-        key = tuple(k for k, _, _ in active)
+        key = self._steady_key if cached else tuple(k for k, _, _ in active)
         ws = self._workspaces.get(key)
         if ws is None:
             ws = self._workspaces[key] = self._workspace(active)
         P, A = ws["P"], ws["A"]
         if nc == len(self.feet):
-            Jc, Jc_drift = T.Jc_all, T.Jc_drift.reshape(-1)
+            Jc, Jc_drift = T.Jc_all, T.Jc_drift_flat
         else:  # a contiguous copy of the active feet's rows
             Jc = np.ascontiguousarray(T.Jc[list(key)].reshape(6 * nc, nv))
             Jc_drift = np.ascontiguousarray(T.Jc_drift[list(key)].reshape(-1))
@@ -600,7 +613,7 @@ class WholeBodyQP:
         # A_nᵀ(A_nA_nᵀ + λ²I)⁻¹A_n is refreshed every ``nullspace_refresh`` steps (and whenever the rows
         # change): A_n moves with q, by < 1e-3 of its norm in a few ms; measured 30 µs of the step.
         dq_p = pin.difference(self.robot.model, q, self.q_default)
-        rows_key = (key, tuple(rows[:slot]), J_extra.shape[0], tuple(hand_targets))
+        rows_key = (key, tuple(rows[:slot].tolist()), J_extra.shape[0], tuple(hand_targets))  # (Python ints: equal keys as before, cheaper)
         self._proj_age += 1
         refresh = rows_key != self._proj_key or self._proj_age >= s["nullspace_refresh"]
 
@@ -639,30 +652,38 @@ class WholeBodyQP:
             # BtB = w_Δτ (Bᵀ B): the same product (matmul into a buffer) and the same multiplications
             BtB = ws["BtB"]
             np.matmul(B.T, B, out=BtB)
-            BtB *= w_dtau
-            P[:nv, :nv] += BtB[:nv, :nv]
-            P[:nv, nv:] = BtB[:nv, nv:]
-            P[nv:, :nv] = BtB[nv:, :nv]
-            P[nv:, nv:] = BtB[nv:, nv:]
-            P.flat[nv * (n + 1) :: n + 1] += s["force_regularization"]
-            c = ws["c"]
-            c[nv:] = 0.0  # the kernel writes c[:nv] only
-            c += w_dtau * (B.T @ (T.h[6:] - self._tau_prev))
+            g = B.T @ (T.h[6:] - self._tau_prev)
+            c = ws["c"]  # the kernel wrote c[:nv] only
+            if self._torque_rate is not None:  # the elementwise rest in one compiled call, the same operations
+                self._torque_rate(BtB, g, w_dtau, s["force_regularization"], nv, P, c)
+            else:
+                BtB *= w_dtau
+                P[:nv, :nv] += BtB[:nv, :nv]
+                P[:nv, nv:] = BtB[:nv, nv:]
+                P[nv:, :nv] = BtB[nv:, :nv]
+                P[nv:, nv:] = BtB[nv:, nv:]
+                P.flat[nv * (n + 1) :: n + 1] += s["force_regularization"]
+                c[nv:] = 0.0
+                c += w_dtau * g
         tau_d = s["limit_disturbance_filter"]
         if tau_d > 0 and self._limit_prev is not None:  # the limits bound the q̈_a realised: shift by d̂
             v_prev, qdd_prev = self._limit_prev
             d_hat = self.limit_disturbance
             d_max = s["limit_disturbance_max"]  # an end stop's impact (q̇ → 0 in a step) is not a disturbance to learn
-            e = (v[6:] - v_prev) / self.control_dt - qdd_prev
-            if d_max > 0.0:  # np.clip(e, −d_max, d_max) as min(max(e, −d_max), d_max): the same selections
-                # (no signed-zero bound; NaN propagates through both), without np.clip's Python wrappers
-                np.maximum(e, -d_max, out=e)
-                np.minimum(e, d_max, out=e)
+            if d_max > 0.0 and self._limit_kernel is not None:  # the lines below in one compiled call, the same operations
+                self._limit_kernel(v[6:], v_prev, qdd_prev, self.control_dt, d_max, min(1.0, self.control_dt / tau_d),
+                                   d_hat, ws["bl"], ws["bu"], 6)
             else:
-                e = np.clip(e, -d_max, d_max)
-            d_hat += min(1.0, self.control_dt / tau_d) * (e - d_hat)
-            ws["bl"][6:nv] -= d_hat
-            ws["bu"][6:nv] -= d_hat
+                e = (v[6:] - v_prev) / self.control_dt - qdd_prev
+                if d_max > 0.0:  # np.clip(e, −d_max, d_max) as min(max(e, −d_max), d_max): the same selections
+                    # (no signed-zero bound; NaN propagates through both), without np.clip's Python wrappers
+                    np.maximum(e, -d_max, out=e)
+                    np.minimum(e, d_max, out=e)
+                else:
+                    e = np.clip(e, -d_max, d_max)
+                d_hat += min(1.0, self.control_dt / tau_d) * (e - d_hat)
+                ws["bl"][6:nv] -= d_hat
+                ws["bu"][6:nv] -= d_hat
         if nc and s["contact_stiffness"] > 0:  # Baumgarte position term (off by default)
             n = ws["n"]
             for j, (k, f, ramp) in enumerate(active):

@@ -52,6 +52,7 @@ import numpy as np
 import pinocchio as pin
 
 from ..errors import InputError, TeleassistError
+from . import _kernels
 from .objects import BimanualBox, SimObject, Valve
 
 __all__ = ["World", "Observation", "ObjectState", "SimulationDiverged", "RobotFell", "GraspRecord"]
@@ -345,6 +346,12 @@ class World:
         self._handle_views = tuple((name, oMf[fid].translation, oMf[fid].rotation) for name, (_, fid) in self._handles.items())
         self._object_slots = tuple((name, s, isinstance(s.obj, Valve)) for name, s in self._slots.items())
         self._nan_hands = np.full(len(self.hand_names), np.nan)
+        # the step's elementwise arithmetic in compiled kernels (sim/_kernels.py): the valves' dofs and
+        # damping as arrays, a buffer for the dofs held by stiction
+        self._compiled = _kernels.HAVE_NUMBA
+        self._valve_v = np.array([s.idx_v for s in self._valve_slots], dtype=np.int64)
+        self._valve_damping = np.array([float(s.obj.damping) for s in self._valve_slots])
+        self._stopped = np.zeros(len(self._valve_slots), dtype=np.int64)
 
         def as_index(idx: np.ndarray):
             n = idx.size
@@ -604,20 +611,26 @@ class World:
         """:meth:`step` with ``tau_r`` already checked (a float array of shape (nv_robot,))."""
         nvr = self.nv_robot
         v = self.v
-        tau_full = np.zeros(self._nv)
-        vr = v[:nvr]
-        tau_full[:nvr] = tau_r
-        if self._has_damping:
-            tau_full[:nvr] -= self.joint_damping * vr
-        if self._has_friction:
-            tau_full[:nvr] -= self.joint_friction * np.tanh(vr / self.friction_velocity)
-        if object_tau:
-            for name, f in object_tau.items():
-                slot = self._slot(name)
-                tau_full[slot.idx_v : slot.idx_v + slot.nv] += self._check_vector(f, slot.nv, f"object_tau[{name!r}]")
         valves = self._valve_slots
-        for slot in valves:
-            tau_full[slot.idx_v] -= slot.obj.damping * v[slot.idx_v]
+        compiled = self._compiled
+        if compiled and not (self._has_friction or object_tau):
+            # the same operations as below, in one compiled call (sim/_kernels.py)
+            tau_full = np.empty(self._nv)
+            _kernels.generalized_forces(tau_r, v, self.joint_damping, self._has_damping, self._valve_v, self._valve_damping, tau_full)
+        else:
+            tau_full = np.zeros(self._nv)
+            vr = v[:nvr]
+            tau_full[:nvr] = tau_r
+            if self._has_damping:
+                tau_full[:nvr] -= self.joint_damping * vr
+            if self._has_friction:
+                tau_full[:nvr] -= self.joint_friction * np.tanh(vr / self.friction_velocity)
+            if object_tau:
+                for name, f in object_tau.items():
+                    slot = self._slot(name)
+                    tau_full[slot.idx_v : slot.idx_v + slot.nv] += self._check_vector(f, slot.nv, f"object_tau[{name!r}]")
+            for slot in valves:
+                tau_full[slot.idx_v] -= slot.obj.damping * v[slot.idx_v]
 
         dt = self.control_dt
         # Coulomb friction of the valves: guess "keeps sliding" (-F_dyn sign(v)) for moving wheels,
@@ -660,13 +673,29 @@ class World:
             if abs(f_stop) <= limit:
                 stopped.append(iv)
 
-        v_next = v + dt * a
-        if stopped:
-            v_next[stopped] = 0.0  # held by stiction: exactly at rest, no creep from rounding
-        if self._stop_iq.size:
-            self._joint_stops(v_next)
-        q_next = pin.integrate(self.model, self.q, v_next * dt)
-        if not (_finite(v_next) and _finite(q_next)):
+        if compiled and type(a) is np.ndarray and a.flags.c_contiguous:
+            # v + dt a, the stiction zeros, v_next dt and the end stops' test in one compiled call (the
+            # same operations); the stops themselves, when one acts (rare), as below
+            n = len(stopped)
+            for k in range(n):  # valves (≤ 2)
+                self._stopped[k] = stopped[k]
+            v_next, dq = np.empty(self._nv), np.empty(self._nv)
+            finite, hits = _kernels.advance_velocity(v, a, dt, self._stopped, n, self.q, self._stop_iq, self._stop_iv,
+                                                     self._stop_lo, self._stop_hi, v_next, dq)
+            if hits:
+                self._joint_stops(v_next)
+                dq = v_next * dt
+                finite = _finite(v_next)
+        else:
+            v_next = v + dt * a
+            if stopped:
+                v_next[stopped] = 0.0  # held by stiction: exactly at rest, no creep from rounding
+            if self._stop_iq.size:
+                self._joint_stops(v_next)
+            dq = v_next * dt
+            finite = _finite(v_next)
+        q_next = pin.integrate(self.model, self.q, dq)
+        if not (finite and _finite(q_next)):
             raise SimulationDiverged(f"state became non-finite at t = {self.t:.4f} s (step {self.step_count})")
         self._store_forces(lam)
         self.tau = tau_full

@@ -1,0 +1,78 @@
+"""Compiled (numba) pieces of :meth:`teleassist.sim.world.World.step`: the elementwise arithmetic
+between its Pinocchio calls, in one call each instead of ~15 numpy calls on vectors of ~25 entries.
+
+Every kernel performs the floating-point operations of the numpy code it replaces, element by
+element and in the same order (one IEEE multiplication and one IEEE addition or subtraction where
+numpy makes a temporary of the product), so it returns the same numbers bit for bit: compiled
+without ``fastmath``, so LLVM neither reassociates nor contracts a product and a sum into a fused
+multiply-add (no ``vfmadd`` in the generated code: tests/test_fast_paths.py checks the assembly and
+compares with the numpy code on random inputs). Without numba :class:`World` runs the numpy code.
+"""
+
+from __future__ import annotations
+
+import math
+
+try:
+    from numba import njit
+
+    HAVE_NUMBA = True
+except ImportError:  # pragma: no cover - numba is a declared dependency
+    HAVE_NUMBA = False
+
+    def njit(*args, **kwargs):
+        def wrap(f):
+            return f
+
+        return wrap
+
+__all__ = ["HAVE_NUMBA", "generalized_forces", "advance_velocity"]
+
+
+@njit(cache=True, nogil=True)
+def generalized_forces(tau_r, v, joint_damping, has_damping, valve_v, valve_damping, tau_full):  # pragma: no cover - compiled
+    """``tau_full`` (nv,) ← the robot's torques ``tau_r`` (nv_r,) on the leading entries, minus the
+    viscous joint damping ``joint_damping ⊙ v[:nv_r]`` when ``has_damping``, zero elsewhere, minus each
+    valve's damping ``valve_damping[k] * v[valve_v[k]]`` on its dof: numpy's ``tau_full[:nv_r] =
+    tau_r; tau_full[:nv_r] -= joint_damping * v[:nv_r]; tau_full[iv] -= damping * v[iv]``."""
+    n_r = tau_r.shape[0]
+    for j in range(tau_full.shape[0]):
+        tau_full[j] = 0.0
+    for j in range(n_r):
+        tau_full[j] = tau_r[j]
+    if has_damping:
+        for j in range(n_r):
+            d = joint_damping[j] * v[j]
+            tau_full[j] = tau_full[j] - d
+    for k in range(valve_v.shape[0]):
+        iv = valve_v[k]
+        d = valve_damping[k] * v[iv]
+        tau_full[iv] = tau_full[iv] - d
+
+
+@njit(cache=True, nogil=True)
+def advance_velocity(v, a, dt, stopped, n_stopped, q, stop_q, stop_v, stop_lo, stop_hi, v_next, dq):  # pragma: no cover - compiled
+    """The explicit step's velocity: ``v_next`` ← v + dt a (``dt * a`` rounded, then the sum), the
+    first ``n_stopped`` dofs of ``stopped`` exactly 0 (held by stiction), ``dq`` ← v_next dt. Returns
+    (v_next finite, an end stop acts): whether a joint ``stop_v[k]`` would pass a limit within the step,
+    q_free = q[stop_q[k]] + dt v_next[stop_v[k]] above ``stop_hi[k]`` or below ``stop_lo[k]`` (the
+    world then applies the stops with numpy and recomputes ``dq``)."""
+    finite = True
+    for j in range(v.shape[0]):
+        s = dt * a[j]
+        x = v[j] + s
+        v_next[j] = x
+    for k in range(n_stopped):
+        v_next[stopped[k]] = 0.0
+    for j in range(v.shape[0]):
+        x = v_next[j]
+        if not math.isfinite(x):
+            finite = False
+        dq[j] = x * dt
+    hits = False
+    for k in range(stop_q.shape[0]):
+        s = dt * v_next[stop_v[k]]
+        q_free = q[stop_q[k]] + s
+        if q_free > stop_hi[k] or q_free < stop_lo[k]:
+            hits = True
+    return finite, hits
