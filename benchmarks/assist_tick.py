@@ -6,9 +6,13 @@ Workers (:mod:`teleassist.assistant.worker`): ``sync`` = the plan made inside th
 for it (the in-run baseline: what the simulator does by default), ``thread`` and ``process`` = the
 planner off the tick. Baseline in the same run: the QP layer's own ``step`` inside those ticks. The
 first tick (the first plan, from scratch) is left out. Each table twice: quiet, then with the second
-core kept busy by a spinning child process. A tick has 1 ms at 1 kHz. The last three columns are
+core kept busy by a spinning child process. A tick has 1 ms at 1 kHz. The "CPU" columns are
 the tick's thread CPU time (``time.thread_time``): what the tick itself costs, without the time the
 scheduler gave the core to other processes (on a loaded machine the wall times are mostly that).
+"Plan install ticks" are those that take a finished plan from a worker (not the ones that ask for
+it). The last two columns count CPython's cyclic-collector runs (:data:`gc.callbacks`) inside the
+timed ticks and between them (``Assistant.collector`` keeps them out of the tick;
+``--collector-in-ticks`` turns that off: the baseline).
 
     python3 benchmarks/assist_tick.py [--robots talos_upper,talos] [--workers sync,process] [--seconds 20]
     python3 benchmarks/assist_tick.py --first-ticks     # the first 100 ticks of fresh processes
@@ -17,6 +21,7 @@ scheduler gave the core to other processes (on a loaded machine the wall times a
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import subprocess
@@ -34,15 +39,22 @@ from teleassist.scenarios import load_task  # noqa: E402
 from teleassist.scenarios.runner import fit_model, run_trial  # noqa: E402
 
 
-def measure(robot, model, task: str, worker: str, seconds: float, max_trial: float | None = None) -> dict:
-    ticks, cpu, qp_times, asked = [], [], [], []
-    orig_step, orig_replan, orig_request = Assistant.step, Assistant.replan, Assistant._request_plan
+def measure(robot, model, task: str, worker: str, seconds: float, max_trial: float | None = None, collector: bool = True) -> dict:
+    ticks, cpu, qp_times, asked, installed = [], [], [], [], []
+    gc_in, gc_out = [], []  # the cyclic collector's runs [s] inside a tick / outside (gc.callbacks)
+    inside, gc_start = [False], [0.0]
+    orig_step, orig_replan, orig_request, orig_install = Assistant.step, Assistant.replan, Assistant._request_plan, Assistant._install
 
     def step(self, *a, **k):
+        if not collector and hasattr(self, "collector"):
+            self.collector.enabled = False
+        inside[0] = True
         c0, t0 = time.thread_time(), time.perf_counter()
         out = orig_step(self, *a, **k)
-        ticks.append(time.perf_counter() - t0)
-        cpu.append(time.thread_time() - c0)
+        t1, c1 = time.perf_counter(), time.thread_time()
+        inside[0] = False
+        ticks.append(t1 - t0)
+        cpu.append(c1 - c0)
         qp_times.append(out.qp.timings.get("total", np.nan) if out.qp is not None else np.nan)
         return out
 
@@ -54,7 +66,18 @@ def measure(robot, model, task: str, worker: str, seconds: float, max_trial: flo
         asked.append(len(ticks))
         return orig_request(self, *a, **k)
 
-    Assistant.step, Assistant.replan, Assistant._request_plan = step, replan, request
+    def install(self, *a, **k):
+        installed.append(len(ticks))
+        return orig_install(self, *a, **k)
+
+    def on_gc(phase, info):
+        if phase == "start":
+            gc_start[0] = time.perf_counter()
+        else:
+            (gc_in if inside[0] else gc_out).append((info["generation"], time.perf_counter() - gc_start[0]))
+
+    Assistant.step, Assistant.replan, Assistant._request_plan, Assistant._install = step, replan, request, install
+    gc.callbacks.append(on_gc)
     starts = []
     try:
         seed = 0
@@ -63,28 +86,46 @@ def measure(robot, model, task: str, worker: str, seconds: float, max_trial: flo
             run_trial(task, "shared", seed, robot=robot, model=model, planner_worker=worker, duration=max_trial)
             seed += 1
     finally:
-        Assistant.step, Assistant.replan, Assistant._request_plan = orig_step, orig_replan, orig_request
+        Assistant.step, Assistant.replan, Assistant._request_plan, Assistant._install = orig_step, orig_replan, orig_request, orig_install
+        gc.callbacks.remove(on_gc)
     keep = np.ones(len(ticks), bool)
     keep[starts] = False  # each trial's first tick: its first plan from scratch
     is_ask = np.zeros(len(ticks), bool)
     is_ask[[i for i in asked if i < len(ticks)]] = True
+    is_install = np.zeros(len(ticks), bool)
+    is_install[[i for i in installed if i < len(ticks)]] = True
     return {"t": 1e6 * np.array(ticks)[keep], "cpu": 1e6 * np.array(cpu)[keep], "qp": 1e6 * np.array(qp_times)[keep],
-            "ask": is_ask[keep], "trials": len(starts)}
+            "ask": is_ask[keep], "install": is_install[keep], "trials": len(starts),
+            "gc_in": [(g, 1e6 * d) for g, d in gc_in], "gc_out": [(g, 1e6 * d) for g, d in gc_out]}
 
 
-def table(robots, models, task, workers, seconds, quick):
+def _gc_cell(events) -> str:
+    """'n (generation 0 / 1 / 2), longest [µs]' of the collector's runs."""
+    if not events:
+        return "0"
+    n = [sum(1 for g, _ in events if g == gen) for gen in (0, 1, 2)]
+    return f"{len(events)} ({n[0]} / {n[1]} / {n[2]}), {max(d for _, d in events):.0f}"
+
+
+def table(robots, models, task, workers, seconds, quick, collector=True):
     print("| robot | worker | ticks | median | p99 | max | replan ticks: median | other ticks: median | other: p99 | "
-          "QP step inside (median) | ticks over 1 ms | thread CPU: median | CPU p99 | CPU other: p99 |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "plan install ticks: median | install: p99 | QP step inside (median) | ticks over 1 ms | thread CPU: median | "
+          "CPU p99 | CPU other: p99 | CPU over 1 ms | collector runs in ticks (gen 0 / 1 / 2), longest µs | outside ticks |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name in robots:
         for worker in workers:
-            r = measure(robots[name], models, task, worker, seconds, 3.0 if quick else None)
-            t, ask, c = r["t"], r["ask"], r["cpu"]
+            r = measure(robots[name], models, task, worker, seconds, 3.0 if quick else None, collector)
+            t, ask, c, ins = r["t"], r["ask"], r["cpu"], r["install"]
             other = t[~ask]
+            # (sync: the install is the replan tick itself; a worker's arrives at a later tick)
+            t_ins = t[ins & ~ask] if worker != "sync" else t[ins]
+            ins_med = f"{np.median(t_ins):.0f}" if t_ins.size else "–"
+            ins_p99 = f"{np.percentile(t_ins, 99):.0f}" if t_ins.size else "–"
             print(f"| {name} | {worker} | {len(t)} | {np.median(t):.0f} | {np.percentile(t, 99):.0f} | {t.max():.0f} | "
-                  f"{np.median(t[ask]):.0f} | {np.median(other):.0f} | {np.percentile(other, 99):.0f} | "
+                  f"{np.median(t[ask]):.0f} | {np.median(other):.0f} | {np.percentile(other, 99):.0f} | {ins_med} | {ins_p99} | "
                   f"{np.nanmedian(r['qp']):.0f} | {int(np.sum(t > 1000.0))} ({100.0 * np.mean(t > 1000.0):.2f} %) | "
-                  f"{np.median(c):.0f} | {np.percentile(c, 99):.0f} | {np.percentile(c[~ask], 99):.0f} |", flush=True)
+                  f"{np.median(c):.0f} | {np.percentile(c, 99):.0f} | {np.percentile(c[~ask], 99):.0f} | "
+                  f"{int(np.sum(c > 1000.0))} ({100.0 * np.mean(c > 1000.0):.2f} %) | {_gc_cell(r['gc_in'])} | {_gc_cell(r['gc_out'])} |", flush=True)
 
 
 def first_ticks_child(robot_name: str, warm_up: bool) -> None:
@@ -137,6 +178,8 @@ def main(argv=None) -> None:
     ap.add_argument("--first-ticks", action="store_true")
     ap.add_argument("--rt-priority", type=int, default=None, metavar="N",
                     help="run the ticks under SCHED_FIFO priority N (a planner process started meanwhile keeps the normal policy)")
+    ap.add_argument("--collector-in-ticks", action="store_true",
+                    help="let CPython's cyclic collector run inside the ticks (Assistant.collector disabled: the baseline)")
     ap.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
@@ -158,7 +201,7 @@ def main(argv=None) -> None:
     for busy in (False,) if (args.quick or args.no_busy) else (False, True):
         with busy_core(busy):
             print(load_line("second core busy (a spinning process)" if busy else "quiet") + "\n")
-            table(robots, model, args.task, workers, seconds, args.quick)
+            table(robots, model, args.task, workers, seconds, args.quick, not args.collector_in_ticks)
             print()
 
 

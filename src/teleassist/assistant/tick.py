@@ -40,6 +40,7 @@ from ..control.impedance import clamp_stiffness, damping_from_stiffness, rate_li
 from ..control.sharing import MODES, AuthorityArbiter, operator_acceleration
 from ..errors import InputError
 from ..frames import Frame
+from .collector import TickCollector
 from .gripper import ModelGripper
 from .intent import Disagreement, operator_position_covariance
 from .loads import LoadCompensation
@@ -256,6 +257,7 @@ class Assistant:
         self._trust_alpha = min(1.0, self.control_dt / self.operator_trust_time)
         self.loads = LoadCompensation(robot, self.hands, model.load_compensation, self.control_dt)
         self.wrist = WristForces([h.name for h in self.hands], self.control_dt)  # read once per tick
+        self.collector = TickCollector()  # CPython's cyclic collector off inside each tick (assistant.collector)
         # orientation of each hand held at the default posture's
         pin.forwardKinematics(robot.model, self.data, robot.q_default)
         self.rotation_ref = [robot.hand_placement(self.data, h).rotation.copy() for h in self.hands]
@@ -1523,7 +1525,16 @@ class Assistant:
         ``holding``: hand name → the gripper reports it holds an object (``None``: no report; the
         last request is taken for the state). Teleop and shared read it to tell an operator's close
         that took from one that did not (an attempt, tried again after ``grasp_retry``).
+
+        CPython's cyclic garbage collector is kept out of the tick (:attr:`collector`, a
+        :class:`~teleassist.assistant.collector.TickCollector`): a collection the tick's
+        allocations call for runs after it.
         """
+        with self.collector:
+            return self._step(t, q, v, command, wrist_forces, holding)
+
+    def _step(self, t: float, q: np.ndarray, v: np.ndarray, command: Any, wrist_forces, holding) -> AssistantOutput:
+        """:meth:`step`'s tick, with the collector off."""
         HandTarget = _HandTarget or _hand_target_class()
 
         q = np.asarray(q, dtype=float)
@@ -1539,11 +1550,17 @@ class Assistant:
         if any(self.disagreement.offset.tolist()):  # (ndarray.any() without its Python wrapper)
             zeta_plan = zeta.copy()
             zeta_plan[: self.D] -= self.disagreement.offset
+        asked = False
         if self.plan is None:
             self.replan(t, zeta_plan)  # the first plan: nothing to track before it
         elif (self.tick % self.replan_ticks == 0 or self._force_replan) and not handover.busy and handover.alive:
             self._request_plan(t, zeta_plan)
-        result = handover.poll(t)
+            # a worker's plan is read at the earliest in the tick after the one that asked for it:
+            # the request's send and the plan's install are the tick's two dearest extras, kept in
+            # two ticks (on a loaded machine a third of the plans were there already, the sender
+            # descheduled after its send: those ticks were 143 of the 187 slowest in 10 s)
+            asked = self.planner_worker != "sync"
+        result = None if asked else handover.poll(t)
         if result is not None:
             self._install(result)
         self.tick += 1
