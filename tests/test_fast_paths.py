@@ -116,8 +116,12 @@ def _fused_multiply_adds(dispatcher) -> int:
 def test_world_kernels_give_the_numpy_numbers_bit_for_bit():
     """sim/_kernels.py against the numpy code World.step ran before (session 16), on random inputs
     over 16 decades, NaN included; and no fused multiply-add in their machine code."""
+    import pinocchio as pin
+
     from teleassist.sim import _kernels as K
 
+    model = pin.buildSampleModelManipulator()  # revolute joints only (nq = nv = 6): integrate is q + dq
+    assert all(model.joints[j].shortname() in ("JointModelRX", "JointModelRY", "JointModelRZ") for j in range(1, model.njoints))
     rng = np.random.default_rng(17)
     for _ in range(3000):
         nr = int(rng.integers(1, 40))
@@ -148,10 +152,12 @@ def test_world_kernels_give_the_numpy_numbers_bit_for_bit():
         q_free = q[stop_q] + dt * v_ref[stop_q]
         buf = np.zeros(2, dtype=np.int64)
         buf[: len(stopped)] = stopped
-        v_next, dq = np.empty(nv), np.empty(nv)
-        finite, hits = K.advance_velocity(v, a, dt, buf, len(stopped), q, stop_q, stop_q, lo, hi, v_next, dq)
-        assert v_next.tobytes() == v_ref.tobytes() and dq.tobytes() == (v_ref * dt).tobytes()
-        assert finite == bool(np.isfinite(v_ref).all()) and hits == bool(((q_free > hi) | (q_free < lo)).any())
+        v_next, dq, q_next = np.empty(nv), np.empty(nv), np.empty(nv)
+        finite, finite_q, hits = K.advance_velocity(v, a, dt, buf, len(stopped), q, stop_q, stop_q, lo, hi, v_next, dq, q_next, True)
+        q_ref = pin.integrate(model, q, v_ref * dt) if nv == model.nq else q + v_ref * dt  # a vector space: q + dq
+        assert v_next.tobytes() == v_ref.tobytes() and dq.tobytes() == (v_ref * dt).tobytes() and q_next.tobytes() == q_ref.tobytes()
+        assert finite == bool(np.isfinite(v_ref).all()) and finite_q == bool(np.isfinite(q_ref).all())
+        assert hits == bool(((q_free > hi) | (q_free < lo)).any())
     assert _fused_multiply_adds(K.generalized_forces) == 0 and _fused_multiply_adds(K.advance_velocity) == 0
 
 

@@ -205,6 +205,21 @@ class WholeBodyStepResult(StepResult):
     contact_ramp: dict[str, float] = field(default_factory=dict)
 
 
+assert not hasattr(WholeBodyStepResult, "__post_init__") and "__slots__" not in vars(WholeBodyStepResult)  # what _ok_result relies on
+
+
+def _ok_result(tau, qdd, residual, violation, accel_violation, commanded, timings, wrenches, cop, com, com_ref, ramp):
+    """``WholeBodyStepResult(tau, qdd, "ok", "", residual, violation, accel_violation, commanded, timings,
+    contact_wrenches=wrenches, cop=cop, com=com, com_ref=com_ref, contact_ramp=ramp)``: the dataclass's
+    generated ``__init__`` (no ``__post_init__``, no slots) only stores each field in the instance
+    ``__dict__``; this stores the same fields at once (as ``qpid._ok_result``)."""
+    res = object.__new__(WholeBodyStepResult)
+    res.__dict__.update(tau=tau, qdd=qdd, status="ok", reason="", residual=residual, bound_violation=violation,
+                        accel_bound_violation=accel_violation, commanded=commanded, timings=timings,
+                        contact_wrenches=wrenches, cop=cop, com=com, com_ref=com_ref, contact_ramp=ramp)
+    return res
+
+
 class WholeBodyTerms(DynamicsTerms):
     """:class:`DynamicsTerms` plus the feet and the centre of mass (computed once per step).
 
@@ -559,7 +574,11 @@ class WholeBodyQP:
         # force-level one here (QPInverseDynamics.commanded_acceleration, the same law)
         slot = 0
         rows, names = self._k_rows, []
-        for name, i, target in self.checked_hand_targets(hand_targets):  # hands (≤ 2), not joints
+        index = T.index
+        for name, target in hand_targets.items():  # hands (≤ 2), not joints: checked_hand_targets, inlined
+            i = index.get(name)
+            if i is None or not isinstance(target, HandTarget):
+                next(iter(self.checked_hand_targets({name: target})))  # its InputError
             w = self._k_w[slot]
             np.multiply(self._sqrt_w_lin, target._sqrt_weight, out=w[:3])
             k = 6 if target._has_angular else 3
@@ -643,14 +662,13 @@ class WholeBodyQP:
         w_dtau = s["torque_rate_weight"]
         if w_dtau > 0 and self._tau_prev is not None:  # + w_Δτ ‖B x + h_a − τ⁻‖², B = [M_a, −J_c,aᵀ]
             n = ws["n"]
-            B = ws.get("B")
-            if B is None:
-                B = ws["B"] = np.empty((self.na, n))
-                ws["BtB"] = np.empty((n, n))
-            B[:, :nv] = T.M[6:]
-            np.negative(Jc[:, 6:].T, out=B[:, nv:])
+            BtB = ws.get("BtB")
+            if BtB is None:
+                BtB = ws["BtB"] = np.empty((n, n))
+            # B = [M_a, −J_c,aᵀ] is the torque rows of A, which the kernel filled with these very values:
+            # a view of them (C-contiguous (n_a, n), the strides of the copy it replaces)
+            B = A[6 + 17 * nc :]
             # BtB = w_Δτ (Bᵀ B): the same product (matmul into a buffer) and the same multiplications
-            BtB = ws["BtB"]
             np.matmul(B.T, B, out=BtB)
             g = B.T @ (T.h[6:] - self._tau_prev)
             c = ws["c"]  # the kernel wrote c[:nv] only
@@ -743,11 +761,8 @@ class WholeBodyQP:
         t4 = time.perf_counter()
         timings["checks"] = t4 - t3
         timings["total"] = t4 - t0
-        return WholeBodyStepResult(
-            tau, qdd, "ok", "", residual, violation, accel_violation, commanded, timings,
-            contact_wrenches=wrenches, cop=cop, com=T.com.copy(), com_ref=com_ref,
-            contact_ramp={f.name: ramp[0] for _, f, ramp in active},
-        )
+        return _ok_result(tau, qdd, residual, violation, accel_violation, commanded, timings, wrenches, cop, T.com.copy(), com_ref,
+                          {f.name: ramp[0] for _, f, ramp in active})
 
     # ------------------------------------------------------------------------------------------
     def _workspace(self, active) -> dict:

@@ -51,12 +51,14 @@ def generalized_forces(tau_r, v, joint_damping, has_damping, valve_v, valve_damp
 
 
 @njit(cache=True, nogil=True)
-def advance_velocity(v, a, dt, stopped, n_stopped, q, stop_q, stop_v, stop_lo, stop_hi, v_next, dq):  # pragma: no cover - compiled
+def advance_velocity(v, a, dt, stopped, n_stopped, q, stop_q, stop_v, stop_lo, stop_hi, v_next, dq, q_next, add_q):  # pragma: no cover - compiled
     """The explicit step's velocity: ``v_next`` ← v + dt a (``dt * a`` rounded, then the sum), the
-    first ``n_stopped`` dofs of ``stopped`` exactly 0 (held by stiction), ``dq`` ← v_next dt. Returns
-    (v_next finite, an end stop acts): whether a joint ``stop_v[k]`` would pass a limit within the step,
-    q_free = q[stop_q[k]] + dt v_next[stop_v[k]] above ``stop_hi[k]`` or below ``stop_lo[k]`` (the
-    world then applies the stops with numpy and recomputes ``dq``)."""
+    first ``n_stopped`` dofs of ``stopped`` exactly 0 (held by stiction), ``dq`` ← v_next dt, and when
+    ``add_q`` (every joint of the model a vector space: ``pinocchio.integrate`` is q + dq) ``q_next`` ←
+    q + dq. Returns (v_next finite, q_next finite (True when not ``add_q``), an end stop acts): whether
+    a joint ``stop_v[k]`` would pass a limit within the step, q_free = q[stop_q[k]] + dt v_next[stop_v[k]]
+    above ``stop_hi[k]`` or below ``stop_lo[k]`` (the world then applies the stops with numpy and
+    recomputes ``dq`` and ``q_next``)."""
     finite = True
     for j in range(v.shape[0]):
         s = dt * a[j]
@@ -69,10 +71,17 @@ def advance_velocity(v, a, dt, stopped, n_stopped, q, stop_q, stop_v, stop_lo, s
         if not math.isfinite(x):
             finite = False
         dq[j] = x * dt
+    finite_q = True
+    if add_q:
+        for j in range(q.shape[0]):
+            x = q[j] + dq[j]
+            if not math.isfinite(x):
+                finite_q = False
+            q_next[j] = x
     hits = False
     for k in range(stop_q.shape[0]):
         s = dt * v_next[stop_v[k]]
         q_free = q[stop_q[k]] + s
         if q_free > stop_hi[k] or q_free < stop_lo[k]:
             hits = True
-    return finite, hits
+    return finite, finite_q, hits

@@ -179,7 +179,7 @@ class StandingWorld(World):
     def step(self, tau: np.ndarray, object_tau=None, push: Mapping[str, np.ndarray] | None = None) -> None:
         """Advance by ``control_dt`` with robot torques ``tau`` (nv_robot,) [N·m] (free-flyer rows must be 0)
         and optional pushes ``{frame name: force (3,) [N] in the world frame}`` at the frames' origins."""
-        tau = self._check_vector(tau, self.nv_robot, "tau")
+        tau = self._checked_tau(tau)
         if any((tau[:6] != 0.0).tolist()):  # np.any of the six tests (a Python any of their list: cheaper)
             raise InputError(f"tau: the 6 free-flyer rows must be zero (unactuated), got {tau[:6]}")
         if push:

@@ -152,6 +152,11 @@ class _ObjectSlot:
     support: pin.RigidConstraintModel | None = None
 
 
+#: joints whose configuration space is R (pinocchio's VectorSpaceOperationTpl<1>): integrate is q + v
+_F64 = np.dtype(np.float64)
+_VECTOR_SPACE_JOINTS = frozenset(("JointModelRX", "JointModelRY", "JointModelRZ", "JointModelPX", "JointModelPY", "JointModelPZ"))
+
+
 def _record(cls, fields: dict):
     """``cls(**fields)`` for the frozen dataclasses below, which have neither ``__post_init__`` nor
     ``__slots__``: their generated ``__init__`` only stores every field in the instance ``__dict__``
@@ -339,6 +344,7 @@ class World:
         ``data.oMf`` (numpy views of pinocchio's memory, refreshed by every ``updateFramePlacements``),
         contiguous index ranges of the end stops as slices."""
         self._nv = self.model.nv
+        self._tau_shape = (self.nv_robot,)
         self._valve_slots = tuple(s for s in self._slots.values() if isinstance(s.obj, Valve))
         self._has_supports = any(s.support is not None for s in self._slots.values())
         oMf = self.data.oMf
@@ -352,6 +358,13 @@ class World:
         self._valve_v = np.array([s.idx_v for s in self._valve_slots], dtype=np.int64)
         self._valve_damping = np.array([float(s.obj.damping) for s in self._valve_slots])
         self._stopped = np.zeros(len(self._valve_slots), dtype=np.int64)
+        self._no_q = np.empty(0)
+        # every joint a revolute or prismatic one about a fixed axis: their configuration space is a
+        # vector space, on which pinocchio.integrate(q, dq) is q + dq (one IEEE addition per entry;
+        # pinocchio's VectorSpaceOperation), so the kernel adds them itself
+        model = self.model
+        self._vector_space = model.nq == model.nv and all(
+            model.joints[j].shortname() in _VECTOR_SPACE_JOINTS for j in range(1, model.njoints))
 
         def as_index(idx: np.ndarray):
             n = idx.size
@@ -605,7 +618,14 @@ class World:
         body frame). Raises :class:`~teleassist.errors.InputError` on a non-finite or misshapen ``tau``
         (never integrated) and :class:`SimulationDiverged` if the state became non-finite.
         """
-        self._step(self._check_vector(tau, self.nv_robot, "tau"), object_tau)
+        self._step(self._checked_tau(tau), object_tau)
+
+    def _checked_tau(self, tau) -> np.ndarray:
+        """``tau`` checked as :meth:`_check_vector` checks it; a finite float64 vector of the right
+        shape (what a controller hands over) is used as it is instead of copied (the step only reads it)."""
+        if type(tau) is np.ndarray and tau.dtype is _F64 and tau.shape == self._tau_shape and _finite(tau):
+            return tau
+        return self._check_vector(tau, self.nv_robot, "tau")
 
     def _step(self, tau_r: np.ndarray, object_tau: Mapping[str, np.ndarray] | None) -> None:
         """:meth:`step` with ``tau_r`` already checked (a float array of shape (nv_robot,))."""
@@ -680,12 +700,20 @@ class World:
             for k in range(n):  # valves (≤ 2)
                 self._stopped[k] = stopped[k]
             v_next, dq = np.empty(self._nv), np.empty(self._nv)
-            finite, hits = _kernels.advance_velocity(v, a, dt, self._stopped, n, self.q, self._stop_iq, self._stop_iv,
-                                                     self._stop_lo, self._stop_hi, v_next, dq)
+            add_q = self._vector_space
+            q_next = np.empty(self.model.nq) if add_q else self._no_q  # (an empty array: the kernel's signature)
+            finite, finite_q, hits = _kernels.advance_velocity(v, a, dt, self._stopped, n, self.q, self._stop_iq, self._stop_iv,
+                                                               self._stop_lo, self._stop_hi, v_next, dq, q_next, add_q)
             if hits:
                 self._joint_stops(v_next)
                 dq = v_next * dt
                 finite = _finite(v_next)
+                if add_q:
+                    q_next = self.q + dq
+                    finite_q = _finite(q_next)
+            if not add_q:
+                q_next = pin.integrate(self.model, self.q, dq)
+                finite_q = _finite(q_next)
         else:
             v_next = v + dt * a
             if stopped:
@@ -694,8 +722,9 @@ class World:
                 self._joint_stops(v_next)
             dq = v_next * dt
             finite = _finite(v_next)
-        q_next = pin.integrate(self.model, self.q, dq)
-        if not (finite and _finite(q_next)):
+            q_next = pin.integrate(self.model, self.q, dq)
+            finite_q = _finite(q_next)
+        if not (finite and finite_q):
             raise SimulationDiverged(f"state became non-finite at t = {self.t:.4f} s (step {self.step_count})")
         self._store_forces(lam)
         self.tau = tau_full
@@ -729,9 +758,9 @@ class World:
         forces.fill(0.0)
         for hand, k, n in self._force_rows:
             R = self._grip_views[hand][1]  # data.oMf[gripper].rotation; λ is in the gripper's frame (LOCAL)
-            forces[hand, :3] = R @ lam[k : k + 3]
+            np.matmul(R, lam[k : k + 3], out=forces[hand, :3])  # R @ λ into the row: the same gemv
             if n == 6:
-                forces[hand, 3:] = R @ lam[k + 3 : k + 6]
+                np.matmul(R, lam[k + 3 : k + 6], out=forces[hand, 3:])
 
     # ------------------------------------------------------------------------------------------------
     # reading
