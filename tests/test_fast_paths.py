@@ -248,3 +248,34 @@ def test_whole_body_elementwise_kernels_give_the_numpy_numbers_bit_for_bit():
         K.wb_limit_disturbance(v_a, v_prev, qdd_prev, dt, d_max, min(1.0, dt / 0.02), d_hat, bl, bu, 6)
         assert d_hat.tobytes() == d_ref.tobytes() and bl.tobytes() == bl_ref.tobytes() and bu.tobytes() == bu_ref.tobytes()
     assert _fused_multiply_adds(K.wb_torque_rate) == 0 and _fused_multiply_adds(K.wb_limit_disturbance) == 0
+
+
+def test_compiled_force_law_gives_the_numpy_law_bit_for_bit(talos):
+    """commanded_acceleration's force-level law (impedance="force", linear) through the compiled
+    kernel that calls numpy's own cblas_dgemv/ddot equals the numpy code bit for bit: random states
+    and targets with and without damping, reference velocity, feed-forward, and saturating springs."""
+    import pinocchio as pin
+
+    from teleassist.robot import _kernels
+
+    assert _kernels.HAVE_NUMPY_BLAS
+    fast, slow = qpid.QPInverseDynamics(talos), qpid.QPInverseDynamics(talos)
+    slow._force_kernel = False
+    assert fast._force_kernel
+    rng = np.random.default_rng(11)
+    for _ in range(300):
+        q, v = pin.randomConfiguration(talos.model), rng.normal(size=talos.nv)
+        fast.terms.update(q, v)
+        slow.terms.update(q, v)
+        i = int(rng.integers(len(talos.hands)))
+        p = fast.terms.placement[i].translation
+        kw = dict(position=p + rng.normal(size=3) * 10.0 ** rng.uniform(-4, 0.5), impedance="force",
+                  stiffness=rng.choice([1500.0, None]) or np.diag(rng.uniform(10, 3000, 3)))
+        if rng.random() < 0.8:
+            kw["damping"] = float(rng.uniform(1, 100))
+        if rng.random() < 0.5:
+            kw["velocity"] = rng.normal(size=3)
+        if rng.random() < 0.5:
+            kw["acceleration"] = rng.normal(size=3)
+        target = qpid.HandTarget(**kw)
+        assert fast.commanded_acceleration(i, target).tobytes() == slow.commanded_acceleration(i, target).tobytes()

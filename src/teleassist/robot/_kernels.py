@@ -37,6 +37,27 @@ if HAVE_NUMBA:
     for _name in ("dpotrf", "dtrtrs"):
         _llvm.add_symbol(f"teleassist_{_name}", _cython_address("scipy.linalg.cython_lapack", _name))
     _vp = _nbt.voidptr
+    HAVE_NUMPY_BLAS = False
+    try:  # numpy's own OpenBLAS (matmul's cblas_dgemv, dot's cblas_ddot), found through threadpoolctl
+        import ctypes as _ctypes
+        import os as _os
+
+        from threadpoolctl import threadpool_info as _threadpool_info
+
+        _numpy_libs = _os.path.join(_os.path.dirname(_os.path.dirname(np.__file__)), "numpy.libs")
+        _paths = [i["filepath"] for i in _threadpool_info()
+                  if i.get("internal_api") == "openblas" and _os.path.dirname(i.get("filepath", "")) == _numpy_libs]
+        if len(_paths) == 1:
+            _lib = _ctypes.CDLL(_paths[0])
+            for _name, _symbol in (("dgemv", "scipy_cblas_dgemv64_"), ("ddot", "scipy_cblas_ddot64_")):
+                _llvm.add_symbol(f"teleassist_numpy_{_name}", _ctypes.cast(getattr(_lib, _symbol), _ctypes.c_void_p).value)
+            HAVE_NUMPY_BLAS = True
+    except (ImportError, OSError, AttributeError):  # pragma: no cover - another numpy build: the numpy path
+        pass
+    _i32, _i64, _f8 = _nbt.int32, _nbt.int64, _nbt.float64
+    # cblas_dgemv(order, trans, m, n, alpha, a, lda, x, incx, beta, y, incy), cblas_ddot(n, x, incx, y, incy) (ILP64)
+    _numpy_dgemv = _nbt.ExternalFunction("teleassist_numpy_dgemv", _nbt.void(_i32, _i32, _i64, _i64, _f8, _vp, _i64, _vp, _i64, _f8, _vp, _i64))
+    _numpy_ddot = _nbt.ExternalFunction("teleassist_numpy_ddot", _f8(_i64, _vp, _i64, _vp, _i64))
     _lapack_dpotrf = _nbt.ExternalFunction("teleassist_dpotrf", _nbt.void(_vp, _vp, _vp, _vp, _vp))  # uplo, n, a, lda, info
     _lapack_dtrtrs = _nbt.ExternalFunction(  # uplo, trans, diag, n, nrhs, a, lda, b, ldb, info
         "teleassist_dtrtrs", _nbt.void(_vp, _vp, _vp, _vp, _vp, _vp, _vp, _vp, _vp, _vp))
@@ -210,6 +231,45 @@ if HAVE_NUMBA:
         _lapack_dtrtrs(chars.ctypes, chars[1:].ctypes, chars[1:].ctypes, ints.ctypes, ints[2:].ctypes, L.ctypes, ints.ctypes,
                        Y.ctypes, ints.ctypes, ints[1:].ctypes)
         return ints[1]
+
+
+if HAVE_NUMBA:
+
+    @njit(cache=True, nogil=True)
+    def _matvec3(K, x, y):  # pragma: no cover - compiled
+        """y ← K x for a C-contiguous (3, 3) K and contiguous (3,) x, y: the call numpy's matmul makes
+        (cblas_dgemv(ColMajor, Trans, 3, 3, 1, K, 3, x, 1, 0, y, 1) of numpy's OpenBLAS)."""
+        _numpy_dgemv(102, 112, 3, 3, 1.0, K.ctypes, 3, x.ctypes, 1, 0.0, y.ctypes, 1)
+
+    @njit(cache=True, nogil=True)
+    def force_impedance(K, p_ref, p, D, has_damping, v_ref, has_v_ref, v, inv_lambda, acc, has_acc, a_max, a_max2, a, work):  # pragma: no cover - compiled
+        """The linear force-level impedance of :meth:`QPInverseDynamics.commanded_acceleration` into
+        ``a`` (3,): ẍ = ẍ_ff + sat_{a_max}(Λ⁻¹ K (p_ref − p)) + Λ⁻¹ D (v_ref − ṗ), with the operations of
+        the numpy code in its order: the differences elementwise, each 3 × 3 product the very
+        cblas_dgemv call numpy's matmul makes, ‖·‖² as numpy's dot (0 + cblas_ddot), the saturation's
+        scale a_max / √n², then a = 0 (or ẍ_ff) + spring, + damper. ``work`` (4, 3) scratch."""
+        e, sp, vel, dmp = work[0], work[1], work[2], work[3]
+        for j in range(3):
+            e[j] = p_ref[j] - p[j]
+        _matvec3(K, e, sp)  # K (p_ref − p)
+        if has_damping:
+            for j in range(3):
+                vel[j] = v_ref[j] - v[j] if has_v_ref else -v[j]
+            _matvec3(D, vel, dmp)  # D (v_ref − ṗ)
+        _matvec3(inv_lambda, sp, e)  # Λ⁻¹ K (p_ref − p) (e is free again)
+        if has_damping:
+            _matvec3(inv_lambda, dmp, vel)  # Λ⁻¹ D (v_ref − ṗ)
+        n2 = 0.0 + _numpy_ddot(3, e.ctypes, 1, e.ctypes, 1)
+        if n2 > a_max2:
+            scale = a_max / math.sqrt(n2)
+            for j in range(3):
+                e[j] *= scale
+        for j in range(3):
+            x = acc[j] if has_acc else 0.0
+            x = x + e[j]
+            if has_damping:
+                x = x + vel[j]
+            a[j] = x
 
 
 @njit(cache=True, nogil=True)

@@ -99,6 +99,7 @@ def _solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.linalg.solve(A, b)
 
 
+_ZERO33, _ZERO3 = np.zeros((3, 3)), np.zeros(3)  # stand in for an absent gain or vector in the compiled force law (never read)
 _ONES3 = np.ones(3)  # unit weights (read-only: shared by the targets HandTarget.oriented builds)
 _ORIENTED_GAINS: list = [None]  # (k, d, k I, d I) HandTarget.oriented built last (the tick's gains change rarely)
 _ONES3.flags.writeable = False
@@ -512,6 +513,8 @@ class QPInverseDynamics:
         self._lo = np.zeros(nv)
         self._hi = np.zeros(nv)
         self._MM, self._dh, self._Mdh = np.zeros((nv, nv)), np.zeros(nv), np.zeros(nv)  # torque-rate term buffers (step)
+        self._force_kernel = self._compiled and _kernels.HAVE_NUMPY_BLAS  # commanded_acceleration's compiled force law
+        self._force_work = np.zeros((4, 3))
 
     # ------------------------------------------------------------------------------------------
     def _check_state(self, q, v) -> tuple[np.ndarray, np.ndarray]:
@@ -590,6 +593,17 @@ class QPInverseDynamics:
                 a += target.damping @ vel
             if target.acceleration is not None:
                 a += target.acceleration
+            return a
+        if (self._force_kernel and target.impedance == "force" and not target._has_angular and target.position is not None
+                and target.stiffness.flags.c_contiguous and (target.damping is None or target.damping.flags.c_contiguous)):
+            # the linear force-level law below in one compiled call making numpy's very BLAS calls
+            # (_kernels.force_impedance: the same operations in the same order)
+            a, z = np.empty(3), _ZERO3
+            D, vref, acc = target.damping, target.velocity, target.acceleration
+            _kernels.force_impedance(target.stiffness, target.position, T.placement[i].translation, _ZERO33 if D is None else D,
+                                     D is not None, z if vref is None else vref, vref is not None, T.velocity[i, :3],
+                                     T.inverse_lambda(i), z if acc is None else acc, acc is not None, self._a_max, self._a_max2,
+                                     a, self._force_work)
             return a
         a = np.zeros(6) if target._has_angular else np.zeros(3)
         if target.acceleration is not None:
