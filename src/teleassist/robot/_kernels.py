@@ -49,7 +49,7 @@ if HAVE_NUMBA:
                   if i.get("internal_api") == "openblas" and _os.path.dirname(i.get("filepath", "")) == _numpy_libs]
         if len(_paths) == 1:
             _lib = _ctypes.CDLL(_paths[0])
-            for _name, _symbol in (("dgemv", "scipy_cblas_dgemv64_"), ("ddot", "scipy_cblas_ddot64_")):
+            for _name, _symbol in (("dgemv", "scipy_cblas_dgemv64_"), ("ddot", "scipy_cblas_ddot64_"), ("dsyrk", "scipy_cblas_dsyrk64_")):
                 _llvm.add_symbol(f"teleassist_numpy_{_name}", _ctypes.cast(getattr(_lib, _symbol), _ctypes.c_void_p).value)
             HAVE_NUMPY_BLAS = True
     except (ImportError, OSError, AttributeError):  # pragma: no cover - another numpy build: the numpy path
@@ -58,6 +58,8 @@ if HAVE_NUMBA:
     # cblas_dgemv(order, trans, m, n, alpha, a, lda, x, incx, beta, y, incy), cblas_ddot(n, x, incx, y, incy) (ILP64)
     _numpy_dgemv = _nbt.ExternalFunction("teleassist_numpy_dgemv", _nbt.void(_i32, _i32, _i64, _i64, _f8, _vp, _i64, _vp, _i64, _f8, _vp, _i64))
     _numpy_ddot = _nbt.ExternalFunction("teleassist_numpy_ddot", _f8(_i64, _vp, _i64, _vp, _i64))
+    # cblas_dsyrk(order, uplo, trans, n, k, alpha, a, lda, beta, c, ldc)
+    _numpy_dsyrk = _nbt.ExternalFunction("teleassist_numpy_dsyrk", _nbt.void(_i32, _i32, _i32, _i64, _i64, _f8, _vp, _i64, _f8, _vp, _i64))
     _lapack_dpotrf = _nbt.ExternalFunction("teleassist_dpotrf", _nbt.void(_vp, _vp, _vp, _vp, _vp))  # uplo, n, a, lda, info
     _lapack_dtrtrs = _nbt.ExternalFunction(  # uplo, trans, diag, n, nrhs, a, lda, b, ldb, info
         "teleassist_dtrtrs", _nbt.void(_vp, _vp, _vp, _vp, _vp, _vp, _vp, _vp, _vp, _vp))
@@ -242,13 +244,21 @@ if HAVE_NUMBA:
         _numpy_dgemv(102, 112, 3, 3, 1.0, K.ctypes, 3, x.ctypes, 1, 0.0, y.ctypes, 1)
 
     @njit(cache=True, nogil=True)
-    def force_impedance(K, p_ref, p, D, has_damping, v_ref, has_v_ref, v, inv_lambda, acc, has_acc, a_max, a_max2, a, work):  # pragma: no cover - compiled
+    def force_impedance(K, p_ref, p, D, has_damping, v_ref, has_v_ref, v, Y, acc, has_acc, a_max, a_max2, a, work):  # pragma: no cover - compiled
         """The linear force-level impedance of :meth:`QPInverseDynamics.commanded_acceleration` into
-        ``a`` (3,): ẍ = ẍ_ff + sat_{a_max}(Λ⁻¹ K (p_ref − p)) + Λ⁻¹ D (v_ref − ṗ), with the operations of
-        the numpy code in its order: the differences elementwise, each 3 × 3 product the very
-        cblas_dgemv call numpy's matmul makes, ‖·‖² as numpy's dot (0 + cblas_ddot), the saturation's
-        scale a_max / √n², then a = 0 (or ẍ_ff) + spring, + damper. ``work`` (4, 3) scratch."""
+        ``a`` (3,): ẍ = ẍ_ff + sat_{a_max}(Λ⁻¹ K (p_ref − p)) + Λ⁻¹ D (v_ref − ṗ), Λ⁻¹ = YᵀY (``Y`` (3, nv)
+        C-order: :func:`inverse_lambda_factors`' solution, i.e. the Fortran-order (nv, 3) Y), with the
+        operations of the numpy code in its order: Λ⁻¹ the cblas_dsyrk(RowMajor, Upper, NoTrans, 3, nv, 1,
+        Y, nv, 0, ·, 3) numpy's matmul makes for ``Y.T @ Y`` (then its lower triangle copied from the
+        upper, as numpy does), the differences elementwise, each 3 × 3 product the very cblas_dgemv call
+        numpy's matmul makes, ‖·‖² as numpy's dot (0 + cblas_ddot), the saturation's scale a_max / √n²,
+        then a = 0 (or ẍ_ff) + spring, + damper. ``work`` (7, 3) scratch (rows 4–6: Λ⁻¹)."""
         e, sp, vel, dmp = work[0], work[1], work[2], work[3]
+        inv_lambda = work[4:7]
+        _numpy_dsyrk(101, 121, 111, 3, Y.shape[1], 1.0, Y.ctypes, Y.shape[1], 0.0, inv_lambda.ctypes, 3)
+        for r in range(3):
+            for c in range(r + 1, 3):
+                inv_lambda[c, r] = inv_lambda[r, c]
         for j in range(3):
             e[j] = p_ref[j] - p[j]
         _matvec3(K, e, sp)  # K (p_ref − p)

@@ -397,15 +397,20 @@ class DynamicsTerms:
         argument handling; the same numbers, tests/test_fast_paths.py), and YᵀY is the same numpy
         product of the same strided arrays (Y is (nv, 3) Fortran-ordered either way)."""
         if self._lapack:
-            info = _kernels.inverse_lambda_factors(self.M, self.J[i, :3], self._L_f, self._Y_f, self._ints, self._chars,
-                                                   not self._factored)
-            if info != 0:
-                raise np.linalg.LinAlgError(f"mass matrix not positive definite (dpotrf info {info})")
-            self._factored = True
-            Y = self._Y_f.T
+            Y = self.lambda_factor(i).T
             return Y.T @ Y
         Y, info = _dtrtrs(self.cholesky(), self.J[i, :3].T, lower=1)
         return Y.T @ Y
+
+    def lambda_factor(self, i: int) -> np.ndarray:
+        """Y (3, nv) C-order, with Λ⁻¹ = YᵀY of hand i (the transpose of dtrtrs' Fortran-order (nv, 3)
+        solution; a buffer overwritten by the next call). Compiled path only (``self._lapack``)."""
+        info = _kernels.inverse_lambda_factors(self.M, self.J[i, :3], self._L_f, self._Y_f, self._ints, self._chars,
+                                               not self._factored)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"mass matrix not positive definite (dpotrf info {info})")
+        self._factored = True
+        return self._Y_f
 
 
 class QPInverseDynamics:
@@ -513,8 +518,8 @@ class QPInverseDynamics:
         self._lo = np.zeros(nv)
         self._hi = np.zeros(nv)
         self._MM, self._dh, self._Mdh = np.zeros((nv, nv)), np.zeros(nv), np.zeros(nv)  # torque-rate term buffers (step)
-        self._force_kernel = self._compiled and _kernels.HAVE_NUMPY_BLAS  # commanded_acceleration's compiled force law
-        self._force_work = np.zeros((4, 3))
+        self._force_kernel = self._compiled and _kernels.HAVE_NUMPY_BLAS and self.terms._lapack  # the compiled force law
+        self._force_work = np.zeros((7, 3))
 
     # ------------------------------------------------------------------------------------------
     def _check_state(self, q, v) -> tuple[np.ndarray, np.ndarray]:
@@ -602,7 +607,7 @@ class QPInverseDynamics:
             D, vref, acc = target.damping, target.velocity, target.acceleration
             _kernels.force_impedance(target.stiffness, target.position, T.placement[i].translation, _ZERO33 if D is None else D,
                                      D is not None, z if vref is None else vref, vref is not None, T.velocity[i, :3],
-                                     T.inverse_lambda(i), z if acc is None else acc, acc is not None, self._a_max, self._a_max2,
+                                     T.lambda_factor(i), z if acc is None else acc, acc is not None, self._a_max, self._a_max2,
                                      a, self._force_work)
             return a
         a = np.zeros(6) if target._has_angular else np.zeros(3)

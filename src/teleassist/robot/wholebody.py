@@ -391,7 +391,7 @@ class WholeBodyQP:
         self._a_max, self._alpha_max = cfg["max_hand_acceleration"], cfg["max_hand_angular_acceleration"]
         self._a_max2, self._alpha_max2 = self._a_max**2, self._alpha_max**2
         self._force_kernel = compiled and _kernels.HAVE_NUMPY_BLAS  # the compiled force-level law (as qpid's)
-        self._force_work = np.zeros((4, 3))
+        self._force_work = np.zeros((7, 3))
         self._sqrt_w_lin, self._sqrt_w_ang = math.sqrt(cfg["hand_linear"]), math.sqrt(cfg["hand_angular"])
         # acceleration bounds of the actuated joints over the horizon T (as qpid.py)
         Th = cfg["limit_horizon"]
