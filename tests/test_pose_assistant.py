@@ -306,3 +306,65 @@ def test_a_command_off_the_welded_handles_plane_towards_the_retract_is_a_leave_n
     assert not a._leaving_weld(past + 0.025 * np.sign(n @ (retract - x)) * n, x, means, precisions)
     # the way back to the pre-grasp / the retract, 6 cm off the plane there (the pulling person): a leave
     assert a._leaving_weld(x + 0.06 * np.sign(n @ (retract - x)) * n, x, means, precisions)
+
+
+def test_a_welded_hand_at_the_releases_orientation_has_reached_the_hold_whatever_its_position(model, tests):
+    """Assistant._release_orientation (teleassist.assistant.held) on the learnt model in a new scene: the
+    gripper closed, the release awaited, the hand's orientation moved from the grasp's (the grasp hold's
+    world orientation) to the release hold's and 15° past it along the same turn: not reached at the
+    grasp nor a third of the way, reached at the release's orientation and past it, and the gripper's
+    ``orientation_at_hold`` follows it; the gripper open, nothing is reached. (Why: in scenes away from
+    the demonstrations the position marginal's release hold lies 10–15° further along the rim than the
+    pose model's own, and the gripper's pull dragged the welded valve there, past its tolerance.)"""
+    from teleassist.assistant.tick import Assistant
+    from teleassist.robot import load_robot
+
+    robot = load_robot("talos_upper")
+    a = Assistant(model, robot, mode="autonomous", warm_up=False)
+    d = tests[0]
+    a.set_frames(dict(zip(model.frame_names, d.poses)))
+    a.step(0.0, robot.q_default, np.zeros(robot.model.nv))
+    g = a.gripper
+    assert list(g.after) == [1.0, 0.0]  # a close, then the release
+    g.next = 0
+    q_grasp = a._hold_component().mean[3:7].copy()
+    g.closed, g.next = True, 1
+    q_release = a._hold_component().mean[3:7].copy()
+    turn = _S3.log(q_grasp, q_release)  # [rad] world rotation vector from the grasp's orientation to the release's
+    assert np.degrees(np.linalg.norm(turn)) > 60.0
+
+    def reached(q):
+        a._pose_now = np.concatenate([q, np.zeros(3)])
+        return a._release_orientation()
+
+    assert not reached(q_grasp)  # the wait starts at the grasp
+    assert not reached(_S3.exp(q_grasp, turn / 3.0))
+    assert reached(q_release) and g.orientation_at_hold
+    assert reached(_S3.exp(q_release, np.radians(15.0) * turn / np.linalg.norm(turn)))
+    g.closed = False
+    assert not reached(q_release) and not g.orientation_at_hold
+
+
+def test_while_the_models_release_waits_for_the_operator_the_held_hand_keeps_the_plans_orientation(model, tests):
+    """Shared mode, the gripper closed and the model's own release waiting for the operator
+    (``_release_held``, no yield): the orientation reference is the plan's (at the held phase: the
+    release's), not the hand's own (which let the position plan drag the welded valve on to 105-110°,
+    valve_turn_pose shared out_of_range, session 17); once the model yields, the hand's own (damped)."""
+    from teleassist.assistant.operator_input import OperatorInput
+    from teleassist.assistant.tick import PLAN_FRESH, Assistant
+    from teleassist.robot import load_robot
+
+    robot = load_robot("talos_upper")
+    a = Assistant(model, robot, mode="shared", warm_up=False)
+    d = tests[0]
+    a.set_frames(dict(zip(model.frame_names, d.poses)))
+    a.step(0.0, robot.q_default, np.zeros(robot.model.nv))
+    turned = _S3.exp(a.plan.orientations[:, 0], np.array([0.0, 0.0, np.radians(30.0)]))  # the plan 30° away
+    a.plan = dataclasses.replace(a.plan, orientations=turned[:, None, :])
+    none = OperatorInput(np.zeros(3), np.eye(3), np.zeros(3), {}, True, False, rotation=None)
+    a.gripper.closed, a._release_held = True, True
+    a._pose_command(0.0, PLAN_FRESH, none, None)
+    assert a._pose_log[3][0] == pytest.approx(30.0, abs=2.0)  # [deg] hand to target: the plan's
+    a.yielded = True
+    a._pose_command(0.0, PLAN_FRESH, none, None)
+    assert a._pose_log[3][0] == pytest.approx(0.0, abs=1e-6)  # yielded: where the hand is

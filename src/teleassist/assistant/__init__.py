@@ -8,6 +8,8 @@ One module per concern, the tick importing the others:
 * :mod:`.planner` — the multi-frame MPC at the slow rate (:class:`Plan`, :class:`Planner`);
 * :mod:`.operator_input` — the operator's command as a Gaussian over the acceleration;
 * :mod:`.loads` — feed-forward of a held load's weight;
+* :mod:`.held` — a pose model's hands on a held (welded) object: when the release's orientation is
+  reached, when the operator's command leaves the object;
 * :mod:`.tick` — :class:`Assistant`, the 1 kHz tick: plan + operator → sharing → QP → torques.
 """
 

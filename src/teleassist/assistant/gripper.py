@@ -17,7 +17,8 @@ plan holds the hands where the demonstrations held them instead of moving on wit
 
 While the task waits there, the change also waits for the hands to be at that hold (within 1 σ of
 its component, ``m² ≤ 1``; after ``wait_timeout`` [s] the plain likelihood decides, so a hold that
-cannot be reached does not deadlock the task), and an integral pull
+cannot be reached does not deadlock the task; a pose model's welded hands also when their orientation is at
+the release's: :attr:`ModelGripper.orientation_at_hold`, :mod:`teleassist.assistant.held`), and an integral pull
 ``e_I ← e_I + dt / T_i (μ_hold − x)`` (``‖e_I‖ ≤ e_max``, fed through the stiffness, ``u += K e_I``)
 moves the hands there against what the plan's spring alone cannot overcome (the valve's stiction
 against the compliant end of the turn, where the demonstrations spread 80–100°). It decays over
@@ -112,6 +113,9 @@ class ModelGripper:
         self._zero_made: np.ndarray | None = None  # the zeros _bounded returned last
         self.waited = 0.0  # time spent at the phase limit [s]
         self.passed = False  # the hands passed the awaited hold in the direction of the pull
+        # a pose model's held hands have reached the awaited release's orientation (set by the tick
+        # every tick, teleassist.assistant.held): the hold is reached, no pull (False: positions decide)
+        self.orientation_at_hold = False
         self._x_wait: np.ndarray | None = None  # the hands' positions when the wait began [m]
         self._e_wait: np.ndarray | None = None  # and their offset to the hold then [m]
 
@@ -128,8 +132,9 @@ class ModelGripper:
 
     def at_hold(self, m2_hold: float) -> bool:
         """The hands are where the next change may be made: within 1 σ of its hold (``m2_hold``, the
-        squared Mahalanobis distance; ∞: no hold), or its wait timed out, or the phase went past it."""
-        return m2_hold <= 1.0 or math.isinf(m2_hold) or self.waited >= self.wait_timeout or self.passed
+        squared Mahalanobis distance; ∞: no hold), or its wait timed out, or the phase went past it,
+        or (a pose model holding) the hands' orientation is at the release's (:attr:`orientation_at_hold`)."""
+        return m2_hold <= 1.0 or math.isinf(m2_hold) or self.waited >= self.wait_timeout or self.passed or self.orientation_at_hold
 
     def holding_near_release(self, phase: float) -> bool:
         """Holding, the next change is a release, and the phase is within ``stall_lead`` of its
@@ -161,7 +166,8 @@ class ModelGripper:
         hold than ``min(d / approach_time, approach_speed)`` (d [m] the distance to it); it bleeds off over ``T_i`` while they move
         and once they are at the hold (m² ≤ 1), and it is dropped once the hands are past the
         hold: no push past the hold. ``active`` False (the model yields to the operator): no pull, it
-        decays."""
+        decays. :attr:`orientation_at_hold` (a pose model's held hands at the release's orientation): the
+        hold is reached, the pull is dropped (as once past the hold)."""
         if self.e_I is None:
             self.e_I = np.zeros_like(x)
         m2 = math.inf
@@ -175,6 +181,14 @@ class ModelGripper:
         near = self.holding_near_release(phase)
         stalled = not at_limit and near and hand_speed < 0.5 * self.model.grasp_speed
         pulling = near and _norm(self.e_I) > 0.0  # a pull under way carries on
+        if self.orientation_at_hold and e is not None:
+            # the welded object is where the demonstrations let it go (its orientation): no push further
+            if _norm(self.e_I) > 0.0 or self.e_I is not self._e_I_zero:
+                self._zero_made = np.zeros_like(x)
+                self.e_I = self._e_I_zero = self._zero_made
+            if at_limit and self.waited < self.wait_timeout:
+                self.waited += dt  # the wait's timeout runs on (the change is due now)
+            return self.e_I, m2
         if active and (at_limit or stalled or pulling) and math.isfinite(m2) and m2 > 1.0 and self.waited < self.wait_timeout:
             if self._x_wait is None:
                 self._x_wait = np.array(x, dtype=float)  # where the hands were when the wait began

@@ -38,6 +38,9 @@ class TaskModel:
             :class:`~teleassist.assistant.operator_input.OperatorReader`'s ``filter_hz``).
         yield_to_operator: shared mode widens the model's covariance along a persistent
             disagreement (:mod:`teleassist.assistant.intent`); off by default (see issue 12's note).
+        weld_leave_distance [m], weld_on_plane [m], weld_leave_trust: shared mode with a welded
+            object: when a command leaves it (:class:`teleassist.assistant.held.WeldLeave`; the
+            ``[sharing]`` keys of the same names).
         options: names of the task's options (empty: one way to do the task). With options, the
             model holds one plain TaskModel per option (``option_models``, same order, each fitted
             on that option's demonstrations) and the fields above are option 0's (so code that
@@ -71,6 +74,9 @@ class TaskModel:
     held_orientation_gain: float = 1.0
     option_hold: float = 0.0
     command_filter_hz: float = 8.0
+    weld_leave_distance: float = 0.04
+    weld_on_plane: float = 0.02
+    weld_leave_trust: float = 1e4
     options: tuple[str, ...] = ()
     option_prior: np.ndarray | None = None
     option_models: tuple["TaskModel", ...] = ()
@@ -174,6 +180,9 @@ class TaskModel:
             grip_wait=ms.grip_wait,
             stiffness_rate=ms.stiffness_rate,
             yield_to_operator=task.sharing.yield_to_operator,
+            weld_leave_distance=task.sharing.weld_leave_distance,
+            weld_on_plane=task.sharing.weld_on_plane,
+            weld_leave_trust=task.sharing.weld_leave_trust,
             option_evidence=ms.option_evidence,
             held_orientation_gain=ms.held_orientation_gain,
             option_hold=ms.option_hold,
@@ -256,6 +265,9 @@ class TaskModel:
             grip_wait=self.grip_wait,
             stiffness_rate=self.stiffness_rate,
             yield_to_operator=self.yield_to_operator,
+            weld_leave_distance=self.weld_leave_distance,
+            weld_on_plane=self.weld_on_plane,
+            weld_leave_trust=self.weld_leave_trust,
             option_evidence=self.option_evidence,
             held_orientation_gain=self.held_orientation_gain,
             option_hold=self.option_hold,
@@ -353,6 +365,9 @@ class TaskModel:
             grip_wait=float(header.get("grip_wait", 0.15)),
             stiffness_rate=float(header.get("stiffness_rate", 0.04)),
             yield_to_operator=bool(header.get("yield_to_operator", False)),
+            weld_leave_distance=float(header.get("weld_leave_distance", 0.04)),
+            weld_on_plane=float(header.get("weld_on_plane", 0.02)),
+            weld_leave_trust=float(header.get("weld_leave_trust", 1e4)),
             option_evidence=str(header.get("option_evidence", "position")),
             held_orientation_gain=float(header.get("held_orientation_gain", 1.0)),
             option_hold=float(header.get("option_hold", 0.0)),

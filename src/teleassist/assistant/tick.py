@@ -42,6 +42,7 @@ from ..errors import InputError
 from ..frames import Frame
 from .collector import TickCollector
 from .gripper import ModelGripper
+from .held import ReleaseOrientation, WeldLeave, rotation_errors
 from .intent import Disagreement, operator_position_covariance
 from .loads import LoadCompensation
 from .wrist import WristForces
@@ -72,7 +73,6 @@ def _hand_target_class():
     _HandTarget = HandTarget
     return HandTarget
 _LWA = pin.LOCAL_WORLD_ALIGNED
-_S3_TICK = None  # teleassist.manifold.S3(), made at the first pose tick (_hold_rotation_m2)
 
 #: ``plan_state`` values logged every tick
 PLAN_FRESH, PLAN_TAIL, PLAN_HOLD = 0, 1, 2
@@ -228,6 +228,8 @@ class Assistant:
         k_min, k_max = robot.stiffness_range
         self.k_range = (k_min / self.m_eff, k_max / self.m_eff)  # [1/s²]
         self.pose = model.pose_tpgmm is not None  # the hands are poses: the plans carry orientations
+        # shared, a pose model: when a command leaves the welded object (held.py; the task's [sharing] weld_* keys)
+        self.weld_leave = WeldLeave(model.weld_leave_distance, model.weld_on_plane, model.weld_leave_trust)
         self.k_rot_range = None
         if self.pose:
             if model.options:
@@ -346,6 +348,7 @@ class Assistant:
         self._rotation_checked: list = [None] * len(self.rotation_ref)  # the targets HandTarget.oriented last checked (step)
         self._rotation_at_ref = [True] * self.H
         self.gripper = ModelGripper(self.model)
+        self._release_rot = ReleaseOrientation()  # a pose model's held hands at the release's orientation (held.py)
         self.disagreement = Disagreement(self.D, self.control_dt)
         # the model yielded to the operator with the object held: until the release, the phase
         # holds, the goal follows the operator and the gripper changes only on the operator's request
@@ -658,53 +661,13 @@ class Assistant:
         self._axes, self._axes_key = axes, np.array(means)
         return axes
 
-    #: [m] a command this far off the plane a held object moves in (:meth:`_held_axes`) may be a
-    #: leave (:meth:`_leaving_weld`). Measured (valve_turn_pose shared, session 16, plain seeds): the
-    #: person's device on its way back to the pre-grasp 6–9 cm off the valve's plane (noisy_delayed
-    #: 2 and 5, out_of_range 0; the standoff is 8 cm); the 120-deg person turning up to 2.4 cm off
-    #: it on the retract's side (other_intent 3: a 2 cm rule took it for a leave and the valve was
-    #: released at 90 deg) and 2.9 cm on the other: 4 cm lies between
-    WELD_LEAVE_DISTANCE = 0.04
-    #: [m] the model's components farther than this from the plane are off it (not on the object's path)
-    WELD_ON_PLANE = 0.02
-    #: the operator's Σ_op is multiplied by this while it is leaving a welded object: its authority
-    #: over the held object, Λ = Σ̂ (Σ̂ + Σ_op)⁻¹, falls to ~1e-4 of itself (through the trust low-pass)
-    WELD_LEAVE_TRUST = 1e4
-
     def _leaving_weld(self, x_op: np.ndarray, x: np.ndarray, means: np.ndarray, precisions: np.ndarray) -> bool:
         """Shared mode, a pose model (the gripper holds the hand's whole pose: a 6-D weld), the
-        gripper closed: does the operator command the hands *away* from what they hold (to release
-        and go, e.g. to the retract or back to the pre-grasp) rather than move it (turn further or
-        less)? True when, for a hand whose held object moves in a plane (n̂, :meth:`_held_axes`),
-        the commanded position ``x_op`` (D,) [m] is more than ``WELD_LEAVE_DISTANCE`` off that
-        plane through the hand ``x`` (D,) [m], *and* the component that explains it best (least
-        Mahalanobis distance, ``means`` (K, D) [m], ``precisions`` (K, D, D) [1/m²], every phase)
-        is one in which the demonstrations had the gripper open (``model.grip`` ≤ ½) *and* were
-        themselves off the plane (``WELD_ON_PLANE``) on the command's side (the pre-grasp, the retract, the way home;
-        not the release hold nor the approach's last point, which lie on the plane where the
-        object is): the command is where the task goes without the object, not where the object
-        can go. (A push along the object's path, past the demonstrated turn or short of it, stays
-        near the plane and nearest a component on it: the yield's case.) Why: through a 6-D weld the operator's pull off the
-        plane turns the wheel through the wrist (session 15, valve_turn_pose shared: in 13 of 18
-        failures the valve was dragged back by a person who went for the pre-grasp or the release);
-        a point grasp passes no moment and the same pull does not turn it."""
-        axes = self._held_axes(means)
-        grip = np.asarray(self.model.grip) > 0.5
-        away = np.zeros(means.shape[0], dtype=bool)  # open-gripper components off the plane, on the command's side
-        for i in range(self.H):
-            n = axes[i]
-            if n[0] != n[0]:
-                continue
-            s = float(n @ (x_op[3 * i : 3 * i + 3] - x[3 * i : 3 * i + 3]))
-            if abs(s) <= self.WELD_LEAVE_DISTANCE:
-                continue
-            s_k = (means[:, 3 * i : 3 * i + 3] - x[3 * i : 3 * i + 3]) @ n
-            away |= ~grip & (np.abs(s_k) > self.WELD_ON_PLANE) & (s_k * s > 0.0)
-        if not away.any():
-            return False
-        diff = x_op[None, :] - means
-        m2 = np.einsum("ki,kij,kj->k", diff, precisions, diff)
-        return bool(away[int(np.argmin(m2))])
+        gripper closed: does the operator command the hands *away* from what they hold rather than
+        move it? :meth:`WeldLeave.leaving <teleassist.assistant.held.WeldLeave.leaving>` with the
+        task's thresholds (:attr:`weld_leave`, the ``[sharing]`` keys ``weld_*``), the planes of
+        :meth:`_held_axes` and the components where the gripper is closed."""
+        return self.weld_leave.leaving(x_op, x, means, precisions, self._held_axes(means), np.asarray(self.model.grip) > 0.5)
 
     def _limit_axial(self, u: np.ndarray, held: Sequence[bool], means: np.ndarray) -> np.ndarray:
         """Teleoperation: the command ``u`` (D,) [m/s²] without the fraction r of each held hand's
@@ -1333,32 +1296,56 @@ class Assistant:
         """A pose model's hands' orientation against the next gripper change's hold component (its
         world Gaussian, the product over the frames on the manifold): the largest over the hands of
         the squared Mahalanobis distance per dimension, eᵀ Σ_rot⁻¹ e / 3, e = Log_μ(q) [rad] (0: no
-        hold). The close waits for it ≤ ``HOLD_ROTATION_SIGMA``² as for the positions' m2_hold ≤ 1: a
+        hold; :func:`~teleassist.assistant.held.rotation_errors`). The close waits for it ≤
+        ``HOLD_ROTATION_SIGMA``² as for the positions' m2_hold ≤ 1: a
         hand welded to the handle keeps the orientation it closes with (session 15, valve_turn_pose
         autonomous seed 2: closed 18° from the grip while the approach still turned the hand)."""
+        comp = self._hold_component()
+        if comp is None:
+            return 0.0
+        return rotation_errors(comp, self._pose_now, self.H)[0]
+
+    def _hold_component(self):
+        """A pose model's world Gaussian (on the manifold) of the next gripper change's hold
+        component, for the current frames (cached per frames); ``None``: no change awaited or no hold."""
         g = self.gripper
         if g.next >= len(g.changes) or g.holds[g.next] < 0:
-            return 0.0
+            return None
         cached = getattr(self, "_hold_world", None)
         if cached is None or cached[0] is not self.frames:
             from .pose import pose_frames
 
             tp = self.model.pose_tpgmm
             cached = self._hold_world = (self.frames, tp.in_world(pose_frames(tp.manifold, self.frames)))
-        comp = cached[1][int(g.holds[g.next])]
-        global _S3_TICK
-        if _S3_TICK is None:
-            from ..manifold import S3
+        return cached[1][int(g.holds[g.next])]
 
-            _S3_TICK = S3()
-        q = self._pose_now
-        worst = 0.0
-        for i in range(self.H):
-            mu = comp.mean[7 * i + 3 : 7 * i + 7]
-            e = _S3_TICK.log(mu, q[4 * i : 4 * i + 4])
-            C = comp.cov[6 * i + 3 : 6 * i + 6, 6 * i + 3 : 6 * i + 6]
-            worst = max(worst, float(e @ np.linalg.solve(C, e)) / 3.0)
-        return worst
+    def _pose_wanted(self, wanted: bool | None) -> bool | None:
+        """A pose model's gripper state wanted from the phase and the hands' positions (``wanted``; None:
+        far from the demonstrations), with the welded hands' orientation: once the hands are at the
+        awaited release's orientation (:meth:`_release_orientation`) with the phase at its limit, the
+        release is due (False), though the position marginal's components near the hands may still grip
+        or be far (in scenes away from the demonstrations they lie 10-15 deg further along the rim:
+        valve_turn_pose autonomous out_of_range 9 held on to the end, 4 closed on the handle again
+        after the release); and the model's gripper makes only the task's next change (None
+        otherwise: no second close on the handle after the release, no release before the close)."""
+        g = self.gripper
+        if g.orientation_at_hold and g.waiting(self.phase) and wanted is not False:
+            wanted = False
+        if wanted is not None and (g.next >= len(g.changes) or bool(g.after[g.next]) != wanted):
+            wanted = None
+        return wanted
+
+    def _release_orientation(self) -> bool:
+        """A pose model's gripper holds and awaits a release: have the hands reached the release's
+        orientation (:class:`~teleassist.assistant.held.ReleaseOrientation`)? Set on the gripper
+        (:attr:`ModelGripper.orientation_at_hold`) before its pull, every tick."""
+        g = self.gripper
+        comp = None
+        if g.closed and g.next < len(g.changes) and not bool(g.after[g.next]):
+            comp = self._hold_component()
+        reached = self._release_rot.clear() if comp is None else self._release_rot.update(g.next, comp, self._pose_now, self.H)
+        g.orientation_at_hold = reached
+        return reached
 
     #: [s] a pose model's posture reference moves to a new one linearly over this (_pose_posture)
     POSTURE_RAMP = 0.5
@@ -1448,11 +1435,15 @@ class Assistant:
         kk = min(k, plan.K_rot.shape[0] - 1)
         if state == PLAN_HOLD:
             q_ref, w_ref, a_ff = plan.orientations[-1].copy(), np.zeros(D), np.zeros(D)
-        if self.gripper.closed and (self.yielded or self._release_held or self.disagreement.yielding):
+        if self.gripper.closed and (self.yielded or self.disagreement.yielding):
             # the model yields with the object held (shared, intent.py): its rotations too. Its plan, held
             # at the phase past the turn, would turn the held handle back to the retract's orientation
             # (valve_turn_pose shared seed 1: the valve back from 85° to −10°, 126 N); the hand's
-            # orientation is left to what it holds and to the operator, damped (target: where it is)
+            # orientation is left to what it holds and to the operator, damped (target: where it is).
+            # Not while the model's own release merely waits for the operator (_release_held: the phase
+            # held at the release's limit, the plan's orientation there the release's): left to what it
+            # holds then, the held valve turned on under the position plan's pull along the rim, to
+            # 105-110 deg (valve_turn_pose shared out_of_range plain seeds 0-6, session 17)
             q_ref = self._pose_now[: 4 * H].reshape(H, 4).copy()
             w_ref, a_ff = np.zeros(D), np.zeros(D)
         if self.tick < self.start_fade_ticks:
@@ -1580,6 +1571,8 @@ class Assistant:
         speeds = np.sqrt(_add_reduce(xd3 * xd3, 1))
         hand_speed = float(_max_reduce(speeds))
         yielding = self.yielded or self.disagreement.yielding
+        if self.pose and self.mode != "teleop":  # (teleop: the operator's gripper; the model's changes nothing)
+            self._release_orientation()
         e_I, m2_hold = self.gripper.pull(x, self.phase, means, precisions, self.control_dt, hand_speed, not yielding, velocity=xd)
         if self.mode == "shared" and self.model.yield_to_operator:
             e_I = self._pull_fade(e_I)
@@ -1619,7 +1612,7 @@ class Assistant:
             u_model = u_model + k_op * A @ (goal - x) - 2.0 / math.sqrt(2.0) * math.sqrt(k_op) * sqrtA @ xd
             K = K + k_op * A
         if Sigma_op is not None and leaving:
-            Sigma_op = Sigma_op * self.WELD_LEAVE_TRUST
+            Sigma_op = Sigma_op * self.weld_leave.trust
         if Sigma_op is not None:
             # the operator's trust may change at once (a device coming to rest multiplies Σ_op by up
             # to 1e4 within 0.2 s; a new variance): its *precision* Σ_op⁻¹, the quantity the product
@@ -1710,6 +1703,8 @@ class Assistant:
             op_grasp = {h: False for h in self.model.hands}
         act = self._phase.active(x)  # once for both (distance, grip)
         wanted = self._phase.grip(act) > 0.5 if self._phase.distance(act) <= self.model.progress_tolerance[1] else None
+        if self.pose and self.mode != "teleop":
+            wanted = self._pose_wanted(wanted)
         if yield_on and not self.yielded:
             wanted = self._release_wait(t, wanted, hand_speed, m2_hold, op_grasp if u_op is not None else None)
         if self.mode == "shared" and self._gripper_handed and u_op is not None and op_grasp.get(self.model.hands[0]):

@@ -165,7 +165,8 @@ KEYS: dict[str, tuple[str, ...]] = {
     "model": ("n_components", "init", "reg", "horizon", "replan_every", "control_weight", "progress_tolerance",
               "min_rate", "max_rate", "load_compensation", "grasp_speed", "grip_wait", "stiffness_rate", "option_evidence",
               "held_orientation_gain", "option_hold", "orientation"),
-    "sharing": ("operator_variance", "ramp_time", "yield_to_operator", "command_filter_hz"),
+    "sharing": ("operator_variance", "ramp_time", "yield_to_operator", "command_filter_hz", "weld_leave_distance", "weld_on_plane",
+                "weld_leave_trust"),
     "operator": _OPERATOR_KEYS,
     "person": _PERSON_KEYS,
     "conditions.*": tuple(dict.fromkeys(_OPERATOR_KEYS + _PERSON_KEYS + ("scene", "operator", "option"))),
@@ -323,6 +324,12 @@ class SharingSettings:
     ramp_time: float
     yield_to_operator: bool = False
     command_filter_hz: float = 8.0  # the operator's command filter's corner frequency [Hz] (0: off)
+    # shared mode with a welded object (teleassist.assistant.held.WeldLeave): a command this far off the
+    # held object's plane [m] may leave it; components this far off it [m] are off its path; the
+    # operator's variance × this while it leaves
+    weld_leave_distance: float = 0.04
+    weld_on_plane: float = 0.02
+    weld_leave_trust: float = 1e4
 
 
 def _option_evidence(path, value: str) -> str:
@@ -424,7 +431,15 @@ class Task:
             ramp_time=r.number(s, "ramp_time", 0.5, nonneg=True),
             yield_to_operator=_flag(path, r.table(s), "yield_to_operator"),
             command_filter_hz=r.number(s, "command_filter_hz", 8.0, nonneg=True),
+            weld_leave_distance=r.number(s, "weld_leave_distance", 0.04, positive=True),
+            weld_on_plane=r.number(s, "weld_on_plane", 0.02, nonneg=True),
+            weld_leave_trust=r.number(s, "weld_leave_trust", 1e4, positive=True),
         )
+        sh = self.sharing  # the weld thresholds' own rules (teleassist.assistant.held.WeldLeave)
+        if not sh.weld_on_plane < sh.weld_leave_distance:
+            raise ConfigError(path, "sharing.weld_on_plane", f"expected below sharing.weld_leave_distance ({sh.weld_leave_distance} m), got {sh.weld_on_plane!r}")
+        if not sh.weld_leave_trust >= 1.0:
+            raise ConfigError(path, "sharing.weld_leave_trust", f"expected >= 1 (a factor on the operator's variance), got {sh.weld_leave_trust!r}")
         self.demo = dict(r.table("demonstrations"))
         self.demo_count = r.integer("demonstrations", "count", 2)
         self.speed = r.interval("demonstrations", "speed", [1.0, 1.0])
