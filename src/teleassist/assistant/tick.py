@@ -1319,6 +1319,15 @@ class Assistant:
             cached = self._hold_world = (self.frames, tp.in_world(pose_frames(tp.manifold, self.frames)))
         return cached[1][int(g.holds[g.next])]
 
+    def _turns_held_object(self, means: np.ndarray) -> bool:
+        """A pose model whose every hand holds its object on a planar path (a normal n̂,
+        :meth:`_held_axes`): a valve's handle, whose orientation through the weld is the wheel's angle.
+        Only then does the release's orientation decide the release (:meth:`_release_orientation`,
+        :meth:`_pose_wanted`) and the hand keep the plan's orientation while its release waits
+        (:meth:`_pose_command`); a lift (held positions on a line, no n̂: bimanual_reach_pose) is
+        released where its positions say, as before."""
+        return bool(np.all(np.isfinite(self._held_axes(means))))
+
     def _pose_wanted(self, wanted: bool | None) -> bool | None:
         """A pose model's gripper state wanted from the phase and the hands' positions (``wanted``; None:
         far from the demonstrations), with the welded hands' orientation: once the hands are at the
@@ -1435,7 +1444,10 @@ class Assistant:
         kk = min(k, plan.K_rot.shape[0] - 1)
         if state == PLAN_HOLD:
             q_ref, w_ref, a_ff = plan.orientations[-1].copy(), np.zeros(D), np.zeros(D)
-        if self.gripper.closed and (self.yielded or self.disagreement.yielding):
+        free = self.yielded or self.disagreement.yielding
+        if self._release_held and not free:
+            free = not self._turns_held_object(self._phase.components_in_world()[0])
+        if self.gripper.closed and free:
             # the model yields with the object held (shared, intent.py): its rotations too. Its plan, held
             # at the phase past the turn, would turn the held handle back to the retract's orientation
             # (valve_turn_pose shared seed 1: the valve back from 85° to −10°, 126 N); the hand's
@@ -1571,7 +1583,8 @@ class Assistant:
         speeds = np.sqrt(_add_reduce(xd3 * xd3, 1))
         hand_speed = float(_max_reduce(speeds))
         yielding = self.yielded or self.disagreement.yielding
-        if self.pose and self.mode != "teleop":  # (teleop: the operator's gripper; the model's changes nothing)
+        turning = self.pose and self.mode != "teleop" and self._turns_held_object(means)
+        if turning:  # (teleop: the operator's gripper; the model's changes nothing)
             self._release_orientation()
         e_I, m2_hold = self.gripper.pull(x, self.phase, means, precisions, self.control_dt, hand_speed, not yielding, velocity=xd)
         if self.mode == "shared" and self.model.yield_to_operator:
@@ -1703,7 +1716,7 @@ class Assistant:
             op_grasp = {h: False for h in self.model.hands}
         act = self._phase.active(x)  # once for both (distance, grip)
         wanted = self._phase.grip(act) > 0.5 if self._phase.distance(act) <= self.model.progress_tolerance[1] else None
-        if self.pose and self.mode != "teleop":
+        if turning:
             wanted = self._pose_wanted(wanted)
         if yield_on and not self.yielded:
             wanted = self._release_wait(t, wanted, hand_speed, m2_hold, op_grasp if u_op is not None else None)
