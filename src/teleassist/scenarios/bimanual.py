@@ -162,7 +162,7 @@ def orientation_metrics(task: "Task", log: Any, scene: "Scene | None") -> dict:
     * ``peak_torque`` [N·m]: the largest interaction torque at a wrist (the weld passes the box's moment).
     """
     from ..robot import load_robot
-    from .metrics import grasp_orientation_errors, grasp_swing_errors, joint_limit_margins, wrist_joints
+    from .metrics import grasp_orientation_errors, grasp_swing_errors, wrist_joints, wrist_metrics
     from .oriented import box_grip_rotations
 
     header = log.header
@@ -194,14 +194,7 @@ def orientation_metrics(task: "Task", log: Any, scene: "Scene | None") -> dict:
             worst_swing = s
         joints += wrist_joints(robot.model, robot.hand(h).frame_id)
     out.update(grasp_orientation_error=worst, grasp_orientation_error_first=worst_first, grasp_swing_error=worst_swing)
-    margins = joint_limit_margins(np.asarray(log["q"]), robot.model, joints, robot.q_min, robot.q_max)
-    out["wrist_margin"] = min(margins.values()) if margins else math.nan
-    for jn, v in margins.items():
-        out[f"wrist_margin_{jn}"] = v
-    stops = header.get("joint_stop_ticks") or {}
-    out["wrist_stop_ticks"] = int(sum(int(stops.get(robot.model.names[j], 0)) for j in joints))
-    tq = np.asarray(log["constraint_torque"], dtype=float) if "constraint_torque" in log else np.zeros((1, 1, 3))
-    out["peak_torque"] = float(np.nanmax(np.linalg.norm(tq, axis=-1))) if tq.size else 0.0
+    out.update(wrist_metrics(log, header, robot, joints))
     return out
 
 

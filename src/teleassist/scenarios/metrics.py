@@ -201,3 +201,22 @@ def joint_limit_margins(q: np.ndarray, model, joints, q_min: np.ndarray, q_max: 
         iq = model.joints[j].idx_q
         out[model.names[j]] = float(np.min(np.minimum(q[:, iq] - q_min[iq], q_max[iq] - q[:, iq])))
     return out
+
+
+def wrist_metrics(log: Any, header: Any, robot, joints) -> dict:
+    """The wrist and contact columns of an oriented task's metrics: ``wrist_margin`` [rad] (the
+    closest approach of the ``joints`` (:func:`wrist_joints`) to their position limits over the
+    trial, :func:`joint_limit_margins`; NaN with no joints) and each joint's ``wrist_margin_<name>``,
+    ``wrist_stop_ticks`` (ticks those joints spent on the simulator's end stops, from the header's
+    ``joint_stop_ticks``), ``peak_torque`` [N·m] (the largest wrench torque at a grasp, 0 without
+    ``constraint_torque`` in the log)."""
+    out: dict = {}
+    margins = joint_limit_margins(np.asarray(log["q"]), robot.model, joints, robot.q_min, robot.q_max)
+    out["wrist_margin"] = min(margins.values()) if margins else float("nan")
+    for jn, v in margins.items():
+        out[f"wrist_margin_{jn}"] = v
+    stops = header.get("joint_stop_ticks") or {}
+    out["wrist_stop_ticks"] = int(sum(int(stops.get(robot.model.names[j], 0)) for j in joints))
+    tq = np.asarray(log["constraint_torque"], dtype=float) if "constraint_torque" in log else np.zeros((1, 1, 3))
+    out["peak_torque"] = float(np.nanmax(np.linalg.norm(tq, axis=-1))) if tq.size else 0.0
+    return out
