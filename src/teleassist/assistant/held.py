@@ -98,10 +98,12 @@ class ReleaseOrientation:
         (e · e₀ ≤ 0: past the hold's orientation along the way the object turns); once reached, it
         stays so until the wait ends (:meth:`clear`, another ``key``)."""
         if self._key != key or self._e0 is None:
-            self._key, self._e0, self.reached = key, rotation_errors(comp, q, n_hands)[1], False
+            self._key, self._e0, self.reached = key, None, False
         if self.reached:
             return True  # kept for the rest of this wait (a hand at rest on the hold's 1 σ edge does not flicker)
         m2, e = rotation_errors(comp, q, n_hands)
+        if self._e0 is None:  # the wait's first tick: its errors are e₀
+            self._e0 = e
         passed = bool(np.all(np.einsum("hi,hi->h", e, self._e0) <= 0.0))
         self.reached = m2 <= self.REACHED**2 or passed
         return self.reached

@@ -12,6 +12,7 @@ import numpy as np
 from ..errors import InputError
 from ..files import load_npz, save_npz
 from ..frames import StateLayout
+from .held import WELD_LEAVE_DISTANCE, WELD_LEAVE_TRUST, WELD_ON_PLANE
 
 __all__ = ["TaskModel"]
 
@@ -74,9 +75,9 @@ class TaskModel:
     held_orientation_gain: float = 1.0
     option_hold: float = 0.0
     command_filter_hz: float = 8.0
-    weld_leave_distance: float = 0.04
-    weld_on_plane: float = 0.02
-    weld_leave_trust: float = 1e4
+    weld_leave_distance: float = WELD_LEAVE_DISTANCE
+    weld_on_plane: float = WELD_ON_PLANE
+    weld_leave_trust: float = WELD_LEAVE_TRUST
     options: tuple[str, ...] = ()
     option_prior: np.ndarray | None = None
     option_models: tuple["TaskModel", ...] = ()
@@ -365,9 +366,9 @@ class TaskModel:
             grip_wait=float(header.get("grip_wait", 0.15)),
             stiffness_rate=float(header.get("stiffness_rate", 0.04)),
             yield_to_operator=bool(header.get("yield_to_operator", False)),
-            weld_leave_distance=float(header.get("weld_leave_distance", 0.04)),
-            weld_on_plane=float(header.get("weld_on_plane", 0.02)),
-            weld_leave_trust=float(header.get("weld_leave_trust", 1e4)),
+            weld_leave_distance=float(header.get("weld_leave_distance", WELD_LEAVE_DISTANCE)),
+            weld_on_plane=float(header.get("weld_on_plane", WELD_ON_PLANE)),
+            weld_leave_trust=float(header.get("weld_leave_trust", WELD_LEAVE_TRUST)),
             option_evidence=str(header.get("option_evidence", "position")),
             held_orientation_gain=float(header.get("held_orientation_gain", 1.0)),
             option_hold=float(header.get("option_hold", 0.0)),
