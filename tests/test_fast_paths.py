@@ -5,9 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from teleassist._numba import HAVE_NUMBA
 from teleassist.errors import InputError
 from teleassist.robot import qpid
 from teleassist.sim import ControlOutput, World, run
+
+# the compiled kernels' own tests (TELEASSIST_NUMBA=0 or no numba: the numpy paths only, tested elsewhere)
+needs_numba = pytest.mark.skipif(not HAVE_NUMBA, reason="numba off (teleassist._numba): no compiled kernel to compare")
 
 
 def test_ok_result_is_the_dataclass_the_constructor_builds():
@@ -113,6 +117,7 @@ def _fused_multiply_adds(dispatcher) -> int:
     return len(re.findall(r"\bv?fn?m(?:add|sub)\w*", code))
 
 
+@needs_numba
 def test_world_kernels_give_the_numpy_numbers_bit_for_bit():
     """sim/_kernels.py against the numpy code World.step ran before (session 16), on random inputs
     over 16 decades, NaN included; and no fused multiply-add in their machine code."""
@@ -161,6 +166,7 @@ def test_world_kernels_give_the_numpy_numbers_bit_for_bit():
     assert _fused_multiply_adds(K.generalized_forces) == 0 and _fused_multiply_adds(K.advance_velocity) == 0
 
 
+@needs_numba
 def test_compiled_world_step_logs_the_numpy_steps_numbers(talos):
     """A closed loop whose valve sticks and slides, with joint damping and an arm driven into its end
     stops: every logged array of the compiled World.step equals the numpy path's, bit for bit."""
@@ -191,6 +197,7 @@ def test_compiled_world_step_logs_the_numpy_steps_numbers(talos):
         assert fast[key].tobytes() == slow[key].tobytes(), key
 
 
+@needs_numba
 def test_inverse_lambda_kernel_gives_scipy_lapack_numbers(talos):
     """DynamicsTerms.inverse_lambda through the compiled LAPACK calls equals scipy.linalg.lapack's
     dpotrf + dtrtrs + YᵀY bit for bit (random states, both hands); cholesky() is dpotrf's clean factor."""
@@ -209,6 +216,7 @@ def test_inverse_lambda_kernel_gives_scipy_lapack_numbers(talos):
         assert terms.cholesky().tobytes() == L.tobytes()
 
 
+@needs_numba
 def test_whole_body_elementwise_kernels_give_the_numpy_numbers_bit_for_bit():
     """The torque-rate and limit-disturbance kernels of WholeBodyQP.step against the numpy lines they
     replace (random inputs, NaN, −0 and clipped samples included); no fused multiply-add."""
@@ -250,6 +258,7 @@ def test_whole_body_elementwise_kernels_give_the_numpy_numbers_bit_for_bit():
     assert _fused_multiply_adds(K.wb_torque_rate) == 0 and _fused_multiply_adds(K.wb_limit_disturbance) == 0
 
 
+@needs_numba
 def test_compiled_force_law_gives_the_numpy_law_bit_for_bit(talos):
     """commanded_acceleration's force-level law (impedance="force", linear) through the compiled
     kernel that calls numpy's own cblas_dgemv/ddot equals the numpy code bit for bit: random states

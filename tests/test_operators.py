@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import socket
 import subprocess
@@ -315,3 +316,41 @@ def test_an_operator_variance_beyond_the_bounds_is_an_input_error():
     for bad in (1e308, 1e-300):
         with pytest.raises(NotPositiveDefiniteError):
             OperatorCommand.with_variance(0.0, hand, bad)
+
+
+def test_clock_offset_is_the_windowed_minimum_without_future_outliers_as_the_sorted_formula_gives():
+    # the sorted window kept by insertion (perf18) against the formula it replaces: every estimate equal
+    rng = np.random.default_rng(3)
+    with UDPOperator(port=0, hands=("left",), offset_window=0.5, max_age=0.05) as op:
+        window, arrival = [], 0.0
+        for _ in range(3000):
+            arrival += float(rng.exponential(0.004))
+            offset = float(rng.normal(0.0, 0.01)) + (float(rng.choice([-1.0, 1.0])) if rng.random() < 0.05 else 0.0)
+            if rng.random() < 0.02:
+                offset = window[-1][1] if window else offset  # ties
+            window.append((arrival, offset))
+            while len(window) > op.OFFSET_SAMPLES or (len(window) > 1 and window[0][0] < arrival - op.offset_window):
+                window.pop(0)
+            values = sorted(o for _, o in window)
+            median = values[(len(values) - 1) // 2]
+            expected = next(o for o in values if o >= median - op.max_age)
+            assert op._clock_offset(arrival, offset) == expected
+        assert op._sorted_offsets == sorted(o for _, o in op._offsets)
+
+
+def test_a_message_used_at_later_ticks_gives_the_same_command_with_its_age_advanced():
+    now = [100.0]
+    with UDPOperator(port=0, hands=("left",), clock=lambda: now[0]) as op:
+        op.receive(_line(now[0], 1), now[0])
+        first = op.command(5.0, None)
+        now[0] += 0.003
+        later = op.command(5.003, None)
+        assert later is not first and later.t == pytest.approx(first.t) and later.engaged == first.engaged
+        assert later.hands is first.hands and set(later.covariance) == {"left"}
+        np.testing.assert_array_equal(later.covariance["left"], op.variance * np.eye(3))
+        np.testing.assert_array_equal(later.hands["left"].position, first.hands["left"].position)
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            later.t = 1.0
+        now[0] += 0.01
+        op.receive(_line(now[0], 2, pos=(0.15, 0.2, 0.3)), now[0])  # a new message: a new command
+        assert op.command(5.013, None).hands["left"].position[0] == 0.15

@@ -28,11 +28,11 @@ installed).
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
 
 import numpy as np
 
+from .._numba import HAVE_NUMBA, njit as _njit
 from ..errors import InputError
 
 try:  # the LAPACK gufuncs numpy.linalg's eigh / cholesky / inv call, without their Python wrappers
@@ -73,11 +73,7 @@ def _lapack(kernel: str, fallback, M: np.ndarray):
 # returned; anything else (outside, within ε of a bound, NaN) goes to the exact test, as before.
 _RATE_MARGIN = 1e-7
 
-try:
-    if os.environ.get("TELEASSIST_NUMBA", "1") == "0":
-        raise ImportError("disabled by TELEASSIST_NUMBA=0")
-    from numba import njit as _njit
-except Exception:  # pragma: no cover - absent or disabled: the exact test only
+if not HAVE_NUMBA:  # pragma: no cover - absent or disabled (teleassist._numba): the exact test only
     _within_rate = None
 else:
 

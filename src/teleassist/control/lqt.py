@@ -63,7 +63,6 @@ factor, so the first block row of their inverse is ``Z[t, t]^T Z[t, t:]``; likew
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -88,14 +87,8 @@ _PSD_RTOL = 1e-10  # accepted negative eigenvalue of a precision matrix, relativ
 # TELEASSIST_NUMBA=0 in the environment) the numpy/BLAS implementation above is used, and the tests
 # check that both give the same numbers.
 
-try:
-    if os.environ.get("TELEASSIST_NUMBA", "1") == "0":
-        raise ImportError("disabled by TELEASSIST_NUMBA=0")
-    import numba as _numba
-except Exception:  # pragma: no cover - absent, disabled, or incompatible with this numpy
-    _numba = None
+from .._numba import HAVE_NUMBA, numba as _numba  # (teleassist._numba: the one optional import)
 
-HAVE_NUMBA = _numba is not None
 BACKENDS = ("auto", "numpy", "numba")
 
 

@@ -13,18 +13,7 @@ import math
 
 import numpy as np
 
-try:
-    from numba import njit
-
-    HAVE_NUMBA = True
-except ImportError:  # pragma: no cover - numba is a declared dependency
-    HAVE_NUMBA = False
-
-    def njit(*args, **kwargs):
-        def wrap(f):
-            return f
-
-        return wrap
+from .._numba import HAVE_NUMBA, njit  # numba or its stand-in (TELEASSIST_NUMBA=0: off)
 
 if HAVE_NUMBA:
     # scipy's LAPACK (scipy.linalg.cython_lapack: the very functions scipy.linalg.lapack's f2py

@@ -13,18 +13,7 @@ from __future__ import annotations
 
 import math
 
-try:
-    from numba import njit
-
-    HAVE_NUMBA = True
-except ImportError:  # pragma: no cover - numba is a declared dependency
-    HAVE_NUMBA = False
-
-    def njit(*args, **kwargs):
-        def wrap(f):
-            return f
-
-        return wrap
+from .._numba import HAVE_NUMBA, njit  # numba or its stand-in (TELEASSIST_NUMBA=0: off)
 
 __all__ = ["HAVE_NUMBA", "generalized_forces", "advance_velocity"]
 

@@ -26,6 +26,7 @@ press; for 6-DoF mice). See :class:`teleassist.assistant.operator_input.Operator
 
 from __future__ import annotations
 
+import bisect
 import collections
 import json
 import math
@@ -126,6 +127,15 @@ class HandCommand:
         if self.grasp is not None and not isinstance(self.grasp, (bool, np.bool_)):
             raise InputError(f"HandCommand.grasp: expected True, False or None, got {self.grasp!r}")
 
+    @classmethod
+    def _checked(cls, position: np.ndarray, velocity: np.ndarray, rotation: np.ndarray | None, grasp: bool | None, mode: str) -> "HandCommand":
+        """A command from fields its caller has already checked (:class:`UDPOperator`'s parser:
+        float64 (3,) arrays it owns, finite; a rotation from a unit quaternion; grasp a bool or
+        None; a known mode), without :meth:`__post_init__`'s copies and tests again."""
+        obj = object.__new__(cls)
+        object.__setattr__(obj, "__dict__", {"position": position, "velocity": velocity, "rotation": rotation, "grasp": grasp, "mode": mode})
+        return obj
+
 
 @dataclass(frozen=True)
 class OperatorCommand:
@@ -156,6 +166,13 @@ class OperatorCommand:
         object.__setattr__(
             self, "covariance", {h: _covariance(c, f"OperatorCommand.covariance[{h!r}]") for h, c in self.covariance.items()}
         )
+
+    def _at(self, t: float) -> "OperatorCommand":
+        """This command with the time stamp ``t`` [s] (finite: a tick's time minus an age), its
+        hands and checked covariances shared (a live device's message is used at ~10 ticks)."""
+        obj = object.__new__(type(self))
+        object.__setattr__(obj, "__dict__", {**self.__dict__, "t": t})
+        return obj
 
     @classmethod
     def with_variance(cls, t: float, hands: Mapping[str, HandCommand], variance, engaged: bool = True) -> "OperatorCommand":
@@ -529,6 +546,7 @@ class UDPOperator(Operator):
         if np.any(lo >= hi):
             raise InputError(f"workspace: expected lo < hi in every axis, got {lo} and {hi}")
         self.workspace = (lo, hi)
+        self._bounds = (lo.tolist(), hi.tolist())  # the same bounds as Python floats (_parse)
         for name, val in (("max_speed", max_speed), ("max_age", max_age), ("timeout", timeout), ("variance", variance),
                           ("min_variance", min_variance), ("max_variance", max_variance), ("offset_window", offset_window)):
             if not (math.isfinite(float(val)) and float(val) > 0):
@@ -547,7 +565,9 @@ class UDPOperator(Operator):
         self.accepted = 0
         self._last_seq: int | None = None
         self._offsets: collections.deque = collections.deque()  # (arrival, arrival − t_msg) [s]
+        self._sorted_offsets: list[float] = []  # the window's offsets, sorted (_clock_offset)
         self._latest: tuple | None = None  # (arrival, age, hands, variance, engaged)
+        self._command: OperatorCommand | None = None  # the newest message's command, checked once (command)
 
     def spec(self) -> dict:
         return {
@@ -617,10 +637,13 @@ class UDPOperator(Operator):
             p, v = hm.get("position", [0.0, 0.0, 0.0]), hm.get("velocity", [0.0, 0.0, 0.0])
             if not (_is_vec3(p) and _is_vec3(v)):
                 return "malformed"
-            p, v = np.array(p, dtype=float), np.array(v, dtype=float)
-            if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v))):
+            # the checks on the JSON numbers themselves (Python floats: ~1 µs; as numpy arrays the
+            # same tests cost ~40 µs, in a 1 kHz loop's tick); NaN fails every comparison
+            p, v = [float(c) for c in p], [float(c) for c in v]
+            if not all(map(math.isfinite, p + v)):
                 return "nonfinite"
-            if np.any(p < self.workspace[0]) or np.any(p > self.workspace[1]) or np.linalg.norm(v) > self.max_speed:
+            lo, hi = self._bounds
+            if not all(lo[k] <= p[k] <= hi[k] for k in range(3)) or math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]) > self.max_speed:
                 return "out_of_range"
             grasp = hm.get("grasp")
             if grasp is not None and not isinstance(grasp, bool):
@@ -630,7 +653,7 @@ class UDPOperator(Operator):
                 R = _quaternion_rotation(hm["rotation"])
                 if isinstance(R, str):
                     return R
-            hands[h] = HandCommand(p, v, R, grasp, mode)
+            hands[h] = HandCommand._checked(np.array(p), np.array(v), R, grasp, mode)
         offset = arrival - t_msg
         estimate = self._clock_offset(arrival, offset)
         if offset < estimate - self.max_age:
@@ -643,6 +666,7 @@ class UDPOperator(Operator):
             return "out_of_order"  # (after a silence longer than the timeout a sender may restart at 0)
         self._last_seq = seq
         self._latest = (arrival, age, hands, float(variance), engaged)
+        self._command = None
         self.accepted += 1
         return None
 
@@ -652,13 +676,13 @@ class UDPOperator(Operator):
         ``max_age`` below their median (a time stamp from the future). One stale or future stamp
         therefore neither poisons the estimate nor locks the operator out, and a clock that jumps or
         drifts is followed within one window."""
-        w = self._offsets
+        w, values = self._offsets, self._sorted_offsets  # the window in arrival order, and its offsets sorted
         w.append((arrival, offset))
+        bisect.insort(values, offset)
         while len(w) > self.OFFSET_SAMPLES or (len(w) > 1 and w[0][0] < arrival - self.offset_window):
-            w.popleft()
-        values = sorted(o for _, o in w)
+            del values[bisect.bisect_left(values, w.popleft()[1])]
         median = values[(len(values) - 1) // 2]
-        return next(o for o in values if o >= median - self.max_age)
+        return values[bisect.bisect_left(values, median - self.max_age)]  # the smallest offset >= median − max_age
 
     def receive(self, data: bytes, arrival: float) -> None:
         """Take one datagram (bytes; one or more JSON lines) arrived at ``arrival`` [s, ``clock``]:
@@ -692,4 +716,9 @@ class UDPOperator(Operator):
         now = self.clock()
         if now - arrival > self.timeout:
             return None
-        return OperatorCommand.with_variance(t - age - (now - arrival), hands, variance, engaged)
+        t_cmd = t - age - (now - arrival)
+        if self._command is None:  # the message's first command: checked in full
+            self._command = OperatorCommand.with_variance(t_cmd, hands, variance, engaged)
+            return self._command
+        # the same message at a later tick: the same checked hands and covariances, another time stamp
+        return self._command._at(t_cmd)
