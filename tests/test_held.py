@@ -10,7 +10,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from teleassist.assistant.held import ReleaseOrientation, WeldLeave, rotation_errors
+from teleassist.assistant.held import ReleaseOrientation, WeldLeave, held_centres, rotation_errors, turn_with_held
 from teleassist.errors import ConfigError, InputError
 from teleassist.scenarios import load_task
 from teleassist.scenarios.task import tasks_dir
@@ -122,3 +122,44 @@ def test_the_weld_leave_thresholds_are_task_file_keys_with_todays_values_as_defa
         with pytest.raises(ConfigError) as err:
             load_task(_variant(tmp_path, old, new))
         assert err.value.field == field
+
+
+def test_the_held_objects_centre_is_the_circle_through_the_gripping_components_in_their_plane():
+    """held_centres: components on an arc of 100° (radius 0.1 m, centre c, a tilted plane, 2 mm of
+    noise) and off-path open-gripper ones: the centre within 1 cm (a tenth of the radius); a hand without a plane (NaN n̂) or
+    with collinear held positions (a lift) has none."""
+    rng = np.random.default_rng(3)
+    c = np.array([0.48, -0.17, -0.08])
+    n = np.array([0.2, -0.1, 1.0])
+    n /= np.linalg.norm(n)
+    e1 = np.cross(n, [1.0, 0.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n, e1)
+    ang = np.radians(np.linspace(0.0, 100.0, 6))
+    arc = c + 0.1 * (np.cos(ang)[:, None] * e1 + np.sin(ang)[:, None] * e2) + rng.normal(0, 0.002, (6, 3))
+    means = np.vstack([arc, c + 0.08 * n + [0.1, 0.0, 0.0], np.zeros(3)])
+    grip = np.r_[np.ones(6, bool), False, False]
+    got = held_centres(means, grip, n[None])
+    assert np.linalg.norm(got[0] - c) < 0.01
+    assert np.all(np.isnan(held_centres(means, grip, np.full((1, 3), np.nan))))
+    line = np.linspace([0.4, 0.0, 0.0], [0.4, 0.0, 0.2], 6)
+    assert np.all(np.isnan(held_centres(np.vstack([line, line[:2]]), grip, np.array([[1.0, 0.0, 0.0]]))))
+
+
+def test_a_hand_welded_to_a_turning_object_turns_as_its_position_moves_about_the_axis():
+    """turn_with_held: a point 0.1 m off the axis n̂ (through c) moving at ẋ = ω n̂ × r with the
+    commanded u = α n̂ × r plus a part along r and one along n̂ (no turn): ω n̂ and α n̂ exactly, for
+    either sign; a hand without a centre gets zeros."""
+    c = np.array([0.5, -0.2, 0.0])
+    n = np.array([0.0, 0.6, 0.8])
+    r = np.cross(n, [1.0, 0.0, 0.0])
+    r *= 0.1 / np.linalg.norm(r)
+    x = c + r + 0.03 * n  # the hand's point a little off the plane through c: its part along n̂ does not count
+    for w, a in ((1.5, -4.0), (-0.7, 9.0)):
+        xd = w * np.cross(n, r)
+        u = a * np.cross(n, r) + 2.0 * r + 3.0 * n
+        got_w, got_a = turn_with_held(x, xd, u, c[None], n[None])
+        assert got_w == pytest.approx(w * n, abs=1e-12)
+        assert got_a == pytest.approx(a * n, abs=1e-12)
+    zw, za = turn_with_held(x, xd, u, np.full((1, 3), np.nan), n[None])
+    assert not zw.any() and not za.any()

@@ -368,3 +368,47 @@ def test_while_the_models_release_waits_for_the_operator_the_held_hand_keeps_the
     a.yielded = True
     a._pose_command(0.0, PLAN_FRESH, none, None)
     assert a._pose_log[3][0] == pytest.approx(0.0, abs=1e-6)  # yielded: where the hand is
+
+
+def test_once_yielded_with_a_welded_valve_the_hands_orientation_turns_with_its_position_about_the_axis(model, tests):
+    """Shared mode, the model yielded with the handle held (the 120° operator): the orientation command
+    turns the hand about the valve's axis (n̂, through the centre the gripping components' circle gives,
+    within 1.5 cm of the scene's valve axis) as the commanded linear acceleration moves it along the
+    rim, α = n̂ (n̂·(r⊥ × u)) / |r⊥|² (averaged over the replan's ticks as the plan's feedforward is);
+    without the hands' motion (before this change) it was 0: the hand's rotation held against the
+    turn while the position goal moved along the rim, and the welded valve stalled at 84-98° on a
+    wrist stop (valve_turn_pose shared other_intent, session 17)."""
+    from teleassist.assistant.held import turn_with_held
+    from teleassist.assistant.operator_input import OperatorInput
+    from teleassist.assistant.tick import PLAN_FRESH, Assistant
+    from teleassist.robot import load_robot
+
+    robot = load_robot("talos_upper")
+    a = Assistant(model, robot, mode="shared", warm_up=False)
+    d = tests[0]
+    a.set_frames(dict(zip(model.frame_names, d.poses)))
+    a.step(0.0, robot.q_default, np.zeros(robot.model.nv))
+    means = a._phase.components_in_world()[0]
+    axes = a._held_axes(means)
+    centre = a._held_centres(means, axes)[0]
+    valve = d.poses[list(model.frame_names).index("valve")]
+    n = axes[0]
+    assert abs(float(n @ valve.rotation[:, 2])) > 0.99
+    off = centre - valve.translation  # across the axis within 1.5 cm (along it: the handle's plane, not the wheel's)
+    assert np.linalg.norm(off - float(n @ off) * n) < 0.015
+    r = np.cross(n, [1.0, 0.0, 0.0])
+    r *= 0.1 / np.linalg.norm(r)
+    x, xd = centre + r, np.zeros(3)
+    u = 2.0 * np.cross(n, r) / 0.1  # [m/s²] 2 m/s² along the rim
+    none = OperatorInput(np.zeros(3), np.eye(3), np.zeros(3), {}, True, False, rotation=None)
+    a.gripper.closed, a.yielded = True, True
+    a.tick = 10 * a.replan_ticks  # past the first plan's fade-in
+    a._ff_a = None  # the feedforward's moving average restarted (its other slots 0)
+    a._pose_command(0.0, PLAN_FRESH, none, None)
+    assert np.abs(a._pose_log[2]).max() < 1e-9  # the hand's rotation alone: held where it is
+    a._ff_a = None
+    a._pose_command(0.0, PLAN_FRESH, none, None, (x, xd, u, means))
+    alpha = a._pose_log[2]
+    expected = turn_with_held(x, xd, u, centre[None], axes)[1] / a.replan_ticks
+    assert float(n @ expected) == pytest.approx(20.0 / a.replan_ticks, rel=1e-9)  # 2 m/s² over 0.1 m: 20 rad/s²
+    assert alpha == pytest.approx(expected, abs=1e-9)

@@ -38,7 +38,7 @@ import numpy as np
 
 from ..errors import InputError
 
-__all__ = ["ReleaseOrientation", "WeldLeave", "rotation_errors"]
+__all__ = ["ReleaseOrientation", "WeldLeave", "held_centres", "rotation_errors", "turn_with_held"]
 
 _S3 = None  # teleassist.manifold.S3(), made at the first call (the module imports without the manifold room)
 
@@ -187,3 +187,59 @@ class WeldLeave:
         diff = x_op[None, :] - means
         m2 = np.einsum("ki,kij,kj->k", diff, precisions, diff)
         return bool(away[int(np.argmin(m2))])
+
+
+def held_centres(means: np.ndarray, grip: np.ndarray, axes: np.ndarray) -> np.ndarray:
+    """Per hand, the centre c (H, 3) [m, world] about which its held object turns (NaN rows: none):
+    the least-squares circle (Kåsa's algebraic fit) through the positions of the components in which
+    the hand grips (``means`` (K, D) [m], ``grip`` (K,) bool), in the plane normal to the hand's n̂
+    (a row of ``axes`` (H, 3), :meth:`Assistant._held_axes`; NaN: no plane, no centre). A valve's
+    handle moves on its rim: c is the wheel's centre (on the valve's axis, in the handle's plane). A
+    path that does not bend (collinear positions) has no centre (NaN)."""
+    H = axes.shape[0]
+    out = np.full((H, 3), np.nan)
+    for i in range(H):
+        n = axes[i]
+        if not np.all(np.isfinite(n)):
+            continue
+        P = means[grip, 3 * i : 3 * i + 3]
+        if P.shape[0] < 3:
+            continue
+        o = P.mean(axis=0)
+        e1 = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(n, e1)
+        a, b = (P - o) @ e1, (P - o) @ e2
+        # (a - a0)² + (b - b0)² = r²  ⇔  2 a0 a + 2 b0 b + (r² - a0² - b0²) = a² + b²
+        A = np.stack([2.0 * a, 2.0 * b, np.ones_like(a)], axis=1)
+        sol, _, rank, _ = np.linalg.lstsq(A, a * a + b * b, rcond=None)
+        if rank < 3:
+            continue
+        out[i] = o + sol[0] * e1 + sol[1] * e2
+    return out
+
+
+def turn_with_held(x: np.ndarray, xd: np.ndarray, u: np.ndarray, centres: np.ndarray, axes: np.ndarray):
+    """The rotation of hands welded to an object that turns about a fixed axis (n̂ through c), implied
+    by their positions' motion: per hand, with r = x − c across the axis (r⊥ = r − (n̂·r) n̂), the
+    angular velocity ω = n̂ (n̂·(r⊥ × ẋ)) / |r⊥|² [rad/s] and angular acceleration
+    α = n̂ (n̂·(r⊥ × u)) / |r⊥|² [rad/s²] of a rigid body turning about that axis as the hand's point
+    moves at ẋ with the commanded acceleration u (the tangential parts only). ``x``, ``xd``, ``u``
+    (3H,) [m, m/s, m/s²]; ``centres``, ``axes`` (H, 3) (:func:`held_centres`,
+    :meth:`Assistant._held_axes`). Returns (ω, α), each (3H,); zero for a hand without a centre."""
+    H = axes.shape[0]
+    w = np.zeros(3 * H)
+    a = np.zeros(3 * H)
+    for i in range(H):
+        n, c = axes[i], centres[i]
+        if not (np.all(np.isfinite(n)) and np.all(np.isfinite(c))):
+            continue
+        sl = slice(3 * i, 3 * i + 3)
+        r = x[sl] - c
+        r = r - float(n @ r) * n
+        rho2 = float(r @ r)
+        if rho2 < 1e-6:  # the hand on the axis: no lever
+            continue
+        w[sl] = n * (float(n @ np.cross(r, xd[sl])) / rho2)
+        a[sl] = n * (float(n @ np.cross(r, u[sl])) / rho2)
+    return w, a

@@ -42,7 +42,7 @@ from ..errors import InputError
 from ..frames import Frame
 from .collector import TickCollector
 from .gripper import ModelGripper
-from .held import ReleaseOrientation, WeldLeave, rotation_errors
+from .held import ReleaseOrientation, WeldLeave, held_centres, rotation_errors, turn_with_held
 from .intent import Disagreement, operator_position_covariance
 from .loads import LoadCompensation
 from .wrist import WristForces
@@ -1424,10 +1424,21 @@ class Assistant:
     #: delayed rotation held the welded turn back (valve_turn_pose shared seed 1: stalled at 49°)
     ROTATION_LEVER = 0.1
 
-    def _pose_command(self, t: float, state: int, op, Sigma_op) -> np.ndarray:
+    def _held_centres(self, means: np.ndarray, axes: np.ndarray) -> np.ndarray:
+        """:func:`~teleassist.assistant.held.held_centres` for the current frames' ``means`` (cached
+        with :meth:`_held_axes`'s key)."""
+        c = getattr(self, "_centres", None)
+        if c is None or c[0] is not self._axes:
+            c = self._centres = (self._axes, held_centres(means, np.asarray(self.model.grip) > 0.5, axes))
+        return c[1]
+
+    def _pose_command(self, t: float, state: int, op, Sigma_op, held_motion=None) -> np.ndarray:
         """A pose model's angular accelerations α (3H,) [rad/s²] at ``t`` [s] (autonomous, shared;
         the class docstring): the plan's orientation target, feedforward and rotational impedance
-        (rate-limited), fused in shared mode with the operator's rotation. Sets :attr:`_pose_log`."""
+        (rate-limited), fused in shared mode with the operator's rotation. ``held_motion`` = (x (D,) [m],
+        ẋ (D,) [m/s], u (D,) [m/s²], the components' world means (K, D) [m]): the hands and this tick's
+        linear command, for a yielded hand welded to an object turning about an axis
+        (:func:`~teleassist.assistant.held.turn_with_held`). Sets :attr:`_pose_log`."""
         plan, H, D = self.plan, self.H, self.D
         tau_k = (t - plan.t0) / self.model.dt
         k = int(min(max(tau_k, 0.0), plan.alpha.shape[0] - 1))
@@ -1460,6 +1471,14 @@ class Assistant:
             # 105-110 deg (valve_turn_pose shared out_of_range plain seeds 0-6, session 17)
             q_ref = self._pose_now[: 4 * H].reshape(H, 4).copy()
             w_ref, a_ff = np.zeros(D), np.zeros(D)
+            if held_motion is not None and (self.yielded or self.disagreement.yielding):
+                # yielded with an object turning about an axis: the target turns with it as the hands'
+                # positions move (held.turn_with_held), not held against the turn (which stalled the
+                # welded valve at 84-98 deg on a wrist stop: other_intent, session 17)
+                x, xd, u, means = held_motion
+                axes = self._held_axes(means)
+                if np.all(np.isfinite(axes)):
+                    w_ref, a_ff = turn_with_held(x, xd, u, self._held_centres(means, axes), axes)
         if self.tick < self.start_fade_ticks:
             a_ff = (self.tick / self.start_fade_ticks) * a_ff
         a_ff, S_ff = self._replan_average_rot(a_ff, S_ff)
@@ -1827,7 +1846,7 @@ class Assistant:
         u = self._limit_push(u, wrist.raw, wrist.filtered, self._grasp_limits(t, closed, self._held_axes(means) if self.mode == "teleop" else None))
         alpha = None
         if self.pose and self.mode != "teleop":
-            alpha = self._pose_command(t, state, op, Sigma_op)
+            alpha = self._pose_command(t, state, op, Sigma_op, (x, xd, u, means))
             self._pose_posture(t, q)
         targets = {}
         for i, h in enumerate(self.hands):
