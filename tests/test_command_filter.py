@@ -86,3 +86,31 @@ def test_a_clutch_press_starts_the_filter_at_the_command_and_zero_turns_it_off()
 def test_a_bad_filter_frequency_is_an_input_error(bad):
     with pytest.raises(InputError, match="filter_hz"):
         OperatorReader(["right"], DT, filter_hz=bad)
+
+
+def test_the_commands_covariance_term_is_the_formulas_bytes_and_is_kept_only_while_its_inputs_are_the_same():
+    # Σ_op = σ² I + K_op C K_opᵀ (C block-diagonal per hand), computed again only on a change (perf18)
+    from teleassist.assistant.operator_input import OperatorReader, _block_diag
+
+    rng = np.random.default_rng(11)
+    reader = OperatorReader(("left", "right"), 1e-3)
+    eye = np.eye(6)
+    for _ in range(100):
+        K = rng.normal(size=(6, 6))
+        covs = {h: (lambda A: A @ A.T)(rng.normal(size=(3, 3))) for h in ("left", "right") if rng.random() < 0.8}
+        var = float(rng.uniform(1e-5, 1e-3))
+        C = _block_diag(np.stack([np.asarray(covs[h], float) if h in covs else np.zeros((3, 3)) for h in ("left", "right")]))
+        want = var * eye + K @ C @ K.T
+        got = reader._command_covariance(covs, K, var, eye)
+        assert got.tobytes() == want.tobytes()
+        assert reader._command_covariance({h: c.copy() for h, c in covs.items()}, K.copy(), var, eye) is got  # same bytes: kept
+        if covs:
+            h = next(iter(covs))
+            changed = dict(covs)
+            changed[h] = covs[h].copy()
+            changed[h][0, 0] = np.nextafter(changed[h][0, 0], np.inf)
+            again = reader._command_covariance(changed, K, var, eye)
+            assert again is not got
+        assert reader._command_covariance(covs, K, np.nextafter(var, 1.0), eye) is not got
+    bad = {"left": np.full((3, 3), np.nan)}
+    np.testing.assert_array_equal(reader._command_covariance(bad, np.eye(6), 1e-4, eye), 1e-4 * eye)  # non-finite C: σ² I alone

@@ -183,6 +183,7 @@ class OperatorReader:
         self.target: np.ndarray | None = None  # last commanded positions (D,) [m]
         self._stages: np.ndarray | None = None  # (2, 2D) the command filter's two stages over [p; v]
         self._eye: np.ndarray | None = None  # (D, D) identity (read)
+        self._cov_kept: tuple | None = None  # (inputs' key, Σ_op before the rest level) (_command_covariance)
 
     def read(
         self,
@@ -252,16 +253,34 @@ class OperatorReader:
         eye = self._eye
         if eye is None or eye.shape[0] != D:
             eye = self._eye = np.eye(D)  # (read only here: Sigma below is a new array)
-        Sigma = operator_variance * eye
         cov = getattr(command, "covariance", None)
         if isinstance(cov, Mapping):
-            C = _block_diag(np.stack([np.asarray(cov[h], float) if h in cov else np.zeros((3, 3)) for h in self.hands]))
-            if np.all(np.isfinite(C)):
-                Sigma = Sigma + K_op @ C @ K_op.T
+            Sigma = self._command_covariance(cov, K_op, operator_variance, eye)
+        else:
+            Sigma = operator_variance * eye
         Sigma = Sigma * (1.0 + (self.rest_gain - 1.0) * self.rest)
         self.target = p.copy()
         rotation = self._rotations(command, press, hand_rotations)
         return OperatorInput(u_op, Sigma, p.copy(), grasp, True, True, self.rest, v.copy(), rotation)
+
+    def _command_covariance(self, cov: Mapping, K_op: np.ndarray, operator_variance: float, eye: np.ndarray) -> np.ndarray:
+        """Σ_op before the rest level [(m/s²)²]: ``operator_variance I + K_op C K_opᵀ`` with C the
+        command's per-hand position covariances (D, D) [m²] block-diagonal (a non-finite C: the
+        variance alone). Computed again only when its inputs' bytes change (a device's covariances
+        stay the same for whole messages: ~45 µs a tick in situ), else the kept result (not written
+        into: ``read`` multiplies it into a new array)."""
+        mats = [np.asarray(cov[h], float) if h in cov else None for h in self.hands]
+        key = (float(operator_variance), K_op.dtype.str, K_op.shape, K_op.tobytes(), eye.shape[0],
+               tuple(None if m is None else (m.shape, m.tobytes()) for m in mats))
+        kept = self._cov_kept
+        if kept is not None and kept[0] == key:
+            return kept[1]
+        Sigma = operator_variance * eye
+        C = _block_diag(np.stack([np.zeros((3, 3)) if m is None else m for m in mats]))
+        if np.all(np.isfinite(C)):
+            Sigma = Sigma + K_op @ C @ K_op.T
+        self._cov_kept = (key, Sigma)
+        return Sigma
 
     def _filter(self, p: np.ndarray, v: np.ndarray, press: bool) -> tuple[np.ndarray, np.ndarray]:
         """The command filter (``filter_hz``) on the commanded positions ``p`` and velocities ``v``.
