@@ -102,3 +102,63 @@ def test_bimanual_orientation_metrics_per_hand_and_worst(box):
     # turned by 10 deg about z: the swing is the part off the bar's axis
     assert 0.0 < m["grasp_swing_error_right"] < 7.0
     assert math.isfinite(m["wrist_margin"]) and m["wrist_stop_ticks"] == 0
+
+
+def test_separated_pose_model_puts_positions_where_the_positions_alone_do():
+    """``[model] pose_coupling = "separate"`` (bimanual_reach_pose): a component's position-orientation
+    covariance in a frame, a regression of the position on the wrist's orientation that no demonstration
+    constrains out of range, moves the frames' product on the manifold off the product of the positions
+    alone when the frames disagree on the orientation (here an object frame yawed 20 deg: 4.7 cm); with the
+    cross-covariances cut the manifold product's positions are the position marginals' product (within 1e-7
+    m) and the rest of the model (priors, means, the blocks themselves) is unchanged. Fails before this
+    change (ImportError: no separate_position_orientation)."""
+    from teleassist.assistant.pose import marginal_indices, pose_frames, pose_tpgmm_from_parameters, position_marginal, separate_position_orientation
+    from teleassist.frames import Frame, StateLayout
+
+    rng = np.random.default_rng(4)
+    quat = np.array([0.0, 0.0, 0.0, 1.0])
+    means = np.array([[np.r_[0.40, -0.10, 0.0, quat, np.zeros(6)]], [np.r_[0.05, -0.20, 0.02, quat, np.zeros(6)]]])  # (P=2, K=1, 13)
+    covs = []
+    for s_p, s_r in ((0.01, 0.05), (0.02, 0.2)):  # the robot frame tighter than the object's
+        A = rng.normal(size=(12, 12)) * 0.1
+        C = A @ A.T + np.diag(np.r_[[s_p**2] * 3, [s_r**2] * 3, [0.01] * 6])
+        C[0, 5] = C[5, 0] = 0.8 * s_p * s_r  # x with the rotation about z
+        C[1, 5] = C[5, 1] = -0.6 * s_p * s_r
+        covs.append(C[None])
+    tp = pose_tpgmm_from_parameters(1, np.ones(1), means, np.stack(covs), dt=0.04)
+    sep = separate_position_orientation(tp, 1)
+    _, tg = marginal_indices(1)
+    rot = np.setdiff1d(np.arange(12), tg)
+    assert np.all(sep.covariances[..., tg[:, None], rot[None, :]] == 0.0)
+    assert np.array_equal(sep.covariances[..., tg[:, None], tg[None, :]], tp.covariances[..., tg[:, None], tg[None, :]])
+    assert np.array_equal(sep.covariances[..., rot[:, None], rot[None, :]], tp.covariances[..., rot[:, None], rot[None, :]])
+    assert np.array_equal(sep.means, tp.means) and np.array_equal(sep.priors, tp.priors)
+    assert np.all(np.linalg.eigvalsh(sep.covariances) > 0)
+    assert not np.all(tp.covariances[..., tg[:, None], rot[None, :]] == 0.0)  # the original untouched
+
+    layout = StateLayout(1, 3, 2)
+    frames = [Frame.from_pose(pin.SE3.Identity(), layout=layout, name="robot"),
+              Frame.from_pose(pin.SE3(pin.utils.rotate("z", math.radians(20.0)), np.array([0.38, 0.12, -0.02])), layout=layout, name="box")]
+    pt, _ = marginal_indices(1)
+    gaps = {}
+    for name, model in (("full", tp), ("separate", sep)):
+        marginal = position_marginal(model, 1, 1e-12, "kbins").in_world(frames)[0][0, :3]
+        product = model.in_world(pose_frames(model.manifold, frames))[0].mean[pt][:3]
+        gaps[name] = float(np.linalg.norm(product - marginal))
+    assert gaps["separate"] < 1e-7, gaps
+    assert gaps["full"] > 5e-3, gaps
+
+
+def test_pose_coupling_key():
+    """The task files' ``[model] pose_coupling``: bimanual_reach_pose separates, the valve keeps the fitted
+    covariances (default "full"), anything else is a ConfigError naming the key."""
+    from teleassist.errors import ConfigError
+    from teleassist.scenarios.task import Task
+
+    assert load_task("bimanual_reach_pose").model.pose_coupling == "separate"
+    assert load_task("valve_turn_pose").model.pose_coupling == "full"
+    task = load_task("bimanual_reach_pose")
+    raw = {k: (dict(v) if isinstance(v, dict) else v) for k, v in task.reader.raw.items()}
+    raw["model"]["pose_coupling"] = "diagonal"
+    with pytest.raises(ConfigError, match="pose_coupling"):
+        Task(task.source, raw)

@@ -130,7 +130,7 @@ class TaskModel:
         pose_tpgmm = None
         if oriented:
             from ..manifold import ManifoldTPGMM, pose_manifold
-            from .pose import POSE_FIT_STEP, pose_reg, position_marginal
+            from .pose import POSE_FIT_STEP, pose_reg, position_marginal, separate_position_orientation
 
             H = len(task.hands)
             wrong = [d.n_hands for d in demos if getattr(d, "n_hands", 1) != H]
@@ -140,6 +140,8 @@ class TaskModel:
             pose_tpgmm = ManifoldTPGMM(pose_manifold(H, velocities=True), ms.n_components, reg=pose_reg(ms.reg, H)).fit(
                 [d.manifold_demonstration(f"demo {i}") for i, d in enumerate(fit_demos)]
             )
+            if ms.pose_coupling == "separate":
+                pose_tpgmm = separate_position_orientation(pose_tpgmm, H)
             tpgmm = position_marginal(pose_tpgmm, H, ms.reg_vector(3 * H), ms.init)
             tm = TimeModel.fit(pose_tpgmm)
             h = pose_tpgmm.responsibilities

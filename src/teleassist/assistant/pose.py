@@ -31,6 +31,7 @@ __all__ = [
     "pose_targets_weighted",
     "pose_tpgmm_from_parameters",
     "position_marginal",
+    "separate_position_orientation",
 ]
 
 #: the pose model is fitted on every ``POSE_FIT_STEP``-th sample of the demonstrations (0.04 s at the
@@ -70,6 +71,37 @@ def position_marginal(tp: ManifoldTPGMM, n_hands: int, reg, init: str):
     pt, tg = marginal_indices(n_hands)
     return TPGMM.from_parameters(tp.priors, tp.means[..., pt], tp.covariances[..., tg[:, None], tg[None, :]],
                                  dt=float(tp.dt), reg=reg, init=init)
+
+
+def separate_position_orientation(tp: ManifoldTPGMM, n_hands: int) -> ManifoldTPGMM:
+    """The pose model with every component's covariance, in every frame, cut into two blocks: the hands'
+    positions and linear velocities (``[dp_1..dp_H, dv_1..dv_H]``), and their orientations and angular
+    velocities; the covariances between the two set to 0 (each block as fitted: the hands' positions stay
+    coupled with each other, and their orientations with each other). A copy; its priors, means, EM
+    diagnostics and responsibilities are ``tp``'s.
+
+    Why (``[model] pose_coupling = "separate"``): a frame's position-orientation covariance, estimated from a
+    dozen demonstrations, acts as a regression of the position on the orientation (and back) whose slope
+    ``Sigma_p,theta Sigma_theta,theta^-1`` no demonstration constrains beyond the demonstrated range. Out of it
+    the frames' predictions of the wrist's orientation disagree (the box yawed 6-13 deg beyond the
+    demonstrated +-12 deg), and through that slope the product moved the approach's positions by 1.5-4 cm
+    (and the grip's roll by degrees) from where the positions alone put them: bimanual_reach_pose autonomous
+    out_of_range seed 0 closed at 6.09 s with the left hand 6.6 deg off its grip; separated, 3.83 s and 2.5
+    deg (notes/s18/box18.md). The block diagonal of a positive definite matrix is positive definite."""
+    import copy
+    import dataclasses
+
+    _, tg = marginal_indices(n_hands)
+    n = 12 * int(n_hands)
+    rot = np.setdiff1d(np.arange(n), tg)
+    if tp.covariances.shape[-1] != n:
+        raise InputError(f"pose model: covariances of size {tp.covariances.shape[-1]}, expected {n} for {n_hands} hand(s)")
+    C = np.array(tp.covariances, float, copy=True)
+    C[..., tg[:, None], rot[None, :]] = 0.0
+    C[..., rot[:, None], tg[None, :]] = 0.0
+    out = copy.copy(tp)
+    out._result = dataclasses.replace(tp._result, covariances=C)
+    return out
 
 
 def pose_tpgmm_from_parameters(n_hands: int, priors: np.ndarray, means: np.ndarray, covariances: np.ndarray,

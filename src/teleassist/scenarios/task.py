@@ -153,6 +153,8 @@ _OPERATOR_KEYS = ("speed", "noise", "tremor", "latency", "dropouts", "bias", "va
 _PERSON_KEYS = ("delay", "perception_noise", "depth_noise", "fixation", "threshold", "motor_cv", "fitts_a", "fitts_b", "min_duration",
                 "max_duration", "max_speed", "refractory", "engagement", "patience", "progress_speed", "variance", "dropouts",
                 "max_angular_speed", "rotation_noise", "progress_rate")
+#: a pose model's covariance structure ([model] pose_coupling; ModelSettings.pose_coupling)
+POSE_COUPLINGS = ("full", "separate")
 #: which operator a condition runs with ("operator" key of a condition; default "reacting")
 OPERATOR_KINDS = ("reacting", "scripted", "passive", "absent")
 KEYS: dict[str, tuple[str, ...]] = {
@@ -164,7 +166,7 @@ KEYS: dict[str, tuple[str, ...]] = {
     "demonstrations": ("count", "dt", "speed", "noise", "segments", "standoff", "start_noise", "via_noise"),
     "model": ("n_components", "init", "reg", "horizon", "replan_every", "control_weight", "progress_tolerance",
               "min_rate", "max_rate", "load_compensation", "grasp_speed", "grip_wait", "stiffness_rate", "option_evidence",
-              "held_orientation_gain", "option_hold", "orientation"),
+              "held_orientation_gain", "option_hold", "orientation", "pose_coupling"),
     "sharing": ("operator_variance", "ramp_time", "yield_to_operator", "command_filter_hz", "weld_leave_distance", "weld_on_plane",
                 "weld_leave_trust"),
     "operator": _OPERATOR_KEYS,
@@ -307,6 +309,10 @@ class ModelSettings:
     option_evidence: str = "position"
     held_orientation_gain: float = 1.0
     option_hold: float = 0.0
+    #: a pose model's covariances (``[model] pose_coupling``): "full" (as fitted), or "separate": each
+    #: component's positions and linear velocities uncorrelated with its orientations and angular
+    #: velocities in every frame (:func:`teleassist.assistant.pose.separate_position_orientation`)
+    pose_coupling: str = "full"
 
     def reg_vector(self, n_positions: int) -> float | np.ndarray:
         """The TP-GMM's ``reg`` for a state of ``n_positions`` positions then as many velocities:
@@ -419,7 +425,10 @@ class Task:
             option_evidence=_option_evidence(path, r.string(m, "option_evidence", "position")),
             held_orientation_gain=_fraction(r, m, "held_orientation_gain", 1.0),
             option_hold=r.number(m, "option_hold", 0.0, nonneg=True),
+            pose_coupling=r.string(m, "pose_coupling", "full"),
         )
+        if self.model.pose_coupling not in POSE_COUPLINGS:
+            raise ConfigError(path, "model.pose_coupling", f"expected one of {list(POSE_COUPLINGS)}, got {self.model.pose_coupling!r}")
         #: the task's hands are poses (issue 14): demonstrations with orientation
         #: (:meth:`oriented_demonstrations`), operators that turn the wrist, the grasp's orientation
         #: error in the metrics. ``[model] orientation`` (default false: positions only)
