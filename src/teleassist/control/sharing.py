@@ -77,8 +77,28 @@ def _vec(x: np.ndarray, name: str, D: int | None = None) -> np.ndarray:
     return x
 
 
+#: the last checked (D, D) covariance per argument name: (D, bytes, result) (_cov)
+_COV_KEPT: dict[str, tuple] = {}
+
+
 def _cov(S: np.ndarray | float, name: str, D: int) -> np.ndarray:
+    """``S`` as a checked symmetric (D, D) covariance ``0.5 (S + Sᵀ)``. A (D, D) ``S`` with the same
+    bytes as the last one given for ``name`` returns that call's result (the operator's Σ_op stays
+    the same for many ticks; its checks and symmetrisation were ~30 µs a tick in situ); the result
+    is not to be written into (fuse only reads it)."""
     S = np.asarray(S, dtype=float)
+    if S.ndim == 2:
+        kept = _COV_KEPT.get(name)
+        key = S.tobytes()
+        if kept is not None and kept[0] == D and S.shape == (D, D) and kept[1] == key:
+            return kept[2]
+        out = _checked_cov(S, name, D)
+        _COV_KEPT[name] = (D, key, out)
+        return out
+    return _checked_cov(S, name, D)
+
+
+def _checked_cov(S: np.ndarray, name: str, D: int) -> np.ndarray:
     if S.ndim == 0:
         S = float(S) * np.eye(D)
     elif S.ndim == 1:
