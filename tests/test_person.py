@@ -287,16 +287,66 @@ def test_a_person_who_sees_the_hand_holding_does_not_insist_on_the_grasp_goals_o
         op.command(t, _Obs6(t, handle[None].copy(), np.zeros((1, 3)), grasped={"right": "handle"}, hand_rot=R[None].copy()))
     assert op.goal_index == 1, op.events  # (old code: 0)
     assert not any(e[1] == "take over" and e[2] == 0 for e in op.events), op.events
-    # without assistance (teleoperation) nobody else turns the wrist: the person keeps judging the orientation
+    # without assistance (teleoperation) nobody else turns the wrist: the person keeps judging the orientation of
+    # the goals that keep holding (the grasp itself is done at its contact, "Contact"), and turns the wrist there
     alone = ReactingOperator(intent, rng=np.random.default_rng(1), delay=0.2, engagement="clutch")
     alone.expect_assistance(False)
     for k in range(int(2.0 / DT)):
         t = k * DT
         alone.command(t, _Obs6(t, handle[None].copy(), np.zeros((1, 3)), grasped={"right": "handle"}, hand_rot=R[None].copy()))
-    assert alone.goal_index == 0 and alone.submovements >= 1, alone.events
+    assert alone.goal_index == 1 and any(e[2] == 1 and " rad in " in e[1] for e in alone.events), alone.events
     release = ReactingOperator([Goal({"right": handle}, False, 0.05, rotations={"right": R0})], rng=np.random.default_rng(1), delay=0.2)
     release.expect_assistance(False)
     for k in range(int(0.5 / DT)):
         t = k * DT
         release.command(t, _Obs6(t, handle[None].copy(), np.zeros((1, 3)), grasped={"right": "handle"}, hand_rot=R[None].copy()))
     assert release._grip.get("right") is not False and release.submovements >= 1, release.events
+
+
+def test_two_hands_holding_one_object_are_judged_by_the_objects_orientation():
+    """Teleoperation: two hands seen holding the same box at the lift goal, each wrist 0.15 rad off its own goal
+    orientation about z but in opposite directions (the grip was made so; the box itself is as the person wants
+    it): the goal is reached (the box's seen error, the hands' mean, is ~0; old code: each wrist 0.15 > 0.1 rad,
+    not reached, the person kept turning the wrists of a rigid box). Both turned the same 0.3 rad (the box
+    turned): not reached, and the correction turns both wrists by the same rotation."""
+    R0 = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
+    pos = {"left": np.array([0.45, 0.15, 0.1]), "right": np.array([0.45, -0.15, 0.1])}
+    lift = {h: p + [0.0, 0.0, 0.1] for h, p in pos.items()}
+    intent = [Goal(pos, True, 0.01, rotations={"left": R0, "right": R0}),
+              Goal(lift, True, 0.01, rotations={"left": R0, "right": R0})]
+    hands = ("left", "right")
+    P = np.stack([lift[h] for h in hands])
+    for offs, reached in (((0.15, -0.15), True), ((0.3, 0.3), False)):
+        op = ReactingOperator(intent, hands, rng=np.random.default_rng(4), delay=0.2, engagement="clutch", rotation_noise=0.0)
+        op.expect_assistance(False)
+        R = np.stack([_rz(a) @ R0 for a in offs])
+        first = None
+        for k in range(int(0.6 / DT)):
+            t = k * DT
+            cmd = op.command(t, _Obs6(t, P.copy(), np.zeros((2, 3)), grasped={"left": "box/left", "right": "box/right"},
+                                      hand_names=hands, hand_rot=R.copy()))
+            if first is None and op._move is not None:
+                first = op._move.turn.copy()
+        assert (op.goal_index == 2) == reached, (offs, op.events)
+        if not reached:
+            np.testing.assert_allclose(first[0], first[1], atol=0.1)  # motor noise only (0.07 x 0.3 rad per axis and hand)
+            assert first[0][2] == pytest.approx(-0.3, abs=0.1)
+
+
+def test_an_unassisted_6d_person_takes_a_grasp_as_done_where_it_was_made():
+    """Teleoperation, 6-D intent: the hand seen holding the handle 1.8 cm from the spot the person aimed at (the
+    grasp goal's tolerance 1.2 cm; a weld keeps it there): the grasp goal is reached and the person goes on
+    to the next goal instead of pushing the held hand (old code: goal 0, corrections towards the grasp spot)."""
+    R0 = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
+    handle = np.array([0.45, -0.2, 0.0])
+    intent = [Goal({"right": handle}, True, 0.012, rotations={"right": R0}),
+              Goal({"right": handle + [0.0, 0.05, 0.05]}, True, 0.025, rotations={"right": _rz(0.4) @ R0})]
+    op = ReactingOperator(intent, rng=np.random.default_rng(5), delay=0.2, engagement="clutch", perception_noise=0.0,
+                          depth_noise=0.0, rotation_noise=0.0)
+    op.expect_assistance(False)
+    x = handle + [0.0, 0.018, 0.0]
+    for k in range(int(0.5 / DT)):
+        t = k * DT
+        op.command(t, _Obs6(t, x[None].copy(), np.zeros((1, 3)), grasped={"right": "valve/handle"}, hand_rot=R0[None].copy()))
+    assert op.goal_index == 1, op.events
+    assert not any(e[1].startswith("submovement") and e[2] == 0 for e in op.events), op.events

@@ -101,6 +101,23 @@ Where each number comes from (defaults; the task file may override them per cond
   to teleoperation as well, the rule stopped the person's corrections of the wrist and the welded wheel
   under-turned: valve_turn_pose teleop nominal and noisy_delayed, session 16's evaluation scenes, 2 of 15
   against 12 of 15 without it, the same 15 scenes).
+* Two hands on one object (session 18): in teleoperation, when every hand is seen holding the same object
+  (the world's handle names ``"box/left"``, ``"box/right"``: the object is what the person sees held) at a
+  goal that keeps holding, a 6-D person judges the object, not each hand: the seen position and rotation
+  errors of a rigid object held by several hands are the hands' mean errors, and a correction moves and
+  turns every hand by them. A person carrying a box with both hands looks at the box; where and how each
+  hand closed on its handle is the grasp that was made (as in "Holding"), and two welds on one rigid box
+  cannot each be brought to their own goal pose. Without it, the teleoperating person at
+  bimanual_reach_pose's lift kept correcting single wrists and hands of a box whose left grip had closed
+  3.9 deg off (session 17), instead of lifting. (With assistance "Holding" already drops the orientation of
+  held goals; their positions are judged per hand as before.)
+* Contact (session 18): without assistance, the goal where a 6-D person asked the hands to close is
+  done once it sees every hand holding, wherever on the handle the gripper closed (a grasp ends at its
+  contact event, Johansson & Flanagan 2009, as in "Holding"). A welded gripper stays where it closed: a
+  close 1.8 cm from the spot the person aimed at (the world closes within 3 cm) left the goal's 1.2 cm
+  out of reach for good, and the teleoperating person pushed the held hand, the device 11 cm ahead of
+  it, until the trial ended (valve_turn_pose teleop nominal seed 2, session 18, with a person who held
+  the clutch throughout).
 """
 
 from __future__ import annotations
@@ -157,6 +174,13 @@ class Goal:
             object.__setattr__(self, "rotations", rots)
         if not (math.isfinite(float(self.angle_tolerance)) and float(self.angle_tolerance) > 0):
             raise InputError(f"Goal.angle_tolerance: expected a finite number > 0 [rad], got {self.angle_tolerance!r}")
+
+
+def _held_object(handle: str | None) -> str | None:
+    """The object a hand is seen holding (``"box"`` for the handle ``"box/left"``), ``None`` when free."""
+    if handle is None:
+        return None
+    return str(handle).split("/", 1)[0]
 
 
 def _exp3(w: np.ndarray) -> np.ndarray:
@@ -426,7 +450,7 @@ class ReactingOperator(Operator, _Device):
         """The newest snapshot at least ``delay`` old (hand positions, velocities, grasp flags), with
         the held perception noise; ``None`` before anything is seen."""
         idx = [observation.hand_index(h) for h in self.hands]
-        grasped = tuple(observation.grasped.get(h) is not None for h in self.hands)
+        grasped = tuple(_held_object(observation.grasped.get(h)) for h in self.hands)
         rot = observation.hand_rot[idx].copy() if self.turns else None
         self._seen.append((t, observation.hand_pos[idx].copy(), observation.hand_vel[idx].copy(), grasped, rot))
         snap = None
@@ -461,16 +485,44 @@ class ReactingOperator(Operator, _Device):
             return None
         if self._assisted and goal.grasp and grasped and all(bool(s) for s in grasped):
             return None
-        return np.stack([_log3(goal.rotations[h] @ R.T) for h, R in zip(self.hands, rot)])
+        e = np.stack([_log3(goal.rotations[h] @ R.T) for h, R in zip(self.hands, rot)])
+        if self._held_together(goal, grasped):  # it judges (and turns) the object: the hands' mean error
+            e = np.broadcast_to(e.mean(axis=0), e.shape).copy()
+        return e
+
+    def _held_together(self, goal: Goal, grasped: tuple) -> bool:
+        """A 6-D person without assistance at a goal that keeps holding, every hand seen holding the same
+        object: it judges the object (module docstring, "Two hands on one object")."""
+        return (self.turns and not self._assisted and bool(goal.grasp) and len(self.hands) > 1 and bool(grasped)
+                and bool(grasped[0]) and all(s == grasped[0] for s in grasped))
+
+    def _position_errors(self, goal: Goal, pos: np.ndarray, grasped: tuple) -> np.ndarray:
+        """(H, 3) [m] from the seen hands to the goal's positions; the object's (the hands' mean) for hands
+        holding one object together (:meth:`_held_together`)."""
+        err = self._positions(goal) - pos
+        if self._held_together(goal, grasped):
+            err = np.broadcast_to(err.mean(axis=0), err.shape).copy()
+        return err
+
+    def _grasp_made(self, k: int, grasped: tuple) -> bool:
+        """Goal ``k`` is where a 6-D person without assistance asked the hands to close (the goal before it did
+        not hold) and it sees every hand holding: the grasp is done where it was made (module docstring,
+        "Contact")."""
+        g = self.intent[k]
+        if not (self.turns and not self._assisted and g.grasp and grasped and all(bool(s) for s in grasped)):
+            return False
+        return k == 0 or not self.intent[k - 1].grasp
 
     def _reached(self, k: int, pos: np.ndarray, grasped: tuple, rot: np.ndarray | None = None) -> bool:
         g = self.intent[k]
         if g.grasp is not None and any(bool(s) != bool(g.grasp) for s in grasped):
             return False
+        if self._grasp_made(k, grasped):
+            return True
         e = self._rotation_errors(g, rot, grasped)
         if e is not None and np.linalg.norm(e, axis=1).max() > g.angle_tolerance:
             return False
-        return bool(np.linalg.norm(self._positions(g) - pos, axis=1).max() <= g.tolerance)
+        return bool(np.linalg.norm(self._position_errors(g, pos, grasped), axis=1).max() <= g.tolerance)
 
     def _window(self, k: int) -> range:
         """Goals ``k`` .. the first goal that is not a via (a via may be skipped: a person does not
@@ -520,7 +572,7 @@ class ReactingOperator(Operator, _Device):
                 self.engaged = False
             return
         goal = self.intent[self._goal]
-        err = self._positions(goal) - pos  # (H, 3)
+        err = self._position_errors(goal, pos, grasped)  # (H, 3)
         dist = np.linalg.norm(err, axis=1)
         threshold = goal.tolerance if self.threshold is None else self.threshold
         far = dist > threshold
