@@ -412,3 +412,28 @@ def test_once_yielded_with_a_welded_valve_the_hands_orientation_turns_with_its_p
     expected = turn_with_held(x, xd, u, centre[None], axes)[1] / a.replan_ticks
     assert float(n @ expected) == pytest.approx(20.0 / a.replan_ticks, rel=1e-9)  # 2 m/s² over 0.1 m: 20 rad/s²
     assert alpha == pytest.approx(expected, abs=1e-9)
+
+
+def test_a_welded_hand_whose_release_wait_timed_out_is_released_where_it_is(model, tests):
+    """A pose model holding the valve, the release awaited and its wait at the phase limit timed out
+    (the hand could not reach the release's hold: a wrist on its stop): the release is due where the
+    hand is, whatever the position marginal says there (grip / far), not carried on holding into the
+    retract (whose plan dragged the welded wheel back: valve_turn_pose shared scripted_nominal plain
+    seed 4, 86.8° -> 46.7°); before the timeout the positions decide as before."""
+    from teleassist.assistant.tick import Assistant
+    from teleassist.robot import load_robot
+
+    robot = load_robot("talos_upper")
+    a = Assistant(model, robot, mode="autonomous", warm_up=False)
+    d = tests[0]
+    a.set_frames(dict(zip(model.frame_names, d.poses)))
+    a.step(0.0, robot.q_default, np.zeros(robot.model.nv))
+    g = a.gripper
+    g.closed, g.next, g.orientation_at_hold = True, 1, False
+    g.waited = 0.5 * g.wait_timeout
+    assert a._pose_wanted(True) is None and a._pose_wanted(None) is None  # holding on: not the next change
+    g.waited = g.wait_timeout
+    assert g.release_timed_out()
+    assert a._pose_wanted(True) is False and a._pose_wanted(None) is False
+    g.closed, g.next = False, 0  # open, a close awaited: a timed-out wait decides nothing here
+    assert not g.release_timed_out() and a._pose_wanted(None) is None

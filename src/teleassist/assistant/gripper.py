@@ -18,7 +18,9 @@ plan holds the hands where the demonstrations held them instead of moving on wit
 While the task waits there, the change also waits for the hands to be at that hold (within 1 σ of
 its component, ``m² ≤ 1``; after ``wait_timeout`` [s] the plain likelihood decides, so a hold that
 cannot be reached does not deadlock the task; a pose model's welded hands also when their orientation is at
-the release's: :attr:`ModelGripper.orientation_at_hold`, :mod:`teleassist.assistant.held`), and an integral pull
+the release's: :attr:`ModelGripper.orientation_at_hold`, :mod:`teleassist.assistant.held`; a welded hand on a
+turning object whose release wait timed out is released where it is, :meth:`ModelGripper.release_timed_out`
+and ``Assistant._pose_wanted``, not carried holding into the retract), and an integral pull
 ``e_I ← e_I + dt / T_i (μ_hold − x)`` (``‖e_I‖ ≤ e_max``, fed through the stiffness, ``u += K e_I``)
 moves the hands there against what the plan's spring alone cannot overcome (the valve's stiction
 against the compliant end of the turn, where the demonstrations spread 80–100°). It decays over
@@ -129,6 +131,11 @@ class ModelGripper:
     def waiting(self, phase: float) -> bool:
         """The phase is held at the limit of the next change, which is not made yet."""
         return self.next < len(self.changes) and phase >= self.phase_limit - 1e-9
+
+    def release_timed_out(self) -> bool:
+        """Holding, the next change is a release, and its wait at the phase limit has timed out
+        (``wait_timeout``): the hands could not reach the release's hold."""
+        return self.closed and self.next < len(self.changes) and not bool(self.after[self.next]) and self.waited >= self.wait_timeout
 
     def at_hold(self, m2_hold: float) -> bool:
         """The hands are where the next change may be made: within 1 σ of its hold (``m2_hold``, the

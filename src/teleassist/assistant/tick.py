@@ -1342,6 +1342,12 @@ class Assistant:
         g = self.gripper
         if g.orientation_at_hold and g.waiting(self.phase) and wanted is not False:
             wanted = False
+        elif wanted is not False and g.release_timed_out():
+            # the welded hands could not reach the release's hold within the wait (a wrist on its stop,
+            # the wheel stalled short of it): released where they are, not carried on holding into the
+            # retract, whose plan drags the welded wheel back (valve_turn_pose shared scripted_nominal
+            # plain seed 4: stalled at 86.8 deg, dragged back to 46.7 deg; nominal 4: 88.9 -> 86.0 deg)
+            wanted = False
         if wanted is not None and (g.next >= len(g.changes) or bool(g.after[g.next]) != wanted):
             wanted = None
         return wanted
