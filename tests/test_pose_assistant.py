@@ -65,6 +65,18 @@ def _state(d, k):
     return np.r_[d.positions[k], d.velocities[k]], np.r_[d.quaternions[k], d.angular_velocities[k]]
 
 
+def _autonomous_first_tick(model, d):
+    """An autonomous assistant on talos_upper in demonstration ``d``'s scene, after its first tick at rest."""
+    from teleassist.assistant.tick import Assistant
+    from teleassist.robot import load_robot
+
+    robot = load_robot("talos_upper")
+    a = Assistant(model, robot, mode="autonomous", warm_up=False)
+    a.set_frames(dict(zip(model.frame_names, d.poses)))
+    a.step(0.0, robot.q_default, np.zeros(robot.model.nv))
+    return a
+
+
 def test_pose_model_fit_save_load(model, tests, ranges, tmp_path):
     assert model.orientation and model.pose_tpgmm.n_components == model.n_components
     # the position marginal is the pose model's positions and linear velocities (same components)
@@ -316,14 +328,7 @@ def test_a_welded_hand_at_the_releases_orientation_has_reached_the_hold_whatever
     ``orientation_at_hold`` follows it; the gripper open, nothing is reached. (Why: in scenes away from
     the demonstrations the position marginal's release hold lies 10–15° further along the rim than the
     pose model's own, and the gripper's pull dragged the welded valve there, past its tolerance.)"""
-    from teleassist.assistant.tick import Assistant
-    from teleassist.robot import load_robot
-
-    robot = load_robot("talos_upper")
-    a = Assistant(model, robot, mode="autonomous", warm_up=False)
-    d = tests[0]
-    a.set_frames(dict(zip(model.frame_names, d.poses)))
-    a.step(0.0, robot.q_default, np.zeros(robot.model.nv))
+    a = _autonomous_first_tick(model, tests[0])
     g = a.gripper
     assert list(g.after) == [1.0, 0.0]  # a close, then the release
     g.next = 0
@@ -420,14 +425,7 @@ def test_a_welded_hand_whose_release_wait_timed_out_is_released_where_it_is(mode
     hand is, whatever the position marginal says there (grip / far), not carried on holding into the
     retract (whose plan dragged the welded wheel back: valve_turn_pose shared scripted_nominal plain
     seed 4, 86.8° -> 46.7°); before the timeout the positions decide as before."""
-    from teleassist.assistant.tick import Assistant
-    from teleassist.robot import load_robot
-
-    robot = load_robot("talos_upper")
-    a = Assistant(model, robot, mode="autonomous", warm_up=False)
-    d = tests[0]
-    a.set_frames(dict(zip(model.frame_names, d.poses)))
-    a.step(0.0, robot.q_default, np.zeros(robot.model.nv))
+    a = _autonomous_first_tick(model, tests[0])
     g = a.gripper
     g.closed, g.next, g.orientation_at_hold = True, 1, False
     g.waited = 0.5 * g.wait_timeout
