@@ -93,6 +93,7 @@ def _cov(S: np.ndarray | float, name: str, D: int) -> np.ndarray:
         if kept is not None and kept[0] == D and S.shape == (D, D) and kept[1] == key:
             return kept[2]
         out = _checked_cov(S, name, D)
+        out.flags.writeable = False  # returned again to the next call with the same bytes
         _COV_KEPT[name] = (D, key, out)
         return out
     return _checked_cov(S, name, D)
