@@ -89,7 +89,7 @@ def test_a_bad_filter_frequency_is_an_input_error(bad):
 
 
 def test_the_commands_covariance_term_is_the_formulas_bytes_and_is_kept_only_while_its_inputs_are_the_same():
-    # Σ_op = σ² I + K_op C K_opᵀ (C block-diagonal per hand), computed again only on a change (perf18)
+    # Σ_op = σ² I + K_op C K_opᵀ (C block-diagonal per hand), computed again only on a change of its inputs' bits
     from teleassist.assistant.operator_input import OperatorReader, _block_diag
 
     rng = np.random.default_rng(11)
@@ -114,3 +114,23 @@ def test_the_commands_covariance_term_is_the_formulas_bytes_and_is_kept_only_whi
         assert reader._command_covariance(covs, K, np.nextafter(var, 1.0), eye) is not got
     bad = {"left": np.full((3, 3), np.nan)}
     np.testing.assert_array_equal(reader._command_covariance(bad, np.eye(6), 1e-4, eye), 1e-4 * eye)  # non-finite C: σ² I alone
+
+
+def test_the_readers_drive_is_operator_accelerations_bytes_and_refuses_a_bad_hand_state_as_it_does():
+    # the reader's u_op = K_op (p − x) + D_op (v − ẋ) checks the measured state once, not its four vectors
+    from teleassist.assistant.operator_input import _drive
+    from teleassist.control.sharing import operator_acceleration
+
+    rng = np.random.default_rng(12)
+    for D in (3, 6):
+        for _ in range(300):
+            p, v, zeta = rng.normal(size=D), rng.normal(size=D), rng.normal(size=2 * D)
+            K, Dm = rng.normal(size=(D, D)), rng.normal(size=(D, D))
+            want = operator_acceleration(p, v, zeta[:D], zeta[D:], K, Dm)
+            assert _drive(p, v, zeta, K, Dm).tobytes() == want.tobytes()
+        assert _drive(p, v, zeta, 100.0, 20.0).tobytes() == operator_acceleration(p, v, zeta[:D], zeta[D:], 100.0, 20.0).tobytes()
+        for k, name in ((0, "hand position"), (D, "hand velocity")):
+            bad = zeta.copy()
+            bad[k] = np.nan
+            with pytest.raises(InputError, match=name):
+                _drive(p, v, bad, K, Dm)

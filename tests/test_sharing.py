@@ -105,28 +105,29 @@ def test_covariance_symmetry_tolerance_is_allclose_rtol_1e8():
         fuse(u_model, far, u_op, 1.0)
 
 
-def test_fuse_with_kept_covariances_gives_the_same_bytes_as_checking_them_again():
-    # _cov keeps its last (D, D) result per argument while the bytes are the same (perf18): fuse's numbers
-    # are those of the full path, a changed matrix is checked again (and a bad one still refused)
-    from teleassist.control import sharing
-
+def test_the_arbiters_command_with_its_kept_sigma_op_gives_fuses_bytes():
+    # the arbiter keeps Σ_op's checked, symmetrised matrix while its bits are the same (teleassist._kept;
+    # Σ̂_u, new every tick, is checked every tick): its command's numbers are fuse's, a changed Σ_op is
+    # checked again, and a bad one is still refused
     rng = np.random.default_rng(9)
     D = 6
+    arbiter = AuthorityArbiter("shared", control_dt=1e-3, ramp_time=0.0)
     So = (lambda A: A @ A.T + 1e-3 * np.eye(D))(rng.normal(size=(D, D)))
     for k in range(60):
         Sm = (lambda A: A @ A.T + 1e-3 * np.eye(D))(rng.normal(size=(D, D)))
+        Sm[0, 1] *= 1 + 1e-12  # off symmetric by an ulp or so: symmetrised, as fuse does
         if k % 3 == 0:
             So = So.copy()
             So[1, 2] = So[2, 1] = So[1, 2] * (1 + 1e-12)
         u_m, u_o = rng.normal(size=D), rng.normal(size=D)
-        got = fuse(u_m, Sm, u_o, So.copy(), 0.7)
-        sharing._COV_KEPT.clear()
-        want = fuse(u_m, Sm, u_o, So, 0.7)
+        got = arbiter.command(u_m, Sm, u_o, So.copy())
+        want = fuse(u_m, Sm, u_o, So, got.weight)
         assert got.u.tobytes() == want.u.tobytes() and got.authority.tobytes() == want.authority.tobytes()
-    kept = sharing._COV_KEPT["Sigma_op"][2]
-    fuse(u_m, Sm, u_o, So.copy(), 0.7)
-    assert sharing._COV_KEPT["Sigma_op"][2] is kept  # same bytes: not checked again
+    kept = arbiter._sigma_op(np.asarray(So), D)
+    assert arbiter._sigma_op(So.copy(), D) is kept  # same bytes: not checked again
     bad = So.copy()
     bad[0, 1] += 1.0  # not symmetric: refused, as always
     with pytest.raises(NotPositiveDefiniteError):
-        fuse(u_m, Sm, u_o, bad, 0.7)
+        arbiter.command(u_m, Sm, u_o, bad)
+    with pytest.raises(NotPositiveDefiniteError):
+        arbiter.command(u_m, Sm, u_o, bad)  # (a refused matrix is not kept)

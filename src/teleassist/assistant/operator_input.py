@@ -33,6 +33,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from .._kept import Kept
 from ..control.sharing import operator_acceleration
 from ..errors import InputError
 
@@ -183,7 +184,7 @@ class OperatorReader:
         self.target: np.ndarray | None = None  # last commanded positions (D,) [m]
         self._stages: np.ndarray | None = None  # (2, 2D) the command filter's two stages over [p; v]
         self._eye: np.ndarray | None = None  # (D, D) identity (read)
-        self._cov_kept: tuple | None = None  # (inputs' key, Σ_op before the rest level) (_command_covariance)
+        self._cov_kept = Kept(_command_covariance)  # Σ_op before the rest level (_command_covariance)
 
     def read(
         self,
@@ -249,7 +250,7 @@ class OperatorReader:
             self.hand_anchor[relative] += gain * (x[relative] - p[relative])
             p[relative] = self.hand_anchor[relative] + self.device[relative] - self.device_anchor[relative]
         p, v = self._filter(p.reshape(D), v.reshape(D), press)
-        u_op = operator_acceleration(p, v, zeta[:D], zeta[D:], K_op, D_op)
+        u_op = _drive(p, v, zeta, K_op, D_op)
         eye = self._eye
         if eye is None or eye.shape[0] != D:
             eye = self._eye = np.eye(D)  # (read only here: Sigma below is a new array)
@@ -266,21 +267,11 @@ class OperatorReader:
     def _command_covariance(self, cov: Mapping, K_op: np.ndarray, operator_variance: float, eye: np.ndarray) -> np.ndarray:
         """Σ_op before the rest level [(m/s²)²]: ``operator_variance I + K_op C K_opᵀ`` with C the
         command's per-hand position covariances (D, D) [m²] block-diagonal (a non-finite C: the
-        variance alone). Computed again only when its inputs' bytes change (a device's covariances
-        stay the same for whole messages: ~45 µs a tick in situ), else the kept result (not written
-        into: ``read`` multiplies it into a new array)."""
-        mats = [np.asarray(cov[h], float) if h in cov else None for h in self.hands]
-        key = (float(operator_variance), K_op.dtype.str, K_op.shape, K_op.tobytes(), eye.shape[0],
-               tuple(None if m is None else (m.shape, m.tobytes()) for m in mats))
-        kept = self._cov_kept
-        if kept is not None and kept[0] == key:
-            return kept[1]
-        Sigma = operator_variance * eye
-        C = _block_diag(np.stack([np.zeros((3, 3)) if m is None else m for m in mats]))
-        if np.all(np.isfinite(C)):
-            Sigma = Sigma + K_op @ C @ K_op.T
-        self._cov_kept = (key, Sigma)
-        return Sigma
+        variance alone). Computed again only when its inputs' bits change (a device's covariances
+        stay the same for whole messages: ~45 µs a tick in situ; :class:`teleassist._kept.Kept`),
+        else the kept result (read-only: ``read`` multiplies it into a new array)."""
+        mats = tuple(np.asarray(cov[h], float) if h in cov else None for h in self.hands)
+        return self._cov_kept(float(operator_variance), K_op, eye, *mats)
 
     def _filter(self, p: np.ndarray, v: np.ndarray, press: bool) -> tuple[np.ndarray, np.ndarray]:
         """The command filter (``filter_hz``) on the commanded positions ``p`` and velocities ``v``.
@@ -350,6 +341,30 @@ def _max_row_norm(d: np.ndarray) -> float:
     (the square root of each row's sum of squares, then the largest; NaN propagates), without
     their Python wrappers."""
     return _max_reduce(np.sqrt(_add_reduce(d * d, 1)), None)
+
+
+def _drive(p: np.ndarray, v: np.ndarray, zeta: np.ndarray, K_op: np.ndarray, D_op: np.ndarray) -> np.ndarray:
+    """``u_op = K_op (p − x) + D_op (v − ẋ)`` [m/s²] for the reader's filtered command (p, v) (D,)
+    [m, m/s], already checked finite, and the measured ``zeta`` = [x; ẋ] (2D,): the numbers of
+    :func:`~teleassist.control.sharing.operator_acceleration`, whose four vector checks are here one
+    finiteness test of ``zeta`` (a non-finite one, or gains that are not (D, D) float64 matrices: that
+    function itself, with its checks and errors)."""
+    D = p.shape[0]
+    if (type(K_op) is np.ndarray and type(D_op) is np.ndarray and K_op.shape == (D, D) and D_op.shape == (D, D)
+            and K_op.dtype == np.float64 and D_op.dtype == np.float64 and zeta.shape == (2 * D,)
+            and _and_reduce(np.isfinite(zeta), None)):
+        return K_op @ (p - zeta[:D]) + D_op @ (v - zeta[D:])
+    return operator_acceleration(p, v, zeta[:D], zeta[D:], K_op, D_op)
+
+
+def _command_covariance(operator_variance: float, K_op: np.ndarray, eye: np.ndarray, *mats: np.ndarray | None) -> np.ndarray:
+    """``operator_variance I + K_op C K_opᵀ`` [(m/s²)²], C = blockdiag(mats) [m²] (a hand's None: 0;
+    a non-finite C: the variance alone)."""
+    Sigma = operator_variance * eye
+    C = _block_diag(np.stack([np.zeros((3, 3)) if m is None else m for m in mats]))
+    if np.all(np.isfinite(C)):
+        Sigma = Sigma + K_op @ C @ K_op.T
+    return Sigma
 
 
 def _block_diag(C: np.ndarray) -> np.ndarray:

@@ -37,6 +37,7 @@ import numpy as np
 import pinocchio as pin
 
 from ..control.impedance import clamp_stiffness, damping_from_stiffness, rate_limited_stiffness, split_hands
+from .._kept import Kept
 from ..control.sharing import MODES, AuthorityArbiter, operator_acceleration
 from ..errors import InputError
 from ..frames import Frame
@@ -47,7 +48,6 @@ from .intent import Disagreement, operator_position_covariance
 from .loads import LoadCompensation
 from .wrist import WristForces
 from ._vec import norm as _norm
-from ._inverse import KeptInverse
 from .model import TaskModel
 from .operator_input import OperatorReader
 from .options import OptionPosterior
@@ -383,7 +383,7 @@ class Assistant:
         self._ff_S: np.ndarray | None = None  # (replan_ticks, D, D) their Σ̂_u [(m/s²)²]
         self._switch_fade_until = 0  # tick until which the cross-fades of an option switch last
         self._P_op: np.ndarray | None = None  # low-passed operator precision Σ_op⁻¹
-        self._inv_Sigma_op, self._inv_P_op = KeptInverse(), KeptInverse()  # Σ_op⁻¹ and the low-pass's inverse
+        self._inv_Sigma_op, self._inv_P_op = Kept(np.linalg.inv), Kept(np.linalg.inv)  # Σ_op⁻¹ and the low-pass's inverse
         self._last_grasp: dict[str, bool] = {}
         self._held_hold: np.ndarray | None = None  # teleop, no input: where the hands are held [m] (step)
         self._axial_scale = np.zeros(len(self.hands))  # teleop: per hand, the fraction r of its command along n̂ removed (_limit_axial)
@@ -1660,7 +1660,7 @@ class Assistant:
             # at most ~control_dt / operator_trust_time of itself per tick (a low-pass of Σ_op itself
             # let a 51× step halve the authority in one tick: a 9.7 N·m torque step). The first
             # tick of an input takes it whole: the arbiter's clutch / link ramp brings it in.
-            # (each inverse computed again only when its matrix changed: _inverse.KeptInverse)
+            # (each inverse computed again only when its matrix's bits changed: teleassist._kept)
             P_op = self._inv_Sigma_op(Sigma_op)
             if self._P_op is None:
                 self._P_op = P_op.copy()

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg.lapack import dpotrf as _dpotrf, dpotrs as _dpotrs
 
+from .._kept import Kept
 from ..errors import InputError, NotPositiveDefiniteError
 
 # ndarray.all() / .any() / .max() over every axis without their Python wrappers (numpy 2's
@@ -77,26 +78,10 @@ def _vec(x: np.ndarray, name: str, D: int | None = None) -> np.ndarray:
     return x
 
 
-#: the last checked (D, D) covariance per argument name: (D, bytes, result) (_cov)
-_COV_KEPT: dict[str, tuple] = {}
-
-
 def _cov(S: np.ndarray | float, name: str, D: int) -> np.ndarray:
-    """``S`` as a checked symmetric (D, D) covariance ``0.5 (S + Sᵀ)``. A (D, D) ``S`` with the same
-    bytes as the last one given for ``name`` returns that call's result (the operator's Σ_op stays
-    the same for many ticks; its checks and symmetrisation were ~30 µs a tick in situ); the result
-    is not to be written into (fuse only reads it)."""
-    S = np.asarray(S, dtype=float)
-    if S.ndim == 2:
-        kept = _COV_KEPT.get(name)
-        key = S.tobytes()
-        if kept is not None and kept[0] == D and S.shape == (D, D) and kept[1] == key:
-            return kept[2]
-        out = _checked_cov(S, name, D)
-        out.flags.writeable = False  # returned again to the next call with the same bytes
-        _COV_KEPT[name] = (D, key, out)
-        return out
-    return _checked_cov(S, name, D)
+    """``S`` as a checked symmetric (D, D) covariance ``0.5 (S + Sᵀ)`` (a scalar: ``S I``, a (D,)
+    vector: ``diag(S)``)."""
+    return _checked_cov(np.asarray(S, dtype=float), name, D)
 
 
 def _checked_cov(S: np.ndarray, name: str, D: int) -> np.ndarray:
@@ -113,6 +98,10 @@ def _checked_cov(S: np.ndarray, name: str, D: int) -> np.ndarray:
     if _or_reduce(np.abs(S - S.T) > 1e-12 * max(1.0, _max_reduce(absS, None)) + 1e-8 * absS.T, None):
         raise NotPositiveDefiniteError(f"{name}: not symmetric")
     return 0.5 * (S + S.T)
+
+
+def _checked_sigma_op(S: np.ndarray, D: int) -> np.ndarray:
+    return _checked_cov(S, "Sigma_op", D)
 
 
 def nominal_authority(Sigma_model: np.ndarray, Sigma_op: np.ndarray) -> np.ndarray:
@@ -146,9 +135,11 @@ def fuse(
     """
     u_model = _vec(u_model, "u_model")
     D = u_model.shape[0]
-    u_op = _vec(u_op, "u_op", D)
-    Sm = _cov(Sigma_model, "Sigma_model", D)
-    So = _cov(Sigma_op, "Sigma_op", D)
+    return _fuse_checked(u_model, _vec(u_op, "u_op", D), _cov(Sigma_model, "Sigma_model", D), _cov(Sigma_op, "Sigma_op", D), weight)
+
+
+def _fuse_checked(u_model: np.ndarray, u_op: np.ndarray, Sm: np.ndarray, So: np.ndarray, weight: float) -> Fusion:
+    """:func:`fuse` of checked (D,) accelerations and checked symmetric (D, D) covariances."""
     if not 0.0 <= weight <= 1.0:
         raise InputError(f"weight: expected in [0, 1], got {weight}")
     Lam = weight * nominal_authority(Sm, So)
@@ -197,12 +188,17 @@ class AuthorityArbiter:
     weight: float = field(default=0.0, init=False)
     link_was_up: bool = field(default=False, init=False)
     released: bool = field(default=False, init=False)
+    _sigma_op: Kept = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise InputError(f"mode: expected one of {MODES}, got {self.mode!r}")
         if not self.control_dt > 0 or not self.ramp_time >= 0:
             raise InputError("control_dt must be > 0 and ramp_time >= 0")
+        # Σ_op checked and symmetrised again only when its bits change (teleassist._kept): the
+        # operator's trust is the same for many ticks (~30 µs a tick of checks in the live loop);
+        # the model's Σ̂_u changes every tick and is checked every tick
+        self._sigma_op = Kept(_checked_sigma_op)
 
     @property
     def step(self) -> float:
@@ -254,4 +250,6 @@ class AuthorityArbiter:
         u_op = _vec(u_op, "u_op", D)
         if self.mode == "teleop":
             return Fusion(u_op, np.eye(D), 1.0)
-        return fuse(u_model, Sigma_model, u_op, Sigma_op, weight=w)
+        # fuse's numbers, u_model checked once and Σ_op's check kept while its bits are the same
+        So = self._sigma_op(np.asarray(Sigma_op, dtype=float), D)
+        return _fuse_checked(u_model, u_op, _cov(Sigma_model, "Sigma_model", D), So, w)
