@@ -49,6 +49,28 @@ def test_a_late_tick_misses_and_the_next_ones_keep_the_absolute_grid():
     assert s["ticks"] == 20 and s["deadline_misses"] == 2
 
 
+def test_a_sched_fifo_loop_with_a_long_tick_still_sleeps_every_period(monkeypatch):
+    """Work of 0.8 ms a 1 ms tick: a SCHED_FIFO pacer (default spin) sleeps ≥ 0.1 ms of every period,
+    so the loop never fills its core (the kernel's real-time throttling would stop it for 50 ms); the
+    normal-policy default (spin 0.3 ms) would not sleep at all at that work."""
+    import os
+
+    monkeypatch.setattr(os, "sched_setscheduler", lambda *a: None)  # no CAP_SYS_NICE needed: the policy is not the test
+    for priority, least_sleep in ((50, 1e-4), (None, 0.0)):
+        clock = _Clock()
+        slept = []
+        pacer = Pacer(1e-3, clock=clock, sleep=lambda d: (slept.append(d), clock.sleep(d)), priority=priority)
+        pacer.start()
+        for _ in range(50):
+            pacer.wait()
+            clock.now += 0.8e-3
+            pacer.done()
+        pacer.stop()
+        assert pacer.misses == 0
+        per_tick = sum(slept) / 49  # (tick 0 starts at once)
+        assert per_tick >= least_sleep and (priority is not None or per_tick == 0.0)
+
+
 def test_a_paced_run_logs_jitter_work_and_device_to_torque_latency():
     """0.3 s paced at 1 kHz with a sender thread at 100 Hz: every tick's jitter and work are logged,
     and each accepted message gets one device-to-torque latency (≥ 0) at the first tick that used it."""

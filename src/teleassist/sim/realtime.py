@@ -2,8 +2,13 @@
 
 Tick k is released at ``r_k = r_0 + k·dt`` (absolute: a late tick does not shift the ones after it,
 they start at once until the loop is back on time); its deadline is ``r_{k+1}``. The pacer sleeps
-until ``spin`` [s] before the release and spins the rest (Linux wakes a sleeper 50–100 µs late; the
-spin takes that out of the jitter at the cost of that much CPU a tick).
+until ``spin`` [s] before the release and spins the rest (Linux wakes a sleeper late; the spin takes
+that out of the jitter at the cost of that much CPU a tick). The default spin follows the policy: a
+normal thread's sleep has the kernel's 50 µs timer slack and wakes 66 µs late (median; p99 205 µs,
+this 2-core machine at a load of 3.5), a ``SCHED_FIFO`` thread's has none and wakes 14 µs late (p99
+36 µs): 300 µs and 50 µs. The smaller spin matters under ``SCHED_FIFO``: a loop whose work and spin
+fill the period never sleeps, and the kernel's real-time throttling (``sched_rt_runtime_us``, 950 ms
+of each second) then stops it for 50 ms, after which it is 50 ticks behind.
 
 Per tick it records the release jitter ``start − r_k`` [s] and the work time ``end − start`` [s]; a
 *deadline miss* is a tick whose work ended after ``r_{k+1}``. :func:`teleassist.sim.run` with
@@ -33,27 +38,33 @@ __all__ = ["Pacer"]
 
 class Pacer:
     """Absolute-deadline pacing at period ``dt`` [s] on ``clock`` (default ``time.perf_counter``,
-    monotonic); ``spin`` [s] of busy wait before each release (0: sleep only); ``sleep`` (default
+    monotonic); ``spin`` [s] of busy wait before each release (0: sleep only; ``None``: ``SPIN``, or
+    ``FIFO_SPIN`` with a ``priority``, the module docstring); ``sleep`` (default
     ``time.sleep``) for a simulated clock in tests. ``priority`` (1–99, Linux, needs CAP_SYS_NICE):
     run the calling thread under ``SCHED_FIFO`` from :meth:`start` to :meth:`stop`, as a robot's
     control loop does (children it starts meanwhile get the normal policy back); ``None``: the
     normal time-sharing scheduler."""
 
+    SPIN = 3e-4  # [s] default spin of a normal thread (its sleeps wake ~66 µs late, p99 ~205 µs)
+    FIFO_SPIN = 5e-5  # [s] default spin under SCHED_FIFO (no timer slack: ~14 µs late, p99 ~36 µs)
+
     def __init__(
         self,
         dt: float = 1e-3,
         *,
-        spin: float = 3e-4,
+        spin: float | None = None,
         clock: Callable[[], float] = time.perf_counter,
         sleep: Callable[[float], None] = time.sleep,
         priority: int | None = None,
     ) -> None:
         if not (dt > 0 and np.isfinite(dt)):
             raise InputError(f"dt: expected a period > 0 s, got {dt!r}")
-        if not (0 <= spin < dt):
-            raise InputError(f"spin: expected 0 <= spin < dt, got {spin!r}")
         if priority is not None and not (1 <= int(priority) <= 99):
             raise InputError(f"priority: expected a SCHED_FIFO priority 1..99, got {priority!r}")
+        if spin is None:
+            spin = min(self.SPIN if priority is None else self.FIFO_SPIN, 0.5 * dt)
+        if not (0 <= spin < dt):
+            raise InputError(f"spin: expected 0 <= spin < dt, got {spin!r}")
         self.dt, self.spin, self.clock, self.sleep = float(dt), float(spin), clock, sleep
         self.priority = None if priority is None else int(priority)
         self._saved_policy: tuple[int, int] | None = None
