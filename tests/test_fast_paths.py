@@ -288,3 +288,44 @@ def test_compiled_force_law_gives_the_numpy_law_bit_for_bit(talos):
             kw["acceleration"] = rng.normal(size=3)
         target = qpid.HandTarget(**kw)
         assert fast.commanded_acceleration(i, target).tobytes() == slow.commanded_acceleration(i, target).tobytes()
+
+
+# -- session 19: the operator authority of the arbiter's product in one compiled call ------------------
+
+
+@needs_numba
+def test_compiled_authority_gives_fuses_numbers_bit_for_bit_and_its_errors():
+    """AuthorityArbiter.command through control/_sharing_kernel.authority equals fuse's numpy path
+    bit for bit (random Σ̂_u off symmetric by an ulp, random Σ_op, D = 3 and 6, ramp weights), and
+    refuses a bad Σ̂_u with fuse's errors; the kernel's machine code has no fused multiply-add."""
+    from teleassist.control import _sharing_kernel
+    from teleassist.control.sharing import AuthorityArbiter, fuse
+    from teleassist.errors import NotPositiveDefiniteError
+
+    assert _sharing_kernel.HAVE_KERNEL
+    rng = np.random.default_rng(19)
+    spd = lambda D, s: (lambda A: A @ A.T + 1e-3 * np.eye(D))(s * rng.normal(size=(D, D)))  # noqa: E731
+    for D in (3, 6):
+        arbiter = AuthorityArbiter("shared", control_dt=1e-3, ramp_time=0.05)
+        for k in range(400):
+            Sm = spd(D, 10.0 ** rng.uniform(-3, 3))
+            Sm[0, 1] = np.nextafter(Sm[0, 1], np.inf)  # symmetrised, as fuse does
+            So = spd(D, 10.0 ** rng.uniform(-3, 3)) if k % 5 == 0 or k == 0 else So
+            u_m, u_o = rng.normal(size=D), rng.normal(size=D)
+            got = arbiter.command(u_m, Sm, u_o, So)
+            want = fuse(u_m, Sm, u_o, So, got.weight)
+            assert got.u.tobytes() == want.u.tobytes() and got.authority.tobytes() == want.authority.tobytes()
+        assert 0.0 < got.weight <= 1.0
+        bad = Sm.copy()
+        bad[1, 1] = np.nan
+        with pytest.raises(InputError, match="Sigma_model: contains NaN"):
+            arbiter.command(u_m, bad, u_o, So)
+        bad = Sm.copy()
+        bad[0, 1] += 1e-3 * abs(bad[0, 1]) + 1.0
+        with pytest.raises(NotPositiveDefiniteError, match="Sigma_model: not symmetric"):
+            arbiter.command(u_m, bad, u_o, So)
+        with pytest.raises(NotPositiveDefiniteError, match="not positive definite"):
+            arbiter.command(u_m, -1e15 * np.eye(D), u_o, So)
+        with pytest.raises(InputError, match="Sigma_model \\+ Sigma_op: contains NaN"), np.errstate(over="ignore"):
+            arbiter.command(u_m, 1e308 * np.eye(D), u_o, 1e308 * np.eye(D))  # (their symmetrised sum overflows)
+    assert _fused_multiply_adds(_sharing_kernel.authority) == 0

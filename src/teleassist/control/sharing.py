@@ -32,6 +32,7 @@ import numpy as np
 from scipy.linalg.lapack import dpotrf as _dpotrf, dpotrs as _dpotrs
 
 from .._kept import Kept
+from . import _sharing_kernel
 from ..errors import InputError, NotPositiveDefiniteError
 
 # ndarray.all() / .any() / .max() over every axis without their Python wrappers (numpy 2's
@@ -189,6 +190,7 @@ class AuthorityArbiter:
     link_was_up: bool = field(default=False, init=False)
     released: bool = field(default=False, init=False)
     _sigma_op: Kept = field(init=False, repr=False, compare=False)
+    _scratch: tuple | None = field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -252,4 +254,26 @@ class AuthorityArbiter:
             return Fusion(u_op, np.eye(D), 1.0)
         # fuse's numbers, u_model checked once and Σ_op's check kept while its bits are the same
         So = self._sigma_op(np.asarray(Sigma_op, dtype=float), D)
-        return _fuse_checked(u_model, u_op, _cov(Sigma_model, "Sigma_model", D), So, w)
+        Sm = np.asarray(Sigma_model, dtype=float)
+        if _sharing_kernel.HAVE_KERNEL and Sm.shape == (D, D) and Sm.flags.c_contiguous and 0.0 <= w <= 1.0:
+            Lam = self._compiled_authority(Sm, So, w, D)  # (the same operations, one call: _sharing_kernel)
+            return Fusion(u_model + Lam @ (u_op - u_model), Lam, float(w))
+        return _fuse_checked(u_model, u_op, _cov(Sm, "Sigma_model", D), So, w)
+
+    def _compiled_authority(self, Sm: np.ndarray, So: np.ndarray, w: float, D: int) -> np.ndarray:
+        """w Λ by :func:`teleassist.control._sharing_kernel.authority`, with fuse's errors."""
+        scratch = self._scratch
+        if scratch is None or scratch[0].shape[0] != D:
+            scratch = self._scratch = (np.empty((D, D)), np.empty((D, D)), np.zeros(3, np.int32), np.zeros(1, np.uint8))
+        Lam = np.empty((D, D))
+        k = _sharing_kernel
+        status = k.authority(Sm, So, float(w), scratch[0], scratch[1], Lam, scratch[2], scratch[3])
+        if status != 0:
+            if status == k.SIGMA_MODEL_NONFINITE:
+                raise InputError("Sigma_model: contains NaN or inf")
+            if status == k.SIGMA_MODEL_ASYMMETRIC:
+                raise NotPositiveDefiniteError("Sigma_model: not symmetric")
+            if status == k.SUM_NONFINITE:
+                raise InputError("Sigma_model + Sigma_op: contains NaN or inf")
+            raise NotPositiveDefiniteError(f"Sigma_model + Sigma_op: not positive definite (dpotrf info {int(scratch[2][2])})")
+        return Lam
