@@ -259,15 +259,19 @@ def test_whole_body_elementwise_kernels_give_the_numpy_numbers_bit_for_bit():
 
 
 @needs_numba
-def test_compiled_force_law_gives_the_numpy_law_bit_for_bit(talos):
-    """commanded_acceleration's force-level law (impedance="force", linear) through the compiled
-    kernel that calls numpy's own cblas_dgemv/ddot equals the numpy code bit for bit: random states
-    and targets with and without damping, reference velocity, feed-forward, and saturating springs."""
+@pytest.mark.parametrize("impedance, kernel", [("force", "force_impedance"), ("acceleration", "acceleration_impedance")])
+def test_compiled_force_law_gives_the_numpy_law_bit_for_bit(talos, monkeypatch, impedance, kernel):
+    """commanded_acceleration's linear laws (impedance="force": Λ⁻¹ K e + Λ⁻¹ D ė; "acceleration":
+    K e + D ė) through the compiled kernel that calls numpy's own cblas_dgemv/ddot (each call goes
+    through it) equal the numpy code bit for bit: random states and targets with and without
+    damping, reference velocity, feed-forward, and saturating springs."""
     import pinocchio as pin
 
     from teleassist.robot import _kernels
 
     assert _kernels.HAVE_NUMPY_BLAS
+    calls, compiled = [], getattr(_kernels, kernel)
+    monkeypatch.setattr(_kernels, kernel, lambda *args: calls.append(1) or compiled(*args))
     fast, slow = qpid.QPInverseDynamics(talos), qpid.QPInverseDynamics(talos)
     slow._force_kernel = False
     assert fast._force_kernel
@@ -278,7 +282,7 @@ def test_compiled_force_law_gives_the_numpy_law_bit_for_bit(talos):
         slow.terms.update(q, v)
         i = int(rng.integers(len(talos.hands)))
         p = fast.terms.placement[i].translation
-        kw = dict(position=p + rng.normal(size=3) * 10.0 ** rng.uniform(-4, 0.5), impedance="force",
+        kw = dict(position=p + rng.normal(size=3) * 10.0 ** rng.uniform(-4, 0.5), impedance=impedance,
                   stiffness=rng.choice([1500.0, None]) or np.diag(rng.uniform(10, 3000, 3)))
         if rng.random() < 0.8:
             kw["damping"] = float(rng.uniform(1, 100))
@@ -288,6 +292,7 @@ def test_compiled_force_law_gives_the_numpy_law_bit_for_bit(talos):
             kw["acceleration"] = rng.normal(size=3)
         target = qpid.HandTarget(**kw)
         assert fast.commanded_acceleration(i, target).tobytes() == slow.commanded_acceleration(i, target).tobytes()
+    assert len(calls) == 300  # the fast layer's every call, the slow one's none
 
 
 # -- session 19: the operator authority of the arbiter's product in one compiled call ------------------
@@ -329,3 +334,145 @@ def test_compiled_authority_gives_fuses_numbers_bit_for_bit_and_its_errors():
         with pytest.raises(InputError, match="Sigma_model \\+ Sigma_op: contains NaN"), np.errstate(over="ignore"):
             arbiter.command(u_m, 1e308 * np.eye(D), u_o, 1e308 * np.eye(D))  # (their symmetrised sum overflows)
     assert _fused_multiply_adds(_sharing_kernel.authority) == 0
+
+
+@needs_numba
+def test_torque_rate_kernels_make_numpys_own_blas_calls_bit_for_bit():
+    """The torque-rate terms of QPInverseDynamics.step (P += w M M, c += w M (h − τ⁻)) and of
+    WholeBodyQP.step (BᵀB and Bᵀ(h_a − τ⁻) for B the torque rows of A, then the elementwise rest)
+    through one compiled call each, which makes the cblas_dgemm/dsyrk/dgemv calls numpy's matmul
+    makes into numpy's own OpenBLAS: the numbers of the numpy lines, bit for bit, on random inputs
+    over 12 decades (−0 included); no fused multiply-add in their elementwise code."""
+    from teleassist.robot import _kernels as K
+
+    assert K.HAVE_NUMPY_BLAS
+    rng = np.random.default_rng(19)
+    for _ in range(400):
+        n = int(rng.integers(1, 50))
+        M = rng.normal(size=(n, n)) * 10.0 ** rng.uniform(-6, 6)
+        if rng.random() < 0.7:  # a mass matrix is symmetric (the same buffer twice, not a transpose: gemm)
+            M = M + M.T
+        h, tau_prev = rng.normal(size=n) * 10.0 ** rng.uniform(-3, 3), rng.normal(size=n)
+        tau_prev[rng.random(n) < 0.1] = -0.0
+        w = float(10.0 ** rng.uniform(-4, 0))
+        P, c = rng.normal(size=(n, n)), rng.normal(size=n)
+        P_ref, c_ref, MM, dh, Mdh = P.copy(), c.copy(), np.zeros((n, n)), np.zeros(n), np.zeros(n)
+        np.matmul(M, M, out=MM)  # QPInverseDynamics._torque_rate_numpy's lines
+        MM *= w
+        P_ref += MM
+        np.subtract(h, tau_prev, out=dh)
+        np.matmul(M, dh, out=Mdh)
+        Mdh *= w
+        c_ref += Mdh
+        bufs = np.zeros((n, n)), np.zeros(n), np.zeros(n)
+        K.torque_rate(M, h, tau_prev, w, P, c, *bufs)
+        assert P.tobytes() == P_ref.tobytes() and c.tobytes() == c_ref.tobytes()
+        assert bufs[0].tobytes() == MM.tobytes() and bufs[2].tobytes() == Mdh.tobytes()
+
+        nv, nc = int(rng.integers(7, 40)), int(rng.integers(0, 3))
+        nx, na = nv + 6 * nc, nv - 6
+        A = rng.normal(size=(6 + 17 * nc + na, nx)) * 10.0 ** rng.uniform(-6, 6)
+        B = A[6 + 17 * nc :]  # WholeBodyQP's view of A's torque rows
+        h_a, eps = rng.normal(size=na) * 100.0, float(10.0 ** rng.uniform(-8, -4))
+        P, c = rng.normal(size=(nx, nx)), rng.normal(size=nx)
+        P_ref, c_ref, BtB = P.copy(), c.copy(), np.empty((nx, nx))
+        np.matmul(B.T, B, out=BtB)  # WholeBodyQP.step's numpy lines, then the elementwise kernel
+        tp = tau_prev[:na] if n >= na else np.zeros(na)
+        g = B.T @ (h_a - tp)
+        K.wb_torque_rate(BtB, g, w, eps, nv, P_ref, c_ref)
+        BtB_fast, dh_a, g_fast = np.empty((nx, nx)), np.empty(na), np.empty(nx)
+        K.wb_torque_rate_terms(B, h_a, tp, w, eps, nv, P, c, BtB_fast, dh_a, g_fast)
+        assert P.tobytes() == P_ref.tobytes() and c.tobytes() == c_ref.tobytes()
+        assert BtB_fast.tobytes() == BtB.tobytes() and g_fast.tobytes() == g.tobytes()
+    assert _fused_multiply_adds(K.torque_rate) == 0 and _fused_multiply_adds(K.wb_torque_rate_terms) == 0
+
+
+def _foot_violations(feet, friction_margin, lam, rows):
+    """StandingWorld._violation of every foot with a row (its only state is the friction margin)."""
+    from types import SimpleNamespace
+
+    from teleassist.sim.feet import StandingWorld
+
+    world = SimpleNamespace(friction_margin=friction_margin)
+    return [StandingWorld._violation(world, f, lam[r : r + 6]) for f, r in zip(feet, rows) if r >= 0]
+
+
+@needs_numba
+def test_compiled_feet_test_never_keeps_a_foot_the_exact_test_releases():
+    """sim/_kernels.feet_within (StandingWorld._solve's compiled test): True only where
+    StandingWorld._violation finds nothing for every foot in contact, with the wrenches copied (zeros
+    without a contact), on random wrenches inside, on and beyond each bound (friction cone, twist,
+    centre of pressure, f_z ≤ 0, NaN); and True for most wrenches well inside (not vacuous)."""
+    from teleassist.robot.wholebody import FootContact
+    from teleassist.sim import _kernels as K
+
+    rng = np.random.default_rng(23)
+    kept = inside = 0
+    for trial in range(4000):
+        feet = [FootContact(f"f{j}", "sole", lx_front=float(rng.uniform(0.05, 0.2)), lx_back=float(rng.uniform(0.05, 0.2)),
+                            ly=float(rng.uniform(0.03, 0.1)), mu=float(rng.uniform(0.1, 1.0)), mu_torsion=float(rng.uniform(0.005, 0.05)))
+                for j in range(2)]
+        m = float(rng.choice([1.0, 1.0, 1.5, 3.0]))
+        rows = np.array([0, 6] if rng.random() < 0.8 else [int(rng.choice([0, -1])), -1 if rng.random() < 0.5 else 6], dtype=np.int64)
+        lam = np.empty(12)
+        for j, f in enumerate(feet):
+            fz = float(rng.uniform(1.0, 800.0))
+            scale = rng.choice([0.5, 0.999999, 1.0, 1.000001, 1.5])  # well inside, at and just beyond a bound
+            which = int(rng.integers(4))
+            mu, mu_z = f.mu / m, f.mu_torsion / m
+            angle = rng.uniform(0, 2 * np.pi)
+            r_xy = (scale if which == 0 else 0.5) * mu * fz * (1 + 1e-6)
+            tz = (scale if which == 1 else 0.5) * mu_z * fz * rng.choice([-1.0, 1.0])
+            px = (scale if which == 2 else 0.5) * rng.choice([-f.lx_back, f.lx_front]) / m
+            py = (scale if which == 3 else 0.5) * rng.choice([-f.ly, f.ly]) / m
+            lam[6 * j : 6 * j + 6] = r_xy * np.cos(angle), r_xy * np.sin(angle), fz, py * fz, -px * fz, tz
+            if rng.random() < 0.03:
+                lam[6 * j + int(rng.integers(6))] = rng.choice([np.nan, -0.0, 0.0, -5.0])
+            inside += bool(scale == 0.5)
+        bounds = np.array([[f.mu / m, f.mu_torsion / m, -f.lx_back / m - 1e-9, f.lx_front / m + 1e-9, f.ly / m + 1e-9] for f in feet])
+        wrenches = np.full((2, 6), np.nan)
+        ok = K.feet_within(lam, rows, bounds, wrenches)
+        for j in range(2):
+            expected = lam[rows[j] : rows[j] + 6] if rows[j] >= 0 else np.zeros(6)
+            assert wrenches[j].tobytes() == expected.tobytes()
+        if ok:
+            kept += 1
+            assert _foot_violations(feet, m, lam, rows) == [""] * int((rows >= 0).sum()), trial
+    assert kept > 0.3 * 4000  # most wrenches well inside are decided by the kernel alone
+    assert _fused_multiply_adds(K.feet_within) == 0
+
+
+@needs_numba
+def test_standing_world_logs_the_same_with_the_compiled_feet_test(monkeypatch):
+    """Standing Talos holding the valve under the whole-body QP, 0.15 s: the compiled feet test of
+    StandingWorld._solve and the Python loop it skips (forced by a kernel that never decides) give
+    the same log and foot wrenches, bit for bit."""
+    from teleassist.robot import load_robot
+    from teleassist.robot.wholebody import WholeBodyQP
+    from teleassist.sim import Valve, _kernels
+    from teleassist.sim.feet import StandingWorld
+
+    robot = load_robot("talos")
+    hand = StandingWorld(robot).observe().hand_pos[1]
+
+    class Hold:
+        def __init__(self):
+            self.qp = WholeBodyQP(robot)
+
+        def step(self, t, obs, cmd):
+            target = qpid.HandTarget(position=hand + np.array([0.0, 0.0, 0.02 * t]), stiffness=800.0, damping=60.0)
+            return ControlOutput(self.qp.step(obs.q, obs.v, {"right": target}).tau)
+
+    runs, decided, compiled = [], [], _kernels.feet_within
+    for decide in (True, False):
+        monkeypatch.setattr(_kernels, "feet_within", lambda *args: decided.append(compiled(*args)) or decided[-1] if decide else False)
+        world = StandingWorld(robot, [Valve.with_handle_at(hand)], joint_damping=0.1)
+        assert world.grasp("right", "valve")
+        log = run(world, Hold(), None, 0.15)
+        runs.append((log, world.foot_wrenches, list(world.foot_events)))
+    (fast, w_fast, ev_fast), (slow, w_slow, ev_slow) = runs
+    assert len(decided) >= 150 and all(decided)  # the compiled test decided every step of the first run
+    assert set(fast.arrays) == set(slow.arrays) and ev_fast == ev_slow
+    for key in fast.arrays:
+        assert fast[key].tobytes() == slow[key].tobytes(), key
+    assert list(w_fast) == list(w_slow) and all(w_fast[k].tobytes() == w_slow[k].tobytes() for k in w_fast)

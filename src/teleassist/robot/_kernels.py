@@ -38,7 +38,8 @@ if HAVE_NUMBA:
                   if i.get("internal_api") == "openblas" and _os.path.dirname(i.get("filepath", "")) == _numpy_libs]
         if len(_paths) == 1:
             _lib = _ctypes.CDLL(_paths[0])
-            for _name, _symbol in (("dgemv", "scipy_cblas_dgemv64_"), ("ddot", "scipy_cblas_ddot64_"), ("dsyrk", "scipy_cblas_dsyrk64_")):
+            for _name, _symbol in (("dgemv", "scipy_cblas_dgemv64_"), ("ddot", "scipy_cblas_ddot64_"), ("dsyrk", "scipy_cblas_dsyrk64_"),
+                                   ("dgemm", "scipy_cblas_dgemm64_")):
                 _llvm.add_symbol(f"teleassist_numpy_{_name}", _ctypes.cast(getattr(_lib, _symbol), _ctypes.c_void_p).value)
             HAVE_NUMPY_BLAS = True
     except (ImportError, OSError, AttributeError):  # pragma: no cover - another numpy build: the numpy path
@@ -49,6 +50,9 @@ if HAVE_NUMBA:
     _numpy_ddot = _nbt.ExternalFunction("teleassist_numpy_ddot", _f8(_i64, _vp, _i64, _vp, _i64))
     # cblas_dsyrk(order, uplo, trans, n, k, alpha, a, lda, beta, c, ldc)
     _numpy_dsyrk = _nbt.ExternalFunction("teleassist_numpy_dsyrk", _nbt.void(_i32, _i32, _i32, _i64, _i64, _f8, _vp, _i64, _f8, _vp, _i64))
+    # cblas_dgemm(order, transa, transb, m, n, k, alpha, a, lda, b, ldb, beta, c, ldc)
+    _numpy_dgemm = _nbt.ExternalFunction(
+        "teleassist_numpy_dgemm", _nbt.void(_i32, _i32, _i32, _i64, _i64, _i64, _f8, _vp, _i64, _vp, _i64, _f8, _vp, _i64))
     _lapack_dpotrf = _nbt.ExternalFunction("teleassist_dpotrf", _nbt.void(_vp, _vp, _vp, _vp, _vp))  # uplo, n, a, lda, info
     _lapack_dtrtrs = _nbt.ExternalFunction(  # uplo, trans, diag, n, nrhs, a, lda, b, ldb, info
         "teleassist_dtrtrs", _nbt.void(_vp, _vp, _vp, _vp, _vp, _vp, _vp, _vp, _vp, _vp))
@@ -269,6 +273,77 @@ if HAVE_NUMBA:
             if has_damping:
                 x = x + vel[j]
             a[j] = x
+
+
+    @njit(cache=True, nogil=True)
+    def acceleration_impedance(K, p_ref, p, D, has_damping, v_ref, has_v_ref, v, acc, has_acc, a_max, a_max2, a, work):  # pragma: no cover - compiled
+        """The linear impedance in acceleration units of :meth:`QPInverseDynamics.commanded_acceleration`
+        (its fast path) into ``a`` (3,): ẍ = sat_{a_max}(K (p_ref − p)) + D (v_ref − ṗ) + ẍ_ff, with the
+        operations of the numpy lines in their order: the difference elementwise, each 3 × 3 product the
+        cblas_dgemv numpy's matmul makes (``K``, ``D`` C-contiguous), ‖·‖² as numpy's dot (0 + cblas_ddot),
+        the saturation's scale a_max / √n², then + damper, + ẍ_ff. ``work`` (7, 3) scratch."""
+        e, vel, dmp = work[0], work[2], work[3]
+        for j in range(3):
+            e[j] = p_ref[j] - p[j]
+        _matvec3(K, e, a)  # K (p_ref − p)
+        n2 = 0.0 + _numpy_ddot(3, a.ctypes, 1, a.ctypes, 1)
+        if n2 > a_max2:
+            scale = a_max / math.sqrt(n2)
+            for j in range(3):
+                a[j] *= scale
+        if has_damping:
+            for j in range(3):
+                vel[j] = v_ref[j] - v[j] if has_v_ref else -v[j]
+            _matvec3(D, vel, dmp)  # D (v_ref − ṗ)
+            for j in range(3):
+                a[j] = a[j] + dmp[j]
+        if has_acc:
+            for j in range(3):
+                a[j] = a[j] + acc[j]
+
+    @njit(cache=True, nogil=True)
+    def torque_rate(M, h, tau_prev, w, P, c, MM, dh, Mdh):  # pragma: no cover - compiled
+        """The torque-rate term of :meth:`QPInverseDynamics.step` (½ w_Δτ ‖M q̈ + h − τ⁻‖²: P += w M M,
+        c += w M (h − τ⁻)) with the operations of its numpy lines ``np.matmul(M, M, out=MM); MM *= w;
+        P += MM; np.subtract(h, τ⁻, out=dh); np.matmul(M, dh, out=Mdh); Mdh *= w; c += Mdh`` in their
+        order: M M the cblas_dgemm(RowMajor, NoTrans, NoTrans, n, n, n, 1, M, n, M, n, 0, ·, n) numpy's
+        matmul makes for a C-contiguous (n, n) M (M is the same array twice but not its own transpose:
+        no syrk), M dh its cblas_dgemv(ColMajor, Trans, n, n, 1, M, n, dh, 1, 0, ·, 1), into numpy's own
+        OpenBLAS; the rest elementwise. ``MM`` (n, n), ``dh``, ``Mdh`` (n,) C-contiguous buffers."""
+        n = M.shape[0]
+        _numpy_dgemm(101, 111, 111, n, n, n, 1.0, M.ctypes, n, M.ctypes, n, 0.0, MM.ctypes, n)
+        for i in range(n):
+            for j in range(n):
+                b = MM[i, j] * w
+                MM[i, j] = b
+                P[i, j] = P[i, j] + b
+        for i in range(n):
+            dh[i] = h[i] - tau_prev[i]
+        _numpy_dgemv(102, 112, n, n, 1.0, M.ctypes, n, dh.ctypes, 1, 0.0, Mdh.ctypes, 1)
+        for i in range(n):
+            b = Mdh[i] * w
+            Mdh[i] = b
+            c[i] = c[i] + b
+
+    @njit(cache=True, nogil=True)
+    def wb_torque_rate_terms(B, h_a, tau_prev, w, eps_f, nv, P, c, BtB, dh, g):  # pragma: no cover - compiled
+        """The whole torque-rate term of :meth:`WholeBodyQP.step` (w_Δτ ‖B x + h_a − τ⁻‖², B = [M_a, −J_c,aᵀ]
+        the (n_a, n) C-contiguous torque rows of A): the products of its numpy lines ``np.matmul(B.T, B,
+        out=BtB)``, ``g = B.T @ (h_a − τ⁻)`` as the calls numpy's matmul makes for them (BᵀB: Bᵀ and B
+        are one buffer transposed, so the cblas_dsyrk(RowMajor, Upper, Trans, n, n_a, 1, B, n, 0, ·, n)
+        and the lower triangle copied from the upper; Bᵀ dh: B.T is Fortran-ordered, so the
+        cblas_dgemv(RowMajor, Trans, n_a, n, 1, B, n, dh, 1, 0, ·, 1)), into numpy's own OpenBLAS,
+        dh = h_a − τ⁻ elementwise, then :func:`wb_torque_rate` (the elementwise rest). ``BtB`` (n, n),
+        ``dh`` (n_a,), ``g`` (n,) C-contiguous buffers."""
+        na, n = B.shape
+        _numpy_dsyrk(101, 121, 112, n, na, 1.0, B.ctypes, n, 0.0, BtB.ctypes, n)
+        for i in range(n):
+            for j in range(i + 1, n):
+                BtB[j, i] = BtB[i, j]
+        for i in range(na):
+            dh[i] = h_a[i] - tau_prev[i]
+        _numpy_dgemv(101, 112, na, n, 1.0, B.ctypes, n, dh.ctypes, 1, 0.0, g.ctypes, 1)
+        wb_torque_rate(BtB, g, w, eps_f, nv, P, c)
 
 
 @njit(cache=True, nogil=True)

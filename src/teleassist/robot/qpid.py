@@ -518,7 +518,9 @@ class QPInverseDynamics:
         self._lo = np.zeros(nv)
         self._hi = np.zeros(nv)
         self._MM, self._dh, self._Mdh = np.zeros((nv, nv)), np.zeros(nv), np.zeros(nv)  # torque-rate term buffers (step)
-        self._force_kernel = self._compiled and _kernels.HAVE_NUMPY_BLAS and self.terms._lapack  # the compiled force law
+        # the compiled linear hand laws (force-level and, in commanded_acceleration's fast path, acceleration-level)
+        self._force_kernel = self._compiled and _kernels.HAVE_NUMPY_BLAS and self.terms._lapack
+        self._rate_kernel = self._compiled and _kernels.HAVE_NUMPY_BLAS  # the compiled torque-rate term (step)
         self._force_work = np.zeros((7, 3))
 
     # ------------------------------------------------------------------------------------------
@@ -589,6 +591,14 @@ class QPInverseDynamics:
         T = self.terms
         if not target._has_angular and target.position is not None and target.impedance == "acceleration":
             # fast path of the common linear impedance target (same law as below)
+            if self._force_kernel and target.stiffness.flags.c_contiguous and (target.damping is None or target.damping.flags.c_contiguous):
+                # the lines below in one compiled call making numpy's very BLAS calls (_kernels.acceleration_impedance)
+                a, z = np.empty(3), _ZERO3
+                D, vref, acc = target.damping, target.velocity, target.acceleration
+                _kernels.acceleration_impedance(target.stiffness, target.position, T.placement[i].translation, _ZERO33 if D is None else D,
+                                                D is not None, z if vref is None else vref, vref is not None, T.velocity[i, :3],
+                                                z if acc is None else acc, acc is not None, self._a_max, self._a_max2, a, self._force_work)
+                return a
             a = target.stiffness @ (target.position - T.placement[i].translation)
             n2 = a.dot(a)  # the same dot function as a @ a
             if n2 > self._a_max2:
@@ -682,13 +692,10 @@ class QPInverseDynamics:
         if self._w_dtau > 0 and self._tau_prev is not None:  # + ½ w_Δτ ‖M q̈ + h − τ⁻‖²
             # P += w (M M), c += w M (h − τ⁻): the same products and multiplications, into buffers
             MM, dh, Mdh = self._MM, self._dh, self._Mdh
-            np.matmul(M, M, out=MM)
-            MM *= self._w_dtau
-            P += MM
-            np.subtract(h, self._tau_prev, out=dh)
-            np.matmul(M, dh, out=Mdh)
-            Mdh *= self._w_dtau
-            c += Mdh
+            if self._rate_kernel:  # the lines below in one compiled call making numpy's very BLAS calls
+                _kernels.torque_rate(M, h, self._tau_prev, self._w_dtau, P, c, MM, dh, Mdh)
+            else:
+                self._torque_rate_numpy(M, h, P, c)
         if hand_forces:
             self._shift_bounds_by_forces(hand_forces, lb, ub)
 
@@ -730,6 +737,18 @@ class QPInverseDynamics:
         timings["total"] = t4 - t0
         self._tau_prev = tau.copy()
         return _ok_result(tau, x, violation, accel_violation, commanded, timings)
+
+    def _torque_rate_numpy(self, M, h, P, c) -> None:
+        """P += w_Δτ M M, c += w_Δτ M (h − τ⁻) (the torque-rate term; :func:`._kernels.torque_rate` makes
+        the same operations)."""
+        MM, dh, Mdh = self._MM, self._dh, self._Mdh
+        np.matmul(M, M, out=MM)
+        MM *= self._w_dtau
+        P += MM
+        np.subtract(h, self._tau_prev, out=dh)
+        np.matmul(M, dh, out=Mdh)
+        Mdh *= self._w_dtau
+        c += Mdh
 
     def _shift_bounds_by_forces(self, hand_forces: Mapping[str, np.ndarray], lb: np.ndarray, ub: np.ndarray) -> None:
         """lb, ub −= M⁻¹ Σ J_pᵀ f (see :meth:`step`); a non-finite or unknown entry is ignored."""

@@ -65,7 +65,7 @@ class DAQPBackend(_Backend):
                 s[k] = val
             self._model.settings = s
         else:
-            self._model.update(H=P, f=c, A=M, bupper=bu, blower=bl)
+            self._model.update(P, c, M, bu, bl)  # (H, f, A, bupper, blower): positional, no keyword parsing
         x, _, exitflag, _ = self._model.solve()
         if exitflag != 1:
             self._model = None  # rebuild next time: a failed workspace is not reused

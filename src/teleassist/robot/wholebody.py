@@ -377,6 +377,8 @@ class WholeBodyQP:
         # numpy lines in step otherwise)
         self._torque_rate = _kernels.wb_torque_rate if compiled else None
         self._limit_kernel = _kernels.wb_limit_disturbance if compiled else None
+        # the torque-rate term's products too, as the BLAS calls numpy's matmul makes (numpy's OpenBLAS)
+        self._rate_kernel = compiled and _kernels.HAVE_NUMPY_BLAS
         if solver != "daqp" and not solver.startswith("qpsolvers:"):
             raise InputError(f"solver: expected 'daqp' or 'qpsolvers:<name>', got {solver!r}")
         m = robot.model
@@ -670,21 +672,27 @@ class WholeBodyQP:
             # B = [M_a, −J_c,aᵀ] is the torque rows of A, which the kernel filled with these very values:
             # a view of them (C-contiguous (n_a, n), the strides of the copy it replaces)
             B = A[6 + 17 * nc :]
-            # BtB = w_Δτ (Bᵀ B): the same product (matmul into a buffer) and the same multiplications
-            np.matmul(B.T, B, out=BtB)
-            g = B.T @ (T.h[6:] - self._tau_prev)
             c = ws["c"]  # the kernel wrote c[:nv] only
-            if self._torque_rate is not None:  # the elementwise rest in one compiled call, the same operations
-                self._torque_rate(BtB, g, w_dtau, s["force_regularization"], nv, P, c)
+            if self._rate_kernel:  # the lines below in one compiled call making numpy's very BLAS calls
+                work = ws.get("rate_work")
+                if work is None:
+                    work = ws["rate_work"] = (np.empty(self.na), np.empty(n))  # h_a − τ⁻, g
+                _kernels.wb_torque_rate_terms(B, T.h[6:], self._tau_prev, w_dtau, s["force_regularization"], nv, P, c, BtB, *work)
             else:
-                BtB *= w_dtau
-                P[:nv, :nv] += BtB[:nv, :nv]
-                P[:nv, nv:] = BtB[:nv, nv:]
-                P[nv:, :nv] = BtB[nv:, :nv]
-                P[nv:, nv:] = BtB[nv:, nv:]
-                P.flat[nv * (n + 1) :: n + 1] += s["force_regularization"]
-                c[nv:] = 0.0
-                c += w_dtau * g
+                # BtB = w_Δτ (Bᵀ B): the same product (matmul into a buffer) and the same multiplications
+                np.matmul(B.T, B, out=BtB)
+                g = B.T @ (T.h[6:] - self._tau_prev)
+                if self._torque_rate is not None:  # the elementwise rest in one compiled call, the same operations
+                    self._torque_rate(BtB, g, w_dtau, s["force_regularization"], nv, P, c)
+                else:
+                    BtB *= w_dtau
+                    P[:nv, :nv] += BtB[:nv, :nv]
+                    P[:nv, nv:] = BtB[:nv, nv:]
+                    P[nv:, :nv] = BtB[nv:, :nv]
+                    P[nv:, nv:] = BtB[nv:, nv:]
+                    P.flat[nv * (n + 1) :: n + 1] += s["force_regularization"]
+                    c[nv:] = 0.0
+                    c += w_dtau * g
         tau_d = s["limit_disturbance_filter"]
         if tau_d > 0 and self._limit_prev is not None:  # the limits bound the q̈_a realised: shift by d̂
             v_prev, qdd_prev = self._limit_prev
@@ -817,7 +825,7 @@ class WholeBodyQP:
                 model.settings = st
                 ws["daqp"][full] = model
             else:
-                model.update(H=P, f=c, A=A, bupper=bu, blower=bl)
+                model.update(P, c, A, bu, bl)  # (H, f, A, bupper, blower): positional, no keyword parsing
             x, _, exitflag, _ = model.solve()
             if exitflag < 1:
                 ws["daqp"].pop(full, None)  # rebuild next time: a failed workspace is not reused

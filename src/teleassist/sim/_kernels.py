@@ -15,7 +15,7 @@ import math
 
 from .._numba import HAVE_NUMBA, njit  # numba or its stand-in (TELEASSIST_NUMBA=0: off)
 
-__all__ = ["HAVE_NUMBA", "generalized_forces", "advance_velocity"]
+__all__ = ["HAVE_NUMBA", "generalized_forces", "advance_velocity", "feet_within"]
 
 
 @njit(cache=True, nogil=True)
@@ -74,3 +74,43 @@ def advance_velocity(v, a, dt, stopped, n_stopped, q, stop_q, stop_v, stop_lo, s
         if q_free > stop_hi[k] or q_free < stop_lo[k]:
             hits = True
     return finite, finite_q, hits
+
+
+@njit(cache=True, nogil=True)
+def feet_within(lam, rows, bounds, wrenches):  # pragma: no cover - compiled
+    """Whether every foot in contact is *certainly* within the unilateral, friction, twist and
+    centre-of-pressure tests of :meth:`teleassist.sim.feet.StandingWorld._violation` for the
+    constraint forces ``lam``; also ``wrenches[k]`` ← ``lam[rows[k]:rows[k] + 6]`` (zeros where
+    ``rows[k] < 0``: a foot without a contact). ``bounds[k]`` = (μ/m, μ_z/m, −l_x⁻/m − 1e-9,
+    l_x⁺/m + 1e-9, l_y/m + 1e-9), m the friction margin: the numbers ``_violation`` computes.
+
+    The f_z, twist and CoP tests are ``_violation``'s expressions, operation for operation (IEEE, no
+    fused multiply-add). The friction cone's ‖f_xy‖ is ``math.hypot`` there (CPython's own algorithm,
+    within 1 ulp), √(f_x² + f_y²) here (within a few ulp of it), so a foot counts as inside only with
+    the bound undercut by a relative 1e-12: True implies ``_violation`` returns "" for every foot;
+    False (a foot at or beyond a bound, or a non-finite wrench) means "ask ``_violation``"."""
+    ok = True
+    for k in range(rows.shape[0]):
+        r = rows[k]
+        if r < 0:
+            for j in range(6):
+                wrenches[k, j] = 0.0
+            continue
+        for j in range(6):
+            wrenches[k, j] = lam[r + j]
+        fx, fy, fz, tx, ty, tz = lam[r], lam[r + 1], lam[r + 2], lam[r + 3], lam[r + 4], lam[r + 5]
+        mu, mu_z, x_lo, x_hi, y_hi = bounds[k, 0], bounds[k, 1], bounds[k, 2], bounds[k, 3], bounds[k, 4]
+        if not fz > 0.0:  # fz < 0 is a release; fz == 0 (or NaN) is left to _violation
+            ok = False
+            continue
+        cone = mu * fz * (1 + 1e-6) + 1e-9
+        if not math.sqrt(fx * fx + fy * fy) <= cone * (1.0 - 1e-12):
+            ok = False
+            continue
+        if abs(tz) > mu_z * fz * (1 + 1e-6) + 1e-9:
+            ok = False
+            continue
+        px, py = -ty / fz, tx / fz
+        if not (x_lo <= px <= x_hi) or abs(py) > y_hi:
+            ok = False
+    return ok

@@ -32,6 +32,7 @@ import numpy as np
 import pinocchio as pin
 
 from ..errors import InputError
+from . import _kernels
 from .world import World
 
 __all__ = ["StandingWorld", "FootEvent"]
@@ -84,6 +85,13 @@ class StandingWorld(World):
         self._ground_arg = ground_height
         self._foot_cms: dict[str, pin.RigidConstraintModel] = {}
         self.foot_events: list[FootEvent] = []
+        # per foot, the bounds _violation computes (μ/m, μ_z/m, −l_x⁻/m − 1e-9, l_x⁺/m + 1e-9, l_y/m + 1e-9), for
+        # the compiled test of _solve, and its buffer of the feet's wrenches
+        m = self.friction_margin
+        self._foot_bounds = np.array([[f.mu / m, f.mu_torsion / m, -f.lx_back / m - 1e-9, f.lx_front / m + 1e-9, f.ly / m + 1e-9]
+                                      for f in self.feet]).reshape(len(self.feet), 5)
+        self._foot_wrench_rows = np.zeros((len(self.feet), 6))
+        self._foot_wrench_views = {f.name: self._foot_wrench_rows[j] for j, f in enumerate(self.feet)}
         super().__init__(robot, objects, **kwargs)
 
     # ------------------------------------------------------------------------------------------------
@@ -126,6 +134,8 @@ class StandingWorld(World):
             self._cds.append(cm.createData())
             self._foot_rows[f.name] = k
             k += 6
+        # the same rows for the compiled test (sim/_kernels.feet_within): −1 where a foot has no contact
+        self._foot_row_index = np.array([self._foot_rows.get(f.name, -1) for f in self.feet], dtype=np.int64)
         if len(self._cms):
             pin.initConstraintDynamics(self.model, self.data, self._cms, self._cds)
 
@@ -158,6 +168,12 @@ class StandingWorld(World):
     def _solve(self, tau: np.ndarray, again: bool = False):
         for k in range(len(self.feet) + 1):
             a, lam = super()._solve(tau, again=again and k == 0)
+            if self._compiled and _kernels.feet_within(lam, self._foot_row_index, self._foot_bounds, self._foot_wrench_rows):
+                # every foot certainly within its tests (what the loop below finds, in one compiled call)
+                # and its wrench (zeros without a contact) copied into the rows of _foot_wrench_rows: the
+                # loop below only when a foot may have to be released
+                self._foot_wrench = self._foot_wrench_views
+                return a, lam
             released = False
             for f in self.feet:
                 row = self._foot_rows.get(f.name)
@@ -169,9 +185,9 @@ class StandingWorld(World):
                     self.foot_events.append(FootEvent(self.t, f.name, "release", why))
                     released = True
             if not released:
-                for f in self.feet:
-                    row = self._foot_rows.get(f.name)
-                    self._foot_wrench[f.name] = lam[row : row + 6].copy() if row is not None else np.zeros(6)
+                rows = self._foot_rows
+                self._foot_wrench = {f.name: lam[rows[f.name] : rows[f.name] + 6].copy() if f.name in rows else np.zeros(6)
+                                     for f in self.feet}  # a new dict: the fast path's is _foot_wrench_views
                 return a, lam
             self._rebuild_constraints()
         return a, lam  # pragma: no cover - every foot released: the last solve had no foot rows
