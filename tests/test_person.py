@@ -350,3 +350,73 @@ def test_an_unassisted_6d_person_takes_a_grasp_as_done_where_it_was_made():
         op.command(t, _Obs6(t, x[None].copy(), np.zeros((1, 3)), grasped={"right": "valve/handle"}, hand_rot=R0[None].copy()))
     assert op.goal_index == 1, op.events
     assert not any(e[1].startswith("submovement") and e[2] == 0 for e in op.events), op.events
+
+
+def _lagging_teleop(op, x, R, T, tau=0.5, stop=None):
+    """6-D teleoperation with a hand that lags the indexed device (first order, time constant ``tau`` [s], in
+    position and rotation) and holds where it is while the clutch is released; with ``stop`` [rad] the hand's
+    turn about z from its start stops there (a wrist at its joint limit). Returns the final hand pose, the
+    fraction of the time engaged and the largest angle [rad] between the commanded and the hand's orientation."""
+    from teleassist.sim.person import _exp3, _log3
+
+    R_start = R.copy()
+    anchor, target, target_R = None, x.copy(), R.copy()
+    engaged, worst = 0, 0.0
+    for k in range(int(T / DT)):
+        t = k * DT
+        v = (target - x) / tau
+        cmd = op.command(t, _Obs6(t, x[None].copy(), v[None].copy(), hand_rot=R[None].copy()))
+        hc = cmd.hands["right"]
+        if cmd.engaged:
+            engaged += 1
+            if anchor is None:
+                anchor = (hc.position.copy(), x.copy(), hc.rotation.copy(), R.copy())
+            target, target_R = anchor[1] + hc.position - anchor[0], hc.rotation @ anchor[2].T @ anchor[3]
+        else:
+            anchor, target, target_R = None, x.copy(), R.copy()  # released: the robot holds the hand
+        x = x + DT / tau * (target - x)
+        R = _exp3(DT / tau * _log3(target_R @ R.T)) @ R
+        if stop is not None:
+            w = _log3(R @ R_start.T)
+            if w[2] > stop:
+                R = _rz(stop) @ R_start
+        worst = max(worst, float(np.linalg.norm(_log3(target_R @ R.T))))
+    return x, R, engaged * DT / T, worst
+
+
+def test_an_unassisted_6d_person_holds_the_clutch_while_the_hand_catches_up():
+    """Teleoperation with a hand that lags the device by 0.5 s: the hand still turning after a submovement is the
+    person's own command being followed, so a "clutch" person who knows the robot does not assist keeps the clutch
+    until its goals are done (no release, no 1 s patience to take it again), and gets there within 5 s; with
+    assistance the same person lets go of a hand it sees progressing (old code: it let go in teleoperation too)."""
+    R0 = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
+    intent = [Goal({"right": GOAL}, None, 0.01, rotations={"right": _rz(0.8) @ R0}),
+              Goal({"right": GOAL + [0.0, 0.1, 0.0]}, None, 0.01, rotations={"right": _rz(0.3) @ R0})]
+    for assisted in (False, True):
+        op = ReactingOperator(intent, rng=np.random.default_rng(2), delay=0.2, engagement="clutch", max_angular_speed=3.0)
+        op.expect_assistance(assisted)
+        _lagging_teleop(op, np.array([0.45, -0.1, 0.1]), R0.copy(), 8.0)
+        releases = [e for e in op.events if e[1] == "release"]
+        if assisted:
+            assert releases, op.events
+        else:
+            assert not releases and op.takeovers == 0 and op.finished(8.0), op.events
+            assert op.done_at < 5.0, op.events
+
+
+def test_an_unassisted_6d_person_re_indexes_a_hand_that_does_not_follow():
+    """Teleoperation, the wrist stops 0.5 rad into a 0.8 rad turn (a joint at its limit): the hand does not follow
+    the device. A person holding the clutch adds a correction of the seen 0.3 rad at every look, the device
+    running ever further ahead of the hand (old code: 3.1 rad ahead by 6 s, 10 corrections); this one sees the
+    device asking for more than is left to do and re-indexes (releases, brings the device back over the hand,
+    presses again), so the commanded orientation stays within 1 rad of the hand's (0.77 rad: one more push after
+    the stop, then a re-index), and it keeps the clutch most of the time (80 %) and keeps trying."""
+    R0 = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
+    op = ReactingOperator([Goal({"right": GOAL}, None, 0.01, rotations={"right": _rz(0.8) @ R0})], rng=np.random.default_rng(3),
+                          delay=0.2, engagement="clutch", max_angular_speed=3.0)
+    op.expect_assistance(False)
+    x, R, engaged, worst = _lagging_teleop(op, GOAL.copy(), R0.copy(), 6.0, stop=0.5)
+    assert worst < 1.0, worst
+    assert any(e[1] == "re-index" for e in op.events) and any(e[1] == "re-engage" for e in op.events), op.events
+    assert engaged > 0.75, engaged
+    assert op.submovements >= 3 and op.reindexes >= 1  # it keeps trying to turn the hand

@@ -118,6 +118,28 @@ Where each number comes from (defaults; the task file may override them per cond
   out of reach for good, and the teleoperating person pushed the held hand, the device 11 cm ahead of
   it, until the trial ended (valve_turn_pose teleop nominal seed 2, session 18, with a person who held
   the clutch throughout).
+* Re-indexing (session 19): without assistance the robot moves only because the person moved the device, so
+  a hand still seen turning or moving after a submovement is the hand catching up with the person's own
+  command, not the robot progressing by itself: a ``"clutch"`` person with an orientation intent who knows
+  the robot does not assist keeps the clutch while the hand follows (it rests, as when it sees progress) and
+  lets go only at the end. When it sees the hand *not* following (not progressing, and the device already
+  asking for more than the whole seen error left to the goal plus the goal's tolerance, in position or in
+  rotation), it re-indexes, as an operator at a clutch-based master does (a surgical console, a haptic
+  device: the clutch exists to bring the master back into its workspace while the slave holds): it releases
+  the clutch, brings the device back over the hand it sees (a minimum-jerk movement of the released device,
+  duration from Fitts' law on the offset as for a correction) and presses again, then corrects from where
+  the hand is. The device–hand relation it compares is the one it saw at the last press (the device's
+  displacement since then against the seen hand's). Before, the person let go whenever it saw the lagging
+  wrist progress and waited its ``patience`` to take the clutch again, 1 s at each of the rim's pieces
+  (4–5 s of a 12 s valve_turn_pose teleop trial, sessions 15–18); holding the clutch without re-indexing
+  pushed a hand it saw stalled (a wrist at its joint limit) with the device running 27 cm ahead of it
+  (session 18, plain seed 3). Scoped to orientation intents in teleoperation, so that the position-only
+  person (the point tasks) and every assisted run stay bit for bit; the same reasoning holds for them. And
+  to one hand: with two (bimanual_reach_pose, plain seeds 0–4) it kept the success (nominal 5/5, noisy_delayed
+  4/5, out_of_range 5/5, as before) but re-indexed at the two-hand grasp and lift for offsets of 1–5 cm and
+  0.13–0.23 rad, about what the person can see of an offset through its own perception noise (the difference of
+  two seen poses), and finished later (completion median 4.5 → 5.2 s, 7.2 → 8.5 s, 6.7 → 7.4 s; out_of_range
+  seed 4 at 9.0 s of the 10 s limit): a margin from the person's own noise (signal detection) is the next step.
 """
 
 from __future__ import annotations
@@ -305,7 +327,8 @@ class ReactingOperator(Operator, _Device):
     fitts_a : [s], fitts_b : [s/bit] of Fitts' law; min_duration, max_duration : [s] of a submovement.
     max_speed : [m/s] peak device speed. refractory : [s] after a submovement's outcome is seen.
     engagement : ``"always"`` (steers the whole time) or ``"clutch"`` (lets go while the robot
-        progresses towards the goal on its own, takes over after ``patience`` [s] when it does not).
+        progresses towards the goal on its own, takes over after ``patience`` [s] when it does not; in
+        teleoperation with an orientation intent it holds the clutch and re-indexes instead, module docstring).
     progress_speed : [m/s] seen hand speed towards the goal that counts as progress.
     dropouts : ``(start, end)`` intervals [s] of link loss (the person goes on moving the device).
     variance : the trust ``Sigma_op`` sent along [m²].
@@ -395,6 +418,10 @@ class ReactingOperator(Operator, _Device):
         self._last_angles: tuple | None = None  # (t, seen angle errors (H,), fixation, goal) at the last decision
         self._turning: np.ndarray | None = None  # (H,) [rad/s] seen turning towards the goal orientation
         self._move: _Submovement | None = None
+        self._reindexing = False  # the current _move repositions the released device (module docstring, "Re-indexing")
+        self._index_pos: np.ndarray | None = None  # (H, 3) device - seen hand at the last clutch press [m]
+        self._index_rot: np.ndarray | None = None  # (H, 3, 3) R_dev,0^T R_seen,0 at the last clutch press
+        self.reindexes = 0
         self._ready_at = 0.0  # no decision before this time [s]
         self._goal = 0
         self._goal_since = 0.0  # when the current goal became the current one (seen) [s]
@@ -550,6 +577,11 @@ class ReactingOperator(Operator, _Device):
                 self._move = None
                 self._velocity = np.zeros((H, 3))
                 self._ready_at = t + self.delay + self.refractory
+                if self._reindexing:  # the device is back over the hand: press the clutch again
+                    self._reindexing = False
+                    self.engaged = True
+                    self._index_pos, self._index_rot = None, None  # set from the next seen hand
+                    self.events.append((t, "re-engage", self._goal, 0.0))
         if seen is not None:
             self._decide(t, *seen)
         return self._command(t, self._device, self._velocity, self._grip if self.engaged else None, self.engaged,
@@ -615,7 +647,12 @@ class ReactingOperator(Operator, _Device):
         if self._move is not None or t < self._ready_at:
             return
         content = (not far.any() and not grip_wrong) or (far.any() and progress)
-        if self.engagement == "clutch":
+        if self._holds_clutch():
+            self._note_index(pos, rot)
+            if far.any() and not progress and self._not_following(pos, rot, dist, rot_err, goal):
+                self._reindex(t, pos, rot, goal)
+                return
+        elif self.engagement == "clutch":
             if self.engaged and content and far.any():
                 self.engaged = False  # the robot moves towards the goal by itself: let go
                 self.events.append((t, "release", self._goal, float(dist.max())))
@@ -640,6 +677,60 @@ class ReactingOperator(Operator, _Device):
                 return  # engaged at a goal switch: the robot gets its patience to move on first
             self._launch(t, err, 2.0 * goal.tolerance, rot_err, 2.0 * goal.angle_tolerance)
             self._goal_moves += 1
+
+    def _holds_clutch(self) -> bool:
+        """A ``"clutch"`` person with an orientation intent for one hand in teleoperation: it keeps the clutch while
+        the hand follows and re-indexes when it does not (module docstring, "Re-indexing")."""
+        return self.engagement == "clutch" and not self._assisted and self.turns and len(self.hands) == 1
+
+    def _note_index(self, pos: np.ndarray, rot: np.ndarray | None) -> None:
+        """At the first decision after a clutch press, remember how the device stands to the seen hand."""
+        if self._index_pos is None:
+            self._index_pos = self._device - pos
+            if rot is not None:
+                self._index_rot = np.einsum("hji,hjk->hik", self._device_rot, rot)  # R_dev^T R_seen
+
+    def _offsets(self, pos: np.ndarray, rot: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
+        """The seen device-hand offsets: (H,) [m] from the seen hand to where the device asks it to be, and
+        (H,) [rad] from the seen orientation to the one it asks for (``None`` without rotations)."""
+        off = np.linalg.norm(self._device - self._index_pos - pos, axis=1)
+        if rot is None or self._index_rot is None:
+            return off, None
+        target = np.einsum("hij,hjk->hik", self._device_rot, self._index_rot)
+        return off, np.array([np.linalg.norm(_log3(A @ R.T)) for A, R in zip(target, rot)])
+
+    def _not_following(self, pos: np.ndarray, rot: np.ndarray | None, dist: np.ndarray, rot_err: np.ndarray | None,
+                       goal: Goal) -> bool:
+        """The hand, not progressing, lags the device by more than its whole seen error to the goal plus the goal's
+        tolerance, in position or in rotation: the device already asks for more than what is left to do, and the
+        hand does not follow it."""
+        off, roff = self._offsets(pos, rot)
+        lost = off > dist + goal.tolerance
+        if roff is not None and rot_err is not None:
+            lost = lost | (roff > np.linalg.norm(rot_err, axis=1) + goal.angle_tolerance)
+        return bool(lost.any())
+
+    def _reindex(self, t: float, pos: np.ndarray, rot: np.ndarray | None, goal: Goal) -> None:
+        """Release the clutch and bring the device back over the seen hand (a minimum-jerk movement of the released
+        device, Fitts' law on the offset), then press it again (in :meth:`command`)."""
+        target = self._device - self._index_pos
+        err = pos - target  # device displacement that puts it back over the seen hand
+        rot_err = None
+        if rot is not None and self._index_rot is not None:
+            R_target = np.einsum("hij,hjk->hik", self._device_rot, self._index_rot)
+            rot_err = np.stack([_log3(R @ A.T) for R, A in zip(rot, R_target)])
+        self.engaged = False
+        self.events.append((t, "re-index", self._goal, float(self._offsets(pos, rot)[0].max())))
+        self.reindexes += 1
+        corrections = self.submovements
+        if rot_err is None:
+            self._launch(t, err, 2.0 * goal.tolerance)
+        else:
+            self._launch(t, err, 2.0 * goal.tolerance, rot_err, 2.0 * goal.angle_tolerance)
+        self.submovements = corrections  # a repositioning of the released device, not a correction of the hand
+        e = self.events[-1]
+        self.events[-1] = (e[0], "device back over the hand" + e[1][len("submovement"):], e[2], e[3])
+        self._reindexing = True
 
     def _launch(self, t: float, err: np.ndarray, width: float, rot_err: np.ndarray | None = None,
                 rot_width: float = 1.0) -> None:
