@@ -454,3 +454,44 @@ def test_scalar_orientation_gains_give_the_matrix_gains_numbers_bit_for_bit(robo
         assert full._angular_gains is None  # matrices given: the matrix products
         i = qp.terms.index[hand]
         assert qp.commanded_acceleration(i, fast).tobytes() == qp.commanded_acceleration(i, full).tobytes()
+
+
+def _hold_hand_still(robot, qp, q, seconds, dt=1e-3):
+    """Integrate the QP's q̈ (no simulator: the rigid model) with the right hand held at its pose by a
+    6-D impedance reference; returns (q, hand position drift [m], hand rotation drift [rad])."""
+    m, d = robot.model, robot.model.createData()
+    fid = robot.hand("right").tool_frame_id
+    pin.framesForwardKinematics(m, d, q)
+    p0, R0 = d.oMf[fid].translation.copy(), d.oMf[fid].rotation.copy()
+    target = {"right": HandTarget(position=p0, stiffness=400.0, damping=40.0, rotation=R0, angular_stiffness=400.0, angular_damping=40.0)}
+    v = np.zeros(robot.nv)
+    for _ in range(int(round(seconds / dt))):
+        res = qp.step(q, v, target)
+        assert res.status == "ok"
+        v = v + dt * res.qdd
+        q = q + dt * v
+    pin.framesForwardKinematics(m, d, q)
+    return q, float(np.linalg.norm(d.oMf[fid].translation - p0)), float(np.linalg.norm(pin.log3(R0.T @ d.oMf[fid].rotation)))
+
+
+def test_a_6d_hold_moves_a_joint_near_its_limit_away_through_the_null_space(robots):
+    """Joint-limit avoidance (robot file [qp] limit_avoidance_margin / _stiffness): the right hand held
+    still as a 6-D target with arm_right_7_joint 0.03 rad from its stop; within 1 s the arm's
+    redundancy takes the wrist ≥ 0.08 rad inside (measured 0.097) while the hand stays within
+    2 mm / 0.02 rad; with the term off the posture's pulls on the other joints keep it within
+    0.04 rad of the stop (measured 0.032: the wrist's own pull back to its default is balanced by
+    theirs). A 3-D target (a free wrist) is not affected: the posture's reference is q_default itself."""
+    robot = robots["talos_upper"]
+    assert robot.qp["limit_avoidance_margin"] > 0 and robot.qp["limit_avoidance_stiffness"] > 0
+    j = robot.joint_names.index("arm_right_7_joint")
+    q0 = robot.q_default.copy()
+    q0[j] = robot.q_max[j] - 0.03
+    on = QPInverseDynamics(robot)
+    off = QPInverseDynamics(robot, limit_avoidance_margin=0.0)
+    q_on, dp_on, dr_on = _hold_hand_still(robot, on, q0.copy(), 1.0)
+    q_off, dp_off, dr_off = _hold_hand_still(robot, off, q0.copy(), 1.0)
+    assert robot.q_max[j] - q_on[j] >= 0.08
+    assert robot.q_max[j] - q_off[j] <= 0.04
+    assert dp_on < 2e-3 and dr_on < 0.02 and dp_off < 2e-3 and dr_off < 0.02
+    assert on.posture_reference(q0, {"right": HandTarget(acceleration=[0.0, 0.0, 0.0])}) is on.q_default
+    assert on.posture_reference(q0, {"right": HandTarget(acceleration=[0.0, 0.0, 0.0], angular_acceleration=[0.0, 0.0, 0.0])}) is not on.q_default

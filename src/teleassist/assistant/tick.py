@@ -213,6 +213,13 @@ class Assistant:
             else:
                 w_dtau = torque_rate_weight
             kwargs = {"torque_rate_weight": w_dtau} if solver is None else {"solver": solver, "torque_rate_weight": w_dtau}
+            if model.pose_tpgmm is None or mode == "teleop":
+                # the robot file's joint-limit avoidance (qpid.py) is for a pose model's own 6-D commands,
+                # whose welded hold spends the arm's redundancy; a point model's hands turn freely (its rows
+                # unchanged). Not in teleop: there the operator's orientation law drives the wrist, and the
+                # term measured worse (valve_turn_pose teleop other_intent plain seed 0: 109.0 -> 103.2 deg,
+                # a fail; notes/s19/wrist19.md)
+                kwargs["limit_avoidance_margin"] = 0.0
             self.qp = QPInverseDynamics(robot, **kwargs)
         self.data = robot.model.createData()
         # live views of the hands' frame placements in self.data (never replaced): the numpy arrays

@@ -65,6 +65,9 @@ DEFAULT_QP: Mapping[str, float] = MappingProxyType(
         "max_hand_acceleration": 20.0,  # the spring part K (p_ref − p) is saturated to this norm [m/s²]
         "max_hand_angular_acceleration": 200.0,  # and the angular one to this [rad/s²]
         "torque_rate_weight": 0.0,  # w_Δτ on ½‖τ − τ⁻‖², τ⁻ the last step's torques [1/(N·m)²]; 0: off
+        # joint-limit avoidance in the hands' null space while a hand's rotation is commanded (qpid.py):
+        "limit_avoidance_margin": 0.0,  # δ [rad]: a joint closer than this to a limit is pushed away; 0: off
+        "limit_avoidance_stiffness": 0.0,  # K_l [1/s²]: the push K_l (δ − d) [rad/s²] at distance d < δ
     }
 )
 

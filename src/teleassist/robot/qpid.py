@@ -29,6 +29,17 @@ targets solves, with τ eliminated through the dynamics τ = M(q) q̈ + h(q, q̇
   bound: the hard limits below are kept exactly and the QP's solution stays the constrained optimum
   of a cost it knows. w_Δτ = 0.02 makes a 5 N·m step cost as much as a 0.7 m/s² hand-acceleration
   error (the whole-body QP's term, ``wholebody.py``).
+* Joint-limit avoidance (``limit_avoidance_margin`` δ [rad], ``limit_avoidance_stiffness`` K_l [1/s²];
+  0: off), while a hand target commands a rotation (6-D rows): the posture's acceleration gets
+  K_l (δ − d)⁺ away from each limit a joint is closer to than δ (d its distance [rad]), i.e.
+  q̈_p = K_p (q_ref − q) − K_d q̇ with q_ref = q_default + (K_l/K_p) push(q). The posture alone pulls
+  every joint back with the same K_p: a welded 6-D hold then spends the arm's redundancy (torso yaw,
+  shoulder, elbow swivel) on keeping those joints at their defaults and leaves the wrist on its
+  stop (valve_turn_pose: arm_right_7_joint at +0.70 rad while IK finds the same hand pose with the
+  wrist 0.16-0.22 rad inside, torso_1 −0.5 rad and arm_right_1 +1.2 rad away from the closed loop's).
+  In the null space only (the hands' targets are not traded for it); off for 3-D targets, and the
+  assistant turns it off for a point model and in teleop (``assistant/tick.py``: the point tasks and
+  every teleop run stay as they were, bit for bit). talos_upper: δ = 0.2 rad, K_l = 500 1/s².
 * Limits over a horizon T (``robot.qp["limit_horizon"]``): a critically damped approach to each
   position limit, q̈ ≤ (q_max − q)/T² − 2 q̇/T (and symmetrically below), which never overshoots in
   continuous time, and q̈ ≤ (v_max − q̇)/T for the velocity. A one-step bound (T = dt) was seen to
@@ -480,6 +491,9 @@ class QPInverseDynamics:
         self._sqrt_w_ang = np.sqrt(cfg["hand_angular"])
         self._w_p = cfg["posture"]
         self._kp, self._kd = cfg["posture_stiffness"], cfg["posture_damping"]
+        self._lim_margin, self._lim_k = cfg["limit_avoidance_margin"], cfg["limit_avoidance_stiffness"]
+        if self._lim_margin > 0 and self._lim_k > 0 and self._kp <= 0:
+            raise InputError("QPInverseDynamics: limit_avoidance needs a positive posture_stiffness (its push goes through the posture's reference)")
         self._lambda2 = cfg["nullspace_damping"] ** 2
         self._a_max, self._alpha_max = cfg["max_hand_acceleration"], cfg["max_hand_angular_acceleration"]
         self._a_max2, self._alpha_max2 = self._a_max**2, self._alpha_max**2
@@ -662,6 +676,27 @@ class QPInverseDynamics:
                     a[3:] += target.angular_damping @ dw if gains is None else gains[1] * dw
         return a
 
+    def posture_reference(self, q: np.ndarray, hand_targets: Mapping[str, HandTarget]) -> np.ndarray:
+        """The posture's reference q_ref (nq,) [rad] at ``q``: ``q_default``, moved by (K_l/K_p) push(q)
+        when joint-limit avoidance is on (``limit_avoidance_margin`` δ, ``limit_avoidance_stiffness``
+        K_l), a hand target commands a rotation and a limited joint is within δ of a limit:
+        push_j = (δ − (q_j − q_min,j))⁺ − (δ − (q_max,j − q_j))⁺ [rad], so that
+        K_p (q_ref − q) = K_p (q_default − q) + K_l push(q). Otherwise ``q_default`` itself (the same
+        array: the step is then the one without the term, bit for bit)."""
+        if not (self._lim_margin > 0 and self._lim_k > 0 and self._limited.size):
+            return self.q_default
+        if not any(isinstance(t, HandTarget) and t._has_angular for t in hand_targets.values()):
+            return self.q_default
+        L = self._limited
+        qj = q[L]
+        lo = self._lim_margin - (qj - self.q_min[L])
+        hi = self._lim_margin - (self.q_max[L] - qj)
+        if max(float(_max(lo)), float(_max(hi))) <= 0.0:
+            return self.q_default
+        ref = self.q_default.copy()
+        ref[L] += (self._lim_k / self._kp) * (np.maximum(lo, 0.0) - np.maximum(hi, 0.0))
+        return ref
+
     def forget_last_command(self) -> None:
         """Forget τ⁻, the last step's torques [N·m]: the next step's torque-rate term (``torque_rate_weight``)
         is off, as on the first step (a new run, a reset robot)."""
@@ -794,7 +829,7 @@ class QPInverseDynamics:
         refresh = self._sigma < 2.0 * self._sigma0 or self._sigma_age >= 10 or rows_key != self._sigma_rows
         m, sigma, ok = _kernels.assemble(
             T.J, T.Jdqd, slot, self._k_index, self._k_rows, self._k_wlin, self._k_wang, self._sqrt_w_lin, self._sqrt_w_ang,
-            self._k_cmd, q, v, self.q_default, self._kp, self._kd, self._w_p, self._lambda2, self._lambda_max2,
+            self._k_cmd, q, v, self.posture_reference(q, hand_targets), self._kp, self._kd, self._w_p, self._lambda2, self._lambda_max2,
             self._sigma0, self._sigma, refresh, self._p_diag, self._bounds4_const, self._alpha4_flat, self._beta4_flat,
             self.tau_max, T.h, self._Jw, self._bw, self._k_A, self._qdd_p, self._P, self._c,
             self._lb, self._ub, self._lo, self._hi,
@@ -836,7 +871,7 @@ class QPInverseDynamics:
         # --- cost: P = J̃ᵀJ̃ + w_p N + εI, c = −(J̃ᵀ b̃ + w_p N q̈_p), N = I − J̃ᵀ X, X = (J̃J̃ᵀ+λ²I)⁻¹J̃
         P, c, w_p = self._P, self._c, self._w_p
         qdd_p = self._qdd_p
-        np.subtract(self.q_default, q, out=qdd_p)
+        np.subtract(self.posture_reference(q, hand_targets), q, out=qdd_p)
         qdd_p *= self._kp
         qdd_p -= self._kd * v
         if m:
