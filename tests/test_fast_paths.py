@@ -476,3 +476,103 @@ def test_standing_world_logs_the_same_with_the_compiled_feet_test(monkeypatch):
     for key in fast.arrays:
         assert fast[key].tobytes() == slow[key].tobytes(), key
     assert list(w_fast) == list(w_slow) and all(w_fast[k].tobytes() == w_slow[k].tobytes() for k in w_fast)
+
+
+# -- session 19: the tick's plan reading in one compiled call -----------------------------------------
+
+
+@needs_numba
+def test_compiled_plan_command_gives_the_numpy_paths_numbers_bit_for_bit():
+    """Assistant.plan_command through assistant/_kernels.plan_command equals its numpy path bit for bit
+    (every output, the commanded triple a cross-fade starts from, the moving average's buffers) over
+    ticks that read random plans before their start, inside, past their end, at step 0, during the
+    run's start fade and during cross-fades of random length (D = 3 and 6); shapes that do not fit
+    write nothing and leave the numpy path; the machine code has no fused multiply-add."""
+    from types import SimpleNamespace
+
+    from teleassist.assistant import _kernels as tick_kernels
+    from teleassist.assistant.tick import Assistant
+
+    class Reader:  # the plan-reading state of an Assistant, nothing else
+        plan_command, _plan_at, _plan_reference_at = Assistant.plan_command, Assistant._plan_at, Assistant._plan_reference_at
+        _replan_average, _plan_command_compiled = Assistant._replan_average, Assistant._plan_command_compiled
+
+        def __init__(self, compiled):
+            self.model, self.replan_ticks, self.start_fade_ticks = SimpleNamespace(dt=0.01), 10, 20
+            self.plan = self._previous_plan = self._fade_from = self._commanded = self._ff_u = self._ff_S = None
+            self._plan_fit, self._plan_tick, self._fade_ticks, self.tick, self.compiled = None, 0, 10, 0, compiled
+            if not compiled:
+                self._plan_command_compiled = lambda plan, t: None
+
+        def install(self, plan, fade_ticks):  # Assistant._install_plan's bookkeeping
+            self._previous_plan, self._plan_tick, self._fade_from = self.plan, self.tick, None
+            if self.plan is not None and self._commanded is not None:
+                zc, uc, Sc = self._commanded
+                self._fade_from = (zc - self._plan_reference_at(self.plan, self.tick * 1e-3 - 1e-3), uc, Sc)
+            self._fade_ticks, self.plan = fade_ticks, plan
+
+    rng = np.random.default_rng(1919)
+    calls = []
+    for D in (3, 6):
+        readers = (Reader(True), Reader(False))
+        for tick in range(1, 400):
+            if tick % 37 == 1:  # a new plan from around now
+                T = int(rng.integers(2, 30))
+                S = rng.normal(size=(T - 1, D, D))
+                plan = SimpleNamespace(t0=tick * 1e-3 + rng.uniform(-0.02, 0.01), zeta=rng.normal(size=(T, 2 * D)),
+                                       u=rng.normal(size=(T - 1, D)), Sigma_u=S @ S.transpose(0, 2, 1),
+                                       K=rng.normal(size=(3, D, D)), Dm=rng.normal(size=(3, D, D)))
+                fade_ticks = int(rng.integers(10, 40))
+                for r in readers:
+                    r.install(plan, fade_ticks)
+            t = tick * 1e-3 + (rng.uniform(0.0, 0.4) if tick % 53 == 0 else 0.0)  # now and then past the plan's end
+            outs = []
+            for r in readers:
+                r.tick = tick
+                outs.append(r.plan_command(t))
+            calls.append(readers[0]._ff_u is not None)
+            for a, b in zip(*outs):
+                assert a.tobytes() == b.tobytes()
+            for a, b in zip(readers[0]._commanded, readers[1]._commanded):
+                assert a.tobytes() == b.tobytes()
+            assert readers[0]._ff_u.tobytes() == readers[1]._ff_u.tobytes() and readers[0]._ff_S.tobytes() == readers[1]._ff_S.tobytes()
+            assert readers[0]._K_source[1] == readers[1]._K_source[1]
+        assert readers[0]._plan_fit[4]  # the compiled path was the one taken
+    assert sum(calls) >= 790
+    ring_u, ring_S = np.zeros((10, 4)), np.zeros((10, 3, 3))  # a buffer of the wrong width: nothing written
+    got = tick_kernels.plan_command(np.zeros((6, 6)), np.zeros((5, 3)), np.zeros((5, 3, 3)), 1, 0.5, False, tick_kernels.NO_MATRIX, 0, 0.0,
+                               tick_kernels.NO_VECTOR, tick_kernels.NO_VECTOR, tick_kernels.NO_MATRIX, 1.0, False, 1.0, ring_u, ring_S, 0)
+    assert got[0] is False and not ring_u.any() and not ring_S.any()
+    assert _fused_multiply_adds(tick_kernels.plan_command) == 0
+
+
+@needs_numba
+def test_compiled_command_filter_gives_the_numpy_paths_numbers_bit_for_bit(monkeypatch):
+    """OperatorReader._filter through assistant/_kernels.command_filter equals its numpy path bit for
+    bit (random commands of 1 and 2 hands, clutch presses now and then, stages and outputs over 300
+    ticks); a stage buffer of the wrong width is left alone; no fused multiply-add."""
+    from teleassist.assistant import _kernels as tick_kernels
+    from teleassist.assistant import operator_input
+    from teleassist.assistant.operator_input import OperatorReader
+
+    rng = np.random.default_rng(1920)
+    used = []
+    compiled = operator_input.command_filter
+    monkeypatch.setattr(operator_input, "command_filter", lambda *a: used.append(1) or compiled(*a))
+    for hands in (("right",), ("left", "right")):
+        D = 3 * len(hands)
+        fast, slow = OperatorReader(hands, 1e-3), OperatorReader(hands, 1e-3, filter_hz=8.0)
+        for tick in range(300):
+            p, v = rng.normal(size=D) * 10.0 ** rng.uniform(-3, 1), rng.normal(size=D)
+            press = tick == 0 or rng.random() < 0.02
+            got = fast._filter(p.copy(), v.copy(), press)
+            monkeypatch.setattr(operator_input, "HAVE_KERNEL", False)
+            want = slow._filter(p.copy(), v.copy(), press)
+            monkeypatch.setattr(operator_input, "HAVE_KERNEL", True)
+            assert got[0].tobytes() == want[0].tobytes() and got[1].tobytes() == want[1].tobytes()
+            assert fast._stages.tobytes() == slow._stages.tobytes()
+    assert len(used) >= 580
+    stages = np.zeros((2, 8))
+    fits, _, _ = tick_kernels.command_filter(np.ones(3), np.ones(3), stages, 0.5)
+    assert fits is False and not stages.any()
+    assert _fused_multiply_adds(tick_kernels.command_filter) == 0

@@ -34,12 +34,14 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from .._kept import Kept
+from ._kernels import HAVE_KERNEL, command_filter
 from ..control.sharing import operator_acceleration
 from ..errors import InputError
 
 __all__ = ["OperatorInput", "OperatorReader", "operator_input"]
 
 _and_reduce, _add_reduce, _max_reduce = np.logical_and.reduce, np.add.reduce, np.maximum.reduce
+_F64 = np.dtype(np.float64)
 
 
 @dataclass(frozen=True)
@@ -285,6 +287,13 @@ class OperatorReader:
         """
         if self.filter_hz <= 0:
             return p, v
+        s = self._stages
+        if (HAVE_KERNEL and not press and s is not None and s.shape[1] == 2 * p.shape[0]
+                and p.dtype == _F64 and v.dtype == _F64 and s.dtype == _F64):
+            # the same stage updates in one compiled call (teleassist.assistant._kernels, bit for bit)
+            fits, p_f, v_f = command_filter(p, v, s, self._alpha)
+            if fits:
+                return p_f, v_f
         z = np.concatenate([p, v])
         if press or self._stages is None or self._stages.shape[1] != z.shape[0]:
             self._stages = np.stack([z, z])

@@ -56,12 +56,21 @@ from .options import OptionPosterior
 OPTION_SWITCH_FADE = 0.2
 from .phase import Phase
 from .planner import Plan, Planner
+from . import _kernels
 from ..threads import pin_blas_threads
 from .worker import PlanJob, PlanResult, make_handover, prime
 
 _log = logging.getLogger("teleassist.assistant")
 _add_reduce = np.add.reduce
 _max_reduce = np.maximum.reduce  # ndarray.max() without its Python wrapper (NaN propagates the same)
+_F64 = np.dtype(np.float64)
+
+
+def _f64c(x: Any) -> bool:
+    """``x`` is a float64 C-contiguous ndarray (what the compiled kernels are called with)."""
+    return type(x) is np.ndarray and x.dtype == _F64 and x.flags.c_contiguous
+
+
 _HandTarget = None  # teleassist.robot.HandTarget, imported at the first tick (not with this module: numba)
 
 
@@ -388,6 +397,7 @@ class Assistant:
         self._fade_ticks = self.replan_ticks  # the current cross-fade's length [ticks]
         self._ff_u: np.ndarray | None = None  # (replan_ticks, D) the last ticks' û [m/s²] (_replan_average)
         self._ff_S: np.ndarray | None = None  # (replan_ticks, D, D) their Σ̂_u [(m/s²)²]
+        self._plan_fit: tuple | None = None  # (plan, previous plan, fade start, ring, all float64 C-contiguous): _plan_command_compiled
         self._switch_fade_until = 0  # tick until which the cross-fades of an option switch last
         self._P_op: np.ndarray | None = None  # low-passed operator precision Σ_op⁻¹
         self._inv_Sigma_op, self._inv_P_op = Kept(np.linalg.inv), Kept(np.linalg.inv)  # Σ_op⁻¹ and the low-pass's inverse
@@ -1074,8 +1084,15 @@ class Assistant:
         ramped out over the next one, stepped the torso's torque by 4.7 N·m per tick
         (bimanual_reach out_of_range seed 9; 3.9 N·m faded over one period, the kick being as long
         as that). Faded over two, a quarter of that kick is given and the stiffness, following the
-        plan's reference, moves the hands on smoothly."""
+        plan's reference, moves the hands on smoothly.
+
+        With numba, once the moving average's buffers exist, the same numbers come from one
+        compiled call (:mod:`teleassist.assistant._kernels`, bit for bit)."""
         plan = self.plan
+        if _kernels.HAVE_KERNEL and self._ff_u is not None:
+            out = self._plan_command_compiled(plan, t)
+            if out is not None:
+                return out
         zeta_ref, u_ff, Sigma_u, kk = self._plan_at(plan, t)
         prev = self._previous_plan
         if prev is not None and self._fade_from is not None:
@@ -1090,6 +1107,46 @@ class Assistant:
         if self.tick < self.start_fade_ticks:  # the run's start (tick counts from 1 at the first step)
             u_ff = (self.tick / self.start_fade_ticks) * u_ff
         u_ff, Sigma_u = self._replan_average(u_ff, Sigma_u)
+        self._K_source = (plan, kk)
+        return zeta_ref, u_ff, Sigma_u, plan.K[kk], plan.Dm[kk]
+
+    def _plan_command_compiled(self, plan: Plan, t: float) -> tuple | None:
+        """:meth:`plan_command` through :func:`teleassist.assistant._kernels.plan_command` (the same
+        step, fraction and weights computed here as there), or ``None`` when its arrays are not all
+        float64 C-contiguous or do not fit (then the numpy path, with its errors)."""
+        prev, fade_from = self._previous_plan, self._fade_from
+        fit = self._plan_fit
+        if fit is None or fit[0] is not plan or fit[1] is not prev or fit[2] is not fade_from or fit[3] is not self._ff_u:
+            arrays = [plan.zeta, plan.u, plan.Sigma_u, self._ff_u, self._ff_S]
+            if prev is not None and fade_from is not None:
+                arrays += [prev.zeta, *fade_from]
+            fit = self._plan_fit = (plan, prev, fade_from, self._ff_u, all(_f64c(x) for x in arrays))
+        if not fit[4]:
+            return None
+        dt = self.model.dt
+        tau_k = (t - plan.t0) / dt
+        k = int(min(max(tau_k, 0.0), plan.u.shape[0] - 1))
+        a = min(max(tau_k - k, 0.0), 1.0)
+        fade = prev is not None and fade_from is not None and (self.tick - self._plan_tick) / self._fade_ticks < 1.0
+        if fade:
+            beta = (self.tick - self._plan_tick) / self._fade_ticks
+            tau_p = (t - prev.t0) / dt
+            pk = int(min(max(tau_p, 0.0), prev.u.shape[0] - 1))
+            pa = min(max(tau_p - pk, 0.0), 1.0)
+            PZ, (dz0, uf0, S0) = prev.zeta, fade_from
+        else:
+            beta, pk, pa = 1.0, 0, 0.0
+            PZ, dz0, uf0, S0 = _kernels.NO_MATRIX, _kernels.NO_VECTOR, _kernels.NO_VECTOR, _kernels.NO_MATRIX
+        scaled = self.tick < self.start_fade_ticks
+        scale = self.tick / self.start_fade_ticks if scaled else 1.0
+        n = self.replan_ticks
+        ok, zeta_ref, u_c, S_c, u_ff, Sigma_u = _kernels.plan_command(
+            plan.zeta, plan.u, plan.Sigma_u, k, a, fade, PZ, pk, pa, dz0, uf0, S0, beta, scaled, scale,
+            self._ff_u, self._ff_S, self.tick % n)
+        if not ok:
+            return None
+        self._commanded = (zeta_ref, u_c, S_c)
+        kk = 0 if k == 0 else min(k, plan.K.shape[0] - 1)
         self._K_source = (plan, kk)
         return zeta_ref, u_ff, Sigma_u, plan.K[kk], plan.Dm[kk]
 

@@ -1,0 +1,134 @@
+"""The 1 kHz tick's compiled kernels (numba), each with its numpy path's floating-point operations.
+
+``plan_command(...)``: the tick's reading of the newest plan (:meth:`teleassist.assistant.tick.Assistant.plan_command`
+and its ``_replan_average``) in one call. For a plan read at step ``k`` and fraction ``a`` of it
+(``_plan_at``): the reference ``ζ̂ = (1 − a) ζ_k + a ζ_{k+1}`` [m, m/s], the feedforward
+``û = (1 − a) û_{k−1} + a û_k`` [m/s²] and ``Σ̂_u`` likewise [(m/s²)²] (step 0's own for k = 0); during a
+cross-fade of weight β the blends ``β x + (1 − β) x_0`` with the previous plan's reference (read the
+same way, plus its offset) and the command the fade starts from; the run's start fade
+``(tick / start_fade_ticks) û``; then the moving average over the last ``replan_every`` ticks: the
+tick's û and Σ̂_u written into the ring buffers at slot ``j`` and each summed over the ring in slot
+order, divided by n, which is what ``np.add.reduce(ring, 0) / n`` computes (its reduction over the
+first axis of a C-contiguous array adds the slots one after the other into the first, element by
+element). It replaces ~25 numpy calls and their temporaries (~40 → ~20 µs of thread CPU in the
+replay, most of the rest numba's dispatch of its 18 arguments).
+
+``command_filter(...)``: one tick of :class:`teleassist.assistant.operator_input.OperatorReader`'s
+command filter (two first-order stages over [p; v]), in place of its concatenate, two stage updates
+and two copies.
+
+Every product and sum is one rounded IEEE operation in the numpy path's order;
+``tests/test_fast_paths.py`` compares each kernel with its numpy path bit for bit and finds no fused
+multiply-add in their machine code. The callers pass float64 C-contiguous arrays only (the numpy
+path otherwise); the kernels check the shapes and write nothing when they do not fit (their first
+result False).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .._numba import HAVE_NUMBA, njit
+
+__all__ = ["HAVE_KERNEL", "NO_MATRIX", "NO_VECTOR", "command_filter", "plan_command"]
+
+HAVE_KERNEL = HAVE_NUMBA
+
+
+#: placeholders for the arguments of a call without a cross-fade (one compiled signature)
+NO_VECTOR = np.empty(0)
+NO_MATRIX = np.empty((0, 0))
+
+
+@njit(cache=True, nogil=True)
+def _unfit():  # pragma: no cover - compiled
+    return False, np.empty(0), np.empty(0), np.empty((0, 0)), np.empty(0), np.empty((0, 0))
+
+
+@njit(cache=True, nogil=True)
+def plan_command(Z, U, S, k, a, fade, PZ, pk, pa, dz0, uf0, S0, beta, scaled, scale, ring_u, ring_S, j):  # pragma: no cover - compiled
+    """(fits, ζ̂, û, Σ̂_u as commanded before the start fade, û averaged, Σ̂_u averaged): ``fits``
+    False (and empty arrays, nothing written) when the shapes do not fit; else new arrays.
+
+    ``Z`` (T, 2D), ``U`` (T−1, D), ``S`` (T−1, D, D): the plan's ζ̂, û, Σ̂_u; ``k``, ``a``: its step
+    and the fraction into it. ``fade``: cross-fade with weight ``beta`` from the previous plan's
+    ``PZ`` read at ``pk``, ``pa`` plus ``dz0`` (2D,), and ``uf0`` (D,), ``S0`` (D, D). ``scaled``:
+    multiply û by ``scale`` (the start fade). ``ring_u`` (n, D), ``ring_S`` (n, D, D): the moving
+    average's buffers, slot ``j`` written."""
+    D = U.shape[1]
+    T = Z.shape[0]
+    n = ring_u.shape[0]
+    if (Z.shape[1] != 2 * D or S.shape[0] != U.shape[0] or S.shape[1] != D or S.shape[2] != D
+            or not (0 <= k < U.shape[0]) or k >= T or ring_S.shape[0] != n or ring_u.shape[1] != D
+            or ring_S.shape[1] != D or ring_S.shape[2] != D or not (0 <= j < n)):
+        return _unfit()
+    if fade and (PZ.shape[1] != 2 * D or not (0 <= pk < PZ.shape[0]) or dz0.shape[0] != 2 * D
+                 or uf0.shape[0] != D or S0.shape[0] != D or S0.shape[1] != D):
+        return _unfit()
+    zr = np.empty(2 * D)
+    uc = np.empty(D)
+    Sc = np.empty((D, D))
+    b = 1 - a
+    k1 = min(k + 1, T - 1)
+    for i in range(2 * D):
+        zr[i] = b * Z[k, i] + a * Z[k1, i]
+    if k == 0:
+        for i in range(D):
+            uc[i] = U[0, i]
+            for m in range(D):
+                Sc[i, m] = S[0, i, m]
+    else:
+        for i in range(D):
+            uc[i] = b * U[k - 1, i] + a * U[k, i]
+            for m in range(D):
+                Sc[i, m] = b * S[k - 1, i, m] + a * S[k, i, m]
+    if fade:
+        pb = 1 - pa
+        pk1 = min(pk + 1, PZ.shape[0] - 1)
+        c = 1 - beta
+        for i in range(2 * D):
+            zr0 = (pb * PZ[pk, i] + pa * PZ[pk1, i]) + dz0[i]
+            zr[i] = beta * zr[i] + c * zr0
+        for i in range(D):
+            uc[i] = beta * uc[i] + c * uf0[i]
+            for m in range(D):
+                Sc[i, m] = beta * Sc[i, m] + c * S0[i, m]
+    for i in range(D):
+        ring_u[j, i] = scale * uc[i] if scaled else uc[i]
+        for m in range(D):
+            ring_S[j, i, m] = Sc[i, m]
+    ua = np.empty(D)
+    Sa = np.empty((D, D))
+    for i in range(D):
+        s = ring_u[0, i]
+        for r in range(1, n):
+            s = s + ring_u[r, i]
+        ua[i] = s / n
+        for m in range(D):
+            s = ring_S[0, i, m]
+            for r in range(1, n):
+                s = s + ring_S[r, i, m]
+            Sa[i, m] = s / n
+    return True, zr, uc, Sc, ua, Sa
+
+
+@njit(cache=True, nogil=True)
+def command_filter(p, v, stages, alpha):  # pragma: no cover - compiled
+    """(fits, p_f, v_f): the command filter's two stages ``stages`` (2, 2D) advanced in place by one
+    tick towards z = [p; v] (D,) each, ``s_0 += α (z − s_0)``, then ``s_1 += α (s_0 − s_1)`` with the
+    new s_0 (``alpha`` = α, each stage's gain per tick), and the second stage's p and v as new
+    arrays; ``fits`` False (nothing written, empty arrays) when the shapes do not fit."""
+    D = p.shape[0]
+    if v.shape[0] != D or stages.shape[0] != 2 or stages.shape[1] != 2 * D:
+        return False, np.empty(0), np.empty(0)
+    for i in range(2 * D):
+        z = p[i] if i < D else v[i - D]
+        s0 = stages[0, i] + alpha * (z - stages[0, i])
+        stages[0, i] = s0
+        stages[1, i] = stages[1, i] + alpha * (s0 - stages[1, i])
+    pf = np.empty(D)
+    vf = np.empty(D)
+    for i in range(D):
+        pf[i] = stages[1, i]
+        vf[i] = stages[1, D + i]
+    return True, pf, vf
