@@ -540,7 +540,7 @@ def test_compiled_plan_command_gives_the_numpy_paths_numbers_bit_for_bit():
         assert readers[0]._plan_fit[4]  # the compiled path was the one taken
     assert sum(calls) >= 790
     ring_u, ring_S = np.zeros((10, 4)), np.zeros((10, 3, 3))  # a buffer of the wrong width: nothing written
-    got = tick_kernels.plan_command(np.zeros((6, 6)), np.zeros((5, 3)), np.zeros((5, 3, 3)), 1, 0.5, False, tick_kernels.NO_MATRIX, 0, 0.0,
+    got = tick_kernels.plan_command(np.zeros((6, 6)), np.zeros((5, 3)), np.zeros((5, 3, 3)), 1, 0.5, False, tick_kernels.NO_PLAN, 0, 0.0,
                                tick_kernels.NO_VECTOR, tick_kernels.NO_VECTOR, tick_kernels.NO_MATRIX, 1.0, False, 1.0, ring_u, ring_S, 0)
     assert got[0] is False and not ring_u.any() and not ring_S.any()
     assert _fused_multiply_adds(tick_kernels.plan_command) == 0
@@ -576,3 +576,18 @@ def test_compiled_command_filter_gives_the_numpy_paths_numbers_bit_for_bit(monke
     fits, _, _ = tick_kernels.command_filter(np.ones(3), np.ones(3), stages, 0.5)
     assert fits is False and not stages.any()
     assert _fused_multiply_adds(tick_kernels.command_filter) == 0
+
+
+@needs_numba
+def test_tick_kernels_warm_up_covers_the_signatures_of_a_trials_calls():
+    """The assistant's warm-up loads the plan read's and the filter's kernels for the types a trial
+    calls them with (no new signature in valve_turn shared's first 0.1 s: nothing compiled or loaded
+    in its ticks)."""
+    from teleassist.assistant import _kernels as tick_kernels
+    from teleassist.scenarios import load_task
+    from teleassist.scenarios.runner import run_trial
+
+    tick_kernels.warm_up(3)
+    before = (list(tick_kernels.plan_command.signatures), list(tick_kernels.command_filter.signatures))
+    run_trial(load_task("valve_turn"), "shared", 0, duration=0.1, early_stop=False)
+    assert (list(tick_kernels.plan_command.signatures), list(tick_kernels.command_filter.signatures)) == before

@@ -30,14 +30,18 @@ import numpy as np
 
 from .._numba import HAVE_NUMBA, njit
 
-__all__ = ["HAVE_KERNEL", "NO_MATRIX", "NO_VECTOR", "command_filter", "plan_command"]
+__all__ = ["HAVE_KERNEL", "NO_MATRIX", "NO_PLAN", "NO_VECTOR", "command_filter", "plan_command", "warm_up"]
 
 HAVE_KERNEL = HAVE_NUMBA
 
 
-#: placeholders for the arguments of a call without a cross-fade (one compiled signature)
+#: placeholders for the arguments of a call without a cross-fade (never read): NO_PLAN for the previous
+#: plan's ζ̂, read-only as a plan's arrays are, so that the calls with and without a cross-fade have one
+#: compiled signature
 NO_VECTOR = np.empty(0)
 NO_MATRIX = np.empty((0, 0))
+NO_PLAN = np.empty((0, 0))
+NO_PLAN.flags.writeable = False
 
 
 @njit(cache=True, nogil=True)
@@ -132,3 +136,18 @@ def command_filter(p, v, stages, alpha):  # pragma: no cover - compiled
         pf[i] = stages[1, i]
         vf[i] = stages[1, D + i]
     return True, pf, vf
+
+
+def warm_up(D: int) -> None:
+    """Load both kernels (numba's cache, or a compile when there is none) for the argument types of
+    the tick's calls with D = 3H rows (a plan's arrays read-only, with and without a cross-fade), on
+    throw-away arrays: at the assistant's construction, not in its first ticks."""
+    if not HAVE_KERNEL:
+        return
+    Z, U, S = np.zeros((3, 2 * D)), np.zeros((2, D)), np.zeros((2, D, D))
+    for x in (Z, U, S):
+        x.flags.writeable = False
+    ring_u, ring_S = np.zeros((2, D)), np.zeros((2, D, D))
+    plan_command(Z, U, S, 1, 0.5, False, NO_PLAN, 0, 0.0, NO_VECTOR, NO_VECTOR, NO_MATRIX, 1.0, False, 1.0, ring_u, ring_S, 0)
+    plan_command(Z, U, S, 1, 0.5, True, Z, 0, 0.0, np.zeros(2 * D), np.zeros(D), np.zeros((D, D)), 0.5, True, 0.5, ring_u, ring_S, 1)
+    command_filter(np.zeros(D), np.zeros(D), np.zeros((2, 2 * D)), 0.5)

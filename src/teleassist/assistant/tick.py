@@ -130,8 +130,8 @@ class Assistant:
         max_plan_age: [s] a plan older than this is "behind": the tick tracks its tail, then holds.
         blas_threads: BLAS / LAPACK threads of the whole process, pinned at construction
             (:func:`teleassist.threads.pin_blas_threads`); ``None`` leaves them alone.
-        warm_up: run the QP and the planner once on throw-away copies at construction so the numba
-            kernels are loaded before the first tick (they are compiled once per machine, cached).
+        warm_up: run the QP, the planner and the tick's own kernels once on throw-away copies at
+            construction so the numba kernels are loaded before the first tick (they are compiled once per machine, cached).
         device: keyword arguments of the :class:`~teleassist.assistant.operator_input.OperatorReader`
             (rest reading of a still device: ``rest_radius`` [m], ``rest_time`` [s], ``rest_gain``...).
         torque_rate_weight: w_Δτ [1/(N·m)²] of the QP's torque-rate cost ½ w_Δτ ‖τ − τ⁻‖² (0: off).
@@ -303,6 +303,7 @@ class Assistant:
         zeta = self.hand_state(q, v)
         planner.plan(0.0, eye, zeta, 0.0, 1.0)
         planner.nominal(eye, zeta, 0.95)  # the whole-task plan's kernels (a short one)
+        _kernels.warm_up(self.D)  # the plan read's and the command filter's kernels
 
     def close(self) -> None:
         """Stop the planner's worker (thread or process); the assistant can be reset and used again."""
@@ -1136,7 +1137,7 @@ class Assistant:
             PZ, (dz0, uf0, S0) = prev.zeta, fade_from
         else:
             beta, pk, pa = 1.0, 0, 0.0
-            PZ, dz0, uf0, S0 = _kernels.NO_MATRIX, _kernels.NO_VECTOR, _kernels.NO_VECTOR, _kernels.NO_MATRIX
+            PZ, dz0, uf0, S0 = _kernels.NO_PLAN, _kernels.NO_VECTOR, _kernels.NO_VECTOR, _kernels.NO_MATRIX
         scaled = self.tick < self.start_fade_ticks
         scale = self.tick / self.start_fade_ticks if scaled else 1.0
         n = self.replan_ticks
