@@ -71,6 +71,15 @@ def _f64c(x: Any) -> bool:
     return type(x) is np.ndarray and x.dtype == _F64 and x.flags.c_contiguous
 
 
+def _plan_step(plan, t: float, dt: float) -> tuple[int, float]:
+    """The step k of ``plan`` (steps of ``dt`` [s] from ``plan.t0``) at time ``t`` [s], clamped to its
+    steps, and the fraction a ∈ [0, 1] of the way to step k + 1: the read of ``Assistant._plan_at``,
+    ``_plan_reference_at`` and the compiled ``plan_command``."""
+    tau_k = (t - plan.t0) / dt
+    k = int(min(max(tau_k, 0.0), plan.u.shape[0] - 1))
+    return k, min(max(tau_k - k, 0.0), 1.0)
+
+
 _HandTarget = None  # teleassist.robot.HandTarget, imported at the first tick (not with this module: numba)
 
 
@@ -1044,9 +1053,7 @@ class Assistant:
     def _plan_at(self, plan: Plan, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
         """A plan read at time ``t`` [s]: the reference ζ̂ (2D,) [m, m/s] (interpolated between its
         steps), the feedforward û (D,) [m/s²], its covariance Σ̂_u (D, D) and the gains' index."""
-        tau_k = (t - plan.t0) / self.model.dt
-        k = int(min(max(tau_k, 0.0), plan.u.shape[0] - 1))
-        a = min(max(tau_k - k, 0.0), 1.0)
+        k, a = _plan_step(plan, t, self.model.dt)
         zeta_ref = (1 - a) * plan.zeta[k] + a * plan.zeta[min(k + 1, plan.zeta.shape[0] - 1)]
         if k == 0:
             return zeta_ref, plan.u[0], plan.Sigma_u[0], 0
@@ -1059,9 +1066,7 @@ class Assistant:
     def _plan_reference_at(self, plan: Plan, t: float) -> np.ndarray:
         """The reference ζ̂ (2D,) of ``plan`` at ``t`` [s]: :meth:`_plan_at`'s first value alone (the
         same expressions; the previous plan's during a cross-fade, whose û and Σ̂_u are not used)."""
-        tau_k = (t - plan.t0) / self.model.dt
-        k = int(min(max(tau_k, 0.0), plan.u.shape[0] - 1))
-        a = min(max(tau_k - k, 0.0), 1.0)
+        k, a = _plan_step(plan, t, self.model.dt)
         return (1 - a) * plan.zeta[k] + a * plan.zeta[min(k + 1, plan.zeta.shape[0] - 1)]
 
     def plan_command(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -1124,16 +1129,11 @@ class Assistant:
             fit = self._plan_fit = (plan, prev, fade_from, self._ff_u, all(_f64c(x) for x in arrays))
         if not fit[4]:
             return None
-        dt = self.model.dt
-        tau_k = (t - plan.t0) / dt
-        k = int(min(max(tau_k, 0.0), plan.u.shape[0] - 1))
-        a = min(max(tau_k - k, 0.0), 1.0)
+        k, a = _plan_step(plan, t, self.model.dt)
         fade = prev is not None and fade_from is not None and (self.tick - self._plan_tick) / self._fade_ticks < 1.0
         if fade:
             beta = (self.tick - self._plan_tick) / self._fade_ticks
-            tau_p = (t - prev.t0) / dt
-            pk = int(min(max(tau_p, 0.0), prev.u.shape[0] - 1))
-            pa = min(max(tau_p - pk, 0.0), 1.0)
+            pk, pa = _plan_step(prev, t, self.model.dt)
             PZ, (dz0, uf0, S0) = prev.zeta, fade_from
         else:
             beta, pk, pa = 1.0, 0, 0.0
