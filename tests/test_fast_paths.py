@@ -591,3 +591,72 @@ def test_tick_kernels_warm_up_covers_the_signatures_of_a_trials_calls():
     before = (list(tick_kernels.plan_command.signatures), list(tick_kernels.command_filter.signatures))
     run_trial(load_task("valve_turn"), "shared", 0, duration=0.1, early_stop=False)
     assert (list(tick_kernels.plan_command.signatures), list(tick_kernels.command_filter.signatures)) == before
+
+
+def _shift_bounds_numpy(layer, hand_forces, lb, ub):
+    """QPInverseDynamics._shift_bounds_by_forces' numpy lines (the reference of its compiled path)."""
+    T = layer.terms
+    tau_ext = np.zeros(layer.nv)
+    for name, f in hand_forces.items():
+        i = T.index.get(name)
+        f = np.asarray(f, dtype=float).reshape(-1)[:3]
+        if i is None or f.shape != (3,) or not np.isfinite(f @ f) or not any(f.tolist()):
+            continue
+        tau_ext += T.J[i][:3].T @ f
+    if not any(tau_ext.tolist()):
+        return
+    a_ext = qpid._solve(T.M, tau_ext)
+    lb -= a_ext
+    ub -= a_ext
+
+
+@needs_numba
+def test_compiled_force_bound_shift_gives_the_numpy_lines_bit_for_bit(talos):
+    """The held objects' bound shift lb, ub −= M⁻¹ Σ J_pᵀ f through one compiled call
+    (_kernels.force_bound_shift: numpy's matmul's cblas_dgemv and np.linalg.solve's dgesv of numpy's
+    own OpenBLAS): the numbers of the numpy lines, bit for bit, at random states and forces over 8
+    decades, with absent, zero, non-finite and unknown hands' forces; a singular M gives numpy's error."""
+    from teleassist.robot import _kernels as K
+
+    assert K.HAVE_NUMPY_BLAS
+    layer = qpid.QPInverseDynamics(talos)
+    assert layer._shift_kernel
+    names = [h.name for h in talos.hands]
+    rng = np.random.default_rng(20)
+    import pinocchio as pin
+
+    shifted = 0
+    for k in range(300):
+        q = pin.randomConfiguration(talos.model)
+        layer.terms.update(q, rng.normal(size=talos.nv))
+        forces = {}
+        for name in names + ["nobody"]:
+            u = rng.random()
+            if u < 0.15:
+                continue
+            f = rng.normal(size=3) * 10.0 ** rng.uniform(-4, 4)
+            if u < 0.25:
+                f[:] = 0.0
+            elif u < 0.3:
+                f[int(rng.integers(3))] = np.nan
+            elif u < 0.4:
+                f[int(rng.integers(3))] = -0.0
+            forces[name] = f if rng.random() < 0.8 else list(f)
+        lb, ub = rng.normal(size=talos.nv), rng.normal(size=talos.nv)
+        lb_ref, ub_ref, lb_in = lb.copy(), ub.copy(), lb.copy()
+        _shift_bounds_numpy(layer, forces, lb_ref, ub_ref)
+        layer._shift_bounds_by_forces(forces, lb, ub)
+        assert lb.tobytes() == lb_ref.tobytes() and ub.tobytes() == ub_ref.tobytes(), k
+        shifted += lb.tobytes() != lb_in.tobytes()
+    assert 150 < shifted < 300  # most draws shift, some have no usable force
+    # the solve alone: numpy's numbers on random systems, and a singular M takes numpy's path (its error)
+    for _ in range(300):
+        n = int(rng.integers(1, 40))
+        A = rng.normal(size=(n, n)) * 10.0 ** rng.uniform(-4, 4)
+        b = rng.normal(size=n)
+        x = np.zeros(n)
+        info = K.numpy_solve(A, b, np.zeros((n, n)), x, np.zeros(n, dtype=np.int64), np.zeros(4, dtype=np.int64))
+        assert info == 0 and x.tobytes() == np.linalg.solve(A, b).tobytes()
+    layer.terms.M[:] = 0.0
+    with pytest.raises(np.linalg.LinAlgError):
+        layer._shift_bounds_by_forces({names[0]: np.ones(3)}, np.zeros(talos.nv), np.zeros(talos.nv))

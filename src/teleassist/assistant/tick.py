@@ -306,7 +306,11 @@ class Assistant:
 
         qp = type(self.qp)(self.robot, **({} if solver is None else {"solver": solver}))
         q, v = self.robot.q_default, np.zeros(self.robot.model.nv)
-        qp.step(q, v, {h.name: HandTarget(acceleration=np.zeros(3)) for h in self.hands})
+        targets = {h.name: HandTarget(acceleration=np.zeros(3)) for h in self.hands}
+        if getattr(qp, "_shift_kernel", False):  # with a held object's force on each hand: the bound shift's kernel too
+            qp.step(q, v, targets, {h.name: np.array([0.0, 0.0, -1.0]) for h in self.hands})
+        else:
+            qp.step(q, v, targets)
         eye = [Frame.from_pose(np.eye(3), np.zeros(3), layout=self.model.layout, name=n) for n in self.model.frame_names]
         planner = Planner(self.model, self.k_range, self.planner.gain_steps, self.k_rot_range)
         zeta = self.hand_state(q, v)

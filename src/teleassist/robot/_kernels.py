@@ -39,7 +39,7 @@ if HAVE_NUMBA:
         if len(_paths) == 1:
             _lib = _ctypes.CDLL(_paths[0])
             for _name, _symbol in (("dgemv", "scipy_cblas_dgemv64_"), ("ddot", "scipy_cblas_ddot64_"), ("dsyrk", "scipy_cblas_dsyrk64_"),
-                                   ("dgemm", "scipy_cblas_dgemm64_")):
+                                   ("dgemm", "scipy_cblas_dgemm64_"), ("dgesv", "scipy_dgesv_64_")):
                 _llvm.add_symbol(f"teleassist_numpy_{_name}", _ctypes.cast(getattr(_lib, _symbol), _ctypes.c_void_p).value)
             HAVE_NUMPY_BLAS = True
     except (ImportError, OSError, AttributeError):  # pragma: no cover - another numpy build: the numpy path
@@ -53,6 +53,9 @@ if HAVE_NUMBA:
     # cblas_dgemm(order, transa, transb, m, n, k, alpha, a, lda, b, ldb, beta, c, ldc)
     _numpy_dgemm = _nbt.ExternalFunction(
         "teleassist_numpy_dgemm", _nbt.void(_i32, _i32, _i32, _i64, _i64, _i64, _f8, _vp, _i64, _vp, _i64, _f8, _vp, _i64))
+    # LAPACK dgesv(n, nrhs, a, lda, ipiv, b, ldb, info) of numpy's OpenBLAS (ILP64: 64-bit integers), what
+    # np.linalg.solve's gufunc calls
+    _numpy_dgesv = _nbt.ExternalFunction("teleassist_numpy_dgesv", _nbt.void(_vp, _vp, _vp, _vp, _vp, _vp, _vp, _vp))
     _lapack_dpotrf = _nbt.ExternalFunction("teleassist_dpotrf", _nbt.void(_vp, _vp, _vp, _vp, _vp))  # uplo, n, a, lda, info
     _lapack_dtrtrs = _nbt.ExternalFunction(  # uplo, trans, diag, n, nrhs, a, lda, b, ldb, info
         "teleassist_dtrtrs", _nbt.void(_vp, _vp, _vp, _vp, _vp, _vp, _vp, _vp, _vp, _vp))
@@ -300,6 +303,57 @@ if HAVE_NUMBA:
         if has_acc:
             for j in range(3):
                 a[j] = a[j] + acc[j]
+
+    @njit(cache=True, nogil=True)
+    def numpy_solve(A, b, A_f, x, ipiv, ints):  # pragma: no cover - compiled
+        """x ← A⁻¹ b for a (n, n) A and (n,) b, C-contiguous float64: the LAPACK call numpy's
+        ``np.linalg.solve`` gufunc makes (``dgesv`` of numpy's OpenBLAS on A copied to Fortran order and
+        a copy of b, nrhs = 1), hence its numbers. ``A_f`` (n, n) C-order scratch (holds A's Fortran-order
+        copy, then its LU factors), ``ipiv`` (n,) and ``ints`` (4,) int64 scratch. Returns LAPACK's info
+        (0: done; > 0: A singular, ``x`` is then not numpy's NaN fill)."""
+        n = A.shape[0]
+        for r in range(n):
+            for c in range(n):
+                A_f[c, r] = A[r, c]
+            x[r] = b[r]
+        ints[0] = n
+        ints[1] = 1
+        ints[2] = 0
+        _numpy_dgesv(ints.ctypes, ints[1:].ctypes, A_f.ctypes, ints.ctypes, ipiv.ctypes, x.ctypes, ints.ctypes, ints[2:].ctypes)
+        return ints[2]
+
+    @njit(cache=True, nogil=True)
+    def force_bound_shift(J, M, n_forces, index, forces, tau_ext, r, A_f, a_ext, ipiv, ints, lb, ub):  # pragma: no cover - compiled
+        """The bound shift of :meth:`QPInverseDynamics._shift_bounds_by_forces` once its forces are checked:
+        τ_ext = Σ_s J_p,iᵀ f_s (``index[s]``, ``forces[s]``, s < ``n_forces``), a_ext = M⁻¹ τ_ext, lb, ub −= a_ext,
+        with the numpy lines' operations in their order: τ_ext from +0, each ``J[i][:3].T @ f`` the
+        cblas_dgemv(RowMajor, Trans, 3, nv, 1, J_p, nv, f, 1, 0, ·, 1) numpy's matmul makes for that
+        strided (nv, 3) view, added elementwise; the solve :func:`numpy_solve`; its finiteness test as
+        numpy's ``x @ x`` (0 + cblas_ddot). Returns 0 (shifted), 1 (τ_ext is all zeros: no shift, as
+        ``any(τ_ext)`` is false) or 2 (LAPACK's info ≠ 0 or a non-finite a_ext: nothing shifted, the
+        caller takes the numpy path on ``tau_ext`` for its numbers or its error)."""
+        nv = M.shape[0]
+        for a in range(nv):
+            tau_ext[a] = 0.0
+        for s in range(n_forces):
+            Jp = J[index[s]]
+            _numpy_dgemv(101, 112, 3, nv, 1.0, Jp.ctypes, nv, forces[s].ctypes, 1, 0.0, r.ctypes, 1)
+            for a in range(nv):
+                tau_ext[a] = tau_ext[a] + r[a]
+        nonzero = False
+        for a in range(nv):
+            if tau_ext[a] != 0.0:  # (NaN too: Python's truthiness of the floats)
+                nonzero = True
+        if not nonzero:
+            return 1
+        if numpy_solve(M, tau_ext, A_f, a_ext, ipiv, ints) != 0:
+            return 2
+        if not math.isfinite(0.0 + _numpy_ddot(nv, a_ext.ctypes, 1, a_ext.ctypes, 1)):
+            return 2
+        for a in range(nv):
+            lb[a] = lb[a] - a_ext[a]
+            ub[a] = ub[a] - a_ext[a]
+        return 0
 
     @njit(cache=True, nogil=True)
     def torque_rate(M, h, tau_prev, w, P, c, MM, dh, Mdh):  # pragma: no cover - compiled

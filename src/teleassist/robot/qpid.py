@@ -536,6 +536,12 @@ class QPInverseDynamics:
         self._force_kernel = self._compiled and _kernels.HAVE_NUMPY_BLAS and self.terms._lapack
         self._rate_kernel = self._compiled and _kernels.HAVE_NUMPY_BLAS  # the compiled torque-rate term (step)
         self._force_work = np.zeros((7, 3))
+        # the compiled bound shift of held objects' forces (_shift_bounds_by_forces): its buffers
+        H = len(robot.hands)
+        self._shift_kernel = self._compiled and _kernels.HAVE_NUMPY_BLAS
+        self._sf_index, self._sf_forces = np.zeros(H, dtype=np.int64), np.zeros((H, 3))
+        self._sf_tau, self._sf_r, self._sf_a = np.zeros(self.nv), np.zeros(self.nv), np.zeros(self.nv)
+        self._sf_Af, self._sf_ipiv, self._sf_ints = np.zeros((self.nv, self.nv)), np.zeros(self.nv, dtype=np.int64), np.zeros(4, dtype=np.int64)
 
     # ------------------------------------------------------------------------------------------
     def _check_state(self, q, v) -> tuple[np.ndarray, np.ndarray]:
@@ -788,6 +794,26 @@ class QPInverseDynamics:
     def _shift_bounds_by_forces(self, hand_forces: Mapping[str, np.ndarray], lb: np.ndarray, ub: np.ndarray) -> None:
         """lb, ub −= M⁻¹ Σ J_pᵀ f (see :meth:`step`); a non-finite or unknown entry is ignored."""
         T = self.terms
+        if self._shift_kernel:  # the lines below with the sum and the solve in one compiled call (force_bound_shift)
+            n = 0
+            for name, f in hand_forces.items():
+                i = T.index.get(name)
+                f = np.asarray(f, dtype=float).reshape(-1)[:3]
+                if i is None or f.shape != (3,) or not math.isfinite(f @ f) or not any(f.tolist()):
+                    continue
+                self._sf_index[n] = i
+                self._sf_forces[n] = f
+                n += 1
+            if n == 0:
+                return  # τ_ext = 0: nothing to shift
+            tau_ext = self._sf_tau
+            done = _kernels.force_bound_shift(T.J, T.M, n, self._sf_index, self._sf_forces, tau_ext, self._sf_r, self._sf_Af,
+                                              self._sf_a, self._sf_ipiv, self._sf_ints, lb, ub)
+            if done == 2:  # a singular or overflowing solve: numpy's numbers or error
+                a_ext = _solve(T.M, tau_ext.copy())
+                lb -= a_ext
+                ub -= a_ext
+            return
         tau_ext = np.zeros(self.nv)
         for name, f in hand_forces.items():
             i = T.index.get(name)
