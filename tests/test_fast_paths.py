@@ -660,3 +660,60 @@ def test_compiled_force_bound_shift_gives_the_numpy_lines_bit_for_bit(talos):
     layer.terms.M[:] = 0.0
     with pytest.raises(np.linalg.LinAlgError):
         layer._shift_bounds_by_forces({names[0]: np.ones(3)}, np.zeros(talos.nv), np.zeros(talos.nv))
+
+
+def _position_z2_numpy(x_op, cov_op, means, covs, candidates):
+    """Disagreement.position_z2's numpy lines (the reference of its compiled path)."""
+    import math
+
+    if candidates.size == 0:
+        return 0.0
+    diff = x_op[None, :] - means[candidates]
+    S = covs[candidates] + cov_op[None]
+    m2 = np.einsum("ki,ki->k", diff, np.linalg.solve(S, diff[..., None])[..., 0])
+    z2 = float(m2.min()) / x_op.shape[0]
+    return z2 if math.isfinite(z2) else 0.0
+
+
+@needs_numba
+def test_compiled_position_z2_gives_the_numpy_lines_bit_for_bit():
+    """The disagreement's z² (min over candidates of diffᵀ (Σ_k + Σ_op)⁻¹ diff / D) through one compiled
+    call (_kernels.position_z2: np.linalg.solve's dgesv of numpy's OpenBLAS, einsum's two-lane sums):
+    the numpy lines' number bit for bit for one and two hands (D = 3, 6) on random components over 8
+    decades of scale, non-contiguous means (the tick's world means are a column slice), NaN and inf
+    entries (z² 0), no candidate; a singular S gives numpy's error."""
+    from teleassist.assistant import _kernels as K
+    from teleassist.assistant.intent import Disagreement
+
+    assert K.HAVE_Z2_KERNEL
+    calls = []
+    kernel = K.position_z2
+    rng = np.random.default_rng(2020)
+    try:
+        K.position_z2 = lambda *a: calls.append(1) or kernel(*a)
+        for _ in range(2000):
+            D = 3 * int(rng.integers(1, 3))
+            Kc = int(rng.integers(1, 12))
+            scale = 10.0 ** rng.uniform(-4, 4)
+            wide = rng.normal(size=(Kc, 2 * D)) * scale  # means[:, :D] of a wider array, as the tick's
+            means = wide[:, :D]
+            A = rng.normal(size=(Kc, D, D))
+            covs = (A @ np.swapaxes(A, -1, -2) + 0.1 * np.eye(D)) * scale**2
+            cov_op = float(10.0 ** rng.uniform(-6, 0)) * scale**2 * np.eye(D)
+            x_op = rng.normal(size=D) * scale
+            u = rng.random()
+            if u < 0.03:
+                x_op[int(rng.integers(D))] = np.nan
+            elif u < 0.05:
+                means[int(rng.integers(Kc)), int(rng.integers(D))] = np.inf
+            candidates = np.flatnonzero(rng.random(Kc) < 0.6)
+            ref = _position_z2_numpy(x_op, cov_op, means, covs, candidates)
+            got = Disagreement.position_z2(x_op, cov_op, means, covs, candidates)
+            assert type(got) is float and np.float64(got).tobytes() == np.float64(ref).tobytes()
+        assert len(calls) > 1500  # the compiled path was taken (all but the empty candidate sets)
+        covs = np.zeros((2, 3, 3))
+        with pytest.raises(np.linalg.LinAlgError):
+            Disagreement.position_z2(np.ones(3), np.zeros((3, 3)), np.zeros((2, 3)), covs, np.arange(2))
+    finally:
+        K.position_z2 = kernel
+    assert _fused_multiply_adds(kernel) == 0

@@ -26,11 +26,13 @@ result False).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .._numba import HAVE_NUMBA, njit
 
-__all__ = ["HAVE_KERNEL", "NO_MATRIX", "NO_PLAN", "NO_VECTOR", "command_filter", "plan_command", "warm_up"]
+__all__ = ["HAVE_KERNEL", "HAVE_Z2_KERNEL", "NO_MATRIX", "NO_PLAN", "NO_VECTOR", "command_filter", "plan_command", "warm_up"]
 
 HAVE_KERNEL = HAVE_NUMBA
 
@@ -138,6 +140,56 @@ def command_filter(p, v, stages, alpha):  # pragma: no cover - compiled
     return True, pf, vf
 
 
+HAVE_Z2_KERNEL = False
+if HAVE_NUMBA:
+    from ..robot import _kernels as _robot_kernels
+
+    HAVE_Z2_KERNEL = _robot_kernels.HAVE_NUMPY_BLAS
+
+if HAVE_Z2_KERNEL:
+    _numpy_solve = _robot_kernels.numpy_solve
+
+    @njit(cache=True, nogil=True)
+    def position_z2(x_op, cov_op, means, covs):  # pragma: no cover - compiled
+        """(fits, z²) of :meth:`teleassist.assistant.intent.Disagreement.position_z2` for the candidates'
+        rows ``means`` (K, D) and ``covs`` (K, D, D) (already selected), with its numpy lines' operations:
+        per component the difference and S = Σ_k + Σ_op elementwise, S⁻¹ diff by the dgesv call of
+        np.linalg.solve's gufunc (numpy's OpenBLAS, :func:`teleassist.robot._kernels.numpy_solve`), the
+        product diffᵀ S⁻¹ diff summed as ``np.einsum("ki,ki->k", ·, ·)``'s contiguous kernel sums for
+        D < 8 (two lanes of even and odd i, each ``d_i y_i + lane`` in order, then lane 0 + lane 1, then
+        0 + that), the smallest (NaN if any is), / D, and 0 when not finite. ``fits`` False (z² 0) for
+        D ≥ 8 (einsum's unrolled loop sums otherwise) or a singular S: the caller takes the numpy path."""
+        K, D = means.shape
+        if D >= 8 or x_op.shape[0] != D or cov_op.shape[0] != D or cov_op.shape[1] != D or covs.shape[0] != K:
+            return False, 0.0
+        diff, y = np.empty(D), np.empty(D)
+        S, A_f = np.empty((D, D)), np.empty((D, D))
+        ipiv, ints = np.empty(D, dtype=np.int64), np.empty(4, dtype=np.int64)
+        best, nan = np.inf, False
+        for k in range(K):
+            for i in range(D):
+                diff[i] = x_op[i] - means[k, i]
+                for j in range(D):
+                    S[i, j] = covs[k, i, j] + cov_op[i, j]
+            if _numpy_solve(S, diff, A_f, y, ipiv, ints) != 0:
+                return False, 0.0
+            lane0, lane1 = 0.0, 0.0
+            for i in range(D):
+                if i % 2 == 0:
+                    lane0 = diff[i] * y[i] + lane0
+                else:
+                    lane1 = diff[i] * y[i] + lane1
+            m2 = 0.0 + (lane0 + lane1)
+            if m2 != m2:
+                nan = True
+            elif m2 < best:
+                best = m2
+        if K == 0:
+            return False, 0.0
+        z2 = (np.nan if nan else best) / D
+        return True, z2 if math.isfinite(z2) else 0.0
+
+
 def warm_up(D: int) -> None:
     """Load both kernels (numba's cache, or a compile when there is none) for the argument types of
     the tick's calls with D = 3H rows (a plan's arrays read-only, with and without a cross-fade), on
@@ -151,3 +203,5 @@ def warm_up(D: int) -> None:
     plan_command(Z, U, S, 1, 0.5, False, NO_PLAN, 0, 0.0, NO_VECTOR, NO_VECTOR, NO_MATRIX, 1.0, False, 1.0, ring_u, ring_S, 0)
     plan_command(Z, U, S, 1, 0.5, True, Z, 0, 0.0, np.zeros(2 * D), np.zeros(D), np.zeros((D, D)), 0.5, True, 0.5, ring_u, ring_S, 1)
     command_filter(np.zeros(D), np.zeros(D), np.zeros((2, 2 * D)), 0.5)
+    if HAVE_Z2_KERNEL:  # the disagreement's z² (its caller passes float64 C-contiguous arrays only)
+        position_z2(np.zeros(D), np.eye(D), np.zeros((1, D)), np.eye(D)[None].copy())

@@ -84,7 +84,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import _kernels
 from ._vec import norm as _norm
+
+_F64 = np.dtype(np.float64)
+
+
+def _fits(a: np.ndarray) -> bool:
+    """``a`` is of the one type the compiled z² is loaded for (float64, C-contiguous, writeable)."""
+    return a.dtype == _F64 and a.flags.c_contiguous and a.flags.writeable
 
 __all__ = ["Disagreement", "YieldSettings", "cusum_threshold", "operator_position_covariance"]
 
@@ -198,6 +206,11 @@ class Disagreement:
         (K, D, D) [m²], world)."""
         if candidates.size == 0:
             return 0.0
+        if (_kernels.HAVE_Z2_KERNEL and x_op.shape[0] < 8 and _fits(x_op) and _fits(cov_op) and means.dtype == _F64
+                and covs.dtype == _F64):  # the lines below in one compiled call (_kernels.position_z2: the same numbers)
+            fits, z2 = _kernels.position_z2(x_op, cov_op, means[candidates], covs[candidates])
+            if fits:
+                return z2
         diff = x_op[None, :] - means[candidates]
         S = covs[candidates] + cov_op[None]
         m2 = np.einsum("ki,ki->k", diff, np.linalg.solve(S, diff[..., None])[..., 0])
