@@ -593,6 +593,37 @@ def test_tick_kernels_warm_up_covers_the_signatures_of_a_trials_calls():
     assert (list(tick_kernels.plan_command.signatures), list(tick_kernels.command_filter.signatures)) == before
 
 
+@needs_numba
+def test_z2_and_bound_shift_kernels_have_one_signature_the_warm_ups():
+    """The disagreement's z² and the QP's force bound shift are called by a trial's ticks with the types
+    of the assistant's warm-up (one compiled signature each after a shared trial that holds the valve
+    and tests the disagreement: nothing compiled in a tick)."""
+    from teleassist.assistant import _kernels as tick_kernels
+    from teleassist.assistant.intent import Disagreement
+    from teleassist.robot import _kernels as robot_kernels
+    from teleassist.scenarios import load_task
+    from teleassist.scenarios.runner import run_trial
+
+    calls = {"z2": 0, "shift": 0}
+    z2, shift = Disagreement.__dict__["position_z2"].__func__, qpid.QPInverseDynamics._shift_bounds_by_forces
+
+    def z2_counted(*a):
+        calls["z2"] += 1
+        return z2(*a)
+
+    def shift_counted(self, *a):
+        calls["shift"] += 1
+        return shift(self, *a)
+
+    Disagreement.position_z2, qpid.QPInverseDynamics._shift_bounds_by_forces = staticmethod(z2_counted), shift_counted
+    try:
+        run_trial(load_task("valve_turn"), "shared", 0)
+    finally:
+        Disagreement.position_z2, qpid.QPInverseDynamics._shift_bounds_by_forces = staticmethod(z2), shift
+    assert calls["z2"] > 0 and calls["shift"] > 0, calls
+    assert len(tick_kernels.position_z2.signatures) == 1 and len(robot_kernels.force_bound_shift.signatures) == 1
+
+
 def _shift_bounds_numpy(layer, hand_forces, lb, ub):
     """QPInverseDynamics._shift_bounds_by_forces' numpy lines (the reference of its compiled path)."""
     T = layer.terms
