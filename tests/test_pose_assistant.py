@@ -435,3 +435,61 @@ def test_a_welded_hand_whose_release_wait_timed_out_is_released_where_it_is(mode
     assert a._pose_wanted(True) is False and a._pose_wanted(None) is False
     g.closed, g.next = False, 0  # open, a close awaited: a timed-out wait decides nothing here
     assert not g.release_timed_out() and a._pose_wanted(None) is None
+
+
+def _angle_between(Ra, Rb):
+    return float(np.linalg.norm(pin_log3(Ra @ Rb.T)))
+
+
+def test_a_teleoperated_welded_hand_is_held_in_orientation_where_it_is_and_its_engaged_lead_is_bounded(model, tests):
+    """Teleop with a pose model, the hand welded to the valve's handle (its gripper closed on a held
+    object with a constrained direction n̂): with the clutch released (or the link down) its
+    orientation target is the hand's rotation (within 1e-9 rad) from the first tick of the hold on,
+    not the last command 57° ahead; engaged with the device 57° ahead, the target leads the hand by
+    at most θ_max = (d_o / k_o) ω_max (0.4 rad at 100 / 20 / 2 rad/s, Assistant.rotation_lead_bound).
+    Why: session 19's trace, valve_turn_pose teleop other_intent plain seed 3, the re-indexing person
+    at the arm's stops: a target 51–61° ahead of the stalled hand turned the welded wheel back."""
+    from teleassist.assistant.tick import Assistant
+    from teleassist.robot import load_robot
+    from teleassist.sim.operators import HandCommand, OperatorCommand
+
+    robot = load_robot("talos_upper")
+    a = Assistant(model, robot, mode="teleop", warm_up=False)
+    a.set_frames(dict(zip(model.frame_names, tests[0].poses)))
+    q, v = robot.q_default, np.zeros(robot.model.nv)
+    a.step(0.0, q, v, None)
+    h = a.hands[0].name
+    means, _ = a._phase.components_in_world()
+    assert np.all(np.isfinite(a._held_axes(means)[0]))  # the valve's handle has its axis n̂
+    R_hand = a._hand_rotations[0].copy()
+    ahead = pin_exp3(np.array([0.0, 0.0, 1.0])) @ R_hand  # 57° ahead (world z)
+    k_o, d_o = a.orientation_gains
+    theta = d_o / k_o * a.max_angular_speed
+    assert theta == pytest.approx(20.0 / 100.0 * 2.0, rel=1e-12)
+    # released: the welded hand held where it is, in orientation too
+    a._last_grasp = {h: True}
+    a.rotation_target[0] = ahead.copy()
+    a._rotation_at_ref[0] = False
+    a._held_hold = None
+    x = a.hand_state(q, v)[:3].copy()
+    released = OperatorCommand.with_variance(0.001, {h: HandCommand(x, rotation=ahead, grasp=True)}, 1e-4, engaged=False)
+    for k in range(3):
+        a.step(0.001 * (k + 1), q, v, released, holding={h: True})
+        assert _angle_between(a.rotation_target[0], a._hand_rotations[0]) < 1e-9
+    # link down: the same hold
+    a.rotation_target[0] = ahead.copy()
+    a._held_hold = None
+    a.step(0.004, q, v, None, holding={h: True})
+    assert _angle_between(a.rotation_target[0], a._hand_rotations[0]) < 1e-9
+    # engaged, the device 57° ahead of a hand that does not follow: the lead saturated at θ_max
+    a.rotation_target[0] = ahead.copy()
+    engaged = OperatorCommand.with_variance(0.005, {h: HandCommand(x, rotation=ahead, grasp=True)}, 1e-4, engaged=True)
+    for k in range(5):
+        a.step(0.005 + 0.001 * k, q, v, engaged, holding={h: True})
+        lead = _angle_between(a.rotation_target[0], a._hand_rotations[0])
+        assert lead <= theta * (1 + 1e-9), (k, lead)
+    assert lead >= theta * (1 - 1e-9)  # saturated, not dropped: the law still turns the hand towards the device
+    # ...along the same geodesic: the lead's axis is the device's
+    w = pin_log3(a.rotation_target[0] @ a._hand_rotations[0].T)
+    assert np.allclose(w / np.linalg.norm(w), [0.0, 0.0, 1.0], atol=1e-6)
+    assert a.rotation_lead_bound == theta

@@ -1359,6 +1359,55 @@ class Assistant:
                 self.rotation_target[i] = R @ pin.exp3(w * (step / angle))
                 self._rotation_at_ref[i] = False
 
+    def _pinned_hands(self, means: np.ndarray) -> list[bool]:
+        """Teleoperation: per hand, does it hold an object with a constrained direction n̂
+        (:meth:`_held_axes`: a valve's handle; its gripper closed at the last tick)? Such a hand
+        cannot go where a command leaves the object's path (the teleop hold, :meth:`_bound_rotation_lead`)."""
+        axes = self._held_axes(means)
+        return [bool(self._last_grasp.get(h.name, False)) and axes[i, 0] == axes[i, 0] for i, h in enumerate(self.hands)]
+
+    @property
+    def rotation_lead_bound(self) -> float:
+        """θ_max = (d_o / k_o) ω_max [rad]: the largest lead of the orientation target over a hand
+        that follows it. The teleop orientation law α = k_o log(R_ref Rᵀ) − d_o ω (the orientation
+        gains, :class:`~teleassist.robot.HandTarget`) is critically damped (d_o² = 4 k_o at the
+        defaults 100 / 20), and the target moves at most ω_max = ``max_angular_speed``
+        (:meth:`_turn_hands`): a hand that follows settles at the lead e = (d_o / k_o) ω_t ≤ θ_max
+        (α = 0 at ω = ω_t) and reaches it without overshoot (0.4 rad = 23° at 100 / 20 / 2 rad/s).
+        A lead beyond θ_max is a hand that cannot follow; what is beyond it only adds
+        k_o (e − θ_max) of angular acceleration (I_eff k_o (e − θ_max) of torque) against what stops
+        the hand. The bound caps the law's torque at I_eff d_o ω_max, the damping's own at full
+        speed."""
+        k_o, d_o = self.orientation_gains
+        return d_o / k_o * self.max_angular_speed if k_o > 0.0 else math.inf
+
+    def _bound_rotation_lead(self, pinned: Sequence[bool], bound: float) -> None:
+        """Teleoperation, a pose model: each ``pinned`` hand's orientation target R_ref at most
+        ``bound`` [rad] ahead of the hand's rotation R along the geodesic, R_ref ← Exp(e θ / ‖e‖) R
+        with e = log(R_ref Rᵀ) (the QP's error, world), θ = ``bound``; 0: R_ref = R (a copy).
+        Why: a welded hand stalled against joint stops (the arm's range, the wrist at a limit)
+        cannot follow a target far ahead (the reacting person's device 45–61° ahead of the hand
+        when it re-indexes): the QP's compromise between that rotation and the stops turned the
+        welded wheel *back* (session 19's trace, valve_turn_pose teleop other_intent plain seed 3:
+        30° → 9° in 0.6 s with the clutch released, 30.8° → 26.9° engaged). As the position hold
+        holds a pinned hand where it is when the input ends (``_held_hold``), its orientation target
+        is set where the hand is then (bound 0); engaged, the lead is saturated at
+        :attr:`rotation_lead_bound`. The target is replaced, never written to (the QP target's
+        check, ``_rotation_checked``)."""
+        for i in range(self.H):
+            if not pinned[i]:
+                continue
+            R = self._hand_rotations[i]
+            if bound <= 0.0:
+                self.rotation_target[i] = np.array(R, dtype=float)
+                self._rotation_at_ref[i] = False
+                continue
+            e = pin.log3(self.rotation_target[i] @ R.T)
+            angle = _norm(e)
+            if math.isfinite(angle) and angle > bound:
+                self.rotation_target[i] = pin.exp3(e * (bound / angle)) @ R
+                self._rotation_at_ref[i] = False
+
     #: a pose model's gripper closes with each hand's orientation within this many σ (per dimension) of
     #: the hold's (_hold_rotation_m2), or once the gripper's wait for the hold times out
     HOLD_ROTATION_SIGMA = 2.0
@@ -1762,14 +1811,15 @@ class Assistant:
             # each clutch release of a lift would lower the box (session 11's final, bimanual_reach
             # teleop noisy_delayed seed 7148364069257352841: lifted 4.0 cm before, -0.6 cm).
             hold = x if self.last_op_position is None else self.last_op_position
-            axes = self._held_axes(means)
-            pinned = [bool(self._last_grasp.get(h.name, False)) and axes[i, 0] == axes[i, 0] for i, h in enumerate(self.hands)]
+            pinned = self._pinned_hands(means)
             if any(pinned):
                 if self._held_hold is None:
                     self._held_hold = np.array(hold, dtype=float)
                     for i in range(self.H):
                         if pinned[i]:
                             self._held_hold[3 * i : 3 * i + 3] = x[3 * i : 3 * i + 3]
+                    if self.pose:  # a welded hand is held in orientation where it is, too (_bound_rotation_lead)
+                        self._bound_rotation_lead(pinned, 0.0)
                 hold = self._held_hold
             u_op_hold = operator_acceleration(hold, np.zeros(self.D), x, xd, self.K_op, self.D_op)
             fusion = self.arbiter.command(u_op_hold, Sigma_u, None, None)
@@ -1802,6 +1852,10 @@ class Assistant:
                 u = self._bumpless(u, u_op is not None)
             elif self.mode == "teleop":
                 u = self._grasp_brake(t, u, x, xd, op_grasp, holding)
+                if self.pose:  # a welded hand's orientation target at most a tracking lag ahead of it
+                    pinned = self._pinned_hands(means)
+                    if any(pinned):
+                        self._bound_rotation_lead(pinned, self.rotation_lead_bound)
                 held = [bool(self._holds(h.name, holding)) for h in self.hands]
                 u = self._limit_axial(u, held, means)
                 u = self._bumpless(u, True, on_start=True)  # between the hold and the operator's command
