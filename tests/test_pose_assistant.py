@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import time
 
 import numpy as np
@@ -493,3 +494,52 @@ def test_a_teleoperated_welded_hand_is_held_in_orientation_where_it_is_and_its_e
     w = pin_log3(a.rotation_target[0] @ a._hand_rotations[0].T)
     assert np.allclose(w / np.linalg.norm(w), [0.0, 0.0, 1.0], atol=1e-6)
     assert a.rotation_lead_bound == theta
+
+
+def test_a_yielded_welded_hand_that_the_operator_lets_go_is_held_where_it_is(model, tests):
+    """Shared mode, the model yielded to the operator with the valve's handle held (gripper closed,
+    a constrained direction n̂), the goal g = μ_φ + e_Y following the operator; the person's last
+    commanded position 10 cm off the hand (off the handle's rim: the reacting person's device lags
+    the welded hand). With the clutch released (and with the link down) the yielded goal goes to the
+    hand's position at the input's end, at goal_speed (0.25 mm per 1 ms tick), and stays there within
+    1e-9 m; not at the last commanded position, towards whose nearest rim point the spring turned the
+    welded wheel back with the phase held (grasp20's faster grasp, valve_turn_pose shared out_of_range
+    plain seed 3: 110° -> 3° in 5 s). Engaged again, the goal follows the operator as before."""
+    from teleassist.assistant.tick import Assistant
+    from teleassist.robot import load_robot
+    from teleassist.sim.operators import HandCommand, OperatorCommand
+
+    robot = load_robot("talos_upper")
+    a = Assistant(model, robot, mode="shared", warm_up=False)
+    a.set_frames(dict(zip(model.frame_names, tests[0].poses)))
+    q, v = robot.q_default, np.zeros(robot.model.nv)
+    a.step(0.0, q, v, None)
+    h = a.hands[0].name
+    means, _ = a._phase.components_in_world()
+    assert np.all(np.isfinite(a._held_axes(means)[0]))  # the valve's handle has its axis n̂
+    x = a.hand_state(q, v)[: a.D].copy()
+    far = x + np.array([0.0, 0.06, -0.08])  # 10 cm off the hand
+    mu = a._nominal_at(a.phase)[0].reshape(a.D)
+    a.gripper.closed, a.yielded = True, True
+    a._last_grasp = {h: True}
+    a.last_op_position = far.copy()
+    a.disagreement.offset = far - mu  # the goal had followed the operator there
+    dt, speed = a.control_dt, a.disagreement.s.goal_speed
+    released = OperatorCommand.with_variance(0.0, {h: HandCommand(far, grasp=True)}, 1e-4, engaged=False)
+    t, gaps = 0.0, []
+    n = int(math.ceil(0.1 / (speed * dt))) + 20
+    for k in range(n):
+        t += dt
+        a.step(t, q, v, released if k < n // 2 else None, holding={h: True})  # clutch released, then the link down
+        g = a._nominal_at(a.phase)[0].reshape(a.D) + a.disagreement.offset
+        gaps.append(float(np.linalg.norm(g - x)))
+        assert a.yielded and a.gripper.closed
+    assert gaps[0] == pytest.approx(0.1 - speed * dt, abs=1e-9)  # moving to the hand at goal_speed
+    assert all(b <= a_ + 1e-12 for a_, b in zip(gaps, gaps[1:]))
+    assert gaps[-1] < 1e-9  # held where the hand was when the input ended
+    # engaged again: the hold is over (the goal follows the operator's command as before)
+    engaged = OperatorCommand.with_variance(t, {h: HandCommand(far, grasp=True)}, 1e-4, engaged=True)
+    for k in range(5):
+        t += dt
+        a.step(t, q, v, engaged, holding={h: True})
+    assert a._yield_hold is None

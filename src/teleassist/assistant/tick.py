@@ -417,6 +417,7 @@ class Assistant:
         self._inv_Sigma_op, self._inv_P_op = Kept(np.linalg.inv), Kept(np.linalg.inv)  # Σ_op⁻¹ and the low-pass's inverse
         self._last_grasp: dict[str, bool] = {}
         self._held_hold: np.ndarray | None = None  # teleop, no input: where the hands are held [m] (step)
+        self._yield_hold: np.ndarray | None = None  # shared, yielded, no input: the yielded goal g = μ_φ + e_Y held [m] (_yielded_hold)
         self._axial_scale = np.zeros(len(self.hands))  # teleop: per hand, the fraction r of its command along n̂ removed (_limit_axial)
         self._axes_key: np.ndarray | None = None  # the world means (K, D) _held_axes was computed from
         self._axes: np.ndarray | None = None  # (H, 3) n̂ per hand (nan: none)
@@ -693,6 +694,35 @@ class Assistant:
                 axes[i] = V[:, 0]
         self._axes, self._axes_key = axes, np.array(means)
         return axes
+
+    def _yielded_hold(self, x: np.ndarray, means: np.ndarray, target: np.ndarray | None) -> np.ndarray | None:
+        """Shared mode, the model yielded with the object held, the operator's input absent (clutch
+        released, link down): where the yielded goal g = μ_φ + e_Y is held (D,) [m]. A hand whose
+        held object has a constrained direction n̂ (:meth:`_held_axes`: a valve's handle; its
+        gripper closed at the last tick) is held where it is at the first tick without input, the
+        other hands at ``target`` (the operator's last commanded position, as before); fixed until
+        the input comes back (the goal offset e_Y moves to it at ``goal_speed``, as it follows the
+        operator, :meth:`Disagreement.goal_offset <teleassist.assistant.intent.Disagreement.goal_offset>`).
+        Why: the person who turned the object to where *they* decided (the model yielded to them) and
+        let go expects it to stay there. The last commanded position of a hand on a handle is off the
+        handle's path (the reacting person's device lags the hand or leads it by up to ~10 cm): held
+        as the goal, the spring drives the welded handle along its rim towards that point's nearest
+        place, with the model's phase held (valve_turn_pose shared out_of_range plain seed 3 with
+        grasp20's faster grasp: 110 deg -> 3 deg in 5 s with authority 0; other_intent plain seeds
+        0 and 2 on main ea01383: 99.7 -> 113.7 and 99.4 -> 104.5 deg turned on with the clutch released).
+        As the teleop hold (``_held_hold``), the person's next engagement takes the object from
+        where they left it."""
+        if self._yield_hold is None:
+            axes = self._held_axes(means)
+            pinned = [bool(self._last_grasp.get(h.name, False)) and axes[i, 0] == axes[i, 0] for i, h in enumerate(self.hands)]
+            if not any(pinned):
+                return target
+            hold = np.array(x if target is None else target, dtype=float)
+            for i in range(self.H):
+                if pinned[i]:
+                    hold[3 * i : 3 * i + 3] = x[3 * i : 3 * i + 3]
+            self._yield_hold = hold
+        return self._yield_hold
 
     def _leaving_weld(self, x_op: np.ndarray, x: np.ndarray, means: np.ndarray, precisions: np.ndarray) -> bool:
         """Shared mode, a pose model (the gripper holds the hand's whole pose: a 6-D weld), the
@@ -1751,6 +1781,10 @@ class Assistant:
             # (where the operator commands the hands; after a release of the clutch, where it last did)
             # minus where the model expects the hands at this phase: the model's goal becomes the operator's
             target = op.position if (op.position is not None and op.engaged and u_op is not None) else self.last_op_position
+            if self.yielded and u_op is None:
+                target = self._yielded_hold(x, means, target)
+            else:
+                self._yield_hold = None
             err = None if (target is None or leaving) else target - self._nominal_at(self.phase)[0].reshape(self.D)
             e_Y = self.disagreement.goal_offset(err, self.yielded)
         else:
