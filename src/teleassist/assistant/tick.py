@@ -713,8 +713,7 @@ class Assistant:
         As the teleop hold (``_held_hold``), the person's next engagement takes the object from
         where they left it."""
         if self._yield_hold is None:
-            axes = self._held_axes(means)
-            pinned = [bool(self._last_grasp.get(h.name, False)) and axes[i, 0] == axes[i, 0] for i, h in enumerate(self.hands)]
+            pinned = self._pinned_hands(means)
             if not any(pinned):
                 return target
             hold = np.array(x if target is None else target, dtype=float)
@@ -1390,9 +1389,10 @@ class Assistant:
                 self._rotation_at_ref[i] = False
 
     def _pinned_hands(self, means: np.ndarray) -> list[bool]:
-        """Teleoperation: per hand, does it hold an object with a constrained direction n̂
-        (:meth:`_held_axes`: a valve's handle; its gripper closed at the last tick)? Such a hand
-        cannot go where a command leaves the object's path (the teleop hold, :meth:`_bound_rotation_lead`)."""
+        """Per hand, does it hold an object with a constrained direction n̂ (:meth:`_held_axes`: a
+        valve's handle; its gripper closed at the last tick)? Such a hand cannot go where a command
+        leaves the object's path (the teleop hold, :meth:`_bound_rotation_lead`; shared mode's
+        yielded hold, :meth:`_yielded_hold`)."""
         axes = self._held_axes(means)
         return [bool(self._last_grasp.get(h.name, False)) and axes[i, 0] == axes[i, 0] for i, h in enumerate(self.hands)]
 
