@@ -214,6 +214,10 @@ def test_the_process_worker_plans_exactly_what_the_tick_would_and_resends_frames
             ref = run_job(a.planner, job).plan
             for name in ("zeta", "u", "Sigma_u", "K", "Dm"):
                 assert np.array_equal(getattr(res.plan, name), getattr(ref, name)), (k, name)
+                # and the same flags: the tick's compiled plan read is loaded for the in-process plan's
+                # read-only zeta, u, Sigma_u; writeable ones compiled again inside ticks (1.6 s, no cache)
+                assert getattr(res.plan, name).flags.writeable == getattr(ref, name).flags.writeable, (k, name)
+        assert not res.plan.zeta.flags.writeable
         assert w._sent_frames[0] is a2.frames[0]
         assert not np.array_equal(run_job(a.planner, jobs[1]).plan.zeta, run_job(a.planner, jobs[2]).plan.zeta)  # the frames matter
     finally:

@@ -242,6 +242,23 @@ _PLAN_ARRAYS = ("zeta", "u", "Sigma_u", "K", "Dm", "raw_eig")  # Plan's array fi
 _POSE_PLAN_ARRAYS = _PLAN_ARRAYS + ("orientations", "angular_velocities", "alpha", "Sigma_alpha", "K_rot", "D_rot", "raw_rot_eig")
 
 
+#: a plan's arrays that are read-only when the plan is made in this process (views of the LQT's
+#: read-only û, ζ̂, Σ̂_u; the gains are computed per plan, writeable, and read by kernels typed so)
+_READ_ONLY_PLAN_ARRAYS = ("zeta", "u", "Sigma_u")
+
+
+def _read_only(plan: Plan) -> None:
+    """Give a plan that came over the pipe the flags of one made in this process: ζ̂, û and Σ̂_u
+    read-only (:data:`_READ_ONLY_PLAN_ARRAYS`). The tick's compiled plan read
+    (``assistant._kernels.plan_command``) is loaded by the warm-up for read-only ones; writeable
+    arrays are another numba type: with no cache on disk (a fresh clone, a changed kernel) two
+    compiles of 1.6 s and 1.9 s *inside* ticks 15 and 21 of a process-worker trial (the first plan
+    installed, the first cross-fade; a clone of f149fc2, valve_turn shared nominal 0), and with a
+    cache two loads in ticks."""
+    for name in _READ_ONLY_PLAN_ARRAYS:
+        getattr(plan, name).flags.writeable = False
+
+
 def _job_message(job: PlanJob, frames_changed: bool) -> tuple:
     """A job as the pipe carries it: plain Python floats (pickled in a few µs; a dataclass holding
     an array took ~100 µs in situ), the frames only when they changed (else ``None``)."""
@@ -445,7 +462,11 @@ class ProcessPlanning:
             for shape, n in zip(shapes, sizes):
                 arrays.append(block[offset : offset + n].reshape(shape))
                 offset += n
-            return PlanResult(Plan(t0, *arrays), nominal, compute_time, phase_state)  # _PLAN_ARRAYS is Plan's field order
+            plan = Plan(t0, *arrays)  # _PLAN_ARRAYS is Plan's field order
+            _read_only(plan)
+            return PlanResult(plan, nominal, compute_time, phase_state)
+        if isinstance(msg, PlanResult):  # pickled whole (it did not fit the buffer): unpickled arrays are writeable
+            _read_only(msg.plan)
         return msg
 
     def close(self) -> None:
