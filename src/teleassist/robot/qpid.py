@@ -791,16 +791,25 @@ class QPInverseDynamics:
         Mdh *= self._w_dtau
         c += Mdh
 
+    def _usable_forces(self, hand_forces: Mapping[str, np.ndarray]) -> list[tuple[int, np.ndarray]]:
+        """The (hand index, force (3,)) pairs of ``hand_forces`` that shift the bounds: a known hand, a
+        finite, non-zero 3-vector (the rest ignored); one check for the compiled and the numpy path."""
+        out = []
+        for name, f in hand_forces.items():
+            i = self.terms.index.get(name)
+            f = np.asarray(f, dtype=float).reshape(-1)[:3]
+            # (any(tolist()): ndarray.any() without its Python wrapper, the same test)
+            if i is None or f.shape != (3,) or not math.isfinite(f @ f) or not any(f.tolist()):
+                continue
+            out.append((i, f))
+        return out
+
     def _shift_bounds_by_forces(self, hand_forces: Mapping[str, np.ndarray], lb: np.ndarray, ub: np.ndarray) -> None:
         """lb, ub −= M⁻¹ Σ J_pᵀ f (see :meth:`step`); a non-finite or unknown entry is ignored."""
         T = self.terms
         if self._shift_kernel:  # the lines below with the sum and the solve in one compiled call (force_bound_shift)
             n = 0
-            for name, f in hand_forces.items():
-                i = T.index.get(name)
-                f = np.asarray(f, dtype=float).reshape(-1)[:3]
-                if i is None or f.shape != (3,) or not math.isfinite(f @ f) or not any(f.tolist()):
-                    continue
+            for i, f in self._usable_forces(hand_forces):
                 self._sf_index[n] = i
                 self._sf_forces[n] = f
                 n += 1
@@ -815,12 +824,7 @@ class QPInverseDynamics:
                 ub -= a_ext
             return
         tau_ext = np.zeros(self.nv)
-        for name, f in hand_forces.items():
-            i = T.index.get(name)
-            f = np.asarray(f, dtype=float).reshape(-1)[:3]
-            # (any(tolist()): ndarray.any() without its Python wrapper, the same test)
-            if i is None or f.shape != (3,) or not math.isfinite(f @ f) or not any(f.tolist()):
-                continue
+        for i, f in self._usable_forces(hand_forces):
             tau_ext += T.J[i][:3].T @ f
         if not any(tau_ext.tolist()):
             return
