@@ -442,6 +442,23 @@ def _angle_between(Ra, Rb):
     return float(np.linalg.norm(pin_log3(Ra @ Rb.T)))
 
 
+def _on_the_valve_scene(model, tests, mode):
+    """An Assistant (talos_upper, ``mode``) on the first test scene after one tick at the default
+    posture: (assistant, robot, q, v, its hand's name, the components' world means), the valve's
+    handle with its axis n̂ (checked)."""
+    from teleassist.assistant.tick import Assistant
+    from teleassist.robot import load_robot
+
+    robot = load_robot("talos_upper")
+    a = Assistant(model, robot, mode=mode, warm_up=False)
+    a.set_frames(dict(zip(model.frame_names, tests[0].poses)))
+    q, v = robot.q_default, np.zeros(robot.model.nv)
+    a.step(0.0, q, v, None)
+    means, _ = a._phase.components_in_world()
+    assert np.all(np.isfinite(a._held_axes(means)[0]))  # the valve's handle has its axis n̂
+    return a, robot, q, v, a.hands[0].name, means
+
+
 def test_a_teleoperated_welded_hand_is_held_in_orientation_where_it_is_and_its_engaged_lead_is_bounded(model, tests):
     """Teleop with a pose model, the hand welded to the valve's handle (its gripper closed on a held
     object with a constrained direction n̂): with the clutch released (or the link down) its
@@ -450,18 +467,9 @@ def test_a_teleoperated_welded_hand_is_held_in_orientation_where_it_is_and_its_e
     at most θ_max = (d_o / k_o) ω_max (0.4 rad at 100 / 20 / 2 rad/s, Assistant.rotation_lead_bound).
     Why: session 19's trace, valve_turn_pose teleop other_intent plain seed 3, the re-indexing person
     at the arm's stops: a target 51–61° ahead of the stalled hand turned the welded wheel back."""
-    from teleassist.assistant.tick import Assistant
-    from teleassist.robot import load_robot
     from teleassist.sim.operators import HandCommand, OperatorCommand
 
-    robot = load_robot("talos_upper")
-    a = Assistant(model, robot, mode="teleop", warm_up=False)
-    a.set_frames(dict(zip(model.frame_names, tests[0].poses)))
-    q, v = robot.q_default, np.zeros(robot.model.nv)
-    a.step(0.0, q, v, None)
-    h = a.hands[0].name
-    means, _ = a._phase.components_in_world()
-    assert np.all(np.isfinite(a._held_axes(means)[0]))  # the valve's handle has its axis n̂
+    a, robot, q, v, h, means = _on_the_valve_scene(model, tests, "teleop")
     R_hand = a._hand_rotations[0].copy()
     ahead = pin_exp3(np.array([0.0, 0.0, 1.0])) @ R_hand  # 57° ahead (world z)
     k_o, d_o = a.orientation_gains
@@ -505,18 +513,9 @@ def test_a_yielded_welded_hand_that_the_operator_lets_go_is_held_where_it_is(mod
     1e-9 m; not at the last commanded position, towards whose nearest rim point the spring turned the
     welded wheel back with the phase held (grasp20's faster grasp, valve_turn_pose shared out_of_range
     plain seed 3: 110° -> 3° in 5 s). Engaged again, the goal follows the operator as before."""
-    from teleassist.assistant.tick import Assistant
-    from teleassist.robot import load_robot
     from teleassist.sim.operators import HandCommand, OperatorCommand
 
-    robot = load_robot("talos_upper")
-    a = Assistant(model, robot, mode="shared", warm_up=False)
-    a.set_frames(dict(zip(model.frame_names, tests[0].poses)))
-    q, v = robot.q_default, np.zeros(robot.model.nv)
-    a.step(0.0, q, v, None)
-    h = a.hands[0].name
-    means, _ = a._phase.components_in_world()
-    assert np.all(np.isfinite(a._held_axes(means)[0]))  # the valve's handle has its axis n̂
+    a, robot, q, v, h, means = _on_the_valve_scene(model, tests, "shared")
     x = a.hand_state(q, v)[: a.D].copy()
     far = x + np.array([0.0, 0.06, -0.08])  # 10 cm off the hand
     mu = a._nominal_at(a.phase)[0].reshape(a.D)
