@@ -542,3 +542,49 @@ def test_a_yielded_welded_hand_that_the_operator_lets_go_is_held_where_it_is(mod
         t += dt
         a.step(t, q, v, engaged, holding={h: True})
     assert a._yield_hold is None
+
+
+def test_out_of_range_the_models_grasp_orientation_is_the_scenes_grip(task, model):
+    """The grip as a task parameter (Assistant.set_frames(frames, orientations), assistant.pose.GripFrame,
+    grip_pose_model): out of the demonstrated range (plain scenes 0-3 of scene.out: the scene's grip rolled 20
+    or 40 deg about the handle's axis, which no demonstrated scene needs), the hold component's world mean (the
+    product of the frames' Gaussians at the close) is within 5 deg of the scene's grip, and within 5 deg of
+    it about the other axes (the swing; on main 5f3e319: 21-41 deg, the demonstrations' roll 0 held by every
+    frame, and the robot frame's regression swinging it 7.5-8.4 deg); the hold's position stays the handle's
+    (within 1 cm). In range (roll 0) the grip is the identity: the same model object and the same hold,
+    bit for bit, as without orientations."""
+    import pinocchio as pin
+
+    from teleassist.assistant.pose import grip_pose_model
+    from teleassist.assistant.tick import Assistant
+    from teleassist.robot import load_robot
+    from teleassist.scenarios.metrics import rotation_angle, swing_angle
+    from teleassist.scenarios.oriented import grip_orientations, grip_roll, grip_rotation
+    from teleassist.scenarios.valve import make_valve
+
+    if TASK != "valve_turn_pose":
+        pytest.skip("needs valve_turn_pose")
+    robot = load_robot(task.robot)
+
+    def hold(scene, orientations):
+        a = Assistant(model, robot, mode="autonomous", warm_up=False)
+        a.set_frames(dict(scene.frames), orientations)
+        a.step(0.0, robot.q_default, np.zeros(robot.model.nv))
+        return a, a._hold_component().mean
+
+    for seed, roll in ((0, 20.0), (1, 40.0), (2, 20.0), (3, 40.0)):
+        scene = task.sample_scene(np.random.default_rng(seed), "out")
+        assert np.degrees(grip_roll(task, scene)) == pytest.approx(roll)
+        _, m = hold(scene, grip_orientations(task, scene))
+        R, R_s = pin.Quaternion(m[6], *m[3:6]).toRotationMatrix(), grip_rotation(task, scene, 0.0)
+        axis = scene.pose("valve").rotation[:, 2]
+        assert np.degrees(rotation_angle(R, R_s)) <= 5.0, seed
+        assert np.degrees(swing_angle(R, R_s, axis)) <= 5.0, seed
+        assert np.linalg.norm(m[:3] - make_valve(task, scene).handle_point(0.0)) <= 0.01, seed
+    for seed in (0, 1):
+        scene = task.sample_scene(np.random.default_rng(seed), "in")
+        assert grip_roll(task, scene) == 0.0
+        a, m = hold(scene, grip_orientations(task, scene))
+        assert grip_pose_model(model.pose_tpgmm, a.frames, model.grip) is model.pose_tpgmm
+        _, m0 = hold(scene, None)
+        assert np.array_equal(m, m0), seed

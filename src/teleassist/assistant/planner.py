@@ -186,13 +186,13 @@ class Planner:
     def pose_targets(self, frames: Sequence[Frame], phase: float, T: int, rate: float = 1.0, limit: float = 1.0):
         """A pose model's per-frame world targets ``mu (P, T, 13H)`` and precisions ``Q (P, T, 12H, 12H)``
         over T steps from φ (the soft state sequence of :meth:`solve`; velocities scaled by ``rate``)."""
-        from .pose import pose_frames, pose_targets_weighted, world_components
+        from .pose import grip_pose_model, pose_frames, pose_targets_weighted, world_components
 
         tp = self.model.pose_tpgmm
         cached = self._pose_frames
         if cached is None or len(cached[0]) != len(frames) or not all(a is b for a, b in zip(cached[0], frames)):
             mf = pose_frames(tp.manifold, frames)
-            cached = self._pose_frames = (list(frames), mf, world_components(tp, mf), {})
+            cached = self._pose_frames = (list(frames), mf, world_components(grip_pose_model(tp, frames, self.model.grip), mf), {})
         mu_w, Q_w = cached[2]
         h = self.model.sequence_weights(phase, T, rate, limit)
         mu, Q = pose_targets_weighted(tp.manifold, mu_w, Q_w, h, cached[3])

@@ -15,16 +15,21 @@ Pure numpy (no robot): the tick's use of the plans is in :mod:`.tick`.
 
 from __future__ import annotations
 
+import math
 from typing import Sequence
 
 import numpy as np
 
 from ..errors import InputError
+from ..frames import Frame
 from ..manifold import ManifoldFrame, ManifoldTPGMM, pose_manifold
 from ..manifold.mixture import ManifoldEMResult
 
 __all__ = [
+    "GRIP_FREE_STD_DEG",
     "POSE_FIT_STEP",
+    "GripFrame",
+    "grip_pose_model",
     "marginal_indices",
     "pose_frames",
     "pose_reg",
@@ -133,14 +138,106 @@ def pose_tpgmm_from_parameters(n_hands: int, priors: np.ndarray, means: np.ndarr
     return tp
 
 
+class GripFrame(Frame):
+    """A task frame that also carries the *grip*: the rotation ``orientation`` (3, 3) by which the frame
+    acts on the hands' orientations, where a plain frame acts by its pose's rotation (``A[:3, :3]``) on
+    positions and orientations alike. A task parameter as the pose is (TP-GMM: the frames are what the
+    scene gives): a valve's handle is round about its axis (the frame's z), so the roll of a grip about it is
+    the scene's choice (:func:`teleassist.scenarios.oriented.scene_grip`, the wrist's margin over the turn),
+    not the handle's; the frame's pose gives the positions and the grip the orientations. Built by
+    :meth:`teleassist.assistant.Assistant.set_frames` from its ``orientations``."""
+
+    __slots__ = ("orientation",)
+
+    def __init__(self, A: np.ndarray, b: np.ndarray, orientation: np.ndarray, name: str = "frame") -> None:
+        super().__init__(A, b, name=name)
+        R = np.asarray(orientation, float)
+        if R.shape != (3, 3) or not np.all(np.isfinite(R)) or not np.allclose(R.T @ R, np.eye(3), atol=1e-8) or np.linalg.det(R) < 0:
+            raise InputError(f"frame {self.name!r}: orientation: expected a (3, 3) rotation, got {R.tolist()!r}")
+        self.orientation = R.copy()
+
+
 def pose_frames(manifold, frames: Sequence) -> list[ManifoldFrame]:
     """The :class:`ManifoldFrame` of each task frame (a :class:`teleassist.frames.Frame` of a rigid
-    pose: its first 3 x 3 block the rotation, its ``b[:3]`` the origin [m])."""
+    pose: its first 3 x 3 block the rotation, its ``b[:3]`` the origin [m]); a :class:`GripFrame` acts
+    on orientations by its grip."""
+    from ..manifold.geometry import quat_from_matrix
+
     out = []
     for f in frames:
         A, b = np.asarray(f.A, float), np.asarray(f.b, float)
-        out.append(ManifoldFrame.from_pose(manifold, A[:3, :3], b[:3], name=getattr(f, "name", "frame")))
+        R_grip = getattr(f, "orientation", None)
+        if R_grip is None or np.array_equal(R_grip, A[:3, :3]):  # a roll of 0: the plain frame, bit for bit
+            out.append(ManifoldFrame.from_pose(manifold, A[:3, :3], b[:3], name=getattr(f, "name", "frame")))
+        else:
+            out.append(ManifoldFrame(manifold, A[:3, :3], b[:3], quat_from_matrix(R_grip), name=getattr(f, "name", "frame")))
     return out
+
+
+def grip_pose_model(tp: ManifoldTPGMM, frames: Sequence, grip: np.ndarray) -> ManifoldTPGMM:
+    """The pose model for frames of which one carries a grip (:class:`GripFrame`, the scene's task
+    parameter): ``tp`` itself when none does, or when the grip is the frame's own rotation (a roll of
+    exactly 0, every demonstrated scene's grip: today's model, bit for bit).
+
+    The grip frame acts on the orientations by its grip (:func:`pose_frames`) and keeps the
+    demonstrations' Gaussians (the grip relative to the handle, and the rim's geometry the turn uses).
+    Every *other* frame's covariances, in a copy, say less where the demonstrations cannot speak for a
+    rolled grip (a rolled grip means a scene no demonstration covers: they all need the habitual one):
+
+    * on the components that hold (``grip (K,) > 0.5``, the gripper closed), the variance
+      ``(GRIP_FREE_STD_DEG)^2`` is added to each hand's orientation about the grip frame's z axis (the
+      handle's axis of symmetry, in that frame's coordinates). The demonstrations' grips never rolled
+      about it, so a frame other than the object's is as sure of the roll 0 as the object's frame (std
+      1.8-4.0 deg against 1.6 deg), and the product of the frames' precisions (TP-GMM) would split a rolled
+      grip between them (valve_turn_pose out_of_range, rolled 20-40 deg: the grasp component 14-30 deg
+      from the scene's grip with the grip in the valve frame alone);
+    * on the same held components, without their position-orientation cross-covariances (as
+      :func:`separate_position_orientation` does). In a frame other than the object's that block is a
+      regression, across the demonstrated scenes, of the held wrist's orientation on its position, which
+      out of their range only extrapolates (the swing error, 6-8 deg); while the hand holds, its
+      orientation is the grip's, which the grip frame gives. The free components (the approach) keep
+      theirs: there the hand's orientation does co-vary with where it is on its way, and dropping it
+      there too made the grasp ~1.5 s sooner and the reacting person (shared out_of_range plain seed 3)
+      fell behind, disagreed, and drove the yielded wheel back (notes/s21/grip21.md).
+
+    Turning the other frames' held Gaussians by the roll instead (the same roll seen from every frame)
+    was measured worse: the turn stalls on the 40 deg scenes (notes/s21/grip21.md).
+    """
+    g = [j for j, f in enumerate(frames) if getattr(f, "orientation", None) is not None]
+    if not g:
+        return tp
+    if len(g) > 1:
+        raise InputError(f"frames: one frame may carry a grip, got {len(g)} ({[frames[j].name for j in g]})")
+    R_frame = np.asarray(frames[g[0]].A, float)[:3, :3]
+    if np.array_equal(np.asarray(frames[g[0]].orientation, float), R_frame):
+        return tp
+    import copy
+    import dataclasses
+
+    H = (tp.covariances.shape[-1]) // 12
+    _, tg = marginal_indices(H)
+    rot = np.setdiff1d(np.arange(12 * H), tg)
+    axis = R_frame[:, 2]  # the grip frame's z in the world
+    s2 = math.radians(GRIP_FREE_STD_DEG) ** 2
+    C = np.array(tp.covariances, float, copy=True)
+    for j, f in enumerate(frames):
+        if j == g[0]:
+            continue
+        a = np.asarray(f.A, float)[:3, :3].T @ axis  # in frame j's coordinates (a rotation's inverse)
+        for k in range(C.shape[1]):
+            if grip[k] > 0.5:
+                C[j, k][np.ix_(tg, rot)] = 0
+                C[j, k][np.ix_(rot, tg)] = 0
+                for h in range(H):
+                    C[j, k][6 * h + 3 : 6 * h + 6, 6 * h + 3 : 6 * h + 6] += s2 * np.outer(a, a)
+    out = copy.copy(tp)
+    out._result = dataclasses.replace(tp._result, covariances=C)
+    return out
+
+
+#: [deg] the standard deviation added, about a grip frame's z axis (the handle's axis of symmetry), to the
+#: other frames' orientation covariances on the held components when the grip is rolled (:func:`grip_pose_model`)
+GRIP_FREE_STD_DEG = 60.0
 
 
 def world_components(tp: ManifoldTPGMM, mframes: Sequence[ManifoldFrame]) -> tuple[np.ndarray, np.ndarray]:

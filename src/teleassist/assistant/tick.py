@@ -793,8 +793,11 @@ class Assistant:
             out[4 * self.H + 3 * i : 4 * self.H + 3 * i + 3] = pin.getFrameVelocity(m, d, h.tool_frame_id, _LWA).angular
         return out
 
-    def set_frames(self, frames: Mapping[str, Any] | Sequence[Any]) -> None:
+    def set_frames(self, frames: Mapping[str, Any] | Sequence[Any], orientations: Mapping[str, Any] | None = None) -> None:
         """The scene's frames: a mapping name → pose (``pin.SE3`` or (R, p)) or a sequence in order.
+        ``orientations``: name → rotation (3, 3), the grip by which that frame acts on a pose model's
+        orientations (:class:`.pose.GripFrame`; a valve's handle grip, the scene's task parameter) where
+        its pose's rotation would; at most one frame.
 
         A change larger than 1 mm (or 1e-3 in a rotation entry) is taken into account at the next replan.
         """
@@ -810,9 +813,17 @@ class Assistant:
         layout = self.model.layout
         new = [Frame.from_pose(p, layout=layout, name=n) for p, n in zip(poses, self.model.frame_names)]
         key = np.concatenate([np.concatenate([f.A.ravel(), f.b]) for f in new])
+        if orientations:
+            from .pose import GripFrame
+
+            unknown = [n for n in orientations if n not in self.model.frame_names]
+            if unknown:
+                raise InputError(f"orientations: unknown frames {unknown}; the model has {list(self.model.frame_names)}")
+            new = [GripFrame(f.A, f.b, orientations[f.name], name=f.name) if f.name in orientations else f for f in new]
+            key = np.concatenate([key] + [np.asarray(f.orientation, float).ravel() for f in new if hasattr(f, "orientation")])
         if not np.all(np.isfinite(key)):
             raise InputError("frames: NaN or inf in a frame pose")
-        if self._frame_key is not None and np.max(np.abs(key - self._frame_key)) < 1e-3:
+        if self._frame_key is not None and self._frame_key.shape == key.shape and np.max(np.abs(key - self._frame_key)) < 1e-3:
             return
         self.frames = new
         self._frame_key = key
@@ -1463,10 +1474,10 @@ class Assistant:
             return None
         cached = getattr(self, "_hold_world", None)
         if cached is None or cached[0] is not self.frames:
-            from .pose import pose_frames
+            from .pose import grip_pose_model, pose_frames
 
             tp = self.model.pose_tpgmm
-            cached = self._hold_world = (self.frames, tp.in_world(pose_frames(tp.manifold, self.frames)))
+            cached = self._hold_world = (self.frames, grip_pose_model(tp, self.frames, self.model.grip).in_world(pose_frames(tp.manifold, self.frames)))
         return cached[1][int(g.holds[g.next])]
 
     def _turns_held_object(self, means: np.ndarray) -> bool:
@@ -1540,12 +1551,12 @@ class Assistant:
         if cur is None or cur[0] != key:
             target = np.array(self.robot.q_default, dtype=float)
             if key[1] >= 0 and g.holds[key[1]] >= 0 and bool(g.after[key[1]]):  # the next change is a close
-                from .pose import pose_frames, pose_ik
+                from .pose import grip_pose_model, pose_frames, pose_ik
 
                 tp = self.model.pose_tpgmm
                 cached = getattr(self, "_hold_world", None)
                 if cached is None or cached[0] is not self.frames:
-                    cached = self._hold_world = (self.frames, tp.in_world(pose_frames(tp.manifold, self.frames)))
+                    cached = self._hold_world = (self.frames, grip_pose_model(tp, self.frames, self.model.grip).in_world(pose_frames(tp.manifold, self.frames)))
                 mean = cached[1][int(g.holds[key[1]])].mean
                 poses = [(mean[7 * i : 7 * i + 3], pin.Quaternion(mean[7 * i + 6], *mean[7 * i + 3 : 7 * i + 6]).toRotationMatrix())
                          for i in range(self.H)]

@@ -38,7 +38,7 @@ from ..errors import InputError
 from ..manifold import ManifoldDemonstration, ManifoldFrame, pose_manifold, quat_conjugate, quat_exp, quat_from_matrix
 from ..manifold.geometry import S3, quat_multiply
 
-__all__ = ["OrientedDemonstration", "angular_velocities", "box_grip", "box_grip_rotations", "grip_roll", "grip_rotation",
+__all__ = ["OrientedDemonstration", "angular_velocities", "box_grip", "box_grip_rotations", "grip_orientations", "grip_roll", "grip_rotation",
            "oriented_box_demonstrations", "oriented_demonstrations", "oriented_valve_demonstrations", "rest_rotation",
            "scene_grip", "turn_joint_margins", "valve_grip"]
 
@@ -236,6 +236,20 @@ def scene_grip(task, scene, robot=None) -> np.ndarray:
     """The grip (3, 3) for ``scene``: the gripper's orientation in the valve frame at angle 0,
     ``Rz(grip_roll) R_grip`` (:func:`grip_roll`, :func:`valve_grip`)."""
     return pin.utils.rotate("z", grip_roll(task, scene, robot)) @ valve_grip(task)
+
+
+def grip_orientations(task, scene) -> dict | None:
+    """The frames' grips the assistant is given for ``scene`` (:meth:`teleassist.assistant.Assistant.set_frames`
+    ``orientations``): a valve task with the hands as poses, ``{"valve": R_v Rz(grip_roll)}`` -- the valve
+    frame acting on the hand's orientations by the scene's grip (:func:`scene_grip`), the one the
+    demonstrator, the operators and the metric use, chosen by the robot's kinematics for the turn (the
+    demonstrations, all in scenes that need no roll, cannot teach it: valve_turn_pose out_of_range rolls
+    20-40 deg); ``None`` for any other task (its frames act by their poses)."""
+    if task.kind != "valve" or not getattr(task, "orientation", False):
+        return None
+    from . import valve as valve_kind
+
+    return {valve_kind.FRAME: scene.pose(valve_kind.FRAME).rotation @ pin.utils.rotate("z", grip_roll(task, scene))}
 
 
 def grip_rotation(task, scene, angle: float, grip: np.ndarray | None = None) -> np.ndarray:

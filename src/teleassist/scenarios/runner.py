@@ -35,18 +35,23 @@ class AssistantController:
 
     The scene's frames are taken from the scene (the robot base and the object's resting pose);
     ``move_frames(t, frames)`` lets a test move them during a run (what a perception module would
-    report).
+    report). ``orientations``: the frames' grips (:meth:`Assistant.set_frames`; a valve pose task's,
+    :func:`teleassist.scenarios.oriented.grip_orientations`); a moved frame's grip is dropped (it was the
+    scene's at the old pose).
     """
 
-    def __init__(self, assistant: Assistant, scene: Scene, observer: Any = None) -> None:
+    def __init__(self, assistant: Assistant, scene: Scene, observer: Any = None, orientations: dict | None = None) -> None:
         self.assistant = assistant
         self.observer = observer
         self.frames = dict(scene.frames)
-        self.assistant.set_frames(self.frames)
+        self.orientations = dict(orientations) if orientations else None
+        self.assistant.set_frames(self.frames, self.orientations)
 
     def move_frames(self, frames: dict) -> None:
         self.frames.update(frames)
-        self.assistant.set_frames(self.frames)
+        if self.orientations:
+            self.orientations = {n: R for n, R in self.orientations.items() if n not in frames} or None
+        self.assistant.set_frames(self.frames, self.orientations)
 
     def step(self, t: float, observation: Any, command: Any):
         from ..sim import ControlOutput
@@ -160,7 +165,9 @@ def run_trial(
     if planner_worker is None:
         planner_worker = LIVE_PLANNER_WORKER if realtime else "sync"
     assistant = Assistant(model, robot, mode=mode, control_dt=world.control_dt, planner_worker=planner_worker, planner_latency=planner_latency)
-    controller = AssistantController(assistant, scene, observer)
+    from .oriented import grip_orientations
+
+    controller = AssistantController(assistant, scene, observer, grip_orientations(task, scene))
     operator_label = "none"
     # a task with options: the operator wants one (the condition's, or by the seed's parity); its
     # intent, target and success are that option's task's (autonomous mode: the option it chose)
