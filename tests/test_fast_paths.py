@@ -467,6 +467,8 @@ def test_standing_world_logs_the_same_with_the_compiled_feet_test(monkeypatch):
     for decide in (True, False):
         monkeypatch.setattr(_kernels, "feet_within", lambda *args: decided.append(compiled(*args)) or decided[-1] if decide else False)
         world = StandingWorld(robot, [Valve.with_handle_at(hand)], joint_damping=0.1)
+        if decide:
+            decided.clear()  # the world's warm-up call at construction (World._warm_up_kernels) is not a step
         assert world.grasp("right", "valve")
         log = run(world, Hold(), None, 0.15)
         runs.append((log, world.foot_wrenches, list(world.foot_events)))
@@ -748,3 +750,70 @@ def test_compiled_position_z2_gives_the_numpy_lines_bit_for_bit():
     finally:
         K.position_z2 = kernel
     assert _fused_multiply_adds(kernel) == 0
+
+
+_NO_COMPILE_IN_TICKS = r'''
+import json, sys
+from numba.core.registry import CPUDispatcher
+import teleassist.sim as tsim
+from teleassist.robot import load_robot
+from teleassist.scenarios.runner import run_trial
+
+
+def signatures():
+    out = {}
+    for name, mod in list(sys.modules.items()):
+        if name.startswith("teleassist") and mod is not None:
+            for k, v in list(vars(mod).items()):
+                if isinstance(v, CPUDispatcher) and v.__module__ == name:
+                    out[name + "." + k] = [str(s) for s in v.signatures]
+    return out
+
+
+real_run, seen = tsim.run, {}
+
+
+def run(*args, **kwargs):  # the world and the assistant are built (and warmed up): the ticks start here
+    seen["before"] = signatures()
+    log = real_run(*args, **kwargs)
+    seen["after"] = signatures()
+    return log
+
+
+tsim.run = run
+report = {}
+for task, seed, robot, duration in json.loads(sys.argv[1]):
+    run_trial(task, "shared", seed, "nominal", robot=None if robot is None else load_robot(robot), duration=duration)
+    before, after = seen["before"], seen["after"]
+    report[f"{task} {seed} {robot}"] = {k: s for k, s in after.items() if s != before.get(k, [])}
+print("REPORT" + json.dumps(report))
+'''
+
+
+@needs_numba
+def test_after_the_warm_ups_a_trials_ticks_and_steps_compile_no_kernel():
+    """Every numba kernel a tick (Assistant.step, its QP, the arbiter) and the simulator's step call is
+    compiled, or loaded from the cache, while the world and the assistant are built, for the very
+    signature the run calls it with: in a fresh process, no teleassist dispatcher gains a signature
+    inside the run (talos_upper's valve_turn shared, operator engaged from ~5.6 s: the torque-rate
+    kernel from the second QP step on, the world's two step kernels, the compiled authority of the
+    fusion; and 50 ticks of standing Talos: the whole-body QP's torque-rate and limit-disturbance
+    kernels, the feet's release test; 50 ticks of a pose model: its plans' compiled read, first
+    plain, then cross-faded). Before (5f3e319) a fresh process with no numba cache spent 2.9 s of
+    tick 1 compiling them, 1.2 s of the first engaged tick compiling the authority, and a pose
+    trial 5.3 s of tick 1 and 3.2 s of tick 10 compiling the plan read for writeable plans."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    import teleassist
+
+    trials = [["valve_turn", 0, None, None], ["valve_turn", 0, "talos", 0.05], ["valve_turn_pose", 0, None, 0.05]]
+    env = {**os.environ, "PYTHONPATH": os.path.dirname(os.path.dirname(teleassist.__file__)), "OPENBLAS_NUM_THREADS": "1"}
+    out = subprocess.run([sys.executable, "-c", _NO_COMPILE_IN_TICKS, json.dumps(trials)], env=env, capture_output=True,
+                         text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    report = json.loads(out.stdout.split("REPORT", 1)[1])
+    assert report == {"valve_turn 0 None": {}, "valve_turn 0 talos": {}, "valve_turn_pose 0 None": {}}, report
+

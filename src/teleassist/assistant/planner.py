@@ -243,9 +243,16 @@ class Planner:
             K[k], Dm[k], raw[k] = imp.linear.stiffness, imp.linear.damping, imp.linear.raw_eigenvalues
             Kr[k], Dr[k], raw_r[k] = imp.angular.stiffness, imp.angular.damping, imp.angular.raw_eigenvalues
         Su = np.asarray(lq.Sigma_u)
+        zeta, u, Sigma_u = (np.ascontiguousarray(np.asarray(lq.zeta)[:, zi]), np.ascontiguousarray(np.asarray(lq.u)[:, pos]),
+                            np.ascontiguousarray(Su[:, pos][:, :, pos]))
+        for x in (zeta, u, Sigma_u):
+            # read-only as a point plan's (the LQT's plans are values) and a plan from the planner process
+            # (worker._read_only): one numba type for the tick's compiled plan read, the one the warm-up
+            # loads. Writeable, a pose trial compiled plan_command twice inside its ticks (no cache on
+            # disk: 5.3 s in tick 1, 3.2 s in tick 10; valve_turn_pose shared nominal 1, 5f3e319)
+            x.flags.writeable = False
         return Plan(
-            t, np.ascontiguousarray(np.asarray(lq.zeta)[:, zi]), np.ascontiguousarray(np.asarray(lq.u)[:, pos]),
-            np.ascontiguousarray(Su[:, pos][:, :, pos]), K, Dm, raw,
+            t, zeta, u, Sigma_u, K, Dm, raw,
             orientations=np.asarray(sol.orientations, float), angular_velocities=np.asarray(sol.angular_velocities, float),
             alpha=np.ascontiguousarray(np.asarray(lq.u)[:, rot]), Sigma_alpha=np.ascontiguousarray(Su[:, rot][:, :, rot]),
             K_rot=Kr, D_rot=Dr, raw_rot_eig=raw_r,

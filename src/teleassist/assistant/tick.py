@@ -218,6 +218,7 @@ class Assistant:
             if torque_rate_weight is not None:
                 kwargs["torque_rate_weight"] = torque_rate_weight
             self.qp = WholeBodyQP(robot, control_dt=control_dt, **kwargs)
+            kwargs["control_dt"] = control_dt
         else:
             # the assistant's QP pulls τ towards its last command (qpid.py, "Torque rate"): in teleop a
             # held valve keeps the hand from following the operator's command, the wrist saturates
@@ -239,6 +240,7 @@ class Assistant:
                 # a fail; notes/s19/wrist19.md)
                 kwargs["limit_avoidance_margin"] = 0.0
             self.qp = QPInverseDynamics(robot, **kwargs)
+        self._qp_kwargs = kwargs  # the warm-up's throw-away QP is built as this one (_warm_up)
         self.data = robot.model.createData()
         # live views of the hands' frame placements in self.data (never replaced): the numpy arrays
         # data.oMf[fid].translation / .rotation return, refreshed by every updateFramePlacement
@@ -301,22 +303,36 @@ class Assistant:
         return PlanJob(0.0, eye, zeta, 0.0, 1.0, 0.95)
 
     def _warm_up(self, solver: str | None) -> None:
-        """One QP step and one plan on throw-away objects (this assistant's state untouched)."""
+        """Two QP steps, one plan and the arbiter's fusion on throw-away objects (this assistant's
+        state untouched), so that every numba kernel a tick calls is compiled (or loaded from the
+        cache) here, for the signatures the ticks call it with, and not inside a tick.
+
+        The throw-away QP is built with this assistant's QP settings (``_qp_kwargs``: w_Δτ, the
+        limit avoidance, the solver), and stepped twice: the first step of a QP has no τ⁻, so only
+        the second reaches the torque-rate kernels (``torque_rate``, ``wb_torque_rate_terms``) and
+        the whole-body QP's limit-disturbance filter. (One step with a default-built QP, as before,
+        left them to the first ticks of a run: 2.9 s in tick 1 with no numba cache on disk.)"""
         from ..robot import HandTarget
 
-        qp = type(self.qp)(self.robot, **({} if solver is None else {"solver": solver}))
+        qp = type(self.qp)(self.robot, **self._qp_kwargs)
         q, v = self.robot.q_default, np.zeros(self.robot.model.nv)
         targets = {h.name: HandTarget(acceleration=np.zeros(3)) for h in self.hands}
-        if getattr(qp, "_shift_kernel", False):  # with a held object's force on each hand: the bound shift's kernel too
-            qp.step(q, v, targets, {h.name: np.array([0.0, 0.0, -1.0]) for h in self.hands})
-        else:
-            qp.step(q, v, targets)
+        for _ in range(2):
+            if getattr(qp, "_shift_kernel", False):  # with a held object's force on each hand: the bound shift's kernel too
+                qp.step(q, v, targets, {h.name: np.array([0.0, 0.0, -1.0]) for h in self.hands})
+            else:
+                qp.step(q, v, targets)
         eye = [Frame.from_pose(np.eye(3), np.zeros(3), layout=self.model.layout, name=n) for n in self.model.frame_names]
         planner = Planner(self.model, self.k_range, self.planner.gain_steps, self.k_rot_range)
         zeta = self.hand_state(q, v)
         planner.plan(0.0, eye, zeta, 0.0, 1.0)
         planner.nominal(eye, zeta, 0.95)  # the whole-task plan's kernels (a short one)
         _kernels.warm_up(self.D)  # the plan read's and the command filter's kernels
+        # the shared fusion's compiled authority (control/_sharing_kernel), for the arrays a tick
+        # hands it: Σ̂_u and Σ_op fresh (D, D) float64 arrays, as _replan_average and the reader make them
+        # (whatever this assistant's mode: set_mode may switch it to shared)
+        arbiter = AuthorityArbiter("shared", self.control_dt, self.model.ramp_time)
+        arbiter.command(np.zeros(self.D), np.eye(self.D), np.zeros(self.D), np.eye(self.D))
 
     def close(self) -> None:
         """Stop the planner's worker (thread or process); the assistant can be reset and used again."""

@@ -139,6 +139,15 @@ class StandingWorld(World):
         if len(self._cms):
             pin.initConstraintDynamics(self.model, self.data, self._cms, self._cds)
 
+    def _warm_up_kernels(self) -> None:
+        """:meth:`World._warm_up_kernels` and the feet's release test (``_kernels.feet_within``) for
+        the arguments :meth:`_solve` hands it (λ a fresh float64 copy, the wrench rows a scratch
+        array of their kind: the world's own are not written)."""
+        super()._warm_up_kernels()
+        if self._compiled:
+            _kernels.feet_within(np.zeros(6 * len(self.feet)), self._foot_row_index, self._foot_bounds,
+                                 np.zeros_like(self._foot_wrench_rows))
+
     # ------------------------------------------------------------------------------------------------
     @property
     def feet_in_contact(self) -> tuple[str, ...]:

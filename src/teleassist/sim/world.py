@@ -337,6 +337,27 @@ class World:
             q0 = robot.q_default
         self._q0_robot = self._check_vector(q0, self.nq_robot, "q0")
         self.reset()
+        self._warm_up_kernels()
+
+    def _warm_up_kernels(self) -> None:
+        """Call each compiled kernel of :meth:`step` once, at construction, with arguments of the
+        very numba types the step hands it, so that a run's first step compiles nothing (or, with
+        the numba cache on disk, loads nothing): with no cache, the first step of a fresh process
+        took ~2.9 s compiling ``generalized_forces`` and ``advance_velocity`` (with the QP's
+        torque-rate kernel; valve_turn shared, talos_upper). Nothing of the world is changed: the
+        world's own arrays are only read (as the step reads them), the written ones are scratch
+        arrays of the step's kind (fresh C-contiguous float64, as the step's ``np.empty``, the
+        controller's τ and the solver's ``a.copy()`` are). tests/test_fast_paths.py checks that a
+        trial's steps and ticks then add no signature to any kernel."""
+        if not self._compiled:
+            return
+        nv, nq = self._nv, self.model.nq
+        _kernels.generalized_forces(np.zeros(self.nv_robot), self.v, self.joint_damping, self._has_damping, self._valve_v,
+                                    self._valve_damping, np.empty(nv))
+        add_q = self._vector_space
+        q_next = np.empty(nq) if add_q else self._no_q
+        _kernels.advance_velocity(self.v, np.zeros(nv), self.control_dt, self._stopped, 0, self.q, self._stop_iq, self._stop_iv,
+                                  self._stop_lo, self._stop_hi, np.empty(nv), np.empty(nv), q_next, add_q)
 
     def _step_caches(self) -> None:
         """What step/observe look up at every tick, found once (the model and the data are never
