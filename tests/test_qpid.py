@@ -495,3 +495,83 @@ def test_a_6d_hold_moves_a_joint_near_its_limit_away_through_the_null_space(robo
     assert dp_on < 2e-3 and dr_on < 0.02 and dp_off < 2e-3 and dr_off < 0.02
     assert on.posture_reference(q0, {"right": HandTarget(acceleration=[0.0, 0.0, 0.0])}) is on.q_default
     assert on.posture_reference(q0, {"right": HandTarget(acceleration=[0.0, 0.0, 0.0], angular_acceleration=[0.0, 0.0, 0.0])}) is not on.q_default
+
+
+@pytest.mark.parametrize("assembly", ["numba", "numpy"])
+def test_a_joint_pinned_on_its_limit_leaves_the_posture_no_hold_on_the_hand(robots, assembly):
+    """arm_right_2 on its upper limit (q̇ = 0: its q̈ bound is 0), the posture holding the current
+    configuration, a hand acceleration the pinned joint would give (5 m/s² along its column of J):
+    the other joints can give it. With the posture projected on all the joints' J̃ the posture
+    penalised their replacing motion (1.78 m/s² short on 5f3e319); with the clamped joint left out
+    of the projector the hand gets what the QP without posture gives (9e-8 m/s²), and the joint stays
+    on its bound. The same QP with ``clamped_posture=0`` is the old one."""
+    if assembly == "numba" and not _kernels_have_numba():
+        pytest.skip("numba not importable")
+    robot = robots["talos_upper"]
+    j = robot.joint_names.index("arm_right_2_joint")
+    q = np.array(robot.q_default, dtype=float)
+    q[j] = robot.q_max[j]
+    v = np.zeros(robot.nv)
+
+    def hand_error(**settings):
+        qp = QPInverseDynamics(robot, assembly=assembly, **settings)
+        qp.q_default = q.copy()
+        qp.terms.update(q, v)
+        i = qp.terms.index["right"]
+        column = qp.terms.J[i, :3, j].copy()
+        a = 5.0 * column / np.linalg.norm(column)
+        res = qp.step(q, v, {"right": HandTarget(acceleration=a)})
+        assert res.status == "ok"
+        lb, ub = qp.acceleration_bounds(q, v)
+        assert ub[j] == 0.0 and res.qdd[j] <= ub[j] + 1e-7
+        return float(np.linalg.norm(_achieved(robot, q, v, res.qdd, "right")[:3] - a))
+
+    without = hand_error(posture=0.0)
+    assert without < 1e-6
+    assert hand_error() < without + 1e-6  # the posture no longer costs the hand anything
+    assert hand_error(clamped_posture=0.0) > 1.0  # what it cost before (1.78 m/s²)
+
+
+def test_without_a_joint_on_a_position_limit_the_clamped_posture_changes_nothing(robots):
+    """Random states and targets away from the limits: the step with ``clamped_posture`` on is the one
+    without it, bit for bit."""
+    robot = robots["talos_upper"]
+    on, off = QPInverseDynamics(robot), QPInverseDynamics(robot, clamped_posture=0.0)
+    lo, hi = np.asarray(robot.q_min) + 0.3, np.asarray(robot.q_max) - 0.3
+    for seed in range(20):
+        q, v = _state(robot, seed)
+        q = np.where(lo < hi, np.clip(q, lo, hi), 0.5 * (lo + hi))  # 0.3 rad inside every limit
+        a = np.random.default_rng(100 + seed).standard_normal(3)
+        targets = {"right": HandTarget(acceleration=a), "left": HandTarget(acceleration=-a)}
+        r1, r0 = on.step(q, v, targets), off.step(q, v, targets)
+        assert r0.status == "ok" and not on._clamped(q, v, r0.qdd, *on.acceleration_bounds(q, v))
+        assert np.array_equal(r1.tau, r0.tau) and np.array_equal(r1.qdd, r0.qdd)
+
+
+def test_the_clamped_posture_kernel_builds_the_numpy_qp(robots):
+    """The compiled clamped_posture and the numpy reference give the same step (1e-9 rad/s²) for a
+    joint pinned on its limit (the set-up of the test above)."""
+    if not _kernels_have_numba():
+        pytest.skip("numba not importable")
+    robot = robots["talos_upper"]
+    j = robot.joint_names.index("arm_right_2_joint")
+    q = np.array(robot.q_default, dtype=float)
+    q[j] = robot.q_max[j]
+    v = np.zeros(robot.nv)
+    out = []
+    for assembly in ("numba", "numpy"):
+        qp = QPInverseDynamics(robot, assembly=assembly)
+        qp.q_default = q.copy()
+        qp.terms.update(q, v)
+        i = qp.terms.index["right"]
+        a = 5.0 * qp.terms.J[i, :3, j] / np.linalg.norm(qp.terms.J[i, :3, j])
+        res = qp.step(q, v, {"right": HandTarget(acceleration=a)})
+        assert res.status == "ok" and np.isfinite(qp._pinned[j])  # the clamped re-solve ran
+        out.append(res.qdd)
+    assert np.abs(out[0] - out[1]).max() < 1e-9
+
+
+def _kernels_have_numba() -> bool:
+    from teleassist.robot import _kernels
+
+    return _kernels.HAVE_NUMBA

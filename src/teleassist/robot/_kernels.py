@@ -154,6 +154,61 @@ def assemble(
 
 
 @njit(cache=True, nogil=True)
+def clamped_posture(Jw, bw, m, qdd_p, pinned, w_p, p_diag, lam2, P, c):  # pragma: no cover - compiled
+    """:func:`teleassist.robot.qpid.clamped_posture_numpy`: P = J̃ᵀJ̃ + w_p N_f + (w_p + ε) I − w_p I,
+    c = −J̃ᵀb̃ − w_p N_f q̈_p' with N_f from J̃ (``Jw[:m]``) without the columns of the joints whose
+    ``pinned`` entry is finite, and those joints' posture acceleration set to it (the joints pinned on
+    a position limit, qpid.py). Returns False when J̃_fJ̃_fᵀ + λ²I is not positive definite."""
+    nv = qdd_p.shape[0]
+    Jf = np.empty((m, nv))
+    p = np.empty(nv)
+    for j in range(nv):
+        free = not math.isfinite(pinned[j])
+        p[j] = qdd_p[j] if free else pinned[j]
+        for a in range(m):
+            Jf[a, j] = Jw[a, j] if free else 0.0
+    G = np.empty((m, m))
+    for a in range(m):
+        for b in range(a + 1):
+            acc = 0.0
+            for j in range(nv):
+                acc += Jf[a, j] * Jf[b, j]
+            G[a, b] = acc
+            G[b, a] = acc
+        G[a, a] += lam2
+    for b in range(m):  # Cholesky G = L Lᵀ in place (lower triangle)
+        acc = G[b, b]
+        for k in range(b):
+            acc -= G[b, k] * G[b, k]
+        if not acc > 0.0:
+            return False
+        d = math.sqrt(acc)
+        G[b, b] = d
+        for a in range(b + 1, m):
+            acc = G[a, b]
+            for k in range(b):
+                acc -= G[a, k] * G[b, k]
+            G[a, b] = acc / d
+    Y = _forward(G, Jf)
+    for j in range(nv):
+        c[j] = -w_p * p[j]
+    for a in range(m):
+        acc = 0.0
+        for j in range(nv):
+            acc += Y[a, j] * p[j]
+        for j in range(nv):
+            c[j] += w_p * Y[a, j] * acc - Jw[a, j] * bw[a]
+    for a in range(nv):
+        for b in range(nv):
+            acc = 0.0
+            for k in range(m):
+                acc += Jw[k, a] * Jw[k, b] - w_p * Y[k, a] * Y[k, b]
+            P[a, b] = acc
+        P[a, a] += p_diag
+    return True
+
+
+@njit(cache=True, nogil=True)
 def check_and_clip(M, x, h, tau_max, lb, ub, tau):  # pragma: no cover - compiled
     """τ = M x + h into ``tau`` (then clipped to ±tau_max); return (finite, torque violation before
     the clip [N·m], acceleration-bound violation [rad/s²])."""

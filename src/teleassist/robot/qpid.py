@@ -40,6 +40,18 @@ targets solves, with τ eliminated through the dynamics τ = M(q) q̈ + h(q, q̇
   In the null space only (the hands' targets are not traded for it); off for 3-D targets, and the
   assistant turns it off for a point model and in teleop (``assistant/tick.py``: the point tasks and
   every teleop run stay as they were, bit for bit). talos_upper: δ = 0.2 rad, K_l = 500 1/s².
+* Joints clamped on a position limit (``clamped_posture``, 1: on): N is the null space of all the
+  joints' J̃, so a joint pinned at its limit leaves the posture free to cancel the very motion of
+  the other joints that replaces its share of the hand's: the posture then fights the hand task
+  (valve_turn_pose teleop noisy_delayed plain seed 4: arm_right_2 on its upper limit, the hand
+  stalls 2–3 cm short of a reachable grip, notes/s21/nograsp21.md). So, when the solution puts a
+  joint j on a bound that its position-limit row sets (q̈_j = q̈_hi,j with (q_max − q)/T² − 2q̇/T ≤
+  (v_max − q̇)/T, or the same below: by KKT the task and posture push it there), the step is solved
+  again with the posture built SNS-style on the remaining joints: N_f = I − J̃_fᵀ(J̃_fJ̃_fᵀ + λ²I)⁻¹J̃_f,
+  J̃_f = J̃ with the clamped columns zeroed, and the clamped joints' posture acceleration set to
+  their bound (q̈_p,j ← q̈_hi,j), so the posture keeps them pinned where they are instead of pulling
+  them off their limit against the task. The hand rows, the bounds and the torque rows are the
+  same; a step where no joint sits on a position-limit bound is the one without this, bit for bit.
 * Limits over a horizon T (``robot.qp["limit_horizon"]``): a critically damped approach to each
   position limit, q̈ ≤ (q_max − q)/T² − 2 q̇/T (and symmetrically below), which never overshoots in
   continuous time, and q̈ ≤ (v_max − q̇)/T for the velocity. A one-step bound (T = dt) was seen to
@@ -114,6 +126,7 @@ _ZERO33, _ZERO3 = np.zeros((3, 3)), np.zeros(3)  # stand in for an absent gain o
 _ONES3 = np.ones(3)  # unit weights (read-only: shared by the targets HandTarget.oriented builds)
 _ORIENTED_GAINS: list = [None]  # (k, d, k I, d I) HandTarget.oriented built last (the tick's gains change rarely)
 _ONES3.flags.writeable = False
+_ON_BOUND = 1e-7  # [rad/s²] a solution this close to a q̈ bound is on it (clamped_posture)
 
 
 def _vec3(value: Any, name: str) -> np.ndarray | None:
@@ -515,6 +528,10 @@ class QPInverseDynamics:
         self._alpha4_flat = self._alpha4.ravel().copy()
         self._beta4_flat = self._beta4.ravel().copy()
         self._p_diag = cfg["posture"] + cfg["regularization"]
+        self._clamp = cfg["clamped_posture"] > 0  # posture without the joints pinned on a position limit (step)
+        self._Th = Th
+        self._m, self._lam2_used = 0, self._lambda2  # the last assembly's hand rows and projector damping λ²
+        self._pinned = np.full(nv, np.nan)  # the clamped joints' pinned q̈ [rad/s²], NaN: a free joint
         self._w_dtau = cfg["torque_rate_weight"]  # w_Δτ [1/(N·m)²]
         self._tau_prev: np.ndarray | None = None  # τ⁻ (nv,) [N·m], the last step's command
         self._qdd_p = np.zeros(nv)
@@ -745,6 +762,15 @@ class QPInverseDynamics:
             x, ok, message = self.backend.solve(P, c, lb, ub, M, lo, hi)
         except Exception as e:  # a solver must never take the robot down: fall back and say why
             x, ok, message = None, False, f"{self.solver_name} raised {type(e).__name__}: {e}"
+        if ok and self._clamp and self._m and self._clamped(q, v, x, lb, ub):
+            # a joint pinned on a position limit: the posture from the other joints (module docstring)
+            if not self._clamped_posture(P, c, M, h):
+                x, ok, message = None, False, "clamped joints' projector: J̃_fJ̃_fᵀ + λ²I not positive definite"
+            else:
+                try:
+                    x, ok, message = self.backend.solve(P, c, lb, ub, M, lo, hi)
+                except Exception as e:
+                    x, ok, message = None, False, f"{self.solver_name} raised {type(e).__name__}: {e}"
         t3 = time.perf_counter()
 
         # --- checks ------------------------------------------------------------------------------
@@ -778,6 +804,52 @@ class QPInverseDynamics:
         timings["total"] = t4 - t0
         self._tau_prev = tau.copy()
         return _ok_result(tau, x, violation, accel_violation, commanded, timings)
+
+    def _clamped(self, q, v, x, lb, ub) -> bool:
+        """Whether the solution x puts a joint on a bound that its position-limit row sets; those joints'
+        bound values go to ``self._pinned`` (NaN for the others). A joint is on its bound within
+        ``_ON_BOUND`` [rad/s²] (DAQP's active bounds are exact; the looser solvers' 1e-7)."""
+        up = x >= ub - _ON_BOUND
+        dn = x <= lb + _ON_BOUND
+        if not (any(up.tolist()) or any(dn.tolist())):
+            return False
+        Th = self._Th
+        drift = 2.0 * v / Th
+        # the position rows bind where they are the tighter of position and velocity (the hand forces'
+        # shift of lb, ub moves both rows alike)
+        pos_up = (self.q_max - q) / Th**2 - drift <= (self.v_max - v) / Th
+        pos_dn = (self.q_min - q) / Th**2 - drift >= (-self.v_max - v) / Th
+        up &= pos_up
+        dn &= pos_dn
+        if not (any(up.tolist()) or any(dn.tolist())):
+            return False
+        pinned = self._pinned
+        pinned.fill(np.nan)
+        pinned[up] = ub[up]
+        pinned[dn] = lb[dn]
+        return True
+
+    def _clamped_posture(self, P, c, M, h) -> bool:
+        """P, c of the same step with the posture's projector N_f from the joints not in
+        ``self._pinned`` and those joints' posture acceleration at their bound (module docstring), the
+        torque-rate term added again. False: J̃_fJ̃_fᵀ + λ²I not positive definite (P, c unusable)."""
+        m = self._m
+        if self._compiled:
+            if not _kernels.clamped_posture(self._Jw, self._bw, m, self._qdd_p, self._pinned, self._w_p, self._p_diag,
+                                            self._lam2_used, P, c):
+                return False
+        else:
+            try:
+                clamped_posture_numpy(self._Jw[:m], self._bw[:m], self._qdd_p, self._pinned, self._w_p, self._p_diag,
+                                      self._lam2_used, P, c)
+            except np.linalg.LinAlgError:
+                return False
+        if self._w_dtau > 0 and self._tau_prev is not None:
+            if self._rate_kernel:
+                _kernels.torque_rate(M, h, self._tau_prev, self._w_dtau, P, c, self._MM, self._dh, self._Mdh)
+            else:
+                self._torque_rate_numpy(M, h, P, c)
+        return True
 
     def _torque_rate_numpy(self, M, h, P, c) -> None:
         """P += w_Δτ M M, c += w_Δτ M (h − τ⁻) (the torque-rate term; :func:`._kernels.torque_rate` makes
@@ -867,6 +939,12 @@ class QPInverseDynamics:
         self._sigma_age += 1
         if refresh:
             self._sigma, self._sigma_age, self._sigma_rows = sigma, 0, rows_key
+        self._m = m
+        if self._clamp and m:  # the kernel's λ² (for clamped_posture)
+            lam2 = self._lambda2
+            if self._sigma0 > 0.0 and sigma < self._sigma0:
+                lam2 += self._lambda_max2 * (1.0 - (sigma / self._sigma0) ** 2)
+            self._lam2_used = lam2
         return commanded, "" if ok else "hand Jacobian system not positive definite"
 
     def _assemble_numpy(self, q, v, hand_targets) -> tuple[dict[str, np.ndarray], str]:
@@ -898,6 +976,7 @@ class QPInverseDynamics:
             b *= w
             m += k
         J_, b_ = Jw[:m], bw[:m]
+        self._m = m
         # --- cost: P = J̃ᵀJ̃ + w_p N + εI, c = −(J̃ᵀ b̃ + w_p N q̈_p), N = I − J̃ᵀ X, X = (J̃J̃ᵀ+λ²I)⁻¹J̃
         P, c, w_p = self._P, self._c, self._w_p
         qdd_p = self._qdd_p
@@ -921,6 +1000,7 @@ class QPInverseDynamics:
                 if sigma < self._sigma0:
                     lambda2 += self._lambda_max2 * (1.0 - (sigma / self._sigma0) ** 2)
             A.flat[:: m + 1] += lambda2
+            self._lam2_used = lambda2
             _, X, info = self._dposv(A, J_)
             if info != 0:
                 return commanded, f"hand Jacobian system not positive definite (info {info})"
@@ -971,6 +1051,27 @@ class QPInverseDynamics:
         timings["checks"] = t4 - t3
         timings["total"] = t4 - t0
         return StepResult(tau, qdd, "fallback", reason, 0.0, violation, accel_violation, commanded, timings)
+
+
+def clamped_posture_numpy(Jw, bw, qdd_p, pinned, w_p, p_diag, lam2, P, c) -> None:
+    """P = J̃ᵀJ̃ + w_p N_f + εI (p_diag = w_p + ε), c = −J̃ᵀb̃ − w_p N_f q̈_p' into ``P``, ``c``, with
+    N_f = I − J̃_fᵀ(J̃_fJ̃_fᵀ + λ²I)⁻¹J̃_f, J̃_f = J̃ (m, nv) with the columns of the joints whose
+    ``pinned`` entry is finite zeroed, and q̈_p' = q̈_p with those entries replaced by ``pinned``
+    (:func:`._kernels.clamped_posture` is the compiled path)."""
+    clamped = np.isfinite(pinned)
+    Jf = Jw.copy()
+    Jf[:, clamped] = 0.0
+    p = np.where(clamped, pinned, qdd_p)
+    G = Jf @ Jf.T
+    G.flat[:: G.shape[0] + 1] += lam2
+    L = np.linalg.cholesky(G)
+    Y = np.linalg.solve(L, Jf)  # J̃_fᵀG⁻¹J̃_f = YᵀY
+    np.matmul(Jw.T, Jw, out=P)
+    P -= w_p * (Y.T @ Y)
+    P.flat[:: P.shape[0] + 1] += p_diag
+    np.matmul(Y.T, w_p * (Y @ p), out=c)
+    c -= Jw.T @ bw
+    c -= w_p * p
 
 
 def _joint_of_v(model: pin.Model, iv: int) -> int:
