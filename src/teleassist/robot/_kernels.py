@@ -154,7 +154,7 @@ def assemble(
 
 
 @njit(cache=True, nogil=True)
-def clamped_posture(Jw, bw, m, qdd_p, pinned, w_p, p_diag, lam2, P, c):  # pragma: no cover - compiled
+def clamped_posture(Jw, bw, m, qdd_p, pinned, w_p, p_diag, lambda2, lambda_max2, sigma0, P, c):  # pragma: no cover - compiled
     """:func:`teleassist.robot.qpid.clamped_posture_numpy`: P = J̃ᵀJ̃ + w_p N_f + (w_p + ε) I − w_p I,
     c = −J̃ᵀb̃ − w_p N_f q̈_p' with N_f from J̃ (``Jw[:m]``) without the columns of the joints whose
     ``pinned`` entry is finite, and those joints' posture acceleration set to it (the joints pinned on
@@ -175,6 +175,12 @@ def clamped_posture(Jw, bw, m, qdd_p, pinned, w_p, p_diag, lam2, P, c):  # pragm
                 acc += Jf[a, j] * Jf[b, j]
             G[a, b] = acc
             G[b, a] = acc
+    lam2 = lambda2
+    if sigma0 > 0.0:  # damped least squares on J̃_f's own σ_min (as assemble does on J̃'s)
+        sigma = math.sqrt(max(np.linalg.eigvalsh(G)[0], 0.0))
+        if sigma < sigma0:
+            lam2 += lambda_max2 * (1.0 - (sigma / sigma0) ** 2)
+    for a in range(m):
         G[a, a] += lam2
     for b in range(m):  # Cholesky G = L Lᵀ in place (lower triangle)
         acc = G[b, b]

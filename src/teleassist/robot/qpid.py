@@ -50,7 +50,9 @@ targets solves, with τ eliminated through the dynamics τ = M(q) q̈ + h(q, q̇
   again with the posture built SNS-style on the remaining joints: N_f = I − J̃_fᵀ(J̃_fJ̃_fᵀ + λ²I)⁻¹J̃_f,
   J̃_f = J̃ with the clamped columns zeroed, and the clamped joints' posture acceleration set to
   their bound (q̈_p,j ← q̈_hi,j), so the posture keeps them pinned where they are instead of pulling
-  them off their limit against the task. The hand rows, the bounds and the torque rows are the
+  them off their limit against the task. λ is widened on J̃_f's own σ_min (as above on J̃'s): without
+  that an arm pulled to a target out of reach, its shoulder pinned, kept moving in the directions
+  J̃_f nearly loses (tests/test_qpid_closed_loop.py). The hand rows, the bounds and the torque rows are the
   same; a step where no joint sits on a position-limit bound is the one without this, bit for bit.
 * Limits over a horizon T (``robot.qp["limit_horizon"]``): a critically damped approach to each
   position limit, q̈ ≤ (q_max − q)/T² − 2 q̇/T (and symmetrically below), which never overshoots in
@@ -836,12 +838,12 @@ class QPInverseDynamics:
         m = self._m
         if self._compiled:
             if not _kernels.clamped_posture(self._Jw, self._bw, m, self._qdd_p, self._pinned, self._w_p, self._p_diag,
-                                            self._lam2_used, P, c):
+                                            self._lambda2, self._lambda_max2, self._sigma0, P, c):
                 return False
         else:
             try:
                 clamped_posture_numpy(self._Jw[:m], self._bw[:m], self._qdd_p, self._pinned, self._w_p, self._p_diag,
-                                      self._lam2_used, P, c)
+                                      self._lambda2, self._lambda_max2, self._sigma0, P, c)
             except np.linalg.LinAlgError:
                 return False
         if self._w_dtau > 0 and self._tau_prev is not None:
@@ -1053,7 +1055,7 @@ class QPInverseDynamics:
         return StepResult(tau, qdd, "fallback", reason, 0.0, violation, accel_violation, commanded, timings)
 
 
-def clamped_posture_numpy(Jw, bw, qdd_p, pinned, w_p, p_diag, lam2, P, c) -> None:
+def clamped_posture_numpy(Jw, bw, qdd_p, pinned, w_p, p_diag, lambda2, lambda_max2, sigma0, P, c) -> None:
     """P = J̃ᵀJ̃ + w_p N_f + εI (p_diag = w_p + ε), c = −J̃ᵀb̃ − w_p N_f q̈_p' into ``P``, ``c``, with
     N_f = I − J̃_fᵀ(J̃_fJ̃_fᵀ + λ²I)⁻¹J̃_f, J̃_f = J̃ (m, nv) with the columns of the joints whose
     ``pinned`` entry is finite zeroed, and q̈_p' = q̈_p with those entries replaced by ``pinned``
@@ -1063,6 +1065,11 @@ def clamped_posture_numpy(Jw, bw, qdd_p, pinned, w_p, p_diag, lam2, P, c) -> Non
     Jf[:, clamped] = 0.0
     p = np.where(clamped, pinned, qdd_p)
     G = Jf @ Jf.T
+    lam2 = lambda2
+    if sigma0 > 0.0:  # damped least squares on J̃_f's own σ_min (as the assembly does on J̃'s)
+        sigma = math.sqrt(max(np.linalg.eigvalsh(G)[0], 0.0))
+        if sigma < sigma0:
+            lam2 += lambda_max2 * (1.0 - (sigma / sigma0) ** 2)
     G.flat[:: G.shape[0] + 1] += lam2
     L = np.linalg.cholesky(G)
     Y = np.linalg.solve(L, Jf)  # J̃_fᵀG⁻¹J̃_f = YᵀY
