@@ -322,6 +322,8 @@ class Assistant:
                 qp.step(q, v, targets, {h.name: np.array([0.0, 0.0, -1.0]) for h in self.hands})
             else:
                 qp.step(q, v, targets)
+        if hasattr(qp, "warm_clamped_posture"):  # reached in a tick only once a joint sits on a limit
+            qp.warm_clamped_posture()
         eye = [Frame.from_pose(np.eye(3), np.zeros(3), layout=self.model.layout, name=n) for n in self.model.frame_names]
         planner = Planner(self.model, self.k_range, self.planner.gain_steps, self.k_rot_range)
         zeta = self.hand_state(q, v)

@@ -807,6 +807,21 @@ class QPInverseDynamics:
         self._tau_prev = tau.copy()
         return _ok_result(tau, x, violation, accel_violation, commanded, timings)
 
+    def warm_clamped_posture(self) -> None:
+        """Compile (or load from the cache) the clamped posture's kernel for this QP's very argument
+        types, on copies of its buffers (this QP untouched): a tick first reaches it only when a joint
+        lands on a position limit, which a warm-up's steps at the default posture never do (the
+        assistant's warm-up calls this after its throw-away QP's steps)."""
+        m = self._m
+        if not (self._clamp and self._compiled and m):
+            return
+        nv = self.nv
+        pinned = np.full(nv, np.nan)
+        pinned[0] = 0.0
+        _kernels.clamped_posture(self._Jw.copy(), self._bw.copy(), m, self._qdd_p.copy(), pinned, self._w_p,
+                                 self._p_diag, self._lambda2, self._lambda_max2, self._sigma0, self._P.copy(),
+                                 self._c.copy())
+
     def _clamped(self, q, v, x, lb, ub) -> bool:
         """Whether the solution x puts a joint on a bound that its position-limit row sets; those joints'
         bound values go to ``self._pinned`` (NaN for the others). A joint is on its bound within
