@@ -528,7 +528,7 @@ def test_a_joint_pinned_on_its_limit_leaves_the_posture_no_hold_on_the_hand(robo
 
     without = hand_error(posture=0.0)
     assert without < 1e-6
-    assert hand_error() < without + 1e-6  # the posture no longer costs the hand anything
+    assert hand_error(clamped_posture=1.0) < without + 1e-6  # the posture no longer costs the hand anything
     assert hand_error(clamped_posture=0.0) > 1.0  # what it cost before (1.78 m/s²)
 
 
@@ -536,7 +536,7 @@ def test_without_a_joint_on_a_position_limit_the_clamped_posture_changes_nothing
     """Random states and targets away from the limits: the step with ``clamped_posture`` on is the one
     without it, bit for bit."""
     robot = robots["talos_upper"]
-    on, off = QPInverseDynamics(robot), QPInverseDynamics(robot, clamped_posture=0.0)
+    on, off = QPInverseDynamics(robot, clamped_posture=1.0), QPInverseDynamics(robot, clamped_posture=0.0)
     lo, hi = np.asarray(robot.q_min) + 0.3, np.asarray(robot.q_max) - 0.3
     for seed in range(20):
         q, v = _state(robot, seed)
@@ -560,7 +560,7 @@ def test_the_clamped_posture_kernel_builds_the_numpy_qp(robots):
     v = np.zeros(robot.nv)
     out = []
     for assembly in ("numba", "numpy"):
-        qp = QPInverseDynamics(robot, assembly=assembly)
+        qp = QPInverseDynamics(robot, assembly=assembly, clamped_posture=1.0)
         qp.q_default = q.copy()
         qp.terms.update(q, v)
         i = qp.terms.index["right"]

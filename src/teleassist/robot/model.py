@@ -68,8 +68,10 @@ DEFAULT_QP: Mapping[str, float] = MappingProxyType(
         # joint-limit avoidance in the hands' null space while a hand's rotation is commanded (qpid.py):
         "limit_avoidance_margin": 0.0,  # δ [rad]: a joint closer than this to a limit is pushed away; 0: off
         "limit_avoidance_stiffness": 0.0,  # K_l [1/s²]: the push K_l (δ − d) [rad/s²] at distance d < δ
-        # 1: a joint the QP pins on a position-limit bound leaves the posture's null-space Jacobian (qpid.py); 0: off
-        "clamped_posture": 1.0,
+        # 1: a joint the QP pins on a position-limit bound leaves the posture's null-space Jacobian (qpid.py); 0: off.
+        # Off by default: switching the projector as a joint lands on or leaves its bound steps the torque
+        # (11.7 N·m in a tick of valve_turn teleop, test_teleop_smooth) and slowed a yield (README, session 21)
+        "clamped_posture": 0.0,
     }
 )
 

@@ -40,7 +40,7 @@ targets solves, with τ eliminated through the dynamics τ = M(q) q̈ + h(q, q̇
   In the null space only (the hands' targets are not traded for it); off for 3-D targets, and the
   assistant turns it off for a point model and in teleop (``assistant/tick.py``: the point tasks and
   every teleop run stay as they were, bit for bit). talos_upper: δ = 0.2 rad, K_l = 500 1/s².
-* Joints clamped on a position limit (``clamped_posture``, 1: on): N is the null space of all the
+* Joints clamped on a position limit (``clamped_posture``, 1: on; off by default, see model.py): N is the null space of all the
   joints' J̃, so a joint pinned at its limit leaves the posture free to cancel the very motion of
   the other joints that replaces its share of the hand's: the posture then fights the hand task
   (valve_turn_pose teleop noisy_delayed plain seed 4: arm_right_2 on its upper limit, the hand

@@ -126,6 +126,7 @@ def run_trial(
     on_tick: Any = None,
     rt_priority: int | None = None,
     check_reach: bool = True,
+    grip_frames: bool = False,
 ) -> Trial:
     """Run one trial of ``task`` in ``mode`` ("teleop" | "autonomous" | "shared").
 
@@ -139,6 +140,9 @@ def run_trial(
     ``rt_priority`` are passed to :func:`teleassist.sim.run`.
     A scene the robot cannot reach (:meth:`Task.unreachable`) is a ConfigError before the run
     (``check_reach=False`` runs it anyway, e.g. to test the safety layers).
+    ``grip_frames``: give the assistant the scene's grip as the valve frame's orientation
+    (:func:`teleassist.scenarios.oriented.grip_orientations`, :meth:`Assistant.set_frames`); off by
+    default: session 21's evaluation lost 3 of 20 out-of-range grasps with it (README, session 21).
     """
     from ..robot import load_robot
     from ..sim import World, run
@@ -167,7 +171,7 @@ def run_trial(
     assistant = Assistant(model, robot, mode=mode, control_dt=world.control_dt, planner_worker=planner_worker, planner_latency=planner_latency)
     from .oriented import grip_orientations
 
-    controller = AssistantController(assistant, scene, observer, grip_orientations(task, scene))
+    controller = AssistantController(assistant, scene, observer, grip_orientations(task, scene) if grip_frames else None)
     operator_label = "none"
     # a task with options: the operator wants one (the condition's, or by the seed's parity); its
     # intent, target and success are that option's task's (autonomous mode: the option it chose)
