@@ -103,37 +103,7 @@ def assemble(
             lam2 += lambda_max2 * (1.0 - (sigma / sigma0) ** 2)
         for a in range(m):
             A[a, a] += lam2
-        # Cholesky A = L Lᵀ in place (lower triangle)
-        for b in range(m):
-            acc = A[b, b]
-            for k in range(b):
-                acc -= A[b, k] * A[b, k]
-            if not acc > 0.0:
-                ok = False
-                break
-            d = math.sqrt(acc)
-            A[b, b] = d
-            for a in range(b + 1, m):
-                acc = A[a, b]
-                for k in range(b):
-                    acc -= A[a, k] * A[b, k]
-                A[a, b] = acc / d
-        if ok:
-            # with G = J̃J̃ᵀ + λ²I = L Lᵀ and Y = L⁻¹J̃: J̃ᵀG⁻¹J̃ = YᵀY, so (one forward substitution)
-            # c = w_p Yᵀ(Y q̈_p) − J̃ᵀb̃ − w_p q̈_p ;  P = J̃ᵀJ̃ − w_p YᵀY + (w_p + ε) I
-            Y = _forward(A[:m, :m], Jw[:m])
-            for a in range(m):
-                acc = 0.0
-                for j in range(nv):
-                    acc += Y[a, j] * qdd_p[j]
-                for j in range(nv):
-                    c[j] += w_p * Y[a, j] * acc - Jw[a, j] * bw[a]
-            for a in range(nv):
-                for b in range(nv):
-                    acc = 0.0
-                    for k in range(m):
-                        acc += Jw[k, a] * Jw[k, b] - w_p * Y[k, a] * Y[k, b]
-                    P[a, b] += acc
+        ok = _task_and_posture(A[:m, :m], Jw[:m], Jw, bw, qdd_p, w_p, P, c)
     # bounds: C − α q − β q̇ (position upper/lower, velocity upper/lower); torque rows
     for j in range(nv):
         pu = bounds_const[0, j] - alpha4[0] * q[j] - beta4[0] * v[j]
@@ -182,6 +152,24 @@ def clamped_posture(Jw, bw, m, qdd_p, pinned, w_p, p_diag, lambda2, lambda_max2,
             lam2 += lambda_max2 * (1.0 - (sigma / sigma0) ** 2)
     for a in range(m):
         G[a, a] += lam2
+    for a in range(nv):
+        for b in range(nv):
+            P[a, b] = 0.0
+        P[a, a] = p_diag
+        c[a] = -w_p * p[a]
+    return _task_and_posture(G, Jf, Jw, bw, p, w_p, P, c)
+
+
+@njit(cache=True, nogil=True)
+def _task_and_posture(G, Jn, Jw, bw, p, w_p, P, c):  # pragma: no cover - compiled
+    """The hands' and the posture's cost added into P, c (P = (w_p + ε) I, c = −w_p p on entry): with
+    G = J_nJ_nᵀ + λ²I (m × m, factorised here in place: G = L Lᵀ, lower triangle) and Y = L⁻¹J_n,
+    J_nᵀG⁻¹J_n = YᵀY, so (one forward substitution) c += w_p Yᵀ(Y p) − J̃ᵀb̃ and
+    P += J̃ᵀJ̃ − w_p YᵀY. J_n is the Jacobian whose null space holds the posture: J̃ itself
+    (:func:`assemble`) or J̃ without the clamped joints' columns (:func:`clamped_posture`); J̃ is
+    ``Jw[:m]``. False (P, c left part-filled) when G is not positive definite."""
+    m = G.shape[0]
+    nv = p.shape[0]
     for b in range(m):  # Cholesky G = L Lᵀ in place (lower triangle)
         acc = G[b, b]
         for k in range(b):
@@ -195,9 +183,7 @@ def clamped_posture(Jw, bw, m, qdd_p, pinned, w_p, p_diag, lambda2, lambda_max2,
             for k in range(b):
                 acc -= G[a, k] * G[b, k]
             G[a, b] = acc / d
-    Y = _forward(G, Jf)
-    for j in range(nv):
-        c[j] = -w_p * p[j]
+    Y = _forward(G, Jn)
     for a in range(m):
         acc = 0.0
         for j in range(nv):
@@ -209,8 +195,7 @@ def clamped_posture(Jw, bw, m, qdd_p, pinned, w_p, p_diag, lambda2, lambda_max2,
             acc = 0.0
             for k in range(m):
                 acc += Jw[k, a] * Jw[k, b] - w_p * Y[k, a] * Y[k, b]
-            P[a, b] = acc
-        P[a, a] += p_diag
+            P[a, b] += acc
     return True
 
 
