@@ -497,6 +497,16 @@ def test_a_6d_hold_moves_a_joint_near_its_limit_away_through_the_null_space(robo
     assert on.posture_reference(q0, {"right": HandTarget(acceleration=[0.0, 0.0, 0.0], angular_acceleration=[0.0, 0.0, 0.0])}) is not on.q_default
 
 
+def _arm_right_2_on_its_limit(robots):
+    """talos_upper at its default posture with arm_right_2 on its upper limit, at rest: (robot, the
+    joint's index, q, q̇)."""
+    robot = robots["talos_upper"]
+    j = robot.joint_names.index("arm_right_2_joint")
+    q = np.array(robot.q_default, dtype=float)
+    q[j] = robot.q_max[j]
+    return robot, j, q, np.zeros(robot.nv)
+
+
 @pytest.mark.parametrize("assembly", ["numba", "numpy"])
 def test_a_joint_pinned_on_its_limit_leaves_the_posture_no_hold_on_the_hand(robots, assembly):
     """arm_right_2 on its upper limit (q̇ = 0: its q̈ bound is 0), the posture holding the current
@@ -507,11 +517,7 @@ def test_a_joint_pinned_on_its_limit_leaves_the_posture_no_hold_on_the_hand(robo
     on its bound. The same QP with ``clamped_posture=0`` is the old one."""
     if assembly == "numba" and not _kernels_have_numba():
         pytest.skip("numba not importable")
-    robot = robots["talos_upper"]
-    j = robot.joint_names.index("arm_right_2_joint")
-    q = np.array(robot.q_default, dtype=float)
-    q[j] = robot.q_max[j]
-    v = np.zeros(robot.nv)
+    robot, j, q, v = _arm_right_2_on_its_limit(robots)
 
     def hand_error(**settings):
         qp = QPInverseDynamics(robot, assembly=assembly, **settings)
@@ -553,11 +559,7 @@ def test_the_clamped_posture_kernel_builds_the_numpy_qp(robots):
     joint pinned on its limit (the set-up of the test above)."""
     if not _kernels_have_numba():
         pytest.skip("numba not importable")
-    robot = robots["talos_upper"]
-    j = robot.joint_names.index("arm_right_2_joint")
-    q = np.array(robot.q_default, dtype=float)
-    q[j] = robot.q_max[j]
-    v = np.zeros(robot.nv)
+    robot, j, q, v = _arm_right_2_on_its_limit(robots)
     out = []
     for assembly in ("numba", "numpy"):
         qp = QPInverseDynamics(robot, assembly=assembly, clamped_posture=1.0)

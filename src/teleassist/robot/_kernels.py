@@ -89,13 +89,7 @@ def assemble(
         c[a] = -w_p * qdd_p[a]
     ok = True
     if m > 0:
-        for a in range(m):
-            for b in range(a + 1):
-                acc = 0.0
-                for j in range(nv):
-                    acc += Jw[a, j] * Jw[b, j]
-                A[a, b] = acc
-                A[b, a] = acc
+        _gram(Jw, m, A)
         if refresh_sigma and sigma0 > 0.0:
             sigma = math.sqrt(max(np.linalg.eigvalsh(A[:m, :m])[0], 0.0))
         lam2 = lambda2
@@ -138,13 +132,7 @@ def clamped_posture(Jw, bw, m, qdd_p, pinned, w_p, p_diag, lambda2, lambda_max2,
         for a in range(m):
             Jf[a, j] = Jw[a, j] if free else 0.0
     G = np.empty((m, m))
-    for a in range(m):
-        for b in range(a + 1):
-            acc = 0.0
-            for j in range(nv):
-                acc += Jf[a, j] * Jf[b, j]
-            G[a, b] = acc
-            G[b, a] = acc
+    _gram(Jf, m, G)
     lam2 = lambda2
     if sigma0 > 0.0:  # damped least squares on J̃_f's own σ_min (as assemble does on J̃'s)
         sigma = math.sqrt(max(np.linalg.eigvalsh(G)[0], 0.0))
@@ -158,6 +146,19 @@ def clamped_posture(Jw, bw, m, qdd_p, pinned, w_p, p_diag, lambda2, lambda_max2,
         P[a, a] = p_diag
         c[a] = -w_p * p[a]
     return _task_and_posture(G, Jf, Jw, bw, p, w_p, P, c)
+
+
+@njit(cache=True, nogil=True)
+def _gram(J, m, G):  # pragma: no cover - compiled
+    """G[:m, :m] = J[:m] J[:m]ᵀ (both triangles from the lower one's sums)."""
+    nv = J.shape[1]
+    for a in range(m):
+        for b in range(a + 1):
+            acc = 0.0
+            for j in range(nv):
+                acc += J[a, j] * J[b, j]
+            G[a, b] = acc
+            G[b, a] = acc
 
 
 @njit(cache=True, nogil=True)
