@@ -588,3 +588,40 @@ def test_out_of_range_the_models_grasp_orientation_is_the_scenes_grip(task, mode
         assert grip_pose_model(model.pose_tpgmm, a.frames, model.grip) is model.pose_tpgmm
         _, m0 = hold(scene, None)
         assert np.array_equal(m, m0), seed
+
+
+def test_a_close_not_made_with_the_hands_at_its_hold_times_out_as_the_positions_wait_does(task, model):
+    """Assistant._close_wait_at_hold: the positions' wait for a close (ModelGripper.pull) runs and times out
+    only while the hands are not at the hold (it restarts at m2_hold <= 1), so before this hands at the
+    hold's position whose close another test held (a pose model's orientation test, HOLD_ROTATION_SIGMA)
+    waited for ever, the phase held at the close (session 21's out-of-range evaluation with the grip frames:
+    3 of 20 never grasped, the phase at 0.372). Now, at the close's phase limit with the hands at the hold
+    (m2_hold <= 1), after the gripper's wait_timeout (3 s) the wait has timed out (gripper.waited): the
+    gripper is at the hold (at_hold, whatever the orientation) and the phase limit is lifted; a shorter
+    hold, or the hands not at the hold, changes nothing."""
+    from teleassist.assistant.tick import Assistant
+    from teleassist.robot import load_robot
+
+    if TASK != "valve_turn_pose":
+        pytest.skip("needs valve_turn_pose")
+    robot = load_robot(task.robot)
+    scene = task.sample_scene(np.random.default_rng(0), "out")
+    a = Assistant(model, robot, mode="autonomous", warm_up=False)
+    a.set_frames(dict(scene.frames))
+    a.step(0.0, robot.q_default, np.zeros(robot.model.nv))
+    g = a.gripper
+    assert not g.closed and g.next < len(g.changes) and bool(g.after[g.next])
+    limit = g.phase_limit
+    a._phase.phase = limit  # the phase at the close's limit
+    assert g.waiting(a.phase) and g.waited == 0.0
+    n = int(round(g.wait_timeout / a.control_dt))
+    for _ in range(n - 1):
+        a._close_wait_at_hold(0.5)  # the hands at the hold's position, the close not made
+    assert g.waited == 0.0 and g.phase_limit == limit and not g.at_hold(9.0)
+    a._close_wait_at_hold(2.0)  # the hands off the hold: the wait at the hold starts again
+    ticks = 0
+    while g.waited < g.wait_timeout and ticks < 2 * n:
+        a._close_wait_at_hold(0.5)
+        ticks += 1
+    assert n - 1 <= ticks <= n + 1  # 3 s at the hold (within a tick's round-off): timed out
+    assert g.at_hold(9.0) and g.phase_limit == 1.0

@@ -398,6 +398,7 @@ class Assistant:
         self._rotation_at_ref = [True] * self.H
         self.gripper = ModelGripper(self.model)
         self._release_rot = ReleaseOrientation()  # a pose model's held hands at the release's orientation (held.py)
+        self._close_wait = 0.0  # [s] a pose model's close not made with the hands at its hold (_close_wait_at_hold)
         self.disagreement = Disagreement(self.D, self.control_dt)
         # the model yielded to the operator with the object held: until the release, the phase
         # holds, the goal follows the operator and the gripper changes only on the operator's request
@@ -1484,6 +1485,25 @@ class Assistant:
             return 0.0
         return rotation_errors(comp, self._pose_now, self.H)[0]
 
+    def _close_wait_at_hold(self, m2_hold: float) -> None:
+        """A pose model's close whose hands are at the hold's position (m2_hold ≤ 1) with the phase at
+        the close's limit, not made for the gripper's ``wait_timeout`` [s] (held by the orientation test,
+        ``HOLD_ROTATION_SIGMA``, or by the phase's grip at the hands, or their speed): its wait timed out
+        (``gripper.waited``), as the positions' own wait times out (``ModelGripper.pull``), which runs only
+        while the hands are *not* at the hold (it restarts at m2_hold ≤ 1): the close is made on the
+        positions (``ModelGripper.at_hold``) and the phase may go on past it. Why: before this, hands at the
+        hold's position that another test held waited for ever, the phase held at the close (valve_turn_pose
+        out of range with the grip frames, session 21's evaluation: 3 of 20 never grasped, the phase at 0.372;
+        plain seed 8: closed at m2_hold 1.06 with the orientation test at 0.988 of its bound,
+        notes/s22/hold22.md). Shorter holds: the same numbers as before."""
+        g = self.gripper
+        if m2_hold <= 1.0 and not g.closed and g.next < len(g.changes) and bool(g.after[g.next]) and g.waiting(self.phase):
+            self._close_wait += self.control_dt
+            if self._close_wait >= g.wait_timeout and g.waited < g.wait_timeout:
+                g.waited = g.wait_timeout
+        else:
+            self._close_wait = 0.0
+
     def _hold_component(self):
         """A pose model's world Gaussian (on the manifold) of the next gripper change's hold
         component, for the current frames (cached per frames); ``None``: no change awaited or no hold."""
@@ -1954,6 +1974,8 @@ class Assistant:
                 self.gripper.restore(self._follow_undo)  # the operator's close, followed last tick, did not take
             m2_grip = m2_hold
             if self.pose and not self.gripper.closed:  # a pose model's close also waits for the hand's orientation
+                if self.mode != "teleop":
+                    self._close_wait_at_hold(m2_hold)
                 m2_grip = max(m2_hold, self._hold_rotation_m2() / self.HOLD_ROTATION_SIGMA**2)
             model_grip = self.gripper.update(wanted, hand_speed, m2_grip)
         self._follow_undo = None
