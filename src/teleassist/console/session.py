@@ -249,7 +249,9 @@ class ConsoleSession:
             world = World(self.robot, objects, control_dt=1e-3)
         mode = self.assistant.mode if self.assistant is not None else self.start_mode
         self.assistant = Assistant(self.model, self.robot, mode=mode, control_dt=world.control_dt, **self._planner_kwargs())
-        inner = AssistantController(self.assistant, scene, None)  # as run_trial (its grip_frames off)
+        from ..scenarios.oriented import grip_orientations
+
+        inner = AssistantController(self.assistant, scene, None, grip_orientations(self.task, scene))  # as run_trial (grip_frames)
         self._scene_counter += 1
         frames = {"world": np.eye(4)}
         for obj in objects:

@@ -126,7 +126,7 @@ def run_trial(
     on_tick: Any = None,
     rt_priority: int | None = None,
     check_reach: bool = True,
-    grip_frames: bool = False,
+    grip_frames: bool = True,
 ) -> Trial:
     """Run one trial of ``task`` in ``mode`` ("teleop" | "autonomous" | "shared").
 
@@ -141,8 +141,10 @@ def run_trial(
     A scene the robot cannot reach (:meth:`Task.unreachable`) is a ConfigError before the run
     (``check_reach=False`` runs it anyway, e.g. to test the safety layers).
     ``grip_frames``: give the assistant the scene's grip as the valve frame's orientation
-    (:func:`teleassist.scenarios.oriented.grip_orientations`, :meth:`Assistant.set_frames`); off by
-    default: session 21's evaluation lost 3 of 20 out-of-range grasps with it (README, session 21).
+    (:func:`teleassist.scenarios.oriented.grip_orientations`, :meth:`Assistant.set_frames`); on by
+    default since session 22: session 21's evaluation lost 3 of 20 out-of-range grasps with it, the
+    close waiting for ever with the hands at the hold (:meth:`Assistant._close_wait_at_hold`); a scene
+    whose grip is not rolled (every in-range scene) runs the same numbers either way.
     """
     from ..robot import load_robot
     from ..sim import World, run
