@@ -120,3 +120,106 @@ def test_a_paced_run_ended_by_a_stop_keeps_every_array_one_per_tick():
     for key in ("tick_jitter", "tick_work", "device_latency"):
         assert log[key].shape == (n,)
     assert np.all(log["tick_work"] > 0) and log.header["realtime"]["ticks"] == n
+
+
+class _Node:
+    """A cyclic pair's half, counted while alive (the garbage a controller leaves in every tick)."""
+
+    alive = 0
+
+    def __init__(self) -> None:
+        _Node.alive += 1
+        self.other = None
+
+    def __del__(self) -> None:
+        _Node.alive -= 1
+
+
+def test_a_paced_loop_runs_no_collection_inside_a_tick_and_no_full_one_yet_frees_its_cycles():
+    """Inside a paced run (teleassist.sim.realtime.LoopCollector) CPython's automatic collector never
+    starts inside a tick's work although every tick leaves 40 cyclic pairs (a young collection would
+    be due every ~9 ticks), no full collection runs in the loop, and the young ones in the slack keep
+    the garbage bounded: at the last tick fewer than 100 ticks' worth are alive (4 000 nodes of the
+    40 000 made). The collector is given back after the run (enabled, nothing frozen)."""
+    import gc
+
+    robot = load_robot("talos_upper")
+    world = World(robot)
+    gravity = GravityCompensation(robot)
+    state = {"in_step": False, "looping": False}
+    starts = {"in_step": 0, "full_in_loop": 0, "all": 0}
+    alive_at_end = []
+
+    class Littering:
+        def step(self, t, obs, cmd):
+            state["in_step"] = state["looping"] = True
+            try:
+                for _ in range(40):
+                    a, b = _Node(), _Node()
+                    a.other, b.other = b, a
+                return gravity.step(t, obs, cmd)
+            finally:
+                state["in_step"] = False
+
+    def on_gc(phase, info):
+        if phase == "start" and state["looping"]:
+            starts["all"] += 1
+            starts["in_step"] += state["in_step"]
+            starts["full_in_loop"] += info["generation"] == 2
+
+    def on_tick(k, obs, out):
+        if k == 499:
+            alive_at_end.append(_Node.alive)
+            state["looping"] = False
+
+    assert gc.isenabled()
+    gc.callbacks.append(on_gc)
+    try:
+        log = run(world, Littering(), None, 0.5, realtime=True, on_tick=on_tick)
+    finally:
+        gc.callbacks.remove(on_gc)
+    assert len(log["t"]) == 500
+    assert starts["in_step"] == 0 and starts["full_in_loop"] == 0
+    assert starts["all"] >= 10  # the young collections ran (in the slack)
+    assert alive_at_end[0] < 4000
+    assert gc.isenabled() and gc.get_freeze_count() == 0
+    c = log.header["realtime"]["collector"]
+    assert c["young_runs"] + c["middle_runs"] >= 10 and c["frozen"] > 0
+
+
+def test_a_paced_run_that_spills_writes_the_log_in_a_writer_thread_and_gives_the_same_arrays(tmp_path, monkeypatch):
+    """A paced run longer than the recorder's chunk hands each full buffer to a writer thread (the
+    loop's thread writes no file) and gives the same arrays as the unpaced run, an internal that
+    appears after the first hand-off included (NaN before it)."""
+    import importlib
+
+    run_module = importlib.import_module("teleassist.sim.run")
+    robot = load_robot("talos_upper")
+    writers = []
+    append = run_module._Recorder._append
+
+    def spy(self, key, rows):
+        writers.append(threading.current_thread() is threading.main_thread())
+        return append(self, key, rows)
+
+    monkeypatch.setattr(run_module._Recorder, "_append", spy)
+    monkeypatch.setattr(run_module._Recorder, "CHUNK", 64)  # paced: two buffers of 32 ticks
+
+    class Late:
+        def __init__(self):
+            self.g = GravityCompensation(robot)
+
+        def step(self, t, obs, cmd):
+            out = self.g.step(t, obs, cmd)
+            if t >= 0.15:
+                out.internals["late"] = np.array([t, 2 * t])
+            return out
+
+    unpaced = run(World(robot), Late(), None, 0.25, seed=0, spill_dir=str(tmp_path))
+    paced = run(World(robot), Late(), None, 0.25, seed=0, spill_dir=str(tmp_path), realtime=True)
+    assert len(paced) == 250 and paced.header["realtime"]["log_handoffs"] == 8  # 7 full buffers, the rest at the end
+    assert writers and not any(writers)  # every file write in the writer thread
+    for key in unpaced.keys():
+        assert np.array_equal(paced[key], unpaced[key], equal_nan=True), key
+    assert np.all(np.isnan(paced["late"][:150])) and isinstance(paced["q"].base, np.memmap)
+    assert list(tmp_path.iterdir()) == []

@@ -43,6 +43,7 @@ import json
 import os
 import signal
 import platform
+import queue
 import tempfile
 import threading
 import sys
@@ -58,7 +59,7 @@ from ..threads import pin_blas_threads
 from .log import Log
 from .objects import Valve
 from .operators import HAND_MODES, OperatorCommand
-from .realtime import Pacer
+from .realtime import LoopCollector, Pacer
 from .world import Observation, RobotFell, SimulationDiverged, World
 
 __all__ = ["ControlOutput", "run", "stop_on_signals", "versions"]
@@ -145,15 +146,26 @@ class _Recorder:
     full it is appended to one raw file per array in ``spill_dir`` (a fresh temporary directory)
     and reused, and :meth:`arrays` then returns read-only memory maps of those files (unlinked at
     once: the mapping keeps them until the log is dropped). A run of ``chunk`` ticks or fewer never
-    touches the disk; the arrays are the same either way."""
+    touches the disk; the arrays are the same either way.
+
+    ``background`` (a paced loop whose run will spill): two buffers of half the chunk each (the same
+    memory); when one is full the recording goes on in the other at once and a writer thread appends
+    the full one to the files and blanks it. No tick writes a file (a 10 000-tick spill took 11–13.5 ms
+    inside a live tick, session 22; a file write can stall for milliseconds on the disk's journal);
+    the writes release the GIL. The files, and so the arrays, are the same bytes."""
 
     CHUNK = 10_000  # ticks in memory (10 s at 1 kHz, about 20 MB for talos_upper)
 
-    def __init__(self, world: World, n: int, chunk: int | None = None, spill_dir: str | None = None) -> None:
+    def __init__(self, world: World, n: int, chunk: int | None = None, spill_dir: str | None = None,
+                 background: bool = False) -> None:
         H = len(world.hand_names)
         nan = np.nan
         n_total = n
-        n = max(1, min(n, int(chunk or self.CHUNK)))
+        chunk = int(chunk or self.CHUNK)
+        self.background = bool(background) and n_total > chunk  # only a run that will spill
+        if self.background:
+            chunk = max(1, chunk // 2)
+        n = max(1, min(n, chunk))
         self.n, self.k = n, 0
         self.n_total, self.spilled = n_total, 0
         self._spill_parent, self._spill_dir = spill_dir, None
@@ -195,10 +207,18 @@ class _Recorder:
         # what an unwritten row holds (NaN, 0, False): restored in the buffer after a spill
         self._blank = {key: arr[0].copy() for key, arr in self.a.items()}
         self.internals: dict[str, np.ndarray] = {}
+        self.handoffs = 0  # background: full buffers handed to the writer
+        if self.background:
+            self._other = ({key: arr.copy() for key, arr in self.a.items()}, {})  # the buffer being written / spare
+            self._files: dict = {}  # the writer's open files
+            self._jobs: queue.Queue = queue.Queue()
+            self._writer_error: BaseException | None = None
+            self._writer = threading.Thread(target=self._writer_loop, name="teleassist-log-writer", daemon=True)
+            self._writer.start()  # (before a pacer takes SCHED_FIFO: the writer keeps the normal policy)
 
     def record(self, obs: Observation, cmd: OperatorCommand | None, out: ControlOutput, tau: np.ndarray) -> None:
         if self.k == self.n:
-            self._spill()
+            self._handoff() if self.background else self._spill()
         a, k = self.a, self.k
         a["t"][k] = obs.t
         a["q"][k], a["v"][k], a["tau"][k] = obs.q, obs.v, tau
@@ -240,7 +260,12 @@ class _Recorder:
                 if key in self.a:
                     raise InputError(f"ControlOutput.internals[{key!r}]: the name is taken by a logged array")
                 store = self.internals[key] = np.full((self.n,) + arr.shape, np.nan)
-                if self.spilled:  # appeared after a spill: NaN for the ticks already on disk
+                if self.background:  # the other buffer gets it now (not at the hand-off, in a tick)
+                    self._other[1][key] = np.full((self.n,) + arr.shape, np.nan)
+                    if self.spilled:  # appeared after a hand-off: NaN for the ticks handed off, first
+                        rows, shape = self.spilled, arr.shape
+                        self._jobs.put(lambda: self._append(key, np.full((rows,) + shape, np.nan)))
+                elif self.spilled:  # appeared after a spill: NaN for the ticks already on disk
                     with open(self._file(key), "wb") as f:
                         f.write(np.full((self.spilled,) + arr.shape, np.nan).tobytes())
             if store.shape[1:] != arr.shape:
@@ -271,12 +296,74 @@ class _Recorder:
         for key, blank in self._blank.items():
             self.a[key][:] = blank
 
+    def _writer_loop(self) -> None:
+        while True:
+            job = self._jobs.get()
+            try:
+                if job is None:
+                    return
+                if self._writer_error is None:
+                    job()
+            except BaseException as err:  # raised in the loop's thread at the next hand-off or arrays()
+                self._writer_error = err
+            finally:
+                self._jobs.task_done()
+
+    def _append(self, key: str, rows: np.ndarray) -> None:
+        """(writer thread) append ``rows`` (C-contiguous) to ``key``'s file: one unbuffered write
+        (the GIL released)."""
+        f = self._files.get(key)
+        if f is None:
+            f = self._files[key] = open(self._file(key), "ab", buffering=0)
+        view = memoryview(np.ascontiguousarray(rows).reshape(-1).view(np.uint8))
+        while view.nbytes:
+            view = view[f.write(view):]
+
+    def _write_and_blank(self, a: dict, internals: dict, keys: list, k: int) -> None:
+        """(writer thread) the first ``k`` rows of a full buffer to the files, then blank them."""
+        for key in keys:
+            self._append(key, (a[key] if key in a else internals[key])[:k])
+        for key in keys:
+            if key in a:
+                a[key][:k] = self._blank[key]
+            else:
+                internals[key][:k] = np.nan
+
+    def _handoff(self) -> None:
+        """background: the writer takes the ``k`` filled rows, the recording goes on in the other buffer."""
+        self._jobs.join()  # the other buffer is written and blank (the writer had half a chunk of ticks)
+        if self._writer_error is not None:
+            raise self._writer_error
+        full_a, full_int, k = self.a, self.internals, self.k
+        keys = list(full_a) + list(full_int)
+        self.a, self.internals = self._other
+        self._other = (full_a, full_int)
+        self._jobs.put(lambda: self._write_and_blank(full_a, full_int, keys, k))
+        self.spilled += k
+        self.k = 0
+        self.handoffs += 1
+
+    def _close_writer(self) -> None:
+        self._jobs.put(None)
+        self._writer.join()
+        for f in self._files.values():
+            f.close()
+        self._files.clear()
+        if self._writer_error is not None:
+            raise self._writer_error
+
     def arrays(self) -> dict[str, np.ndarray]:
         if not self.spilled:
+            if self.background:
+                self._close_writer()
             out = {k: v[: self.k] for k, v in self.a.items()}
             out.update({k: v[: self.k] for k, v in self.internals.items()})
             return out
-        if self.k:
+        if self.background:
+            if self.k:
+                self._handoff()
+            self._close_writer()
+        elif self.k:
             self._spill()
         out = {}
         for key, buf in self._buffers().items():
@@ -345,7 +432,7 @@ def run(
     n = int(round(duration / dt))
     if n < 1:
         raise InputError(f"duration: {duration!r} s is shorter than one control tick ({dt} s)")
-    rec = _Recorder(world, n, spill_dir=spill_dir)
+    rec = _Recorder(world, n, spill_dir=spill_dir, background=realtime)
     if progress is None:
         progress = sys.stderr.isatty() and duration > 2.0
     bar = _Progress(n * dt, bool(progress))
@@ -356,65 +443,72 @@ def run(
     fell = False
     refusals: dict[str, int] = {}  # grasp requests the world refused, per hand
     last_refusal: dict[str, str | None] = {}
-    pacer = Pacer(dt, priority=rt_priority) if realtime else None
+    pacer = Pacer(dt, priority=rt_priority, startup_tick=True) if realtime else None
+    collector = LoopCollector() if realtime else None  # the cyclic collector in the slack, never a full one
     device_latency = np.full(n, np.nan) if realtime else None
     last_arrival = None
     wall0 = time.perf_counter()
     t_start = world.t
     tau_shape = (world.nv_robot,)
-    if pacer is not None:
-        pacer.start()
-    for k in range(n):
+    try:
         if pacer is not None:
-            pacer.wait()
-        obs = world.observe()
-        t = obs.t
-        cmd = operator.command(t, obs) if operator is not None else None
-        out = controller.step(t, obs, cmd)
-        if device_latency is not None and getattr(operator, "latest_arrival", None) is not None:
-            arrival = operator.latest_arrival
-            if arrival != last_arrival:  # the first torque computed with this message
-                device_latency[k], last_arrival = operator.clock() - arrival, arrival
-        if not isinstance(out, ControlOutput):
-            raise InputError(f"controller.step: expected a ControlOutput, got {type(out).__name__}")
-        tau = np.asarray(out.tau, dtype=float)
-        if tau.shape != tau_shape or not all(np.isfinite(tau).tolist()):  # np.all(np.isfinite(tau)), cheaper
-            raise InputError(
-                f"controller.step: tau at t = {t:.4f} s must be {world.nv_robot} finite torques [N·m], got "
-                f"shape {tau.shape}{'' if tau.shape != (world.nv_robot,) else ' with NaN/inf'}"
-            )
-        rec.record(obs, cmd, out, tau)
-        if on_tick is not None:
-            on_tick(k, obs, out)
-        if stop is not None:
-            reason = stop(obs)
-            if reason:
-                stop_reason, stop_time = str(reason), t
+            collector.start()  # (before the clock's origin: its one collection takes ~50-150 ms)
+            pacer.start()
+        for k in range(n):
+            if pacer is not None:
+                pacer.wait()
+            obs = world.observe()
+            t = obs.t
+            cmd = operator.command(t, obs) if operator is not None else None
+            out = controller.step(t, obs, cmd)
+            if device_latency is not None and getattr(operator, "latest_arrival", None) is not None:
+                arrival = operator.latest_arrival
+                if arrival != last_arrival:  # the first torque computed with this message
+                    device_latency[k], last_arrival = operator.clock() - arrival, arrival
+            if not isinstance(out, ControlOutput):
+                raise InputError(f"controller.step: expected a ControlOutput, got {type(out).__name__}")
+            tau = np.asarray(out.tau, dtype=float)
+            if tau.shape != tau_shape or not all(np.isfinite(tau).tolist()):  # np.all(np.isfinite(tau)), cheaper
+                raise InputError(
+                    f"controller.step: tau at t = {t:.4f} s must be {world.nv_robot} finite torques [N·m], got "
+                    f"shape {tau.shape}{'' if tau.shape != (world.nv_robot,) else ' with NaN/inf'}"
+                )
+            rec.record(obs, cmd, out, tau)
+            if on_tick is not None:
+                on_tick(k, obs, out)
+            if stop is not None:
+                reason = stop(obs)
+                if reason:
+                    stop_reason, stop_time = str(reason), t
+                    break
+            if _SIGNALLED:
+                interrupted = _SIGNALLED[0]
+                stop_reason, stop_time = f"interrupted ({interrupted})", t
                 break
-        if _SIGNALLED:
-            interrupted = _SIGNALLED[0]
-            stop_reason, stop_time = f"interrupted ({interrupted})", t
-            break
-        for hand, want in out.grasp.items():
-            if hand not in obs.grasped:
-                raise InputError(f"ControlOutput.grasp: unknown hand {hand!r}; hands: {list(world.hand_names)}")
-            held = world.grasps.get(hand)
-            if want and held is None:
-                if not world.grasp(hand):
-                    refusals[hand] = refusals.get(hand, 0) + 1
-                    last_refusal[hand] = world.last_grasp_refusal
-            elif not want and held is not None:
-                world.release(hand)
-        try:
-            world.step(tau)
-        except SimulationDiverged as err:  # the robot fell (or fell apart): end here, keep the log so far
-            diverged = str(err)
-            fell = isinstance(err, RobotFell)
-            stop_reason, stop_time = f"{'fell' if fell else 'diverged'} ({err})", t
-            break
-        if pacer is not None:
-            pacer.done()
-        bar.update(world.t - t_start)
+            for hand, want in out.grasp.items():
+                if hand not in obs.grasped:
+                    raise InputError(f"ControlOutput.grasp: unknown hand {hand!r}; hands: {list(world.hand_names)}")
+                held = world.grasps.get(hand)
+                if want and held is None:
+                    if not world.grasp(hand):
+                        refusals[hand] = refusals.get(hand, 0) + 1
+                        last_refusal[hand] = world.last_grasp_refusal
+                elif not want and held is not None:
+                    world.release(hand)
+            try:
+                world.step(tau)
+            except SimulationDiverged as err:  # the robot fell (or fell apart): end here, keep the log so far
+                diverged = str(err)
+                fell = isinstance(err, RobotFell)
+                stop_reason, stop_time = f"{'fell' if fell else 'diverged'} ({err})", t
+                break
+            if pacer is not None:
+                pacer.done()
+                collector.idle(pacer.time_left())  # the due young collection, in the slack before the next release
+            bar.update(world.t - t_start)
+    finally:
+        if collector is not None:
+            collector.stop()
     if pacer is not None:
         if len(pacer.work) < len(pacer.jitter):
             pacer.done()  # a stop or an interrupt ended the last tick before its world step
@@ -462,5 +556,7 @@ def run(
             {"messages": int(lat.size), "median": float(np.median(lat)), "p99": float(np.percentile(lat, 99)), "max": float(lat.max())}
             if lat.size else {"messages": 0}
         )
+        summary["collector"] = collector.summary()
+        summary["log_handoffs"] = rec.handoffs
         hdr["realtime"] = {"late_ticks": late_ticks, "max_late": max_late, **summary}
     return Log(arrays, hdr)
