@@ -26,8 +26,8 @@ own loop with it::
 Inside a paced loop CPython's cyclic garbage collector is :class:`LoopCollector`'s: the automatic
 collector is off from :meth:`LoopCollector.start` to :meth:`LoopCollector.stop` and the young
 generations are collected in the slack a tick leaves before the next release, never a full one
-(measured, session 22: a full collection in the loop took 52–144 ms, at a load of 3.5, and made
-~180 deadline misses as the loop caught up; a young one takes 0.04–0.3 ms).
+(measured, session 22, at a load of 3.5–5: a full collection takes 52–138 ms, and one that fell in
+a tick made ~180 deadline misses as the loop caught up; a young one takes 0.04–0.3 ms).
 """
 
 from __future__ import annotations
@@ -168,12 +168,13 @@ class Pacer:
 class LoopCollector:
     """CPython's cyclic garbage collector taken out of a paced loop's ticks.
 
-    CPython's automatic collector runs inside whatever allocates past its threshold: in the live
-    loop (valve_turn shared, 60 s, ``SCHED_FIFO`` 50, load 3–4, session 22) 433 collections fell
-    inside ticks' work, and the one full collection (the robot, the model, numba's and Pinocchio's
-    modules: ~150 000 objects) took 53 ms, after which the loop needed ~180 ticks to catch up on its
-    absolute grid. :class:`~teleassist.assistant.collector.TickCollector` only moved them out of
-    ``Assistant.step``, into the world step or the recorder.
+    CPython's automatic collector runs inside whatever allocates past its threshold. The live loop
+    (valve_turn shared) makes little cyclic garbage (3 young collections a minute), but a loop that
+    allocates more (a probe, a console, an operator model) gets them inside its ticks' work, and a
+    full one (the robot, the model, numba's and Pinocchio's modules: ~150 000 objects) took 53 ms
+    there (session 22, ``SCHED_FIFO`` 50, load 3.5), after which the loop needed ~180 ticks to catch
+    up on its absolute grid. :class:`~teleassist.assistant.collector.TickCollector` only moves them
+    out of ``Assistant.step``, into the world step or the recorder.
 
     :meth:`start` (before the loop) collects once, moves every object the construction made into the
     permanent generation (:func:`gc.freeze`: never traversed again) and disables the automatic
