@@ -568,7 +568,64 @@ def test_the_clamped_posture_kernel_builds_the_numpy_qp(robots):
         i = qp.terms.index["right"]
         a = 5.0 * qp.terms.J[i, :3, j] / np.linalg.norm(qp.terms.J[i, :3, j])
         res = qp.step(q, v, {"right": HandTarget(acceleration=a)})
-        assert res.status == "ok" and np.isfinite(qp._pinned[j])  # the clamped re-solve ran
+        assert res.status == "ok" and qp._scale[j] == 0.0  # the clamped re-solve ran, the joint pinned
+        out.append(res.qdd)
+    assert np.abs(out[0] - out[1]).max() < 1e-9
+
+
+def _arm_right_1_onto_its_limit(robot, qp, seed):
+    """talos_upper at rest, the posture's reference 0.15 rad off in every joint, a seeded 6-D hand
+    acceleration; arm_right_1 moved onto its upper limit in 401 steps of 0.25 mrad (no torque-rate
+    term; on the way the solution puts arm_right_2 on its bound): the largest |Δτ| [N·m] between
+    neighbouring states."""
+    j = robot.joint_names.index("arm_right_1_joint")
+    q0 = np.array(robot.q_default, dtype=float)
+    rng = np.random.default_rng(seed)
+    target = {"right": HandTarget(acceleration=3.0 * rng.standard_normal(3), angular_acceleration=10.0 * rng.standard_normal(3))}
+    qp.q_default = q0 + 0.15 * np.cos(np.arange(robot.nv) + seed)
+    taus = []
+    for d in np.linspace(0.1, 0.0, 401):
+        q = q0.copy()
+        q[j] = robot.q_max[j] - d
+        qp.forget_last_command()
+        res = qp.step(q, np.zeros(robot.nv), target)
+        assert res.status == "ok", res.reason
+        taus.append(res.tau)
+    return float(np.abs(np.diff(np.array(taus), axis=0)).max())
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_clamped_posture_fades_a_joint_in_as_it_lands_on_its_limit(robots, seed):
+    """The clamped posture switched in one step as arm_right_2 landed on its bound: τ jumped by
+    8.0-9.7 N·m between two states 0.25 mrad apart (as the hard switch does with
+    ``clamped_posture_band=0``; valve_turn teleop: 11.7 N·m in one tick). Faded over the band
+    (5 rad/s² of slack) the largest step is 0.16-0.35 N·m (without the clamped posture 0.06-0.07)."""
+    robot = robots["talos_upper"]
+    assert robot.qp["clamped_posture_band"] == 5.0
+    smooth = _arm_right_1_onto_its_limit(robot, QPInverseDynamics(robot, clamped_posture=1.0), seed)
+    switched = _arm_right_1_onto_its_limit(robot, QPInverseDynamics(robot, clamped_posture=1.0, clamped_posture_band=0.0), seed)
+    assert smooth < 0.5
+    assert switched > 5.0
+
+
+def test_the_faded_clamped_posture_kernel_builds_the_numpy_qp(robots):
+    """The compiled clamped_posture and the numpy reference agree (1e-9 rad/s²) with a joint partly
+    faded out of the projector (0 < s_j < 1)."""
+    if not _kernels_have_numba():
+        pytest.skip("numba not importable")
+    robot = robots["talos_upper"]
+    j = robot.joint_names.index("arm_right_1_joint")
+    q = np.array(robot.q_default, dtype=float)
+    q[j] = robot.q_max[j] - 0.085  # arm_right_2 within the band of its bound (s = 0.40)
+    k = robot.joint_names.index("arm_right_2_joint")
+    rng = np.random.default_rng(0)
+    target = {"right": HandTarget(acceleration=3.0 * rng.standard_normal(3), angular_acceleration=10.0 * rng.standard_normal(3))}
+    out = []
+    for assembly in ("numba", "numpy"):
+        qp = QPInverseDynamics(robot, assembly=assembly, clamped_posture=1.0)
+        qp.q_default = np.array(robot.q_default, dtype=float) + 0.15 * np.cos(np.arange(robot.nv))
+        res = qp.step(q, np.zeros(robot.nv), target)
+        assert res.status == "ok" and 0.0 < qp._scale[k] < 1.0  # faded, neither free nor pinned
         out.append(res.qdd)
     assert np.abs(out[0] - out[1]).max() < 1e-9
 

@@ -118,19 +118,20 @@ def assemble(
 
 
 @njit(cache=True, nogil=True)
-def clamped_posture(Jw, bw, m, qdd_p, pinned, w_p, p_diag, lambda2, lambda_max2, sigma0, P, c):  # pragma: no cover - compiled
+def clamped_posture(Jw, bw, m, qdd_p, scale, pin, w_p, p_diag, lambda2, lambda_max2, sigma0, P, c):  # pragma: no cover - compiled
     """:func:`teleassist.robot.qpid.clamped_posture_numpy`: P = J̃ᵀJ̃ + w_p N_f + (w_p + ε) I − w_p I,
-    c = −J̃ᵀb̃ − w_p N_f q̈_p' with N_f from J̃ (``Jw[:m]``) without the columns of the joints whose
-    ``pinned`` entry is finite, and those joints' posture acceleration set to it (the joints pinned on
-    a position limit, qpid.py). Returns False when J̃_fJ̃_fᵀ + λ²I is not positive definite."""
+    c = −J̃ᵀb̃ − w_p N_f q̈_p' with N_f from J̃_f = J̃ (``Jw[:m]``) with column j times ``scale[j]``
+    (1: a free joint, 0: one pinned on a position limit, qpid.py) and q̈_p'_j = scale_j q̈_p,j + pin_j
+    (``pin``: the pinned share of the joint's bound). Returns False when J̃_fJ̃_fᵀ + λ²I is not
+    positive definite."""
     nv = qdd_p.shape[0]
     Jf = np.empty((m, nv))
     p = np.empty(nv)
     for j in range(nv):
-        free = not math.isfinite(pinned[j])
-        p[j] = qdd_p[j] if free else pinned[j]
+        s = scale[j]
+        p[j] = s * qdd_p[j] + pin[j]
         for a in range(m):
-            Jf[a, j] = Jw[a, j] if free else 0.0
+            Jf[a, j] = s * Jw[a, j]
     G = np.empty((m, m))
     _gram(Jf, m, G)
     lam2 = lambda2

@@ -72,6 +72,9 @@ DEFAULT_QP: Mapping[str, float] = MappingProxyType(
         # Off by default: switching the projector as a joint lands on or leaves its bound steps the torque
         # (11.7 N·m in a tick of valve_turn teleop, test_teleop_smooth) and slowed a yield (README, session 21)
         "clamped_posture": 0.0,
+        # the band [rad/s²] of a joint's slack to its position-limit bound over which the clamped posture
+        # fades the joint out of the projector (1 at the band's edge, 0 on the bound: no switch in one tick)
+        "clamped_posture_band": 5.0,
     }
 )
 

@@ -53,7 +53,13 @@ targets solves, with τ eliminated through the dynamics τ = M(q) q̈ + h(q, q̇
   them off their limit against the task. λ is widened on J̃_f's own σ_min (as above on J̃'s): without
   that an arm pulled to a target out of reach, its shoulder pinned, kept moving in the directions
   J̃_f nearly loses (tests/test_qpid_closed_loop.py). The hand rows, the bounds and the torque rows are the
-  same; a step where no joint sits on a position-limit bound is the one without this, bit for bit.
+  same. Continuously (``clamped_posture_band`` β [rad/s²]): switched in one tick as a joint landed on or left
+  its bound, the projector stepped τ by 11.7 N·m (valve_turn teleop, tests/test_teleop_smooth.py); so the
+  joint's column of J̃_f is weighted by s_j = S(g_j/β) (S(t) = t²(3 − 2t), C¹) and q̈_p,j' = s_j q̈_p,j +
+  (1 − s_j) q̈_hi,j, g_j = q̈_hi,j − q̈_j + (position row − velocity row)⁺ the first solution's slack
+  to the position row: 1 (free) at β and beyond, 0 (pinned, as above) on the bound, the QP's cost a
+  continuous function of the state. A step where no joint is within β of a position-limit bound is the one
+  without this, bit for bit.
 * Limits over a horizon T (``robot.qp["limit_horizon"]``): a critically damped approach to each
   position limit, q̈ ≤ (q_max − q)/T² − 2 q̇/T (and symmetrically below), which never overshoots in
   continuous time, and q̈ ≤ (v_max − q̇)/T for the velocity. A one-step bound (T = dt) was seen to
@@ -129,6 +135,15 @@ _ONES3 = np.ones(3)  # unit weights (read-only: shared by the targets HandTarget
 _ORIENTED_GAINS: list = [None]  # (k, d, k I, d I) HandTarget.oriented built last (the tick's gains change rarely)
 _ONES3.flags.writeable = False
 _ON_BOUND = 1e-7  # [rad/s²] a solution this close to a q̈ bound is on it (clamped_posture)
+
+
+def _fade(t: np.ndarray) -> np.ndarray:
+    """1 − S(t), S(t) = t²(3 − 2t) on [0, 1] (0 below, 1 above; NaN: 0): a joint's pinned share at
+    slack t (in bands) to its position-limit bound, C¹ in t."""
+    t = np.clip(t, 0.0, 1.0)
+    out = 1.0 - t * t * (3.0 - 2.0 * t)
+    out[~(out > 0.0)] = 0.0
+    return out
 
 
 def _vec3(value: Any, name: str) -> np.ndarray | None:
@@ -533,7 +548,9 @@ class QPInverseDynamics:
         self._clamp = cfg["clamped_posture"] > 0  # posture without the joints pinned on a position limit (step)
         self._Th = Th
         self._m, self._lam2_used = 0, self._lambda2  # the last assembly's hand rows and projector damping λ²
-        self._pinned = np.full(nv, np.nan)  # the clamped joints' pinned q̈ [rad/s²], NaN: a free joint
+        self._band = cfg["clamped_posture_band"]  # β [rad/s²]: the slack over which a joint fades out of the projector
+        self._scale = np.ones(nv)  # each joint's weight in the clamped posture's projector (1 free, 0 pinned)
+        self._pin = np.zeros(nv)  # and its pinned share of its bound [rad/s²] in q̈_p'
         self._w_dtau = cfg["torque_rate_weight"]  # w_Δτ [1/(N·m)²]
         self._tau_prev: np.ndarray | None = None  # τ⁻ (nv,) [N·m], the last step's command
         self._qdd_p = np.zeros(nv)
@@ -810,54 +827,71 @@ class QPInverseDynamics:
     def warm_clamped_posture(self) -> None:
         """Compile (or load from the cache) the clamped posture's kernel for this QP's very argument
         types, on copies of its buffers (this QP untouched): a tick first reaches it only when a joint
-        lands on a position limit, which a warm-up's steps at the default posture never do (the
+        nears a position limit, which a warm-up's steps at the default posture never do (the
         assistant's warm-up calls this after its throw-away QP's steps)."""
         m = self._m
         if not (self._clamp and self._compiled and m):
             return
-        nv = self.nv
-        pinned = np.full(nv, np.nan)
-        pinned[0] = 0.0
-        _kernels.clamped_posture(self._Jw.copy(), self._bw.copy(), m, self._qdd_p.copy(), pinned, self._w_p,
+        scale, pin = np.ones(self.nv), np.zeros(self.nv)
+        scale[0] = 0.5
+        _kernels.clamped_posture(self._Jw.copy(), self._bw.copy(), m, self._qdd_p.copy(), scale, pin, self._w_p,
                                  self._p_diag, self._lambda2, self._lambda_max2, self._sigma0, self._P.copy(),
                                  self._c.copy())
 
     def _clamped(self, q, v, x, lb, ub) -> bool:
-        """Whether the solution x puts a joint on a bound that its position-limit row sets; those joints'
-        bound values go to ``self._pinned`` (NaN for the others). A joint is on its bound within
-        ``_ON_BOUND`` [rad/s²] (DAQP's active bounds are exact; the looser solvers' 1e-7)."""
-        up = x >= ub - _ON_BOUND
-        dn = x <= lb + _ON_BOUND
-        if not (any(up.tolist()) or any(dn.tolist())):
+        """Whether the solution x puts a joint within the band β (``clamped_posture_band`` [rad/s²]) of
+        a bound that its position-limit row sets; then ``self._scale`` (nv) holds each joint's weight
+        in the projector, s_j = 1 − a_j − b_j, and ``self._pin`` its pinned share a_j ub_j + b_j lb_j,
+        with a_j = 1 − S(g_j/β), S(t) = t²(3 − 2t) on [0, 1] (C¹), g_j = (ub_j − x_j) +
+        ((q_max − q)/T² − 2q̇/T − (v_max − q̇)/T)⁺ the slack of x_j to the position row (the hand
+        forces' shift moves both rows alike), b_j the same below (a + b ≤ 1). g is a continuous function
+        of the state (the QP's solution is), so the re-solved cost is too: a joint enters the
+        clamped projector gradually as it lands on its bound, and leaves it the same way (the hard switch
+        stepped τ by 11.7 N·m in one tick, README). β = 0: the hard switch (g ≤ ``_ON_BOUND``)."""
+        band = self._band
+        up = ub - x
+        dn = x - lb
+        edge = band if band > 0.0 else _ON_BOUND
+        if not (float(_min(up)) < edge or float(_min(dn)) < edge):
             return False
         Th = self._Th
         drift = 2.0 * v / Th
-        # the position rows bind where they are the tighter of position and velocity (the hand forces'
-        # shift of lb, ub moves both rows alike)
-        pos_up = (self.q_max - q) / Th**2 - drift <= (self.v_max - v) / Th
-        pos_dn = (self.q_min - q) / Th**2 - drift >= (-self.v_max - v) / Th
-        up &= pos_up
-        dn &= pos_dn
-        if not (any(up.tolist()) or any(dn.tolist())):
+        with np.errstate(invalid="ignore"):  # inf − inf (no limit): NaN, a free joint
+            up += np.maximum((self.q_max - q) / Th**2 - drift - (self.v_max - v) / Th, 0.0)
+            dn += np.maximum((-self.v_max - v) / Th - ((self.q_min - q) / Th**2 - drift), 0.0)
+            if band > 0.0:
+                a = _fade(up / band)
+                b = _fade(dn / band)
+            else:
+                a = (up <= _ON_BOUND).astype(float)
+                b = (dn <= _ON_BOUND).astype(float)
+        if not (any(a.tolist()) or any(b.tolist())):
             return False
-        pinned = self._pinned
-        pinned.fill(np.nan)
-        pinned[up] = ub[up]
-        pinned[dn] = lb[dn]
+        total = a + b
+        over = total > 1.0
+        if any(over.tolist()):
+            a[over] /= total[over]
+            b[over] /= total[over]
+        np.subtract(1.0, a + b, out=self._scale)
+        pin = self._pin
+        pin.fill(0.0)
+        np.add(pin, a * ub, out=pin, where=a > 0.0)
+        np.add(pin, b * lb, out=pin, where=b > 0.0)
         return True
 
     def _clamped_posture(self, P, c, M, h) -> bool:
-        """P, c of the same step with the posture's projector N_f from the joints not in
-        ``self._pinned`` and those joints' posture acceleration at their bound (module docstring), the
-        torque-rate term added again. False: J̃_fJ̃_fᵀ + λ²I not positive definite (P, c unusable)."""
+        """P, c of the same step with the posture's projector N_f from J̃ with each joint's column
+        weighted by ``self._scale`` and its posture acceleration moved to ``self._pin`` (module
+        docstring), the torque-rate term added again. False: J̃_fJ̃_fᵀ + λ²I not positive definite
+        (P, c unusable)."""
         m = self._m
         if self._compiled:
-            if not _kernels.clamped_posture(self._Jw, self._bw, m, self._qdd_p, self._pinned, self._w_p, self._p_diag,
+            if not _kernels.clamped_posture(self._Jw, self._bw, m, self._qdd_p, self._scale, self._pin, self._w_p, self._p_diag,
                                             self._lambda2, self._lambda_max2, self._sigma0, P, c):
                 return False
         else:
             try:
-                clamped_posture_numpy(self._Jw[:m], self._bw[:m], self._qdd_p, self._pinned, self._w_p, self._p_diag,
+                clamped_posture_numpy(self._Jw[:m], self._bw[:m], self._qdd_p, self._scale, self._pin, self._w_p, self._p_diag,
                                       self._lambda2, self._lambda_max2, self._sigma0, P, c)
             except np.linalg.LinAlgError:
                 return False
@@ -1070,15 +1104,13 @@ class QPInverseDynamics:
         return StepResult(tau, qdd, "fallback", reason, 0.0, violation, accel_violation, commanded, timings)
 
 
-def clamped_posture_numpy(Jw, bw, qdd_p, pinned, w_p, p_diag, lambda2, lambda_max2, sigma0, P, c) -> None:
+def clamped_posture_numpy(Jw, bw, qdd_p, scale, pin, w_p, p_diag, lambda2, lambda_max2, sigma0, P, c) -> None:
     """P = J̃ᵀJ̃ + w_p N_f + εI (p_diag = w_p + ε), c = −J̃ᵀb̃ − w_p N_f q̈_p' into ``P``, ``c``, with
-    N_f = I − J̃_fᵀ(J̃_fJ̃_fᵀ + λ²I)⁻¹J̃_f, J̃_f = J̃ (m, nv) with the columns of the joints whose
-    ``pinned`` entry is finite zeroed, and q̈_p' = q̈_p with those entries replaced by ``pinned``
+    N_f = I − J̃_fᵀ(J̃_fJ̃_fᵀ + λ²I)⁻¹J̃_f, J̃_f = J̃ (m, nv) with column j times ``scale[j]`` (1 free,
+    0 pinned) and q̈_p' = scale q̈_p + pin (``pin``: the pinned share of each joint's bound)
     (:func:`._kernels.clamped_posture` is the compiled path)."""
-    clamped = np.isfinite(pinned)
-    Jf = Jw.copy()
-    Jf[:, clamped] = 0.0
-    p = np.where(clamped, pinned, qdd_p)
+    Jf = Jw * scale
+    p = scale * qdd_p + pin
     G = Jf @ Jf.T
     lam2 = lambda2
     if sigma0 > 0.0:  # damped least squares on J̃_f's own σ_min (as the assembly does on J̃'s)
