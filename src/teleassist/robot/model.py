@@ -69,8 +69,9 @@ DEFAULT_QP: Mapping[str, float] = MappingProxyType(
         "limit_avoidance_margin": 0.0,  # δ [rad]: a joint closer than this to a limit is pushed away; 0: off
         "limit_avoidance_stiffness": 0.0,  # K_l [1/s²]: the push K_l (δ − d) [rad/s²] at distance d < δ
         # 1: a joint the QP pins on a position-limit bound leaves the posture's null-space Jacobian (qpid.py); 0: off.
-        # Off by default: switching the projector as a joint lands on or leaves its bound steps the torque
-        # (11.7 N·m in a tick of valve_turn teleop, test_teleop_smooth) and slowed a yield (README, session 21)
+        # Off by default: switched as a joint landed on or left its bound the projector stepped the torque (11.7 N·m
+        # in a tick of valve_turn teleop, session 21); faded over the band below it does not, but on plain seeds the
+        # teleop trials' largest torque steps still grow (0.3 -> 4.6, 5.3 -> 12.4 N·m; notes/s22/smooth22.md)
         "clamped_posture": 0.0,
         # the band [rad/s²] of a joint's slack to its position-limit bound over which the clamped posture
         # fades the joint out of the projector (1 at the band's edge, 0 on the bound: no switch in one tick)
