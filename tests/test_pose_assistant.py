@@ -618,10 +618,14 @@ def test_a_close_not_made_with_the_hands_at_its_hold_times_out_as_the_positions_
     for _ in range(n - 1):
         a._close_wait_at_hold(0.5)  # the hands at the hold's position, the close not made
     assert g.waited == 0.0 and g.phase_limit == limit and not g.at_hold(9.0)
-    a._close_wait_at_hold(2.0)  # the hands off the hold: the wait at the hold starts again
+    a._phase.phase = limit - 0.01  # the phase leaves the limit: the wait starts again
+    a._close_wait_at_hold(0.5)
+    a._phase.phase = limit
+    # the hands hovering on the hold's 1-sigma boundary (session 22's evaluation: m2_hold 0.78-1.0 and back
+    # above 1 every few hundred ms): one wait over both, timed out after 3 s at the limit in all
     ticks = 0
     while g.waited < g.wait_timeout and ticks < 2 * n:
-        a._close_wait_at_hold(0.5)
+        a._close_wait_at_hold(0.8 if (ticks // 150) % 2 == 0 else 1.2)
         ticks += 1
-    assert n - 1 <= ticks <= n + 1  # 3 s at the hold (within a tick's round-off): timed out
+    assert n - 1 <= ticks <= n + 1  # 3 s at the limit (within a tick's round-off): timed out
     assert g.at_hold(9.0) and g.phase_limit == 1.0

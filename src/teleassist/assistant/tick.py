@@ -1486,18 +1486,21 @@ class Assistant:
         return rotation_errors(comp, self._pose_now, self.H)[0]
 
     def _close_wait_at_hold(self, m2_hold: float) -> None:
-        """A pose model's close whose hands are at the hold's position (m2_hold ≤ 1) with the phase at
-        the close's limit, not made for the gripper's ``wait_timeout`` [s] (held by the orientation test,
-        ``HOLD_ROTATION_SIGMA``, or by the phase's grip at the hands, or their speed): its wait timed out
-        (``gripper.waited``), as the positions' own wait times out (``ModelGripper.pull``), which runs only
-        while the hands are *not* at the hold (it restarts at m2_hold ≤ 1): the close is made on the
-        positions (``ModelGripper.at_hold``) and the phase may go on past it. Why: before this, hands at the
-        hold's position that another test held waited for ever, the phase held at the close (valve_turn_pose
-        out of range with the grip frames, session 21's evaluation: 3 of 20 never grasped, the phase at 0.372;
-        plain seed 8: closed at m2_hold 1.06 with the orientation test at 0.988 of its bound,
-        notes/s22/hold22.md). Shorter holds: the same numbers as before."""
+        """A pose model's close not made for the gripper's ``wait_timeout`` [s] in all with the phase at the
+        close's limit, whatever held it (the hands off the hold's position, m2_hold > 1, or at it and held by
+        the orientation test, ``HOLD_ROTATION_SIGMA``, or by the phase's grip at the hands, or their speed):
+        its wait timed out (``gripper.waited``), the close is made on the positions (``ModelGripper.at_hold``)
+        and the phase may go on past it. The positions' own wait (``ModelGripper.pull``) runs only while the
+        hands are *not* at the hold and restarts at m2_hold ≤ 1, and this one, counting only at the hold,
+        restarted at m2_hold > 1 (783e133). Why one wait over both: before, hands at the hold's position that
+        another test held waited for ever (session 21's out-of-range evaluation with the grip frames: 3 of 20
+        never grasped, the phase at 0.372); and hands that hover on the hold's 1-σ boundary (m2_hold
+        0.78–1.0 and back above 1 every few hundred ms, the orientation test at 1.15 of its bound) restarted
+        both waits in turn for ever (session 22's evaluation, autonomous out of range: no grasp in 14 s).
+        The wait restarts only when the phase leaves the limit or the close is made. A close made within
+        ``wait_timeout`` of the phase reaching its limit: the same numbers as before."""
         g = self.gripper
-        if m2_hold <= 1.0 and not g.closed and g.next < len(g.changes) and bool(g.after[g.next]) and g.waiting(self.phase):
+        if not g.closed and g.next < len(g.changes) and bool(g.after[g.next]) and g.waiting(self.phase):
             self._close_wait += self.control_dt
             if self._close_wait >= g.wait_timeout and g.waited < g.wait_timeout:
                 g.waited = g.wait_timeout
