@@ -77,3 +77,26 @@ def valve_model(valve):
     from teleassist.scenarios.runner import fit_model
 
     return fit_model(valve)
+
+
+@pytest.fixture
+def late_internal():
+    """``late_internal(robot)``: a controller class (gravity compensation) whose output gains an internal
+    array, ``late``, from t = 0.15 s: for the recorder's tests of a log whose columns appear after a
+    chunk has gone to disk (NaN before them)."""
+    from teleassist.sim.controllers import GravityCompensation
+
+    def make(robot):
+        class Late:
+            def __init__(self):
+                self.g = GravityCompensation(robot)
+
+            def step(self, t, obs, cmd):
+                out = self.g.step(t, obs, cmd)
+                if t >= 0.15:
+                    out.internals["late"] = np.array([t, 2 * t])
+                return out
+
+        return Late
+
+    return make

@@ -31,7 +31,6 @@ from teleassist.cli import main
 from teleassist.errors import InputError
 from teleassist.robot import load_robot
 from teleassist.sim import Log, ScriptedOperator, Waypoint, World, run
-from teleassist.sim.controllers import GravityCompensation
 
 STEM = "valve_turn_shared_nominal_seed0"
 
@@ -128,7 +127,7 @@ def test_a_log_whose_time_runs_backwards_is_refused(tmp_path):
 # 5. bounded memory: a long run streams its arrays to disk in chunks
 
 
-def test_a_run_longer_than_the_memory_chunk_spills_to_disk_and_gives_the_same_log(tmp_path, monkeypatch):
+def test_a_run_longer_than_the_memory_chunk_spills_to_disk_and_gives_the_same_log(tmp_path, monkeypatch, late_internal):
     import importlib
 
     run_module = importlib.import_module("teleassist.sim.run")
@@ -136,15 +135,7 @@ def test_a_run_longer_than_the_memory_chunk_spills_to_disk_and_gives_the_same_lo
     robot = load_robot("talos_upper")
     start = World(robot).observe().hand_pos[1]
 
-    class Late:  # an internal that appears only after the first chunk went to disk
-        def __init__(self):
-            self.g = GravityCompensation(robot)
-
-        def step(self, t, obs, cmd):
-            out = self.g.step(t, obs, cmd)
-            if t >= 0.15:
-                out.internals["late"] = np.array([t, 2 * t])
-            return out
+    Late = late_internal(robot)  # an internal that appears only after the first chunk went to disk
 
     def one_run(chunk, spill):
         monkeypatch.setattr(run_module._Recorder, "CHUNK", chunk)

@@ -187,7 +187,7 @@ def test_a_paced_loop_runs_no_collection_inside_a_tick_and_no_full_one_yet_frees
     assert c["young_runs"] + c["middle_runs"] >= 10 and c["frozen"] > 0
 
 
-def test_a_paced_run_that_spills_writes_the_log_in_a_writer_thread_and_gives_the_same_arrays(tmp_path, monkeypatch):
+def test_a_paced_run_that_spills_writes_the_log_in_a_writer_thread_and_gives_the_same_arrays(tmp_path, monkeypatch, late_internal):
     """A paced run longer than the recorder's chunk hands each full buffer to a writer thread (the
     loop's thread writes no file) and gives the same arrays as the unpaced run, an internal that
     appears after the first hand-off included (NaN before it)."""
@@ -205,15 +205,7 @@ def test_a_paced_run_that_spills_writes_the_log_in_a_writer_thread_and_gives_the
     monkeypatch.setattr(run_module._Recorder, "_append", spy)
     monkeypatch.setattr(run_module._Recorder, "CHUNK", 64)  # paced: two buffers of 32 ticks
 
-    class Late:
-        def __init__(self):
-            self.g = GravityCompensation(robot)
-
-        def step(self, t, obs, cmd):
-            out = self.g.step(t, obs, cmd)
-            if t >= 0.15:
-                out.internals["late"] = np.array([t, 2 * t])
-            return out
+    Late = late_internal(robot)
 
     unpaced = run(World(robot), Late(), None, 0.25, seed=0, spill_dir=str(tmp_path))
     paced = run(World(robot), Late(), None, 0.25, seed=0, spill_dir=str(tmp_path), realtime=True)
