@@ -319,26 +319,22 @@ class _Recorder:
         while view.nbytes:
             view = view[f.write(view):]
 
-    def _write_and_blank(self, a: dict, internals: dict, keys: list, k: int) -> None:
-        """(writer thread) the first ``k`` rows of a full buffer to the files, then blank them."""
-        for key in keys:
-            self._append(key, (a[key] if key in a else internals[key])[:k])
-        for key in keys:
-            if key in a:
-                a[key][:k] = self._blank[key]
-            else:
-                internals[key][:k] = np.nan
+    def _write_and_blank(self, buffers: dict, k: int) -> None:
+        """(writer thread) the first ``k`` rows of a full buffer's arrays to the files, then blank them
+        (a logged array's unwritten row, an internal's NaN)."""
+        for key, buf in buffers.items():
+            self._append(key, buf[:k])
+        for key, buf in buffers.items():
+            buf[:k] = self._blank.get(key, np.nan)
 
     def _handoff(self) -> None:
         """background: the writer takes the ``k`` filled rows, the recording goes on in the other buffer."""
         self._jobs.join()  # the other buffer is written and blank (the writer had half a chunk of ticks)
         if self._writer_error is not None:
             raise self._writer_error
-        full_a, full_int, k = self.a, self.internals, self.k
-        keys = list(full_a) + list(full_int)
-        self.a, self.internals = self._other
-        self._other = (full_a, full_int)
-        self._jobs.put(lambda: self._write_and_blank(full_a, full_int, keys, k))
+        full, k = self._buffers(), self.k  # the arrays as they are now (an internal added later: not in it)
+        self._other, (self.a, self.internals) = (self.a, self.internals), self._other
+        self._jobs.put(lambda: self._write_and_blank(full, k))
         self.spilled += k
         self.k = 0
         self.handoffs += 1
