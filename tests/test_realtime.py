@@ -208,6 +208,8 @@ def test_a_paced_run_that_spills_writes_the_log_in_a_writer_thread_and_gives_the
     Late = late_internal(robot)
 
     unpaced = run(World(robot), Late(), None, 0.25, seed=0, spill_dir=str(tmp_path))
+    assert writers and all(writers)  # unpaced: the spills write in the loop's own thread, through the same _append
+    writers.clear()
     paced = run(World(robot), Late(), None, 0.25, seed=0, spill_dir=str(tmp_path), realtime=True)
     assert len(paced) == 250 and paced.header["realtime"]["log_handoffs"] == 8  # 7 full buffers, the rest at the end
     assert writers and not any(writers)  # every file write in the writer thread

@@ -208,9 +208,9 @@ class _Recorder:
         self._blank = {key: arr[0].copy() for key, arr in self.a.items()}
         self.internals: dict[str, np.ndarray] = {}
         self.handoffs = 0  # background: full buffers handed to the writer
+        self._files: dict = {}  # the spill files open for appending (the writer's, or a spill's in this thread)
         if self.background:
             self._other = ({key: arr.copy() for key, arr in self.a.items()}, {})  # the buffer being written / spare
-            self._files: dict = {}  # the writer's open files
             self._jobs: queue.Queue = queue.Queue()
             self._writer_error: BaseException | None = None
             self._writer = threading.Thread(target=self._writer_loop, name="teleassist-log-writer", daemon=True)
@@ -285,16 +285,15 @@ class _Recorder:
         return os.path.join(self._spill_dir, f"{len(key)}_{key}.raw")
 
     def _spill(self) -> None:
-        """Append the first ``k`` buffered ticks to the spill files and empty the buffer."""
-        for key, buf in self._buffers().items():
-            with open(self._file(key), "ab") as f:
-                f.write(np.ascontiguousarray(buf[: self.k]).tobytes())
+        """Append the first ``k`` buffered ticks to the spill files and empty the buffer (in this
+        thread: what the writer thread does with a full buffer, ``_write_and_blank``; the files closed
+        again after each spill)."""
+        try:
+            self._write_and_blank(self._buffers(), self.k)
+        finally:
+            self._close_files()
         self.spilled += self.k
         self.k = 0
-        for key in self.internals:
-            self.internals[key].fill(np.nan)
-        for key, blank in self._blank.items():
-            self.a[key][:] = blank
 
     def _writer_loop(self) -> None:
         while True:
@@ -310,7 +309,7 @@ class _Recorder:
                 self._jobs.task_done()
 
     def _append(self, key: str, rows: np.ndarray) -> None:
-        """(writer thread) append ``rows`` (C-contiguous) to ``key``'s file: one unbuffered write
+        """(the writer thread, or a spill in this one) append ``rows`` (C-contiguous) to ``key``'s file: one unbuffered write
         (the GIL released)."""
         f = self._files.get(key)
         if f is None:
@@ -320,7 +319,7 @@ class _Recorder:
             view = view[f.write(view):]
 
     def _write_and_blank(self, buffers: dict, k: int) -> None:
-        """(writer thread) the first ``k`` rows of a full buffer's arrays to the files, then blank them
+        """(the writer thread, or a spill in this one) the first ``k`` rows of a full buffer's arrays to the files, then blank them
         (a logged array's unwritten row, an internal's NaN)."""
         for key, buf in buffers.items():
             self._append(key, buf[:k])
@@ -342,11 +341,14 @@ class _Recorder:
     def _close_writer(self) -> None:
         self._jobs.put(None)
         self._writer.join()
+        self._close_files()
+        if self._writer_error is not None:
+            raise self._writer_error
+
+    def _close_files(self) -> None:
         for f in self._files.values():
             f.close()
         self._files.clear()
-        if self._writer_error is not None:
-            raise self._writer_error
 
     def arrays(self) -> dict[str, np.ndarray]:
         if not self.spilled:
