@@ -186,7 +186,7 @@ def test_udp_operator_receives_a_circle_from_another_process_and_rejects_bad_mes
         assert client.returncode == 0, client.stderr.read().decode()
         op.poll()
         assert op.accepted > 100
-        assert dict(op.rejected) == {"malformed": 1, "nonfinite": 1, "out_of_range": 1, "stale": 1, "out_of_order": 1}
+        assert dict(op.rejected) == {"malformed": 1, "nonfinite": 1, "out_of_range": 1, "stale": 1, "out_of_order": 1, "too_large": 0, "flood": 0}
         pos = np.array(received)
         assert np.all(np.abs(pos[:, 0] - centre[0]) < 1e-12)
         assert np.allclose(np.hypot(pos[:, 1] - centre[1], pos[:, 2] - centre[2]), radius, atol=1e-9)
@@ -276,6 +276,32 @@ def test_udp_parser_fuzz_random_bytes_huge_numbers_deep_nesting_poisoned_stamps_
         assert op.accepted + sum(op.rejected.values()) == sent
         assert op.accepted == 300  # every honest message, none of the others
         assert op.rejected["malformed"] > 0 and op.rejected["nonfinite"] > 0 and op.rejected["out_of_range"] > 0
+
+
+def test_a_udp_flood_of_short_lines_cannot_stall_the_tick_and_the_newest_message_still_drives_it(monkeypatch):
+    """One 64 KB datagram of ``1\\n`` lines took 250 ms to parse on ecad187 (every line parsed in the
+    tick that drains the socket). The poll parses at most POLL_LINES lines of the newest datagrams;
+    the rest is counted (flood, too_large), and the honest message sent last is the one in use."""
+    parsed = []
+    real = UDPOperator._parse
+    monkeypatch.setattr(UDPOperator, "_parse", lambda self, line, arrival: parsed.append(1) or real(self, line, arrival))
+    now = [100.0]
+    with UDPOperator(port=0, hands=("left",), workspace=((-1, -1, -1), (1, 1, 1)), clock=lambda: now[0]) as op:
+        op.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 21)
+        send(op.port, b"1\n" * 30000)  # 60 KB: one oversized datagram
+        for _ in range(20):
+            send(op.port, b"1\n" * 1000)  # 2 KB each: 20000 short malformed lines
+        send(op.port, _line(100.0, 1))  # the honest sender's newest message
+        time.sleep(0.05)
+        cmd = op.command(0.0, None)
+        assert len(parsed) <= 64  # on ecad187: 50000 lines parsed in one tick
+        assert cmd is not None and np.allclose(cmd.hands["left"].position, [0.1, 0.2, 0.3]) and op.accepted == 1
+        assert op.rejected["flood"] == 21  # counted, not silently lost
+        send(op.port, b"1\n" * 30000)  # the oversized datagram alone: refused unread
+        time.sleep(0.05)
+        cmd = op.command(0.0, None)
+        assert len(parsed) <= 64 and op.rejected["too_large"] == 1
+        assert np.allclose(cmd.hands["left"].position, [0.1, 0.2, 0.3])
 
 
 def _utf8(data: bytes) -> bool:

@@ -511,7 +511,13 @@ class UDPOperator(Operator):
     ``timeout``: the sender restarted). The sender's clock offset is the windowed minimum of
     arrival-minus-send times over the last ``offset_window`` [s] without the future outliers (see
     :meth:`_clock_offset`): one bad stamp neither poisons it nor locks the operator out. With no
-    accepted message for ``timeout`` [s] the link is down (``None``).
+    accepted message for ``timeout`` [s] the link is down (``None``). A flood cannot stall the tick
+    that drains the socket (parsing costs ~8 µs a line, ~0.2 µs a byte: one 64 KB datagram of short
+    lines took 250 ms): a datagram over ``MAX_DATAGRAM`` bytes is ``too_large``; each poll reads at
+    most ``MAX_DRAIN`` datagrams and parses only the newest within ``POLL_BYTES`` bytes and
+    ``POLL_LINES`` lines, the older ones and a datagram's lines past ``POLL_LINES`` counted as
+    ``flood`` unread (a device sends one line of ~100-400 bytes per datagram; only the newest
+    accepted message is used anyway).
 
     Arrival times come from ``clock`` (default ``time.monotonic``, wall time: a live device runs in real
     time, so run the simulation with ``run(..., realtime=True)``), read when the datagrams are drained:
@@ -519,8 +525,12 @@ class UDPOperator(Operator):
     simulation time of the tick minus the message's age.
     """
 
-    REASONS = ("malformed", "nonfinite", "out_of_range", "stale", "out_of_order")
+    REASONS = ("malformed", "nonfinite", "out_of_range", "stale", "out_of_order", "too_large", "flood")
     MAX_LINE = 16384  # [characters] of one JSON line
+    MAX_DATAGRAM = 2048  # [bytes] of one datagram (more: too_large, unread; as the console's MAX_MESSAGE)
+    POLL_BYTES = 2048  # [bytes] parsed at most per poll (per tick), newest datagrams first
+    POLL_LINES = 16  # lines parsed at most per poll (and per datagram)
+    MAX_DRAIN = 128  # datagrams read at most per poll (the rest wait in the socket)
     MAX_TIME = 1e12  # [s] bound of a time stamp's magnitude
     MAX_SEQ = 2**53  # largest sequence number (exact in a double)
     OFFSET_SAMPLES = 256  # at most this many offsets in the clock-offset window
@@ -686,27 +696,51 @@ class UDPOperator(Operator):
 
     def receive(self, data: bytes, arrival: float) -> None:
         """Take one datagram (bytes; one or more JSON lines) arrived at ``arrival`` [s, ``clock``]:
-        every line is accepted or counted in ``rejected`` by reason."""
+        every line is accepted or counted in ``rejected`` by reason (over ``MAX_DATAGRAM`` bytes: one
+        ``too_large``; lines past the first ``POLL_LINES``: ``flood``, unparsed)."""
+        if len(data) > self.MAX_DATAGRAM:
+            self.rejected["too_large"] += 1
+            return
         try:
             text = data.decode("utf-8")
         except UnicodeDecodeError:
             self.rejected["malformed"] += 1
             return
+        parsed = 0
         for line in text.splitlines():
             if not line.strip():
                 continue
+            if parsed == self.POLL_LINES:
+                self.rejected["flood"] += 1
+                continue
+            parsed += 1
             reason = self._parse(line, arrival)
             if reason is not None:
                 self.rejected[reason] += 1
 
     def poll(self) -> None:
-        """Read every datagram waiting on the socket."""
-        while True:
+        """Read the datagrams waiting on the socket (at most ``MAX_DRAIN``) and parse the newest within
+        ``POLL_BYTES`` and ``POLL_LINES``; the older ones are counted as ``flood``, one per datagram."""
+        got = []
+        for _ in range(self.MAX_DRAIN):
             try:
                 data, _ = self.sock.recvfrom(65536)
             except (BlockingIOError, InterruptedError):
-                return
-            self.receive(data, self.clock())
+                break
+            got.append((data, self.clock()))
+        if not got:
+            return
+        first, size, lines = len(got), 0, 0  # got[first:] fit in the budget, newest first
+        while first > 0:
+            data = got[first - 1][0]
+            n = min(len(data), self.MAX_DATAGRAM + 1)  # an oversized one costs nothing to refuse
+            k = data.count(b"\n") + 1 if n <= self.MAX_DATAGRAM else 1
+            if first < len(got) and (size + n > self.POLL_BYTES or lines + k > self.POLL_LINES):
+                break
+            first, size, lines = first - 1, size + n, lines + k
+        self.rejected["flood"] += first
+        for data, arrival in got[first:]:
+            self.receive(data, arrival)
 
     def command(self, t: float, observation) -> OperatorCommand | None:
         self.poll()
