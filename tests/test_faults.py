@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from teleassist.assistant import TaskModel
 from teleassist.cli import main
 from teleassist.errors import InputError
 from teleassist.robot import load_robot
@@ -289,3 +290,47 @@ def test_the_end_line_of_a_udp_run_gives_the_real_port_and_the_message_counts(tm
     assert f"UDP port {port}: 0 accepted, rejected: none" in line
     assert "real time:" in line and "QP fallbacks" in line
     assert json.loads((tmp_path / "valve_turn_teleop_nominal_seed0_metrics.json").read_text())["mode"] == "teleop"
+
+
+# session 23: a damaged or hand-edited model file (`teleassist run --model`, TaskModel.load)
+
+
+def _damaged_model(valve_model, tmp_path, damage: str) -> Path:
+    z = dict(np.load(valve_model.save(tmp_path / "model.npz")))
+    header = json.loads(str(z["header"]))
+    kind, key = damage.split(":")
+    if kind == "nan":
+        z[key] = z[key] * np.nan
+    elif kind == "neg":
+        z[key] = -z[key]
+    elif kind == "zero":
+        z[key] = z[key] * 0.0
+    elif kind == "short":
+        z[key] = z[key][:-1]
+    elif kind == "header0":
+        header[key] = 0
+    elif kind == "headernan":
+        header[key] = float("nan")
+    z["header"] = np.array(json.dumps(header))
+    np.savez(tmp_path / "bad.npz", **z)
+    return tmp_path / "bad.npz"
+
+
+# on ecad187 each of these loaded: a NaN grip never closed the gripper, zero priors and replan_every 0
+# ran without a word, NaN/negative time_var and dt 0 failed mid-run naming no file (ZeroDivisionError)
+@pytest.mark.parametrize("damage", ["nan:grip", "nan:time_var", "neg:time_var", "nan:time_mean", "zero:priors", "short:grip",
+                                    "short:time_prior", "header0:dt", "header0:horizon", "header0:replan_every",
+                                    "headernan:ramp_time", "header0:operator_variance"])
+def test_a_damaged_model_file_is_one_input_error_naming_the_file_and_the_field(valve_model, tmp_path, damage):
+    bad = _damaged_model(valve_model, tmp_path, damage)
+    field = damage.split(":")[1]
+    with pytest.raises(InputError, match=rf"bad\.npz.*{field}"):
+        TaskModel.load(bad)
+
+
+def test_a_run_with_a_model_whose_grip_is_nan_stops_before_the_run_with_exit_2(valve_model, tmp_path, capsys):
+    bad = _damaged_model(valve_model, tmp_path, "nan:grip")
+    code = main(["run", "valve_turn", "--model", str(bad), "--duration", "0.01", "--out", str(tmp_path / "runs")])
+    err = capsys.readouterr().err
+    assert code == 2 and "bad.npz" in err and "grip" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").iterdir())  # nothing ran

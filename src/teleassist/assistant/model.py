@@ -3,6 +3,7 @@ settings from the task file, and its file format (``.npz`` arrays + a JSON heade
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -332,9 +333,66 @@ class TaskModel:
                 model = dataclasses.replace(
                     model, options=tuple(header["options"]), option_prior=np.asarray(header["option_prior"], float), option_models=subs
                 )
+            for m in (model, *model.option_models):
+                m._check_saved()
             return model
         except (KeyError, TypeError, ValueError) as err:
             raise InputError(f"{path}: not a teleassist model file ({type(err).__name__}: {err})") from None
+
+    def _check_saved(self) -> None:
+        """Raise :class:`InputError` naming the first field of a loaded model that no fit writes: a
+        file is input. Without these checks a hand-edited or damaged file ran: a NaN ``grip`` never
+        closed the gripper, all-zero priors or ``replan_every`` 0 ran without a word, a NaN or
+        negative ``time_var`` or ``dt`` 0 failed mid-run with an error naming no file (ecad187). The
+        bounds are the task file's for the same keys (``scenarios.task``)."""
+        K = self.n_components
+        for name in ("time_prior", "time_mean", "time_var", "grip"):
+            a = np.asarray(getattr(self, name))
+            if a.shape != (K,) or not np.all(np.isfinite(a)):
+                raise InputError(f"{name}: expected {K} finite numbers (one per component), got shape {a.shape}"
+                                 + ("" if a.shape != (K,) else f" with {int(np.sum(~np.isfinite(a)))} not finite"))
+        if np.any(self.time_var <= 0):
+            raise InputError(f"time_var: expected variances > 0, got {self.time_var.min()!r}")
+        if np.any(self.time_prior < 0) or not self.time_prior.sum() > 0:
+            raise InputError("time_prior: expected weights >= 0, not all 0")
+        if np.any(self.grip < -1e-9) or np.any(self.grip > 1 + 1e-9):  # (a fit's weighted means of 0/1 samples: 1 + round-off)
+            raise InputError(f"grip: expected gripper states in [0, 1], got {self.grip.min()!r} .. {self.grip.max()!r}")
+        tp = self.tpgmm
+        if not tp.priors.sum() > 0:
+            raise InputError("priors: expected weights >= 0, not all 0")
+        if not self.hands or not all(isinstance(h, str) for h in self.hands) or len(set(self.hands)) != len(self.hands):
+            raise InputError(f"hands: expected distinct hand names, got {list(self.hands)!r}")
+        if tp.dim != 6 * len(self.hands) or tp.n_frames != len(self.frame_names):
+            raise InputError(f"means: expected (P, K, 6 H) = ({len(self.frame_names)}, {K}, {6 * len(self.hands)}) for the frames "
+                             f"{list(self.frame_names)} and hands {list(self.hands)}, got {tp.means.shape}")
+        if self.pose_tpgmm is not None and self.pose_tpgmm.means.shape[0] != tp.n_frames:
+            raise InputError(f"pose_means: expected {tp.n_frames} frames as the position model, got {self.pose_tpgmm.means.shape[0]}")
+        if self.pose_tpgmm is not None and not np.asarray(self.pose_tpgmm.priors).sum() > 0:
+            raise InputError("pose_priors: expected weights >= 0, not all 0")
+        positive = ("dt", "duration", "control_weight", "operator_variance", "grasp_speed", "stiffness_rate", "weld_leave_distance")
+        nonneg = ("load_compensation", "ramp_time", "command_filter_hz", "grip_wait", "weld_on_plane", "option_hold")
+        for name in positive + nonneg:
+            v = getattr(self, name)
+            if not (math.isfinite(v) and (v > 0 if name in positive else v >= 0)):
+                raise InputError(f"{name}: expected a finite number {'> 0' if name in positive else '>= 0'}, got {v!r}")
+        checks = (
+            ("horizon", self.horizon >= 2, "an integer >= 2"),
+            ("replan_every", self.replan_every >= 1, "an integer >= 1"),
+            ("progress_tolerance", len(self.progress_tolerance) == 2 and 0 < self.progress_tolerance[0] < self.progress_tolerance[1] < math.inf,
+             "0 < low < high"),
+            ("min_rate", 0 < self.min_rate <= 1, "a fraction in (0, 1]"),
+            ("max_rate", 1 <= self.max_rate <= 2, "a number in [1, 2]"),
+            ("held_orientation_gain", 0 < self.held_orientation_gain <= 1, "a fraction in (0, 1]"),
+            ("weld_leave_trust", 1 <= self.weld_leave_trust < math.inf, "a finite number >= 1"),
+            ("option_evidence", self.option_evidence in ("position", "direction"), "'position' or 'direction'"),
+        )
+        for name, ok, expected in checks:
+            if not ok:
+                raise InputError(f"{name}: expected {expected}, got {getattr(self, name)!r}")
+        if self.options:
+            prior = np.asarray(self.option_prior, float)
+            if prior.shape != (len(self.options),) or not np.all(np.isfinite(prior)) or np.any(prior < 0) or not prior.sum() > 0:
+                raise InputError(f"option_prior: expected {len(self.options)} finite weights >= 0, not all 0, got {prior.tolist()!r}")
 
     @classmethod
     def _from_saved(cls, header: dict, arrays: dict) -> "TaskModel":
