@@ -108,6 +108,37 @@ def _faded(u: np.ndarray, fade: tuple | None) -> tuple[np.ndarray, tuple | None]
     return u + jump * (left / n), ((jump, left - 1, n) if left > 1 else None)
 
 
+#: a scene frame farther than this from the world origin [m] is refused: a hand cannot reach it, and
+#: it is what a unit error looks like (a valve 0.6 m away given in millimetres is 600 m away)
+MAX_FRAME_DISTANCE = 10.0
+
+
+def _rigid_pose(pose: Any, name: str) -> tuple:
+    """The arguments of :meth:`Frame.from_pose` for a scene frame's pose (``pin.SE3``, ``(R, p)`` or a
+    4 x 4 homogeneous matrix; the README's "pin.SE3 or (R, p)", of which ecad187 took only the first), checked: a rotation (RᵀR = I
+    within 1e-6, det +1), finite, ``‖p‖`` ≤ :data:`MAX_FRAME_DISTANCE`. A TP-GMM frame may be any
+    invertible map (:meth:`teleassist.frames.Frame.from_pose`), but a scene's frame is a rigid pose:
+    on ecad187 a valve frame scaled by 2 or mirrored was taken without a word by a position model
+    (the task learnt in metres replayed stretched or mirrored) and a pose 1 km away was reached for."""
+    if hasattr(pose, "rotation") and hasattr(pose, "translation"):
+        R, p = np.asarray(pose.rotation, float), np.asarray(pose.translation, float)
+    elif isinstance(pose, (tuple, list)) and len(pose) == 2:
+        R, p = np.asarray(pose[0], float), np.asarray(pose[1], float)
+    elif np.shape(pose) == (4, 4) and np.array_equal(np.asarray(pose, float)[3], [0.0, 0.0, 0.0, 1.0]):
+        R, p = np.asarray(pose, float)[:3, :3], np.asarray(pose, float)[:3, 3]
+    else:
+        raise InputError(f"frames: {name}: expected a pin.SE3, (R, p) or a 4 x 4 homogeneous matrix, got {type(pose).__name__} {np.shape(pose)}")
+    if R.shape != (3, 3) or p.shape != (3,):
+        raise InputError(f"frames: {name}: expected R (3, 3) and p (3,), got {R.shape} and {p.shape}")
+    if not (np.all(np.isfinite(R)) and np.all(np.isfinite(p))):
+        raise InputError(f"frames: {name}: NaN or inf in the pose")
+    if np.max(np.abs(R.T @ R - np.eye(3))) > 1e-6 or np.linalg.det(R) < 0:
+        raise InputError(f"frames: {name}: the rotation is not a rotation (RᵀR ≠ I or det < 0): {np.round(R, 6).tolist()}")
+    if math.sqrt(float(p @ p)) > MAX_FRAME_DISTANCE:
+        raise InputError(f"frames: {name}: {np.linalg.norm(p):.4g} m from the world origin (at most {MAX_FRAME_DISTANCE} m; metres expected)")
+    return (pose,) if hasattr(pose, "rotation") else (R, p)  # a pose object goes on as it came (bit for bit)
+
+
 @dataclass
 class AssistantOutput:
     """One tick's result: torques [N·m], gripper requests and the internals worth logging."""
@@ -813,12 +844,13 @@ class Assistant:
         return out
 
     def set_frames(self, frames: Mapping[str, Any] | Sequence[Any], orientations: Mapping[str, Any] | None = None) -> None:
-        """The scene's frames: a mapping name → pose (``pin.SE3`` or (R, p)) or a sequence in order.
+        """The scene's frames: a mapping name → pose (``pin.SE3``, (R, p) or 4 x 4) or a sequence in order.
         ``orientations``: name → rotation (3, 3), the grip by which that frame acts on a pose model's
         orientations (:class:`.pose.GripFrame`; a valve's handle grip, the scene's task parameter) where
         its pose's rotation would; at most one frame.
 
         A change larger than 1 mm (or 1e-3 in a rotation entry) is taken into account at the next replan.
+        Each pose must be rigid and in reach (:func:`_rigid_pose`), else :class:`InputError` naming the frame.
         """
         if isinstance(frames, Mapping):
             missing = [n for n in self.model.frame_names if n not in frames]
@@ -830,7 +862,8 @@ class Assistant:
             if len(poses) != len(self.model.frame_names):
                 raise InputError(f"frames: expected {len(self.model.frame_names)} poses, got {len(poses)}")
         layout = self.model.layout
-        new = [Frame.from_pose(p, layout=layout, name=n) for p, n in zip(poses, self.model.frame_names)]
+        poses = [_rigid_pose(p, n) for p, n in zip(poses, self.model.frame_names)]
+        new = [Frame.from_pose(*p, layout=layout, name=n) for p, n in zip(poses, self.model.frame_names)]
         key = np.concatenate([np.concatenate([f.A.ravel(), f.b]) for f in new])
         if orientations:
             from .pose import GripFrame
