@@ -334,3 +334,92 @@ def test_a_run_with_a_model_whose_grip_is_nan_stops_before_the_run_with_exit_2(v
     err = capsys.readouterr().err
     assert code == 2 and "bad.npz" in err and "grip" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").iterdir())  # nothing ran
+
+
+# session 23: a scene frame given to the Assistant (README: "set_frames({...}) when perception updates the scene")
+
+
+def test_a_scene_frame_that_is_not_a_rigid_pose_in_reach_is_refused_naming_it(valve_model):
+    import pinocchio as pin
+
+    from teleassist import Assistant
+    from teleassist.scenarios import load_task
+
+    robot = load_robot("talos_upper")
+    scene = load_task("valve_turn").sample_scene(np.random.default_rng(0))
+    R, p = scene.frames["valve"].rotation, scene.frames["valve"].translation
+    taus = []
+    for valve in (scene.frames["valve"], (R, p), np.vstack([np.c_[R, p], [0, 0, 0, 1]])):  # the forms the docstring names
+        a = Assistant(valve_model, robot, mode="autonomous")
+        a.set_frames({"robot": scene.frames["robot"], "valve": valve})  # ecad187: "p: the translation is missing" for (R, p)
+        taus.append(a.step(0.0, robot.q_default, np.zeros(robot.nv)).tau)
+    assert np.array_equal(taus[0], taus[1]) and np.array_equal(taus[0], taus[2])
+    a = Assistant(valve_model, robot, mode="autonomous")
+    # ecad187 took the first three without a word (a position model stretched, mirrored, or reaching for 1.7 km)
+    for bad, words in (((2.0 * R, p), "not a rotation"), ((R @ np.diag([1.0, 1.0, -1.0]), p), "not a rotation"),
+                       ((R, p + 1000.0), "from the world origin"), ((R, p * np.nan), "NaN"), (pin.SE3(0.0 * R, p), "not a rotation")):
+        with pytest.raises(InputError, match=f"valve: .*{words}"):
+            a.set_frames({"robot": scene.frames["robot"], "valve": bad})
+
+
+# session 23: a full disk while a long run spills its log (the temporary directory, not --out)
+
+
+class _FullDisk:
+    """``open`` for the recorder's module: files whose writes raise ENOSPC once ``limit`` bytes were written in all."""
+
+    def __init__(self, limit: int):
+        self.left = limit
+
+    def __call__(self, path, mode="r", *args, **kwargs):
+        f = open(path, mode, *args, **kwargs)
+        disk = self
+
+        class File:
+            def __enter__(self):
+                return self
+
+            def __exit__(self, *exc):
+                f.close()
+
+            def close(self):
+                f.close()
+
+            def write(self, data):
+                n = memoryview(data).nbytes
+                if n > disk.left:
+                    part = memoryview(data).cast("B")[: disk.left]
+                    f.write(part)  # a partial write, as a filling disk leaves it
+                    disk.left = 0
+                    raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+                disk.left -= n
+                return f.write(data)
+
+        return File()
+
+
+@pytest.mark.parametrize("realtime", [False, True])
+def test_a_full_disk_during_the_spill_stops_the_run_and_keeps_every_tick_recorded(tmp_path, monkeypatch, late_internal, realtime):
+    """On ecad187 run() raised OSError: the whole run was lost and the spill files stayed on the full disk."""
+    import importlib
+
+    run_module = importlib.import_module("teleassist.sim.run")
+    robot = load_robot("talos_upper")
+    start = World(robot).observe().hand_pos[1]
+    Late = late_internal(robot)
+
+    def one_run():
+        op = ScriptedOperator({"right": [Waypoint(start + [0.02, 0, 0], 0.1)]}, start={"right": start})
+        return run(World(robot), Late(), op, 0.25, seed=0, spill_dir=str(tmp_path), realtime=realtime)
+
+    reference = one_run()  # in memory (250 ticks < CHUNK)
+    monkeypatch.setattr(run_module._Recorder, "CHUNK", 64)
+    monkeypatch.setattr(run_module, "open", _FullDisk(150_000), raising=False)
+    log = one_run()
+    n = len(log)
+    assert 32 <= n < 250 and log.header["n_ticks"] == n
+    assert log.header["stop_reason"].startswith("log write failed") and "No space left" in log.header["log_write_error"]
+    for key in reference.keys():
+        if key not in ("tick_jitter", "tick_work", "device_latency"):
+            assert np.array_equal(log[key], reference[key][:n], equal_nan=log[key].dtype.kind == "f"), key
+    assert list(tmp_path.iterdir()) == []  # the spill files are gone: the full disk gets its space back

@@ -10,7 +10,9 @@ recorded:<log>|udp:<port>] [--condition C] [--seed S] [--out DIR] [--replay] [--
 
 Errors are one readable line (``teleassist: error: <file>: <field>: <problem>``) and exit code 2;
 ``--debug`` shows the traceback instead. A run ends with 3 when the QP fell back at most ticks, 4
-when the robot fell or the simulation diverged (its log up to then is saved), 130 / 143 when interrupted.
+when the robot fell or the simulation diverged (its log up to then is saved), 5 when a long run's log
+could not be spilled to the temporary directory (a full disk: the run stops there, its log kept), 130 / 143
+when interrupted.
 """
 
 from __future__ import annotations
@@ -201,6 +203,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     fallbacks = int(m.get("qp_fallbacks", 0))
     if interrupted:
         verdict = f"INTERRUPTED by {interrupted} at {float(log['t'][-1]):.2f} s (partial log)"
+    elif log.header.get("log_write_error"):
+        verdict = (f"STOPPED at {float(log['t'][-1]):.2f} s: the log's spill to the temporary directory failed "
+                   f"({log.header['log_write_error']}; every tick up to then kept)")
     elif log.header.get("fell"):
         verdict = f"failure ({log.header['diverged']}; log up to then kept)"
     elif log.header.get("diverged"):
@@ -240,6 +245,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         )
     if interrupted:
         return 130 if interrupted == "SIGINT" else 143
+    if log.header.get("log_write_error"):
+        return 5
     if log.header.get("diverged"):
         return 4
     if fallbacks > 0.5 * n_ticks:

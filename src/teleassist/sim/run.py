@@ -209,6 +209,10 @@ class _Recorder:
         self.internals: dict[str, np.ndarray] = {}
         self.handoffs = 0  # background: full buffers handed to the writer
         self._files: dict = {}  # the spill files open for appending (the writer's, or a spill's in this thread)
+        # a failed spill write (a full disk, ENOSPC): the run ends there and arrays() returns every
+        # tick recorded, the rows on disk up to the last complete write and the rest from memory
+        self.write_error: OSError | None = None
+        self._written = 0  # rows every spill file holds in full (background: counted by the writer)
         if self.background:
             self._other = ({key: arr.copy() for key, arr in self.a.items()}, {})  # the buffer being written / spare
             self._jobs: queue.Queue = queue.Queue()
@@ -217,8 +221,16 @@ class _Recorder:
             self._writer.start()  # (before a pacer takes SCHED_FIFO: the writer keeps the normal policy)
 
     def record(self, obs: Observation, cmd: OperatorCommand | None, out: ControlOutput, tau: np.ndarray) -> None:
+        """Record one tick; with the buffer full and the spill failing (``write_error`` set) the tick is
+        not recorded (the run stops there)."""
         if self.k == self.n:
-            self._handoff() if self.background else self._spill()
+            if self.write_error is not None:
+                return
+            try:
+                self._handoff() if self.background else self._spill()
+            except OSError as err:
+                self.write_error = err
+                return
         a, k = self.a, self.k
         a["t"][k] = obs.t
         a["q"][k], a["v"][k], a["tau"][k] = obs.q, obs.v, tau
@@ -265,9 +277,12 @@ class _Recorder:
                     if self.spilled:  # appeared after a hand-off: NaN for the ticks handed off, first
                         rows, shape = self.spilled, arr.shape
                         self._jobs.put(lambda: self._append(key, np.full((rows,) + shape, np.nan)))
-                elif self.spilled:  # appeared after a spill: NaN for the ticks already on disk
-                    with open(self._file(key), "wb") as f:
-                        f.write(np.full((self.spilled,) + arr.shape, np.nan).tobytes())
+                elif self.spilled and self.write_error is None:  # appeared after a spill: NaN for the ticks already on disk
+                    try:
+                        with open(self._file(key), "wb") as f:
+                            f.write(np.full((self.spilled,) + arr.shape, np.nan).tobytes())
+                    except OSError as err:  # (arrays() fills the rows a file lacks with NaN)
+                        self.write_error = err
             if store.shape[1:] != arr.shape:
                 raise InputError(
                     f"ControlOutput.internals[{key!r}]: shape {arr.shape} at t = {obs.t:.3f} s differs from "
@@ -323,6 +338,7 @@ class _Recorder:
         (a logged array's unwritten row, an internal's NaN)."""
         for key, buf in buffers.items():
             self._append(key, buf[:k])
+        self._written += k  # (a failed append leaves the buffer unblanked: arrays() takes its rows)
         for key, buf in buffers.items():
             buf[:k] = self._blank.get(key, np.nan)
 
@@ -330,7 +346,7 @@ class _Recorder:
         """background: the writer takes the ``k`` filled rows, the recording goes on in the other buffer."""
         self._jobs.join()  # the other buffer is written and blank (the writer had half a chunk of ticks)
         if self._writer_error is not None:
-            raise self._writer_error
+            raise self._writer_error  # (an OSError: record() and arrays() keep what was recorded)
         full, k = self._buffers(), self.k  # the arrays as they are now (an internal added later: not in it)
         self._other, (self.a, self.internals) = (self.a, self.internals), self._other
         self._jobs.put(lambda: self._write_and_blank(full, k))
@@ -351,18 +367,25 @@ class _Recorder:
         self._files.clear()
 
     def arrays(self) -> dict[str, np.ndarray]:
+        if self.write_error is not None:
+            return self._recovered()
         if not self.spilled:
             if self.background:
                 self._close_writer()
             out = {k: v[: self.k] for k, v in self.a.items()}
             out.update({k: v[: self.k] for k, v in self.internals.items()})
             return out
-        if self.background:
-            if self.k:
-                self._handoff()
-            self._close_writer()
-        elif self.k:
-            self._spill()
+        try:
+            if self.background:
+                if self.k and self.write_error is None:
+                    self._handoff()
+                self._close_writer()
+            elif self.k and self.write_error is None:
+                self._spill()
+        except OSError as err:
+            self.write_error = self.write_error or err
+        if self.write_error is not None:
+            return self._recovered()
         out = {}
         for key, buf in self._buffers().items():
             path = self._file(key)
@@ -370,6 +393,45 @@ class _Recorder:
             os.unlink(path)
         os.rmdir(self._spill_dir)
         return out
+
+    def _recovered(self) -> dict[str, np.ndarray]:
+        """After a failed spill write: every recorded tick, in memory: the ``_written`` rows each file
+        holds in full (a key whose file is short or missing: its blank, NaN for an internal), then the
+        rows no file holds: background, the hand-off the writer failed on (its buffer is not blanked);
+        then the buffer being filled. The spill files are removed (a full disk gets its space back)."""
+        if self.background:
+            self._close_writer_quietly()
+        parts = []  # (buffers, rows) in time order after the rows on disk
+        unwritten = self.spilled - self._written
+        if self.background and unwritten:
+            parts.append(({**self._other[0], **self._other[1]}, unwritten))
+        parts.append((self._buffers(), self.k))
+        out = {}
+        for key, buf in self._buffers().items():
+            blank = self._blank.get(key, np.nan)
+            shape, rows = buf.shape[1:], self._written
+            disk = np.full((rows,) + shape, blank, dtype=buf.dtype)
+            path = None if self._spill_dir is None else self._file(key)
+            if rows and path is not None and os.path.exists(path) and os.path.getsize(path) >= disk.nbytes:
+                disk = np.fromfile(path, dtype=buf.dtype, count=disk.size).reshape(disk.shape)
+            chunks = [disk] + [b[key][:k] if key in b else np.full((k,) + shape, blank, dtype=buf.dtype) for b, k in parts]
+            out[key] = np.concatenate(chunks)
+        if self._spill_dir is not None:
+            for name in os.listdir(self._spill_dir):
+                os.unlink(os.path.join(self._spill_dir, name))
+            os.rmdir(self._spill_dir)
+        return out
+
+    def _close_writer_quietly(self) -> None:
+        if self._writer.is_alive():
+            self._jobs.put(None)
+            self._writer.join()
+        for f in self._files.values():
+            try:
+                f.close()
+            except OSError:
+                pass
+        self._files.clear()
 
 
 def run(
@@ -472,6 +534,9 @@ def run(
                     f"shape {tau.shape}{'' if tau.shape != (world.nv_robot,) else ' with NaN/inf'}"
                 )
             rec.record(obs, cmd, out, tau)
+            if rec.write_error is not None:  # the disk is full: stop, keep what was recorded (in memory)
+                stop_reason, stop_time = f"log write failed ({rec.write_error})", t
+                break
             if on_tick is not None:
                 on_tick(k, obs, out)
             if stop is not None:
@@ -541,6 +606,11 @@ def run(
     for key, val in extras.items():
         hdr[key] = val
     arrays = rec.arrays()
+    if rec.write_error is not None:  # (the key only then: a log without the fault is unchanged)
+        hdr["log_write_error"] = str(rec.write_error)
+        if hdr["stop_reason"] is None:  # the last write, after the loop
+            hdr["stop_reason"] = f"log write failed ({rec.write_error})"
+            hdr["stop_time"] = float(arrays["t"][-1]) if len(arrays["t"]) else None
     if pacer is not None:
         m = rec.spilled + rec.k
         jitter = np.asarray(pacer.jitter[:m], dtype=float)
