@@ -423,3 +423,25 @@ def test_a_full_disk_during_the_spill_stops_the_run_and_keeps_every_tick_recorde
         if key not in ("tick_jitter", "tick_work", "device_latency"):
             assert np.array_equal(log[key], reference[key][:n], equal_nan=log[key].dtype.kind == "f"), key
     assert list(tmp_path.iterdir()) == []  # the spill files are gone: the full disk gets its space back
+
+
+def test_a_full_out_at_the_end_of_the_run_saves_the_log_to_the_rescue_directory_and_says_so(tmp_path, monkeypatch, capsys):
+    """On ecad187 the run was lost: "teleassist: error: [Errno 28] No space left on device", exit 2."""
+    import tempfile
+
+    out = tmp_path / "full"
+    real = Log.save
+
+    def save(self, path, *a, **k):
+        if Path(path).parent == out:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real(self, path, *a, **k)
+
+    monkeypatch.setattr(Log, "save", save)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
+    (tmp_path / "tmp").mkdir()
+    code = main(["run", "valve_turn", "--duration", "0.05", "--out", str(out)])
+    printed = capsys.readouterr().out
+    rescued = tmp_path / "tmp" / "teleassist-rescue" / f"{STEM}.npz"
+    assert code == 5 and "LOG NOT WRITTEN to --out" in printed and str(rescued) in printed
+    assert len(Log.load(rescued)) == 50

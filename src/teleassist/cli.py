@@ -11,8 +11,8 @@ recorded:<log>|udp:<port>] [--condition C] [--seed S] [--out DIR] [--replay] [--
 Errors are one readable line (``teleassist: error: <file>: <field>: <problem>``) and exit code 2;
 ``--debug`` shows the traceback instead. A run ends with 3 when the QP fell back at most ticks, 4
 when the robot fell or the simulation diverged (its log up to then is saved), 5 when a long run's log
-could not be spilled to the temporary directory (a full disk: the run stops there, its log kept), 130 / 143
-when interrupted.
+could not be spilled to the temporary directory (a full disk: the run stops there, its log kept) or
+saved in --out (then saved to <tmp>/teleassist-rescue/ and the end line says so), 130 / 143 when interrupted.
 """
 
 from __future__ import annotations
@@ -187,13 +187,15 @@ def cmd_run(args: argparse.Namespace) -> int:
     interrupted = log.header.get("interrupted")
     stem = f"{task.name}_{args.mode}_{args.condition}_seed{args.seed}"
     kept = None if args.force else _keep_previous(out, stem)
-    log_path = log.save(out / f"{stem}.npz")
+    log_path, rescued = _save_or_rescue(log, out / f"{stem}.npz")
+    if rescued:
+        out = log_path.parent  # the metrics go with the log
     files = [log_path]
-    if args.replay and not interrupted:
+    if args.replay and not interrupted and not rescued:
         from .viz.replay import static_html
 
         files.append(static_html(log, out / f"{stem}.html", fps=args.fps, robot=robot))
-    if args.plots and not interrupted:
+    if args.plots and not interrupted and not rescued:
         from .viz.plots import plot_log
 
         files += plot_log(log, out / f"{stem}_plots")
@@ -230,6 +232,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         )
     if kept:
         health.append(f"previous run kept as {kept}.*")
+    if rescued:
+        health.append(f"LOG NOT WRITTEN to --out ({rescued}): saved to {log_path} instead")
     print(
         f"{task.name} [{args.mode}, {args.condition}, seed {args.seed}]: {verdict}; {detail}; "
         f"peak force {m['peak_force']:.1f} N; {'; '.join(health)}; {m['duration']:.1f} s simulated in {wall:.1f} s; "
@@ -245,7 +249,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         )
     if interrupted:
         return 130 if interrupted == "SIGINT" else 143
-    if log.header.get("log_write_error"):
+    if log.header.get("log_write_error") or rescued:
         return 5
     if log.header.get("diverged"):
         return 4
@@ -257,6 +261,25 @@ def cmd_run(args: argparse.Namespace) -> int:
         )
         return 3
     return 0
+
+
+def _save_or_rescue(log, path: Path) -> tuple[Path, str | None]:
+    """Save the run's log at ``path``; when that fails (a full disk: ``--out`` is checked writable before
+    the run, not for space) save it to ``<tmp>/teleassist-rescue/`` instead: ``(where, why --out
+    failed)``. On ecad187 a full ``--out`` lost the run with "error: [Errno 28] No space left on device".
+    Both failing: one error naming both places."""
+    import tempfile
+
+    try:
+        return log.save(path), None
+    except OSError as err:
+        why = f"{path}: {err.strerror or err}"
+        rescue = Path(tempfile.gettempdir()) / "teleassist-rescue"
+        try:
+            rescue.mkdir(parents=True, exist_ok=True)
+            return log.save(rescue / path.name), why
+        except OSError as err2:
+            raise OSError(f"{why}; and {rescue}: {err2.strerror or err2}: the run's log could not be saved") from None
 
 
 def _write_text(path: Path, text: str) -> None:
