@@ -445,3 +445,24 @@ def test_a_full_out_at_the_end_of_the_run_saves_the_log_to_the_rescue_directory_
     rescued = tmp_path / "tmp" / "teleassist-rescue" / f"{STEM}.npz"
     assert code == 5 and "LOG NOT WRITTEN to --out" in printed and str(rescued) in printed
     assert len(Log.load(rescued)) == 50
+
+
+# session 23: task-file values whose size or range nothing bounded (ecad187: an OOM kill, a run that
+# never ended, an internal OverflowError, an error naming nothing, a silent scene)
+@pytest.mark.parametrize("line, edited, field", [
+    ("horizon = 200 ", "horizon = 100000000 ", "model.horizon"),  # killed for memory
+    ("count = 8", "count = 100000000", "demonstrations.count"),  # ran for ever
+    ("dt = 0.01 ", "dt = 1e-300 ", "demonstrations.dt"),  # "Maximum allowed size exceeded"
+    ("yaw_deg = [-15.0, 15.0] ", "yaw_deg = [-1e308, 1e308] ", "scene.in.yaw_deg"),  # ran
+    ("radius = 0.10 ", "radius = 1e300 ", "object.radius"),  # internal error: OverflowError
+])
+def test_a_task_value_out_of_any_sane_size_is_refused_at_load_naming_it(tmp_path, line, edited, field):
+    from teleassist.errors import ConfigError
+    from teleassist.scenarios import load_task
+
+    text = (Path(__file__).parents[1] / "tasks" / "valve_turn.toml").read_text()
+    assert text.count(line) == 1
+    path = tmp_path / "edited.toml"
+    path.write_text(text.replace(line, edited))
+    with pytest.raises(ConfigError, match=f"edited.toml: {field}: expected"):
+        load_task(path)

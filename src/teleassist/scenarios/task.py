@@ -240,11 +240,15 @@ class _Reader:
             raise ConfigError(self.path, name, f"expected a non-negative number, got {v!r}")
         return float(v)
 
-    def integer(self, table: str, key: str, minimum: int = 1) -> int:
-        """An integer >= ``minimum`` (2.9 is an error, not 2)."""
+    def integer(self, table: str, key: str, minimum: int = 1, maximum: int | None = None) -> int:
+        """An integer >= ``minimum`` (2.9 is an error, not 2) and <= ``maximum``: a bound where a size
+        is allocated from it (model.horizon 1e8 was killed for memory, demonstrations.count 1e8 ran
+        for ever on ecad187)."""
         v = self.number(table, key)
         if v != int(v) or v < minimum:
             raise ConfigError(self.path, f"{table}.{key}", f"expected an integer >= {minimum}, got {self.table(table)[key]!r}")
+        if maximum is not None and v > maximum:
+            raise ConfigError(self.path, f"{table}.{key}", f"expected an integer <= {maximum}, got {self.table(table)[key]!r}")
         return int(v)
 
     def vector(self, table: str, key: str, n: int | None = None, default: Any = ...) -> np.ndarray:
@@ -392,17 +396,17 @@ class Task:
             self.scene_ranges[rng_name] = dict(
                 position_min=lo,
                 position_max=hi,
-                yaw=np.radians(r.interval(t, "yaw_deg", [0.0, 0.0])),
-                pitch=np.radians(r.interval(t, "pitch_deg", [0.0, 0.0])),
+                yaw=np.radians(_angle_interval(r, t, "yaw_deg")),
+                pitch=np.radians(_angle_interval(r, t, "pitch_deg")),
             )
 
         m = "model"
         r.table(m)
-        K = r.integer(m, "n_components")
+        K = r.integer(m, "n_components", 1, 1000)
         init = r.string(m, "init", "kbins")
         if init not in ("kbins", "kmeans"):
             raise ConfigError(path, "model.init", f"expected 'kbins' or 'kmeans', got {init!r}")
-        horizon = r.integer(m, "horizon", 2)
+        horizon = r.integer(m, "horizon", 2, 10_000)
         every = r.integer(m, "replan_every")
         tol = r.interval(m, "progress_tolerance", [2.0, 4.0])
         if not 0 < tol[0] < tol[1]:
@@ -415,7 +419,7 @@ class Task:
             replan_every=max(1, int(every)),
             control_weight=r.number(m, "control_weight", positive=True),
             progress_tolerance=tol,
-            dt=r.number("demonstrations", "dt", positive=True),
+            dt=_demo_dt(r),
             min_rate=_fraction(r, m, "min_rate", 0.2),
             max_rate=_max_rate(r, m),
             load_compensation=r.number(m, "load_compensation", 0.0, nonneg=True),
@@ -450,7 +454,7 @@ class Task:
         if not sh.weld_leave_trust >= 1.0:
             raise ConfigError(path, "sharing.weld_leave_trust", f"expected >= 1 (a factor on the operator's variance), got {sh.weld_leave_trust!r}")
         self.demo = dict(r.table("demonstrations"))
-        self.demo_count = r.integer("demonstrations", "count", 2)
+        self.demo_count = r.integer("demonstrations", "count", 2, 1000)
         self.speed = r.interval("demonstrations", "speed", [1.0, 1.0])
         if self.speed[0] <= 0:
             raise ConfigError(path, "demonstrations.speed", f"expected 0 < low <= high, got {list(self.speed)}")
@@ -862,6 +866,24 @@ def _read_reg(r: _Reader, table: str) -> float | tuple[float, float]:
             raise ConfigError(r.path, f"{table}.reg", f"expected [position m², velocity (m/s)²], both positive, got {v.tolist()}")
         return (float(v[0]), float(v[1]))
     return r.number(table, "reg", 1e-5, positive=True)
+
+
+def _angle_interval(r: _Reader, table: str, key: str) -> tuple[float, float]:
+    """A scene's ``yaw_deg`` / ``pitch_deg`` range, within [-180, 180] degrees (on ecad187 ±1e308 was
+    sampled without a word: an orientation drawn from a range no float resolves)."""
+    lo, hi = r.interval(table, key, [0.0, 0.0])
+    if not -180.0 <= lo <= hi <= 180.0:
+        raise ConfigError(r.path, f"{table}.{key}", f"expected [low, high] within [-180, 180] degrees, got {[lo, hi]}")
+    return lo, hi
+
+
+def _demo_dt(r: _Reader) -> float:
+    """``demonstrations.dt`` (also the MPC's step) in [1e-3, 1] s: not finer than the 1 kHz control tick
+    that runs the plan (on ecad187 1e-300 failed as "Maximum allowed size exceeded", naming nothing)."""
+    v = r.number("demonstrations", "dt", positive=True)
+    if not 1e-3 <= v <= 1.0:
+        raise ConfigError(r.path, "demonstrations.dt", f"expected a step in [0.001, 1] s, got {v!r}")
+    return v
 
 
 def _fraction(r: _Reader, table: str, key: str, default: float) -> float:

@@ -48,6 +48,8 @@ def validate(task: "Task") -> None:
         raise ConfigError(task.source, "hands", f"a valve task uses one hand, got {task.hands}")
     for key in ("radius", "mass", "damping", "coulomb", "stiction"):
         r.number("object", key, positive=key in ("radius", "mass"), nonneg=True)
+    if not r.number("object", "radius") <= 2.0:  # (1e300 overflowed in the scene's geometry on ecad187: an internal error)
+        raise ConfigError(r.path, "object.radius", f"expected a valve's radius of at most 2 m, got {r.number('object', 'radius')!r}")
     if r.number("object", "stiction") < r.number("object", "coulomb"):
         raise ConfigError(task.source, "object.stiction", "must be >= object.coulomb")
     lo, hi = r.interval("demonstrations", "turn_deg")
