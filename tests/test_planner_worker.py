@@ -290,3 +290,56 @@ def test_the_executed_stiffness_is_the_same_with_and_without_its_source(valve, t
     finally:
         a.close()
         b.close()
+
+
+@pytest.mark.parametrize("worker", ["thread", "process"])
+def test_a_workers_plan_is_read_in_one_tick_and_installed_at_the_start_of_the_next(valve, talos, valve_model, worker):
+    """A plan the hand-over gives back in tick k (poll: the pipe, the notice, the copy out of the
+    shared buffer) is installed at the start of tick k + 1, before that tick's QP step (no tick both
+    reads a plan and installs it: together they were the slowest 1 % of talos_upper's ticks); the
+    plan installed is the one read, and the job is still sent before the QP step of its tick."""
+    a = _assistant(valve, talos, valve_model, planner_worker=worker)
+    events = []  # (tick index, what)
+    k_now = [0]
+    orig_qp, h = a.qp.step, a._handover
+    orig_submit, orig_poll, orig_install = h.submit, h.poll, a._install
+
+    def qp_step(*args, **kw):
+        events.append((k_now[0], "qp"))
+        return orig_qp(*args, **kw)
+
+    def submit(job):
+        events.append((k_now[0], "submit"))
+        return orig_submit(job)
+
+    def poll(t):
+        r = orig_poll(t)
+        if r is not None:
+            events.append((k_now[0], "read", r.plan))
+        return r
+
+    def install(result):
+        events.append((k_now[0], "install", result.plan))
+        return orig_install(result)
+
+    a.qp.step, h.submit, h.poll, a._install = qp_step, submit, poll, install
+    try:
+        q, v = talos.q_default.copy(), np.zeros(talos.nv)
+        for k in range(60):
+            k_now[0] = k
+            a.step(k * 1e-3, q, v)
+            time.sleep(0.01)  # the worker finishes between ticks: each plan is read at the first poll
+    finally:
+        a.close()
+    submits = [k for k, what, *_ in events if what == "submit"]
+    reads = [(k, p[0]) for k, what, *p in events if what == "read"]
+    installs = [(k, p[0]) for k, what, *p in events if what == "install"]
+    assert len(submits) >= 4 and len(reads) >= 3
+    for k in submits:  # the job sent in the tick's first part, as before
+        mine = [what for kk, what, *_ in events if kk == k]
+        assert "qp" in mine and mine.index("submit") < mine.index("qp"), mine
+    for k, plan in reads:  # installed at the next tick, before its QP step, that very plan
+        assert (k + 1, plan) in [(kk, p) for kk, p in installs if p is plan]
+        nxt = [what for kk, what, *_ in events if kk == k + 1]
+        assert nxt.index("install") < nxt.index("qp"), nxt
+    assert not set(k for k, _ in reads) & set(k for k, _ in installs)

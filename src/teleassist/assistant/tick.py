@@ -410,6 +410,7 @@ class Assistant:
         if self.pose and hasattr(self.qp, "q_default"):
             self.qp.q_default = np.array(self.robot.q_default, dtype=float)
         self._handover = make_handover(self.planner_worker, self.planner, self.planner_latency, self._blas_threads)
+        self._polled: PlanResult | None = None  # a worker's plan read in the last tick, installed in this one (_step)
         if self.planner_worker != "sync" and self._warm:
             prime(self._handover, self._warm_job())  # the worker's first plans on time in a paced loop
         self.plan_state = PLAN_FRESH
@@ -1325,6 +1326,9 @@ class Assistant:
             job = PlanJob(t, self.frames, zeta.copy(), ph.phase, ph.rate, nominal_phase, limit, self._option, True, ph.t_last,
                           pose=None if not self.pose else self._pose_now.copy())
             self._advance_from = (ph.phase, ph.t_last, self._option)
+        # (sent here, in the tick's first part: sent at the tick's end instead, after its QP step, the
+        # request ticks' wall time went from a median of 1.0 to 6.8 ms with the second core busy at a
+        # load of ~5, benchmarks/assist_tick.py, session 23: the tick descheduled after its send)
         self._handover.submit(job)
         self._force_replan = False
 
@@ -1814,6 +1818,10 @@ class Assistant:
             zeta_plan = zeta.copy()
             zeta_plan[: self.D] -= self.disagreement.offset
         asked = False
+        polled = self._polled
+        if polled is not None:  # a worker's plan, read in the last tick: installed now, before any request
+            self._polled = None
+            self._install(polled)
         if self.plan is None:
             self.replan(t, zeta_plan)  # the first plan: nothing to track before it
         elif (self.tick % self.replan_ticks == 0 or self._force_replan) and not handover.busy and handover.alive:
@@ -1823,9 +1831,17 @@ class Assistant:
             # two ticks (on a loaded machine a third of the plans were there already, the sender
             # descheduled after its send: those ticks were 143 of the 187 slowest in 10 s)
             asked = self.planner_worker != "sync"
-        result = None if asked else handover.poll(t)
+        result = None if (asked or polled is not None) else handover.poll(t)
         if result is not None:
-            self._install(result)
+            if self.planner_worker == "sync":
+                self._install(result)
+            else:
+                # a worker's plan is read in one tick and installed at the start of the next: the
+                # read (poll(2), the pipe, the unpickled notice, the copy out of the shared buffer,
+                # ~75-90 µs thread CPU in situ) and the install (the phase restored, the new gains'
+                # rate limit, the active components at the new phase, the plan's log summary) were
+                # the slowest 1 % of the ticks together (talos_upper, process worker)
+                self._polled = result
         self.tick += 1
         plan = self.plan
         tau_k = (t - plan.t0) / self.model.dt
