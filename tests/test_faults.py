@@ -466,3 +466,23 @@ def test_a_task_value_out_of_any_sane_size_is_refused_at_load_naming_it(tmp_path
     path.write_text(text.replace(line, edited))
     with pytest.raises(ConfigError, match=f"edited.toml: {field}: expected"):
         load_task(path)
+
+
+# session 23: robot-file gains and saturations with no upper bound (ecad187: max_hand_acceleration 1e308
+# an internal OverflowError mid-run, posture_stiffness 1e300 every tick falling back, k_max 1e300 and a
+# tool point 1000 km away taken without a word)
+@pytest.mark.parametrize("line, edited, field", [
+    ("max_hand_acceleration = 20.0", "max_hand_acceleration = 1e308", "qp.max_hand_acceleration"),
+    ("posture_stiffness = 25.0", "posture_stiffness = 1e300", "qp.posture_stiffness"),
+    ("k_max = 2000.0", "k_max = 1e300", "stiffness.k_max"),
+    ("tool_xyz = [0.0, 0.0, -0.10]   #", "tool_xyz = [0.0, 0.0, 1e6]   #", "hands.left.tool_xyz"),
+])
+def test_a_robot_gain_or_tool_point_out_of_any_sane_size_is_refused_at_load_naming_it(tmp_path, line, edited, field):
+    from teleassist.errors import ConfigError
+
+    text = (Path(__file__).parents[1] / "robots" / "talos_upper.toml").read_text()
+    assert line in text
+    path = tmp_path / "edited.toml"
+    path.write_text(text.replace(line, edited, 1))
+    with pytest.raises(ConfigError, match=f"edited.toml: {field}: "):
+        load_robot(path)

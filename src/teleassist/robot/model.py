@@ -52,6 +52,19 @@ DEFAULT_WEIGHTS: Mapping[str, float] = MappingProxyType(
     }
 )
 
+#: Upper bounds of the QP-layer settings that are gains or saturations (a robot file is input: on
+#: ecad187 max_hand_acceleration = 1e308 overflowed mid-run, an internal error, and posture_stiffness =
+#: 1e300 made every tick fall back): 100 to 1000 times the shipped values.
+MAX_QP: Mapping[str, float] = MappingProxyType(
+    {
+        "posture_stiffness": 1e4,  # [1/s²]
+        "posture_damping": 1e4,  # [1/s]
+        "max_hand_acceleration": 1e4,  # [m/s²]
+        "max_hand_angular_acceleration": 1e5,  # [rad/s²]
+        "limit_avoidance_stiffness": 1e5,  # [1/s²]
+    }
+)
+
 #: Other QP-layer settings (gains, look-ahead, fallback) used when a config omits them.
 DEFAULT_QP: Mapping[str, float] = MappingProxyType(
     {
@@ -432,6 +445,8 @@ def load_robot(name_or_path: str | os.PathLike) -> Robot:
         if not chain:
             raise h.err("frame", f"no free joint moves {frame!r}: every joint of its chain is locked (see lock.joints)")
         xyz = h.get("tool_xyz", [0.0, 0.0, 0.0], kind="vec3")
+        if not np.linalg.norm(xyz) <= 1.0:  # (ecad187 took a tool point 1000 km from the wrist)
+            raise h.err("tool_xyz", f"a tool point at most 1 m from its frame, got {np.asarray(xyz, float).tolist()}")
         rpy = h.get("tool_rpy", [0.0, 0.0, 0.0], kind="vec3")
         tool = pin.SE3(pin.rpy.rpyToMatrix(rpy), xyz)
         fr = model.frames[fid]
@@ -526,6 +541,8 @@ def load_robot(name_or_path: str | os.PathLike) -> Robot:
         x = _number(qsec, key, val)
         if x < 0 or (key == "limit_horizon" and x == 0):
             raise qsec.err(key, f"must be positive, got {x}")
+        if x > MAX_QP.get(key, math.inf):
+            raise qsec.err(key, f"must be at most {MAX_QP[key]:g}, got {x:g}")
         qp[key] = x
     ssec = root.get("stiffness", kind="table").only("k_min", "k_max", "teleop", "force_limit", "grasp_force_limit")
     k_min = ssec.get("k_min", kind="number")
@@ -535,6 +552,8 @@ def load_robot(name_or_path: str | os.PathLike) -> Robot:
         raise ssec.err("k_min", f"must be positive [N/m], got {k_min}")
     if k_max <= k_min:
         raise ssec.err("k_max", f"must be above k_min = {k_min} [N/m], got {k_max}")
+    if k_max > 1e5:  # (ecad187 took 1e300)
+        raise ssec.err("k_max", f"must be at most 1e5 N/m (a hand's translational stiffness), got {k_max:g}")
     if not k_min <= k_teleop <= k_max:
         raise ssec.err("teleop", f"must lie in [k_min, k_max] = [{k_min}, {k_max}] N/m, got {k_teleop}")
     force_limit = math.inf
