@@ -339,7 +339,12 @@ def test_a_workers_plan_is_read_in_one_tick_and_installed_at_the_start_of_the_ne
         mine = [what for kk, what, *_ in events if kk == k]
         assert "qp" in mine and mine.index("submit") < mine.index("qp"), mine
     for k, plan in reads:  # installed at the next tick, before its QP step, that very plan
+        if (k + 1) % a.replan_ticks == 0:  # (unless the next tick sends a job: installed at once, as before)
+            assert (k, plan) in [(kk, p) for kk, p in installs if p is plan]
+            continue
         assert (k + 1, plan) in [(kk, p) for kk, p in installs if p is plan]
         nxt = [what for kk, what, *_ in events if kk == k + 1]
         assert nxt.index("install") < nxt.index("qp"), nxt
-    assert not set(k for k, _ in reads) & set(k for k, _ in installs)
+    late = [k for k, _ in reads if (k + 1) % a.replan_ticks != 0]
+    assert late and not set(late) & set(k for k, _ in installs)
+    assert not set(submits) & set(k for k, _ in installs)  # no tick both sends a job and installs a plan

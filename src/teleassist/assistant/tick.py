@@ -1833,14 +1833,15 @@ class Assistant:
             asked = self.planner_worker != "sync"
         result = None if (asked or polled is not None) else handover.poll(t)
         if result is not None:
-            if self.planner_worker == "sync":
-                self._install(result)
+            if self.planner_worker == "sync" or (self.tick + 1) % self.replan_ticks == 0:
+                self._install(result)  # (a worker's: at once when the next tick sends a job, as before)
             else:
                 # a worker's plan is read in one tick and installed at the start of the next: the
                 # read (poll(2), the pipe, the unpickled notice, the copy out of the shared buffer,
                 # ~75-90 µs thread CPU in situ) and the install (the phase restored, the new gains'
                 # rate limit, the active components at the new phase, the plan's log summary) were
-                # the slowest 1 % of the ticks together (talos_upper, process worker)
+                # the slowest 1 % of the ticks together (talos_upper, process worker); not when the
+                # next tick sends a job: the install would join the request's send there
                 self._polled = result
         self.tick += 1
         plan = self.plan
