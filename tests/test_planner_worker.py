@@ -348,3 +348,22 @@ def test_a_workers_plan_is_read_in_one_tick_and_installed_at_the_start_of_the_ne
     late = [k for k, _ in reads if (k + 1) % a.replan_ticks != 0]
     assert late and not set(late) & set(k for k, _ in installs)
     assert not set(submits) & set(k for k, _ in installs)  # no tick both sends a job and installs a plan
+
+
+def test_ctrl_c_to_the_process_group_leaves_the_planner_process_to_the_run(valve, talos, valve_model):
+    """A terminal's Ctrl-C reaches every process of the group; the child must leave the shutdown to the
+    run (on ecad187 it died with a KeyboardInterrupt traceback: `teleassist run --realtime`, SIGINT)."""
+    import os
+    import signal
+
+    a = _assistant(valve, talos, valve_model, planner_worker="process", max_plan_age=0.05)
+    q, v = talos.q_default.copy(), np.zeros(talos.nv)
+    try:
+        a.step(0.0, q, v)
+        os.kill(a._handover.process.pid, signal.SIGINT)
+        time.sleep(0.5)
+        assert a._handover.process.is_alive()
+        states, ok = _run(a, talos, 1, 600, q, v)
+        assert ok and a._handover.alive and not a._handover.error and states[-1] == PLAN_FRESH
+    finally:
+        a.close()

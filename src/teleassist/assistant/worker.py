@@ -35,6 +35,7 @@ import multiprocessing as mp
 import os
 import pickle
 import select
+import signal
 import struct
 import threading
 import time
@@ -325,6 +326,11 @@ def _plan_capacity(planner: Planner) -> int:
 
 
 def _process_main(conn, blas_threads: int, buffer=None) -> None:
+    # Ctrl-C at a terminal signals the whole process group: the run (the parent) owns it (it ends the
+    # run, saves the log and closes this pipe: EOF or None below). Without this the child died on it
+    # with a KeyboardInterrupt traceback on stderr (teleassist run --realtime, ecad187), or a plan in
+    # progress came back as an error to the last ticks.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     pin_blas_threads(blas_threads)
     try:
         # SCHED_BATCH: the same share of the CPU, but a job's arrival does not preempt the tick that
