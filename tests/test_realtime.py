@@ -12,7 +12,7 @@ import numpy as np
 from teleassist.robot import load_robot
 from teleassist.sim import UDPOperator, World, run
 from teleassist.sim.controllers import GravityCompensation
-from teleassist.sim.realtime import Pacer
+from teleassist.sim.realtime import LoopCollector, Pacer
 
 
 class _Clock:
@@ -180,11 +180,16 @@ def test_a_paced_loop_runs_no_collection_inside_a_tick_and_no_full_one_yet_frees
         gc.callbacks.remove(on_gc)
     assert len(log["t"]) == 500
     assert starts["in_step"] == 0 and starts["full_in_loop"] == 0
-    assert starts["all"] >= 10  # the young collections ran (in the slack)
-    assert alive_at_end[0] < 4000
     assert gc.isenabled() and gc.get_freeze_count() == 0
     c = log.header["realtime"]["collector"]
-    assert c["young_runs"] + c["middle_runs"] >= 10 and c["frozen"] > 0
+    assert c["frozen"] > 0
+    if c["postponed"] == 0:  # every due collection found its slack: < 100 ticks' worth of garbage alive
+        assert starts["all"] >= 10 and c["young_runs"] + c["middle_runs"] >= 10
+        assert alive_at_end[0] < 4000
+    else:  # a loaded machine left ticks without slack (seen: 8240 alive): the collections wait, at most
+        # until the young count reaches LoopCollector's force x threshold, when they run anyway
+        assert starts["all"] >= 2 and c["young_runs"] + c["middle_runs"] >= 2
+        assert alive_at_end[0] < 1.1 * LoopCollector().force * gc.get_threshold()[0]
 
 
 def test_a_paced_run_that_spills_writes_the_log_in_a_writer_thread_and_gives_the_same_arrays(tmp_path, monkeypatch, late_internal):
