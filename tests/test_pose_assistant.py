@@ -629,3 +629,44 @@ def test_a_close_not_made_with_the_hands_at_its_hold_times_out_as_the_positions_
         ticks += 1
     assert n - 1 <= ticks <= n + 1  # 3 s at the limit (within a tick's round-off): timed out
     assert g.at_hold(9.0) and g.phase_limit == 1.0
+
+
+def test_hands_waiting_for_a_close_at_its_phase_limit_are_held_at_the_grip_frame_s_hold_orientation(task, model):
+    """Assistant._pose_command / _hold_rotation_m2 with a rolled grip (a scene out of range): while the close waits at
+    its phase limit (the gripper open, its next change a close, the phase at that close's limit) the hands'
+    orientation reference is the grip frame's own orientation of the close's hold component
+    (_close_hold_orientation: within 2 deg of the scene's grip), with no angular velocity or feedforward, and the
+    close's orientation test is centred there. Before, the reference was the plan's, which drifted there 4.6-5.7 deg
+    off the hold's product mean (itself 3.9-4.7 deg off the grip in swing), and the hands followed: plain seeds 0-9
+    grasped 4.4-5.8 deg from the scene's grip (session 23). Off the limit the plan's reference stays."""
+    from teleassist.assistant.tick import Assistant
+    from teleassist.robot import load_robot
+    import pinocchio as pin
+
+    from teleassist.scenarios.oriented import grip_orientations, grip_rotation
+
+    if TASK != "valve_turn_pose":
+        pytest.skip("needs valve_turn_pose")
+    robot = load_robot(task.robot)
+    scene = task.sample_scene(np.random.default_rng(0), "out")
+    a = Assistant(model, robot, mode="autonomous", warm_up=False)
+    a.set_frames(dict(scene.frames), grip_orientations(task, scene))
+    q, v = robot.q_default, np.zeros(robot.model.nv)
+    a.step(0.0, q, v)
+    g = a.gripper
+    assert not g.closed and g.next < len(g.changes) and bool(g.after[g.next])
+    R_grip = grip_rotation(task, scene, 0.0)  # the scene's grip, the valve at rest
+
+    def off(qxyzw):  # [deg] from the scene's grip
+        R = pin.Quaternion(np.asarray(qxyzw, float)).normalized().toRotationMatrix()
+        return math.degrees(np.linalg.norm(pin.log3(R.T @ R_grip)))
+
+    assert off(a._hold_component().mean[3:7]) > 3.0  # the product's hold: the other frames' swing
+    assert off(a._pose_log[0][0]) > 10.0  # the phase at 0: the plan's reference, the hand far from the hold
+    a._phase.phase = g.phase_limit  # the phase at the close's limit
+    a.step(0.001, q, v)
+    assert g.waiting(a.phase) and not g.closed
+    assert off(a._pose_log[0][0]) < 2.0  # the reference: the grip frame's hold orientation
+    # the close's test is centred there: a hand at it passes whatever the product's mean says
+    a._pose_now[:4] = a._pose_log[0][0]
+    assert a._hold_rotation_m2() < 1e-12

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import logging
 import math
+from types import SimpleNamespace
 from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
 
@@ -1520,7 +1521,46 @@ class Assistant:
         comp = self._hold_component()
         if comp is None:
             return 0.0
+        q_hold = self._close_hold_orientation() if self.mode != "teleop" and self._rolled_grip() else None
+        if q_hold is not None:  # the grip frame's orientation, the product's covariance (the model's own close: not teleop's)
+            mean = comp.mean.copy()
+            for i in range(self.H):
+                mean[7 * i + 3 : 7 * i + 7] = q_hold[4 * i : 4 * i + 4]
+            comp = SimpleNamespace(mean=mean, cov=comp.cov)
         return rotation_errors(comp, self._pose_now, self.H)[0]
+
+    def _rolled_grip(self) -> bool:
+        """A frame carries a grip other than its own rotation (:func:`~.pose.grip_pose_model`'s case: a scene
+        away from the demonstrations' grips); False for every in-range scene, whose numbers stay as before."""
+        return any(getattr(f, "orientation", None) is not None and not np.array_equal(np.asarray(f.orientation, float), np.asarray(f.A, float)[:3, :3]) for f in self.frames)
+
+    def _close_hold_orientation(self) -> np.ndarray | None:
+        """The orientation (4H,) (unit quaternions x, y, z, w) the next close's hold asks of the hands: the grip
+        frame's own world Gaussian of the hold component (its demonstrations' grip relative to the handle, turned by
+        the scene's grip), where a frame carries one; else the product's mean. None: no close awaited.
+
+        Why not the product's: out of range the other frames' orientation opinions pull the held component's
+        product 3.6-4.7 deg off the scene's grip, all of it in swing (the handle's axis tilted; the robot base's
+        frame alone 24-33 deg off in swing, the grip frame's 1.7 deg), which grip_pose_model's freed roll about
+        the handle's axis does not reach; the hands held there welded the handle 4 deg tilted and the turn stalled
+        at 35-39 deg (valve_turn_pose autonomous out_of_range plain seeds 1, 2, session 23)."""
+        comp = self._hold_component()
+        if comp is None:
+            return None
+        g = [j for j, f in enumerate(self.frames) if getattr(f, "orientation", None) is not None]
+        if not g:
+            return np.concatenate([comp.mean[7 * i + 3 : 7 * i + 7] for i in range(self.H)])
+        cached = getattr(self, "_hold_grip_world", None)
+        k = int(self.gripper.holds[self.gripper.next])
+        if cached is None or cached[0] is not self.frames or cached[1] != k:
+            from ..manifold.mixture import ManifoldGaussian
+            from .pose import pose_frames
+
+            tp = self.model.pose_tpgmm
+            fr = pose_frames(tp.manifold, self.frames)[g[0]]
+            m = fr.gaussian_to_world(ManifoldGaussian(tp.manifold, tp.means[g[0], k], tp.covariances[g[0], k])).mean
+            cached = self._hold_grip_world = (self.frames, k, np.concatenate([m[7 * i + 3 : 7 * i + 7] for i in range(self.H)]))
+        return cached[2]
 
     def _close_wait_at_hold(self, m2_hold: float) -> None:
         """A pose model's close not made for the gripper's ``wait_timeout`` [s] in all with the phase at the
@@ -1537,12 +1577,17 @@ class Assistant:
         The wait restarts only when the phase leaves the limit or the close is made. A close made within
         ``wait_timeout`` of the phase reaching its limit: the same numbers as before."""
         g = self.gripper
-        if not g.closed and g.next < len(g.changes) and bool(g.after[g.next]) and g.waiting(self.phase):
+        if self._close_awaited_at_limit():
             self._close_wait += self.control_dt
             if self._close_wait >= g.wait_timeout and g.waited < g.wait_timeout:
                 g.waited = g.wait_timeout
         else:
             self._close_wait = 0.0
+
+    def _close_awaited_at_limit(self) -> bool:
+        """The model's gripper is open, its next change is a close, and the phase waits at that close's limit."""
+        g = self.gripper
+        return not g.closed and g.next < len(g.changes) and bool(g.after[g.next]) and g.waiting(self.phase)
 
     def _hold_component(self):
         """A pose model's world Gaussian (on the manifold) of the next gripper change's hold
@@ -1700,6 +1745,18 @@ class Assistant:
         kk = min(k, plan.K_rot.shape[0] - 1)
         if state == PLAN_HOLD:
             q_ref, w_ref, a_ff = plan.orientations[-1].copy(), np.zeros(D), np.zeros(D)
+        if self._close_awaited_at_limit() and self._rolled_grip():
+            # the close waits at its phase limit with a rolled grip: the hands are held at the close's
+            # hold orientation (_close_hold_orientation), the one its test measures them against
+            # (_hold_rotation_m2), not at the plan's: there the plan's orientation drifted 4.6-5.7 deg off
+            # the hold's product mean while the last centimetres were made (the hands had been within 1 deg
+            # of it), and the close was let through at 0.7-1.0 of the test's bound (2 sigma per dimension,
+            # up to 8.2 deg about its widest axis): grasps 4.4-5.8 deg from the scene's grip
+            # (valve_turn_pose out_of_range plain seeds 0-9, session 23)
+            q_hold = self._close_hold_orientation()
+            if q_hold is not None:
+                q_ref = q_hold.reshape(H, 4).copy()
+                w_ref, a_ff = np.zeros(D), np.zeros(D)
         free = self.yielded or self.disagreement.yielding
         if self._release_held and not free:
             free = not self._turns_held_object(self._phase.components_in_world()[0])
