@@ -670,3 +670,56 @@ def test_hands_waiting_for_a_close_at_its_phase_limit_are_held_at_the_grip_frame
     # the close's test is centred there: a hand at it passes whatever the product's mean says
     a._pose_now[:4] = a._pose_log[0][0]
     assert a._hold_rotation_m2() < 1e-12
+
+
+def test_after_a_leave_of_the_weld_the_engagements_commands_are_no_evidence_for_the_yield_nor_move_its_goal(model, tests):
+    """Shared mode, the valve's handle welded (gripper closed, n̂), the operator engaged: once a command
+    has been a leave of the weld (Assistant._leaving_weld, the person going for the pre-grasp), the
+    commands of that engagement that are not themselves a leave (the person's device back between
+    1.8 and 4 cm off the plane, at rest with its index following the hand) give the disagreement no
+    evidence (z² not counted, CUSUM 0) and do not move a yielded goal (e_Y kept within 1e-12 m);
+    after a clutch release the next engagement's commands count again, as before. Why: on 2c62f45,
+    valve_turn_pose shared out_of_range plain seed 1, the same commands between the leaves counted
+    (CUSUM 0 -> 5.5 in 0.6 s after each leave's reset), the model yielded and the goal following them
+    turned the wheel back from 82 to 12 deg. (The leave's own geometry: the test of _leaving_weld above.)"""
+    from teleassist.sim.operators import HandCommand, OperatorCommand
+
+    a, robot, q, v, h, means = _on_the_valve_scene(model, tests, "shared")
+    x = a.hand_state(q, v)[: a.D].copy()
+    n = a._held_axes(means)[0]
+    cmd = x + 0.1 * n + np.array([0.0, 0.05, 0.0])  # far from the model's components at this phase: z² > 0
+    leaves = {"now": True}
+    a._leaving_weld = lambda *args: leaves["now"]
+    a.gripper.closed = True
+    a._last_grasp = {h: True}
+    dt, t = a.control_dt, 0.0
+
+    def tick(engaged=True):
+        nonlocal t
+        t += dt
+        c = OperatorCommand.with_variance(t, {h: HandCommand(cmd, grasp=True)}, 1e-4, engaged=engaged)
+        a.step(t, q, v, c, holding={h: True})
+
+    for _ in range(3):  # the leave
+        tick()
+    assert a.disagreement.cusum == 0.0 and not a.disagreement.evidence
+    leaves["now"] = False  # the same engagement, the command no longer a leave by itself
+    for _ in range(50):
+        tick()
+        assert not a.disagreement.evidence and a.disagreement.cusum == 0.0 and not a.yielded
+    # yielded (by an earlier engagement's evidence): the goal offset is kept, not moved towards the command
+    a.yielded = True
+    e0 = a.disagreement.offset.copy()
+    for _ in range(20):
+        tick()
+        assert np.abs(a.disagreement.offset - e0).max() < 1e-12
+    # the clutch released and pressed again: a new engagement, its commands count (and move the goal)
+    a.yielded = False
+    tick(engaged=False)
+    for _ in range(20):
+        tick()
+    assert a.disagreement.evidence and a.disagreement.cusum > 0.0
+    a.yielded = True
+    e1 = a.disagreement.offset.copy()
+    tick()
+    assert np.abs(a.disagreement.offset - e1).max() > 1e-6

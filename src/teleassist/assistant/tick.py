@@ -470,6 +470,7 @@ class Assistant:
         self._last_grasp: dict[str, bool] = {}
         self._held_hold: np.ndarray | None = None  # teleop, no input: where the hands are held [m] (step)
         self._yield_hold: np.ndarray | None = None  # shared, yielded, no input: the yielded goal g = μ_φ + e_Y held [m] (_yielded_hold)
+        self._weld_left = False  # shared, a pose weld: the operator's command has left the welded object in this engagement (step)
         self._axial_scale = np.zeros(len(self.hands))  # teleop: per hand, the fraction r of its command along n̂ removed (_limit_axial)
         self._axes_key: np.ndarray | None = None  # the world means (K, D) _held_axes was computed from
         self._axes: np.ndarray | None = None  # (H, 3) n̂ per hand (nan: none)
@@ -1931,10 +1932,22 @@ class Assistant:
         # a pose model's gripper closed on its object (a 6-D weld) and the operator commanding away
         # from it (_leaving_weld): no evidence for the yield, no authority over the object, the goal
         # offset kept, and the operator's leave is its release (open first, then the hand moves)
-        leaving = bool(
-            yield_on and self.pose and self.gripper.closed and op.position is not None and op.engaged
-            and u_op is not None and self._leaving_weld(op.position, x, means, precisions)
-        )
+        commanding = bool(yield_on and self.pose and self.gripper.closed and op.position is not None and op.engaged and u_op is not None)
+        leaving = bool(commanding and self._leaving_weld(op.position, x, means, precisions))
+        # once the command has left the weld in this engagement (clutch held, object held), what it
+        # commands until the clutch is released or the object let go is no evidence for the yield
+        # and does not move the yielded goal (the goal offset kept), as while it leaves. Why: the
+        # leave is seen only while the command is weld_leave_distance off the object's plane; a
+        # person going for the pre-grasp moves there in submovements and at rest the index follows
+        # the hand back (reindex_time), so between them the command lies 1.8-4 cm off the plane and
+        # 20-60 deg back along the rim: on 2c62f45, valve_turn_pose shared out_of_range plain seed
+        # 1, that counted as a disagreement (CUSUM 0 -> 5.5 in 0.6 s after each leave's reset), the
+        # model yielded at 10.14 s and the yielded goal, following that command, turned the wheel
+        # back from 82 to 12 deg (the simulated person, which never saw its 12-mm grasp goal reached,
+        # still wanted the hand open at the pre-grasp). A person who wants another angle pushes along
+        # the rim, near the plane, and never leaves (other_intent): its evidence is as before.
+        self._weld_left = commanding and (self._weld_left or leaving)
+        left = leaving or self._weld_left
         if yield_on:
             # the model's goal follows the operator once it has yielded (intent.Disagreement.goal_offset)
             # (where the operator commands the hands; after a release of the clutch, where it last did)
@@ -1944,7 +1957,7 @@ class Assistant:
                 target = self._yielded_hold(x, means, target)
             else:
                 self._yield_hold = None
-            err = None if (target is None or leaving) else target - self._nominal_at(self.phase)[0].reshape(self.D)
+            err = None if (target is None or left) else target - self._nominal_at(self.phase)[0].reshape(self.D)
             e_Y = self.disagreement.goal_offset(err, self.yielded)
         else:
             e_Y = np.zeros(self.D)
@@ -2025,7 +2038,7 @@ class Assistant:
             if yield_on:
                 # evidence of a persistent disagreement widens the model's covariance along it
                 z2 = None
-                if op.position is not None and op.engaged and u_op is not None and self.gripper.closed and not leaving:
+                if op.position is not None and op.engaged and u_op is not None and self.gripper.closed and not left:
                     lo, hi = self.phase - self.disagreement.s.behind, self.phase + self.disagreement.s.ahead
                     cand = np.flatnonzero((self.model.time_mean >= lo) & (self.model.time_mean <= hi))
                     z2 = self.disagreement.position_z2(
