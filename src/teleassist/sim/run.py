@@ -361,9 +361,14 @@ class _Recorder:
         if self._writer_error is not None:
             raise self._writer_error
 
-    def _close_files(self) -> None:
+    def _close_files(self, quiet: bool = False) -> None:
+        """Close the open spill files; ``quiet``: a close that fails (after a failed write) is ignored."""
         for f in self._files.values():
-            f.close()
+            try:
+                f.close()
+            except OSError:
+                if not quiet:
+                    raise
         self._files.clear()
 
     def arrays(self) -> dict[str, np.ndarray]:
@@ -426,12 +431,7 @@ class _Recorder:
         if self._writer.is_alive():
             self._jobs.put(None)
             self._writer.join()
-        for f in self._files.values():
-            try:
-                f.close()
-            except OSError:
-                pass
-        self._files.clear()
+        self._close_files(quiet=True)
 
 
 def run(
